@@ -1,0 +1,207 @@
+"""Benchmark: relloc's vectorised EKF bank against N separate filterpy EKFs doing the same steps.
+
+Why: the MHEKF runs one EKF per hypothesis, and relloc does all N at once on (N, 3) and
+(N, 3, 3) arrays (relloc.ekf). The goal is that this is at least 30x faster than the obvious
+alternative, N filterpy ``ExtendedKalmanFilter`` objects stepped one by one, at N = 36.
+
+What is timed, for N = 36, 360 and 3600: K range periods of the paper case (simulate(seed=0),
+10 Hz), each 0.1 s of propagation in 10 Euler sub-steps with the input u = [v1, v2, omega1,
+omega2] held from the previous odometry rows, then one range update (sigma_rho = 1, alpha = 0.7),
+starting from relloc.mhekf.initial_guesses. The reported time is per range period
+(10 sub-steps + 1 update) for the whole bank.
+
+- Bank: relloc.ekf.propagate and relloc.ekf.range_update, called directly.
+- Baseline: N ``ExtendedKalmanFilter(dim_x=3, dim_z=1)`` objects. filterpy's own ``predict``
+  uses P = F P F^T + Q, which differs from relloc's Euler step P += h (A P + P A^T + B Qu B^T) by
+  an h^2 term, so each sub-step is done on the filter object's ``x`` and ``P`` with relloc.model
+  f, A and Q for a single state (the same steps, one filter at a time). The update is filterpy's
+  own ``update(z, HJacobian, Hx, R=sigma_rho**2)`` (Joseph form). filterpy has no partial heading
+  update, so it is applied afterwards: x3 = alpha x3- + (1 - alpha) x3+, P33 = alpha^2 P33- +
+  (1 - alpha^2) P33+, the rest of P as filterpy left it; with the optimal gain this is exactly the
+  Joseph form with gain diag(1, 1, 1 - alpha) K that relloc uses (the agreement check below
+  confirms it). The heading is then wrapped with relloc.model.wrap, as relloc does.
+
+Both sides must end at the same x and P (max error relative to each array's largest entry
+<= 1e-9) at every N, else the benchmark fails. The bank is timed over several repetitions; the
+baseline over fewer at large N (1 at N = 3600), as each repetition there takes seconds.
+
+Run:  cd /work/main && python benchmarks/bench_bank.py [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import time
+from pathlib import Path
+
+import numpy as np
+from filterpy.kalman import ExtendedKalmanFilter
+
+from relloc import ekf, model
+from relloc.log import ODOM, RANGE
+from relloc.mhekf import initial_guesses
+from relloc.settings import Settings
+from relloc.sim import SimConfig, simulate
+
+DT, STEPS = 0.1, 10
+# (N, K range periods, bank repetitions, baseline repetitions)
+FULL = [(36, 50, 7, 3), (360, 20, 7, 3), (3600, 5, 5, 1)]
+QUICK = [(36, 10, 3, 1)]
+TOL = 1e-9
+RESULTS = Path(__file__).resolve().parent / "results"
+
+
+def paper_case(k: int):
+    """Inputs u (k, 4) held over each period and the range z (k,) that ends it, from the paper log."""
+    log = simulate(SimConfig(), seed=0).log
+    times = np.unique(log.t[log.kind == RANGE])[: k + 1]
+    us = np.empty((k, 4))
+    for j, t in enumerate(times[:-1]):
+        for vehicle in (1, 2):
+            row = np.flatnonzero((log.kind == ODOM) & (log.vehicle == vehicle) & (log.t == t))[-1]
+            us[j, vehicle - 1], us[j, vehicle + 1] = log.v[row], log.omega[row]
+    zs = np.array([log.range[(log.kind == RANGE) & (log.t == t)][0] for t in times[1:]])
+    return log, us, zs
+
+
+def run_bank(x, P, us, zs, s: Settings, qu):
+    for u, z in zip(us, zs):
+        x, P = ekf.propagate(x, P, u, DT, qu, STEPS)
+        x, P, _, _ = ekf.range_update(x, P, z, s.sigma_rho, s.alpha)
+    return x, P
+
+
+def make_filters(x0, P0, s: Settings):
+    filters = []
+    for x, P in zip(x0, P0):
+        kf = ExtendedKalmanFilter(dim_x=3, dim_z=1)
+        kf.x, kf.P = x.reshape(3, 1).copy(), P.copy()
+        kf.R = np.array([[s.sigma_rho**2]])
+        filters.append(kf)
+    return filters
+
+
+def h_jacobian(x):
+    return model.H(x[:, 0])[None, :]
+
+
+def hx(x):
+    return np.array([[model.h(x[:, 0])]])
+
+
+def filterpy_period(kf, u, z, s: Settings, qu):
+    """One range period of one filterpy EKF: the Euler sub-steps, then the partial update."""
+    h = DT / STEPS
+    for _ in range(STEPS):
+        xv = kf.x[:, 0]
+        a = model.A(xv, u)
+        kf.P = kf.P + h * (a @ kf.P + kf.P @ a.T + model.Q(xv, qu))
+        kf.x = kf.x + h * model.f(xv, u)[:, None]
+    x3, p33 = kf.x[2, 0], kf.P[2, 2]
+    kf.update(z, h_jacobian, hx, R=s.sigma_rho**2)
+    kf.x[2, 0] = model.wrap(s.alpha * x3 + (1 - s.alpha) * kf.x[2, 0])
+    kf.P[2, 2] = s.alpha**2 * p33 + (1 - s.alpha**2) * kf.P[2, 2]
+
+
+def run_filterpy(filters, us, zs, s: Settings, qu):
+    for u, z in zip(us, zs):
+        for kf in filters:
+            filterpy_period(kf, u, z, s, qu)
+    return np.array([kf.x[:, 0] for kf in filters]), np.array([kf.P for kf in filters])
+
+
+def rel_err(a, b) -> float:
+    return float(np.max(np.abs(a - b)) / np.max(np.abs(b)))
+
+
+def timed(fn, reps: int):
+    """Seconds of each of `reps` calls of fn() and fn()'s last result."""
+    times = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        out = fn()
+        times.append(time.perf_counter() - t0)
+    return times, out
+
+
+def summary(seconds, k: int) -> dict:
+    per = [1e3 * t / k for t in seconds]  # ms per range period
+    return {"reps": len(per), "median_ms": statistics.median(per), "min_ms": min(per), "max_ms": max(per)}
+
+
+def bench(n: int, k: int, bank_reps: int, base_reps: int) -> dict:
+    s = Settings(n_eta=n)
+    qu = model.Qu(s.sigma_v, s.sigma_v, s.sigma_omega, s.sigma_omega)
+    log, us, zs = paper_case(k)
+    x0, P0 = initial_guesses(log, s)
+    assert len(x0) == n
+    bank_t, (xb, Pb) = timed(lambda: run_bank(x0.copy(), P0.copy(), us, zs, s, qu), bank_reps)
+    base_t = []
+    for _ in range(base_reps):  # the filters are built outside the timed part
+        filters = make_filters(x0, P0, s)
+        t, (xf, Pf) = timed(lambda: run_filterpy(filters, us, zs, s, qu), 1)
+        base_t += t
+    err_x = rel_err(np.column_stack([xb[:, :2], model.wrap(xb[:, 2] - xf[:, 2])]),
+                    np.column_stack([xf[:, :2], np.zeros(n)]))
+    err_P = rel_err(Pb, Pf)
+    assert err_x <= TOL and err_P <= TOL, f"N={n}: bank and filterpy disagree (x {err_x:.1e}, P {err_P:.1e})"
+    bank, base = summary(bank_t, k), summary(base_t, k)
+    return {"N": n, "K": k, "bank": bank, "filterpy": base, "speedup": base["median_ms"] / bank["median_ms"],
+            "rel_err_x": err_x, "rel_err_P": err_P}
+
+
+def machine() -> dict:
+    info = {"cpu_count": os.cpu_count(), "platform": platform.platform(), "processor": platform.processor(),
+            "python": platform.python_version(), "numpy": np.__version__}
+    try:
+        blas = np.show_config(mode="dicts")["Build Dependencies"]["blas"]
+        info["numpy_blas"] = f"{blas.get('name')} {blas.get('version')}"
+        info["openblas_configuration"] = blas.get("openblas configuration")
+    except Exception:  # older numpy: no dict mode
+        info["numpy_blas"] = "unknown"
+    try:
+        import threadpoolctl
+        info["threadpools"] = [{k: p[k] for k in ("internal_api", "version", "num_threads")}
+                               for p in threadpoolctl.threadpool_info()]
+    except ImportError:
+        pass
+    return info
+
+
+def table(rows) -> str:
+    head = (f"{'N':>5} {'K':>3} | {'bank ms/period':>22} | {'filterpy ms/period':>24} | "
+            f"{'speed-up':>8} | {'err x':>7} {'err P':>7}")
+    lines = [head, "-" * len(head)]
+    for r in rows:
+        b, f = r["bank"], r["filterpy"]
+        lines.append(
+            f"{r['N']:>5} {r['K']:>3} | {b['median_ms']:8.3f} [{b['min_ms']:.3f}-{b['max_ms']:.3f}] x{b['reps']} | "
+            f"{f['median_ms']:9.2f} [{f['min_ms']:.2f}-{f['max_ms']:.2f}] x{f['reps']} | "
+            f"{r['speedup']:7.1f}x | {r['rel_err_x']:7.1e} {r['rel_err_P']:7.1e}")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="N = 36 only, K = 10 (writes bank-quick.json)")
+    args = ap.parse_args(argv)
+    rows = [bench(*case) for case in (QUICK if args.quick else FULL)]
+    info = machine()
+    print("machine:", ", ".join(f"{k}={v}" for k, v in info.items() if k != "openblas_configuration"))
+    print("ms per range period (10 Euler sub-steps + 1 range update) for the whole bank: median [min-max] x reps")
+    print(table(rows))
+    n36 = next(r for r in rows if r["N"] == 36)
+    print(f"goal >= 30x at N = 36: {'met' if n36['speedup'] >= 30 else 'NOT met'} ({n36['speedup']:.1f}x)")
+    RESULTS.mkdir(exist_ok=True)
+    out = RESULTS / ("bank-quick.json" if args.quick else "bank.json")
+    out.write_text(json.dumps({"machine": info, "dt": DT, "steps": STEPS, "tolerance": TOL, "rows": rows,
+                               "table": table(rows).splitlines()}, indent=2) + "\n")
+    print("wrote", out)
+
+
+if __name__ == "__main__":
+    main()

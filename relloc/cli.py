@@ -1,0 +1,145 @@
+"""The relloc command line: thin wrappers over the library."""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+import warnings
+from pathlib import Path
+
+from .log import LogError, read_log, read_truth, write_log, write_truth
+from .mhekf import RULES, run_mhekf, summary
+from .scenario import ScenarioError, load_scenario
+from .settings import Settings
+
+
+def _settings(args) -> Settings:
+    settings = load_scenario(args.settings).settings if args.settings else Settings()
+    if args.n_eta is not None:
+        settings = settings.replace(n_eta=args.n_eta)
+    if args.n_psi is not None:
+        settings = settings.replace(n_psi=args.n_psi)
+    return settings
+
+
+def _table(s: dict) -> str:
+    lines = [f"hypotheses {s['hypotheses']}, ranges {s['ranges']}, diverged {s['diverged']}, "
+             f"first range {s['rho0']:.2f} m at t = {s['t0']:g} s"]
+    head = f"{'rule':<6}{'hyp':>5}{'chi %':>8}{'px':>10}{'py':>10}{'dpsi deg':>10}"
+    has_truth = "position_rmse" in s["chi"]
+    if has_truth:
+        head += f"{'final err m':>13}{'pos RMSE m':>12}{'hdg RMSE deg':>14}"
+    lines.append(head)
+    for rule in RULES:
+        r = s[rule]
+        px, py, dpsi = r["final"]
+        line = f"{rule:<6}{r['hypothesis']:>5}{100 * r['chi_acceptance']:>8.1f}{px:>10.2f}{py:>10.2f}{math.degrees(dpsi):>10.2f}"
+        if has_truth:
+            line += f"{r['final_position_error']:>13.2f}{r['position_rmse']:>12.2f}{math.degrees(r['heading_rmse']):>14.2f}"
+        lines.append(line)
+    return "\n".join(lines)
+
+
+def cmd_simulate(args) -> int:
+    from .sim import simulate
+
+    scenario = load_scenario(args.scenario)
+    sim = simulate(scenario.sim, args.seed)
+    out = Path(args.out)
+    write_log(sim.log, out / "log.csv")
+    write_truth(sim.truth, out / "truth.csv")
+    print(f"wrote {out / 'log.csv'} ({len(sim.log)} rows) and {out / 'truth.csv'}")
+    return 0
+
+
+def cmd_filter(args) -> int:
+    log = read_log(args.log)
+    truth = read_truth(args.truth) if args.truth else None
+    start = time.perf_counter()
+    result = run_mhekf(log, _settings(args))
+    elapsed = time.perf_counter() - start
+    out = Path(args.out)
+    result.write_filter_csv(out / "filter.csv", args.rule)
+    print(_table(summary(result, truth)))
+    print(f"filtered in {elapsed:.2f} s; wrote {out / 'filter.csv'} (rule: {args.rule})")
+    return 0
+
+
+def cmd_demo(args) -> int:
+    from .figures import mhekf_figures, run_case
+
+    scenario = load_scenario("paper-mhekf")
+    print(f"relloc demo: {scenario.description}, seed {args.seed}")
+    start = time.perf_counter()
+    sim, result = run_case(scenario, args.seed)
+    elapsed = time.perf_counter() - start
+    out = Path(args.out)
+    write_log(sim.log, out / "log.csv")
+    write_truth(sim.truth, out / "truth.csv")
+    result.write_filter_csv(out / "filter.csv")
+    print(_table(summary(result, sim.truth)))
+    figures = mhekf_figures(sim, result, out, "", (2, 4, 7, 8, 9, 10))
+    print(f"simulated and filtered in {elapsed:.2f} s")
+    print(f"wrote log.csv, truth.csv, filter.csv and {len(figures)} figures to {out.resolve()}/")
+    return 0
+
+
+def cmd_figures(args) -> int:
+    from .figures import paper_figures
+
+    written = paper_figures(args.out, args.seed)
+    print(f"wrote {len(written)} figures to {Path(args.out).resolve()}/")
+    return 0
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="relloc", description=__import__("relloc").__doc__)
+    sub = p.add_subparsers(dest="command", required=True)
+
+    s = sub.add_parser("simulate", help="simulate a scenario: DIR/log.csv and DIR/truth.csv")
+    s.add_argument("scenario", help="a scenario file, or the name of one in scenarios/ (e.g. paper-mhekf)")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--out", required=True, help="output folder")
+    s.set_defaults(func=cmd_simulate)
+
+    f = sub.add_parser("filter", help="run the MHEKF on a contract log: DIR/filter.csv")
+    f.add_argument("log")
+    f.add_argument("--out", required=True, help="output folder")
+    f.add_argument("--truth", help="a truth CSV, to print errors")
+    f.add_argument("--settings", help="a scenario file whose [estimator] settings are used")
+    f.add_argument("--rule", choices=RULES, default="chi", help="selection rule for filter.csv")
+    f.add_argument("--n-eta", type=int, help="bearing hypotheses (default: sized from P0 and the first range)")
+    f.add_argument("--n-psi", type=int, help="heading hypotheses")
+    f.set_defaults(func=cmd_filter)
+
+    d = sub.add_parser("demo", help="simulate the paper's MHEKF case, filter it, print and plot the result")
+    d.add_argument("--out", default="relloc-demo", help="output folder (default: relloc-demo)")
+    d.add_argument("--seed", type=int, default=1)
+    d.set_defaults(func=cmd_demo)
+
+    g = sub.add_parser("figures", help="regenerate the paper's figures from scenarios/")
+    g.add_argument("--out", default="graphs")
+    g.add_argument("--seed", type=int, default=1)
+    g.set_defaults(func=cmd_figures)
+    return p
+
+
+def main(argv=None) -> int:
+    args = parser().parse_args(argv)
+    with warnings.catch_warnings():
+        warnings.simplefilter("always")
+        warnings.formatwarning = lambda message, *a, **k: f"relloc: warning: {message}\n"
+        try:
+            return args.func(args)
+        except (LogError, ScenarioError, ValueError) as err:
+            print(f"relloc: error: {err}", file=sys.stderr)
+            return 2
+        except KeyboardInterrupt:
+            print("relloc: interrupted", file=sys.stderr)
+            return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,251 @@
+"""The contract log (LOG_FORMAT.md): a columnar Log, its strict reader and its writer."""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+import tempfile
+import warnings
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+ODOM, RANGE, HEADING = 0, 1, 2
+TYPE_NAMES = {"odom": ODOM, "range": RANGE, "heading": HEADING}
+LOG_COLUMNS = ("t", "type", "vehicle", "v", "omega", "range", "psi")
+# the value fields each row type needs, besides t
+NEEDS = {ODOM: ("vehicle", "v", "omega"), RANGE: ("range",), HEADING: ("vehicle", "psi")}
+
+
+class LogError(ValueError):
+    """A log or truth file that breaks the contract; the message names file, line and column."""
+
+
+@dataclass(frozen=True)
+class Log:
+    """One message a row, sorted by time. Fields a row type does not use are NaN (vehicle 0)."""
+
+    t: np.ndarray
+    kind: np.ndarray
+    vehicle: np.ndarray
+    v: np.ndarray
+    omega: np.ndarray
+    range: np.ndarray
+    psi: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.t)
+
+    def select(self, mask) -> "Log":
+        return Log(*(getattr(self, name)[mask] for name in self.__dataclass_fields__))
+
+    @property
+    def has_headings(self) -> bool:
+        h = self.kind == HEADING
+        return bool(np.any(h & (self.vehicle == 1)) and np.any(h & (self.vehicle == 2)))
+
+    @staticmethod
+    def from_rows(t, kind, vehicle, v, omega, rng, psi) -> "Log":
+        """Build a Log from equal-length sequences, sorted stably by t."""
+        arrays = [np.asarray(a, dtype=float) for a in (t, v, omega, rng, psi)]
+        t_, v_, w_, r_, p_ = arrays
+        kind_ = np.asarray(kind, dtype=np.int8)
+        veh_ = np.asarray(vehicle, dtype=np.int8)
+        order = np.argsort(t_, kind="stable")
+        return Log(t_[order], kind_[order], veh_[order], v_[order], w_[order], r_[order], p_[order])
+
+
+@dataclass(frozen=True)
+class Truth:
+    """Vehicle 1's true pose in vehicle 2's frame at times t: x has shape (T, 3)."""
+
+    t: np.ndarray
+    x: np.ndarray
+
+    def at(self, times) -> np.ndarray:
+        """Truth interpolated at the given times (heading unwrapped, then wrapped)."""
+        from .model import wrap
+
+        times = np.asarray(times, dtype=float)
+        px = np.interp(times, self.t, self.x[:, 0])
+        py = np.interp(times, self.t, self.x[:, 1])
+        dpsi = wrap(np.interp(times, self.t, np.unwrap(self.x[:, 2])))
+        return np.stack([px, py, dpsi], axis=-1)
+
+
+def _fail(path, line, column, what) -> LogError:
+    where = f"{path}:{line}" + (f": column '{column}'" if column else "")
+    return LogError(f"{where}: {what}")
+
+
+def _number(text, path, line, column, *, positive=False) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise _fail(path, line, column, f"not a number: {text!r}") from None
+    if not math.isfinite(value):
+        raise _fail(path, line, column, f"not finite: {text!r}")
+    if positive and value <= 0:
+        raise _fail(path, line, column, f"must be > 0, got {text}")
+    return value
+
+
+def _csv_rows(path):
+    """Yield (line number, fields) of a CSV file's non-comment, non-blank lines."""
+    try:
+        raw = Path(path).read_bytes()
+    except OSError as err:
+        raise LogError(f"{path}: cannot read: {err.strerror}") from None
+    if b"\x00" in raw:
+        raise LogError(f"{path}: not a text file (NUL bytes)")
+    try:
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError as err:
+        line = raw[: err.start].count(b"\n") + 1
+        raise LogError(f"{path}:{line}: not UTF-8 text") from None
+    for number, line in enumerate(text.splitlines(), start=1):
+        if not line.strip() or line.lstrip().startswith("#"):
+            continue
+        yield number, next(csv.reader([line]))
+
+
+def _header(rows, path, required):
+    try:
+        line, header = next(rows)
+    except StopIteration:
+        raise LogError(f"{path}: empty file (no header row)") from None
+    header = [name.strip() for name in header]
+    missing = [name for name in required if name not in header]
+    if missing:
+        raise _fail(path, line, None, f"header lacks column(s) {', '.join(missing)}")
+    return {name: header.index(name) for name in required}, len(header)
+
+
+def read_log(path) -> Log:
+    """Read a contract log strictly: any fault raises LogError naming file, line and column."""
+    rows = _csv_rows(path)
+    index, width = _header(rows, path, LOG_COLUMNS)
+    cols = {name: [] for name in LOG_COLUMNS}
+    seen = {}
+    duplicates = 0
+    for line, fields in rows:
+        if len(fields) < width:
+            raise _fail(path, line, None, f"short row: {len(fields)} fields, header has {width}")
+        get = {name: fields[i].strip() for name, i in index.items()}
+        type_name = get["type"]
+        if type_name not in TYPE_NAMES:
+            raise _fail(path, line, "type", f"unknown type {type_name!r} (odom, range or heading)")
+        kind = TYPE_NAMES[type_name]
+        t = _number(get["t"], path, line, "t")
+        vehicle = 0
+        if "vehicle" in NEEDS[kind]:
+            if get["vehicle"] not in ("1", "2"):
+                raise _fail(path, line, "vehicle", f"must be 1 or 2 for {type_name}, got {get['vehicle']!r}")
+            vehicle = int(get["vehicle"])
+        values = {"v": math.nan, "omega": math.nan, "range": math.nan, "psi": math.nan}
+        for name in NEEDS[kind]:
+            if name != "vehicle":
+                values[name] = _number(get[name], path, line, name, positive=(name == "range"))
+        key = tuple(fields)
+        if key in seen:
+            duplicates += 1
+            continue
+        seen[key] = line
+        cols["t"].append(t)
+        cols["type"].append(kind)
+        cols["vehicle"].append(vehicle)
+        for name, value in values.items():
+            cols[name].append(value)
+    if duplicates:
+        warnings.warn(f"{path}: dropped {duplicates} exact duplicate row(s)", stacklevel=2)
+    log = Log.from_rows(cols["t"], cols["type"], cols["vehicle"], cols["v"], cols["omega"], cols["range"], cols["psi"])
+    check_log(log, path)
+    return log
+
+
+def check_log(log: Log, path="log") -> None:
+    """A log the estimator can use: at least one range and odometry of both vehicles."""
+    if len(log) == 0:
+        raise LogError(f"{path}: no data rows")
+    if not np.any(log.kind == RANGE):
+        raise LogError(f"{path}: no range row at all")
+    for vehicle in (1, 2):
+        if not np.any((log.kind == ODOM) & (log.vehicle == vehicle)):
+            raise LogError(f"{path}: no odom row for vehicle {vehicle}")
+
+
+def _fmt(value) -> str:
+    return "" if value != value else repr(float(value))
+
+
+@contextmanager
+def atomic_write(path):
+    """Open a text file that appears at `path` only once fully written."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w", newline="", encoding="utf-8") as handle:
+            yield handle
+        os.replace(tmp, path)
+    except BaseException:
+        os.unlink(tmp)
+        raise
+
+
+def write_log(log: Log, path) -> None:
+    names = {code: name for name, code in TYPE_NAMES.items()}
+    with atomic_write(path) as out:
+        out.write(",".join(LOG_COLUMNS) + "\n")
+        for i in range(len(log)):
+            vehicle = str(int(log.vehicle[i])) if log.vehicle[i] else ""
+            fields = [repr(float(log.t[i])), names[int(log.kind[i])], vehicle]
+            fields += [_fmt(log.v[i]), _fmt(log.omega[i]), _fmt(log.range[i]), _fmt(log.psi[i])]
+            out.write(",".join(fields) + "\n")
+
+
+TRUTH_COLUMNS = ("t", "px", "py", "dpsi")
+
+
+def write_truth(truth: Truth, path) -> None:
+    with atomic_write(path) as out:
+        out.write(",".join(TRUTH_COLUMNS) + "\n")
+        for t, (px, py, dpsi) in zip(truth.t, truth.x):
+            out.write(f"{t!r},{px!r},{py!r},{dpsi!r}\n")
+
+
+def read_truth(path) -> Truth:
+    rows = _csv_rows(path)
+    index, width = _header(rows, path, TRUTH_COLUMNS)
+    data = []
+    for line, fields in rows:
+        if len(fields) < width:
+            raise _fail(path, line, None, f"short row: {len(fields)} fields, header has {width}")
+        data.append([_number(fields[index[c]].strip(), path, line, c) for c in TRUTH_COLUMNS])
+    if not data:
+        raise LogError(f"{path}: no data rows")
+    arr = np.asarray(data)
+    order = np.argsort(arr[:, 0], kind="stable")
+    return Truth(arr[order, 0], arr[order, 1:])
+
+
+ESTIMATE_COLUMNS = (
+    "t", "px", "py", "dpsi",
+    "cov_px_px", "cov_px_py", "cov_px_dpsi", "cov_py_py", "cov_py_dpsi", "cov_dpsi_dpsi",
+)
+
+
+def write_estimates(t, x, P, path) -> None:
+    """Write an estimate file (filter.csv / smoother.csv) exactly as LOG_FORMAT.md says."""
+    from .model import wrap
+
+    iu = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
+    dpsi = wrap(x[:, 2])
+    with atomic_write(path) as out:
+        out.write(",".join(ESTIMATE_COLUMNS) + "\n")
+        for k in range(len(t)):
+            values = [t[k], x[k, 0], x[k, 1], dpsi[k]] + [P[k, i, j] for i, j in iu]
+            out.write(",".join(repr(float(v)) for v in values) + "\n")

@@ -1,0 +1,58 @@
+"""Accuracy and consistency measures of an estimate against the truth."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .log import Truth
+from .model import wrap
+
+
+def errors(t, x, truth: Truth) -> np.ndarray:
+    """Estimate minus truth at times t, heading wrapped: (T, 3)."""
+    e = np.asarray(x, dtype=float) - truth.at(t)
+    e[..., 2] = wrap(e[..., 2])
+    return e
+
+
+def position_error(t, x, truth: Truth) -> np.ndarray:
+    e = errors(t, x, truth)
+    return np.hypot(e[..., 0], e[..., 1])
+
+
+def rmse(e: np.ndarray) -> tuple[float, float]:
+    """(position RMSE [m], heading RMSE [rad]) of an error array (T, 3)."""
+    return (float(np.sqrt(np.mean(e[:, 0] ** 2 + e[:, 1] ** 2))), float(np.sqrt(np.mean(e[:, 2] ** 2))))
+
+
+def nees(e: np.ndarray, P: np.ndarray) -> np.ndarray:
+    """Normalised estimation error squared e^T P^-1 e at each time."""
+    return np.einsum("...i,...i->...", e, np.linalg.solve(P, e[..., None])[..., 0])
+
+
+def chi2_quantile(p: float, dof: float) -> float:
+    """Chi-square quantile by the Wilson-Hilferty approximation (well under 1 % off for dof >= 10)."""
+    z = _normal_quantile(p)
+    c = 2.0 / (9.0 * dof)
+    return dof * (1.0 - c + z * math.sqrt(c)) ** 3
+
+
+def _normal_quantile(p: float) -> float:
+    """Inverse standard normal CDF by bisection on math.erf (exact to 1e-12)."""
+    lo, hi = -12.0, 12.0
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        if 0.5 * (1.0 + math.erf(mid / math.sqrt(2.0))) < p:
+            lo = mid
+        else:
+            hi = mid
+    return 0.5 * (lo + hi)
+
+
+def nees_band(runs: int, dim: int = 3, confidence: float = 0.95) -> tuple[float, float]:
+    """Two-sided band for the NEES averaged over `runs` independent runs of a `dim`-state filter."""
+    tail = 0.5 * (1.0 - confidence)
+    dof = runs * dim
+    return chi2_quantile(tail, dof) / runs, chi2_quantile(1.0 - tail, dof) / runs

@@ -1,0 +1,201 @@
+"""The multi-hypothesis EKF: a bank of filters around the first range circle, scored over time."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import ekf, model
+from .log import HEADING, ODOM, RANGE, Log, check_log, write_estimates
+from .settings import Settings
+
+RULES = ("chi", "nis")
+
+
+def n_eta_for(rho0: float, sigma_xy: float, coverage: int = 3) -> int:
+    """Bearing hypotheses needed so that every point of the range circle lies inside the
+    3-sigma ellipse of at least `coverage` neighbouring guesses."""
+    half_angle = 2.0 * math.asin(min(1.0, 3.0 * sigma_xy / (2.0 * rho0)))
+    return max(1, math.ceil(coverage * math.pi / half_angle - 1e-9))
+
+
+def sampled_psi_sigma(n_psi: int, coverage: int = 3) -> float:
+    """Heading sigma at which N_psi evenly spaced headings give the same coverage."""
+    return coverage * (2.0 * math.pi / n_psi) / 6.0
+
+
+@dataclass(frozen=True)
+class BankResult:
+    """Every hypothesis's trajectory, covariance and scores at the record times (vehicle-2 odom)."""
+
+    t: np.ndarray  # (T,)
+    x: np.ndarray  # (T, N, 3)
+    P: np.ndarray  # (T, N, 3, 3)
+    chi: np.ndarray  # (T, N) cumulative chi-count
+    loglik: np.ndarray  # (T, N) cumulative range log-likelihood
+    n_ranges: np.ndarray  # (T,) ranges used so far
+    diverged: np.ndarray  # (N,) bool
+    diverged_at: np.ndarray  # (N,) time it was frozen, NaN if never
+    x0: np.ndarray  # (N, 3)
+    P0: np.ndarray  # (N, 3, 3)
+    t0: float
+    rho0: float
+
+    @property
+    def n(self) -> int:
+        return self.x0.shape[0]
+
+    def winner(self, rule: str = "chi") -> int:
+        """Index of the best hypothesis at the end: highest chi-count (ties: likelihood), or likelihood."""
+        if rule not in RULES:
+            raise ValueError(f"unknown selection rule {rule!r} (one of {', '.join(RULES)})")
+        alive = ~self.diverged if np.any(~self.diverged) else np.ones(self.n, bool)
+        chi, ll = self.chi[-1], self.loglik[-1]
+        if rule == "chi":
+            order = np.lexsort((-ll, -chi))  # primary: chi descending, then loglik descending
+        else:
+            order = np.argsort(-ll, kind="stable")
+        return int(next(i for i in order if alive[i]))
+
+    def estimate(self, rule: str = "chi"):
+        """(t, x (T,3), P (T,3,3)) of the winning hypothesis."""
+        k = self.winner(rule)
+        return self.t, self.x[:, k], self.P[:, k]
+
+    def write_filter_csv(self, path, rule: str = "chi") -> None:
+        t, x, P = self.estimate(rule)
+        write_estimates(t, x, P, path)
+
+
+def _substep(log: Log, nn: int) -> float:
+    """Euler step length Ts / NN, Ts the median interval between ranges."""
+    tr = log.t[log.kind == RANGE]
+    gaps = np.diff(tr)
+    gaps = gaps[gaps > 0]
+    ts = float(np.median(gaps)) if gaps.size else 0.1
+    return ts / nn
+
+
+def initial_guesses(log: Log, settings: Settings):
+    """The MHEKF's x0 (N, 3) and P0 (N, 3, 3) from the first range and the heading rows."""
+    rho0 = float(log.range[np.argmax(log.kind == RANGE)])
+    if log.has_headings:
+        heading = {v: log.psi[np.argmax((log.kind == HEADING) & (log.vehicle == v))] for v in (1, 2)}
+        dpsi0 = float(model.wrap(heading[1] - heading[2]))
+        n_psi = settings.n_psi or 1
+    else:
+        dpsi0 = 0.0
+        n_psi = settings.n_psi or settings.n_psi_auto
+    n_eta = settings.n_eta or n_eta_for(rho0, settings.p0_sigma_xy, settings.coverage)
+    sigma_psi = settings.p0_sigma_dpsi
+    if n_psi > 1:
+        sigma_psi = max(sigma_psi, sampled_psi_sigma(n_psi, settings.coverage))
+    eta = 2.0 * np.pi * np.arange(n_eta) / n_eta
+    psi = dpsi0 + 2.0 * np.pi * np.arange(n_psi) / n_psi
+    eta_g, psi_g = np.meshgrid(eta, psi, indexing="ij")
+    x0 = np.stack([rho0 * np.cos(eta_g), rho0 * np.sin(eta_g), model.wrap(psi_g)], axis=-1).reshape(-1, 3)
+    p0 = np.diag([settings.p0_sigma_xy**2, settings.p0_sigma_xy**2, sigma_psi**2])
+    return x0, np.broadcast_to(p0, (len(x0), 3, 3)).copy()
+
+
+def run_bank(log: Log, x0, P0, settings: Settings = Settings()) -> BankResult:
+    """Run a bank of EKFs over a log from its first range on, in time order, events at their own times."""
+    check_log(log)
+    x = np.array(x0, dtype=float, ndmin=2)
+    P = np.array(P0, dtype=float, ndmin=3)
+    n = len(x)
+    qu = model.Qu(settings.sigma_v, settings.sigma_v, settings.sigma_omega, settings.sigma_omega)
+    first = int(np.argmax(log.kind == RANGE))
+    t0, rho0 = float(log.t[first]), float(log.range[first])
+    pos_limit = 1e3 * max(rho0, 1.0)
+    max_step = _substep(log, settings.nn)
+    u = np.zeros(4)  # v1, v2, omega1, omega2, held between messages
+    before = (log.kind == ODOM) & (log.t <= t0)
+    for vehicle in (1, 2):
+        rows = np.nonzero(before & (log.vehicle == vehicle))[0]
+        if rows.size:
+            u[vehicle - 1], u[vehicle + 1] = log.v[rows[-1]], log.omega[rows[-1]]
+
+    record = (log.kind == ODOM) & (log.vehicle == 2) & (log.t >= t0)
+    rec_times = np.unique(log.t[record])
+    T = len(rec_times)
+    xs, Ps = np.empty((T, n, 3)), np.empty((T, n, 3, 3))
+    chis, lls, nr = np.empty((T, n)), np.empty((T, n)), np.empty(T, dtype=np.int64)
+    chi, ll = np.zeros(n), np.zeros(n)
+    diverged = np.zeros(n, bool)
+    diverged_at = np.full(n, np.nan)
+    used = 0
+    k = 0
+
+    def guard(x_new, P_new, t):
+        """Freeze hypotheses whose state left all reason; keep their last finite values."""
+        d = np.einsum("nii->ni", P_new)
+        bad = ~(np.isfinite(x_new).all(1) & np.isfinite(P_new).all((1, 2)))
+        bad |= (np.abs(x_new[:, :2]) > pos_limit).any(1) | (d[:, :2] > pos_limit**2).any(1) | (d <= 0).any(1)
+        bad &= ~diverged
+        if bad.any():
+            diverged[bad] = True
+            diverged_at[bad] = t
+        x_new[diverged], P_new[diverged] = x[diverged], P[diverged]
+        return x_new, P_new
+
+    t_prev = t0
+    idx = np.nonzero(log.t >= t0)[0]
+    times = log.t[idx]
+    bounds = np.flatnonzero(np.diff(times)) + 1
+    for group in np.split(idx, bounds):
+        t = float(log.t[group[0]])
+        dt = t - t_prev
+        if dt > 0:
+            steps = max(1, math.ceil(dt / max_step - 1e-9))
+            with np.errstate(all="ignore"):
+                xn, Pn = ekf.propagate(x, P, u, dt, qu, steps)
+            x, P = guard(xn, Pn, t)
+            t_prev = t
+        for i in group:
+            kind = log.kind[i]
+            if kind == ODOM:
+                vehicle = int(log.vehicle[i])
+                u[vehicle - 1], u[vehicle + 1] = log.v[i], log.omega[i]
+            elif kind == RANGE:
+                alive = ~diverged
+                with np.errstate(all="ignore"):
+                    xn, Pn, nu, s = ekf.range_update(x, P, log.range[i], settings.sigma_rho, settings.alpha, alive,
+                                                      settings.second_order)
+                x, P = guard(xn, Pn, t)
+                alive &= ~diverged
+                chi += alive & (np.abs(nu) <= settings.c * settings.sigma_rho)
+                ll += np.where(alive, -0.5 * (nu**2 / s + np.log(2.0 * np.pi * s)), 0.0)
+                used += 1
+        if k < T and t == rec_times[k]:
+            xs[k], Ps[k], chis[k], lls[k], nr[k] = x, P, chi, ll, used
+            k += 1
+    return BankResult(rec_times, xs, Ps, chis, lls, nr, diverged, diverged_at,
+                      np.array(x0, dtype=float, ndmin=2), np.array(P0, dtype=float, ndmin=3), t0, rho0)
+
+
+def run_mhekf(log: Log, settings: Settings = Settings()) -> BankResult:
+    """The MHEKF: guesses around the first range circle, run as one bank."""
+    check_log(log)
+    x0, P0 = initial_guesses(log, settings)
+    return run_bank(log, x0, P0, settings)
+
+
+def summary(result: BankResult, truth=None) -> dict:
+    """The headline numbers of a bank run, per selection rule; with truth, its errors too."""
+    from .metrics import errors, rmse
+
+    out = {"hypotheses": result.n, "t0": result.t0, "rho0": result.rho0,
+           "ranges": int(result.n_ranges[-1]), "diverged": int(result.diverged.sum())}
+    for rule in RULES:
+        k = result.winner(rule)
+        row = {"hypothesis": k, "chi_acceptance": float(result.chi[-1, k] / max(result.n_ranges[-1], 1)),
+               "final": result.x[-1, k].tolist()}
+        if truth is not None:
+            e = errors(result.t, result.x[:, k], truth)
+            row["final_position_error"] = float(np.hypot(*e[-1, :2]))
+            row["position_rmse"], row["heading_rmse"] = rmse(e)
+        out[rule] = row
+    return out

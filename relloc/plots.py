@@ -1,0 +1,127 @@
+"""Figures: the paper's plots (figs. 2-14) from a simulation and a bank result."""
+
+from __future__ import annotations
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from .metrics import errors  # noqa: E402
+
+STATE_LABELS = ("px [m]", "py [m]", "dpsi [deg]")
+
+
+def _scale(k):
+    return np.degrees if k == 2 else (lambda a: a)
+
+
+def _save(fig, path):
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _ellipse(mean, cov, n_sigma, n=60):
+    vals, vecs = np.linalg.eigh(cov)
+    a = np.linspace(0, 2 * np.pi, n)
+    circle = np.stack([np.cos(a), np.sin(a)])
+    return mean[:, None] + vecs @ (n_sigma * np.sqrt(np.maximum(vals, 0))[:, None] * circle)
+
+
+def guesses(result, truth_x0, path, zoom=False, n_sigma=2.0):
+    """Initial guesses with their n-sigma ellipses, the true relative position and vehicle 2 (figs. 2, 3)."""
+    fig, ax = plt.subplots(figsize=(6, 6))
+    for i, (x0, p0) in enumerate(zip(result.x0, result.P0)):
+        e = _ellipse(x0[:2], p0[:2, :2], n_sigma)
+        ax.plot(e[0], e[1], color="tab:green", lw=0.7, label=f"initial {n_sigma:g}-sigma bound" if i == 0 else None)
+    ax.plot(result.x0[:, 0], result.x0[:, 1], "b.", label="initial guesses")
+    ax.plot(truth_x0[0], truth_x0[1], "r*", ms=12, label="true relative position")
+    ax.plot(0, 0, "ks", label="vehicle 2")
+    if zoom:
+        r = 3.5 * np.sqrt(result.P0[0, 0, 0]) + 0.2 * result.rho0
+        ax.set_xlim(truth_x0[0] - r, truth_x0[0] + r)
+        ax.set_ylim(truth_x0[1] - r, truth_x0[1] + r)
+    ax.set_aspect("equal")
+    ax.set_xlabel("px [m]")
+    ax.set_ylabel("py [m]")
+    ax.set_title("MHEKF initial guesses" + (" (zoomed)" if zoom else ""))
+    ax.legend(loc="upper right", fontsize=8)
+    _save(fig, path)
+
+
+def trajectories(world, path, title="True trajectories"):
+    """Both vehicles' true paths, east right and north up (figs. 4, 12)."""
+    fig, ax = plt.subplots(figsize=(6, 6))
+    for i, color in ((0, "tab:blue"), (1, "tab:red")):
+        ax.plot(world[:, i, 1], world[:, i, 0], color=color, label=f"vehicle {i + 1}")
+        ax.plot(world[0, i, 1], world[0, i, 0], "o", color=color)
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("E [m]")
+    ax.set_ylabel("N [m]")
+    ax.set_title(title + " (dots: start)")
+    ax.legend()
+    _save(fig, path)
+
+
+def estimate_vs_truth(t, x, truth, path, title):
+    """True against estimated px, py, dpsi (figs. 5, 9, 13)."""
+    tx = truth.at(t)
+    fig, axes = plt.subplots(3, 1, figsize=(7, 7), sharex=True)
+    for k, ax in enumerate(axes):
+        s = _scale(k)
+        ax.plot(t, s(tx[:, k]), "k--", label="true")
+        ax.plot(t, s(x[:, k]), "tab:blue", label="estimate")
+        ax.set_ylabel(STATE_LABELS[k])
+    axes[0].legend(fontsize=8)
+    axes[0].set_title(title)
+    axes[-1].set_xlabel("t [s]")
+    _save(fig, path)
+
+
+def errors_with_bounds(t, x, P, truth, path, title):
+    """Estimate errors with their +-3 sigma bounds (figs. 6, 10, 14)."""
+    e = errors(t, x, truth)
+    sig = np.sqrt(np.diagonal(P, axis1=1, axis2=2))
+    fig, axes = plt.subplots(3, 1, figsize=(7, 7), sharex=True)
+    for k, ax in enumerate(axes):
+        s = _scale(k)
+        ax.plot(t, s(e[:, k]), "tab:red", label="error")
+        ax.plot(t, s(3 * sig[:, k]), "b:", label="+-3 sigma")
+        ax.plot(t, s(-3 * sig[:, k]), "b:")
+        ax.set_ylabel(STATE_LABELS[k].replace(" [", " error ["))
+        lim = np.percentile(np.abs(s(e[:, k])), 99) * 3 + 1e-9
+        ax.set_ylim(-max(lim, s(3 * sig[:, k]).max() * 1.1), max(lim, s(3 * sig[:, k]).max() * 1.1))
+    axes[0].legend(fontsize=8)
+    axes[0].set_title(title)
+    axes[-1].set_xlabel("t [s]")
+    _save(fig, path)
+
+
+def all_hypotheses_errors(result, truth, path, winner=None):
+    """Errors of every hypothesis over time (fig. 7)."""
+    fig, axes = plt.subplots(3, 1, figsize=(7, 7), sharex=True)
+    for i in range(result.n):
+        e = errors(result.t, result.x[:, i], truth)
+        for k, ax in enumerate(axes):
+            ax.plot(result.t, _scale(k)(e[:, k]), lw=1.6 if i == winner else 0.5,
+                    color="k" if i == winner else None, zorder=3 if i == winner else 1)
+    for k, ax in enumerate(axes):
+        ax.set_ylabel(STATE_LABELS[k].replace(" [", " error ["))
+    axes[0].set_title(f"Errors of all {result.n} hypotheses" + (" (black: chosen)" if winner is not None else ""))
+    axes[-1].set_xlabel("t [s]")
+    _save(fig, path)
+
+
+def chi_counts(result, path, winner=None):
+    """Cumulative chi-count of every hypothesis (fig. 8)."""
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for i in range(result.n):
+        ax.plot(result.t, result.chi[:, i], lw=1.6 if i == winner else 0.6, color="k" if i == winner else None)
+    ax.plot(result.t, result.n_ranges, "k:", label="ranges so far")
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("cumulative chi-count")
+    ax.set_title("Cumulative chi-count per hypothesis" + (" (black: chosen)" if winner is not None else ""))
+    ax.legend()
+    _save(fig, path)

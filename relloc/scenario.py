@@ -1,0 +1,99 @@
+"""Scenario files (scenarios/*.toml): a simulation case and the estimator settings to run on it."""
+
+from __future__ import annotations
+
+import tomllib
+import typing
+from dataclasses import dataclass, fields
+from pathlib import Path
+
+from .settings import Settings
+from .sim import KINDS, SimConfig
+
+SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
+TOP_KEYS = {"name", "description", "simulation", "estimator"}
+REQUIRED = {
+    "simulation": ("kind", "duration", "rate", "sigma_v", "sigma_omega", "sigma_rho"),
+    "estimator": ("sigma_rho", "sigma_v", "sigma_omega", "p0_sigma_xy", "p0_sigma_dpsi"),
+}
+
+
+class ScenarioError(ValueError):
+    """A scenario file that cannot be used; the message names the file and the key."""
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str
+    description: str
+    sim: SimConfig
+    settings: Settings
+    path: Path | None = None
+
+
+def _typed(cls, table: dict, section: str, path) -> dict:
+    hints = typing.get_type_hints(cls)
+    known = {f.name for f in fields(cls)}
+    unknown = sorted(set(table) - known)
+    if unknown:
+        raise ScenarioError(f"{path}: [{section}] unknown key(s) {', '.join(unknown)}; "
+                            f"known: {', '.join(sorted(known))}")
+    missing = [k for k in REQUIRED[section] if k not in table]
+    if missing:
+        raise ScenarioError(f"{path}: [{section}] missing key(s) {', '.join(missing)}")
+    out = {}
+    for key, value in table.items():
+        hint = hints[key]
+        wanted = tuple(t for t in typing.get_args(hint) if t is not type(None)) or (hint,)
+        if bool in wanted:
+            good = isinstance(value, bool)
+        elif int in wanted:
+            good = isinstance(value, int) and not isinstance(value, bool) and value >= 1
+        elif float in wanted:
+            good = isinstance(value, (int, float)) and not isinstance(value, bool)
+            value = float(value) if good else value
+        else:
+            good = isinstance(value, str)
+        if not good:
+            kind = "a whole number >= 1" if int in wanted else wanted[0].__name__
+            raise ScenarioError(f"{path}: [{section}] {key} must be {kind}, got {value!r}")
+        if float in wanted and value < 0:
+            raise ScenarioError(f"{path}: [{section}] {key} must be >= 0, got {value!r}")
+        out[key] = value
+    return out
+
+
+def load_scenario(path) -> Scenario:
+    """Read a scenario file strictly; a name without a path is looked up in scenarios/."""
+    path = Path(path)
+    if not path.exists() and not path.suffix and (SCENARIO_DIR / f"{path}.toml").exists():
+        path = SCENARIO_DIR / f"{path}.toml"
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ScenarioError(f"{path}: no such scenario file") from None
+    except (OSError, UnicodeDecodeError) as err:
+        raise ScenarioError(f"{path}: cannot read: {err}") from None
+    except tomllib.TOMLDecodeError as err:
+        raise ScenarioError(f"{path}: not valid TOML: {err}") from None
+    unknown = sorted(set(data) - TOP_KEYS)
+    if unknown:
+        raise ScenarioError(f"{path}: unknown key(s) {', '.join(unknown)}; known: {', '.join(sorted(TOP_KEYS))}")
+    for key in ("name", "simulation", "estimator"):
+        if key not in data:
+            raise ScenarioError(f"{path}: missing key {key!r}")
+    for section in ("simulation", "estimator"):
+        if not isinstance(data[section], dict):
+            raise ScenarioError(f"{path}: {section} must be a table [{section}]")
+    sim = _typed(SimConfig, data["simulation"], "simulation", path)
+    if sim["kind"] not in KINDS:
+        raise ScenarioError(f"{path}: [simulation] kind must be one of {', '.join(KINDS)}, got {sim['kind']!r}")
+    est = _typed(Settings, data["estimator"], "estimator", path)
+    if not 0.0 <= est.get("alpha", 0.0) <= 1.0:
+        raise ScenarioError(f"{path}: [estimator] alpha must be in [0, 1], got {est['alpha']!r}")
+    return Scenario(str(data["name"]), str(data.get("description", "")), SimConfig(**sim), Settings(**est), path)
+
+
+def paper_scenarios() -> dict[str, Scenario]:
+    """The paper's three cases of Table I, by file stem."""
+    return {p.stem: load_scenario(p) for p in sorted(SCENARIO_DIR.glob("paper-*.toml"))}

@@ -1,0 +1,30 @@
+"""Estimator settings: noise levels and MHEKF choices, defaulting to the paper's MHEKF case."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields, replace
+
+
+@dataclass(frozen=True)
+class Settings:
+    sigma_rho: float = 1.0  # range noise [m]
+    sigma_v: float = 0.1  # speed noise of both vehicles [m/s]
+    sigma_omega: float = 0.01  # turn-rate noise of both vehicles [rad/s]
+    p0_sigma_xy: float = 10.0  # each hypothesis's initial position sigma [m]
+    p0_sigma_dpsi: float = math.radians(3.0)  # initial relative-heading sigma [rad]
+    alpha: float = 0.7  # share of the prior heading kept by the partial update (0: plain EKF)
+    c: float = 3.0  # chi-count threshold, in sigma_rho
+    n_eta: int | None = None  # bearing hypotheses; None: sized by the overlap rule
+    n_psi: int | None = None  # heading hypotheses; None: 1 with heading rows, else sized from psi_sigma_auto
+    nn: int = 10  # Euler sub-steps per range period
+    coverage: int = 3  # overlap rule: guesses whose 3-sigma ellipse covers each point of the circle
+    second_order: bool = False  # add the range's second-order terms (not in the paper)
+    n_psi_auto: int = 12  # heading hypotheses when the log has no heading rows and n_psi is None
+
+    def replace(self, **changes) -> "Settings":
+        return replace(self, **changes)
+
+    @classmethod
+    def names(cls) -> tuple[str, ...]:
+        return tuple(f.name for f in fields(cls))

@@ -1,0 +1,145 @@
+"""A seeded simulator of two unicycles: a contract log with its truth.
+
+The vehicles are integrated on a fine grid (1 kHz by default) from continuous speed and turn-rate
+profiles, while the log carries those profiles sampled and held at the log rate plus noise, so a
+filter meets honest model error.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+
+import numpy as np
+
+from .log import HEADING, ODOM, RANGE, Log, Truth
+from .model import wrap
+
+KINDS = ("random", "circles")
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    kind: str = "random"  # "random": smooth random paths (paper fig. 4); "circles": hardware case (fig. 12)
+    duration: float = 100.0  # [s]
+    rate: float = 10.0  # odometry and range rate [Hz]
+    separation: float = 100.0  # initial distance [m]
+    speed: float = 5.0  # mean speed [m/s]
+    speed_variation: float = 1.0  # amplitude of smooth speed changes [m/s]
+    turn_rate: float = 0.05  # amplitude of the turns both vehicles share [rad/s]
+    turn_rate_relative: float = 0.05  # amplitude of each vehicle's own turns [rad/s]
+    heading_spread: float = math.radians(20.0)  # start headings north +- this (uniform) [rad]
+    radius1: float = 0.6  # circles: vehicle 1's radius [m]
+    radius2: float = 0.5  # circles: vehicle 2's radius [m]
+    sigma_v: float = 0.1
+    sigma_omega: float = 0.01
+    sigma_rho: float = 1.0
+    heading_sigma: float = math.radians(3.0) / math.sqrt(2.0)  # each vehicle's magnetometer noise [rad]
+    headings: bool = True  # write heading rows
+    fine_rate: float = 1000.0  # integration rate [Hz]
+
+    @classmethod
+    def names(cls) -> tuple[str, ...]:
+        return tuple(f.name for f in fields(cls))
+
+
+@dataclass(frozen=True)
+class Simulation:
+    log: Log
+    truth: Truth
+    t: np.ndarray  # sample times
+    world: np.ndarray  # (T, 2, 3): [pn, pe, psi] of vehicle 1 and 2 at the sample times
+
+
+def _profiles(cfg: SimConfig, rng):
+    """Per vehicle: functions v(t), omega(t) and the integral of omega, plus the start pose."""
+    if cfg.kind == "circles":
+        radii = (cfg.radius1, cfg.radius2)
+        out = []
+        for i, r in enumerate(radii):
+            w = -cfg.speed / r  # anticlockwise seen with east right and north up
+            out.append((lambda t: np.full_like(t, cfg.speed), lambda t, w=w: np.full_like(t, w),
+                        lambda t, w=w: w * t))
+        # both start at the top of their circles heading west; centres `separation` apart east-west
+        starts = [(r, cfg.separation if i == 0 else 0.0, -math.pi / 2) for i, r in enumerate(radii)]
+        return out, starts
+    def sines(amplitude, n=3):
+        k = 2 * np.pi * rng.uniform(0.005, 0.03, n)
+        a = amplitude * rng.uniform(0.3, 1.0, n) / 1.5
+        p = rng.uniform(0, 2 * np.pi, n)
+        return k, a, p
+
+    common = sines(cfg.turn_rate)
+    out = []
+    for _ in range(2):
+        kv, av, pv = sines(cfg.speed_variation)
+        turns = [common, sines(cfg.turn_rate_relative)]
+
+        def v(t, kv=kv, av=av, pv=pv):
+            return cfg.speed + np.sum(av * np.sin(kv * t[..., None] + pv), axis=-1)
+
+        def w(t, turns=turns):
+            return sum(np.sum(a * np.sin(k * t[..., None] + p), axis=-1) for k, a, p in turns)
+
+        def w_int(t, turns=turns):
+            return sum(np.sum(a / k * (np.cos(p) - np.cos(k * t[..., None] + p)), axis=-1) for k, a, p in turns)
+
+        out.append((v, w, w_int))
+    starts = [(0.0, cfg.separation, rng.uniform(-1, 1) * cfg.heading_spread),
+              (0.0, 0.0, rng.uniform(-1, 1) * cfg.heading_spread)]
+    return out, starts
+
+
+def relative_pose(world):
+    """Vehicle 1's pose in vehicle 2's body frame from world poses (..., 2, 3)."""
+    dn = world[..., 0, 0] - world[..., 1, 0]
+    de = world[..., 0, 1] - world[..., 1, 1]
+    psi2 = world[..., 1, 2]
+    px = np.cos(psi2) * dn + np.sin(psi2) * de
+    py = -np.sin(psi2) * dn + np.cos(psi2) * de
+    return np.stack([px, py, wrap(world[..., 0, 2] - psi2)], axis=-1)
+
+
+def simulate(cfg: SimConfig = SimConfig(), seed: int = 0) -> Simulation:
+    if cfg.kind not in KINDS:
+        raise ValueError(f"unknown trajectory kind {cfg.kind!r} (one of {', '.join(KINDS)})")
+    rng = np.random.default_rng(seed)
+    profiles, starts = _profiles(cfg, rng)
+    n_fine = int(round(cfg.duration * cfg.fine_rate)) + 1
+    tf = np.linspace(0.0, cfg.duration, n_fine)
+    n_log = int(round(cfg.duration * cfg.rate)) + 1
+    ts = np.arange(n_log) / cfg.rate
+    world = np.empty((n_log, 2, 3))
+    for i, ((v, w, w_int), (pn0, pe0, psi0)) in enumerate(zip(profiles, starts)):
+        psi = psi0 + w_int(tf)
+        speed = v(tf)
+        dt = np.diff(tf)
+        # trapezoid on the fine grid; the heading is exact
+        pn = pn0 + np.concatenate([[0.0], np.cumsum(0.5 * dt * (speed[1:] * np.cos(psi[1:]) + speed[:-1] * np.cos(psi[:-1])))])
+        pe = pe0 + np.concatenate([[0.0], np.cumsum(0.5 * dt * (speed[1:] * np.sin(psi[1:]) + speed[:-1] * np.sin(psi[:-1])))])
+        world[:, i, 0] = np.interp(ts, tf, pn)
+        world[:, i, 1] = np.interp(ts, tf, pe)
+        world[:, i, 2] = psi0 + w_int(ts)
+    truth = relative_pose(world)
+    rho = np.hypot(world[:, 0, 0] - world[:, 1, 0], world[:, 0, 1] - world[:, 1, 1])
+
+    t, kind, veh, vv, ww, rr, pp = [], [], [], [], [], [], []
+
+    def add(tt, k, vehicle, v=np.nan, w=np.nan, r=np.nan, p=np.nan):
+        t.append(tt), kind.append(k), veh.append(vehicle), vv.append(v), ww.append(w), rr.append(r), pp.append(p)
+
+    if cfg.headings:
+        for vehicle in (1, 2):
+            add(0.0, HEADING, vehicle, p=float(wrap(world[0, vehicle - 1, 2] + rng.normal(0, cfg.heading_sigma))))
+    v_true = np.stack([profiles[i][0](ts) for i in range(2)], axis=1)
+    w_true = np.stack([profiles[i][1](ts) for i in range(2)], axis=1)
+    v_meas = v_true + rng.normal(0, cfg.sigma_v, v_true.shape)
+    w_meas = w_true + rng.normal(0, cfg.sigma_omega, w_true.shape)
+    r_meas = rho + rng.normal(0, cfg.sigma_rho, rho.shape)
+    r_meas = np.abs(r_meas)  # a radio never reports a negative distance
+    for k in range(n_log):
+        for vehicle in (1, 2):
+            add(ts[k], ODOM, vehicle, v=v_meas[k, vehicle - 1], w=w_meas[k, vehicle - 1])
+        add(ts[k], RANGE, 0, r=r_meas[k])
+    log = Log.from_rows(t, kind, veh, vv, ww, rr, pp)
+    return Simulation(log, Truth(ts, truth), ts, world)
