@@ -49,7 +49,7 @@ from relloc.sim import SimConfig, simulate
 
 DT, STEPS = 0.1, 10
 # (N, K range periods, bank repetitions, baseline repetitions)
-FULL = [(36, 50, 7, 3), (360, 20, 7, 3), (3600, 5, 5, 1)]
+FULL = [(36, 50, 7, 3), (360, 15, 7, 3), (3600, 4, 5, 1)]
 QUICK = [(36, 10, 3, 1)]
 TOL = 1e-9
 RESULTS = Path(__file__).resolve().parent / "results"
@@ -172,15 +172,18 @@ def machine() -> dict:
     return info
 
 
+def _cell(t: dict, digits: int) -> str:
+    return f"{t['median_ms']:.{digits}f} [{t['min_ms']:.{digits}f}-{t['max_ms']:.{digits}f}] x{t['reps']}"
+
+
 def table(rows) -> str:
-    head = (f"{'N':>5} {'K':>3} | {'bank ms/period':>22} | {'filterpy ms/period':>24} | "
+    head = (f"{'N':>5} {'K':>3} | {'bank ms/period':<28} | {'filterpy ms/period':<30} | "
             f"{'speed-up':>8} | {'err x':>7} {'err P':>7}")
     lines = [head, "-" * len(head)]
     for r in rows:
         b, f = r["bank"], r["filterpy"]
         lines.append(
-            f"{r['N']:>5} {r['K']:>3} | {b['median_ms']:8.3f} [{b['min_ms']:.3f}-{b['max_ms']:.3f}] x{b['reps']} | "
-            f"{f['median_ms']:9.2f} [{f['min_ms']:.2f}-{f['max_ms']:.2f}] x{f['reps']} | "
+            f"{r['N']:>5} {r['K']:>3} | {_cell(b, 3):<28} | {_cell(f, 1):<30} | "
             f"{r['speedup']:7.1f}x | {r['rel_err_x']:7.1e} {r['rel_err_P']:7.1e}")
     return "\n".join(lines)
 

@@ -14,8 +14,10 @@ from . import model
 def propagate(x, P, u, dt, qu, steps):
     """Euler-integrate x and P over dt in `steps` equal sub-steps with input u held.
 
-    The same as x += h f(x, u), P += h (A P + P A^T + B Qu B^T) with model.f, model.A, model.B,
-    written out for the sparsity of A and B (a test checks it against those functions).
+    Each sub-step is x += h f(x, u) and P = F P F^T + h B Qu B^T with F = I + h A: SPEC.md's
+    P += h (A P + P A^T + Q) plus the h^2 A P A^T term that keeps P positive definite (the plain
+    Euler step loses definiteness once P grows thin, as it does after an hour far apart). Written out
+    for the sparsity of A and B; a test checks it against model.f, model.A and model.Q.
     """
     if dt <= 0:
         return x, P
@@ -31,6 +33,10 @@ def propagate(x, P, u, dt, qu, steps):
         m0 = w2 * P[:, 1, :] + a02[:, None] * P[:, 2, :]
         m1 = -w2 * P[:, 0, :] + a12[:, None] * P[:, 2, :]
         d = np.zeros_like(P)
+        # h A P A^T: rows and columns 0, 1 only
+        for i, m in ((0, m0), (1, m1)):
+            d[:, i, 0] += h * (w2 * m[:, 1] + a02 * m[:, 2])
+            d[:, i, 1] += h * (-w2 * m[:, 0] + a12 * m[:, 2])
         d[:, 0, :] += m0
         d[:, 1, :] += m1
         d[:, :, 0] += m0

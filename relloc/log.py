@@ -178,6 +178,7 @@ def check_log(log: Log, path="log") -> None:
 
 
 def _fmt(value) -> str:
+    """A float as the shortest text that reads back to the same value; NaN as an empty field."""
     return "" if value != value else repr(float(value))
 
 
@@ -202,7 +203,7 @@ def write_log(log: Log, path) -> None:
         out.write(",".join(LOG_COLUMNS) + "\n")
         for i in range(len(log)):
             vehicle = str(int(log.vehicle[i])) if log.vehicle[i] else ""
-            fields = [repr(float(log.t[i])), names[int(log.kind[i])], vehicle]
+            fields = [_fmt(log.t[i]), names[int(log.kind[i])], vehicle]
             fields += [_fmt(log.v[i]), _fmt(log.omega[i]), _fmt(log.range[i]), _fmt(log.psi[i])]
             out.write(",".join(fields) + "\n")
 
@@ -213,8 +214,8 @@ TRUTH_COLUMNS = ("t", "px", "py", "dpsi")
 def write_truth(truth: Truth, path) -> None:
     with atomic_write(path) as out:
         out.write(",".join(TRUTH_COLUMNS) + "\n")
-        for t, (px, py, dpsi) in zip(truth.t, truth.x):
-            out.write(f"{t!r},{px!r},{py!r},{dpsi!r}\n")
+        for t, row in zip(truth.t, truth.x):
+            out.write(",".join(map(_fmt, (t, *row))) + "\n")
 
 
 def read_truth(path) -> Truth:
@@ -248,4 +249,4 @@ def write_estimates(t, x, P, path) -> None:
         out.write(",".join(ESTIMATE_COLUMNS) + "\n")
         for k in range(len(t)):
             values = [t[k], x[k, 0], x[k, 1], dpsi[k]] + [P[k, i, j] for i, j in iu]
-            out.write(",".join(repr(float(v)) for v in values) + "\n")
+            out.write(",".join(map(_fmt, values)) + "\n")

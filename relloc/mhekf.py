@@ -17,6 +17,8 @@ RULES = ("chi", "nis")
 def n_eta_for(rho0: float, sigma_xy: float, coverage: int = 3) -> int:
     """Bearing hypotheses needed so that every point of the range circle lies inside the
     3-sigma ellipse of at least `coverage` neighbouring guesses."""
+    if not (rho0 > 0 and sigma_xy > 0 and math.isfinite(rho0) and math.isfinite(sigma_xy)):
+        raise ValueError(f"cannot size the hypotheses from rho0 = {rho0} and sigma = {sigma_xy}")
     half_angle = 2.0 * math.asin(min(1.0, 3.0 * sigma_xy / (2.0 * rho0)))
     return max(1, math.ceil(coverage * math.pi / half_angle - 1e-9))
 
@@ -69,6 +71,13 @@ class BankResult:
         write_estimates(t, x, P, path)
 
 
+def _positive_definite(P) -> np.ndarray:
+    """Sylvester's criterion on a stack of symmetric 3x3 matrices (False for NaN too)."""
+    m1 = P[:, 0, 0]
+    m2 = m1 * P[:, 1, 1] - P[:, 0, 1] ** 2
+    return (m1 > 0) & (m2 > 0) & (np.linalg.det(P) > 0)
+
+
 def _substep(log: Log, nn: int) -> float:
     """Euler step length Ts / NN, Ts the median interval between ranges."""
     tr = log.t[log.kind == RANGE]
@@ -101,7 +110,12 @@ def initial_guesses(log: Log, settings: Settings):
 
 
 def run_bank(log: Log, x0, P0, settings: Settings = Settings()) -> BankResult:
-    """Run a bank of EKFs over a log from its first range on, in time order, events at their own times."""
+    """Run a bank of EKFs over a log from its first range on, in time order, events at their own times.
+
+    A hypothesis is frozen (kept at its last values, no longer propagated or scored) once it
+    diverges: a state or covariance that is not finite or leaves all reason, or a recent mean
+    NIS above settings.diverge_nis, i.e. ranges it can no longer explain.
+    """
     check_log(log)
     x = np.array(x0, dtype=float, ndmin=2)
     P = np.array(P0, dtype=float, ndmin=3)
@@ -124,16 +138,18 @@ def run_bank(log: Log, x0, P0, settings: Settings = Settings()) -> BankResult:
     xs, Ps = np.empty((T, n, 3)), np.empty((T, n, 3, 3))
     chis, lls, nr = np.empty((T, n)), np.empty((T, n)), np.empty(T, dtype=np.int64)
     chi, ll = np.zeros(n), np.zeros(n)
+    recent_nis = np.ones(n)  # exponentially weighted mean NIS over about diverge_window ranges
     diverged = np.zeros(n, bool)
     diverged_at = np.full(n, np.nan)
     used = 0
     k = 0
 
-    def guard(x_new, P_new, t):
+    def guard(x_new, P_new, t, bad=False):
         """Freeze hypotheses whose state left all reason; keep their last finite values."""
         d = np.einsum("nii->ni", P_new)
-        bad = ~(np.isfinite(x_new).all(1) & np.isfinite(P_new).all((1, 2)))
-        bad |= (np.abs(x_new[:, :2]) > pos_limit).any(1) | (d[:, :2] > pos_limit**2).any(1) | (d <= 0).any(1)
+        bad = bad | ~(np.isfinite(x_new).all(1) & np.isfinite(P_new).all((1, 2)))
+        bad |= (np.abs(x_new[:, :2]) > pos_limit).any(1) | (d[:, :2] > pos_limit**2).any(1)
+        bad |= ~_positive_definite(P_new)
         bad &= ~diverged
         if bad.any():
             diverged[bad] = True
@@ -150,9 +166,7 @@ def run_bank(log: Log, x0, P0, settings: Settings = Settings()) -> BankResult:
         dt = t - t_prev
         if dt > 0:
             steps = max(1, math.ceil(dt / max_step - 1e-9))
-            with np.errstate(all="ignore"):
-                xn, Pn = ekf.propagate(x, P, u, dt, qu, steps)
-            x, P = guard(xn, Pn, t)
+            x, P = guard(*ekf.propagate(x, P, u, dt, qu, steps), t)
             t_prev = t
         for i in group:
             kind = log.kind[i]
@@ -160,15 +174,19 @@ def run_bank(log: Log, x0, P0, settings: Settings = Settings()) -> BankResult:
                 vehicle = int(log.vehicle[i])
                 u[vehicle - 1], u[vehicle + 1] = log.v[i], log.omega[i]
             elif kind == RANGE:
-                alive = ~diverged
-                with np.errstate(all="ignore"):
-                    xn, Pn, nu, s = ekf.range_update(x, P, log.range[i], settings.sigma_rho, settings.alpha, alive,
-                                                      settings.second_order)
-                x, P = guard(xn, Pn, t)
-                alive &= ~diverged
-                chi += alive & (np.abs(nu) <= settings.c * settings.sigma_rho)
-                ll += np.where(alive, -0.5 * (nu**2 / s + np.log(2.0 * np.pi * s)), 0.0)
+                xn, Pn, nu, s = ekf.range_update(x, P, log.range[i], settings.sigma_rho, settings.alpha,
+                                                 ~diverged, settings.second_order)
+                x, P = guard(xn, Pn, t, ~(s > 0))
+                a = ~diverged
+                nis = nu[a] ** 2 / s[a]
+                chi[a] += np.abs(nu[a]) <= settings.c * settings.sigma_rho
+                ll[a] -= 0.5 * (nis + np.log(2.0 * np.pi * s[a]))
+                recent_nis[a] += (nis - recent_nis[a]) / settings.diverge_window
                 used += 1
+                if used >= settings.diverge_window:
+                    lost = a & (recent_nis > settings.diverge_nis)
+                    diverged[lost] = True
+                    diverged_at[lost] = t
         if k < T and t == rec_times[k]:
             xs[k], Ps[k], chis[k], lls[k], nr[k] = x, P, chi, ll, used
             k += 1

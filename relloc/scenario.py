@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import tomllib
 import typing
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
 
 from .settings import Settings
@@ -29,6 +29,9 @@ class Scenario:
     sim: SimConfig
     settings: Settings
     path: Path | None = None
+
+    def with_settings(self, **changes) -> "Scenario":
+        return replace(self, settings=self.settings.replace(**changes))
 
 
 def _typed(cls, table: dict, section: str, path) -> dict:

@@ -19,6 +19,8 @@ class Settings:
     n_psi: int | None = None  # heading hypotheses; None: 1 with heading rows, else sized from psi_sigma_auto
     nn: int = 10  # Euler sub-steps per range period
     coverage: int = 3  # overlap rule: guesses whose 3-sigma ellipse covers each point of the circle
+    diverge_nis: float = 50.0  # a hypothesis whose recent mean NIS exceeds this is frozen as diverged
+    diverge_window: int = 100  # ranges in that mean (exponentially weighted)
     second_order: bool = False  # add the range's second-order terms (not in the paper)
     n_psi_auto: int = 12  # heading hypotheses when the log has no heading rows and n_psi is None
 

@@ -1,0 +1,100 @@
+"""The command line as a user runs it: demo, simulate, filter, and clean errors for bad input."""
+
+import csv
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from relloc.cli import main
+from relloc.log import ESTIMATE_COLUMNS
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def relloc(*args, cwd):
+    return subprocess.run([sys.executable, "-m", "relloc.cli", *args], cwd=cwd, capture_output=True, text=True,
+                          env={**os.environ, "PYTHONWARNINGS": "error::RuntimeWarning"})
+
+
+def test_demo_runs_from_a_clean_folder(tmp_path):
+    run = relloc("demo", cwd=tmp_path)
+    assert run.returncode == 0, run.stderr
+    out = tmp_path / "relloc-demo"
+    for name in ("log.csv", "truth.csv", "filter.csv", "fig02.png", "fig04.png", "fig07.png", "fig08.png",
+                 "fig09.png", "fig10.png"):
+        assert (out / name).stat().st_size > 0, name
+    assert "chi" in run.stdout and "nis" in run.stdout and str(out) in run.stdout
+    assert run.stderr == ""
+
+
+def test_simulate_then_filter_writes_the_contract_file(tmp_path):
+    assert main(["simulate", "paper-mhekf", "--seed", "3", "--out", str(tmp_path / "sim")]) == 0
+    assert main(["filter", str(tmp_path / "sim" / "log.csv"), "--out", str(tmp_path / "est"),
+                 "--truth", str(tmp_path / "sim" / "truth.csv"), "--settings", "paper-mhekf"]) == 0
+    with open(tmp_path / "est" / "filter.csv") as handle:
+        rows = list(csv.reader(handle))
+    assert tuple(rows[0]) == ESTIMATE_COLUMNS
+    data = np.array(rows[1:], dtype=float)
+    log_rows = list(csv.DictReader(open(tmp_path / "sim" / "log.csv")))
+    v2_times = sorted({float(r["t"]) for r in log_rows if r["type"] == "odom" and r["vehicle"] == "2"})
+    assert np.array_equal(data[:, 0], v2_times)  # one row per vehicle-2 odom message, sorted
+    assert np.all(np.abs(data[:, 3]) <= np.pi)
+    assert np.all(data[:, [4, 7, 9]] > 0)  # variances
+
+
+BAD_LOGS = {
+    "unknown type": ("t,type,vehicle,v,omega,range,psi\n0,odom,1,1,0,,\n0,odom,2,1,0,,\n0.1,rnage,,,,5,\n", ":4: column 'type'"),
+    "not a number": ("t,type,vehicle,v,omega,range,psi\n0,odom,1,fast,0,,\n", ":2: column 'v'"),
+    "negative range": ("t,type,vehicle,v,omega,range,psi\n0,odom,1,1,0,,\n0,range,,,,-3,\n", ":3: column 'range'"),
+    "vehicle 3": ("t,type,vehicle,v,omega,range,psi\n0,odom,3,1,0,,\n", ":2: column 'vehicle'"),
+    "missing column": ("t,type,vehicle,v,omega,range\n0,odom,1,1,0,\n", ":1: header lacks column(s) psi"),
+    "short row": ("t,type,vehicle,v,omega,range,psi\n0,odom,1\n", ":2: short row"),
+    "no range": ("t,type,vehicle,v,omega,range,psi\n0,odom,1,1,0,,\n0,odom,2,1,0,,\n", "no range row"),
+    "no odometry of vehicle 1": ("t,type,vehicle,v,omega,range,psi\n0,odom,2,1,0,,\n0,range,,,,5,\n", "no odom row for vehicle 1"),
+    "empty": ("", "empty file"),
+    "nan": ("t,type,vehicle,v,omega,range,psi\nnan,odom,1,1,0,,\n", ":2: column 't': not finite"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_LOGS))
+def test_bad_logs_end_in_one_clear_line(tmp_path, case):
+    text, expected = BAD_LOGS[case]
+    (tmp_path / "log.csv").write_text(text)
+    run = relloc("filter", "log.csv", "--out", "est", cwd=tmp_path)
+    assert run.returncode == 2
+    lines = run.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("relloc: error: log.csv") and expected in lines[0], run.stderr
+    assert not (tmp_path / "est" / "filter.csv").exists()
+
+
+def test_binary_log_is_refused(tmp_path):
+    (tmp_path / "log.csv").write_bytes(b"t,type\n\xff\xfe\x00\x01")
+    run = relloc("filter", "log.csv", "--out", "est", cwd=tmp_path)
+    assert run.returncode == 2 and len(run.stderr.strip().splitlines()) == 1 and "not a text file" in run.stderr
+
+
+BAD_SCENARIOS = {
+    "unknown key": ('name = "x"\n[simulation]\nkind = "random"\nduration = 10.0\nrate = 10.0\nsigma_v = 0.1\n'
+                    'sigma_omega = 0.01\nsigma_rho = 1.0\nspeeed = 3.0\n[estimator]\n', "unknown key(s) speeed"),
+    "missing key": ('name = "x"\n[simulation]\nkind = "random"\n[estimator]\n', "missing key(s) duration"),
+    "wrong type": ('name = "x"\n[simulation]\nkind = "random"\nduration = "long"\nrate = 10.0\nsigma_v = 0.1\n'
+                   'sigma_omega = 0.01\nsigma_rho = 1.0\n[estimator]\n', "duration must be float"),
+    "not toml": ("name = \n", "not valid TOML"),
+    "no such file": (None, "no such scenario file"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_SCENARIOS))
+def test_bad_scenarios_end_in_one_clear_line(tmp_path, case):
+    text, expected = BAD_SCENARIOS[case]
+    if text is not None:
+        (tmp_path / "s.toml").write_text(text)
+    run = relloc("simulate", "s.toml", "--out", "sim", cwd=tmp_path)
+    assert run.returncode == 2
+    lines = run.stderr.strip().splitlines()
+    assert len(lines) == 1 and "s.toml" in lines[0] and expected in lines[0], run.stderr
+    assert not (tmp_path / "sim").exists()

@@ -1,0 +1,74 @@
+"""The MHEKF: initial guesses, the sizing rule, scores, selection, and divergence handling."""
+
+import math
+import warnings
+
+import numpy as np
+
+from relloc import Settings, SimConfig, run_bank, run_mhekf, simulate
+from relloc.log import HEADING
+from relloc.mhekf import initial_guesses, n_eta_for
+
+
+def test_guesses_lie_on_the_first_range_circle_with_the_heading_difference():
+    sim = simulate(seed=0)
+    x0, P0 = initial_guesses(sim.log, Settings(n_eta=36))
+    rho0 = sim.log.range[np.argmax(sim.log.kind == 1)]
+    assert x0.shape == (36, 3) and P0.shape == (36, 3, 3)
+    assert np.allclose(np.hypot(x0[:, 0], x0[:, 1]), rho0)
+    assert np.allclose(np.diff(np.unwrap(np.arctan2(x0[:, 1], x0[:, 0]))), 2 * np.pi / 36)
+    h = sim.log.kind == HEADING
+    dpsi0 = sim.log.psi[h & (sim.log.vehicle == 1)][0] - sim.log.psi[h & (sim.log.vehicle == 2)][0]
+    assert np.allclose(x0[:, 2], dpsi0)  # psi1 - psi2 (the paper's erratum)
+    assert np.allclose(P0[0], np.diag([100.0, 100.0, math.radians(3) ** 2]))
+
+
+def test_overlap_rule():
+    # every point of the circle inside the 3-sigma ellipses of >= 3 guesses: 32 at 100 m, sigma 10 m
+    assert n_eta_for(100.0, 10.0) == 32
+    spacing = 2 * math.pi * 100 / 32
+    assert 2 * 3 * 10 / spacing >= 3  # each point covered three times (chord ~ arc here)
+    assert n_eta_for(100.0, 10.0, coverage=1) < n_eta_for(100.0, 10.0) < n_eta_for(100.0, 5.0)
+    sim = simulate(seed=0)
+    rho0 = sim.log.range[np.argmax(sim.log.kind == 1)]
+    assert len(initial_guesses(sim.log, Settings())[0]) == n_eta_for(rho0, 10.0)
+
+
+def test_headings_sampled_when_the_log_has_none():
+    sim = simulate(SimConfig(headings=False), seed=0)
+    x0, P0 = initial_guesses(sim.log, Settings(n_eta=10))
+    assert len(x0) == 10 * Settings().n_psi_auto
+    assert len(np.unique(np.round(x0[:, 2], 9))) == Settings().n_psi_auto
+    assert math.sqrt(P0[0, 2, 2]) >= math.radians(15) - 1e-9
+
+
+def test_scores_are_recorded_over_time_and_the_winner_is_near_the_truth():
+    sim = simulate(seed=1)
+    res = run_mhekf(sim.log, Settings(n_eta=36))
+    assert res.chi.shape == res.loglik.shape == (len(res.t), 36)
+    assert np.all(np.diff(res.chi, axis=0) >= 0) and np.all(np.diff(res.loglik, axis=0) <= 0)
+    assert res.n_ranges[-1] == 1001
+    for rule in ("chi", "nis"):
+        k = res.winner(rule)
+        assert np.hypot(*(res.x[-1, k, :2] - sim.truth.x[-1, :2])) < 10.0
+    assert res.chi[-1, res.winner("chi")] >= 0.95 * res.n_ranges[-1]
+    assert res.chi[-1].min() < 0.8 * res.n_ranges[-1]  # far hypotheses fail the count
+
+
+def test_diverging_hypotheses_are_frozen_finite_over_an_hour():
+    """One hour at 10 Hz: no NaN, no overflow warning, and the winner is as if it ran alone."""
+    # unequal circles 100 m apart keep the vehicles within 200 m for the whole hour
+    cfg = SimConfig(kind="circles", duration=3600.0, separation=100.0, radius1=60.0, radius2=40.0,
+                    speed=5.0, fine_rate=100.0)
+    sim = simulate(cfg, seed=11)
+    settings = Settings(n_eta=36)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        res = run_mhekf(sim.log, settings)
+    assert np.isfinite(res.x).all() and np.isfinite(res.P).all() and np.isfinite(res.loglik).all()
+    assert res.diverged.any(), "this log was chosen because some hypotheses diverge"
+    assert np.all(np.isfinite(res.diverged_at[res.diverged]))
+    k = res.winner("chi")
+    assert not res.diverged[k]
+    alone = run_bank(sim.log, res.x0[k], res.P0[k], settings)
+    np.testing.assert_allclose(alone.x[:, 0], res.x[:, k], rtol=1e-12, atol=1e-9)

@@ -1,0 +1,96 @@
+"""Model functions: Jacobians against central finite differences, shapes, wrapping."""
+
+import numpy as np
+import pytest
+
+from relloc import ekf, model
+
+RNG = np.random.default_rng(7)
+
+
+def central_diff(fn, x, eps):
+    cols = []
+    for i in range(x.shape[-1]):
+        d = np.zeros_like(x)
+        d[..., i] = eps
+        cols.append((fn(x + d) - fn(x - d)) / (2 * eps))
+    return np.stack(cols, axis=-1)
+
+
+def random_states(n, near_wrap=False):
+    x = np.column_stack([RNG.uniform(-200, 200, n), RNG.uniform(-200, 200, n), RNG.uniform(-np.pi, np.pi, n)])
+    if near_wrap:
+        x[:, 2] = np.pi - RNG.uniform(-1e-4, 1e-4, n)
+    return x
+
+
+def random_inputs(n):
+    return np.column_stack([RNG.uniform(0, 8, n), RNG.uniform(0, 8, n), RNG.uniform(-0.3, 0.3, n), RNG.uniform(-0.3, 0.3, n)])
+
+
+def assert_rel_close(a, b, rel=1e-6):
+    scale = np.maximum(np.abs(b), 1.0)
+    assert np.all(np.abs(a - b) <= rel * scale), np.max(np.abs(a - b) / scale)
+
+
+@pytest.mark.parametrize("near_wrap", [False, True])
+def test_A_is_df_dx(near_wrap):
+    x, u = random_states(50, near_wrap), random_inputs(50)
+    fd = central_diff(lambda xx: model.f(xx, u), x, 1e-6)
+    assert_rel_close(model.A(x, u), fd)
+
+
+@pytest.mark.parametrize("near_wrap", [False, True])
+def test_B_is_df_du(near_wrap):
+    x, u = random_states(50, near_wrap), random_inputs(50)
+    fd = central_diff(lambda uu: model.f(x, uu), u, 1e-6)
+    assert_rel_close(model.B(x), fd)
+
+
+@pytest.mark.parametrize("near_wrap", [False, True])
+def test_H_is_dh_dx(near_wrap):
+    x = random_states(50, near_wrap)
+    fd = central_diff(model.h, x, 1e-6)
+    assert_rel_close(model.H(x), fd)
+
+
+def test_Q_is_symmetric_psd_and_BQuBt():
+    x = random_states(20)
+    qu = model.Qu(0.1, 0.2, 0.01, 0.02)
+    q = model.Q(x, qu)
+    assert np.allclose(q, np.swapaxes(q, -1, -2))
+    assert np.all(np.linalg.eigvalsh(q) > -1e-12)
+    b = model.B(x[3])
+    assert np.allclose(q[3], b @ qu @ b.T)
+
+
+def test_functions_broadcast_over_a_leading_axis():
+    x, u = random_states(5), random_inputs(1)[0]
+    assert model.f(x, u).shape == (5, 3)
+    assert model.A(x, u).shape == (5, 3, 3)
+    assert model.B(x).shape == (5, 3, 4)
+    assert model.h(x).shape == (5,)
+    assert model.H(x).shape == (5, 3)
+    assert np.allclose(model.f(x, u)[2], model.f(x[2], u))
+
+
+def test_wrap_range_and_identity():
+    a = np.array([-np.pi, np.pi, 3 * np.pi, -3 * np.pi + 1e-3, 0.5, 7.0])
+    w = model.wrap(a)
+    assert np.all((w > -np.pi) & (w <= np.pi))
+    assert np.allclose(np.cos(w), np.cos(a)) and np.allclose(np.sin(w), np.sin(a))
+    assert w[0] == np.pi
+
+
+def test_propagate_matches_the_model_functions():
+    """The written-out sub-step equals x += h f, P = F P F^T + h B Qu B^T with F = I + h A."""
+    x, u = random_states(10), random_inputs(1)[0]
+    P = np.einsum("nij,nkj->nik", *(2 * [RNG.normal(size=(10, 3, 3))])) + np.eye(3)
+    qu = model.Qu(0.1, 0.1, 0.01, 0.01)
+    h = 0.01
+    F = np.eye(3) + h * model.A(x, u)
+    want_P = F @ P @ np.swapaxes(F, -1, -2) + h * model.Q(x, qu)
+    want_x = x + h * model.f(x, u)
+    got_x, got_P = ekf.propagate(x, P, u, h, qu, 1)
+    assert np.allclose(got_x, want_x, rtol=1e-13, atol=1e-12)
+    assert np.allclose(got_P, want_P, rtol=1e-13, atol=1e-12)

@@ -1,0 +1,49 @@
+"""The simulator: seeded, consistent with the model, written and read back unchanged."""
+
+import numpy as np
+
+from relloc import SimConfig, model, read_log, read_truth, simulate, write_log, write_truth
+from relloc.log import ODOM, RANGE
+
+
+def test_seeded_and_reproducible():
+    a, b, c = simulate(seed=5), simulate(seed=5), simulate(seed=6)
+    assert np.array_equal(a.log.range, b.log.range, equal_nan=True)
+    assert not np.allclose(a.truth.x, c.truth.x)
+
+
+def test_paper_case_shape():
+    sim = simulate(SimConfig(), seed=0)
+    assert sim.truth.t[-1] == 100.0 and len(sim.truth.t) == 1001
+    assert np.isclose(np.hypot(*sim.truth.x[0, :2]), 100.0)
+    assert np.all(np.abs(np.degrees(sim.world[0, :, 2])) <= 20.0)  # heading roughly north
+    assert np.count_nonzero(sim.log.kind == RANGE) == 1001
+
+
+def test_truth_obeys_the_relative_model():
+    """Finite differences of the true relative pose equal f(x, true inputs)."""
+    cfg = SimConfig(sigma_v=0.0, sigma_omega=0.0, sigma_rho=0.0, rate=100.0, duration=20.0)
+    sim = simulate(cfg, seed=2)
+    odom = sim.log.select(sim.log.kind == ODOM)
+    u = np.column_stack([odom.v[odom.vehicle == 1], odom.v[odom.vehicle == 2],
+                         odom.omega[odom.vehicle == 1], odom.omega[odom.vehicle == 2]])
+    x, dt = sim.truth.x, 1.0 / cfg.rate
+    dx = (x[2:] - x[:-2]) / (2 * dt)
+    dx[:, 2] = model.wrap((x[2:, 2] - x[:-2, 2])) / (2 * dt)
+    assert np.allclose(dx, model.f(x[1:-1], u[1:-1]), atol=2e-3)
+
+
+def test_circles_case_starts_one_metre_apart():
+    sim = simulate(SimConfig(kind="circles", separation=1.0, speed=0.2, rate=50.0, duration=10.0), seed=0)
+    assert abs(np.hypot(*sim.truth.x[0, :2]) - 1.0) < 0.01
+    assert np.ptp(np.hypot(sim.truth.x[:, 0], sim.truth.x[:, 1])) > 0.05  # the geometry changes
+
+
+def test_round_trip(tmp_path):
+    sim = simulate(seed=8)
+    write_log(sim.log, tmp_path / "log.csv")
+    write_truth(sim.truth, tmp_path / "truth.csv")
+    log, truth = read_log(tmp_path / "log.csv"), read_truth(tmp_path / "truth.csv")
+    for name in sim.log.__dataclass_fields__:
+        assert np.array_equal(getattr(log, name), getattr(sim.log, name), equal_nan=True), name
+    assert np.array_equal(truth.x, sim.truth.x) and np.array_equal(truth.t, sim.truth.t)
