@@ -11,10 +11,10 @@ starting from relloc.mhekf.initial_guesses. The reported time is per range perio
 (10 sub-steps + 1 update) for the whole bank.
 
 - Bank: relloc.ekf.propagate and relloc.ekf.range_update, called directly.
-- Baseline: N ``ExtendedKalmanFilter(dim_x=3, dim_z=1)`` objects. filterpy's own ``predict``
-  uses P = F P F^T + Q, which differs from relloc's Euler step P += h (A P + P A^T + B Qu B^T) by
-  an h^2 term, so each sub-step is done on the filter object's ``x`` and ``P`` with relloc.model
-  f, A and Q for a single state (the same steps, one filter at a time). The update is filterpy's
+- Baseline: N ``ExtendedKalmanFilter(dim_x=3, dim_z=1)`` objects. Each sub-step is filterpy's
+  own ``predict``, P = F P F^T + Q, with F = I + h A and Q = h B Qu B^T set from relloc.model at
+  the filter's state and ``predict_x`` overridden to the Euler step x += h f(x, u): the same
+  sub-step relloc's bank takes, one filter at a time. The update is filterpy's
   own ``update(z, HJacobian, Hx, R=sigma_rho**2)`` (Joseph form). filterpy has no partial heading
   update, so it is applied afterwards: x3 = alpha x3- + (1 - alpha) x3+, P33 = alpha^2 P33- +
   (1 - alpha^2) P33+, the rest of P as filterpy left it; with the optimal gain this is exactly the
@@ -75,10 +75,19 @@ def run_bank(x, P, us, zs, s: Settings, qu):
     return x, P
 
 
+class RelativeEKF(ExtendedKalmanFilter):
+    """filterpy's EKF with the relative motion model's Euler step as its state prediction."""
+
+    h = DT / STEPS
+
+    def predict_x(self, u=0):
+        self.x = self.x + self.h * model.f(self.x[:, 0], u)[:, None]
+
+
 def make_filters(x0, P0, s: Settings):
     filters = []
     for x, P in zip(x0, P0):
-        kf = ExtendedKalmanFilter(dim_x=3, dim_z=1)
+        kf = RelativeEKF(dim_x=3, dim_z=1)
         kf.x, kf.P = x.reshape(3, 1).copy(), P.copy()
         kf.R = np.array([[s.sigma_rho**2]])
         filters.append(kf)
@@ -95,12 +104,11 @@ def hx(x):
 
 def filterpy_period(kf, u, z, s: Settings, qu):
     """One range period of one filterpy EKF: the Euler sub-steps, then the partial update."""
-    h = DT / STEPS
     for _ in range(STEPS):
         xv = kf.x[:, 0]
-        a = model.A(xv, u)
-        kf.P = kf.P + h * (a @ kf.P + kf.P @ a.T + model.Q(xv, qu))
-        kf.x = kf.x + h * model.f(xv, u)[:, None]
+        kf.F = np.eye(3) + kf.h * model.A(xv, u)
+        kf.Q = kf.h * model.Q(xv, qu)
+        kf.predict(u)
     x3, p33 = kf.x[2, 0], kf.P[2, 2]
     kf.update(z, h_jacobian, hx, R=s.sigma_rho**2)
     kf.x[2, 0] = model.wrap(s.alpha * x3 + (1 - s.alpha) * kf.x[2, 0])

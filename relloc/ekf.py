@@ -17,43 +17,49 @@ def propagate(x, P, u, dt, qu, steps):
     Each sub-step is x += h f(x, u) and P = F P F^T + h B Qu B^T with F = I + h A: SPEC.md's
     P += h (A P + P A^T + Q) plus the h^2 A P A^T term that keeps P positive definite (the plain
     Euler step loses definiteness once P grows thin, as it does after an hour far apart). Written out
-    for the sparsity of A and B; a test checks it against model.f, model.A and model.Q.
+    on the six distinct entries of P for the sparsity of A and B, and with the heading's cos and sin
+    taken for all sub-steps at once (dpsi moves by h (omega1 - omega2) a step); a test checks it
+    against model.f, model.A and model.Q.
     """
     if dt <= 0:
         return x, P
     h = dt / steps
     v1, v2, w1, w2 = (float(c) for c in np.broadcast_to(u, (4,)))
     q1, q2, q3, q4 = np.diag(qu)
-    P = P.copy()
-    for _ in range(steps):
-        px, py, dpsi = x[:, 0], x[:, 1], x[:, 2]
-        c, s = np.cos(dpsi), np.sin(dpsi)
-        a02, a12 = -v1 * s, v1 * c
-        # rows 0 and 1 of A P (row 2 of A is zero)
-        m0 = w2 * P[:, 1, :] + a02[:, None] * P[:, 2, :]
-        m1 = -w2 * P[:, 0, :] + a12[:, None] * P[:, 2, :]
-        d = np.zeros_like(P)
-        # h A P A^T: rows and columns 0, 1 only
-        for i, m in ((0, m0), (1, m1)):
-            d[:, i, 0] += h * (w2 * m[:, 1] + a02 * m[:, 2])
-            d[:, i, 1] += h * (-w2 * m[:, 0] + a12 * m[:, 2])
-        d[:, 0, :] += m0
-        d[:, 1, :] += m1
-        d[:, :, 0] += m0
-        d[:, :, 1] += m1
-        d[:, 0, 0] += c * c * q1 + q2 + py * py * q4
-        d[:, 1, 1] += s * s * q1 + px * px * q4
-        d[:, 2, 2] += q3 + q4
-        q01 = c * s * q1 - px * py * q4
-        d[:, 0, 1] += q01
-        d[:, 1, 0] += q01
-        d[:, 0, 2] -= py * q4
-        d[:, 2, 0] -= py * q4
-        d[:, 1, 2] += px * q4
-        d[:, 2, 1] += px * q4
-        x = x + h * np.stack([w2 * py + v1 * c - v2, -w2 * px + v1 * s, np.full_like(px, w1 - w2)], axis=1)
-        P += h * d
-    return x, P
+    e = h * w2
+    px, py = x[:, 0], x[:, 1]
+    dpsi = x[:, 2] + h * (w1 - w2) * np.arange(steps + 1)[:, None]
+    cos, sin = np.cos(dpsi), np.sin(dpsi)
+    b_all, c_all = -h * v1 * sin, h * v1 * cos  # h A[0, 2], h A[1, 2] at each sub-step
+    fx_all, fy_all = c_all - h * v2, -b_all  # h f[0], h f[1] less the omega2 terms
+    qa_all = h * q1 * cos * cos + h * q2  # the parts of h B Qu B^T that depend on dpsi only
+    qb_all = h * q1 * cos * sin
+    qc_all = h * q1 * sin * sin
+    p00, p01, p02, p11, p12, p22 = (P[:, i, j] for i, j in ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)))
+    hq4, q22 = h * q4, h * (q3 + q4)
+    for k in range(steps):
+        b, c = b_all[k], c_all[k]
+        # G = F P (rows 0 and 1; row 2 of F is [0, 0, 1])
+        g00 = p00 + e * p01 + b * p02
+        g01 = p01 + e * p11 + b * p12
+        g02 = p02 + e * p12 + b * p22
+        g10 = p01 - e * p00 + c * p02
+        g11 = p11 - e * p01 + c * p12
+        g12 = p12 - e * p02 + c * p22
+        qpx, qpy = hq4 * px, hq4 * py
+        p00 = g00 + e * g01 + b * g02 + qa_all[k] + qpy * py
+        p01 = g01 - e * g00 + c * g02 + qb_all[k] - qpy * px
+        p11 = g11 - e * g10 + c * g12 + qc_all[k] + qpx * px
+        p02 = g02 - qpy
+        p12 = g12 + qpx
+        p22 = p22 + q22
+        px, py = px + (e * py + fx_all[k]), py + (fy_all[k] - e * px)
+    x_new = np.empty_like(x)
+    x_new[:, 0], x_new[:, 1], x_new[:, 2] = px, py, dpsi[-1]
+    P_new = np.empty_like(P)
+    for (i, j), value in zip(((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)), (p00, p01, p02, p11, p12, p22)):
+        P_new[:, i, j] = P_new[:, j, i] = value
+    return x_new, P_new
 
 
 def range_update(x, P, z, sigma_rho, alpha, active=None, second_order=False):

@@ -38,8 +38,9 @@ class BankResult:
     chi: np.ndarray  # (T, N) cumulative chi-count
     loglik: np.ndarray  # (T, N) cumulative range log-likelihood
     n_ranges: np.ndarray  # (T,) ranges used so far
-    diverged: np.ndarray  # (N,) bool
-    diverged_at: np.ndarray  # (N,) time it was frozen, NaN if never
+    diverged: np.ndarray  # (N,) bool: marked diverged, never chosen
+    diverged_at: np.ndarray  # (N,) time it was marked, NaN if never
+    frozen: np.ndarray  # (N,) bool: numerically lost, held at its last finite values
     x0: np.ndarray  # (N, 3)
     P0: np.ndarray  # (N, 3, 3)
     t0: float
@@ -112,9 +113,10 @@ def initial_guesses(log: Log, settings: Settings):
 def run_bank(log: Log, x0, P0, settings: Settings = Settings()) -> BankResult:
     """Run a bank of EKFs over a log from its first range on, in time order, events at their own times.
 
-    A hypothesis is frozen (kept at its last values, no longer propagated or scored) once it
-    diverges: a state or covariance that is not finite or leaves all reason, or a recent mean
-    NIS above settings.diverge_nis, i.e. ranges it can no longer explain.
+    A hypothesis is marked diverged (and never chosen) once its recent mean NIS exceeds
+    settings.diverge_nis, i.e. it can no longer explain the ranges; it goes on being propagated.
+    One whose state or covariance stops being finite, positive definite or within reason is
+    also frozen: held at its last finite values and no longer propagated or scored.
     """
     check_log(log)
     x = np.array(x0, dtype=float, ndmin=2)
@@ -139,7 +141,7 @@ def run_bank(log: Log, x0, P0, settings: Settings = Settings()) -> BankResult:
     chis, lls, nr = np.empty((T, n)), np.empty((T, n)), np.empty(T, dtype=np.int64)
     chi, ll = np.zeros(n), np.zeros(n)
     recent_nis = np.ones(n)  # exponentially weighted mean NIS over about diverge_window ranges
-    diverged = np.zeros(n, bool)
+    diverged, frozen = np.zeros(n, bool), np.zeros(n, bool)
     diverged_at = np.full(n, np.nan)
     used = 0
     k = 0
@@ -150,11 +152,12 @@ def run_bank(log: Log, x0, P0, settings: Settings = Settings()) -> BankResult:
         bad = bad | ~(np.isfinite(x_new).all(1) & np.isfinite(P_new).all((1, 2)))
         bad |= (np.abs(x_new[:, :2]) > pos_limit).any(1) | (d[:, :2] > pos_limit**2).any(1)
         bad |= ~_positive_definite(P_new)
-        bad &= ~diverged
+        bad &= ~frozen
         if bad.any():
+            frozen[bad] = True
+            diverged_at[bad & ~diverged] = t
             diverged[bad] = True
-            diverged_at[bad] = t
-        x_new[diverged], P_new[diverged] = x[diverged], P[diverged]
+        x_new[frozen], P_new[frozen] = x[frozen], P[frozen]
         return x_new, P_new
 
     t_prev = t0
@@ -175,22 +178,22 @@ def run_bank(log: Log, x0, P0, settings: Settings = Settings()) -> BankResult:
                 u[vehicle - 1], u[vehicle + 1] = log.v[i], log.omega[i]
             elif kind == RANGE:
                 xn, Pn, nu, s = ekf.range_update(x, P, log.range[i], settings.sigma_rho, settings.alpha,
-                                                 ~diverged, settings.second_order)
+                                                 ~frozen, settings.second_order)
                 x, P = guard(xn, Pn, t, ~(s > 0))
-                a = ~diverged
+                a = ~frozen
                 nis = nu[a] ** 2 / s[a]
                 chi[a] += np.abs(nu[a]) <= settings.c * settings.sigma_rho
                 ll[a] -= 0.5 * (nis + np.log(2.0 * np.pi * s[a]))
                 recent_nis[a] += (nis - recent_nis[a]) / settings.diverge_window
                 used += 1
                 if used >= settings.diverge_window:
-                    lost = a & (recent_nis > settings.diverge_nis)
+                    lost = a & ~diverged & (recent_nis > settings.diverge_nis)
                     diverged[lost] = True
                     diverged_at[lost] = t
         if k < T and t == rec_times[k]:
             xs[k], Ps[k], chis[k], lls[k], nr[k] = x, P, chi, ll, used
             k += 1
-    return BankResult(rec_times, xs, Ps, chis, lls, nr, diverged, diverged_at,
+    return BankResult(rec_times, xs, Ps, chis, lls, nr, diverged, diverged_at, frozen,
                       np.array(x0, dtype=float, ndmin=2), np.array(P0, dtype=float, ndmin=3), t0, rho0)
 
 
@@ -206,7 +209,8 @@ def summary(result: BankResult, truth=None) -> dict:
     from .metrics import errors, rmse
 
     out = {"hypotheses": result.n, "t0": result.t0, "rho0": result.rho0,
-           "ranges": int(result.n_ranges[-1]), "diverged": int(result.diverged.sum())}
+           "ranges": int(result.n_ranges[-1]), "diverged": int(result.diverged.sum()),
+           "frozen": int(result.frozen.sum())}
     for rule in RULES:
         k = result.winner(rule)
         row = {"hypothesis": k, "chi_acceptance": float(result.chi[-1, k] / max(result.n_ranges[-1], 1)),

@@ -94,3 +94,16 @@ def test_propagate_matches_the_model_functions():
     got_x, got_P = ekf.propagate(x, P, u, h, qu, 1)
     assert np.allclose(got_x, want_x, rtol=1e-13, atol=1e-12)
     assert np.allclose(got_P, want_P, rtol=1e-13, atol=1e-12)
+
+
+def test_propagate_sub_steps_compose():
+    """Ten sub-steps over dt equal ten single steps of dt / 10 done one after another."""
+    x, u = random_states(6), random_inputs(1)[0]
+    P = np.tile(np.diag([4.0, 9.0, 0.01]), (6, 1, 1))
+    qu = model.Qu(0.1, 0.1, 0.01, 0.01)
+    want_x, want_P = x, P
+    for _ in range(10):
+        want_x, want_P = ekf.propagate(want_x, want_P, u, 0.01, qu, 1)
+    got_x, got_P = ekf.propagate(x, P, u, 0.1, qu, 10)
+    assert np.allclose(got_x, want_x, rtol=1e-12, atol=1e-12)
+    assert np.allclose(got_P, want_P, rtol=1e-12, atol=1e-12)
