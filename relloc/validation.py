@@ -75,6 +75,7 @@ def single_divergence_rate(seeds=range(100), workers=2, **changes) -> float:
 class NeesResult:
     runs: int
     mean_nees: np.ndarray  # (T,) NEES averaged over runs at each time
+    run_nees: np.ndarray  # (runs,) each run's NEES averaged over time
     band: tuple[float, float]
 
     @property
@@ -89,7 +90,7 @@ class NeesResult:
 
 def nees_monte_carlo(runs=50, workers=2, **changes) -> NeesResult:
     per_run = np.array(_map(_nees_run, list(range(runs)), changes, workers))
-    return NeesResult(runs, per_run.mean(axis=0), nees_band(runs))
+    return NeesResult(runs, per_run.mean(axis=0), per_run.mean(axis=1), nees_band(runs))
 
 
 def main() -> int:
@@ -98,12 +99,15 @@ def main() -> int:
         share = mhekf_basin_share(workers=workers, **changes)
         single = single_divergence_rate(workers=workers, **changes)
         n = nees_monte_carlo(workers=workers, **changes)
+        n3 = nees_monte_carlo(workers=workers, p0_sigma_xy=3.0, **changes)
         print(f"{label}: MHEKF right basin (final error <= {BASIN_M:g} m) over {share.runs} seeds: "
               f"chi-count {share.chi:.0%}, likelihood {share.nis:.0%}; median final error "
               f"{np.median(share.final_errors[:, 0]):.2f} m (chi)")
         print(f"{label}: single EKF, P0 100 m: {single:.0%} of 100 runs end more than {BASIN_M:g} m off")
         print(f"{label}: NEES over {n.runs} runs: mean {n.overall:.2f}, band {n.band[0]:.2f}..{n.band[1]:.2f}, "
-              f"share of times inside {n.share_in_band:.0%}")
+              f"share of times inside {n.share_in_band:.0%}; median run {np.median(n.run_nees):.2f}, "
+              f"runs above 10: {np.sum(n.run_nees > 10)}; with P0 3 m: mean {n3.overall:.2f}, "
+              f"share of times inside {n3.share_in_band:.0%}, below {np.mean(n3.mean_nees < n3.band[0]):.0%}")
     return 0
 
 

@@ -1,0 +1,37 @@
+"""Monte Carlo checks of the paper's claims, with fixed seeds; the README quotes these figures.
+
+Each test asserts the figure measured when it was written (README, "Results"), with a small margin,
+so that a change that moves a figure shows up here and in the README together.
+"""
+
+import numpy as np
+
+from relloc.validation import BASIN_M, mhekf_basin_share, nees_monte_carlo, single_divergence_rate
+
+
+def test_mhekf_right_basin_share_over_100_seeds():
+    share = mhekf_basin_share(range(100))
+    assert share.runs == 100 and np.isfinite(share.final_errors).all()
+    assert 0.46 <= share.chi <= 0.52, share.chi  # measured 0.49
+    assert 0.49 <= share.nis <= 0.55, share.nis  # measured 0.52
+    assert 0.66 <= np.mean(share.final_errors[:, 0] <= 2 * BASIN_M) <= 0.72  # measured 0.69 within 10 m
+
+
+def test_single_filter_with_the_papers_large_p0_diverges_more_often_than_not():
+    rate = single_divergence_rate(range(100))
+    assert 0.63 <= rate <= 0.73, rate  # measured 0.68: the paper's figs. 5, 6
+
+
+def test_nees_of_a_single_filter_from_the_mhekf_p0():
+    """The paper's EKF, started at truth plus a draw from P0 = (10 m, 10 m, 3 deg), 50 runs.
+
+    A typical run is consistent, but the run average lies above the two-sided 95 % band:
+    a fifth of the runs are over-confident (README, "Consistency", says why).
+    """
+    result = nees_monte_carlo(50)
+    lo, hi = result.band
+    assert 2.3 < lo < 2.4 and 3.7 < hi < 3.75  # chi-square(150) / 50
+    assert lo <= np.median(result.run_nees) <= hi  # measured 2.99
+    assert result.overall > hi  # measured 17.8: over-confident on average
+    assert 7 <= np.sum(result.run_nees > 10) <= 11  # measured 9 of 50
+    assert np.isfinite(result.mean_nees).all()
