@@ -67,6 +67,26 @@ def cmd_filter(args) -> int:
     return 0
 
 
+def cmd_process(args) -> int:
+    from .process import process, write_outputs
+
+    log = read_log(args.log)
+    truth = read_truth(args.truth) if args.truth else None
+    result = process(log, _settings(args), truth)
+    written = write_outputs(result, args.out, truth)
+    s = result.summary
+    print(_table(summary(result.bank, truth)))
+    sm = s["smoother"]
+    line = f"smoother: hypothesis {sm['hypothesis']} of {len(sm['candidates'])} smoothed, cost {sm['cost']:.1f}"
+    if "accuracy" in sm:
+        a = sm["accuracy"]
+        line += f", position RMSE {a['position_rmse']:.2f} m, heading RMSE {math.degrees(a['heading_rmse']):.2f} deg"
+    print(line + (" (AMBIGUOUS: another answer fits about as well)" if sm["ambiguous"] else ""))
+    print(f"filter {s['seconds']['filter']:.2f} s, smoother {s['seconds']['smoother']:.2f} s; "
+          f"wrote {', '.join(p.name for p in written)} to {Path(args.out).resolve()}/")
+    return 0
+
+
 def cmd_demo(args) -> int:
     from .figures import mhekf_figures, run_case
 
@@ -113,6 +133,15 @@ def parser() -> argparse.ArgumentParser:
     f.add_argument("--n-eta", type=int, help="bearing hypotheses (default: sized from P0 and the first range)")
     f.add_argument("--n-psi", type=int, help="heading hypotheses")
     f.set_defaults(func=cmd_filter)
+
+    r = sub.add_parser("process", help="MHEKF and factor-graph smoother: filter.csv, smoother.csv, summary.json, figures")
+    r.add_argument("log")
+    r.add_argument("--out", required=True, help="output folder")
+    r.add_argument("--truth", help="a truth CSV: errors in the summary and figures")
+    r.add_argument("--settings", help="a scenario file whose [estimator] settings are used")
+    r.add_argument("--n-eta", type=int, help="bearing hypotheses")
+    r.add_argument("--n-psi", type=int, help="heading hypotheses")
+    r.set_defaults(func=cmd_process)
 
     d = sub.add_parser("demo", help="simulate the paper's MHEKF case, filter it, print and plot the result")
     d.add_argument("--out", default="relloc-demo", help="output folder (default: relloc-demo)")

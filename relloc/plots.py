@@ -125,3 +125,44 @@ def chi_counts(result, path, winner=None):
     ax.set_title("Cumulative chi-count per hypothesis" + (" (black: chosen)" if winner is not None else ""))
     ax.legend()
     _save(fig, path)
+
+
+def filter_vs_smoother(filt, smooth, truth, path):
+    """Filter and smoother against the truth: errors with their 3-sigma bands (or the estimates
+    with their bands when there is no truth). `filt` and `smooth` are (t, x, P) triples."""
+    fig, axes = plt.subplots(3, 1, figsize=(8, 7.5), sharex=True)
+    for (t, x, P), name, color in ((filt, "filter", "tab:orange"), (smooth, "smoother", "tab:blue")):
+        y = errors(t, x, truth) if truth is not None else x
+        sig = 3 * np.sqrt(np.diagonal(P, axis1=1, axis2=2))
+        for k, ax in enumerate(axes):
+            s = _scale(k)
+            centre = np.zeros_like(y[:, k]) if truth is not None else y[:, k]
+            ax.fill_between(t, s(centre - sig[:, k]), s(centre + sig[:, k]), color=color, alpha=0.18, lw=0)
+            ax.plot(t, s(y[:, k]), color=color, lw=1.0, label=f"{name}" + (" error" if truth is not None else ""))
+    for k, ax in enumerate(axes):
+        label = STATE_LABELS[k]
+        ax.set_ylabel(label.replace(" [", " error [") if truth is not None else label)
+        if truth is not None:
+            e = errors(smooth[0], smooth[1], truth)[:, k]
+            lim = 4 * max(np.percentile(np.abs(_scale(k)(e)), 99), 3 * _scale(k)(np.sqrt(np.median(smooth[2][:, k, k]))))
+            ax.set_ylim(-lim, lim)
+    axes[0].legend(fontsize=8, loc="upper right")
+    axes[0].set_title("Filter and smoother" + (" errors" if truth is not None else "") + ", shaded: 3 sigma")
+    axes[-1].set_xlabel("t [s]")
+    _save(fig, path)
+
+
+def relative_paths(filt, smooth, truth, path):
+    """Vehicle 1's path in vehicle 2's frame: filter, smoother and (if given) truth."""
+    fig, ax = plt.subplots(figsize=(6, 6))
+    if truth is not None:
+        ax.plot(truth.x[:, 1], truth.x[:, 0], "k--", lw=1, label="truth")
+    ax.plot(filt[1][:, 1], filt[1][:, 0], color="tab:orange", lw=1, label="filter")
+    ax.plot(smooth[1][:, 1], smooth[1][:, 0], color="tab:blue", lw=1, label="smoother")
+    ax.plot(0, 0, "ks", label="vehicle 2")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("py (right) [m]")
+    ax.set_ylabel("px (forward) [m]")
+    ax.set_title("Vehicle 1 in vehicle 2's frame")
+    ax.legend(fontsize=8)
+    _save(fig, path)

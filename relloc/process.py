@@ -1,0 +1,72 @@
+"""relloc process: the MHEKF, then the smoother over its best hypotheses; files, summary, figures."""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from . import plots
+from .log import Log, Truth, atomic_write
+from .metrics import errors, nees, rmse
+from .mhekf import BankResult, run_mhekf
+from .settings import Settings
+from .smoother import Choice, choose
+
+
+@dataclass(frozen=True)
+class Processed:
+    bank: BankResult
+    choice: Choice
+    summary: dict
+
+
+def _accuracy(t, x, P, truth: Truth) -> dict:
+    e = errors(t, x, truth)
+    pos, hdg = rmse(e)
+    return {"position_rmse": pos, "heading_rmse": hdg, "final_position_error": float(np.hypot(*e[-1, :2])),
+            "mean_nees": float(np.mean(nees(e, P)))}
+
+
+def process(log: Log, settings: Settings = Settings(), truth: Truth | None = None) -> Processed:
+    start = time.perf_counter()
+    bank = run_mhekf(log, settings)
+    filtered = time.perf_counter()
+    choice = choose(log, bank, settings)
+    smoothed = time.perf_counter()
+    k = bank.winner("chi")
+    summary = {
+        "hypotheses": bank.n,
+        "filter": {"hypothesis": k, "hypothesis_nis": bank.winner("nis"),
+                   "chi_count": int(bank.chi[-1, k]), "ranges": int(bank.n_ranges[-1]),
+                   "diverged": int(bank.diverged.sum())},
+        "smoother": {"hypothesis": choice.best.hypothesis, "cost": choice.best.cost,
+                     "iterations": choice.best.iterations, "ambiguous": choice.ambiguous,
+                     "candidates": [{"hypothesis": c.hypothesis, "cost": c.cost, "chi_count": int(bank.chi[-1, c.hypothesis]),
+                                     "final": c.x[-1].tolist()} for c in choice.candidates]},
+        "seconds": {"filter": filtered - start, "smoother": smoothed - filtered, **{
+            f"smoother_{name}": sum(c.seconds[name] for c in choice.candidates) for name in ("optimise", "marginals")}},
+        "settings": settings.__dict__,
+    }
+    if truth is not None:
+        summary["filter"]["accuracy"] = _accuracy(*bank.estimate("chi"), truth)
+        summary["smoother"]["accuracy"] = _accuracy(choice.best.t, choice.best.x, choice.best.P, truth)
+    return Processed(bank, choice, summary)
+
+
+def write_outputs(result: Processed, out, truth: Truth | None = None) -> list[Path]:
+    """filter.csv, smoother.csv, summary.json and two figures into `out`."""
+    out = Path(out)
+    result.bank.write_filter_csv(out / "filter.csv")
+    result.choice.best.write_csv(out / "smoother.csv")
+    with atomic_write(out / "summary.json") as handle:
+        json.dump(result.summary, handle, indent=2)
+    filt = result.bank.estimate("chi")
+    best = result.choice.best
+    smooth = (best.t, best.x, best.P)
+    plots.filter_vs_smoother(filt, smooth, truth, out / "errors.png")
+    plots.relative_paths(filt, smooth, truth, out / "paths.png")
+    return [out / n for n in ("filter.csv", "smoother.csv", "summary.json", "errors.png", "paths.png")]

@@ -1,0 +1,183 @@
+"""The factor-graph smoother (GTSAM): both vehicles' trajectories, seeded by an MHEKF hypothesis.
+
+Pose2 variables for vehicle 2 (X) and vehicle 1 (Y) in vehicle 2's initial frame, at every time a
+vehicle-2 odometry message or a range arrives (so each range sits on its own variables); each
+vehicle's odometry integrated between neighbouring times into a BetweenFactorPose2 with the
+propagated covariance; a RangeFactorPose2 per range; the relative-heading prior from the heading
+rows; a gauge prior on vehicle 2's first pose. The frame is (north, east, heading): the algebra
+of Pose2 is the same, and X^-1 Y is exactly the contract's [px, py, dpsi].
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+from gtsam.symbol_shorthand import X, Y
+
+from . import odometry
+from .log import HEADING, ODOM, RANGE, Log, check_log, write_estimates
+from .mhekf import BankResult
+from .model import wrap
+from .settings import Settings
+
+GAUGE_SIGMA = 0.01  # vehicle 2's first pose; the relative poses do not depend on it
+FAR_SIGMA = 1e4  # translation sigma of the heading prior: no information
+
+
+@dataclass(frozen=True)
+class SmoothResult:
+    t: np.ndarray  # (K,) output times: vehicle-2 odometry messages
+    x: np.ndarray  # (K, 3) vehicle 1's pose in vehicle 2's frame
+    P: np.ndarray  # (K, 3, 3) its covariance in that frame
+    hypothesis: int  # the MHEKF hypothesis that seeded it
+    cost: float  # final graph error (negative log-likelihood up to a constant)
+    initial_cost: float
+    iterations: int
+    seconds: dict  # build, optimise, marginals
+
+    def write_csv(self, path) -> None:
+        write_estimates(self.t, self.x, self.P, path)
+
+
+@dataclass(frozen=True)
+class Choice:
+    """The smoothed top hypotheses, the one with the least cost, and whether it stands out."""
+
+    best: SmoothResult
+    candidates: tuple[SmoothResult, ...]
+    ambiguous: bool
+
+
+def relative_jacobian(rel: np.ndarray) -> np.ndarray:
+    """d[px, py, dpsi] / d[local X perturbation, local Y perturbation] at relative poses (K, 3): (K, 3, 6)."""
+    px, py, dpsi = rel[:, 0], rel[:, 1], rel[:, 2]
+    c, s = np.cos(dpsi), np.sin(dpsi)
+    J = np.zeros((len(rel), 3, 6))
+    J[:, 0, 0] = J[:, 1, 1] = J[:, 2, 2] = -1.0
+    J[:, 0, 2], J[:, 1, 2] = py, -px
+    J[:, 0, 3], J[:, 0, 4], J[:, 1, 3], J[:, 1, 4] = c, -s, s, c
+    J[:, 2, 5] = 1.0
+    return J
+
+
+def _grid(log: Log) -> np.ndarray:
+    use = ((log.kind == ODOM) & (log.vehicle == 2)) | (log.kind == RANGE)
+    return np.unique(log.t[use])
+
+
+def _odometry_factors(log, vehicle, grid, settings, key):
+    """Between factors of one vehicle, and its dead reckoning from the origin."""
+    deltas, covs = odometry.integrate(log, vehicle, grid, settings.sigma_v, settings.sigma_omega)
+    dt = np.diff(grid)
+    slip = settings.slip * settings.sigma_v * dt  # keeps each covariance full rank
+    floor = np.zeros_like(covs)
+    floor[:, 0, 0] = floor[:, 1, 1] = slip**2
+    floor[:, 2, 2] = (settings.slip * settings.sigma_omega * dt) ** 2
+    covs = covs + floor
+    factors = [gtsam.BetweenFactorPose2(key(k), key(k + 1), gtsam.Pose2(*deltas[k]),
+                                        gtsam.noiseModel.Gaussian.Covariance(covs[k]))
+               for k in range(len(deltas))]
+    return factors, odometry.dead_reckoning(deltas)
+
+
+def _interp_relative(t_from, x_from, t_to):
+    """A relative trajectory at other times (held beyond its ends), heading unwrapped first."""
+    out = np.empty((len(t_to), 3))
+    out[:, 0] = np.interp(t_to, t_from, x_from[:, 0])
+    out[:, 1] = np.interp(t_to, t_from, x_from[:, 1])
+    out[:, 2] = np.interp(t_to, t_from, np.unwrap(x_from[:, 2]))
+    return out
+
+
+class Problem:
+    """The graph of a log without the initial values: shared by every hypothesis smoothed."""
+
+    def __init__(self, log: Log, settings: Settings):
+        check_log(log)
+        start = time.perf_counter()
+        self.log, self.settings = log, settings
+        self.grid = grid = _grid(log)
+        index = {t: k for k, t in enumerate(grid)}
+        g = gtsam.NonlinearFactorGraph()
+        g.add(gtsam.PriorFactorPose2(X(0), gtsam.Pose2(), gtsam.noiseModel.Isotropic.Sigma(3, GAUGE_SIGMA)))
+        f2, self.dead_reckoning2 = _odometry_factors(log, 2, grid, settings, X)
+        f1, _ = _odometry_factors(log, 1, grid, settings, Y)
+        for f in f2 + f1:
+            g.add(f)
+        range_noise = gtsam.noiseModel.Isotropic.Sigma(1, settings.sigma_rho)
+        for i in np.flatnonzero(log.kind == RANGE):
+            k = index[log.t[i]]
+            g.add(gtsam.RangeFactorPose2(X(k), Y(k), float(log.range[i]), range_noise))
+        first = int(np.argmax(log.kind == RANGE))
+        self.k0 = index[log.t[first]]
+        if log.has_headings:
+            psi = {v: log.psi[np.argmax((log.kind == HEADING) & (log.vehicle == v))] for v in (1, 2)}
+            prior = gtsam.noiseModel.Diagonal.Sigmas(np.array([FAR_SIGMA, FAR_SIGMA, settings.p0_sigma_dpsi]))
+            g.add(gtsam.BetweenFactorPose2(X(self.k0), Y(self.k0), gtsam.Pose2(0, 0, float(wrap(psi[1] - psi[2]))), prior))
+        self.graph = g
+        self.out_index = np.array([index[t] for t in np.unique(log.t[(log.kind == ODOM) & (log.vehicle == 2)])])
+        self.build_seconds = time.perf_counter() - start
+
+    def initial(self, t_rel, x_rel) -> gtsam.Values:
+        """Vehicle 2 dead-reckoned, vehicle 1 placed from a relative trajectory."""
+        rel = _interp_relative(t_rel, x_rel, self.grid)
+        values = gtsam.Values()
+        for k, (p2, r) in enumerate(zip(self.dead_reckoning2, rel)):
+            pose2 = gtsam.Pose2(*p2)
+            values.insert(X(k), pose2)
+            values.insert(Y(k), pose2.compose(gtsam.Pose2(*r)))
+        return values
+
+    def solve(self, t_rel, x_rel, hypothesis: int = -1) -> SmoothResult:
+        initial = self.initial(t_rel, x_rel)
+        start = time.perf_counter()
+        params = gtsam.LevenbergMarquardtParams()
+        params.setMaxIterations(100)
+        optimizer = gtsam.LevenbergMarquardtOptimizer(self.graph, initial, params)
+        values = optimizer.optimize()
+        optimised = time.perf_counter()
+        marginals = gtsam.Marginals(self.graph, values)
+        ks = self.out_index
+        rel = np.empty((len(ks), 3))
+        joint = np.empty((len(ks), 6, 6))
+        for j, k in enumerate(ks):
+            p2, p1 = values.atPose2(X(int(k))), values.atPose2(Y(int(k)))
+            r = p2.between(p1)
+            rel[j] = r.x(), r.y(), r.theta()
+            joint[j] = marginals.jointMarginalCovariance(gtsam.KeyVector([X(int(k)), Y(int(k))])).fullMatrix()
+        J = relative_jacobian(rel)
+        P = J @ joint @ np.swapaxes(J, -1, -2)
+        P = 0.5 * (P + np.swapaxes(P, -1, -2))
+        done = time.perf_counter()
+        seconds = {"build": self.build_seconds, "optimise": optimised - start, "marginals": done - optimised}
+        return SmoothResult(self.grid[ks], rel, P, hypothesis, float(self.graph.error(values)),
+                            float(self.graph.error(initial)), int(optimizer.iterations()), seconds)
+
+
+def smooth(log: Log, bank: BankResult, settings: Settings = Settings(), hypothesis: int | None = None) -> SmoothResult:
+    """Smooth the log from one hypothesis's filtered trajectory (default: the chi-count winner)."""
+    k = bank.winner("chi") if hypothesis is None else hypothesis
+    return Problem(log, settings).solve(bank.t, bank.x[:, k], k)
+
+
+def choose(log: Log, bank: BankResult, settings: Settings = Settings()) -> Choice:
+    """Smooth the top settings.top_k hypotheses by chi-count and keep the one of least cost.
+
+    Ambiguous: another candidate that ends somewhere else (more than 3 sigma and 1 m away)
+    costs less than settings.ambiguity_cost more than the best.
+    """
+    problem = Problem(log, settings)
+    alive = ~bank.diverged if np.any(~bank.diverged) else np.ones(bank.n, bool)
+    order = [int(i) for i in np.lexsort((-bank.loglik[-1], -bank.chi[-1])) if alive[i]][: settings.top_k]
+    candidates = tuple(problem.solve(bank.t, bank.x[:, i], i) for i in order)
+    best = min(candidates, key=lambda r: r.cost)
+    sigma = math.sqrt(max(best.P[-1, 0, 0], best.P[-1, 1, 1]))
+    ambiguous = any(
+        c is not best and c.cost - best.cost < settings.ambiguity_cost
+        and math.hypot(*(c.x[-1, :2] - best.x[-1, :2])) > max(1.0, 3.0 * sigma)
+        for c in candidates)
+    return Choice(best, candidates, ambiguous)
