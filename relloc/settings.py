@@ -25,7 +25,7 @@ class Settings:
     n_psi_auto: int = 12  # heading hypotheses when the log has no heading rows and n_psi is None
     top_k: int = 3  # hypotheses the smoother optimises to choose among
     ambiguity_cost: float = 3.0  # graph-cost margin under which two different answers are ambiguous
-    slip: float = 0.1  # lateral slip noise of the odometry factors, as a share of sigma_v (and sigma_omega)
+    slip: float = 0.1  # lateral slip noise of the odometry factors, as a share of sigma_v
 
     def replace(self, **changes) -> "Settings":
         return replace(self, **changes)

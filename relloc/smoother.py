@@ -38,6 +38,7 @@ class SmoothResult:
     initial_cost: float
     iterations: int
     seconds: dict  # build, optimise, marginals
+    regularised: bool = False  # the ranges left the answer undetermined: a weak prior was added for the covariances
 
     def write_csv(self, path) -> None:
         write_estimates(self.t, self.x, self.P, path)
@@ -73,11 +74,8 @@ def _odometry_factors(log, vehicle, grid, settings, key):
     """Between factors of one vehicle, and its dead reckoning from the origin."""
     deltas, covs = odometry.integrate(log, vehicle, grid, settings.sigma_v, settings.sigma_omega)
     dt = np.diff(grid)
-    slip = settings.slip * settings.sigma_v * dt  # keeps each covariance full rank
-    floor = np.zeros_like(covs)
-    floor[:, 0, 0] = floor[:, 1, 1] = slip**2
-    floor[:, 2, 2] = (settings.slip * settings.sigma_omega * dt) ** 2
-    covs = covs + floor
+    covs = covs.copy()
+    covs[:, 1, 1] += (settings.slip * settings.sigma_v * dt) ** 2  # lateral slip: keeps each covariance full rank
     factors = [gtsam.BetweenFactorPose2(key(k), key(k + 1), gtsam.Pose2(*deltas[k]),
                                         gtsam.noiseModel.Gaussian.Covariance(covs[k]))
                for k in range(len(deltas))]
@@ -140,7 +138,7 @@ class Problem:
         optimizer = gtsam.LevenbergMarquardtOptimizer(self.graph, initial, params)
         values = optimizer.optimize()
         optimised = time.perf_counter()
-        marginals = gtsam.Marginals(self.graph, values)
+        marginals, regularised = self._marginals(values)
         ks = self.out_index
         rel = np.empty((len(ks), 3))
         joint = np.empty((len(ks), 6, 6))
@@ -155,7 +153,29 @@ class Problem:
         done = time.perf_counter()
         seconds = {"build": self.build_seconds, "optimise": optimised - start, "marginals": done - optimised}
         return SmoothResult(self.grid[ks], rel, P, hypothesis, float(self.graph.error(values)),
-                            float(self.graph.error(initial)), int(optimizer.iterations()), seconds)
+                            float(self.graph.error(initial)), int(optimizer.iterations()), seconds, regularised)
+
+    def _marginals(self, values):
+        """Marginals of the graph; where the ranges leave the relative pose undetermined (an
+        indeterminate or too poorly conditioned system), those of the graph with a prior that holds
+        the optimum's relative pose at the first range, as wide as still solves (from one first range
+        down to sigma_rho): the covariances then say how little is known, and the result is flagged."""
+        try:
+            return gtsam.Marginals(self.graph, values), False
+        except RuntimeError:
+            pass
+        k0 = self.k0
+        rel = values.atPose2(X(k0)).between(values.atPose2(Y(k0)))
+        wide = max(float(self.log.range[np.argmax(self.log.kind == RANGE)]), 1.0)
+        while wide >= self.settings.sigma_rho:
+            graph = gtsam.NonlinearFactorGraph(self.graph)
+            graph.add(gtsam.BetweenFactorPose2(X(k0), Y(k0), rel,
+                                               gtsam.noiseModel.Diagonal.Sigmas(np.array([wide, wide, math.pi]))))
+            try:
+                return gtsam.Marginals(graph, values), True
+            except RuntimeError:
+                wide /= 10.0
+        raise ValueError("the ranges and odometry leave vehicle 1's pose undetermined: no covariance can be given")
 
 
 def smooth(log: Log, bank: BankResult, settings: Settings = Settings(), hypothesis: int | None = None) -> SmoothResult:
@@ -168,7 +188,7 @@ def choose(log: Log, bank: BankResult, settings: Settings = Settings()) -> Choic
     """Smooth the top settings.top_k hypotheses by chi-count and keep the one of least cost.
 
     Ambiguous: another candidate that ends somewhere else (more than 3 sigma and 1 m away)
-    costs less than settings.ambiguity_cost more than the best.
+    costs less than settings.ambiguity_cost more than the best, or the best is undetermined.
     """
     problem = Problem(log, settings)
     alive = ~bank.diverged if np.any(~bank.diverged) else np.ones(bank.n, bool)
@@ -176,7 +196,7 @@ def choose(log: Log, bank: BankResult, settings: Settings = Settings()) -> Choic
     candidates = tuple(problem.solve(bank.t, bank.x[:, i], i) for i in order)
     best = min(candidates, key=lambda r: r.cost)
     sigma = math.sqrt(max(best.P[-1, 0, 0], best.P[-1, 1, 1]))
-    ambiguous = any(
+    ambiguous = best.regularised or any(
         c is not best and c.cost - best.cost < settings.ambiguity_cost
         and math.hypot(*(c.x[-1, :2] - best.x[-1, :2])) > max(1.0, 3.0 * sigma)
         for c in candidates)

@@ -113,3 +113,46 @@ def main() -> int:
 
 if __name__ == "__main__":
     sys.exit(main())
+
+
+def _smoother_run(args):
+    """Final position errors of the filter (chi), the smoother from the chi winner, and the graph's choice;
+    the smoother's NEES and position / heading RMSE; whether the choice was flagged ambiguous."""
+    from .smoother import Problem, choose
+
+    seed, changes = args
+    scenario = load_scenario("paper-mhekf").with_settings(**changes)
+    sim, bank = run_case(scenario, seed)
+    s = scenario.settings
+    choice = choose(sim.log, bank, s)
+    k = bank.winner("chi")
+    from_chi = next((c for c in choice.candidates if c.hypothesis == k), None)
+    if from_chi is None:
+        from_chi = Problem(sim.log, s).solve(bank.t, bank.x[:, k], k)
+    best = choice.best
+    e = errors(best.t, best.x, sim.truth)
+    pos_rmse = float(np.sqrt(np.mean(e[:, 0] ** 2 + e[:, 1] ** 2)))
+    return (float(position_error(bank.t[-1:], bank.x[-1:, k], sim.truth)[0]),
+            float(position_error(from_chi.t[-1:], from_chi.x[-1:], sim.truth)[0]),
+            float(position_error(best.t[-1:], best.x[-1:], sim.truth)[0]),
+            float(np.mean(nees(e, best.P))), pos_rmse, float(np.sqrt(np.mean(e[:, 2] ** 2))),
+            float(choice.ambiguous))
+
+
+@dataclass(frozen=True)
+class SmootherShare:
+    runs: int
+    filter_chi: float  # share within BASIN_M: the filter's chi-count choice
+    smoother_chi: float  # the smoother seeded by the chi-count choice
+    smoother_graph: float  # the smoother's own choice among the top hypotheses
+    per_run: np.ndarray  # (runs, 7): the _smoother_run tuple
+
+    @property
+    def mean_nees(self) -> float:
+        return float(self.per_run[:, 3].mean())
+
+
+def smoother_basin_share(seeds=range(100), workers=2, **changes) -> SmootherShare:
+    per = np.array(_map(_smoother_run, list(seeds), changes, workers))
+    ok = per[:, :3] <= BASIN_M
+    return SmootherShare(len(per), *(float(v) for v in ok.mean(axis=0)), per)

@@ -1,0 +1,95 @@
+"""The factor-graph smoother: relative covariance mapping, accuracy, choice, and relloc process."""
+
+import json
+
+import gtsam
+import numpy as np
+
+from relloc import Settings, SimConfig, run_mhekf, simulate
+from relloc.cli import main
+from relloc.log import ODOM
+from relloc.metrics import errors, rmse
+from relloc.smoother import Problem, choose, relative_jacobian, smooth
+
+
+def contract(p2, p1):
+    r = p2.between(p1)
+    return np.array([r.x(), r.y(), r.theta()])
+
+
+def test_relative_jacobian_against_finite_differences():
+    rng = np.random.default_rng(3)
+    for _ in range(5):
+        p2 = gtsam.Pose2(*rng.uniform(-50, 50, 2), rng.uniform(-np.pi, np.pi))
+        p1 = gtsam.Pose2(*rng.uniform(-50, 50, 2), rng.uniform(-np.pi, np.pi))
+        J = relative_jacobian(contract(p2, p1)[None])[0]
+        fd = np.zeros((3, 6))
+        for i in range(6):
+            d = np.zeros(6)
+            d[i] = 1e-6
+            plus = contract(p2.retract(d[:3]), p1.retract(d[3:]))
+            minus = contract(p2.retract(-d[:3]), p1.retract(-d[3:]))
+            fd[:, i] = (plus - minus) / 2e-6
+        assert np.allclose(J, fd, rtol=1e-6, atol=1e-6)
+
+
+def test_smoother_beats_the_filter_and_writes_one_row_per_vehicle2_odom():
+    sim = simulate(seed=2)
+    settings = Settings(n_eta=36)
+    bank = run_mhekf(sim.log, settings)
+    result = smooth(sim.log, bank, settings, hypothesis=bank.winner("nis"))
+    v2 = np.unique(sim.log.t[(sim.log.kind == ODOM) & (sim.log.vehicle == 2)])
+    assert np.array_equal(result.t, v2)
+    assert np.all(np.linalg.eigvalsh(result.P) > 0) and np.all(np.abs(result.x[:, 2]) <= np.pi)
+    pos_s, hdg_s = rmse(errors(result.t, result.x, sim.truth))
+    pos_f, hdg_f = rmse(errors(*bank.estimate("nis")[:2], sim.truth))
+    assert pos_s < 0.6 * pos_f and hdg_s < 0.6 * hdg_f, (pos_s, pos_f, hdg_s, hdg_f)
+    assert pos_s < 4.0  # measured 3.15 m
+    assert result.cost < result.initial_cost and result.iterations >= 1
+
+
+def test_graph_choice_fixes_a_bad_chi_count_choice():
+    """Seed 2: the chi-count picks a hypothesis 30 m off at the end; the graph's choice is right."""
+    sim = simulate(seed=2)
+    settings = Settings(n_eta=36)
+    bank = run_mhekf(sim.log, settings)
+    k = bank.winner("chi")
+    assert np.hypot(*(bank.x[-1, k, :2] - sim.truth.x[-1, :2])) > 20
+    choice = choose(sim.log, bank, settings)
+    assert len(choice.candidates) == settings.top_k
+    assert choice.best.cost == min(c.cost for c in choice.candidates)
+    assert np.hypot(*(choice.best.x[-1, :2] - sim.truth.x[-1, :2])) < 5
+    assert not choice.ambiguous
+
+
+def test_equal_circles_are_flagged_ambiguous():
+    """Two equal circles keep the relative pose still: every bearing fits the ranges alike."""
+    cfg = SimConfig(kind="circles", duration=20.0, rate=10.0, separation=10.0, speed=1.0, radius1=5.0,
+                    radius2=5.0, sigma_v=0.01, sigma_omega=0.001, sigma_rho=0.05)
+    sim = simulate(cfg, seed=0)
+    settings = Settings(n_eta=12, p0_sigma_xy=1.0, sigma_rho=0.05, sigma_v=0.01, sigma_omega=0.001)
+    choice = choose(sim.log, run_mhekf(sim.log, settings), settings)
+    assert choice.ambiguous
+    ends = np.array([c.x[-1, :2] for c in choice.candidates])
+    assert np.ptp(ends, axis=0).max() > 1.0  # the candidates really end apart
+
+
+def test_problem_is_built_once_for_all_candidates():
+    sim = simulate(SimConfig(duration=20.0), seed=1)
+    problem = Problem(sim.log, Settings())
+    grid = problem.grid
+    assert problem.graph.size() == 1 + 2 * (len(grid) - 1) + 201 + 1  # gauge, odometry, ranges, heading
+
+
+def test_process_command_writes_everything(tmp_path):
+    assert main(["simulate", "paper-mhekf", "--seed", "2", "--out", str(tmp_path / "sim")]) == 0
+    assert main(["process", str(tmp_path / "sim" / "log.csv"), "--truth", str(tmp_path / "sim" / "truth.csv"),
+                 "--settings", "paper-mhekf", "--out", str(tmp_path / "out")]) == 0
+    for name in ("filter.csv", "smoother.csv", "summary.json", "errors.png", "paths.png"):
+        assert (tmp_path / "out" / name).stat().st_size > 0
+    s = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert s["smoother"]["accuracy"]["position_rmse"] < s["filter"]["accuracy"]["position_rmse"]
+    assert len(s["smoother"]["candidates"]) == 3 and s["smoother"]["ambiguous"] is False
+    assert set(s["seconds"]) >= {"filter", "smoother", "smoother_optimise", "smoother_marginals"}
+    header = (tmp_path / "out" / "smoother.csv").read_text().splitlines()[0]
+    assert header == "t,px,py,dpsi,cov_px_px,cov_px_py,cov_px_dpsi,cov_py_py,cov_py_dpsi,cov_dpsi_dpsi"
