@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import ekf, model
+from . import ekf, model, odometry
 from .log import HEADING, ODOM, RANGE, Log, check_log, write_estimates
 from .settings import Settings
 
@@ -122,17 +122,27 @@ def run_bank(log: Log, x0, P0, settings: Settings = Settings()) -> BankResult:
     x = np.array(x0, dtype=float, ndmin=2)
     P = np.array(P0, dtype=float, ndmin=3)
     n = len(x)
-    qu = model.Qu(settings.sigma_v, settings.sigma_v, settings.sigma_omega, settings.sigma_omega)
+    streams = [odometry.messages(log, vehicle) for vehicle in (1, 2)]
     first = int(np.argmax(log.kind == RANGE))
     t0, rho0 = float(log.t[first]), float(log.range[first])
     pos_limit = 1e3 * max(rho0, 1.0)
     max_step = _substep(log, settings.nn)
     u = np.zeros(4)  # v1, v2, omega1, omega2, held between messages
+    last = [math.nan, math.nan]  # time of each vehicle's message in force
     before = (log.kind == ODOM) & (log.t <= t0)
     for vehicle in (1, 2):
         rows = np.nonzero(before & (log.vehicle == vehicle))[0]
         if rows.size:
             u[vehicle - 1], u[vehicle + 1] = log.v[rows[-1]], log.omega[rows[-1]]
+            last[vehicle - 1] = log.t[rows[-1]]
+
+    def input_noise(t):
+        """Qu at time t: each vehicle's sigmas grown with the age of its message in force."""
+        sig = []
+        for (tm, _, _, period), t_msg in zip(streams, last):
+            age = t - t_msg if t_msg == t_msg else tm[0] - t_prev
+            sig.append(odometry.stale_sigmas(age, period, settings))
+        return model.Qu(sig[0][0], sig[1][0], sig[0][1], sig[1][1])
 
     record = (log.kind == ODOM) & (log.vehicle == 2) & (log.t >= t0)
     rec_times = np.unique(log.t[record])
@@ -169,13 +179,14 @@ def run_bank(log: Log, x0, P0, settings: Settings = Settings()) -> BankResult:
         dt = t - t_prev
         if dt > 0:
             steps = max(1, math.ceil(dt / max_step - 1e-9))
-            x, P = guard(*ekf.propagate(x, P, u, dt, qu, steps), t)
+            x, P = guard(*ekf.propagate(x, P, u, dt, input_noise(t), steps), t)
             t_prev = t
         for i in group:
             kind = log.kind[i]
             if kind == ODOM:
                 vehicle = int(log.vehicle[i])
                 u[vehicle - 1], u[vehicle + 1] = log.v[i], log.omega[i]
+                last[vehicle - 1] = t
             elif kind == RANGE:
                 xn, Pn, nu, s = ekf.range_update(x, P, log.range[i], settings.sigma_rho, settings.alpha,
                                                  ~frozen, settings.second_order)

@@ -48,14 +48,29 @@ def adjoint_inverse(p) -> np.ndarray:
     return np.array([[c, s, yi], [-s, c, -xi], [0.0, 0.0, 1.0]])
 
 
-def integrate(log: Log, vehicle: int, grid: np.ndarray, sigma_v: float, sigma_omega: float):
+def messages(log: Log, vehicle: int):
+    """A vehicle's odometry: times, v, omega, and its nominal period (median interval)."""
+    rows = np.flatnonzero((log.kind == ODOM) & (log.vehicle == vehicle))
+    tm = log.t[rows]
+    gaps = np.diff(tm)
+    gaps = gaps[gaps > 0]
+    return tm, log.v[rows], log.omega[rows], float(np.median(gaps)) if gaps.size else math.inf
+
+
+def stale_sigmas(age: float, period: float, settings) -> tuple[float, float]:
+    """Noise of odometry `age` seconds old: the message's own sigmas, growing linearly once the
+    message is more than two periods old (a dropout), so a gap widens the uncertainty with its length."""
+    extra = max(0.0, age - 2.0 * period)
+    return settings.sigma_v + settings.gap_accel * extra, settings.sigma_omega + settings.gap_turn_accel * extra
+
+
+def integrate(log: Log, vehicle: int, grid: np.ndarray, settings):
     """Increments (K-1, 3) and covariances (K-1, 3, 3) of `vehicle` between consecutive grid times.
 
-    Before the vehicle's first message it is taken to stand still, with no added uncertainty.
+    A message holds until the next; once stale its noise grows (stale_sigmas). Before the vehicle's
+    first message it is taken to stand still, with the noise of a message that old.
     """
-    rows = np.flatnonzero((log.kind == ODOM) & (log.vehicle == vehicle))
-    tm, vm, wm = log.t[rows], log.v[rows], log.omega[rows]
-    qn = np.diag([sigma_v**2, sigma_omega**2])
+    tm, vm, wm, period = messages(log, vehicle)
     n = len(grid) - 1
     deltas = np.zeros((n, 3))
     covs = np.zeros((n, 3, 3))
@@ -66,11 +81,12 @@ def integrate(log: Log, vehicle: int, grid: np.ndarray, sigma_v: float, sigma_om
         while t < end:
             nxt = tm[j + 1] if j + 1 < len(tm) else math.inf
             stop = min(end, nxt)
-            if j >= 0:
-                seg, jac = arc(vm[j], wm[j], stop - t)
-                ad = adjoint_inverse(seg)
-                cov = ad @ cov @ ad.T + jac @ qn @ jac.T
-                pose = compose(pose, seg)
+            v, w, age = (vm[j], wm[j], stop - tm[j]) if j >= 0 else (0.0, 0.0, tm[0] - t)
+            sv, sw = stale_sigmas(age, period, settings)
+            seg, jac = arc(v, w, stop - t)
+            ad = adjoint_inverse(seg)
+            cov = ad @ cov @ ad.T + jac @ np.diag([sv * sv, sw * sw]) @ jac.T
+            pose = compose(pose, seg)
             t = stop
             if stop == nxt:
                 j += 1

@@ -23,6 +23,8 @@ class Settings:
     diverge_window: int = 100  # ranges in that mean (exponentially weighted)
     second_order: bool = False  # add the range's second-order terms (not in the paper)
     n_psi_auto: int = 12  # heading hypotheses when the log has no heading rows and n_psi is None
+    gap_accel: float = 0.5  # growth of a stale speed's sigma per second of odometry dropout [m/s^2]
+    gap_turn_accel: float = 0.1  # the same for the turn rate [rad/s^2]
     top_k: int = 3  # hypotheses the smoother optimises to choose among
     ambiguity_cost: float = 3.0  # graph-cost margin under which two different answers are ambiguous
     slip: float = 0.1  # lateral slip noise of the odometry factors, as a share of sigma_v

@@ -72,7 +72,7 @@ def _grid(log: Log) -> np.ndarray:
 
 def _odometry_factors(log, vehicle, grid, settings, key):
     """Between factors of one vehicle, and its dead reckoning from the origin."""
-    deltas, covs = odometry.integrate(log, vehicle, grid, settings.sigma_v, settings.sigma_omega)
+    deltas, covs = odometry.integrate(log, vehicle, grid, settings)
     dt = np.diff(grid)
     covs = covs.copy()
     covs[:, 1, 1] += (settings.slip * settings.sigma_v * dt) ** 2  # lateral slip: keeps each covariance full rank

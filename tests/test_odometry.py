@@ -5,6 +5,7 @@ import math
 import gtsam
 import numpy as np
 
+from relloc import Settings
 from relloc.log import ODOM, Log
 from relloc.odometry import arc, compose, dead_reckoning, integrate
 
@@ -39,12 +40,13 @@ def test_increment_covariance_matches_monte_carlo():
     w = 0.4 * np.cos(times)
     grid = np.array([0.05, 1.23])  # starts and ends inside a message's hold
     sv, sw = 0.1, 0.02
-    (delta,), (cov,) = integrate(odom_log(times, v, w), 1, grid, sv, sw)
+    settings = Settings(sigma_v=sv, sigma_omega=sw)
+    (delta,), (cov,) = integrate(odom_log(times, v, w), 1, grid, settings)
     rng = np.random.default_rng(0)
     mean = gtsam.Pose2(*delta)
     samples = []
     for _ in range(4000):
-        (d,), _ = integrate(odom_log(times, v + rng.normal(0, sv, v.shape), w + rng.normal(0, sw, w.shape)), 1, grid, sv, sw)
+        (d,), _ = integrate(odom_log(times, v + rng.normal(0, sv, v.shape), w + rng.normal(0, sw, w.shape)), 1, grid, settings)
         samples.append(mean.localCoordinates(gtsam.Pose2(*d)))
     mc = np.cov(np.array(samples).T)
     sd = np.sqrt(np.diag(cov))

@@ -1,0 +1,65 @@
+"""Dropouts as pure, seeded transformations Log -> Log, and the gaps they leave.
+
+Each returns a new Log; the input is never changed. The first range is always kept (it seeds the
+MHEKF); bursts never start before it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .log import ODOM, RANGE, Log
+
+TARGETS = ("ranges", "odom1", "both")
+
+
+def _first_range(log: Log) -> int:
+    return int(np.argmax(log.kind == RANGE))
+
+
+def lose_ranges(log: Log, rate: float, seed: int) -> Log:
+    """Each range but the first lost independently with probability `rate`."""
+    if not 0.0 <= rate < 1.0:
+        raise ValueError(f"range loss rate must be in [0, 1), got {rate}")
+    rng = np.random.default_rng(seed)
+    lost = (log.kind == RANGE) & (rng.random(len(log)) < rate)
+    lost[_first_range(log)] = False
+    return log.select(~lost)
+
+
+def burst_spans(log: Log, count: int, length: float, seed: int) -> np.ndarray:
+    """`count` non-overlapping spans (start, end) of `length` seconds after the first range."""
+    t0, t1 = float(log.t[_first_range(log)]), float(log.t[-1])
+    room = (t1 - t0) - count * length
+    if count and room <= 0:
+        raise ValueError(f"{count} bursts of {length} s do not fit in a {t1 - t0:.1f} s log")
+    rng = np.random.default_rng(seed)
+    # spread the free time randomly between the bursts
+    cuts = np.sort(rng.uniform(0.0, room, count))
+    starts = t0 + 1e-9 + cuts + length * np.arange(count)
+    return np.column_stack([starts, starts + length])
+
+
+def lose_bursts(log: Log, spans: np.ndarray, what: str = "both") -> Log:
+    """Remove the rows of `what` ("ranges", "odom1" or "both") whose time falls inside a span."""
+    if what not in TARGETS:
+        raise ValueError(f"unknown dropout target {what!r} (one of {', '.join(TARGETS)})")
+    inside = np.zeros(len(log), bool)
+    for start, end in np.asarray(spans, dtype=float).reshape(-1, 2):
+        inside |= (log.t > start) & (log.t < end)
+    hit = np.zeros(len(log), bool)
+    if what in ("ranges", "both"):
+        hit |= log.kind == RANGE
+    if what in ("odom1", "both"):
+        hit |= (log.kind == ODOM) & (log.vehicle == 1)
+    return log.select(~(inside & hit))
+
+
+def gaps(times: np.ndarray, factor: float = 3.0) -> np.ndarray:
+    """Spans (start, end) where messages at `times` stop for more than `factor` nominal periods."""
+    times = np.unique(times)
+    if len(times) < 3:
+        return np.empty((0, 2))
+    d = np.diff(times)
+    long = d > factor * np.median(d)
+    return np.column_stack([times[:-1][long], times[1:][long]])
