@@ -21,6 +21,8 @@ def _settings(args) -> Settings:
         settings = settings.replace(n_eta=args.n_eta)
     if args.n_psi is not None:
         settings = settings.replace(n_psi=args.n_psi)
+    if getattr(args, "kernel", None):
+        settings = settings.replace(range_kernel=args.kernel)
     return settings
 
 
@@ -43,14 +45,24 @@ def _table(s: dict) -> str:
 
 
 def cmd_simulate(args) -> int:
+    from dataclasses import replace
+
+    from . import dropouts
     from .sim import simulate
 
     scenario = load_scenario(args.scenario)
-    sim = simulate(scenario.sim, args.seed)
+    cfg = scenario.sim if args.outliers is None else replace(scenario.sim, outlier_share=args.outliers)
+    sim = simulate(cfg, args.seed)
+    log = sim.log
+    if args.range_loss:
+        log = dropouts.lose_ranges(log, args.range_loss, args.seed)
+    if args.bursts:
+        log = dropouts.lose_bursts(log, dropouts.burst_spans(log, args.bursts, args.burst_length, args.seed),
+                                   args.burst_target)
     out = Path(args.out)
-    write_log(sim.log, out / "log.csv")
+    write_log(log, out / "log.csv")
     write_truth(sim.truth, out / "truth.csv")
-    print(f"wrote {out / 'log.csv'} ({len(sim.log)} rows) and {out / 'truth.csv'}")
+    print(f"wrote {out / 'log.csv'} ({len(log)} rows) and {out / 'truth.csv'}")
     return 0
 
 
@@ -122,6 +134,12 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("scenario", help="a scenario file, or the name of one in scenarios/ (e.g. paper-mhekf)")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--out", required=True, help="output folder")
+    s.add_argument("--range-loss", type=float, default=0.0, help="share of ranges lost at random")
+    s.add_argument("--bursts", type=int, default=0, help="bursts of total loss")
+    s.add_argument("--burst-length", type=float, default=10.0, help="length of each burst [s]")
+    s.add_argument("--burst-target", choices=("ranges", "odom1", "both"), default="both",
+                   help="what a burst loses: ranges, vehicle 1's odometry, or both")
+    s.add_argument("--outliers", type=float, help="share of ranges with a positive non-line-of-sight bias")
     s.set_defaults(func=cmd_simulate)
 
     f = sub.add_parser("filter", help="run the MHEKF on a contract log: DIR/filter.csv")
@@ -141,6 +159,7 @@ def parser() -> argparse.ArgumentParser:
     r.add_argument("--settings", help="a scenario file whose [estimator] settings are used")
     r.add_argument("--n-eta", type=int, help="bearing hypotheses")
     r.add_argument("--n-psi", type=int, help="heading hypotheses")
+    r.add_argument("--kernel", choices=("none", "huber", "cauchy"), help="robust kernel on the range factors")
     r.set_defaults(func=cmd_process)
 
     d = sub.add_parser("demo", help="simulate the paper's MHEKF case, filter it, print and plot the result")

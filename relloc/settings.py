@@ -25,6 +25,8 @@ class Settings:
     n_psi_auto: int = 12  # heading hypotheses when the log has no heading rows and n_psi is None
     gap_accel: float = 0.5  # growth of a stale speed's sigma per second of odometry dropout [m/s^2]
     gap_turn_accel: float = 0.1  # the same for the turn rate [rad/s^2]
+    range_kernel: str = "none"  # robust kernel on the smoother's range factors: none, huber or cauchy
+    range_kernel_k: float = 1.345  # the kernel's width, in sigma_rho
     top_k: int = 3  # hypotheses the smoother optimises to choose among
     ambiguity_cost: float = 3.0  # graph-cost margin under which two different answers are ambiguous
     slip: float = 0.1  # lateral slip noise of the odometry factors, as a share of sigma_v

@@ -36,6 +36,8 @@ class SimConfig:
     sigma_rho: float = 1.0
     heading_sigma: float = math.radians(3.0) / math.sqrt(2.0)  # each vehicle's magnetometer noise [rad]
     headings: bool = True  # write heading rows
+    outlier_share: float = 0.0  # share of ranges with a positive (non-line-of-sight) bias
+    outlier_bias: float = 10.0  # mean of that bias, exponentially distributed [m]
     fine_rate: float = 1000.0  # integration rate [Hz]
 
     @classmethod
@@ -136,6 +138,9 @@ def simulate(cfg: SimConfig = SimConfig(), seed: int = 0) -> Simulation:
     v_meas = v_true + rng.normal(0, cfg.sigma_v, v_true.shape)
     w_meas = w_true + rng.normal(0, cfg.sigma_omega, w_true.shape)
     r_meas = rho + rng.normal(0, cfg.sigma_rho, rho.shape)
+    outlier = rng.random(rho.shape) < cfg.outlier_share
+    outlier[0] = False  # the first range seeds the MHEKF
+    r_meas = r_meas + np.where(outlier, rng.exponential(cfg.outlier_bias, rho.shape), 0.0)
     r_meas = np.abs(r_meas)  # a radio never reports a negative distance
     for k in range(n_log):
         for vehicle in (1, 2):

@@ -25,7 +25,6 @@ from .model import wrap
 from .settings import Settings
 
 GAUGE_SIGMA = 0.01  # vehicle 2's first pose; the relative poses do not depend on it
-FAR_SIGMA = 1e4  # translation sigma of the heading prior: no information
 
 
 @dataclass(frozen=True)
@@ -51,6 +50,7 @@ class Choice:
     best: SmoothResult
     candidates: tuple[SmoothResult, ...]
     ambiguous: bool
+    failed: tuple[int, ...] = ()  # hypotheses whose graph could not be solved from their start
 
 
 def relative_jacobian(rel: np.ndarray) -> np.ndarray:
@@ -63,6 +63,19 @@ def relative_jacobian(rel: np.ndarray) -> np.ndarray:
     J[:, 0, 3], J[:, 0, 4], J[:, 1, 3], J[:, 1, 4] = c, -s, s, c
     J[:, 2, 5] = 1.0
     return J
+
+
+KERNELS = {"huber": gtsam.noiseModel.mEstimator.Huber, "cauchy": gtsam.noiseModel.mEstimator.Cauchy}
+
+
+def range_noise_model(settings: Settings):
+    """sigma_rho, optionally behind a Huber or Cauchy kernel (outliers: non-line-of-sight ranges)."""
+    base = gtsam.noiseModel.Isotropic.Sigma(1, settings.sigma_rho)
+    if settings.range_kernel == "none":
+        return base
+    if settings.range_kernel not in KERNELS:
+        raise ValueError(f"unknown range kernel {settings.range_kernel!r} (none, {', '.join(KERNELS)})")
+    return gtsam.noiseModel.Robust.Create(KERNELS[settings.range_kernel].Create(settings.range_kernel_k), base)
 
 
 def _grid(log: Log) -> np.ndarray:
@@ -94,29 +107,43 @@ def _interp_relative(t_from, x_from, t_to):
 class Problem:
     """The graph of a log without the initial values: shared by every hypothesis smoothed."""
 
-    def __init__(self, log: Log, settings: Settings):
+    def __init__(self, log: Log, settings: Settings, seed=None):
+        """`seed`: an optional (x0, P0) of one hypothesis, added as a prior on the relative pose at the
+        first range (the incremental mode needs it: one range alone does not fix vehicle 1)."""
         check_log(log)
         start = time.perf_counter()
         self.log, self.settings = log, settings
         self.grid = grid = _grid(log)
         index = {t: k for k, t in enumerate(grid)}
-        g = gtsam.NonlinearFactorGraph()
-        g.add(gtsam.PriorFactorPose2(X(0), gtsam.Pose2(), gtsam.noiseModel.Isotropic.Sigma(3, GAUGE_SIGMA)))
+        # factors by the grid step at which they become available (for the incremental mode)
+        self.steps = [[] for _ in grid]
+        self.steps[0].append(gtsam.PriorFactorPose2(X(0), gtsam.Pose2(), gtsam.noiseModel.Isotropic.Sigma(3, GAUGE_SIGMA)))
         f2, self.dead_reckoning2 = _odometry_factors(log, 2, grid, settings, X)
         f1, _ = _odometry_factors(log, 1, grid, settings, Y)
-        for f in f2 + f1:
-            g.add(f)
-        range_noise = gtsam.noiseModel.Isotropic.Sigma(1, settings.sigma_rho)
+        for k, (a, b) in enumerate(zip(f2, f1), start=1):
+            self.steps[k] += [a, b]
+        range_noise = range_noise_model(settings)
         for i in np.flatnonzero(log.kind == RANGE):
             k = index[log.t[i]]
-            g.add(gtsam.RangeFactorPose2(X(k), Y(k), float(log.range[i]), range_noise))
+            self.steps[k].append(gtsam.RangeFactorPose2(X(k), Y(k), float(log.range[i]), range_noise))
         first = int(np.argmax(log.kind == RANGE))
         self.k0 = index[log.t[first]]
         if log.has_headings:
             psi = {v: log.psi[np.argmax((log.kind == HEADING) & (log.vehicle == v))] for v in (1, 2)}
-            prior = gtsam.noiseModel.Diagonal.Sigmas(np.array([FAR_SIGMA, FAR_SIGMA, settings.p0_sigma_dpsi]))
-            g.add(gtsam.BetweenFactorPose2(X(self.k0), Y(self.k0), gtsam.Pose2(0, 0, float(wrap(psi[1] - psi[2]))), prior))
-        self.graph = g
+            prior = gtsam.noiseModel.Diagonal.Precisions(np.array([0.0, 0.0, settings.p0_sigma_dpsi**-2]))
+            self.steps[self.k0].append(
+                gtsam.BetweenFactorPose2(X(self.k0), Y(self.k0), gtsam.Pose2(0, 0, float(wrap(psi[1] - psi[2]))), prior))
+        if seed is not None:
+            x0, p0 = np.asarray(seed[0], float), np.asarray(seed[1], float)
+            rot = np.eye(3)
+            rot[:2, :2] = [[math.cos(x0[2]), -math.sin(x0[2])], [math.sin(x0[2]), math.cos(x0[2])]]
+            local = rot.T @ p0 @ rot  # contract coordinates to Pose2's local ones
+            self.steps[self.k0].append(gtsam.BetweenFactorPose2(
+                X(self.k0), Y(self.k0), gtsam.Pose2(*x0), gtsam.noiseModel.Gaussian.Covariance(local)))
+        self.graph = gtsam.NonlinearFactorGraph()
+        for factors in self.steps:
+            for f in factors:
+                self.graph.add(f)
         self.out_index = np.array([index[t] for t in np.unique(log.t[(log.kind == ODOM) & (log.vehicle == 2)])])
         self.build_seconds = time.perf_counter() - start
 
@@ -136,7 +163,10 @@ class Problem:
         params = gtsam.LevenbergMarquardtParams()
         params.setMaxIterations(100)
         optimizer = gtsam.LevenbergMarquardtOptimizer(self.graph, initial, params)
-        values = optimizer.optimize()
+        try:
+            values = optimizer.optimize()
+        except RuntimeError:
+            raise ValueError("the optimisation met an undetermined system from this starting point") from None
         optimised = time.perf_counter()
         marginals, regularised = self._marginals(values)
         ks = self.out_index
@@ -184,20 +214,78 @@ def smooth(log: Log, bank: BankResult, settings: Settings = Settings(), hypothes
     return Problem(log, settings).solve(bank.t, bank.x[:, k], k)
 
 
-def choose(log: Log, bank: BankResult, settings: Settings = Settings()) -> Choice:
+def choose(log: Log, bank: BankResult, settings: Settings = Settings(), problem: Problem | None = None) -> Choice:
     """Smooth the top settings.top_k hypotheses by chi-count and keep the one of least cost.
 
+    A candidate whose graph cannot be solved from its start is left out (Choice.failed).
     Ambiguous: another candidate that ends somewhere else (more than 3 sigma and 1 m away)
     costs less than settings.ambiguity_cost more than the best, or the best is undetermined.
     """
-    problem = Problem(log, settings)
+    problem = problem or Problem(log, settings)
     alive = ~bank.diverged if np.any(~bank.diverged) else np.ones(bank.n, bool)
     order = [int(i) for i in np.lexsort((-bank.loglik[-1], -bank.chi[-1])) if alive[i]][: settings.top_k]
-    candidates = tuple(problem.solve(bank.t, bank.x[:, i], i) for i in order)
+    candidates, failed = [], []
+    for i in order:
+        try:
+            candidates.append(problem.solve(bank.t, bank.x[:, i], i))
+        except ValueError:
+            failed.append(i)
+    if not candidates:
+        raise ValueError(f"the smoother could not solve the graph from any of hypotheses {order}")
     best = min(candidates, key=lambda r: r.cost)
     sigma = math.sqrt(max(best.P[-1, 0, 0], best.P[-1, 1, 1]))
     ambiguous = best.regularised or any(
         c is not best and c.cost - best.cost < settings.ambiguity_cost
         and math.hypot(*(c.x[-1, :2] - best.x[-1, :2])) > max(1.0, 3.0 * sigma)
         for c in candidates)
-    return Choice(best, candidates, ambiguous)
+    return Choice(best, tuple(candidates), ambiguous, tuple(failed))
+
+
+@dataclass(frozen=True)
+class IncrementalResult:
+    t: np.ndarray  # (K,) grid times
+    x: np.ndarray  # (K, 3) the relative pose at each time as known then (causal)
+    final: np.ndarray  # (K, 3) every time's relative pose after the last update
+    latency: np.ndarray  # (K,) seconds each update took
+
+
+def incremental(problem: Problem, t_rel, x_rel, relinearize: float = 0.01) -> IncrementalResult:
+    """The same graph through ISAM2, one grid step at a time: new variables start from vehicle 2's
+    dead reckoning and the given (causal) relative trajectory."""
+    params = gtsam.ISAM2Params()
+    params.setRelinearizeThreshold(relinearize)
+    params.relinearizeSkip = 1
+    params.setFactorization("QR")  # Cholesky meets pivots too small on thin early posteriors
+    isam = gtsam.ISAM2(params)
+    initial = problem.initial(t_rel, x_rel)
+    n = len(problem.grid)
+    causal, latency = np.empty((n, 3)), np.empty(n)
+    for k in range(n):
+        start = time.perf_counter()
+        graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        for f in problem.steps[k]:
+            graph.add(f)
+        if k == 0:
+            values.insert(X(0), initial.atPose2(X(0)))
+            values.insert(Y(0), initial.atPose2(Y(0)))
+        else:  # predict from the current estimate of the previous step
+            est = isam.calculateEstimate()
+            for key in (X, Y):
+                prev_init, new_init = initial.atPose2(key(k - 1)), initial.atPose2(key(k))
+                step = prev_init.between(new_init) if key is X else None
+                if key is X:
+                    values.insert(X(k), est.atPose2(X(k - 1)).compose(step))
+                else:
+                    rel = values.atPose2(X(k)).compose(initial.atPose2(X(k)).between(new_init))
+                    values.insert(Y(k), rel)
+        isam.update(graph, values)
+        est = isam.calculateEstimate()
+        r = est.atPose2(X(k)).between(est.atPose2(Y(k)))
+        causal[k] = r.x(), r.y(), r.theta()
+        latency[k] = time.perf_counter() - start
+    for _ in range(3):  # let the last relinearisations settle
+        isam.update()
+    est = isam.calculateEstimate()
+    final = np.array([[r.x(), r.y(), r.theta()] for r in
+                      (est.atPose2(X(k)).between(est.atPose2(Y(k))) for k in range(n))])
+    return IncrementalResult(problem.grid, causal, final, latency)

@@ -13,7 +13,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from .figures import run_case
-from .metrics import errors, nees, nees_band, position_error
+from .metrics import errors, nees, nees_band, position_error, rmse
+from .mhekf import run_mhekf
 from .scenario import load_scenario
 
 BASIN_M = 5.0  # a run "ends in the right basin" when its final position error is within this
@@ -115,44 +116,54 @@ if __name__ == "__main__":
     sys.exit(main())
 
 
+def same_basin(a, b) -> bool:
+    """Two smoothed trajectories are the same optimum: never apart by more than one position sigma."""
+    sigma = np.sqrt(a.P[:, 0, 0] + a.P[:, 1, 1])
+    return bool(np.all(np.hypot(*(a.x[:, :2] - b.x[:, :2]).T) < sigma))
+
+
 def _smoother_run(args):
-    """Final position errors of the filter (chi), the smoother from the chi winner, and the graph's choice;
-    the smoother's NEES and position / heading RMSE; whether the choice was flagged ambiguous."""
+    """One paper-case seed through filter and smoother, with and without dropouts (half the ranges
+    lost plus three 10 s bursts of lost ranges and vehicle-1 odometry). The right basin is the optimum
+    that the smoother reaches when it is started from the truth."""
+    from . import dropouts
     from .smoother import Problem, choose
 
     seed, changes = args
     scenario = load_scenario("paper-mhekf").with_settings(**changes)
-    sim, bank = run_case(scenario, seed)
     s = scenario.settings
-    choice = choose(sim.log, bank, s)
+    sim, bank = run_case(scenario, seed)
+    problem = Problem(sim.log, s)
+    choice = choose(sim.log, bank, s, problem)
     k = bank.winner("chi")
-    from_chi = next((c for c in choice.candidates if c.hypothesis == k), None)
-    if from_chi is None:
-        from_chi = Problem(sim.log, s).solve(bank.t, bank.x[:, k], k)
+    from_chi = next((c for c in choice.candidates if c.hypothesis == k), None) or problem.solve(bank.t, bank.x[:, k], k)
+    truth_seeded = problem.solve(sim.truth.t, sim.truth.x)
     best = choice.best
-    e = errors(best.t, best.x, sim.truth)
-    pos_rmse = float(np.sqrt(np.mean(e[:, 0] ** 2 + e[:, 1] ** 2)))
-    return (float(position_error(bank.t[-1:], bank.x[-1:, k], sim.truth)[0]),
-            float(position_error(from_chi.t[-1:], from_chi.x[-1:], sim.truth)[0]),
-            float(position_error(best.t[-1:], best.x[-1:], sim.truth)[0]),
-            float(np.mean(nees(e, best.P))), pos_rmse, float(np.sqrt(np.mean(e[:, 2] ** 2))),
-            float(choice.ambiguous))
+    row = {"right_basin_chi": same_basin(from_chi, truth_seeded), "right_basin_graph": same_basin(best, truth_seeded),
+           "ambiguous": choice.ambiguous, "filter_final_error": float(position_error(bank.t[-1:], bank.x[-1:, k], sim.truth)[0])}
+    for name, t, x, P in (("smoother", best.t, best.x, best.P), ("filter", *bank.estimate("chi"))):
+        e = errors(t, x, sim.truth)
+        row[f"{name}_position_rmse"], row[f"{name}_heading_rmse"] = rmse(e)
+        row[f"{name}_nees"] = float(np.mean(nees(e, P)))
+    log = dropouts.lose_ranges(sim.log, 0.5, seed)
+    log = dropouts.lose_bursts(log, dropouts.burst_spans(log, 3, 10.0, seed), "both")
+    bank_d = run_mhekf(log, s)
+    best_d = choose(log, bank_d, s).best
+    row["dropout_smoother_position_rmse"] = rmse(errors(best_d.t, best_d.x, sim.truth))[0]
+    row["dropout_filter_position_rmse"] = rmse(errors(*bank_d.estimate("chi")[:2], sim.truth))[0]
+    return row
 
 
 @dataclass(frozen=True)
-class SmootherShare:
-    runs: int
-    filter_chi: float  # share within BASIN_M: the filter's chi-count choice
-    smoother_chi: float  # the smoother seeded by the chi-count choice
-    smoother_graph: float  # the smoother's own choice among the top hypotheses
-    per_run: np.ndarray  # (runs, 7): the _smoother_run tuple
+class SmootherStudy:
+    rows: list  # one dict per seed (_smoother_run)
 
-    @property
-    def mean_nees(self) -> float:
-        return float(self.per_run[:, 3].mean())
+    def column(self, name) -> np.ndarray:
+        return np.array([r[name] for r in self.rows], dtype=float)
+
+    def share(self, name) -> float:
+        return float(self.column(name).mean())
 
 
-def smoother_basin_share(seeds=range(100), workers=2, **changes) -> SmootherShare:
-    per = np.array(_map(_smoother_run, list(seeds), changes, workers))
-    ok = per[:, :3] <= BASIN_M
-    return SmootherShare(len(per), *(float(v) for v in ok.mean(axis=0)), per)
+def smoother_study(seeds=range(100), workers=2, **changes) -> SmootherStudy:
+    return SmootherStudy(_map(_smoother_run, list(seeds), changes, workers))

@@ -93,3 +93,33 @@ def test_process_command_writes_everything(tmp_path):
     assert set(s["seconds"]) >= {"filter", "smoother", "smoother_optimise", "smoother_marginals"}
     header = (tmp_path / "out" / "smoother.csv").read_text().splitlines()[0]
     assert header == "t,px,py,dpsi,cov_px_px,cov_px_py,cov_px_dpsi,cov_py_py,cov_py_dpsi,cov_dpsi_dpsi"
+
+
+def test_robust_kernels_resist_non_line_of_sight_outliers():
+    """10 % of ranges biased by an exponential 10 m: Huber and Cauchy halve the smoother's error."""
+    sim = simulate(SimConfig(outlier_share=0.1), seed=4)
+    assert np.mean(sim.log.range[sim.log.kind == 1] - np.hypot(*sim.truth.x[:, :2].T) > 3) > 0.05
+    rmses = {}
+    for kernel in ("none", "huber", "cauchy"):
+        settings = Settings(n_eta=36, range_kernel=kernel)
+        best = choose(sim.log, run_mhekf(sim.log, settings), settings).best
+        rmses[kernel] = rmse(errors(best.t, best.x, sim.truth))[0]
+    assert rmses["huber"] < 0.6 * rmses["none"] and rmses["cauchy"] < 0.6 * rmses["none"], rmses  # 2.37, 1.17, 1.20
+
+
+def test_incremental_isam2_agrees_with_the_batch():
+    """ISAM2 step by step, then the batch on the same graph: within 1 cm and 1e-4 rad everywhere."""
+    from relloc.smoother import incremental
+
+    sim = simulate(SimConfig(duration=30.0), seed=1)
+    settings = Settings(n_eta=36)
+    bank = run_mhekf(sim.log, settings)
+    k = bank.winner("chi")
+    problem = Problem(sim.log, settings, seed=(bank.x0[k], bank.P0[k]))
+    batch = problem.solve(bank.t, bank.x[:, k], k)
+    inc = incremental(problem, bank.t, bank.x[:, k])
+    d = inc.final[problem.out_index] - batch.x
+    assert np.abs(d[:, :2]).max() < 0.01 and np.abs(d[:, 2]).max() < 1e-4  # measured 1.2 mm, 7e-6 rad (100 s)
+    assert len(inc.latency) == len(problem.grid) and np.all(np.isfinite(inc.x))
+    # the causal estimate is a filter: it ends where the batch ends
+    assert np.hypot(*(inc.x[-1, :2] - batch.x[-1, :2])) < 0.01
