@@ -126,6 +126,18 @@ def cmd_figures(args) -> int:
     return 0
 
 
+def _estimator_parser(sub, name: str, help_text: str) -> argparse.ArgumentParser:
+    """A command that estimates from a log: the log, the output folder, truth and settings."""
+    p = sub.add_parser(name, help=help_text)
+    p.add_argument("log")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--truth", help="a truth CSV: errors in the output")
+    p.add_argument("--settings", help="a scenario file whose [estimator] settings are used")
+    p.add_argument("--n-eta", type=int, help="bearing hypotheses (default: sized from P0 and the first range)")
+    p.add_argument("--n-psi", type=int, help="heading hypotheses")
+    return p
+
+
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="relloc", description=__import__("relloc").__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -142,23 +154,11 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("--outliers", type=float, help="share of ranges with a positive non-line-of-sight bias")
     s.set_defaults(func=cmd_simulate)
 
-    f = sub.add_parser("filter", help="run the MHEKF on a contract log: DIR/filter.csv")
-    f.add_argument("log")
-    f.add_argument("--out", required=True, help="output folder")
-    f.add_argument("--truth", help="a truth CSV, to print errors")
-    f.add_argument("--settings", help="a scenario file whose [estimator] settings are used")
+    f = _estimator_parser(sub, "filter", "run the MHEKF on a contract log: DIR/filter.csv")
     f.add_argument("--rule", choices=RULES, default="chi", help="selection rule for filter.csv")
-    f.add_argument("--n-eta", type=int, help="bearing hypotheses (default: sized from P0 and the first range)")
-    f.add_argument("--n-psi", type=int, help="heading hypotheses")
     f.set_defaults(func=cmd_filter)
 
-    r = sub.add_parser("process", help="MHEKF and factor-graph smoother: filter.csv, smoother.csv, summary.json, figures")
-    r.add_argument("log")
-    r.add_argument("--out", required=True, help="output folder")
-    r.add_argument("--truth", help="a truth CSV: errors in the summary and figures")
-    r.add_argument("--settings", help="a scenario file whose [estimator] settings are used")
-    r.add_argument("--n-eta", type=int, help="bearing hypotheses")
-    r.add_argument("--n-psi", type=int, help="heading hypotheses")
+    r = _estimator_parser(sub, "process", "MHEKF and factor-graph smoother: filter.csv, smoother.csv, summary.json, figures")
     r.add_argument("--kernel", choices=("none", "huber", "cauchy"), help="robust kernel on the range factors")
     r.set_defaults(func=cmd_process)
 

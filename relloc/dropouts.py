@@ -55,11 +55,12 @@ def lose_bursts(log: Log, spans: np.ndarray, what: str = "both") -> Log:
     return log.select(~(inside & hit))
 
 
-def gaps(times: np.ndarray, factor: float = 3.0) -> np.ndarray:
-    """Spans (start, end) where messages at `times` stop for more than `factor` nominal periods."""
+def gaps(times: np.ndarray, factor: float = 3.0, min_seconds: float = 0.0) -> np.ndarray:
+    """Spans (start, end) where messages at `times` stop for more than `factor` nominal periods
+    and at least `min_seconds`."""
     times = np.unique(times)
     if len(times) < 3:
         return np.empty((0, 2))
     d = np.diff(times)
-    long = d > factor * np.median(d)
+    long = (d > factor * np.median(d)) & (d >= min_seconds)
     return np.column_stack([times[:-1][long], times[1:][long]])

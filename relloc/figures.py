@@ -64,4 +64,22 @@ def paper_figures(out="graphs", seed: int = 1) -> list[Path]:
     plots.estimate_vs_truth(t, x, simh.truth, out / "fig13.png", f"Hardware case: hypothesis {k} vs truth")
     plots.errors_with_bounds(t, x, P, simh.truth, out / "fig14.png", f"Hardware case: errors of hypothesis {k}, 3-sigma")
     written += [out / "fig12.png", out / "fig13.png", out / "fig14.png"]
+    written.append(dropout_figure(out / "dropout-errors.png", seed))
     return sorted(written)
+
+
+def dropout_figure(path, seed: int = 1) -> Path:
+    """The paper case with half the ranges lost and three 10 s bursts of lost ranges and
+    vehicle-1 odometry: filter and smoother errors against the truth, the bursts shaded."""
+    from . import dropouts
+    from .process import process
+
+    scenario = load_scenario("paper-mhekf")
+    sim = simulate(scenario.sim, seed)
+    log = dropouts.lose_ranges(sim.log, 0.5, seed)
+    log = dropouts.lose_bursts(log, dropouts.burst_spans(log, 3, 10.0, seed), "both")
+    result = process(log, scenario.settings, sim.truth)
+    best = result.choice.best
+    plots.filter_vs_smoother(result.bank.estimate("chi"), (best.t, best.x, best.P), sim.truth, path, result.spans,
+                             "50 % of ranges lost, three 10 s bursts of no ranges and no vehicle-1 odometry")
+    return Path(path)

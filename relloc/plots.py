@@ -127,10 +127,14 @@ def chi_counts(result, path, winner=None):
     _save(fig, path)
 
 
-def filter_vs_smoother(filt, smooth, truth, path):
+def filter_vs_smoother(filt, smooth, truth, path, spans=(), title=None):
     """Filter and smoother against the truth: errors with their 3-sigma bands (or the estimates
-    with their bands when there is no truth). `filt` and `smooth` are (t, x, P) triples."""
+    with their bands when there is no truth), dropout `spans` (start, end) shaded grey.
+    `filt` and `smooth` are (t, x, P) triples."""
     fig, axes = plt.subplots(3, 1, figsize=(8, 7.5), sharex=True)
+    for ax in axes:
+        for i, (start, end) in enumerate(spans):
+            ax.axvspan(start, end, color="tab:red", alpha=0.12, lw=0, label="dropout" if i == 0 else None)
     for (t, x, P), name, color in ((filt, "filter", "tab:orange"), (smooth, "smoother", "tab:blue")):
         y = errors(t, x, truth) if truth is not None else x
         sig = 3 * np.sqrt(np.diagonal(P, axis1=1, axis2=2))
@@ -147,7 +151,7 @@ def filter_vs_smoother(filt, smooth, truth, path):
             lim = 4 * max(np.percentile(np.abs(_scale(k)(e)), 99), 3 * _scale(k)(np.sqrt(np.median(smooth[2][:, k, k]))))
             ax.set_ylim(-lim, lim)
     axes[0].legend(fontsize=8, loc="upper right")
-    axes[0].set_title("Filter and smoother" + (" errors" if truth is not None else "") + ", shaded: 3 sigma")
+    axes[0].set_title(title or ("Filter and smoother" + (" errors" if truth is not None else "") + ", shaded: 3 sigma"))
     axes[-1].set_xlabel("t [s]")
     _save(fig, path)
 

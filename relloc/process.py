@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import plots
+from . import dropouts, plots
 from .log import Log, Truth, atomic_write
 from .metrics import errors, nees, rmse
 from .mhekf import BankResult, run_mhekf
@@ -22,6 +22,16 @@ class Processed:
     bank: BankResult
     choice: Choice
     summary: dict
+    spans: np.ndarray  # (n, 2) dropouts found in the log: gaps in the ranges or in vehicle 1's odometry
+
+
+def dropout_spans(log: Log, min_seconds: float = 1.0) -> np.ndarray:
+    """Where the ranges or vehicle 1's odometry stop for more than three of their periods and a second."""
+    from .log import ODOM, RANGE
+
+    found = [dropouts.gaps(log.t[log.kind == RANGE], min_seconds=min_seconds),
+             dropouts.gaps(log.t[(log.kind == ODOM) & (log.vehicle == 1)], min_seconds=min_seconds)]
+    return np.concatenate(found) if len(found[0]) + len(found[1]) else np.empty((0, 2))
 
 
 def _accuracy(t, x, P, truth: Truth) -> dict:
@@ -52,10 +62,12 @@ def process(log: Log, settings: Settings = Settings(), truth: Truth | None = Non
             f"smoother_{name}": sum(c.seconds[name] for c in choice.candidates) for name in ("optimise", "marginals")}},
         "settings": settings.__dict__,
     }
+    spans = dropout_spans(log)
+    summary["dropouts"] = {"spans": len(spans), "seconds": float(np.sum(spans[:, 1] - spans[:, 0]))}
     if truth is not None:
         summary["filter"]["accuracy"] = _accuracy(*bank.estimate("chi"), truth)
         summary["smoother"]["accuracy"] = _accuracy(choice.best.t, choice.best.x, choice.best.P, truth)
-    return Processed(bank, choice, summary)
+    return Processed(bank, choice, summary, spans)
 
 
 def write_outputs(result: Processed, out, truth: Truth | None = None) -> list[Path]:
@@ -68,6 +80,6 @@ def write_outputs(result: Processed, out, truth: Truth | None = None) -> list[Pa
     filt = result.bank.estimate("chi")
     best = result.choice.best
     smooth = (best.t, best.x, best.P)
-    plots.filter_vs_smoother(filt, smooth, truth, out / "errors.png")
+    plots.filter_vs_smoother(filt, smooth, truth, out / "errors.png", result.spans)
     plots.relative_paths(filt, smooth, truth, out / "paths.png")
     return [out / n for n in ("filter.csv", "smoother.csv", "summary.json", "errors.png", "paths.png")]

@@ -168,6 +168,15 @@ class Problem:
         except RuntimeError:
             raise ValueError("the optimisation met an undetermined system from this starting point") from None
         optimised = time.perf_counter()
+        rel, P, regularised = self.relative(values)
+        done = time.perf_counter()
+        seconds = {"build": self.build_seconds, "optimise": optimised - start, "marginals": done - optimised}
+        return SmoothResult(self.grid[self.out_index], rel, P, hypothesis, float(self.graph.error(values)),
+                            float(self.graph.error(initial)), int(optimizer.iterations()), seconds, regularised)
+
+    def relative(self, values):
+        """Relative poses (K, 3) at the output times and their covariances (K, 3, 3) in vehicle 2's
+        frame, from the joint marginals of the graph linearised at `values`; and whether it was regularised."""
         marginals, regularised = self._marginals(values)
         ks = self.out_index
         rel = np.empty((len(ks), 3))
@@ -179,11 +188,22 @@ class Problem:
             joint[j] = marginals.jointMarginalCovariance(gtsam.KeyVector([X(int(k)), Y(int(k))])).fullMatrix()
         J = relative_jacobian(rel)
         P = J @ joint @ np.swapaxes(J, -1, -2)
-        P = 0.5 * (P + np.swapaxes(P, -1, -2))
-        done = time.perf_counter()
-        seconds = {"build": self.build_seconds, "optimise": optimised - start, "marginals": done - optimised}
-        return SmoothResult(self.grid[ks], rel, P, hypothesis, float(self.graph.error(values)),
-                            float(self.graph.error(initial)), int(optimizer.iterations()), seconds, regularised)
+        return rel, 0.5 * (P + np.swapaxes(P, -1, -2)), regularised
+
+    def bound(self, t_world, world) -> np.ndarray:
+        """Cramer-Rao bound of the relative pose at the output times (K, 3, 3): the graph linearised at
+        the true trajectories. `world` (T, 2, 3) holds [north, east, heading] of vehicles 1 and 2 at t_world."""
+        values = gtsam.Values()
+        poses = np.empty((2, len(self.grid), 3))
+        for v in range(2):
+            for c in range(3):
+                series = np.unwrap(world[:, v, 2]) if c == 2 else world[:, v, c]
+                poses[v, :, c] = np.interp(self.grid, t_world, series)
+        origin = gtsam.Pose2(*poses[1, 0]).inverse()
+        for k in range(len(self.grid)):
+            values.insert(X(k), origin.compose(gtsam.Pose2(*poses[1, k])))
+            values.insert(Y(k), origin.compose(gtsam.Pose2(*poses[0, k])))
+        return self.relative(values)[1]
 
     def _marginals(self, values):
         """Marginals of the graph; where the ranges leave the relative pose undetermined (an
