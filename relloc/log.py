@@ -67,13 +67,11 @@ class Truth:
 
     def at(self, times) -> np.ndarray:
         """Truth interpolated at the given times (heading unwrapped, then wrapped)."""
-        from .model import wrap
+        from .model import interp_pose, wrap
 
-        times = np.asarray(times, dtype=float)
-        px = np.interp(times, self.t, self.x[:, 0])
-        py = np.interp(times, self.t, self.x[:, 1])
-        dpsi = wrap(np.interp(times, self.t, np.unwrap(self.x[:, 2])))
-        return np.stack([px, py, dpsi], axis=-1)
+        out = interp_pose(times, self.t, self.x)
+        out[..., 2] = wrap(out[..., 2])
+        return out
 
 
 def _fail(path, line, column, what) -> LogError:

@@ -16,6 +16,16 @@ def wrap(angle):
     return np.where(a == -np.pi, np.pi, a)
 
 
+def interp_pose(t_to, t_from, x_from):
+    """Poses (..., 3) interpolated at times t_to, the heading unwrapped first (not wrapped after)."""
+    t_to = np.asarray(t_to, dtype=float)
+    out = np.empty(t_to.shape + (3,))
+    for c in range(2):
+        out[..., c] = np.interp(t_to, t_from, x_from[:, c])
+    out[..., 2] = np.interp(t_to, t_from, np.unwrap(x_from[:, 2]))
+    return out
+
+
 def f(x, u):
     """Time derivative of the relative state (SPEC eq. 3)."""
     x = np.asarray(x, dtype=float)

@@ -21,7 +21,7 @@ from gtsam.symbol_shorthand import X, Y
 from . import odometry
 from .log import HEADING, ODOM, RANGE, Log, check_log, write_estimates
 from .mhekf import BankResult
-from .model import wrap
+from .model import interp_pose, wrap
 from .settings import Settings
 
 GAUGE_SIGMA = 0.01  # vehicle 2's first pose; the relative poses do not depend on it
@@ -95,15 +95,6 @@ def _odometry_factors(log, vehicle, grid, settings, key):
     return factors, odometry.dead_reckoning(deltas)
 
 
-def _interp_relative(t_from, x_from, t_to):
-    """A relative trajectory at other times (held beyond its ends), heading unwrapped first."""
-    out = np.empty((len(t_to), 3))
-    out[:, 0] = np.interp(t_to, t_from, x_from[:, 0])
-    out[:, 1] = np.interp(t_to, t_from, x_from[:, 1])
-    out[:, 2] = np.interp(t_to, t_from, np.unwrap(x_from[:, 2]))
-    return out
-
-
 class Problem:
     """The graph of a log without the initial values: shared by every hypothesis smoothed."""
 
@@ -149,7 +140,7 @@ class Problem:
 
     def initial(self, t_rel, x_rel) -> gtsam.Values:
         """Vehicle 2 dead-reckoned, vehicle 1 placed from a relative trajectory."""
-        rel = _interp_relative(t_rel, x_rel, self.grid)
+        rel = interp_pose(self.grid, t_rel, x_rel)
         values = gtsam.Values()
         for k, (p2, r) in enumerate(zip(self.dead_reckoning2, rel)):
             pose2 = gtsam.Pose2(*p2)
@@ -194,15 +185,11 @@ class Problem:
         """Cramer-Rao bound of the relative pose at the output times (K, 3, 3): the graph linearised at
         the true trajectories. `world` (T, 2, 3) holds [north, east, heading] of vehicles 1 and 2 at t_world."""
         values = gtsam.Values()
-        poses = np.empty((2, len(self.grid), 3))
-        for v in range(2):
-            for c in range(3):
-                series = np.unwrap(world[:, v, 2]) if c == 2 else world[:, v, c]
-                poses[v, :, c] = np.interp(self.grid, t_world, series)
-        origin = gtsam.Pose2(*poses[1, 0]).inverse()
+        poses = [interp_pose(self.grid, t_world, world[:, v]) for v in range(2)]
+        origin = gtsam.Pose2(*poses[1][0]).inverse()
         for k in range(len(self.grid)):
-            values.insert(X(k), origin.compose(gtsam.Pose2(*poses[1, k])))
-            values.insert(Y(k), origin.compose(gtsam.Pose2(*poses[0, k])))
+            values.insert(X(k), origin.compose(gtsam.Pose2(*poses[1][k])))
+            values.insert(Y(k), origin.compose(gtsam.Pose2(*poses[0][k])))
         return self.relative(values)[1]
 
     def _marginals(self, values):
@@ -288,16 +275,11 @@ def incremental(problem: Problem, t_rel, x_rel, relinearize: float = 0.01) -> In
         if k == 0:
             values.insert(X(0), initial.atPose2(X(0)))
             values.insert(Y(0), initial.atPose2(Y(0)))
-        else:  # predict from the current estimate of the previous step
-            est = isam.calculateEstimate()
-            for key in (X, Y):
-                prev_init, new_init = initial.atPose2(key(k - 1)), initial.atPose2(key(k))
-                step = prev_init.between(new_init) if key is X else None
-                if key is X:
-                    values.insert(X(k), est.atPose2(X(k - 1)).compose(step))
-                else:
-                    rel = values.atPose2(X(k)).compose(initial.atPose2(X(k)).between(new_init))
-                    values.insert(Y(k), rel)
+        else:  # vehicle 2 by its odometry from the current estimate, vehicle 1 by the relative trajectory
+            x_prev = isam.calculateEstimate().atPose2(X(k - 1))
+            x_new = x_prev.compose(initial.atPose2(X(k - 1)).between(initial.atPose2(X(k))))
+            values.insert(X(k), x_new)
+            values.insert(Y(k), x_new.compose(initial.atPose2(X(k)).between(initial.atPose2(Y(k)))))
         isam.update(graph, values)
         est = isam.calculateEstimate()
         r = est.atPose2(X(k)).between(est.atPose2(Y(k)))

@@ -123,3 +123,15 @@ def test_incremental_isam2_agrees_with_the_batch():
     assert len(inc.latency) == len(problem.grid) and np.all(np.isfinite(inc.x))
     # the causal estimate is a filter: it ends where the batch ends
     assert np.hypot(*(inc.x[-1, :2] - batch.x[-1, :2])) < 0.01
+
+
+def test_bound_at_the_truth_matches_the_smoothers_own_covariance():
+    sim = simulate(seed=1)
+    settings = Settings(n_eta=36)
+    problem = Problem(sim.log, settings)
+    best = choose(sim.log, run_mhekf(sim.log, settings), settings, problem).best
+    crb = problem.bound(sim.t, sim.world)
+    assert crb.shape == best.P.shape and np.all(np.linalg.eigvalsh(crb) > 0)
+    rms = lambda P: np.sqrt(np.mean(P[:, 0, 0] + P[:, 1, 1]))  # noqa: E731
+    assert abs(rms(crb) / rms(best.P) - 1) < 0.1  # measured 1.627 m against 1.615 m
+    assert rmse(errors(best.t, best.x, sim.truth))[0] < 1.2 * rms(crb)  # measured 1.40 m

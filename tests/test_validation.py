@@ -35,3 +35,24 @@ def test_nees_of_a_single_filter_from_the_mhekf_p0():
     assert result.overall > hi  # measured 17.8: over-confident on average
     assert 7 <= np.sum(result.run_nees > 10) <= 11  # measured 9 of 50
     assert np.isfinite(result.mean_nees).all()
+
+
+def test_smoother_over_100_seeds():
+    """The paper MHEKF case through the smoother: basin, accuracy against the bound, consistency,
+    and the same seeds with half the ranges lost plus three 10 s bursts of lost ranges and
+    vehicle-1 odometry (every seed completes: smoother_study would raise otherwise)."""
+    from relloc.validation import smoother_study
+
+    study = smoother_study(range(100))
+    c = study.column
+    assert study.share("right_basin_graph") >= 0.97  # measured 0.99 (goal 0.99)
+    assert study.share("right_basin_chi") >= 0.97  # measured 0.99
+    ratio = c("smoother_position_rmse") / c("bound_position_rms")
+    assert np.median(ratio) <= 1.0  # measured 0.90 (goal <= 1.2)
+    assert np.median(c("smoother_heading_rmse") / c("bound_heading_rms")) <= 1.05  # measured 0.93
+    assert np.median(c("smoother_position_rmse")) < 0.35 * np.median(c("filter_position_rmse"))  # 1.54 vs 5.96 m
+    assert 2.5 <= np.median(c("smoother_nees")) <= 3.6  # measured 3.13
+    assert 4.0 <= c("smoother_nees").mean() <= 5.5  # measured 4.71: three runs above 10
+    drop = np.median(c("dropout_smoother_position_rmse") / c("smoother_position_rmse"))
+    assert 1.6 <= drop <= 2.3  # measured 1.92
+    assert np.median(c("dropout_smoother_position_rmse")) < 0.4 * np.median(c("dropout_filter_position_rmse"))  # 3.09 vs 11.56
