@@ -84,7 +84,7 @@ def cmd_process(args) -> int:
 
     log = read_log(args.log)
     truth = read_truth(args.truth) if args.truth else None
-    result = process(log, _settings(args), truth)
+    result = process(log, _settings(args), truth, auto_noise=args.auto_noise)
     written = write_outputs(result, args.out, truth)
     s = result.summary
     print(_table(summary(result.bank, truth)))
@@ -94,6 +94,12 @@ def cmd_process(args) -> int:
         a = sm["accuracy"]
         line += f", position RMSE {a['position_rmse']:.2f} m, heading RMSE {math.degrees(a['heading_rmse']):.2f} deg"
     print(line + (" (AMBIGUOUS: another answer fits about as well)" if sm["ambiguous"] else ""))
+    if "auto_noise" in s:
+        last = s["auto_noise"]["rounds"][-1]
+        odom = (f"sigma_v {last['sigma_v']:.4g} m/s, sigma_omega {last['sigma_omega']:.4g} rad/s"
+                if last["odometry_estimated"] else
+                f"odometry noise kept (the log does not determine it: redundancy {last['odometry_redundancy']:.1f})")
+        print(f"auto-noise after {len(s['auto_noise']['rounds'])} rounds: sigma_rho {last['sigma_rho']:.4g} m, {odom}")
     print(f"filter {s['seconds']['filter']:.2f} s, smoother {s['seconds']['smoother']:.2f} s; "
           f"wrote {', '.join(p.name for p in written)} to {Path(args.out).resolve()}/")
     return 0
@@ -160,6 +166,8 @@ def parser() -> argparse.ArgumentParser:
 
     r = _estimator_parser(sub, "process", "MHEKF and factor-graph smoother: filter.csv, smoother.csv, summary.json, figures")
     r.add_argument("--kernel", choices=("none", "huber", "cauchy"), help="robust kernel on the range factors")
+    r.add_argument("--auto-noise", action="store_true",
+                   help="estimate sigma_rho (and the odometry noise, where the log determines it) from the log")
     r.set_defaults(func=cmd_process)
 
     d = sub.add_parser("demo", help="simulate the paper's MHEKF case, filter it, print and plot the result")

@@ -41,7 +41,16 @@ def _accuracy(t, x, P, truth: Truth) -> dict:
             "mean_nees": float(np.mean(nees(e, P)))}
 
 
-def process(log: Log, settings: Settings = Settings(), truth: Truth | None = None) -> Processed:
+def process(log: Log, settings: Settings = Settings(), truth: Truth | None = None, auto_noise: bool = False) -> Processed:
+    """The MHEKF and the smoother; with auto_noise, first the noise levels estimated from the log."""
+    noise, noise_seconds = None, 0.0
+    if auto_noise:
+        from .noise import estimate_noise
+
+        begin = time.perf_counter()
+        noise = estimate_noise(log, settings)
+        settings = noise.settings
+        noise_seconds = time.perf_counter() - begin
     start = time.perf_counter()
     bank = run_mhekf(log, settings)
     filtered = time.perf_counter()
@@ -62,6 +71,9 @@ def process(log: Log, settings: Settings = Settings(), truth: Truth | None = Non
             f"smoother_{name}": sum(c.seconds[name] for c in choice.candidates) for name in ("optimise", "marginals")}},
         "settings": settings.__dict__,
     }
+    if noise is not None:
+        summary["auto_noise"] = noise.report()
+        summary["seconds"]["auto_noise"] = noise_seconds
     spans = dropout_spans(log)
     summary["dropouts"] = {"spans": len(spans), "seconds": float(np.sum(spans[:, 1] - spans[:, 0]))}
     if truth is not None:

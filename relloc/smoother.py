@@ -38,6 +38,7 @@ class SmoothResult:
     iterations: int
     seconds: dict  # build, optimise, marginals
     regularised: bool = False  # the ranges left the answer undetermined: a weak prior was added for the covariances
+    values: object = None  # the optimum (gtsam.Values), for diagnostics such as the noise estimate
 
     def write_csv(self, path) -> None:
         write_estimates(self.t, self.x, self.P, path)
@@ -113,10 +114,13 @@ class Problem:
         f1, _ = _odometry_factors(log, 1, grid, settings, Y)
         for k, (a, b) in enumerate(zip(f2, f1), start=1):
             self.steps[k] += [a, b]
+        self.odometry_factors = f2 + f1
         range_noise = range_noise_model(settings)
+        self.range_factors = []
         for i in np.flatnonzero(log.kind == RANGE):
             k = index[log.t[i]]
-            self.steps[k].append(gtsam.RangeFactorPose2(X(k), Y(k), float(log.range[i]), range_noise))
+            self.range_factors.append(gtsam.RangeFactorPose2(X(k), Y(k), float(log.range[i]), range_noise))
+            self.steps[k].append(self.range_factors[-1])
         first = int(np.argmax(log.kind == RANGE))
         self.k0 = index[log.t[first]]
         if log.has_headings:
@@ -163,7 +167,7 @@ class Problem:
         done = time.perf_counter()
         seconds = {"build": self.build_seconds, "optimise": optimised - start, "marginals": done - optimised}
         return SmoothResult(self.grid[self.out_index], rel, P, hypothesis, float(self.graph.error(values)),
-                            float(self.graph.error(initial)), int(optimizer.iterations()), seconds, regularised)
+                            float(self.graph.error(initial)), int(optimizer.iterations()), seconds, regularised, values)
 
     def relative(self, values):
         """Relative poses (K, 3) at the output times and their covariances (K, 3, 3) in vehicle 2's

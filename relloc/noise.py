@@ -1,0 +1,81 @@
+"""Noise levels from the log itself (--auto-noise): variance components from the smoother's residuals.
+
+Users of real logs rarely know sigma_rho or their odometry's noise. Each round smooths the log,
+then rescales the range sigma and the odometry sigmas (sigma_v and sigma_omega together) so that
+each group's whitened residuals match its redundancy (Foerstner's variance-component estimate):
+scale^2 = sum of squared whitened residuals / (dimensions - what the fit absorbed), a factor's
+share absorbed being its leverage tr(A Sigma A^T), Sigma the joint marginal of its poses.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+
+from .mhekf import run_mhekf
+from .settings import Settings
+from .smoother import Problem, choose
+
+
+@dataclass(frozen=True)
+class NoiseEstimate:
+    settings: Settings  # the input settings with sigma_rho, sigma_v, sigma_omega replaced
+    rounds: list  # per round: sigma_rho, sigma_v, sigma_omega, range scale, odometry scale
+
+    def report(self) -> dict:
+        s = self.settings
+        return {"sigma_rho": s.sigma_rho, "sigma_v": s.sigma_v, "sigma_omega": s.sigma_omega, "rounds": self.rounds}
+
+
+def _group(factors, values, marginals) -> tuple[float, float]:
+    """Sum of squared whitened residuals of some factors, and their redundancy (dimension less leverage)."""
+    chi2, redundancy = 0.0, 0.0
+    for f in factors:
+        a, b = f.linearize(values).jacobian()
+        cov = marginals.jointMarginalCovariance(gtsam.KeyVector(list(f.keys()))).fullMatrix()
+        chi2 += float(b @ b)
+        redundancy += len(b) - float(np.trace(a @ cov @ a.T))
+    return chi2, redundancy
+
+
+MIN_REDUNDANCY = 30.0  # below this a group's scale is too uncertain (about 13 %) to apply
+
+
+def variance_scales(problem: Problem, values) -> dict:
+    """The factors by which sigma_rho and the odometry sigmas are off, with each group's redundancy."""
+    marginals = gtsam.Marginals(problem.graph, values)
+    (r2, r_red), (o2, o_red) = (_group(g, values, marginals) for g in (problem.range_factors, problem.odometry_factors))
+    return {"range_scale": float(np.sqrt(r2 / r_red)) if r_red > 0 else 1.0, "range_redundancy": r_red,
+            "odometry_scale": float(np.sqrt(o2 / o_red)) if o_red > 0 else 1.0, "odometry_redundancy": o_red}
+
+
+def estimate_noise(log, settings: Settings = Settings(), rounds: int = 6, tolerance: float = 0.02) -> NoiseEstimate:
+    """Alternate smoothing and rescaling until both scales are within `tolerance` of one.
+
+    A group whose redundancy is under MIN_REDUNDANCY keeps its sigmas: typically the odometry,
+    whose errors the ranges barely check (each interval's increment is free to absorb its own
+    error; on the paper case its redundancy is about 7 against about 990 for the ranges)."""
+    history = []
+    bank = run_mhekf(log, settings)
+    start = choose(log, bank, settings).best
+    t_rel, x_rel, hypothesis = start.t, start.x, start.hypothesis
+    s = settings
+    for _ in range(rounds):
+        problem = Problem(log, s)
+        result = problem.solve(t_rel, x_rel, hypothesis)
+        scales = variance_scales(problem, result.values)
+        if scales["range_redundancy"] < MIN_REDUNDANCY:
+            raise ValueError(f"too few ranges to estimate sigma_rho from the log "
+                             f"(redundancy {scales['range_redundancy']:.1f})")
+        k_rho = scales["range_scale"]
+        k_odom = scales["odometry_scale"] if scales["odometry_redundancy"] >= MIN_REDUNDANCY else 1.0
+        s = s.replace(sigma_rho=s.sigma_rho * k_rho, sigma_v=s.sigma_v * k_odom, sigma_omega=s.sigma_omega * k_odom)
+        history.append({"sigma_rho": s.sigma_rho, "sigma_v": s.sigma_v, "sigma_omega": s.sigma_omega,
+                        "odometry_estimated": k_odom != 1.0 or scales["odometry_redundancy"] >= MIN_REDUNDANCY,
+                        **scales})
+        t_rel, x_rel = result.t, result.x
+        if abs(k_rho - 1) < tolerance and abs(k_odom - 1) < tolerance:
+            break
+    return NoiseEstimate(s, history)
