@@ -59,6 +59,8 @@ def cmd_simulate(args) -> int:
     if args.bursts:
         log = dropouts.lose_bursts(log, dropouts.burst_spans(log, args.bursts, args.burst_length, args.seed),
                                    args.burst_target)
+    if args.late:
+        log = dropouts.delay(log, args.late, args.late_delay, args.seed)
     out = Path(args.out)
     write_log(log, out / "log.csv")
     write_truth(sim.truth, out / "truth.csv")
@@ -158,6 +160,8 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("--burst-target", choices=("ranges", "odom1", "both"), default="both",
                    help="what a burst loses: ranges, vehicle 1's odometry, or both")
     s.add_argument("--outliers", type=float, help="share of ranges with a positive non-line-of-sight bias")
+    s.add_argument("--late", type=float, default=0.0, help="share of messages that arrive late (an arrival column)")
+    s.add_argument("--late-delay", type=float, default=0.5, help="mean delay of a late message [s], exponential")
     s.set_defaults(func=cmd_simulate)
 
     f = _estimator_parser(sub, "filter", "run the MHEKF on a contract log: DIR/filter.csv")

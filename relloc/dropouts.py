@@ -64,3 +64,33 @@ def gaps(times: np.ndarray, factor: float = 3.0, min_seconds: float = 0.0) -> np
     d = np.diff(times)
     long = (d > factor * np.median(d)) & (d >= min_seconds)
     return np.column_stack([times[:-1][long], times[1:][long]])
+
+
+def delay(log: Log, share: float, mean: float, seed: int, kinds=(RANGE, ODOM)) -> Log:
+    """A `share` of the rows of `kinds` (but the first range) arrive late by an exponential delay
+    of `mean` seconds; the measurement times stay, `arrival` records when each message came."""
+    if not 0.0 <= share <= 1.0 or mean < 0:
+        raise ValueError(f"late share must be in [0, 1] and mean delay >= 0, got {share}, {mean}")
+    rng = np.random.default_rng(seed)
+    late = np.isin(log.kind, kinds) & (rng.random(len(log)) < share)
+    late[_first_range(log)] = False
+    arrival = log.arrival + np.where(late, rng.exponential(mean, len(log)), 0.0)
+    return Log(log.t, log.kind, log.vehicle, log.v, log.omega, log.range, log.psi, arrival)
+
+
+LATE_POLICIES = ("use", "drop")
+
+
+def as_received(log: Log, policy: str = "use") -> Log:
+    """The log as an online filter meets it: in order of arrival. "use": a late message is taken
+    when it arrives, as if measured then (the filter cannot go back); "drop": a message measured
+    before one already taken is dropped."""
+    if policy not in LATE_POLICIES:
+        raise ValueError(f"unknown late-message policy {policy!r} (one of {', '.join(LATE_POLICIES)})")
+    order = np.lexsort((log.t, log.arrival))  # by arrival, ties by measurement time
+    t = log.t[order]
+    running = np.maximum.accumulate(t)
+    if policy == "drop":
+        keep = order[t >= running]
+        return log.select(keep)
+    return Log(running, *(getattr(log, n)[order] for n in ("kind", "vehicle", "v", "omega", "range", "psi", "arrival")))

@@ -26,7 +26,11 @@ class LogError(ValueError):
 
 @dataclass(frozen=True)
 class Log:
-    """One message a row, sorted by time. Fields a row type does not use are NaN (vehicle 0)."""
+    """One message a row, sorted by time. Fields a row type does not use are NaN (vehicle 0).
+
+    `arrival` is when the message reached vehicle 2 (the optional `arrival` column; t where absent):
+    later than t for a late message. Only an online estimator cares (the filter); the smoother uses t.
+    """
 
     t: np.ndarray
     kind: np.ndarray
@@ -35,6 +39,11 @@ class Log:
     omega: np.ndarray
     range: np.ndarray
     psi: np.ndarray
+    arrival: np.ndarray
+
+    @property
+    def has_late(self) -> bool:
+        return bool(np.any(self.arrival > self.t))
 
     def __len__(self) -> int:
         return len(self.t)
@@ -48,14 +57,14 @@ class Log:
         return bool(np.any(h & (self.vehicle == 1)) and np.any(h & (self.vehicle == 2)))
 
     @staticmethod
-    def from_rows(t, kind, vehicle, v, omega, rng, psi) -> "Log":
+    def from_rows(t, kind, vehicle, v, omega, rng, psi, arrival=None) -> "Log":
         """Build a Log from equal-length sequences, sorted stably by t."""
-        arrays = [np.asarray(a, dtype=float) for a in (t, v, omega, rng, psi)]
-        t_, v_, w_, r_, p_ = arrays
+        t_, v_, w_, r_, p_ = (np.asarray(a, dtype=float) for a in (t, v, omega, rng, psi))
+        a_ = t_.copy() if arrival is None else np.asarray(arrival, dtype=float)
         kind_ = np.asarray(kind, dtype=np.int8)
         veh_ = np.asarray(vehicle, dtype=np.int8)
         order = np.argsort(t_, kind="stable")
-        return Log(t_[order], kind_[order], veh_[order], v_[order], w_[order], r_[order], p_[order])
+        return Log(t_[order], kind_[order], veh_[order], v_[order], w_[order], r_[order], p_[order], a_[order])
 
 
 @dataclass(frozen=True)
@@ -119,14 +128,15 @@ def _header(rows, path, required):
     missing = [name for name in required if name not in header]
     if missing:
         raise _fail(path, line, None, f"header lacks column(s) {', '.join(missing)}")
-    return {name: header.index(name) for name in required}, len(header)
+    return {name: header.index(name) for name in required}, len(header), header
 
 
 def read_log(path) -> Log:
     """Read a contract log strictly: any fault raises LogError naming file, line and column."""
     rows = _csv_rows(path)
-    index, width = _header(rows, path, LOG_COLUMNS)
-    cols = {name: [] for name in LOG_COLUMNS}
+    index, width, header = _header(rows, path, LOG_COLUMNS)
+    arrival_at = header.index("arrival") if "arrival" in header else None
+    cols = {name: [] for name in LOG_COLUMNS + ("arrival",)}
     seen = {}
     duplicates = 0
     for line, fields in rows:
@@ -152,6 +162,12 @@ def read_log(path) -> Log:
             duplicates += 1
             continue
         seen[key] = line
+        arrival = t
+        if arrival_at is not None and fields[arrival_at].strip():
+            arrival = _number(fields[arrival_at].strip(), path, line, "arrival")
+            if arrival < t:
+                raise _fail(path, line, "arrival", f"a message cannot arrive ({arrival}) before it was measured ({t})")
+        cols["arrival"].append(arrival)
         cols["t"].append(t)
         cols["type"].append(kind)
         cols["vehicle"].append(vehicle)
@@ -159,7 +175,8 @@ def read_log(path) -> Log:
             cols[name].append(value)
     if duplicates:
         warnings.warn(f"{path}: dropped {duplicates} exact duplicate row(s)", stacklevel=2)
-    log = Log.from_rows(cols["t"], cols["type"], cols["vehicle"], cols["v"], cols["omega"], cols["range"], cols["psi"])
+    log = Log.from_rows(cols["t"], cols["type"], cols["vehicle"], cols["v"], cols["omega"], cols["range"], cols["psi"],
+                        cols["arrival"])
     check_log(log, path)
     return log
 
@@ -196,13 +213,17 @@ def atomic_write(path):
 
 
 def write_log(log: Log, path) -> None:
+    """Write a contract log; the optional `arrival` column only where some message is late."""
     names = {code: name for name, code in TYPE_NAMES.items()}
+    late = log.has_late
     with atomic_write(path) as out:
-        out.write(",".join(LOG_COLUMNS) + "\n")
+        out.write(",".join(LOG_COLUMNS + (("arrival",) if late else ())) + "\n")
         for i in range(len(log)):
             vehicle = str(int(log.vehicle[i])) if log.vehicle[i] else ""
             fields = [_fmt(log.t[i]), names[int(log.kind[i])], vehicle]
             fields += [_fmt(log.v[i]), _fmt(log.omega[i]), _fmt(log.range[i]), _fmt(log.psi[i])]
+            if late:
+                fields.append(_fmt(log.arrival[i]) if log.arrival[i] > log.t[i] else "")
             out.write(",".join(fields) + "\n")
 
 
@@ -218,7 +239,7 @@ def write_truth(truth: Truth, path) -> None:
 
 def read_truth(path) -> Truth:
     rows = _csv_rows(path)
-    index, width = _header(rows, path, TRUTH_COLUMNS)
+    index, width, _ = _header(rows, path, TRUTH_COLUMNS)
     data = []
     for line, fields in rows:
         if len(fields) < width:

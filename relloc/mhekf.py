@@ -113,12 +113,17 @@ def initial_guesses(log: Log, settings: Settings):
 def run_bank(log: Log, x0, P0, settings: Settings = Settings()) -> BankResult:
     """Run a bank of EKFs over a log from its first range on, in time order, events at their own times.
 
+    Late messages (Log.arrival) are met in order of arrival, taken or dropped by settings.late.
     A hypothesis is marked diverged (and never chosen) once its recent mean NIS exceeds
     settings.diverge_nis, i.e. it can no longer explain the ranges; it goes on being propagated.
     One whose state or covariance stops being finite, positive definite or within reason is
     also frozen: held at its last finite values and no longer propagated or scored.
     """
     check_log(log)
+    if log.has_late:
+        from .dropouts import as_received
+
+        log = as_received(log, settings.late)
     x = np.array(x0, dtype=float, ndmin=2)
     P = np.array(P0, dtype=float, ndmin=3)
     n = len(x)

@@ -27,6 +27,7 @@ class Settings:
     gap_turn_accel: float = 0.1  # the same for the turn rate [rad/s^2]
     range_kernel: str = "none"  # robust kernel on the smoother's range factors: none, huber or cauchy
     range_kernel_k: float = 1.345  # the kernel's width, in sigma_rho
+    late: str = "use"  # the filter's late messages: "use" when they arrive, or "drop"
     top_k: int = 3  # hypotheses the smoother optimises to choose among
     ambiguity_cost: float = 3.0  # graph-cost margin under which two different answers are ambiguous
     slip: float = 0.1  # lateral slip noise of the odometry factors, as a share of sigma_v

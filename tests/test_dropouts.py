@@ -60,3 +60,46 @@ def test_estimators_carry_on_through_dropouts():
     mid = np.searchsorted(best.t, spans.mean(axis=1))
     assert np.array_equal(full.t, best.t)
     assert np.all(np.linalg.det(best.P[mid]) > 2 * np.linalg.det(full.P[mid]))
+
+
+def test_late_messages_filter_policies_and_the_smoother_ignores_them(tmp_path):
+    from relloc import read_log, run_mhekf, write_log
+    from relloc.smoother import choose
+
+    sim = simulate(seed=1)
+    late = D.delay(sim.log, 0.2, 0.5, seed=2)
+    assert late.has_late and np.array_equal(late.t, sim.log.t)
+    assert np.mean(late.arrival[late.kind == RANGE] > late.t[late.kind == RANGE]) > 0.15
+    write_log(late, tmp_path / "late.csv")
+    back = read_log(tmp_path / "late.csv")
+    assert np.array_equal(back.arrival, late.arrival)  # the optional arrival column round-trips
+    settings = Settings(n_eta=36)
+    for policy in ("use", "drop"):
+        s = settings.replace(late=policy)
+        received = D.as_received(late, policy)
+        assert np.all(np.diff(received.t) >= 0)
+        a = run_mhekf(late, s)
+        # the filter on the late log is the filter on the log as received, times as it met them
+        b = run_mhekf(type(received)(*(getattr(received, n) for n in received.__dataclass_fields__ if n != "arrival"),
+                                     received.t.copy()), s)
+        np.testing.assert_array_equal(a.x, b.x)
+    dropped = D.as_received(late, "drop")
+    assert len(dropped) < len(late)
+    # the smoother places every message at its measurement time: lateness changes nothing
+    bank = run_mhekf(sim.log, settings)
+    on_time, delayed = choose(sim.log, bank, settings).best, choose(late, bank, settings).best
+    np.testing.assert_allclose(on_time.x, delayed.x, atol=1e-9)
+
+
+def test_as_received_on_a_small_example():
+    from relloc.log import Log
+
+    # ranges measured at 0, 1, 2, 3; the one of t = 1 arrives at 2.5
+    log = Log.from_rows([0, 1, 2, 3], [RANGE] * 4, [0] * 4, [np.nan] * 4, [np.nan] * 4, [10, 11, 12, 13],
+                        [np.nan] * 4, arrival=[0, 2.5, 2, 3])
+    use = D.as_received(log, "use")
+    assert use.range.tolist() == [10, 12, 11, 13] and use.t.tolist() == [0, 2, 2, 3]  # taken at 2 (latest time met)
+    drop = D.as_received(log, "drop")
+    assert drop.range.tolist() == [10, 12, 13]
+    with pytest.raises(ValueError):
+        D.as_received(log, "wait")
