@@ -27,6 +27,20 @@ def rmse(e: np.ndarray) -> tuple[float, float]:
     return (float(np.sqrt(np.mean(e[:, 0] ** 2 + e[:, 1] ** 2))), float(np.sqrt(np.mean(e[:, 2] ** 2))))
 
 
+def rmse_over_time(e: np.ndarray) -> np.ndarray:
+    """Position and heading RMSE at each time over runs: errors (runs, T, 3) -> (T, 2)."""
+    e = np.asarray(e, dtype=float)
+    return np.stack([np.sqrt(np.mean(e[..., 0] ** 2 + e[..., 1] ** 2, axis=0)), np.sqrt(np.mean(e[..., 2] ** 2, axis=0))], axis=-1)
+
+
+def cramer_rao(log, settings, t_world, world) -> np.ndarray:
+    """Cramer-Rao bound of the batch problem of `log` (K, 3, 3) at its vehicle-2 odometry times:
+    the smoother's graph linearised at the true world trajectories (t_world, world (T, 2, 3))."""
+    from .smoother import Problem
+
+    return Problem(log, settings).bound(t_world, world)
+
+
 def nees(e: np.ndarray, P: np.ndarray) -> np.ndarray:
     """Normalised estimation error squared e^T P^-1 e at each time."""
     return np.einsum("...i,...i->...", e, np.linalg.solve(P, e[..., None])[..., 0])
