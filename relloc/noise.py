@@ -64,7 +64,7 @@ def estimate_noise(log, settings: Settings = Settings(), rounds: int = 6, tolera
     s = settings
     for _ in range(rounds):
         problem = Problem(log, s)
-        result = problem.solve(t_rel, x_rel, hypothesis)
+        result = problem.solve(t_rel, x_rel, hypothesis, covariance=False)
         scales = variance_scales(problem, result.values)
         if scales["range_redundancy"] < MIN_REDUNDANCY:
             raise ValueError(f"too few ranges to estimate sigma_rho from the log "

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import gtsam
 import numpy as np
@@ -31,7 +31,7 @@ GAUGE_SIGMA = 0.01  # vehicle 2's first pose; the relative poses do not depend o
 class SmoothResult:
     t: np.ndarray  # (K,) output times: vehicle-2 odometry messages
     x: np.ndarray  # (K, 3) vehicle 1's pose in vehicle 2's frame
-    P: np.ndarray  # (K, 3, 3) its covariance in that frame
+    P: np.ndarray | None  # (K, 3, 3) its covariance in that frame (None: not computed)
     hypothesis: int  # the MHEKF hypothesis that seeded it
     cost: float  # final graph error (negative log-likelihood up to a constant)
     initial_cost: float
@@ -152,7 +152,8 @@ class Problem:
             values.insert(Y(k), pose2.compose(gtsam.Pose2(*r)))
         return values
 
-    def solve(self, t_rel, x_rel, hypothesis: int = -1) -> SmoothResult:
+    def solve(self, t_rel, x_rel, hypothesis: int = -1, covariance: bool = True) -> SmoothResult:
+        """Levenberg-Marquardt from a relative trajectory; the covariances too unless not asked for."""
         initial = self.initial(t_rel, x_rel)
         start = time.perf_counter()
         params = gtsam.LevenbergMarquardtParams()
@@ -162,28 +163,37 @@ class Problem:
             values = optimizer.optimize()
         except RuntimeError:
             raise ValueError("the optimisation met an undetermined system from this starting point") from None
-        optimised = time.perf_counter()
-        rel, P, regularised = self.relative(values)
-        done = time.perf_counter()
-        seconds = {"build": self.build_seconds, "optimise": optimised - start, "marginals": done - optimised}
-        return SmoothResult(self.grid[self.out_index], rel, P, hypothesis, float(self.graph.error(values)),
-                            float(self.graph.error(initial)), int(optimizer.iterations()), seconds, regularised, values)
+        seconds = {"build": self.build_seconds, "optimise": time.perf_counter() - start, "marginals": 0.0}
+        result = SmoothResult(self.grid[self.out_index], self.relative_poses(values), None, hypothesis,
+                              float(self.graph.error(values)), float(self.graph.error(initial)),
+                              int(optimizer.iterations()), seconds, False, values)
+        return self.with_covariance(result) if covariance else result
 
-    def relative(self, values):
-        """Relative poses (K, 3) at the output times and their covariances (K, 3, 3) in vehicle 2's
-        frame, from the joint marginals of the graph linearised at `values`; and whether it was regularised."""
+    def with_covariance(self, result: SmoothResult) -> SmoothResult:
+        """The result with its covariances, from the joint marginals at its optimum."""
+        start = time.perf_counter()
+        P, regularised = self.covariances(result.values, result.x)
+        seconds = {**result.seconds, "marginals": time.perf_counter() - start}
+        return replace(result, P=P, regularised=regularised, seconds=seconds)
+
+    def relative_poses(self, values) -> np.ndarray:
+        """X^-1 Y at the output times (K, 3): vehicle 1's pose in vehicle 2's frame."""
+        out = np.empty((len(self.out_index), 3))
+        for j, k in enumerate(self.out_index):
+            r = values.atPose2(X(int(k))).between(values.atPose2(Y(int(k))))
+            out[j] = r.x(), r.y(), r.theta()
+        return out
+
+    def covariances(self, values, rel):
+        """Covariances (K, 3, 3) of the relative poses `rel` in vehicle 2's frame, from the joint
+        marginals of the graph linearised at `values`; and whether it was regularised."""
         marginals, regularised = self._marginals(values)
-        ks = self.out_index
-        rel = np.empty((len(ks), 3))
-        joint = np.empty((len(ks), 6, 6))
-        for j, k in enumerate(ks):
-            p2, p1 = values.atPose2(X(int(k))), values.atPose2(Y(int(k)))
-            r = p2.between(p1)
-            rel[j] = r.x(), r.y(), r.theta()
+        joint = np.empty((len(self.out_index), 6, 6))
+        for j, k in enumerate(self.out_index):
             joint[j] = marginals.jointMarginalCovariance(gtsam.KeyVector([X(int(k)), Y(int(k))])).fullMatrix()
         J = relative_jacobian(rel)
         P = J @ joint @ np.swapaxes(J, -1, -2)
-        return rel, 0.5 * (P + np.swapaxes(P, -1, -2)), regularised
+        return 0.5 * (P + np.swapaxes(P, -1, -2)), regularised
 
     def bound(self, t_world, world) -> np.ndarray:
         """Cramer-Rao bound of the relative pose at the output times (K, 3, 3): the graph linearised at
@@ -194,7 +204,7 @@ class Problem:
         for k in range(len(self.grid)):
             values.insert(X(k), origin.compose(gtsam.Pose2(*poses[1][k])))
             values.insert(Y(k), origin.compose(gtsam.Pose2(*poses[0][k])))
-        return self.relative(values)[1]
+        return self.covariances(values, self.relative_poses(values))[0]
 
     def _marginals(self, values):
         """Marginals of the graph; where the ranges leave the relative pose undetermined (an
@@ -228,7 +238,8 @@ def smooth(log: Log, bank: BankResult, settings: Settings = Settings(), hypothes
 def choose(log: Log, bank: BankResult, settings: Settings = Settings(), problem: Problem | None = None) -> Choice:
     """Smooth the top settings.top_k hypotheses by chi-count and keep the one of least cost.
 
-    A candidate whose graph cannot be solved from its start is left out (Choice.failed).
+    Only the best gets covariances. A candidate whose graph cannot be solved from its start is
+    left out (Choice.failed).
     Ambiguous: another candidate that ends somewhere else (more than 3 sigma and 1 m away)
     costs less than settings.ambiguity_cost more than the best, or the best is undetermined.
     """
@@ -238,12 +249,19 @@ def choose(log: Log, bank: BankResult, settings: Settings = Settings(), problem:
     candidates, failed = [], []
     for i in order:
         try:
-            candidates.append(problem.solve(bank.t, bank.x[:, i], i))
+            candidates.append(problem.solve(bank.t, bank.x[:, i], i, covariance=False))
         except ValueError:
             failed.append(i)
-    if not candidates:
+    best = None
+    for c in sorted(candidates, key=lambda r: r.cost):  # covariances for the best only
+        try:
+            best = problem.with_covariance(c)
+            break
+        except ValueError:
+            failed.append(c.hypothesis)
+    if best is None:
         raise ValueError(f"the smoother could not solve the graph from any of hypotheses {order}")
-    best = min(candidates, key=lambda r: r.cost)
+    candidates = [best if c.hypothesis == best.hypothesis else c for c in candidates]
     sigma = math.sqrt(max(best.P[-1, 0, 0], best.P[-1, 1, 1]))
     ambiguous = best.regularised or any(
         c is not best and c.cost - best.cost < settings.ambiguity_cost

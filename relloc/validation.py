@@ -117,8 +117,8 @@ if __name__ == "__main__":
 
 
 def same_basin(a, b) -> bool:
-    """Two smoothed trajectories are the same optimum: never apart by more than one position sigma."""
-    sigma = np.sqrt(a.P[:, 0, 0] + a.P[:, 1, 1])
+    """Two smoothed trajectories are the same optimum: never apart by more than one position sigma of b."""
+    sigma = np.sqrt(b.P[:, 0, 0] + b.P[:, 1, 1])
     return bool(np.all(np.hypot(*(a.x[:, :2] - b.x[:, :2]).T) < sigma))
 
 

@@ -1,0 +1,87 @@
+"""Benchmark: `relloc process` (MHEKF + smoother over the top hypotheses) against real time.
+
+What is timed: the library call relloc.process.process on simulated logs, each in a fresh
+process so its peak memory (ru_maxrss) is its own: the paper case (100 s at 10 Hz), and
+unequal circles 100 m apart (bounded geometry for long logs) of growing length at 10 Hz, and
+at 50 Hz. Reported per case: wall time, the split (filter, smoother optimisation, marginals),
+real-time factor (log seconds per wall second; goal for the paper case >= 100), peak memory,
+and the growth exponent of wall time with log length (1 = linear).
+
+Run:  python benchmarks/bench_process.py [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import resource
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+RESULTS = Path(__file__).resolve().parent / "results"
+
+
+def one_case(case):
+    from relloc import Settings, SimConfig, simulate
+    from relloc.process import process
+
+    name, duration, rate = case
+    if name == "paper":
+        cfg = SimConfig()
+    else:
+        cfg = SimConfig(kind="circles", duration=duration, rate=rate, separation=100.0, radius1=60.0,
+                        radius2=40.0, speed=5.0, fine_rate=max(200.0, 4 * rate))
+    sim = simulate(cfg, seed=1)
+    start = time.perf_counter()
+    result = process(sim.log, Settings(n_eta=36), sim.truth)
+    wall = time.perf_counter() - start
+    sec = result.summary["seconds"]
+    peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    return {"case": name, "log_seconds": cfg.duration, "rate_hz": cfg.rate, "rows": len(sim.log),
+            "wall_s": wall, "filter_s": sec["filter"], "optimise_s": sec["smoother_optimise"],
+            "marginals_s": sec["smoother_marginals"], "realtime_factor": cfg.duration / wall,
+            "peak_mb": peak_mb,
+            "position_rmse_m": result.summary["smoother"]["accuracy"]["position_rmse"]}
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--quick", action="store_true", help="paper case and two short logs only")
+    args = p.parse_args()
+    cases = [("paper", 100.0, 10.0), ("circles", 200.0, 10.0), ("circles", 400.0, 10.0)]
+    if not args.quick:
+        cases += [("circles", 800.0, 10.0), ("circles", 200.0, 50.0), ("circles", 400.0, 50.0)]
+    rows = []
+    for case in cases:  # one fresh process per case, one at a time
+        with ProcessPoolExecutor(1) as pool:
+            rows.append(pool.submit(one_case, case).result())
+        r = rows[-1]
+        print(f"{r['case']:>8} {r['log_seconds']:>6.0f} s {r['rate_hz']:>4.0f} Hz | wall {r['wall_s']:7.2f} s "
+              f"(filter {r['filter_s']:.2f}, optimise {r['optimise_s']:.2f}, marginals {r['marginals_s']:.2f}) | "
+              f"x{r['realtime_factor']:6.1f} real time | peak {r['peak_mb']:6.0f} MB | RMSE {r['position_rmse_m']:.2f} m",
+              flush=True)
+    growth = {}
+    for rate in (10.0, 50.0):
+        pts = [(r["log_seconds"], r["wall_s"]) for r in rows if r["case"] == "circles" and r["rate_hz"] == rate]
+        if len(pts) >= 2:
+            x, y = np.log([p[0] for p in pts]), np.log([p[1] for p in pts])
+            growth[f"{rate:g} Hz"] = float(np.polyfit(x, y, 1)[0])
+    for k, v in growth.items():
+        print(f"growth exponent of wall time with log length at {k}: {v:.2f}")
+    paper = rows[0]["realtime_factor"]
+    print(f"paper case: x{paper:.1f} real time: goal >= 100x {'met' if paper >= 100 else 'NOT met'}")
+    RESULTS.mkdir(exist_ok=True)
+    out = RESULTS / ("process-quick.json" if args.quick else "process.json")
+    machine = {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version()}
+    out.write_text(json.dumps({"machine": machine, "rows": rows, "growth_exponent": growth}, indent=2))
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()
