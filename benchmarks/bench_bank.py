@@ -49,8 +49,10 @@ from relloc.sim import SimConfig, simulate
 
 DT, STEPS = 0.1, 10
 # (N, K range periods, bank repetitions, baseline repetitions)
-FULL = [(36, 50, 7, 3), (360, 15, 7, 3), (3600, 4, 5, 1)]
-QUICK = [(36, 10, 3, 1)]
+# (N_eta, N_psi, K range periods, bank repetitions, baseline repetitions); 36 x 36 samples both
+# the bearing and the heading, the case of logs with no heading rows
+FULL = [(36, 1, 50, 7, 3), (360, 1, 15, 7, 3), (3600, 1, 4, 5, 1), (36, 36, 6, 5, 1)]
+QUICK = [(36, 1, 10, 3, 1)]
 TOL = 1e-9
 RESULTS = Path(__file__).resolve().parent / "results"
 
@@ -141,8 +143,9 @@ def summary(seconds, k: int) -> dict:
     return {"reps": len(per), "median_ms": statistics.median(per), "min_ms": min(per), "max_ms": max(per)}
 
 
-def bench(n: int, k: int, bank_reps: int, base_reps: int) -> dict:
-    s = Settings(n_eta=n)
+def bench(n_eta: int, n_psi: int, k: int, bank_reps: int, base_reps: int) -> dict:
+    n = n_eta * n_psi
+    s = Settings(n_eta=n_eta, n_psi=n_psi)
     qu = model.Qu(s.sigma_v, s.sigma_v, s.sigma_omega, s.sigma_omega)
     log, us, zs = paper_case(k)
     x0, P0 = initial_guesses(log, s)
@@ -158,7 +161,7 @@ def bench(n: int, k: int, bank_reps: int, base_reps: int) -> dict:
     err_P = rel_err(Pb, Pf)
     assert err_x <= TOL and err_P <= TOL, f"N={n}: bank and filterpy disagree (x {err_x:.1e}, P {err_P:.1e})"
     bank, base = summary(bank_t, k), summary(base_t, k)
-    return {"N": n, "K": k, "bank": bank, "filterpy": base, "speedup": base["median_ms"] / bank["median_ms"],
+    return {"N": n, "label": f"{n_eta}x{n_psi}" if n_psi > 1 else str(n), "K": k, "bank": bank, "filterpy": base, "speedup": base["median_ms"] / bank["median_ms"],
             "rel_err_x": err_x, "rel_err_P": err_P}
 
 
@@ -185,13 +188,13 @@ def _cell(t: dict, digits: int) -> str:
 
 
 def table(rows) -> str:
-    head = (f"{'N':>5} {'K':>3} | {'bank ms/period':<28} | {'filterpy ms/period':<30} | "
+    head = (f"{'N':>7} {'K':>3} | {'bank ms/period':<28} | {'filterpy ms/period':<30} | "
             f"{'speed-up':>8} | {'err x':>7} {'err P':>7}")
     lines = [head, "-" * len(head)]
     for r in rows:
         b, f = r["bank"], r["filterpy"]
         lines.append(
-            f"{r['N']:>5} {r['K']:>3} | {_cell(b, 3):<28} | {_cell(f, 1):<30} | "
+            f"{r['label']:>7} {r['K']:>3} | {_cell(b, 3):<28} | {_cell(f, 1):<30} | "
             f"{r['speedup']:7.1f}x | {r['rel_err_x']:7.1e} {r['rel_err_P']:7.1e}")
     return "\n".join(lines)
 
@@ -205,8 +208,10 @@ def main(argv=None) -> None:
     print("machine:", ", ".join(f"{k}={v}" for k, v in info.items() if k != "openblas_configuration"))
     print("ms per range period (10 Euler sub-steps + 1 range update) for the whole bank: median [min-max] x reps")
     print(table(rows))
-    n36 = next(r for r in rows if r["N"] == 36)
-    print(f"goal >= 30x at N = 36: {'met' if n36['speedup'] >= 30 else 'NOT met'} ({n36['speedup']:.1f}x)")
+    for n, goal in ((36, 30), (3600, 300)):
+        row = next((r for r in rows if r["N"] == n), None)
+        if row:
+            print(f"goal >= {goal}x at N = {n}: {'met' if row['speedup'] >= goal else 'NOT met'} ({row['speedup']:.1f}x)")
     RESULTS.mkdir(exist_ok=True)
     out = RESULTS / ("bank-quick.json" if args.quick else "bank.json")
     out.write_text(json.dumps({"machine": info, "dt": DT, "steps": STEPS, "tolerance": TOL, "rows": rows,
