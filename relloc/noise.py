@@ -11,12 +11,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import gtsam
 import numpy as np
 
 from .mhekf import run_mhekf
 from .settings import Settings
-from .smoother import Problem, choose
+from .smoother import JointMarginals, Problem, choose
 
 
 @dataclass(frozen=True)
@@ -34,7 +33,7 @@ def _group(factors, values, marginals) -> tuple[float, float]:
     chi2, redundancy = 0.0, 0.0
     for f in factors:
         a, b = f.linearize(values).jacobian()
-        cov = marginals.jointMarginalCovariance(gtsam.KeyVector(list(f.keys()))).fullMatrix()
+        cov = marginals.joint(tuple(f.keys()))
         chi2 += float(b @ b)
         redundancy += len(b) - float(np.trace(a @ cov @ a.T))
     return chi2, redundancy
@@ -45,7 +44,7 @@ MIN_REDUNDANCY = 30.0  # below this a group's scale is too uncertain (about 13 %
 
 def variance_scales(problem: Problem, values) -> dict:
     """The factors by which sigma_rho and the odometry sigmas are off, with each group's redundancy."""
-    marginals = gtsam.Marginals(problem.graph, values)
+    marginals = JointMarginals(problem.graph, values)
     (r2, r_red), (o2, o_red) = (_group(g, values, marginals) for g in (problem.range_factors, problem.odometry_factors))
     return {"range_scale": float(np.sqrt(r2 / r_red)) if r_red > 0 else 1.0, "range_redundancy": r_red,
             "odometry_scale": float(np.sqrt(o2 / o_red)) if o_red > 0 else 1.0, "odometry_redundancy": o_red}

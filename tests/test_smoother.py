@@ -135,3 +135,20 @@ def test_bound_at_the_truth_matches_the_smoothers_own_covariance():
     rms = lambda P: np.sqrt(np.mean(P[:, 0, 0] + P[:, 1, 1]))  # noqa: E731
     assert abs(rms(crb) / rms(best.P) - 1) < 0.1  # measured 1.627 m against 1.615 m
     assert rmse(errors(best.t, best.x, sim.truth))[0] < 1.2 * rms(crb)  # measured 1.40 m
+
+
+def test_joint_marginals_equal_gtsams_marginals():
+    from gtsam.symbol_shorthand import X, Y
+
+    from relloc.smoother import JointMarginals
+
+    sim = simulate(SimConfig(duration=30.0), seed=2)
+    settings = Settings(n_eta=36)
+    problem = Problem(sim.log, settings)
+    bank = run_mhekf(sim.log, settings)
+    values = problem.solve(bank.t, bank.x[:, bank.winner("nis")], covariance=False).values
+    ours, theirs = JointMarginals(problem.graph, values), gtsam.Marginals(problem.graph, values)
+    for k in (0, 7, 150, len(problem.grid) - 1):
+        for keys in ((X(k), Y(k)), (Y(k), X(k)), (Y(k),)):
+            want = theirs.jointMarginalCovariance(gtsam.KeyVector(list(keys))).fullMatrix()
+            assert np.allclose(ours.joint(keys), want, rtol=1e-6, atol=1e-9 * np.abs(want).max())
