@@ -102,6 +102,12 @@ class JointMarginals:
         return cov[np.ix_(index, index)]
 
 
+def _relative(pose2: gtsam.Pose2, pose1: gtsam.Pose2) -> tuple[float, float, float]:
+    """pose2^-1 pose1 as the contract's (px, py, dpsi)."""
+    r = pose2.between(pose1)
+    return r.x(), r.y(), r.theta()
+
+
 def _grid(log: Log) -> np.ndarray:
     use = ((log.kind == ODOM) & (log.vehicle == 2)) | (log.kind == RANGE)
     return np.unique(log.t[use])
@@ -201,11 +207,7 @@ class Problem:
 
     def relative_poses(self, values) -> np.ndarray:
         """X^-1 Y at the output times (K, 3): vehicle 1's pose in vehicle 2's frame."""
-        out = np.empty((len(self.out_index), 3))
-        for j, k in enumerate(self.out_index):
-            r = values.atPose2(X(int(k))).between(values.atPose2(Y(int(k))))
-            out[j] = r.x(), r.y(), r.theta()
-        return out
+        return np.array([_relative(values.atPose2(X(int(k))), values.atPose2(Y(int(k)))) for k in self.out_index])
 
     def covariances(self, values, rel):
         """Covariances (K, 3, 3) of the relative poses `rel` in vehicle 2's frame, from the joint
@@ -321,18 +323,15 @@ def incremental(problem: Problem, t_rel, x_rel, relinearize: float = 0.01) -> In
             values.insert(X(0), initial.atPose2(X(0)))
             values.insert(Y(0), initial.atPose2(Y(0)))
         else:  # vehicle 2 by its odometry from the current estimate, vehicle 1 by the relative trajectory
-            x_prev = isam.calculateEstimate().atPose2(X(k - 1))
+            x_prev = isam.calculateEstimatePose2(X(k - 1))
             x_new = x_prev.compose(initial.atPose2(X(k - 1)).between(initial.atPose2(X(k))))
             values.insert(X(k), x_new)
             values.insert(Y(k), x_new.compose(initial.atPose2(X(k)).between(initial.atPose2(Y(k)))))
         isam.update(graph, values)
-        est = isam.calculateEstimate()
-        r = est.atPose2(X(k)).between(est.atPose2(Y(k)))
-        causal[k] = r.x(), r.y(), r.theta()
+        causal[k] = _relative(isam.calculateEstimatePose2(X(k)), isam.calculateEstimatePose2(Y(k)))
         latency[k] = time.perf_counter() - start
     for _ in range(3):  # let the last relinearisations settle
         isam.update()
     est = isam.calculateEstimate()
-    final = np.array([[r.x(), r.y(), r.theta()] for r in
-                      (est.atPose2(X(k)).between(est.atPose2(Y(k))) for k in range(n))])
+    final = np.array([_relative(est.atPose2(X(k)), est.atPose2(Y(k))) for k in range(n)])
     return IncrementalResult(problem.grid, causal, final, latency)
