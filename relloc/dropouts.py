@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from dataclasses import replace
+
 from .log import ODOM, RANGE, Log
 
 TARGETS = ("ranges", "odom1", "both")
@@ -55,6 +57,13 @@ def lose_bursts(log: Log, spans: np.ndarray, what: str = "both") -> Log:
     return log.select(~(inside & hit))
 
 
+def paper_dropouts(log: Log, seed: int) -> Log:
+    """The dropout case the README and tests quote: half the ranges lost at random, plus three
+    10 s bursts of lost ranges and vehicle-1 odometry."""
+    log = lose_ranges(log, 0.5, seed)
+    return lose_bursts(log, burst_spans(log, 3, 10.0, seed), "both")
+
+
 def gaps(times: np.ndarray, factor: float = 3.0, min_seconds: float = 0.0) -> np.ndarray:
     """Spans (start, end) where messages at `times` stop for more than `factor` nominal periods
     and at least `min_seconds`."""
@@ -74,8 +83,7 @@ def delay(log: Log, share: float, mean: float, seed: int, kinds=(RANGE, ODOM)) -
     rng = np.random.default_rng(seed)
     late = np.isin(log.kind, kinds) & (rng.random(len(log)) < share)
     late[_first_range(log)] = False
-    arrival = log.arrival + np.where(late, rng.exponential(mean, len(log)), 0.0)
-    return Log(log.t, log.kind, log.vehicle, log.v, log.omega, log.range, log.psi, arrival)
+    return replace(log, arrival=log.arrival + np.where(late, rng.exponential(mean, len(log)), 0.0))
 
 
 LATE_POLICIES = ("use", "drop")
@@ -91,6 +99,5 @@ def as_received(log: Log, policy: str = "use") -> Log:
     t = log.t[order]
     running = np.maximum.accumulate(t)
     if policy == "drop":
-        keep = order[t >= running]
-        return log.select(keep)
-    return Log(running, *(getattr(log, n)[order] for n in ("kind", "vehicle", "v", "omega", "range", "psi", "arrival")))
+        return log.select(order[t >= running])
+    return replace(log.select(order), t=running)

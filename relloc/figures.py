@@ -76,9 +76,7 @@ def dropout_figure(path, seed: int = 1) -> Path:
 
     scenario = load_scenario("paper-mhekf")
     sim = simulate(scenario.sim, seed)
-    log = dropouts.lose_ranges(sim.log, 0.5, seed)
-    log = dropouts.lose_bursts(log, dropouts.burst_spans(log, 3, 10.0, seed), "both")
-    result = process(log, scenario.settings, sim.truth)
+    result = process(dropouts.paper_dropouts(sim.log, seed), scenario.settings, sim.truth)
     best = result.choice.best
     plots.filter_vs_smoother(result.bank.estimate("chi"), (best.t, best.x, best.P), sim.truth, path, result.spans,
                              "50 % of ranges lost, three 10 s bursts of no ranges and no vehicle-1 odometry")

@@ -69,11 +69,11 @@ def estimate_noise(log, settings: Settings = Settings(), rounds: int = 6, tolera
             raise ValueError(f"too few ranges to estimate sigma_rho from the log "
                              f"(redundancy {scales['range_redundancy']:.1f})")
         k_rho = scales["range_scale"]
-        k_odom = scales["odometry_scale"] if scales["odometry_redundancy"] >= MIN_REDUNDANCY else 1.0
+        estimated = scales["odometry_redundancy"] >= MIN_REDUNDANCY
+        k_odom = scales["odometry_scale"] if estimated else 1.0
         s = s.replace(sigma_rho=s.sigma_rho * k_rho, sigma_v=s.sigma_v * k_odom, sigma_omega=s.sigma_omega * k_odom)
         history.append({"sigma_rho": s.sigma_rho, "sigma_v": s.sigma_v, "sigma_omega": s.sigma_omega,
-                        "odometry_estimated": k_odom != 1.0 or scales["odometry_redundancy"] >= MIN_REDUNDANCY,
-                        **scales})
+                        "odometry_estimated": estimated, **scales})
         t_rel, x_rel = result.t, result.x
         if abs(k_rho - 1) < tolerance and abs(k_odom - 1) < tolerance:
             break

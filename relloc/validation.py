@@ -109,11 +109,19 @@ def main() -> int:
               f"share of times inside {n.share_in_band:.0%}; median run {np.median(n.run_nees):.2f}, "
               f"runs above 10: {np.sum(n.run_nees > 10)}; with P0 3 m: mean {n3.overall:.2f}, "
               f"share of times inside {n3.share_in_band:.0%}, below {np.mean(n3.mean_nees < n3.band[0]):.0%}")
+    study = smoother_study(workers=workers)
+    c = study.column
+    print(f"smoother: right basin {study.share('right_basin_graph'):.0%} (graph's choice), "
+          f"{study.share('right_basin_chi'):.0%} (chi-count seeded); RMSE / bound median "
+          f"{np.median(c('smoother_position_rmse') / c('bound_position_rms')):.2f} position, "
+          f"{np.median(c('smoother_heading_rmse') / c('bound_heading_rms')):.2f} heading; position RMSE median "
+          f"{np.median(c('smoother_position_rmse')):.2f} m (filter {np.median(c('filter_position_rmse')):.2f} m); "
+          f"NEES median {np.median(c('smoother_nees')):.2f}, mean {c('smoother_nees').mean():.2f}")
+    print(f"with dropouts: smoother RMSE median {np.median(c('dropout_smoother_position_rmse')):.2f} m "
+          f"({np.median(c('dropout_smoother_position_rmse') / c('smoother_position_rmse')):.2f} x its own), "
+          f"filter {np.median(c('dropout_filter_position_rmse')):.2f} m "
+          f"({np.median(c('dropout_filter_position_rmse') / c('filter_position_rmse')):.2f} x)")
     return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())
 
 
 def same_basin(a, b) -> bool:
@@ -148,8 +156,7 @@ def _smoother_run(args):
     crb = problem.bound(sim.t, sim.world)
     row["bound_position_rms"] = float(np.sqrt(np.mean(crb[:, 0, 0] + crb[:, 1, 1])))
     row["bound_heading_rms"] = float(np.sqrt(np.mean(crb[:, 2, 2])))
-    log = dropouts.lose_ranges(sim.log, 0.5, seed)
-    log = dropouts.lose_bursts(log, dropouts.burst_spans(log, 3, 10.0, seed), "both")
+    log = dropouts.paper_dropouts(sim.log, seed)
     bank_d = run_mhekf(log, s)
     best_d = choose(log, bank_d, s).best
     row["dropout_smoother_position_rmse"] = rmse(errors(best_d.t, best_d.x, sim.truth))[0]
@@ -170,3 +177,7 @@ class SmootherStudy:
 
 def smoother_study(seeds=range(100), workers=2, **changes) -> SmootherStudy:
     return SmootherStudy(_map(_smoother_run, list(seeds), changes, workers))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

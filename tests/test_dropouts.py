@@ -1,6 +1,7 @@
 """Dropout transformations, and both estimators carrying on through them."""
 
 import warnings
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -44,7 +45,7 @@ def test_bursts_remove_what_they_say_and_gaps_find_them():
 def test_estimators_carry_on_through_dropouts():
     """Half the ranges lost plus three 10 s bursts of lost ranges and vehicle-1 odometry."""
     sim = simulate(seed=3)
-    log = D.lose_bursts(D.lose_ranges(sim.log, 0.5, 3), D.burst_spans(sim.log, 3, 10.0, 3), "both")
+    log = D.paper_dropouts(sim.log, 3)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         result = process(log, Settings(n_eta=36), sim.truth)
@@ -80,8 +81,7 @@ def test_late_messages_filter_policies_and_the_smoother_ignores_them(tmp_path):
         assert np.all(np.diff(received.t) >= 0)
         a = run_mhekf(late, s)
         # the filter on the late log is the filter on the log as received, times as it met them
-        b = run_mhekf(type(received)(*(getattr(received, n) for n in received.__dataclass_fields__ if n != "arrival"),
-                                     received.t.copy()), s)
+        b = run_mhekf(replace(received, arrival=received.t.copy()), s)
         np.testing.assert_array_equal(a.x, b.x)
     dropped = D.as_received(late, "drop")
     assert len(dropped) < len(late)
