@@ -9,7 +9,7 @@ import time
 import warnings
 from pathlib import Path
 
-from .log import LogError, read_log, read_truth, write_log, write_truth
+from .log import HEADING, ODOM, RANGE, LogError, read_log, read_truth, write_log, write_truth
 from .mhekf import RULES, run_mhekf, summary
 from .scenario import ScenarioError, load_scenario
 from .settings import Settings
@@ -107,6 +107,37 @@ def cmd_process(args) -> int:
     return 0
 
 
+def _pair(text: str) -> tuple[int, int]:
+    try:
+        a, b = (int(x) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected two robot numbers like 1,2, got {text!r}") from None
+    return a, b
+
+
+def cmd_import(args) -> int:
+    if args.source == "mrclam":
+        from .mrclam import read_mrclam
+
+        log, truth = read_mrclam(args.path, args.pair, args.heading_sigma, args.seed, args.odom_rate)
+        what = f"robots {args.pair[0]} (vehicle 1) and {args.pair[1]} (vehicle 2)"
+    else:
+        from .bag import load_topics, read_bag
+
+        log, truth = read_bag(args.path, load_topics(args.topics))
+        what = args.path
+    if args.truth and truth is None:
+        raise LogError(f"{args.topics}: --truth needs a truth topic for both vehicles")
+    write_log(log, args.out)
+    if args.truth:
+        write_truth(truth, args.truth)
+    counts = {"ranges": log.kind == RANGE, "odom 1": (log.kind == ODOM) & (log.vehicle == 1),
+              "odom 2": (log.kind == ODOM) & (log.vehicle == 2), "headings": log.kind == HEADING}
+    print(f"imported {what}: {', '.join(f'{n} {int(c.sum())}' for n, c in counts.items())}, "
+          f"{log.t[-1] - log.t[0]:.1f} s; wrote {args.out}" + (f" and {args.truth}" if args.truth else ""))
+    return 0
+
+
 def cmd_demo(args) -> int:
     from .figures import mhekf_figures, run_case
 
@@ -173,6 +204,24 @@ def parser() -> argparse.ArgumentParser:
     r.add_argument("--auto-noise", action="store_true",
                    help="estimate sigma_rho (and the odometry noise, where the log determines it) from the log")
     r.set_defaults(func=cmd_process)
+
+    imp = sub.add_parser("import", help="a real recording into a contract log: an MR.CLAM dataset or a ROS bag")
+    src = imp.add_subparsers(dest="source", required=True)
+    m = src.add_parser("mrclam", help="two robots of an MR.CLAM dataset (UTIAS): ranges only, commanded odometry")
+    m.add_argument("path", metavar="DATASET_DIR")
+    m.add_argument("--pair", type=_pair, required=True, metavar="A,B", help="robot A is vehicle 1, robot B vehicle 2")
+    m.add_argument("--heading-sigma", type=float, metavar="S",
+                   help="add each robot's Vicon heading at the first range with this noise [rad] (a magnetometer)")
+    m.add_argument("--seed", type=int, default=0, help="seed of the heading noise")
+    m.add_argument("--odom-rate", type=float, default=10.0, metavar="HZ",
+                   help="odometry thinned to this rate, distance and turn kept (default 10; 0 keeps all ~100 Hz)")
+    b = src.add_parser("bag", help="a ROS 1 or ROS 2 bag (sqlite3 or MCAP), topics named in a TOML file")
+    b.add_argument("path", metavar="BAG")
+    b.add_argument("--topics", required=True, help="a topics file (see relloc.bag)")
+    for q in (m, b):
+        q.add_argument("--out", required=True, metavar="LOG.csv", help="the contract log to write")
+        q.add_argument("--truth", metavar="TRUTH.csv", help="also write vehicle 1's true pose in vehicle 2's frame")
+    imp.set_defaults(func=cmd_import)
 
     d = sub.add_parser("demo", help="simulate the paper's MHEKF case, filter it, print and plot the result")
     d.add_argument("--out", default="relloc-demo", help="output folder (default: relloc-demo)")

@@ -74,6 +74,11 @@ class Truth:
     t: np.ndarray
     x: np.ndarray
 
+    def covers(self, times) -> np.ndarray:
+        """Which times lie inside the truth's span (outside it there is no truth to compare)."""
+        times = np.asarray(times, dtype=float)
+        return (times >= self.t[0]) & (times <= self.t[-1])
+
     def at(self, times) -> np.ndarray:
         """Truth interpolated at the given times (heading unwrapped, then wrapped)."""
         from .model import interp_pose, wrap
@@ -107,7 +112,8 @@ def _csv_rows(path):
     except OSError as err:
         raise LogError(f"{path}: cannot read: {err.strerror}") from None
     if b"\x00" in raw:
-        raise LogError(f"{path}: not a text file (NUL bytes)")
+        line = raw[: raw.index(b"\x00")].count(b"\n") + 1
+        raise LogError(f"{path}:{line}: not a text file (NUL bytes)")
     try:
         text = raw.decode("utf-8-sig")
     except UnicodeDecodeError as err:

@@ -232,7 +232,8 @@ def summary(result: BankResult, truth=None) -> dict:
         row = {"hypothesis": k, "chi_acceptance": float(result.chi[-1, k] / max(result.n_ranges[-1], 1)),
                "final": result.x[-1, k].tolist()}
         if truth is not None:
-            e = errors(result.t, result.x[:, k], truth)
+            inside = truth.covers(result.t)  # a motion-capture record may end early
+            e = errors(result.t[inside], result.x[inside, k], truth)
             row["final_position_error"] = float(np.hypot(*e[-1, :2]))
             row["position_rmse"], row["heading_rmse"] = rmse(e)
         out[rule] = row

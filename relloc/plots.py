@@ -135,8 +135,16 @@ def filter_vs_smoother(filt, smooth, truth, path, spans=(), title=None):
     for ax in axes:
         for i, (start, end) in enumerate(spans):
             ax.axvspan(start, end, color="tab:red", alpha=0.12, lw=0, label="dropout" if i == 0 else None)
+    def error_or_estimate(t, x):
+        """Errors, left blank where the truth does not reach; the estimate itself without truth."""
+        if truth is None:
+            return x
+        e = errors(t, x, truth)
+        e[~truth.covers(t)] = np.nan
+        return e
+
     for (t, x, P), name, color in ((filt, "filter", "tab:orange"), (smooth, "smoother", "tab:blue")):
-        y = errors(t, x, truth) if truth is not None else x
+        y = error_or_estimate(t, x)
         sig = 3 * np.sqrt(np.diagonal(P, axis1=1, axis2=2))
         for k, ax in enumerate(axes):
             s = _scale(k)
@@ -147,8 +155,8 @@ def filter_vs_smoother(filt, smooth, truth, path, spans=(), title=None):
         label = STATE_LABELS[k]
         ax.set_ylabel(label.replace(" [", " error [") if truth is not None else label)
         if truth is not None:
-            e = errors(smooth[0], smooth[1], truth)[:, k]
-            lim = 4 * max(np.percentile(np.abs(_scale(k)(e)), 99), 3 * _scale(k)(np.sqrt(np.median(smooth[2][:, k, k]))))
+            e = error_or_estimate(smooth[0], smooth[1])[:, k]
+            lim = 4 * max(np.nanpercentile(np.abs(_scale(k)(e)), 99), 3 * _scale(k)(np.sqrt(np.median(smooth[2][:, k, k]))))
             ax.set_ylim(-lim, lim)
     axes[0].legend(fontsize=8, loc="upper right")
     axes[0].set_title(title or ("Filter and smoother" + (" errors" if truth is not None else "") + ", shaded: 3 sigma"))

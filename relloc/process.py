@@ -35,6 +35,9 @@ def dropout_spans(log: Log, min_seconds: float = 1.0) -> np.ndarray:
 
 
 def _accuracy(t, x, P, truth: Truth) -> dict:
+    """Errors where the truth covers the estimate (a motion-capture record may end early)."""
+    inside = truth.covers(t)
+    t, x, P = t[inside], x[inside], P[inside]
     e = errors(t, x, truth)
     pos, hdg = rmse(e)
     return {"position_rmse": pos, "heading_rmse": hdg, "final_position_error": float(np.hypot(*e[-1, :2])),

@@ -1,0 +1,144 @@
+"""MR.CLAM (UTIAS multi-robot dataset) into a contract log: robot A is vehicle 1, robot B vehicle 2.
+
+Ranges are the camera's robot-to-robot detections in both robots' measurement files (bearing
+ignored); odometry is the commanded velocity, averaged over bins of 1/odom_rate seconds (the
+integral kept, a bin without a message left empty so dropouts stay dropouts); times stay on the
+dataset's Unix-epoch clock. Truth is robot A's Vicon pose in robot B's frame.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from .log import HEADING, ODOM, RANGE, Log, LogError, Truth, check_log
+from .model import interp_pose, wrap
+from .sim import relative_pose
+
+ROBOTS = (1, 2, 3, 4, 5)
+
+
+def _table(path: Path, columns: int) -> np.ndarray:
+    """A whitespace-separated numeric file with `#` comments; a fault names file and line."""
+    try:
+        raw = path.read_bytes()
+    except FileNotFoundError:
+        raise LogError(f"{path}: no such file (is this an MR.CLAM dataset folder?)") from None
+    except OSError as err:
+        raise LogError(f"{path}: cannot read: {err.strerror}") from None
+    try:
+        text = raw.decode("ascii")
+    except UnicodeDecodeError as err:
+        line = raw[: err.start].count(b"\n") + 1
+        raise LogError(f"{path}:{line}: not text") from None
+    rows = []
+    for number, line in enumerate(text.splitlines(), start=1):
+        if not line.strip() or line.lstrip().startswith("#"):
+            continue
+        fields = line.split()
+        if len(fields) != columns:
+            raise LogError(f"{path}:{number}: {len(fields)} fields, expected {columns}")
+        try:
+            values = [float(f) for f in fields]
+        except ValueError:
+            raise LogError(f"{path}:{number}: not a number in {line.strip()!r}") from None
+        if not all(math.isfinite(v) for v in values):
+            raise LogError(f"{path}:{number}: not finite: {line.strip()!r}")
+        rows.append(values)
+    if not rows:
+        raise LogError(f"{path}: no data rows")
+    return np.asarray(rows)
+
+
+def binned_odometry(t, v, w, rate: float):
+    """Held (t, v, w) messages thinned to the first message of each 1/rate-second bin.
+
+    Each kept message gets the mean of the held signal until the next kept one, so every
+    interval's distance and turn are kept exactly; a bin without a message stays empty, so
+    a dropout stays a dropout. rate <= 0 keeps every message.
+    """
+    t, v, w = (np.asarray(a, dtype=float) for a in (t, v, w))
+    if rate <= 0 or len(t) < 2:
+        return t, v, w
+    knots = np.append(t, t[-1] + float(np.median(np.diff(t))))
+    keep = np.flatnonzero(np.diff(np.floor(t * rate), prepend=-np.inf) > 0)
+    edges = knots[np.append(keep, len(t))]
+    means = []
+    for values in (v, w):
+        area = np.concatenate([[0.0], np.cumsum(values * np.diff(knots))])
+        means.append(np.diff(area[np.append(keep, len(t))]) / np.diff(edges))
+    return t[keep], means[0], means[1]
+
+
+def _barcodes(folder: Path) -> dict[int, int]:
+    table = _table(folder / "Barcodes.dat", 2)
+    return {int(subject): int(code) for subject, code in table}
+
+
+def _ranges(folder: Path, observer: int, subject: int, codes: dict[int, int]) -> np.ndarray:
+    """(t, range) of `observer`'s detections of `subject`, the bearing dropped."""
+    m = _table(folder / f"Robot{observer}_Measurement.dat", 4)
+    hit = m[:, 1] == codes[subject]
+    return m[hit][:, [0, 2]]
+
+
+def read_mrclam(folder, pair: tuple[int, int], heading_sigma: float | None = None, seed: int = 0,
+                odom_rate: float = 10.0) -> tuple[Log, Truth]:
+    """Robots `pair` = (A, B) as vehicles 1 and 2: the contract log and A's Vicon pose in B's frame.
+
+    With heading_sigma, one heading row per robot at the first range, its Vicon heading plus
+    Gaussian noise of that sigma (an emulated magnetometer); otherwise none.
+    """
+    folder = Path(folder)
+    a, b = pair
+    if a == b or a not in ROBOTS or b not in ROBOTS:
+        raise LogError(f"--pair {a},{b}: two different robots of {ROBOTS[0]}..{ROBOTS[-1]}")
+    if not folder.is_dir():
+        raise LogError(f"{folder}: not a folder")
+    codes = _barcodes(folder)
+    for robot in pair:
+        if robot not in codes:
+            raise LogError(f"{folder / 'Barcodes.dat'}: no barcode for robot {robot}")
+    ranges = np.concatenate([_ranges(folder, a, b, codes), _ranges(folder, b, a, codes)])
+    ranges = ranges[ranges[:, 1] > 0]
+    if not len(ranges):
+        raise LogError(f"{folder}: robots {a} and {b} never see each other")
+    odom = {}
+    for vehicle, robot in ((1, a), (2, b)):
+        raw = _table(folder / f"Robot{robot}_Odometry.dat", 3)
+        raw = raw[np.argsort(raw[:, 0], kind="stable")]
+        odom[vehicle] = binned_odometry(raw[:, 0], raw[:, 1], raw[:, 2], odom_rate)
+    vicon = [_table(folder / f"Robot{robot}_Groundtruth.dat", 4) for robot in pair]
+    vicon = [g[np.argsort(g[:, 0], kind="stable")] for g in vicon]
+    truth = _relative_truth(*vicon)
+
+    t, kind, vehicle, v, w, rng, psi = ([] for _ in range(7))
+
+    def add(tt, k, veh, vv=np.nan, ww=np.nan, rr=np.nan, pp=np.nan):
+        n = np.size(tt)
+        for seq, value in ((t, tt), (kind, k), (vehicle, veh), (v, vv), (w, ww), (rng, rr), (psi, pp)):
+            seq.append(np.broadcast_to(value, (n,)))
+
+    for veh in (1, 2):
+        add(odom[veh][0], ODOM, veh, odom[veh][1], odom[veh][2])
+    add(ranges[:, 0], RANGE, 0, rr=ranges[:, 1])
+    if heading_sigma is not None:
+        t0 = float(ranges[:, 0].min())
+        noise = np.random.default_rng(seed).normal(0.0, heading_sigma, 2)
+        for veh, g in ((1, vicon[0]), (2, vicon[1])):
+            if not g[0, 0] <= t0 <= g[-1, 0]:
+                raise LogError(f"{folder}: no Vicon heading of robot {pair[veh - 1]} at the first range (t = {t0})")
+            add(t0, HEADING, veh, pp=float(wrap(interp_pose([t0], g[:, 0], g[:, 1:])[0, 2] + noise[veh - 1])))
+    log = Log.from_rows(*(np.concatenate(seq) for seq in (t, kind, vehicle, v, w, rng, psi)))
+    check_log(log, folder)
+    return log, truth
+
+
+def _relative_truth(vicon1: np.ndarray, vicon2: np.ndarray) -> Truth:
+    """Robot A's pose in robot B's frame at B's Vicon times inside both records."""
+    t = vicon2[:, 0]
+    t = t[(t >= vicon1[0, 0]) & (t <= vicon1[-1, 0])]
+    world = np.stack([interp_pose(t, g[:, 0], g[:, 1:]) for g in (vicon1, vicon2)], axis=-2)
+    return Truth(t, relative_pose(world))

@@ -1,0 +1,327 @@
+"""relloc.bag: ROS 1 / ROS 2 (sqlite3, MCAP) bags read message by message into a Log and Truth."""
+
+import math
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+from rosbags.highlevel import AnyReader
+from rosbags.rosbag1 import Writer as Writer1
+from rosbags.rosbag2 import StoragePlugin, Writer as Writer2
+from rosbags.typesys import Stores, get_typestore
+
+from relloc.bag import BagError, load_topics, read_bag
+from relloc.log import HEADING, ODOM, RANGE, LogError
+from relloc.model import wrap
+
+FIXTURE = Path(__file__).parent / "fixtures" / "tiers-short"
+T0 = 1_700_000_000  # header stamps [s]; bag time is 0.25 s later
+LAG_NS = 250_000_000
+RANGES = [3.0, 3.25, math.nan, 4.5, math.inf, -1.0, 0.0, 0.05, 60.0, 5.125, 49.5]  # float32-exact
+VALID = [3.0, 3.25, 4.5, 5.125, 49.5]  # min_range 0.1, max_range 50 drop 0.05 and 60
+TOPICS = """
+[range]
+topic = "/uwb/range"
+[vehicle1]
+odom = "/v1/odom"
+heading = true
+truth = "/v1/pose"
+[vehicle2]
+odom = "/v2/odom"
+truth = "/v2/pose"
+"""
+
+
+def quat(yaw):
+    return 0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2)
+
+
+def stamp_ns(k, base_ns):
+    return base_ns + k * 100_000_000 + 1234  # odd nanoseconds, to test sec + nanosec * 1e-9
+
+
+class Msgs:
+    """Message builders for one typestore (ROS 1 headers have a seq field)."""
+
+    def __init__(self, store, ros1):
+        self.T, self.ros1 = store.types, ros1
+
+    def header(self, ns):
+        sec, nsec = divmod(ns, 10**9)
+        extra = {"seq": 0} if self.ros1 else {}
+        return self.T["std_msgs/msg/Header"](**extra, stamp=self.T["builtin_interfaces/msg/Time"](sec, nsec),
+                                             frame_id="map")
+
+    def pose(self, x, y, yaw):
+        T = self.T
+        return T["geometry_msgs/msg/Pose"](T["geometry_msgs/msg/Point"](x, y, 0.0),
+                                           T["geometry_msgs/msg/Quaternion"](*quat(yaw)))
+
+    def range(self, ns, value):
+        return self.T["sensor_msgs/msg/Range"](self.header(ns), 2, 0.1, 0.1, 50.0, value)
+
+    def odom(self, ns, v, omega, yaw):
+        T = self.T
+        twist = T["geometry_msgs/msg/Twist"](T["geometry_msgs/msg/Vector3"](v, 0.0, 0.0),
+                                             T["geometry_msgs/msg/Vector3"](0.0, 0.0, omega))
+        return T["nav_msgs/msg/Odometry"](
+            self.header(ns), "base_link",
+            T["geometry_msgs/msg/PoseWithCovariance"](self.pose(0.0, 0.0, yaw), np.zeros(36)),
+            T["geometry_msgs/msg/TwistWithCovariance"](twist, np.zeros(36)))
+
+    def pose_stamped(self, ns, x, y, yaw):
+        return self.T["geometry_msgs/msg/PoseStamped"](self.header(ns), self.pose(x, y, yaw))
+
+
+def expected_messages():
+    """What the synthetic bags hold: {topic: [(header ns, payload)]}."""
+    rng = np.random.default_rng(3)
+    base = T0 * 10**9
+    out = {"/uwb/range": [(stamp_ns(k, base) + 37_000_000, r) for k, r in enumerate(RANGES)]}
+    for name in ("/v1/odom", "/v2/odom"):
+        out[name] = [(stamp_ns(k, base) + (5_000_000 if name == "/v2/odom" else 0),
+                      (rng.normal(), rng.normal(), 3.0 + 0.1 * k)) for k in range(12)]
+    # truth: vehicle 2 still at (1, 1) facing +y; vehicle 1 ahead of it, moving away and turning.
+    # vehicle 2's truth starts earlier and ends later than vehicle 1's: only the overlap is kept.
+    out["/v1/pose"] = [(base + k * 50_000_000, (1.0, 3.0 + 0.1 * k, math.pi / 2 + 0.02 * k)) for k in range(20)]
+    out["/v2/pose"] = [(base - 200_000_000 + k * 30_000_000, (1.0, 1.0, math.pi / 2)) for k in range(50)]
+    out["/empty"] = []
+    out["/ranges64"] = [(stamp_ns(k, base), 2.0 + k) for k in range(3)]
+    return out
+
+
+def write_bag(path, kind):
+    """Write the synthetic bag as 'ros1', 'sqlite3' or 'mcap'; payloads via the typestore's serialiser."""
+    store = get_typestore(Stores.ROS1_NOETIC if kind == "ros1" else Stores.ROS2_HUMBLE)
+    m = Msgs(store, kind == "ros1")
+    serialize = store.serialize_ros1 if kind == "ros1" else store.serialize_cdr
+    build = {
+        "/uwb/range": ("sensor_msgs/msg/Range", lambda ns, r: m.range(ns, r)),
+        "/v1/odom": ("nav_msgs/msg/Odometry", lambda ns, p: m.odom(ns, *p)),
+        "/v2/odom": ("nav_msgs/msg/Odometry", lambda ns, p: m.odom(ns, *p)),
+        "/v1/pose": ("geometry_msgs/msg/PoseStamped", lambda ns, p: m.pose_stamped(ns, *p)),
+        "/v2/pose": ("geometry_msgs/msg/PoseStamped", lambda ns, p: m.pose_stamped(ns, *p)),
+        "/empty": ("nav_msgs/msg/Odometry", None),
+        "/ranges64": ("std_msgs/msg/Float64", lambda ns, r: store.types["std_msgs/msg/Float64"](r)),
+    }
+    if kind == "ros1":
+        writer = Writer1(path)
+    else:
+        plugin = StoragePlugin.MCAP if kind == "mcap" else StoragePlugin.SQLITE3
+        writer = Writer2(path, version=9, storage_plugin=plugin)
+    msgs = expected_messages()
+    with writer:
+        conns = {topic: writer.add_connection(topic, typ, typestore=store) for topic, (typ, _) in build.items()}
+        stream = sorted((ns + LAG_NS, topic, payload) for topic, items in msgs.items() for ns, payload in items)
+        for bag_ns, topic, payload in stream:
+            typ, make = build[topic]
+            writer.write(conns[topic], bag_ns, serialize(make(bag_ns - LAG_NS, payload), typ))
+    return path
+
+
+def seconds(ns):
+    sec, nsec = divmod(ns, 10**9)
+    return sec + nsec * 1e-9
+
+
+@pytest.fixture(scope="module", params=["sqlite3", "mcap", "ros1"])
+def bag(request, tmp_path_factory):
+    name = "synthetic.bag" if request.param == "ros1" else "synthetic"
+    return write_bag(tmp_path_factory.mktemp(request.param) / name, request.param)
+
+
+@pytest.fixture()
+def topics_file(tmp_path):
+    def make(text=TOPICS):
+        path = tmp_path / "topics.toml"
+        path.write_text(text)
+        return path
+    return make
+
+
+def test_synthetic_bag_message_by_message(bag, topics_file):
+    with pytest.warns(UserWarning, match=r"dropped 6 of 11 range message\(s\) on /uwb/range") as caught:
+        log, truth = read_bag(bag, load_topics(topics_file()))
+    assert len([w for w in caught if "dropped" in str(w.message)]) == 1
+    msgs = expected_messages()
+    r = log.kind == RANGE
+    valid = [(ns, v) for ns, v in msgs["/uwb/range"] if v in VALID]
+    assert log.range[r].tolist() == [v for _, v in valid]
+    assert log.t[r].tolist() == [seconds(ns) for ns, _ in valid]
+    assert np.all(log.vehicle[r] == 0) and np.all(np.isnan(log.v[r])) and np.all(np.isnan(log.psi[r]))
+    for vehicle in (1, 2):
+        o = (log.kind == ODOM) & (log.vehicle == vehicle)
+        written = msgs[f"/v{vehicle}/odom"]
+        assert o.sum() == len(written)
+        assert log.t[o].tolist() == [seconds(ns) for ns, _ in written]
+        assert log.v[o].tolist() == [p[0] for _, p in written]
+        assert log.omega[o].tolist() == [p[1] for _, p in written]
+        assert np.all(np.isnan(log.range[o]))
+    h = log.kind == HEADING
+    assert log.vehicle[h].tolist() == [1]  # heading = true for vehicle 1 only
+    assert log.t[h][0] == seconds(msgs["/v1/odom"][0][0])
+    assert log.psi[h][0] == pytest.approx(wrap(3.0), abs=1e-12)
+    assert len(log) == len(valid) + 24 + 1
+    # truth at vehicle 2's stamps inside vehicle 1's truth span: px = 2 + 2 (t - T0), py = 0
+    t1 = [seconds(ns) for ns, _ in msgs["/v1/pose"]]
+    t2 = np.array([seconds(ns) for ns, _ in msgs["/v2/pose"]])
+    assert truth.t.tolist() == t2[(t2 >= t1[0]) & (t2 <= t1[-1])].tolist()
+    dt = truth.t - T0
+    np.testing.assert_allclose(truth.x[:, 0], 2.0 + 2.0 * dt, atol=1e-6)
+    np.testing.assert_allclose(truth.x[:, 1], 0.0, atol=1e-6)
+    np.testing.assert_allclose(truth.x[:, 2], 0.4 * dt, atol=1e-6)
+
+
+def test_bag_time_and_data_field(bag, topics_file):
+    text = TOPICS.replace('"/uwb/range"', '"/ranges64"\nfield = "data"') + '[time]\nstamp = "bag"\n'
+    log, _ = read_bag(bag, load_topics(topics_file(text)))
+    r = log.kind == RANGE
+    assert log.range[r].tolist() == [2.0, 3.0, 4.0]
+    assert log.t[r].tolist() == [seconds(ns + LAG_NS) for ns, _ in expected_messages()["/ranges64"]]
+    o = (log.kind == ODOM) & (log.vehicle == 2)
+    assert log.t[o].tolist() == [seconds(ns + LAG_NS) for ns, _ in expected_messages()["/v2/odom"]]
+
+
+def test_headerless_topic_falls_back_to_bag_time_with_warning(bag, topics_file):
+    text = TOPICS.replace('"/uwb/range"', '"/ranges64"\nfield = "data"')
+    with pytest.warns(UserWarning, match="/ranges64 have no header: used bag time"):
+        log, _ = read_bag(bag, load_topics(topics_file(text)))
+    assert log.t[log.kind == RANGE][0] == seconds(expected_messages()["/ranges64"][0][0] + LAG_NS)
+
+
+# --- the TIERS fixture -------------------------------------------------------------------------
+
+def direct(topic):
+    """(header stamp [s], message) of one fixture topic, read straight with rosbags."""
+    with AnyReader([FIXTURE]) as reader:
+        conns = [c for c in reader.connections if c.topic == topic]
+        out = []
+        for conn, _, raw in reader.messages(connections=conns):
+            msg = reader.deserialize(raw, conn.msgtype)
+            out.append((msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9, msg))
+    return sorted(out, key=lambda x: x[0])
+
+
+@pytest.fixture(scope="module")
+def tiers():
+    topics = load_topics(FIXTURE / "topics.toml")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no range is invalid in the fixture
+        return topics, *read_bag(FIXTURE, topics)
+
+
+def test_tiers_fixture_is_small_and_licensed():
+    size = sum(p.stat().st_size for p in FIXTURE.iterdir())
+    assert size < 1_000_000
+    assert "MIT License" in (FIXTURE / "LICENSE").read_text()
+
+
+def test_tiers_message_by_message(tiers):
+    topics, log, _ = tiers
+    ranges = direct(topics.range)
+    r = log.kind == RANGE
+    assert r.sum() == len(ranges) == 67
+    assert log.t[r].tolist() == [t for t, _ in ranges]
+    assert log.range[r].tolist() == [m.range for _, m in ranges]
+    for vehicle, vt in ((1, topics.vehicle1), (2, topics.vehicle2)):
+        odom = direct(vt.odom)
+        o = (log.kind == ODOM) & (log.vehicle == vehicle)
+        assert o.sum() == len(odom) > 170
+        assert log.t[o].tolist() == [t for t, _ in odom]
+        assert log.v[o].tolist() == [m.twist.twist.linear.x for _, m in odom]
+        assert log.omega[o].tolist() == [m.twist.twist.angular.z for _, m in odom]
+    assert len(log) == 67 + 178 + 182 and not np.any(log.kind == HEADING)
+
+
+def test_tiers_truth_is_plausible(tiers):
+    topics, log, truth = tiers
+    truth2 = direct(topics.vehicle2.truth)
+    assert len(truth.t) > 500 and set(truth.t) <= {t for t, _ in truth2}
+    r = (log.kind == RANGE) & (log.t >= truth.t[0]) & (log.t <= truth.t[-1])
+    err = log.range[r] - np.hypot(*truth.at(log.t[r])[:, :2].T)
+    # measured: median error +0.40 m (the UWB pair's bias, +0.36 m over the whole bag), spread 0.17 m
+    # sd, truth distances 5.2-5.8 m. A wrong pair, robot or clock gives errors of a metre or more.
+    assert abs(np.median(err)) < 0.6
+    assert np.median(np.abs(err - np.median(err))) < 0.2
+    # relative heading change from OptiTrack vs integrated odometry turn rates (measured: 3.5 mrad apart)
+    turned = []
+    for vehicle in (1, 2):
+        o = (log.kind == ODOM) & (log.vehicle == vehicle)
+        grid = np.linspace(truth.t[0], truth.t[-1], 20001)
+        held = log.omega[o][np.clip(np.searchsorted(log.t[o], grid, side="right") - 1, 0, o.sum() - 1)]
+        turned.append(np.trapezoid(held, grid))
+    dpsi = np.unwrap(truth.x[:, 2])
+    assert dpsi[-1] - dpsi[0] == pytest.approx(turned[0] - turned[1], abs=0.1)
+    assert abs(dpsi[-1] - dpsi[0]) > 3.0  # the robots really turn relative to each other
+
+
+# --- bad inputs -------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("text, match", [
+    (TOPICS + "[extra]\n", r"unknown key\(s\) extra"),
+    (TOPICS.replace("heading = true", "heading = true\ncolour = 1"), r"\[vehicle1\] unknown key\(s\) colour"),
+    (TOPICS.replace('topic = "/uwb/range"', ""), r"\[range\] missing key 'topic'"),
+    (TOPICS.replace("heading = true", 'heading = "yes"'), r"\[vehicle1\] heading must be true or false"),
+    (TOPICS.replace('odom = "/v2/odom"', "odom = 2"), r"\[vehicle2\] odom must be a non-empty string"),
+    (TOPICS + '[time]\nstamp = "wall"\n', r"\[time\] stamp must be one of header, bag"),
+    (TOPICS.replace('truth = "/v2/pose"', ""), "truth needs a truth topic for both vehicles"),
+    ("[range\n", "not valid TOML"),
+])
+def test_bad_topics_file(topics_file, text, match):
+    path = topics_file(text)
+    with pytest.raises(BagError, match=match) as err:
+        load_topics(path)
+    assert str(err.value).startswith(f"{path}: ")
+    assert "\n" not in str(err.value)
+
+
+@pytest.mark.parametrize("old, new, match", [
+    ('"/v2/odom"', '"/v2/odometry"', r"\[vehicle2\] odom topic '/v2/odometry' is not in the bag; "
+                                     r"nav_msgs/msg/Odometry topics there: /empty, /v1/odom, /v2/odom"),
+    ('"/uwb/range"', '"/v1/odom"', r"\[range\] topic '/v1/odom' has type nav_msgs/msg/Odometry, "
+                                   r"expected sensor_msgs/msg/Range"),
+    ('"/v1/pose"', '"/uwb/range"', r"\[vehicle1\] truth topic '/uwb/range' has type sensor_msgs/msg/Range"),
+    ('"/v1/odom"', '"/empty"', r"\[vehicle1\] odom topic '/empty' has no messages"),
+])
+def test_bad_topics_for_the_bag(bag, topics_file, old, new, match):
+    path = topics_file(TOPICS.replace(old, new))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        with pytest.raises(BagError, match=match) as err:
+            read_bag(bag, load_topics(path))
+    assert str(err.value).startswith(f"{bag}: ") and str(err.value).endswith(f" (topics file {path})")
+
+
+def test_not_a_bag(tmp_path, topics_file):
+    topics = load_topics(topics_file())
+    text = tmp_path / "notes.txt"
+    text.write_text("hello")
+    fake = tmp_path / "fake.bag"
+    fake.write_text("not a bag")
+    folder = tmp_path / "folder"
+    folder.mkdir()
+    for path, match in [(text, "not a readable bag"), (fake, "not a readable bag"),
+                        (folder, r"not a ROS 2 bag folder \(no metadata.yaml\)"),
+                        (tmp_path / "missing", "no such bag file or folder"),
+                        (topics_file(), "not a readable bag")]:
+        with pytest.raises(BagError, match=match) as err:
+            read_bag(path, topics)
+        assert str(err.value).startswith(f"{path}: ") and "\n" not in str(err.value)
+
+
+def test_all_ranges_invalid_is_a_clean_error(tmp_path, topics_file):
+    store = get_typestore(Stores.ROS2_HUMBLE)
+    m = Msgs(store, ros1=False)
+    path = tmp_path / "bad"
+    with Writer2(path, version=9) as writer:
+        conns = {t: writer.add_connection(t, typ, typestore=store) for t, typ in
+                 [("/uwb/range", "sensor_msgs/msg/Range"), ("/v1/odom", "nav_msgs/msg/Odometry"),
+                  ("/v2/odom", "nav_msgs/msg/Odometry")]}
+        writer.write(conns["/uwb/range"], 1, store.serialize_cdr(m.range(1, math.nan), "sensor_msgs/msg/Range"))
+        for topic in ("/v1/odom", "/v2/odom"):
+            writer.write(conns[topic], 2, store.serialize_cdr(m.odom(2, 1.0, 0.0, 0.0), "nav_msgs/msg/Odometry"))
+    text = "\n".join(line for line in TOPICS.splitlines() if not line.startswith("truth"))
+    with pytest.warns(UserWarning, match="dropped 1 of 1"), pytest.raises(BagError, match="no range row at all") as err:
+        read_bag(path, load_topics(topics_file(text)))
+    assert isinstance(err.value, LogError) and str(err.value).startswith(f"{path}: ")
