@@ -275,3 +275,13 @@ def write_estimates(t, x, P, path) -> None:
         for k in range(len(t)):
             values = [t[k], x[k, 0], x[k, 1], dpsi[k]] + [P[k, i, j] for i, j in iu]
             out.write(",".join(map(_fmt, values)) + "\n")
+
+
+def write_tum(t, x, path) -> None:
+    """A TUM trajectory file (`t x y z qx qy qz qw`, z = 0, the heading as a yaw quaternion), the
+    format evo and most SLAM evaluation tools read: relative poses in vehicle 2's body frame."""
+    with atomic_write(path) as out:
+        for k in range(len(t)):
+            half = 0.5 * float(x[k, 2])
+            values = (t[k], x[k, 0], x[k, 1], 0.0, 0.0, 0.0, math.sin(half), math.cos(half))
+            out.write(" ".join(map(_fmt, values)) + "\n")

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from . import dropouts, plots
-from .log import Log, Truth, atomic_write
+from .log import Log, Truth, atomic_write, write_tum
 from .metrics import errors, nees, rmse
 from .mhekf import BankResult, run_mhekf
 from .settings import Settings
@@ -86,15 +86,21 @@ def process(log: Log, settings: Settings = Settings(), truth: Truth | None = Non
 
 
 def write_outputs(result: Processed, out, truth: Truth | None = None) -> list[Path]:
-    """filter.csv, smoother.csv, summary.json and two figures into `out`."""
+    """filter.csv, smoother.csv, their TUM trajectories (and the truth's), summary.json and two figures."""
     out = Path(out)
     result.bank.write_filter_csv(out / "filter.csv")
     result.choice.best.write_csv(out / "smoother.csv")
-    with atomic_write(out / "summary.json") as handle:
-        json.dump(result.summary, handle, indent=2)
     filt = result.bank.estimate("chi")
     best = result.choice.best
+    tum = [("filter.tum", filt[0], filt[1]), ("smoother.tum", best.t, best.x)]
+    if truth is not None:
+        tum.append(("truth.tum", truth.t, truth.x))
+    for name, t, x in tum:
+        write_tum(t, x, out / name)
+    with atomic_write(out / "summary.json") as handle:
+        json.dump(result.summary, handle, indent=2)
     smooth = (best.t, best.x, best.P)
     plots.filter_vs_smoother(filt, smooth, truth, out / "errors.png", result.spans)
     plots.relative_paths(filt, smooth, truth, out / "paths.png")
-    return [out / n for n in ("filter.csv", "smoother.csv", "summary.json", "errors.png", "paths.png")]
+    return [out / n for n in ("filter.csv", "smoother.csv", *(name for name, _, _ in tum), "summary.json", "errors.png",
+                              "paths.png")]

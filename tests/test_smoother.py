@@ -9,6 +9,7 @@ from relloc import Settings, SimConfig, run_mhekf, simulate
 from relloc.cli import main
 from relloc.log import ODOM
 from relloc.metrics import errors, rmse
+from relloc.model import wrap
 from relloc.smoother import Problem, choose, relative_jacobian, smooth
 
 
@@ -93,6 +94,29 @@ def test_process_command_writes_everything(tmp_path):
     assert set(s["seconds"]) >= {"filter", "smoother", "smoother_optimise", "smoother_marginals"}
     header = (tmp_path / "out" / "smoother.csv").read_text().splitlines()[0]
     assert header == "t,px,py,dpsi,cov_px_px,cov_px_py,cov_px_dpsi,cov_py_py,cov_py_dpsi,cov_dpsi_dpsi"
+
+
+def test_tum_files_read_back_with_evo(tmp_path):
+    """filter.tum, smoother.tum and truth.tum, read by evo's own reader, equal the CSVs."""
+    from evo.tools import file_interface
+
+    from relloc.log import read_truth
+
+    assert main(["simulate", "paper-mhekf", "--seed", "2", "--out", str(tmp_path / "sim")]) == 0
+    assert main(["process", str(tmp_path / "sim" / "log.csv"), "--truth", str(tmp_path / "sim" / "truth.csv"),
+                 "--settings", "paper-mhekf", "--out", str(tmp_path / "out")]) == 0
+    truth = read_truth(tmp_path / "sim" / "truth.csv")
+    expected = {name: np.loadtxt(tmp_path / "out" / f"{name}.csv", delimiter=",", skiprows=1)[:, :4]
+                for name in ("filter", "smoother")}
+    expected["truth"] = np.column_stack([truth.t, truth.x])
+    for name, rows in expected.items():
+        traj = file_interface.read_tum_trajectory_file(str(tmp_path / "out" / f"{name}.tum"))
+        assert np.array_equal(traj.timestamps, rows[:, 0]), name
+        assert np.allclose(traj.positions_xyz[:, :2], rows[:, 1:3], rtol=0, atol=1e-12), name
+        assert np.all(traj.positions_xyz[:, 2] == 0.0)
+        w, x, y, z = traj.orientations_quat_wxyz.T
+        yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+        assert np.allclose(wrap(yaw - rows[:, 3]), 0.0, atol=1e-12), name
 
 
 def test_robust_kernels_resist_non_line_of_sight_outliers():
