@@ -51,6 +51,8 @@ def cmd_simulate(args) -> int:
     from .sim import simulate
 
     scenario = load_scenario(args.scenario)
+    if scenario.sim is None:
+        raise ScenarioError(f"{scenario.path}: no [simulation] table: these are settings for real logs")
     cfg = scenario.sim if args.outliers is None else replace(scenario.sim, outlier_share=args.outliers)
     sim = simulate(cfg, args.seed)
     log = sim.log

@@ -142,3 +142,39 @@ def _relative_truth(vicon1: np.ndarray, vicon2: np.ndarray) -> Truth:
     t = t[(t >= vicon1[0, 0]) & (t <= vicon1[-1, 0])]
     world = np.stack([interp_pose(t, g[:, 0], g[:, 1:]) for g in (vicon1, vicon2)], axis=-2)
     return Truth(t, relative_pose(world))
+
+
+def range_errors(log: Log, truth: Truth) -> np.ndarray:
+    """Measured range minus the Vicon distance, at the ranges the truth covers."""
+    rows = (log.kind == RANGE) & truth.covers(log.t)
+    x = truth.at(log.t[rows])
+    return log.range[rows] - np.hypot(x[:, 0], x[:, 1])
+
+
+RIGHT_BASIN_M = 1.0  # median position error below this: the ranges are 1-7 m, a mirror image lies metres away
+
+
+def evaluate_pair(folder, pair, settings, heading_sigma=None, auto_noise=False) -> dict:
+    """Import one pair, run relloc process on it, and measure filter and smoother against Vicon."""
+    import time
+
+    from .metrics import errors, rmse
+    from .process import process
+
+    start = time.perf_counter()
+    log, truth = read_mrclam(folder, pair, heading_sigma)
+    result = process(log, settings, truth, auto_noise=auto_noise)
+    seconds = time.perf_counter() - start
+    row = {"pair": f"{pair[0]},{pair[1]}", "ranges": int(np.sum(log.kind == RANGE)), "seconds": seconds,
+           "duration": float(log.t[-1] - log.t[0]), "ambiguous": result.choice.ambiguous}
+    best = result.choice.best
+    for name, (t, x) in (("filter", result.bank.estimate("chi")[:2]), ("smoother", (best.t, best.x))):
+        inside = truth.covers(t)
+        e = errors(t[inside], x[inside], truth)
+        row[f"{name}_position_rmse"], row[f"{name}_heading_rmse"] = rmse(e)
+        row[f"{name}_median_error"] = float(np.median(np.hypot(e[:, 0], e[:, 1])))
+    row["smoother_mean_nees"] = result.summary["smoother"]["accuracy"]["mean_nees"]
+    row["right_basin"] = row["smoother_median_error"] < RIGHT_BASIN_M
+    if auto_noise:
+        row["auto_noise"] = result.summary["auto_noise"]["rounds"][-1]
+    return row

@@ -26,7 +26,7 @@ class ScenarioError(ValueError):
 class Scenario:
     name: str
     description: str
-    sim: SimConfig
+    sim: SimConfig | None  # None: estimator settings only, for real logs
     settings: Settings
     path: Path | None = None
 
@@ -82,19 +82,22 @@ def load_scenario(path) -> Scenario:
     unknown = sorted(set(data) - TOP_KEYS)
     if unknown:
         raise ScenarioError(f"{path}: unknown key(s) {', '.join(unknown)}; known: {', '.join(sorted(TOP_KEYS))}")
-    for key in ("name", "simulation", "estimator"):
+    for key in ("name", "estimator"):
         if key not in data:
             raise ScenarioError(f"{path}: missing key {key!r}")
     for section in ("simulation", "estimator"):
-        if not isinstance(data[section], dict):
+        if not isinstance(data.get(section, {}), dict):
             raise ScenarioError(f"{path}: {section} must be a table [{section}]")
-    sim = _typed(SimConfig, data["simulation"], "simulation", path)
-    if sim["kind"] not in KINDS:
-        raise ScenarioError(f"{path}: [simulation] kind must be one of {', '.join(KINDS)}, got {sim['kind']!r}")
+    sim = None
+    if "simulation" in data:
+        table = _typed(SimConfig, data["simulation"], "simulation", path)
+        if table["kind"] not in KINDS:
+            raise ScenarioError(f"{path}: [simulation] kind must be one of {', '.join(KINDS)}, got {table['kind']!r}")
+        sim = SimConfig(**table)
     est = _typed(Settings, data["estimator"], "estimator", path)
     if not 0.0 <= est.get("alpha", 0.0) <= 1.0:
         raise ScenarioError(f"{path}: [estimator] alpha must be in [0, 1], got {est['alpha']!r}")
-    return Scenario(str(data["name"]), str(data.get("description", "")), SimConfig(**sim), Settings(**est), path)
+    return Scenario(str(data["name"]), str(data.get("description", "")), sim, Settings(**est), path)
 
 
 def paper_scenarios() -> dict[str, Scenario]:

@@ -325,3 +325,31 @@ def test_all_ranges_invalid_is_a_clean_error(tmp_path, topics_file):
     with pytest.warns(UserWarning, match="dropped 1 of 1"), pytest.raises(BagError, match="no range row at all") as err:
         read_bag(path, load_topics(topics_file(text)))
     assert isinstance(err.value, LogError) and str(err.value).startswith(f"{path}: ")
+
+
+def test_import_bag_then_process_as_a_user_would(tmp_path, capsys):
+    """relloc import bag on the TIERS fixture, then relloc process on the log it wrote."""
+    from relloc.cli import main
+
+    log, truth = tmp_path / "log.csv", tmp_path / "truth.csv"
+    assert main(["import", "bag", str(FIXTURE), "--topics", str(FIXTURE / "topics.toml"), "--out", str(log),
+                 "--truth", str(truth)]) == 0
+    assert "ranges 67" in capsys.readouterr().out
+    settings = tmp_path / "uwb.toml"
+    settings.write_text('name = "uwb"\n[estimator]\nsigma_rho = 0.15\nsigma_v = 0.05\nsigma_omega = 0.1\n'
+                        'p0_sigma_xy = 0.5\np0_sigma_dpsi = 0.1\n')
+    assert main(["process", str(log), "--truth", str(truth), "--settings", str(settings), "--out",
+                 str(tmp_path / "out")]) == 0
+    for name in ("filter.csv", "smoother.csv", "smoother.tum", "truth.tum", "summary.json"):
+        assert (tmp_path / "out" / name).stat().st_size > 0, name
+    rows = np.loadtxt(tmp_path / "out" / "smoother.csv", delimiter=",", skiprows=1)
+    assert np.all(np.isfinite(rows)) and len(rows) == 182  # one row per vehicle-2 odometry message
+
+
+def test_import_bag_errors_are_one_line(tmp_path, capsys):
+    from relloc.cli import main
+
+    assert main(["import", "bag", str(tmp_path / "missing.bag"), "--topics", str(FIXTURE / "topics.toml"),
+                 "--out", str(tmp_path / "log.csv")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "missing.bag" in err[0] and not (tmp_path / "log.csv").exists()

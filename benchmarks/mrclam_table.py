@@ -1,0 +1,88 @@
+"""The README's MR.CLAM table: all 10 robot pairs of Dataset 6, ranges only, against Vicon.
+
+    python benchmarks/mrclam_table.py [--data ../shared/data/mrclam6] [--workers 2]
+
+Runs `relloc process` (scenarios/mrclam.toml) on every pair three ways: as is, with --auto-noise,
+and with emulated magnetometer heading rows (--heading-sigma 0.05); measures the data's range
+error first. Writes benchmarks/results/mrclam.json and prints Markdown tables.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import math
+import platform
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+from relloc.mrclam import ROBOTS, evaluate_pair, range_errors, read_mrclam
+from relloc.scenario import load_scenario
+
+ROOT = Path(__file__).resolve().parent.parent
+PAIRS = list(itertools.combinations(ROBOTS, 2))
+CONFIGS = {"ranges only": {}, "--auto-noise": {"auto_noise": True}, "--heading-sigma 0.05": {"heading_sigma": 0.05}}
+
+
+def measure(folder) -> list[dict]:
+    rows = []
+    for pair in PAIRS:
+        e = range_errors(*read_mrclam(folder, pair))
+        rows.append({"pair": f"{pair[0]},{pair[1]}", "ranges": len(e), "median": float(np.median(e)),
+                     "robust_sd": float(1.4826 * np.median(np.abs(e - np.median(e)))), "sd": float(np.std(e)),
+                     "p95_abs": float(np.percentile(np.abs(e), 95))})
+    return rows
+
+
+def _run(job):
+    folder, pair, config = job
+    return config, evaluate_pair(folder, pair, load_scenario("mrclam").settings, **CONFIGS[config])
+
+
+def table(rows: list[dict]) -> str:
+    out = ["| pair | ranges | filter pos / hdg RMSE | smoother pos / hdg RMSE | smoother median error | right basin | time |",
+           "|---|---|---|---|---|---|---|"]
+    for r in rows:
+        out.append(f"| {r['pair']} | {r['ranges']} | {r['filter_position_rmse']:.2f} m / "
+                   f"{math.degrees(r['filter_heading_rmse']):.0f} deg | {r['smoother_position_rmse']:.2f} m / "
+                   f"{math.degrees(r['smoother_heading_rmse']):.0f} deg | {r['smoother_median_error']:.2f} m | "
+                   f"{'yes' if r['right_basin'] else 'no'}{' (ambiguous)' if r['ambiguous'] else ''} | {r['seconds']:.0f} s |")
+    med = np.median([r["smoother_position_rmse"] for r in rows])
+    out.append(f"\nmedian smoother position RMSE {med:.2f} m (goal 0.5 m); right basin "
+               f"{sum(r['right_basin'] for r in rows)} of {len(rows)}; median filter position RMSE "
+               f"{np.median([r['filter_position_rmse'] for r in rows]):.2f} m")
+    return "\n".join(out)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", default=str(ROOT.parent / "shared" / "data" / "mrclam6"))
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--configs", nargs="*", default=list(CONFIGS), choices=list(CONFIGS))
+    args = ap.parse_args()
+    measured = measure(args.data)
+    print("| pair | ranges | median error | robust sd | sd | 95 % of abs error |\n|---|---|---|---|---|---|")
+    for m in measured:
+        print(f"| {m['pair']} | {m['ranges']} | {m['median']:+.3f} m | {m['robust_sd']:.3f} m | {m['sd']:.3f} m | "
+              f"{m['p95_abs']:.3f} m |")
+    jobs = [(args.data, pair, config) for config in args.configs for pair in PAIRS]
+    results = {config: [] for config in args.configs}
+    with ProcessPoolExecutor(args.workers) as pool:
+        for config, row in pool.map(_run, jobs):
+            results[config].append(row)
+            print(f"{config}: pair {row['pair']} smoother {row['smoother_position_rmse']:.2f} m "
+                  f"in {row['seconds']:.0f} s", flush=True)
+    for config, rows in results.items():
+        print(f"\n### {config}\n\n{table(rows)}")
+    out = ROOT / "benchmarks" / "results" / "mrclam.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({"machine": {"cpus": __import__("os").cpu_count(), "python": platform.python_version()},
+                               "range_error": measured, "runs": results}, indent=2))
+    print(f"\nwrote {out}")
+
+
+if __name__ == "__main__":
+    main()
