@@ -13,6 +13,7 @@ import argparse
 import itertools
 import json
 import math
+import os
 import platform
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
@@ -24,7 +25,7 @@ from relloc.scenario import load_scenario
 
 ROOT = Path(__file__).resolve().parent.parent
 PAIRS = list(itertools.combinations(ROBOTS, 2))
-CONFIGS = {"ranges only": {}, "--auto-noise": {"auto_noise": True}, "--heading-sigma 0.05": {"heading_sigma": 0.05}}
+CONFIGS = {"ranges only": {}, "auto-noise": {"auto_noise": True}, "heading-sigma 0.05": {"heading_sigma": 0.05}}
 
 
 def measure(folder) -> list[dict]:
@@ -79,8 +80,9 @@ def main() -> None:
         print(f"\n### {config}\n\n{table(rows)}")
     out = ROOT / "benchmarks" / "results" / "mrclam.json"
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"machine": {"cpus": __import__("os").cpu_count(), "python": platform.python_version()},
-                               "range_error": measured, "runs": results}, indent=2))
+    earlier = json.loads(out.read_text())["runs"] if out.exists() else {}  # configurations not run this time
+    out.write_text(json.dumps({"machine": {"cpus": os.cpu_count(), "python": platform.python_version()},
+                               "range_error": measured, "runs": {**earlier, **results}}, indent=2))
     print(f"\nwrote {out}")
 
 

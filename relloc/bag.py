@@ -39,8 +39,6 @@ from pathlib import Path
 import numpy as np
 
 from .log import HEADING, ODOM, RANGE, Log, LogError, Truth, check_log
-from .model import interp_pose
-from .sim import relative_pose
 
 RANGE_TYPES = {"range": ("sensor_msgs/msg/Range",), "data": ("std_msgs/msg/Float32", "std_msgs/msg/Float64")}
 ODOM_TYPES = ("nav_msgs/msg/Odometry",)
@@ -264,7 +262,7 @@ def read_bag(bag_path, topics: Topics) -> tuple[Log, Truth | None]:
                 for t, msg in read(f"[vehicle{vehicle}] truth", vt.truth, TRUTH_TYPES):
                     p = msg.pose.pose if hasattr(msg.pose, "pose") else msg.pose
                     pose.append((t, p.position.x, p.position.y, _yaw(p.orientation)))
-                poses[vehicle] = np.asarray(pose)[np.argsort([row[0] for row in pose], kind="stable")]
+                poses[vehicle] = np.asarray(pose)
     finally:
         reader.close()
     if no_header:
@@ -275,15 +273,4 @@ def read_bag(bag_path, topics: Topics) -> tuple[Log, Truth | None]:
         check_log(log, bag)
     except LogError as err:
         raise BagError(str(err)) from None
-    return log, (_truth(poses, bag) if topics.has_truth else None)
-
-
-def _truth(poses: dict, bag: Path) -> Truth:
-    """Vehicle 1's pose in vehicle 2's frame at vehicle 2's truth times where both have truth."""
-    p1, p2 = poses[1], poses[2]
-    keep = (p2[:, 0] >= p1[0, 0]) & (p2[:, 0] <= p1[-1, 0])
-    if not np.any(keep):
-        raise BagError(f"{bag}: the two vehicles' truth topics do not overlap in time")
-    t = p2[keep, 0]
-    world = np.stack([interp_pose(t, p1[:, 0], p1[:, 1:]), interp_pose(t, p2[:, 0], p2[:, 1:])], axis=1)
-    return Truth(t, relative_pose(world))
+    return log, (Truth.from_records(poses[1], poses[2], bag) if topics.has_truth else None)

@@ -74,6 +74,19 @@ class Truth:
     t: np.ndarray
     x: np.ndarray
 
+    @staticmethod
+    def from_records(record1: np.ndarray, record2: np.ndarray, source="truth") -> "Truth":
+        """From two vehicles' motion-capture records (n, 4) of t, x, y, yaw: vehicle 1's pose in
+        vehicle 2's frame at vehicle 2's record times that vehicle 1's record covers."""
+        from .model import interp_pose, relative_pose
+
+        r1, r2 = (r[np.argsort(r[:, 0], kind="stable")] for r in (record1, record2))
+        t = r2[(r2[:, 0] >= r1[0, 0]) & (r2[:, 0] <= r1[-1, 0]), 0]
+        if not len(t):
+            raise LogError(f"{source}: the two vehicles' truth records do not overlap in time")
+        world = np.stack([interp_pose(t, r[:, 0], r[:, 1:]) for r in (r1, r2)], axis=-2)
+        return Truth(t, relative_pose(world))
+
     def covers(self, times) -> np.ndarray:
         """Which times lie inside the truth's span (outside it there is no truth to compare)."""
         times = np.asarray(times, dtype=float)

@@ -26,6 +26,16 @@ def interp_pose(t_to, t_from, x_from):
     return out
 
 
+def relative_pose(world):
+    """Vehicle 1's pose in vehicle 2's body frame from world poses (..., 2, 3)."""
+    dn = world[..., 0, 0] - world[..., 1, 0]
+    de = world[..., 0, 1] - world[..., 1, 1]
+    psi2 = world[..., 1, 2]
+    px = np.cos(psi2) * dn + np.sin(psi2) * de
+    py = -np.sin(psi2) * dn + np.cos(psi2) * de
+    return np.stack([px, py, wrap(world[..., 0, 2] - psi2)], axis=-1)
+
+
 def f(x, u):
     """Time derivative of the relative state (SPEC eq. 3)."""
     x = np.asarray(x, dtype=float)

@@ -15,7 +15,6 @@ import numpy as np
 
 from .log import HEADING, ODOM, RANGE, Log, LogError, Truth, check_log
 from .model import interp_pose, wrap
-from .sim import relative_pose
 
 ROBOTS = (1, 2, 3, 4, 5)
 
@@ -111,8 +110,8 @@ def read_mrclam(folder, pair: tuple[int, int], heading_sigma: float | None = Non
         raw = raw[np.argsort(raw[:, 0], kind="stable")]
         odom[vehicle] = binned_odometry(raw[:, 0], raw[:, 1], raw[:, 2], odom_rate)
     vicon = [_table(folder / f"Robot{robot}_Groundtruth.dat", 4) for robot in pair]
-    vicon = [g[np.argsort(g[:, 0], kind="stable")] for g in vicon]
-    truth = _relative_truth(*vicon)
+    vicon = [g[np.argsort(g[:, 0], kind="stable")] for g in vicon]  # sorted for the heading rows
+    truth = Truth.from_records(*vicon, source=folder)
 
     t, kind, vehicle, v, w, rng, psi = ([] for _ in range(7))
 
@@ -134,14 +133,6 @@ def read_mrclam(folder, pair: tuple[int, int], heading_sigma: float | None = Non
     log = Log.from_rows(*(np.concatenate(seq) for seq in (t, kind, vehicle, v, w, rng, psi)))
     check_log(log, folder)
     return log, truth
-
-
-def _relative_truth(vicon1: np.ndarray, vicon2: np.ndarray) -> Truth:
-    """Robot A's pose in robot B's frame at B's Vicon times inside both records."""
-    t = vicon2[:, 0]
-    t = t[(t >= vicon1[0, 0]) & (t <= vicon1[-1, 0])]
-    world = np.stack([interp_pose(t, g[:, 0], g[:, 1:]) for g in (vicon1, vicon2)], axis=-2)
-    return Truth(t, relative_pose(world))
 
 
 def range_errors(log: Log, truth: Truth) -> np.ndarray:

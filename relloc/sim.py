@@ -13,7 +13,7 @@ from dataclasses import dataclass, fields
 import numpy as np
 
 from .log import HEADING, ODOM, RANGE, Log, Truth
-from .model import wrap
+from .model import relative_pose, wrap
 
 KINDS = ("random", "circles")
 
@@ -90,16 +90,6 @@ def _profiles(cfg: SimConfig, rng):
     starts = [(0.0, cfg.separation, rng.uniform(-1, 1) * cfg.heading_spread),
               (0.0, 0.0, rng.uniform(-1, 1) * cfg.heading_spread)]
     return out, starts
-
-
-def relative_pose(world):
-    """Vehicle 1's pose in vehicle 2's body frame from world poses (..., 2, 3)."""
-    dn = world[..., 0, 0] - world[..., 1, 0]
-    de = world[..., 0, 1] - world[..., 1, 1]
-    psi2 = world[..., 1, 2]
-    px = np.cos(psi2) * dn + np.sin(psi2) * de
-    py = -np.sin(psi2) * dn + np.cos(psi2) * de
-    return np.stack([px, py, wrap(world[..., 0, 2] - psi2)], axis=-1)
 
 
 def simulate(cfg: SimConfig = SimConfig(), seed: int = 0) -> Simulation:
