@@ -187,6 +187,9 @@ class Problem:
         start = time.perf_counter()
         params = gtsam.LevenbergMarquardtParams()
         params.setMaxIterations(100)
+        # nested dissection: on long logs (MR.CLAM, 15 000 poses) COLAMD's ordering left LM at its
+        # 100-iteration limit, METIS's converged in 12 to a lower cost, 7 times faster
+        params.setOrderingType("METIS")
         optimizer = gtsam.LevenbergMarquardtOptimizer(self.graph, initial, params)
         try:
             values = optimizer.optimize()

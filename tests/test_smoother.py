@@ -170,7 +170,8 @@ def test_joint_marginals_equal_gtsams_marginals():
     settings = Settings(n_eta=36)
     problem = Problem(sim.log, settings)
     bank = run_mhekf(sim.log, settings)
-    values = problem.solve(bank.t, bank.x[:, bank.winner("nis")], covariance=False).values
+    # at a hypothesis's starting values: what is compared is the two computations, not an optimiser
+    values = problem.initial(bank.t, bank.x[:, bank.winner("nis")])
     ours, theirs = JointMarginals(problem.graph, values), gtsam.Marginals(problem.graph, values)
     for k in (0, 7, 150, len(problem.grid) - 1):
         for keys in ((X(k), Y(k)), (Y(k), X(k)), (Y(k),)):
