@@ -44,13 +44,14 @@ def _run(job):
 
 
 def table(rows: list[dict]) -> str:
-    out = ["| pair | ranges | filter pos / hdg RMSE | smoother pos / hdg RMSE | smoother median error | right basin | time |",
+    """One configuration's runs as the README's Markdown table."""
+    out = ["| pair | ranges | filter pos / hdg RMSE | smoother pos / hdg RMSE | smoother median error | right basin | time (filter + smoother) |",
            "|---|---|---|---|---|---|---|"]
     for r in rows:
         out.append(f"| {r['pair']} | {r['ranges']} | {r['filter_position_rmse']:.2f} m / "
                    f"{math.degrees(r['filter_heading_rmse']):.0f} deg | {r['smoother_position_rmse']:.2f} m / "
-                   f"{math.degrees(r['smoother_heading_rmse']):.0f} deg | {r['smoother_median_error']:.2f} m | "
-                   f"{'yes' if r['right_basin'] else 'no'}{' (ambiguous)' if r['ambiguous'] else ''} | {r['seconds']:.0f} s |")
+                   f"{math.degrees(r['smoother_heading_rmse']):.0f} deg | {r['smoother_median_position_error']:.2f} m | "
+                   f"{'yes' if r['right_basin'] else 'no'}{' (ambiguous)' if r['ambiguous'] else ''} | {r['seconds']:.0f} s ({r['split']['filter']:.0f} + {r['split']['smoother']:.0f}) |")
     med = np.median([r["smoother_position_rmse"] for r in rows])
     out.append(f"\nmedian smoother position RMSE {med:.2f} m (goal 0.5 m); right basin "
                f"{sum(r['right_basin'] for r in rows)} of {len(rows)}; median filter position RMSE "

@@ -70,3 +70,9 @@ def nees_band(runs: int, dim: int = 3, confidence: float = 0.95) -> tuple[float,
     tail = 0.5 * (1.0 - confidence)
     dof = runs * dim
     return chi2_quantile(tail, dof) / runs, chi2_quantile(1.0 - tail, dof) / runs
+
+
+def same_basin(a, b) -> bool:
+    """Two smoothed trajectories are the same optimum: never apart by more than one position sigma of b."""
+    sigma = np.sqrt(b.P[:, 0, 0] + b.P[:, 1, 1])
+    return bool(np.all(np.hypot(*(a.x[:, :2] - b.x[:, :2]).T) < sigma))

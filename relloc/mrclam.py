@@ -142,30 +142,28 @@ def range_errors(log: Log, truth: Truth) -> np.ndarray:
     return log.range[rows] - np.hypot(x[:, 0], x[:, 1])
 
 
-RIGHT_BASIN_M = 1.0  # median position error below this: the ranges are 1-7 m, a mirror image lies metres away
-
-
 def evaluate_pair(folder, pair, settings, heading_sigma=None, auto_noise=False) -> dict:
     """Import one pair, run relloc process on it, and measure filter and smoother against Vicon."""
     import time
 
-    from .metrics import errors, rmse
+    from .metrics import same_basin
     from .process import process
+    from .settings import Settings
+    from .smoother import Problem
 
     start = time.perf_counter()
     log, truth = read_mrclam(folder, pair, heading_sigma)
     result = process(log, settings, truth, auto_noise=auto_noise)
     seconds = time.perf_counter() - start
     row = {"pair": f"{pair[0]},{pair[1]}", "ranges": int(np.sum(log.kind == RANGE)), "seconds": seconds,
+           "split": dict(result.summary["seconds"]),
            "duration": float(log.t[-1] - log.t[0]), "ambiguous": result.choice.ambiguous}
-    best = result.choice.best
-    for name, (t, x) in (("filter", result.bank.estimate("chi")[:2]), ("smoother", (best.t, best.x))):
-        inside = truth.covers(t)
-        e = errors(t[inside], x[inside], truth)
-        row[f"{name}_position_rmse"], row[f"{name}_heading_rmse"] = rmse(e)
-        row[f"{name}_median_error"] = float(np.median(np.hypot(e[:, 0], e[:, 1])))
-    row["smoother_mean_nees"] = result.summary["smoother"]["accuracy"]["mean_nees"]
-    row["right_basin"] = row["smoother_median_error"] < RIGHT_BASIN_M
+    for name in ("filter", "smoother"):
+        row.update({f"{name}_{key}": value for key, value in result.summary[name]["accuracy"].items()})
+    # the right basin, as for the simulations: the optimum the smoother reaches started from the truth
+    used = Settings(**result.summary["settings"])  # as estimated, with auto_noise
+    truth_started = Problem(log, used).solve(truth.t, truth.x)
+    row["right_basin"] = same_basin(result.choice.best, truth_started)
     if auto_noise:
         row["auto_noise"] = result.summary["auto_noise"]["rounds"][-1]
     return row

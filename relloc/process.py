@@ -41,6 +41,7 @@ def _accuracy(t, x, P, truth: Truth) -> dict:
     e = errors(t, x, truth)
     pos, hdg = rmse(e)
     return {"position_rmse": pos, "heading_rmse": hdg, "final_position_error": float(np.hypot(*e[-1, :2])),
+            "median_position_error": float(np.median(np.hypot(e[:, 0], e[:, 1]))),
             "mean_nees": float(np.mean(nees(e, P)))}
 
 

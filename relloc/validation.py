@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .figures import run_case
-from .metrics import errors, nees, nees_band, position_error, rmse
+from .metrics import errors, nees, nees_band, position_error, rmse, same_basin
 from .mhekf import run_mhekf
 from .scenario import load_scenario
 
@@ -121,12 +121,6 @@ def main() -> int:
           f"filter {np.median(c('dropout_filter_position_rmse')):.2f} m "
           f"({np.median(c('dropout_filter_position_rmse') / c('filter_position_rmse')):.2f} x)")
     return 0
-
-
-def same_basin(a, b) -> bool:
-    """Two smoothed trajectories are the same optimum: never apart by more than one position sigma of b."""
-    sigma = np.sqrt(b.P[:, 0, 0] + b.P[:, 1, 1])
-    return bool(np.all(np.hypot(*(a.x[:, :2] - b.x[:, :2]).T) < sigma))
 
 
 def _smoother_run(args):
