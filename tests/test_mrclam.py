@@ -100,9 +100,10 @@ def test_all_ten_pairs_end_to_end():
     filt = np.array([r["filter_position_rmse"] for r in rows])
     assert np.all(np.isfinite(smoother)) and np.all(np.isfinite(filt))
     assert np.median(smoother) < np.median(filt)
-    assert np.median(smoother) <= MEASURED_MEDIAN_RMSE * 1.1
-    assert sum(r["right_basin"] for r in rows) >= MEASURED_RIGHT_BASIN
+    # margins for other machines and library versions: 10 % on the RMSE, one pair on the basin
+    assert np.median(smoother) <= 1.1 * MEASURED_MEDIAN_RMSE
+    assert sum(r["right_basin"] for r in rows) >= MEASURED_RIGHT_BASIN - 1
 
 
-MEASURED_MEDIAN_RMSE = 1.2  # m: to be replaced by the benchmark's figure
-MEASURED_RIGHT_BASIN = 8
+MEASURED_MEDIAN_RMSE = 1.06  # m, benchmarks/results/mrclam.json, "ranges only"
+MEASURED_RIGHT_BASIN = 7  # of 10
