@@ -132,9 +132,10 @@ def filter_vs_smoother(filt, smooth, truth, path, spans=(), title=None):
     with their bands when there is no truth), dropout `spans` (start, end) shaded grey.
     `filt` and `smooth` are (t, x, P) triples."""
     fig, axes = plt.subplots(3, 1, figsize=(8, 7.5), sharex=True)
+    t0 = float(smooth[0][0]) if abs(smooth[0][0]) > 1e5 else 0.0  # a real log's epoch clock: time since its start
     for ax in axes:
         for i, (start, end) in enumerate(spans):
-            ax.axvspan(start, end, color="tab:red", alpha=0.12, lw=0, label="dropout" if i == 0 else None)
+            ax.axvspan(start - t0, end - t0, color="tab:red", alpha=0.12, lw=0, label="dropout" if i == 0 else None)
     def error_or_estimate(t, x):
         """Errors, left blank where the truth does not reach; the estimate itself without truth."""
         if truth is None:
@@ -149,8 +150,8 @@ def filter_vs_smoother(filt, smooth, truth, path, spans=(), title=None):
         for k, ax in enumerate(axes):
             s = _scale(k)
             centre = np.zeros_like(y[:, k]) if truth is not None else y[:, k]
-            ax.fill_between(t, s(centre - sig[:, k]), s(centre + sig[:, k]), color=color, alpha=0.18, lw=0)
-            ax.plot(t, s(y[:, k]), color=color, lw=1.0, label=f"{name}" + (" error" if truth is not None else ""))
+            ax.fill_between(t - t0, s(centre - sig[:, k]), s(centre + sig[:, k]), color=color, alpha=0.18, lw=0)
+            ax.plot(t - t0, s(y[:, k]), color=color, lw=1.0, label=f"{name}" + (" error" if truth is not None else ""))
     for k, ax in enumerate(axes):
         label = STATE_LABELS[k]
         ax.set_ylabel(label.replace(" [", " error [") if truth is not None else label)
@@ -160,7 +161,7 @@ def filter_vs_smoother(filt, smooth, truth, path, spans=(), title=None):
             ax.set_ylim(-lim, lim)
     axes[0].legend(fontsize=8, loc="upper right")
     axes[0].set_title(title or ("Filter and smoother" + (" errors" if truth is not None else "") + ", shaded: 3 sigma"))
-    axes[-1].set_xlabel("t [s]")
+    axes[-1].set_xlabel(f"t - {t0:.3f} [s]" if t0 else "t [s]")
     _save(fig, path)
 
 
@@ -173,7 +174,7 @@ def relative_paths(filt, smooth, truth, path):
     ax.plot(smooth[1][:, 1], smooth[1][:, 0], color="tab:blue", lw=1, label="smoother")
     ax.plot(0, 0, "ks", label="vehicle 2")
     ax.set_aspect("equal", adjustable="datalim")
-    ax.set_xlabel("py (right) [m]")
+    ax.set_xlabel("py [m] (right in NED frames, left in ROS ones)")
     ax.set_ylabel("px (forward) [m]")
     ax.set_title("Vehicle 1 in vehicle 2's frame")
     ax.legend(fontsize=8)
