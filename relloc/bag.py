@@ -31,7 +31,6 @@ frames as recorded; relloc's vehicle frame is ROS's x forward, y left, yaw from 
 from __future__ import annotations
 
 import math
-import tomllib
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -39,6 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from .log import HEADING, ODOM, RANGE, Log, LogError, Truth, check_log
+from .scenario import read_toml
 
 RANGE_TYPES = {"range": ("sensor_msgs/msg/Range",), "data": ("std_msgs/msg/Float32", "std_msgs/msg/Float64")}
 ODOM_TYPES = ("nav_msgs/msg/Odometry",)
@@ -105,14 +105,7 @@ def _section(data: dict, name: str, path) -> dict:
 def load_topics(path) -> Topics:
     """Read a topics file strictly: unknown or missing keys and wrong types raise BagError."""
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise BagError(f"{path}: no such topics file") from None
-    except (OSError, UnicodeDecodeError) as err:
-        raise BagError(f"{path}: cannot read: {err}") from None
-    except tomllib.TOMLDecodeError as err:
-        raise BagError(f"{path}: not valid TOML: {err}") from None
+    data = read_toml(path, BagError, "topics")
     unknown = sorted(set(data) - set(SCHEMA))
     if unknown:
         raise BagError(f"{path}: unknown key(s) {', '.join(unknown)}; known: {', '.join(sorted(SCHEMA))}")
