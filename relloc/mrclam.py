@@ -1,14 +1,15 @@
 """MR.CLAM (UTIAS multi-robot dataset) into a contract log: robot A is vehicle 1, robot B vehicle 2.
 
 Ranges are the camera's robot-to-robot detections in both robots' measurement files (bearing
-ignored); odometry is the commanded velocity, averaged over bins of 1/odom_rate seconds (the
-integral kept, a bin without a message left empty so dropouts stay dropouts); times stay on the
-dataset's Unix-epoch clock. Truth is robot A's Vicon pose in robot B's frame.
+ignored); odometry is the commanded velocity, thinned to one message per 1/odom_rate seconds
+(each kept message carrying the mean until the next, so the integral is kept; a bin without a
+message stays empty, so dropouts stay dropouts); times stay on the dataset's Unix-epoch clock. Truth is robot A's Vicon pose in robot B's frame.
 """
 
 from __future__ import annotations
 
 import math
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -101,7 +102,9 @@ def read_mrclam(folder, pair: tuple[int, int], heading_sigma: float | None = Non
         if robot not in codes:
             raise LogError(f"{folder / 'Barcodes.dat'}: no barcode for robot {robot}")
     ranges = np.concatenate([_ranges(folder, a, b, codes), _ranges(folder, b, a, codes)])
-    ranges = ranges[ranges[:, 1] > 0]
+    if np.any(ranges[:, 1] <= 0):
+        warnings.warn(f"{folder}: dropped {int(np.sum(ranges[:, 1] <= 0))} range(s) <= 0", stacklevel=2)
+        ranges = ranges[ranges[:, 1] > 0]
     if not len(ranges):
         raise LogError(f"{folder}: robots {a} and {b} never see each other")
     odom = {}
