@@ -151,8 +151,6 @@ def evaluate_pair(folder, pair, settings, heading_sigma=None, auto_noise=False) 
 
     from .metrics import same_basin
     from .process import process
-    from .settings import Settings
-    from .smoother import Problem
 
     start = time.perf_counter()
     log, truth = read_mrclam(folder, pair, heading_sigma)
@@ -164,8 +162,7 @@ def evaluate_pair(folder, pair, settings, heading_sigma=None, auto_noise=False) 
     for name in ("filter", "smoother"):
         row.update({f"{name}_{key}": value for key, value in result.summary[name]["accuracy"].items()})
     # the right basin, as for the simulations: the optimum the smoother reaches started from the truth
-    used = Settings(**result.summary["settings"])  # as estimated, with auto_noise
-    truth_started = Problem(log, used).solve(truth.t, truth.x)
+    truth_started = result.problem.solve(truth.t, truth.x)
     row["right_basin"] = same_basin(result.choice.best, truth_started)
     if auto_noise:
         row["auto_noise"] = result.summary["auto_noise"]["rounds"][-1]

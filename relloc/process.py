@@ -14,7 +14,7 @@ from .log import Log, Truth, atomic_write, write_tum
 from .metrics import errors, nees, rmse
 from .mhekf import BankResult, run_mhekf
 from .settings import Settings
-from .smoother import Choice, choose
+from .smoother import Choice, Problem, choose
 
 
 @dataclass(frozen=True)
@@ -23,6 +23,7 @@ class Processed:
     choice: Choice
     summary: dict
     spans: np.ndarray  # (n, 2) dropouts found in the log: gaps in the ranges or in vehicle 1's odometry
+    problem: Problem  # the smoother's graph, with the settings used (as estimated, with auto_noise)
 
 
 def dropout_spans(log: Log, min_seconds: float = 1.0) -> np.ndarray:
@@ -58,7 +59,8 @@ def process(log: Log, settings: Settings = Settings(), truth: Truth | None = Non
     start = time.perf_counter()
     bank = run_mhekf(log, settings)
     filtered = time.perf_counter()
-    choice = choose(log, bank, settings)
+    problem = Problem(log, settings)
+    choice = choose(log, bank, settings, problem)
     smoothed = time.perf_counter()
     k = bank.winner("chi")
     summary = {
@@ -83,7 +85,7 @@ def process(log: Log, settings: Settings = Settings(), truth: Truth | None = Non
     if truth is not None:
         summary["filter"]["accuracy"] = _accuracy(*bank.estimate("chi"), truth)
         summary["smoother"]["accuracy"] = _accuracy(choice.best.t, choice.best.x, choice.best.P, truth)
-    return Processed(bank, choice, summary, spans)
+    return Processed(bank, choice, summary, spans, problem)
 
 
 def write_outputs(result: Processed, out, truth: Truth | None = None) -> list[Path]:
