@@ -19,7 +19,7 @@ def _first_range(log: Log) -> int:
     return int(np.argmax(log.kind == RANGE))
 
 
-def lose_ranges(log: Log, rate: float, seed: int) -> Log:
+def lose_ranges(log: Log, rate: float, seed) -> Log:
     """Each range but the first lost independently with probability `rate`."""
     if not 0.0 <= rate < 1.0:
         raise ValueError(f"range loss rate must be in [0, 1), got {rate}")
@@ -29,7 +29,18 @@ def lose_ranges(log: Log, rate: float, seed: int) -> Log:
     return log.select(~lost)
 
 
-def burst_spans(log: Log, count: int, length: float, seed: int) -> np.ndarray:
+def lose_odometry(log: Log, rate: float, seed, vehicle: int = 1) -> Log:
+    """Each odometry message of `vehicle` but its first lost independently with probability `rate`."""
+    if not 0.0 <= rate < 1.0:
+        raise ValueError(f"odometry loss rate must be in [0, 1), got {rate}")
+    rng = np.random.default_rng(seed)
+    mine = (log.kind == ODOM) & (log.vehicle == vehicle)
+    lost = mine & (rng.random(len(log)) < rate)
+    lost[int(np.argmax(mine))] = False
+    return log.select(~lost)
+
+
+def burst_spans(log: Log, count: int, length: float, seed) -> np.ndarray:
     """`count` non-overlapping spans (start, end) of `length` seconds after the first range."""
     t0, t1 = float(log.t[_first_range(log)]), float(log.t[-1])
     room = (t1 - t0) - count * length

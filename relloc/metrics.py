@@ -9,6 +9,8 @@ import numpy as np
 from .log import Truth
 from .model import wrap
 
+BASIN_M = 5.0  # a filter run "ends in the right basin" when its final position error is within this
+
 
 def errors(t, x, truth: Truth) -> np.ndarray:
     """Estimate minus truth at times t, heading wrapped: (T, 3)."""

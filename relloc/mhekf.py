@@ -50,8 +50,9 @@ class BankResult:
     def n(self) -> int:
         return self.x0.shape[0]
 
-    def winner(self, rule: str = "chi") -> int:
-        """Index of the best hypothesis at the end: highest chi-count (ties: likelihood), or likelihood."""
+    def ranking(self, rule: str = "chi") -> list[int]:
+        """Hypotheses best first, diverged ones left out (unless all diverged): by chi-count
+        (ties: likelihood), or by likelihood."""
         if rule not in RULES:
             raise ValueError(f"unknown selection rule {rule!r} (one of {', '.join(RULES)})")
         alive = ~self.diverged if np.any(~self.diverged) else np.ones(self.n, bool)
@@ -60,7 +61,11 @@ class BankResult:
             order = np.lexsort((-ll, -chi))  # primary: chi descending, then loglik descending
         else:
             order = np.argsort(-ll, kind="stable")
-        return int(next(i for i in order if alive[i]))
+        return [int(i) for i in order if alive[i]]
+
+    def winner(self, rule: str = "chi") -> int:
+        """Index of the best hypothesis at the end by `rule` (see ranking)."""
+        return self.ranking(rule)[0]
 
     def estimate(self, rule: str = "chi"):
         """(t, x (T,3), P (T,3,3)) of the winning hypothesis."""

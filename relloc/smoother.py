@@ -263,8 +263,10 @@ def smooth(log: Log, bank: BankResult, settings: Settings = Settings(), hypothes
     return Problem(log, settings).solve(bank.t, bank.x[:, k], k)
 
 
-def choose(log: Log, bank: BankResult, settings: Settings = Settings(), problem: Problem | None = None) -> Choice:
-    """Smooth the top settings.top_k hypotheses by chi-count and keep the one of least cost.
+def choose(log: Log, bank: BankResult, settings: Settings = Settings(), problem: Problem | None = None,
+           rule: str = "chi") -> Choice:
+    """Smooth the top settings.top_k hypotheses by `rule` (chi-count or likelihood) and keep the
+    one of least cost.
 
     Only the best gets covariances. A candidate whose graph cannot be solved from its start is
     left out (Choice.failed).
@@ -272,8 +274,7 @@ def choose(log: Log, bank: BankResult, settings: Settings = Settings(), problem:
     costs less than settings.ambiguity_cost more than the best, or the best is undetermined.
     """
     problem = problem or Problem(log, settings)
-    alive = ~bank.diverged if np.any(~bank.diverged) else np.ones(bank.n, bool)
-    order = [int(i) for i in np.lexsort((-bank.loglik[-1], -bank.chi[-1])) if alive[i]][: settings.top_k]
+    order = bank.ranking(rule)[: settings.top_k]
     candidates, failed = [], []
     for i in order:
         try:

@@ -12,11 +12,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from .figures import run_case
-from .metrics import errors, nees, nees_band, position_error, rmse, same_basin
+from .metrics import BASIN_M, errors, nees, nees_band, position_error, rmse, same_basin
 from .mhekf import run_mhekf
 from .scenario import load_scenario
-
-BASIN_M = 5.0  # a run "ends in the right basin" when its final position error is within this
+from .sim import simulate
 
 
 def _mhekf_run(args):
@@ -128,27 +127,19 @@ def _smoother_run(args):
     lost plus three 10 s bursts of lost ranges and vehicle-1 odometry). The right basin is the optimum
     that the smoother reaches when it is started from the truth."""
     from . import dropouts
-    from .smoother import Problem, choose
+    from .experiment import evaluate
+    from .smoother import choose
 
     seed, changes = args
     scenario = load_scenario("paper-mhekf").with_settings(**changes)
     s = scenario.settings
-    sim, bank = run_case(scenario, seed)
-    problem = Problem(sim.log, s)
-    choice = choose(sim.log, bank, s, problem)
+    sim = simulate(scenario.sim, seed)
+    ev = evaluate(sim, sim.log, s)
+    bank = ev.bank
     k = bank.winner("chi")
-    from_chi = next((c for c in choice.candidates if c.hypothesis == k), None) or problem.solve(bank.t, bank.x[:, k], k)
-    truth_seeded = problem.solve(sim.truth.t, sim.truth.x)
-    best = choice.best
-    row = {"right_basin_chi": same_basin(from_chi, truth_seeded), "right_basin_graph": same_basin(best, truth_seeded),
-           "ambiguous": choice.ambiguous, "filter_final_error": float(position_error(bank.t[-1:], bank.x[-1:, k], sim.truth)[0])}
-    for name, t, x, P in (("smoother", best.t, best.x, best.P), ("filter", *bank.estimate("chi"))):
-        e = errors(t, x, sim.truth)
-        row[f"{name}_position_rmse"], row[f"{name}_heading_rmse"] = rmse(e)
-        row[f"{name}_nees"] = float(np.mean(nees(e, P)))
-    crb = problem.bound(sim.t, sim.world)
-    row["bound_position_rms"] = float(np.sqrt(np.mean(crb[:, 0, 0] + crb[:, 1, 1])))
-    row["bound_heading_rms"] = float(np.sqrt(np.mean(crb[:, 2, 2])))
+    from_chi = next((c for c in ev.choice.candidates if c.hypothesis == k), None) or ev.problem.solve(bank.t, bank.x[:, k], k)
+    row = {**ev.metrics, "right_basin_chi": same_basin(from_chi, ev.truth_seeded),
+           "right_basin_graph": bool(ev.metrics["smoother_right_basin"])}
     log = dropouts.paper_dropouts(sim.log, seed)
     bank_d = run_mhekf(log, s)
     best_d = choose(log, bank_d, s).best

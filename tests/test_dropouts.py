@@ -103,3 +103,17 @@ def test_as_received_on_a_small_example():
     assert drop.range.tolist() == [10, 12, 13]
     with pytest.raises(ValueError):
         D.as_received(log, "wait")
+
+
+def test_odometry_loss_is_seeded_and_touches_only_that_vehicle():
+    log = simulate(seed=0).log
+    out = D.lose_odometry(log, 0.3, [5, 2], vehicle=1)
+    assert np.array_equal(out.t, D.lose_odometry(log, 0.3, [5, 2], vehicle=1).t)
+    mine = lambda lg: (lg.kind == ODOM) & (lg.vehicle == 1)  # noqa: E731
+    kept = np.count_nonzero(mine(out)) / np.count_nonzero(mine(log))
+    assert 0.65 < kept < 0.75
+    assert out.t[np.argmax(mine(out))] == log.t[np.argmax(mine(log))]  # the first message stays
+    assert np.count_nonzero(out.kind == RANGE) == np.count_nonzero(log.kind == RANGE)
+    assert np.count_nonzero((out.kind == ODOM) & (out.vehicle == 2)) == np.count_nonzero((log.kind == ODOM) & (log.vehicle == 2))
+    with pytest.raises(ValueError):
+        D.lose_odometry(log, 1.0, 0)

@@ -1,0 +1,109 @@
+"""One simulated experiment: simulate, drop messages, filter, smooth, and score both against the truth.
+
+The unit of work of a sweep (relloc.sweep) and of the smoother study (relloc.validation). A run
+depends only on its inputs and seed, so it gives the same numbers in any process and any order.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from . import dropouts
+from .log import RANGE, Log
+from .metrics import BASIN_M, errors, nees, rmse, same_basin
+from .mhekf import BankResult, run_mhekf
+from .settings import Settings
+from .sim import SimConfig, Simulation, simulate
+from .smoother import Choice, Problem, SmoothResult, choose
+
+METRICS = ("ranges", "hypotheses",
+           "filter_hypothesis", "filter_position_rmse", "filter_heading_rmse", "filter_final_error", "filter_nees",
+           "filter_right_basin",
+           "smoother_hypothesis", "smoother_position_rmse", "smoother_heading_rmse", "smoother_final_error",
+           "smoother_nees", "smoother_right_basin", "ambiguous",
+           "bound_position_rms", "bound_heading_rms")
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    metrics: dict  # METRICS
+    bank: BankResult
+    choice: Choice
+    problem: Problem
+    truth_seeded: SmoothResult  # the smoother started from the truth: the right basin's optimum
+
+
+def evaluate(sim: Simulation, log: Log, settings: Settings, rule: str = "chi") -> Evaluation:
+    """Filter and smoother on `log` (sim's log, perhaps with dropouts), scored against sim's truth.
+
+    Right basin: the filter's final position error is within BASIN_M; the smoother's answer is the
+    optimum its graph reaches when started from the truth (metrics.same_basin). The bound is the
+    Cramer-Rao bound of the log as given (so it counts the dropped messages)."""
+    bank = run_mhekf(log, settings)
+    problem = Problem(log, settings)
+    choice = choose(log, bank, settings, problem, rule)
+    best = choice.best
+    truth_seeded = problem.solve(sim.truth.t, sim.truth.x)
+    row = {"ranges": int(np.count_nonzero(log.kind == RANGE)), "hypotheses": bank.n,
+           "filter_hypothesis": bank.winner(rule), "smoother_hypothesis": best.hypothesis}
+    for name, (t, x, P) in (("filter", bank.estimate(rule)), ("smoother", (best.t, best.x, best.P))):
+        e = errors(t, x, sim.truth)
+        row[f"{name}_position_rmse"], row[f"{name}_heading_rmse"] = rmse(e)
+        row[f"{name}_final_error"] = float(np.hypot(*e[-1, :2]))
+        row[f"{name}_nees"] = float(np.mean(nees(e, P)))
+    row["filter_right_basin"] = int(row["filter_final_error"] <= BASIN_M)
+    row["smoother_right_basin"] = int(same_basin(best, truth_seeded))
+    row["ambiguous"] = int(choice.ambiguous)
+    crb = problem.bound(sim.t, sim.world)
+    row["bound_position_rms"] = float(np.sqrt(np.mean(crb[:, 0, 0] + crb[:, 1, 1])))
+    row["bound_heading_rms"] = float(np.sqrt(np.mean(crb[:, 2, 2])))
+    return Evaluation(row, bank, choice, problem, truth_seeded)
+
+
+@dataclass(frozen=True)
+class Params:
+    """What a sweep varies between runs (besides the seed); defaults are the base case's."""
+
+    range_loss: float = 0.0  # share of ranges lost at random
+    odom1_loss: float = 0.0  # share of vehicle 1's odometry messages lost at random
+    burst_count: int = 0  # bursts of total loss
+    burst_length: float = 0.0  # each burst's length [s]
+    burst_target: str = "both"  # what a burst loses: ranges, odom1 or both
+    outlier_share: float | None = None  # share of non-line-of-sight ranges (None: the base's)
+    n_eta: int | None = None  # bearing hypotheses (None: the base's)
+    rule: str = "chi"  # selection rule of the filter's answer and the smoother's candidates
+
+
+def drop(log: Log, p: Params, seed: int) -> Log:
+    """The dropouts of `p`, each from its own stream of the run's seed."""
+    if p.range_loss:
+        log = dropouts.lose_ranges(log, p.range_loss, [seed, 1])
+    if p.odom1_loss:
+        log = dropouts.lose_odometry(log, p.odom1_loss, [seed, 2], vehicle=1)
+    if p.burst_count and p.burst_length:
+        log = dropouts.lose_bursts(log, dropouts.burst_spans(log, p.burst_count, p.burst_length, [seed, 3]),
+                                   p.burst_target)
+    return log
+
+
+def run(sim_config: SimConfig, settings: Settings, p: Params, seed: int) -> dict:
+    """One run: {"status": "ok" or "failed", "error", "metrics" (METRICS), "seconds"}.
+
+    A run that raises is recorded as failed with its error, so that one bad seed does not stop a
+    sweep of thousands; its metrics are NaN."""
+    start = time.perf_counter()
+    try:
+        if p.outlier_share is not None:
+            sim_config = replace(sim_config, outlier_share=p.outlier_share)
+        if p.n_eta is not None:
+            settings = settings.replace(n_eta=p.n_eta)
+        sim = simulate(sim_config, seed)
+        metrics = evaluate(sim, drop(sim.log, p, seed), settings, p.rule).metrics
+        status, error = "ok", ""
+    except Exception as err:  # noqa: BLE001 - recorded, counted and shown by the sweep
+        metrics, status, error = {k: float("nan") for k in METRICS}, "failed", f"{type(err).__name__}: {err}"
+    return {"status": status, "error": error, "metrics": metrics, "seconds": time.perf_counter() - start}
+
