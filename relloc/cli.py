@@ -167,6 +167,36 @@ def cmd_figures(args) -> int:
     return 0
 
 
+def cmd_sweep(args) -> int:
+    from .store import Store
+    from .sweep import load_sweep, run_sweep
+
+    sweep = load_sweep(args.scenario, args.seeds)  # a bad file stops here, before the store is touched
+    if args.workers is not None and args.workers < 1:
+        raise ValueError(f"--workers must be at least 1, got {args.workers}")
+    total = len(sweep.runs())
+    axes = ", ".join(f"{k} ({len(v)})" for k, v in sweep.axes.items()) or "no axes"
+    print(f"{sweep.scenario.name}: {total} runs ({axes}; seeds {sweep.seeds.start}:{sweep.seeds.stop}), "
+          f"store {args.out}")
+    with Store(args.out) as store:
+        outcome = run_sweep(sweep, store, args.workers, args.scheduler, progress=None if args.progress else False)
+    print(f"{outcome.done} runs done in {outcome.seconds:.1f} s ({outcome.failed} failed), "
+          f"{outcome.skipped} already in the store; next: relloc report {args.out} --out DIR")
+    if outcome.failed:
+        print(f"relloc: warning: {outcome.failed} runs failed; the first: {outcome.first_error}", file=sys.stderr)
+    return 0
+
+
+def cmd_report(args) -> int:
+    from .report import report
+    from .store import Store
+
+    with Store(args.results, create=False) as store:
+        written = report(store, args.out)
+    print(f"wrote {', '.join(p.name for p in written)} to {Path(args.out).resolve()}/")
+    return 0
+
+
 def _estimator_parser(sub, name: str, help_text: str) -> argparse.ArgumentParser:
     """A command that estimates from a log: the log, the output folder, truth and settings."""
     p = sub.add_parser(name, help=help_text)
@@ -224,6 +254,20 @@ def parser() -> argparse.ArgumentParser:
         q.add_argument("--out", required=True, metavar="LOG.csv", help="the contract log to write")
         q.add_argument("--truth", metavar="TRUTH.csv", help="also write vehicle 1's true pose in vehicle 2's frame")
     imp.set_defaults(func=cmd_import)
+
+    w = sub.add_parser("sweep", help="run a sweep file's experiments into a result store (resumable)")
+    w.add_argument("scenario", help="a sweep file, or the name of one in scenarios/ (e.g. dropout-rate)")
+    w.add_argument("--out", required=True, metavar="RESULTS.sqlite", help="the result store (created, or resumed)")
+    w.add_argument("--seeds", metavar="A:B", help="seeds A to B-1 (default: the file's)")
+    w.add_argument("--workers", type=int, help="local worker processes (default: all cores)")
+    w.add_argument("--scheduler", metavar="ADDRESS", help="a Dask scheduler (tcp://host:8786) to run on instead")
+    w.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar")
+    w.set_defaults(func=cmd_sweep)
+
+    rp = sub.add_parser("report", help="a result store as DIR/runs.csv, DIR/summary.md and plots")
+    rp.add_argument("results", metavar="RESULTS.sqlite")
+    rp.add_argument("--out", required=True, help="output folder")
+    rp.set_defaults(func=cmd_report)
 
     d = sub.add_parser("demo", help="simulate the paper's MHEKF case, filter it, print and plot the result")
     d.add_argument("--out", default="relloc-demo", help="output folder (default: relloc-demo)")

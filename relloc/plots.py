@@ -179,3 +179,31 @@ def relative_paths(filt, smooth, truth, path):
     ax.set_title("Vehicle 1 in vehicle 2's frame")
     ax.legend(fontsize=8)
     _save(fig, path)
+
+
+def sweep_axis(series: dict, axis: str, title: str, path):
+    """A sweep along one axis: median position RMSE of filter and smoother and the bound (90th
+    percentiles dashed), and each estimator's success rate; one colour per series."""
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(11, 4.2))
+    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    many = len(series) > 1
+    for i, (label, (xs, st)) in enumerate(series.items()):
+        tag = f" ({label})" if many and label else ""
+        for j, (name, style) in enumerate((("filter", "o-"), ("smoother", "s-"))):
+            c = colours[(2 * i + j) % len(colours)]
+            ax.plot(xs, [s[f"{name}_position_rmse_median"] for s in st], style, color=c, label=f"{name}, median{tag}")
+            ax.plot(xs, [s[f"{name}_position_rmse_p90"] for s in st], "--", color=c, lw=0.8)
+            bx.plot(xs, [100 * s[f"{name}_right_basin"] for s in st], style, color=c, label=f"{name}{tag}")
+        ax.plot(xs, [s["bound_position_rms_median"] for s in st], "k:", label=f"Cramer-Rao bound{tag}" if i == 0 or many else None)
+    ax.set_yscale("log")
+    ax.set_xlabel(axis)
+    ax.set_ylabel("position RMSE [m] (dashed: 90th percentile)")
+    ax.legend(fontsize=7)
+    ax.grid(True, which="both", alpha=0.3)
+    bx.set_xlabel(axis)
+    bx.set_ylabel("runs in the right basin [%]")
+    bx.set_ylim(-3, 103)
+    bx.legend(fontsize=7)
+    bx.grid(True, alpha=0.3)
+    fig.suptitle(title)
+    _save(fig, path)

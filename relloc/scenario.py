@@ -79,14 +79,26 @@ def read_toml(path: Path, error: type[Exception], what: str) -> dict:
 
 
 def load_scenario(path) -> Scenario:
-    """Read a scenario file strictly; a name without a path is looked up in scenarios/."""
+    """Read a scenario file strictly; a name without a path is looked up in scenarios/. A sweep
+    file's [sweep] table (relloc.sweep) is left to the sweep: here it is the base case."""
+    path = find_scenario(path)
+    return parse_scenario(read_toml(path, ScenarioError, "scenario"), path, extra=("sweep",))
+
+
+def find_scenario(path) -> Path:
+    """A scenario file's path; a name without a path is looked up in scenarios/."""
     path = Path(path)
     if not path.exists() and not path.suffix and (SCENARIO_DIR / f"{path}.toml").exists():
-        path = SCENARIO_DIR / f"{path}.toml"
-    data = read_toml(path, ScenarioError, "scenario")
-    unknown = sorted(set(data) - TOP_KEYS)
+        return SCENARIO_DIR / f"{path}.toml"
+    return path
+
+
+def parse_scenario(data: dict, path, extra: tuple[str, ...] = ()) -> Scenario:
+    """A scenario from a TOML file's tables; `extra` top-level keys are the caller's to read."""
+    known = TOP_KEYS | set(extra)
+    unknown = sorted(set(data) - known)
     if unknown:
-        raise ScenarioError(f"{path}: unknown key(s) {', '.join(unknown)}; known: {', '.join(sorted(TOP_KEYS))}")
+        raise ScenarioError(f"{path}: unknown key(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
     for key in ("name", "estimator"):
         if key not in data:
             raise ScenarioError(f"{path}: missing key {key!r}")

@@ -1,0 +1,228 @@
+"""Sweep files (a scenario with a [sweep] table) and running their experiments into a result store.
+
+A sweep file is a scenario file (scenarios/) whose [sweep] table sets the experiment's Params:
+a value is fixed for every run, a list of values is an axis, and `seeds = "A:B"` gives the seeds
+A..B-1. Every combination of the axes' values is run for every seed (relloc.experiment.run).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import itertools
+import json
+import os
+import time
+import typing
+from dataclasses import asdict, dataclass, fields, replace
+from pathlib import Path
+
+from .dropouts import TARGETS
+from .experiment import Params, run
+from .mhekf import RULES
+from .scenario import Scenario, ScenarioError, find_scenario, parse_scenario, read_toml
+from .store import Store
+
+RESULTS_VERSION = 1  # part of the scenario hash: bump when a run's metrics change meaning
+PARAM_NAMES = tuple(f.name for f in fields(Params))
+CHOICES = {"burst_target": TARGETS, "rule": RULES}
+RATES = {"range_loss": (0.0, 1.0, False), "odom1_loss": (0.0, 1.0, False), "outlier_share": (0.0, 1.0, True)}
+OVERRIDES = {"outlier_share": "simulation", "n_eta": "estimator"}  # set here or there, not both
+
+
+@dataclass(frozen=True)
+class Sweep:
+    scenario: Scenario
+    fixed: Params  # every parameter's value where it has no axis (the base case's where unset)
+    axes: dict  # parameter -> tuple of values, in the file's order
+    seeds: range
+
+    @property
+    def key(self) -> str:
+        """The base case's content hash: the same case gives the same key whatever the file says besides."""
+        base = {"simulation": asdict(self.scenario.sim), "estimator": asdict(self.scenario.settings),
+                "version": RESULTS_VERSION}
+        return hashlib.sha256(json.dumps(base, sort_keys=True).encode()).hexdigest()[:16]
+
+    def runs(self) -> list[tuple[Params, int]]:
+        names = list(self.axes)
+        return [(replace(self.fixed, **dict(zip(names, values))), seed)
+                for values in itertools.product(*self.axes.values()) for seed in self.seeds]
+
+    def definition(self) -> dict:
+        return {"name": self.scenario.name, "description": self.scenario.description,
+                "simulation": asdict(self.scenario.sim), "estimator": asdict(self.scenario.settings),
+                "fixed": asdict(self.fixed), "axes": {k: list(v) for k, v in self.axes.items()},
+                "seeds": [self.seeds.start, self.seeds.stop]}
+
+
+def params_key(p: Params) -> str:
+    return json.dumps(asdict(p), sort_keys=True)
+
+
+def parse_seeds(text, where: str) -> range:
+    """'A:B' -> range(A, B), 0 <= A < B."""
+    try:
+        a, b = (int(x) for x in str(text).split(":"))
+    except ValueError:
+        raise ScenarioError(f"{where}: seeds must be 'A:B' (seeds A to B-1), got {text!r}") from None
+    if not 0 <= a < b:
+        raise ScenarioError(f"{where}: seeds 'A:B' need 0 <= A < B, got {text!r}")
+    return range(a, b)
+
+
+def _value(name: str, value, where: str):
+    """One parameter value, type-checked and range-checked."""
+    hint = typing.get_type_hints(Params)[name]
+    wanted = tuple(t for t in typing.get_args(hint) if t is not type(None)) or (hint,)
+    number = isinstance(value, (int, float)) and not isinstance(value, bool)
+    if wanted[0] is str:
+        if value not in CHOICES[name]:
+            raise ScenarioError(f"{where} must be one of {', '.join(CHOICES[name])}, got {value!r}")
+        return value
+    if wanted[0] is int:
+        low = 1 if name == "n_eta" else 0
+        if not (number and isinstance(value, int)) or value < low:
+            raise ScenarioError(f"{where} must be a whole number >= {low}, got {value!r}")
+        return value
+    if not number:
+        raise ScenarioError(f"{where} must be a number, got {value!r}")
+    value = float(value)
+    lo, hi, closed = RATES.get(name, (0.0, float("inf"), False))
+    if not (lo <= value <= hi if closed else lo <= value < hi):
+        raise ScenarioError(f"{where} must be in [{lo:g}, {hi:g}{']' if closed else ')'}, got {value!r}")
+    return value
+
+
+def parse_sweep(data: dict, path, seeds: str | None = None) -> Sweep:
+    """A Sweep from a sweep file's TOML tables; `seeds` ('A:B') overrides the file's."""
+    scenario = parse_scenario(data, path, extra=("sweep",))
+    if scenario.sim is None:
+        raise ScenarioError(f"{path}: a sweep needs a [simulation] table")
+    table = data.get("sweep")
+    if not isinstance(table, dict) or not table:
+        raise ScenarioError(f"{path}: a sweep needs a [sweep] table with at least one axis or seeds")
+    unknown = sorted(set(table) - set(PARAM_NAMES) - {"seeds"})
+    if unknown:
+        raise ScenarioError(f"{path}: [sweep] unknown key(s) {', '.join(unknown)}; "
+                            f"known: seeds, {', '.join(PARAM_NAMES)}")
+    fixed = {"outlier_share": scenario.sim.outlier_share, "n_eta": scenario.settings.n_eta}
+    axes = {}
+    for name, value in table.items():
+        if name == "seeds":
+            continue
+        where = f"{path}: [sweep] {name}"
+        section = OVERRIDES.get(name)
+        if section and name in data.get(section, {}):
+            raise ScenarioError(f"{where}: also set in [{section}]; set it in one place")
+        if isinstance(value, list):
+            if not value:
+                raise ScenarioError(f"{where} is an empty axis: give at least one value")
+            values = tuple(_value(name, v, f"{where}[{i}]") for i, v in enumerate(value))
+            if len(set(values)) < len(values):
+                raise ScenarioError(f"{where} repeats a value: {list(value)}")
+            axes[name] = values
+        else:
+            fixed[name] = _value(name, value, where)
+    sweep = Sweep(scenario, Params(**fixed), axes, parse_seeds(seeds or table.get("seeds", "0:10"),
+                                                                  "--seeds" if seeds else f"{path}: [sweep] seeds"))
+    for p, _ in sweep.runs()[:: len(sweep.seeds)]:
+        if p.burst_count and p.burst_count * p.burst_length >= scenario.sim.duration:
+            raise ScenarioError(f"{path}: [sweep] {p.burst_count} bursts of {p.burst_length:g} s do not fit "
+                                f"in the {scenario.sim.duration:g} s simulation")
+    return sweep
+
+
+def load_sweep(path, seeds: str | None = None) -> Sweep:
+    """Read a sweep file strictly; a name without a path is looked up in scenarios/."""
+    path = find_scenario(path)
+    return parse_sweep(read_toml(path, ScenarioError, "sweep"), path, seeds)
+
+
+@dataclass(frozen=True)
+class Outcome:
+    done: int  # runs done now
+    skipped: int  # runs already in the store
+    failed: int  # of those done now, runs that raised (stored with their error)
+    first_error: str
+    seconds: float
+
+
+def default_workers() -> int:
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
+def _serial(jobs):
+    for i, job in enumerate(jobs):
+        yield i, run(*job)
+
+
+def _pool(jobs, workers: int):
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"))
+    try:
+        futures = {pool.submit(run, *job): i for i, job in enumerate(jobs)}
+        for future in as_completed(futures):
+            yield futures[future], future.result()
+    finally:
+        pool.shutdown(wait=False, cancel_futures=True)
+
+
+def _dask(jobs, address: str):
+    try:
+        from distributed import Client, as_completed
+    except ImportError:
+        raise ValueError("--scheduler needs Dask's distributed: pip install 'relloc[cluster]'") from None
+    try:
+        client = Client(address, timeout="20s")
+    except (OSError, TimeoutError) as err:
+        raise ValueError(f"cannot reach the Dask scheduler at {address}: {err}") from None
+    try:
+        futures = [client.submit(run, *job, pure=False) for job in jobs]
+        index = {f.key: i for i, f in enumerate(futures)}
+        for future in as_completed(futures):
+            yield index[future.key], future.result()
+    finally:
+        client.close()
+
+
+def run_sweep(sweep: Sweep, store: Store, workers: int | None = None, scheduler: str | None = None,
+              progress: bool | None = None) -> Outcome:
+    """Do the sweep's runs missing from `store`, committing each as it ends.
+
+    workers 1 runs here; more, a local process pool; `scheduler`, a Dask cluster. progress: a bar
+    on stderr (None: only on a terminal)."""
+    from tqdm import tqdm
+
+    start = time.perf_counter()
+    key = sweep.key
+    store.add_scenario(key, sweep.scenario.name, sweep.definition())
+    done = store.done(key)
+    todo = [(p, seed) for p, seed in sweep.runs() if (params_key(p), seed) not in done]
+    jobs = [(sweep.scenario.sim, sweep.scenario.settings, p, seed) for p, seed in todo]
+    workers = workers or default_workers()
+    if scheduler:
+        results = _dask(jobs, scheduler)
+    elif workers == 1 or len(jobs) <= 1:
+        results = _serial(jobs)
+    else:
+        results = _pool(jobs, min(workers, len(jobs)))
+    failed, first_error = 0, ""
+    with tqdm(total=len(jobs), unit="run", desc=sweep.scenario.name, disable=None if progress is None else not progress,
+              smoothing=0.1) as bar:
+        for i, result in results:
+            p, seed = todo[i]
+            store.add(key, params_key(p), seed, result)
+            if result["status"] != "ok":
+                failed += 1
+                first_error = first_error or f"{params_key(p)} seed {seed}: {result['error']}"
+            bar.update()
+    return Outcome(len(jobs), len(sweep.runs()) - len(jobs), failed, first_error, time.perf_counter() - start)
+
+
+def sweep_file_names() -> list[Path]:
+    """The sweep files shipped in scenarios/."""
+    from .scenario import SCENARIO_DIR
+
+    return sorted(p for p in SCENARIO_DIR.glob("*.toml") if "sweep" in read_toml(p, ScenarioError, "scenario"))
