@@ -76,6 +76,11 @@ class Params:
     n_eta: int | None = None  # bearing hypotheses (None: the base's)
     rule: str = "chi"  # selection rule of the filter's answer and the smoother's candidates
 
+    def __post_init__(self):  # 0 and 0.0 are one parameter value (and one store key)
+        for name in ("range_loss", "odom1_loss", "burst_length", "outlier_share"):
+            if getattr(self, name) is not None:
+                object.__setattr__(self, name, float(getattr(self, name)))
+
 
 def drop(log: Log, p: Params, seed: int) -> Log:
     """The dropouts of `p`, each from its own stream of the run's seed."""

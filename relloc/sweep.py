@@ -38,9 +38,10 @@ class Sweep:
 
     @property
     def key(self) -> str:
-        """The base case's content hash: the same case gives the same key whatever the file says besides."""
-        base = {"simulation": asdict(self.scenario.sim), "estimator": asdict(self.scenario.settings),
-                "version": RESULTS_VERSION}
+        """The content hash of the sweep's name and base case; not of its axes or seeds, so that
+        a sweep given more values or seeds does only the new runs."""
+        base = {"name": self.scenario.name, "simulation": asdict(self.scenario.sim),
+                "estimator": asdict(self.scenario.settings), "version": RESULTS_VERSION}
         return hashlib.sha256(json.dumps(base, sort_keys=True).encode()).hexdigest()[:16]
 
     def runs(self) -> list[tuple[Params, int]]:

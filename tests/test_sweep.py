@@ -1,0 +1,220 @@
+"""Sweeps: strict sweep files, the resumable store, workers and Dask agreeing, the report."""
+
+import csv
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from relloc import experiment
+from relloc.cli import main
+from relloc.log import RANGE
+from relloc.report import report, stats
+from relloc.scenario import ScenarioError, load_scenario
+from relloc.store import Store
+from relloc.sweep import load_sweep, params_key, run_sweep
+
+TINY = """
+name = "tiny"
+description = "a short case for tests"
+
+[simulation]
+kind = "random"
+duration = 20.0
+rate = 5.0
+separation = 50.0
+sigma_v = 0.1
+sigma_omega = 0.01
+sigma_rho = 1.0
+
+[estimator]
+sigma_rho = 1.0
+sigma_v = 0.1
+sigma_omega = 0.01
+p0_sigma_xy = 10.0
+p0_sigma_dpsi = 0.0523599
+top_k = 2
+
+[sweep]
+seeds = "0:5"
+range_loss = [0.0, 0.5]
+n_eta = 12
+"""
+
+
+@pytest.fixture
+def tiny(tmp_path):
+    path = tmp_path / "tiny.toml"
+    path.write_text(TINY)
+    return path
+
+
+def _csv(store_path, out):
+    with Store(store_path, create=False) as store:
+        report(store, out)
+    return (out / "runs.csv").read_bytes()
+
+
+def test_shipped_sweep_files_are_the_paper_case_along_their_axes():
+    base = load_scenario("paper-mhekf")
+    rate, bursts, hyp = (load_sweep(n) for n in ("dropout-rate", "dropout-bursts", "hypotheses"))
+    assert rate.axes == {"range_loss": tuple(round(0.1 * i, 1) for i in range(10))}
+    assert bursts.axes == {"burst_length": (0.0, 5.0, 10.0, 15.0, 20.0, 25.0, 30.0)}
+    assert (bursts.fixed.burst_count, bursts.fixed.burst_target) == (3, "both")
+    assert hyp.axes == {"n_eta": (6, 12, 18, 24, 36, 48, 72), "rule": ("chi", "nis")}
+    for sweep in (rate, bursts, hyp):
+        assert sweep.scenario.sim == base.sim
+        assert sweep.scenario.settings == base.settings.replace(n_eta=sweep.scenario.settings.n_eta)
+        assert sweep.seeds == range(0, 20)
+    assert len({rate.key, bursts.key, hyp.key}) == 3
+    assert len(hyp.runs()) == 7 * 2 * 20
+
+
+@pytest.mark.parametrize("edit, message", [
+    (("n_eta = 12", "n_eta = 12\nburst_size = 3"), "[sweep] unknown key(s) burst_size"),
+    (("[sweep]", "colour = 1\n[sweep]"), "unknown key(s) colour"),
+    (("range_loss = [0.0, 0.5]", 'range_loss = "a lot"'), "range_loss must be a number, got 'a lot'"),
+    (("range_loss = [0.0, 0.5]", "range_loss = [0.0, 1.0]"), "range_loss[1] must be in [0, 1)"),
+    (("range_loss = [0.0, 0.5]", "range_loss = []"), "range_loss is an empty axis"),
+    (("range_loss = [0.0, 0.5]", "range_loss = [0.5, 0.5]"), "range_loss repeats a value"),
+    (("n_eta = 12", "n_eta = 2.5"), "n_eta must be a whole number >= 1, got 2.5"),
+    (("n_eta = 12", 'rule = "best"'), "rule must be one of chi, nis, got 'best'"),
+    (("n_eta = 12", "burst_count = 2\nburst_length = [5.0, 10.0]"), "2 bursts of 10 s do not fit in the 20 s"),
+    (('seeds = "0:5"', 'seeds = "5:5"'), "seeds 'A:B' need 0 <= A < B"),
+    (("top_k = 2", "top_k = 2\nn_eta = 24"), "n_eta: also set in [estimator]"),
+    (("[sweep]", "[nothing]"), "unknown key(s) nothing"),
+])
+def test_a_bad_sweep_file_is_a_clear_error_and_nothing_is_written(tmp_path, capsys, edit, message):
+    path = tmp_path / "bad.toml"
+    path.write_text(TINY.replace(*edit))
+    with pytest.raises(ScenarioError) as err:
+        load_sweep(path)
+    assert message in str(err.value) and str(path) in str(err.value)
+    out = tmp_path / "results.sqlite"
+    assert main(["sweep", str(path), "--out", str(out)]) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and message in lines[0]
+    assert not out.exists()
+
+
+def test_a_run_depends_only_on_its_inputs_and_drops_what_it_says(tiny):
+    sweep = load_sweep(tiny)
+    p0, seed = sweep.runs()[0]
+    a = experiment.run(sweep.scenario.sim, sweep.scenario.settings, p0, seed)
+    b = experiment.run(sweep.scenario.sim, sweep.scenario.settings, p0, seed)
+    assert a["status"] == "ok" and a["metrics"] == b["metrics"]
+    assert all(np.isfinite(v) for v in a["metrics"].values())
+    half = experiment.run(sweep.scenario.sim, sweep.scenario.settings, replace(p0, range_loss=0.5), seed)["metrics"]
+    assert a["metrics"]["ranges"] == 101 and 35 < half["ranges"] < 66
+    assert a["metrics"]["hypotheses"] == 12
+    assert params_key(replace(p0, range_loss=0)) == params_key(replace(p0, range_loss=0.0))
+
+
+def test_serial_and_pool_agree_and_a_second_run_does_only_what_is_missing(tiny, tmp_path):
+    sweep = load_sweep(tiny)
+    with Store(tmp_path / "a.sqlite") as a, Store(tmp_path / "b.sqlite") as b:
+        first = run_sweep(sweep, a, workers=1, progress=False)
+        assert (first.done, first.skipped, first.failed) == (10, 0, 0)
+        assert run_sweep(sweep, b, workers=2, progress=False).done == 10
+        again = run_sweep(sweep, a, workers=2, progress=False)
+        assert (again.done, again.skipped) == (0, 10)
+        more = run_sweep(load_sweep(tiny, seeds="0:7"), a, workers=1, progress=False)
+        assert (more.done, more.skipped) == (4, 10)
+        assert a.db.execute("SELECT count(*) FROM runs").fetchone()[0] == 14
+    csv_a, csv_b = (_csv(tmp_path / f"{n}.sqlite", tmp_path / f"r{n}") for n in "ab")
+    assert csv_b.count(b"\n") == 11
+    seed = csv_b.splitlines()[0].split(b",").index(b"seed")
+    assert [line for line in csv_a.splitlines() if line.split(b",")[seed] not in (b"5", b"6")] == csv_b.splitlines()
+
+def test_dask_local_cluster_gives_the_same_runs_csv(tiny, tmp_path):
+    distributed = pytest.importorskip("distributed")
+    with Store(tmp_path / "serial.sqlite") as store:
+        run_sweep(load_sweep(tiny), store, workers=1, progress=False)
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+        assert main(["sweep", str(tiny), "--out", str(tmp_path / "dask.sqlite"), "--scheduler",
+                     cluster.scheduler_address, "--no-progress"]) == 0
+    assert _csv(tmp_path / "dask.sqlite", tmp_path / "rd") == _csv(tmp_path / "serial.sqlite", tmp_path / "rs")
+
+
+def test_a_sweep_killed_part_way_then_run_again_gives_the_uninterrupted_runs_csv(tiny, tmp_path):
+    text = TINY.replace('seeds = "0:5"', 'seeds = "0:12"')
+    tiny.write_text(text)
+    killed = tmp_path / "killed.sqlite"
+    cmd = [sys.executable, "-m", "relloc.cli", "sweep", str(tiny), "--out", str(killed), "--workers", "2", "--no-progress"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    stored, deadline = 0, time.monotonic() + 120
+    while stored < 4 and time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.05)
+        if killed.exists():
+            try:
+                stored = sqlite3.connect(killed).execute("SELECT count(*) FROM runs").fetchone()[0]
+            except sqlite3.OperationalError:  # not created yet
+                pass
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    with Store(killed, create=False) as store:
+        left = len(store.runs())
+    assert 4 <= left < 24, left  # killed part way
+    assert subprocess.run(cmd, capture_output=True).returncode == 0
+    with Store(tmp_path / "whole.sqlite") as store:
+        run_sweep(load_sweep(tiny), store, workers=1, progress=False)
+    assert _csv(killed, tmp_path / "rk") == _csv(tmp_path / "whole.sqlite", tmp_path / "rw")
+
+
+def test_report_tables_match_runs_csv_and_failed_runs_are_counted(tiny, tmp_path, monkeypatch, capsys):
+    real = experiment.evaluate
+
+    def flaky(sim, log, settings, rule="chi"):
+        if np.count_nonzero(log.kind == RANGE) % 2 == 0:
+            raise ValueError("a graph that cannot be solved")
+        return real(sim, log, settings, rule)
+
+    monkeypatch.setattr(experiment, "evaluate", flaky)
+    out = tmp_path / "r.sqlite"
+    assert main(["sweep", str(tiny), "--out", str(out), "--workers", "1", "--no-progress"]) == 0
+    assert main(["report", str(out), "--out", str(tmp_path / "rep")]) == 0
+    with open(tmp_path / "rep" / "runs.csv", newline="") as handle:
+        rows = list(csv.DictReader(handle))
+    assert len(rows) == 10 and [r["seed"] for r in rows[:5]] == ["0", "1", "2", "3", "4"]
+    failed = [r for r in rows if r["status"] == "failed"]
+    assert 1 <= len(failed) <= 4 and all(r["range_loss"] == "0.5" for r in failed)  # 101 ranges without loss
+    assert all("cannot be solved" in r["error"] and r["smoother_position_rmse"] == "" for r in failed)
+    summary = (tmp_path / "rep" / "summary.md").read_text()
+    for loss in ("0.0", "0.5"):
+        group = [r for r in rows if r["range_loss"] == loss]
+        ok = [float(r["smoother_position_rmse"]) for r in group if r["status"] == "ok"]
+        success = sum(r["smoother_right_basin"] == "1" for r in group) / len(group)
+        line = next(x for x in summary.splitlines() if x.startswith(f"| {loss} |"))
+        cells = [c.strip() for c in line.strip("|").split("|")]
+        assert cells[1] == str(len(group)) and cells[-1] == str(len(group) - len(ok))
+        assert cells[4] == f"{np.median(ok):.2f}" and cells[8] == f"{success:.0%}"
+    assert (tmp_path / "rep" / "tiny-range_loss.png").stat().st_size > 10_000
+    assert "failed" in capsys.readouterr().err
+
+
+def test_stats_count_a_failed_run_as_no_success():
+    from relloc.store import Run
+
+    ok = {m: 1.0 for m in experiment.METRICS}
+    runs = [Run("s", "k", {}, 0, "ok", "", ok, 1.0), Run("s", "k", {}, 1, "failed", "x", {m: float("nan") for m in ok}, 1.0)]
+    s = stats(runs)
+    assert s["smoother_right_basin"] == 0.5 and s["smoother_position_rmse_median"] == 1.0 and s["failed"] == 1
+
+
+def test_the_store_refuses_what_is_not_a_store(tmp_path, capsys):
+    assert main(["report", str(tmp_path / "none.sqlite"), "--out", str(tmp_path / "rep")]) == 2
+    assert "no such result store" in capsys.readouterr().err and not (tmp_path / "none.sqlite").exists()
+    text = tmp_path / "notes.sqlite"
+    text.write_text("not a database at all, just some words " * 40)
+    assert main(["report", str(text), "--out", str(tmp_path / "rep")]) == 2
+    assert "not a relloc result store" in capsys.readouterr().err
+    other = tmp_path / "other.sqlite"
+    sqlite3.connect(other).execute("CREATE TABLE t (x)").connection.commit()
+    assert main(["sweep", "dropout-rate", "--out", str(other), "--seeds", "0:1"]) == 2
+    assert "not a relloc result store" in capsys.readouterr().err
