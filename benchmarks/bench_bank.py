@@ -32,8 +32,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import statistics
 import time
 from pathlib import Path
@@ -41,6 +39,7 @@ from pathlib import Path
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 
+from machine import machine
 from relloc import ekf, model
 from relloc.log import ODOM, RANGE
 from relloc.mhekf import initial_guesses
@@ -163,24 +162,6 @@ def bench(n_eta: int, n_psi: int, k: int, bank_reps: int, base_reps: int) -> dic
     bank, base = summary(bank_t, k), summary(base_t, k)
     return {"N": n, "label": f"{n_eta}x{n_psi}" if n_psi > 1 else str(n), "K": k, "bank": bank, "filterpy": base, "speedup": base["median_ms"] / bank["median_ms"],
             "rel_err_x": err_x, "rel_err_P": err_P}
-
-
-def machine() -> dict:
-    info = {"cpu_count": os.cpu_count(), "platform": platform.platform(), "processor": platform.processor(),
-            "python": platform.python_version(), "numpy": np.__version__}
-    try:
-        blas = np.show_config(mode="dicts")["Build Dependencies"]["blas"]
-        info["numpy_blas"] = f"{blas.get('name')} {blas.get('version')}"
-        info["openblas_configuration"] = blas.get("openblas configuration")
-    except Exception:  # older numpy: no dict mode
-        info["numpy_blas"] = "unknown"
-    try:
-        import threadpoolctl
-        info["threadpools"] = [{k: p[k] for k in ("internal_api", "version", "num_threads")}
-                               for p in threadpoolctl.threadpool_info()]
-    except ImportError:
-        pass
-    return info
 
 
 def _cell(t: dict, digits: int) -> str:

@@ -14,14 +14,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import resource
 import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
+from machine import machine
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
@@ -77,8 +76,7 @@ def main():
     print(f"paper case: x{paper:.1f} real time: goal >= 100x {'met' if paper >= 100 else 'NOT met'}")
     RESULTS.mkdir(exist_ok=True)
     out = RESULTS / ("process-quick.json" if args.quick else "process.json")
-    machine = {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version()}
-    out.write_text(json.dumps({"machine": machine, "rows": rows, "growth_exponent": growth}, indent=2))
+    out.write_text(json.dumps({"machine": machine(), "rows": rows, "growth_exponent": growth}, indent=2))
     print(f"wrote {out}")
 
 

@@ -19,7 +19,9 @@ from .log import _fmt, atomic_write
 from .store import Run, Store
 from .sweep import PARAM_NAMES
 
-NUMERIC_AXES = ("range_loss", "odom1_loss", "burst_count", "burst_length", "outlier_share", "n_eta")
+AXIS_LABELS = {"range_loss": "share of ranges lost at random", "odom1_loss": "share of vehicle 1's odometry lost",
+               "burst_count": "bursts of lost messages", "burst_length": "length of each burst [s]",
+               "outlier_share": "share of non-line-of-sight ranges", "n_eta": "bearing hypotheses N_eta"}
 
 
 def _cell(value) -> str:
@@ -101,7 +103,7 @@ def _plot(runs: list[Run], axis: str, others: list[str], title: str, path: Path)
         label = ", ".join(f"{k} {_cell(v)}" for k, v in zip(others, values))
         by_x = _groups(group, [axis])
         series[label] = ([x for (x,) in by_x], [stats(g) for g in by_x.values()])
-    plots.sweep_axis(series, axis, title, path)
+    plots.sweep_axis(series, AXIS_LABELS[axis], title, path)
     return path
 
 
@@ -138,7 +140,7 @@ def report(store: Store, out) -> list[Path]:
         for axis in axes:
             others = [a for a in axes if a != axis]
             lines += [f"### by {axis}", ""] + _table(group, [axis, *others]) + [""]
-            if axis in NUMERIC_AXES:
+            if axis in AXIS_LABELS:
                 png = _plot(group, axis, others, f"{label}: along {axis}", out / f"{label}-{axis}.png")
                 lines += [f"![{label} along {axis}]({png.name})", ""]
                 written.append(png)

@@ -1,0 +1,81 @@
+"""Benchmark: sweep throughput with 2 worker processes against 1, side by side.
+
+What is timed: relloc.sweep.run_sweep of the shipped dropout-rate sweep (ten range-loss rates)
+on seeds 0..S-1, its simulations shortened to D seconds so that a repetition takes seconds, into
+a fresh result store each time: once with workers=1 (every run in this process: the baseline)
+and once with workers=2 (a process pool), alternating, R repetitions. Wall time includes
+starting the pool and storing every run, as a user waits for them. Reported: runs per second of
+each, and the ratio (goal: at least 1.7 with 2 workers on 2 cores). The two stores' runs.csv
+must be byte-identical, else the benchmark fails.
+
+Run:  python benchmarks/bench_sweep.py [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import tempfile
+import time
+from dataclasses import replace
+from pathlib import Path
+
+from machine import machine
+
+from relloc.report import write_runs_csv
+from relloc.store import Store
+from relloc.sweep import load_sweep, run_sweep
+
+RESULTS = Path(__file__).resolve().parent / "results"
+
+
+def timed_sweep(sweep, workers: int, folder: Path) -> tuple[float, bytes]:
+    path = folder / f"w{workers}-{time.monotonic_ns()}.sqlite"
+    with Store(path) as store:
+        start = time.perf_counter()
+        outcome = run_sweep(sweep, store, workers=workers, progress=False)
+        wall = time.perf_counter() - start
+        assert outcome.done == len(sweep.runs()) and outcome.failed == 0, outcome
+        write_runs_csv(store.runs(), folder / "runs.csv")
+    return wall, (folder / "runs.csv").read_bytes()
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--quick", action="store_true", help="two seeds, one repetition")
+    p.add_argument("--seeds", type=int, default=4)
+    p.add_argument("--duration", type=float, default=40.0, help="simulated seconds per run")
+    p.add_argument("--repetitions", type=int, default=3)
+    args = p.parse_args()
+    seeds, reps = (2, 1) if args.quick else (args.seeds, args.repetitions)
+    sweep = load_sweep("dropout-rate", seeds=f"0:{seeds}")
+    sweep = replace(sweep, scenario=replace(sweep.scenario, sim=replace(sweep.scenario.sim, duration=args.duration)))
+    runs = len(sweep.runs())
+    info = machine()
+    print("machine:", ", ".join(f"{k}={v}" for k, v in info.items() if k != "openblas_configuration"))
+    print(f"dropout-rate sweep, {runs} runs of {args.duration:g} s each, {reps} repetitions")
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for rep in range(reps):
+            one, csv1 = timed_sweep(sweep, 1, Path(tmp))
+            two, csv2 = timed_sweep(sweep, 2, Path(tmp))
+            if csv1 != csv2:
+                raise SystemExit("FAILED: 1 and 2 workers gave different runs.csv")
+            rows.append({"repetition": rep, "wall_1_s": one, "wall_2_s": two, "runs_per_s_1": runs / one,
+                         "runs_per_s_2": runs / two, "speedup": one / two})
+            print(f"repetition {rep}: 1 worker {one:.1f} s ({runs / one:.2f} runs/s), 2 workers {two:.1f} s "
+                  f"({runs / two:.2f} runs/s): x{one / two:.2f}", flush=True)
+    speedups = [r["speedup"] for r in rows]
+    median = statistics.median(speedups)
+    print(f"2 workers against 1: median x{median:.2f} (range {min(speedups):.2f}..{max(speedups):.2f}); "
+          f"goal >= 1.7: {'met' if median >= 1.7 else 'NOT met'}")
+    RESULTS.mkdir(exist_ok=True)
+    out = RESULTS / ("sweep-quick.json" if args.quick else "sweep.json")
+    out.write_text(json.dumps({"machine": info, "runs": runs, "duration_s": args.duration, "rows": rows,
+                               "median_speedup": median}, indent=2))
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()
