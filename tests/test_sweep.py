@@ -218,3 +218,10 @@ def test_the_store_refuses_what_is_not_a_store(tmp_path, capsys):
     sqlite3.connect(other).execute("CREATE TABLE t (x)").connection.commit()
     assert main(["sweep", "dropout-rate", "--out", str(other), "--seeds", "0:1"]) == 2
     assert "not a relloc result store" in capsys.readouterr().err
+
+
+def test_progress_shows_runs_done_and_the_time_left(tiny, tmp_path, capsys):
+    with Store(tmp_path / "p.sqlite") as store:
+        run_sweep(load_sweep(tiny, seeds="0:2"), store, workers=1, progress=True)
+    err = capsys.readouterr().err
+    assert "tiny: 100%" in err and "4/4" in err and "run/s" in err and "<00:00" in err
