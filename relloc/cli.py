@@ -179,7 +179,8 @@ def cmd_sweep(args) -> int:
     print(f"{sweep.scenario.name}: {total} runs ({axes}; seeds {sweep.seeds.start}:{sweep.seeds.stop}), "
           f"store {args.out}")
     with Store(args.out) as store:
-        outcome = run_sweep(sweep, store, args.workers, args.scheduler, progress=None if args.progress else False)
+        outcome = run_sweep(sweep, store, args.workers, args.scheduler, progress=None if args.progress else False,
+                            retry_failed=args.retry_failed)
     print(f"{outcome.done} runs done in {outcome.seconds:.1f} s ({outcome.failed} failed), "
           f"{outcome.skipped} already in the store; next: relloc report {args.out} --out DIR")
     if outcome.failed:
@@ -261,6 +262,7 @@ def parser() -> argparse.ArgumentParser:
     w.add_argument("--seeds", metavar="A:B", help="seeds A to B-1 (default: the file's)")
     w.add_argument("--workers", type=int, help="local worker processes (default: all cores)")
     w.add_argument("--scheduler", metavar="ADDRESS", help="a Dask scheduler (tcp://host:8786) to run on instead")
+    w.add_argument("--retry-failed", action="store_true", help="run again the runs stored as failed")
     w.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar")
     w.set_defaults(func=cmd_sweep)
 

@@ -109,6 +109,7 @@ def run(sim_config: SimConfig, settings: Settings, p: Params, seed: int) -> dict
         metrics = evaluate(sim, drop(sim.log, p, seed), settings, p.rule).metrics
         status, error = "ok", ""
     except Exception as err:  # noqa: BLE001 - recorded, counted and shown by the sweep
-        metrics, status, error = {k: float("nan") for k in METRICS}, "failed", f"{type(err).__name__}: {err}"
+        text = " ".join(str(err).split())  # GTSAM's messages run over many lines
+        metrics, status, error = {k: float("nan") for k in METRICS}, "failed", f"{type(err).__name__}: {text}"[:300]
     return {"status": status, "error": error, "metrics": metrics, "seconds": time.perf_counter() - start}
 

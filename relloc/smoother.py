@@ -88,13 +88,20 @@ class JointMarginals:
     at 50 Hz). Raises RuntimeError, like gtsam.Marginals, where the system is indeterminate.
     """
 
-    def __init__(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values):
+    def __init__(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, qr: bool = False):
         linear = graph.linearize(values)
-        self._tree = linear.eliminateMultifrontal(gtsam.Ordering.MetisGaussianFactorGraph(linear))
+        # QR: slower, but it solves the poorly conditioned systems that Cholesky calls indeterminate
+        self._eliminate = gtsam.EliminateQR if qr else None
+        ordering = gtsam.Ordering.MetisGaussianFactorGraph(linear)
+        self._tree = linear.eliminateMultifrontal(ordering, *self._how())
+
+    def _how(self) -> tuple:
+        return (self._eliminate,) if self._eliminate else ()
 
     def joint(self, keys) -> np.ndarray:
         """Covariance of the stacked tangent vectors of `keys` (two keys, or one), in that order."""
-        factors = self._tree.joint(*keys) if len(keys) == 2 else self._tree.marginalFactor(keys[0])
+        factors = (self._tree.joint(*keys, *self._how()) if len(keys) == 2
+                   else self._tree.marginalFactor(keys[0], *self._how()))
         a, _ = factors.jacobian()
         order = list(factors.keys())
         cov = np.linalg.inv(a.T @ a)
@@ -215,10 +222,15 @@ class Problem:
     def covariances(self, values, rel):
         """Covariances (K, 3, 3) of the relative poses `rel` in vehicle 2's frame, from the joint
         marginals of the graph linearised at `values`; and whether it was regularised."""
-        marginals, regularised = self._marginals(values)
-        joint = np.empty((len(self.out_index), 6, 6))
-        for j, k in enumerate(self.out_index):
-            joint[j] = marginals.joint((X(int(k)), Y(int(k))))
+        keys = [(X(int(k)), Y(int(k))) for k in self.out_index]
+        for marginals, regularised in self._marginals(values):
+            try:  # a query eliminates further: it too can meet an indeterminate system
+                joint = np.array([marginals.joint(pair) for pair in keys])
+                break
+            except RuntimeError:
+                continue
+        else:
+            raise ValueError("the ranges and odometry leave vehicle 1's pose undetermined: no covariance can be given")
         J = relative_jacobian(rel)
         P = J @ joint @ np.swapaxes(J, -1, -2)
         return 0.5 * (P + np.swapaxes(P, -1, -2)), regularised
@@ -235,14 +247,21 @@ class Problem:
         return self.covariances(values, self.relative_poses(values))[0]
 
     def _marginals(self, values):
-        """Marginals of the graph; where the ranges leave the relative pose undetermined (an
+        """Marginals of the graph, then, where the ranges leave the relative pose undetermined (an
         indeterminate or too poorly conditioned system), those of the graph with a prior that holds
-        the optimum's relative pose at the first range, as wide as still solves (from one first range
-        down to sigma_rho): the covariances then say how little is known, and the result is flagged."""
-        try:
-            return JointMarginals(self.graph, values), False
-        except RuntimeError:
-            pass
+        the optimum's relative pose at the first range, ever tighter (from one first range down to
+        sigma_rho): the covariances then say how little is known, and the result is flagged.
+        Yields (marginals, regularised) for each that can be eliminated."""
+        def eliminated(graph, qr=False):
+            try:
+                return JointMarginals(graph, values, qr)
+            except RuntimeError:
+                return None
+
+        for qr in (False, True):
+            plain = eliminated(self.graph, qr)
+            if plain is not None:
+                yield plain, False
         k0 = self.k0
         rel = values.atPose2(X(k0)).between(values.atPose2(Y(k0)))
         wide = max(float(self.log.range[np.argmax(self.log.kind == RANGE)]), 1.0)
@@ -250,11 +269,10 @@ class Problem:
             graph = gtsam.NonlinearFactorGraph(self.graph)
             graph.add(gtsam.BetweenFactorPose2(X(k0), Y(k0), rel,
                                                gtsam.noiseModel.Diagonal.Sigmas(np.array([wide, wide, math.pi]))))
-            try:
-                return JointMarginals(graph, values), True
-            except RuntimeError:
-                wide /= 10.0
-        raise ValueError("the ranges and odometry leave vehicle 1's pose undetermined: no covariance can be given")
+            held = eliminated(graph)
+            if held is not None:
+                yield held, True
+            wide /= 10.0
 
 
 def smooth(log: Log, bank: BankResult, settings: Settings = Settings(), hypothesis: int | None = None) -> SmoothResult:

@@ -77,6 +77,11 @@ class Store:
         """(params, seed) of the runs of scenario `key` already stored."""
         return set(self.db.execute("SELECT params, seed FROM runs WHERE scenario = ?", (key,)))
 
+    def forget_failed(self, key: str) -> int:
+        """Remove scenario `key`'s failed runs (so that they run again); how many there were."""
+        with self.db:
+            return self.db.execute("DELETE FROM runs WHERE scenario = ? AND status != 'ok'", (key,)).rowcount
+
     def add(self, key: str, params: str, seed: int, result: dict) -> None:
         """Store and commit one run's result (experiment.run's dict)."""
         with self.db:

@@ -189,8 +189,9 @@ def _dask(jobs, address: str):
 
 
 def run_sweep(sweep: Sweep, store: Store, workers: int | None = None, scheduler: str | None = None,
-              progress: bool | None = None) -> Outcome:
-    """Do the sweep's runs missing from `store`, committing each as it ends.
+              progress: bool | None = None, retry_failed: bool = False) -> Outcome:
+    """Do the sweep's runs missing from `store` (and its failed ones, with retry_failed),
+    committing each as it ends.
 
     workers 1 runs here; more, a local process pool; `scheduler`, a Dask cluster. progress: a bar
     on stderr (None: only on a terminal)."""
@@ -199,6 +200,8 @@ def run_sweep(sweep: Sweep, store: Store, workers: int | None = None, scheduler:
     start = time.perf_counter()
     key = sweep.key
     store.add_scenario(key, sweep.scenario.name, sweep.definition())
+    if retry_failed:
+        store.forget_failed(key)
     done = store.done(key)
     todo = [(p, seed) for p, seed in sweep.runs() if (params_key(p), seed) not in done]
     jobs = [(sweep.scenario.sim, sweep.scenario.settings, p, seed) for p, seed in todo]

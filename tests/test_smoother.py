@@ -3,6 +3,7 @@
 import json
 
 import gtsam
+import pytest
 import numpy as np
 
 from relloc import Settings, SimConfig, run_mhekf, simulate
@@ -177,3 +178,31 @@ def test_joint_marginals_equal_gtsams_marginals():
         for keys in ((X(k), Y(k)), (Y(k), X(k)), (Y(k),)):
             want = theirs.jointMarginalCovariance(gtsam.KeyVector(list(keys))).fullMatrix()
             assert np.allclose(ours.joint(keys), want, rtol=1e-6, atol=1e-9 * np.abs(want).max())
+
+
+def test_a_system_too_poorly_conditioned_for_cholesky_still_gets_covariances():
+    """Three 25 s bursts of lost ranges and vehicle-1 odometry (dropout-bursts sweep, seed 2): the
+    motion priors bridging the gaps leave the graph conditioned so poorly (1e6) that Cholesky calls
+    a marginal query indeterminate; QR elimination gives it, without a regularising prior."""
+    from relloc.experiment import Params, drop
+    from relloc.scenario import load_scenario
+    from relloc.smoother import JointMarginals, X, Y
+
+    scenario = load_scenario("paper-mhekf")
+    sim = simulate(scenario.sim, 2)
+    problem = Problem(drop(sim.log, Params(burst_count=3, burst_length=25.0), 2), scenario.settings)
+    result = problem.solve(sim.truth.t, sim.truth.x, covariance=False)
+    cholesky = JointMarginals(problem.graph, result.values)
+    with pytest.raises(RuntimeError, match="Indeterminate"):
+        for k in problem.out_index:
+            cholesky.joint((X(int(k)), Y(int(k))))
+    full = problem.with_covariance(result)
+    assert not full.regularised and np.all(np.isfinite(full.P))
+    assert np.all(np.linalg.eigvalsh(full.P) > 0) and np.allclose(full.P, np.swapaxes(full.P, 1, 2))
+    # on a well-posed graph QR and Cholesky agree
+    plain = Problem(sim.log, scenario.settings)
+    values = plain.solve(sim.truth.t, sim.truth.x, covariance=False).values
+    qr, ch = JointMarginals(plain.graph, values, qr=True), JointMarginals(plain.graph, values)
+    for k in plain.out_index[::100]:
+        a, b = qr.joint((X(int(k)), Y(int(k)))), ch.joint((X(int(k)), Y(int(k))))
+        assert np.abs(a - b).max() <= 1e-6 * np.abs(b).max()

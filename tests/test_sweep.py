@@ -196,6 +196,14 @@ def test_report_tables_match_runs_csv_and_failed_runs_are_counted(tiny, tmp_path
         assert cells[4] == f"{np.median(ok):.2f}" and cells[8] == f"{success:.0%}"
     assert (tmp_path / "rep" / "tiny-range_loss.png").stat().st_size > 10_000
     assert "failed" in capsys.readouterr().err
+    # fixed: --retry-failed does those runs again, and only those
+    monkeypatch.setattr(experiment, "evaluate", real)
+    assert main(["sweep", str(tiny), "--out", str(out), "--workers", "1", "--no-progress"]) == 0
+    assert capsys.readouterr().out.splitlines()[-1].startswith("0 runs done")
+    assert main(["sweep", str(tiny), "--out", str(out), "--workers", "1", "--no-progress", "--retry-failed"]) == 0
+    assert capsys.readouterr().out.splitlines()[-1].startswith(f"{len(failed)} runs done")
+    with Store(out, create=False) as store:
+        assert all(r.status == "ok" for r in store.runs()) and len(store.runs()) == 10
 
 
 def test_stats_count_a_failed_run_as_no_success():
