@@ -8,6 +8,11 @@ starting the pool and storing every run, as a user waits for them. Reported: run
 each, and the ratio (goal: at least 1.7 with 2 workers on 2 cores). The two stores' runs.csv
 must be byte-identical, else the benchmark fails.
 
+The machine's own ceiling, measured in the same repetition: the same runs done by two warm
+processes, each given half of them as one task with no store and no scheduling (perfect
+splitting), against one process doing them all. The sweep's ratio over the ceiling's is what
+the sweep machinery loses; the ceiling below 2 is what the machine does (shared vCPUs).
+
 Run:  python benchmarks/bench_sweep.py [--quick]
 """
 
@@ -41,12 +46,37 @@ def timed_sweep(sweep, workers: int, folder: Path) -> tuple[float, bytes]:
     return wall, (folder / "runs.csv").read_bytes()
 
 
+def _chunk(jobs):
+    from relloc.experiment import run
+
+    for job in jobs:
+        run(*job)
+    return len(jobs)
+
+
+def ceiling(sweep) -> tuple[float, float]:
+    """Wall time of all runs in this process, and split in two halves over two warm processes."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    jobs = [(sweep.scenario.sim, sweep.scenario.settings, p, seed) for p, seed in sweep.runs()]
+    start = time.perf_counter()
+    _chunk(jobs)
+    one = time.perf_counter() - start
+    with ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn")) as pool:
+        list(pool.map(_chunk, [[], []]))  # start and import first
+        start = time.perf_counter()
+        assert sum(pool.map(_chunk, [jobs[0::2], jobs[1::2]])) == len(jobs)
+        two = time.perf_counter() - start
+    return one, two
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="two seeds, one repetition")
     p.add_argument("--seeds", type=int, default=4)
     p.add_argument("--duration", type=float, default=40.0, help="simulated seconds per run")
-    p.add_argument("--repetitions", type=int, default=3)
+    p.add_argument("--repetitions", type=int, default=5)
     args = p.parse_args()
     seeds, reps = (2, 1) if args.quick else (args.seeds, args.repetitions)
     sweep = load_sweep("dropout-rate", seeds=f"0:{seeds}")
@@ -62,18 +92,23 @@ def main():
             two, csv2 = timed_sweep(sweep, 2, Path(tmp))
             if csv1 != csv2:
                 raise SystemExit("FAILED: 1 and 2 workers gave different runs.csv")
+            c1, c2 = ceiling(sweep)
             rows.append({"repetition": rep, "wall_1_s": one, "wall_2_s": two, "runs_per_s_1": runs / one,
-                         "runs_per_s_2": runs / two, "speedup": one / two})
+                         "runs_per_s_2": runs / two, "speedup": one / two, "ceiling_1_s": c1, "ceiling_2_s": c2,
+                         "ceiling": c1 / c2})
             print(f"repetition {rep}: 1 worker {one:.1f} s ({runs / one:.2f} runs/s), 2 workers {two:.1f} s "
-                  f"({runs / two:.2f} runs/s): x{one / two:.2f}", flush=True)
-    speedups = [r["speedup"] for r in rows]
+                  f"({runs / two:.2f} runs/s): x{one / two:.2f}; machine ceiling x{c1 / c2:.2f} "
+                  f"({c1:.1f} s / {c2:.1f} s)", flush=True)
+    speedups, ceilings = [r["speedup"] for r in rows], [r["ceiling"] for r in rows]
     median = statistics.median(speedups)
     print(f"2 workers against 1: median x{median:.2f} (range {min(speedups):.2f}..{max(speedups):.2f}); "
-          f"goal >= 1.7: {'met' if median >= 1.7 else 'NOT met'}")
+          f"goal >= 1.7: {'met' if median >= 1.7 else 'NOT met'}; the machine's ceiling: median "
+          f"x{statistics.median(ceilings):.2f} (range {min(ceilings):.2f}..{max(ceilings):.2f})")
     RESULTS.mkdir(exist_ok=True)
     out = RESULTS / ("sweep-quick.json" if args.quick else "sweep.json")
     out.write_text(json.dumps({"machine": info, "runs": runs, "duration_s": args.duration, "rows": rows,
-                               "median_speedup": median}, indent=2))
+                               "median_speedup": median,
+                               "median_ceiling": statistics.median(ceilings)}, indent=2))
     print(f"wrote {out}")
 
 
