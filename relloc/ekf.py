@@ -16,50 +16,64 @@ def propagate(x, P, u, dt, qu, steps):
 
     Each sub-step is x += h f(x, u) and P = F P F^T + h B Qu B^T with F = I + h A: SPEC.md's
     P += h (A P + P A^T + Q) plus the h^2 A P A^T term that keeps P positive definite (the plain
-    Euler step loses definiteness once P grows thin, as it does after an hour far apart). Written out
-    on the six distinct entries of P for the sparsity of A and B, and with the heading's cos and sin
-    taken for all sub-steps at once (dpsi moves by h (omega1 - omega2) a step); a test checks it
-    against model.f, model.A and model.Q.
+    Euler step loses definiteness once P grows thin, as it does after an hour far apart).
+
+    The sub-steps are not looped: with u held, dpsi moves by h (omega1 - omega2) a step, and the
+    rest is linear with known coefficients. Written with z = px + i py, the position's step is
+    z' = r z + h v1 e^(i dpsi) - h v2 with r = 1 - i h omega2, and each F is [[R, g], [0, 1]] with
+    R multiplication by r and g = i h v1 e^(i dpsi); so the product of the F's after sub-step j
+    is [[r^(S-j), gamma_j], [0, 1]], gamma_j summed over the later sub-steps, and P after all S is
+    Phi_0 P Phi_0^T + sum_j Phi_(j+1) Q_j Phi_(j+1)^T. A 2 x 2 symmetric block is carried as its
+    half trace t and complex deviator d ((p00 - p11) / 2 + i p01), on which R acts as d -> r^2 d.
+    It equals the sub-step loop to rounding (a test checks it against model.f, model.A and
+    model.Q, and against the steps done one at a time) at a tenth of the numpy calls.
     """
     if dt <= 0:
         return x, P
     h = dt / steps
     v1, v2, w1, w2 = (float(c) for c in np.broadcast_to(u, (4,)))
     q1, q2, q3, q4 = np.diag(qu)
-    e = h * w2
-    px, py = x[:, 0], x[:, 1]
-    dpsi = x[:, 2] + h * (w1 - w2) * np.arange(steps + 1)[:, None]
-    cos, sin = np.cos(dpsi), np.sin(dpsi)
-    b_all, c_all = -h * v1 * sin, h * v1 * cos  # h A[0, 2], h A[1, 2] at each sub-step
-    fx_all, fy_all = c_all - h * v2, -b_all  # h f[0], h f[1] less the omega2 terms
-    qa_all = h * q1 * cos * cos + h * q2  # the parts of h B Qu B^T that depend on dpsi only
-    qb_all = h * q1 * cos * sin
-    qc_all = h * q1 * sin * sin
-    p00, p01, p02, p11, p12, p22 = (P[:, i, j] for i, j in ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)))
-    hq4, q22 = h * q4, h * (q3 + q4)
-    for k in range(steps):
-        b, c = b_all[k], c_all[k]
-        # G = F P (rows 0 and 1; row 2 of F is [0, 0, 1])
-        g00 = p00 + e * p01 + b * p02
-        g01 = p01 + e * p11 + b * p12
-        g02 = p02 + e * p12 + b * p22
-        g10 = p01 - e * p00 + c * p02
-        g11 = p11 - e * p01 + c * p12
-        g12 = p12 - e * p02 + c * p22
-        qpx, qpy = hq4 * px, hq4 * py
-        p00 = g00 + e * g01 + b * g02 + qa_all[k] + qpy * py
-        p01 = g01 - e * g00 + c * g02 + qb_all[k] - qpy * px
-        p11 = g11 - e * g10 + c * g12 + qc_all[k] + qpx * px
-        p02 = g02 - qpy
-        p12 = g12 + qpx
-        p22 = p22 + q22
-        px, py = px + (e * py + fx_all[k]), py + (fy_all[k] - e * px)
+    k = np.arange(steps + 1)
+    dpsi = x[:, 2] + h * (w1 - w2) * k[:, None]  # (S + 1, N)
+    rot = np.exp(1j * dpsi[:-1])  # e^(i dpsi) at the start of each sub-step, (S, N)
+    powers = complex(1.0, -h * w2) ** k  # r^0 .. r^S
+    zero = np.zeros((1, x.shape[0]), complex)
+    # z_k = r^k (z_0 + sum_{j<k} r^-(j+1) step_j)
+    steps_z = np.cumsum((h * v1 * rot - h * v2) / powers[1:, None], axis=0)
+    z = powers[:, None] * ((x[:, 0] + 1j * x[:, 1]) + np.concatenate([zero, steps_z]))
+    m = powers[-2::-1, None]  # r^(S-1-j): R's power in Phi_(j+1)
+    gamma = np.concatenate([np.cumsum(((1j * h * v1) * rot * m)[::-1], axis=0)[::-1], zero])  # gamma_0 .. gamma_S
+    zj, g = z[:-1], gamma[1:]
+    s_q = h * (q3 + q4)
+    # Q_j = h B Qu B^T at the start of sub-step j: t = h (q1 + q2 + q4 |z|^2) / 2,
+    # d = h (q1 e^(2 i dpsi) + q2 - q4 z^2) / 2, column i h q4 z, corner s_q; then Phi Q Phi^T
+    mc = m * ((1j * h * q4) * zj)
+    t = _total((m.real**2 + m.imag**2) * (0.5 * h * (q1 + q2 + q4 * (zj.real**2 + zj.imag**2)))
+               + (mc * g.conj()).real + (0.5 * s_q) * (g.real**2 + g.imag**2))
+    d = _total(m * m * (0.5 * h * (q1 * rot * rot + q2 - q4 * zj * zj)) + mc * g + (0.5 * s_q) * g * g)
+    c = _total(mc + s_q * g)
+    # plus Phi_0 P Phi_0^T
+    m0, g0 = powers[-1], gamma[0]
+    p00, p01, p02, p11, p12, p22 = (P[:, i, j] for i, j in _ENTRIES)
+    mc0 = m0 * (p02 + 1j * p12)
+    t = t + abs(m0) ** 2 * 0.5 * (p00 + p11) + (mc0 * g0.conj()).real + 0.5 * p22 * (g0.real**2 + g0.imag**2)
+    d = d + m0 * m0 * (0.5 * (p00 - p11) + 1j * p01) + mc0 * g0 + 0.5 * p22 * g0 * g0
+    c = c + mc0 + p22 * g0
     x_new = np.empty_like(x)
-    x_new[:, 0], x_new[:, 1], x_new[:, 2] = px, py, dpsi[-1]
+    x_new[:, 0], x_new[:, 1], x_new[:, 2] = z[-1].real, z[-1].imag, dpsi[-1]
     P_new = np.empty_like(P)
-    for (i, j), value in zip(((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)), (p00, p01, p02, p11, p12, p22)):
+    for (i, j), value in zip(_ENTRIES, (t + d.real, d.imag, c.real, t - d.real, c.imag, p22 + steps * s_q)):
         P_new[:, i, j] = P_new[:, j, i] = value
     return x_new, P_new
+
+
+_ENTRIES = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
+
+
+def _total(a):
+    """Sum over the sub-steps (axis 0) in order, whatever the bank's size: np.sum adds a single
+    column pairwise but many columns row by row, and a hypothesis must not depend on its bank."""
+    return np.cumsum(a, axis=0)[-1]
 
 
 def range_update(x, P, z, sigma_rho, alpha, active=None, second_order=False):

@@ -91,6 +91,7 @@ class JointMarginals:
     def __init__(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, qr: bool = False):
         linear = graph.linearize(values)
         # QR: slower, but it solves the poorly conditioned systems that Cholesky calls indeterminate
+        self.qr = qr
         self._eliminate = gtsam.EliminateQR if qr else None
         ordering = gtsam.Ordering.MetisGaussianFactorGraph(linear)
         self._tree = linear.eliminateMultifrontal(ordering, *self._how())
@@ -219,21 +220,28 @@ class Problem:
         """X^-1 Y at the output times (K, 3): vehicle 1's pose in vehicle 2's frame."""
         return np.array([_relative(values.atPose2(X(int(k))), values.atPose2(Y(int(k)))) for k in self.out_index])
 
+    @property
+    def first_range(self) -> float:
+        return float(self.log.range[np.argmax(self.log.kind == RANGE)])
+
     def covariances(self, values, rel):
         """Covariances (K, 3, 3) of the relative poses `rel` in vehicle 2's frame, from the joint
         marginals of the graph linearised at `values`; and whether it was regularised."""
         keys = [(X(int(k)), Y(int(k))) for k in self.out_index]
+        J = relative_jacobian(rel)
         for marginals, regularised in self._marginals(values):
             try:  # a query eliminates further: it too can meet an indeterminate system
                 joint = np.array([marginals.joint(pair) for pair in keys])
-                break
             except RuntimeError:
                 continue
-        else:
-            raise ValueError("the ranges and odometry leave vehicle 1's pose undetermined: no covariance can be given")
-        J = relative_jacobian(rel)
-        P = J @ joint @ np.swapaxes(J, -1, -2)
-        return 0.5 * (P + np.swapaxes(P, -1, -2)), regularised
+            P = J @ joint @ np.swapaxes(J, -1, -2)
+            P = 0.5 * (P + np.swapaxes(P, -1, -2))
+            # where Cholesky failed, QR still answers, even for a truly undetermined bearing: take its
+            # answer only if it places vehicle 1 better than anywhere on the first range's circle
+            if marginals.qr and not regularised and np.max(P[:, 0, 0] + P[:, 1, 1]) >= self.first_range**2:
+                continue
+            return P, regularised
+        raise ValueError("the ranges and odometry leave vehicle 1's pose undetermined: no covariance can be given")
 
     def bound(self, t_world, world) -> np.ndarray:
         """Cramer-Rao bound of the relative pose at the output times (K, 3, 3): the graph linearised at
@@ -264,7 +272,7 @@ class Problem:
                 yield plain, False
         k0 = self.k0
         rel = values.atPose2(X(k0)).between(values.atPose2(Y(k0)))
-        wide = max(float(self.log.range[np.argmax(self.log.kind == RANGE)]), 1.0)
+        wide = max(self.first_range, 1.0)
         while wide >= self.settings.sigma_rho:
             graph = gtsam.NonlinearFactorGraph(self.graph)
             graph.add(gtsam.BetweenFactorPose2(X(k0), Y(k0), rel,

@@ -107,3 +107,25 @@ def test_propagate_sub_steps_compose():
     got_x, got_P = ekf.propagate(x, P, u, 0.1, qu, 10)
     assert np.allclose(got_x, want_x, rtol=1e-12, atol=1e-12)
     assert np.allclose(got_P, want_P, rtol=1e-12, atol=1e-12)
+
+
+def test_propagate_equals_the_sub_step_loop_written_from_the_model():
+    """The closed form over S sub-steps against S explicit Euler steps of model.f, model.A and
+    model.Q, for random states, covariances, inputs, noise, intervals and S."""
+    rng = np.random.default_rng(7)
+    for _ in range(40):
+        n, steps, dt = int(rng.integers(1, 40)), int(rng.integers(1, 25)), float(rng.uniform(1e-3, 2.0))
+        x = np.column_stack([rng.normal(0, 100, n), rng.normal(0, 100, n), rng.uniform(-np.pi, np.pi, n)])
+        a = rng.normal(size=(n, 3, 3))
+        P = a @ np.swapaxes(a, -1, -2) * rng.uniform(0.01, 100) + 1e-3 * np.eye(3)
+        u = np.array([rng.uniform(0, 6), rng.uniform(0, 6), rng.normal(0, 0.3), rng.normal(0, 0.3)])
+        qu = model.Qu(*rng.uniform(1e-3, 0.5, 4))
+        want_x, want_P, h = x, P, dt / steps
+        for _ in range(steps):
+            F = np.eye(3) + h * model.A(want_x, u)
+            want_P = F @ want_P @ np.swapaxes(F, -1, -2) + h * model.Q(want_x, qu)
+            want_x = want_x + h * model.f(want_x, u)
+        got_x, got_P = ekf.propagate(x, P, u, dt, qu, steps)
+        assert np.abs(got_x - want_x).max() <= 1e-13 * np.abs(want_x).max()
+        assert np.abs(got_P - want_P).max() <= 1e-13 * np.abs(want_P).max()
+        assert np.array_equal(got_P, np.swapaxes(got_P, -1, -2))

@@ -162,7 +162,11 @@ def test_bound_at_the_truth_matches_the_smoothers_own_covariance():
     assert rmse(errors(best.t, best.x, sim.truth))[0] < 1.2 * rms(crb)  # measured 1.40 m
 
 
-def test_joint_marginals_equal_gtsams_marginals():
+def test_joint_marginals_equal_gtsams_marginals_and_a_dense_inverse():
+    """Against the dense covariance inv(R^T R) from numpy's QR of the whole Jacobian, and against
+    gtsam.Marginals. This graph's Jacobian has condition 4e5, so a Cholesky elimination (ours in a
+    METIS ordering, or GTSAM's) is good to about cond^2 eps of the largest entry (measured: 5e-8
+    ours, 1.5e-7 GTSAM's) and a QR elimination to about cond eps (measured: 2e-12)."""
     from gtsam.symbol_shorthand import X, Y
 
     from relloc.smoother import JointMarginals
@@ -171,13 +175,26 @@ def test_joint_marginals_equal_gtsams_marginals():
     settings = Settings(n_eta=36)
     problem = Problem(sim.log, settings)
     bank = run_mhekf(sim.log, settings)
-    # at a hypothesis's starting values: what is compared is the two computations, not an optimiser
+    # at a hypothesis's starting values: what is compared is the computations, not an optimiser
     values = problem.initial(bank.t, bank.x[:, bank.winner("nis")])
-    ours, theirs = JointMarginals(problem.graph, values), gtsam.Marginals(problem.graph, values)
+    ordering = gtsam.Ordering()
+    for key in values.keys():
+        ordering.push_back(key)
+    jacobian, _ = problem.graph.linearize(values).jacobian(ordering)
+    r_inv = np.linalg.inv(np.linalg.qr(jacobian, mode="r"))
+    dense = r_inv @ r_inv.T
+    where = {key: 3 * i for i, key in enumerate(values.keys())}
+    ours, qr, theirs = (JointMarginals(problem.graph, values), JointMarginals(problem.graph, values, qr=True),
+                        gtsam.Marginals(problem.graph, values))
     for k in (0, 7, 150, len(problem.grid) - 1):
         for keys in ((X(k), Y(k)), (Y(k), X(k)), (Y(k),)):
-            want = theirs.jointMarginalCovariance(gtsam.KeyVector(list(keys))).fullMatrix()
-            assert np.allclose(ours.joint(keys), want, rtol=1e-6, atol=1e-9 * np.abs(want).max())
+            index = np.concatenate([np.arange(3) + where[key] for key in keys])
+            want = dense[np.ix_(index, index)]
+            scale = np.abs(want).max()
+            assert np.abs(ours.joint(keys) - want).max() <= 1e-6 * scale
+            assert np.abs(qr.joint(keys) - want).max() <= 1e-10 * scale
+            gtsams = theirs.jointMarginalCovariance(gtsam.KeyVector(list(keys))).fullMatrix()
+            assert np.abs(ours.joint(keys) - gtsams).max() <= 1e-6 * scale
 
 
 def test_a_system_too_poorly_conditioned_for_cholesky_still_gets_covariances():
