@@ -34,23 +34,25 @@ def propagate(x, P, u, dt, qu, steps):
     v1, v2, w1, w2 = (float(c) for c in np.broadcast_to(u, (4,)))
     q1, q2, q3, q4 = np.diag(qu)
     k = np.arange(steps + 1)
-    dpsi = x[:, 2] + h * (w1 - w2) * k[:, None]  # (S + 1, N)
-    rot = np.exp(1j * dpsi[:-1])  # e^(i dpsi) at the start of each sub-step, (S, N)
+    turn = h * (w1 - w2)  # dpsi's change a sub-step
+    dpsi = x[:, 2] + turn * k[:, None]  # (S + 1, N)
+    rot = np.exp(1j * turn * k[:-1, None]) * np.exp(1j * x[:, 2])  # e^(i dpsi) at each sub-step's start, (S, N)
     powers = complex(1.0, -h * w2) ** k  # r^0 .. r^S
     zero = np.zeros((1, x.shape[0]), complex)
     # z_k = r^k (z_0 + sum_{j<k} r^-(j+1) step_j)
-    steps_z = np.cumsum((h * v1 * rot - h * v2) / powers[1:, None], axis=0)
+    steps_z = np.cumsum((h * v1 * rot - h * v2) * (1.0 / powers[1:, None]), axis=0)
     z = powers[:, None] * ((x[:, 0] + 1j * x[:, 1]) + np.concatenate([zero, steps_z]))
     m = powers[-2::-1, None]  # r^(S-1-j): R's power in Phi_(j+1)
-    gamma = np.concatenate([np.cumsum(((1j * h * v1) * rot * m)[::-1], axis=0)[::-1], zero])  # gamma_0 .. gamma_S
+    gamma = np.concatenate([np.cumsum((rot * ((1j * h * v1) * m))[::-1], axis=0)[::-1], zero])  # gamma_0 .. gamma_S
     zj, g = z[:-1], gamma[1:]
     s_q = h * (q3 + q4)
     # Q_j = h B Qu B^T at the start of sub-step j: t = h (q1 + q2 + q4 |z|^2) / 2,
     # d = h (q1 e^(2 i dpsi) + q2 - q4 z^2) / 2, column i h q4 z, corner s_q; then Phi Q Phi^T
-    mc = m * ((1j * h * q4) * zj)
-    t = _total((m.real**2 + m.imag**2) * (0.5 * h * (q1 + q2 + q4 * (zj.real**2 + zj.imag**2)))
-               + (mc * g.conj()).real + (0.5 * s_q) * (g.real**2 + g.imag**2))
-    d = _total(m * m * (0.5 * h * (q1 * rot * rot + q2 - q4 * zj * zj)) + mc * g + (0.5 * s_q) * g * g)
+    mc = zj * ((1j * h * q4) * m)
+    gr, gi = g.real, g.imag
+    t = _total((m.real**2 + m.imag**2) * (0.5 * h) * (q1 + q2 + q4 * (zj.real**2 + zj.imag**2))
+               + mc.real * gr + mc.imag * gi + (0.5 * s_q) * (gr * gr + gi * gi))
+    d = _total((0.5 * h) * (m * m) * (q1 * (rot * rot) - q4 * (zj * zj) + q2) + (mc + (0.5 * s_q) * g) * g)
     c = _total(mc + s_q * g)
     # plus Phi_0 P Phi_0^T
     m0, g0 = powers[-1], gamma[0]
