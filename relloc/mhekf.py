@@ -79,9 +79,10 @@ class BankResult:
 
 def _positive_definite(P) -> np.ndarray:
     """Sylvester's criterion on a stack of symmetric 3x3 matrices (False for NaN too)."""
-    m1 = P[:, 0, 0]
-    m2 = m1 * P[:, 1, 1] - P[:, 0, 1] ** 2
-    return (m1 > 0) & (m2 > 0) & (np.linalg.det(P) > 0)
+    a, b, c, d, e, f = (P[:, i, j] for i, j in ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)))
+    m2 = a * d - b * b
+    det = m2 * f - a * e * e - d * c * c + 2.0 * b * c * e  # of [[a, b, c], [b, d, e], [c, e, f]]
+    return (a > 0) & (m2 > 0) & (det > 0)
 
 
 def _substep(log: Log, nn: int) -> float:
