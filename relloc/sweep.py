@@ -14,7 +14,6 @@ import os
 import time
 import typing
 from dataclasses import asdict, dataclass, fields, replace
-from pathlib import Path
 
 from .dropouts import TARGETS
 from .experiment import Params, run
@@ -224,9 +223,3 @@ def run_sweep(sweep: Sweep, store: Store, workers: int | None = None, scheduler:
             bar.update()
     return Outcome(len(jobs), len(sweep.runs()) - len(jobs), failed, first_error, time.perf_counter() - start)
 
-
-def sweep_file_names() -> list[Path]:
-    """The sweep files shipped in scenarios/."""
-    from .scenario import SCENARIO_DIR
-
-    return sorted(p for p in SCENARIO_DIR.glob("*.toml") if "sweep" in read_toml(p, ScenarioError, "scenario"))
