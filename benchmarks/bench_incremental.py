@@ -1,0 +1,78 @@
+"""Benchmark: per-update latency of the ISAM2 (incremental) smoother at 50 Hz.
+
+What is timed: relloc.smoother.incremental on unequal circles 100 m apart (bounded geometry for
+long logs) at 50 Hz for D seconds (default 600; --hour for 3600), started from the MHEKF's
+chosen hypothesis: the wall time of each grid step's update (new factors and variables in,
+the current relative pose out). Reported: median, 99th percentile and maximum latency, overall
+and over the first and the last tenth of the log (does it grow?); goal: 99th percentile under
+20 ms over one hour. Baseline, in the same run: one batch Levenberg-Marquardt solve of the
+whole graph, which an online smoother without ISAM2 would repeat at every step.
+
+Run:  python benchmarks/bench_incremental.py [--seconds D | --hour | --quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+from machine import machine
+
+from relloc import Settings, SimConfig, run_mhekf, simulate
+from relloc.smoother import Problem, incremental
+
+RESULTS = Path(__file__).resolve().parent / "results"
+
+
+def stats(latency: np.ndarray) -> dict:
+    ms = 1e3 * latency
+    return {"median_ms": float(np.median(ms)), "p99_ms": float(np.percentile(ms, 99)), "max_ms": float(ms.max())}
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--seconds", type=float, default=600.0)
+    p.add_argument("--hour", action="store_true", help="one hour of log")
+    p.add_argument("--quick", action="store_true", help="60 s of log")
+    args = p.parse_args()
+    seconds = 3600.0 if args.hour else 60.0 if args.quick else args.seconds
+    cfg = SimConfig(kind="circles", duration=seconds, rate=50.0, separation=100.0, radius1=60.0, radius2=40.0,
+                    speed=5.0, fine_rate=200.0)
+    sim = simulate(cfg, seed=1)
+    settings = Settings(n_eta=36)
+    bank = run_mhekf(sim.log, settings)
+    problem = Problem(sim.log, settings)
+    k = bank.winner("chi")
+    start = time.perf_counter()
+    result = incremental(problem, bank.t, bank.x[:, k])
+    total = time.perf_counter() - start
+    start = time.perf_counter()
+    batch = problem.solve(bank.t, bank.x[:, k], k, covariance=False)
+    batch_s = time.perf_counter() - start
+    tenth = max(1, len(result.latency) // 10)
+    row = {"log_seconds": seconds, "rate_hz": cfg.rate, "updates": len(result.latency), "total_s": total,
+           "all": stats(result.latency), "first_tenth": stats(result.latency[:tenth]),
+           "last_tenth": stats(result.latency[-tenth:]), "batch_solve_s": batch_s,
+           "final_vs_batch_m": float(np.max(np.hypot(*(result.final[:, :2] - batch.x[:, :2]).T)))}
+    info = machine()
+    print("machine:", ", ".join(f"{k}={v}" for k, v in info.items() if k != "openblas_configuration"))
+    print(f"ISAM2, {seconds:g} s at {cfg.rate:g} Hz: {row['updates']} updates in {total:.1f} s")
+    for part in ("all", "first_tenth", "last_tenth"):
+        s = row[part]
+        print(f"  {part:<12} median {s['median_ms']:.2f} ms, p99 {s['p99_ms']:.2f} ms, max {s['max_ms']:.1f} ms")
+    print(f"baseline: one batch solve of the whole graph {batch_s:.2f} s "
+          f"({1e3 * batch_s / row['all']['median_ms']:.0f} times the median update); "
+          f"ISAM2's final estimate within {row['final_vs_batch_m']:.3f} m of the batch's")
+    print(f"goal p99 < 20 ms: {'met' if row['all']['p99_ms'] < 20 else 'NOT met'} over {seconds:g} s "
+          f"({'an hour' if seconds >= 3600 else 'not an hour'})")
+    RESULTS.mkdir(exist_ok=True)
+    out = RESULTS / f"incremental-{int(seconds)}s.json"
+    out.write_text(json.dumps({"machine": info, **row}, indent=2))
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()
