@@ -32,9 +32,13 @@ def _cell(value) -> str:
     return str(value)
 
 
+def _sortable(values) -> tuple:
+    """Parameter values as a sort key: None (the base case's setting) first."""
+    return tuple((v is not None, v) for v in values)
+
+
 def _order(run: Run):
-    return (run.scenario, run.scenario_hash,
-            tuple((run.params[n] is not None, run.params[n]) for n in PARAM_NAMES), run.seed)
+    return (run.scenario, run.scenario_hash, _sortable(run.params[n] for n in PARAM_NAMES), run.seed)
 
 
 def write_runs_csv(runs: list[Run], path) -> None:
@@ -73,7 +77,7 @@ def _groups(runs: list[Run], keys: list[str]) -> dict[tuple, list[Run]]:
     groups = defaultdict(list)
     for r in runs:
         groups[tuple(r.params[k] for k in keys)].append(r)
-    return dict(sorted(groups.items(), key=lambda kv: tuple((v is not None, v) for v in kv[0])))
+    return dict(sorted(groups.items(), key=lambda kv: _sortable(kv[0])))
 
 
 COLUMNS = (("runs", "runs", "{:d}"), ("filter_position_rmse_median", "filter RMSE median [m]", "{:.2f}"),

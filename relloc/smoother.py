@@ -92,17 +92,14 @@ class JointMarginals:
         linear = graph.linearize(values)
         # QR: slower, but it solves the poorly conditioned systems that Cholesky calls indeterminate
         self.qr = qr
-        self._eliminate = gtsam.EliminateQR if qr else None
+        self._how = (gtsam.EliminateQR,) if qr else ()  # elimination function, or GTSAM's default
         ordering = gtsam.Ordering.MetisGaussianFactorGraph(linear)
-        self._tree = linear.eliminateMultifrontal(ordering, *self._how())
-
-    def _how(self) -> tuple:
-        return (self._eliminate,) if self._eliminate else ()
+        self._tree = linear.eliminateMultifrontal(ordering, *self._how)
 
     def joint(self, keys) -> np.ndarray:
         """Covariance of the stacked tangent vectors of `keys` (two keys, or one), in that order."""
-        factors = (self._tree.joint(*keys, *self._how()) if len(keys) == 2
-                   else self._tree.marginalFactor(keys[0], *self._how()))
+        factors = (self._tree.joint(*keys, *self._how) if len(keys) == 2
+                   else self._tree.marginalFactor(keys[0], *self._how))
         a, _ = factors.jacobian()
         order = list(factors.keys())
         cov = np.linalg.inv(a.T @ a)
