@@ -21,8 +21,8 @@ BENCHMARKS = [
     ("bench_bank.py", "bank.json", "bank-quick.json", {"bank vs filterpy, N = 36": ("rows", 0, "speedup")}),
     ("bench_process.py", "process.json", "process-quick.json",
      {"paper case, x real time": ("rows", 0, "realtime_factor")}),
-    ("bench_incremental.py", "incremental-600s.json", "incremental-60s.json",
-     {"ISAM2 p99 latency, ms": ("all", "p99_ms")}),
+    ("bench_incremental.py", "incremental-3600s-lag-2.json", "incremental-60s-lag-2.json",
+     {"ISAM2, 2 s lag, p99 latency, ms": ("all", "p99_ms")}),
     ("bench_sweep.py", "sweep.json", "sweep-quick.json",
      {"sweep, 2 workers vs 1": ("median_speedup",), "machine ceiling, 2 vs 1": ("median_ceiling",)}),
 ]

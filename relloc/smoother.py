@@ -326,23 +326,36 @@ def choose(log: Log, bank: BankResult, settings: Settings = Settings(), problem:
 class IncrementalResult:
     t: np.ndarray  # (K,) grid times
     x: np.ndarray  # (K, 3) the relative pose at each time as known then (causal)
-    final: np.ndarray  # (K, 3) every time's relative pose after the last update
+    final: np.ndarray  # (K, 3) each time's relative pose as last estimated: after the last update, or
+    # with a lag, when it left the window (a fixed-lag smoothed estimate)
     latency: np.ndarray  # (K,) seconds each update took
+    held: int  # variables held by the smoother at the end (with a lag: the window's)
 
 
-def incremental(problem: Problem, t_rel, x_rel, relinearize: float = 0.01) -> IncrementalResult:
+def incremental(problem: Problem, t_rel, x_rel, relinearize: float = 0.01, lag: float = math.inf) -> IncrementalResult:
     """The same graph through ISAM2, one grid step at a time: new variables start from vehicle 2's
-    dead reckoning and the given (causal) relative trajectory."""
+    dead reckoning and the given (causal) relative trajectory.
+
+    `lag` (seconds): variables older than this are marginalised out (GTSAM's
+    IncrementalFixedLagSmoother), so each update's cost stays bounded on long logs; with the
+    default, the whole history is kept and the end agrees with the batch.
+    """
     params = gtsam.ISAM2Params()
     params.setRelinearizeThreshold(relinearize)
     params.relinearizeSkip = 1
     params.setFactorization("QR")  # Cholesky meets pivots too small on thin early posteriors
-    isam = gtsam.ISAM2(params)
+    isam = gtsam.IncrementalFixedLagSmoother(min(lag, 1e300), params)
     initial = problem.initial(t_rel, x_rel)
-    n = len(problem.grid)
-    causal, latency = np.empty((n, 3)), np.empty(n)
+    grid = problem.grid
+    n = len(grid)
+    causal, final, latency = np.empty((n, 3)), np.empty((n, 3)), np.empty(n)
+    relative = lambda k: _relative(isam.calculateEstimatePose2(X(k)), isam.calculateEstimatePose2(Y(k)))  # noqa: E731
+    left = 0  # the times before this one have left the window
     for k in range(n):
         start = time.perf_counter()
+        while left < k and grid[left] < grid[k] - lag:  # about to be marginalised: their last estimate
+            final[left] = relative(left)
+            left += 1
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
         for f in problem.steps[k]:
             graph.add(f)
@@ -354,11 +367,11 @@ def incremental(problem: Problem, t_rel, x_rel, relinearize: float = 0.01) -> In
             x_new = x_prev.compose(initial.atPose2(X(k - 1)).between(initial.atPose2(X(k))))
             values.insert(X(k), x_new)
             values.insert(Y(k), x_new.compose(initial.atPose2(X(k)).between(initial.atPose2(Y(k)))))
-        isam.update(graph, values)
-        causal[k] = _relative(isam.calculateEstimatePose2(X(k)), isam.calculateEstimatePose2(Y(k)))
+        isam.update(graph, values, {X(k): float(grid[k]), Y(k): float(grid[k])})
+        causal[k] = relative(k)
         latency[k] = time.perf_counter() - start
     for _ in range(3):  # let the last relinearisations settle
         isam.update()
-    est = isam.calculateEstimate()
-    final = np.array([_relative(est.atPose2(X(k)), est.atPose2(Y(k))) for k in range(n)])
-    return IncrementalResult(problem.grid, causal, final, latency)
+    for k in range(left, n):
+        final[k] = relative(k)
+    return IncrementalResult(grid, causal, final, latency, isam.calculateEstimate().size())

@@ -150,6 +150,26 @@ def test_incremental_isam2_agrees_with_the_batch():
     assert np.hypot(*(inc.x[-1, :2] - batch.x[-1, :2])) < 0.01
 
 
+def test_fixed_lag_holds_only_its_window_and_beats_the_filter_online():
+    """With a 2 s lag on 60 s at 50 Hz: the smoother ends holding 2 s of variables, and its causal
+    estimate (what an online user sees) is a quarter better than the filter's over the second half."""
+    from relloc.smoother import incremental
+
+    sim = simulate(SimConfig(kind="circles", duration=60.0, rate=50.0, separation=100.0, radius1=60.0,
+                             radius2=40.0, speed=5.0, fine_rate=200.0), seed=1)
+    settings = Settings(n_eta=36)
+    bank = run_mhekf(sim.log, settings)
+    k = bank.winner("chi")
+    problem = Problem(sim.log, settings, seed=(bank.x0[k], bank.P0[k]))
+    inc = incremental(problem, bank.t, bank.x[:, k], lag=2.0)
+    assert inc.held <= 2 * (2.0 * 50 + 2) and len(inc.latency) == len(problem.grid)
+    assert np.all(np.isfinite(inc.x)) and np.all(np.isfinite(inc.final))
+    half = problem.grid[problem.out_index] >= 30.0
+    online = rmse(errors(bank.t[half], inc.x[problem.out_index][half], sim.truth))[0]
+    filtered = rmse(errors(bank.t[half], bank.x[half, k], sim.truth))[0]
+    assert online < 0.75 * filtered, (online, filtered)  # measured 0.51 against 1.04 m
+
+
 def test_bound_at_the_truth_matches_the_smoothers_own_covariance():
     sim = simulate(seed=1)
     settings = Settings(n_eta=36)
