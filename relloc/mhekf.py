@@ -126,6 +126,7 @@ def run_bank(log: Log, x0, P0, settings: Settings = Settings()) -> BankResult:
     also frozen: held at its last finite values and no longer propagated or scored.
     """
     check_log(log)
+    log = odometry.calibrated(log, settings)
     if log.has_late:
         from .dropouts import as_received
 

@@ -9,6 +9,7 @@ propagated through the same composition with Pose2's adjoint (GTSAM's right-pert
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 
@@ -46,6 +47,14 @@ def adjoint_inverse(p) -> np.ndarray:
     # p^-1 = (R^T (-t), -theta); Ad(q) = [[R_q, [y_q, -x_q]^T], [0, 0, 1]]
     xi, yi = -(c * x + s * y), -(-s * x + c * y)
     return np.array([[c, s, yi], [-s, c, -xi], [0.0, 0.0, 1.0]])
+
+
+def calibrated(log: Log, settings) -> Log:
+    """The log with its odometry scaled by settings.speed_scale and turn_scale, for odometry known to
+    over- or under-state the motion; the log itself when both are 1."""
+    if settings.speed_scale == 1.0 and settings.turn_scale == 1.0:
+        return log
+    return replace(log, v=log.v * settings.speed_scale, omega=log.omega * settings.turn_scale)
 
 
 def messages(log: Log, vehicle: int):

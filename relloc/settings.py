@@ -31,6 +31,8 @@ class Settings:
     top_k: int = 3  # hypotheses the smoother optimises to choose among
     ambiguity_cost: float = 3.0  # graph-cost margin under which two different answers are ambiguous
     slip: float = 0.1  # lateral slip noise of the odometry factors, as a share of sigma_v
+    speed_scale: float = 1.0  # multiplies both vehicles' odometry speeds (a calibration of commanded or wheel odometry)
+    turn_scale: float = 1.0  # multiplies both vehicles' odometry turn rates
 
     def replace(self, **changes) -> "Settings":
         return replace(self, **changes)

@@ -138,6 +138,7 @@ class Problem:
         first range (the incremental mode needs it: one range alone does not fix vehicle 1)."""
         check_log(log)
         start = time.perf_counter()
+        log = odometry.calibrated(log, settings)
         self.log, self.settings = log, settings
         self.grid = grid = _grid(log)
         index = {t: k for k, t in enumerate(grid)}

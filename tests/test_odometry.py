@@ -59,3 +59,23 @@ def test_dead_reckoning_composes_increments():
     poses = dead_reckoning(deltas)
     assert np.allclose(poses[-1], [1.0, 1.0, math.pi / 2])
     assert compose((0, 0, 0), (1, 2, 3)) == (1, 2, 3)
+
+
+def test_odometry_scales_undo_a_known_miscalibration():
+    """Odometry that overstates speed by 1/0.9 and turns by 1/0.95, run with speed_scale 0.9 and
+    turn_scale 0.95: the filter and the smoother give what they give on the true odometry."""
+    from dataclasses import replace
+
+    from relloc import SimConfig, run_mhekf, simulate
+    from relloc.smoother import Problem
+
+    log = simulate(SimConfig(duration=30.0), seed=2).log
+    off = replace(log, v=log.v / 0.9, omega=log.omega / 0.95)
+    plain, fixed = Settings(n_eta=12), Settings(n_eta=12, speed_scale=0.9, turn_scale=0.95)
+    ref, got, uncorrected = run_mhekf(log, plain), run_mhekf(off, fixed), run_mhekf(off, plain)
+    assert np.allclose(got.x, ref.x, atol=1e-8) and np.allclose(got.P, ref.P, atol=1e-8)
+    assert np.abs(uncorrected.x - ref.x).max() > 1.0
+    k = ref.winner("chi")
+    a = Problem(log, plain).solve(ref.t, ref.x[:, k], covariance=False)
+    b = Problem(off, fixed).solve(ref.t, ref.x[:, k], covariance=False)
+    assert np.allclose(a.x, b.x, atol=1e-6) and abs(a.cost - b.cost) < 1e-6 * a.cost
