@@ -65,7 +65,8 @@ def main():
     row = {"log_seconds": seconds, "rate_hz": cfg.rate, "lag_s": args.lag, "updates": len(result.latency),
            "total_s": total, "position_rmse_m": accuracy,
            "all": stats(result.latency), "first_tenth": stats(result.latency[:tenth]),
-           "last_tenth": stats(result.latency[-tenth:]), "batch_solve_s": batch_s,
+           "last_tenth": stats(result.latency[-tenth:]),
+           "p99_ms_by_tenth": [stats(part)["p99_ms"] for part in np.array_split(result.latency, 10)], "batch_solve_s": batch_s,
            "final_vs_batch_m": float(np.max(np.hypot(*(result.final[:, :2] - batch.x[:, :2]).T)))}
     info = machine()
     print("machine:", ", ".join(f"{k}={v}" for k, v in info.items() if k != "openblas_configuration"))
@@ -73,6 +74,7 @@ def main():
     for part in ("all", "first_tenth", "last_tenth"):
         s = row[part]
         print(f"  {part:<12} median {s['median_ms']:.2f} ms, p99 {s['p99_ms']:.2f} ms, max {s['max_ms']:.1f} ms")
+    print("  p99 by tenth " + " ".join(f"{v:.1f}" for v in row["p99_ms_by_tenth"]) + " ms")
     print(f"baseline: one batch solve of the whole graph {batch_s:.2f} s "
           f"({1e3 * batch_s / row['all']['median_ms']:.0f} times the median update); "
           f"ISAM2's final estimate within {row['final_vs_batch_m']:.3f} m of the batch's")

@@ -4,7 +4,7 @@
 
 Runs `relloc process` (scenarios/mrclam.toml) on every pair three ways: as is, with --auto-noise,
 and with emulated magnetometer heading rows (--heading-sigma 0.05); measures the data's range
-error first. Writes benchmarks/results/mrclam.json and prints Markdown tables.
+error and each robot's odometry scale first. Writes benchmarks/results/mrclam.json and prints Markdown tables.
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from relloc.mrclam import ROBOTS, evaluate_pair, range_errors, read_mrclam
+from relloc.mrclam import ROBOTS, evaluate_pair, odometry_scales, range_errors, read_mrclam
 from relloc.scenario import load_scenario
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -70,6 +70,11 @@ def main() -> None:
     for m in measured:
         print(f"| {m['pair']} | {m['ranges']} | {m['median']:+.3f} m | {m['robust_sd']:.3f} m | {m['sd']:.3f} m | "
               f"{m['p95_abs']:.3f} m |")
+    scales = {robot: odometry_scales(args.data, robot) for robot in ROBOTS}
+    print("\n| robot | distance scale | turn scale |\n|---|---|---|")
+    for robot, (sd, st) in scales.items():
+        print(f"| {robot} | {sd:.3f} | {st:.3f} |")
+    print(f"| all (mean) | {np.mean([s[0] for s in scales.values()]):.3f} | {np.mean([s[1] for s in scales.values()]):.3f} |")
     jobs = [(args.data, pair, config) for config in args.configs for pair in PAIRS]
     results = {config: [] for config in args.configs}
     with ProcessPoolExecutor(args.workers) as pool:
@@ -83,7 +88,7 @@ def main() -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
     earlier = json.loads(out.read_text())["runs"] if out.exists() else {}  # configurations not run this time
     out.write_text(json.dumps({"machine": {"cpus": os.cpu_count(), "python": platform.python_version()},
-                               "range_error": measured, "runs": {**earlier, **results}}, indent=2))
+                               "range_error": measured, "odometry_scales": scales, "runs": {**earlier, **results}}, indent=2))
     print(f"\nwrote {out}")
 
 

@@ -145,6 +145,31 @@ def range_errors(log: Log, truth: Truth) -> np.ndarray:
     return log.range[rows] - np.hypot(x[:, 0], x[:, 1])
 
 
+def odometry_scales(folder, robot: int, window: float = 5.0, step: float = 0.5) -> tuple[float, float]:
+    """(distance, turn) scale of a robot's Vicon motion against its commanded odometry: the
+    least-squares ratio over `window`-second stretches (those that move 0.2 m or turn 0.2 rad).
+    Vicon is resampled every `step` seconds for the path length (its jitter would lengthen it);
+    the turn is the unwrapped Vicon heading's change."""
+    folder = Path(folder)
+    od, gt = _table(folder / f"Robot{robot}_Odometry.dat", 3), _table(folder / f"Robot{robot}_Groundtruth.dat", 4)
+    t = od[:, 0]
+    held = np.minimum(np.diff(t, append=t[-1]), 0.5)  # a gap's last command is not held through it
+    knots = np.append(t, t[-1])
+    commanded = [np.concatenate([[0.0], np.cumsum(od[:, c] * held)]) for c in (1, 2)]
+    ts = np.arange(max(t[0], gt[0, 0]), min(t[-1], gt[-1, 0]), step)
+    xs, ys = np.interp(ts, gt[:, 0], gt[:, 1]), np.interp(ts, gt[:, 0], gt[:, 2])
+    heading = np.concatenate([[0.0], np.cumsum(wrap(np.diff(gt[:, 3])))])
+    seen = [np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(xs), np.diff(ys)))]), np.interp(ts, gt[:, 0], heading)]
+    n = int(round(window / step))
+    scales = []
+    for cmd, vic in zip(commanded, seen):
+        c = np.interp(ts, knots, cmd)
+        a, b = c[n:] - c[:-n], vic[n:] - vic[:-n]
+        use = np.abs(a) > 0.2
+        scales.append(float(np.sum(a[use] * b[use]) / np.sum(a[use] ** 2)))
+    return scales[0], scales[1]
+
+
 def evaluate_pair(folder, pair, settings, heading_sigma=None, auto_noise=False) -> dict:
     """Import one pair, run relloc process on it, and measure filter and smoother against Vicon."""
     import time

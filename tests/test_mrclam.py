@@ -14,7 +14,7 @@ import pytest
 
 from relloc.cli import main
 from relloc.log import HEADING, ODOM, RANGE, read_log, read_truth
-from relloc.mrclam import ROBOTS, _table, binned_odometry, evaluate_pair, range_errors, read_mrclam
+from relloc.mrclam import ROBOTS, _table, binned_odometry, evaluate_pair, odometry_scales, range_errors, read_mrclam
 from relloc.model import wrap
 from relloc.scenario import load_scenario
 
@@ -56,6 +56,15 @@ def test_thinned_odometry_keeps_distance_and_turn_and_the_dropouts():
                             rel_tol=1e-9, abs_tol=1e-9)
     # the longest silence of the raw odometry (about 1 s) is still there
     assert np.max(np.diff(t)) >= np.max(np.diff(raw[:, 0])) - 0.1
+
+
+def test_mrclam_settings_hold_the_fleets_measured_odometry_scales():
+    """The commanded odometry overstates the Vicon motion by a few per cent on every robot;
+    scenarios/mrclam.toml applies the five robots' mean."""
+    scales = np.array([odometry_scales(DATA, robot) for robot in ROBOTS])
+    assert np.all((0.9 < scales) & (scales < 1.0))
+    settings = load_scenario("mrclam").settings
+    assert abs(settings.speed_scale - scales[:, 0].mean()) < 1e-3 and abs(settings.turn_scale - scales[:, 1].mean()) < 1e-3
 
 
 def test_import_command_writes_a_contract_log_with_emulated_headings(tmp_path):
