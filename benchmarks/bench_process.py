@@ -7,7 +7,9 @@ at 50 Hz. Reported per case: wall time, the split (filter, smoother optimisation
 real-time factor (log seconds per wall second; goal for the paper case >= 100), peak memory,
 and the growth exponent of wall time with log length (1 = linear).
 
-Run:  python benchmarks/bench_process.py [--quick]
+With --hour, one hour at 10 Hz and at 50 Hz too (goal at 50 Hz: under 2 minutes and 2 GB).
+
+Run:  python benchmarks/bench_process.py [--quick | --hour]
 """
 
 from __future__ import annotations
@@ -51,10 +53,13 @@ def one_case(case):
 def main():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="paper case and two short logs only")
+    p.add_argument("--hour", action="store_true", help="also one hour at 10 Hz and at 50 Hz")
     args = p.parse_args()
     cases = [("paper", 100.0, 10.0), ("circles", 200.0, 10.0), ("circles", 400.0, 10.0)]
     if not args.quick:
         cases += [("circles", 800.0, 10.0), ("circles", 200.0, 50.0), ("circles", 400.0, 50.0)]
+    if args.hour:
+        cases += [("circles", 3600.0, 10.0), ("circles", 3600.0, 50.0)]
     rows = []
     for case in cases:  # one fresh process per case, one at a time
         with ProcessPoolExecutor(1) as pool:
@@ -74,6 +79,11 @@ def main():
         print(f"growth exponent of wall time with log length at {k}: {v:.2f}")
     paper = rows[0]["realtime_factor"]
     print(f"paper case: x{paper:.1f} real time: goal >= 100x {'met' if paper >= 100 else 'NOT met'}")
+    for r in rows:
+        if r["log_seconds"] >= 3600 and r["rate_hz"] == 50:
+            met = r["wall_s"] < 120 and r["peak_mb"] < 2048
+            print(f"one hour at 50 Hz: {r['wall_s']:.0f} s, {r['peak_mb']:.0f} MB: goal < 120 s and < 2 GB "
+                  f"{'met' if met else 'NOT met'}")
     RESULTS.mkdir(exist_ok=True)
     out = RESULTS / ("process-quick.json" if args.quick else "process.json")
     out.write_text(json.dumps({"machine": machine(), "rows": rows, "growth_exponent": growth}, indent=2))
