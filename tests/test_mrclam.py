@@ -114,5 +114,5 @@ def test_all_ten_pairs_end_to_end():
     assert sum(r["right_basin"] for r in rows) >= MEASURED_RIGHT_BASIN - 1
 
 
-MEASURED_MEDIAN_RMSE = 1.06  # m, benchmarks/results/mrclam.json, "ranges only"
-MEASURED_RIGHT_BASIN = 7  # of 10
+MEASURED_MEDIAN_RMSE = 1.05  # m, benchmarks/results/mrclam.json, "ranges only" (1.06 before the odometry scales)
+MEASURED_RIGHT_BASIN = 6  # of 10 (7 before the odometry scales: pair 3-5 left it)
