@@ -153,9 +153,8 @@ def odometry_scales(folder, robot: int, window: float = 5.0, step: float = 0.5) 
     folder = Path(folder)
     od, gt = _table(folder / f"Robot{robot}_Odometry.dat", 3), _table(folder / f"Robot{robot}_Groundtruth.dat", 4)
     t = od[:, 0]
-    held = np.minimum(np.diff(t, append=t[-1]), 0.5)  # a gap's last command is not held through it
-    knots = np.append(t, t[-1])
-    commanded = [np.concatenate([[0.0], np.cumsum(od[:, c] * held)]) for c in (1, 2)]
+    held = np.minimum(np.diff(t), 0.5)  # a gap's last command is not held through it
+    commanded = [np.concatenate([[0.0], np.cumsum(od[:-1, c] * held)]) for c in (1, 2)]  # at each t
     ts = np.arange(max(t[0], gt[0, 0]), min(t[-1], gt[-1, 0]), step)
     xs, ys = np.interp(ts, gt[:, 0], gt[:, 1]), np.interp(ts, gt[:, 0], gt[:, 2])
     heading = np.concatenate([[0.0], np.cumsum(wrap(np.diff(gt[:, 3])))])
@@ -163,7 +162,7 @@ def odometry_scales(folder, robot: int, window: float = 5.0, step: float = 0.5) 
     n = int(round(window / step))
     scales = []
     for cmd, vic in zip(commanded, seen):
-        c = np.interp(ts, knots, cmd)
+        c = np.interp(ts, t, cmd)
         a, b = c[n:] - c[:-n], vic[n:] - vic[:-n]
         use = np.abs(a) > 0.2
         scales.append(float(np.sum(a[use] * b[use]) / np.sum(a[use] ** 2)))
