@@ -56,7 +56,7 @@ def propagate(x, P, u, dt, qu, steps):
     c = _total(mc + s_q * g)
     # plus Phi_0 P Phi_0^T
     m0, g0 = powers[-1], gamma[0]
-    p00, p01, p02, p11, p12, p22 = (P[:, i, j] for i, j in _ENTRIES)
+    p00, p01, p02, p11, p12, p22 = (P[:, i, j] for i, j in ENTRIES)
     mc0 = m0 * (p02 + 1j * p12)
     t = t + abs(m0) ** 2 * 0.5 * (p00 + p11) + (mc0 * g0.conj()).real + 0.5 * p22 * (g0.real**2 + g0.imag**2)
     d = d + m0 * m0 * (0.5 * (p00 - p11) + 1j * p01) + mc0 * g0 + 0.5 * p22 * g0 * g0
@@ -64,12 +64,12 @@ def propagate(x, P, u, dt, qu, steps):
     x_new = np.empty_like(x)
     x_new[:, 0], x_new[:, 1], x_new[:, 2] = z[-1].real, z[-1].imag, dpsi[-1]
     P_new = np.empty_like(P)
-    for (i, j), value in zip(_ENTRIES, (t + d.real, d.imag, c.real, t - d.real, c.imag, p22 + steps * s_q)):
+    for (i, j), value in zip(ENTRIES, (t + d.real, d.imag, c.real, t - d.real, c.imag, p22 + steps * s_q)):
         P_new[:, i, j] = P_new[:, j, i] = value
     return x_new, P_new
 
 
-_ENTRIES = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
+ENTRIES = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))  # a symmetric 3 x 3's distinct entries
 
 
 def _total(a):

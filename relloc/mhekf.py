@@ -77,12 +77,16 @@ class BankResult:
         write_estimates(t, x, P, path)
 
 
-def _positive_definite(P) -> np.ndarray:
-    """Sylvester's criterion on a stack of symmetric 3x3 matrices (False for NaN too)."""
-    a, b, c, d, e, f = (P[:, i, j] for i, j in ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)))
+def _sound(x, P, limit: float) -> np.ndarray:
+    """Which hypotheses hold a finite state within `limit` of the origin and a finite, symmetric
+    positive definite P (Sylvester's criterion) with position variances under limit^2. Every
+    comparison with a NaN is False, and an infinite entry other than P[2, 2] fails one of them."""
+    a, b, c, d, e, f = (P[:, i, j] for i, j in ekf.ENTRIES)
     m2 = a * d - b * b
     det = m2 * f - a * e * e - d * c * c + 2.0 * b * c * e  # of [[a, b, c], [b, d, e], [c, e, f]]
-    return (a > 0) & (m2 > 0) & (det > 0)
+    limit2 = limit * limit
+    return ((np.abs(x[:, 0]) <= limit) & (np.abs(x[:, 1]) <= limit) & np.isfinite(x[:, 2])
+            & (a > 0) & (a <= limit2) & (d <= limit2) & (m2 > 0) & (det > 0) & (f < np.inf))
 
 
 def _substep(log: Log, nn: int) -> float:
@@ -168,18 +172,18 @@ def run_bank(log: Log, x0, P0, settings: Settings = Settings()) -> BankResult:
     used = 0
     k = 0
 
-    def guard(x_new, P_new, t, bad=False):
+    def guard(x_new, P_new, t, bad=None):
         """Freeze hypotheses whose state left all reason; keep their last finite values."""
-        d = np.einsum("nii->ni", P_new)
-        bad = bad | ~(np.isfinite(x_new).all(1) & np.isfinite(P_new).all((1, 2)))
-        bad |= (np.abs(x_new[:, :2]) > pos_limit).any(1) | (d[:, :2] > pos_limit**2).any(1)
-        bad |= ~_positive_definite(P_new)
-        bad &= ~frozen
-        if bad.any():
+        ok = _sound(x_new, P_new, pos_limit)
+        if bad is not None:
+            ok &= ~bad
+        if not ok.all():
+            bad = ~ok & ~frozen
             frozen[bad] = True
             diverged_at[bad & ~diverged] = t
             diverged[bad] = True
-        x_new[frozen], P_new[frozen] = x[frozen], P[frozen]
+        if frozen.any():
+            x_new[frozen], P_new[frozen] = x[frozen], P[frozen]
         return x_new, P_new
 
     t_prev = t0
@@ -203,14 +207,14 @@ def run_bank(log: Log, x0, P0, settings: Settings = Settings()) -> BankResult:
                 xn, Pn, nu, s = ekf.range_update(x, P, log.range[i], settings.sigma_rho, settings.alpha,
                                                  ~frozen, settings.second_order)
                 x, P = guard(xn, Pn, t, ~(s > 0))
-                a = ~frozen
+                a = ~frozen if frozen.any() else slice(None)  # a slice: no copies while none is frozen
                 nis = nu[a] ** 2 / s[a]
                 chi[a] += np.abs(nu[a]) <= settings.c * settings.sigma_rho
                 ll[a] -= 0.5 * (nis + np.log(2.0 * np.pi * s[a]))
                 recent_nis[a] += (nis - recent_nis[a]) / settings.diverge_window
                 used += 1
                 if used >= settings.diverge_window:
-                    lost = a & ~diverged & (recent_nis > settings.diverge_nis)
+                    lost = ~frozen & ~diverged & (recent_nis > settings.diverge_nis)
                     diverged[lost] = True
                     diverged_at[lost] = t
         if k < T and t == rec_times[k]:

@@ -36,6 +36,14 @@ def relative_pose(world):
     return np.stack([px, py, wrap(world[..., 0, 2] - psi2)], axis=-1)
 
 
+def absolute_pose(pose2, rel):
+    """Vehicle 1's world pose from vehicle 2's (..., 3) and vehicle 1's in its frame (..., 3): the
+    inverse of relative_pose (the heading is not wrapped)."""
+    c, s = np.cos(pose2[..., 2]), np.sin(pose2[..., 2])
+    return np.stack([pose2[..., 0] + c * rel[..., 0] - s * rel[..., 1],
+                     pose2[..., 1] + s * rel[..., 0] + c * rel[..., 1], pose2[..., 2] + rel[..., 2]], axis=-1)
+
+
 def f(x, u):
     """Time derivative of the relative state (SPEC eq. 3)."""
     x = np.asarray(x, dtype=float)

@@ -13,9 +13,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .marginals import ChainMarginals
 from .mhekf import run_mhekf
 from .settings import Settings
-from .smoother import JointMarginals, Problem, choose
+from .smoother import Problem, choose
 
 
 @dataclass(frozen=True)
@@ -44,7 +45,7 @@ MIN_REDUNDANCY = 30.0  # below this a group's scale is too uncertain (about 13 %
 
 def variance_scales(problem: Problem, values) -> dict:
     """The factors by which sigma_rho and the odometry sigmas are off, with each group's redundancy."""
-    marginals = JointMarginals(problem.graph, values)
+    marginals = ChainMarginals(problem.graph, values, len(problem.grid))
     (r2, r_red), (o2, o_red) = (_group(g, values, marginals) for g in (problem.range_factors, problem.odometry_factors))
     return {"range_scale": float(np.sqrt(r2 / r_red)) if r_red > 0 else 1.0, "range_redundancy": r_red,
             "odometry_scale": float(np.sqrt(o2 / o_red)) if o_red > 0 else 1.0, "odometry_redundancy": o_red}

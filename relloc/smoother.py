@@ -20,8 +20,9 @@ from gtsam.symbol_shorthand import X, Y
 
 from . import odometry
 from .log import HEADING, ODOM, RANGE, Log, check_log, write_estimates
+from .marginals import ChainMarginals
 from .mhekf import BankResult
-from .model import interp_pose, wrap
+from .model import absolute_pose, interp_pose, relative_pose, wrap
 from .settings import Settings
 
 GAUGE_SIGMA = 0.01  # vehicle 2's first pose; the relative poses do not depend on it
@@ -77,34 +78,6 @@ def range_noise_model(settings: Settings):
     if settings.range_kernel not in KERNELS:
         raise ValueError(f"unknown range kernel {settings.range_kernel!r} (none, {', '.join(KERNELS)})")
     return gtsam.noiseModel.Robust.Create(KERNELS[settings.range_kernel].Create(settings.range_kernel_k), base)
-
-
-class JointMarginals:
-    """Joint marginal covariances from one Bayes tree of the graph linearised at `values`.
-
-    Eliminated in a nested-dissection (METIS) ordering: the tree is shallow, so each query costs
-    about the logarithm of the log's length, where gtsam.Marginals's default ordering makes a
-    path-like tree whose queries grow with it (measured: 0.32 ms against 2.1 ms a query on 200 s
-    at 50 Hz). Raises RuntimeError, like gtsam.Marginals, where the system is indeterminate.
-    """
-
-    def __init__(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, qr: bool = False):
-        linear = graph.linearize(values)
-        # QR: slower, but it solves the poorly conditioned systems that Cholesky calls indeterminate
-        self.qr = qr
-        self._how = (gtsam.EliminateQR,) if qr else ()  # elimination function, or GTSAM's default
-        ordering = gtsam.Ordering.MetisGaussianFactorGraph(linear)
-        self._tree = linear.eliminateMultifrontal(ordering, *self._how)
-
-    def joint(self, keys) -> np.ndarray:
-        """Covariance of the stacked tangent vectors of `keys` (two keys, or one), in that order."""
-        factors = (self._tree.joint(*keys, *self._how) if len(keys) == 2
-                   else self._tree.marginalFactor(keys[0], *self._how))
-        a, _ = factors.jacobian()
-        order = list(factors.keys())
-        cov = np.linalg.inv(a.T @ a)
-        index = np.concatenate([np.arange(3) + 3 * order.index(k) for k in keys])
-        return cov[np.ix_(index, index)]
 
 
 def _relative(pose2: gtsam.Pose2, pose1: gtsam.Pose2) -> tuple[float, float, float]:
@@ -175,16 +148,18 @@ class Problem:
             for f in factors:
                 self.graph.add(f)
         self.out_index = np.array([index[t] for t in np.unique(log.t[(log.kind == ODOM) & (log.vehicle == 2)])])
+        self._vehicle2 = None  # vehicle 2's dead reckoning as gtsam.Values, once asked for
         self.build_seconds = time.perf_counter() - start
 
     def initial(self, t_rel, x_rel) -> gtsam.Values:
         """Vehicle 2 dead-reckoned, vehicle 1 placed from a relative trajectory."""
-        rel = interp_pose(self.grid, t_rel, x_rel)
-        values = gtsam.Values()
-        for k, (p2, r) in enumerate(zip(self.dead_reckoning2, rel)):
-            pose2 = gtsam.Pose2(*p2)
-            values.insert(X(k), pose2)
-            values.insert(Y(k), pose2.compose(gtsam.Pose2(*r)))
+        if self._vehicle2 is None:  # the same for every hypothesis: built once
+            self._vehicle2 = gtsam.Values()
+            for k, p2 in enumerate(self.dead_reckoning2):
+                self._vehicle2.insert(X(k), gtsam.Pose2(*p2))
+        values = gtsam.Values(self._vehicle2)
+        for k, p1 in enumerate(absolute_pose(self.dead_reckoning2, interp_pose(self.grid, t_rel, x_rel))):
+            values.insert(Y(k), gtsam.Pose2(*p1))
         return values
 
     def solve(self, t_rel, x_rel, hypothesis: int = -1, covariance: bool = True) -> SmoothResult:
@@ -216,7 +191,11 @@ class Problem:
 
     def relative_poses(self, values) -> np.ndarray:
         """X^-1 Y at the output times (K, 3): vehicle 1's pose in vehicle 2's frame."""
-        return np.array([_relative(values.atPose2(X(int(k))), values.atPose2(Y(int(k)))) for k in self.out_index])
+        poses = gtsam.utilities.extractPose2(values)  # in key order: X(0..n-1), then Y(0..n-1)
+        n = len(self.grid)
+        if poses.shape != (2 * n, 3):
+            raise ValueError("the values are not one X and one Y pose per grid step")
+        return relative_pose(np.stack([poses[n:], poses[:n]], axis=-2)[self.out_index])
 
     @property
     def first_range(self) -> float:
@@ -225,18 +204,14 @@ class Problem:
     def covariances(self, values, rel):
         """Covariances (K, 3, 3) of the relative poses `rel` in vehicle 2's frame, from the joint
         marginals of the graph linearised at `values`; and whether it was regularised."""
-        keys = [(X(int(k)), Y(int(k))) for k in self.out_index]
         J = relative_jacobian(rel)
         for marginals, regularised in self._marginals(values):
-            try:  # a query eliminates further: it too can meet an indeterminate system
-                joint = np.array([marginals.joint(pair) for pair in keys])
-            except RuntimeError:
-                continue
+            joint = marginals.blocks[self.out_index]
             P = J @ joint @ np.swapaxes(J, -1, -2)
             P = 0.5 * (P + np.swapaxes(P, -1, -2))
-            # where Cholesky failed, QR still answers, even for a truly undetermined bearing: take its
-            # answer only if it places vehicle 1 better than anywhere on the first range's circle
-            if marginals.qr and not regularised and np.max(P[:, 0, 0] + P[:, 1, 1]) >= self.first_range**2:
+            # QR answers even for a truly undetermined bearing: take its answer only if it places
+            # vehicle 1 better than anywhere on the first range's circle
+            if not regularised and not np.max(P[:, 0, 0] + P[:, 1, 1]) < self.first_range**2:
                 continue
             return P, regularised
         raise ValueError("the ranges and odometry leave vehicle 1's pose undetermined: no covariance can be given")
@@ -253,21 +228,20 @@ class Problem:
         return self.covariances(values, self.relative_poses(values))[0]
 
     def _marginals(self, values):
-        """Marginals of the graph, then, where the ranges leave the relative pose undetermined (an
-        indeterminate or too poorly conditioned system), those of the graph with a prior that holds
+        """Marginals of the graph, then, where the ranges leave the relative pose undetermined (a
+        singular or too poorly conditioned system), those of the graph with a prior that holds
         the optimum's relative pose at the first range, ever tighter (from one first range down to
         sigma_rho): the covariances then say how little is known, and the result is flagged.
-        Yields (marginals, regularised) for each that can be eliminated."""
-        def eliminated(graph, qr=False):
+        Yields (marginals, regularised) for each that can be solved."""
+        def eliminated(graph):
             try:
-                return JointMarginals(graph, values, qr)
+                return ChainMarginals(graph, values, len(self.grid))
             except RuntimeError:
                 return None
 
-        for qr in (False, True):
-            plain = eliminated(self.graph, qr)
-            if plain is not None:
-                yield plain, False
+        plain = eliminated(self.graph)
+        if plain is not None:
+            yield plain, False
         k0 = self.k0
         rel = values.atPose2(X(k0)).between(values.atPose2(Y(k0)))
         wide = max(self.first_range, 1.0)

@@ -182,14 +182,14 @@ def test_bound_at_the_truth_matches_the_smoothers_own_covariance():
     assert rmse(errors(best.t, best.x, sim.truth))[0] < 1.2 * rms(crb)  # measured 1.40 m
 
 
-def test_joint_marginals_equal_gtsams_marginals_and_a_dense_inverse():
+def test_chain_marginals_equal_gtsams_marginals_and_a_dense_inverse():
     """Against the dense covariance inv(R^T R) from numpy's QR of the whole Jacobian, and against
-    gtsam.Marginals. This graph's Jacobian has condition 4e5, so a Cholesky elimination (ours in a
-    METIS ordering, or GTSAM's) is good to about cond^2 eps of the largest entry (measured: 5e-8
-    ours, 1.5e-7 GTSAM's) and a QR elimination to about cond eps (measured: 2e-12)."""
+    gtsam.Marginals. This graph's Jacobian has condition 4e5: a QR elimination is good to about
+    cond eps of the largest entry (measured: 8e-11), a Cholesky one, such as GTSAM's, to about
+    cond^2 eps (measured 1.5e-7)."""
     from gtsam.symbol_shorthand import X, Y
 
-    from relloc.smoother import JointMarginals
+    from relloc.marginals import ChainMarginals
 
     sim = simulate(SimConfig(duration=30.0), seed=2)
     settings = Settings(n_eta=36)
@@ -204,42 +204,56 @@ def test_joint_marginals_equal_gtsams_marginals_and_a_dense_inverse():
     r_inv = np.linalg.inv(np.linalg.qr(jacobian, mode="r"))
     dense = r_inv @ r_inv.T
     where = {key: 3 * i for i, key in enumerate(values.keys())}
-    ours, qr, theirs = (JointMarginals(problem.graph, values), JointMarginals(problem.graph, values, qr=True),
-                        gtsam.Marginals(problem.graph, values))
-    for k in (0, 7, 150, len(problem.grid) - 1):
-        for keys in ((X(k), Y(k)), (Y(k), X(k)), (Y(k),)):
+    n = len(problem.grid)
+    ours, theirs = ChainMarginals(problem.graph, values, n), gtsam.Marginals(problem.graph, values)
+    for k in range(n):
+        index = np.concatenate([np.arange(3) + where[key] for key in (X(k), Y(k))])
+        want = dense[np.ix_(index, index)]
+        assert np.abs(ours.blocks[k] - want).max() <= 1e-10 * np.abs(want).max()
+    for k in (0, 7, 150, n - 2, n - 1):
+        for keys in ((X(k), Y(k)), (Y(k), X(k)), (Y(k),), (X(k), X(k + 1)), (Y(k + 1), Y(k)), (X(k + 1), Y(k)))[
+                : 3 if k == n - 1 else 6]:
             index = np.concatenate([np.arange(3) + where[key] for key in keys])
             want = dense[np.ix_(index, index)]
             scale = np.abs(want).max()
-            assert np.abs(ours.joint(keys) - want).max() <= 1e-6 * scale
-            assert np.abs(qr.joint(keys) - want).max() <= 1e-10 * scale
+            assert np.abs(ours.joint(keys) - want).max() <= 1e-10 * scale
             gtsams = theirs.jointMarginalCovariance(gtsam.KeyVector(list(keys))).fullMatrix()
             assert np.abs(ours.joint(keys) - gtsams).max() <= 1e-6 * scale
+    with pytest.raises(ValueError, match="not neighbours"):
+        ours.joint((X(0), Y(2)))
+    with pytest.raises(ValueError, match="chain"):  # a loop closure: not block tridiagonal
+        graph = gtsam.NonlinearFactorGraph(problem.graph)
+        graph.add(gtsam.BetweenFactorPose2(X(0), X(5), gtsam.Pose2(), gtsam.noiseModel.Isotropic.Sigma(3, 1.0)))
+        ChainMarginals(graph, values, n)
 
 
 def test_a_system_too_poorly_conditioned_for_cholesky_still_gets_covariances():
     """Three 25 s bursts of lost ranges and vehicle-1 odometry (dropout-bursts sweep, seed 2): the
-    motion priors bridging the gaps leave the graph conditioned so poorly (1e6) that Cholesky calls
-    a marginal query indeterminate; QR elimination gives it, without a regularising prior."""
+    motion priors bridging the gaps leave the graph conditioned so poorly (1e6) that a Cholesky
+    elimination (GTSAM's, in a METIS ordering) calls a marginal query indeterminate; the QR
+    chain gives them all, without a regularising prior."""
     from relloc.experiment import Params, drop
+    from relloc.marginals import ChainMarginals
     from relloc.scenario import load_scenario
-    from relloc.smoother import JointMarginals, X, Y
+    from relloc.smoother import X, Y
 
     scenario = load_scenario("paper-mhekf")
     sim = simulate(scenario.sim, 2)
     problem = Problem(drop(sim.log, Params(burst_count=3, burst_length=25.0), 2), scenario.settings)
     result = problem.solve(sim.truth.t, sim.truth.x, covariance=False)
-    cholesky = JointMarginals(problem.graph, result.values)
+    linear = problem.graph.linearize(result.values)
+    tree = linear.eliminateMultifrontal(gtsam.Ordering.MetisGaussianFactorGraph(linear))
     with pytest.raises(RuntimeError, match="Indeterminate"):
         for k in problem.out_index:
-            cholesky.joint((X(int(k)), Y(int(k))))
+            tree.joint(X(int(k)), Y(int(k)))
     full = problem.with_covariance(result)
     assert not full.regularised and np.all(np.isfinite(full.P))
     assert np.all(np.linalg.eigvalsh(full.P) > 0) and np.allclose(full.P, np.swapaxes(full.P, 1, 2))
-    # on a well-posed graph QR and Cholesky agree
+    # on a well-posed graph the chain and GTSAM's Cholesky marginals agree
     plain = Problem(sim.log, scenario.settings)
     values = plain.solve(sim.truth.t, sim.truth.x, covariance=False).values
-    qr, ch = JointMarginals(plain.graph, values, qr=True), JointMarginals(plain.graph, values)
+    chain, theirs = ChainMarginals(plain.graph, values, len(plain.grid)), gtsam.Marginals(plain.graph, values)
     for k in plain.out_index[::100]:
-        a, b = qr.joint((X(int(k)), Y(int(k)))), ch.joint((X(int(k)), Y(int(k))))
+        keys = (X(int(k)), Y(int(k)))
+        a, b = chain.joint(keys), theirs.jointMarginalCovariance(gtsam.KeyVector(list(keys))).fullMatrix()
         assert np.abs(a - b).max() <= 1e-6 * np.abs(b).max()
