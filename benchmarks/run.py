@@ -21,6 +21,8 @@ BENCHMARKS = [
     ("bench_bank.py", "bank.json", "bank-quick.json", {"bank vs filterpy, N = 36": ("rows", 0, "speedup")}),
     ("bench_process.py", "process.json", "process-quick.json",
      {"paper case, x real time": ("rows", 0, "realtime_factor")}),
+    ("bench_marginals.py", "marginals.json", "marginals-quick.json",
+     {"covariances, chain vs Bayes tree per row": ("rows", -1, "speedup_vs_bayes_tree")}),
     ("bench_incremental.py", "incremental-3600s-lag-2.json", "incremental-60s-lag-2.json",
      {"ISAM2, 2 s lag, p99 latency, ms": ("all", "p99_ms")}),
     ("bench_sweep.py", "sweep.json", "sweep-quick.json",

@@ -27,27 +27,32 @@ class ChainMarginals:
 
     def __init__(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, n: int):
         self.n = n
-        rows = _step_rows(graph.linearize(values), n)
-        R, S = _eliminate(*rows, n)
+        R, S = _eliminate(*_step_rows(graph, values, n), n)
         try:
             r_inv = np.linalg.inv(R)
         except np.linalg.LinAlgError:
             raise RuntimeError("Indeterminate linear system: a grid step's information is singular") from None
+        del R  # an hour at 50 Hz holds 180,000 of each of these 6 x 6 stacks: no more at once than needed
         gain = -r_inv @ S
+        del S
         own = r_inv @ np.swapaxes(r_inv, 1, 2)
-        self.blocks = np.empty((n, 2 * D, 2 * D))  # Sigma(z_k), z_k = (X_k, Y_k)
-        self.cross = np.empty((max(n - 1, 0), 2 * D, 2 * D))  # Sigma(z_k, z_(k+1))
-        self.blocks[n - 1] = sigma = own[n - 1]
+        del r_inv
+        # backwards, in place: own[k] becomes Sigma(z_k), gain[k] Sigma(z_k, z_(k+1)) once used
+        sigma = own[n - 1]
         for k in range(n - 2, -1, -1):
-            self.cross[k] = c = gain[k] @ sigma
-            self.blocks[k] = sigma = own[k] + c @ gain[k].T
+            c = gain[k] @ sigma
+            own[k] += c @ gain[k].T
+            gain[k] = c
+            sigma = own[k]
+        self.blocks = own  # (n, 6, 6): Sigma(z_k), z_k = (X_k, Y_k)
+        self.cross = gain[: n - 1]  # (n - 1, 6, 6): Sigma(z_k, z_(k+1))
         if not np.all(np.isfinite(self.blocks)):
             raise RuntimeError("Indeterminate linear system: the covariances are not finite")
 
     def joint(self, keys) -> np.ndarray:
         """Covariance of the stacked tangent vectors of `keys` (X or Y keys of one step or of two
         neighbouring steps), in that order."""
-        where = [_decode(key, self.n) for key in keys]
+        where = list(zip(*(a.tolist() for a in _decode_all(np.array(keys, np.uint64), self.n))))
         k0 = min(step for step, _ in where)
         if max(step for step, _ in where) > k0 + 1:
             raise ValueError("a joint marginal of steps that are not neighbours")
@@ -60,44 +65,53 @@ class ChainMarginals:
         return pair[np.ix_(index, index)]
 
 
-def _decode(key: int, n: int) -> tuple[int, int]:
-    """(grid step, 0 for X or 1 for Y) of a key."""
-    for who, symbol in enumerate((X, Y)):
-        step = key - symbol(0)
-        if 0 <= step < n:
-            return int(step), who
-    raise ValueError(f"{gtsam.DefaultKeyFormatter(key)} is not a variable of the smoother's grid")
+CHUNK = 50_000  # factors linearised at a time: the whole Jacobian's (row, column, value) triplets are not held at once
 
 
-def _step_rows(linear: gtsam.GaussianFactorGraph, n: int):
-    """The whitened Jacobian's rows, each as 12 columns (z_k then z_(k+1), k its earliest step),
-    sorted by k; and where each step's rows start (n + 1 offsets)."""
-    keys = np.fromiter(linear.keys(), np.uint64)
-    expected = np.concatenate([np.arange(n, dtype=np.uint64) + np.uint64(symbol(0)) for symbol in (X, Y)])
-    if len(keys) != 2 * n or np.any(np.sort(keys) != expected):
-        raise ValueError("the graph's variables are not X(k) and Y(k) for every grid step")
-    triplets = linear.sparseJacobian_()  # (row, column, value), 1-based, columns in key order, then b
-    row = triplets[0].astype(np.int64) - 1
-    col = triplets[1].astype(np.int64) - 1
-    value = triplets[2]
-    del triplets
-    keep = col < 2 * D * n  # not the right-hand side
-    row, col, value = row[keep], col[keep], value[keep]
-    var = col // D
-    who = (var >= n).astype(np.int64)
-    step = var - n * who
-    count = int(row.max()) + 1 if row.size else 0
-    base = np.full(count, n, np.int64)
-    np.minimum.at(base, row, step)
-    local = (step - base[row]) * 2 * D + who * D + col % D
-    if local.size and local.max() >= 4 * D:
-        raise ValueError("a factor joins grid steps that are not neighbours: the graph is not a chain")
-    A = np.zeros((count, 4 * D))
-    A[row, local] = value
-    order = np.argsort(base, kind="stable")
-    order = order[base[order] < n]  # rows whose entries were all dropped (zero weight)
-    offsets = np.concatenate([[0], np.cumsum(np.bincount(base[order], minlength=n))])
-    return A[order], offsets
+def _step_rows(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, n: int):
+    """The whitened Jacobian's rows (GTSAM's linearisation), each as 12 columns (z_k then z_(k+1),
+    k its earliest step), sorted by k; and where each step's rows start (n + 1 offsets)."""
+    blocks, bases = [], []
+    for first in range(0, graph.size(), CHUNK):
+        chunk = gtsam.NonlinearFactorGraph()
+        for i in range(first, min(first + CHUNK, graph.size())):
+            chunk.add(graph.at(i))
+        linear = chunk.linearize(values)
+        keys = np.fromiter(linear.keys(), np.uint64, count=len(linear.keys()))  # the columns' order
+        triplets = linear.sparseJacobian_()  # (row, column, value), 1-based; the last column is b
+        del linear
+        keep = triplets[1] <= D * len(keys)
+        row = triplets[0, keep].astype(np.int64) - 1
+        col = triplets[1, keep].astype(np.int64) - 1
+        value = triplets[2, keep]
+        del triplets, keep
+        steps, who = _decode_all(keys[col // D], n)
+        count = int(row.max()) + 1 if row.size else 0
+        base = np.full(count, n, np.int64)
+        np.minimum.at(base, row, steps)
+        local = (steps - base[row]) * 2 * D + who * D + col % D
+        if local.size and local.max() >= 4 * D:
+            raise ValueError("a factor joins grid steps that are not neighbours: the graph is not a chain")
+        A = np.zeros((count, 4 * D))
+        A[row, local] = value
+        used = base < n  # rows whose every entry was dropped (a zero weight) are left out
+        blocks.append(A[used])
+        bases.append(base[used])
+    A, base = np.concatenate(blocks), np.concatenate(bases)
+    del blocks, bases
+    if np.any(np.diff(base) < 0):  # the smoother adds factors step by step: sorted but for extra priors
+        order = np.argsort(base, kind="stable")
+        A, base = A[order], base[order]
+    return A, np.concatenate([[0], np.cumsum(np.bincount(base, minlength=n))])
+
+
+def _decode_all(keys: np.ndarray, n: int):
+    """Grid steps and 0 (X) or 1 (Y) of an array of keys; ValueError for any other variable."""
+    who = (keys >= np.uint64(Y(0))).astype(np.int64)
+    steps = (keys - np.where(who == 1, np.uint64(Y(0)), np.uint64(X(0)))).astype(np.int64)
+    if np.any((steps < 0) | (steps >= n)) or np.any(keys < np.uint64(X(0))):
+        raise ValueError("the graph has variables other than X(k) and Y(k) for the grid's steps")
+    return steps, who
 
 
 def _eliminate(A: np.ndarray, offsets: np.ndarray, n: int):

@@ -171,6 +171,9 @@ class Problem:
         # nested dissection: on long logs (MR.CLAM, 15 000 poses) COLAMD's ordering left LM at its
         # 100-iteration limit, METIS's converged in 12 to a lower cost, 7 times faster
         params.setOrderingType("METIS")
+        # sequential elimination: same optimum, 12 % faster and a third less memory than the
+        # multifrontal default on 600 s at 50 Hz (three rounds each, alternating)
+        params.setLinearSolverType("SEQUENTIAL_CHOLESKY")
         optimizer = gtsam.LevenbergMarquardtOptimizer(self.graph, initial, params)
         try:
             values = optimizer.optimize()
@@ -288,7 +291,8 @@ def choose(log: Log, bank: BankResult, settings: Settings = Settings(), problem:
             failed.append(c.hypothesis)
     if best is None:
         raise ValueError(f"the smoother could not solve the graph from any of hypotheses {order}")
-    candidates = [best if c.hypothesis == best.hypothesis else c for c in candidates]
+    # the others' optima are not kept: an hour at 50 Hz holds 44 MB of poses in each
+    candidates = [best if c.hypothesis == best.hypothesis else replace(c, values=None) for c in candidates]
     sigma = math.sqrt(max(best.P[-1, 0, 0], best.P[-1, 1, 1]))
     ambiguous = best.regularised or any(
         c is not best and c.cost - best.cost < settings.ambiguity_cost

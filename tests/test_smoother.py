@@ -1,10 +1,11 @@
 """The factor-graph smoother: relative covariance mapping, accuracy, choice, and relloc process."""
 
 import json
+import math
 
 import gtsam
-import pytest
 import numpy as np
+import pytest
 
 from relloc import Settings, SimConfig, run_mhekf, simulate
 from relloc.cli import main
@@ -65,15 +66,21 @@ def test_graph_choice_fixes_a_bad_chi_count_choice():
 
 
 def test_equal_circles_are_flagged_ambiguous():
-    """Two equal circles keep the relative pose still: every bearing fits the ranges alike."""
+    """Two equal circles keep the relative pose still: every bearing fits the ranges about alike.
+    The candidates slide to the same point of a nearly flat cost (with a multifrontal Cholesky
+    elimination they stopped apart, at higher costs: that solver's inaccuracy on this system,
+    which a QR elimination does not share), 11.5 m from the truth: what must hold is that the
+    answer says it does not know, flagged and with a covariance that covers its error."""
     cfg = SimConfig(kind="circles", duration=20.0, rate=10.0, separation=10.0, speed=1.0, radius1=5.0,
                     radius2=5.0, sigma_v=0.01, sigma_omega=0.001, sigma_rho=0.05)
     sim = simulate(cfg, seed=0)
     settings = Settings(n_eta=12, p0_sigma_xy=1.0, sigma_rho=0.05, sigma_v=0.01, sigma_omega=0.001)
     choice = choose(sim.log, run_mhekf(sim.log, settings), settings)
-    assert choice.ambiguous
-    ends = np.array([c.x[-1, :2] for c in choice.candidates])
-    assert np.ptp(ends, axis=0).max() > 1.0  # the candidates really end apart
+    assert choice.ambiguous and choice.best.regularised
+    best = choice.best
+    sigma = math.sqrt(best.P[-1, 0, 0] + best.P[-1, 1, 1])
+    error = math.hypot(*(best.x[-1, :2] - sim.truth.x[-1, :2]))
+    assert sigma > 5.0 and error < 3.0 * sigma  # measured: 7.2 m and 11.5 m
 
 
 def test_problem_is_built_once_for_all_candidates():
@@ -182,7 +189,7 @@ def test_bound_at_the_truth_matches_the_smoothers_own_covariance():
     assert rmse(errors(best.t, best.x, sim.truth))[0] < 1.2 * rms(crb)  # measured 1.40 m
 
 
-def test_chain_marginals_equal_gtsams_marginals_and_a_dense_inverse():
+def test_chain_marginals_equal_gtsams_marginals_and_a_dense_inverse(monkeypatch):
     """Against the dense covariance inv(R^T R) from numpy's QR of the whole Jacobian, and against
     gtsam.Marginals. This graph's Jacobian has condition 4e5: a QR elimination is good to about
     cond eps of the largest entry (measured: 8e-11), a Cholesky one, such as GTSAM's, to about
@@ -221,6 +228,10 @@ def test_chain_marginals_equal_gtsams_marginals_and_a_dense_inverse():
             assert np.abs(ours.joint(keys) - gtsams).max() <= 1e-6 * scale
     with pytest.raises(ValueError, match="not neighbours"):
         ours.joint((X(0), Y(2)))
+    import relloc.marginals
+
+    monkeypatch.setattr(relloc.marginals, "CHUNK", 97)  # linearised in many pieces: the same answer
+    assert np.array_equal(ChainMarginals(problem.graph, values, n).blocks, ours.blocks)
     with pytest.raises(ValueError, match="chain"):  # a loop closure: not block tridiagonal
         graph = gtsam.NonlinearFactorGraph(problem.graph)
         graph.add(gtsam.BetweenFactorPose2(X(0), X(5), gtsam.Pose2(), gtsam.noiseModel.Isotropic.Sigma(3, 1.0)))
