@@ -88,8 +88,12 @@ def range_update(x, P, z, sigma_rho, alpha, active=None, second_order=False):
     """
     rho = model.h(x)
     ok = rho > 1e-9 if active is None else active & (rho > 1e-9)
+    every = ok.all()  # the usual case: no masks to apply
     hx = np.zeros_like(x)
-    hx[ok, :2] = x[ok, :2] / rho[ok, None]
+    if every:
+        hx[:, :2] = x[:, :2] / rho[:, None]
+    else:
+        hx[ok, :2] = x[ok, :2] / rho[ok, None]
     ph = np.einsum("nij,nj->ni", P, hx)
     s = np.einsum("ni,ni->n", hx, ph) + sigma_rho**2
     nu = z - rho
@@ -102,7 +106,8 @@ def range_update(x, P, z, sigma_rho, alpha, active=None, second_order=False):
         s = s + np.where(ok, 0.5 * var_t**2 / safe**2, 0.0)
     gain = ph / s[:, None]
     gain[:, 2] *= 1.0 - alpha
-    gain[~ok] = 0.0
+    if not every:
+        gain[~ok] = 0.0
     x = x + gain * nu[:, None]
     ikh = np.eye(3) - gain[:, :, None] * hx[:, None, :]
     P = ikh @ P @ np.swapaxes(ikh, -1, -2) + sigma_rho**2 * gain[:, :, None] * gain[:, None, :]

@@ -35,7 +35,7 @@ class BankResult:
     t: np.ndarray  # (T,)
     x: np.ndarray  # (T, N, 3)
     P: np.ndarray  # (T, N, 3, 3)
-    chi: np.ndarray  # (T, N) cumulative chi-count
+    chi: np.ndarray  # (T, N) cumulative chi-count (int32)
     loglik: np.ndarray  # (T, N) cumulative range log-likelihood
     n_ranges: np.ndarray  # (T,) ranges used so far
     diverged: np.ndarray  # (N,) bool: marked diverged, never chosen
@@ -164,8 +164,8 @@ def run_bank(log: Log, x0, P0, settings: Settings = Settings()) -> BankResult:
     rec_times = np.unique(log.t[record])
     T = len(rec_times)
     xs, Ps = np.empty((T, n, 3)), np.empty((T, n, 3, 3))
-    chis, lls, nr = np.empty((T, n)), np.empty((T, n)), np.empty(T, dtype=np.int64)
-    chi, ll = np.zeros(n), np.zeros(n)
+    chis, lls, nr = np.empty((T, n), np.int32), np.empty((T, n)), np.empty(T, dtype=np.int64)
+    chi, ll = np.zeros(n, np.int32), np.zeros(n)
     recent_nis = np.ones(n)  # exponentially weighted mean NIS over about diverge_window ranges
     diverged, frozen = np.zeros(n, bool), np.zeros(n, bool)
     diverged_at = np.full(n, np.nan)

@@ -282,17 +282,22 @@ def choose(log: Log, bank: BankResult, settings: Settings = Settings(), problem:
             candidates.append(problem.solve(bank.t, bank.x[:, i], i, covariance=False))
         except ValueError:
             failed.append(i)
+            continue
+        # only the least cost so far keeps its optimum (an hour at 50 Hz holds 44 MB of poses in each)
+        least = min(candidates, key=lambda r: r.cost)
+        candidates = [c if c is least else replace(c, values=None) for c in candidates]
     best = None
     for c in sorted(candidates, key=lambda r: r.cost):  # covariances for the best only
         try:
+            if c.values is None:  # the best's covariances failed: this one is solved again
+                c = problem.solve(bank.t, bank.x[:, c.hypothesis], c.hypothesis, covariance=False)
             best = problem.with_covariance(c)
             break
         except ValueError:
             failed.append(c.hypothesis)
     if best is None:
         raise ValueError(f"the smoother could not solve the graph from any of hypotheses {order}")
-    # the others' optima are not kept: an hour at 50 Hz holds 44 MB of poses in each
-    candidates = [best if c.hypothesis == best.hypothesis else replace(c, values=None) for c in candidates]
+    candidates = [best if c.hypothesis == best.hypothesis else c for c in candidates]
     sigma = math.sqrt(max(best.P[-1, 0, 0], best.P[-1, 1, 1]))
     ambiguous = best.regularised or any(
         c is not best and c.cost - best.cost < settings.ambiguity_cost
