@@ -63,13 +63,20 @@ def propagate(x, P, u, dt, qu, steps):
     c = c + mc0 + p22 * g0
     x_new = np.empty_like(x)
     x_new[:, 0], x_new[:, 1], x_new[:, 2] = z[-1].real, z[-1].imag, dpsi[-1]
-    P_new = np.empty_like(P)
-    for (i, j), value in zip(ENTRIES, (t + d.real, d.imag, c.real, t - d.real, c.imag, p22 + steps * s_q)):
-        P_new[:, i, j] = P_new[:, j, i] = value
-    return x_new, P_new
+    return x_new, expand((t + d.real, d.imag, c.real, t - d.real, c.imag, p22 + steps * s_q))
 
 
 ENTRIES = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))  # a symmetric 3 x 3's distinct entries
+
+
+def expand(entries) -> np.ndarray:
+    """Symmetric 3 x 3 matrices (..., 3, 3) from their distinct entries in ENTRIES' order: an array
+    (..., 6), or six arrays (...)."""
+    parts = [entries[..., n] for n in range(len(ENTRIES))] if isinstance(entries, np.ndarray) else list(entries)
+    out = np.empty(np.shape(parts[0]) + (3, 3))
+    for (i, j), value in zip(ENTRIES, parts):
+        out[..., i, j] = out[..., j, i] = value
+    return out
 
 
 def _total(a):

@@ -34,7 +34,7 @@ class BankResult:
 
     t: np.ndarray  # (T,)
     x: np.ndarray  # (T, N, 3)
-    P: np.ndarray  # (T, N, 3, 3)
+    P_entries: np.ndarray  # (T, N, 6): each covariance's distinct entries (ekf.ENTRIES), 2/3 of the full memory
     chi: np.ndarray  # (T, N) cumulative chi-count (int32)
     loglik: np.ndarray  # (T, N) cumulative range log-likelihood
     n_ranges: np.ndarray  # (T,) ranges used so far
@@ -45,6 +45,15 @@ class BankResult:
     P0: np.ndarray  # (N, 3, 3)
     t0: float
     rho0: float
+
+    @property
+    def P(self) -> np.ndarray:
+        """(T, N, 3, 3) every covariance, expanded on each call (see covariance for one hypothesis)."""
+        return ekf.expand(self.P_entries)
+
+    def covariance(self, k: int) -> np.ndarray:
+        """(T, 3, 3) hypothesis k's covariances."""
+        return ekf.expand(self.P_entries[:, k])
 
     @property
     def n(self) -> int:
@@ -70,7 +79,7 @@ class BankResult:
     def estimate(self, rule: str = "chi"):
         """(t, x (T,3), P (T,3,3)) of the winning hypothesis."""
         k = self.winner(rule)
-        return self.t, self.x[:, k], self.P[:, k]
+        return self.t, self.x[:, k], self.covariance(k)
 
     def write_filter_csv(self, path, rule: str = "chi") -> None:
         t, x, P = self.estimate(rule)
@@ -163,7 +172,8 @@ def run_bank(log: Log, x0, P0, settings: Settings = Settings()) -> BankResult:
     record = (log.kind == ODOM) & (log.vehicle == 2) & (log.t >= t0)
     rec_times = np.unique(log.t[record])
     T = len(rec_times)
-    xs, Ps = np.empty((T, n, 3)), np.empty((T, n, 3, 3))
+    xs, Ps = np.empty((T, n, 3)), np.empty((T, n, len(ekf.ENTRIES)))
+    rows, cols = (list(a) for a in zip(*ekf.ENTRIES))
     chis, lls, nr = np.empty((T, n), np.int32), np.empty((T, n)), np.empty(T, dtype=np.int64)
     chi, ll = np.zeros(n, np.int32), np.zeros(n)
     recent_nis = np.ones(n)  # exponentially weighted mean NIS over about diverge_window ranges
@@ -218,7 +228,7 @@ def run_bank(log: Log, x0, P0, settings: Settings = Settings()) -> BankResult:
                     diverged[lost] = True
                     diverged_at[lost] = t
         if k < T and t == rec_times[k]:
-            xs[k], Ps[k], chis[k], lls[k], nr[k] = x, P, chi, ll, used
+            xs[k], Ps[k], chis[k], lls[k], nr[k] = x, P[:, rows, cols], chi, ll, used
             k += 1
     return BankResult(rec_times, xs, Ps, chis, lls, nr, diverged, diverged_at, frozen,
                       np.array(x0, dtype=float, ndmin=2), np.array(P0, dtype=float, ndmin=3), t0, rho0)

@@ -39,7 +39,7 @@ def _nees_run(args):
     scenario = load_scenario("paper-mhekf").with_settings(n_eta=1, **changes)
     sim, result = run_case(scenario, seed)
     e = errors(result.t, result.x[:, 0], sim.truth)
-    return nees(e, result.P[:, 0])
+    return nees(e, result.covariance(0))
 
 
 def _map(fn, seeds, changes, workers):

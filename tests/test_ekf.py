@@ -48,9 +48,15 @@ def test_alpha_zero_is_the_standard_ekf_update():
 def test_covariances_stay_symmetric_positive_definite():
     sim = simulate(seed=3)
     x0, P0 = initial_guesses(sim.log, Settings(n_eta=12))
-    res = run_bank(sim.log, x0, P0, Settings(n_eta=12))
-    assert np.array_equal(res.P, np.swapaxes(res.P, -1, -2))
+    settings = Settings(n_eta=12)
+    res = run_bank(sim.log, x0, P0, settings)
     assert np.all(np.linalg.eigvalsh(res.P) > 0)
+    # the record holds each covariance's distinct entries: the steps themselves must give symmetric ones
+    for k in range(0, len(res.t), 97):
+        x, P = ekf.propagate(res.x[k], res.P[k], np.array([5.0, 4.0, 0.1, -0.2]), 0.1, model.Qu(0.1, 0.1, 0.01, 0.01), 10)
+        _, P_up, _, _ = ekf.range_update(x, P, 80.0, settings.sigma_rho, settings.alpha)
+        for m in (P, P_up):
+            assert np.array_equal(m, np.swapaxes(m, -1, -2)) and np.all(np.linalg.eigvalsh(m) > 0)
     assert np.all(np.abs(res.x[..., 2]) <= np.pi)
 
 
