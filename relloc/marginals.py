@@ -27,17 +27,18 @@ class ChainMarginals:
 
     def __init__(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, n: int):
         self.n = n
-        R, S = _eliminate(*_step_rows(graph, values, n), n)
-        try:
-            r_inv = np.linalg.inv(R)
-        except np.linalg.LinAlgError:
-            raise RuntimeError("Indeterminate linear system: a grid step's information is singular") from None
-        del R  # an hour at 50 Hz holds 180,000 of each of these 6 x 6 stacks: no more at once than needed
-        gain = -r_inv @ S
-        del S
-        own = r_inv @ np.swapaxes(r_inv, 1, 2)
-        del r_inv
-        # backwards, in place: own[k] becomes Sigma(z_k), gain[k] Sigma(z_k, z_(k+1)) once used
+        # own[k] = R_k^-1 R_k^-T and gain[k] = G_k, then in place Sigma(z_k) and Sigma(z_k, z_(k+1)):
+        # these two stacks are all that an hour at 50 Hz (180,000 steps) holds at once
+        own, gain = np.empty((n, 2 * D, 2 * D)), np.zeros((n, 2 * D, 2 * D))
+        head = np.zeros((2 * D, 4 * D))  # the information left on the next step
+        for first, last, A, offsets in _step_chunks(graph, values, n):
+            R, S = _eliminate(A, offsets, head, last == n)
+            try:
+                r_inv = np.linalg.inv(R)
+            except np.linalg.LinAlgError:
+                raise RuntimeError("Indeterminate linear system: a grid step's information is singular") from None
+            gain[first:last] = -r_inv @ S
+            own[first:last] = r_inv @ np.swapaxes(r_inv, 1, 2)
         sigma = own[n - 1]
         for k in range(n - 2, -1, -1):
             c = gain[k] @ sigma
@@ -65,17 +66,34 @@ class ChainMarginals:
         return pair[np.ix_(index, index)]
 
 
-CHUNK = 50_000  # factors linearised at a time: the whole Jacobian's (row, column, value) triplets are not held at once
+CHUNK = 50_000  # factors linearised at a time: the Jacobian is never held whole
 
 
-def _step_rows(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, n: int):
-    """The whitened Jacobian's rows (GTSAM's linearisation), each as 12 columns (z_k then z_(k+1),
-    k its earliest step), sorted by k; and where each step's rows start (n + 1 offsets)."""
-    blocks, bases = [], []
-    for first in range(0, graph.size(), CHUNK):
+def _step_chunks(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, n: int):
+    """For consecutive ranges of grid steps [first, last) that together cover all n: the whitened
+    Jacobian's rows of the factors whose earliest step is in the range (GTSAM's linearisation),
+    each as 12 columns (z_k then z_(k+1), k that step), sorted by k, and where each step's rows
+    start (last - first + 1 offsets)."""
+    size = graph.size()
+    base, dims = np.empty(size, np.int64), np.empty(size, np.int64)
+    index_bits = (1 << 56) - 1  # a symbol key's index; its character is checked below
+    for i in range(size):
+        factor = graph.at(i)
+        base[i] = min(key & index_bits for key in factor.keys())
+        dims[i] = factor.dim()
+    order = np.argsort(base, kind="stable")
+    base, dims = base[order], dims[order]
+    cuts = [0]
+    while cuts[-1] + CHUNK < size:  # cut where the step changes, so no step's rows are split
+        at = int(np.searchsorted(base, base[cuts[-1] + CHUNK], "left"))
+        cuts.append(at if at > cuts[-1] else int(np.searchsorted(base, base[cuts[-1] + CHUNK], "right")))
+    cuts.append(size)
+    for c, (a, b) in enumerate(zip(cuts[:-1], cuts[1:])):
+        first = 0 if c == 0 else int(base[a])
+        last = n if b == size else int(base[b])
         chunk = gtsam.NonlinearFactorGraph()
-        for i in range(first, min(first + CHUNK, graph.size())):
-            chunk.add(graph.at(i))
+        for i in order[a:b]:
+            chunk.add(graph.at(int(i)))
         linear = chunk.linearize(values)
         keys = np.fromiter(linear.keys(), np.uint64, count=len(linear.keys()))  # the columns' order
         triplets = linear.sparseJacobian_()  # (row, column, value), 1-based; the last column is b
@@ -86,23 +104,14 @@ def _step_rows(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, n: int):
         value = triplets[2, keep]
         del triplets, keep
         steps, who = _decode_all(keys[col // D], n)
-        count = int(row.max()) + 1 if row.size else 0
-        base = np.full(count, n, np.int64)
-        np.minimum.at(base, row, steps)
-        local = (steps - base[row]) * 2 * D + who * D + col % D
-        if local.size and local.max() >= 4 * D:
+        row_base = np.repeat(base[a:b], dims[a:b])  # a factor's rows all sit at its earliest step
+        local = (steps - row_base[row]) * 2 * D + who * D + col % D
+        if local.size and (local.min() < 0 or local.max() >= 4 * D):
             raise ValueError("a factor joins grid steps that are not neighbours: the graph is not a chain")
-        A = np.zeros((count, 4 * D))
+        A = np.zeros((len(row_base), 4 * D))
         A[row, local] = value
-        used = base < n  # rows whose every entry was dropped (a zero weight) are left out
-        blocks.append(A[used])
-        bases.append(base[used])
-    A, base = np.concatenate(blocks), np.concatenate(bases)
-    del blocks, bases
-    if np.any(np.diff(base) < 0):  # the smoother adds factors step by step: sorted but for extra priors
-        order = np.argsort(base, kind="stable")
-        A, base = A[order], base[order]
-    return A, np.concatenate([[0], np.cumsum(np.bincount(base, minlength=n))])
+        offsets = np.concatenate([[0], np.cumsum(np.bincount(row_base - first, minlength=last - first))])
+        yield first, last, A, offsets
 
 
 def _decode_all(keys: np.ndarray, n: int):
@@ -114,19 +123,23 @@ def _decode_all(keys: np.ndarray, n: int):
     return steps, who
 
 
-def _eliminate(A: np.ndarray, offsets: np.ndarray, n: int):
-    """R_k (n, 6, 6) and S_k (n, 6, 6) of the conditionals R_k z_k + S_k z_(k+1), step by step."""
+def _eliminate(A: np.ndarray, offsets: np.ndarray, head: np.ndarray, ends: bool):
+    """R_k and S_k (each (m, 6, 6)) of the conditionals R_k z_k + S_k z_(k+1) of m consecutive
+    steps whose rows A starts at `offsets`, from `head`, the information the step before left on
+    the first; `head` is updated to what the last leaves on the next. `ends`: the last is the
+    grid's last step."""
     width = 2 * D
-    R, S = np.zeros((n, width, width)), np.zeros((n, width, width))
-    head = np.zeros((width, 2 * width))  # the information left on z_k by the steps before it
-    for k in range(n):
+    m_steps = len(offsets) - 1
+    R, S = np.zeros((m_steps, width, width)), np.zeros((m_steps, width, width))
+    for k in range(m_steps):
         stacked = np.concatenate((head, A[offsets[k]:offsets[k + 1]]))
-        if k == n - 1:
+        final = ends and k == m_steps - 1
+        if final:
             stacked = stacked[:, :width]
         r = np.linalg.qr(stacked, mode="r")
         m = min(len(r), width)
         R[k, :m] = r[:m, :width]
-        if k < n - 1:
+        if not final:
             S[k, :m] = r[:m, width:]
             head[:] = 0.0
             head[: len(r) - m, :width] = r[m:, width:]
