@@ -86,7 +86,7 @@ def main():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="100 s only")
     args = p.parse_args()
-    cases = [(100.0, True)] if args.quick else [(100.0, True), (200.0, True), (600.0, False), (1800.0, False)]
+    cases = [(100.0, True)] if args.quick else [(100.0, True), (200.0, True), (600.0, False)]
     rows = []
     for seconds, with_gtsam in cases:
         r = one_case(seconds, with_gtsam)

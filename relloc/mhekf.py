@@ -87,9 +87,10 @@ class BankResult:
 
 
 def _sound(x, P, limit: float) -> np.ndarray:
-    """Which hypotheses hold a finite state within `limit` of the origin and a finite, symmetric
-    positive definite P (Sylvester's criterion) with position variances under limit^2. Every
-    comparison with a NaN is False, and an infinite entry other than P[2, 2] fails one of them."""
+    """Which hypotheses hold a finite state within `limit` of the origin and a finite positive
+    definite P (Sylvester's criterion on its upper triangle) with position variances under
+    limit^2. Every comparison with a NaN is False, and an infinite entry other than P[2, 2] fails
+    one of them."""
     a, b, c, d, e, f = (P[:, i, j] for i, j in ekf.ENTRIES)
     m2 = a * d - b * b
     det = m2 * f - a * e * e - d * c * c + 2.0 * b * c * e  # of [[a, b, c], [b, d, e], [c, e, f]]

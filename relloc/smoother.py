@@ -171,8 +171,9 @@ class Problem:
         # nested dissection: on long logs (MR.CLAM, 15 000 poses) COLAMD's ordering left LM at its
         # 100-iteration limit, METIS's converged in 12 to a lower cost, 7 times faster
         params.setOrderingType("METIS")
-        # sequential elimination: same optimum, 12 % faster and a third less memory than the
-        # multifrontal default on 600 s at 50 Hz (three rounds each, alternating)
+        # sequential elimination: the same optimum, 12 % faster and a third less memory than the
+        # multifrontal default on 600 s at 50 Hz (three rounds each, alternating); on a poorly
+        # conditioned graph (equal circles) it goes on to the lower cost QR finds where that stops
         params.setLinearSolverType("SEQUENTIAL_CHOLESKY")
         optimizer = gtsam.LevenbergMarquardtOptimizer(self.graph, initial, params)
         try:
