@@ -74,7 +74,7 @@ def cmd_filter(args) -> int:
     log = read_log(args.log)
     truth = read_truth(args.truth) if args.truth else None
     start = time.perf_counter()
-    result = run_mhekf(log, _settings(args))
+    result = run_mhekf(log, _settings(args), None if args.progress else False)
     elapsed = time.perf_counter() - start
     out = Path(args.out)
     result.write_filter_csv(out / "filter.csv", args.rule)
@@ -88,7 +88,7 @@ def cmd_process(args) -> int:
 
     log = read_log(args.log)
     truth = read_truth(args.truth) if args.truth else None
-    result = process(log, _settings(args), truth, auto_noise=args.auto_noise)
+    result = process(log, _settings(args), truth, auto_noise=args.auto_noise, progress=None if args.progress else False)
     written = write_outputs(result, args.out, truth)
     s = result.summary
     print(_table(summary(result.bank, truth)))
@@ -207,6 +207,7 @@ def _estimator_parser(sub, name: str, help_text: str) -> argparse.ArgumentParser
     p.add_argument("--settings", help="a scenario file whose [estimator] settings are used")
     p.add_argument("--n-eta", type=int, help="bearing hypotheses (default: sized from P0 and the first range)")
     p.add_argument("--n-psi", type=int, help="heading hypotheses")
+    p.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bars (shown on a terminal)")
     return p
 
 

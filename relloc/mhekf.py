@@ -9,6 +9,7 @@ import numpy as np
 
 from . import ekf, model, odometry
 from .log import HEADING, ODOM, RANGE, Log, check_log, write_estimates
+from .progress import bar as progress_bar
 from .settings import Settings
 
 RULES = ("chi", "nis")
@@ -130,8 +131,10 @@ def initial_guesses(log: Log, settings: Settings):
     return x0, np.broadcast_to(p0, (len(x0), 3, 3)).copy()
 
 
-def run_bank(log: Log, x0, P0, settings: Settings = Settings()) -> BankResult:
+def run_bank(log: Log, x0, P0, settings: Settings = Settings(), progress: bool | None = False) -> BankResult:
     """Run a bank of EKFs over a log from its first range on, in time order, events at their own times.
+
+    progress: a bar of the log's seconds done on stderr (None: only on a terminal).
 
     Late messages (Log.arrival) are met in order of arrival, taken or dropped by settings.late.
     A hypothesis is marked diverged (and never chosen) once its recent mean NIS exceeds
@@ -201,8 +204,13 @@ def run_bank(log: Log, x0, P0, settings: Settings = Settings()) -> BankResult:
     idx = np.nonzero(log.t >= t0)[0]
     times = log.t[idx]
     bounds = np.flatnonzero(np.diff(times)) + 1
-    for group in np.split(idx, bounds):
+    groups = np.split(idx, bounds)
+    bar = progress_bar(round(float(times[-1]) - t0, 1), "s", "filter", progress)
+    every = max(1, len(groups) // 200)  # the bar moves in steps of half a percent
+    for g, group in enumerate(groups):
         t = float(log.t[group[0]])
+        if g % every == 0:
+            bar.update(round(t - t0, 1) - bar.n)
         dt = t - t_prev
         if dt > 0:
             steps = max(1, math.ceil(dt / max_step - 1e-9))
@@ -231,15 +239,17 @@ def run_bank(log: Log, x0, P0, settings: Settings = Settings()) -> BankResult:
         if k < T and t == rec_times[k]:
             xs[k], Ps[k], chis[k], lls[k], nr[k] = x, P[:, rows, cols], chi, ll, used
             k += 1
+    bar.close()
     return BankResult(rec_times, xs, Ps, chis, lls, nr, diverged, diverged_at, frozen,
                       np.array(x0, dtype=float, ndmin=2), np.array(P0, dtype=float, ndmin=3), t0, rho0)
 
 
-def run_mhekf(log: Log, settings: Settings = Settings()) -> BankResult:
-    """The MHEKF: guesses around the first range circle, run as one bank."""
+def run_mhekf(log: Log, settings: Settings = Settings(), progress: bool | None = False) -> BankResult:
+    """The MHEKF: guesses around the first range circle, run as one bank (progress: see run_bank)."""
     check_log(log)
     x0, P0 = initial_guesses(log, settings)
-    return run_bank(log, x0, P0, settings)
+    return run_bank(log, x0, P0, settings, progress)
+
 
 
 def summary(result: BankResult, truth=None) -> dict:

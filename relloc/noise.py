@@ -51,15 +51,16 @@ def variance_scales(problem: Problem, values) -> dict:
             "odometry_scale": float(np.sqrt(o2 / o_red)) if o_red > 0 else 1.0, "odometry_redundancy": o_red}
 
 
-def estimate_noise(log, settings: Settings = Settings(), rounds: int = 6, tolerance: float = 0.02) -> NoiseEstimate:
+def estimate_noise(log, settings: Settings = Settings(), rounds: int = 6, tolerance: float = 0.02,
+                   progress: bool | None = False) -> NoiseEstimate:
     """Alternate smoothing and rescaling until both scales are within `tolerance` of one.
 
     A group whose redundancy is under MIN_REDUNDANCY keeps its sigmas: typically the odometry,
     whose errors the ranges barely check (each interval's increment is free to absorb its own
     error; on the paper case its redundancy is about 7 against about 990 for the ranges)."""
     history = []
-    bank = run_mhekf(log, settings)
-    start = choose(log, bank, settings).best
+    bank = run_mhekf(log, settings, progress)
+    start = choose(log, bank, settings, progress=progress).best
     t_rel, x_rel, hypothesis = start.t, start.x, start.hypothesis
     s = settings
     for _ in range(rounds):

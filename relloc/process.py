@@ -46,21 +46,23 @@ def _accuracy(t, x, P, truth: Truth) -> dict:
             "mean_nees": float(np.mean(nees(e, P)))}
 
 
-def process(log: Log, settings: Settings = Settings(), truth: Truth | None = None, auto_noise: bool = False) -> Processed:
-    """The MHEKF and the smoother; with auto_noise, first the noise levels estimated from the log."""
+def process(log: Log, settings: Settings = Settings(), truth: Truth | None = None, auto_noise: bool = False,
+            progress: bool | None = False) -> Processed:
+    """The MHEKF and the smoother; with auto_noise, first the noise levels estimated from the log.
+    progress: bars on stderr for the filter and the smoother (None: only on a terminal)."""
     noise, noise_seconds = None, 0.0
     if auto_noise:
         from .noise import estimate_noise
 
         begin = time.perf_counter()
-        noise = estimate_noise(log, settings)
+        noise = estimate_noise(log, settings, progress=progress)
         settings = noise.settings
         noise_seconds = time.perf_counter() - begin
     start = time.perf_counter()
-    bank = run_mhekf(log, settings)
+    bank = run_mhekf(log, settings, progress)
     filtered = time.perf_counter()
     problem = Problem(log, settings)
-    choice = choose(log, bank, settings, problem)
+    choice = choose(log, bank, settings, problem, progress=progress)
     smoothed = time.perf_counter()
     k = bank.winner("chi")
     summary = {

@@ -23,6 +23,7 @@ from .log import HEADING, ODOM, RANGE, Log, check_log, write_estimates
 from .marginals import ChainMarginals
 from .mhekf import BankResult
 from .model import absolute_pose, interp_pose, relative_pose, wrap
+from .progress import bar as progress_bar
 from .settings import Settings
 
 GAUGE_SIGMA = 0.01  # vehicle 2's first pose; the relative poses do not depend on it
@@ -266,7 +267,7 @@ def smooth(log: Log, bank: BankResult, settings: Settings = Settings(), hypothes
 
 
 def choose(log: Log, bank: BankResult, settings: Settings = Settings(), problem: Problem | None = None,
-           rule: str = "chi") -> Choice:
+           rule: str = "chi", progress: bool | None = False) -> Choice:
     """Smooth the top settings.top_k hypotheses by `rule` (chi-count or likelihood) and keep the
     one of least cost.
 
@@ -274,20 +275,24 @@ def choose(log: Log, bank: BankResult, settings: Settings = Settings(), problem:
     left out (Choice.failed).
     Ambiguous: another candidate that ends somewhere else (more than 3 sigma and 1 m away)
     costs less than settings.ambiguity_cost more than the best, or the best is undetermined.
+    progress: a bar of the candidates solved and the covariances on stderr (None: only on a terminal).
     """
     problem = problem or Problem(log, settings)
     order = bank.ranking(rule)[: settings.top_k]
+    bar = progress_bar(len(order) + 1, "step", "smoother", progress)
     candidates, failed = [], []
     for i in order:
+        bar.set_postfix_str(f"hypothesis {i}")
         try:
             candidates.append(problem.solve(bank.t, bank.x[:, i], i, covariance=False))
+            # only the least cost so far keeps its optimum (an hour at 50 Hz holds 44 MB of poses in each)
+            least = min(candidates, key=lambda r: r.cost)
+            candidates = [c if c is least else replace(c, values=None) for c in candidates]
         except ValueError:
             failed.append(i)
-            continue
-        # only the least cost so far keeps its optimum (an hour at 50 Hz holds 44 MB of poses in each)
-        least = min(candidates, key=lambda r: r.cost)
-        candidates = [c if c is least else replace(c, values=None) for c in candidates]
+        bar.update()
     best = None
+    bar.set_postfix_str("covariances")
     for c in sorted(candidates, key=lambda r: r.cost):  # covariances for the best only
         try:
             if c.values is None:  # the best's covariances failed: this one is solved again
@@ -296,6 +301,8 @@ def choose(log: Log, bank: BankResult, settings: Settings = Settings(), problem:
             break
         except ValueError:
             failed.append(c.hypothesis)
+    bar.update()
+    bar.close()
     if best is None:
         raise ValueError(f"the smoother could not solve the graph from any of hypotheses {order}")
     candidates = [best if c.hypothesis == best.hypothesis else c for c in candidates]

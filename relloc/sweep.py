@@ -18,6 +18,7 @@ from dataclasses import asdict, dataclass, fields, replace
 from .dropouts import TARGETS
 from .experiment import Params, run
 from .mhekf import RULES
+from .progress import bar as progress_bar
 from .scenario import Scenario, ScenarioError, find_scenario, parse_scenario, read_toml
 from .store import Store
 
@@ -194,8 +195,6 @@ def run_sweep(sweep: Sweep, store: Store, workers: int | None = None, scheduler:
 
     workers 1 runs here; more, a local process pool; `scheduler`, a Dask cluster. progress: a bar
     on stderr (None: only on a terminal)."""
-    from tqdm import tqdm
-
     start = time.perf_counter()
     key = sweep.key
     store.add_scenario(key, sweep.scenario.name, sweep.definition())
@@ -212,8 +211,7 @@ def run_sweep(sweep: Sweep, store: Store, workers: int | None = None, scheduler:
     else:
         results = _pool(jobs, min(workers, len(jobs)))
     failed, first_error = 0, ""
-    with tqdm(total=len(jobs), unit="run", desc=sweep.scenario.name, disable=None if progress is None else not progress,
-              smoothing=0.1) as bar:
+    with progress_bar(len(jobs), "run", sweep.scenario.name, progress, leave=True, smoothing=0.1) as bar:
         for i, result in results:
             p, seed = todo[i]
             store.add(key, params_key(p), seed, result)

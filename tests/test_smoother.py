@@ -104,6 +104,19 @@ def test_process_command_writes_everything(tmp_path):
     assert header == "t,px,py,dpsi,cov_px_px,cov_px_py,cov_px_dpsi,cov_py_py,cov_py_dpsi,cov_dpsi_dpsi"
 
 
+def test_process_shows_progress_when_asked_and_gives_the_same_answer(capsys):
+    from relloc.process import process
+
+    sim = simulate(SimConfig(duration=20.0), seed=1)
+    settings = Settings(n_eta=12)
+    quiet = process(sim.log, settings)
+    assert capsys.readouterr().err == ""  # the library is silent by default
+    shown = process(sim.log, settings, progress=True)
+    err = capsys.readouterr().err
+    assert "filter" in err and "smoother" in err and "covariances" in err
+    assert np.array_equal(shown.bank.x, quiet.bank.x) and np.array_equal(shown.choice.best.P, quiet.choice.best.P)
+
+
 def test_tum_files_read_back_with_evo(tmp_path):
     """filter.tum, smoother.tum and truth.tum, read by evo's own reader, equal the CSVs."""
     from evo.tools import file_interface
