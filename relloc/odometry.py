@@ -16,37 +16,47 @@ import numpy as np
 from .log import ODOM, Log
 
 
-def arc(v: float, w: float, d: float):
-    """Pose2 increment (x, y, theta) of a unicycle at (v, w) for d seconds, and the 3x2 Jacobian
-    of its local (tangent) perturbation with respect to (v, w)."""
+def arc(v, w, d):
+    """Pose2 increments (..., 3) = (x, y, theta) of a unicycle at (v, w) for d seconds, and the
+    (..., 3, 2) Jacobians of their local (tangent) perturbation with respect to (v, w); v, w and d
+    scalars or arrays."""
+    v, w, d = np.broadcast_arrays(*(np.asarray(a, dtype=float) for a in (v, w, d)))
     th = w * d
-    if abs(th) < 1e-6:
-        x, y = v * d * (1 - th * th / 6), v * d * th / 2
-        jv = (d * (1 - th * th / 6), d * th / 2, 0.0)
-        jw = (-v * d * d * th / 3, v * d * d / 2, d)
-    else:
-        s, c = math.sin(th), math.cos(th)
-        x, y = v * s / w, v * (1 - c) / w
-        jv = (s / w, (1 - c) / w, 0.0)
-        jw = (v * (th * c - s) / (w * w), v * (th * s - 1 + c) / (w * w), d)
-    jac = np.array([jv, jw]).T  # of the coordinates (x, y, theta)
-    c, s = math.cos(th), math.sin(th)
-    return (x, y, th), np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]]) @ jac
+    small = np.abs(th) < 1e-6  # the straight-line limit, by series
+    safe = np.where(small, 1.0, w)
+    s, c = np.sin(th), np.cos(th)
+    x = np.where(small, v * d * (1 - th * th / 6), v * s / safe)
+    y = np.where(small, v * d * th / 2, v * (1 - c) / safe)
+    jv = (np.where(small, d * (1 - th * th / 6), s / safe), np.where(small, d * th / 2, (1 - c) / safe))
+    jw = (np.where(small, -v * d * d * th / 3, v * (th * c - s) / (safe * safe)),
+          np.where(small, v * d * d / 2, v * (th * s - 1 + c) / (safe * safe)))
+    jac = np.empty(th.shape + (3, 2))  # of the coordinates, turned into the increment's own frame
+    for col, (j0, j1) in enumerate((jv, jw)):
+        jac[..., 0, col] = c * j0 + s * j1
+        jac[..., 1, col] = -s * j0 + c * j1
+    jac[..., 2, 0], jac[..., 2, 1] = 0.0, d
+    return np.stack([x, y, th], axis=-1), jac
 
 
 def compose(a, b):
-    """a * b for Pose2 tuples."""
-    c, s = math.cos(a[2]), math.sin(a[2])
-    return (a[0] + c * b[0] - s * b[1], a[1] + s * b[0] + c * b[1], a[2] + b[2])
+    """a * b for Pose2s (..., 3)."""
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
+    return np.stack([a[..., 0] + c * b[..., 0] - s * b[..., 1], a[..., 1] + s * b[..., 0] + c * b[..., 1],
+                     a[..., 2] + b[..., 2]], axis=-1)
 
 
 def adjoint_inverse(p) -> np.ndarray:
-    """Ad(p^-1) for a Pose2 p = (x, y, theta): moves a right perturbation of a through b = p."""
-    x, y, th = p
-    c, s = math.cos(th), math.sin(th)
+    """Ad(p^-1) (..., 3, 3) for Pose2s p (..., 3): moves a right perturbation of a through b = p."""
+    x, y, th = p[..., 0], p[..., 1], p[..., 2]
+    c, s = np.cos(th), np.sin(th)
     # p^-1 = (R^T (-t), -theta); Ad(q) = [[R_q, [y_q, -x_q]^T], [0, 0, 1]]
     xi, yi = -(c * x + s * y), -(-s * x + c * y)
-    return np.array([[c, s, yi], [-s, c, -xi], [0.0, 0.0, 1.0]])
+    out = np.zeros(th.shape + (3, 3))
+    out[..., 0, 0], out[..., 0, 1], out[..., 0, 2] = c, s, yi
+    out[..., 1, 0], out[..., 1, 1], out[..., 1, 2] = -s, c, -xi
+    out[..., 2, 2] = 1.0
+    return out
 
 
 def calibrated(log: Log, settings) -> Log:
@@ -66,10 +76,11 @@ def messages(log: Log, vehicle: int):
     return tm, log.v[rows], log.omega[rows], float(np.median(gaps)) if gaps.size else math.inf
 
 
-def stale_sigmas(age: float, period: float, settings) -> tuple[float, float]:
-    """Noise of odometry `age` seconds old: the message's own sigmas, growing linearly once the
-    message is more than two periods old (a dropout), so a gap widens the uncertainty with its length."""
-    extra = max(0.0, age - 2.0 * period)
+def stale_sigmas(age, period: float, settings):
+    """Noise of odometry `age` seconds old (a scalar or an array): the message's own sigmas, growing
+    linearly once the message is more than two periods old (a dropout), so a gap widens the
+    uncertainty with its length."""
+    extra = np.maximum(0.0, age - 2.0 * period) if isinstance(age, np.ndarray) else max(0.0, age - 2.0 * period)
     return settings.sigma_v + settings.gap_accel * extra, settings.sigma_omega + settings.gap_turn_accel * extra
 
 
@@ -77,37 +88,43 @@ def integrate(log: Log, vehicle: int, grid: np.ndarray, settings):
     """Increments (K-1, 3) and covariances (K-1, 3, 3) of `vehicle` between consecutive grid times.
 
     A message holds until the next; once stale its noise grows (stale_sigmas). Before the vehicle's
-    first message it is taken to stand still, with the noise of a message that old.
+    first message it is taken to stand still, with the noise of a message that old. The held
+    segments (cut at the grid's times and the messages') are all computed at once, then composed
+    in order within each interval, one position in the interval at a time.
     """
     tm, vm, wm, period = messages(log, vehicle)
     n = len(grid) - 1
-    deltas = np.zeros((n, 3))
-    covs = np.zeros((n, 3, 3))
-    j = np.searchsorted(tm, grid[0], side="right") - 1  # message in force at grid[0]
-    for k in range(n):
-        t, end = grid[k], grid[k + 1]
-        pose, cov = (0.0, 0.0, 0.0), np.zeros((3, 3))
-        while t < end:
-            nxt = tm[j + 1] if j + 1 < len(tm) else math.inf
-            stop = min(end, nxt)
-            v, w, age = (vm[j], wm[j], stop - tm[j]) if j >= 0 else (0.0, 0.0, tm[0] - t)
-            sv, sw = stale_sigmas(age, period, settings)
-            seg, jac = arc(v, w, stop - t)
-            ad = adjoint_inverse(seg)
-            cov = ad @ cov @ ad.T + jac @ np.diag([sv * sv, sw * sw]) @ jac.T
-            pose = compose(pose, seg)
-            t = stop
-            if stop == nxt:
-                j += 1
-        deltas[k], covs[k] = pose, cov
+    cuts = np.union1d(grid, tm[(tm > grid[0]) & (tm < grid[-1])])
+    start, stop = cuts[:-1], cuts[1:]
+    interval = np.searchsorted(grid, start, side="right") - 1
+    j = np.searchsorted(tm, start, side="right") - 1  # the message in force over each segment
+    held = j >= 0
+    jj = np.maximum(j, 0)
+    v, w = np.where(held, vm[jj], 0.0), np.where(held, wm[jj], 0.0)
+    age = np.where(held, stop - tm[jj], tm[0] - start)
+    sv, sw = stale_sigmas(age, period, settings)
+    seg, jac = arc(v, w, stop - start)
+    noise = np.einsum("sik,sk,sjk->sij", jac, np.stack([sv * sv, sw * sw], axis=-1), jac)
+    ad = adjoint_inverse(seg)
+    first = np.searchsorted(interval, np.arange(n), side="left")
+    place = np.arange(len(start)) - first[interval]  # a segment's position within its interval
+    deltas, covs = np.zeros((n, 3)), np.zeros((n, 3, 3))
+    for p in range(int(place.max()) + 1 if len(place) else 0):
+        at = place == p
+        k = interval[at]
+        a = ad[at]
+        covs[k] = a @ covs[k] @ np.swapaxes(a, -1, -2) + noise[at]
+        deltas[k] = compose(deltas[k], seg[at])
     return deltas, covs
 
 
 def dead_reckoning(deltas: np.ndarray, start=(0.0, 0.0, 0.0)) -> np.ndarray:
     """Poses (K, 3) from a start pose and consecutive increments."""
+    start = np.asarray(start, dtype=float)
+    heading = np.cumsum(np.concatenate([[start[2]], deltas[:, 2]]))
+    c, s = np.cos(heading[:-1]), np.sin(heading[:-1])
     out = np.empty((len(deltas) + 1, 3))
-    out[0] = pose = tuple(start)
-    for k, d in enumerate(deltas, start=1):
-        pose = compose(pose, d)
-        out[k] = pose
+    out[:, 0] = np.cumsum(np.concatenate([[start[0]], c * deltas[:, 0] - s * deltas[:, 1]]))
+    out[:, 1] = np.cumsum(np.concatenate([[start[1]], s * deltas[:, 0] + c * deltas[:, 1]]))
+    out[:, 2] = heading
     return out

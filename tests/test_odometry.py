@@ -58,7 +58,7 @@ def test_dead_reckoning_composes_increments():
     deltas = np.array([[1.0, 0.0, math.pi / 2], [1.0, 0.0, 0.0]])
     poses = dead_reckoning(deltas)
     assert np.allclose(poses[-1], [1.0, 1.0, math.pi / 2])
-    assert compose((0, 0, 0), (1, 2, 3)) == (1, 2, 3)
+    assert np.array_equal(compose((0, 0, 0), (1, 2, 3)), (1, 2, 3))
 
 
 def test_odometry_scales_undo_a_known_miscalibration():
@@ -79,3 +79,46 @@ def test_odometry_scales_undo_a_known_miscalibration():
     a = Problem(log, plain).solve(ref.t, ref.x[:, k], covariance=False)
     b = Problem(off, fixed).solve(ref.t, ref.x[:, k], covariance=False)
     assert np.allclose(a.x, b.x, atol=1e-6) and abs(a.cost - b.cost) < 1e-6 * a.cost
+
+
+def _integrate_one_segment_at_a_time(log, vehicle, grid, settings):
+    """The reference: each held segment's arc composed in a plain loop, as the model says."""
+    from relloc.odometry import adjoint_inverse, messages, stale_sigmas
+
+    tm, vm, wm, period = messages(log, vehicle)
+    deltas, covs = np.zeros((len(grid) - 1, 3)), np.zeros((len(grid) - 1, 3, 3))
+    j = np.searchsorted(tm, grid[0], side="right") - 1
+    for k in range(len(grid) - 1):
+        t, end, pose, cov = grid[k], grid[k + 1], np.zeros(3), np.zeros((3, 3))
+        while t < end:
+            nxt = tm[j + 1] if j + 1 < len(tm) else math.inf
+            stop = min(end, nxt)
+            v, w, age = (vm[j], wm[j], stop - tm[j]) if j >= 0 else (0.0, 0.0, tm[0] - t)
+            sv, sw = stale_sigmas(age, period, settings)
+            seg, jac = arc(v, w, stop - t)
+            ad = adjoint_inverse(seg)
+            cov = ad @ cov @ ad.T + jac @ np.diag([sv * sv, sw * sw]) @ jac.T
+            pose = compose(pose, seg)
+            t = stop
+            j += stop == nxt
+        deltas[k], covs[k] = pose, cov
+    return deltas, covs
+
+
+def test_integration_equals_a_segment_by_segment_loop():
+    """Messages between the grid's times, two at one time, one before the grid, a long gap (stale
+    noise), straight and turning arcs."""
+    rng = np.random.default_rng(5)
+    times = np.sort(np.concatenate([[-0.3, 2.0, 2.0], rng.uniform(0.0, 8.0, 40), rng.uniform(14.0, 20.0, 30)]))
+    v, w = rng.uniform(0.0, 3.0, len(times)), rng.choice([0.0, 1e-9, 0.4, -1.1], len(times))
+    log = odom_log(times, v, w)
+    grid = np.unique(np.concatenate([np.linspace(0.0, 20.0, 57), times[5:9]]))
+    settings = Settings(gap_accel=0.05, gap_turn_accel=0.01)
+    got, want = integrate(log, 1, grid, settings), _integrate_one_segment_at_a_time(log, 1, grid, settings)
+    assert np.abs(got[0] - want[0]).max() <= 1e-12 * np.abs(want[0]).max()
+    assert np.abs(got[1] - want[1]).max() <= 1e-12 * np.abs(want[1]).max()
+    poses = dead_reckoning(got[0], start=(1.0, -2.0, 0.5))
+    pose = np.array([1.0, -2.0, 0.5])
+    for k, d in enumerate(got[0], start=1):
+        pose = compose(pose, d)
+        assert np.allclose(poses[k], pose, rtol=0, atol=1e-12)
