@@ -251,7 +251,6 @@ def run_mhekf(log: Log, settings: Settings = Settings(), progress: bool | None =
     return run_bank(log, x0, P0, settings, progress)
 
 
-
 def summary(result: BankResult, truth=None) -> dict:
     """The headline numbers of a bank run, per selection rule; with truth, its errors too."""
     from .metrics import errors, rmse
