@@ -214,9 +214,10 @@ class Problem:
             joint = marginals.blocks[self.out_index]
             P = J @ joint @ np.swapaxes(J, -1, -2)
             P = 0.5 * (P + np.swapaxes(P, -1, -2))
-            # QR answers even for a truly undetermined bearing: take its answer only if it places
-            # vehicle 1 better than anywhere on the first range's circle
-            if not regularised and not np.max(P[:, 0, 0] + P[:, 1, 1]) < self.first_range**2:
+            # QR answers even for a truly undetermined bearing: take its answer only if somewhere it
+            # places vehicle 1 better than anywhere on the first range's circle (a bearing left
+            # undetermined leaves every row wider than that; a long blind spell widens only its own)
+            if not regularised and not np.min(P[:, 0, 0] + P[:, 1, 1]) < self.first_range**2:
                 continue
             return P, regularised
         raise ValueError("the ranges and odometry leave vehicle 1's pose undetermined: no covariance can be given")
