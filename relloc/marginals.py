@@ -75,12 +75,13 @@ def _step_chunks(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, n: int
     each as 12 columns (z_k then z_(k+1), k that step), sorted by k, and where each step's rows
     start (last - first + 1 offsets)."""
     size = graph.size()
-    base, dims = np.empty(size, np.int64), np.empty(size, np.int64)
-    index_bits = (1 << 56) - 1  # a symbol key's index; its character is checked below
-    for i in range(size):
-        factor = graph.at(i)
-        base[i] = min(key & index_bits for key in factor.keys())
-        dims[i] = factor.dim()
+    factors = [graph.at(i) for i in range(size)]
+    keys_of = [list(f.keys()) for f in factors]
+    dims = np.array([f.dim() for f in factors], np.int64)
+    del factors
+    steps, _ = _decode_all(np.array([k for keys in keys_of for k in keys], np.uint64), n)
+    base = np.minimum.reduceat(steps, np.cumsum([0] + [len(keys) for keys in keys_of[:-1]]))  # earliest step
+    del keys_of, steps
     order = np.argsort(base, kind="stable")
     base, dims = base[order], dims[order]
     cuts = [0]
