@@ -2,71 +2,22 @@
 
 A bank holds x (N, 3) and P (N, 3, 3); every step acts on all N hypotheses at once,
 so the single EKF is the bank with N = 1.
+
+The steps are compiled (numba) one hypothesis at a time, on x (3,) and P's six distinct entries
+(ENTRIES): at a bank of 36 the work of a step is a few hundred flops, which numpy's per-call cost
+would multiply a hundredfold. propagate and range_update apply them to a whole bank; the MHEKF's
+event loop (mhekf.run_bank) calls the same compiled steps.
 """
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
-
-from . import model
-
-
-def propagate(x, P, u, dt, qu, steps):
-    """Euler-integrate x and P over dt in `steps` equal sub-steps with input u held.
-
-    Each sub-step is x += h f(x, u) and P = F P F^T + h B Qu B^T with F = I + h A: SPEC.md's
-    P += h (A P + P A^T + Q) plus the h^2 A P A^T term that keeps P positive definite (the plain
-    Euler step loses definiteness once P grows thin, as it does after an hour far apart).
-
-    The sub-steps are not looped: with u held, dpsi moves by h (omega1 - omega2) a step, and the
-    rest is linear with known coefficients. Written with z = px + i py, the position's step is
-    z' = r z + h v1 e^(i dpsi) - h v2 with r = 1 - i h omega2, and each F is [[R, g], [0, 1]] with
-    R multiplication by r and g = i h v1 e^(i dpsi); so the product of the F's after sub-step j
-    is [[r^(S-j), gamma_j], [0, 1]], gamma_j summed over the later sub-steps, and P after all S is
-    Phi_0 P Phi_0^T + sum_j Phi_(j+1) Q_j Phi_(j+1)^T. A 2 x 2 symmetric block is carried as its
-    half trace t and complex deviator d ((p00 - p11) / 2 + i p01), on which R acts as d -> r^2 d.
-    It equals the sub-step loop to rounding (a test checks it against model.f, model.A and
-    model.Q, and against the steps done one at a time) at a tenth of the numpy calls.
-    """
-    if dt <= 0:
-        return x, P
-    h = dt / steps
-    v1, v2, w1, w2 = (float(c) for c in np.broadcast_to(u, (4,)))
-    q1, q2, q3, q4 = np.diag(qu)
-    k = np.arange(steps + 1)
-    turn = h * (w1 - w2)  # dpsi's change a sub-step
-    dpsi = x[:, 2] + turn * k[:, None]  # (S + 1, N)
-    rot = np.exp(1j * turn * k[:-1, None]) * np.exp(1j * x[:, 2])  # e^(i dpsi) at each sub-step's start, (S, N)
-    powers = complex(1.0, -h * w2) ** k  # r^0 .. r^S
-    zero = np.zeros((1, x.shape[0]), complex)
-    # z_k = r^k (z_0 + sum_{j<k} r^-(j+1) step_j)
-    steps_z = np.cumsum((h * v1 * rot - h * v2) * (1.0 / powers[1:, None]), axis=0)
-    z = powers[:, None] * ((x[:, 0] + 1j * x[:, 1]) + np.concatenate([zero, steps_z]))
-    m = powers[-2::-1, None]  # r^(S-1-j): R's power in Phi_(j+1)
-    gamma = np.concatenate([np.cumsum((rot * ((1j * h * v1) * m))[::-1], axis=0)[::-1], zero])  # gamma_0 .. gamma_S
-    zj, g = z[:-1], gamma[1:]
-    s_q = h * (q3 + q4)
-    # Q_j = h B Qu B^T at the start of sub-step j: t = h (q1 + q2 + q4 |z|^2) / 2,
-    # d = h (q1 e^(2 i dpsi) + q2 - q4 z^2) / 2, column i h q4 z, corner s_q; then Phi Q Phi^T
-    mc = zj * ((1j * h * q4) * m)
-    gr, gi = g.real, g.imag
-    t = _total((m.real**2 + m.imag**2) * (0.5 * h) * (q1 + q2 + q4 * (zj.real**2 + zj.imag**2))
-               + mc.real * gr + mc.imag * gi + (0.5 * s_q) * (gr * gr + gi * gi))
-    d = _total((0.5 * h) * (m * m) * (q1 * (rot * rot) - q4 * (zj * zj) + q2) + (mc + (0.5 * s_q) * g) * g)
-    c = _total(mc + s_q * g)
-    # plus Phi_0 P Phi_0^T
-    m0, g0 = powers[-1], gamma[0]
-    p00, p01, p02, p11, p12, p22 = (P[:, i, j] for i, j in ENTRIES)
-    mc0 = m0 * (p02 + 1j * p12)
-    t = t + abs(m0) ** 2 * 0.5 * (p00 + p11) + (mc0 * g0.conj()).real + 0.5 * p22 * (g0.real**2 + g0.imag**2)
-    d = d + m0 * m0 * (0.5 * (p00 - p11) + 1j * p01) + mc0 * g0 + 0.5 * p22 * g0 * g0
-    c = c + mc0 + p22 * g0
-    x_new = np.empty_like(x)
-    x_new[:, 0], x_new[:, 1], x_new[:, 2] = z[-1].real, z[-1].imag, dpsi[-1]
-    return x_new, expand((t + d.real, d.imag, c.real, t - d.real, c.imag, p22 + steps * s_q))
-
+from numba import njit
 
 ENTRIES = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))  # a symmetric 3 x 3's distinct entries
+JIT = dict(cache=True, error_model="numpy")  # compiled once per machine; x / 0 gives inf, as numpy does
 
 
 def expand(entries) -> np.ndarray:
@@ -79,45 +30,132 @@ def expand(entries) -> np.ndarray:
     return out
 
 
-def _total(a):
-    """Sum over the sub-steps (axis 0) in order, whatever the bank's size: np.sum adds a single
-    column pairwise but many columns row by row, and a hypothesis must not depend on its bank."""
-    return np.cumsum(a, axis=0)[-1]
+def entries(P) -> np.ndarray:
+    """P (..., 3, 3)'s distinct entries (..., 6), the upper triangle in ENTRIES' order."""
+    rows, cols = (list(a) for a in zip(*ENTRIES))
+    return np.ascontiguousarray(np.asarray(P, dtype=float)[..., rows, cols])
 
 
-def range_update(x, P, z, sigma_rho, alpha, active=None, second_order=False):
-    """Range update, Joseph form, heading gain scaled by (1 - alpha).
+@njit(**JIT)
+def wrap1(a):
+    """One angle wrapped to (-pi, pi], as model.wrap."""
+    a = (a + math.pi) % (2.0 * math.pi) - math.pi
+    return math.pi if a == -math.pi else a
+
+
+@njit(**JIT)
+def propagate1(x, p, u, q, dt, steps, x_out, p_out):
+    """One hypothesis: Euler-integrate x (3,) and P (6 entries) over dt in `steps` sub-steps with
+    input u = (v1, v2, omega1, omega2) held and Qu = diag(q), into x_out, p_out.
+
+    Each sub-step is x += h f(x, u) and P = F P F^T + h B Qu B^T with F = I + h A (model.f, model.A,
+    model.Q written out): SPEC.md's P += h (A P + P A^T + Q) plus the h^2 A P A^T term that keeps P
+    positive definite (the plain Euler step loses definiteness once P grows thin, as it does after
+    an hour far apart)."""
+    v1, v2, w1, w2 = u[0], u[1], u[2], u[3]
+    q1, q2, q3, q4 = q[0], q[1], q[2], q[3]
+    px, py, dpsi = x[0], x[1], x[2]
+    p00, p01, p02, p11, p12, p22 = p[0], p[1], p[2], p[3], p[4], p[5]
+    h = dt / steps
+    a = h * w2
+    for _ in range(steps):
+        c, s = math.cos(dpsi), math.sin(dpsi)
+        b, d = -h * v1 * s, h * v1 * c  # F = [[1, a, b], [-a, 1, d], [0, 0, 1]]
+        m00, m01, m02 = p00 + a * p01 + b * p02, p01 + a * p11 + b * p12, p02 + a * p12 + b * p22  # (F P) row 0
+        m10, m11, m12 = -a * p00 + p01 + d * p02, -a * p01 + p11 + d * p12, -a * p02 + p12 + d * p22  # row 1
+        n00, n01, n11 = m00 + a * m01 + b * m02, -a * m00 + m01 + d * m02, -a * m10 + m11 + d * m12
+        # h B Qu B^T with B = [[c, -1, 0, py], [s, 0, 0, -px], [0, 0, 1, -1]]
+        p00 = n00 + h * (q1 * c * c + q2 + q4 * py * py)
+        p01 = n01 + h * (q1 * c * s - q4 * py * px)
+        p02 = m02 + h * (-q4 * py)
+        p11 = n11 + h * (q1 * s * s + q4 * px * px)
+        p12 = m12 + h * (q4 * px)
+        p22 = p22 + h * (q3 + q4)
+        px, py, dpsi = px + h * (w2 * py + v1 * c - v2), py + h * (-w2 * px + v1 * s), dpsi + h * (w1 - w2)
+    x_out[0], x_out[1], x_out[2] = px, py, dpsi
+    p_out[0], p_out[1], p_out[2], p_out[3], p_out[4], p_out[5] = p00, p01, p02, p11, p12, p22
+
+
+@njit(**JIT)
+def range_update1(x, p, z, sigma_rho, alpha, second_order, x_out, p_out):
+    """One hypothesis's range update, Joseph form, heading gain scaled by (1 - alpha), into x_out,
+    p_out; returns the innovation and its variance. A predicted range of zero leaves x and P as
+    they are (the innovation is still returned, with variance sigma_rho^2).
 
     With gain L' = diag(1, 1, 1 - alpha) L the Joseph form gives exactly SPEC.md's partial update:
     x3 = alpha x3- + (1 - alpha) x3+, P33 = alpha^2 P33- + (1 - alpha^2) P33+, the rest of P the
-    full update, and P stays symmetric positive definite. Returns x, P, the innovation and its variance.
-    Hypotheses with a predicted range of zero, or not `active`, are left as they are.
-    """
-    rho = model.h(x)
-    ok = rho > 1e-9 if active is None else active & (rho > 1e-9)
-    every = ok.all()  # the usual case: no masks to apply
-    hx = np.zeros_like(x)
-    if every:
-        hx[:, :2] = x[:, :2] / rho[:, None]
-    else:
-        hx[ok, :2] = x[ok, :2] / rho[ok, None]
-    ph = np.einsum("nij,nj->ni", P, hx)
-    s = np.einsum("ni,ni->n", hx, ph) + sigma_rho**2
+    full update, and P stays symmetric positive definite."""
+    r2 = sigma_rho * sigma_rho
+    rho = math.hypot(x[0], x[1])
     nu = z - rho
+    for i in range(3):
+        x_out[i] = x[i]
+    for i in range(6):
+        p_out[i] = p[i]
+    if not rho > 1e-9:
+        return nu, r2
+    h0, h1 = x[0] / rho, x[1] / rho
+    p00, p01, p02, p11, p12, p22 = p[0], p[1], p[2], p[3], p[4], p[5]
+    ph0, ph1, ph2 = p00 * h0 + p01 * h1, p01 * h0 + p11 * h1, p02 * h0 + p12 * h1  # P H^T
+    hph = h0 * ph0 + h1 * ph1
+    s = hph + r2
     if second_order:
         # second-order terms of h: the tangential variance bends the expected range outwards
-        tang = np.stack([-hx[:, 1], hx[:, 0]], axis=1)
-        var_t = np.einsum("ni,nij,nj->n", tang, P[:, :2, :2], tang)
-        safe = np.where(ok, rho, 1.0)
-        nu = nu - np.where(ok, 0.5 * var_t / safe, 0.0)
-        s = s + np.where(ok, 0.5 * var_t**2 / safe**2, 0.0)
-    gain = ph / s[:, None]
-    gain[:, 2] *= 1.0 - alpha
-    if not every:
-        gain[~ok] = 0.0
-    x = x + gain * nu[:, None]
-    ikh = np.eye(3) - gain[:, :, None] * hx[:, None, :]
-    P = ikh @ P @ np.swapaxes(ikh, -1, -2) + sigma_rho**2 * gain[:, :, None] * gain[:, None, :]
-    P = 0.5 * (P + np.swapaxes(P, -1, -2))
-    x[:, 2] = model.wrap(x[:, 2])
-    return x, P, nu, s
+        var_t = h1 * h1 * p00 - 2.0 * h0 * h1 * p01 + h0 * h0 * p11
+        nu -= 0.5 * var_t / rho
+        s += 0.5 * var_t * var_t / (rho * rho)
+    g0, g1, g2 = ph0 / s, ph1 / s, ph2 / s * (1.0 - alpha)
+    x_out[0] = x[0] + g0 * nu
+    x_out[1] = x[1] + g1 * nu
+    x_out[2] = wrap1(x[2] + g2 * nu)
+    # (I - g H) P (I - g H)^T + R g g^T = P - g (P H^T)^T - (P H^T) g^T + (H P H^T + R) g g^T
+    w = hph + r2
+    p_out[0] = p00 - 2.0 * g0 * ph0 + w * g0 * g0
+    p_out[1] = p01 - g0 * ph1 - ph0 * g1 + w * g0 * g1
+    p_out[2] = p02 - g0 * ph2 - ph0 * g2 + w * g0 * g2
+    p_out[3] = p11 - 2.0 * g1 * ph1 + w * g1 * g1
+    p_out[4] = p12 - g1 * ph2 - ph1 * g2 + w * g1 * g2
+    p_out[5] = p22 - 2.0 * g2 * ph2 + w * g2 * g2
+    return nu, s
+
+
+@njit(**JIT)
+def _propagate_bank(x, p, u, q, dt, steps):
+    x_out, p_out = np.empty_like(x), np.empty_like(p)
+    for i in range(x.shape[0]):
+        propagate1(x[i], p[i], u, q, dt, steps, x_out[i], p_out[i])
+    return x_out, p_out
+
+
+@njit(**JIT)
+def _update_bank(x, p, z, sigma_rho, alpha, active, second_order):
+    n = x.shape[0]
+    x_out, p_out, nu, s = np.empty_like(x), np.empty_like(p), np.empty(n), np.empty(n)
+    for i in range(n):
+        if active[i]:
+            nu[i], s[i] = range_update1(x[i], p[i], z, sigma_rho, alpha, second_order, x_out[i], p_out[i])
+        else:  # left as it is
+            x_out[i], p_out[i] = x[i], p[i]
+            nu[i], s[i] = z - math.hypot(x[i, 0], x[i, 1]), sigma_rho * sigma_rho
+    return x_out, p_out, nu, s
+
+
+def propagate(x, P, u, dt, qu, steps):
+    """The bank x (N, 3), P (N, 3, 3) propagated over dt in `steps` sub-steps with u held and
+    input noise Qu (4, 4, diagonal): see propagate1."""
+    if dt <= 0:
+        return x, P
+    u = np.ascontiguousarray(np.broadcast_to(np.asarray(u, dtype=float), (4,)))
+    x_out, p_out = _propagate_bank(np.ascontiguousarray(x, dtype=float), entries(P), u,
+                                   np.ascontiguousarray(np.diag(qu), dtype=float), float(dt), int(steps))
+    return x_out, expand(p_out)
+
+
+def range_update(x, P, z, sigma_rho, alpha, active=None, second_order=False):
+    """The bank's range update (see range_update1): x, P, the innovations and their variances.
+    Hypotheses not `active` are left as they are."""
+    x = np.ascontiguousarray(x, dtype=float)
+    active = np.ones(len(x), bool) if active is None else np.ascontiguousarray(active, dtype=bool)
+    x_out, p_out, nu, s = _update_bank(x, entries(P), float(z), float(sigma_rho), float(alpha), active,
+                                       bool(second_order))
+    return x_out, expand(p_out), nu, s

@@ -6,6 +6,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from . import ekf, model, odometry
 from .log import HEADING, ODOM, RANGE, Log, check_log, write_estimates
@@ -87,19 +88,6 @@ class BankResult:
         write_estimates(t, x, P, path)
 
 
-def _sound(x, P, limit: float) -> np.ndarray:
-    """Which hypotheses hold a finite state within `limit` of the origin and a finite positive
-    definite P (Sylvester's criterion on its upper triangle) with position variances under
-    limit^2. Every comparison with a NaN is False, and an infinite entry other than P[2, 2] fails
-    one of them."""
-    a, b, c, d, e, f = (P[:, i, j] for i, j in ekf.ENTRIES)
-    m2 = a * d - b * b
-    det = m2 * f - a * e * e - d * c * c + 2.0 * b * c * e  # of [[a, b, c], [b, d, e], [c, e, f]]
-    limit2 = limit * limit
-    return ((np.abs(x[:, 0]) <= limit) & (np.abs(x[:, 1]) <= limit) & np.isfinite(x[:, 2])
-            & (a > 0) & (a <= limit2) & (d <= limit2) & (m2 > 0) & (det > 0) & (f < np.inf))
-
-
 def _substep(log: Log, nn: int) -> float:
     """Euler step length Ts / NN, Ts the median interval between ranges."""
     tr = log.t[log.kind == RANGE]
@@ -149,99 +137,124 @@ def run_bank(log: Log, x0, P0, settings: Settings = Settings(), progress: bool |
 
         log = as_received(log, settings.late)
     x = np.array(x0, dtype=float, ndmin=2)
-    P = np.array(P0, dtype=float, ndmin=3)
+    p = ekf.entries(np.array(P0, dtype=float, ndmin=3))
     n = len(x)
-    streams = [odometry.messages(log, vehicle) for vehicle in (1, 2)]
     first = int(np.argmax(log.kind == RANGE))
     t0, rho0 = float(log.t[first]), float(log.range[first])
-    pos_limit = 1e3 * max(rho0, 1.0)
-    max_step = _substep(log, settings.nn)
-    u = np.zeros(4)  # v1, v2, omega1, omega2, held between messages
-    last = [math.nan, math.nan]  # time of each vehicle's message in force
-    before = (log.kind == ODOM) & (log.t <= t0)
-    for vehicle in (1, 2):
-        rows = np.nonzero(before & (log.vehicle == vehicle))[0]
-        if rows.size:
-            u[vehicle - 1], u[vehicle + 1] = log.v[rows[-1]], log.omega[rows[-1]]
-            last[vehicle - 1] = log.t[rows[-1]]
-
-    def input_noise(t):
-        """Qu at time t: each vehicle's sigmas grown with the age of its message in force."""
-        sig = []
-        for (tm, _, _, period), t_msg in zip(streams, last):
-            age = t - t_msg if t_msg == t_msg else tm[0] - t_prev
-            sig.append(odometry.stale_sigmas(age, period, settings))
-        return model.Qu(sig[0][0], sig[1][0], sig[0][1], sig[1][1])
-
-    record = (log.kind == ODOM) & (log.vehicle == 2) & (log.t >= t0)
-    rec_times = np.unique(log.t[record])
+    idx = np.flatnonzero(log.t >= t0)
+    times, group = np.unique(log.t[idx], return_inverse=True)  # the events, grouped by time
+    rec_times = np.unique(log.t[idx][(log.kind[idx] == ODOM) & (log.vehicle[idx] == 2)])
+    inputs = _inputs(log, times, t0, settings)
+    ranges = idx[log.kind[idx] == RANGE]
+    range_start = np.searchsorted(group[log.kind[idx] == RANGE], np.arange(len(times) + 1))
+    slots = np.full(len(times), -1, np.int64)
+    slots[np.searchsorted(times, rec_times)] = np.arange(len(rec_times))
     T = len(rec_times)
-    xs, Ps = np.empty((T, n, 3)), np.empty((T, n, len(ekf.ENTRIES)))
-    rows, cols = (list(a) for a in zip(*ekf.ENTRIES))
+    xs, ps = np.empty((T, n, 3)), np.empty((T, n, len(ekf.ENTRIES)))
     chis, lls, nr = np.empty((T, n), np.int32), np.empty((T, n)), np.empty(T, dtype=np.int64)
     chi, ll = np.zeros(n, np.int32), np.zeros(n)
     recent_nis = np.ones(n)  # exponentially weighted mean NIS over about diverge_window ranges
     diverged, frozen = np.zeros(n, bool), np.zeros(n, bool)
     diverged_at = np.full(n, np.nan)
-    used = 0
-    k = 0
-
-    def guard(x_new, P_new, t, bad=None):
-        """Freeze hypotheses whose state left all reason; keep their last finite values."""
-        ok = _sound(x_new, P_new, pos_limit)
-        if bad is not None:
-            ok &= ~bad
-        if not ok.all():
-            bad = ~ok & ~frozen
-            frozen[bad] = True
-            diverged_at[bad & ~diverged] = t
-            diverged[bad] = True
-        if frozen.any():
-            x_new[frozen], P_new[frozen] = x[frozen], P[frozen]
-        return x_new, P_new
-
-    t_prev = t0
-    idx = np.nonzero(log.t >= t0)[0]
-    times = log.t[idx]
-    bounds = np.flatnonzero(np.diff(times)) + 1
-    groups = np.split(idx, bounds)
+    s = settings
+    constants = (float(s.sigma_rho), float(s.alpha), bool(s.second_order), float(s.c), float(s.diverge_window),
+                 float(s.diverge_nis), 1e3 * max(rho0, 1.0))
     bar = progress_bar(round(float(times[-1]) - t0, 1), "s", "filter", progress)
-    every = max(1, len(groups) // 200)  # the bar moves in steps of half a percent
-    for g, group in enumerate(groups):
-        t = float(log.t[group[0]])
-        if g % every == 0:
-            bar.update(round(t - t0, 1) - bar.n)
-        dt = t - t_prev
-        if dt > 0:
-            steps = max(1, math.ceil(dt / max_step - 1e-9))
-            x, P = guard(*ekf.propagate(x, P, u, dt, input_noise(t), steps), t)
-            t_prev = t
-        for i in group:
-            kind = log.kind[i]
-            if kind == ODOM:
-                vehicle = int(log.vehicle[i])
-                u[vehicle - 1], u[vehicle + 1] = log.v[i], log.omega[i]
-                last[vehicle - 1] = t
-            elif kind == RANGE:
-                xn, Pn, nu, s = ekf.range_update(x, P, log.range[i], settings.sigma_rho, settings.alpha,
-                                                 ~frozen, settings.second_order)
-                x, P = guard(xn, Pn, t, ~(s > 0))
-                a = ~frozen if frozen.any() else slice(None)  # a slice: no copies while none is frozen
-                nis = nu[a] ** 2 / s[a]
-                chi[a] += np.abs(nu[a]) <= settings.c * settings.sigma_rho
-                ll[a] -= 0.5 * (nis + np.log(2.0 * np.pi * s[a]))
-                recent_nis[a] += (nis - recent_nis[a]) / settings.diverge_window
-                used += 1
-                if used >= settings.diverge_window:
-                    lost = ~frozen & ~diverged & (recent_nis > settings.diverge_nis)
-                    diverged[lost] = True
-                    diverged_at[lost] = t
-        if k < T and t == rec_times[k]:
-            xs[k], Ps[k], chis[k], lls[k], nr[k] = x, P[:, rows, cols], chi, ll, used
-            k += 1
+    chunk = max(1, len(times) // 200)  # the bar moves in steps of half a percent
+    used = 0
+    for g in range(0, len(times), chunk):
+        used = _run_groups(g, min(g + chunk, len(times)), used, x, p, frozen, diverged, diverged_at, chi, ll,
+                           recent_nis, times, *inputs, log.range[ranges], range_start, slots,
+                           xs, ps, chis, lls, nr, *constants)
+        bar.update(round(float(times[min(g + chunk, len(times)) - 1]) - t0, 1) - bar.n)
     bar.close()
-    return BankResult(rec_times, xs, Ps, chis, lls, nr, diverged, diverged_at, frozen,
+    return BankResult(rec_times, xs, ps, chis, lls, nr, diverged, diverged_at, frozen,
                       np.array(x0, dtype=float, ndmin=2), np.array(P0, dtype=float, ndmin=3), t0, rho0)
+
+
+def _inputs(log: Log, times, t0: float, settings: Settings):
+    """For the propagation to each event time: its length, Euler sub-steps, the inputs in force
+    (v1, v2, omega1, omega2: each vehicle's last message before that time, 0 before its first) and
+    their noise diag(Qu), each vehicle's sigmas grown with the age of its message in force."""
+    dt = np.diff(times, prepend=t0)
+    steps = np.maximum(1, np.ceil(dt / _substep(log, settings.nn) - 1e-9)).astype(np.int64)
+    t_prev = np.concatenate([[t0], times[:-1]])
+    u, q = np.zeros((len(times), 4)), np.zeros((len(times), 4))
+    for vehicle in (1, 2):
+        tm, vm, wm, period = odometry.messages(log, vehicle)
+        j = np.searchsorted(tm, times, side="left") - 1  # the message in force: the last one earlier
+        held = j >= 0
+        jj = np.maximum(j, 0)
+        u[:, vehicle - 1], u[:, vehicle + 1] = np.where(held, vm[jj], 0.0), np.where(held, wm[jj], 0.0)
+        sv, sw = odometry.stale_sigmas(np.where(held, times - tm[jj], tm[0] - t_prev), period, settings)
+        q[:, vehicle - 1], q[:, vehicle + 1] = sv * sv, sw * sw
+    return dt, steps, u, q
+
+
+@njit(**ekf.JIT)
+def _sound(x, p, limit):
+    """Whether a hypothesis holds a finite state within `limit` of the origin and a finite positive
+    definite P (Sylvester's criterion) with position variances under limit^2. Every comparison with
+    a NaN is False, and an infinite entry other than P[2, 2] fails one of them."""
+    a, b, c, d, e, f = p[0], p[1], p[2], p[3], p[4], p[5]
+    m2 = a * d - b * b
+    det = m2 * f - a * e * e - d * c * c + 2.0 * b * c * e  # of [[a, b, c], [b, d, e], [c, e, f]]
+    limit2 = limit * limit
+    return (abs(x[0]) <= limit and abs(x[1]) <= limit and math.isfinite(x[2]) and a > 0 and a <= limit2
+            and d <= limit2 and m2 > 0 and det > 0 and f < math.inf)
+
+
+@njit(**ekf.JIT)
+def _run_groups(g_from, g_to, used, x, p, frozen, diverged, diverged_at, chi, ll, recent_nis,
+                times, dts, steps, us, qs, ranges, range_start, slots, xs, ps, chis, lls, nr,
+                sigma_rho, alpha, second_order, c, window, diverge_nis, pos_limit):
+    """The bank over the event groups [g_from, g_to), in place; returns the ranges used so far.
+    Each group: propagate to its time, take its ranges, record the bank at a record slot. A
+    hypothesis whose step leaves it unsound (_sound, or a variance that is not positive) is frozen
+    at its last values: no longer propagated or scored."""
+    n = x.shape[0]
+    xt, pt = np.empty(3), np.empty(6)
+    for g in range(g_from, g_to):
+        t = times[g]
+        if dts[g] > 0:
+            for i in range(n):
+                if not frozen[i]:
+                    ekf.propagate1(x[i], p[i], us[g], qs[g], dts[g], steps[g], xt, pt)
+                    if _sound(xt, pt, pos_limit):
+                        x[i], p[i] = xt, pt
+                    else:
+                        _freeze(i, t, frozen, diverged, diverged_at)
+        for r in range(range_start[g], range_start[g + 1]):
+            for i in range(n):
+                if frozen[i]:
+                    continue
+                nu, s = ekf.range_update1(x[i], p[i], ranges[r], sigma_rho, alpha, second_order, xt, pt)
+                if not (s > 0 and _sound(xt, pt, pos_limit)):
+                    _freeze(i, t, frozen, diverged, diverged_at)
+                    continue
+                x[i], p[i] = xt, pt
+                nis = nu * nu / s
+                if abs(nu) <= c * sigma_rho:
+                    chi[i] += 1
+                ll[i] -= 0.5 * (nis + math.log(2.0 * math.pi * s))
+                recent_nis[i] += (nis - recent_nis[i]) / window
+            used += 1
+            if used >= window:
+                for i in range(n):
+                    if not frozen[i] and not diverged[i] and recent_nis[i] > diverge_nis:
+                        diverged[i] = True
+                        diverged_at[i] = t
+        k = slots[g]
+        if k >= 0:
+            xs[k], ps[k], chis[k], lls[k], nr[k] = x, p, chi, ll, used
+    return used
+
+
+@njit(**ekf.JIT)
+def _freeze(i, t, frozen, diverged, diverged_at):
+    if not diverged[i]:
+        diverged_at[i] = t
+    frozen[i] = diverged[i] = True
 
 
 def run_mhekf(log: Log, settings: Settings = Settings(), progress: bool | None = False) -> BankResult:
