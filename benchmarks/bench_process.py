@@ -5,7 +5,9 @@ process so its peak memory (ru_maxrss) is its own: the paper case (100 s at 10 H
 unequal circles 100 m apart (bounded geometry for long logs) of growing length at 10 Hz, and
 at 50 Hz. Reported per case: wall time, the split (filter, smoother optimisation, marginals),
 real-time factor (log seconds per wall second; goal for the paper case >= 100), peak memory,
-and the growth exponent of wall time with log length (1 = linear).
+and the growth exponent of wall time with log length (1 = linear). The paper case is timed as
+the first call in its process (numba's compiled filter loaded from its cache included) and
+again as a second call in the same process (each run of a sweep or a script after the first).
 
 With --hour, one hour at 10 Hz and at 50 Hz too (goal at 50 Hz: under 2 minutes and 2 GB).
 
@@ -43,11 +45,17 @@ def one_case(case):
     wall = time.perf_counter() - start
     sec = result.summary["seconds"]
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    return {"case": name, "log_seconds": cfg.duration, "rate_hz": cfg.rate, "rows": len(sim.log),
-            "wall_s": wall, "filter_s": sec["filter"], "optimise_s": sec["smoother_optimise"],
-            "marginals_s": sec["smoother_marginals"], "realtime_factor": cfg.duration / wall,
-            "peak_mb": peak_mb,
-            "position_rmse_m": result.summary["smoother"]["accuracy"]["position_rmse"]}
+    row = {"case": name, "log_seconds": cfg.duration, "rate_hz": cfg.rate, "rows": len(sim.log),
+           "wall_s": wall, "filter_s": sec["filter"], "optimise_s": sec["smoother_optimise"],
+           "marginals_s": sec["smoother_marginals"], "realtime_factor": cfg.duration / wall,
+           "peak_mb": peak_mb,
+           "position_rmse_m": result.summary["smoother"]["accuracy"]["position_rmse"]}
+    if name == "paper":  # once more in the same process: what each run of a sweep or a script costs
+        start = time.perf_counter()
+        process(sim.log, Settings(n_eta=36), sim.truth)
+        row["wall_again_s"] = time.perf_counter() - start
+        row["realtime_factor_again"] = cfg.duration / row["wall_again_s"]
+    return row
 
 
 def main():
@@ -67,7 +75,7 @@ def main():
         r = rows[-1]
         print(f"{r['case']:>8} {r['log_seconds']:>6.0f} s {r['rate_hz']:>4.0f} Hz | wall {r['wall_s']:7.2f} s "
               f"(filter {r['filter_s']:.2f}, optimise {r['optimise_s']:.2f}, marginals {r['marginals_s']:.2f}) | "
-              f"x{r['realtime_factor']:6.1f} real time | peak {r['peak_mb']:6.0f} MB | RMSE {r['position_rmse_m']:.2f} m",
+              f"x{r['realtime_factor']:6.1f} real time | peak {r['peak_mb']:6.0f} MiB | RMSE {r['position_rmse_m']:.2f} m",
               flush=True)
     growth = {}
     for rate in (10.0, 50.0):
@@ -77,12 +85,14 @@ def main():
             growth[f"{rate:g} Hz"] = float(np.polyfit(x, y, 1)[0])
     for k, v in growth.items():
         print(f"growth exponent of wall time with log length at {k}: {v:.2f}")
-    paper = rows[0]["realtime_factor"]
-    print(f"paper case: x{paper:.1f} real time: goal >= 100x {'met' if paper >= 100 else 'NOT met'}")
+    paper, again = rows[0]["realtime_factor"], rows[0]["realtime_factor_again"]
+    print(f"paper case: x{paper:.1f} real time as a process's first call, x{again:.1f} as its second: "
+          f"goal >= 100x {'met' if min(paper, again) >= 100 else 'NOT met'}")
     for r in rows:
         if r["log_seconds"] >= 3600 and r["rate_hz"] == 50:
-            met = r["wall_s"] < 120 and r["peak_mb"] < 2048
-            print(f"one hour at 50 Hz: {r['wall_s']:.0f} s, {r['peak_mb']:.0f} MB: goal < 120 s and < 2 GB "
+            gb = r["peak_mb"] * 2**20 / 1e9
+            met = r["wall_s"] < 120 and gb < 2.0
+            print(f"one hour at 50 Hz: {r['wall_s']:.0f} s, {gb:.2f} GB: goal < 120 s and < 2 GB "
                   f"{'met' if met else 'NOT met'}")
     RESULTS.mkdir(exist_ok=True)
     out = RESULTS / ("process-quick.json" if args.quick else "process.json")

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numba import njit
@@ -32,11 +32,12 @@ def sampled_psi_sigma(n_psi: int, coverage: int = 3) -> float:
 
 @dataclass(frozen=True)
 class BankResult:
-    """Every hypothesis's trajectory, covariance and scores at the record times (vehicle-2 odom)."""
+    """Every hypothesis's trajectory, covariance and scores at the record times (vehicle-2 odom);
+    the covariances of all of them, or of those in `kept` (see with_covariances)."""
 
     t: np.ndarray  # (T,)
     x: np.ndarray  # (T, N, 3)
-    P_entries: np.ndarray  # (T, N, 6): each covariance's distinct entries (ekf.ENTRIES), 2/3 of the full memory
+    P_entries: np.ndarray  # (T, N or len(kept), 6): each covariance's distinct entries (ekf.ENTRIES)
     chi: np.ndarray  # (T, N) cumulative chi-count (int32)
     loglik: np.ndarray  # (T, N) cumulative range log-likelihood
     n_ranges: np.ndarray  # (T,) ranges used so far
@@ -47,15 +48,33 @@ class BankResult:
     P0: np.ndarray  # (N, 3, 3)
     t0: float
     rho0: float
+    kept: np.ndarray | None = None  # the hypotheses whose covariances P_entries holds, in order; None: all
 
     @property
     def P(self) -> np.ndarray:
         """(T, N, 3, 3) every covariance, expanded on each call (see covariance for one hypothesis)."""
+        if self.kept is not None:
+            raise ValueError(f"only the covariances of hypotheses {self.kept.tolist()} were recorded")
         return ekf.expand(self.P_entries)
 
     def covariance(self, k: int) -> np.ndarray:
         """(T, 3, 3) hypothesis k's covariances."""
-        return ekf.expand(self.P_entries[:, k])
+        if self.kept is None:
+            return ekf.expand(self.P_entries[:, k])
+        where = np.flatnonzero(self.kept == k)
+        if where.size == 0:
+            raise ValueError(f"hypothesis {k}'s covariances were not recorded (only {self.kept.tolist()}'s)")
+        return ekf.expand(self.P_entries[:, where[0]])
+
+    def with_covariances(self, log: Log, settings: Settings, hypotheses) -> "BankResult":
+        """This bank holding the covariances of `hypotheses` only, got by running them again (a
+        hypothesis's run does not depend on its bank): a long log's record of every covariance is
+        the largest thing a run holds (an hour at 50 Hz, 36 hypotheses: 0.31 GB)."""
+        kept = np.array(sorted(set(int(k) for k in hypotheses)), dtype=np.int64)
+        again = run_bank(log, self.x0[kept], self.P0[kept], settings)
+        if not np.array_equal(again.x, self.x[:, kept]):
+            raise RuntimeError("a hypothesis run again took another course: the bank is not deterministic")
+        return replace(self, P_entries=again.P_entries, kept=kept)
 
     @property
     def n(self) -> int:
@@ -119,10 +138,12 @@ def initial_guesses(log: Log, settings: Settings):
     return x0, np.broadcast_to(p0, (len(x0), 3, 3)).copy()
 
 
-def run_bank(log: Log, x0, P0, settings: Settings = Settings(), progress: bool | None = False) -> BankResult:
+def run_bank(log: Log, x0, P0, settings: Settings = Settings(), progress: bool | None = False,
+             covariances: bool = True) -> BankResult:
     """Run a bank of EKFs over a log from its first range on, in time order, events at their own times.
 
     progress: a bar of the log's seconds done on stderr (None: only on a terminal).
+    covariances: record every hypothesis's covariances, or none (BankResult.with_covariances adds some).
 
     Late messages (Log.arrival) are met in order of arrival, taken or dropped by settings.late.
     A hypothesis is marked diverged (and never chosen) once its recent mean NIS exceeds
@@ -150,7 +171,8 @@ def run_bank(log: Log, x0, P0, settings: Settings = Settings(), progress: bool |
     slots = np.full(len(times), -1, np.int64)
     slots[np.searchsorted(times, rec_times)] = np.arange(len(rec_times))
     T = len(rec_times)
-    xs, ps = np.empty((T, n, 3)), np.empty((T, n, len(ekf.ENTRIES)))
+    kept = np.arange(n if covariances else 0)
+    xs, ps = np.empty((T, n, 3)), np.empty((T, len(kept), len(ekf.ENTRIES)))
     chis, lls, nr = np.empty((T, n), np.int32), np.empty((T, n)), np.empty(T, dtype=np.int64)
     chi, ll = np.zeros(n, np.int32), np.zeros(n)
     recent_nis = np.ones(n)  # exponentially weighted mean NIS over about diverge_window ranges
@@ -165,11 +187,12 @@ def run_bank(log: Log, x0, P0, settings: Settings = Settings(), progress: bool |
     for g in range(0, len(times), chunk):
         used = _run_groups(g, min(g + chunk, len(times)), used, x, p, frozen, diverged, diverged_at, chi, ll,
                            recent_nis, times, *inputs, log.range[ranges], range_start, slots,
-                           xs, ps, chis, lls, nr, *constants)
+                           xs, ps, kept, chis, lls, nr, *constants)
         bar.update(round(float(times[min(g + chunk, len(times)) - 1]) - t0, 1) - bar.n)
     bar.close()
     return BankResult(rec_times, xs, ps, chis, lls, nr, diverged, diverged_at, frozen,
-                      np.array(x0, dtype=float, ndmin=2), np.array(P0, dtype=float, ndmin=3), t0, rho0)
+                      np.array(x0, dtype=float, ndmin=2), np.array(P0, dtype=float, ndmin=3), t0, rho0,
+                      None if covariances else kept)
 
 
 def _inputs(log: Log, times, t0: float, settings: Settings):
@@ -206,10 +229,11 @@ def _sound(x, p, limit):
 
 @njit(**ekf.JIT)
 def _run_groups(g_from, g_to, used, x, p, frozen, diverged, diverged_at, chi, ll, recent_nis,
-                times, dts, steps, us, qs, ranges, range_start, slots, xs, ps, chis, lls, nr,
+                times, dts, steps, us, qs, ranges, range_start, slots, xs, ps, kept, chis, lls, nr,
                 sigma_rho, alpha, second_order, c, window, diverge_nis, pos_limit):
     """The bank over the event groups [g_from, g_to), in place; returns the ranges used so far.
-    Each group: propagate to its time, take its ranges, record the bank at a record slot. A
+    Each group: propagate to its time, take its ranges, record the bank at a record slot (the
+    covariances of the hypotheses `kept`). A
     hypothesis whose step leaves it unsound (_sound, or a variance that is not positive) is frozen
     at its last values: no longer propagated or scored."""
     n = x.shape[0]
@@ -246,7 +270,9 @@ def _run_groups(g_from, g_to, used, x, p, frozen, diverged, diverged_at, chi, ll
                         diverged_at[i] = t
         k = slots[g]
         if k >= 0:
-            xs[k], ps[k], chis[k], lls[k], nr[k] = x, p, chi, ll, used
+            xs[k], chis[k], lls[k], nr[k] = x, chi, ll, used
+            for j in range(kept.shape[0]):
+                ps[k, j] = p[kept[j]]
     return used
 
 
@@ -257,11 +283,13 @@ def _freeze(i, t, frozen, diverged, diverged_at):
     frozen[i] = diverged[i] = True
 
 
-def run_mhekf(log: Log, settings: Settings = Settings(), progress: bool | None = False) -> BankResult:
-    """The MHEKF: guesses around the first range circle, run as one bank (progress: see run_bank)."""
+def run_mhekf(log: Log, settings: Settings = Settings(), progress: bool | None = False,
+              covariances: bool = True) -> BankResult:
+    """The MHEKF: guesses around the first range circle, run as one bank (progress, covariances:
+    see run_bank)."""
     check_log(log)
     x0, P0 = initial_guesses(log, settings)
-    return run_bank(log, x0, P0, settings, progress)
+    return run_bank(log, x0, P0, settings, progress, covariances)
 
 
 def summary(result: BankResult, truth=None) -> dict:

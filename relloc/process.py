@@ -12,14 +12,14 @@ import numpy as np
 from . import dropouts, plots
 from .log import Log, Truth, atomic_write, write_tum
 from .metrics import errors, nees, rmse
-from .mhekf import BankResult, run_mhekf
+from .mhekf import RULES, BankResult, run_mhekf
 from .settings import Settings
 from .smoother import Choice, Problem, choose
 
 
 @dataclass(frozen=True)
 class Processed:
-    bank: BankResult
+    bank: BankResult  # the MHEKF: every hypothesis's trajectory and scores, the winners' covariances
     choice: Choice
     summary: dict
     spans: np.ndarray  # (n, 2) dropouts found in the log: gaps in the ranges or in vehicle 1's odometry
@@ -59,7 +59,8 @@ def process(log: Log, settings: Settings = Settings(), truth: Truth | None = Non
         settings = noise.settings
         noise_seconds = time.perf_counter() - begin
     start = time.perf_counter()
-    bank = run_mhekf(log, settings, progress)
+    bank = run_mhekf(log, settings, progress, covariances=False)
+    bank = bank.with_covariances(log, settings, [bank.winner(rule) for rule in RULES])  # all one reports
     filtered = time.perf_counter()
     problem = Problem(log, settings)
     choice = choose(log, bank, settings, problem, progress=progress)

@@ -10,6 +10,8 @@ of Pose2 is the same, and X^-1 Y is exactly the contract's [px, py, dpsi].
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import math
 import time
 from dataclasses import dataclass, replace
@@ -27,6 +29,7 @@ from .progress import bar as progress_bar
 from .settings import Settings
 
 GAUGE_SIGMA = 0.01  # vehicle 2's first pose; the relative poses do not depend on it
+_LIBC = ctypes.CDLL(ctypes.util.find_library("c")) if hasattr(ctypes.CDLL(None), "malloc_trim") else None
 
 
 @dataclass(frozen=True)
@@ -79,6 +82,14 @@ def range_noise_model(settings: Settings):
     if settings.range_kernel not in KERNELS:
         raise ValueError(f"unknown range kernel {settings.range_kernel!r} (none, {', '.join(KERNELS)})")
     return gtsam.noiseModel.Robust.Create(KERNELS[settings.range_kernel].Create(settings.range_kernel_k), base)
+
+
+def release_free_memory() -> None:
+    """Hand the heap's free pages back to the system (glibc's malloc_trim): an optimisation leaves
+    hundreds of MB of small freed blocks that the next phase's large arrays would not reuse, so
+    they would stack on the peak (an hour at 50 Hz: about 0.4 GB)."""
+    if _LIBC is not None:
+        _LIBC.malloc_trim(0)
 
 
 def _relative(pose2: gtsam.Pose2, pose1: gtsam.Pose2) -> tuple[float, float, float]:
@@ -181,10 +192,14 @@ class Problem:
             values = optimizer.optimize()
         except RuntimeError:
             raise ValueError("the optimisation met an undetermined system from this starting point") from None
+        finally:
+            iterations = int(optimizer.iterations())
+            del optimizer
+            release_free_memory()
         seconds = {"build": self.build_seconds, "optimise": time.perf_counter() - start, "marginals": 0.0}
         result = SmoothResult(self.grid[self.out_index], self.relative_poses(values), None, hypothesis,
                               float(self.graph.error(values)), float(self.graph.error(initial)),
-                              int(optimizer.iterations()), seconds, False, values)
+                              iterations, seconds, False, values)
         return self.with_covariance(result) if covariance else result
 
     def with_covariance(self, result: SmoothResult) -> SmoothResult:

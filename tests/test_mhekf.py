@@ -4,6 +4,7 @@ import math
 import warnings
 
 import numpy as np
+import pytest
 
 from relloc import Settings, SimConfig, run_bank, run_mhekf, simulate
 from relloc.log import HEADING
@@ -72,3 +73,28 @@ def test_diverging_hypotheses_are_frozen_finite_over_an_hour():
     assert not res.diverged[k]
     alone = run_bank(sim.log, res.x0[k], res.P0[k], settings)
     np.testing.assert_allclose(alone.x[:, 0], res.x[:, k], rtol=1e-12, atol=1e-9)
+
+
+def test_a_bank_without_covariances_gets_those_of_the_hypotheses_asked_for():
+    """process keeps only the winners' covariances: got by running them again, they are bit for bit
+    those of the full record (dropouts and late messages in the log); the others say they are missing."""
+    from relloc import dropouts
+
+    sim = simulate(SimConfig(duration=40.0), seed=6)
+    log = dropouts.delay(dropouts.lose_bursts(sim.log, dropouts.burst_spans(sim.log, 2, 4.0, 3)), 0.2, 0.3, 4)
+    settings = Settings(n_eta=12, n_psi=2)
+    full = run_mhekf(log, settings)
+    lean = run_mhekf(log, settings, covariances=False)
+    assert lean.P_entries.shape == (len(full.t), 0, 6)
+    for name in ("x", "chi", "loglik", "n_ranges", "diverged", "frozen"):
+        assert np.array_equal(getattr(lean, name), getattr(full, name)), name
+    some = lean.with_covariances(log, settings, [17, lean.winner("chi"), 3])
+    assert some.kept.tolist() == sorted({17, lean.winner("chi"), 3})
+    for k in some.kept:
+        assert np.array_equal(some.covariance(k), full.covariance(k))
+    assert np.array_equal(some.estimate("chi")[2], full.estimate("chi")[2])
+    missing = next(k for k in range(full.n) if k not in some.kept)
+    with pytest.raises(ValueError, match="not recorded"):
+        some.covariance(missing)
+    with pytest.raises(ValueError, match="only the covariances"):
+        some.P
