@@ -161,7 +161,19 @@ class Problem:
                 self.graph.add(f)
         self.out_index = np.array([index[t] for t in np.unique(log.t[(log.kind == ODOM) & (log.vehicle == 2)])])
         self._vehicle2 = None  # vehicle 2's dead reckoning as gtsam.Values, once asked for
+        self._ordering = None
         self.build_seconds = time.perf_counter() - start
+
+    @property
+    def ordering(self) -> gtsam.Ordering:
+        """Elimination in time order, X(k) then Y(k): the graph is a chain, so each step's pair is
+        eliminated with no fill beyond the next step's."""
+        if self._ordering is None:
+            self._ordering = gtsam.Ordering()
+            for k in range(len(self.grid)):
+                self._ordering.push_back(X(k))
+                self._ordering.push_back(Y(k))
+        return self._ordering
 
     def initial(self, t_rel, x_rel) -> gtsam.Values:
         """Vehicle 2 dead-reckoned, vehicle 1 placed from a relative trajectory."""
@@ -180,9 +192,11 @@ class Problem:
         start = time.perf_counter()
         params = gtsam.LevenbergMarquardtParams()
         params.setMaxIterations(100)
-        # nested dissection: on long logs (MR.CLAM, 15 000 poses) COLAMD's ordering left LM at its
-        # 100-iteration limit, METIS's converged in 12 to a lower cost, 7 times faster
-        params.setOrderingType("METIS")
+        # the chain in time order: on long logs (MR.CLAM, 15 000 poses) COLAMD's ordering left LM at
+        # its 100-iteration limit where METIS's converged in 12 to a lower cost, 7 times faster; time
+        # order takes METIS's iterations to its optimum 15-20 % faster (simulated, paper case to 600 s
+        # at 50 Hz; MR.CLAM 1-4 and 3-4 the same but one candidate of 3-4, which stopped 0.035 higher)
+        params.setOrdering(self.ordering)
         # sequential elimination: the same optimum, 12 % faster and a third less memory than the
         # multifrontal default on 600 s at 50 Hz (three rounds each, alternating); on a poorly
         # conditioned graph (equal circles) it goes on to the lower cost QR finds where that stops
