@@ -5,7 +5,9 @@ process so its peak memory (ru_maxrss) is its own: the paper case (100 s at 10 H
 unequal circles 100 m apart (bounded geometry for long logs) of growing length at 10 Hz, and
 at 50 Hz. Reported per case: wall time, the split (filter, smoother optimisation, marginals),
 real-time factor (log seconds per wall second; goal for the paper case >= 100), peak memory,
-and the growth exponent of wall time with log length (1 = linear). The paper case is timed as
+and the growth exponent of wall time with log length (1 = linear). Beside the wall time, the
+process's CPU seconds and the share of the machine's time its host stole meanwhile (/proc/stat),
+since on a shared virtual machine the second moves the first by up to a factor of two. The paper case is timed as
 the first call in its process (numba's compiled filter loaded from its cache included) and
 again as a second call in the same process (each run of a sweep or a script after the first).
 
@@ -24,7 +26,7 @@ from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
-from machine import machine
+from machine import Stolen, machine
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
@@ -41,14 +43,15 @@ def one_case(case):
                         radius2=40.0, speed=5.0, fine_rate=max(200.0, 4 * rate))
     sim = simulate(cfg, seed=1)
     start = time.perf_counter()
-    result = process(sim.log, Settings(n_eta=36), sim.truth)
+    with Stolen() as stolen:
+        result = process(sim.log, Settings(n_eta=36), sim.truth)
     wall = time.perf_counter() - start
     sec = result.summary["seconds"]
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     row = {"case": name, "log_seconds": cfg.duration, "rate_hz": cfg.rate, "rows": len(sim.log),
            "wall_s": wall, "filter_s": sec["filter"], "optimise_s": sec["smoother_optimise"],
            "marginals_s": sec["smoother_marginals"], "realtime_factor": cfg.duration / wall,
-           "peak_mb": peak_mb,
+           "peak_mb": peak_mb, "cpu_s": stolen.cpu_s, "steal_share": stolen.share,
            "position_rmse_m": result.summary["smoother"]["accuracy"]["position_rmse"]}
     if name == "paper":  # once more in the same process: what each run of a sweep or a script costs
         start = time.perf_counter()
@@ -56,6 +59,10 @@ def one_case(case):
         row["wall_again_s"] = time.perf_counter() - start
         row["realtime_factor_again"] = cfg.duration / row["wall_again_s"]
     return row
+
+
+def _share(share) -> str:
+    return "unknown" if share is None else f"{100 * share:.0f} %"
 
 
 def main():
@@ -75,7 +82,8 @@ def main():
         r = rows[-1]
         print(f"{r['case']:>8} {r['log_seconds']:>6.0f} s {r['rate_hz']:>4.0f} Hz | wall {r['wall_s']:7.2f} s "
               f"(filter {r['filter_s']:.2f}, optimise {r['optimise_s']:.2f}, marginals {r['marginals_s']:.2f}) | "
-              f"x{r['realtime_factor']:6.1f} real time | peak {r['peak_mb']:6.0f} MiB | RMSE {r['position_rmse_m']:.2f} m",
+              f"x{r['realtime_factor']:6.1f} real time | peak {r['peak_mb']:6.0f} MiB | CPU {r['cpu_s']:.2f} s, "
+              f"host steal {_share(r['steal_share'])} | RMSE {r['position_rmse_m']:.2f} m",
               flush=True)
     growth = {}
     for rate in (10.0, 50.0):

@@ -24,3 +24,38 @@ def machine() -> dict:
     except ImportError:
         pass
     return info
+
+
+class Stolen:
+    """The share of the machine's CPU time taken by its host (steal, from /proc/stat) and this
+    process's own CPU seconds between start and stop: on a shared virtual machine the wall time
+    of the same work moves by a factor of two with the first, the second much less."""
+
+    def __enter__(self):
+        self._counters, self._cpu = _proc_stat(), _own_cpu()
+        return self
+
+    def __exit__(self, *exc):
+        after = _proc_stat()
+        self.cpu_s = _own_cpu() - self._cpu
+        if self._counters is None or after is None:
+            self.share = None
+        else:
+            delta = [b - a for a, b in zip(self._counters, after)]
+            self.share = delta[7] / max(sum(delta[:8]), 1)  # user nice system idle iowait irq softirq steal
+        return False
+
+
+def _own_cpu() -> float:
+    import resource
+
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
+def _proc_stat():
+    try:
+        with open("/proc/stat") as f:
+            return [int(v) for v in f.readline().split()[1:9]]
+    except (OSError, ValueError):
+        return None

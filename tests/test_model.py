@@ -110,7 +110,7 @@ def test_propagate_sub_steps_compose():
 
 
 def test_propagate_equals_the_sub_step_loop_written_from_the_model():
-    """The closed form over S sub-steps against S explicit Euler steps of model.f, model.A and
+    """The compiled propagation over S sub-steps against S explicit Euler steps of model.f, model.A and
     model.Q, for random states, covariances, inputs, noise, intervals and S."""
     rng = np.random.default_rng(7)
     for _ in range(40):
