@@ -11,7 +11,6 @@ of Pose2 is the same, and X^-1 Y is exactly the contract's [px, py, dpsi].
 from __future__ import annotations
 
 import ctypes
-import ctypes.util
 import math
 import time
 from dataclasses import dataclass, replace
@@ -29,7 +28,6 @@ from .progress import bar as progress_bar
 from .settings import Settings
 
 GAUGE_SIGMA = 0.01  # vehicle 2's first pose; the relative poses do not depend on it
-_LIBC = ctypes.CDLL(ctypes.util.find_library("c")) if hasattr(ctypes.CDLL(None), "malloc_trim") else None
 
 
 @dataclass(frozen=True)
@@ -87,9 +85,12 @@ def range_noise_model(settings: Settings):
 def release_free_memory() -> None:
     """Hand the heap's free pages back to the system (glibc's malloc_trim): an optimisation leaves
     hundreds of MB of small freed blocks that the next phase's large arrays would not reuse, so
-    they would stack on the peak (an hour at 50 Hz: about 0.4 GB)."""
-    if _LIBC is not None:
-        _LIBC.malloc_trim(0)
+    they would stack on the peak (an hour at 50 Hz: about 0.4 GB). Nothing where there is no glibc."""
+    try:
+        trim = ctypes.CDLL(None).malloc_trim
+    except (AttributeError, OSError, TypeError):
+        return
+    trim(0)
 
 
 def _relative(pose2: gtsam.Pose2, pose1: gtsam.Pose2) -> tuple[float, float, float]:
