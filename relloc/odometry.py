@@ -80,7 +80,7 @@ def stale_sigmas(age, period: float, settings):
     """Noise of odometry `age` seconds old (a scalar or an array): the message's own sigmas, growing
     linearly once the message is more than two periods old (a dropout), so a gap widens the
     uncertainty with its length."""
-    extra = np.maximum(0.0, age - 2.0 * period) if isinstance(age, np.ndarray) else max(0.0, age - 2.0 * period)
+    extra = np.maximum(0.0, age - 2.0 * period)
     return settings.sigma_v + settings.gap_accel * extra, settings.sigma_omega + settings.gap_turn_accel * extra
 
 
