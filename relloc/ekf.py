@@ -128,15 +128,11 @@ def _propagate_bank(x, p, u, q, dt, steps):
 
 
 @njit(**JIT)
-def _update_bank(x, p, z, sigma_rho, alpha, active, second_order):
+def _update_bank(x, p, z, sigma_rho, alpha, second_order):
     n = x.shape[0]
     x_out, p_out, nu, s = np.empty_like(x), np.empty_like(p), np.empty(n), np.empty(n)
     for i in range(n):
-        if active[i]:
-            nu[i], s[i] = range_update1(x[i], p[i], z, sigma_rho, alpha, second_order, x_out[i], p_out[i])
-        else:  # left as it is
-            x_out[i], p_out[i] = x[i], p[i]
-            nu[i], s[i] = z - math.hypot(x[i, 0], x[i, 1]), sigma_rho * sigma_rho
+        nu[i], s[i] = range_update1(x[i], p[i], z, sigma_rho, alpha, second_order, x_out[i], p_out[i])
     return x_out, p_out, nu, s
 
 
@@ -151,11 +147,8 @@ def propagate(x, P, u, dt, qu, steps):
     return x_out, expand(p_out)
 
 
-def range_update(x, P, z, sigma_rho, alpha, active=None, second_order=False):
-    """The bank's range update (see range_update1): x, P, the innovations and their variances.
-    Hypotheses not `active` are left as they are."""
+def range_update(x, P, z, sigma_rho, alpha, second_order=False):
+    """The bank's range update (see range_update1): x, P, the innovations and their variances."""
     x = np.ascontiguousarray(x, dtype=float)
-    active = np.ones(len(x), bool) if active is None else np.ascontiguousarray(active, dtype=bool)
-    x_out, p_out, nu, s = _update_bank(x, entries(P), float(z), float(sigma_rho), float(alpha), active,
-                                       bool(second_order))
+    x_out, p_out, nu, s = _update_bank(x, entries(P), float(z), float(sigma_rho), float(alpha), bool(second_order))
     return x_out, expand(p_out), nu, s
