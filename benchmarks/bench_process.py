@@ -26,7 +26,7 @@ from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
-from machine import Stolen, machine
+from machine import Stolen, machine, share_text
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
@@ -61,10 +61,6 @@ def one_case(case):
     return row
 
 
-def _share(share) -> str:
-    return "unknown" if share is None else f"{100 * share:.0f} %"
-
-
 def main():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="paper case and two short logs only")
@@ -83,7 +79,7 @@ def main():
         print(f"{r['case']:>8} {r['log_seconds']:>6.0f} s {r['rate_hz']:>4.0f} Hz | wall {r['wall_s']:7.2f} s "
               f"(filter {r['filter_s']:.2f}, optimise {r['optimise_s']:.2f}, marginals {r['marginals_s']:.2f}) | "
               f"x{r['realtime_factor']:6.1f} real time | peak {r['peak_mb']:6.0f} MiB | CPU {r['cpu_s']:.2f} s, "
-              f"host steal {_share(r['steal_share'])} | RMSE {r['position_rmse_m']:.2f} m",
+              f"host steal {share_text(r['steal_share'])} | RMSE {r['position_rmse_m']:.2f} m",
               flush=True)
     growth = {}
     for rate in (10.0, 50.0):

@@ -1,11 +1,12 @@
 """Benchmark: sweep throughput with 2 worker processes against 1, side by side.
 
-What is timed: relloc.sweep.run_sweep of the shipped dropout-rate sweep (ten range-loss rates)
-on seeds 0..S-1, its simulations shortened to D seconds so that a repetition takes seconds, into
-a fresh result store each time: once with workers=1 (every run in this process: the baseline)
-and once with workers=2 (a process pool), alternating, R repetitions. Wall time includes
-starting the pool and storing every run, as a user waits for them. Reported: runs per second of
-each, and the ratio (goal: at least 1.7 with 2 workers on 2 cores). The two stores' runs.csv
+What is timed: the command a user runs, `relloc sweep dropout-rate --seeds 0:S --workers W`
+(the shipped sweep: ten range-loss rates of the paper's 100 s case), each time in a new process
+and into a fresh result store, with W = 1 (every run in the command's own process: the
+baseline) and W = 2 (a process pool), alternating, R repetitions. The wall time is what the user
+waits for: both commands start Python and import relloc, the pool's workers start theirs too.
+Reported: runs per second of each, the ratio (goal: at least 1.7 with 2 workers on 2 cores), and
+the share of the machine's CPU time its host took meanwhile (steal). The two stores' runs.csv
 must be byte-identical, else the benchmark fails.
 
 The machine's own ceiling, measured in the same repetition: the same runs done by two warm
@@ -21,29 +22,38 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
+import subprocess
+import sys
 import tempfile
 import time
-from dataclasses import replace
 from pathlib import Path
 
-from machine import machine
+from machine import Stolen, machine, share_text
 
 from relloc.report import write_runs_csv
 from relloc.store import Store
-from relloc.sweep import load_sweep, run_sweep
+from relloc.sweep import load_sweep
+
+RELLOC = Path(sys.executable).with_name("relloc")  # the console command of this environment
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
 
-def timed_sweep(sweep, workers: int, folder: Path) -> tuple[float, bytes]:
+def timed_sweep(sweep, workers: int, folder: Path) -> tuple[float, float | None, bytes]:
+    """Wall time of the `relloc sweep` command, the host's steal share meanwhile, its runs.csv."""
     path = folder / f"w{workers}-{time.monotonic_ns()}.sqlite"
-    with Store(path) as store:
+    seeds = f"{sweep.seeds.start}:{sweep.seeds.stop}"
+    command = [str(RELLOC), "sweep", sweep.scenario.name, "--seeds", seeds, "--out", str(path),
+               "--workers", str(workers), "--no-progress"]
+    with Stolen() as stolen:
         start = time.perf_counter()
-        outcome = run_sweep(sweep, store, workers=workers, progress=False)
+        subprocess.run(command, check=True, stdout=subprocess.DEVNULL)
         wall = time.perf_counter() - start
-        assert outcome.done == len(sweep.runs()) and outcome.failed == 0, outcome
-        write_runs_csv(store.runs(), folder / "runs.csv")
-    return wall, (folder / "runs.csv").read_bytes()
+    with Store(path, create=False) as store:
+        runs = store.runs()
+        assert len(runs) == len(sweep.runs()) and all(r.status == "ok" for r in runs), path
+        write_runs_csv(runs, folder / "runs.csv")
+    return wall, stolen.share, (folder / "runs.csv").read_bytes()
 
 
 def _chunk(jobs):
@@ -74,31 +84,29 @@ def ceiling(sweep) -> tuple[float, float]:
 def main():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="two seeds, one repetition")
-    p.add_argument("--seeds", type=int, default=4)
-    p.add_argument("--duration", type=float, default=40.0, help="simulated seconds per run")
+    p.add_argument("--seeds", type=int, default=4, help="seeds per loss rate (ten rates)")
     p.add_argument("--repetitions", type=int, default=5)
     args = p.parse_args()
     seeds, reps = (2, 1) if args.quick else (args.seeds, args.repetitions)
     sweep = load_sweep("dropout-rate", seeds=f"0:{seeds}")
-    sweep = replace(sweep, scenario=replace(sweep.scenario, sim=replace(sweep.scenario.sim, duration=args.duration)))
     runs = len(sweep.runs())
     info = machine()
     print("machine:", ", ".join(f"{k}={v}" for k, v in info.items() if k != "openblas_configuration"))
-    print(f"dropout-rate sweep, {runs} runs of {args.duration:g} s each, {reps} repetitions")
+    print(f"dropout-rate sweep, {runs} runs of {sweep.scenario.sim.duration:g} s each, {reps} repetitions")
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for rep in range(reps):
-            one, csv1 = timed_sweep(sweep, 1, Path(tmp))
-            two, csv2 = timed_sweep(sweep, 2, Path(tmp))
+            one, steal1, csv1 = timed_sweep(sweep, 1, Path(tmp))
+            two, steal2, csv2 = timed_sweep(sweep, 2, Path(tmp))
             if csv1 != csv2:
                 raise SystemExit("FAILED: 1 and 2 workers gave different runs.csv")
             c1, c2 = ceiling(sweep)
             rows.append({"repetition": rep, "wall_1_s": one, "wall_2_s": two, "runs_per_s_1": runs / one,
                          "runs_per_s_2": runs / two, "speedup": one / two, "ceiling_1_s": c1, "ceiling_2_s": c2,
-                         "ceiling": c1 / c2})
-            print(f"repetition {rep}: 1 worker {one:.1f} s ({runs / one:.2f} runs/s), 2 workers {two:.1f} s "
-                  f"({runs / two:.2f} runs/s): x{one / two:.2f}; machine ceiling x{c1 / c2:.2f} "
-                  f"({c1:.1f} s / {c2:.1f} s)", flush=True)
+                         "ceiling": c1 / c2, "steal_share_1": steal1, "steal_share_2": steal2})
+            print(f"repetition {rep}: 1 worker {one:.1f} s ({runs / one:.2f} runs/s, host steal {share_text(steal1)}), "
+                  f"2 workers {two:.1f} s ({runs / two:.2f} runs/s, steal {share_text(steal2)}): x{one / two:.2f}; "
+                  f"machine ceiling x{c1 / c2:.2f} ({c1:.1f} s / {c2:.1f} s)", flush=True)
     speedups, ceilings = [r["speedup"] for r in rows], [r["ceiling"] for r in rows]
     median = statistics.median(speedups)
     print(f"2 workers against 1: median x{median:.2f} (range {min(speedups):.2f}..{max(speedups):.2f}); "
@@ -106,7 +114,7 @@ def main():
           f"x{statistics.median(ceilings):.2f} (range {min(ceilings):.2f}..{max(ceilings):.2f})")
     RESULTS.mkdir(exist_ok=True)
     out = RESULTS / ("sweep-quick.json" if args.quick else "sweep.json")
-    out.write_text(json.dumps({"machine": info, "runs": runs, "duration_s": args.duration, "rows": rows,
+    out.write_text(json.dumps({"machine": info, "runs": runs, "duration_s": sweep.scenario.sim.duration, "rows": rows,
                                "median_speedup": median,
                                "median_ceiling": statistics.median(ceilings)}, indent=2))
     print(f"wrote {out}")

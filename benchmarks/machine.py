@@ -46,6 +46,11 @@ class Stolen:
         return False
 
 
+def share_text(share) -> str:
+    """A steal share (Stolen.share) for a report line."""
+    return "unknown" if share is None else f"{100 * share:.0f} %"
+
+
 def _own_cpu() -> float:
     import resource
 
