@@ -93,6 +93,20 @@ class BankResult:
             order = np.argsort(-ll, kind="stable")
         return [int(i) for i in order if alive[i]]
 
+    def candidates(self, k: int, rule: str = "chi", apart: float = 0.0) -> list[int]:
+        """The best k hypotheses by `rule` whose starts lie more than `apart` sigmas (Mahalanobis
+        under P0) from every better one taken: neighbouring guesses overlap by design and often
+        lead to one optimum, so k of them would not search k places."""
+        taken = []
+        for i in self.ranking(rule):
+            d = self.x0[taken] - self.x0[i]
+            d[:, 2] = model.wrap(d[:, 2])
+            if not taken or np.all(np.einsum("ki,ki->k", d, np.linalg.solve(self.P0[i], d.T).T) > apart**2):
+                taken.append(i)
+                if len(taken) == k:
+                    break
+        return taken
+
     def winner(self, rule: str = "chi") -> int:
         """Index of the best hypothesis at the end by `rule` (see ranking)."""
         return self.ranking(rule)[0]

@@ -309,7 +309,7 @@ def choose(log: Log, bank: BankResult, settings: Settings = Settings(), problem:
     progress: a bar of the candidates solved and the covariances on stderr (None: only on a terminal).
     """
     problem = problem or Problem(log, settings)
-    order = bank.ranking(rule)[: settings.top_k]
+    order = bank.candidates(settings.top_k, rule, settings.candidate_spacing)
     bar = progress_bar(len(order) + 1, "step", "smoother", progress)
     candidates, failed = [], []
     for i in order:

@@ -7,12 +7,12 @@ from __future__ import annotations
 
 import sys
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from .figures import run_case
-from .metrics import BASIN_M, errors, nees, nees_band, position_error, rmse, same_basin
+from .metrics import BASIN_M, errors, nees, nees_band, polar_nees, position_error, rmse, same_basin
 from .mhekf import run_mhekf
 from .scenario import load_scenario
 from .sim import simulate
@@ -34,12 +34,13 @@ def _single_run(args):
 
 
 def _nees_run(args):
-    """One EKF started at the truth plus a draw from the MHEKF case's P0: NEES over time."""
+    """One EKF started at the truth plus a draw from the MHEKF case's P0: NEES over time, in
+    Cartesian and in polar coordinates (2, T)."""
     seed, changes = args
     scenario = load_scenario("paper-mhekf").with_settings(n_eta=1, **changes)
     sim, result = run_case(scenario, seed)
-    e = errors(result.t, result.x[:, 0], sim.truth)
-    return nees(e, result.covariance(0))
+    x, P = result.x[:, 0], result.covariance(0)
+    return np.stack([nees(errors(result.t, x, sim.truth), P), polar_nees(result.t, x, P, sim.truth)])
 
 
 def _map(fn, seeds, changes, workers):
@@ -76,6 +77,7 @@ class NeesResult:
     mean_nees: np.ndarray  # (T,) NEES averaged over runs at each time
     run_nees: np.ndarray  # (runs,) each run's NEES averaged over time
     band: tuple[float, float]
+    polar: "NeesResult | None" = None  # the same in range, bearing and heading (metrics.polar_nees)
 
     @property
     def overall(self) -> float:
@@ -88,8 +90,10 @@ class NeesResult:
 
 
 def nees_monte_carlo(runs=50, workers=2, **changes) -> NeesResult:
-    per_run = np.array(_map(_nees_run, list(range(runs)), changes, workers))
-    return NeesResult(runs, per_run.mean(axis=0), per_run.mean(axis=1), nees_band(runs))
+    per_run = np.array(_map(_nees_run, list(range(runs)), changes, workers))  # (runs, 2, T)
+    cartesian, polar = (NeesResult(runs, v.mean(axis=0), v.mean(axis=1), nees_band(runs))
+                        for v in (per_run[:, 0], per_run[:, 1]))
+    return replace(cartesian, polar=polar)
 
 
 def main() -> int:
@@ -107,6 +111,8 @@ def main() -> int:
               f"share of times inside {n.share_in_band:.0%}; median run {np.median(n.run_nees):.2f}, "
               f"runs above 10: {np.sum(n.run_nees > 10)}; with P0 3 m: mean {n3.overall:.2f}, "
               f"share of times inside {n3.share_in_band:.0%}, below {np.mean(n3.mean_nees < n3.band[0]):.0%}")
+        print(f"{label}: the same in range, bearing and heading: mean {n.polar.overall:.2f}, median run "
+              f"{np.median(n.polar.run_nees):.2f}, runs above 10: {np.sum(n.polar.run_nees > 10)}")
     study = smoother_study(workers=workers)
     c = study.column
     print(f"smoother: right basin {study.share('right_basin_graph'):.0%} (graph's choice), "
@@ -114,7 +120,9 @@ def main() -> int:
           f"{np.median(c('smoother_position_rmse') / c('bound_position_rms')):.2f} position, "
           f"{np.median(c('smoother_heading_rmse') / c('bound_heading_rms')):.2f} heading; position RMSE median "
           f"{np.median(c('smoother_position_rmse')):.2f} m (filter {np.median(c('filter_position_rmse')):.2f} m); "
-          f"NEES median {np.median(c('smoother_nees')):.2f}, mean {c('smoother_nees').mean():.2f}")
+          f"NEES median {np.median(c('smoother_nees')):.2f}, mean {c('smoother_nees').mean():.2f} "
+          f"(runs above 9: {np.sum(c('smoother_nees') > 9)}); in range, bearing and heading median "
+          f"{np.median(c('smoother_polar_nees')):.2f}, mean {c('smoother_polar_nees').mean():.2f}")
     print(f"with dropouts: smoother RMSE median {np.median(c('dropout_smoother_position_rmse')):.2f} m "
           f"({np.median(c('dropout_smoother_position_rmse') / c('smoother_position_rmse')):.2f} x its own), "
           f"filter {np.median(c('dropout_filter_position_rmse')):.2f} m "
@@ -138,8 +146,10 @@ def _smoother_run(args):
     bank = ev.bank
     k = bank.winner("chi")
     from_chi = next((c for c in ev.choice.candidates if c.hypothesis == k), None) or ev.problem.solve(bank.t, bank.x[:, k], k)
+    best = ev.choice.best
     row = {**ev.metrics, "right_basin_chi": same_basin(from_chi, ev.truth_seeded),
-           "right_basin_graph": bool(ev.metrics["smoother_right_basin"])}
+           "right_basin_graph": bool(ev.metrics["smoother_right_basin"]),
+           "smoother_polar_nees": float(np.mean(polar_nees(best.t, best.x, best.P, sim.truth)))}
     log = dropouts.paper_dropouts(sim.log, seed)
     bank_d = run_mhekf(log, s)
     best_d = choose(log, bank_d, s).best

@@ -5,7 +5,8 @@ import math
 import numpy as np
 
 from relloc import Settings, simulate
-from relloc.metrics import chi2_quantile, cramer_rao, nees, nees_band, rmse, rmse_over_time
+from relloc.log import Truth
+from relloc.metrics import chi2_quantile, cramer_rao, nees, nees_band, polar_nees, rmse, rmse_over_time
 
 
 def test_rmse_and_nees_on_known_numbers():
@@ -17,6 +18,28 @@ def test_rmse_and_nees_on_known_numbers():
     runs = np.stack([e, -e, e])
     over = rmse_over_time(runs)
     assert over.shape == (2, 2) and np.allclose(over[0], [5.0, 0.1]) and np.allclose(over[1], [0.0, 0.1])
+
+
+def test_polar_nees_on_known_numbers():
+    """Range, bearing and heading errors against the covariance mapped at the estimate: a point
+    off the truth along the circle is far off in Cartesian NEES, near in polar; bearings wrap."""
+    truth = Truth(np.array([0.0, 1.0, 2.0]), np.array([[10.0, 0.0, 0.0], [10.0, 0.0, 0.0], [-10.0, 1e-9, 3.1]]))
+    t = np.array([0.0, 1.0, 2.0])
+    x = np.array([[11.0, 0.0, 0.1],  # 1 m long in range, 0.1 rad in heading
+                  [10.0 * math.cos(0.3), 10.0 * math.sin(0.3), 0.0],  # 0.3 rad along the circle
+                  [-10.0, -1e-9, -3.1]])  # across the bearing's and the heading's wrap
+    c, s = math.cos(0.3), math.sin(0.3)
+    along = np.eye(3)
+    along[:2, :2] = [[c, -s], [s, c]]  # the estimate's radial and tangential axes
+    P = np.stack([np.diag([1.0, 1.0, 0.01]),
+                  along @ np.diag([0.01, 9.0, 0.01]) @ along.T,  # radial sigma 0.1 m, tangential 3 m
+                  np.diag([1.0, 1.0, 0.01])])
+    got = polar_nees(t, x, P, truth)
+    assert math.isclose(got[0], 1.0 + 1.0)
+    assert math.isclose(got[1], 1.0)  # 0.3 rad of bearing against its sigma of 3 m / 10 m
+    assert math.isclose(nees(x[1] - truth.x[1], P[1]), 20.9, rel_tol=0.01)  # the chord leaves the circle
+    heading = 2 * math.pi - 6.2
+    assert math.isclose(got[2], heading**2 / 0.01, rel_tol=1e-9)
 
 
 def test_chi_square_quantiles_and_band():

@@ -98,3 +98,31 @@ def test_a_bank_without_covariances_gets_those_of_the_hypotheses_asked_for():
         some.covariance(missing)
     with pytest.raises(ValueError, match="only the covariances"):
         some.P
+
+
+def test_candidates_skip_the_neighbours_of_better_ones():
+    """The smoother's candidates: the best by the rule whose starts are more than `apart` P0 sigmas
+    from every better one taken (the guesses' neighbours lie 1.7 sigma apart in bearing and 2 in
+    heading here); apart 0 is the plain ranking."""
+    from dataclasses import replace
+
+    sim = simulate(SimConfig(duration=20.0), seed=3)
+    bank = run_mhekf(sim.log, Settings(n_eta=36, n_psi=6), covariances=False)
+    chi = np.zeros_like(bank.chi)
+    chi[-1] = np.arange(bank.n)[::-1]  # ranking: 0, 1, 2, ...
+    bank = replace(bank, chi=chi, diverged=np.zeros(bank.n, bool))
+    assert bank.candidates(4, apart=0.0) == [0, 1, 2, 3]
+    taken = bank.candidates(6, apart=2.5)
+    assert taken[0] == 0 and len(taken) == 6
+    for a, i in enumerate(taken):  # each is the best-ranked one apart from all better ones taken
+        d = bank.x0[taken[:a]] - bank.x0[i]
+        d[:, 2] = (d[:, 2] + np.pi) % (2 * np.pi) - np.pi
+        m = np.einsum("ki,ki->k", d, np.linalg.solve(bank.P0[i], d.T).T)
+        assert np.all(m > 2.5**2)
+        skipped = [j for j in range(taken[a - 1] + 1 if a else 0, i)]
+        for j in skipped:
+            d = bank.x0[taken[:a]] - bank.x0[j]
+            d[:, 2] = (d[:, 2] + np.pi) % (2 * np.pi) - np.pi
+            assert np.any(np.einsum("ki,ki->k", d, np.linalg.solve(bank.P0[j], d.T).T) <= 2.5**2)
+    neighbours = [1, 6]  # next in heading, next in bearing (index = bearing * n_psi + heading)
+    assert not set(neighbours) & set(taken)

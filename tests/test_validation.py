@@ -6,6 +6,7 @@ so that a change that moves a figure shows up here and in the README together.
 
 import numpy as np
 
+from relloc.metrics import nees_band
 from relloc.validation import BASIN_M, mhekf_basin_share, nees_monte_carlo, single_divergence_rate
 
 
@@ -34,6 +35,8 @@ def test_nees_of_a_single_filter_from_the_mhekf_p0():
     assert lo <= np.median(result.run_nees) <= hi  # measured 2.99
     assert result.overall > hi  # measured 17.8: over-confident on average
     assert 7 <= np.sum(result.run_nees > 10) <= 11  # measured 9 of 50
+    assert result.polar.overall > hi  # measured 6.92 in range, bearing and heading: still over-confident
+    assert np.median(result.polar.run_nees) < lo  # measured 1.74: a typical run is conservative there
     assert np.isfinite(result.mean_nees).all()
 
 
@@ -45,14 +48,16 @@ def test_smoother_over_100_seeds():
 
     study = smoother_study(range(100))
     c = study.column
-    assert study.share("right_basin_graph") >= 0.97  # measured 0.99 (goal 0.99)
+    assert study.share("right_basin_graph") >= 0.98  # measured 1.00 (goal 0.99)
     assert study.share("right_basin_chi") >= 0.97  # measured 0.99
     ratio = c("smoother_position_rmse") / c("bound_position_rms")
     assert np.median(ratio) <= 1.0  # measured 0.90 (goal <= 1.2)
     assert np.median(c("smoother_heading_rmse") / c("bound_heading_rms")) <= 1.05  # measured 0.93
     assert np.median(c("smoother_position_rmse")) < 0.35 * np.median(c("filter_position_rmse"))  # 1.54 vs 5.96 m
-    assert 2.5 <= np.median(c("smoother_nees")) <= 3.6  # measured 3.13
-    assert 4.0 <= c("smoother_nees").mean() <= 5.5  # measured 4.71: three runs above 10
+    assert 2.5 <= np.median(c("smoother_nees")) <= 3.6  # measured 3.11
+    assert 3.8 <= c("smoother_nees").mean() <= 5.0  # measured 4.32: four runs above 9 (weak bearing geometry)
+    lo, hi = nees_band(100)
+    assert lo <= c("smoother_polar_nees").mean() <= hi  # measured 3.15 in range, bearing and heading
     drop = np.median(c("dropout_smoother_position_rmse") / c("smoother_position_rmse"))
     assert 1.6 <= drop <= 2.3  # measured 1.92
     assert np.median(c("dropout_smoother_position_rmse")) < 0.4 * np.median(c("dropout_filter_position_rmse"))  # 3.09 vs 11.56
