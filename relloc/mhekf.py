@@ -101,7 +101,7 @@ class BankResult:
         for i in self.ranking(rule):
             d = self.x0[taken] - self.x0[i]
             d[:, 2] = model.wrap(d[:, 2])
-            if not taken or np.all(np.einsum("ki,ki->k", d, np.linalg.solve(self.P0[i], d.T).T) > apart**2):
+            if not taken or np.all(np.einsum("ki,ij,kj->k", d, np.linalg.pinv(self.P0[i]), d) > apart**2):
                 taken.append(i)
                 if len(taken) == k:
                     break

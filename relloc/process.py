@@ -11,7 +11,7 @@ import numpy as np
 
 from . import dropouts, plots
 from .log import Log, Truth, atomic_write, write_tum
-from .metrics import errors, nees, rmse
+from .metrics import errors, nees, polar_nees, rmse
 from .mhekf import RULES, BankResult, run_mhekf
 from .settings import Settings
 from .smoother import Choice, Problem, choose
@@ -43,7 +43,7 @@ def _accuracy(t, x, P, truth: Truth) -> dict:
     pos, hdg = rmse(e)
     return {"position_rmse": pos, "heading_rmse": hdg, "final_position_error": float(np.hypot(*e[-1, :2])),
             "median_position_error": float(np.median(np.hypot(e[:, 0], e[:, 1]))),
-            "mean_nees": float(np.mean(nees(e, P)))}
+            "mean_nees": float(np.mean(nees(e, P))), "mean_polar_nees": float(np.mean(polar_nees(t, x, P, truth)))}
 
 
 def process(log: Log, settings: Settings = Settings(), truth: Truth | None = None, auto_noise: bool = False,

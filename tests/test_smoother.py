@@ -98,6 +98,7 @@ def test_process_command_writes_everything(tmp_path):
         assert (tmp_path / "out" / name).stat().st_size > 0
     s = json.loads((tmp_path / "out" / "summary.json").read_text())
     assert s["smoother"]["accuracy"]["position_rmse"] < s["filter"]["accuracy"]["position_rmse"]
+    assert 0 < s["smoother"]["accuracy"]["mean_polar_nees"] < 10 and s["filter"]["accuracy"]["mean_nees"] > 0
     assert len(s["smoother"]["candidates"]) == 3 and s["smoother"]["ambiguous"] is False
     assert set(s["seconds"]) >= {"filter", "smoother", "smoother_optimise", "smoother_marginals"}
     header = (tmp_path / "out" / "smoother.csv").read_text().splitlines()[0]
