@@ -94,18 +94,19 @@ class BankResult:
         return [int(i) for i in order if alive[i]]
 
     def candidates(self, k: int, rule: str = "chi", apart: float = 0.0) -> list[int]:
-        """The best k hypotheses by `rule` whose starts lie more than `apart` sigmas (Mahalanobis
-        under P0) from every better one taken: neighbouring guesses overlap by design and often
-        lead to one optimum, so k of them would not search k places."""
-        taken = []
-        for i in self.ranking(rule):
+        """The smoother's k starts: the best k - 1 by `rule`, and the best one whose start lies more
+        than `apart` sigmas (Mahalanobis under P0) from all of theirs. Neighbouring guesses overlap
+        by design and often lead to one optimum; the last candidate searches somewhere else."""
+        ranking = self.ranking(rule)
+        taken = ranking[: max(k - 1, 1)]
+        for i in ranking[len(taken):]:
+            if len(taken) == k:
+                break
             d = self.x0[taken] - self.x0[i]
             d[:, 2] = model.wrap(d[:, 2])
-            if not taken or np.all(np.einsum("ki,ij,kj->k", d, np.linalg.pinv(self.P0[i]), d) > apart**2):
+            if np.all(np.einsum("ki,ij,kj->k", d, np.linalg.pinv(self.P0[i]), d) > apart**2):
                 taken.append(i)
-                if len(taken) == k:
-                    break
-        return taken
+        return taken + [i for i in ranking if i not in taken][: k - len(taken)]  # none apart: the next
 
     def winner(self, rule: str = "chi") -> int:
         """Index of the best hypothesis at the end by `rule` (see ranking)."""

@@ -100,29 +100,20 @@ def test_a_bank_without_covariances_gets_those_of_the_hypotheses_asked_for():
         some.P
 
 
-def test_candidates_skip_the_neighbours_of_better_ones():
-    """The smoother's candidates: the best by the rule whose starts are more than `apart` P0 sigmas
-    from every better one taken (the guesses' neighbours lie 1.7 sigma apart in bearing and 2 in
-    heading here); apart 0 is the plain ranking."""
+def test_candidates_search_beyond_the_neighbours_of_the_best():
+    """The smoother's candidates: the best k - 1 by the rule, and the best whose start lies more
+    than `apart` P0 sigmas from theirs (the guesses' neighbours lie 1.7 sigma apart in bearing and
+    2 in heading here); apart 0 is the plain ranking; none apart, the next one."""
     from dataclasses import replace
 
     sim = simulate(SimConfig(duration=20.0), seed=3)
     bank = run_mhekf(sim.log, Settings(n_eta=36, n_psi=6), covariances=False)
     chi = np.zeros_like(bank.chi)
-    chi[-1] = np.arange(bank.n)[::-1]  # ranking: 0, 1, 2, ...
+    chi[-1] = np.arange(bank.n)[::-1]  # ranking: 0, 1, 2, ... (index = bearing * 6 + heading)
     bank = replace(bank, chi=chi, diverged=np.zeros(bank.n, bool))
     assert bank.candidates(4, apart=0.0) == [0, 1, 2, 3]
-    taken = bank.candidates(6, apart=2.5)
-    assert taken[0] == 0 and len(taken) == 6
-    for a, i in enumerate(taken):  # each is the best-ranked one apart from all better ones taken
-        d = bank.x0[taken[:a]] - bank.x0[i]
-        d[:, 2] = (d[:, 2] + np.pi) % (2 * np.pi) - np.pi
-        m = np.einsum("ki,ki->k", d, np.linalg.solve(bank.P0[i], d.T).T)
-        assert np.all(m > 2.5**2)
-        skipped = [j for j in range(taken[a - 1] + 1 if a else 0, i)]
-        for j in skipped:
-            d = bank.x0[taken[:a]] - bank.x0[j]
-            d[:, 2] = (d[:, 2] + np.pi) % (2 * np.pi) - np.pi
-            assert np.any(np.einsum("ki,ki->k", d, np.linalg.solve(bank.P0[j], d.T).T) <= 2.5**2)
-    neighbours = [1, 6]  # next in heading, next in bearing (index = bearing * n_psi + heading)
-    assert not set(neighbours) & set(taken)
+    # 0 and 1 (the next heading) taken; 2 is two heading steps (4 sigma) from 0 but one from 1,
+    # 3 is three steps from 0 (6 sigma, wrapped from 5 steps the other way) and two from 1
+    assert bank.candidates(3, apart=2.5) == [0, 1, 3]
+    assert bank.candidates(1, apart=2.5) == [0]
+    assert bank.candidates(3, apart=100.0) == [0, 1, 2]
