@@ -48,24 +48,24 @@ def nees(e: np.ndarray, P: np.ndarray) -> np.ndarray:
     return np.einsum("...i,...i->...", e, np.linalg.solve(P, e[..., None])[..., 0])
 
 
-def polar_nees(t, x, P, truth: Truth) -> np.ndarray:
-    """NEES in range, bearing and heading at each time: the error of an estimate x (T, 3) with
-    covariance P (T, 3, 3) mapped to the relative polar coordinates by their Jacobian at x.
+def polar_nees(x, e, P) -> np.ndarray:
+    """NEES in range, bearing and heading at each time: the error e (T, 3) of an estimate x (T, 3)
+    (metrics.errors) and its covariance P (T, 3, 3), mapped to the relative polar coordinates by
+    their Jacobian at x.
 
     A range-only posterior is curved along the range circle; a Gaussian in Cartesian coordinates
     is over-confident across that curve where the bearing is uncertain, one in range and bearing
     is not. This says whether the size of P is right where its Cartesian shape cannot be."""
-    x = np.asarray(x, dtype=float)
-    true = truth.at(t)
+    x, e = np.asarray(x, dtype=float), np.asarray(e, dtype=float)
+    true = x[:, :2] - e[:, :2]
     r = np.hypot(x[:, 0], x[:, 1])
-    e = np.stack([r - np.hypot(true[:, 0], true[:, 1]),
-                  wrap(np.arctan2(x[:, 1], x[:, 0]) - np.arctan2(true[:, 1], true[:, 0])),
-                  wrap(x[:, 2] - true[:, 2])], axis=-1)
+    e_polar = np.stack([r - np.hypot(true[:, 0], true[:, 1]),
+                        wrap(np.arctan2(x[:, 1], x[:, 0]) - np.arctan2(true[:, 1], true[:, 0])), e[:, 2]], axis=-1)
     J = np.zeros((len(x), 3, 3))
     J[:, 0, 0], J[:, 0, 1] = x[:, 0] / r, x[:, 1] / r
     J[:, 1, 0], J[:, 1, 1] = -x[:, 1] / r**2, x[:, 0] / r**2
     J[:, 2, 2] = 1.0
-    return nees(e, J @ np.asarray(P) @ J.transpose(0, 2, 1))
+    return nees(e_polar, J @ np.asarray(P) @ J.transpose(0, 2, 1))
 
 
 def chi2_quantile(p: float, dof: float) -> float:

@@ -43,7 +43,7 @@ def _accuracy(t, x, P, truth: Truth) -> dict:
     pos, hdg = rmse(e)
     return {"position_rmse": pos, "heading_rmse": hdg, "final_position_error": float(np.hypot(*e[-1, :2])),
             "median_position_error": float(np.median(np.hypot(e[:, 0], e[:, 1]))),
-            "mean_nees": float(np.mean(nees(e, P))), "mean_polar_nees": float(np.mean(polar_nees(t, x, P, truth)))}
+            "mean_nees": float(np.mean(nees(e, P))), "mean_polar_nees": float(np.mean(polar_nees(x, e, P)))}
 
 
 def process(log: Log, settings: Settings = Settings(), truth: Truth | None = None, auto_noise: bool = False,

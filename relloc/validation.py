@@ -40,7 +40,8 @@ def _nees_run(args):
     scenario = load_scenario("paper-mhekf").with_settings(n_eta=1, **changes)
     sim, result = run_case(scenario, seed)
     x, P = result.x[:, 0], result.covariance(0)
-    return np.stack([nees(errors(result.t, x, sim.truth), P), polar_nees(result.t, x, P, sim.truth)])
+    e = errors(result.t, x, sim.truth)
+    return np.stack([nees(e, P), polar_nees(x, e, P)])
 
 
 def _map(fn, seeds, changes, workers):
@@ -149,7 +150,7 @@ def _smoother_run(args):
     best = ev.choice.best
     row = {**ev.metrics, "right_basin_chi": same_basin(from_chi, ev.truth_seeded),
            "right_basin_graph": bool(ev.metrics["smoother_right_basin"]),
-           "smoother_polar_nees": float(np.mean(polar_nees(best.t, best.x, best.P, sim.truth)))}
+           "smoother_polar_nees": float(np.mean(polar_nees(best.x, errors(best.t, best.x, sim.truth), best.P)))}
     log = dropouts.paper_dropouts(sim.log, seed)
     bank_d = run_mhekf(log, s)
     best_d = choose(log, bank_d, s).best

@@ -6,7 +6,7 @@ import numpy as np
 
 from relloc import Settings, simulate
 from relloc.log import Truth
-from relloc.metrics import chi2_quantile, cramer_rao, nees, nees_band, polar_nees, rmse, rmse_over_time
+from relloc.metrics import chi2_quantile, cramer_rao, errors, nees, nees_band, polar_nees, rmse, rmse_over_time
 
 
 def test_rmse_and_nees_on_known_numbers():
@@ -34,7 +34,7 @@ def test_polar_nees_on_known_numbers():
     P = np.stack([np.diag([1.0, 1.0, 0.01]),
                   along @ np.diag([0.01, 9.0, 0.01]) @ along.T,  # radial sigma 0.1 m, tangential 3 m
                   np.diag([1.0, 1.0, 0.01])])
-    got = polar_nees(t, x, P, truth)
+    got = polar_nees(x, errors(t, x, truth), P)
     assert math.isclose(got[0], 1.0 + 1.0)
     assert math.isclose(got[1], 1.0)  # 0.3 rad of bearing against its sigma of 3 m / 10 m
     assert math.isclose(nees(x[1] - truth.x[1], P[1]), 20.9, rel_tol=0.01)  # the chord leaves the circle
