@@ -6,6 +6,7 @@ import math
 
 import numpy as np
 
+from . import polar
 from .log import Truth
 from .model import wrap
 
@@ -51,21 +52,13 @@ def nees(e: np.ndarray, P: np.ndarray) -> np.ndarray:
 def polar_nees(x, e, P) -> np.ndarray:
     """NEES in range, bearing and heading at each time: the error e (T, 3) of an estimate x (T, 3)
     (metrics.errors) and its covariance P (T, 3, 3), mapped to the relative polar coordinates by
-    their Jacobian at x.
+    their Jacobian at x (relloc.polar).
 
     A range-only posterior is curved along the range circle; a Gaussian in Cartesian coordinates
     is over-confident across that curve where the bearing is uncertain, one in range and bearing
     is not. This says whether the size of P is right where its Cartesian shape cannot be."""
-    x, e = np.asarray(x, dtype=float), np.asarray(e, dtype=float)
-    true = x[:, :2] - e[:, :2]
-    r = np.hypot(x[:, 0], x[:, 1])
-    e_polar = np.stack([r - np.hypot(true[:, 0], true[:, 1]),
-                        wrap(np.arctan2(x[:, 1], x[:, 0]) - np.arctan2(true[:, 1], true[:, 0])), e[:, 2]], axis=-1)
-    J = np.zeros((len(x), 3, 3))
-    J[:, 0, 0], J[:, 0, 1] = x[:, 0] / r, x[:, 1] / r
-    J[:, 1, 0], J[:, 1, 1] = -x[:, 1] / r**2, x[:, 0] / r**2
-    J[:, 2, 2] = 1.0
-    return nees(e_polar, J @ np.asarray(P) @ J.transpose(0, 2, 1))
+    J = polar.jacobian(x)
+    return nees(polar.error(x, e), J @ np.asarray(P) @ J.transpose(0, 2, 1))
 
 
 def chi2_quantile(p: float, dof: float) -> float:

@@ -19,7 +19,7 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import X, Y
 
-from . import odometry
+from . import odometry, polar
 from .log import HEADING, ODOM, RANGE, Log, check_log, write_estimates
 from .marginals import ChainMarginals
 from .mhekf import BankResult
@@ -218,9 +218,12 @@ class Problem:
         return self.with_covariance(result) if covariance else result
 
     def with_covariance(self, result: SmoothResult) -> SmoothResult:
-        """The result with its covariances, from the joint marginals at its optimum."""
+        """The result with its covariances: the joint marginals at its optimum, mapped to vehicle 2's
+        frame, as the second moment of the Gaussian they give in range, bearing and heading
+        (relloc.polar: the posterior along a weakly observed bearing is an arc, not an ellipse)."""
         start = time.perf_counter()
         P, regularised = self.covariances(result.values, result.x)
+        P = polar.curved_covariance(result.x, P)
         seconds = {**result.seconds, "marginals": time.perf_counter() - start}
         return replace(result, P=P, regularised=regularised, seconds=seconds)
 

@@ -54,10 +54,11 @@ def test_smoother_over_100_seeds():
     assert np.median(ratio) <= 1.0  # measured 0.90 (goal <= 1.2)
     assert np.median(c("smoother_heading_rmse") / c("bound_heading_rms")) <= 1.05  # measured 0.93
     assert np.median(c("smoother_position_rmse")) < 0.35 * np.median(c("filter_position_rmse"))  # 1.54 vs 5.96 m
-    assert 2.5 <= np.median(c("smoother_nees")) <= 3.6  # measured 3.11
-    assert 3.8 <= c("smoother_nees").mean() <= 5.0  # measured 4.32: four runs above 9 (weak bearing geometry)
-    lo, hi = nees_band(100)
-    assert lo <= c("smoother_polar_nees").mean() <= hi  # measured 3.15 in range, bearing and heading
+    lo, hi = nees_band(100)  # 2.54..3.50
+    assert 2.5 <= np.median(c("smoother_nees")) <= 3.3  # measured 2.89
+    assert lo <= c("smoother_nees").mean() <= hi  # measured 3.33 (with the linear map to x, y: 4.32)
+    assert np.sum(c("smoother_nees") > 9) <= 2  # measured 1 (seed 25, weak bearing geometry: 31.4)
+    assert lo <= c("smoother_polar_nees").mean() <= hi  # measured 3.01 in range, bearing and heading
     drop = np.median(c("dropout_smoother_position_rmse") / c("smoother_position_rmse"))
     assert 1.6 <= drop <= 2.3  # measured 1.92
     assert np.median(c("dropout_smoother_position_rmse")) < 0.4 * np.median(c("dropout_filter_position_rmse"))  # 3.09 vs 11.56
