@@ -74,6 +74,7 @@ def process(log: Log, settings: Settings = Settings(), truth: Truth | None = Non
         "smoother": {"hypothesis": choice.best.hypothesis, "cost": choice.best.cost,
                      "iterations": choice.best.iterations, "ambiguous": choice.ambiguous,
                      "regularised": choice.best.regularised, "failed": list(choice.failed),
+                     "restarts": list(choice.best.restarts),
                      "candidates": [{"hypothesis": c.hypothesis, "cost": c.cost, "chi_count": int(bank.chi[-1, c.hypothesis]),
                                      "final": c.x[-1].tolist()} for c in choice.candidates]},
         "seconds": {"filter": filtered - start, "smoother": smoothed - filtered, **{

@@ -30,6 +30,7 @@ class Settings:
     late: str = "use"  # the filter's late messages: "use" when they arrive, or "drop"
     top_k: int = 3  # hypotheses the smoother optimises to choose among
     candidate_spacing: float = 2.5  # the last of them starts this many P0 sigmas from the others
+    restart_gap: float = 30.0  # ranges this far apart [s]: the smoother re-places vehicle 1 on each side from the other (inf: never)
     ambiguity_cost: float = 3.0  # graph-cost margin under which two different answers are ambiguous
     slip: float = 0.1  # lateral slip noise of the odometry factors, as a share of sigma_v
     speed_scale: float = 1.0  # multiplies both vehicles' odometry speeds (a calibration of commanded or wheel odometry)

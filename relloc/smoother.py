@@ -28,6 +28,7 @@ from .progress import bar as progress_bar
 from .settings import Settings
 
 GAUGE_SIGMA = 0.01  # vehicle 2's first pose; the relative poses do not depend on it
+RESTART_GAIN = 1e-3  # graph cost a restart must save to be kept (LM stops within about this)
 
 
 @dataclass(frozen=True)
@@ -42,6 +43,7 @@ class SmoothResult:
     seconds: dict  # build, optimise, marginals
     regularised: bool = False  # the ranges left the answer undetermined: a weak prior was added for the covariances
     values: object = None  # the optimum (gtsam.Values), for diagnostics such as the noise estimate
+    restarts: tuple = ()  # restarts across range gaps that lowered the cost (Problem.restarted)
 
     def write_csv(self, path) -> None:
         write_estimates(self.t, self.x, self.P, path)
@@ -132,7 +134,7 @@ class Problem:
         self.steps = [[] for _ in grid]
         self.steps[0].append(gtsam.PriorFactorPose2(X(0), gtsam.Pose2(), gtsam.noiseModel.Isotropic.Sigma(3, GAUGE_SIGMA)))
         f2, self.dead_reckoning2 = _odometry_factors(log, 2, grid, settings, X)
-        f1, _ = _odometry_factors(log, 1, grid, settings, Y)
+        f1, self.dead_reckoning1 = _odometry_factors(log, 1, grid, settings, Y)
         for k, (a, b) in enumerate(zip(f2, f1), start=1):
             self.steps[k] += [a, b]
         self.odometry_factors = f2 + f1
@@ -191,6 +193,15 @@ class Problem:
         """Levenberg-Marquardt from a relative trajectory; the covariances too unless not asked for."""
         initial = self.initial(t_rel, x_rel)
         start = time.perf_counter()
+        values, iterations = self._optimise(initial)
+        seconds = {"build": self.build_seconds, "optimise": time.perf_counter() - start, "marginals": 0.0}
+        result = SmoothResult(self.grid[self.out_index], self.relative_poses(values), None, hypothesis,
+                              float(self.graph.error(values)), float(self.graph.error(initial)),
+                              iterations, seconds, False, values)
+        return self.with_covariance(result) if covariance else result
+
+    def _optimise(self, initial) -> tuple:
+        """Levenberg-Marquardt from `initial`: (the optimum, iterations)."""
         params = gtsam.LevenbergMarquardtParams()
         params.setMaxIterations(100)
         # the chain in time order: on long logs (MR.CLAM, 15 000 poses) COLAMD's ordering left LM at
@@ -204,18 +215,51 @@ class Problem:
         params.setLinearSolverType("SEQUENTIAL_CHOLESKY")
         optimizer = gtsam.LevenbergMarquardtOptimizer(self.graph, initial, params)
         try:
-            values = optimizer.optimize()
+            return optimizer.optimize(), int(optimizer.iterations())
         except RuntimeError:
             raise ValueError("the optimisation met an undetermined system from this starting point") from None
         finally:
-            iterations = int(optimizer.iterations())
             del optimizer
             release_free_memory()
-        seconds = {"build": self.build_seconds, "optimise": time.perf_counter() - start, "marginals": 0.0}
-        result = SmoothResult(self.grid[self.out_index], self.relative_poses(values), None, hypothesis,
-                              float(self.graph.error(values)), float(self.graph.error(initial)),
-                              iterations, seconds, False, values)
-        return self.with_covariance(result) if covariance else result
+
+    def range_gaps(self) -> list[tuple[int, int]]:
+        """Grid steps (last range before, first range after) of the gaps between ranges longer than
+        settings.restart_gap, latest first."""
+        t = np.unique(self.log.t[self.log.kind == RANGE])
+        index = {v: k for k, v in enumerate(self.grid)}
+        return [(index[t[g]], index[t[g + 1]]) for g in np.flatnonzero(np.diff(t) > self.settings.restart_gap)[::-1]]
+
+    def restarted(self, result: SmoothResult) -> SmoothResult:
+        """The result re-optimised across long gaps between ranges, kept where the cost falls.
+
+        Across a gap only odometry ties vehicle 1 to its other side, so one side can settle where
+        the other does not fit it: a local optimum (three of MR.CLAM's ten pairs). For each gap,
+        vehicle 1 on all of one side is re-placed by its dead reckoning held to its pose at the gap's
+        other end, and optimised again: the side before from the side after, then the reverse."""
+        values, cost, iterations, kept = result.values, result.cost, result.iterations, []
+        start = time.perf_counter()
+        n = len(self.grid)
+        for before, after in self.range_gaps():
+            for side, anchor, moved in (("before", after, range(0, after)), ("after", before, range(before + 1, n))):
+                initial = gtsam.Values(values)
+                hold = values.atPose2(Y(anchor)).compose(gtsam.Pose2(*self.dead_reckoning1[anchor]).inverse())
+                for k in moved:
+                    initial.update(Y(k), hold.compose(gtsam.Pose2(*self.dead_reckoning1[k])))
+                try:
+                    candidate, steps = self._optimise(initial)
+                except ValueError:
+                    continue
+                iterations += steps
+                c = float(self.graph.error(candidate))
+                if c < cost - RESTART_GAIN:
+                    kept.append({"gap_start": float(self.grid[before]), "gap_seconds": float(self.grid[after] - self.grid[before]),
+                                 "moved": side, "cost": c})
+                    values, cost = candidate, c
+        seconds = {**result.seconds, "optimise": result.seconds["optimise"] + time.perf_counter() - start}
+        if not kept:
+            return replace(result, iterations=iterations, seconds=seconds)
+        return replace(result, x=self.relative_poses(values), P=None, cost=cost, iterations=iterations,
+                       seconds=seconds, values=values, restarts=result.restarts + tuple(kept))
 
     def with_covariance(self, result: SmoothResult) -> SmoothResult:
         """The result with its covariances: the joint marginals at its optimum, mapped to vehicle 2's
@@ -303,7 +347,7 @@ def smooth(log: Log, bank: BankResult, settings: Settings = Settings(), hypothes
 def choose(log: Log, bank: BankResult, settings: Settings = Settings(), problem: Problem | None = None,
            rule: str = "chi", progress: bool | None = False) -> Choice:
     """Smooth the top settings.top_k hypotheses by `rule` (chi-count or likelihood) and keep the
-    one of least cost.
+    one of least cost, re-optimised across long gaps between ranges (Problem.restarted).
 
     Only the best gets covariances. A candidate whose graph cannot be solved from its start is
     left out (Choice.failed).
@@ -313,7 +357,7 @@ def choose(log: Log, bank: BankResult, settings: Settings = Settings(), problem:
     """
     problem = problem or Problem(log, settings)
     order = bank.candidates(settings.top_k, rule, settings.candidate_spacing)
-    bar = progress_bar(len(order) + 1, "step", "smoother", progress)
+    bar = progress_bar(len(order) + 2, "step", "smoother", progress)
     candidates, failed = [], []
     for i in order:
         bar.set_postfix_str(f"hypothesis {i}")
@@ -325,6 +369,11 @@ def choose(log: Log, bank: BankResult, settings: Settings = Settings(), problem:
         except ValueError:
             failed.append(i)
         bar.update()
+    if candidates:  # the least cost re-optimised across long gaps between ranges
+        bar.set_postfix_str(f"restarts across {len(problem.range_gaps())} gaps")
+        least = min(candidates, key=lambda r: r.cost)
+        candidates = [problem.restarted(c) if c is least else c for c in candidates]
+    bar.update()
     best = None
     bar.set_postfix_str("covariances")
     for c in sorted(candidates, key=lambda r: r.cost):  # covariances for the best only
