@@ -229,6 +229,15 @@ class Problem:
         index = {v: k for k, v in enumerate(self.grid)}
         return [(index[t[g]], index[t[g + 1]]) for g in np.flatnonzero(np.diff(t) > self.settings.restart_gap)[::-1]]
 
+    def replaced(self, values, anchor: int, moved) -> gtsam.Values:
+        """`values` with vehicle 1 at the grid steps `moved` placed by its dead reckoning, held to
+        its pose at step `anchor`."""
+        out = gtsam.Values(values)
+        hold = values.atPose2(Y(anchor)).compose(gtsam.Pose2(*self.dead_reckoning1[anchor]).inverse())
+        for k in moved:
+            out.update(Y(k), hold.compose(gtsam.Pose2(*self.dead_reckoning1[k])))
+        return out
+
     def restarted(self, result: SmoothResult) -> SmoothResult:
         """The result re-optimised across long gaps between ranges, kept where the cost falls.
 
@@ -241,12 +250,8 @@ class Problem:
         n = len(self.grid)
         for before, after in self.range_gaps():
             for side, anchor, moved in (("before", after, range(0, after)), ("after", before, range(before + 1, n))):
-                initial = gtsam.Values(values)
-                hold = values.atPose2(Y(anchor)).compose(gtsam.Pose2(*self.dead_reckoning1[anchor]).inverse())
-                for k in moved:
-                    initial.update(Y(k), hold.compose(gtsam.Pose2(*self.dead_reckoning1[k])))
                 try:
-                    candidate, steps = self._optimise(initial)
+                    candidate, steps = self._optimise(self.replaced(values, anchor, moved))
                 except ValueError:
                     continue
                 iterations += steps

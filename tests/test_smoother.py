@@ -282,3 +282,49 @@ def test_a_system_too_poorly_conditioned_for_cholesky_still_gets_covariances():
         keys = (X(int(k)), Y(int(k)))
         a, b = chain.joint(keys), theirs.jointMarginalCovariance(gtsam.KeyVector(list(keys))).fullMatrix()
         assert np.abs(a - b).max() <= 1e-6 * np.abs(b).max()
+
+
+def _gap_case():
+    """The paper case (seed 2) with 40 s of ranges and vehicle-1 odometry lost, smoothed from the
+    truth and from the truth with vehicle 1 mirrored through vehicle 2 after the gap's middle."""
+    from relloc import dropouts
+    from relloc.scenario import load_scenario
+
+    scenario = load_scenario("paper-mhekf")
+    sim = simulate(scenario.sim, 2)
+    log = dropouts.lose_bursts(sim.log, np.array([[40.0, 80.0]]), "both")
+    problem = Problem(log, scenario.settings)
+    x = sim.truth.x.copy()
+    after = sim.truth.t > 60.0
+    x[after, :2] *= -1
+    x[after, 2] = wrap(x[after, 2] + math.pi)
+    return problem, problem.solve(sim.truth.t, sim.truth.x), problem.solve(sim.truth.t, x, covariance=False)
+
+
+def test_replaced_vehicle_1_follows_its_dead_reckoning():
+    from gtsam.symbol_shorthand import X, Y
+
+    problem, good, _ = _gap_case()
+    before, after = problem.range_gaps()[0]
+    moved = problem.replaced(good.values, after, range(0, after))
+    dr = [gtsam.Pose2(*p) for p in problem.dead_reckoning1]
+    assert moved.atPose2(Y(after)).equals(good.values.atPose2(Y(after)), 1e-12)
+    for k in (0, before, after - 1):
+        assert moved.atPose2(Y(k)).between(moved.atPose2(Y(after))).equals(dr[k].between(dr[after]), 1e-9)
+        assert moved.atPose2(X(k)).equals(good.values.atPose2(X(k)), 0.0)
+    assert moved.atPose2(Y(after + 5)).equals(good.values.atPose2(Y(after + 5)), 0.0)
+
+
+def test_restarts_across_a_gap_leave_a_local_optimum():
+    """Started mirrored after a 40 s gap, LM stays far off (cost 43765); re-placing vehicle 1 after
+    the gap from its pose before reaches an optimum at least as good as the truth-started one
+    (measured 285.16 against 288.05: the graph fits a mirrored middle a little better)."""
+    problem, good, bad = _gap_case()
+    assert len(problem.range_gaps()) == 1
+    assert bad.cost > 100 * good.cost
+    restarted = problem.restarted(bad)
+    assert restarted.cost <= good.cost + 1e-3
+    assert [r["moved"] for r in restarted.restarts] == ["after"]
+    assert math.isclose(restarted.restarts[0]["gap_seconds"], 40.0, abs_tol=0.2)
+    never = Problem(problem.log, problem.settings.replace(restart_gap=math.inf))
+    assert never.range_gaps() == [] and never.restarted(bad).cost == bad.cost
