@@ -29,6 +29,7 @@ from .settings import Settings
 
 GAUGE_SIGMA = 0.01  # vehicle 2's first pose; the relative poses do not depend on it
 RESTART_GAIN = 1e-3  # graph cost a restart must save to be kept (LM stops within about this)
+RESTART_TOLERANCE = 1e-3  # the restarts' LM stops at this relative decrease (the one kept is then polished)
 
 
 @dataclass(frozen=True)
@@ -200,10 +201,13 @@ class Problem:
                               iterations, seconds, False, values)
         return self.with_covariance(result) if covariance else result
 
-    def _optimise(self, initial) -> tuple:
-        """Levenberg-Marquardt from `initial`: (the optimum, iterations)."""
+    def _optimise(self, initial, tolerance: float | None = None) -> tuple:
+        """Levenberg-Marquardt from `initial`: (the optimum, iterations); `tolerance`: a relative
+        decrease of the cost under which it stops (GTSAM's default 1e-5 if None)."""
         params = gtsam.LevenbergMarquardtParams()
         params.setMaxIterations(100)
+        if tolerance is not None:
+            params.setRelativeErrorTol(tolerance)
         # the chain in time order: on long logs (MR.CLAM, 15 000 poses) COLAMD's ordering left LM at
         # its 100-iteration limit where METIS's converged in 12 to a lower cost, 7 times faster; time
         # order takes METIS's iterations to its optimum 15-20 % faster (simulated, paper case to 600 s
@@ -251,7 +255,7 @@ class Problem:
         for before, after in self.range_gaps():
             for side, anchor, moved in (("before", after, range(0, after)), ("after", before, range(before + 1, n))):
                 try:
-                    candidate, steps = self._optimise(self.replaced(values, anchor, moved))
+                    candidate, steps = self._optimise(self.replaced(values, anchor, moved), RESTART_TOLERANCE)
                 except ValueError:
                     continue
                 iterations += steps
@@ -260,6 +264,10 @@ class Problem:
                     kept.append({"gap_start": float(self.grid[before]), "gap_seconds": float(self.grid[after] - self.grid[before]),
                                  "moved": side, "cost": c})
                     values, cost = candidate, c
+        if kept:  # to the full tolerance from the last one kept
+            values, steps = self._optimise(values)
+            iterations += steps
+            cost = float(self.graph.error(values))
         seconds = {**result.seconds, "optimise": result.seconds["optimise"] + time.perf_counter() - start}
         if not kept:
             return replace(result, iterations=iterations, seconds=seconds)

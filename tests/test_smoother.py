@@ -100,6 +100,7 @@ def test_process_command_writes_everything(tmp_path):
     assert s["smoother"]["accuracy"]["position_rmse"] < s["filter"]["accuracy"]["position_rmse"]
     assert 0 < s["smoother"]["accuracy"]["mean_polar_nees"] < 10 and s["filter"]["accuracy"]["mean_nees"] > 0
     assert len(s["smoother"]["candidates"]) == 3 and s["smoother"]["ambiguous"] is False
+    assert s["smoother"]["restarts"] == []  # ranges every 0.1 s: no gap to restart across
     assert set(s["seconds"]) >= {"filter", "smoother", "smoother_optimise", "smoother_marginals"}
     header = (tmp_path / "out" / "smoother.csv").read_text().splitlines()[0]
     assert header == "t,px,py,dpsi,cov_px_px,cov_px_py,cov_px_dpsi,cov_py_py,cov_py_dpsi,cov_dpsi_dpsi"
