@@ -261,8 +261,8 @@ class Problem:
                 iterations += steps
                 c = float(self.graph.error(candidate))
                 if c < cost - RESTART_GAIN:
-                    kept.append({"gap_start": float(self.grid[before]), "gap_seconds": float(self.grid[after] - self.grid[before]),
-                                 "moved": side, "cost": c})
+                    kept.append({"gap_start": float(self.grid[before]),
+                                 "gap_seconds": float(self.grid[after] - self.grid[before]), "moved": side, "cost": c})
                     values, cost = candidate, c
         if kept:  # to the full tolerance from the last one kept
             values, steps = self._optimise(values)

@@ -114,5 +114,5 @@ def test_all_ten_pairs_end_to_end():
     assert sum(r["right_basin"] for r in rows) >= MEASURED_RIGHT_BASIN - 1
 
 
-MEASURED_MEDIAN_RMSE = 1.05  # m, benchmarks/results/mrclam.json, "ranges only" (1.06 before the odometry scales)
-MEASURED_RIGHT_BASIN = 6  # of 10 (7 before the odometry scales: pair 3-5 left it)
+MEASURED_MEDIAN_RMSE = 0.94  # m, benchmarks/results/mrclam.json, "ranges only" (1.05 before the restarts across gaps)
+MEASURED_RIGHT_BASIN = 9  # of 10 (6 before the restarts across gaps: 1-3, 3-4 and 3-5 joined; 2-5 not)
