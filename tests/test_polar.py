@@ -2,6 +2,7 @@
 
 import numpy as np
 
+from relloc.model import wrap
 from relloc.polar import coordinates, curved_covariance, error, jacobian
 
 
@@ -16,7 +17,7 @@ def test_jacobian_equals_central_differences():
             d = np.zeros(3)
             d[j] = h
             diff = coordinates(xi + d) - coordinates(xi - d)
-            diff[1] = (diff[1] + np.pi) % (2 * np.pi) - np.pi
+            diff[1] = wrap(diff[1])
             fd[:, j] = diff / (2 * h)
         assert np.allclose(J, fd, rtol=1e-6, atol=1e-9)
 

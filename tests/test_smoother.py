@@ -285,7 +285,8 @@ def test_a_system_too_poorly_conditioned_for_cholesky_still_gets_covariances():
         assert np.abs(a - b).max() <= 1e-6 * np.abs(b).max()
 
 
-def _gap_case():
+@pytest.fixture(scope="module")
+def gap_case():
     """The paper case (seed 2) with 40 s of ranges and vehicle-1 odometry lost, smoothed from the
     truth and from the truth with vehicle 1 mirrored through vehicle 2 after the gap's middle."""
     from relloc import dropouts
@@ -302,10 +303,10 @@ def _gap_case():
     return problem, problem.solve(sim.truth.t, sim.truth.x), problem.solve(sim.truth.t, x, covariance=False)
 
 
-def test_replaced_vehicle_1_follows_its_dead_reckoning():
+def test_replaced_vehicle_1_follows_its_dead_reckoning(gap_case):
     from gtsam.symbol_shorthand import X, Y
 
-    problem, good, _ = _gap_case()
+    problem, good, _ = gap_case
     before, after = problem.range_gaps()[0]
     moved = problem.replaced(good.values, after, range(0, after))
     dr = [gtsam.Pose2(*p) for p in problem.dead_reckoning1]
@@ -316,11 +317,11 @@ def test_replaced_vehicle_1_follows_its_dead_reckoning():
     assert moved.atPose2(Y(after + 5)).equals(good.values.atPose2(Y(after + 5)), 0.0)
 
 
-def test_restarts_across_a_gap_leave_a_local_optimum():
+def test_restarts_across_a_gap_leave_a_local_optimum(gap_case):
     """Started mirrored after a 40 s gap, LM stays far off (cost 43765); re-placing vehicle 1 after
     the gap from its pose before reaches an optimum at least as good as the truth-started one
     (measured 285.16 against 288.05: the graph fits a mirrored middle a little better)."""
-    problem, good, bad = _gap_case()
+    problem, good, bad = gap_case
     assert len(problem.range_gaps()) == 1
     assert bad.cost > 100 * good.cost
     restarted = problem.restarted(bad)
