@@ -11,6 +11,7 @@ import numpy as np
 from dataclasses import replace
 
 from .log import ODOM, RANGE, Log
+from .settings import CHOICES
 
 TARGETS = ("ranges", "odom1", "both")
 
@@ -97,7 +98,7 @@ def delay(log: Log, share: float, mean: float, seed: int, kinds=(RANGE, ODOM)) -
     return replace(log, arrival=log.arrival + np.where(late, rng.exponential(mean, len(log)), 0.0))
 
 
-LATE_POLICIES = ("use", "drop")
+LATE_POLICIES = CHOICES["late"]
 
 
 def as_received(log: Log, policy: str = "use") -> Log:

@@ -7,6 +7,10 @@ The steps are compiled (numba) one hypothesis at a time, on x (3,) and P's six d
 (ENTRIES): at a bank of 36 the work of a step is a few hundred flops, which numpy's per-call cost
 would multiply a hundredfold. propagate and range_update apply them to a whole bank; the MHEKF's
 event loop (mhekf.run_bank) calls the same compiled steps.
+
+The state is the paper's [px, py, dpsi], or, with polar=True, [range, bearing, dpsi] (relloc.polar):
+there the range is a state, its update linear and exact, and the posterior of a weakly observed
+bearing stays on the range circle instead of on its tangent (not in the paper).
 """
 
 from __future__ import annotations
@@ -77,16 +81,59 @@ def propagate1(x, p, u, q, dt, steps, x_out, p_out):
 
 
 @njit(**JIT)
-def range_update1(x, p, z, sigma_rho, alpha, second_order, x_out, p_out):
+def propagate1_polar(x, p, u, q, dt, steps, x_out, p_out):
+    """propagate1 for a state [range, bearing, dpsi]: each sub-step is propagate1's Cartesian step,
+    its mean exact in x and y and its Jacobians taken through the change of coordinates at both ends
+    (F = J' (I + h A) J^-1, noise h J' B Qu B^T J'^T), so a close pass has no singular derivative."""
+    v1, v2, w1, w2 = u[0], u[1], u[2], u[3]
+    h = dt / steps
+    rho, th, dpsi = x[0], x[1], x[2]
+    P = np.empty((3, 3))
+    for k, (i, j) in enumerate(ENTRIES):
+        P[i, j] = P[j, i] = p[k]
+    F, G = np.zeros((3, 3)), np.zeros((3, 4))
+    for _ in range(steps):
+        ct, st, c, s = math.cos(th), math.sin(th), math.cos(dpsi), math.sin(dpsi)
+        px, py = rho * ct, rho * st
+        nx, ny = px + h * (w2 * py + v1 * c - v2), py + h * (-w2 * px + v1 * s)
+        nrho = math.hypot(nx, ny)
+        nc, ns = nx / nrho, ny / nrho
+        # (I + h A) J^-1 with J^-1 = d(px, py, dpsi) / d(range, bearing, dpsi), rows 0 and 1
+        a, b, d = h * w2, -h * v1 * s, h * v1 * c
+        m00, m01, m02 = ct + a * st, -rho * st + a * rho * ct, b
+        m10, m11, m12 = -a * ct + st, a * rho * st + rho * ct, d
+        # J' = d(range, bearing) / d(px, py) at the new point, applied to those rows and to B
+        F[0, 0], F[0, 1], F[0, 2] = nc * m00 + ns * m10, nc * m01 + ns * m11, nc * m02 + ns * m12
+        F[1, 0], F[1, 1], F[1, 2] = ((nc * m10 - ns * m00) / nrho, (nc * m11 - ns * m01) / nrho,
+                                     (nc * m12 - ns * m02) / nrho)
+        F[2, 2] = 1.0
+        # B = [[c, -1, 0, py], [s, 0, 0, -px], [0, 0, 1, -1]]
+        G[0, 0], G[0, 1], G[0, 3] = nc * c + ns * s, -nc, nc * py - ns * px
+        G[1, 0], G[1, 1], G[1, 3] = (nc * s - ns * c) / nrho, ns / nrho, (-nc * px - ns * py) / nrho
+        G[2, 2], G[2, 3] = 1.0, -1.0
+        P = F @ P @ F.T
+        for i in range(3):
+            for j in range(3):
+                P[i, j] += h * (G[i, 0] * q[0] * G[j, 0] + G[i, 1] * q[1] * G[j, 1] + G[i, 2] * q[2] * G[j, 2]
+                                + G[i, 3] * q[3] * G[j, 3])
+        rho, th, dpsi = nrho, math.atan2(ny, nx), dpsi + h * (w1 - w2)
+    x_out[0], x_out[1], x_out[2] = rho, th, dpsi
+    for k, (i, j) in enumerate(ENTRIES):
+        p_out[k] = 0.5 * (P[i, j] + P[j, i])
+
+
+@njit(**JIT)
+def range_update1(x, p, z, sigma_rho, alpha, second_order, polar, x_out, p_out):
     """One hypothesis's range update, Joseph form, heading gain scaled by (1 - alpha), into x_out,
     p_out; returns the innovation and its variance. A predicted range of zero leaves x and P as
-    they are (the innovation is still returned, with variance sigma_rho^2).
+    they are (the innovation is still returned, with variance sigma_rho^2). polar: x is [range,
+    bearing, dpsi] (H = [1, 0, 0], no second-order terms; the bearing is wrapped too).
 
     With gain L' = diag(1, 1, 1 - alpha) L the Joseph form gives exactly SPEC.md's partial update:
     x3 = alpha x3- + (1 - alpha) x3+, P33 = alpha^2 P33- + (1 - alpha^2) P33+, the rest of P the
     full update, and P stays symmetric positive definite."""
     r2 = sigma_rho * sigma_rho
-    rho = math.hypot(x[0], x[1])
+    rho = x[0] if polar else math.hypot(x[0], x[1])
     nu = z - rho
     for i in range(3):
         x_out[i] = x[i]
@@ -94,19 +141,19 @@ def range_update1(x, p, z, sigma_rho, alpha, second_order, x_out, p_out):
         p_out[i] = p[i]
     if not rho > 1e-9:
         return nu, r2
-    h0, h1 = x[0] / rho, x[1] / rho
+    h0, h1 = (1.0, 0.0) if polar else (x[0] / rho, x[1] / rho)
     p00, p01, p02, p11, p12, p22 = p[0], p[1], p[2], p[3], p[4], p[5]
     ph0, ph1, ph2 = p00 * h0 + p01 * h1, p01 * h0 + p11 * h1, p02 * h0 + p12 * h1  # P H^T
     hph = h0 * ph0 + h1 * ph1
     s = hph + r2
-    if second_order:
+    if second_order and not polar:
         # second-order terms of h: the tangential variance bends the expected range outwards
         var_t = h1 * h1 * p00 - 2.0 * h0 * h1 * p01 + h0 * h0 * p11
         nu -= 0.5 * var_t / rho
         s += 0.5 * var_t * var_t / (rho * rho)
     g0, g1, g2 = ph0 / s, ph1 / s, ph2 / s * (1.0 - alpha)
     x_out[0] = x[0] + g0 * nu
-    x_out[1] = x[1] + g1 * nu
+    x_out[1] = wrap1(x[1] + g1 * nu) if polar else x[1] + g1 * nu
     x_out[2] = wrap1(x[2] + g2 * nu)
     # (I - g H) P (I - g H)^T + R g g^T = P - g (P H^T)^T - (P H^T) g^T + (H P H^T + R) g g^T
     w = hph + r2
@@ -120,35 +167,46 @@ def range_update1(x, p, z, sigma_rho, alpha, second_order, x_out, p_out):
 
 
 @njit(**JIT)
-def _propagate_bank(x, p, u, q, dt, steps):
+def propagate_step(x, p, u, q, dt, steps, polar, x_out, p_out):
+    """propagate1 or, polar, propagate1_polar."""
+    if polar:
+        propagate1_polar(x, p, u, q, dt, steps, x_out, p_out)
+    else:
+        propagate1(x, p, u, q, dt, steps, x_out, p_out)
+
+
+@njit(**JIT)
+def _propagate_bank(x, p, u, q, dt, steps, polar):
     x_out, p_out = np.empty_like(x), np.empty_like(p)
     for i in range(x.shape[0]):
-        propagate1(x[i], p[i], u, q, dt, steps, x_out[i], p_out[i])
+        propagate_step(x[i], p[i], u, q, dt, steps, polar, x_out[i], p_out[i])
     return x_out, p_out
 
 
 @njit(**JIT)
-def _update_bank(x, p, z, sigma_rho, alpha, second_order):
+def _update_bank(x, p, z, sigma_rho, alpha, second_order, polar):
     n = x.shape[0]
     x_out, p_out, nu, s = np.empty_like(x), np.empty_like(p), np.empty(n), np.empty(n)
     for i in range(n):
-        nu[i], s[i] = range_update1(x[i], p[i], z, sigma_rho, alpha, second_order, x_out[i], p_out[i])
+        nu[i], s[i] = range_update1(x[i], p[i], z, sigma_rho, alpha, second_order, polar, x_out[i], p_out[i])
     return x_out, p_out, nu, s
 
 
-def propagate(x, P, u, dt, qu, steps):
+def propagate(x, P, u, dt, qu, steps, polar=False):
     """The bank x (N, 3), P (N, 3, 3) propagated over dt in `steps` sub-steps with u held and
-    input noise Qu (4, 4, diagonal): see propagate1."""
+    input noise Qu (4, 4, diagonal): see propagate1 (polar: propagate1_polar)."""
     if dt <= 0:
         return x, P
     u = np.ascontiguousarray(np.broadcast_to(np.asarray(u, dtype=float), (4,)))
     x_out, p_out = _propagate_bank(np.ascontiguousarray(x, dtype=float), entries(P), u,
-                                   np.ascontiguousarray(np.diag(qu), dtype=float), float(dt), int(steps))
+                                   np.ascontiguousarray(np.diag(qu), dtype=float), float(dt), int(steps),
+                                   bool(polar))
     return x_out, expand(p_out)
 
 
-def range_update(x, P, z, sigma_rho, alpha, second_order=False):
+def range_update(x, P, z, sigma_rho, alpha, second_order=False, polar=False):
     """The bank's range update (see range_update1): x, P, the innovations and their variances."""
     x = np.ascontiguousarray(x, dtype=float)
-    x_out, p_out, nu, s = _update_bank(x, entries(P), float(z), float(sigma_rho), float(alpha), bool(second_order))
+    x_out, p_out, nu, s = _update_bank(x, entries(P), float(z), float(sigma_rho), float(alpha), bool(second_order),
+                                       bool(polar))
     return x_out, expand(p_out), nu, s

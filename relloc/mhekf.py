@@ -9,9 +9,10 @@ import numpy as np
 from numba import njit
 
 from . import ekf, model, odometry
+from . import polar as polar_coordinates
 from .log import HEADING, ODOM, RANGE, Log, check_log, write_estimates
 from .progress import bar as progress_bar
-from .settings import Settings
+from .settings import Settings, check_choice
 
 RULES = ("chi", "nis")
 
@@ -172,8 +173,13 @@ def run_bank(log: Log, x0, P0, settings: Settings = Settings(), progress: bool |
         from .dropouts import as_received
 
         log = as_received(log, settings.late)
+    polar = _polar(settings)
     x = np.array(x0, dtype=float, ndmin=2)
-    p = ekf.entries(np.array(P0, dtype=float, ndmin=3))
+    p = np.array(P0, dtype=float, ndmin=3)
+    if polar:
+        J = polar_coordinates.jacobian(x)
+        x, p = polar_coordinates.coordinates(x), J @ p @ J.transpose(0, 2, 1)
+    p = ekf.entries(p)
     n = len(x)
     first = int(np.argmax(log.kind == RANGE))
     t0, rho0 = float(log.t[first]), float(log.range[first])
@@ -194,8 +200,8 @@ def run_bank(log: Log, x0, P0, settings: Settings = Settings(), progress: bool |
     diverged, frozen = np.zeros(n, bool), np.zeros(n, bool)
     diverged_at = np.full(n, np.nan)
     s = settings
-    constants = (float(s.sigma_rho), float(s.alpha), bool(s.second_order), float(s.c), float(s.diverge_window),
-                 float(s.diverge_nis), 1e3 * max(rho0, 1.0))
+    constants = (float(s.sigma_rho), float(s.alpha), bool(s.second_order), polar, float(s.c),
+                 float(s.diverge_window), float(s.diverge_nis), 1e3 * max(rho0, 1.0))
     bar = progress_bar(round(float(times[-1]) - t0, 1), "s", "filter", progress)
     chunk = max(1, len(times) // 200)  # the bar moves in steps of half a percent
     used = 0
@@ -205,15 +211,34 @@ def run_bank(log: Log, x0, P0, settings: Settings = Settings(), progress: bool |
                            xs, ps, kept, chis, lls, nr, *constants)
         bar.update(round(float(times[min(g + chunk, len(times)) - 1]) - t0, 1) - bar.n)
     bar.close()
+    if polar:
+        xs, ps = _cartesian(xs, ps, kept)
     return BankResult(rec_times, xs, ps, chis, lls, nr, diverged, diverged_at, frozen,
                       np.array(x0, dtype=float, ndmin=2), np.array(P0, dtype=float, ndmin=3), t0, rho0,
                       None if covariances else kept)
 
 
+def _polar(settings: Settings) -> bool:
+    return check_choice(settings, "coordinates") == "polar"
+
+
+def _cartesian(xs, ps, kept):
+    """A polar bank's records (T, N, 3), (T, len(kept), 6) in [px, py, dpsi]: each covariance the
+    Cartesian second moment of the filter's Gaussian in range, bearing and heading (polar.moments),
+    one hypothesis at a time to hold no more than one trajectory's matrices at once."""
+    out = polar_coordinates.cartesian(xs)
+    for j, k in enumerate(kept):
+        ps[:, j] = ekf.entries(polar_coordinates.moments(out[:, k], ekf.expand(ps[:, j])))
+    return out, ps
+
+
 def _inputs(log: Log, times, t0: float, settings: Settings):
     """For the propagation to each event time: its length, Euler sub-steps, the inputs in force
     (v1, v2, omega1, omega2: each vehicle's last message before that time, 0 before its first) and
-    their noise diag(Qu), each vehicle's sigmas grown with the age of its message in force."""
+    their noise diag(Qu), each vehicle's sigmas grown with the age of its message in force. With
+    settings.input_noise "held" each message's error is one draw held for the vehicle's period, so
+    its noise rate is Qu times that period (the paper's "rate" takes Qu as the rate itself)."""
+    per_message = check_choice(settings, "input_noise") == "held"
     dt = np.diff(times, prepend=t0)
     steps = np.maximum(1, np.ceil(dt / _substep(log, settings.nn) - 1e-9)).astype(np.int64)
     t_prev = np.concatenate([[t0], times[:-1]])
@@ -225,7 +250,8 @@ def _inputs(log: Log, times, t0: float, settings: Settings):
         jj = np.maximum(j, 0)
         u[:, vehicle - 1], u[:, vehicle + 1] = np.where(held, vm[jj], 0.0), np.where(held, wm[jj], 0.0)
         sv, sw = odometry.stale_sigmas(np.where(held, times - tm[jj], tm[0] - t_prev), period, settings)
-        q[:, vehicle - 1], q[:, vehicle + 1] = sv * sv, sw * sw
+        rate = period if per_message and math.isfinite(period) else 1.0
+        q[:, vehicle - 1], q[:, vehicle + 1] = sv * sv * rate, sw * sw * rate
     return dt, steps, u, q
 
 
@@ -245,7 +271,7 @@ def _sound(x, p, limit):
 @njit(**ekf.JIT)
 def _run_groups(g_from, g_to, used, x, p, frozen, diverged, diverged_at, chi, ll, recent_nis,
                 times, dts, steps, us, qs, ranges, range_start, slots, xs, ps, kept, chis, lls, nr,
-                sigma_rho, alpha, second_order, c, window, diverge_nis, pos_limit):
+                sigma_rho, alpha, second_order, polar, c, window, diverge_nis, pos_limit):
     """The bank over the event groups [g_from, g_to), in place; returns the ranges used so far.
     Each group: propagate to its time, take its ranges, record the bank at a record slot (the
     covariances of the hypotheses `kept`). A
@@ -258,7 +284,7 @@ def _run_groups(g_from, g_to, used, x, p, frozen, diverged, diverged_at, chi, ll
         if dts[g] > 0:
             for i in range(n):
                 if not frozen[i]:
-                    ekf.propagate1(x[i], p[i], us[g], qs[g], dts[g], steps[g], xt, pt)
+                    ekf.propagate_step(x[i], p[i], us[g], qs[g], dts[g], steps[g], polar, xt, pt)
                     if _sound(xt, pt, pos_limit):
                         x[i], p[i] = xt, pt
                     else:
@@ -267,7 +293,7 @@ def _run_groups(g_from, g_to, used, x, p, frozen, diverged, diverged_at, chi, ll
             for i in range(n):
                 if frozen[i]:
                     continue
-                nu, s = ekf.range_update1(x[i], p[i], ranges[r], sigma_rho, alpha, second_order, xt, pt)
+                nu, s = ekf.range_update1(x[i], p[i], ranges[r], sigma_rho, alpha, second_order, polar, xt, pt)
                 if not (s > 0 and _sound(xt, pt, pos_limit)):
                     _freeze(i, t, frozen, diverged, diverged_at)
                     continue

@@ -19,6 +19,12 @@ def coordinates(x) -> np.ndarray:
     return np.stack([np.hypot(x[..., 0], x[..., 1]), np.arctan2(x[..., 1], x[..., 0]), x[..., 2]], axis=-1)
 
 
+def cartesian(s) -> np.ndarray:
+    """[range, bearing, dpsi] (..., 3) -> [px, py, dpsi]: the inverse of coordinates."""
+    s = np.asarray(s, dtype=float)
+    return np.stack([s[..., 0] * np.cos(s[..., 1]), s[..., 0] * np.sin(s[..., 1]), s[..., 2]], axis=-1)
+
+
 def jacobian(x) -> np.ndarray:
     """d[range, bearing, dpsi] / d[px, py, dpsi] at relative poses x (T, 3): (T, 3, 3)."""
     x = np.asarray(x, dtype=float)
@@ -50,9 +56,15 @@ def curved_covariance(x, P) -> np.ndarray:
     x, P = np.asarray(x, dtype=float), np.asarray(P, dtype=float)
     at_origin = np.hypot(x[:, 0], x[:, 1]) < 1e-9
     safe = np.where(at_origin[:, None], [1.0, 0.0, 0.0], x)  # any bearing: its rows are replaced by P
-    r, th = coordinates(safe)[:, :2].T
     J = jacobian(safe)
-    S = J @ P @ np.swapaxes(J, -1, -2)
+    return np.where(at_origin[:, None, None], P, moments(safe, J @ P @ np.swapaxes(J, -1, -2)))
+
+
+def moments(x, S) -> np.ndarray:
+    """Covariances (T, 3, 3) in [px, py, dpsi]: E[(z - x)(z - x)^T] for z whose range, bearing and
+    heading are Gaussian about those of x (T, 3) with covariance S (T, 3, 3) (see curved_covariance)."""
+    x, S = np.asarray(x, dtype=float), np.asarray(S, dtype=float)
+    r, th = coordinates(x)[:, :2].T
     srr, srt, stt, spr, spt, spp = S[:, 0, 0], S[:, 0, 1], S[:, 1, 1], S[:, 2, 0], S[:, 2, 1], S[:, 2, 2]
     # w = (z - x) e^{-i bearing}: the error along (real) and across (imaginary) the line of sight,
     # written with expm1 so that small bearing variances lose nothing to cancellation
@@ -66,8 +78,8 @@ def curved_covariance(x, P) -> np.ndarray:
     heading_w = decay * (spr - spt * srt + 1j * spt * r)  # E[(dpsi - its estimate) w], Stein's lemma
     c, s = np.cos(th), np.sin(th)
     R = np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)
-    C = np.empty_like(P)
+    C = np.empty_like(S)
     C[:, :2, :2] = R @ M @ np.swapaxes(R, -1, -2)
     C[:, :2, 2] = C[:, 2, :2] = (R @ np.stack([heading_w.real, heading_w.imag], -1)[..., None])[..., 0]
     C[:, 2, 2] = spp
-    return np.where(at_origin[:, None, None], P, C)
+    return C

@@ -7,7 +7,7 @@ import typing
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
 
-from .settings import Settings
+from .settings import CHOICES, Settings
 from .sim import KINDS, SimConfig
 
 SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
@@ -112,6 +112,9 @@ def parse_scenario(data: dict, path, extra: tuple[str, ...] = ()) -> Scenario:
             raise ScenarioError(f"{path}: [simulation] kind must be one of {', '.join(KINDS)}, got {table['kind']!r}")
         sim = SimConfig(**table)
     est = _typed(Settings, data["estimator"], "estimator", path)
+    for key, options in CHOICES.items():
+        if key in est and est[key] not in options:
+            raise ScenarioError(f"{path}: [estimator] {key} must be one of {', '.join(options)}, got {est[key]!r}")
     if not 0.0 <= est.get("alpha", 0.0) <= 1.0:
         raise ScenarioError(f"{path}: [estimator] alpha must be in [0, 1], got {est['alpha']!r}")
     return Scenario(str(data["name"]), str(data.get("description", "")), sim, Settings(**est), path)

@@ -6,6 +6,18 @@ import math
 from dataclasses import dataclass, fields, replace
 
 
+CHOICES = {"coordinates": ("cartesian", "polar"), "input_noise": ("rate", "held"),
+           "range_kernel": ("none", "huber", "cauchy"), "late": ("use", "drop")}  # the settings that name an option
+
+
+def check_choice(settings: "Settings", name: str) -> str:
+    """The setting `name`'s value, or a ValueError naming it and its options."""
+    value = getattr(settings, name)
+    if value not in CHOICES[name]:
+        raise ValueError(f"unknown {name} {value!r} (one of {', '.join(CHOICES[name])})")
+    return value
+
+
 @dataclass(frozen=True)
 class Settings:
     sigma_rho: float = 1.0  # range noise [m]
@@ -22,6 +34,8 @@ class Settings:
     diverge_nis: float = 50.0  # a hypothesis whose recent mean NIS exceeds this is frozen as diverged
     diverge_window: int = 100  # ranges in that mean (exponentially weighted)
     second_order: bool = False  # add the range's second-order terms (not in the paper)
+    input_noise: str = "rate"  # the filter's odometry noise: the paper's "rate" (Q = B Qu B^T per second), or "held" (each message's draw held for its period, as the simulator and the smoother take it)
+    coordinates: str = "cartesian"  # the filter's state: the paper's "cartesian" [px, py, dpsi], or "polar" [range, bearing, dpsi]
     n_psi_auto: int = 12  # heading hypotheses when the log has no heading rows and n_psi is None
     gap_accel: float = 0.5  # growth of a stale speed's sigma per second of odometry dropout [m/s^2]
     gap_turn_accel: float = 0.1  # the same for the turn rate [rad/s^2]

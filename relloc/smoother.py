@@ -25,7 +25,7 @@ from .marginals import ChainMarginals
 from .mhekf import BankResult
 from .model import absolute_pose, interp_pose, relative_pose, wrap
 from .progress import bar as progress_bar
-from .settings import Settings
+from .settings import Settings, check_choice
 
 GAUGE_SIGMA = 0.01  # vehicle 2's first pose; the relative poses do not depend on it
 RESTART_GAIN = 1e-3  # graph cost a restart must save to be kept (LM stops within about this)
@@ -78,10 +78,8 @@ KERNELS = {"huber": gtsam.noiseModel.mEstimator.Huber, "cauchy": gtsam.noiseMode
 def range_noise_model(settings: Settings):
     """sigma_rho, optionally behind a Huber or Cauchy kernel (outliers: non-line-of-sight ranges)."""
     base = gtsam.noiseModel.Isotropic.Sigma(1, settings.sigma_rho)
-    if settings.range_kernel == "none":
+    if check_choice(settings, "range_kernel") == "none":
         return base
-    if settings.range_kernel not in KERNELS:
-        raise ValueError(f"unknown range kernel {settings.range_kernel!r} (none, {', '.join(KERNELS)})")
     return gtsam.noiseModel.Robust.Create(KERNELS[settings.range_kernel].Create(settings.range_kernel_k), base)
 
 

@@ -99,7 +99,9 @@ def nees_monte_carlo(runs=50, workers=2, **changes) -> NeesResult:
 
 def main() -> int:
     workers = int(sys.argv[1]) if len(sys.argv) > 1 else 2
-    for label, changes in (("paper EKF", {}), ("with second-order range terms", {"second_order": True})):
+    for label, changes in (("paper EKF", {}), ("with second-order range terms", {"second_order": True}),
+                           ("polar, held noise", {"coordinates": "polar", "input_noise": "held"}),
+                           ("polar, held noise, alpha 0", {"coordinates": "polar", "input_noise": "held", "alpha": 0.0})):
         share = mhekf_basin_share(workers=workers, **changes)
         single = single_divergence_rate(workers=workers, **changes)
         n = nees_monte_carlo(workers=workers, **changes)

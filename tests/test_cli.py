@@ -83,6 +83,10 @@ BAD_SCENARIOS = {
     "missing key": ('name = "x"\n[simulation]\nkind = "random"\n[estimator]\n', "missing key(s) duration"),
     "wrong type": ('name = "x"\n[simulation]\nkind = "random"\nduration = "long"\nrate = 10.0\nsigma_v = 0.1\n'
                    'sigma_omega = 0.01\nsigma_rho = 1.0\n[estimator]\n', "duration must be float"),
+    "unknown option": ('name = "x"\n[simulation]\nkind = "random"\nduration = 10.0\nrate = 10.0\nsigma_v = 0.1\n'
+                       'sigma_omega = 0.01\nsigma_rho = 1.0\n[estimator]\nsigma_rho = 1.0\nsigma_v = 0.1\n'
+                       'sigma_omega = 0.01\np0_sigma_xy = 10.0\np0_sigma_dpsi = 0.05\ncoordinates = "spherical"\n',
+                       "coordinates must be one of cartesian, polar"),
     "not toml": ("name = \n", "not valid TOML"),
     "no such file": (None, "no such scenario file"),
 }

@@ -4,7 +4,9 @@ import math
 
 import numpy as np
 
-from relloc import Settings, SimConfig, ekf, model, run_bank, simulate
+import pytest
+
+from relloc import Settings, SimConfig, ekf, model, odometry, polar, run_bank, simulate
 from relloc.mhekf import initial_guesses
 
 
@@ -71,3 +73,106 @@ def test_bank_equals_separate_single_runs():
         np.testing.assert_allclose(one.P[:, 0], bank.P[:, i], rtol=1e-12, atol=1e-12)
         np.testing.assert_array_equal(one.chi[:, 0], bank.chi[:, i])
         np.testing.assert_allclose(one.loglik[:, 0], bank.loglik[:, i], rtol=1e-12)
+
+
+def _polar_bank(n, rng):
+    """Random states and covariances in [px, py, dpsi] and the same in [range, bearing, dpsi]."""
+    x = np.column_stack([rng.normal(0, 60, n), rng.normal(0, 60, n), rng.uniform(-np.pi, np.pi, n)])
+    a = rng.normal(size=(n, 3, 3)) * [[3.0], [3.0], [0.05]]
+    P = a @ np.swapaxes(a, -1, -2) + 1e-3 * np.eye(3)
+    J = polar.jacobian(x)
+    return x, P, polar.coordinates(x), J @ P @ np.swapaxes(J, -1, -2)
+
+
+def test_polar_propagation_is_the_cartesian_one_in_other_coordinates():
+    """The polar state's mean and covariance after S sub-steps equal the Cartesian filter's mapped by
+    the change of coordinates (its Jacobians chain through each sub-step)."""
+    rng = np.random.default_rng(11)
+    x, P, s, S = _polar_bank(20, rng)
+    u, qu = np.array([3.0, 5.0, 0.2, -0.1]), model.Qu(0.1, 0.2, 0.01, 0.02)
+    xc, Pc = ekf.propagate(x, P, u, 1.5, qu, 37)
+    sp, Sp = ekf.propagate(s, S, u, 1.5, qu, 37, polar=True)
+    J = polar.jacobian(xc)
+    np.testing.assert_allclose(polar.cartesian(sp), xc, rtol=1e-11, atol=1e-11)
+    want = J @ Pc @ np.swapaxes(J, -1, -2)
+    assert np.abs(Sp - want).max() <= 1e-9 * np.abs(want).max()
+    assert np.array_equal(Sp, np.swapaxes(Sp, -1, -2)) and np.all(np.linalg.eigvalsh(Sp) > 0)
+
+
+def test_polar_sub_step_jacobians_equal_finite_differences():
+    """One polar sub-step's F and noise map against central differences of the exact step map
+    s -> coordinates(cartesian(s) + h f(cartesian(s), u)), including next to the bearing wrap."""
+    rng = np.random.default_rng(12)
+    h, u = 0.05, np.array([4.0, 2.0, 0.3, -0.2])
+    qu = model.Qu(0.3, 0.2, 0.05, 0.04)
+
+    def step(s, du=np.zeros(4)):
+        x = polar.cartesian(s)
+        return polar.coordinates(x + h * model.f(x, u + du))
+
+    for s in ([50.0, 0.4, 0.3], [20.0, np.pi - 1e-3, -1.0], [5.0, -2.0, 2.5]):
+        s = np.array(s)
+        diff = lambda fn, eps, n: np.column_stack([model.wrap(fn(np.eye(n)[j] * eps) - fn(-np.eye(n)[j] * eps))
+                                                   / (2 * eps) for j in range(n)])
+        F = diff(lambda d: step(s + d), 1e-6, 3)
+        G = diff(lambda d: step(s, d), 1e-6, 4) / h
+        a = rng.normal(size=(3, 3))
+        P = a @ a.T + np.eye(3)
+        _, got = ekf.propagate(s[None], P[None], u, h, qu, 1, polar=True)
+        want = F @ P @ F.T + h * G @ qu @ G.T
+        np.testing.assert_allclose(got[0], want, rtol=1e-6, atol=1e-8)
+
+
+def test_polar_range_update_is_the_linear_kalman_update_with_the_partial_heading():
+    rng = np.random.default_rng(13)
+    _, _, s, S = _polar_bank(6, rng)
+    z, sr, alpha = 55.0, 0.8, 0.7
+    got_s, got_S, nu, var = ekf.range_update(s, S, z, sr, alpha, polar=True)
+    for i in range(len(s)):
+        L = S[i, :, 0] / (S[i, 0, 0] + sr**2) * [1.0, 1.0, 1.0 - alpha]
+        K = np.eye(3) - np.outer(L, [1.0, 0.0, 0.0])
+        want_S = K @ S[i] @ K.T + sr**2 * np.outer(L, L)
+        want_s = s[i] + L * (z - s[i, 0])
+        assert math.isclose(nu[i], z - s[i, 0]) and math.isclose(var[i], S[i, 0, 0] + sr**2)
+        np.testing.assert_allclose(model.wrap(got_s[i] - want_s), 0, atol=1e-12)
+        np.testing.assert_allclose(got_S[i], want_S, rtol=1e-12, atol=1e-12)
+        assert abs(got_s[i, 1]) <= np.pi and np.all(np.linalg.eigvalsh(got_S[i]) > 0)
+
+
+def test_polar_bank_equals_separate_runs_and_records_cartesian_poses():
+    sim = simulate(SimConfig(duration=30.0), seed=4)
+    settings = Settings(n_eta=5, n_psi=2, coordinates="polar", input_noise="held")
+    x0, P0 = initial_guesses(sim.log, settings)
+    bank = run_bank(sim.log, x0, P0, settings)
+    for i in range(len(x0)):
+        one = run_bank(sim.log, x0[i], P0[i], settings)
+        np.testing.assert_allclose(one.x[:, 0], bank.x[:, i], rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(one.P[:, 0], bank.P[:, i], rtol=1e-12, atol=1e-12)
+    assert np.all(np.linalg.eigvalsh(bank.P) > 0)
+    # with a prior small against the range the two coordinate systems are one linear filter
+    x0, P0 = sim.truth.x[0], np.diag([1e-4, 1e-4, 1e-6])
+    cart = run_bank(sim.log, x0, P0, settings.replace(coordinates="cartesian"))
+    pol = run_bank(sim.log, x0, P0, settings)
+    np.testing.assert_allclose(pol.x[:20], cart.x[:20], rtol=0, atol=1e-4)
+    np.testing.assert_allclose(pol.P[:20], cart.P[:20], rtol=1e-2, atol=1e-9)
+
+
+def test_held_input_noise_is_the_rate_scaled_by_the_odometry_period():
+    """With no stale messages, "held" noise equals the paper's rate noise with sigmas times sqrt(period)."""
+    sim = simulate(SimConfig(duration=20.0), seed=5)
+    period = odometry.messages(sim.log, 1)[3]
+    assert period == odometry.messages(sim.log, 2)[3] and 0.09 < period < 0.11
+    settings = Settings(n_eta=4)
+    x0, P0 = initial_guesses(sim.log, settings)
+    held = run_bank(sim.log, x0, P0, settings.replace(input_noise="held"))
+    k = math.sqrt(period)
+    rate = run_bank(sim.log, x0, P0, settings.replace(sigma_v=settings.sigma_v * k, sigma_omega=settings.sigma_omega * k))
+    np.testing.assert_allclose(held.x, rate.x, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(held.P, rate.P, rtol=1e-10, atol=1e-14)
+
+
+def test_unknown_filter_options_are_named():
+    sim = simulate(SimConfig(duration=5.0), seed=6)
+    for change, words in (({"coordinates": "spherical"}, "coordinates 'spherical'"), ({"input_noise": "pink"}, "input_noise 'pink'")):
+        with pytest.raises(ValueError, match=words):
+            run_bank(sim.log, sim.truth.x[0], np.eye(3), Settings(**change))

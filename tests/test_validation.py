@@ -40,6 +40,30 @@ def test_nees_of_a_single_filter_from_the_mhekf_p0():
     assert np.isfinite(result.mean_nees).all()
 
 
+CONSISTENT = {"coordinates": "polar", "input_noise": "held"}  # relloc's filter options (README, "Consistency")
+
+
+def test_nees_of_the_polar_filter_with_held_noise_is_inside_the_band():
+    """The same 50 runs with the state in range, bearing and heading and each odometry message's
+    noise held for its period (as simulated): the run average inside the two-sided 95 % band."""
+    result = nees_monte_carlo(50, **CONSISTENT)
+    lo, hi = result.band
+    assert lo <= result.overall <= hi  # measured 3.26
+    assert 2.4 <= np.median(result.run_nees) <= 3.0  # measured 2.72
+    assert np.sum(result.run_nees > 10) <= 2  # measured 1 (10.6)
+    assert np.isfinite(result.mean_nees).all()
+    plain = nees_monte_carlo(50, alpha=0.0, **CONSISTENT)  # the full heading update: still inside
+    assert lo <= plain.overall <= hi  # measured 3.55
+
+
+def test_the_polar_filter_finds_the_right_basin_more_often():
+    share = mhekf_basin_share(range(100), **CONSISTENT)
+    assert 0.67 <= share.chi <= 0.73, share.chi  # measured 0.70 (the paper's EKF: 0.49)
+    assert 0.70 <= share.nis <= 0.76, share.nis  # measured 0.73 (0.52)
+    rate = single_divergence_rate(range(100), **CONSISTENT)
+    assert 0.31 <= rate <= 0.41, rate  # measured 0.36 (0.68)
+
+
 def test_smoother_over_100_seeds():
     """The paper MHEKF case through the smoother: basin, accuracy against the bound, consistency,
     and the same seeds with half the ranges lost plus three 10 s bursts of lost ranges and
