@@ -21,6 +21,11 @@ starting from relloc.mhekf.initial_guesses. The reported time is per range perio
   Joseph form with gain diag(1, 1, 1 - alpha) K that relloc uses (the agreement check below
   confirms it). The heading is then wrapped with relloc.model.wrap, as relloc does.
 
+The same for relloc's default filter (state [range, bearing, dpsi], relloc.polar), at N = 36: the
+bank with polar=True against filterpy EKFs on the polar state whose F and Q are the Cartesian
+sub-step's carried through the change of coordinates (polar.jacobian at both ends, numpy) and
+whose update has H = [1, 0, 0]; the bearing is wrapped with the heading.
+
 Both sides must end at the same x and P (max error relative to each array's largest entry
 <= 1e-9) at every N, else the benchmark fails. The bank is timed over several repetitions; the
 baseline over fewer at large N (1 at N = 3600), as each repetition there takes seconds.
@@ -41,6 +46,7 @@ from filterpy.kalman import ExtendedKalmanFilter
 
 from machine import machine
 from relloc import ekf, model
+from relloc import polar as polar_coordinates
 from relloc.log import ODOM, RANGE
 from relloc.mhekf import initial_guesses
 from relloc.settings import Settings
@@ -50,8 +56,10 @@ DT, STEPS = 0.1, 10
 # (N, K range periods, bank repetitions, baseline repetitions)
 # (N_eta, N_psi, K range periods, bank repetitions, baseline repetitions); 36 x 36 samples both
 # the bearing and the heading, the case of logs with no heading rows
-FULL = [(36, 1, 50, 7, 3), (360, 1, 15, 7, 3), (3600, 1, 4, 5, 1), (36, 36, 6, 5, 1)]
-QUICK = [(36, 1, 10, 3, 1)]
+# the last field: the polar state (relloc's default filter) instead of the paper's Cartesian one
+FULL = [(36, 1, 50, 7, 3, False), (360, 1, 15, 7, 3, False), (3600, 1, 4, 5, 1, False), (36, 36, 6, 5, 1, False),
+        (36, 1, 50, 7, 3, True)]
+QUICK = [(36, 1, 10, 3, 1, False), (36, 1, 10, 3, 1, True)]
 TOL = 1e-9
 RESULTS = Path(__file__).resolve().parent / "results"
 
@@ -69,10 +77,10 @@ def paper_case(k: int):
     return log, us, zs
 
 
-def run_bank(x, P, us, zs, s: Settings, qu):
+def run_bank(x, P, us, zs, s: Settings, qu, polar=False):
     for u, z in zip(us, zs):
-        x, P = ekf.propagate(x, P, u, DT, qu, STEPS)
-        x, P, _, _ = ekf.range_update(x, P, z, s.sigma_rho, s.alpha)
+        x, P = ekf.propagate(x, P, u, DT, qu, STEPS, polar)
+        x, P, _, _ = ekf.range_update(x, P, z, s.sigma_rho, s.alpha, polar=polar)
     return x, P
 
 
@@ -85,10 +93,20 @@ class RelativeEKF(ExtendedKalmanFilter):
         self.x = self.x + self.h * model.f(self.x[:, 0], u)[:, None]
 
 
-def make_filters(x0, P0, s: Settings):
+class PolarEKF(ExtendedKalmanFilter):
+    """filterpy's EKF on [range, bearing, dpsi]: the Cartesian Euler step in other coordinates."""
+
+    h = DT / STEPS
+
+    def predict_x(self, u=0):
+        xc = polar_coordinates.cartesian(self.x[:, 0])
+        self.x = polar_coordinates.coordinates(xc + self.h * model.f(xc, u))[:, None]
+
+
+def make_filters(x0, P0, s: Settings, polar=False):
     filters = []
     for x, P in zip(x0, P0):
-        kf = RelativeEKF(dim_x=3, dim_z=1)
+        kf = (PolarEKF if polar else RelativeEKF)(dim_x=3, dim_z=1)
         kf.x, kf.P = x.reshape(3, 1).copy(), P.copy()
         kf.R = np.array([[s.sigma_rho**2]])
         filters.append(kf)
@@ -103,17 +121,35 @@ def hx(x):
     return np.array([[model.h(x[:, 0])]])
 
 
+def polar_h_jacobian(x):
+    return np.array([[1.0, 0.0, 0.0]])
+
+
+def polar_hx(x):
+    return np.array([[x[0, 0]]])
+
+
 def filterpy_period(kf, u, z, s: Settings, qu):
     """One range period of one filterpy EKF: the Euler sub-steps, then the partial update."""
+    polar = isinstance(kf, PolarEKF)
     for _ in range(STEPS):
         xv = kf.x[:, 0]
-        kf.F = np.eye(3) + kf.h * model.A(xv, u)
-        kf.Q = kf.h * model.Q(xv, qu)
+        if polar:
+            xc = polar_coordinates.cartesian(xv)
+            to_new = polar_coordinates.jacobian((xc + kf.h * model.f(xc, u))[None])[0]
+            from_old = np.linalg.inv(polar_coordinates.jacobian(xc[None])[0])
+            kf.F = to_new @ (np.eye(3) + kf.h * model.A(xc, u)) @ from_old
+            kf.Q = kf.h * to_new @ model.Q(xc, qu) @ to_new.T
+        else:
+            kf.F = np.eye(3) + kf.h * model.A(xv, u)
+            kf.Q = kf.h * model.Q(xv, qu)
         kf.predict(u)
     x3, p33 = kf.x[2, 0], kf.P[2, 2]
-    kf.update(z, h_jacobian, hx, R=s.sigma_rho**2)
+    kf.update(z, polar_h_jacobian if polar else h_jacobian, polar_hx if polar else hx, R=s.sigma_rho**2)
     kf.x[2, 0] = model.wrap(s.alpha * x3 + (1 - s.alpha) * kf.x[2, 0])
     kf.P[2, 2] = s.alpha**2 * p33 + (1 - s.alpha**2) * kf.P[2, 2]
+    if polar:
+        kf.x[1, 0] = model.wrap(kf.x[1, 0])
 
 
 def run_filterpy(filters, us, zs, s: Settings, qu):
@@ -142,26 +178,34 @@ def summary(seconds, k: int) -> dict:
     return {"reps": len(per), "median_ms": statistics.median(per), "min_ms": min(per), "max_ms": max(per)}
 
 
-def bench(n_eta: int, n_psi: int, k: int, bank_reps: int, base_reps: int) -> dict:
+def bench(n_eta: int, n_psi: int, k: int, bank_reps: int, base_reps: int, polar: bool) -> dict:
     n = n_eta * n_psi
     s = Settings(n_eta=n_eta, n_psi=n_psi)
     qu = model.Qu(s.sigma_v, s.sigma_v, s.sigma_omega, s.sigma_omega)
     log, us, zs = paper_case(k)
     x0, P0 = initial_guesses(log, s)
     assert len(x0) == n
-    bank_t, (xb, Pb) = timed(lambda: run_bank(x0.copy(), P0.copy(), us, zs, s, qu), bank_reps)
+    if polar:
+        J = polar_coordinates.jacobian(x0)
+        x0, P0 = polar_coordinates.coordinates(x0), J @ P0 @ J.transpose(0, 2, 1)
+    bank_t, (xb, Pb) = timed(lambda: run_bank(x0.copy(), P0.copy(), us, zs, s, qu, polar), bank_reps)
     base_t = []
     for _ in range(base_reps):  # the filters are built outside the timed part
-        filters = make_filters(x0, P0, s)
+        filters = make_filters(x0, P0, s, polar)
         t, (xf, Pf) = timed(lambda: run_filterpy(filters, us, zs, s, qu), 1)
         base_t += t
-    err_x = rel_err(np.column_stack([xb[:, :2], model.wrap(xb[:, 2] - xf[:, 2])]),
-                    np.column_stack([xf[:, :2], np.zeros(n)]))
+    angles = [1, 2] if polar else [2]
+    d = xb - xf
+    d[:, angles] = model.wrap(d[:, angles])
+    ref = xf.copy()
+    ref[:, angles] = 0.0
+    err_x = float(np.max(np.abs(d)) / np.max(np.abs(np.column_stack([ref, xf[:, :1]]))))
     err_P = rel_err(Pb, Pf)
     assert err_x <= TOL and err_P <= TOL, f"N={n}: bank and filterpy disagree (x {err_x:.1e}, P {err_P:.1e})"
     bank, base = summary(bank_t, k), summary(base_t, k)
-    return {"N": n, "label": f"{n_eta}x{n_psi}" if n_psi > 1 else str(n), "K": k, "bank": bank, "filterpy": base, "speedup": base["median_ms"] / bank["median_ms"],
-            "rel_err_x": err_x, "rel_err_P": err_P}
+    label = (f"{n_eta}x{n_psi}" if n_psi > 1 else str(n)) + (" polar" if polar else "")
+    return {"N": n, "label": label, "polar": polar, "K": k, "bank": bank, "filterpy": base,
+            "speedup": base["median_ms"] / bank["median_ms"], "rel_err_x": err_x, "rel_err_P": err_P}
 
 
 def _cell(t: dict, digits: int) -> str:
@@ -169,13 +213,13 @@ def _cell(t: dict, digits: int) -> str:
 
 
 def table(rows) -> str:
-    head = (f"{'N':>7} {'K':>3} | {'bank ms/period':<28} | {'filterpy ms/period':<30} | "
+    head = (f"{'N':>9} {'K':>3} | {'bank ms/period':<28} | {'filterpy ms/period':<30} | "
             f"{'speed-up':>8} | {'err x':>7} {'err P':>7}")
     lines = [head, "-" * len(head)]
     for r in rows:
         b, f = r["bank"], r["filterpy"]
         lines.append(
-            f"{r['label']:>7} {r['K']:>3} | {_cell(b, 3):<28} | {_cell(f, 1):<30} | "
+            f"{r['label']:>9} {r['K']:>3} | {_cell(b, 3):<28} | {_cell(f, 1):<30} | "
             f"{r['speedup']:7.1f}x | {r['rel_err_x']:7.1e} {r['rel_err_P']:7.1e}")
     return "\n".join(lines)
 
@@ -189,10 +233,10 @@ def main(argv=None) -> None:
     print("machine:", ", ".join(f"{k}={v}" for k, v in info.items() if k != "openblas_configuration"))
     print("ms per range period (10 Euler sub-steps + 1 range update) for the whole bank: median [min-max] x reps")
     print(table(rows))
-    for n, goal in ((36, 30), (3600, 300)):
-        row = next((r for r in rows if r["N"] == n), None)
+    for n, goal, polar in ((36, 30, False), (3600, 300, False), (36, 30, True)):
+        row = next((r for r in rows if r["N"] == n and r["polar"] == polar), None)
         if row:
-            print(f"goal >= {goal}x at N = {n}: {'met' if row['speedup'] >= goal else 'NOT met'} ({row['speedup']:.1f}x)")
+            print(f"goal >= {goal}x at N = {row['label']}: {'met' if row['speedup'] >= goal else 'NOT met'} ({row['speedup']:.1f}x)")
     RESULTS.mkdir(exist_ok=True)
     out = RESULTS / ("bank-quick.json" if args.quick else "bank.json")
     out.write_text(json.dumps({"machine": info, "dt": DT, "steps": STEPS, "tolerance": TOL, "rows": rows,

@@ -1,4 +1,6 @@
-"""Estimator settings: noise levels and MHEKF choices, defaulting to the paper's MHEKF case."""
+"""Estimator settings: noise levels and MHEKF choices, defaulting to the paper's MHEKF case with
+relloc's consistent filter (polar state, held odometry noise); the paper's scenario files name the
+paper's own (coordinates = "cartesian", input_noise = "rate")."""
 
 from __future__ import annotations
 
@@ -8,6 +10,9 @@ from dataclasses import dataclass, fields, replace
 
 CHOICES = {"coordinates": ("cartesian", "polar"), "input_noise": ("rate", "held"),
            "range_kernel": ("none", "huber", "cauchy"), "late": ("use", "drop")}  # the settings that name an option
+
+
+PAPER_FILTER = {"coordinates": "cartesian", "input_noise": "rate"}  # the paper's own EKF (the paper's scenario files)
 
 
 def check_choice(settings: "Settings", name: str) -> str:
@@ -34,8 +39,8 @@ class Settings:
     diverge_nis: float = 50.0  # a hypothesis whose recent mean NIS exceeds this is frozen as diverged
     diverge_window: int = 100  # ranges in that mean (exponentially weighted)
     second_order: bool = False  # add the range's second-order terms (not in the paper)
-    input_noise: str = "rate"  # the filter's odometry noise: the paper's "rate" (Q = B Qu B^T per second), or "held" (each message's draw held for its period, as the simulator and the smoother take it)
-    coordinates: str = "cartesian"  # the filter's state: the paper's "cartesian" [px, py, dpsi], or "polar" [range, bearing, dpsi]
+    input_noise: str = "held"  # the filter's odometry noise: each message's draw held for its period (as the simulator and the smoother take it), or the paper's "rate" (Q = B Qu B^T per second)
+    coordinates: str = "polar"  # the filter's state: [range, bearing, dpsi], or the paper's "cartesian" [px, py, dpsi]
     n_psi_auto: int = 12  # heading hypotheses when the log has no heading rows and n_psi is None
     gap_accel: float = 0.5  # growth of a stale speed's sigma per second of odometry dropout [m/s^2]
     gap_turn_accel: float = 0.1  # the same for the turn rate [rad/s^2]

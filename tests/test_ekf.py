@@ -166,7 +166,8 @@ def test_held_input_noise_is_the_rate_scaled_by_the_odometry_period():
     x0, P0 = initial_guesses(sim.log, settings)
     held = run_bank(sim.log, x0, P0, settings.replace(input_noise="held"))
     k = math.sqrt(period)
-    rate = run_bank(sim.log, x0, P0, settings.replace(sigma_v=settings.sigma_v * k, sigma_omega=settings.sigma_omega * k))
+    rate = run_bank(sim.log, x0, P0, settings.replace(input_noise="rate", sigma_v=settings.sigma_v * k,
+                                                      sigma_omega=settings.sigma_omega * k))
     np.testing.assert_allclose(held.x, rate.x, rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(held.P, rate.P, rtol=1e-10, atol=1e-14)
 

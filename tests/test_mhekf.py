@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from relloc import Settings, SimConfig, run_bank, run_mhekf, simulate
+from relloc.settings import PAPER_FILTER
 from relloc.log import HEADING
 from relloc.mhekf import initial_guesses, n_eta_for
 
@@ -56,19 +57,26 @@ def test_scores_are_recorded_over_time_and_the_winner_is_near_the_truth():
     assert res.chi[-1].min() < 0.8 * res.n_ranges[-1]  # far hypotheses fail the count
 
 
-def test_diverging_hypotheses_are_frozen_finite_over_an_hour():
-    """One hour at 10 Hz: no NaN, no overflow warning, and the winner is as if it ran alone."""
+@pytest.mark.parametrize("paper", [True, False], ids=["paper EKF", "polar"])
+def test_diverging_hypotheses_are_frozen_finite_over_an_hour(paper):
+    """One hour at 10 Hz: no NaN, no overflow warning, and the winner is as if it ran alone. The
+    paper's EKF marks some hypotheses diverged; relloc's polar filter slides every one of them
+    along the range circle into the same basin."""
     # unequal circles 100 m apart keep the vehicles within 200 m for the whole hour
     cfg = SimConfig(kind="circles", duration=3600.0, separation=100.0, radius1=60.0, radius2=40.0,
                     speed=5.0, fine_rate=100.0)
     sim = simulate(cfg, seed=11)
-    settings = Settings(n_eta=36)
+    settings = Settings(n_eta=36, **(PAPER_FILTER if paper else {}))
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         res = run_mhekf(sim.log, settings)
     assert np.isfinite(res.x).all() and np.isfinite(res.P).all() and np.isfinite(res.loglik).all()
-    assert res.diverged.any(), "this log was chosen because some hypotheses diverge"
-    assert np.all(np.isfinite(res.diverged_at[res.diverged]))
+    if paper:
+        assert res.diverged.any(), "this log was chosen because some hypotheses diverge"
+        assert np.all(np.isfinite(res.diverged_at[res.diverged]))
+    else:
+        end = np.hypot(*(res.x[-1, :, :2] - sim.truth.x[-1, :2]).T)
+        assert not res.diverged.any() and end.max() < 5.0  # measured 4.1 m for all 36
     k = res.winner("chi")
     assert not res.diverged[k]
     alone = run_bank(sim.log, res.x0[k], res.P0[k], settings)

@@ -12,6 +12,7 @@ from relloc.cli import main
 from relloc.log import ODOM
 from relloc.metrics import errors, rmse
 from relloc.model import wrap
+from relloc.settings import PAPER_FILTER
 from relloc.smoother import Problem, choose, relative_jacobian, smooth
 
 
@@ -52,9 +53,10 @@ def test_smoother_beats_the_filter_and_writes_one_row_per_vehicle2_odom():
 
 
 def test_graph_choice_fixes_a_bad_chi_count_choice():
-    """Seed 2: the chi-count picks a hypothesis 30 m off at the end; the graph's choice is right."""
+    """Seed 2: the paper's EKF's chi-count picks a hypothesis 30 m off at the end; the graph's choice
+    is right (relloc's default polar filter picks a right one here)."""
     sim = simulate(seed=2)
-    settings = Settings(n_eta=36)
+    settings = Settings(n_eta=36, **PAPER_FILTER)
     bank = run_mhekf(sim.log, settings)
     k = bank.winner("chi")
     assert np.hypot(*(bank.x[-1, k, :2] - sim.truth.x[-1, :2])) > 20
@@ -159,7 +161,7 @@ def test_incremental_isam2_agrees_with_the_batch():
     from relloc.smoother import incremental
 
     sim = simulate(SimConfig(duration=30.0), seed=1)
-    settings = Settings(n_eta=36)
+    settings = Settings(n_eta=36, **PAPER_FILTER)  # seeded where the paper's EKF ends; see the next test
     bank = run_mhekf(sim.log, settings)
     k = bank.winner("chi")
     problem = Problem(sim.log, settings, seed=(bank.x0[k], bank.P0[k]))
@@ -174,12 +176,16 @@ def test_incremental_isam2_agrees_with_the_batch():
 
 def test_fixed_lag_holds_only_its_window_and_beats_the_filter_online():
     """With a 2 s lag on 60 s at 50 Hz: the smoother ends holding 2 s of variables, and its causal
-    estimate (what an online user sees) is a quarter better than the filter's over the second half."""
+    estimate (what an online user sees) is a quarter better than the paper's EKF's over the second half.
+
+    Seeded by the paper's EKF: relloc's polar filter's winner here migrated along the circle from a
+    guess 50 m off, and its guess, the fixed-lag smoother's prior, holds it off for 40 s (online
+    5.2 m against the filter's 0.35 m; README, "Consistency of the filter")."""
     from relloc.smoother import incremental
 
     sim = simulate(SimConfig(kind="circles", duration=60.0, rate=50.0, separation=100.0, radius1=60.0,
                              radius2=40.0, speed=5.0, fine_rate=200.0), seed=1)
-    settings = Settings(n_eta=36)
+    settings = Settings(n_eta=36, **PAPER_FILTER)
     bank = run_mhekf(sim.log, settings)
     k = bank.winner("chi")
     problem = Problem(sim.log, settings, seed=(bank.x0[k], bank.P0[k]))

@@ -40,7 +40,7 @@ def test_nees_of_a_single_filter_from_the_mhekf_p0():
     assert np.isfinite(result.mean_nees).all()
 
 
-CONSISTENT = {"coordinates": "polar", "input_noise": "held"}  # relloc's filter options (README, "Consistency")
+CONSISTENT = {"coordinates": "polar", "input_noise": "held"}  # relloc's default filter (README, "Consistency"); the paper case's file names the paper's
 
 
 def test_nees_of_the_polar_filter_with_held_noise_is_inside_the_band():
