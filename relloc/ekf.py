@@ -86,40 +86,39 @@ def propagate1_polar(x, p, u, q, dt, steps, x_out, p_out):
     its mean exact in x and y and its Jacobians taken through the change of coordinates at both ends
     (F = J' (I + h A) J^-1, noise h J' B Qu B^T J'^T), so a close pass has no singular derivative."""
     v1, v2, w1, w2 = u[0], u[1], u[2], u[3]
+    q0, q1, q2, q3 = q[0], q[1], q[2], q[3]
     h = dt / steps
     rho, th, dpsi = x[0], x[1], x[2]
-    P = np.empty((3, 3))
-    for k, (i, j) in enumerate(ENTRIES):
-        P[i, j] = P[j, i] = p[k]
-    F, G = np.zeros((3, 3)), np.zeros((3, 4))
+    p00, p01, p02, p11, p12, p22 = p[0], p[1], p[2], p[3], p[4], p[5]
+    a = h * w2
+    ct, st = math.cos(th), math.sin(th)
+    px, py = rho * ct, rho * st  # the mean is stepped in x and y, its bearing taken once at the end
     for _ in range(steps):
-        ct, st, c, s = math.cos(th), math.sin(th), math.cos(dpsi), math.sin(dpsi)
-        px, py = rho * ct, rho * st
+        c, s = math.cos(dpsi), math.sin(dpsi)
         nx, ny = px + h * (w2 * py + v1 * c - v2), py + h * (-w2 * px + v1 * s)
-        nrho = math.hypot(nx, ny)
-        nc, ns = nx / nrho, ny / nrho
-        # (I + h A) J^-1 with J^-1 = d(px, py, dpsi) / d(range, bearing, dpsi), rows 0 and 1
-        a, b, d = h * w2, -h * v1 * s, h * v1 * c
-        m00, m01, m02 = ct + a * st, -rho * st + a * rho * ct, b
-        m10, m11, m12 = -a * ct + st, a * rho * st + rho * ct, d
-        # J' = d(range, bearing) / d(px, py) at the new point, applied to those rows and to B
-        F[0, 0], F[0, 1], F[0, 2] = nc * m00 + ns * m10, nc * m01 + ns * m11, nc * m02 + ns * m12
-        F[1, 0], F[1, 1], F[1, 2] = ((nc * m10 - ns * m00) / nrho, (nc * m11 - ns * m01) / nrho,
-                                     (nc * m12 - ns * m02) / nrho)
-        F[2, 2] = 1.0
-        # B = [[c, -1, 0, py], [s, 0, 0, -px], [0, 0, 1, -1]]
-        G[0, 0], G[0, 1], G[0, 3] = nc * c + ns * s, -nc, nc * py - ns * px
-        G[1, 0], G[1, 1], G[1, 3] = (nc * s - ns * c) / nrho, ns / nrho, (-nc * px - ns * py) / nrho
-        G[2, 2], G[2, 3] = 1.0, -1.0
-        P = F @ P @ F.T
-        for i in range(3):
-            for j in range(3):
-                P[i, j] += h * (G[i, 0] * q[0] * G[j, 0] + G[i, 1] * q[1] * G[j, 1] + G[i, 2] * q[2] * G[j, 2]
-                                + G[i, 3] * q[3] * G[j, 3])
-        rho, th, dpsi = nrho, math.atan2(ny, nx), dpsi + h * (w1 - w2)
-    x_out[0], x_out[1], x_out[2] = rho, th, dpsi
-    for k, (i, j) in enumerate(ENTRIES):
-        p_out[k] = 0.5 * (P[i, j] + P[j, i])
+        nrho = math.sqrt(nx * nx + ny * ny)
+        inv = 1.0 / nrho
+        nc, ns = nx * inv, ny * inv
+        # rows 0 and 1 of (I + h A) J^-1, J^-1 = d(px, py, dpsi) / d(range, bearing, dpsi)
+        b, d = -h * v1 * s, h * v1 * c
+        m00, m01 = ct + a * st, -rho * st + a * rho * ct
+        m10, m11 = -a * ct + st, a * rho * st + rho * ct
+        # F = J' (I + h A) J^-1 with J' = d(range, bearing) / d(px, py) at the new point; row 2 is [0, 0, 1]
+        f00, f01, f02 = nc * m00 + ns * m10, nc * m01 + ns * m11, nc * b + ns * d
+        f10, f11, f12 = (nc * m10 - ns * m00) * inv, (nc * m11 - ns * m01) * inv, (nc * d - ns * b) * inv
+        # J' B with B = [[c, -1, 0, py], [s, 0, 0, -px], [0, 0, 1, -1]]; its row 2 is [0, 0, 1, -1]
+        g00, g01, g03 = nc * c + ns * s, -nc, nc * py - ns * px
+        g10, g11, g13 = (nc * s - ns * c) * inv, ns * inv, (-nc * px - ns * py) * inv
+        # F P F^T + h J' B Qu B^T J'^T on P's six entries
+        r00, r01, r02 = f00 * p00 + f01 * p01 + f02 * p02, f00 * p01 + f01 * p11 + f02 * p12, f00 * p02 + f01 * p12 + f02 * p22
+        r10, r11, r12 = f10 * p00 + f11 * p01 + f12 * p02, f10 * p01 + f11 * p11 + f12 * p12, f10 * p02 + f11 * p12 + f12 * p22
+        p00 = r00 * f00 + r01 * f01 + r02 * f02 + h * (q0 * g00 * g00 + q1 * g01 * g01 + q3 * g03 * g03)
+        p01 = r00 * f10 + r01 * f11 + r02 * f12 + h * (q0 * g00 * g10 + q1 * g01 * g11 + q3 * g03 * g13)
+        p11 = r10 * f10 + r11 * f11 + r12 * f12 + h * (q0 * g10 * g10 + q1 * g11 * g11 + q3 * g13 * g13)
+        p02, p12, p22 = r02 - h * q3 * g03, r12 - h * q3 * g13, p22 + h * (q2 + q3)
+        px, py, rho, ct, st, dpsi = nx, ny, nrho, nc, ns, dpsi + h * (w1 - w2)
+    x_out[0], x_out[1], x_out[2] = rho, math.atan2(py, px), dpsi
+    p_out[0], p_out[1], p_out[2], p_out[3], p_out[4], p_out[5] = p00, p01, p02, p11, p12, p22
 
 
 @njit(**JIT)

@@ -56,12 +56,14 @@ def test_nees_of_the_polar_filter_with_held_noise_is_inside_the_band():
     assert lo <= plain.overall <= hi  # measured 3.55
 
 
-def test_the_polar_filter_finds_the_right_basin_more_often():
+def test_the_default_filter_finds_the_right_basin_more_often():
     share = mhekf_basin_share(range(100), **CONSISTENT)
     assert 0.67 <= share.chi <= 0.73, share.chi  # measured 0.70 (the paper's EKF: 0.49)
     assert 0.70 <= share.nis <= 0.76, share.nis  # measured 0.73 (0.52)
     rate = single_divergence_rate(range(100), **CONSISTENT)
-    assert 0.31 <= rate <= 0.41, rate  # measured 0.36 (0.68)
+    assert 0.31 <= rate <= 0.41, rate  # measured 0.36 (the paper's EKF: 0.68)
+    cartesian = single_divergence_rate(range(100), **{**CONSISTENT, "coordinates": "cartesian"})
+    assert 0.63 <= cartesian <= 0.73, cartesian  # measured 0.68: the polar state is what slides to the truth
 
 
 def test_smoother_over_100_seeds():
