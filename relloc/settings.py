@@ -38,7 +38,7 @@ class Settings:
     coverage: int = 3  # overlap rule: guesses whose 3-sigma ellipse covers each point of the circle
     diverge_nis: float = 50.0  # a hypothesis whose recent mean NIS exceeds this is frozen as diverged
     diverge_window: int = 100  # ranges in that mean (exponentially weighted)
-    second_order: bool = False  # add the range's second-order terms (not in the paper)
+    second_order: bool = False  # add the range's second-order terms (not in the paper; the Cartesian state only: the polar one's range is linear)
     input_noise: str = "held"  # the filter's odometry noise: each message's draw held for its period (as the simulator and the smoother take it), or the paper's "rate" (Q = B Qu B^T per second)
     coordinates: str = "polar"  # the filter's state: [range, bearing, dpsi], or the paper's "cartesian" [px, py, dpsi]
     n_psi_auto: int = 12  # heading hypotheses when the log has no heading rows and n_psi is None
