@@ -83,8 +83,9 @@ def propagate1(x, p, u, q, dt, steps, x_out, p_out):
 @njit(**JIT)
 def propagate1_polar(x, p, u, q, dt, steps, x_out, p_out):
     """propagate1 for a state [range, bearing, dpsi]: each sub-step is propagate1's Cartesian step,
-    its mean exact in x and y and its Jacobians taken through the change of coordinates at both ends
-    (F = J' (I + h A) J^-1, noise h J' B Qu B^T J'^T), so a close pass has no singular derivative."""
+    its mean taken in x and y (no derivative of the bearing, which a close pass makes steep) and its
+    Jacobians carried through the change of coordinates at both ends (F = J' (I + h A) J^-1, noise
+    h J' B Qu B^T J'^T); the bearing's variance grows as 1 / range^2 near a pass, as it should."""
     v1, v2, w1, w2 = u[0], u[1], u[2], u[3]
     q0, q1, q2, q3 = q[0], q[1], q[2], q[3]
     h = dt / steps
