@@ -8,6 +8,7 @@ import pytest
 
 from relloc import Settings, SimConfig, ekf, model, odometry, polar, run_bank, simulate
 from relloc.mhekf import initial_guesses
+from relloc.settings import PAPER_FILTER
 
 
 def spd(n, rng):
@@ -62,9 +63,10 @@ def test_covariances_stay_symmetric_positive_definite():
     assert np.all(np.abs(res.x[..., 2]) <= np.pi)
 
 
-def test_bank_equals_separate_single_runs():
+@pytest.mark.parametrize("filter_settings", [PAPER_FILTER, {}], ids=["paper EKF", "polar"])
+def test_bank_equals_separate_single_runs(filter_settings):
     sim = simulate(SimConfig(duration=30.0), seed=4)
-    settings = Settings(n_eta=5, n_psi=2)
+    settings = Settings(n_eta=5, n_psi=2, **filter_settings)
     x0, P0 = initial_guesses(sim.log, settings)
     bank = run_bank(sim.log, x0, P0, settings)
     for i in range(len(x0)):
@@ -73,6 +75,7 @@ def test_bank_equals_separate_single_runs():
         np.testing.assert_allclose(one.P[:, 0], bank.P[:, i], rtol=1e-12, atol=1e-12)
         np.testing.assert_array_equal(one.chi[:, 0], bank.chi[:, i])
         np.testing.assert_allclose(one.loglik[:, 0], bank.loglik[:, i], rtol=1e-12)
+    assert np.all(np.linalg.eigvalsh(bank.P) > 0)
 
 
 def _polar_bank(n, rng):
@@ -139,17 +142,11 @@ def test_polar_range_update_is_the_linear_kalman_update_with_the_partial_heading
         assert abs(got_s[i, 1]) <= np.pi and np.all(np.linalg.eigvalsh(got_S[i]) > 0)
 
 
-def test_polar_bank_equals_separate_runs_and_records_cartesian_poses():
+def test_polar_bank_records_cartesian_poses():
+    """With a prior small against the range the two coordinate systems are one linear filter: the
+    polar bank's records, mapped back to x, y and heading, are the Cartesian bank's."""
     sim = simulate(SimConfig(duration=30.0), seed=4)
-    settings = Settings(n_eta=5, n_psi=2, coordinates="polar", input_noise="held")
-    x0, P0 = initial_guesses(sim.log, settings)
-    bank = run_bank(sim.log, x0, P0, settings)
-    for i in range(len(x0)):
-        one = run_bank(sim.log, x0[i], P0[i], settings)
-        np.testing.assert_allclose(one.x[:, 0], bank.x[:, i], rtol=1e-12, atol=1e-12)
-        np.testing.assert_allclose(one.P[:, 0], bank.P[:, i], rtol=1e-12, atol=1e-12)
-    assert np.all(np.linalg.eigvalsh(bank.P) > 0)
-    # with a prior small against the range the two coordinate systems are one linear filter
+    settings = Settings(coordinates="polar", input_noise="held")
     x0, P0 = sim.truth.x[0], np.diag([1e-4, 1e-4, 1e-6])
     cart = run_bank(sim.log, x0, P0, settings.replace(coordinates="cartesian"))
     pol = run_bank(sim.log, x0, P0, settings)
