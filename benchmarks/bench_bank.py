@@ -194,12 +194,10 @@ def bench(n_eta: int, n_psi: int, k: int, bank_reps: int, base_reps: int, polar:
         filters = make_filters(x0, P0, s, polar)
         t, (xf, Pf) = timed(lambda: run_filterpy(filters, us, zs, s, qu), 1)
         base_t += t
-    angles = [1, 2] if polar else [2]
-    d = xb - xf
-    d[:, angles] = model.wrap(d[:, angles])
-    ref = xf.copy()
-    ref[:, angles] = 0.0
-    err_x = float(np.max(np.abs(d)) / np.max(np.abs(np.column_stack([ref, xf[:, :1]]))))
+    angles = [1, 2] if polar else [2]  # compared wrapped, and left out of the scale
+    d, ref = xb - xf, xf.copy()
+    d[:, angles], ref[:, angles] = model.wrap(d[:, angles]), 0.0
+    err_x = float(np.max(np.abs(d)) / np.max(np.abs(ref)))
     err_P = rel_err(Pb, Pf)
     assert err_x <= TOL and err_P <= TOL, f"N={n}: bank and filterpy disagree (x {err_x:.1e}, P {err_P:.1e})"
     bank, base = summary(bank_t, k), summary(base_t, k)
