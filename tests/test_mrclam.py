@@ -115,4 +115,4 @@ def test_all_ten_pairs_end_to_end():
 
 
 MEASURED_MEDIAN_RMSE = 0.94  # m, benchmarks/results/mrclam.json, "ranges only" (1.05 before the restarts across gaps)
-MEASURED_RIGHT_BASIN = 9  # of 10 (6 before the restarts across gaps: 1-3, 3-4 and 3-5 joined; 2-5 not)
+MEASURED_RIGHT_BASIN = 10  # of 10 (9 with the paper's rate noise in the filter: 2-5 out; 6 before the restarts across gaps)
