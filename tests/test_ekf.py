@@ -3,7 +3,6 @@
 import math
 
 import numpy as np
-
 import pytest
 
 from relloc import Settings, SimConfig, ekf, model, odometry, polar, run_bank, simulate
