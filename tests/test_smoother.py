@@ -144,6 +144,13 @@ def test_tum_files_read_back_with_evo(tmp_path):
         assert np.allclose(wrap(yaw - rows[:, 3]), 0.0, atol=1e-12), name
 
 
+def test_every_kernel_setting_has_its_gtsam_kernel():
+    from relloc.settings import CHOICES
+    from relloc.smoother import KERNELS
+
+    assert set(KERNELS) | {"none"} == set(CHOICES["range_kernel"])
+
+
 def test_robust_kernels_resist_non_line_of_sight_outliers():
     """10 % of ranges biased by an exponential 10 m: Huber and Cauchy halve the smoother's error."""
     sim = simulate(SimConfig(outlier_share=0.1), seed=4)
