@@ -173,7 +173,7 @@ def run_bank(log: Log, x0, P0, settings: Settings = Settings(), progress: bool |
         from .dropouts import as_received
 
         log = as_received(log, settings.late)
-    polar = _polar(settings)
+    polar = check_choice(settings, "coordinates") == "polar"
     x = np.array(x0, dtype=float, ndmin=2)
     p = np.array(P0, dtype=float, ndmin=3)
     if polar:
@@ -216,10 +216,6 @@ def run_bank(log: Log, x0, P0, settings: Settings = Settings(), progress: bool |
     return BankResult(rec_times, xs, ps, chis, lls, nr, diverged, diverged_at, frozen,
                       np.array(x0, dtype=float, ndmin=2), np.array(P0, dtype=float, ndmin=3), t0, rho0,
                       None if covariances else kept)
-
-
-def _polar(settings: Settings) -> bool:
-    return check_choice(settings, "coordinates") == "polar"
 
 
 def _cartesian(xs, ps, kept):
