@@ -36,6 +36,17 @@ def rmse_over_time(e: np.ndarray) -> np.ndarray:
     return np.stack([np.sqrt(np.mean(e[..., 0] ** 2 + e[..., 1] ** 2, axis=0)), np.sqrt(np.mean(e[..., 2] ** 2, axis=0))], axis=-1)
 
 
+def seconds_from(events, t) -> np.ndarray:
+    """Each time's distance [s] to the nearest of the sorted `events` (inf when there are none)."""
+    events, t = np.asarray(events, dtype=float), np.asarray(t, dtype=float)
+    if not events.size:
+        return np.full(t.shape, np.inf)
+    j = np.searchsorted(events, t)
+    before = np.abs(t - events[np.maximum(j - 1, 0)])
+    after = np.abs(events[np.minimum(j, events.size - 1)] - t)
+    return np.minimum(before, after)
+
+
 def cramer_rao(log, settings, t_world, world) -> np.ndarray:
     """Cramer-Rao bound of the batch problem of `log` (K, 3, 3) at its vehicle-2 odometry times:
     the smoother's graph linearised at the true world trajectories (t_world, world (T, 2, 3))."""

@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 
 from . import dropouts, plots
-from .log import Log, Truth, atomic_write, write_tum
-from .metrics import errors, nees, polar_nees, rmse
+from .log import ODOM, RANGE, Log, Truth, atomic_write, write_tum
+from .metrics import errors, nees, polar_nees, rmse, seconds_from
 from .mhekf import RULES, BankResult, run_mhekf
 from .settings import Settings
 from .smoother import Choice, Problem, choose
@@ -28,21 +28,27 @@ class Processed:
 
 def dropout_spans(log: Log, min_seconds: float = 1.0) -> np.ndarray:
     """Where the ranges or vehicle 1's odometry stop for more than three of their periods and a second."""
-    from .log import ODOM, RANGE
-
     found = [dropouts.gaps(log.t[log.kind == RANGE], min_seconds=min_seconds),
              dropouts.gaps(log.t[(log.kind == ODOM) & (log.vehicle == 1)], min_seconds=min_seconds)]
     return np.concatenate(found) if len(found[0]) + len(found[1]) else np.empty((0, 2))
 
 
-def _accuracy(t, x, P, truth: Truth) -> dict:
-    """Errors where the truth covers the estimate (a motion-capture record may end early)."""
+BLIND_S = 10.0  # an estimate further than this from the nearest range is "blind": odometry alone holds it
+
+
+def _accuracy(t, x, P, truth: Truth, range_times) -> dict:
+    """Errors where the truth covers the estimate (a motion-capture record may end early); the
+    position RMSE also split into times within BLIND_S of a range and blind times."""
     inside = truth.covers(t)
     t, x, P = t[inside], x[inside], P[inside]
     e = errors(t, x, truth)
     pos, hdg = rmse(e)
+    blind = seconds_from(range_times, t) > BLIND_S
+    split = {name: (rmse(e[rows])[0] if rows.any() else None) for name, rows in (("seen", ~blind), ("blind", blind))}
     return {"position_rmse": pos, "heading_rmse": hdg, "final_position_error": float(np.hypot(*e[-1, :2])),
             "median_position_error": float(np.median(np.hypot(e[:, 0], e[:, 1]))),
+            "position_rmse_seen": split["seen"], "position_rmse_blind": split["blind"],
+            "blind_share": float(np.mean(blind)),
             "mean_nees": float(np.mean(nees(e, P))), "mean_polar_nees": float(np.mean(polar_nees(x, e, P)))}
 
 
@@ -87,8 +93,9 @@ def process(log: Log, settings: Settings = Settings(), truth: Truth | None = Non
     spans = dropout_spans(log)
     summary["dropouts"] = {"spans": len(spans), "seconds": float(np.sum(spans[:, 1] - spans[:, 0]))}
     if truth is not None:
-        summary["filter"]["accuracy"] = _accuracy(*bank.estimate("chi"), truth)
-        summary["smoother"]["accuracy"] = _accuracy(choice.best.t, choice.best.x, choice.best.P, truth)
+        ranges = log.t[log.kind == RANGE]
+        summary["filter"]["accuracy"] = _accuracy(*bank.estimate("chi"), truth, ranges)
+        summary["smoother"]["accuracy"] = _accuracy(choice.best.t, choice.best.x, choice.best.P, truth, ranges)
     return Processed(bank, choice, summary, spans, problem)
 
 

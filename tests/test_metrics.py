@@ -6,7 +6,8 @@ import numpy as np
 
 from relloc import Settings, simulate
 from relloc.log import Truth
-from relloc.metrics import chi2_quantile, cramer_rao, errors, nees, nees_band, polar_nees, rmse, rmse_over_time
+from relloc.metrics import (chi2_quantile, cramer_rao, errors, nees, nees_band, polar_nees, rmse, rmse_over_time,
+                            seconds_from)
 
 
 def test_rmse_and_nees_on_known_numbers():
@@ -18,6 +19,12 @@ def test_rmse_and_nees_on_known_numbers():
     runs = np.stack([e, -e, e])
     over = rmse_over_time(runs)
     assert over.shape == (2, 2) and np.allclose(over[0], [5.0, 0.1]) and np.allclose(over[1], [0.0, 0.1])
+
+
+def test_seconds_from_the_nearest_event():
+    d = seconds_from([1.0, 5.0, 6.0], [0.0, 1.0, 2.5, 3.5, 5.8, 9.0])
+    assert np.allclose(d, [1.0, 0.0, 1.5, 1.5, 0.2, 3.0])
+    assert np.all(np.isinf(seconds_from([], [0.0, 1.0])))
 
 
 def test_polar_nees_on_known_numbers():

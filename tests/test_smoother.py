@@ -101,6 +101,8 @@ def test_process_command_writes_everything(tmp_path):
     s = json.loads((tmp_path / "out" / "summary.json").read_text())
     assert s["smoother"]["accuracy"]["position_rmse"] < s["filter"]["accuracy"]["position_rmse"]
     assert 0 < s["smoother"]["accuracy"]["mean_polar_nees"] < 10 and s["filter"]["accuracy"]["mean_nees"] > 0
+    a = s["smoother"]["accuracy"]  # ranges every 0.1 s: never blind
+    assert a["blind_share"] == 0 and a["position_rmse_blind"] is None and a["position_rmse_seen"] == a["position_rmse"]
     assert len(s["smoother"]["candidates"]) == 3 and s["smoother"]["ambiguous"] is False
     assert s["smoother"]["restarts"] == []  # ranges every 0.1 s: no gap to restart across
     assert set(s["seconds"]) >= {"filter", "smoother", "smoother_optimise", "smoother_marginals"}
