@@ -85,6 +85,24 @@ def test_equal_circles_are_flagged_ambiguous():
     assert sigma > 5.0 and error < 3.0 * sigma  # measured: 7.2 m and 11.5 m
 
 
+def test_process_splits_its_accuracy_at_the_blind_times(tmp_path, capsys):
+    """A 30 s burst of lost ranges leaves 10 s further than 10 s from any range: the blind part."""
+    from relloc.dropouts import lose_bursts
+    from relloc.log import write_log, write_truth
+
+    sim = simulate(SimConfig(duration=60.0), seed=3)
+    write_log(lose_bursts(sim.log, np.array([[20.0, 50.0]]), "ranges"), tmp_path / "log.csv")
+    write_truth(sim.truth, tmp_path / "truth.csv")
+    assert main(["process", str(tmp_path / "log.csv"), "--truth", str(tmp_path / "truth.csv"),
+                 "--settings", "paper-mhekf", "--out", str(tmp_path / "out")]) == 0
+    a = json.loads((tmp_path / "out" / "summary.json").read_text())["smoother"]["accuracy"]
+    assert abs(a["blind_share"] - 10.0 / 60.0) < 0.01
+    assert a["position_rmse_blind"] > a["position_rmse_seen"] > 0
+    mix = math.sqrt(a["blind_share"] * a["position_rmse_blind"] ** 2 + (1 - a["blind_share"]) * a["position_rmse_seen"] ** 2)
+    assert math.isclose(mix, a["position_rmse"], rel_tol=1e-9)
+    assert f"{a['position_rmse_seen']:.2f} m within 10 s of a range" in capsys.readouterr().out
+
+
 def test_problem_is_built_once_for_all_candidates():
     sim = simulate(SimConfig(duration=20.0), seed=1)
     problem = Problem(sim.log, Settings())
