@@ -13,7 +13,7 @@ import numpy as np
 
 from . import dropouts
 from .log import RANGE, Log
-from .metrics import BASIN_M, errors, nees, rmse, same_basin
+from .metrics import BASIN_M, errors, nees, rms_sigmas, rmse, same_basin
 from .mhekf import BankResult, run_mhekf
 from .settings import Settings
 from .sim import SimConfig, Simulation, simulate
@@ -58,8 +58,7 @@ def evaluate(sim: Simulation, log: Log, settings: Settings, rule: str = "chi") -
     row["smoother_right_basin"] = int(same_basin(best, truth_seeded))
     row["ambiguous"] = int(choice.ambiguous)
     crb = problem.bound(sim.t, sim.world)
-    row["bound_position_rms"] = float(np.sqrt(np.mean(crb[:, 0, 0] + crb[:, 1, 1])))
-    row["bound_heading_rms"] = float(np.sqrt(np.mean(crb[:, 2, 2])))
+    row["bound_position_rms"], row["bound_heading_rms"] = rms_sigmas(crb)
     return Evaluation(row, bank, choice, problem, truth_seeded)
 
 

@@ -67,6 +67,18 @@ class Log:
         return Log(t_[order], kind_[order], veh_[order], v_[order], w_[order], r_[order], p_[order], a_[order])
 
 
+def world_records(record1: np.ndarray, record2: np.ndarray, source="truth") -> tuple[np.ndarray, np.ndarray]:
+    """Two vehicles' motion-capture records (n, 4) of t, x, y, yaw on one clock: vehicle 2's record
+    times that vehicle 1's record covers, and both poses there (T, 2, 3)."""
+    from .model import interp_pose
+
+    r1, r2 = (r[np.argsort(r[:, 0], kind="stable")] for r in (record1, record2))
+    t = r2[(r2[:, 0] >= r1[0, 0]) & (r2[:, 0] <= r1[-1, 0]), 0]
+    if not len(t):
+        raise LogError(f"{source}: the two vehicles' truth records do not overlap in time")
+    return t, np.stack([interp_pose(t, r[:, 0], r[:, 1:]) for r in (r1, r2)], axis=-2)
+
+
 @dataclass(frozen=True)
 class Truth:
     """Vehicle 1's true pose in vehicle 2's frame at times t: x has shape (T, 3)."""
@@ -78,13 +90,9 @@ class Truth:
     def from_records(record1: np.ndarray, record2: np.ndarray, source="truth") -> "Truth":
         """From two vehicles' motion-capture records (n, 4) of t, x, y, yaw: vehicle 1's pose in
         vehicle 2's frame at vehicle 2's record times that vehicle 1's record covers."""
-        from .model import interp_pose, relative_pose
+        from .model import relative_pose
 
-        r1, r2 = (r[np.argsort(r[:, 0], kind="stable")] for r in (record1, record2))
-        t = r2[(r2[:, 0] >= r1[0, 0]) & (r2[:, 0] <= r1[-1, 0]), 0]
-        if not len(t):
-            raise LogError(f"{source}: the two vehicles' truth records do not overlap in time")
-        world = np.stack([interp_pose(t, r[:, 0], r[:, 1:]) for r in (r1, r2)], axis=-2)
+        t, world = world_records(record1, record2, source)
         return Truth(t, relative_pose(world))
 
     def covers(self, times) -> np.ndarray:

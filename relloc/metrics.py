@@ -30,6 +30,13 @@ def rmse(e: np.ndarray) -> tuple[float, float]:
     return (float(np.sqrt(np.mean(e[:, 0] ** 2 + e[:, 1] ** 2))), float(np.sqrt(np.mean(e[:, 2] ** 2))))
 
 
+def rms_sigmas(P: np.ndarray) -> tuple[float, float]:
+    """(position [m], heading [rad]) RMS standard deviations of covariances P (T, 3, 3): what an
+    RMSE is compared with (a bound's or an estimate's own)."""
+    P = np.asarray(P, dtype=float)
+    return float(np.sqrt(np.mean(P[:, 0, 0] + P[:, 1, 1]))), float(np.sqrt(np.mean(P[:, 2, 2])))
+
+
 def rmse_over_time(e: np.ndarray) -> np.ndarray:
     """Position and heading RMSE at each time over runs: errors (runs, T, 3) -> (T, 2)."""
     e = np.asarray(e, dtype=float)

@@ -84,6 +84,12 @@ def _ranges(folder: Path, observer: int, subject: int, codes: dict[int, int]) ->
     return m[hit][:, [0, 2]]
 
 
+def _vicon(folder: Path, pair) -> list[np.ndarray]:
+    """The pair's Vicon records (t, x, y, yaw), sorted by time."""
+    vicon = [_table(folder / f"Robot{robot}_Groundtruth.dat", 4) for robot in pair]
+    return [g[np.argsort(g[:, 0], kind="stable")] for g in vicon]
+
+
 def read_mrclam(folder, pair: tuple[int, int], heading_sigma: float | None = None, seed: int = 0,
                 odom_rate: float = 10.0) -> tuple[Log, Truth]:
     """Robots `pair` = (A, B) as vehicles 1 and 2: the contract log and A's Vicon pose in B's frame.
@@ -112,8 +118,7 @@ def read_mrclam(folder, pair: tuple[int, int], heading_sigma: float | None = Non
         raw = _table(folder / f"Robot{robot}_Odometry.dat", 3)
         raw = raw[np.argsort(raw[:, 0], kind="stable")]
         odom[vehicle] = binned_odometry(raw[:, 0], raw[:, 1], raw[:, 2], odom_rate)
-    vicon = [_table(folder / f"Robot{robot}_Groundtruth.dat", 4) for robot in pair]
-    vicon = [g[np.argsort(g[:, 0], kind="stable")] for g in vicon]  # sorted for the heading rows
+    vicon = _vicon(folder, pair)
     truth = Truth.from_records(*vicon, source=folder)
 
     t, kind, vehicle, v, w, rng, psi = ([] for _ in range(7))
@@ -170,10 +175,13 @@ def odometry_scales(folder, robot: int, window: float = 5.0, step: float = 0.5) 
 
 
 def evaluate_pair(folder, pair, settings, heading_sigma=None, auto_noise=False) -> dict:
-    """Import one pair, run relloc process on it, and measure filter and smoother against Vicon."""
+    """Import one pair, run relloc process on it, and measure filter and smoother against Vicon,
+    with the Cramer-Rao bound of its graph at the Vicon trajectories (what no estimator beats
+    on average if the noise settings are right)."""
     import time
 
-    from .metrics import same_basin
+    from .log import world_records
+    from .metrics import rms_sigmas, same_basin
     from .process import process
 
     start = time.perf_counter()
@@ -188,6 +196,8 @@ def evaluate_pair(folder, pair, settings, heading_sigma=None, auto_noise=False) 
     # the right basin, as for the simulations: the optimum the smoother reaches started from the truth
     truth_started = result.problem.solve(truth.t, truth.x)
     row["right_basin"] = same_basin(result.choice.best, truth_started)
+    crb = result.problem.bound(*world_records(*_vicon(Path(folder), pair), folder))
+    row["bound_position_rms"], row["bound_heading_rms"] = rms_sigmas(crb[truth.covers(result.choice.best.t)])
     if auto_noise:
         row["auto_noise"] = result.summary["auto_noise"]["rounds"][-1]
     return row
