@@ -112,7 +112,15 @@ def test_all_ten_pairs_end_to_end():
     # margins for other machines and library versions: 10 % on the RMSE, one pair on the basin
     assert np.median(smoother) <= 1.1 * MEASURED_MEDIAN_RMSE
     assert sum(r["right_basin"] for r in rows) >= MEASURED_RIGHT_BASIN - 1
+    # why the 0.5 m goal is out of reach: every pair's Cramer-Rao bound (at the Vicon trajectories,
+    # with the settings' noise) is above it; and the error is not only in the blind periods
+    bound = np.array([r["bound_position_rms"] for r in rows])
+    assert np.all(bound > 0.5) and abs(np.median(bound) / MEASURED_MEDIAN_BOUND - 1) < 0.1
+    seen = np.median([r["smoother_position_rmse_seen"] for r in rows])
+    assert seen > 0.5 and seen <= 1.1 * MEASURED_MEDIAN_SEEN
 
 
 MEASURED_MEDIAN_RMSE = 0.94  # m, benchmarks/results/mrclam.json, "ranges only" (1.05 before the restarts across gaps)
+MEASURED_MEDIAN_BOUND = 0.67  # m, RMS position sigma of the bound, median over the pairs (0.54-1.31 m)
+MEASURED_MEDIAN_SEEN = 0.87  # m, RMSE within 10 s of a range, median over the pairs (0.95 m further)
 MEASURED_RIGHT_BASIN = 10  # of 10 (9 with the paper's rate noise in the filter: 2-5 out; 6 before the restarts across gaps)
