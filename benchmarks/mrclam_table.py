@@ -56,11 +56,11 @@ def table(rows: list[dict]) -> str:
                    f"{math.degrees(r['filter_heading_rmse']):.0f} deg | {r['smoother_position_rmse']:.2f} m / "
                    f"{math.degrees(r['smoother_heading_rmse']):.0f} deg | {r['bound_position_rms']:.2f} m / "
                    f"{math.degrees(r['bound_heading_rms']):.0f} deg | {r['smoother_median_position_error']:.2f} m | "
-                   f"{r['smoother_position_rmse_seen']:.2f} m / {_metres(r['smoother_position_rmse_blind'])} ({100 * r['smoother_blind_share']:.0f} %) | "
+                   f"{_metres(r['smoother_position_rmse_seen'])} / {_metres(r['smoother_position_rmse_blind'])} ({100 * r['smoother_blind_share']:.0f} %) | "
                    f"{'yes' if r['right_basin'] else 'no'}{' (ambiguous)' if r['ambiguous'] else ''} | {r['seconds']:.0f} s ({r['split']['filter']:.0f} + {r['split']['smoother']:.0f}) |")
     med = np.median([r["smoother_position_rmse"] for r in rows])
-    seen = np.median([r["smoother_position_rmse_seen"] for r in rows])
-    blind = np.median([r["smoother_position_rmse_blind"] for r in rows if r["smoother_position_rmse_blind"] is not None])
+    seen, blind = (np.median([r[key] for r in rows if r[key] is not None] or [math.nan])
+                   for key in ("smoother_position_rmse_seen", "smoother_position_rmse_blind"))
     bound = np.median([r["bound_position_rms"] for r in rows])
     out.append(f"\nmedian smoother position RMSE {med:.2f} m (goal 0.5 m; {seen:.2f} m within 10 s of a range, {blind:.2f} m blind); "
                f"median bound {bound:.2f} m, {sum(r['bound_position_rms'] > 0.5 for r in rows)} of {len(rows)} pairs' bounds above 0.5 m; right basin "

@@ -97,9 +97,10 @@ def cmd_process(args) -> int:
     if "accuracy" in sm:
         a = sm["accuracy"]
         line += f", position RMSE {a['position_rmse']:.2f} m, heading RMSE {math.degrees(a['heading_rmse']):.2f} deg"
-        if a["position_rmse_blind"] is not None:
-            line += (f" ({a['position_rmse_seen']:.2f} m within {BLIND_S:g} s of a range, {a['position_rmse_blind']:.2f} m over the "
-                     f"{100 * a['blind_share']:.0f} % of the time further from one)")
+        if a["blind_share"] > 0:
+            seen = "none" if a["position_rmse_seen"] is None else f"{a['position_rmse_seen']:.2f} m"
+            line += (f" ({seen} within {BLIND_S:g} s of a range, {a['position_rmse_blind']:.2f} m over the "
+                     f"{100 * a['blind_share']:.0f} % of its estimates further from one)")
     print(line + (" (AMBIGUOUS: another answer fits about as well)" if sm["ambiguous"] else ""))
     if "auto_noise" in s:
         last = s["auto_noise"]["rounds"][-1]

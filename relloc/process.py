@@ -38,7 +38,9 @@ BLIND_S = 10.0  # an estimate further than this from the nearest range is "blind
 
 def _accuracy(t, x, P, truth: Truth, range_times) -> dict:
     """Errors where the truth covers the estimate (a motion-capture record may end early); the
-    position RMSE also split into times within BLIND_S of a range and blind times."""
+    position RMSE also split into the estimates within BLIND_S of a range (before or after: one
+    partition of the log's time for the filter and the smoother) and the blind ones, with
+    their share (None where a part is empty)."""
     inside = truth.covers(t)
     t, x, P = t[inside], x[inside], P[inside]
     e = errors(t, x, truth)

@@ -10,7 +10,7 @@ import pytest
 from relloc import Settings, SimConfig, run_mhekf, simulate
 from relloc.cli import main
 from relloc.log import ODOM
-from relloc.metrics import errors, rmse
+from relloc.metrics import errors, rms_sigmas, rmse
 from relloc.model import wrap
 from relloc.settings import PAPER_FILTER
 from relloc.smoother import Problem, choose, relative_jacobian, smooth
@@ -88,7 +88,7 @@ def test_equal_circles_are_flagged_ambiguous():
 def test_process_splits_its_accuracy_at_the_blind_times(tmp_path, capsys):
     """A 30 s burst of lost ranges leaves 10 s further than 10 s from any range: the blind part."""
     from relloc.dropouts import lose_bursts
-    from relloc.log import write_log, write_truth
+    from relloc.log import Truth, write_log, write_truth
 
     sim = simulate(SimConfig(duration=60.0), seed=3)
     write_log(lose_bursts(sim.log, np.array([[20.0, 50.0]]), "ranges"), tmp_path / "log.csv")
@@ -101,6 +101,13 @@ def test_process_splits_its_accuracy_at_the_blind_times(tmp_path, capsys):
     mix = math.sqrt(a["blind_share"] * a["position_rmse_blind"] ** 2 + (1 - a["blind_share"]) * a["position_rmse_seen"] ** 2)
     assert math.isclose(mix, a["position_rmse"], rel_tol=1e-9)
     assert f"{a['position_rmse_seen']:.2f} m within 10 s of a range" in capsys.readouterr().out
+    inside = (sim.truth.t > 31.0) & (sim.truth.t < 39.0)  # a truth only in the blind part: nothing seen
+    write_truth(Truth(sim.truth.t[inside], sim.truth.x[inside]), tmp_path / "blind.csv")
+    assert main(["process", str(tmp_path / "log.csv"), "--truth", str(tmp_path / "blind.csv"),
+                 "--settings", "paper-mhekf", "--out", str(tmp_path / "blind")]) == 0
+    a = json.loads((tmp_path / "blind" / "summary.json").read_text())["smoother"]["accuracy"]
+    assert a["position_rmse_seen"] is None and a["blind_share"] == 1.0 and a["position_rmse_blind"] == a["position_rmse"]
+    assert "(none within 10 s of a range" in capsys.readouterr().out
 
 
 def test_problem_is_built_once_for_all_candidates():
@@ -232,9 +239,8 @@ def test_bound_at_the_truth_matches_the_smoothers_own_covariance():
     best = choose(sim.log, run_mhekf(sim.log, settings), settings, problem).best
     crb = problem.bound(sim.t, sim.world)
     assert crb.shape == best.P.shape and np.all(np.linalg.eigvalsh(crb) > 0)
-    rms = lambda P: np.sqrt(np.mean(P[:, 0, 0] + P[:, 1, 1]))  # noqa: E731
-    assert abs(rms(crb) / rms(best.P) - 1) < 0.1  # measured 1.627 m against 1.615 m
-    assert rmse(errors(best.t, best.x, sim.truth))[0] < 1.2 * rms(crb)  # measured 1.40 m
+    assert abs(rms_sigmas(crb)[0] / rms_sigmas(best.P)[0] - 1) < 0.1  # measured 1.627 m against 1.615 m
+    assert rmse(errors(best.t, best.x, sim.truth))[0] < 1.2 * rms_sigmas(crb)[0]  # measured 1.40 m
 
 
 def test_chain_marginals_equal_gtsams_marginals_and_a_dense_inverse(monkeypatch):
