@@ -297,11 +297,8 @@ class Problem:
     def covariances(self, values, rel):
         """Covariances (K, 3, 3) of the relative poses `rel` in vehicle 2's frame, from the joint
         marginals of the graph linearised at `values`; and whether it was regularised."""
-        J = relative_jacobian(rel)
         for marginals, regularised in self._marginals(values):
-            joint = marginals.blocks[self.out_index]
-            P = J @ joint @ np.swapaxes(J, -1, -2)
-            P = 0.5 * (P + np.swapaxes(P, -1, -2))
+            P = self._mapped(marginals, rel)
             # QR answers even for a truly undetermined bearing: take its answer only if somewhere it
             # places vehicle 1 better than anywhere on the first range's circle (a bearing left
             # undetermined leaves every row wider than that; a long blind spell widens only its own)
@@ -310,16 +307,35 @@ class Problem:
             return P, regularised
         raise ValueError("the ranges and odometry leave vehicle 1's pose undetermined: no covariance can be given")
 
+    def _mapped(self, marginals, rel) -> np.ndarray:
+        """The joint marginals at the output times mapped to the relative poses `rel`, symmetric."""
+        J = relative_jacobian(rel)
+        P = J @ marginals.blocks[self.out_index] @ np.swapaxes(J, -1, -2)
+        return 0.5 * (P + np.swapaxes(P, -1, -2))
+
     def bound(self, t_world, world) -> np.ndarray:
         """Cramer-Rao bound of the relative pose at the output times (K, 3, 3): the graph linearised at
-        the true trajectories. `world` (T, 2, 3) holds [north, east, heading] of vehicles 1 and 2 at t_world."""
+        the true trajectories. `world` (T, 2, 3) holds [north, east, heading] of vehicles 1 and 2 at t_world.
+
+        The graph's own marginals however wide (where the data leave the bearing undetermined the
+        bound says so), never covariances' regularised fallback; inf where the graph cannot be solved."""
         values = gtsam.Values()
         poses = [interp_pose(self.grid, t_world, world[:, v]) for v in range(2)]
         origin = gtsam.Pose2(*poses[1][0]).inverse()
         for k in range(len(self.grid)):
             values.insert(X(k), origin.compose(gtsam.Pose2(*poses[1][k])))
             values.insert(Y(k), origin.compose(gtsam.Pose2(*poses[0][k])))
-        return self.covariances(values, self.relative_poses(values))[0]
+        marginals = self._eliminated(self.graph, values)
+        if marginals is None:
+            return np.full((len(self.out_index), 3, 3), np.inf)
+        return self._mapped(marginals, self.relative_poses(values))
+
+    def _eliminated(self, graph, values):
+        """The chain marginals of `graph` at `values`, or None where it cannot be solved."""
+        try:
+            return ChainMarginals(graph, values, len(self.grid))
+        except RuntimeError:
+            return None
 
     def _marginals(self, values):
         """Marginals of the graph, then, where the ranges leave the relative pose undetermined (a
@@ -327,13 +343,7 @@ class Problem:
         the optimum's relative pose at the first range, ever tighter (from one first range down to
         sigma_rho): the covariances then say how little is known, and the result is flagged.
         Yields (marginals, regularised) for each that can be solved."""
-        def eliminated(graph):
-            try:
-                return ChainMarginals(graph, values, len(self.grid))
-            except RuntimeError:
-                return None
-
-        plain = eliminated(self.graph)
+        plain = self._eliminated(self.graph, values)
         if plain is not None:
             yield plain, False
         k0 = self.k0
@@ -343,7 +353,7 @@ class Problem:
             graph = gtsam.NonlinearFactorGraph(self.graph)
             graph.add(gtsam.BetweenFactorPose2(X(k0), Y(k0), rel,
                                                gtsam.noiseModel.Diagonal.Sigmas(np.array([wide, wide, math.pi]))))
-            held = eliminated(graph)
+            held = self._eliminated(graph, values)
             if held is not None:
                 yield held, True
             wide /= 10.0

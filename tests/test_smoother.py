@@ -243,6 +243,21 @@ def test_bound_at_the_truth_matches_the_smoothers_own_covariance():
     assert rmse(errors(best.t, best.x, sim.truth))[0] < 1.2 * rms_sigmas(crb)[0]  # measured 1.40 m
 
 
+def test_bound_where_the_data_leave_the_bearing_open_says_so():
+    """Three 30 s bursts (the dropout-bursts sweep, seed 6): at the truth the graph leaves the
+    bearing undetermined; the bound is the graph's own marginals (wider than the first range's
+    circle), not the regularised fallback an estimate's covariance takes (84.6 m RMS)."""
+    from relloc.experiment import drop
+    from relloc.sweep import load_sweep
+
+    sweep = load_sweep("dropout-bursts", seeds="6:7")
+    p, seed = next((p, s) for p, s in sweep.runs() if p.burst_length == 30.0)
+    sim = simulate(sweep.scenario.sim, seed)
+    problem = Problem(drop(sim.log, p, seed), sweep.scenario.settings)
+    position = rms_sigmas(problem.bound(sim.t, sim.world))[0]
+    assert position > problem.first_range  # measured 152.4 m against 100.0 m
+
+
 def test_chain_marginals_equal_gtsams_marginals_and_a_dense_inverse(monkeypatch):
     """Against the dense covariance inv(R^T R) from numpy's QR of the whole Jacobian, and against
     gtsam.Marginals. This graph's Jacobian has condition 4e5: a QR elimination is good to about
