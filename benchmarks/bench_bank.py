@@ -43,14 +43,14 @@ from pathlib import Path
 
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
-
 from machine import machine
-from relloc import ekf, model
-from relloc import polar as polar_coordinates
-from relloc.log import ODOM, RANGE
-from relloc.mhekf import initial_guesses
+
+from relloc.filter import ekf, model
+from relloc.filter import polar as polar_coordinates
+from relloc.filter.mhekf import initial_guesses
+from relloc.io.log import ODOM, RANGE
 from relloc.settings import Settings
-from relloc.sim import SimConfig, simulate
+from relloc.sim.simulator import SimConfig, simulate
 
 DT, STEPS = 0.1, 10
 # (N, K range periods, bank repetitions, baseline repetitions)

@@ -25,8 +25,10 @@ import numpy as np
 from machine import machine
 
 from relloc import Settings, SimConfig, run_mhekf, simulate
-from relloc.metrics import errors, rmse
-from relloc.smoother import Problem, incremental
+from relloc.evaluation.metrics import errors, rmse
+from relloc.smoother.graph import Problem
+from relloc.smoother.incremental import incremental
+from relloc.smoother.solve import solve
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
@@ -54,7 +56,7 @@ def main():
     result = incremental(problem, bank.t, bank.x[:, k], lag=args.lag)
     total = time.perf_counter() - start
     start = time.perf_counter()
-    batch = problem.solve(bank.t, bank.x[:, k], k, covariance=False)
+    batch = solve(problem, bank.t, bank.x[:, k], k, covariance=False)
     batch_s = time.perf_counter() - start
     tenth = max(1, len(result.latency) // 10)
     position_rmse = lambda t, x: float(rmse(errors(t, x, sim.truth))[0])  # noqa: E731

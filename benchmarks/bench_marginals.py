@@ -25,8 +25,9 @@ from gtsam.symbol_shorthand import X, Y
 from machine import machine
 
 from relloc import Settings, SimConfig, run_mhekf, simulate
-from relloc.marginals import ChainMarginals
-from relloc.smoother import Problem
+from relloc.smoother.graph import Problem
+from relloc.smoother.marginals import ChainMarginals
+from relloc.smoother.solve import solve
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
@@ -64,7 +65,7 @@ def one_case(seconds: float, with_gtsam: bool) -> dict:
     problem = Problem(sim.log, settings)
     k = bank.winner("chi")
     start = time.perf_counter()
-    values = problem.solve(bank.t, bank.x[:, k], k, covariance=False).values
+    values = solve(problem, bank.t, bank.x[:, k], k, covariance=False).values
     row = {"log_seconds": seconds, "rows": len(problem.out_index), "optimise_s": time.perf_counter() - start}
     start = time.perf_counter()
     chain = ChainMarginals(problem.graph, values, len(problem.grid)).blocks[problem.out_index]

@@ -33,7 +33,7 @@ RESULTS = Path(__file__).resolve().parent / "results"
 
 def one_case(case):
     from relloc import Settings, SimConfig, simulate
-    from relloc.process import process
+    from relloc.pipeline import process
 
     name, duration, rate = case
     if name == "paper":
@@ -46,13 +46,13 @@ def one_case(case):
     with Stolen() as stolen:
         result = process(sim.log, Settings(n_eta=36), sim.truth)
     wall = time.perf_counter() - start
-    sec = result.summary["seconds"]
+    sec = result.summary.seconds
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     row = {"case": name, "log_seconds": cfg.duration, "rate_hz": cfg.rate, "rows": len(sim.log),
            "wall_s": wall, "filter_s": sec["filter"], "optimise_s": sec["smoother_optimise"],
            "marginals_s": sec["smoother_marginals"], "realtime_factor": cfg.duration / wall,
            "peak_mb": peak_mb, "cpu_s": stolen.cpu_s, "steal_share": stolen.share,
-           "position_rmse_m": result.summary["smoother"]["accuracy"]["position_rmse"]}
+           "position_rmse_m": result.summary.smoother.accuracy.position_rmse}
     if name == "paper":  # once more in the same process: what each run of a sweep or a script costs
         start = time.perf_counter()
         process(sim.log, Settings(n_eta=36), sim.truth)

@@ -30,9 +30,9 @@ from pathlib import Path
 
 from machine import Stolen, machine, share_text
 
-from relloc.report import write_runs_csv
-from relloc.store import Store
-from relloc.sweep import load_sweep
+from relloc.studies.report import write_runs_csv
+from relloc.studies.store import Store
+from relloc.studies.sweep import load_sweep
 
 RELLOC = Path(sys.executable).with_name("relloc")  # the console command of this environment
 
@@ -57,7 +57,7 @@ def timed_sweep(sweep, workers: int, folder: Path) -> tuple[float, float | None,
 
 
 def _chunk(jobs):
-    from relloc.experiment import run
+    from relloc.studies.experiment import run
 
     for job in jobs:
         run(*job)

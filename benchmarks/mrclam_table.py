@@ -20,8 +20,9 @@ from pathlib import Path
 
 import numpy as np
 
-from relloc.mrclam import ROBOTS, evaluate_pair, odometry_scales, range_errors, read_mrclam
-from relloc.scenario import load_scenario
+from relloc.io.mrclam import ROBOTS, odometry_scales, range_errors, read_mrclam
+from relloc.sim.scenario import load_scenario
+from relloc.studies.real_data import evaluate_pair
 
 ROOT = Path(__file__).resolve().parent.parent
 PAIRS = list(itertools.combinations(ROBOTS, 2))

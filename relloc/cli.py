@@ -7,12 +7,16 @@ import math
 import sys
 import time
 import warnings
+from dataclasses import replace
 from pathlib import Path
 
-from .log import HEADING, ODOM, RANGE, LogError, read_log, read_truth, write_log, write_truth
-from .mhekf import RULES, run_mhekf, summary
-from .scenario import ScenarioError, load_scenario
-from .settings import Settings
+from relloc.evaluation.metrics import BLIND_S
+from relloc.io.log import HEADING, ODOM, RANGE, LogError, read_log, read_truth, write_log, write_truth
+from relloc.io.mrclam import read_mrclam
+from relloc.settings import RULE_ALIASES, RULES, Settings
+from relloc.sim import dropouts
+from relloc.sim.scenario import ScenarioError, load_scenario
+from relloc.sim.simulator import simulate
 
 
 def _settings(args) -> Settings:
@@ -26,30 +30,39 @@ def _settings(args) -> Settings:
     return settings
 
 
-def _table(s: dict) -> str:
-    lines = [f"hypotheses {s['hypotheses']}, ranges {s['ranges']}, diverged {s['diverged']}, "
-             f"first range {s['rho0']:.2f} m at t = {s['t0']:g} s"]
-    head = f"{'rule':<6}{'hyp':>5}{'chi %':>8}{'px':>10}{'py':>10}{'dpsi deg':>10}"
-    has_truth = "position_rmse" in s["chi"]
+def _table(bank, rules) -> str:
+    """The filter's answer by each selection rule (RuleSummary), with its errors where known."""
+    lines = [f"hypotheses {bank.n}, ranges {int(bank.n_ranges[-1])}, diverged {int(bank.diverged.sum())}, "
+             f"first range {bank.rho0:.2f} m at t = {bank.t0:g} s"]
+    head = f"{'rule':<11}{'hyp':>5}{'chi %':>8}{'px':>10}{'py':>10}{'dpsi deg':>10}"
+    has_truth = rules[0].accuracy is not None
     if has_truth:
         head += f"{'final err m':>13}{'pos RMSE m':>12}{'hdg RMSE deg':>14}"
     lines.append(head)
-    for rule in RULES:
-        r = s[rule]
-        px, py, dpsi = r["final"]
-        line = f"{rule:<6}{r['hypothesis']:>5}{100 * r['chi_acceptance']:>8.1f}{px:>10.2f}{py:>10.2f}{math.degrees(dpsi):>10.2f}"
+    for r in rules:
+        px, py, dpsi = r.final
+        line = (f"{r.rule:<11}{r.hypothesis:>5}{100 * r.chi_acceptance:>8.1f}{px:>10.2f}{py:>10.2f}"
+                f"{math.degrees(dpsi):>10.2f}")
         if has_truth:
-            line += f"{r['final_position_error']:>13.2f}{r['position_rmse']:>12.2f}{math.degrees(r['heading_rmse']):>14.2f}"
+            a = r.accuracy
+            line += f"{a.final_position_error:>13.2f}{a.position_rmse:>12.2f}{math.degrees(a.heading_rmse):>14.2f}"
         lines.append(line)
     return "\n".join(lines)
 
 
+def _versus(demo) -> str:
+    """The demo's table: filter against smoother on the same run."""
+    s = demo.result.summary
+    rows = [("filter", s.filter.hypothesis, s.filter.accuracy, demo.filter_in_basin),
+            ("smoother", s.smoother.hypothesis, s.smoother.accuracy, demo.smoother_in_basin)]
+    lines = [f"{'':<10}{'hypothesis':>11}{'pos RMSE m':>12}{'hdg RMSE deg':>14}{'NEES':>8}{'right basin':>13}"]
+    for name, k, a, basin in rows:
+        lines.append(f"{name:<10}{k:>11}{a.position_rmse:>12.2f}{math.degrees(a.heading_rmse):>14.2f}"
+                     f"{a.mean_nees:>8.2f}{'yes' if basin else 'no':>13}")
+    return "\n".join(lines)
+
+
 def cmd_simulate(args) -> int:
-    from dataclasses import replace
-
-    from . import dropouts
-    from .sim import simulate
-
     scenario = load_scenario(args.scenario)
     if scenario.sim is None:
         raise ScenarioError(f"{scenario.path}: no [simulation] table: these are settings for real logs")
@@ -71,6 +84,9 @@ def cmd_simulate(args) -> int:
 
 
 def cmd_filter(args) -> int:
+    from relloc.filter.mhekf import run_mhekf  # deferred: numba takes a second to load
+    from relloc.pipeline import rule_summaries  # deferred: gtsam takes a second to load
+
     log = read_log(args.log)
     truth = read_truth(args.truth) if args.truth else None
     start = time.perf_counter()
@@ -78,37 +94,38 @@ def cmd_filter(args) -> int:
     elapsed = time.perf_counter() - start
     out = Path(args.out)
     result.write_filter_csv(out / "filter.csv", args.rule)
-    print(_table(summary(result, truth)))
+    print(_table(result, rule_summaries(result, truth)))
     print(f"filtered in {elapsed:.2f} s; wrote {out / 'filter.csv'} (rule: {args.rule})")
     return 0
 
 
 def cmd_process(args) -> int:
-    from .process import BLIND_S, process, write_outputs
+    from relloc.pipeline import process, rule_summaries, write_outputs  # deferred: gtsam and numba load slowly
 
     log = read_log(args.log)
     truth = read_truth(args.truth) if args.truth else None
     result = process(log, _settings(args), truth, auto_noise=args.auto_noise, progress=None if args.progress else False)
     written = write_outputs(result, args.out, truth)
     s = result.summary
-    print(_table(summary(result.bank, truth)))
-    sm = s["smoother"]
-    line = f"smoother: hypothesis {sm['hypothesis']} of {len(sm['candidates'])} smoothed, cost {sm['cost']:.1f}"
-    if "accuracy" in sm:
-        a = sm["accuracy"]
-        line += f", position RMSE {a['position_rmse']:.2f} m, heading RMSE {math.degrees(a['heading_rmse']):.2f} deg"
-        if a["blind_share"] > 0:
-            seen = "none" if a["position_rmse_seen"] is None else f"{a['position_rmse_seen']:.2f} m"
-            line += (f" ({seen} within {BLIND_S:g} s of a range, {a['position_rmse_blind']:.2f} m over the "
-                     f"{100 * a['blind_share']:.0f} % of its estimates further from one)")
-    print(line + (" (AMBIGUOUS: another answer fits about as well)" if sm["ambiguous"] else ""))
-    if "auto_noise" in s:
-        last = s["auto_noise"]["rounds"][-1]
+    print(_table(result.bank, rule_summaries(result.bank, truth)))
+    sm = s.smoother
+    line = (f"smoother: hypothesis {sm.hypothesis} chosen of {len(sm.candidates)} candidates smoothed, "
+            f"cost {sm.cost:.1f}")
+    if sm.accuracy is not None:
+        a = sm.accuracy
+        line += f", position RMSE {a.position_rmse:.2f} m, heading RMSE {math.degrees(a.heading_rmse):.2f} deg"
+        if a.blind_share > 0:
+            seen = "none" if a.position_rmse_seen is None else f"{a.position_rmse_seen:.2f} m"
+            line += (f" ({seen} within {BLIND_S:g} s of a range, {a.position_rmse_blind:.2f} m over the "
+                     f"{100 * a.blind_share:.0f} % of its estimates further from one)")
+    print(line + (" (AMBIGUOUS: another answer fits about as well)" if sm.ambiguous else ""))
+    if s.auto_noise is not None:
+        last = s.auto_noise["rounds"][-1]
         odom = (f"sigma_v {last['sigma_v']:.4g} m/s, sigma_omega {last['sigma_omega']:.4g} rad/s"
                 if last["odometry_estimated"] else
                 f"odometry noise kept (the log does not determine it: redundancy {last['odometry_redundancy']:.1f})")
-        print(f"auto-noise after {len(s['auto_noise']['rounds'])} rounds: sigma_rho {last['sigma_rho']:.4g} m, {odom}")
-    print(f"filter {s['seconds']['filter']:.2f} s, smoother {s['seconds']['smoother']:.2f} s; "
+        print(f"auto-noise after {len(s.auto_noise['rounds'])} rounds: sigma_rho {last['sigma_rho']:.4g} m, {odom}")
+    print(f"filter {s.seconds['filter']:.2f} s, smoother {s.seconds['smoother']:.2f} s; "
           f"wrote {', '.join(p.name for p in written)} to {Path(args.out).resolve()}/")
     return 0
 
@@ -123,12 +140,10 @@ def _pair(text: str) -> tuple[int, int]:
 
 def cmd_import(args) -> int:
     if args.source == "mrclam":
-        from .mrclam import read_mrclam
-
         log, truth = read_mrclam(args.path, args.pair, args.heading_sigma, args.seed, args.odom_rate)
         what = f"robots {args.pair[0]} (vehicle 1) and {args.pair[1]} (vehicle 2)"
     else:
-        from .bag import load_topics, read_bag
+        from relloc.io.bag import load_topics, read_bag  # deferred: rosbags is needed only here
 
         log, truth = read_bag(args.path, load_topics(args.topics))
         what = args.path
@@ -145,26 +160,24 @@ def cmd_import(args) -> int:
 
 
 def cmd_demo(args) -> int:
-    from .figures import mhekf_figures, run_case
+    from relloc.pipeline import rule_summaries  # deferred: gtsam, numba and matplotlib take seconds to load
+    from relloc.studies.demo import run_demo
 
-    scenario = load_scenario("paper-mhekf")
-    print(f"relloc demo: {scenario.description}, seed {args.seed}")
-    start = time.perf_counter()
-    sim, result = run_case(scenario, args.seed)
-    elapsed = time.perf_counter() - start
-    out = Path(args.out)
-    write_log(sim.log, out / "log.csv")
-    write_truth(sim.truth, out / "truth.csv")
-    result.write_filter_csv(out / "filter.csv")
-    print(_table(summary(result, sim.truth)))
-    figures = mhekf_figures(sim, result, out, "", (2, 4, 7, 8, 9, 10))
-    print(f"simulated and filtered in {elapsed:.2f} s")
-    print(f"wrote log.csv, truth.csv, filter.csv and {len(figures)} figures to {out.resolve()}/")
+    demo = run_demo(args.out, args.seed, None if args.progress else False)
+    print(f"relloc demo: {demo.scenario.description}, seed {args.seed}")
+    print(_table(demo.result.bank, rule_summaries(demo.result.bank, demo.sim.truth)))
+    print()
+    print(_versus(demo))
+    sm = demo.result.summary.smoother
+    print(f"smoother: {len(sm.candidates)} candidates smoothed, the least graph cost kept (hypothesis "
+          f"{sm.hypothesis}, cost {sm.cost:.1f})" + ("; AMBIGUOUS: another answer fits about as well" if sm.ambiguous else ""))
+    print(f"simulated, filtered and smoothed in {demo.seconds:.2f} s")
+    print(f"wrote {', '.join(p.name for p in demo.written)} to {Path(args.out).resolve()}/")
     return 0
 
 
 def cmd_figures(args) -> int:
-    from .figures import paper_figures
+    from relloc.studies.figures import paper_figures  # deferred: gtsam, numba and matplotlib load slowly
 
     written = paper_figures(args.out, args.seed)
     print(f"wrote {len(written)} figures to {Path(args.out).resolve()}/")
@@ -172,8 +185,8 @@ def cmd_figures(args) -> int:
 
 
 def cmd_sweep(args) -> int:
-    from .store import Store
-    from .sweep import load_sweep, run_sweep
+    from relloc.studies.store import Store  # deferred: a sweep's runs load gtsam and numba
+    from relloc.studies.sweep import load_sweep, run_sweep
 
     sweep = load_sweep(args.scenario, args.seeds)  # a bad file stops here, before the store is touched
     if args.workers is not None and args.workers < 1:
@@ -193,8 +206,8 @@ def cmd_sweep(args) -> int:
 
 
 def cmd_report(args) -> int:
-    from .report import report
-    from .store import Store
+    from relloc.studies.report import report  # deferred: matplotlib loads slowly
+    from relloc.studies.store import Store
 
     with Store(args.results, create=False) as store:
         written = report(store, args.out)
@@ -234,7 +247,7 @@ def parser() -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_simulate)
 
     f = _estimator_parser(sub, "filter", "run the MHEKF on a contract log: DIR/filter.csv")
-    f.add_argument("--rule", choices=RULES, default="chi", help="selection rule for filter.csv")
+    f.add_argument("--rule", choices=RULES + tuple(RULE_ALIASES), default="chi", help="selection rule for filter.csv")
     f.set_defaults(func=cmd_filter)
 
     r = _estimator_parser(sub, "process", "MHEKF and factor-graph smoother: filter.csv, smoother.csv, summary.json, figures")
@@ -276,9 +289,10 @@ def parser() -> argparse.ArgumentParser:
     rp.add_argument("--out", required=True, help="output folder")
     rp.set_defaults(func=cmd_report)
 
-    d = sub.add_parser("demo", help="simulate the paper's MHEKF case, filter it, print and plot the result")
+    d = sub.add_parser("demo", help="the paper's MHEKF case simulated, filtered and smoothed: filter against smoother")
     d.add_argument("--out", default="relloc-demo", help="output folder (default: relloc-demo)")
     d.add_argument("--seed", type=int, default=1)
+    d.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bars (shown on a terminal)")
     d.set_defaults(func=cmd_demo)
 
     g = sub.add_parser("figures", help="regenerate the paper's figures from scenarios/")

@@ -13,7 +13,8 @@ from dataclasses import replace
 
 import numpy as np
 
-from .log import ODOM, Log
+from relloc.geometry import compose
+from relloc.io.log import ODOM, Log
 
 
 def arc(v, w, d):
@@ -36,14 +37,6 @@ def arc(v, w, d):
         jac[..., 1, col] = -s * j0 + c * j1
     jac[..., 2, 0], jac[..., 2, 1] = 0.0, d
     return np.stack([x, y, th], axis=-1), jac
-
-
-def compose(a, b):
-    """a * b for Pose2s (..., 3)."""
-    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
-    c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
-    return np.stack([a[..., 0] + c * b[..., 0] - s * b[..., 1], a[..., 1] + s * b[..., 0] + c * b[..., 1],
-                     a[..., 2] + b[..., 2]], axis=-1)
 
 
 def adjoint_inverse(p) -> np.ndarray:

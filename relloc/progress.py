@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
+from tqdm import tqdm
+
 
 def bar(total, unit: str, desc: str, progress: bool | None, leave: bool = False, **options):
     """A tqdm bar; progress None: shown only on a terminal, True: always, False: never."""
-    from tqdm import tqdm
-
     return tqdm(total=total, unit=unit, desc=desc, leave=leave, disable=None if progress is None else not progress,
                 **options)

@@ -7,12 +7,23 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, fields, replace
 
-
 CHOICES = {"coordinates": ("cartesian", "polar"), "input_noise": ("rate", "held"),
            "range_kernel": ("none", "huber", "cauchy"), "late": ("use", "drop")}  # the settings that name an option
 
 
 PAPER_FILTER = {"coordinates": "cartesian", "input_noise": "rate"}  # the paper's own EKF (the paper's scenario files)
+
+
+RULES = ("chi", "likelihood")  # selection rules: the chi-count of small residuals, the range log-likelihood
+RULE_ALIASES = {"nis": "likelihood"}  # the name it had before, still accepted
+
+
+def rule_name(rule: str) -> str:
+    """A selection rule's name, its old alias mapped; unknown names are an error."""
+    rule = RULE_ALIASES.get(rule, rule)
+    if rule not in RULES:
+        raise ValueError(f"unknown selection rule {rule!r} (one of {', '.join(RULES)})")
+    return rule
 
 
 def check_choice(settings: "Settings", name: str) -> str:

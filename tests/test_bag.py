@@ -8,12 +8,13 @@ import numpy as np
 import pytest
 from rosbags.highlevel import AnyReader
 from rosbags.rosbag1 import Writer as Writer1
-from rosbags.rosbag2 import StoragePlugin, Writer as Writer2
+from rosbags.rosbag2 import StoragePlugin
+from rosbags.rosbag2 import Writer as Writer2
 from rosbags.typesys import Stores, get_typestore
 
-from relloc.bag import BagError, load_topics, read_bag
-from relloc.log import HEADING, ODOM, RANGE, LogError
-from relloc.model import wrap
+from relloc.geometry import wrap
+from relloc.io.bag import BagError, load_topics, read_bag
+from relloc.io.log import HEADING, ODOM, RANGE, LogError
 
 FIXTURE = Path(__file__).parent / "fixtures" / "tiers-short"
 T0 = 1_700_000_000  # header stamps [s]; bag time is 0.25 s later

@@ -1,6 +1,8 @@
 """The command line as a user runs it: demo, simulate, filter, and clean errors for bad input."""
 
 import csv
+import json
+import math
 import os
 import subprocess
 import sys
@@ -10,7 +12,7 @@ import numpy as np
 import pytest
 
 from relloc.cli import main
-from relloc.log import ESTIMATE_COLUMNS
+from relloc.io.log import ESTIMATE_COLUMNS
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -20,14 +22,34 @@ def relloc(*args, cwd):
                           env={**os.environ, "PYTHONWARNINGS": "error::RuntimeWarning"})
 
 
+DEMO_FILES = ("log.csv", "truth.csv", "filter.csv", "smoother.csv", "summary.json", "errors.png", "paths.png",
+              "fig02.png", "fig04.png", "fig07.png", "fig08.png", "fig09.png", "fig10.png")
+
+
+def check_demo(run, out: Path) -> None:
+    """The demo's files are there and its table puts filter against smoother, each scored."""
+    assert run.returncode == 0, run.stderr
+    for name in DEMO_FILES:
+        assert (out / name).stat().st_size > 0, name
+    summary = json.loads((out / "summary.json").read_text())
+    rows = {line.split()[0]: line.split() for line in run.stdout.splitlines() if line.split()[:1] in (["filter"], ["smoother"])}
+    for name in ("filter", "smoother"):  # hypothesis, position RMSE, heading RMSE, NEES, right basin
+        hyp, pos, hdg, nees, basin = rows[name][1:6]
+        accuracy = summary[name]["accuracy"]
+        assert int(hyp) == summary[name]["hypothesis"]
+        assert float(pos) == pytest.approx(accuracy["position_rmse"], abs=0.006)
+        assert float(hdg) == pytest.approx(math.degrees(accuracy["heading_rmse"]), abs=0.006)
+        assert float(nees) == pytest.approx(accuracy["mean_nees"], abs=0.006)
+        assert basin in ("yes", "no")
+    # the paper's case, seed 1: the smoother in the right basin and better than the filter
+    assert rows["smoother"][5] == "yes"
+    assert summary["smoother"]["accuracy"]["position_rmse"] < summary["filter"]["accuracy"]["position_rmse"]
+    assert "chi" in run.stdout and "likelihood" in run.stdout and str(out) in run.stdout
+
+
 def test_demo_runs_from_a_clean_folder(tmp_path):
     run = relloc("demo", cwd=tmp_path)
-    assert run.returncode == 0, run.stderr
-    out = tmp_path / "relloc-demo"
-    for name in ("log.csv", "truth.csv", "filter.csv", "fig02.png", "fig04.png", "fig07.png", "fig08.png",
-                 "fig09.png", "fig10.png"):
-        assert (out / name).stat().st_size > 0, name
-    assert "chi" in run.stdout and "nis" in run.stdout and str(out) in run.stdout
+    check_demo(run, tmp_path / "relloc-demo")
     assert run.stderr == ""
 
 

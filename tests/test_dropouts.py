@@ -7,10 +7,11 @@ import numpy as np
 import pytest
 
 from relloc import Settings, simulate
-from relloc import dropouts as D
-from relloc.log import ODOM, RANGE
-from relloc.metrics import errors, rmse
-from relloc.process import process
+from relloc.evaluation.metrics import errors, rmse
+from relloc.filter.arrival import as_received
+from relloc.io.log import ODOM, RANGE
+from relloc.pipeline import process
+from relloc.sim import dropouts as D
 
 
 def test_range_loss_is_seeded_pure_and_keeps_the_first_range():
@@ -65,7 +66,7 @@ def test_estimators_carry_on_through_dropouts():
 
 def test_late_messages_filter_policies_and_the_smoother_ignores_them(tmp_path):
     from relloc import read_log, run_mhekf, write_log
-    from relloc.smoother import choose
+    from relloc.smoother.solve import choose
 
     sim = simulate(seed=1)
     late = D.delay(sim.log, 0.2, 0.5, seed=2)
@@ -77,13 +78,13 @@ def test_late_messages_filter_policies_and_the_smoother_ignores_them(tmp_path):
     settings = Settings(n_eta=36)
     for policy in ("use", "drop"):
         s = settings.replace(late=policy)
-        received = D.as_received(late, policy)
+        received = as_received(late, policy)
         assert np.all(np.diff(received.t) >= 0)
         a = run_mhekf(late, s)
         # the filter on the late log is the filter on the log as received, times as it met them
         b = run_mhekf(replace(received, arrival=received.t.copy()), s)
         np.testing.assert_array_equal(a.x, b.x)
-    dropped = D.as_received(late, "drop")
+    dropped = as_received(late, "drop")
     assert len(dropped) < len(late)
     # the smoother places every message at its measurement time: lateness changes nothing
     bank = run_mhekf(sim.log, settings)
@@ -92,17 +93,17 @@ def test_late_messages_filter_policies_and_the_smoother_ignores_them(tmp_path):
 
 
 def test_as_received_on_a_small_example():
-    from relloc.log import Log
+    from relloc.io.log import Log
 
     # ranges measured at 0, 1, 2, 3; the one of t = 1 arrives at 2.5
     log = Log.from_rows([0, 1, 2, 3], [RANGE] * 4, [0] * 4, [np.nan] * 4, [np.nan] * 4, [10, 11, 12, 13],
                         [np.nan] * 4, arrival=[0, 2.5, 2, 3])
-    use = D.as_received(log, "use")
+    use = as_received(log, "use")
     assert use.range.tolist() == [10, 12, 11, 13] and use.t.tolist() == [0, 2, 2, 3]  # taken at 2 (latest time met)
-    drop = D.as_received(log, "drop")
+    drop = as_received(log, "drop")
     assert drop.range.tolist() == [10, 12, 13]
     with pytest.raises(ValueError):
-        D.as_received(log, "wait")
+        as_received(log, "wait")
 
 
 def test_odometry_loss_is_seeded_and_touches_only_that_vehicle():

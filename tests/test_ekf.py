@@ -5,8 +5,9 @@ import math
 import numpy as np
 import pytest
 
-from relloc import Settings, SimConfig, ekf, model, odometry, polar, run_bank, simulate
-from relloc.mhekf import initial_guesses
+from relloc import Settings, SimConfig, odometry, run_bank, simulate
+from relloc.filter import ekf, model, polar
+from relloc.filter.mhekf import initial_guesses
 from relloc.settings import PAPER_FILTER
 
 

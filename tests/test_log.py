@@ -11,8 +11,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from relloc.cli import main
-from relloc.log import read_log, write_log
-from relloc.sim import SimConfig, simulate
+from relloc.io.log import read_log, write_log
+from relloc.sim.simulator import SimConfig, simulate
 
 VALID = simulate(SimConfig(duration=2.0), seed=4).log
 HEADER = "t,type,vehicle,v,omega,range,psi"

@@ -5,9 +5,19 @@ import math
 import numpy as np
 
 from relloc import Settings, simulate
-from relloc.log import Truth
-from relloc.metrics import (chi2_quantile, cramer_rao, errors, nees, nees_band, polar_nees, rmse, rmse_over_time,
-                            seconds_from)
+from relloc.evaluation.bound import cramer_rao
+from relloc.evaluation.metrics import (
+    chi2_quantile,
+    errors,
+    nees,
+    nees_band,
+    polar_nees,
+    rmse,
+    rmse_over_time,
+    seconds_from,
+)
+from relloc.io.log import Truth
+from relloc.smoother.graph import Problem
 
 
 def test_rmse_and_nees_on_known_numbers():
@@ -60,7 +70,7 @@ def test_chi_square_quantiles_and_band():
 
 def test_cramer_rao_is_positive_definite_and_shrinks_with_better_ranges():
     sim = simulate(seed=1)
-    coarse = cramer_rao(sim.log, Settings(sigma_rho=1.0), sim.t, sim.world)
-    fine = cramer_rao(sim.log, Settings(sigma_rho=0.1), sim.t, sim.world)
+    coarse = cramer_rao(Problem(sim.log, Settings(sigma_rho=1.0)), sim.t, sim.world)
+    fine = cramer_rao(Problem(sim.log, Settings(sigma_rho=0.1)), sim.t, sim.world)
     assert np.all(np.linalg.eigvalsh(coarse) > 0)
     assert np.all(np.trace(fine[:, :2, :2], axis1=1, axis2=2) < np.trace(coarse[:, :2, :2], axis1=1, axis2=2))

@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 
 from relloc import Settings, SimConfig, run_bank, run_mhekf, simulate
+from relloc.filter.mhekf import initial_guesses, n_eta_for
+from relloc.io.log import HEADING
 from relloc.settings import PAPER_FILTER
-from relloc.log import HEADING
-from relloc.mhekf import initial_guesses, n_eta_for
 
 
 def test_guesses_lie_on_the_first_range_circle_with_the_heading_difference():
@@ -50,11 +50,14 @@ def test_scores_are_recorded_over_time_and_the_winner_is_near_the_truth():
     assert res.chi.shape == res.loglik.shape == (len(res.t), 36)
     assert np.all(np.diff(res.chi, axis=0) >= 0) and np.all(np.diff(res.loglik, axis=0) <= 0)
     assert res.n_ranges[-1] == 1001
-    for rule in ("chi", "nis"):
+    for rule in ("chi", "likelihood"):
         k = res.winner(rule)
         assert np.hypot(*(res.x[-1, k, :2] - sim.truth.x[-1, :2])) < 10.0
     assert res.chi[-1, res.winner("chi")] >= 0.95 * res.n_ranges[-1]
     assert res.chi[-1].min() < 0.8 * res.n_ranges[-1]  # far hypotheses fail the count
+    assert res.ranking("nis") == res.ranking("likelihood") != res.ranking("chi")  # the rule's old name still works
+    with pytest.raises(ValueError, match="unknown selection rule 'best'"):
+        res.winner("best")
 
 
 @pytest.mark.parametrize("paper", [True, False], ids=["paper EKF", "polar"])
@@ -86,7 +89,7 @@ def test_diverging_hypotheses_are_frozen_finite_over_an_hour(paper):
 def test_a_bank_without_covariances_gets_those_of_the_hypotheses_asked_for():
     """process keeps only the winners' covariances: got by running them again, they are bit for bit
     those of the full record (dropouts and late messages in the log); the others say they are missing."""
-    from relloc import dropouts
+    from relloc.sim import dropouts
 
     sim = simulate(SimConfig(duration=40.0), seed=6)
     log = dropouts.delay(dropouts.lose_bursts(sim.log, dropouts.burst_spans(sim.log, 2, 4.0, 3)), 0.2, 0.3, 4)

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from relloc import ekf, model
+from relloc.filter import ekf, model
 
 RNG = np.random.default_rng(7)
 

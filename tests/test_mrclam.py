@@ -13,10 +13,11 @@ import numpy as np
 import pytest
 
 from relloc.cli import main
-from relloc.log import HEADING, ODOM, RANGE, read_log, read_truth
-from relloc.mrclam import ROBOTS, _table, binned_odometry, evaluate_pair, odometry_scales, range_errors, read_mrclam
-from relloc.model import wrap
-from relloc.scenario import load_scenario
+from relloc.geometry import wrap
+from relloc.io.log import HEADING, ODOM, RANGE, read_log, read_truth
+from relloc.io.mrclam import ROBOTS, _table, binned_odometry, odometry_scales, range_errors, read_mrclam
+from relloc.sim.scenario import load_scenario
+from relloc.studies.real_data import evaluate_pair
 
 DATA = Path(os.environ.get("RELLOC_MRCLAM", Path(__file__).resolve().parents[2] / "shared" / "data" / "mrclam6"))
 PAIRS = list(itertools.combinations(ROBOTS, 2))

@@ -5,7 +5,7 @@ import json
 
 from relloc import Settings, simulate
 from relloc.cli import main
-from relloc.noise import estimate_noise
+from relloc.smoother.noise import estimate_noise
 
 
 def test_sigma_rho_is_recovered_from_a_wrong_start():

@@ -6,8 +6,11 @@ import gtsam
 import numpy as np
 
 from relloc import Settings
-from relloc.log import ODOM, Log
-from relloc.odometry import arc, compose, dead_reckoning, integrate
+from relloc.geometry import compose
+from relloc.io.log import ODOM, Log
+from relloc.odometry import arc, dead_reckoning, integrate
+from relloc.smoother.graph import Problem
+from relloc.smoother.solve import solve
 
 
 def odom_log(times, v, w, vehicle=1):
@@ -67,7 +70,6 @@ def test_odometry_scales_undo_a_known_miscalibration():
     from dataclasses import replace
 
     from relloc import SimConfig, run_mhekf, simulate
-    from relloc.smoother import Problem
 
     log = simulate(SimConfig(duration=30.0), seed=2).log
     off = replace(log, v=log.v / 0.9, omega=log.omega / 0.95)
@@ -76,8 +78,8 @@ def test_odometry_scales_undo_a_known_miscalibration():
     assert np.allclose(got.x, ref.x, atol=1e-8) and np.allclose(got.P, ref.P, atol=1e-8)
     assert np.abs(uncorrected.x - ref.x).max() > 1.0
     k = ref.winner("chi")
-    a = Problem(log, plain).solve(ref.t, ref.x[:, k], covariance=False)
-    b = Problem(off, fixed).solve(ref.t, ref.x[:, k], covariance=False)
+    a = solve(Problem(log, plain), ref.t, ref.x[:, k], covariance=False)
+    b = solve(Problem(off, fixed), ref.t, ref.x[:, k], covariance=False)
     assert np.allclose(a.x, b.x, atol=1e-6) and abs(a.cost - b.cost) < 1e-6 * a.cost
 
 

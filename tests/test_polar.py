@@ -2,8 +2,8 @@
 
 import numpy as np
 
-from relloc.model import wrap
-from relloc.polar import coordinates, curved_covariance, error, jacobian
+from relloc.filter.polar import coordinates, curved_covariance, error, jacobian
+from relloc.geometry import wrap
 
 
 def test_jacobian_equals_central_differences():

@@ -2,7 +2,7 @@
 
 import math
 
-from relloc.scenario import load_scenario, paper_scenarios
+from relloc.sim.scenario import load_scenario, paper_scenarios
 
 
 def test_paper_scenarios_hold_table_one():

@@ -2,8 +2,9 @@
 
 import numpy as np
 
-from relloc import SimConfig, model, read_log, read_truth, simulate, write_log, write_truth
-from relloc.log import ODOM, RANGE
+from relloc import SimConfig, read_log, read_truth, simulate, write_log, write_truth
+from relloc.filter import model
+from relloc.io.log import ODOM, RANGE
 
 
 def test_seeded_and_reproducible():

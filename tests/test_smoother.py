@@ -9,11 +9,15 @@ import pytest
 
 from relloc import Settings, SimConfig, run_mhekf, simulate
 from relloc.cli import main
-from relloc.log import ODOM
-from relloc.metrics import errors, rms_sigmas, rmse
-from relloc.model import wrap
+from relloc.evaluation.bound import cramer_rao
+from relloc.evaluation.metrics import errors, rms_sigmas, rmse
+from relloc.geometry import wrap
+from relloc.io.log import ODOM
 from relloc.settings import PAPER_FILTER
-from relloc.smoother import Problem, choose, relative_jacobian, smooth
+from relloc.smoother import marginals
+from relloc.smoother.covariance import with_covariance
+from relloc.smoother.graph import Problem, relative_jacobian
+from relloc.smoother.solve import choose, restarted, smooth, solve
 
 
 def contract(p2, p1):
@@ -41,12 +45,12 @@ def test_smoother_beats_the_filter_and_writes_one_row_per_vehicle2_odom():
     sim = simulate(seed=2)
     settings = Settings(n_eta=36)
     bank = run_mhekf(sim.log, settings)
-    result = smooth(sim.log, bank, settings, hypothesis=bank.winner("nis"))
+    result = smooth(sim.log, bank, settings, hypothesis=bank.winner("likelihood"))
     v2 = np.unique(sim.log.t[(sim.log.kind == ODOM) & (sim.log.vehicle == 2)])
     assert np.array_equal(result.t, v2)
     assert np.all(np.linalg.eigvalsh(result.P) > 0) and np.all(np.abs(result.x[:, 2]) <= np.pi)
     pos_s, hdg_s = rmse(errors(result.t, result.x, sim.truth))
-    pos_f, hdg_f = rmse(errors(*bank.estimate("nis")[:2], sim.truth))
+    pos_f, hdg_f = rmse(errors(*bank.estimate("likelihood")[:2], sim.truth))
     assert pos_s < 0.6 * pos_f and hdg_s < 0.6 * hdg_f, (pos_s, pos_f, hdg_s, hdg_f)
     assert pos_s < 4.0  # measured 3.15 m
     assert result.cost < result.initial_cost and result.iterations >= 1
@@ -87,8 +91,8 @@ def test_equal_circles_are_flagged_ambiguous():
 
 def test_process_splits_its_accuracy_at_the_blind_times(tmp_path, capsys):
     """A 30 s burst of lost ranges leaves 10 s further than 10 s from any range: the blind part."""
-    from relloc.dropouts import lose_bursts
-    from relloc.log import Truth, write_log, write_truth
+    from relloc.io.log import Truth, write_log, write_truth
+    from relloc.sim.dropouts import lose_bursts
 
     sim = simulate(SimConfig(duration=60.0), seed=3)
     write_log(lose_bursts(sim.log, np.array([[20.0, 50.0]]), "ranges"), tmp_path / "log.csv")
@@ -136,7 +140,7 @@ def test_process_command_writes_everything(tmp_path):
 
 
 def test_process_shows_progress_when_asked_and_gives_the_same_answer(capsys):
-    from relloc.process import process
+    from relloc.pipeline import process
 
     sim = simulate(SimConfig(duration=20.0), seed=1)
     settings = Settings(n_eta=12)
@@ -152,7 +156,7 @@ def test_tum_files_read_back_with_evo(tmp_path):
     """filter.tum, smoother.tum and truth.tum, read by evo's own reader, equal the CSVs."""
     from evo.tools import file_interface
 
-    from relloc.log import read_truth
+    from relloc.io.log import read_truth
 
     assert main(["simulate", "paper-mhekf", "--seed", "2", "--out", str(tmp_path / "sim")]) == 0
     assert main(["process", str(tmp_path / "sim" / "log.csv"), "--truth", str(tmp_path / "sim" / "truth.csv"),
@@ -173,7 +177,7 @@ def test_tum_files_read_back_with_evo(tmp_path):
 
 def test_every_kernel_setting_has_its_gtsam_kernel():
     from relloc.settings import CHOICES
-    from relloc.smoother import KERNELS
+    from relloc.smoother.graph import KERNELS
 
     assert set(KERNELS) | {"none"} == set(CHOICES["range_kernel"])
 
@@ -192,14 +196,14 @@ def test_robust_kernels_resist_non_line_of_sight_outliers():
 
 def test_incremental_isam2_agrees_with_the_batch():
     """ISAM2 step by step, then the batch on the same graph: within 1 cm and 1e-4 rad everywhere."""
-    from relloc.smoother import incremental
+    from relloc.smoother.incremental import incremental
 
     sim = simulate(SimConfig(duration=30.0), seed=1)
     settings = Settings(n_eta=36, **PAPER_FILTER)  # seeded where the paper's EKF ends; see the next test
     bank = run_mhekf(sim.log, settings)
     k = bank.winner("chi")
     problem = Problem(sim.log, settings, seed=(bank.x0[k], bank.P0[k]))
-    batch = problem.solve(bank.t, bank.x[:, k], k)
+    batch = solve(problem, bank.t, bank.x[:, k], k)
     inc = incremental(problem, bank.t, bank.x[:, k])
     d = inc.final[problem.out_index] - batch.x
     assert np.abs(d[:, :2]).max() < 0.01 and np.abs(d[:, 2]).max() < 1e-4  # measured 1.2 mm, 7e-6 rad (100 s)
@@ -215,7 +219,7 @@ def test_fixed_lag_holds_only_its_window_and_beats_the_filter_online():
     Seeded by the paper's EKF: relloc's polar filter's winner here migrated along the circle from a
     guess 50 m off, and its guess, the fixed-lag smoother's prior, holds it off for 40 s (online
     5.2 m against the filter's 0.35 m; README, "Consistency of the filter")."""
-    from relloc.smoother import incremental
+    from relloc.smoother.incremental import incremental
 
     sim = simulate(SimConfig(kind="circles", duration=60.0, rate=50.0, separation=100.0, radius1=60.0,
                              radius2=40.0, speed=5.0, fine_rate=200.0), seed=1)
@@ -237,7 +241,7 @@ def test_bound_at_the_truth_matches_the_smoothers_own_covariance():
     settings = Settings(n_eta=36)
     problem = Problem(sim.log, settings)
     best = choose(sim.log, run_mhekf(sim.log, settings), settings, problem).best
-    crb = problem.bound(sim.t, sim.world)
+    crb = cramer_rao(problem, sim.t, sim.world)
     assert crb.shape == best.P.shape and np.all(np.linalg.eigvalsh(crb) > 0)
     assert abs(rms_sigmas(crb)[0] / rms_sigmas(best.P)[0] - 1) < 0.1  # measured 1.627 m against 1.615 m
     assert rmse(errors(best.t, best.x, sim.truth))[0] < 1.2 * rms_sigmas(crb)[0]  # measured 1.40 m
@@ -247,14 +251,14 @@ def test_bound_where_the_data_leave_the_bearing_open_says_so():
     """Three 30 s bursts (the dropout-bursts sweep, seed 6): at the truth the graph leaves the
     bearing undetermined; the bound is the graph's own marginals (wider than the first range's
     circle), not the regularised fallback an estimate's covariance takes (84.6 m RMS)."""
-    from relloc.experiment import drop
-    from relloc.sweep import load_sweep
+    from relloc.studies.experiment import drop
+    from relloc.studies.sweep import load_sweep
 
     sweep = load_sweep("dropout-bursts", seeds="6:7")
     p, seed = next((p, s) for p, s in sweep.runs() if p.burst_length == 30.0)
     sim = simulate(sweep.scenario.sim, seed)
     problem = Problem(drop(sim.log, p, seed), sweep.scenario.settings)
-    position = rms_sigmas(problem.bound(sim.t, sim.world))[0]
+    position = rms_sigmas(cramer_rao(problem, sim.t, sim.world))[0]
     assert position > problem.first_range  # measured 152.4 m against 100.0 m
 
 
@@ -265,14 +269,14 @@ def test_chain_marginals_equal_gtsams_marginals_and_a_dense_inverse(monkeypatch)
     cond^2 eps (measured 1.5e-7)."""
     from gtsam.symbol_shorthand import X, Y
 
-    from relloc.marginals import ChainMarginals
+    from relloc.smoother.marginals import ChainMarginals
 
     sim = simulate(SimConfig(duration=30.0), seed=2)
     settings = Settings(n_eta=36)
     problem = Problem(sim.log, settings)
     bank = run_mhekf(sim.log, settings)
     # at a hypothesis's starting values: what is compared is the computations, not an optimiser
-    values = problem.initial(bank.t, bank.x[:, bank.winner("nis")])
+    values = problem.initial(bank.t, bank.x[:, bank.winner("likelihood")])
     ordering = gtsam.Ordering()
     for key in values.keys():
         ordering.push_back(key)
@@ -297,9 +301,7 @@ def test_chain_marginals_equal_gtsams_marginals_and_a_dense_inverse(monkeypatch)
             assert np.abs(ours.joint(keys) - gtsams).max() <= 1e-6 * scale
     with pytest.raises(ValueError, match="not neighbours"):
         ours.joint((X(0), Y(2)))
-    import relloc.marginals
-
-    monkeypatch.setattr(relloc.marginals, "CHUNK", 97)  # linearised in many pieces: the same answer
+    monkeypatch.setattr(marginals, "CHUNK", 97)  # linearised in many pieces: the same answer
     assert np.array_equal(ChainMarginals(problem.graph, values, n).blocks, ours.blocks)
     with pytest.raises(ValueError, match="chain"):  # a loop closure: not block tridiagonal
         graph = gtsam.NonlinearFactorGraph(problem.graph)
@@ -312,26 +314,26 @@ def test_a_system_too_poorly_conditioned_for_cholesky_still_gets_covariances():
     motion priors bridging the gaps leave the graph conditioned so poorly (1e6) that a Cholesky
     elimination (GTSAM's, in a METIS ordering) calls a marginal query indeterminate; the QR
     chain gives them all, without a regularising prior."""
-    from relloc.experiment import Params, drop
-    from relloc.marginals import ChainMarginals
-    from relloc.scenario import load_scenario
-    from relloc.smoother import X, Y
+    from relloc.sim.scenario import load_scenario
+    from relloc.smoother.graph import X, Y
+    from relloc.smoother.marginals import ChainMarginals
+    from relloc.studies.experiment import Params, drop
 
     scenario = load_scenario("paper-mhekf")
     sim = simulate(scenario.sim, 2)
     problem = Problem(drop(sim.log, Params(burst_count=3, burst_length=25.0), 2), scenario.settings)
-    result = problem.solve(sim.truth.t, sim.truth.x, covariance=False)
+    result = solve(problem, sim.truth.t, sim.truth.x, covariance=False)
     linear = problem.graph.linearize(result.values)
     tree = linear.eliminateMultifrontal(gtsam.Ordering.MetisGaussianFactorGraph(linear))
     with pytest.raises(RuntimeError, match="Indeterminate"):
         for k in problem.out_index:
             tree.joint(X(int(k)), Y(int(k)))
-    full = problem.with_covariance(result)
+    full = with_covariance(problem, result)
     assert not full.regularised and np.all(np.isfinite(full.P))
     assert np.all(np.linalg.eigvalsh(full.P) > 0) and np.allclose(full.P, np.swapaxes(full.P, 1, 2))
     # on a well-posed graph the chain and GTSAM's Cholesky marginals agree
     plain = Problem(sim.log, scenario.settings)
-    values = plain.solve(sim.truth.t, sim.truth.x, covariance=False).values
+    values = solve(plain, sim.truth.t, sim.truth.x, covariance=False).values
     chain, theirs = ChainMarginals(plain.graph, values, len(plain.grid)), gtsam.Marginals(plain.graph, values)
     for k in plain.out_index[::100]:
         keys = (X(int(k)), Y(int(k)))
@@ -343,8 +345,8 @@ def test_a_system_too_poorly_conditioned_for_cholesky_still_gets_covariances():
 def gap_case():
     """The paper case (seed 2) with 40 s of ranges and vehicle-1 odometry lost, smoothed from the
     truth and from the truth with vehicle 1 mirrored through vehicle 2 after the gap's middle."""
-    from relloc import dropouts
-    from relloc.scenario import load_scenario
+    from relloc.sim import dropouts
+    from relloc.sim.scenario import load_scenario
 
     scenario = load_scenario("paper-mhekf")
     sim = simulate(scenario.sim, 2)
@@ -354,7 +356,7 @@ def gap_case():
     after = sim.truth.t > 60.0
     x[after, :2] *= -1
     x[after, 2] = wrap(x[after, 2] + math.pi)
-    return problem, problem.solve(sim.truth.t, sim.truth.x), problem.solve(sim.truth.t, x, covariance=False)
+    return problem, solve(problem, sim.truth.t, sim.truth.x), solve(problem, sim.truth.t, x, covariance=False)
 
 
 def test_replaced_vehicle_1_follows_its_dead_reckoning(gap_case):
@@ -378,9 +380,9 @@ def test_restarts_across_a_gap_leave_a_local_optimum(gap_case):
     problem, good, bad = gap_case
     assert len(problem.range_gaps()) == 1
     assert bad.cost > 100 * good.cost
-    restarted = problem.restarted(bad)
-    assert restarted.cost <= good.cost + 1e-3
-    assert [r["moved"] for r in restarted.restarts] == ["after"]
-    assert math.isclose(restarted.restarts[0]["gap_seconds"], 40.0, abs_tol=0.2)
+    again = restarted(problem, bad)
+    assert again.cost <= good.cost + 1e-3
+    assert [r["moved"] for r in again.restarts] == ["after"]
+    assert math.isclose(again.restarts[0]["gap_seconds"], 40.0, abs_tol=0.2)
     never = Problem(problem.log, problem.settings.replace(restart_gap=math.inf))
-    assert never.range_gaps() == [] and never.restarted(bad).cost == bad.cost
+    assert never.range_gaps() == [] and restarted(never, bad).cost == bad.cost

@@ -12,13 +12,13 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from relloc import experiment
 from relloc.cli import main
-from relloc.log import RANGE
-from relloc.report import report, stats
-from relloc.scenario import ScenarioError, load_scenario
-from relloc.store import Store
-from relloc.sweep import load_sweep, params_key, run_sweep
+from relloc.io.log import RANGE
+from relloc.sim.scenario import ScenarioError, load_scenario
+from relloc.studies import experiment
+from relloc.studies.report import report, stats
+from relloc.studies.store import Store
+from relloc.studies.sweep import load_sweep, params_key, run_sweep
 
 TINY = """
 name = "tiny"
@@ -84,7 +84,7 @@ def test_shipped_sweep_files_are_the_paper_case_along_their_axes():
     (("range_loss = [0.0, 0.5]", "range_loss = []"), "range_loss is an empty axis"),
     (("range_loss = [0.0, 0.5]", "range_loss = [0.5, 0.5]"), "range_loss repeats a value"),
     (("n_eta = 12", "n_eta = 2.5"), "n_eta must be a whole number >= 1, got 2.5"),
-    (("n_eta = 12", 'rule = "best"'), "rule must be one of chi, nis, got 'best'"),
+    (("n_eta = 12", 'rule = "best"'), "rule must be one of chi, likelihood, nis, got 'best'"),
     (("n_eta = 12", "burst_count = 2\nburst_length = [5.0, 10.0]"), "2 bursts of 10 s do not fit in the 20 s"),
     (('seeds = "0:5"', 'seeds = "5:5"'), "seeds 'A:B' need 0 <= A < B"),
     (("top_k = 2", "top_k = 2\nn_eta = 24"), "n_eta: also set in [estimator]"),
@@ -207,7 +207,7 @@ def test_report_tables_match_runs_csv_and_failed_runs_are_counted(tiny, tmp_path
 
 
 def test_stats_count_a_failed_run_as_no_success():
-    from relloc.store import Run
+    from relloc.studies.store import Run
 
     ok = {m: 1.0 for m in experiment.METRICS}
     runs = [Run("s", "k", {}, 0, "ok", "", ok, 1.0), Run("s", "k", {}, 1, "failed", "x", {m: float("nan") for m in ok}, 1.0)]

@@ -6,15 +6,16 @@ so that a change that moves a figure shows up here and in the README together.
 
 import numpy as np
 
-from relloc.metrics import nees_band
-from relloc.validation import BASIN_M, mhekf_basin_share, nees_monte_carlo, single_divergence_rate
+from relloc.evaluation.basin import BASIN_M
+from relloc.evaluation.metrics import nees_band
+from relloc.studies.validation import mhekf_basin_share, nees_monte_carlo, single_divergence_rate
 
 
 def test_mhekf_right_basin_share_over_100_seeds():
     share = mhekf_basin_share(range(100))
     assert share.runs == 100 and np.isfinite(share.final_errors).all()
     assert 0.46 <= share.chi <= 0.52, share.chi  # measured 0.49
-    assert 0.49 <= share.nis <= 0.55, share.nis  # measured 0.52
+    assert 0.49 <= share.likelihood <= 0.55, share.likelihood  # measured 0.52
     assert 0.66 <= np.mean(share.final_errors[:, 0] <= 2 * BASIN_M) <= 0.72  # measured 0.69 within 10 m
 
 
@@ -59,7 +60,7 @@ def test_nees_of_the_polar_filter_with_held_noise_is_inside_the_band():
 def test_the_default_filter_finds_the_right_basin_more_often():
     share = mhekf_basin_share(range(100), **CONSISTENT)
     assert 0.67 <= share.chi <= 0.73, share.chi  # measured 0.70 (the paper's EKF: 0.49)
-    assert 0.70 <= share.nis <= 0.76, share.nis  # measured 0.73 (0.52)
+    assert 0.70 <= share.likelihood <= 0.76, share.likelihood  # measured 0.73 (0.52)
     rate = single_divergence_rate(range(100), **CONSISTENT)
     assert 0.31 <= rate <= 0.41, rate  # measured 0.36 (the paper's EKF: 0.68)
     cartesian = single_divergence_rate(range(100), **{**CONSISTENT, "coordinates": "cartesian"})
@@ -70,7 +71,7 @@ def test_smoother_over_100_seeds():
     """The paper MHEKF case through the smoother: basin, accuracy against the bound, consistency,
     and the same seeds with half the ranges lost plus three 10 s bursts of lost ranges and
     vehicle-1 odometry (every seed completes: smoother_study would raise otherwise)."""
-    from relloc.validation import smoother_study
+    from relloc.studies.validation import smoother_study
 
     study = smoother_study(range(100))
     c = study.column

@@ -1,4 +1,4 @@
-"""Relative motion and range models (SPEC.md), broadcasting over leading axes.
+"""Relative motion and range models (docs/model.md), broadcasting over leading axes.
 
 State x = [px, py, dpsi]: vehicle 1's pose in vehicle 2's body frame.
 Input u = [v1, v2, omega1, omega2]. Every function accepts x of shape (..., 3)
@@ -9,39 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-
-def wrap(angle):
-    """Wrap angles to (-pi, pi]."""
-    a = np.mod(np.asarray(angle, dtype=float) + np.pi, 2.0 * np.pi) - np.pi
-    return np.where(a == -np.pi, np.pi, a)
-
-
-def interp_pose(t_to, t_from, x_from):
-    """Poses (..., 3) interpolated at times t_to, the heading unwrapped first (not wrapped after)."""
-    t_to = np.asarray(t_to, dtype=float)
-    out = np.empty(t_to.shape + (3,))
-    for c in range(2):
-        out[..., c] = np.interp(t_to, t_from, x_from[:, c])
-    out[..., 2] = np.interp(t_to, t_from, np.unwrap(x_from[:, 2]))
-    return out
-
-
-def relative_pose(world):
-    """Vehicle 1's pose in vehicle 2's body frame from world poses (..., 2, 3)."""
-    dn = world[..., 0, 0] - world[..., 1, 0]
-    de = world[..., 0, 1] - world[..., 1, 1]
-    psi2 = world[..., 1, 2]
-    px = np.cos(psi2) * dn + np.sin(psi2) * de
-    py = -np.sin(psi2) * dn + np.cos(psi2) * de
-    return np.stack([px, py, wrap(world[..., 0, 2] - psi2)], axis=-1)
-
-
-def absolute_pose(pose2, rel):
-    """Vehicle 1's world pose from vehicle 2's (..., 3) and vehicle 1's in its frame (..., 3): the
-    inverse of relative_pose (the heading is not wrapped)."""
-    c, s = np.cos(pose2[..., 2]), np.sin(pose2[..., 2])
-    return np.stack([pose2[..., 0] + c * rel[..., 0] - s * rel[..., 1],
-                     pose2[..., 1] + s * rel[..., 0] + c * rel[..., 1], pose2[..., 2] + rel[..., 2]], axis=-1)
+from relloc.geometry import wrap  # noqa: F401  (the model's angles are wrapped)
 
 
 def f(x, u):

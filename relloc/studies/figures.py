@@ -6,10 +6,13 @@ from pathlib import Path
 
 import numpy as np
 
-from . import plots
-from .mhekf import BankResult, run_bank, run_mhekf
-from .scenario import Scenario, load_scenario
-from .sim import Simulation, simulate
+from relloc.evaluation import plots
+from relloc.filter.bank import BankResult, run_bank
+from relloc.filter.mhekf import run_mhekf
+from relloc.pipeline import process
+from relloc.sim import dropouts
+from relloc.sim.scenario import Scenario, load_scenario
+from relloc.sim.simulator import Simulation, simulate
 
 
 def run_case(scenario: Scenario, seed: int) -> tuple[Simulation, BankResult]:
@@ -71,9 +74,6 @@ def paper_figures(out="graphs", seed: int = 1) -> list[Path]:
 def dropout_figure(path, seed: int = 1) -> Path:
     """The paper case with half the ranges lost and three 10 s bursts of lost ranges and
     vehicle-1 odometry: filter and smoother errors against the truth, the bursts shaded."""
-    from . import dropouts
-    from .process import process
-
     scenario = load_scenario("paper-mhekf")
     sim = simulate(scenario.sim, seed)
     result = process(dropouts.paper_dropouts(sim.log, seed), scenario.settings, sim.truth)

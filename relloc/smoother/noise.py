@@ -13,10 +13,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .marginals import ChainMarginals
-from .mhekf import run_mhekf
-from .settings import Settings
-from .smoother import Problem, choose
+from relloc.filter.mhekf import run_mhekf
+from relloc.settings import Settings
+from relloc.smoother.graph import Problem
+from relloc.smoother.marginals import ChainMarginals
+from relloc.smoother.solve import choose, solve
 
 
 @dataclass(frozen=True)
@@ -65,7 +66,7 @@ def estimate_noise(log, settings: Settings = Settings(), rounds: int = 6, tolera
     s = settings
     for _ in range(rounds):
         problem = Problem(log, s)
-        result = problem.solve(t_rel, x_rel, hypothesis, covariance=False)
+        result = solve(problem, t_rel, x_rel, hypothesis, covariance=False)
         scales = variance_scales(problem, result.values)
         if scales["range_redundancy"] < MIN_REDUNDANCY:
             raise ValueError(f"too few ranges to estimate sigma_rho from the log "

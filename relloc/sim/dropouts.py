@@ -6,12 +6,11 @@ MHEKF); bursts never start before it.
 
 from __future__ import annotations
 
-import numpy as np
-
 from dataclasses import replace
 
-from .log import ODOM, RANGE, Log
-from .settings import CHOICES
+import numpy as np
+
+from relloc.io.log import ODOM, RANGE, Log
 
 TARGETS = ("ranges", "odom1", "both")
 
@@ -96,20 +95,3 @@ def delay(log: Log, share: float, mean: float, seed: int, kinds=(RANGE, ODOM)) -
     late = np.isin(log.kind, kinds) & (rng.random(len(log)) < share)
     late[_first_range(log)] = False
     return replace(log, arrival=log.arrival + np.where(late, rng.exponential(mean, len(log)), 0.0))
-
-
-LATE_POLICIES = CHOICES["late"]
-
-
-def as_received(log: Log, policy: str = "use") -> Log:
-    """The log as an online filter meets it: in order of arrival. "use": a late message is taken
-    when it arrives, as if measured then (the filter cannot go back); "drop": a message measured
-    before one already taken is dropped."""
-    if policy not in LATE_POLICIES:
-        raise ValueError(f"unknown late-message policy {policy!r} (one of {', '.join(LATE_POLICIES)})")
-    order = np.lexsort((log.t, log.arrival))  # by arrival, ties by measurement time
-    t = log.t[order]
-    running = np.maximum.accumulate(t)
-    if policy == "drop":
-        return log.select(order[t >= running])
-    return replace(log.select(order), t=running)

@@ -12,8 +12,8 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
-from .log import HEADING, ODOM, RANGE, Log, Truth
-from .model import relative_pose, wrap
+from relloc.geometry import relative_pose, wrap
+from relloc.io.log import HEADING, ODOM, RANGE, Log, Truth
 
 KINDS = ("random", "circles")
 

@@ -2,15 +2,16 @@
 
 from __future__ import annotations
 
-import tomllib
 import typing
 from dataclasses import dataclass, fields, replace
+from importlib import resources
 from pathlib import Path
 
-from .settings import CHOICES, Settings
-from .sim import KINDS, SimConfig
+from relloc.io.toml import read_toml
+from relloc.settings import CHOICES, Settings
+from relloc.sim.simulator import KINDS, SimConfig
 
-SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
+SCENARIO_DIR = Path(str(resources.files("relloc.scenarios")))  # scenarios/, shipped as relloc.scenarios
 TOP_KEYS = {"name", "description", "simulation", "estimator"}
 REQUIRED = {
     "simulation": ("kind", "duration", "rate", "sigma_v", "sigma_omega", "sigma_rho"),
@@ -64,18 +65,6 @@ def _typed(cls, table: dict, section: str, path) -> dict:
             raise ScenarioError(f"{path}: [{section}] {key} must be >= 0, got {value!r}")
         out[key] = value
     return out
-
-
-def read_toml(path: Path, error: type[Exception], what: str) -> dict:
-    """A TOML file's tables; a missing, unreadable or invalid file raises `error` naming it."""
-    try:
-        return tomllib.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise error(f"{path}: no such {what} file") from None
-    except (OSError, UnicodeDecodeError) as err:
-        raise error(f"{path}: cannot read: {err}") from None
-    except tomllib.TOMLDecodeError as err:
-        raise error(f"{path}: not valid TOML: {err}") from None
 
 
 def load_scenario(path) -> Scenario:

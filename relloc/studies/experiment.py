@@ -11,13 +11,17 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from . import dropouts
-from .log import RANGE, Log
-from .metrics import BASIN_M, errors, nees, rms_sigmas, rmse, same_basin
-from .mhekf import BankResult, run_mhekf
-from .settings import Settings
-from .sim import SimConfig, Simulation, simulate
-from .smoother import Choice, Problem, SmoothResult, choose
+from relloc.evaluation.basin import same_basin, truth_optimum
+from relloc.evaluation.bound import cramer_rao
+from relloc.evaluation.metrics import rms_sigmas, score
+from relloc.filter.bank import BankResult
+from relloc.filter.mhekf import run_mhekf
+from relloc.io.log import RANGE, Log
+from relloc.settings import Settings
+from relloc.sim import dropouts
+from relloc.sim.simulator import SimConfig, Simulation, simulate
+from relloc.smoother.graph import Problem
+from relloc.smoother.solve import Choice, SmoothResult, choose
 
 METRICS = ("ranges", "hypotheses",
            "filter_hypothesis", "filter_position_rmse", "filter_heading_rmse", "filter_final_error", "filter_nees",
@@ -40,24 +44,23 @@ def evaluate(sim: Simulation, log: Log, settings: Settings, rule: str = "chi") -
     """Filter and smoother on `log` (sim's log, perhaps with dropouts), scored against sim's truth.
 
     Right basin: the filter's final position error is within BASIN_M; the smoother's answer is the
-    optimum its graph reaches when started from the truth (metrics.same_basin). The bound is the
+    optimum its graph reaches when started from the truth (basin.same_basin). The bound is the
     Cramer-Rao bound of the log as given (so it counts the dropped messages)."""
     bank = run_mhekf(log, settings)
     problem = Problem(log, settings)
     choice = choose(log, bank, settings, problem, rule)
     best = choice.best
-    truth_seeded = problem.solve(sim.truth.t, sim.truth.x)
+    truth_seeded = truth_optimum(problem, sim.truth)
     row = {"ranges": int(np.count_nonzero(log.kind == RANGE)), "hypotheses": bank.n,
            "filter_hypothesis": bank.winner(rule), "smoother_hypothesis": best.hypothesis}
-    for name, (t, x, P) in (("filter", bank.estimate(rule)), ("smoother", (best.t, best.x, best.P))):
-        e = errors(t, x, sim.truth)
-        row[f"{name}_position_rmse"], row[f"{name}_heading_rmse"] = rmse(e)
-        row[f"{name}_final_error"] = float(np.hypot(*e[-1, :2]))
-        row[f"{name}_nees"] = float(np.mean(nees(e, P)))
-    row["filter_right_basin"] = int(row["filter_final_error"] <= BASIN_M)
+    scores = {"filter": score(*bank.estimate(rule), sim.truth), "smoother": score(best.t, best.x, best.P, sim.truth)}
+    for name, a in scores.items():
+        row[f"{name}_position_rmse"], row[f"{name}_heading_rmse"] = a.position_rmse, a.heading_rmse
+        row[f"{name}_final_error"], row[f"{name}_nees"] = a.final_position_error, a.mean_nees
+    row["filter_right_basin"] = int(scores["filter"].filter_in_basin)
     row["smoother_right_basin"] = int(same_basin(best, truth_seeded))
     row["ambiguous"] = int(choice.ambiguous)
-    crb = problem.bound(sim.t, sim.world)
+    crb = cramer_rao(problem, sim.t, sim.world)
     row["bound_position_rms"], row["bound_heading_rms"] = rms_sigmas(crb)
     return Evaluation(row, bank, choice, problem, truth_seeded)
 

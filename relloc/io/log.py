@@ -13,6 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
+from relloc.geometry import interp_pose, relative_pose, wrap
+
 ODOM, RANGE, HEADING = 0, 1, 2
 TYPE_NAMES = {"odom": ODOM, "range": RANGE, "heading": HEADING}
 LOG_COLUMNS = ("t", "type", "vehicle", "v", "omega", "range", "psi")
@@ -70,8 +72,6 @@ class Log:
 def world_records(record1: np.ndarray, record2: np.ndarray, source="truth") -> tuple[np.ndarray, np.ndarray]:
     """Two vehicles' motion-capture records (n, 4) of t, x, y, yaw on one clock: vehicle 2's record
     times that vehicle 1's record covers, and both poses there (T, 2, 3)."""
-    from .model import interp_pose
-
     r1, r2 = (r[np.argsort(r[:, 0], kind="stable")] for r in (record1, record2))
     t = r2[(r2[:, 0] >= r1[0, 0]) & (r2[:, 0] <= r1[-1, 0]), 0]
     if not len(t):
@@ -90,8 +90,6 @@ class Truth:
     def from_records(record1: np.ndarray, record2: np.ndarray, source="truth") -> "Truth":
         """From two vehicles' motion-capture records (n, 4) of t, x, y, yaw: vehicle 1's pose in
         vehicle 2's frame at vehicle 2's record times that vehicle 1's record covers."""
-        from .model import relative_pose
-
         t, world = world_records(record1, record2, source)
         return Truth(t, relative_pose(world))
 
@@ -102,8 +100,6 @@ class Truth:
 
     def at(self, times) -> np.ndarray:
         """Truth interpolated at the given times (heading unwrapped, then wrapped)."""
-        from .model import interp_pose, wrap
-
         out = interp_pose(times, self.t, self.x)
         out[..., 2] = wrap(out[..., 2])
         return out
@@ -287,8 +283,6 @@ ESTIMATE_COLUMNS = (
 
 def write_estimates(t, x, P, path) -> None:
     """Write an estimate file (filter.csv / smoother.csv) exactly as LOG_FORMAT.md says."""
-    from .model import wrap
-
     iu = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
     dpsi = wrap(x[:, 2])
     with atomic_write(path) as out:

@@ -36,9 +36,13 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from rosbags.highlevel import AnyReader, AnyReaderError
+from rosbags.rosbag1 import ReaderError as Reader1Error
+from rosbags.rosbag2 import ReaderError as Reader2Error
+from rosbags.typesys import Stores, get_typestore
 
-from .log import HEADING, ODOM, RANGE, Log, LogError, Truth, check_log
-from .scenario import read_toml
+from relloc.io.log import HEADING, ODOM, RANGE, Log, LogError, Truth, check_log
+from relloc.io.toml import read_toml
 
 RANGE_TYPES = {"range": ("sensor_msgs/msg/Range",), "data": ("std_msgs/msg/Float32", "std_msgs/msg/Float64")}
 ODOM_TYPES = ("nav_msgs/msg/Odometry",)
@@ -143,9 +147,6 @@ def _why(err: Exception) -> str:
 
 
 def _open(bag: Path):
-    from rosbags.highlevel import AnyReader, AnyReaderError
-    from rosbags.typesys import Stores, get_typestore
-
     if not bag.exists():
         raise BagError(f"{bag}: no such bag file or folder")
     if bag.is_dir() and not (bag / "metadata.yaml").exists():
@@ -161,10 +162,6 @@ def _open(bag: Path):
 
 def _messages(reader, bag: Path, topics: Topics, key: str, topic: str, types: tuple[str, ...]):
     """Yield (bag time [s], header time [s] or None, message) of one topic, after checking it."""
-    from rosbags.highlevel import AnyReaderError
-    from rosbags.rosbag1 import ReaderError as Reader1Error
-    from rosbags.rosbag2 import ReaderError as Reader2Error
-
     where = f"{bag}: {key} topic {topic!r}"
     source = f" (topics file {topics.path})" if topics.path else ""
     info = reader.topics.get(topic)

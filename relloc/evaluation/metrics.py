@@ -3,14 +3,16 @@
 from __future__ import annotations
 
 import math
+from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from . import polar
-from .log import Truth
-from .model import wrap
+from relloc.evaluation.basin import BASIN_M
+from relloc.filter import polar
+from relloc.geometry import wrap
+from relloc.io.log import Truth
 
-BASIN_M = 5.0  # a filter run "ends in the right basin" when its final position error is within this
+BLIND_S = 10.0  # an estimate further than this from the nearest range is "blind": odometry alone holds it
 
 
 def errors(t, x, truth: Truth) -> np.ndarray:
@@ -52,14 +54,6 @@ def seconds_from(events, t) -> np.ndarray:
     before = np.abs(t - events[np.maximum(j - 1, 0)])
     after = np.abs(events[np.minimum(j, events.size - 1)] - t)
     return np.minimum(before, after)
-
-
-def cramer_rao(log, settings, t_world, world) -> np.ndarray:
-    """Cramer-Rao bound of the batch problem of `log` (K, 3, 3) at its vehicle-2 odometry times:
-    the smoother's graph linearised at the true world trajectories (t_world, world (T, 2, 3))."""
-    from .smoother import Problem
-
-    return Problem(log, settings).bound(t_world, world)
 
 
 def nees(e: np.ndarray, P: np.ndarray) -> np.ndarray:
@@ -105,7 +99,46 @@ def nees_band(runs: int, dim: int = 3, confidence: float = 0.95) -> tuple[float,
     return chi2_quantile(tail, dof) / runs, chi2_quantile(1.0 - tail, dof) / runs
 
 
-def same_basin(a, b) -> bool:
-    """Two smoothed trajectories are the same optimum: never apart by more than one position sigma of b."""
-    sigma = np.sqrt(b.P[:, 0, 0] + b.P[:, 1, 1])
-    return bool(np.all(np.hypot(*(a.x[:, :2] - b.x[:, :2]).T) < sigma))
+@dataclass(frozen=True)
+class Accuracy:
+    """An estimate scored against the truth, where the truth covers it (a motion-capture record
+    may end early). The position RMSE is also split into the estimates within BLIND_S of a range
+    (before or after: one partition of the log's time for every estimate) and the blind ones,
+    with their share; None where a part is empty, or where no covariance or range times were given."""
+
+    position_rmse: float  # [m]
+    heading_rmse: float  # [rad]
+    final_position_error: float  # [m]
+    median_position_error: float  # [m]
+    position_rmse_seen: float | None
+    position_rmse_blind: float | None
+    blind_share: float | None
+    mean_nees: float | None  # over time, in x, y and heading
+    mean_polar_nees: float | None  # the same in range, bearing and heading
+
+    @property
+    def filter_in_basin(self) -> bool:
+        """A filter run ends in the right basin: its final position error within BASIN_M."""
+        return self.final_position_error <= BASIN_M
+
+    def to_json(self) -> dict:
+        return asdict(self)
+
+
+def score(t, x, P, truth: Truth, range_times=None) -> Accuracy:
+    """An estimate (t, x, P; P may be None) against the truth: see Accuracy."""
+    inside = truth.covers(t)
+    t, x = np.asarray(t)[inside], np.asarray(x)[inside]
+    e = errors(t, x, truth)
+    pos, hdg = rmse(e)
+    distance = np.hypot(e[:, 0], e[:, 1])
+    seen = blind = share = None
+    if range_times is not None:
+        far = seconds_from(range_times, t) > BLIND_S
+        seen, blind = (rmse(e[rows])[0] if rows.any() else None for rows in (~far, far))
+        share = float(np.mean(far))
+    consistency = (None, None)
+    if P is not None:
+        P = np.asarray(P)[inside]
+        consistency = float(np.mean(nees(e, P))), float(np.mean(polar_nees(x, e, P)))
+    return Accuracy(pos, hdg, float(distance[-1]), float(np.median(distance)), seen, blind, share, *consistency)

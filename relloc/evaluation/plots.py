@@ -8,7 +8,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from .metrics import errors  # noqa: E402
+from relloc.evaluation.metrics import errors  # noqa: E402
 
 STATE_LABELS = ("px [m]", "py [m]", "dpsi [deg]")
 

@@ -13,11 +13,11 @@ from pathlib import Path
 
 import numpy as np
 
-from . import plots
-from .experiment import METRICS
-from .log import _fmt, atomic_write
-from .store import Run, Store
-from .sweep import PARAM_NAMES
+from relloc.evaluation import plots
+from relloc.io.log import _fmt, atomic_write
+from relloc.studies.experiment import METRICS
+from relloc.studies.store import Run, Store
+from relloc.studies.sweep import PARAM_NAMES
 
 AXIS_LABELS = {"range_loss": "share of ranges lost at random", "odom1_loss": "share of vehicle 1's odometry lost",
                "burst_count": "bursts of lost messages", "burst_length": "length of each burst [s]",

@@ -11,11 +11,15 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from .figures import run_case
-from .metrics import BASIN_M, errors, nees, nees_band, polar_nees, position_error, rmse, same_basin
-from .mhekf import run_mhekf
-from .scenario import load_scenario
-from .sim import simulate
+from relloc.evaluation.basin import BASIN_M, same_basin
+from relloc.evaluation.metrics import errors, nees, nees_band, polar_nees, position_error, score
+from relloc.filter.mhekf import run_mhekf
+from relloc.sim import dropouts
+from relloc.sim.scenario import load_scenario
+from relloc.sim.simulator import simulate
+from relloc.smoother.solve import choose, solve
+from relloc.studies.experiment import evaluate
+from relloc.studies.figures import run_case
 
 
 def _mhekf_run(args):
@@ -23,7 +27,7 @@ def _mhekf_run(args):
     scenario = load_scenario("paper-mhekf").with_settings(**changes)
     sim, result = run_case(scenario, seed)
     return [float(position_error(result.t[-1:], result.estimate(rule)[1][-1:], sim.truth)[0])
-            for rule in ("chi", "nis")]
+            for rule in ("chi", "likelihood")]
 
 
 def _single_run(args):
@@ -56,7 +60,7 @@ def _map(fn, seeds, changes, workers):
 class BasinShare:
     runs: int
     chi: float  # share of runs whose chi-count choice ends within BASIN_M
-    nis: float  # the same for the likelihood rule
+    likelihood: float  # the same for the likelihood rule
     final_errors: np.ndarray  # (runs, 2)
 
 
@@ -107,7 +111,7 @@ def main() -> int:
         n = nees_monte_carlo(workers=workers, **changes)
         n3 = nees_monte_carlo(workers=workers, p0_sigma_xy=3.0, **changes)
         print(f"{label}: MHEKF right basin (final error <= {BASIN_M:g} m) over {share.runs} seeds: "
-              f"chi-count {share.chi:.0%}, likelihood {share.nis:.0%}; median final error "
+              f"chi-count {share.chi:.0%}, likelihood {share.likelihood:.0%}; median final error "
               f"{np.median(share.final_errors[:, 0]):.2f} m (chi)")
         print(f"{label}: single EKF, P0 100 m: {single:.0%} of 100 runs end more than {BASIN_M:g} m off")
         print(f"{label}: NEES over {n.runs} runs: mean {n.overall:.2f}, band {n.band[0]:.2f}..{n.band[1]:.2f}, "
@@ -137,10 +141,6 @@ def _smoother_run(args):
     """One paper-case seed through filter and smoother, with and without dropouts (half the ranges
     lost plus three 10 s bursts of lost ranges and vehicle-1 odometry). The right basin is the optimum
     that the smoother reaches when it is started from the truth."""
-    from . import dropouts
-    from .experiment import evaluate
-    from .smoother import choose
-
     seed, changes = args
     scenario = load_scenario("paper-mhekf").with_settings(**changes)
     s = scenario.settings
@@ -148,16 +148,16 @@ def _smoother_run(args):
     ev = evaluate(sim, sim.log, s)
     bank = ev.bank
     k = bank.winner("chi")
-    from_chi = next((c for c in ev.choice.candidates if c.hypothesis == k), None) or ev.problem.solve(bank.t, bank.x[:, k], k)
+    from_chi = next((c for c in ev.choice.candidates if c.hypothesis == k), None) or solve(ev.problem, bank.t, bank.x[:, k], k)
     best = ev.choice.best
     row = {**ev.metrics, "right_basin_chi": same_basin(from_chi, ev.truth_seeded),
            "right_basin_graph": bool(ev.metrics["smoother_right_basin"]),
-           "smoother_polar_nees": float(np.mean(polar_nees(best.x, errors(best.t, best.x, sim.truth), best.P)))}
+           "smoother_polar_nees": score(best.t, best.x, best.P, sim.truth).mean_polar_nees}
     log = dropouts.paper_dropouts(sim.log, seed)
     bank_d = run_mhekf(log, s)
     best_d = choose(log, bank_d, s).best
-    row["dropout_smoother_position_rmse"] = rmse(errors(best_d.t, best_d.x, sim.truth))[0]
-    row["dropout_filter_position_rmse"] = rmse(errors(*bank_d.estimate("chi")[:2], sim.truth))[0]
+    row["dropout_smoother_position_rmse"] = score(best_d.t, best_d.x, None, sim.truth).position_rmse
+    row["dropout_filter_position_rmse"] = score(*bank_d.estimate("chi")[:2], None, sim.truth).position_rmse
     return row
 
 

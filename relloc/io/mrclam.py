@@ -14,8 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .log import HEADING, ODOM, RANGE, Log, LogError, Truth, check_log
-from .model import interp_pose, wrap
+from relloc.geometry import interp_pose, wrap
+from relloc.io.log import HEADING, ODOM, RANGE, Log, LogError, Truth, check_log
 
 ROBOTS = (1, 2, 3, 4, 5)
 
@@ -84,7 +84,7 @@ def _ranges(folder: Path, observer: int, subject: int, codes: dict[int, int]) ->
     return m[hit][:, [0, 2]]
 
 
-def _vicon(folder: Path, pair) -> list[np.ndarray]:
+def vicon(folder: Path, pair) -> list[np.ndarray]:
     """The pair's Vicon records (t, x, y, yaw), sorted by time."""
     vicon = [_table(folder / f"Robot{robot}_Groundtruth.dat", 4) for robot in pair]
     return [g[np.argsort(g[:, 0], kind="stable")] for g in vicon]
@@ -118,8 +118,8 @@ def read_mrclam(folder, pair: tuple[int, int], heading_sigma: float | None = Non
         raw = _table(folder / f"Robot{robot}_Odometry.dat", 3)
         raw = raw[np.argsort(raw[:, 0], kind="stable")]
         odom[vehicle] = binned_odometry(raw[:, 0], raw[:, 1], raw[:, 2], odom_rate)
-    vicon = _vicon(folder, pair)
-    truth = Truth.from_records(*vicon, source=folder)
+    records = vicon(folder, pair)
+    truth = Truth.from_records(*records, source=folder)
 
     t, kind, vehicle, v, w, rng, psi = ([] for _ in range(7))
 
@@ -134,7 +134,7 @@ def read_mrclam(folder, pair: tuple[int, int], heading_sigma: float | None = Non
     if heading_sigma is not None:
         t0 = float(ranges[:, 0].min())
         noise = np.random.default_rng(seed).normal(0.0, heading_sigma, 2)
-        for veh, g in ((1, vicon[0]), (2, vicon[1])):
+        for veh, g in ((1, records[0]), (2, records[1])):
             if not g[0, 0] <= t0 <= g[-1, 0]:
                 raise LogError(f"{folder}: no Vicon heading of robot {pair[veh - 1]} at the first range (t = {t0})")
             add(t0, HEADING, veh, pp=float(wrap(interp_pose([t0], g[:, 0], g[:, 1:])[0, 2] + noise[veh - 1])))
@@ -172,32 +172,3 @@ def odometry_scales(folder, robot: int, window: float = 5.0, step: float = 0.5) 
         use = np.abs(a) > 0.2
         scales.append(float(np.sum(a[use] * b[use]) / np.sum(a[use] ** 2)))
     return scales[0], scales[1]
-
-
-def evaluate_pair(folder, pair, settings, heading_sigma=None, auto_noise=False) -> dict:
-    """Import one pair, run relloc process on it, and measure filter and smoother against Vicon,
-    with the Cramer-Rao bound of its graph at the Vicon trajectories (what no estimator beats
-    on average if the noise settings are right)."""
-    import time
-
-    from .log import world_records
-    from .metrics import rms_sigmas, same_basin
-    from .process import process
-
-    start = time.perf_counter()
-    log, truth = read_mrclam(folder, pair, heading_sigma)
-    result = process(log, settings, truth, auto_noise=auto_noise)
-    seconds = time.perf_counter() - start
-    row = {"pair": f"{pair[0]},{pair[1]}", "ranges": int(np.sum(log.kind == RANGE)), "seconds": seconds,
-           "split": dict(result.summary["seconds"]),
-           "duration": float(log.t[-1] - log.t[0]), "ambiguous": result.choice.ambiguous}
-    for name in ("filter", "smoother"):
-        row.update({f"{name}_{key}": value for key, value in result.summary[name]["accuracy"].items()})
-    # the right basin, as for the simulations: the optimum the smoother reaches started from the truth
-    truth_started = result.problem.solve(truth.t, truth.x)
-    row["right_basin"] = same_basin(result.choice.best, truth_started)
-    crb = result.problem.bound(*world_records(*_vicon(Path(folder), pair), folder))
-    row["bound_position_rms"], row["bound_heading_rms"] = rms_sigmas(crb[truth.covers(result.choice.best.t)])
-    if auto_noise:
-        row["auto_noise"] = result.summary["auto_noise"]["rounds"][-1]
-    return row

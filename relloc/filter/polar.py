@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .model import wrap
+from relloc.geometry import wrap
 
 
 def coordinates(x) -> np.ndarray:

@@ -1,4 +1,4 @@
-"""The multi-hypothesis EKF: a bank of filters around the first range circle, scored over time."""
+"""A bank of EKFs run over a log in one compiled event loop, and its record (BankResult)."""
 
 from __future__ import annotations
 
@@ -8,27 +8,14 @@ from dataclasses import dataclass, replace
 import numpy as np
 from numba import njit
 
-from . import ekf, model, odometry
-from . import polar as polar_coordinates
-from .log import HEADING, ODOM, RANGE, Log, check_log, write_estimates
-from .progress import bar as progress_bar
-from .settings import Settings, check_choice
-
-RULES = ("chi", "nis")
-
-
-def n_eta_for(rho0: float, sigma_xy: float, coverage: int = 3) -> int:
-    """Bearing hypotheses needed so that every point of the range circle lies inside the
-    3-sigma ellipse of at least `coverage` neighbouring guesses."""
-    if not (rho0 > 0 and sigma_xy > 0 and math.isfinite(rho0) and math.isfinite(sigma_xy)):
-        raise ValueError(f"cannot size the hypotheses from rho0 = {rho0} and sigma = {sigma_xy}")
-    half_angle = 2.0 * math.asin(min(1.0, 3.0 * sigma_xy / (2.0 * rho0)))
-    return max(1, math.ceil(coverage * math.pi / half_angle - 1e-9))
-
-
-def sampled_psi_sigma(n_psi: int, coverage: int = 3) -> float:
-    """Heading sigma at which N_psi evenly spaced headings give the same coverage."""
-    return coverage * (2.0 * math.pi / n_psi) / 6.0
+from relloc import odometry
+from relloc.filter import ekf
+from relloc.filter import polar as polar_coordinates
+from relloc.filter.arrival import as_received
+from relloc.geometry import wrap
+from relloc.io.log import ODOM, RANGE, Log, check_log, write_estimates
+from relloc.progress import bar as progress_bar
+from relloc.settings import Settings, check_choice, rule_name
 
 
 @dataclass(frozen=True)
@@ -84,8 +71,7 @@ class BankResult:
     def ranking(self, rule: str = "chi") -> list[int]:
         """Hypotheses best first, diverged ones left out (unless all diverged): by chi-count
         (ties: likelihood), or by likelihood."""
-        if rule not in RULES:
-            raise ValueError(f"unknown selection rule {rule!r} (one of {', '.join(RULES)})")
+        rule = rule_name(rule)
         alive = ~self.diverged if np.any(~self.diverged) else np.ones(self.n, bool)
         chi, ll = self.chi[-1], self.loglik[-1]
         if rule == "chi":
@@ -104,7 +90,7 @@ class BankResult:
             if len(taken) == k:
                 break
             d = self.x0[taken] - self.x0[i]
-            d[:, 2] = model.wrap(d[:, 2])
+            d[:, 2] = wrap(d[:, 2])
             if np.all(np.einsum("ki,ij,kj->k", d, np.linalg.pinv(self.P0[i]), d) > apart**2):
                 taken.append(i)
         return taken + [i for i in ranking if i not in taken][: k - len(taken)]  # none apart: the next
@@ -132,28 +118,6 @@ def _substep(log: Log, nn: int) -> float:
     return ts / nn
 
 
-def initial_guesses(log: Log, settings: Settings):
-    """The MHEKF's x0 (N, 3) and P0 (N, 3, 3) from the first range and the heading rows."""
-    rho0 = float(log.range[np.argmax(log.kind == RANGE)])
-    if log.has_headings:
-        heading = {v: log.psi[np.argmax((log.kind == HEADING) & (log.vehicle == v))] for v in (1, 2)}
-        dpsi0 = float(model.wrap(heading[1] - heading[2]))
-        n_psi = settings.n_psi or 1
-    else:
-        dpsi0 = 0.0
-        n_psi = settings.n_psi or settings.n_psi_auto
-    n_eta = settings.n_eta or n_eta_for(rho0, settings.p0_sigma_xy, settings.coverage)
-    sigma_psi = settings.p0_sigma_dpsi
-    if n_psi > 1:
-        sigma_psi = max(sigma_psi, sampled_psi_sigma(n_psi, settings.coverage))
-    eta = 2.0 * np.pi * np.arange(n_eta) / n_eta
-    psi = dpsi0 + 2.0 * np.pi * np.arange(n_psi) / n_psi
-    eta_g, psi_g = np.meshgrid(eta, psi, indexing="ij")
-    x0 = np.stack([rho0 * np.cos(eta_g), rho0 * np.sin(eta_g), model.wrap(psi_g)], axis=-1).reshape(-1, 3)
-    p0 = np.diag([settings.p0_sigma_xy**2, settings.p0_sigma_xy**2, sigma_psi**2])
-    return x0, np.broadcast_to(p0, (len(x0), 3, 3)).copy()
-
-
 def run_bank(log: Log, x0, P0, settings: Settings = Settings(), progress: bool | None = False,
              covariances: bool = True) -> BankResult:
     """Run a bank of EKFs over a log from its first range on, in time order, events at their own times.
@@ -170,8 +134,6 @@ def run_bank(log: Log, x0, P0, settings: Settings = Settings(), progress: bool |
     check_log(log)
     log = odometry.calibrated(log, settings)
     if log.has_late:
-        from .dropouts import as_received
-
         log = as_received(log, settings.late)
     polar = check_choice(settings, "coordinates") == "polar"
     x = np.array(x0, dtype=float, ndmin=2)
@@ -320,30 +282,3 @@ def _freeze(i, t, frozen, diverged, diverged_at):
     frozen[i] = diverged[i] = True
 
 
-def run_mhekf(log: Log, settings: Settings = Settings(), progress: bool | None = False,
-              covariances: bool = True) -> BankResult:
-    """The MHEKF: guesses around the first range circle, run as one bank (progress, covariances:
-    see run_bank)."""
-    check_log(log)
-    x0, P0 = initial_guesses(log, settings)
-    return run_bank(log, x0, P0, settings, progress, covariances)
-
-
-def summary(result: BankResult, truth=None) -> dict:
-    """The headline numbers of a bank run, per selection rule; with truth, its errors too."""
-    from .metrics import errors, rmse
-
-    out = {"hypotheses": result.n, "t0": result.t0, "rho0": result.rho0,
-           "ranges": int(result.n_ranges[-1]), "diverged": int(result.diverged.sum()),
-           "frozen": int(result.frozen.sum())}
-    for rule in RULES:
-        k = result.winner(rule)
-        row = {"hypothesis": k, "chi_acceptance": float(result.chi[-1, k] / max(result.n_ranges[-1], 1)),
-               "final": result.x[-1, k].tolist()}
-        if truth is not None:
-            inside = truth.covers(result.t)  # a motion-capture record may end early
-            e = errors(result.t[inside], result.x[inside, k], truth)
-            row["final_position_error"] = float(np.hypot(*e[-1, :2]))
-            row["position_rmse"], row["heading_rmse"] = rmse(e)
-        out[rule] = row
-    return out

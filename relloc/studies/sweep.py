@@ -10,21 +10,24 @@ from __future__ import annotations
 import hashlib
 import itertools
 import json
+import multiprocessing
 import os
 import time
 import typing
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, fields, replace
 
-from .dropouts import TARGETS
-from .experiment import Params, run
-from .mhekf import RULES
-from .progress import bar as progress_bar
-from .scenario import Scenario, ScenarioError, find_scenario, parse_scenario, read_toml
-from .store import Store
+from relloc.io.toml import read_toml
+from relloc.progress import bar as progress_bar
+from relloc.settings import RULE_ALIASES, RULES
+from relloc.sim.dropouts import TARGETS
+from relloc.sim.scenario import Scenario, ScenarioError, find_scenario, parse_scenario
+from relloc.studies.experiment import Params, run
+from relloc.studies.store import Store
 
 RESULTS_VERSION = 1  # part of the scenario hash: bump when a run's metrics change meaning
 PARAM_NAMES = tuple(f.name for f in fields(Params))
-CHOICES = {"burst_target": TARGETS, "rule": RULES}
+CHOICES = {"burst_target": TARGETS, "rule": RULES + tuple(RULE_ALIASES)}
 RATES = {"range_loss": (0.0, 1.0, False), "odom1_loss": (0.0, 1.0, False), "outlier_share": (0.0, 1.0, True)}
 OVERRIDES = {"outlier_share": "simulation", "n_eta": "estimator"}  # set here or there, not both
 
@@ -158,9 +161,6 @@ def _serial(jobs):
 
 
 def _pool(jobs, workers: int):
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor, as_completed
-
     pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"))
     try:
         futures = {pool.submit(run, *job): i for i, job in enumerate(jobs)}
@@ -172,7 +172,7 @@ def _pool(jobs, workers: int):
 
 def _dask(jobs, address: str):
     try:
-        from distributed import Client, as_completed
+        from distributed import Client, as_completed  # optional (the cluster extra), and slow to import
     except ImportError:
         raise ValueError("--scheduler needs Dask's distributed: pip install 'relloc[cluster]'") from None
     try:

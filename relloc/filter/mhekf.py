@@ -1,0 +1,57 @@
+"""The multi-hypothesis EKF: a bank of filters around the first range circle, scored over time."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from relloc.filter.bank import BankResult, run_bank
+from relloc.geometry import wrap
+from relloc.io.log import HEADING, RANGE, Log, check_log
+from relloc.settings import Settings
+
+
+def n_eta_for(rho0: float, sigma_xy: float, coverage: int = 3) -> int:
+    """Bearing hypotheses needed so that every point of the range circle lies inside the
+    3-sigma ellipse of at least `coverage` neighbouring guesses."""
+    if not (rho0 > 0 and sigma_xy > 0 and math.isfinite(rho0) and math.isfinite(sigma_xy)):
+        raise ValueError(f"cannot size the hypotheses from rho0 = {rho0} and sigma = {sigma_xy}")
+    half_angle = 2.0 * math.asin(min(1.0, 3.0 * sigma_xy / (2.0 * rho0)))
+    return max(1, math.ceil(coverage * math.pi / half_angle - 1e-9))
+
+
+def sampled_psi_sigma(n_psi: int, coverage: int = 3) -> float:
+    """Heading sigma at which N_psi evenly spaced headings give the same coverage."""
+    return coverage * (2.0 * math.pi / n_psi) / 6.0
+
+
+def initial_guesses(log: Log, settings: Settings):
+    """The MHEKF's x0 (N, 3) and P0 (N, 3, 3) from the first range and the heading rows."""
+    rho0 = float(log.range[np.argmax(log.kind == RANGE)])
+    if log.has_headings:
+        heading = {v: log.psi[np.argmax((log.kind == HEADING) & (log.vehicle == v))] for v in (1, 2)}
+        dpsi0 = float(wrap(heading[1] - heading[2]))
+        n_psi = settings.n_psi or 1
+    else:
+        dpsi0 = 0.0
+        n_psi = settings.n_psi or settings.n_psi_auto
+    n_eta = settings.n_eta or n_eta_for(rho0, settings.p0_sigma_xy, settings.coverage)
+    sigma_psi = settings.p0_sigma_dpsi
+    if n_psi > 1:
+        sigma_psi = max(sigma_psi, sampled_psi_sigma(n_psi, settings.coverage))
+    eta = 2.0 * np.pi * np.arange(n_eta) / n_eta
+    psi = dpsi0 + 2.0 * np.pi * np.arange(n_psi) / n_psi
+    eta_g, psi_g = np.meshgrid(eta, psi, indexing="ij")
+    x0 = np.stack([rho0 * np.cos(eta_g), rho0 * np.sin(eta_g), wrap(psi_g)], axis=-1).reshape(-1, 3)
+    p0 = np.diag([settings.p0_sigma_xy**2, settings.p0_sigma_xy**2, sigma_psi**2])
+    return x0, np.broadcast_to(p0, (len(x0), 3, 3)).copy()
+
+
+def run_mhekf(log: Log, settings: Settings = Settings(), progress: bool | None = False,
+              covariances: bool = True) -> BankResult:
+    """The MHEKF: guesses around the first range circle, run as one bank (progress, covariances:
+    see run_bank)."""
+    check_log(log)
+    x0, P0 = initial_guesses(log, settings)
+    return run_bank(log, x0, P0, settings, progress, covariances)

@@ -1,0 +1,181 @@
+"""relloc process: the MHEKF, then the smoother over its best hypotheses; files, summary, figures."""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from relloc.evaluation import plots
+from relloc.evaluation.metrics import Accuracy, score
+from relloc.filter.bank import BankResult
+from relloc.filter.mhekf import run_mhekf
+from relloc.io.log import ODOM, RANGE, Log, Truth, atomic_write, write_tum
+from relloc.settings import RULES, Settings
+from relloc.sim import dropouts
+from relloc.smoother.graph import Problem
+from relloc.smoother.noise import estimate_noise
+from relloc.smoother.solve import Choice, choose
+
+
+@dataclass(frozen=True)
+class FilterSummary:
+    """The MHEKF's answer: the chi-count winner, the likelihood rule's, and its scores."""
+
+    hypothesis: int  # the chi-count's winner
+    hypothesis_nis: int  # the likelihood rule's winner (the key keeps the rule's old name)
+    chi_count: int
+    ranges: int
+    diverged: int
+    accuracy: Accuracy | None = None  # with truth
+
+
+@dataclass(frozen=True)
+class CandidateSummary:
+    hypothesis: int
+    cost: float
+    chi_count: int
+    final: list  # [px, py, dpsi] at the end
+
+
+@dataclass(frozen=True)
+class SmootherSummary:
+    """The smoother's choice among its candidates, how it was reached, and its scores."""
+
+    hypothesis: int
+    cost: float
+    iterations: int
+    ambiguous: bool
+    regularised: bool
+    failed: list
+    restarts: list
+    candidates: list  # CandidateSummary
+    accuracy: Accuracy | None = None  # with truth
+
+
+@dataclass(frozen=True)
+class Summary:
+    """What relloc process found (summary.json is its to_json())."""
+
+    hypotheses: int
+    filter: FilterSummary
+    smoother: SmootherSummary
+    seconds: dict  # filter, smoother, smoother_optimise, smoother_marginals (and auto_noise)
+    settings: Settings  # as used (as estimated, with auto_noise)
+    dropouts: dict  # spans, seconds: gaps in the ranges or in vehicle 1's odometry
+    auto_noise: dict | None = None  # NoiseEstimate.report(), with auto_noise
+
+    def to_json(self) -> dict:
+        def part(obj) -> dict:
+            out = {k: v for k, v in asdict(obj).items() if k != "accuracy"}
+            return out if obj.accuracy is None else {**out, "accuracy": obj.accuracy.to_json()}
+        out = {"hypotheses": self.hypotheses, "filter": part(self.filter), "smoother": part(self.smoother),
+               "seconds": dict(self.seconds), "settings": dict(self.settings.__dict__)}
+        if self.auto_noise is not None:
+            out["auto_noise"] = self.auto_noise
+        out["dropouts"] = dict(self.dropouts)
+        return out
+
+
+@dataclass(frozen=True)
+class RuleSummary:
+    """One selection rule's answer of a bank run (what relloc filter prints), scored with truth."""
+
+    rule: str
+    hypothesis: int
+    chi_acceptance: float  # the winner's share of ranges with a small residual
+    final: np.ndarray  # [px, py, dpsi] at the end
+    accuracy: Accuracy | None = None
+
+
+def rule_summaries(bank: BankResult, truth: Truth | None = None) -> list[RuleSummary]:
+    """Each selection rule's winner, with its errors where there is a truth."""
+    out = []
+    for rule in RULES:
+        k = bank.winner(rule)
+        accuracy = None
+        if truth is not None:
+            t, x, _ = bank.estimate(rule)
+            accuracy = score(t, x, None, truth)
+        out.append(RuleSummary(rule, k, float(bank.chi[-1, k] / max(bank.n_ranges[-1], 1)), bank.x[-1, k], accuracy))
+    return out
+
+
+@dataclass(frozen=True)
+class Processed:
+    bank: BankResult  # the MHEKF: every hypothesis's trajectory and scores, the winners' covariances
+    choice: Choice
+    summary: Summary
+    spans: np.ndarray  # (n, 2) dropouts found in the log: gaps in the ranges or in vehicle 1's odometry
+    problem: Problem  # the smoother's graph, with the settings used (as estimated, with auto_noise)
+
+
+def dropout_spans(log: Log, min_seconds: float = 1.0) -> np.ndarray:
+    """Where the ranges or vehicle 1's odometry stop for more than three of their periods and a second."""
+    found = [dropouts.gaps(log.t[log.kind == RANGE], min_seconds=min_seconds),
+             dropouts.gaps(log.t[(log.kind == ODOM) & (log.vehicle == 1)], min_seconds=min_seconds)]
+    return np.concatenate(found) if len(found[0]) + len(found[1]) else np.empty((0, 2))
+
+
+def process(log: Log, settings: Settings = Settings(), truth: Truth | None = None, auto_noise: bool = False,
+            progress: bool | None = False) -> Processed:
+    """The MHEKF and the smoother; with auto_noise, first the noise levels estimated from the log.
+    progress: bars on stderr for the filter and the smoother (None: only on a terminal)."""
+    noise, noise_seconds = None, 0.0
+    if auto_noise:
+        begin = time.perf_counter()
+        noise = estimate_noise(log, settings, progress=progress)
+        settings = noise.settings
+        noise_seconds = time.perf_counter() - begin
+    start = time.perf_counter()
+    bank = run_mhekf(log, settings, progress, covariances=False)
+    bank = bank.with_covariances(log, settings, [bank.winner(rule) for rule in RULES])  # all one reports
+    filtered = time.perf_counter()
+    problem = Problem(log, settings)
+    choice = choose(log, bank, settings, problem, progress=progress)
+    smoothed = time.perf_counter()
+    best, k = choice.best, bank.winner("chi")
+    accuracy = (None, None)
+    if truth is not None:
+        ranges = log.t[log.kind == RANGE]
+        accuracy = score(*bank.estimate("chi"), truth, ranges), score(best.t, best.x, best.P, truth, ranges)
+    seconds = {"filter": filtered - start, "smoother": smoothed - filtered, **{
+        f"smoother_{name}": sum(c.seconds[name] for c in choice.candidates) for name in ("optimise", "marginals")}}
+    if noise is not None:
+        seconds["auto_noise"] = noise_seconds
+    spans = dropout_spans(log)
+    summary = Summary(
+        bank.n,
+        FilterSummary(k, bank.winner("likelihood"), int(bank.chi[-1, k]), int(bank.n_ranges[-1]),
+                      int(bank.diverged.sum()), accuracy[0]),
+        SmootherSummary(best.hypothesis, best.cost, best.iterations, choice.ambiguous, best.regularised,
+                        list(choice.failed), list(best.restarts),
+                        [CandidateSummary(c.hypothesis, c.cost, int(bank.chi[-1, c.hypothesis]), c.x[-1].tolist())
+                         for c in choice.candidates], accuracy[1]),
+        seconds, settings, {"spans": len(spans), "seconds": float(np.sum(spans[:, 1] - spans[:, 0]))},
+        None if noise is None else noise.report())
+    return Processed(bank, choice, summary, spans, problem)
+
+
+def write_outputs(result: Processed, out, truth: Truth | None = None) -> list[Path]:
+    """filter.csv, smoother.csv, their TUM trajectories (and the truth's), summary.json and two figures."""
+    out = Path(out)
+    result.bank.write_filter_csv(out / "filter.csv")
+    result.choice.best.write_csv(out / "smoother.csv")
+    filt = result.bank.estimate("chi")
+    best = result.choice.best
+    tum = [("filter.tum", filt[0], filt[1]), ("smoother.tum", best.t, best.x)]
+    if truth is not None:
+        tum.append(("truth.tum", truth.t, truth.x))
+    for name, t, x in tum:
+        write_tum(t, x, out / name)
+    with atomic_write(out / "summary.json") as handle:
+        json.dump(result.summary.to_json(), handle, indent=2)
+    smooth = (best.t, best.x, best.P)
+    plots.filter_vs_smoother(filt, smooth, truth, out / "errors.png", result.spans)
+    plots.relative_paths(filt, smooth, truth, out / "paths.png")
+    return [out / n for n in ("filter.csv", "smoother.csv", *(name for name, _, _ in tum), "summary.json", "errors.png",
+                              "paths.png")]

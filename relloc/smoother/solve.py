@@ -1,0 +1,193 @@
+"""Solving the smoother's graph: Levenberg-Marquardt from a hypothesis, restarts across long gaps
+between ranges, and the choice among the top hypotheses by graph cost."""
+
+from __future__ import annotations
+
+import ctypes
+import math
+import time
+from dataclasses import dataclass, replace
+
+import gtsam
+import numpy as np
+
+from relloc.filter.bank import BankResult
+from relloc.io.log import Log, write_estimates
+from relloc.progress import bar as progress_bar
+from relloc.settings import Settings
+from relloc.smoother.covariance import with_covariance
+from relloc.smoother.graph import Problem
+
+RESTART_GAIN = 1e-3  # graph cost a restart must save to be kept (LM stops within about this)
+RESTART_TOLERANCE = 1e-3  # the restarts' LM stops at this relative decrease (the one kept is then polished)
+
+
+@dataclass(frozen=True)
+class SmoothResult:
+    t: np.ndarray  # (K,) output times: vehicle-2 odometry messages
+    x: np.ndarray  # (K, 3) vehicle 1's pose in vehicle 2's frame
+    P: np.ndarray | None  # (K, 3, 3) its covariance in that frame (None: not computed)
+    hypothesis: int  # the MHEKF hypothesis that seeded it
+    cost: float  # final graph error (negative log-likelihood up to a constant)
+    initial_cost: float
+    iterations: int
+    seconds: dict  # build, optimise, marginals
+    regularised: bool = False  # the ranges left the answer undetermined: a weak prior was added for the covariances
+    values: object = None  # the optimum (gtsam.Values), for diagnostics such as the noise estimate
+    restarts: tuple = ()  # restarts across range gaps that lowered the cost (restarted)
+
+    def write_csv(self, path) -> None:
+        write_estimates(self.t, self.x, self.P, path)
+
+
+@dataclass(frozen=True)
+class Choice:
+    """The smoothed top hypotheses, the one with the least cost, and whether it stands out."""
+
+    best: SmoothResult
+    candidates: tuple[SmoothResult, ...]
+    ambiguous: bool
+    failed: tuple[int, ...] = ()  # hypotheses whose graph could not be solved from their start
+
+
+def release_free_memory() -> None:
+    """Hand the heap's free pages back to the system (glibc's malloc_trim): an optimisation leaves
+    hundreds of MB of small freed blocks that the next phase's large arrays would not reuse, so
+    they would stack on the peak (an hour at 50 Hz: about 0.4 GB). Nothing where there is no glibc."""
+    try:
+        trim = ctypes.CDLL(None).malloc_trim
+    except (AttributeError, OSError, TypeError):
+        return
+    trim(0)
+
+
+def solve(problem: Problem, t_rel, x_rel, hypothesis: int = -1, covariance: bool = True) -> SmoothResult:
+    """Levenberg-Marquardt from a relative trajectory; the covariances too unless not asked for."""
+    initial = problem.initial(t_rel, x_rel)
+    start = time.perf_counter()
+    values, iterations = optimise(problem, initial)
+    seconds = {"build": problem.build_seconds, "optimise": time.perf_counter() - start, "marginals": 0.0}
+    result = SmoothResult(problem.grid[problem.out_index], problem.relative_poses(values), None, hypothesis,
+                          float(problem.graph.error(values)), float(problem.graph.error(initial)),
+                          iterations, seconds, False, values)
+    return with_covariance(problem, result) if covariance else result
+
+
+def optimise(problem: Problem, initial, tolerance: float | None = None) -> tuple:
+    """Levenberg-Marquardt from `initial`: (the optimum, iterations); `tolerance`: a relative
+    decrease of the cost under which it stops (GTSAM's default 1e-5 if None)."""
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(100)
+    if tolerance is not None:
+        params.setRelativeErrorTol(tolerance)
+    # the chain in time order: on long logs (MR.CLAM, 15 000 poses) COLAMD's ordering left LM at
+    # its 100-iteration limit where METIS's converged in 12 to a lower cost, 7 times faster; time
+    # order takes METIS's iterations to its optimum 15-20 % faster (simulated, paper case to 600 s
+    # at 50 Hz; MR.CLAM 1-4 and 3-4 the same but one candidate of 3-4, which stopped 0.035 higher)
+    params.setOrdering(problem.ordering)
+    # sequential elimination: the same optimum, 12 % faster and a third less memory than the
+    # multifrontal default on 600 s at 50 Hz (three rounds each, alternating); on a poorly
+    # conditioned graph (equal circles) it goes on to the lower cost QR finds where that stops
+    params.setLinearSolverType("SEQUENTIAL_CHOLESKY")
+    optimizer = gtsam.LevenbergMarquardtOptimizer(problem.graph, initial, params)
+    try:
+        return optimizer.optimize(), int(optimizer.iterations())
+    except RuntimeError:
+        raise ValueError("the optimisation met an undetermined system from this starting point") from None
+    finally:
+        del optimizer
+        release_free_memory()
+
+
+def restarted(problem: Problem, result: SmoothResult) -> SmoothResult:
+    """The result re-optimised across long gaps between ranges, kept where the cost falls.
+
+    Across a gap only odometry ties vehicle 1 to its other side, so one side can settle where
+    the other does not fit it: a local optimum (three of MR.CLAM's ten pairs). For each gap,
+    vehicle 1 on all of one side is re-placed by its dead reckoning held to its pose at the gap's
+    other end, and optimised again: the side before from the side after, then the reverse."""
+    values, cost, iterations, kept = result.values, result.cost, result.iterations, []
+    start = time.perf_counter()
+    n = len(problem.grid)
+    for before, after in problem.range_gaps():
+        for side, anchor, moved in (("before", after, range(0, after)), ("after", before, range(before + 1, n))):
+            try:
+                candidate, steps = optimise(problem, problem.replaced(values, anchor, moved), RESTART_TOLERANCE)
+            except ValueError:
+                continue
+            iterations += steps
+            c = float(problem.graph.error(candidate))
+            if c < cost - RESTART_GAIN:
+                kept.append({"gap_start": float(problem.grid[before]),
+                             "gap_seconds": float(problem.grid[after] - problem.grid[before]), "moved": side, "cost": c})
+                values, cost = candidate, c
+    if kept:  # to the full tolerance from the last one kept
+        values, steps = optimise(problem, values)
+        iterations += steps
+        cost = float(problem.graph.error(values))
+    seconds = {**result.seconds, "optimise": result.seconds["optimise"] + time.perf_counter() - start}
+    if not kept:
+        return replace(result, iterations=iterations, seconds=seconds)
+    return replace(result, x=problem.relative_poses(values), P=None, cost=cost, iterations=iterations,
+                   seconds=seconds, values=values, restarts=result.restarts + tuple(kept))
+
+
+def smooth(log: Log, bank: BankResult, settings: Settings = Settings(), hypothesis: int | None = None) -> SmoothResult:
+    """Smooth the log from one hypothesis's filtered trajectory (default: the chi-count winner)."""
+    k = bank.winner("chi") if hypothesis is None else hypothesis
+    return solve(Problem(log, settings), bank.t, bank.x[:, k], k)
+
+
+def choose(log: Log, bank: BankResult, settings: Settings = Settings(), problem: Problem | None = None,
+           rule: str = "chi", progress: bool | None = False) -> Choice:
+    """Smooth the top settings.top_k hypotheses by `rule` (chi-count or likelihood) and keep the
+    one of least cost, re-optimised across long gaps between ranges (restarted).
+
+    Only the best gets covariances. A candidate whose graph cannot be solved from its start is
+    left out (Choice.failed).
+    Ambiguous: another candidate that ends somewhere else (more than 3 sigma and 1 m away)
+    costs less than settings.ambiguity_cost more than the best, or the best is undetermined.
+    progress: a bar of the candidates solved and the covariances on stderr (None: only on a terminal).
+    """
+    problem = problem or Problem(log, settings)
+    order = bank.candidates(settings.top_k, rule, settings.candidate_spacing)
+    bar = progress_bar(len(order) + 2, "step", "smoother", progress)
+    candidates, failed = [], []
+    for i in order:
+        bar.set_postfix_str(f"hypothesis {i}")
+        try:
+            candidates.append(solve(problem, bank.t, bank.x[:, i], i, covariance=False))
+            # only the least cost so far keeps its optimum (an hour at 50 Hz holds 44 MB of poses in each)
+            least = min(candidates, key=lambda r: r.cost)
+            candidates = [c if c is least else replace(c, values=None) for c in candidates]
+        except ValueError:
+            failed.append(i)
+        bar.update()
+    if candidates:  # the least cost re-optimised across long gaps between ranges
+        bar.set_postfix_str(f"restarts across {len(problem.range_gaps())} gaps")
+        least = min(candidates, key=lambda r: r.cost)
+        candidates = [restarted(problem, c) if c is least else c for c in candidates]
+    bar.update()
+    best = None
+    bar.set_postfix_str("covariances")
+    for c in sorted(candidates, key=lambda r: r.cost):  # covariances for the best only
+        try:
+            if c.values is None:  # the best's covariances failed: this one is solved again
+                c = solve(problem, bank.t, bank.x[:, c.hypothesis], c.hypothesis, covariance=False)
+            best = with_covariance(problem, c)
+            break
+        except ValueError:
+            failed.append(c.hypothesis)
+    bar.update()
+    bar.close()
+    if best is None:
+        raise ValueError(f"the smoother could not solve the graph from any of hypotheses {order}")
+    candidates = [best if c.hypothesis == best.hypothesis else c for c in candidates]
+    sigma = math.sqrt(max(best.P[-1, 0, 0], best.P[-1, 1, 1]))
+    ambiguous = best.regularised or any(
+        c is not best and c.cost - best.cost < settings.ambiguity_cost
+        and math.hypot(*(c.x[-1, :2] - best.x[-1, :2])) > max(1.0, 3.0 * sigma)
+        for c in candidates)
+    return Choice(best, tuple(candidates), ambiguous, tuple(failed))
+
+

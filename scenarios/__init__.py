@@ -1,0 +1,1 @@
+"""The scenario files (TOML), shipped inside the package as relloc.scenarios."""

@@ -1,0 +1,104 @@
+"""The package's layout: dependencies one way, no import circle, no import hidden in a function."""
+
+import ast
+from pathlib import Path
+
+import pytest
+
+PACKAGE = Path(__file__).resolve().parent.parent / "relloc"
+# each layer may import only from itself and the layers before it
+LAYERS = (
+    ("relloc.settings", "relloc.geometry", "relloc.progress"),
+    ("relloc.io",),
+    ("relloc.odometry",),
+    ("relloc.filter",),
+    ("relloc.smoother",),
+    ("relloc.sim",),
+    ("relloc.evaluation",),
+    ("relloc.pipeline",),
+    ("relloc.studies",),
+    ("relloc.cli", "relloc.__init__"),
+)
+
+
+def modules() -> dict[str, ast.Module]:
+    out = {}
+    for path in sorted(PACKAGE.rglob("*.py")):
+        name = ".".join(("relloc",) + path.relative_to(PACKAGE).with_suffix("").parts)
+        out[name.removesuffix(".__init__") if path.name == "__init__.py" and name != "relloc.__init__" else name] = (
+            ast.parse(path.read_text(), str(path)))
+    return out
+
+
+def layer(module: str) -> int:
+    for i, prefixes in enumerate(LAYERS):
+        if any(module == p or module.startswith(p + ".") for p in prefixes):
+            return i
+    raise AssertionError(f"{module} is in no layer of tests/test_layout.py")
+
+
+def relloc_imports(tree: ast.Module, top_level_only: bool):
+    """(line, imported relloc module) of a module's imports."""
+    nodes = tree.body if top_level_only else ast.walk(tree)
+    for node in nodes:
+        if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("relloc"):
+            for alias in node.names:  # `from relloc.filter import polar` imports relloc.filter.polar
+                sub = f"{node.module}.{alias.name}"
+                yield node.lineno, sub if sub in MODULES else node.module
+        elif isinstance(node, ast.Import):
+            for alias in node.names:
+                if alias.name.startswith("relloc"):
+                    yield node.lineno, alias.name
+
+
+MODULES = modules()
+
+
+@pytest.mark.parametrize("name", sorted(MODULES))
+def test_imports_go_down_the_layers(name):
+    for line, target in relloc_imports(MODULES[name], top_level_only=False):
+        assert layer(target) <= layer(name), f"{name}:{line} imports {target}, a layer above it"
+
+
+def test_no_import_circle():
+    graph = {name: {t for _, t in relloc_imports(tree, top_level_only=False) if t in MODULES and t != name}
+             for name, tree in MODULES.items()}
+    state = {}
+
+    def visit(node, path):
+        if state.get(node) == "done":
+            return
+        assert state.get(node) != "open", "import circle: " + " -> ".join(path + [node])
+        state[node] = "open"
+        for nxt in sorted(graph[node]):
+            visit(nxt, path + [node])
+        state[node] = "done"
+
+    for name in sorted(graph):
+        visit(name, [])
+
+
+@pytest.mark.parametrize("name", sorted(MODULES))
+def test_an_import_inside_a_function_says_why(name):
+    """Deferred imports are for start-up time (gtsam, numba, matplotlib, optional extras), and say so."""
+    path = PACKAGE.parent / (name.replace(".", "/") + ".py")
+    if not path.exists():
+        path = PACKAGE.parent / name.replace(".", "/") / "__init__.py"
+    lines = path.read_text().splitlines()
+    for node in ast.walk(MODULES[name]):
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            for inner in ast.walk(node):
+                if isinstance(inner, (ast.Import, ast.ImportFrom)):
+                    # the comment on the import's line, or on the first of a run of deferred imports
+                    run = [lines[inner.lineno - 1]] + [lines[i] for i in range(inner.lineno - 2, node.lineno - 1, -1)
+                                                        if lines[i].strip().startswith(("from ", "import "))]
+                    assert any("# deferred" in text or "# optional" in text for text in run), (
+                        f"{path.name}:{inner.lineno}: an import inside {node.name} without a comment saying why")
+
+
+def test_the_filter_and_the_smoother_know_no_importer_nor_evaluation():
+    banned = ("relloc.io.mrclam", "relloc.io.bag", "relloc.evaluation", "relloc.studies", "relloc.pipeline", "relloc.sim")
+    for name, tree in MODULES.items():
+        if name.startswith(("relloc.filter", "relloc.smoother")):
+            for line, target in relloc_imports(tree, top_level_only=False):
+                assert not target.startswith(banned), f"{name}:{line} imports {target}"
