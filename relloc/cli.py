@@ -68,14 +68,9 @@ def cmd_simulate(args) -> int:
         raise ScenarioError(f"{scenario.path}: no [simulation] table: these are settings for real logs")
     cfg = scenario.sim if args.outliers is None else replace(scenario.sim, outlier_share=args.outliers)
     sim = simulate(cfg, args.seed)
-    log = sim.log
-    if args.range_loss:
-        log = dropouts.lose_ranges(log, args.range_loss, args.seed)
-    if args.bursts:
-        log = dropouts.lose_bursts(log, dropouts.burst_spans(log, args.bursts, args.burst_length, args.seed),
-                                   args.burst_target)
-    if args.late:
-        log = dropouts.delay(log, args.late, args.late_delay, args.seed)
+    log = dropouts.Dropouts(range_loss=args.range_loss, burst_count=args.bursts, burst_length=args.burst_length,
+                            burst_target=args.burst_target, late_share=args.late, late_delay=args.late_delay
+                            ).apply(sim.log, args.seed)
     out = Path(args.out)
     write_log(log, out / "log.csv")
     write_truth(sim.truth, out / "truth.csv")

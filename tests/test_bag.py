@@ -328,6 +328,7 @@ def test_all_ranges_invalid_is_a_clean_error(tmp_path, topics_file):
     assert isinstance(err.value, LogError) and str(err.value).startswith(f"{path}: ")
 
 
+@pytest.mark.slow
 def test_import_bag_then_process_as_a_user_would(tmp_path, capsys):
     """relloc import bag on the TIERS fixture, then relloc process on the log it wrote."""
     from relloc.cli import main

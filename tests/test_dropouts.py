@@ -7,11 +7,14 @@ import numpy as np
 import pytest
 
 from relloc import Settings, simulate
+from relloc.cli import main
 from relloc.evaluation.metrics import errors, rmse
 from relloc.filter.arrival import as_received
-from relloc.io.log import ODOM, RANGE
+from relloc.io.log import ODOM, RANGE, read_log
 from relloc.pipeline import process
 from relloc.sim import dropouts as D
+from relloc.sim.scenario import load_scenario
+from relloc.studies.experiment import Params
 
 
 def test_range_loss_is_seeded_pure_and_keeps_the_first_range():
@@ -46,7 +49,7 @@ def test_bursts_remove_what_they_say_and_gaps_find_them():
 def test_estimators_carry_on_through_dropouts():
     """Half the ranges lost plus three 10 s bursts of lost ranges and vehicle-1 odometry."""
     sim = simulate(seed=3)
-    log = D.paper_dropouts(sim.log, 3)
+    log = D.PAPER_DROPOUTS.apply(sim.log, 3)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         result = process(log, Settings(n_eta=36), sim.truth)
@@ -118,3 +121,17 @@ def test_odometry_loss_is_seeded_and_touches_only_that_vehicle():
     assert np.count_nonzero((out.kind == ODOM) & (out.vehicle == 2)) == np.count_nonzero((log.kind == ODOM) & (log.vehicle == 2))
     with pytest.raises(ValueError):
         D.lose_odometry(log, 1.0, 0)
+
+
+def test_simulate_with_dropouts_gives_the_sweeps_run_with_that_seed(tmp_path):
+    """`relloc simulate --range-loss R --bursts N ... --seed S` writes the log a sweep's run S
+    estimates from: one way of seeding dropouts."""
+    assert main(["simulate", "paper-mhekf", "--seed", "3", "--range-loss", "0.5", "--bursts", "2",
+                 "--burst-length", "5", "--burst-target", "ranges", "--out", str(tmp_path)]) == 0
+    written = read_log(tmp_path / "log.csv")
+    params = Params(range_loss=0.5, burst_count=2, burst_length=5.0, burst_target="ranges")
+    swept = params.dropouts.apply(simulate(load_scenario("paper-mhekf").sim, 3).log, 3)
+    assert len(written) == len(swept) < len(simulate(load_scenario("paper-mhekf").sim, 3).log)
+    for name in ("t", "kind", "vehicle"):
+        assert np.array_equal(getattr(written, name), getattr(swept, name)), name
+    assert np.allclose(written.range, swept.range, equal_nan=True, rtol=1e-12)

@@ -1,4 +1,4 @@
-"""MR.CLAM Dataset 6 (../shared/data/mrclam6): the importer, and all 10 robot pairs end to end.
+"""MR.CLAM Dataset 6 (beside the checkout, or $RELLOC_MRCLAM): the importer, and all 10 robot pairs end to end.
 
 The data is not part of the repository. Under CI (the CI variable set, as .ci/run does) a missing
 folder fails these tests; elsewhere they are skipped with the reason."""
@@ -21,9 +21,10 @@ from relloc.studies.real_data import evaluate_pair
 
 DATA = Path(os.environ.get("RELLOC_MRCLAM", Path(__file__).resolve().parents[2] / "shared" / "data" / "mrclam6"))
 PAIRS = list(itertools.combinations(ROBOTS, 2))
-# robot-to-robot range counts, both directions together (../shared/data/README.md)
+# robot-to-robot range counts, both directions together (the dataset's README)
 RANGE_COUNTS = {(1, 2): 312, (1, 3): 508, (1, 4): 209, (1, 5): 452, (2, 3): 397, (2, 4): 341, (2, 5): 623,
                 (3, 4): 308, (3, 5): 480, (4, 5): 358}
+pytestmark = pytest.mark.slow  # real data
 
 
 @pytest.fixture(scope="module", autouse=True)

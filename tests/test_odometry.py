@@ -4,6 +4,7 @@ import math
 
 import gtsam
 import numpy as np
+import pytest
 
 from relloc import Settings
 from relloc.geometry import compose
@@ -36,6 +37,7 @@ def test_arc_jacobian_against_finite_differences():
             assert np.allclose(local, jac[:, col], rtol=1e-5, atol=1e-7)
 
 
+@pytest.mark.slow
 def test_increment_covariance_matches_monte_carlo():
     """Held messages with noise drawn once each: the propagated covariance equals the sample one."""
     times = np.arange(0.0, 2.0, 0.1)

@@ -251,13 +251,12 @@ def test_bound_where_the_data_leave_the_bearing_open_says_so():
     """Three 30 s bursts (the dropout-bursts sweep, seed 6): at the truth the graph leaves the
     bearing undetermined; the bound is the graph's own marginals (wider than the first range's
     circle), not the regularised fallback an estimate's covariance takes (84.6 m RMS)."""
-    from relloc.studies.experiment import drop
     from relloc.studies.sweep import load_sweep
 
     sweep = load_sweep("dropout-bursts", seeds="6:7")
     p, seed = next((p, s) for p, s in sweep.runs() if p.burst_length == 30.0)
     sim = simulate(sweep.scenario.sim, seed)
-    problem = Problem(drop(sim.log, p, seed), sweep.scenario.settings)
+    problem = Problem(p.dropouts.apply(sim.log, seed), sweep.scenario.settings)
     position = rms_sigmas(cramer_rao(problem, sim.t, sim.world))[0]
     assert position > problem.first_range  # measured 152.4 m against 100.0 m
 
@@ -317,11 +316,11 @@ def test_a_system_too_poorly_conditioned_for_cholesky_still_gets_covariances():
     from relloc.sim.scenario import load_scenario
     from relloc.smoother.graph import X, Y
     from relloc.smoother.marginals import ChainMarginals
-    from relloc.studies.experiment import Params, drop
+    from relloc.studies.experiment import Params
 
     scenario = load_scenario("paper-mhekf")
     sim = simulate(scenario.sim, 2)
-    problem = Problem(drop(sim.log, Params(burst_count=3, burst_length=25.0), 2), scenario.settings)
+    problem = Problem(Params(burst_count=3, burst_length=25.0).dropouts.apply(sim.log, 2), scenario.settings)
     result = solve(problem, sim.truth.t, sim.truth.x, covariance=False)
     linear = problem.graph.linearize(result.values)
     tree = linear.eliminateMultifrontal(gtsam.Ordering.MetisGaussianFactorGraph(linear))

@@ -1,27 +1,44 @@
-"""Monte Carlo checks of the paper's claims, with fixed seeds; the README quotes these figures.
+"""Monte Carlo checks of the paper's claims, with fixed seeds; docs/validation.md and
+docs/estimator.md quote these figures (written by `python -m relloc.studies.validation --markdown`).
 
-Each test asserts the figure measured when it was written (README, "Results"), with a small margin,
-so that a change that moves a figure shows up here and in the README together.
+A share measured over N runs is checked against the figure the docs quote with the binomial
+(Wilson) 95 % interval of N runs, the NEES against the chi-square band: a change larger than the
+Monte Carlo's own noise fails, a benign reshuffle of a run or two does not.
 """
 
 import numpy as np
+import pytest
 
 from relloc.evaluation.basin import BASIN_M
-from relloc.evaluation.metrics import nees_band
+from relloc.evaluation.metrics import nees_band, share_interval
 from relloc.studies.validation import mhekf_basin_share, nees_monte_carlo, single_divergence_rate
+
+pytestmark = pytest.mark.slow
+
+
+def documented(figure: float, share: float, runs: int) -> bool:
+    """The docs' figure lies inside the 95 % interval of the share measured over `runs` runs."""
+    lo, hi = share_interval(share, runs)
+    return lo <= figure <= hi
+
+
+def test_share_interval_is_wilsons():
+    lo, hi = share_interval(0.5, 100)  # Wilson, z = 1.96: 0.404..0.596
+    assert lo == pytest.approx(0.4038, abs=1e-4) and hi == pytest.approx(0.5962, abs=1e-4)
+    assert share_interval(0.0, 50)[0] == pytest.approx(0.0, abs=1e-12) and share_interval(0.0, 50)[1] > 0.05
 
 
 def test_mhekf_right_basin_share_over_100_seeds():
     share = mhekf_basin_share(range(100))
     assert share.runs == 100 and np.isfinite(share.final_errors).all()
-    assert 0.46 <= share.chi <= 0.52, share.chi  # measured 0.49
-    assert 0.49 <= share.likelihood <= 0.55, share.likelihood  # measured 0.52
-    assert 0.66 <= np.mean(share.final_errors[:, 0] <= 2 * BASIN_M) <= 0.72  # measured 0.69 within 10 m
+    assert documented(0.49, share.chi, 100), share.chi  # measured 0.49
+    assert documented(0.52, share.likelihood, 100), share.likelihood  # measured 0.52
+    assert documented(0.69, np.mean(share.final_errors[:, 0] <= 2 * BASIN_M), 100)  # measured 0.69 within 10 m
 
 
 def test_single_filter_with_the_papers_large_p0_diverges_more_often_than_not():
     rate = single_divergence_rate(range(100))
-    assert 0.63 <= rate <= 0.73, rate  # measured 0.68: the paper's figs. 5, 6
+    assert documented(0.68, rate, 100), rate  # measured 0.68: the paper's figs. 5, 6
 
 
 def test_nees_of_a_single_filter_from_the_mhekf_p0():
@@ -35,7 +52,7 @@ def test_nees_of_a_single_filter_from_the_mhekf_p0():
     assert 2.3 < lo < 2.4 and 3.7 < hi < 3.75  # chi-square(150) / 50
     assert lo <= np.median(result.run_nees) <= hi  # measured 2.99
     assert result.overall > hi  # measured 17.8: over-confident on average
-    assert 7 <= np.sum(result.run_nees > 10) <= 11  # measured 9 of 50
+    assert documented(9 / 50, np.mean(result.run_nees > 10), 50)  # measured 9 of 50
     assert result.polar.overall > hi  # measured 6.92 in range, bearing and heading: still over-confident
     assert np.median(result.polar.run_nees) < lo  # measured 1.74: a typical run is conservative there
     assert np.isfinite(result.mean_nees).all()
@@ -59,12 +76,14 @@ def test_nees_of_the_polar_filter_with_held_noise_is_inside_the_band():
 
 def test_the_default_filter_finds_the_right_basin_more_often():
     share = mhekf_basin_share(range(100), **CONSISTENT)
-    assert 0.67 <= share.chi <= 0.73, share.chi  # measured 0.70 (the paper's EKF: 0.49)
-    assert 0.70 <= share.likelihood <= 0.76, share.likelihood  # measured 0.73 (0.52)
+    assert documented(0.70, share.chi, 100), share.chi  # measured 0.70 (the paper's EKF: 0.49)
+    assert documented(0.73, share.likelihood, 100), share.likelihood  # measured 0.73 (0.52)
+    assert share_interval(share.chi, 100)[0] > 0.49  # more often than the paper's EKF, beyond the noise
     rate = single_divergence_rate(range(100), **CONSISTENT)
-    assert 0.31 <= rate <= 0.41, rate  # measured 0.36 (the paper's EKF: 0.68)
+    assert documented(0.36, rate, 100), rate  # measured 0.36 (the paper's EKF: 0.68)
     cartesian = single_divergence_rate(range(100), **{**CONSISTENT, "coordinates": "cartesian"})
-    assert 0.63 <= cartesian <= 0.73, cartesian  # measured 0.68: the polar state is what slides to the truth
+    assert documented(0.68, cartesian, 100), cartesian  # measured 0.68: the polar state is what slides to the truth
+    assert share_interval(cartesian, 100)[0] > share_interval(rate, 100)[1]  # apart beyond the noise
 
 
 def test_smoother_over_100_seeds():
@@ -75,8 +94,8 @@ def test_smoother_over_100_seeds():
 
     study = smoother_study(range(100))
     c = study.column
-    assert study.share("right_basin_graph") >= 0.98  # measured 1.00 (goal 0.99)
-    assert study.share("right_basin_chi") >= 0.97  # measured 0.99
+    assert study.share("right_basin_graph") >= 0.99  # the goal; measured 1.00
+    assert documented(0.99, study.share("right_basin_chi"), 100)  # measured 0.99
     ratio = c("smoother_position_rmse") / c("bound_position_rms")
     assert np.median(ratio) <= 1.0  # measured 0.90 (goal <= 1.2)
     assert np.median(c("smoother_heading_rmse") / c("bound_heading_rms")) <= 1.05  # measured 0.93
@@ -84,7 +103,7 @@ def test_smoother_over_100_seeds():
     lo, hi = nees_band(100)  # 2.54..3.50
     assert 2.5 <= np.median(c("smoother_nees")) <= 3.3  # measured 2.89
     assert lo <= c("smoother_nees").mean() <= hi  # measured 3.33 (with the linear map to x, y: 4.32)
-    assert np.sum(c("smoother_nees") > 9) <= 2  # measured 1 (seed 25, weak bearing geometry: 31.4)
+    assert documented(0.01, np.mean(c("smoother_nees") > 9), 100)  # measured 1 (seed 25, weak bearing geometry: 31.4)
     assert lo <= c("smoother_polar_nees").mean() <= hi  # measured 3.01 in range, bearing and heading
     drop = np.median(c("dropout_smoother_position_rmse") / c("smoother_position_rmse"))
     assert 1.6 <= drop <= 2.3  # measured 1.92

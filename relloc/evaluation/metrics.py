@@ -99,6 +99,15 @@ def nees_band(runs: int, dim: int = 3, confidence: float = 0.95) -> tuple[float,
     return chi2_quantile(tail, dof) / runs, chi2_quantile(1.0 - tail, dof) / runs
 
 
+def share_interval(share: float, runs: int, confidence: float = 0.95) -> tuple[float, float]:
+    """Wilson score interval of a share measured over `runs` independent runs: where the true rate
+    lies at that confidence, so a documented share outside it means the estimator has changed."""
+    z = _normal_quantile(0.5 + 0.5 * confidence)
+    centre = (share + z * z / (2 * runs)) / (1 + z * z / runs)
+    half = z / (1 + z * z / runs) * math.sqrt(share * (1 - share) / runs + z * z / (4 * runs * runs))
+    return centre - half, centre + half
+
+
 @dataclass(frozen=True)
 class Accuracy:
     """An estimate scored against the truth, where the truth covers it (a motion-capture record

@@ -164,13 +164,15 @@ def run_bank(log: Log, x0, P0, settings: Settings = Settings(), progress: bool |
     s = settings
     constants = (float(s.sigma_rho), float(s.alpha), bool(s.second_order), polar, float(s.c),
                  float(s.diverge_window), float(s.diverge_nis), 1e3 * max(rho0, 1.0))
+    # the event loop's arguments, packed: the bank's state (changed in place), the events, the record
+    state = (x, p, frozen, diverged, diverged_at, chi, ll, recent_nis)
+    events = (times, *inputs, log.range[ranges], range_start, slots)
+    record = (xs, ps, kept, chis, lls, nr)
     bar = progress_bar(round(float(times[-1]) - t0, 1), "s", "filter", progress)
     chunk = max(1, len(times) // 200)  # the bar moves in steps of half a percent
     used = 0
     for g in range(0, len(times), chunk):
-        used = _run_groups(g, min(g + chunk, len(times)), used, x, p, frozen, diverged, diverged_at, chi, ll,
-                           recent_nis, times, *inputs, log.range[ranges], range_start, slots,
-                           xs, ps, kept, chis, lls, nr, *constants)
+        used = _run_groups(g, min(g + chunk, len(times)), used, state, events, record, constants)
         bar.update(round(float(times[min(g + chunk, len(times)) - 1]) - t0, 1) - bar.n)
     bar.close()
     if polar:
@@ -227,14 +229,16 @@ def _sound(x, p, limit):
 
 
 @njit(**ekf.JIT)
-def _run_groups(g_from, g_to, used, x, p, frozen, diverged, diverged_at, chi, ll, recent_nis,
-                times, dts, steps, us, qs, ranges, range_start, slots, xs, ps, kept, chis, lls, nr,
-                sigma_rho, alpha, second_order, polar, c, window, diverge_nis, pos_limit):
+def _run_groups(g_from, g_to, used, state, events, record, constants):
     """The bank over the event groups [g_from, g_to), in place; returns the ranges used so far.
     Each group: propagate to its time, take its ranges, record the bank at a record slot (the
     covariances of the hypotheses `kept`). A
     hypothesis whose step leaves it unsound (_sound, or a variance that is not positive) is frozen
-    at its last values: no longer propagated or scored."""
+    at its last values: no longer propagated or scored. The arguments are packed as run_bank packs them."""
+    x, p, frozen, diverged, diverged_at, chi, ll, recent_nis = state
+    times, dts, steps, us, qs, ranges, range_start, slots = events
+    xs, ps, kept, chis, lls, nr = record
+    sigma_rho, alpha, second_order, polar, c, window, diverge_nis, pos_limit = constants
     n = x.shape[0]
     xt, pt = np.empty(3), np.empty(6)
     for g in range(g_from, g_to):

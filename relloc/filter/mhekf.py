@@ -8,7 +8,7 @@ import numpy as np
 
 from relloc.filter.bank import BankResult, run_bank
 from relloc.geometry import wrap
-from relloc.io.log import HEADING, RANGE, Log, check_log
+from relloc.io.log import RANGE, Log, check_log
 from relloc.settings import Settings
 
 
@@ -29,9 +29,8 @@ def sampled_psi_sigma(n_psi: int, coverage: int = 3) -> float:
 def initial_guesses(log: Log, settings: Settings):
     """The MHEKF's x0 (N, 3) and P0 (N, 3, 3) from the first range and the heading rows."""
     rho0 = float(log.range[np.argmax(log.kind == RANGE)])
-    if log.has_headings:
-        heading = {v: log.psi[np.argmax((log.kind == HEADING) & (log.vehicle == v))] for v in (1, 2)}
-        dpsi0 = float(wrap(heading[1] - heading[2]))
+    dpsi0 = log.initial_heading()
+    if dpsi0 is not None:
         n_psi = settings.n_psi or 1
     else:
         dpsi0 = 0.0

@@ -58,6 +58,14 @@ class Log:
         h = self.kind == HEADING
         return bool(np.any(h & (self.vehicle == 1)) and np.any(h & (self.vehicle == 2)))
 
+    def initial_heading(self) -> float | None:
+        """The relative heading psi1 - psi2 from each vehicle's first heading row, wrapped (the
+        paper's erratum: not psi2 - psi1); None without heading rows of both vehicles."""
+        if not self.has_headings:
+            return None
+        first = {v: self.psi[np.argmax((self.kind == HEADING) & (self.vehicle == v))] for v in (1, 2)}
+        return float(wrap(first[1] - first[2]))
+
     @staticmethod
     def from_rows(t, kind, vehicle, v, omega, rng, psi, arrival=None) -> "Log":
         """Build a Log from equal-length sequences, sorted stably by t."""
@@ -220,6 +228,13 @@ def _fmt(value) -> str:
     return "" if value != value else repr(float(value))
 
 
+def _umask() -> int:
+    """The process's umask (read by setting it, then setting it back)."""
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
 @contextmanager
 def atomic_write(path):
     """Open a text file that appears at `path` only once fully written."""
@@ -227,6 +242,7 @@ def atomic_write(path):
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        os.fchmod(fd, 0o666 & ~_umask())  # mkstemp's file is 0600: give it the mode a plain open() would
         with os.fdopen(fd, "w", newline="", encoding="utf-8") as handle:
             yield handle
         os.replace(tmp, path)

@@ -6,7 +6,7 @@ MHEKF); bursts never start before it.
 
 from __future__ import annotations
 
-from dataclasses import replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -68,13 +68,6 @@ def lose_bursts(log: Log, spans: np.ndarray, what: str = "both") -> Log:
     return log.select(~(inside & hit))
 
 
-def paper_dropouts(log: Log, seed: int) -> Log:
-    """The dropout case the README and tests quote: half the ranges lost at random, plus three
-    10 s bursts of lost ranges and vehicle-1 odometry."""
-    log = lose_ranges(log, 0.5, seed)
-    return lose_bursts(log, burst_spans(log, 3, 10.0, seed), "both")
-
-
 def gaps(times: np.ndarray, factor: float = 3.0, min_seconds: float = 0.0) -> np.ndarray:
     """Spans (start, end) where messages at `times` stop for more than `factor` nominal periods
     and at least `min_seconds`."""
@@ -95,3 +88,31 @@ def delay(log: Log, share: float, mean: float, seed: int, kinds=(RANGE, ODOM)) -
     late = np.isin(log.kind, kinds) & (rng.random(len(log)) < share)
     late[_first_range(log)] = False
     return replace(log, arrival=log.arrival + np.where(late, rng.exponential(mean, len(log)), 0.0))
+
+
+@dataclass(frozen=True)
+class Dropouts:
+    """The dropouts of one run, each drawn from its own stream of the run's seed: `relloc simulate
+    ... --seed S` and a sweep's run S apply them alike, so the two give the same log."""
+
+    range_loss: float = 0.0  # share of ranges lost at random
+    odom1_loss: float = 0.0  # share of vehicle 1's odometry messages lost at random
+    burst_count: int = 0  # bursts of total loss
+    burst_length: float = 0.0  # each burst's length [s]
+    burst_target: str = "both"  # what a burst loses: ranges, odom1 or both
+    late_share: float = 0.0  # share of ranges and odometry messages that arrive late
+    late_delay: float = 0.0  # their mean delay [s], exponential
+
+    def apply(self, log: Log, seed: int) -> Log:
+        if self.range_loss:
+            log = lose_ranges(log, self.range_loss, [seed, 1])
+        if self.odom1_loss:
+            log = lose_odometry(log, self.odom1_loss, [seed, 2], vehicle=1)
+        if self.burst_count and self.burst_length:
+            log = lose_bursts(log, burst_spans(log, self.burst_count, self.burst_length, [seed, 3]), self.burst_target)
+        if self.late_share:
+            log = delay(log, self.late_share, self.late_delay, [seed, 4])
+        return log
+
+
+PAPER_DROPOUTS = Dropouts(range_loss=0.5, burst_count=3, burst_length=10.0)  # the dropout case the docs quote

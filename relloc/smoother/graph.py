@@ -18,8 +18,8 @@ import numpy as np
 from gtsam.symbol_shorthand import X, Y
 
 from relloc import odometry
-from relloc.geometry import compose, interp_pose, relative_pose, wrap
-from relloc.io.log import HEADING, ODOM, RANGE, Log, check_log
+from relloc.geometry import compose, interp_pose, relative_pose
+from relloc.io.log import ODOM, RANGE, Log, check_log
 from relloc.settings import Settings, check_choice
 
 GAUGE_SIGMA = 0.01  # vehicle 2's first pose; the relative poses do not depend on it
@@ -93,11 +93,11 @@ class Problem:
             self.steps[k].append(self.range_factors[-1])
         first = int(np.argmax(log.kind == RANGE))
         self.k0 = index[log.t[first]]
-        if log.has_headings:
-            psi = {v: log.psi[np.argmax((log.kind == HEADING) & (log.vehicle == v))] for v in (1, 2)}
+        dpsi0 = log.initial_heading()
+        if dpsi0 is not None:  # the relative heading only: zero precision on the translation
             prior = gtsam.noiseModel.Diagonal.Precisions(np.array([0.0, 0.0, settings.p0_sigma_dpsi**-2]))
             self.steps[self.k0].append(
-                gtsam.BetweenFactorPose2(X(self.k0), Y(self.k0), gtsam.Pose2(0, 0, float(wrap(psi[1] - psi[2]))), prior))
+                gtsam.BetweenFactorPose2(X(self.k0), Y(self.k0), gtsam.Pose2(0, 0, dpsi0), prior))
         if seed is not None:
             x0, p0 = np.asarray(seed[0], float), np.asarray(seed[1], float)
             rot = np.eye(3)

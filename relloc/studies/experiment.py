@@ -78,22 +78,14 @@ class Params:
     n_eta: int | None = None  # bearing hypotheses (None: the base's)
     rule: str = "chi"  # selection rule of the filter's answer and the smoother's candidates
 
+    @property
+    def dropouts(self) -> dropouts.Dropouts:
+        return dropouts.Dropouts(self.range_loss, self.odom1_loss, self.burst_count, self.burst_length, self.burst_target)
+
     def __post_init__(self):  # 0 and 0.0 are one parameter value (and one store key)
         for name in ("range_loss", "odom1_loss", "burst_length", "outlier_share"):
             if getattr(self, name) is not None:
                 object.__setattr__(self, name, float(getattr(self, name)))
-
-
-def drop(log: Log, p: Params, seed: int) -> Log:
-    """The dropouts of `p`, each from its own stream of the run's seed."""
-    if p.range_loss:
-        log = dropouts.lose_ranges(log, p.range_loss, [seed, 1])
-    if p.odom1_loss:
-        log = dropouts.lose_odometry(log, p.odom1_loss, [seed, 2], vehicle=1)
-    if p.burst_count and p.burst_length:
-        log = dropouts.lose_bursts(log, dropouts.burst_spans(log, p.burst_count, p.burst_length, [seed, 3]),
-                                   p.burst_target)
-    return log
 
 
 def run(sim_config: SimConfig, settings: Settings, p: Params, seed: int) -> dict:
@@ -108,7 +100,7 @@ def run(sim_config: SimConfig, settings: Settings, p: Params, seed: int) -> dict
         if p.n_eta is not None:
             settings = settings.replace(n_eta=p.n_eta)
         sim = simulate(sim_config, seed)
-        metrics = evaluate(sim, drop(sim.log, p, seed), settings, p.rule).metrics
+        metrics = evaluate(sim, p.dropouts.apply(sim.log, seed), settings, p.rule).metrics
         status, error = "ok", ""
     except Exception as err:  # noqa: BLE001 - recorded, counted and shown by the sweep
         text = " ".join(str(err).split())  # GTSAM's messages run over many lines

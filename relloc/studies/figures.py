@@ -76,7 +76,7 @@ def dropout_figure(path, seed: int = 1) -> Path:
     vehicle-1 odometry: filter and smoother errors against the truth, the bursts shaded."""
     scenario = load_scenario("paper-mhekf")
     sim = simulate(scenario.sim, seed)
-    result = process(dropouts.paper_dropouts(sim.log, seed), scenario.settings, sim.truth)
+    result = process(dropouts.PAPER_DROPOUTS.apply(sim.log, seed), scenario.settings, sim.truth)
     best = result.choice.best
     plots.filter_vs_smoother(result.bank.estimate("chi"), (best.t, best.x, best.P), sim.truth, path, result.spans,
                              "50 % of ranges lost, three 10 s bursts of no ranges and no vehicle-1 odometry")

@@ -153,7 +153,7 @@ def _smoother_run(args):
     row = {**ev.metrics, "right_basin_chi": same_basin(from_chi, ev.truth_seeded),
            "right_basin_graph": bool(ev.metrics["smoother_right_basin"]),
            "smoother_polar_nees": score(best.t, best.x, best.P, sim.truth).mean_polar_nees}
-    log = dropouts.paper_dropouts(sim.log, seed)
+    log = dropouts.PAPER_DROPOUTS.apply(sim.log, seed)
     bank_d = run_mhekf(log, s)
     best_d = choose(log, bank_d, s).best
     row["dropout_smoother_position_rmse"] = score(best_d.t, best_d.x, None, sim.truth).position_rmse
