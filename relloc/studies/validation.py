@@ -5,6 +5,7 @@
 
 from __future__ import annotations
 
+import argparse
 import sys
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, replace
@@ -17,9 +18,11 @@ from relloc.filter.mhekf import run_mhekf
 from relloc.sim import dropouts
 from relloc.sim.scenario import load_scenario
 from relloc.sim.simulator import simulate
+from relloc.smoother.covariance import covariances
 from relloc.smoother.solve import choose, solve
 from relloc.studies.experiment import evaluate
 from relloc.studies.figures import run_case
+from relloc.studies.tables import machine, names_on, write_tables
 
 
 def _mhekf_run(args):
@@ -101,42 +104,6 @@ def nees_monte_carlo(runs=50, workers=2, **changes) -> NeesResult:
     return replace(cartesian, polar=polar)
 
 
-def main() -> int:
-    workers = int(sys.argv[1]) if len(sys.argv) > 1 else 2
-    for label, changes in (("paper EKF", {}), ("with second-order range terms", {"second_order": True}),
-                           ("polar, held noise", {"coordinates": "polar", "input_noise": "held"}),
-                           ("polar, held noise, alpha 0", {"coordinates": "polar", "input_noise": "held", "alpha": 0.0})):
-        share = mhekf_basin_share(workers=workers, **changes)
-        single = single_divergence_rate(workers=workers, **changes)
-        n = nees_monte_carlo(workers=workers, **changes)
-        n3 = nees_monte_carlo(workers=workers, p0_sigma_xy=3.0, **changes)
-        print(f"{label}: MHEKF right basin (final error <= {BASIN_M:g} m) over {share.runs} seeds: "
-              f"chi-count {share.chi:.0%}, likelihood {share.likelihood:.0%}; median final error "
-              f"{np.median(share.final_errors[:, 0]):.2f} m (chi)")
-        print(f"{label}: single EKF, P0 100 m: {single:.0%} of 100 runs end more than {BASIN_M:g} m off")
-        print(f"{label}: NEES over {n.runs} runs: mean {n.overall:.2f}, band {n.band[0]:.2f}..{n.band[1]:.2f}, "
-              f"share of times inside {n.share_in_band:.0%}; median run {np.median(n.run_nees):.2f}, "
-              f"runs above 10: {np.sum(n.run_nees > 10)}; with P0 3 m: mean {n3.overall:.2f}, "
-              f"share of times inside {n3.share_in_band:.0%}, below {np.mean(n3.mean_nees < n3.band[0]):.0%}")
-        print(f"{label}: the same in range, bearing and heading: mean {n.polar.overall:.2f}, median run "
-              f"{np.median(n.polar.run_nees):.2f}, runs above 10: {np.sum(n.polar.run_nees > 10)}")
-    study = smoother_study(workers=workers)
-    c = study.column
-    print(f"smoother: right basin {study.share('right_basin_graph'):.0%} (graph's choice), "
-          f"{study.share('right_basin_chi'):.0%} (chi-count seeded); RMSE / bound median "
-          f"{np.median(c('smoother_position_rmse') / c('bound_position_rms')):.2f} position, "
-          f"{np.median(c('smoother_heading_rmse') / c('bound_heading_rms')):.2f} heading; position RMSE median "
-          f"{np.median(c('smoother_position_rmse')):.2f} m (filter {np.median(c('filter_position_rmse')):.2f} m); "
-          f"NEES median {np.median(c('smoother_nees')):.2f}, mean {c('smoother_nees').mean():.2f} "
-          f"(runs above 9: {np.sum(c('smoother_nees') > 9)}); in range, bearing and heading median "
-          f"{np.median(c('smoother_polar_nees')):.2f}, mean {c('smoother_polar_nees').mean():.2f}")
-    print(f"with dropouts: smoother RMSE median {np.median(c('dropout_smoother_position_rmse')):.2f} m "
-          f"({np.median(c('dropout_smoother_position_rmse') / c('smoother_position_rmse')):.2f} x its own), "
-          f"filter {np.median(c('dropout_filter_position_rmse')):.2f} m "
-          f"({np.median(c('dropout_filter_position_rmse') / c('filter_position_rmse')):.2f} x)")
-    return 0
-
-
 def _smoother_run(args):
     """One paper-case seed through filter and smoother, with and without dropouts (half the ranges
     lost plus three 10 s bursts of lost ranges and vehicle-1 odometry). The right basin is the optimum
@@ -152,7 +119,9 @@ def _smoother_run(args):
     best = ev.choice.best
     row = {**ev.metrics, "right_basin_chi": same_basin(from_chi, ev.truth_seeded),
            "right_basin_graph": bool(ev.metrics["smoother_right_basin"]),
-           "smoother_polar_nees": score(best.t, best.x, best.P, sim.truth).mean_polar_nees}
+           "smoother_polar_nees": score(best.t, best.x, best.P, sim.truth).mean_polar_nees,
+           "smoother_linear_nees": score(best.t, best.x, covariances(ev.problem, best.values, best.x)[0],
+                                         sim.truth).mean_nees}
     log = dropouts.PAPER_DROPOUTS.apply(sim.log, seed)
     bank_d = run_mhekf(log, s)
     best_d = choose(log, bank_d, s).best
@@ -174,6 +143,145 @@ class SmootherStudy:
 
 def smoother_study(seeds=range(100), workers=2, **changes) -> SmootherStudy:
     return SmootherStudy(_map(_smoother_run, list(seeds), changes, workers))
+
+
+POLAR_HELD = {"coordinates": "polar", "input_noise": "held"}  # relloc's default filter
+FILTERS = {  # the paper case's scenario file names the paper's EKF: {} is it
+    "paper": {}, "second order": {"second_order": True}, "polar held": POLAR_HELD,
+    "polar held alpha 0": {**POLAR_HELD, "alpha": 0.0}, "cartesian held": {"input_noise": "held"},
+    "polar rate": {"coordinates": "polar"},
+}
+
+
+def _pct(share: float) -> str:
+    return f"{100 * share:.0f} %"
+
+
+def basin_table(shares: dict, singles: dict) -> str:
+    """The MHEKF's right-basin shares (docs/validation.md, mhekf-basin)."""
+    def pair(name):
+        return f"{_pct(shares[name].chi)} / {_pct(shares[name].likelihood)}"
+
+    paper, polar = shares["paper"], shares["polar held"]
+    within10 = [np.mean(paper.final_errors[:, r] <= 2 * BASIN_M) for r in (0, 1)]
+    rows = [
+        (f"MHEKF, paper case, {paper.runs} seeds: chosen hypothesis ends within 5 m of the truth, chi-count rule",
+         _pct(paper.chi)),
+        ("the same, likelihood rule", _pct(paper.likelihood)),
+        ("the same, within 10 m, chi-count / likelihood rule", f"{_pct(within10[0])} / {_pct(within10[1])}"),
+        ("median final position error, chi-count / likelihood rule",
+         f"{np.median(paper.final_errors[:, 0]):.2f} m / {np.median(paper.final_errors[:, 1]):.2f} m"),
+        ("single EKF with the paper's P0 (100 m): runs ending more than 5 m off", _pct(singles["paper"])),
+        ("with `second_order = true`: MHEKF within 5 m, chi-count / likelihood", pair("second order")),
+        ("relloc's default filter (polar, held noise): MHEKF within 5 m, chi-count / likelihood",
+         f"{pair('polar held')} (within 10 m: {_pct(np.mean(polar.final_errors[:, 0] <= 2 * BASIN_M))})"),
+        ("the same with alpha = 0 (the full heading update)", pair("polar held alpha 0")),
+        ("the paper's Cartesian state with held noise / the polar state with the paper's rate noise",
+         f"{pair('cartesian held')}; {pair('polar rate')}"),
+        ("single EKF with the paper's P0 (100 m), runs ending more than 5 m off: polar with held noise / "
+         "Cartesian with held noise", f"{_pct(singles['polar held'])} / {_pct(singles['cartesian held'])}"),
+    ]
+    return _table(("figure", "value"), rows)
+
+
+def consistency_table(results: dict) -> str:
+    """A single EKF's NEES over 50 runs, per filter (docs/estimator.md, filter-consistency)."""
+    labels = {"paper": "the paper's EKF (`cartesian`, `rate`)", "cartesian held": "Cartesian, held noise",
+              "polar rate": "polar, rate noise", "polar held": "**polar, held noise (relloc's default)**",
+              "polar held alpha 0": "the same with alpha = 0 (full heading update)"}
+    rows = []
+    for name, label in labels.items():
+        n = results[name]
+        lo, hi = n.band
+        where = "inside the band" if lo <= n.overall <= hi else ("above the band" if n.overall > hi else
+                                                                "below the band: conservative")
+        mean = f"{n.overall:.2f} ({where})"
+        if name == "polar held":
+            mean = f"**{mean}**; {_pct(n.share_in_band)} of the times inside"
+        above = n.run_nees[n.run_nees > 10]
+        count = f"{len(above)}" + (f" ({', '.join(f'{v:.1f}' for v in sorted(above))})" if 0 < len(above) <= 2 else "")
+        rows.append((label, mean, f"{np.median(n.run_nees):.2f}", count))
+    lo, hi = results["paper"].band
+    return (_table(("filter", "NEES mean over runs", "median run", "runs above 10"), rows)
+            + f"\n\n{results['paper'].runs} runs; the two-sided 95 % band of the run-averaged NEES is {lo:.2f} to {hi:.2f}.")
+
+
+def accuracy_table(studies: dict) -> str:
+    """The chosen hypothesis's position RMSE per filter (docs/estimator.md, filter-accuracy)."""
+    labels = {"polar held": "polar, held noise (relloc's default)", "paper": "the paper's EKF (`cartesian`, `rate`)",
+              "cartesian held": "Cartesian, held noise"}
+    rows = [(label, f"{np.median(studies[k].column('filter_position_rmse')):.2f} m",
+             f"{np.median(studies[k].column('dropout_filter_position_rmse')):.2f} m") for k, label in labels.items()]
+    return _table(("filter", "position RMSE, median", "with the smoother study's dropouts"), rows)
+
+
+def smoother_table(study: SmootherStudy) -> str:
+    """The smoother against the filter and the bound (docs/validation.md, smoother-study)."""
+    c = study.column
+    ratio, heading = c("smoother_position_rmse") / c("bound_position_rms"), c("smoother_heading_rmse") / c("bound_heading_rms")
+    runs = len(study.rows)
+    lo, hi = nees_band(runs)
+    nees, linear, polar = c("smoother_nees"), c("smoother_linear_nees"), c("smoother_polar_nees")
+
+    def inside(v):
+        return "inside the band" if lo <= v.mean() <= hi else ("above" if v.mean() > hi else "below")
+
+    rows = [
+        ("runs in the right basin, graph's choice among 3 candidates (best two, one spread apart)",
+         f"{_pct(study.share('right_basin_graph'))} (>= 99 %)"),
+        ("runs in the right basin, smoother seeded by the chi-count choice", _pct(study.share("right_basin_chi"))),
+        ("smoother position RMSE / bound RMS, median over runs",
+         f"{np.median(ratio):.2f} (<= 1.2); 90th percentile {np.percentile(ratio, 90):.2f}"),
+        ("smoother heading RMSE / bound RMS, median", f"{np.median(heading):.2f}; 90th percentile {np.percentile(heading, 90):.2f}"),
+        ("position RMSE, median: smoother / filter (chi-count)",
+         f"{np.median(c('smoother_position_rmse')):.2f} m / {np.median(c('filter_position_rmse')):.2f} m"),
+        ("heading RMSE, median: smoother", f"{np.degrees(np.median(c('smoother_heading_rmse'))):.2f} deg"),
+        (f"smoother NEES (mean over time), median run / mean over runs; 95 % band of the mean {lo:.2f}..{hi:.2f}",
+         f"{np.median(nees):.2f} / {nees.mean():.2f} ({inside(nees)}; {np.sum(nees > 9)} of {runs} runs above 9)"),
+        ("the same with the linear map of the marginals to x, y (before the curved covariance)",
+         f"{np.median(linear):.2f} / {linear.mean():.2f} ({inside(linear)}; {np.sum(linear > 9)} runs above 9)"),
+        ("the same in range, bearing and heading (`relloc.evaluation.metrics.polar_nees`)",
+         f"{np.median(polar):.2f} / {polar.mean():.2f} ({inside(polar)})"),
+        ("with 50 % of ranges lost plus three 10 s bursts of lost ranges and vehicle-1 odometry: runs that complete",
+         f"{runs} of {runs}"),
+        ("... smoother position RMSE, median, and its ratio to the same seed without dropouts",
+         f"{np.median(c('dropout_smoother_position_rmse')):.2f} m, "
+         f"{np.median(c('dropout_smoother_position_rmse') / c('smoother_position_rmse')):.2f}"),
+        ("... filter position RMSE, median, and its ratio to its own no-dropout RMSE",
+         f"{np.median(c('dropout_filter_position_rmse')):.2f} m, "
+         f"{np.median(c('dropout_filter_position_rmse') / c('filter_position_rmse')):.2f}"),
+    ]
+    return _table(("figure", "value (goal)"), rows)
+
+
+def _table(head, rows) -> str:
+    return "\n".join(["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+                     + ["| " + " | ".join(str(v) for v in row) + " |" for row in rows])
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m relloc.studies.validation",
+                                 description="The Monte Carlo validation: MHEKF basins, filter consistency, the smoother study.")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--markdown", nargs="*", default=[], metavar="PAGE",
+                    help="docs pages whose tables (between table markers) to rewrite, e.g. docs/validation.md docs/estimator.md")
+    args = ap.parse_args(argv)
+    w = args.workers
+    shares = {name: mhekf_basin_share(workers=w, **FILTERS[name])
+              for name in ("paper", "second order", "polar held", "polar held alpha 0", "cartesian held", "polar rate")}
+    singles = {name: single_divergence_rate(workers=w, **FILTERS[name]) for name in ("paper", "polar held", "cartesian held")}
+    nees = {name: nees_monte_carlo(workers=w, **FILTERS[name])
+            for name in ("paper", "cartesian held", "polar rate", "polar held", "polar held alpha 0")}
+    studies = {name: smoother_study(workers=w, **FILTERS[name]) for name in ("paper", "polar held", "cartesian held")}
+    tables = {"mhekf-basin": basin_table(shares, singles), "smoother-study": smoother_table(studies["paper"]),
+              "filter-consistency": consistency_table(nees), "filter-accuracy": accuracy_table(studies)}
+    for name, table in tables.items():
+        print(f"\n{name}\n\n{table}")
+    info = machine()
+    for page in args.markdown:
+        write_tables(page, {name: t for name, t in tables.items() if name in names_on(page)}, info)
+        print(f"wrote {page}")
+    return 0
 
 
 if __name__ == "__main__":
