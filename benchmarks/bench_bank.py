@@ -41,6 +41,7 @@ import statistics
 import time
 from pathlib import Path
 
+import numba
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 from machine import machine
@@ -237,8 +238,8 @@ def main(argv=None) -> None:
             print(f"goal >= {goal}x at N = {row['label']}: {'met' if row['speedup'] >= goal else 'NOT met'} ({row['speedup']:.1f}x)")
     RESULTS.mkdir(exist_ok=True)
     out = RESULTS / ("bank-quick.json" if args.quick else "bank.json")
-    out.write_text(json.dumps({"machine": info, "dt": DT, "steps": STEPS, "tolerance": TOL, "rows": rows,
-                               "table": table(rows).splitlines()}, indent=2) + "\n")
+    out.write_text(json.dumps({"machine": info, "numba": numba.__version__, "dt": DT, "steps": STEPS, "tolerance": TOL,
+                               "rows": rows, "table": table(rows).splitlines()}, indent=2) + "\n")
     print("wrote", out)
 
 

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import resource
 import time
 from pathlib import Path
 
@@ -69,7 +70,8 @@ def main():
            "all": stats(result.latency), "first_tenth": stats(result.latency[:tenth]),
            "last_tenth": stats(result.latency[-tenth:]),
            "p99_ms_by_tenth": [stats(part)["p99_ms"] for part in np.array_split(result.latency, 10)], "batch_solve_s": batch_s,
-           "final_vs_batch_m": float(np.max(np.hypot(*(result.final[:, :2] - batch.x[:, :2]).T)))}
+           "final_vs_batch_m": float(np.max(np.hypot(*(result.final[:, :2] - batch.x[:, :2]).T))),
+           "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}  # the whole run, MHEKF included
     info = machine()
     print("machine:", ", ".join(f"{k}={v}" for k, v in info.items() if k != "openblas_configuration"))
     print(f"ISAM2, {seconds:g} s at {cfg.rate:g} Hz, lag {args.lag:g} s: {row['updates']} updates in {total:.1f} s")

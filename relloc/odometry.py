@@ -1,7 +1,7 @@
 """One vehicle's odometry integrated between the times of a grid: Pose2 increments and their covariance.
 
 A message (v, omega) holds until the vehicle's next one; each message's error is one draw of
-(sigma_v, sigma_omega) held for that time (the noise model of SPEC.md and the simulator). Within
+(sigma_v, sigma_omega) held for that time (the noise model of docs/model.md and the simulator). Within
 an interval the held segments are exact unicycle arcs, composed in order; the covariance is
 propagated through the same composition with Pose2's adjoint (GTSAM's right-perturbation convention).
 """

@@ -104,7 +104,7 @@ def _evaluate(pair):
 
 def test_all_ten_pairs_end_to_end():
     """relloc process on every pair, ranges only, against Vicon. The figures asserted are those
-    measured (README, benchmarks/mrclam_table.py): the goal of a 0.5 m median is not met."""
+    measured (docs/real-data.md, written by benchmarks/mrclam_table.py): the goal of a 0.5 m median is not met."""
     with ProcessPoolExecutor(2) as pool:
         rows = list(pool.map(_evaluate, PAIRS))
     smoother = np.array([r["smoother_position_rmse"] for r in rows])

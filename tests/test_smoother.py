@@ -218,7 +218,7 @@ def test_fixed_lag_holds_only_its_window_and_beats_the_filter_online():
 
     Seeded by the paper's EKF: relloc's polar filter's winner here migrated along the circle from a
     guess 50 m off, and its guess, the fixed-lag smoother's prior, holds it off for 40 s (online
-    5.2 m against the filter's 0.35 m; README, "Consistency of the filter")."""
+    5.2 m against the filter's 0.35 m; docs/estimator.md, "Consistency of the filter")."""
     from relloc.smoother.incremental import incremental
 
     sim = simulate(SimConfig(kind="circles", duration=60.0, rate=50.0, separation=100.0, radius1=60.0,

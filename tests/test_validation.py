@@ -45,7 +45,7 @@ def test_nees_of_a_single_filter_from_the_mhekf_p0():
     """The paper's EKF, started at truth plus a draw from P0 = (10 m, 10 m, 3 deg), 50 runs.
 
     A typical run is consistent, but the run average lies above the two-sided 95 % band:
-    a fifth of the runs are over-confident (README, "Consistency", says why).
+    a fifth of the runs are over-confident (docs/estimator.md, "Consistency of the filter", says why).
     """
     result = nees_monte_carlo(50)
     lo, hi = result.band
@@ -58,7 +58,7 @@ def test_nees_of_a_single_filter_from_the_mhekf_p0():
     assert np.isfinite(result.mean_nees).all()
 
 
-CONSISTENT = {"coordinates": "polar", "input_noise": "held"}  # relloc's default filter (README, "Consistency"); the paper case's file names the paper's
+CONSISTENT = {"coordinates": "polar", "input_noise": "held"}  # relloc's default filter; the paper case's file names the paper's
 
 
 def test_nees_of_the_polar_filter_with_held_noise_is_inside_the_band():

@@ -53,7 +53,7 @@ def propagate1(x, p, u, q, dt, steps, x_out, p_out):
     input u = (v1, v2, omega1, omega2) held and Qu = diag(q), into x_out, p_out.
 
     Each sub-step is x += h f(x, u) and P = F P F^T + h B Qu B^T with F = I + h A (model.f, model.A,
-    model.Q written out): SPEC.md's P += h (A P + P A^T + Q) plus the h^2 A P A^T term that keeps P
+    model.Q written out): the paper's P += h (A P + P A^T + Q) (docs/model.md) plus the h^2 A P A^T term that keeps P
     positive definite (the plain Euler step loses definiteness once P grows thin, as it does after
     an hour far apart)."""
     v1, v2, w1, w2 = u[0], u[1], u[2], u[3]
@@ -129,7 +129,7 @@ def range_update1(x, p, z, sigma_rho, alpha, second_order, polar, x_out, p_out):
     they are (the innovation is still returned, with variance sigma_rho^2). polar: x is [range,
     bearing, dpsi] (H = [1, 0, 0], no second-order terms; the bearing is wrapped too).
 
-    With gain L' = diag(1, 1, 1 - alpha) L the Joseph form gives exactly SPEC.md's partial update:
+    With gain L' = diag(1, 1, 1 - alpha) L the Joseph form gives exactly the paper's partial update (docs/model.md):
     x3 = alpha x3- + (1 - alpha) x3+, P33 = alpha^2 P33- + (1 - alpha^2) P33+, the rest of P the
     full update, and P stays symmetric positive definite."""
     r2 = sigma_rho * sigma_rho

@@ -13,7 +13,7 @@ from relloc.geometry import wrap  # noqa: F401  (the model's angles are wrapped)
 
 
 def f(x, u):
-    """Time derivative of the relative state (SPEC eq. 3)."""
+    """Time derivative of the relative state (docs/model.md, the paper's eq. 3)."""
     x = np.asarray(x, dtype=float)
     u = np.asarray(u, dtype=float)
     px, py, dpsi = x[..., 0], x[..., 1], x[..., 2]

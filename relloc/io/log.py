@@ -1,4 +1,4 @@
-"""The contract log (LOG_FORMAT.md): a columnar Log, its strict reader and its writer."""
+"""The contract log (docs/formats.md): a columnar Log, its strict reader and its writers."""
 
 from __future__ import annotations
 
@@ -298,7 +298,7 @@ ESTIMATE_COLUMNS = (
 
 
 def write_estimates(t, x, P, path) -> None:
-    """Write an estimate file (filter.csv / smoother.csv) exactly as LOG_FORMAT.md says."""
+    """Write an estimate file (filter.csv / smoother.csv) exactly as docs/formats.md says."""
     iu = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
     dpsi = wrap(x[:, 2])
     with atomic_write(path) as out:

@@ -1,6 +1,7 @@
-"""Monte Carlo checks of the paper's claims, shared by the tests and the README's numbers.
+"""Monte Carlo checks of the paper's claims, shared by the tests and the docs' tables.
 
-`python -m relloc.validation` prints every figure the README quotes.
+`python -m relloc.studies.validation --markdown docs/validation.md docs/estimator.md` measures
+every figure of those pages' tables, prints the tables and writes them into the pages.
 """
 
 from __future__ import annotations
