@@ -1,27 +1,27 @@
 """Benchmark: relloc's vectorised EKF bank against N separate filterpy EKFs doing the same steps.
 
 Why: the MHEKF runs one EKF per hypothesis, and relloc does all N at once on (N, 3) and
-(N, 3, 3) arrays (relloc.ekf). The goal is that this is at least 30x faster than the obvious
+(N, 3, 3) arrays (relloc.filter.ekf). The goal is that this is at least 30x faster than the obvious
 alternative, N filterpy ``ExtendedKalmanFilter`` objects stepped one by one, at N = 36.
 
 What is timed, for N = 36, 360 and 3600: K range periods of the paper case (simulate(seed=0),
 10 Hz), each 0.1 s of propagation in 10 Euler sub-steps with the input u = [v1, v2, omega1,
 omega2] held from the previous odometry rows, then one range update (sigma_rho = 1, alpha = 0.7),
-starting from relloc.mhekf.initial_guesses. The reported time is per range period
+starting from relloc.filter.mhekf.initial_guesses. The reported time is per range period
 (10 sub-steps + 1 update) for the whole bank.
 
-- Bank: relloc.ekf.propagate and relloc.ekf.range_update, called directly.
+- Bank: relloc.filter.ekf.propagate and relloc.filter.ekf.range_update, called directly.
 - Baseline: N ``ExtendedKalmanFilter(dim_x=3, dim_z=1)`` objects. Each sub-step is filterpy's
-  own ``predict``, P = F P F^T + Q, with F = I + h A and Q = h B Qu B^T set from relloc.model at
+  own ``predict``, P = F P F^T + Q, with F = I + h A and Q = h B Qu B^T set from relloc.filter.model at
   the filter's state and ``predict_x`` overridden to the Euler step x += h f(x, u): the same
   sub-step relloc's bank takes, one filter at a time. The update is filterpy's
   own ``update(z, HJacobian, Hx, R=sigma_rho**2)`` (Joseph form). filterpy has no partial heading
   update, so it is applied afterwards: x3 = alpha x3- + (1 - alpha) x3+, P33 = alpha^2 P33- +
   (1 - alpha^2) P33+, the rest of P as filterpy left it; with the optimal gain this is exactly the
   Joseph form with gain diag(1, 1, 1 - alpha) K that relloc uses (the agreement check below
-  confirms it). The heading is then wrapped with relloc.model.wrap, as relloc does.
+  confirms it). The heading is then wrapped with relloc.geometry.wrap, as relloc does.
 
-The same for relloc's default filter (state [range, bearing, dpsi], relloc.polar), at N = 36: the
+The same for relloc's default filter (state [range, bearing, dpsi], relloc.filter.polar), at N = 36: the
 bank with polar=True against filterpy EKFs on the polar state whose F and Q are the Cartesian
 sub-step's carried through the change of coordinates (polar.jacobian at both ends, numpy) and
 whose update has H = [1, 0, 0]; the bearing is wrapped with the heading.
@@ -49,6 +49,7 @@ from machine import machine
 from relloc.filter import ekf, model
 from relloc.filter import polar as polar_coordinates
 from relloc.filter.mhekf import initial_guesses
+from relloc.geometry import wrap
 from relloc.io.log import ODOM, RANGE
 from relloc.settings import Settings
 from relloc.sim.simulator import SimConfig, simulate
@@ -147,10 +148,10 @@ def filterpy_period(kf, u, z, s: Settings, qu):
         kf.predict(u)
     x3, p33 = kf.x[2, 0], kf.P[2, 2]
     kf.update(z, polar_h_jacobian if polar else h_jacobian, polar_hx if polar else hx, R=s.sigma_rho**2)
-    kf.x[2, 0] = model.wrap(s.alpha * x3 + (1 - s.alpha) * kf.x[2, 0])
+    kf.x[2, 0] = wrap(s.alpha * x3 + (1 - s.alpha) * kf.x[2, 0])
     kf.P[2, 2] = s.alpha**2 * p33 + (1 - s.alpha**2) * kf.P[2, 2]
     if polar:
-        kf.x[1, 0] = model.wrap(kf.x[1, 0])
+        kf.x[1, 0] = wrap(kf.x[1, 0])
 
 
 def run_filterpy(filters, us, zs, s: Settings, qu):
@@ -197,7 +198,7 @@ def bench(n_eta: int, n_psi: int, k: int, bank_reps: int, base_reps: int, polar:
         base_t += t
     angles = [1, 2] if polar else [2]  # compared wrapped, and left out of the scale
     d, ref = xb - xf, xf.copy()
-    d[:, angles], ref[:, angles] = model.wrap(d[:, angles]), 0.0
+    d[:, angles], ref[:, angles] = wrap(d[:, angles]), 0.0
     err_x = float(np.max(np.abs(d)) / np.max(np.abs(ref)))
     err_P = rel_err(Pb, Pf)
     assert err_x <= TOL and err_P <= TOL, f"N={n}: bank and filterpy disagree (x {err_x:.1e}, P {err_P:.1e})"

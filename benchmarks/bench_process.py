@@ -1,6 +1,6 @@
 """Benchmark: `relloc process` (MHEKF + smoother over the top hypotheses) against real time.
 
-What is timed: the library call relloc.process.process on simulated logs, each in a fresh
+What is timed: the library call relloc.pipeline.process on simulated logs, each in a fresh
 process so its peak memory (ru_maxrss) is its own: the paper case (100 s at 10 Hz), and
 unequal circles 100 m apart (bounded geometry for long logs) of growing length at 10 Hz, and
 at 50 Hz. Reported per case: wall time, the split (filter, smoother optimisation, marginals),

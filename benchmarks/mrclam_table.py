@@ -1,10 +1,12 @@
-"""The README's MR.CLAM table: all 10 robot pairs of Dataset 6, ranges only, against Vicon.
+"""The MR.CLAM tables of docs/real-data.md: all 10 robot pairs of Dataset 6 against Vicon.
 
-    python benchmarks/mrclam_table.py [--data ../shared/data/mrclam6] [--workers 2]
+    python benchmarks/mrclam_table.py [--data DIR] [--workers 2] [--configs NAME ...]
 
-Runs `relloc process` (scenarios/mrclam.toml) on every pair three ways: as is, with --auto-noise,
-and with emulated magnetometer heading rows (--heading-sigma 0.05); measures the data's range
-error and each robot's odometry scale first. Writes benchmarks/results/mrclam.json and prints Markdown tables.
+Runs `relloc process` (scenarios/mrclam.toml) on every pair: as is, with --auto-noise, with
+emulated magnetometer heading rows (--heading-sigma 0.05), and with each of the other three
+filters seeding the smoother; measures the data's range error and each robot's odometry scale
+first. Writes benchmarks/results/mrclam.json and the tables of docs/real-data.md (configurations
+not run this time are taken from the JSON).
 """
 
 from __future__ import annotations
@@ -14,7 +16,6 @@ import itertools
 import json
 import math
 import os
-import platform
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
@@ -23,10 +24,19 @@ import numpy as np
 from relloc.io.mrclam import ROBOTS, odometry_scales, range_errors, read_mrclam
 from relloc.sim.scenario import load_scenario
 from relloc.studies.real_data import evaluate_pair
+from relloc.studies.tables import machine, write_tables
 
 ROOT = Path(__file__).resolve().parent.parent
 PAIRS = list(itertools.combinations(ROBOTS, 2))
-CONFIGS = {"ranges only": {}, "auto-noise": {"auto_noise": True}, "heading-sigma 0.05": {"heading_sigma": 0.05}}
+CONFIGS = {"ranges only": {}, "auto-noise": {"auto_noise": True}, "heading-sigma 0.05": {"heading_sigma": 0.05},
+           # the filter that seeds the smoother (scenarios/mrclam.toml: Cartesian, held noise)
+           "paper EKF": {"filter": {"input_noise": "rate"}}, "polar, held": {"filter": {"coordinates": "polar"}},
+           "polar, rate": {"filter": {"coordinates": "polar", "input_noise": "rate"}}}
+FILTER_ROWS = (("ranges only", "Cartesian, held noise (`scenarios/mrclam.toml`)"),
+               ("paper EKF", "Cartesian, rate noise (the paper's EKF)"),
+               ("polar, held", "polar, held noise (relloc's default)"), ("polar, rate", "polar, rate noise"))
+PAGE = ROOT / "docs" / "real-data.md"
+TABLES = {"mrclam-pairs": "ranges only", "mrclam-auto-noise": "auto-noise", "mrclam-heading": "heading-sigma 0.05"}
 
 
 def measure(folder) -> list[dict]:
@@ -41,7 +51,9 @@ def measure(folder) -> list[dict]:
 
 def _run(job):
     folder, pair, config = job
-    return config, evaluate_pair(folder, pair, load_scenario("mrclam").settings, **CONFIGS[config])
+    options = dict(CONFIGS[config])
+    settings = load_scenario("mrclam").settings.replace(**options.pop("filter", {}))
+    return config, evaluate_pair(folder, pair, settings, **options)
 
 
 def _metres(value) -> str:
@@ -49,7 +61,7 @@ def _metres(value) -> str:
 
 
 def table(rows: list[dict]) -> str:
-    """One configuration's runs as the README's Markdown table."""
+    """One configuration's runs as a Markdown table."""
     out = ["| pair | ranges | filter pos / hdg RMSE | smoother pos / hdg RMSE | bound pos / hdg | smoother median error | smoother RMSE seen / blind (blind share) | right basin | time (filter + smoother) |",
            "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
@@ -70,17 +82,42 @@ def table(rows: list[dict]) -> str:
     return "\n".join(out)
 
 
+def _info(recorded: dict) -> dict:
+    """A configuration's recorded machine in the keys machine_line reads ("unknown" where not recorded)."""
+    return {key: recorded.get(key) or recorded.get(alias, "unknown") for key, alias in
+            (("cpu_count", "cpus"), ("processor", "processor"), ("python", "python"), ("numpy", "numpy"),
+             ("numpy_blas", "numpy_blas"))}
+
+
+def noise_table(measured: list[dict]) -> str:
+    out = ["| pair | ranges against Vicon | median error | robust sd | sd | 95 % of abs error |", "|---|---|---|---|---|---|"]
+    for m in measured:
+        out.append(f"| {m['pair']} | {m['ranges']} | {m['median']:+.3f} m | {m['robust_sd']:.3f} m | {m['sd']:.3f} m | "
+                   f"{m['p95_abs']:.3f} m |")
+    return "\n".join(out)
+
+
+def filters_table(runs: dict) -> str:
+    """The four filters seeding the smoother, ranges only."""
+    out = ["| filter | smoother median RMSE | pairs in the right basin | filter median RMSE |", "|---|---|---|---|"]
+    for config, label in FILTER_ROWS:
+        rows = runs[config]
+        out_pairs = [r["pair"].replace(",", "-") for r in rows if not r["right_basin"]]
+        basin = f"{len(rows) - len(out_pairs)}" + (f" ({', '.join(out_pairs)} out)" if out_pairs else "")
+        out.append(f"| {label} | {np.median([r['smoother_position_rmse'] for r in rows]):.2f} m | {basin} | "
+                   f"{np.median([r['filter_position_rmse'] for r in rows]):.2f} m |")
+    return "\n".join(out)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--data", default=str(ROOT.parent / "shared" / "data" / "mrclam6"))
+    ap.add_argument("--data", default=os.environ.get("RELLOC_MRCLAM", str(ROOT.parent / "shared" / "data" / "mrclam6")),
+                    help="the MR.CLAM Dataset 6 folder (default: $RELLOC_MRCLAM)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--configs", nargs="*", default=list(CONFIGS), choices=list(CONFIGS))
     args = ap.parse_args()
     measured = measure(args.data)
-    print("| pair | ranges | median error | robust sd | sd | 95 % of abs error |\n|---|---|---|---|---|---|")
-    for m in measured:
-        print(f"| {m['pair']} | {m['ranges']} | {m['median']:+.3f} m | {m['robust_sd']:.3f} m | {m['sd']:.3f} m | "
-              f"{m['p95_abs']:.3f} m |")
+    print(noise_table(measured))
     scales = {robot: odometry_scales(args.data, robot) for robot in ROBOTS}
     print("\n| robot | distance scale | turn scale |\n|---|---|---|")
     for robot, (sd, st) in scales.items():
@@ -97,9 +134,22 @@ def main() -> None:
         print(f"\n### {config}\n\n{table(rows)}")
     out = ROOT / "benchmarks" / "results" / "mrclam.json"
     out.parent.mkdir(parents=True, exist_ok=True)
-    earlier = json.loads(out.read_text())["runs"] if out.exists() else {}  # configurations not run this time
-    out.write_text(json.dumps({"machine": {"cpus": os.cpu_count(), "python": platform.python_version()},
-                               "range_error": measured, "odometry_scales": scales, "runs": {**earlier, **results}}, indent=2))
+    earlier = json.loads(out.read_text()) if out.exists() else {"runs": {}}  # configurations not run this time
+    info = machine()
+    machines = {config: earlier.get("machines", {}).get(config, earlier.get("machine", {})) for config in earlier["runs"]}
+    machines.update({config: info for config in results})
+    runs = {**earlier["runs"], **results}
+    out.write_text(json.dumps({"machines": machines, "range_error": measured, "odometry_scales": scales, "runs": runs},
+                              indent=2))
+    write_tables(PAGE, {"mrclam-noise": noise_table(measured)}, info)
+    for name, config in TABLES.items():
+        if config in runs:
+            write_tables(PAGE, {name: table(runs[config])}, _info(machines[config]))
+    if all(config in runs for config, _ in FILTER_ROWS):
+        ran = {str(_info(machines[config])) for config, _ in FILTER_ROWS}
+        write_tables(PAGE, {"mrclam-filters": filters_table(runs)},
+                     _info(machines["ranges only"]) if len(ran) == 1 else {**info, "processor": "several machines"})
+    print(f"wrote {PAGE}")
     print(f"\nwrote {out}")
 
 

@@ -26,7 +26,7 @@ _HOMES = {
     "relloc.sim.simulator": ("SimConfig", "simulate"),
 }
 _WHERE = {name: module for module, names in _HOMES.items() for name in names}
-__all__ = sorted(_WHERE)
+__all__ = tuple(sorted(_WHERE))
 __version__ = "0.1.0"
 
 

@@ -10,10 +10,10 @@ import warnings
 from dataclasses import replace
 from pathlib import Path
 
-from relloc.evaluation.metrics import BLIND_S
+from relloc.evaluation.metrics import BLIND_S, rule_summaries
 from relloc.io.log import HEADING, ODOM, RANGE, LogError, read_log, read_truth, write_log, write_truth
 from relloc.io.mrclam import read_mrclam
-from relloc.settings import RULE_ALIASES, RULES, Settings
+from relloc.settings import CHOICES, RULE_ALIASES, RULES, Settings
 from relloc.sim import dropouts
 from relloc.sim.scenario import ScenarioError, load_scenario
 from relloc.sim.simulator import simulate
@@ -68,7 +68,8 @@ def cmd_simulate(args) -> int:
         raise ScenarioError(f"{scenario.path}: no [simulation] table: these are settings for real logs")
     cfg = scenario.sim if args.outliers is None else replace(scenario.sim, outlier_share=args.outliers)
     sim = simulate(cfg, args.seed)
-    log = dropouts.Dropouts(range_loss=args.range_loss, burst_count=args.bursts, burst_length=args.burst_length,
+    log = dropouts.Dropouts(range_loss=args.range_loss, odom1_loss=args.odom1_loss, burst_count=args.bursts,
+                            burst_length=args.burst_length,
                             burst_target=args.burst_target, late_share=args.late, late_delay=args.late_delay
                             ).apply(sim.log, args.seed)
     out = Path(args.out)
@@ -80,7 +81,6 @@ def cmd_simulate(args) -> int:
 
 def cmd_filter(args) -> int:
     from relloc.filter.mhekf import run_mhekf  # deferred: numba takes a second to load
-    from relloc.pipeline import rule_summaries  # deferred: gtsam takes a second to load
 
     log = read_log(args.log)
     truth = read_truth(args.truth) if args.truth else None
@@ -95,7 +95,7 @@ def cmd_filter(args) -> int:
 
 
 def cmd_process(args) -> int:
-    from relloc.pipeline import process, rule_summaries, write_outputs  # deferred: gtsam and numba load slowly
+    from relloc.pipeline import process, write_outputs  # deferred: gtsam and numba load slowly
 
     log = read_log(args.log)
     truth = read_truth(args.truth) if args.truth else None
@@ -155,8 +155,7 @@ def cmd_import(args) -> int:
 
 
 def cmd_demo(args) -> int:
-    from relloc.pipeline import rule_summaries  # deferred: gtsam, numba and matplotlib take seconds to load
-    from relloc.studies.demo import run_demo
+    from relloc.studies.demo import run_demo  # deferred: gtsam, numba and matplotlib take seconds to load
 
     demo = run_demo(args.out, args.seed, None if args.progress else False)
     print(f"relloc demo: {demo.scenario.description}, seed {args.seed}")
@@ -224,7 +223,7 @@ def _estimator_parser(sub, name: str, help_text: str) -> argparse.ArgumentParser
 
 
 def parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="relloc", description=__import__("relloc").__doc__)
+    p = argparse.ArgumentParser(prog="relloc", description="relloc: where another vehicle is, and which way it points, from ranges and shared odometry.")
     sub = p.add_subparsers(dest="command", required=True)
 
     s = sub.add_parser("simulate", help="simulate a scenario: DIR/log.csv and DIR/truth.csv")
@@ -232,9 +231,10 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--out", required=True, help="output folder")
     s.add_argument("--range-loss", type=float, default=0.0, help="share of ranges lost at random")
+    s.add_argument("--odom1-loss", type=float, default=0.0, help="share of vehicle 1's odometry messages lost at random")
     s.add_argument("--bursts", type=int, default=0, help="bursts of total loss")
     s.add_argument("--burst-length", type=float, default=10.0, help="length of each burst [s]")
-    s.add_argument("--burst-target", choices=("ranges", "odom1", "both"), default="both",
+    s.add_argument("--burst-target", choices=dropouts.TARGETS, default="both",
                    help="what a burst loses: ranges, vehicle 1's odometry, or both")
     s.add_argument("--outliers", type=float, help="share of ranges with a positive non-line-of-sight bias")
     s.add_argument("--late", type=float, default=0.0, help="share of messages that arrive late (an arrival column)")
@@ -246,7 +246,7 @@ def parser() -> argparse.ArgumentParser:
     f.set_defaults(func=cmd_filter)
 
     r = _estimator_parser(sub, "process", "MHEKF and factor-graph smoother: filter.csv, smoother.csv, summary.json, figures")
-    r.add_argument("--kernel", choices=("none", "huber", "cauchy"), help="robust kernel on the range factors")
+    r.add_argument("--kernel", choices=CHOICES["range_kernel"], help="robust kernel on the range factors")
     r.add_argument("--auto-noise", action="store_true",
                    help="estimate sigma_rho (and the odometry noise, where the log determines it) from the log")
     r.set_defaults(func=cmd_process)
@@ -263,7 +263,7 @@ def parser() -> argparse.ArgumentParser:
                    help="odometry thinned to this rate, distance and turn kept (default 10; 0 keeps all ~100 Hz)")
     b = src.add_parser("bag", help="a ROS 1 or ROS 2 bag (sqlite3 or MCAP), topics named in a TOML file")
     b.add_argument("path", metavar="BAG")
-    b.add_argument("--topics", required=True, help="a topics file (see relloc.bag)")
+    b.add_argument("--topics", required=True, help="a topics file (docs/formats.md; relloc.io.bag)")
     for q in (m, b):
         q.add_argument("--out", required=True, metavar="LOG.csv", help="the contract log to write")
         q.add_argument("--truth", metavar="TRUTH.csv", help="also write vehicle 1's true pose in vehicle 2's frame")

@@ -81,30 +81,6 @@ class Summary:
 
 
 @dataclass(frozen=True)
-class RuleSummary:
-    """One selection rule's answer of a bank run (what relloc filter prints), scored with truth."""
-
-    rule: str
-    hypothesis: int
-    chi_acceptance: float  # the winner's share of ranges with a small residual
-    final: np.ndarray  # [px, py, dpsi] at the end
-    accuracy: Accuracy | None = None
-
-
-def rule_summaries(bank: BankResult, truth: Truth | None = None) -> list[RuleSummary]:
-    """Each selection rule's winner, with its errors where there is a truth."""
-    out = []
-    for rule in RULES:
-        k = bank.winner(rule)
-        accuracy = None
-        if truth is not None:
-            t, x, _ = bank.estimate(rule)
-            accuracy = score(t, x, None, truth)
-        out.append(RuleSummary(rule, k, float(bank.chi[-1, k] / max(bank.n_ranges[-1], 1)), bank.x[-1, k], accuracy))
-    return out
-
-
-@dataclass(frozen=True)
 class Processed:
     bank: BankResult  # the MHEKF: every hypothesis's trajectory and scores, the winners' covariances
     choice: Choice

@@ -1,4 +1,4 @@
-"""relloc.bag: ROS 1 / ROS 2 (sqlite3, MCAP) bags read message by message into a Log and Truth."""
+"""relloc.io.bag: ROS 1 / ROS 2 (sqlite3, MCAP) bags read message by message into a Log and Truth."""
 
 import math
 import warnings

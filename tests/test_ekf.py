@@ -8,6 +8,7 @@ import pytest
 from relloc import Settings, SimConfig, odometry, run_bank, simulate
 from relloc.filter import ekf, model, polar
 from relloc.filter.mhekf import initial_guesses
+from relloc.geometry import wrap
 from relloc.settings import PAPER_FILTER
 
 
@@ -26,7 +27,7 @@ def test_partial_update_is_the_spec_formula():
     xf, Pf, _, _ = ekf.range_update(x, P, z, sr, 0.0)
     xp, Pp, _, _ = ekf.range_update(x, P, z, sr, alpha)
     assert np.allclose(xp[:, :2], xf[:, :2])
-    assert np.allclose(model.wrap(xp[:, 2] - (alpha * x[:, 2] + (1 - alpha) * xf[:, 2])), 0)
+    assert np.allclose(wrap(xp[:, 2] - (alpha * x[:, 2] + (1 - alpha) * xf[:, 2])), 0)
     assert np.allclose(Pp[:, 2, 2], alpha**2 * P[:, 2, 2] + (1 - alpha**2) * Pf[:, 2, 2])
     mask = np.ones((3, 3), bool)
     mask[2, 2] = False
@@ -115,7 +116,7 @@ def test_polar_sub_step_jacobians_equal_finite_differences():
 
     for s in ([50.0, 0.4, 0.3], [20.0, np.pi - 1e-3, -1.0], [5.0, -2.0, 2.5]):
         s = np.array(s)
-        diff = lambda fn, eps, n: np.column_stack([model.wrap(fn(np.eye(n)[j] * eps) - fn(-np.eye(n)[j] * eps))
+        diff = lambda fn, eps, n: np.column_stack([wrap(fn(np.eye(n)[j] * eps) - fn(-np.eye(n)[j] * eps))
                                                    / (2 * eps) for j in range(n)])
         F = diff(lambda d: step(s + d), 1e-6, 3)
         G = diff(lambda d: step(s, d), 1e-6, 4) / h
@@ -137,7 +138,7 @@ def test_polar_range_update_is_the_linear_kalman_update_with_the_partial_heading
         want_S = K @ S[i] @ K.T + sr**2 * np.outer(L, L)
         want_s = s[i] + L * (z - s[i, 0])
         assert math.isclose(nu[i], z - s[i, 0]) and math.isclose(var[i], S[i, 0, 0] + sr**2)
-        np.testing.assert_allclose(model.wrap(got_s[i] - want_s), 0, atol=1e-12)
+        np.testing.assert_allclose(wrap(got_s[i] - want_s), 0, atol=1e-12)
         np.testing.assert_allclose(got_S[i], want_S, rtol=1e-12, atol=1e-12)
         assert abs(got_s[i, 1]) <= np.pi and np.all(np.linalg.eigvalsh(got_S[i]) > 0)
 

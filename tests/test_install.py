@@ -2,6 +2,7 @@
 readable by others as the umask says."""
 
 import os
+import shutil
 import stat
 import subprocess
 import sys
@@ -22,8 +23,13 @@ def test_a_wheel_installed_outside_the_checkout_runs_the_demo(tmp_path):
     from a fresh virtual environment in a folder of its own, and shows filter against smoother.
     The dependencies come from this environment's site-packages (a .pth line), so that the test
     downloads nothing but the build backend; relloc itself only from the wheel."""
+    source = tmp_path / "source"  # a copy of what the repository holds: no build/ left over from earlier builds
+    for name in ("relloc", "scenarios"):
+        shutil.copytree(ROOT / name, source / name, ignore=shutil.ignore_patterns("__pycache__"))
+    for name in ("pyproject.toml", "README.md", "LICENSE"):
+        shutil.copy(ROOT / name, source / name)
     wheels = tmp_path / "wheels"
-    subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--quiet", "-w", str(wheels), str(ROOT)],
+    subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--quiet", "-w", str(wheels), str(source)],
                    check=True, capture_output=True, text=True)
     (wheel,) = wheels.glob("relloc-*.whl")
     env_dir = tmp_path / "env"

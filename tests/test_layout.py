@@ -1,6 +1,8 @@
 """The package's layout: dependencies one way, no import circle, no import hidden in a function."""
 
 import ast
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -102,3 +104,11 @@ def test_the_filter_and_the_smoother_know_no_importer_nor_evaluation():
         if name.startswith(("relloc.filter", "relloc.smoother")):
             for line, target in relloc_imports(tree, top_level_only=False):
                 assert not target.startswith(banned), f"{name}:{line} imports {target}"
+
+
+def test_the_command_line_starts_without_gtsam_numba_or_matplotlib():
+    """`relloc --help`, a bad option or a bad input's error need none of the heavy libraries."""
+    code = ("import sys, relloc.cli, relloc\n"
+            "print(' '.join(m for m in ('gtsam', 'numba', 'matplotlib', 'rosbags') if m in sys.modules))")
+    loaded = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
+    assert loaded == []

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from relloc.filter import ekf, model
+from relloc.geometry import wrap
 
 RNG = np.random.default_rng(7)
 
@@ -76,7 +77,7 @@ def test_functions_broadcast_over_a_leading_axis():
 
 def test_wrap_range_and_identity():
     a = np.array([-np.pi, np.pi, 3 * np.pi, -3 * np.pi + 1e-3, 0.5, 7.0])
-    w = model.wrap(a)
+    w = wrap(a)
     assert np.all((w > -np.pi) & (w <= np.pi))
     assert np.allclose(np.cos(w), np.cos(a)) and np.allclose(np.sin(w), np.sin(a))
     assert w[0] == np.pi

@@ -4,6 +4,7 @@ import numpy as np
 
 from relloc import SimConfig, read_log, read_truth, simulate, write_log, write_truth
 from relloc.filter import model
+from relloc.geometry import wrap
 from relloc.io.log import ODOM, RANGE
 
 
@@ -30,7 +31,7 @@ def test_truth_obeys_the_relative_model():
                          odom.omega[odom.vehicle == 1], odom.omega[odom.vehicle == 2]])
     x, dt = sim.truth.x, 1.0 / cfg.rate
     dx = (x[2:] - x[:-2]) / (2 * dt)
-    dx[:, 2] = model.wrap((x[2:, 2] - x[:-2, 2])) / (2 * dt)
+    dx[:, 2] = wrap((x[2:, 2] - x[:-2, 2])) / (2 * dt)
     assert np.allclose(dx, model.f(x[1:-1], u[1:-1]), atol=2e-3)
 
 

@@ -67,7 +67,7 @@ def test_shipped_sweep_files_are_the_paper_case_along_their_axes():
     assert rate.axes == {"range_loss": tuple(round(0.1 * i, 1) for i in range(10))}
     assert bursts.axes == {"burst_length": (0.0, 5.0, 10.0, 15.0, 20.0, 25.0, 30.0)}
     assert (bursts.fixed.burst_count, bursts.fixed.burst_target) == (3, "both")
-    assert hyp.axes == {"n_eta": (6, 12, 18, 24, 36, 48, 72), "rule": ("chi", "nis")}
+    assert hyp.axes == {"n_eta": (6, 12, 18, 24, 36, 48, 72), "rule": ("chi", "likelihood")}
     for sweep in (rate, bursts, hyp):
         assert sweep.scenario.sim == base.sim
         assert sweep.scenario.settings == base.settings.replace(n_eta=sweep.scenario.settings.n_eta)

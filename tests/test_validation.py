@@ -11,7 +11,7 @@ import pytest
 
 from relloc.evaluation.basin import BASIN_M
 from relloc.evaluation.metrics import nees_band, share_interval
-from relloc.studies.validation import mhekf_basin_share, nees_monte_carlo, single_divergence_rate
+from relloc.studies.validation import mhekf_basin_share, nees_monte_carlo, single_divergence_rate, smoother_study
 
 pytestmark = pytest.mark.slow
 
@@ -90,8 +90,6 @@ def test_smoother_over_100_seeds():
     """The paper MHEKF case through the smoother: basin, accuracy against the bound, consistency,
     and the same seeds with half the ranges lost plus three 10 s bursts of lost ranges and
     vehicle-1 odometry (every seed completes: smoother_study would raise otherwise)."""
-    from relloc.studies.validation import smoother_study
-
     study = smoother_study(range(100))
     c = study.column
     assert study.share("right_basin_graph") >= 0.99  # the goal; measured 1.00

@@ -11,6 +11,11 @@ from relloc.smoother.solve import SmoothResult, solve
 BASIN_M = 5.0  # a filter run "ends in the right basin" when its final position error is within this
 
 
+def ends_in_basin(final_error):
+    """A filter run (or runs: an array) ends in the right basin: its final position error within BASIN_M."""
+    return np.asarray(final_error) <= BASIN_M
+
+
 def truth_optimum(problem: Problem, truth: Truth) -> SmoothResult:
     """The optimum the smoother's graph reaches when started from the truth: the right basin's."""
     return solve(problem, truth.t, truth.x)

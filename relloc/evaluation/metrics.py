@@ -7,10 +7,10 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from relloc.evaluation.basin import BASIN_M
 from relloc.filter import polar
 from relloc.geometry import wrap
 from relloc.io.log import Truth
+from relloc.settings import RULES
 
 BLIND_S = 10.0  # an estimate further than this from the nearest range is "blind": odometry alone holds it
 
@@ -64,7 +64,7 @@ def nees(e: np.ndarray, P: np.ndarray) -> np.ndarray:
 def polar_nees(x, e, P) -> np.ndarray:
     """NEES in range, bearing and heading at each time: the error e (T, 3) of an estimate x (T, 3)
     (metrics.errors) and its covariance P (T, 3, 3), mapped to the relative polar coordinates by
-    their Jacobian at x (relloc.polar).
+    their Jacobian at x (relloc.filter.polar).
 
     A range-only posterior is curved along the range circle; a Gaussian in Cartesian coordinates
     is over-confident across that curve where the bearing is uncertain, one in range and bearing
@@ -125,11 +125,6 @@ class Accuracy:
     mean_nees: float | None  # over time, in x, y and heading
     mean_polar_nees: float | None  # the same in range, bearing and heading
 
-    @property
-    def filter_in_basin(self) -> bool:
-        """A filter run ends in the right basin: its final position error within BASIN_M."""
-        return self.final_position_error <= BASIN_M
-
     def to_json(self) -> dict:
         return asdict(self)
 
@@ -151,3 +146,28 @@ def score(t, x, P, truth: Truth, range_times=None) -> Accuracy:
         P = np.asarray(P)[inside]
         consistency = float(np.mean(nees(e, P))), float(np.mean(polar_nees(x, e, P)))
     return Accuracy(pos, hdg, float(distance[-1]), float(np.median(distance)), seen, blind, share, *consistency)
+
+
+@dataclass(frozen=True)
+class RuleSummary:
+    """One selection rule's answer of a bank run (what relloc filter prints), scored with truth."""
+
+    rule: str
+    hypothesis: int
+    chi_acceptance: float  # the winner's share of ranges with a small residual
+    final: np.ndarray  # [px, py, dpsi] at the end
+    accuracy: Accuracy | None = None
+
+
+def rule_summaries(bank, truth: Truth | None = None) -> list[RuleSummary]:
+    """Each selection rule's winner of a bank run (relloc.filter.bank.BankResult), with its errors
+    where there is a truth."""
+    out = []
+    for rule in RULES:
+        k = bank.winner(rule)
+        accuracy = None
+        if truth is not None:
+            t, x, _ = bank.estimate(rule)
+            accuracy = score(t, x, None, truth)
+        out.append(RuleSummary(rule, k, float(bank.chi[-1, k] / max(bank.n_ranges[-1], 1)), bank.x[-1, k], accuracy))
+    return out

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import matplotlib
 
 matplotlib.use("Agg")
@@ -9,6 +11,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from relloc.evaluation.metrics import errors  # noqa: E402
+from relloc.io.log import atomic_write  # noqa: E402
 
 STATE_LABELS = ("px [m]", "py [m]", "dpsi [deg]")
 
@@ -18,8 +21,10 @@ def _scale(k):
 
 
 def _save(fig, path):
+    """Write the figure atomically (a failed run leaves no half-written image)."""
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    with atomic_write(path, binary=True) as handle:
+        fig.savefig(handle, format=Path(path).suffix.lstrip(".") or "png", dpi=110)
     plt.close(fig)
 
 

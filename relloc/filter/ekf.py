@@ -6,9 +6,9 @@ so the single EKF is the bank with N = 1.
 The steps are compiled (numba) one hypothesis at a time, on x (3,) and P's six distinct entries
 (ENTRIES): at a bank of 36 the work of a step is a few hundred flops, which numpy's per-call cost
 would multiply a hundredfold. propagate and range_update apply them to a whole bank; the MHEKF's
-event loop (mhekf.run_bank) calls the same compiled steps.
+event loop (relloc.filter.bank.run_bank) calls the same compiled steps.
 
-The state is the paper's [px, py, dpsi], or, with polar=True, [range, bearing, dpsi] (relloc.polar):
+The state is the paper's [px, py, dpsi], or, with polar=True, [range, bearing, dpsi] (relloc.filter.polar):
 there the range is a state, its update linear and exact, and the posterior of a weakly observed
 bearing stays on the range circle instead of on its tangent (not in the paper).
 """
@@ -42,7 +42,7 @@ def entries(P) -> np.ndarray:
 
 @njit(**JIT)
 def wrap1(a):
-    """One angle wrapped to (-pi, pi], as model.wrap."""
+    """One angle wrapped to (-pi, pi], as relloc.geometry.wrap."""
     a = (a + math.pi) % (2.0 * math.pi) - math.pi
     return math.pi if a == -math.pi else a
 

@@ -9,8 +9,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from relloc.geometry import wrap  # noqa: F401  (the model's angles are wrapped)
-
 
 def f(x, u):
     """Time derivative of the relative state (docs/model.md, the paper's eq. 3)."""

@@ -229,21 +229,28 @@ def _fmt(value) -> str:
 
 
 def _umask() -> int:
-    """The process's umask (read by setting it, then setting it back)."""
+    """The process's umask: from /proc where Linux gives it, else by setting it and setting it back."""
+    try:
+        with open("/proc/self/status") as status:
+            for line in status:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
     mask = os.umask(0o022)
     os.umask(mask)
     return mask
 
 
 @contextmanager
-def atomic_write(path):
-    """Open a text file that appears at `path` only once fully written."""
+def atomic_write(path, binary: bool = False):
+    """Open a text (or binary) file that appears at `path` only once fully written."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         os.fchmod(fd, 0o666 & ~_umask())  # mkstemp's file is 0600: give it the mode a plain open() would
-        with os.fdopen(fd, "w", newline="", encoding="utf-8") as handle:
+        with (os.fdopen(fd, "wb") if binary else os.fdopen(fd, "w", newline="", encoding="utf-8")) as handle:
             yield handle
         os.replace(tmp, path)
     except BaseException:

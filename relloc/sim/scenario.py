@@ -69,7 +69,7 @@ def _typed(cls, table: dict, section: str, path) -> dict:
 
 def load_scenario(path) -> Scenario:
     """Read a scenario file strictly; a name without a path is looked up in scenarios/. A sweep
-    file's [sweep] table (relloc.sweep) is left to the sweep: here it is the base case."""
+    file's [sweep] table (relloc.studies.sweep) is left to the sweep: here it is the base case."""
     path = find_scenario(path)
     return parse_scenario(read_toml(path, ScenarioError, "scenario"), path, extra=("sweep",))
 

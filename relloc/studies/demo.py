@@ -6,7 +6,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from relloc.evaluation.basin import same_basin, truth_optimum
+from relloc.evaluation.basin import ends_in_basin, same_basin, truth_optimum
 from relloc.io.log import write_log, write_truth
 from relloc.pipeline import Processed, process, write_outputs
 from relloc.sim.scenario import Scenario, load_scenario
@@ -42,4 +42,4 @@ def run_demo(out, seed: int = 1, progress: bool | None = False) -> Demo:
     write_truth(sim.truth, out / "truth.csv")
     written += [out / "log.csv", out / "truth.csv"]
     written += mhekf_figures(sim, result.bank, out, "", FIGURES)
-    return Demo(scenario, sim, result, result.summary.filter.accuracy.filter_in_basin, in_basin, seconds, written)
+    return Demo(scenario, sim, result, bool(ends_in_basin(result.summary.filter.accuracy.final_position_error)), in_basin, seconds, written)

@@ -1,23 +1,23 @@
 """One simulated experiment: simulate, drop messages, filter, smooth, and score both against the truth.
 
-The unit of work of a sweep (relloc.sweep) and of the smoother study (relloc.validation). A run
+The unit of work of a sweep (relloc.studies.sweep) and of the smoother study (relloc.studies.validation). A run
 depends only on its inputs and seed, so it gives the same numbers in any process and any order.
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, fields, replace
 
 import numpy as np
 
-from relloc.evaluation.basin import same_basin, truth_optimum
+from relloc.evaluation.basin import ends_in_basin, same_basin, truth_optimum
 from relloc.evaluation.bound import cramer_rao
 from relloc.evaluation.metrics import rms_sigmas, score
 from relloc.filter.bank import BankResult
 from relloc.filter.mhekf import run_mhekf
 from relloc.io.log import RANGE, Log
-from relloc.settings import Settings
+from relloc.settings import Settings, rule_name
 from relloc.sim import dropouts
 from relloc.sim.simulator import SimConfig, Simulation, simulate
 from relloc.smoother.graph import Problem
@@ -57,7 +57,7 @@ def evaluate(sim: Simulation, log: Log, settings: Settings, rule: str = "chi") -
     for name, a in scores.items():
         row[f"{name}_position_rmse"], row[f"{name}_heading_rmse"] = a.position_rmse, a.heading_rmse
         row[f"{name}_final_error"], row[f"{name}_nees"] = a.final_position_error, a.mean_nees
-    row["filter_right_basin"] = int(scores["filter"].filter_in_basin)
+    row["filter_right_basin"] = int(ends_in_basin(scores["filter"].final_position_error))
     row["smoother_right_basin"] = int(same_basin(best, truth_seeded))
     row["ambiguous"] = int(choice.ambiguous)
     crb = cramer_rao(problem, sim.t, sim.world)
@@ -67,25 +67,28 @@ def evaluate(sim: Simulation, log: Log, settings: Settings, rule: str = "chi") -
 
 @dataclass(frozen=True)
 class Params:
-    """What a sweep varies between runs (besides the seed); defaults are the base case's."""
+    """What a sweep varies between runs (besides the seed); defaults are the base case's. The
+    first five are the run's dropouts (sim.dropouts.Dropouts, which says what each means); the
+    fields are flat because a sweep file names them as its axes and the store keys its runs by them."""
 
-    range_loss: float = 0.0  # share of ranges lost at random
-    odom1_loss: float = 0.0  # share of vehicle 1's odometry messages lost at random
-    burst_count: int = 0  # bursts of total loss
-    burst_length: float = 0.0  # each burst's length [s]
-    burst_target: str = "both"  # what a burst loses: ranges, odom1 or both
+    range_loss: float = 0.0
+    odom1_loss: float = 0.0
+    burst_count: int = 0
+    burst_length: float = 0.0
+    burst_target: str = "both"
     outlier_share: float | None = None  # share of non-line-of-sight ranges (None: the base's)
     n_eta: int | None = None  # bearing hypotheses (None: the base's)
     rule: str = "chi"  # selection rule of the filter's answer and the smoother's candidates
 
     @property
     def dropouts(self) -> dropouts.Dropouts:
-        return dropouts.Dropouts(self.range_loss, self.odom1_loss, self.burst_count, self.burst_length, self.burst_target)
+        return dropouts.Dropouts(**{f.name: getattr(self, f.name) for f in fields(dropouts.Dropouts) if hasattr(self, f.name)})
 
-    def __post_init__(self):  # 0 and 0.0 are one parameter value (and one store key)
+    def __post_init__(self):  # 0 and 0.0 are one parameter value (and one store key); so are a rule and its alias
         for name in ("range_loss", "odom1_loss", "burst_length", "outlier_share"):
             if getattr(self, name) is not None:
                 object.__setattr__(self, name, float(getattr(self, name)))
+        object.__setattr__(self, "rule", rule_name(self.rule))
 
 
 def run(sim_config: SimConfig, settings: Settings, p: Params, seed: int) -> dict:

@@ -2,7 +2,7 @@
 
 A sweep file is a scenario file (scenarios/) whose [sweep] table sets the experiment's Params:
 a value is fixed for every run, a list of values is an axis, and `seeds = "A:B"` gives the seeds
-A..B-1. Every combination of the axes' values is run for every seed (relloc.experiment.run).
+A..B-1. Every combination of the axes' values is run for every seed (relloc.studies.experiment.run).
 """
 
 from __future__ import annotations

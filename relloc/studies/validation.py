@@ -13,7 +13,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from relloc.evaluation.basin import BASIN_M, same_basin
+from relloc.evaluation.basin import BASIN_M, ends_in_basin, same_basin
 from relloc.evaluation.metrics import errors, nees, nees_band, polar_nees, position_error, score
 from relloc.filter.mhekf import run_mhekf
 from relloc.sim import dropouts
@@ -70,14 +70,14 @@ class BasinShare:
 
 def mhekf_basin_share(seeds=range(100), workers=2, **changes) -> BasinShare:
     err = np.array(_map(_mhekf_run, list(seeds), changes, workers))
-    ok = err <= BASIN_M
+    ok = ends_in_basin(err)
     return BasinShare(len(err), float(ok[:, 0].mean()), float(ok[:, 1].mean()), err)
 
 
 def single_divergence_rate(seeds=range(100), workers=2, **changes) -> float:
     """Share of single-EKF runs (the paper's large P0) ending more than BASIN_M from the truth."""
     err = np.array(_map(_single_run, list(seeds), changes, workers))
-    return float(np.mean(err > BASIN_M))
+    return float(np.mean(~ends_in_basin(err)))
 
 
 @dataclass(frozen=True)
