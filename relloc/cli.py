@@ -115,11 +115,10 @@ def cmd_process(args) -> int:
                      f"{100 * a.blind_share:.0f} % of its estimates further from one)")
     print(line + (" (AMBIGUOUS: another answer fits about as well)" if sm.ambiguous else ""))
     if s.auto_noise is not None:
-        last = s.auto_noise["rounds"][-1]
-        odom = (f"sigma_v {last['sigma_v']:.4g} m/s, sigma_omega {last['sigma_omega']:.4g} rad/s"
-                if last["odometry_estimated"] else
-                f"odometry noise kept (the log does not determine it: redundancy {last['odometry_redundancy']:.1f})")
-        print(f"auto-noise after {len(s.auto_noise['rounds'])} rounds: sigma_rho {last['sigma_rho']:.4g} m, {odom}")
+        last = s.auto_noise.rounds[-1]
+        odom = (f"sigma_v {last.sigma_v:.4g} m/s, sigma_omega {last.sigma_omega:.4g} rad/s" if last.odometry_estimated
+                else f"odometry noise kept (the log does not determine it: redundancy {last.odometry_redundancy:.1f})")
+        print(f"auto-noise after {len(s.auto_noise.rounds)} rounds: sigma_rho {last.sigma_rho:.4g} m, {odom}")
     print(f"filter {s.seconds['filter']:.2f} s, smoother {s.seconds['smoother']:.2f} s; "
           f"wrote {', '.join(p.name for p in written)} to {Path(args.out).resolve()}/")
     return 0

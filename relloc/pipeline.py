@@ -17,7 +17,7 @@ from relloc.io.log import ODOM, RANGE, Log, Truth, atomic_write, write_tum
 from relloc.settings import RULES, Settings
 from relloc.sim import dropouts
 from relloc.smoother.graph import Problem
-from relloc.smoother.noise import estimate_noise
+from relloc.smoother.noise import NoiseEstimate, estimate_noise
 from relloc.smoother.solve import Choice, choose
 
 
@@ -66,7 +66,7 @@ class Summary:
     seconds: dict  # filter, smoother, smoother_optimise, smoother_marginals (and auto_noise)
     settings: Settings  # as used (as estimated, with auto_noise)
     dropouts: dict  # spans, seconds: gaps in the ranges or in vehicle 1's odometry
-    auto_noise: dict | None = None  # NoiseEstimate.report(), with auto_noise
+    auto_noise: NoiseEstimate | None = None  # with auto_noise
 
     def to_json(self) -> dict:
         def part(obj) -> dict:
@@ -75,7 +75,7 @@ class Summary:
         out = {"hypotheses": self.hypotheses, "filter": part(self.filter), "smoother": part(self.smoother),
                "seconds": dict(self.seconds), "settings": dict(self.settings.__dict__)}
         if self.auto_noise is not None:
-            out["auto_noise"] = self.auto_noise
+            out["auto_noise"] = self.auto_noise.to_json()
         out["dropouts"] = dict(self.dropouts)
         return out
 
@@ -132,7 +132,7 @@ def process(log: Log, settings: Settings = Settings(), truth: Truth | None = Non
                         [CandidateSummary(c.hypothesis, c.cost, int(bank.chi[-1, c.hypothesis]), c.x[-1].tolist())
                          for c in choice.candidates], accuracy[1]),
         seconds, settings, {"spans": len(spans), "seconds": float(np.sum(spans[:, 1] - spans[:, 0]))},
-        None if noise is None else noise.report())
+        noise)
     return Processed(bank, choice, summary, spans, problem)
 
 

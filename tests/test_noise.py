@@ -14,9 +14,9 @@ def test_sigma_rho_is_recovered_from_a_wrong_start():
         est = estimate_noise(sim.log, Settings(n_eta=36, sigma_rho=wrong))
         assert abs(est.settings.sigma_rho - 1.0) < 0.05, est.rounds  # measured 1.014 from both
         last = est.rounds[-1]
-        assert last["range_redundancy"] > 900
+        assert last.range_redundancy > 900
         # each interval's increment absorbs its own error: the ranges check the odometry on ~7 dof
-        assert last["odometry_redundancy"] < 30 and not last["odometry_estimated"]
+        assert last.odometry_redundancy < 30 and not last.odometry_estimated
         assert (est.settings.sigma_v, est.settings.sigma_omega) == (0.1, 0.01)
 
 

@@ -9,7 +9,7 @@ share absorbed being its leverage tr(A Sigma A^T), Sigma the joint marginal of i
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 
 import numpy as np
 
@@ -21,13 +21,29 @@ from relloc.smoother.solve import choose, solve
 
 
 @dataclass(frozen=True)
+class NoiseRound:
+    """One round: the sigmas after it, whether the odometry's were estimated, each group's scale
+    (the factor its sigmas were off by) and redundancy (dimension less leverage)."""
+
+    sigma_rho: float
+    sigma_v: float
+    sigma_omega: float
+    odometry_estimated: bool
+    range_scale: float
+    range_redundancy: float
+    odometry_scale: float
+    odometry_redundancy: float
+
+
+@dataclass(frozen=True)
 class NoiseEstimate:
     settings: Settings  # the input settings with sigma_rho, sigma_v, sigma_omega replaced
-    rounds: list  # per round: sigma_rho, sigma_v, sigma_omega, range scale, odometry scale
+    rounds: list  # NoiseRound, one per round
 
-    def report(self) -> dict:
+    def to_json(self) -> dict:
         s = self.settings
-        return {"sigma_rho": s.sigma_rho, "sigma_v": s.sigma_v, "sigma_omega": s.sigma_omega, "rounds": self.rounds}
+        return {"sigma_rho": s.sigma_rho, "sigma_v": s.sigma_v, "sigma_omega": s.sigma_omega,
+                "rounds": [asdict(r) for r in self.rounds]}
 
 
 def _group(factors, values, marginals) -> tuple[float, float]:
@@ -75,8 +91,7 @@ def estimate_noise(log, settings: Settings = Settings(), rounds: int = 6, tolera
         estimated = scales["odometry_redundancy"] >= MIN_REDUNDANCY
         k_odom = scales["odometry_scale"] if estimated else 1.0
         s = s.replace(sigma_rho=s.sigma_rho * k_rho, sigma_v=s.sigma_v * k_odom, sigma_omega=s.sigma_omega * k_odom)
-        history.append({"sigma_rho": s.sigma_rho, "sigma_v": s.sigma_v, "sigma_omega": s.sigma_omega,
-                        "odometry_estimated": estimated, **scales})
+        history.append(NoiseRound(s.sigma_rho, s.sigma_v, s.sigma_omega, estimated, **scales))
         t_rel, x_rel = result.t, result.x
         if abs(k_rho - 1) < tolerance and abs(k_odom - 1) < tolerance:
             break
