@@ -1,8 +1,14 @@
-"""The paper's scenario files hold Table I."""
+"""Scenario and settings files: the paper's hold Table I; a settings file may hold any subset."""
 
+import json
 import math
+from dataclasses import asdict
 
-from relloc.sim.scenario import load_scenario, paper_scenarios
+import pytest
+
+from relloc.cli import main
+from relloc.settings import Settings
+from relloc.sim.scenario import ScenarioError, load_scenario, paper_scenarios
 
 
 def test_paper_scenarios_hold_table_one():
@@ -21,3 +27,31 @@ def test_paper_scenarios_hold_table_one():
 
 def test_a_name_finds_the_shipped_file():
     assert load_scenario("paper-mhekf").name == "paper-mhekf"
+
+
+def test_a_settings_file_may_hold_any_subset_of_the_settings(tmp_path):
+    """Only [estimator] and the fields to change, no name: the rest are Settings' defaults, and
+    relloc process runs with them (issue: a settings file had to repeat every field)."""
+    path = tmp_path / "mine.toml"
+    path.write_text("[estimator]\nsigma_rho = 0.2\n")
+    scenario = load_scenario(path)
+    assert scenario.name == "mine" and scenario.sim is None
+    assert scenario.settings == Settings(sigma_rho=0.2)
+    assert main(["simulate", "paper-mhekf", "--seed", "2", "--out", str(tmp_path / "sim")]) == 0
+    assert main(["process", str(tmp_path / "sim" / "log.csv"), "--settings", str(path), "--n-eta", "12",
+                 "--out", str(tmp_path / "out")]) == 0
+    used = json.loads((tmp_path / "out" / "summary.json").read_text())["settings"]
+    assert used == {**asdict(Settings(sigma_rho=0.2)), "n_eta": 12}
+
+
+@pytest.mark.parametrize("text, message", [
+    ("[estimator]\nsigma_rh = 0.2\n", "[estimator] unknown key(s) sigma_rh"),
+    ("[estimator]\nsigma_rho = \"wide\"\n", "[estimator] sigma_rho must be float"),
+    ('name = "x"\n', "neither an [estimator] nor a [simulation] table"),
+])
+def test_a_bad_settings_file_names_the_file_and_the_key(tmp_path, text, message):
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    with pytest.raises(ScenarioError) as err:
+        load_scenario(path)
+    assert str(err.value).startswith(f"{path}: ") and message in str(err.value)

@@ -13,9 +13,9 @@ from relloc.sim.simulator import KINDS, SimConfig
 
 SCENARIO_DIR = Path(str(resources.files("relloc.scenarios")))  # scenarios/, shipped as relloc.scenarios
 TOP_KEYS = {"name", "description", "simulation", "estimator"}
-REQUIRED = {
+REQUIRED = {  # [estimator]: any subset of Settings' fields, the rest at their defaults
     "simulation": ("kind", "duration", "rate", "sigma_v", "sigma_omega", "sigma_rho"),
-    "estimator": ("sigma_rho", "sigma_v", "sigma_omega", "p0_sigma_xy", "p0_sigma_dpsi"),
+    "estimator": (),
 }
 
 
@@ -88,9 +88,8 @@ def parse_scenario(data: dict, path, extra: tuple[str, ...] = ()) -> Scenario:
     unknown = sorted(set(data) - known)
     if unknown:
         raise ScenarioError(f"{path}: unknown key(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
-    for key in ("name", "estimator"):
-        if key not in data:
-            raise ScenarioError(f"{path}: missing key {key!r}")
+    if "simulation" not in data and "estimator" not in data:
+        raise ScenarioError(f"{path}: neither an [estimator] nor a [simulation] table")
     for section in ("simulation", "estimator"):
         if not isinstance(data.get(section, {}), dict):
             raise ScenarioError(f"{path}: {section} must be a table [{section}]")
@@ -100,13 +99,14 @@ def parse_scenario(data: dict, path, extra: tuple[str, ...] = ()) -> Scenario:
         if table["kind"] not in KINDS:
             raise ScenarioError(f"{path}: [simulation] kind must be one of {', '.join(KINDS)}, got {table['kind']!r}")
         sim = SimConfig(**table)
-    est = _typed(Settings, data["estimator"], "estimator", path)
+    est = _typed(Settings, data.get("estimator", {}), "estimator", path)
     for key, options in CHOICES.items():
         if key in est and est[key] not in options:
             raise ScenarioError(f"{path}: [estimator] {key} must be one of {', '.join(options)}, got {est[key]!r}")
     if not 0.0 <= est.get("alpha", 0.0) <= 1.0:
         raise ScenarioError(f"{path}: [estimator] alpha must be in [0, 1], got {est['alpha']!r}")
-    return Scenario(str(data["name"]), str(data.get("description", "")), sim, Settings(**est), path)
+    name = str(data.get("name", Path(path).stem))  # without a name: the file's
+    return Scenario(name, str(data.get("description", "")), sim, Settings(**est), path)
 
 
 def paper_scenarios() -> dict[str, Scenario]:
