@@ -119,6 +119,8 @@ def cmd_process(args) -> int:
         odom = (f"sigma_v {last.sigma_v:.4g} m/s, sigma_omega {last.sigma_omega:.4g} rad/s" if last.odometry_estimated
                 else f"odometry noise kept (the log does not determine it: redundancy {last.odometry_redundancy:.1f})")
         print(f"auto-noise after {len(s.auto_noise.rounds)} rounds: sigma_rho {last.sigma_rho:.4g} m, {odom}")
+    if s.nonpositive_ranges:
+        print(f"{s.nonpositive_ranges} ranges at or below zero (noise on close passes) used as measured")
     print(f"filter {s.seconds['filter']:.2f} s, smoother {s.seconds['smoother']:.2f} s; "
           f"wrote {', '.join(p.name for p in written)} to {Path(args.out).resolve()}/")
     return 0

@@ -67,6 +67,7 @@ class Summary:
     settings: Settings  # as used (as estimated, with auto_noise)
     dropouts: dict  # spans, seconds: gaps in the ranges or in vehicle 1's odometry
     auto_noise: NoiseEstimate | None = None  # with auto_noise
+    nonpositive_ranges: int = 0  # ranges at or below zero (noise on close passes), used as measured
 
     def to_json(self) -> dict:
         def part(obj) -> dict:
@@ -77,6 +78,7 @@ class Summary:
         if self.auto_noise is not None:
             out["auto_noise"] = self.auto_noise.to_json()
         out["dropouts"] = dict(self.dropouts)
+        out["nonpositive_ranges"] = self.nonpositive_ranges
         return out
 
 
@@ -132,7 +134,7 @@ def process(log: Log, settings: Settings = Settings(), truth: Truth | None = Non
                         [CandidateSummary(c.hypothesis, c.cost, int(bank.chi[-1, c.hypothesis]), c.x[-1].tolist())
                          for c in choice.candidates], accuracy[1]),
         seconds, settings, {"spans": len(spans), "seconds": float(np.sum(spans[:, 1] - spans[:, 0]))},
-        noise)
+        noise, int(np.count_nonzero((log.kind == RANGE) & (log.range <= 0))))
     return Processed(bank, choice, summary, spans, problem)
 
 

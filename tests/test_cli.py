@@ -71,7 +71,6 @@ def test_simulate_then_filter_writes_the_contract_file(tmp_path):
 BAD_LOGS = {
     "unknown type": ("t,type,vehicle,v,omega,range,psi\n0,odom,1,1,0,,\n0,odom,2,1,0,,\n0.1,rnage,,,,5,\n", ":4: column 'type'"),
     "not a number": ("t,type,vehicle,v,omega,range,psi\n0,odom,1,fast,0,,\n", ":2: column 'v'"),
-    "negative range": ("t,type,vehicle,v,omega,range,psi\n0,odom,1,1,0,,\n0,range,,,,-3,\n", ":3: column 'range'"),
     "vehicle 3": ("t,type,vehicle,v,omega,range,psi\n0,odom,3,1,0,,\n", ":2: column 'vehicle'"),
     "missing column": ("t,type,vehicle,v,omega,range\n0,odom,1,1,0,\n", ":1: header lacks column(s) psi"),
     "short row": ("t,type,vehicle,v,omega,range,psi\n0,odom,1\n", ":2: short row"),

@@ -1,5 +1,6 @@
 """Dropout transformations, and both estimators carrying on through them."""
 
+import json
 import warnings
 from dataclasses import replace
 
@@ -10,7 +11,7 @@ from relloc import Settings, simulate
 from relloc.cli import main
 from relloc.evaluation.metrics import errors, rmse
 from relloc.filter.arrival import as_received
-from relloc.io.log import ODOM, RANGE, read_log
+from relloc.io.log import ODOM, RANGE, read_log, write_log
 from relloc.pipeline import process
 from relloc.sim import dropouts as D
 from relloc.sim.scenario import load_scenario
@@ -135,3 +136,27 @@ def test_simulate_with_dropouts_gives_the_sweeps_run_with_that_seed(tmp_path):
     for name in ("t", "kind", "vehicle"):
         assert np.array_equal(getattr(written, name), getattr(swept, name)), name
     assert np.allclose(written.range, swept.range, equal_nan=True, rtol=1e-12)
+
+
+def test_ranges_at_or_below_zero_are_noisy_measurements(tmp_path):
+    """The paper's hardware case (1 cm range noise) with a close pass made closer: ranges of
+    -0.003 m and 0 m in the log are read, used as measured and counted; the smoother stays within
+    2 cm, the filter where it is without them (issue: such a log was refused as corrupt). NaN and
+    text stay errors (test_cli)."""
+    scenario = load_scenario("paper-hardware")
+    sim = simulate(scenario.sim, 1)
+    rng = sim.log.kind == RANGE
+    closest = np.flatnonzero(rng)[np.argsort(sim.log.range[rng])[:3]]  # the close pass's three shortest
+    measured = sim.log.range.copy()
+    measured[closest] = (-0.003, 0.0, -0.001)
+    write_log(replace(sim.log, range=measured), tmp_path / "log.csv")
+    log = read_log(tmp_path / "log.csv")
+    assert np.count_nonzero(log.range[log.kind == RANGE] <= 0) == 3
+    assert main(["process", str(tmp_path / "log.csv"), "--settings", "paper-hardware", "--out", str(tmp_path / "out"),
+                 "--no-progress"]) == 0
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert summary["nonpositive_ranges"] == 3
+    result, plain = (process(x, scenario.settings, sim.truth) for x in (log, sim.log))
+    assert result.summary.smoother.accuracy.position_rmse < 0.02  # measured 3.4 mm (3.6 mm without them)
+    # the paper's EKF over the whole run: 11.8 cm on this seed with and without them
+    assert abs(result.summary.filter.accuracy.position_rmse - plain.summary.filter.accuracy.position_rmse) < 1e-3

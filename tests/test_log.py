@@ -68,10 +68,9 @@ def corrupted(draw):
     elif how == "nan":
         fields[column if column != 1 else 0] = draw(st.sampled_from(["nan", "NaN", "inf", "-inf", "Infinity"]))
         lines[i] = ",".join(fields)
-    elif how == "negative":  # only a range must be positive; a vehicle may reverse
+    elif how == "negative":  # a vehicle number at or below zero (a range may be: noise on a close pass)
         if kind == "range":
-            fields[5] = draw(st.sampled_from(["0", "-0.0"])) if draw(st.booleans()) else repr(-draw(
-                st.floats(1e-9, 1e6)))
+            fields[5] = draw(st.sampled_from(["-", "1e", "--1", "0x1"]))
         else:
             fields[2] = str(-draw(st.integers(0, 3)))
         lines[i] = ",".join(fields)

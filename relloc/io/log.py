@@ -118,15 +118,13 @@ def _fail(path, line, column, what) -> LogError:
     return LogError(f"{where}: {what}")
 
 
-def _number(text, path, line, column, *, positive=False) -> float:
+def _number(text, path, line, column) -> float:
     try:
         value = float(text)
     except ValueError:
         raise _fail(path, line, column, f"not a number: {text!r}") from None
     if not math.isfinite(value):
         raise _fail(path, line, column, f"not finite: {text!r}")
-    if positive and value <= 0:
-        raise _fail(path, line, column, f"must be > 0, got {text}")
     return value
 
 
@@ -187,7 +185,7 @@ def read_log(path) -> Log:
         values = {"v": math.nan, "omega": math.nan, "range": math.nan, "psi": math.nan}
         for name in NEEDS[kind]:
             if name != "vehicle":
-                values[name] = _number(get[name], path, line, name, positive=(name == "range"))
+                values[name] = _number(get[name], path, line, name)  # a range at or below zero is noise, not a fault
         key = tuple(fields)
         if key in seen:
             duplicates += 1

@@ -35,7 +35,7 @@ def covariances(problem: Problem, values, rel):
         # QR answers even for a truly undetermined bearing: take its answer only if somewhere it
         # places vehicle 1 better than anywhere on the first range's circle (a bearing left
         # undetermined leaves every row wider than that; a long blind spell widens only its own)
-        if not regularised and not np.min(P[:, 0, 0] + P[:, 1, 1]) < problem.first_range**2:
+        if not regularised and not np.min(P[:, 0, 0] + P[:, 1, 1]) < max(problem.first_range, problem.settings.sigma_rho) ** 2:
             continue
         return P, regularised
     raise ValueError("the ranges and odometry leave vehicle 1's pose undetermined: no covariance can be given")
