@@ -184,8 +184,6 @@ def cmd_sweep(args) -> int:
     from relloc.studies.sweep import load_sweep, run_sweep
 
     sweep = load_sweep(args.scenario, args.seeds)  # a bad file stops here, before the store is touched
-    if args.workers is not None and args.workers < 1:
-        raise ValueError(f"--workers must be at least 1, got {args.workers}")
     total = len(sweep.runs())
     axes = ", ".join(f"{k} ({len(v)})" for k, v in sweep.axes.items()) or "no axes"
     print(f"{sweep.scenario.name}: {total} runs ({axes}; seeds {sweep.seeds.start}:{sweep.seeds.stop}), "
@@ -210,6 +208,47 @@ def cmd_report(args) -> int:
     return 0
 
 
+class _Parser(argparse.ArgumentParser):
+    """A bad option ends with one line naming it (argparse's own way prints the usage first)."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def _count(low: int = 1, high: int | None = None):
+    """An option's whole number in [low, high]."""
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be a whole number, got {text!r}") from None
+        if value < low or (high is not None and value > high):
+            raise argparse.ArgumentTypeError(f"must be a whole number in [{low}, {high}], got {value}" if high is not None
+                                             else f"must be a whole number >= {low}, got {value}")
+        return value
+    return parse
+
+
+def _number(low: float = 0.0, high: float = math.inf, high_open: bool = False, low_open: bool = False):
+    """An option's finite number in [low, high] (or with open ends)."""
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
+        below = value <= low if low_open else value < low
+        above = value >= high if high_open else value > high
+        if not math.isfinite(value) or below or above:
+            span = f"{'(' if low_open else '['}{low:g}, {high:g}{')' if high_open or high == math.inf else ']'}"
+            raise argparse.ArgumentTypeError(f"must be a number in {span}, got {text}")
+        return value
+    return parse
+
+
+SHARE, OPEN_SHARE, NONNEGATIVE = _number(0.0, 1.0), _number(0.0, 1.0, high_open=True), _number(0.0)
+MAX_N_ETA, MAX_N_PSI = 100_000, 3_600  # beyond these a bank does not fit in any machine's memory over a log
+
+
 def _estimator_parser(sub, name: str, help_text: str) -> argparse.ArgumentParser:
     """A command that estimates from a log: the log, the output folder, truth and settings."""
     p = sub.add_parser(name, help=help_text)
@@ -217,29 +256,29 @@ def _estimator_parser(sub, name: str, help_text: str) -> argparse.ArgumentParser
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--truth", help="a truth CSV: errors in the output")
     p.add_argument("--settings", help="a scenario file whose [estimator] settings are used")
-    p.add_argument("--n-eta", type=int, help="bearing hypotheses (default: sized from P0 and the first range)")
-    p.add_argument("--n-psi", type=int, help="heading hypotheses")
+    p.add_argument("--n-eta", type=_count(1, MAX_N_ETA), help="bearing hypotheses (default: sized from P0 and the first range)")
+    p.add_argument("--n-psi", type=_count(1, MAX_N_PSI), help="heading hypotheses")
     p.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bars (shown on a terminal)")
     return p
 
 
 def parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="relloc", description="relloc: where another vehicle is, and which way it points, from ranges and shared odometry.")
+    p = _Parser(prog="relloc", description="relloc: where another vehicle is, and which way it points, from ranges and shared odometry.")
     sub = p.add_subparsers(dest="command", required=True)
 
     s = sub.add_parser("simulate", help="simulate a scenario: DIR/log.csv and DIR/truth.csv")
     s.add_argument("scenario", help="a scenario file, or the name of one in scenarios/ (e.g. paper-mhekf)")
-    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--seed", type=_count(0), default=0)
     s.add_argument("--out", required=True, help="output folder")
-    s.add_argument("--range-loss", type=float, default=0.0, help="share of ranges lost at random")
-    s.add_argument("--odom1-loss", type=float, default=0.0, help="share of vehicle 1's odometry messages lost at random")
-    s.add_argument("--bursts", type=int, default=0, help="bursts of total loss")
-    s.add_argument("--burst-length", type=float, default=10.0, help="length of each burst [s]")
+    s.add_argument("--range-loss", type=OPEN_SHARE, default=0.0, help="share of ranges lost at random")
+    s.add_argument("--odom1-loss", type=OPEN_SHARE, default=0.0, help="share of vehicle 1's odometry messages lost at random")
+    s.add_argument("--bursts", type=_count(0), default=0, help="bursts of total loss")
+    s.add_argument("--burst-length", type=_number(0.0, low_open=True), default=10.0, help="length of each burst [s]")
     s.add_argument("--burst-target", choices=dropouts.TARGETS, default="both",
                    help="what a burst loses: ranges, vehicle 1's odometry, or both")
-    s.add_argument("--outliers", type=float, help="share of ranges with a positive non-line-of-sight bias")
-    s.add_argument("--late", type=float, default=0.0, help="share of messages that arrive late (an arrival column)")
-    s.add_argument("--late-delay", type=float, default=0.5, help="mean delay of a late message [s], exponential")
+    s.add_argument("--outliers", type=SHARE, help="share of ranges with a positive non-line-of-sight bias")
+    s.add_argument("--late", type=SHARE, default=0.0, help="share of messages that arrive late (an arrival column)")
+    s.add_argument("--late-delay", type=NONNEGATIVE, default=0.5, help="mean delay of a late message [s], exponential")
     s.set_defaults(func=cmd_simulate)
 
     f = _estimator_parser(sub, "filter", "run the MHEKF on a contract log: DIR/filter.csv")
@@ -257,10 +296,10 @@ def parser() -> argparse.ArgumentParser:
     m = src.add_parser("mrclam", help="two robots of an MR.CLAM dataset (UTIAS): ranges only, commanded odometry")
     m.add_argument("path", metavar="DATASET_DIR")
     m.add_argument("--pair", type=_pair, required=True, metavar="A,B", help="robot A is vehicle 1, robot B vehicle 2")
-    m.add_argument("--heading-sigma", type=float, metavar="S",
+    m.add_argument("--heading-sigma", type=NONNEGATIVE, metavar="S",
                    help="add each robot's Vicon heading at the first range with this noise [rad] (a magnetometer)")
-    m.add_argument("--seed", type=int, default=0, help="seed of the heading noise")
-    m.add_argument("--odom-rate", type=float, default=10.0, metavar="HZ",
+    m.add_argument("--seed", type=_count(0), default=0, help="seed of the heading noise")
+    m.add_argument("--odom-rate", type=NONNEGATIVE, default=10.0, metavar="HZ",
                    help="odometry thinned to this rate, distance and turn kept (default 10; 0 keeps all ~100 Hz)")
     b = src.add_parser("bag", help="a ROS 1 or ROS 2 bag (sqlite3 or MCAP), topics named in a TOML file")
     b.add_argument("path", metavar="BAG")
@@ -274,7 +313,7 @@ def parser() -> argparse.ArgumentParser:
     w.add_argument("scenario", help="a sweep file, or the name of one in scenarios/ (e.g. dropout-rate)")
     w.add_argument("--out", required=True, metavar="RESULTS.sqlite", help="the result store (created, or resumed)")
     w.add_argument("--seeds", metavar="A:B", help="seeds A to B-1 (default: the file's)")
-    w.add_argument("--workers", type=int, help="local worker processes (default: all cores)")
+    w.add_argument("--workers", type=_count(1), help="local worker processes (default: all cores)")
     w.add_argument("--scheduler", metavar="ADDRESS", help="a Dask scheduler (tcp://host:8786) to run on instead")
     w.add_argument("--retry-failed", action="store_true", help="run again the runs stored as failed")
     w.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar")
@@ -287,13 +326,13 @@ def parser() -> argparse.ArgumentParser:
 
     d = sub.add_parser("demo", help="the paper's MHEKF case simulated, filtered and smoothed: filter against smoother")
     d.add_argument("--out", default="relloc-demo", help="output folder (default: relloc-demo)")
-    d.add_argument("--seed", type=int, default=1)
+    d.add_argument("--seed", type=_count(0), default=1)
     d.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bars (shown on a terminal)")
     d.set_defaults(func=cmd_demo)
 
     g = sub.add_parser("figures", help="regenerate the paper's figures from scenarios/")
     g.add_argument("--out", default="graphs")
-    g.add_argument("--seed", type=int, default=1)
+    g.add_argument("--seed", type=_count(0), default=1)
     g.set_defaults(func=cmd_figures)
     return p
 

@@ -123,3 +123,37 @@ def test_bad_scenarios_end_in_one_clear_line(tmp_path, case):
     lines = run.stderr.strip().splitlines()
     assert len(lines) == 1 and "s.toml" in lines[0] and expected in lines[0], run.stderr
     assert not (tmp_path / "sim").exists()
+
+
+BAD_OPTIONS = [  # (command, the option the one line names)
+    (["filter", "log.csv", "--out", "o", "--n-eta", "0"], "--n-eta"),
+    (["process", "log.csv", "--out", "o", "--n-psi", "0"], "--n-psi"),
+    (["filter", "log.csv", "--out", "o", "--n-eta", "-1"], "--n-eta"),
+    (["process", "log.csv", "--out", "o", "--n-psi", "-1"], "--n-psi"),
+    (["filter", "log.csv", "--out", "o", "--n-eta", "100000000"], "--n-eta"),
+    (["import", "mrclam", "data", "--pair", "1,2", "--out", "l.csv", "--odom-rate", "-5"], "--odom-rate"),
+    (["import", "mrclam", "data", "--pair", "1,2", "--out", "l.csv", "--heading-sigma", "-1"], "--heading-sigma"),
+    (["simulate", "paper-mhekf", "--out", "o", "--outliers", "-1"], "--outliers"),
+    (["simulate", "paper-mhekf", "--out", "o", "--burst-length", "-3"], "--burst-length"),
+    (["simulate", "paper-mhekf", "--out", "o", "--range-loss", "1"], "--range-loss"),
+    (["simulate", "paper-mhekf", "--out", "o", "--late", "nan"], "--late"),
+    (["sweep", "dropout-rate", "--out", "s.sqlite", "--workers", "0"], "--workers"),
+]
+
+
+@pytest.mark.parametrize("command, option", BAD_OPTIONS, ids=[" ".join(c[:1] + c[-2:]) for c, _ in BAD_OPTIONS])
+def test_bad_options_end_in_one_line_naming_the_option(tmp_path, command, option):
+    (tmp_path / "log.csv").write_text("t,type,vehicle,v,omega,range,psi\n0,odom,1,1,0,,\n")
+    run = relloc(*command, cwd=tmp_path)
+    lines = run.stderr.strip().splitlines()
+    assert run.returncode == 2 and len(lines) == 1 and f"argument {option}:" in lines[0], run.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["log.csv"]  # nothing written
+
+
+def test_a_bank_too_large_for_memory_is_refused_before_it_is_built(tmp_path):
+    """--n-eta within its bound, but with --n-psi a bank no machine holds: one line, at once."""
+    assert main(["simulate", "paper-single", "--seed", "1", "--out", str(tmp_path)]) == 0
+    run = relloc("filter", "log.csv", "--out", "o", "--n-eta", "100000", "--n-psi", "3600", cwd=tmp_path)
+    lines = run.stderr.strip().splitlines()
+    assert run.returncode == 2 and len(lines) == 1 and "use fewer hypotheses (n_eta, n_psi)" in lines[0], run.stderr
+    assert not (tmp_path / "o").exists()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -155,6 +156,7 @@ def run_bank(log: Log, x0, P0, settings: Settings = Settings(), progress: bool |
     slots[np.searchsorted(times, rec_times)] = np.arange(len(rec_times))
     T = len(rec_times)
     kept = np.arange(n if covariances else 0)
+    check_memory(T, n, len(kept))
     xs, ps = np.empty((T, n, 3)), np.empty((T, len(kept), len(ekf.ENTRIES)))
     chis, lls, nr = np.empty((T, n), np.int32), np.empty((T, n)), np.empty(T, dtype=np.int64)
     chi, ll = np.zeros(n, np.int32), np.zeros(n)
@@ -180,6 +182,19 @@ def run_bank(log: Log, x0, P0, settings: Settings = Settings(), progress: bool |
     return BankResult(rec_times, xs, ps, chis, lls, nr, diverged, diverged_at, frozen,
                       np.array(x0, dtype=float, ndmin=2), np.array(P0, dtype=float, ndmin=3), t0, rho0,
                       None if covariances else kept)
+
+
+def check_memory(records: int, n: int, kept: int) -> None:
+    """Refuse a bank whose guesses and record would not fit in the machine's free memory (a
+    ValueError naming what to change), rather than let the machine swap or the process be killed."""
+    need = n * (3 + 9) * 8 + records * (n * (3 * 8 + 4 + 8) + kept * len(ekf.ENTRIES) * 8)
+    try:
+        free = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (AttributeError, ValueError, OSError):  # no such figure on this system
+        return
+    if need > free:
+        raise ValueError(f"the bank's record of {n} hypotheses over {records} times needs {need / 2**30:.1f} GiB, "
+                         f"more than the {free / 2**30:.1f} GiB free: use fewer hypotheses (n_eta, n_psi)")
 
 
 def _cartesian(xs, ps, kept):

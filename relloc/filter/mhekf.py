@@ -6,9 +6,9 @@ import math
 
 import numpy as np
 
-from relloc.filter.bank import BankResult, run_bank
+from relloc.filter.bank import BankResult, check_memory, run_bank
 from relloc.geometry import wrap
-from relloc.io.log import RANGE, Log, check_log
+from relloc.io.log import ODOM, RANGE, Log, check_log
 from relloc.settings import Settings
 
 
@@ -42,6 +42,7 @@ def initial_guesses(log: Log, settings: Settings):
     sigma_psi = settings.p0_sigma_dpsi
     if n_psi > 1:
         sigma_psi = max(sigma_psi, sampled_psi_sigma(n_psi, settings.coverage))
+    check_memory(int(np.count_nonzero((log.kind == ODOM) & (log.vehicle == 2))), n_eta * n_psi, 0)
     eta = 2.0 * np.pi * np.arange(n_eta) / n_eta
     psi = dpsi0 + 2.0 * np.pi * np.arange(n_psi) / n_psi
     eta_g, psi_g = np.meshgrid(eta, psi, indexing="ij")
