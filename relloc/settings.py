@@ -34,6 +34,32 @@ def check_choice(settings: "Settings", name: str) -> str:
     return value
 
 
+SIGMA_FLOOR = 1e-6  # below this a sigma is no noise model the filter or the graph can use
+SIGMAS = ("sigma_rho", "sigma_v", "sigma_omega", "p0_sigma_xy", "p0_sigma_dpsi")
+POSITIVE = ("c", "diverge_nis", "range_kernel_k", "speed_scale", "turn_scale")
+NONNEGATIVE = ("gap_accel", "gap_turn_accel", "candidate_spacing", "ambiguity_cost", "slip")
+COUNTS = ("nn", "coverage", "diverge_window", "n_psi_auto", "top_k", "n_eta", "n_psi")  # n_eta, n_psi may be None
+
+
+def _check_value(name: str, value) -> str | None:
+    """What a setting's value must be, where it is not that; None where it is fine."""
+    number = isinstance(value, (int, float)) and not isinstance(value, bool)
+    if name in SIGMAS and not (number and math.isfinite(value) and value >= SIGMA_FLOOR):
+        return f"a finite number >= {SIGMA_FLOOR:g}"
+    if name in POSITIVE and not (number and math.isfinite(value) and value > 0):
+        return "a finite number > 0"
+    if name in NONNEGATIVE and not (number and math.isfinite(value) and value >= 0):
+        return "a finite number >= 0"
+    if name == "alpha" and not (number and 0.0 <= value <= 1.0):
+        return "in [0, 1]"
+    if name == "restart_gap" and not (number and value > 0):  # inf: never restart
+        return "a number > 0 (inf: never)"
+    if name in COUNTS and not (value is None and name in ("n_eta", "n_psi")) and not (
+            isinstance(value, int) and not isinstance(value, bool) and value >= 1):
+        return "a whole number >= 1"
+    return None
+
+
 @dataclass(frozen=True)
 class Settings:
     sigma_rho: float = 1.0  # range noise [m]
@@ -65,6 +91,12 @@ class Settings:
     slip: float = 0.1  # lateral slip noise of the odometry factors, as a share of sigma_v
     speed_scale: float = 1.0  # multiplies both vehicles' odometry speeds (a calibration of commanded or wheel odometry)
     turn_scale: float = 1.0  # multiplies both vehicles' odometry turn rates
+
+    def __post_init__(self):
+        for name, value in self.__dict__.items():
+            problem = _check_value(name, value)
+            if problem:
+                raise ValueError(f"{name} must be {problem}, got {value!r}")
 
     def replace(self, **changes) -> "Settings":
         return replace(self, **changes)

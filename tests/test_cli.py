@@ -157,3 +157,21 @@ def test_a_bank_too_large_for_memory_is_refused_before_it_is_built(tmp_path):
     lines = run.stderr.strip().splitlines()
     assert run.returncode == 2 and len(lines) == 1 and "use fewer hypotheses (n_eta, n_psi)" in lines[0], run.stderr
     assert not (tmp_path / "o").exists()
+
+
+BAD_SETTINGS = ["sigma_rho = 0", "sigma_rho = nan", "sigma_rho = inf", "sigma_rho = 1e-300", "p0_sigma_xy = 0",
+                "alpha = 1.5", "speed_scale = 0", "slip = -1.0"]
+
+
+@pytest.mark.parametrize("line", BAD_SETTINGS)
+def test_settings_values_are_checked_at_load(tmp_path, line):
+    """A settings file's sigma of 0, nan, inf or 1e-300 (and other out-of-range values): one line
+    naming the file and the key, exit 2, nothing written, before any filtering."""
+    (tmp_path / "bad.toml").write_text(f"[estimator]\n{line}\n")
+    assert main(["simulate", "paper-single", "--seed", "1", "--out", str(tmp_path)]) == 0
+    run = relloc("filter", "log.csv", "--settings", "bad.toml", "--out", "o", cwd=tmp_path)
+    lines = run.stderr.strip().splitlines()
+    key = line.split()[0]
+    assert run.returncode == 2 and len(lines) == 1, run.stderr
+    assert "bad.toml: [estimator] " + key + " must be" in lines[0], lines[0]
+    assert not (tmp_path / "o").exists()

@@ -103,10 +103,12 @@ def parse_scenario(data: dict, path, extra: tuple[str, ...] = ()) -> Scenario:
     for key, options in CHOICES.items():
         if key in est and est[key] not in options:
             raise ScenarioError(f"{path}: [estimator] {key} must be one of {', '.join(options)}, got {est[key]!r}")
-    if not 0.0 <= est.get("alpha", 0.0) <= 1.0:
-        raise ScenarioError(f"{path}: [estimator] alpha must be in [0, 1], got {est['alpha']!r}")
     name = str(data.get("name", Path(path).stem))  # without a name: the file's
-    return Scenario(name, str(data.get("description", "")), sim, Settings(**est), path)
+    try:
+        settings = Settings(**est)
+    except ValueError as err:
+        raise ScenarioError(f"{path}: [estimator] {err}") from None
+    return Scenario(name, str(data.get("description", "")), sim, settings, path)
 
 
 def paper_scenarios() -> dict[str, Scenario]:
