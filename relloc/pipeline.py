@@ -98,6 +98,28 @@ def dropout_spans(log: Log, min_seconds: float = 1.0) -> np.ndarray:
     return np.concatenate(found) if len(found[0]) + len(found[1]) else np.empty((0, 2))
 
 
+def _check_finite(who: str, t, x, P) -> None:
+    """A numerical failure is an error, never an output holding NaN or inf."""
+    bad = ~(np.isfinite(x).all(axis=1) & np.isfinite(P).all(axis=(1, 2)))
+    if bad.any():
+        raise ValueError(f"{who}'s estimate or covariance is not finite from t = {t[np.argmax(bad)]:g} s on "
+                         f"({int(bad.sum())} of {len(t)} rows): a numerical failure")
+
+
+def strict_json(value, where: str = "", nulls: dict | None = None):
+    """`value` with every float that is not finite replaced by None, its place and reason noted in
+    `nulls`: summary.json is strict JSON, which has no NaN or inf."""
+    if isinstance(value, dict):
+        return {k: strict_json(v, f"{where}.{k}" if where else str(k), nulls) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [strict_json(v, f"{where}[{i}]", nulls) for i, v in enumerate(value)]
+    if isinstance(value, float) and not np.isfinite(value):
+        if nulls is not None:
+            nulls[where] = f"not a finite number ({value})"
+        return None
+    return value
+
+
 def process(log: Log, settings: Settings = Settings(), truth: Truth | None = None, auto_noise: bool = False,
             progress: bool | None = False) -> Processed:
     """The MHEKF and the smoother; with auto_noise, first the noise levels estimated from the log.
@@ -116,6 +138,8 @@ def process(log: Log, settings: Settings = Settings(), truth: Truth | None = Non
     choice = choose(log, bank, settings, problem, progress=progress)
     smoothed = time.perf_counter()
     best, k = choice.best, bank.winner("chi")
+    for who, (t, x, P) in (("the filter", bank.estimate("chi")), ("the smoother", (best.t, best.x, best.P))):
+        _check_finite(who, t, x, P)
     accuracy = (None, None)
     if truth is not None:
         ranges = log.t[log.kind == RANGE]
@@ -151,7 +175,11 @@ def write_outputs(result: Processed, out, truth: Truth | None = None) -> list[Pa
     for name, t, x in tum:
         write_tum(t, x, out / name)
     with atomic_write(out / "summary.json") as handle:
-        json.dump(result.summary.to_json(), handle, indent=2)
+        nulls = {}
+        summary = strict_json(result.summary.to_json(), nulls=nulls)
+        if nulls:
+            summary["null_because"] = nulls
+        json.dump(summary, handle, indent=2, allow_nan=False)
     smooth = (best.t, best.x, best.P)
     plots.filter_vs_smoother(filt, smooth, truth, out / "errors.png", result.spans)
     plots.relative_paths(filt, smooth, truth, out / "paths.png")

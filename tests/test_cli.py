@@ -13,6 +13,7 @@ import pytest
 
 from relloc.cli import main
 from relloc.io.log import ESTIMATE_COLUMNS
+from relloc.pipeline import _check_finite, strict_json
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -175,3 +176,35 @@ def test_settings_values_are_checked_at_load(tmp_path, line):
     assert run.returncode == 2 and len(lines) == 1, run.stderr
     assert "bad.toml: [estimator] " + key + " must be" in lines[0], lines[0]
     assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("value", ["1e300", "-1e308", "5000"])
+def test_an_implausible_odometry_value_is_an_error_naming_its_line(tmp_path, value):
+    """v = 1e300 once overflowed the filter and wrote NaN and negative variances with exit 0."""
+    assert main(["simulate", "paper-single", "--seed", "1", "--out", str(tmp_path)]) == 0
+    lines = (tmp_path / "log.csv").read_text().splitlines()
+    row = next(i for i, line in enumerate(lines) if ",odom,1," in line and i > 20)
+    fields = lines[row].split(",")
+    fields[3] = value
+    lines[row] = ",".join(fields)
+    (tmp_path / "log.csv").write_text("\n".join(lines) + "\n")
+    run = relloc("process", "log.csv", "--out", "o", cwd=tmp_path)
+    err = run.stderr.strip().splitlines()
+    assert run.returncode == 2 and len(err) == 1, run.stderr
+    assert f"log.csv:{row + 1}: column 'v'" in err[0] and "plausible" in err[0], err[0]
+    assert not (tmp_path / "o").exists()
+
+
+def test_summary_json_is_strict_and_says_why_a_value_is_null():
+    nulls = {}
+    out = strict_json({"a": {"b": math.nan, "c": [1.0, math.inf]}, "d": 2}, nulls=nulls)
+    assert out == {"a": {"b": None, "c": [1.0, None]}, "d": 2}
+    assert nulls == {"a.b": "not a finite number (nan)", "a.c[1]": "not a finite number (inf)"}
+    json.loads(json.dumps(out, allow_nan=False))
+
+
+def test_a_numerical_failure_is_an_error_not_a_nan_output():
+    t, x, P = np.arange(3.0), np.zeros((3, 3)), np.broadcast_to(np.eye(3), (3, 3, 3)).copy()
+    P[2, 1, 1] = math.nan
+    with pytest.raises(ValueError, match="the smoother's estimate or covariance is not finite from t = 2 s on"):
+        _check_finite("the smoother", t, x, P)

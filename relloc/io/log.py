@@ -20,6 +20,9 @@ TYPE_NAMES = {"odom": ODOM, "range": RANGE, "heading": HEADING}
 LOG_COLUMNS = ("t", "type", "vehicle", "v", "omega", "range", "psi")
 # the value fields each row type needs, besides t
 NEEDS = {ODOM: ("vehicle", "v", "omega"), RANGE: ("range",), HEADING: ("vehicle", "psi")}
+# plausibility limits of a log's values (docs/formats.md): beyond them a row is an error naming its
+# line, not a number that overflows the filter and the graph
+LIMITS = {"t": 1e12, "v": 1e3, "omega": 1e2, "range": 1e6, "psi": 1e3}  # |value| <= limit: s, m/s, rad/s, m, rad
 
 
 class LogError(ValueError):
@@ -160,6 +163,12 @@ def _header(rows, path, required):
     return {name: header.index(name) for name in required}, len(header), header
 
 
+def _plausible(value: float, path, line, column) -> float:
+    if abs(value) > LIMITS[column]:
+        raise _fail(path, line, column, f"{value:g} is beyond the plausible |{column}| <= {LIMITS[column]:g}")
+    return value
+
+
 def read_log(path) -> Log:
     """Read a contract log strictly: any fault raises LogError naming file, line and column."""
     rows = _csv_rows(path)
@@ -176,7 +185,7 @@ def read_log(path) -> Log:
         if type_name not in TYPE_NAMES:
             raise _fail(path, line, "type", f"unknown type {type_name!r} (odom, range or heading)")
         kind = TYPE_NAMES[type_name]
-        t = _number(get["t"], path, line, "t")
+        t = _plausible(_number(get["t"], path, line, "t"), path, line, "t")
         vehicle = 0
         if "vehicle" in NEEDS[kind]:
             if get["vehicle"] not in ("1", "2"):
@@ -185,7 +194,8 @@ def read_log(path) -> Log:
         values = {"v": math.nan, "omega": math.nan, "range": math.nan, "psi": math.nan}
         for name in NEEDS[kind]:
             if name != "vehicle":
-                values[name] = _number(get[name], path, line, name)  # a range at or below zero is noise, not a fault
+                # a range at or below zero is noise, not a fault
+                values[name] = _plausible(_number(get[name], path, line, name), path, line, name)
         key = tuple(fields)
         if key in seen:
             duplicates += 1
