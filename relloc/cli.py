@@ -11,6 +11,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from relloc.evaluation.metrics import BLIND_S, rule_summaries
+from relloc.geometry import wrap
 from relloc.io.log import HEADING, ODOM, RANGE, LogError, read_log, read_truth, write_log, write_truth
 from relloc.io.mrclam import read_mrclam
 from relloc.settings import CHOICES, RULE_ALIASES, RULES, Settings
@@ -42,7 +43,7 @@ def _table(bank, rules) -> str:
     for r in rules:
         px, py, dpsi = r.final
         line = (f"{r.rule:<11}{r.hypothesis:>5}{100 * r.chi_acceptance:>8.1f}{px:>10.2f}{py:>10.2f}"
-                f"{math.degrees(dpsi):>10.2f}")
+                f"{math.degrees(float(wrap(dpsi))):>10.2f}")  # wrapped, as in filter.csv
         if has_truth:
             a = r.accuracy
             line += f"{a.final_position_error:>13.2f}{a.position_rmse:>12.2f}{math.degrees(a.heading_rmse):>14.2f}"

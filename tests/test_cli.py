@@ -11,7 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from relloc.cli import main
+from relloc.cli import _table, main
+from relloc.evaluation.metrics import RuleSummary
 from relloc.io.log import ESTIMATE_COLUMNS
 from relloc.pipeline import _check_finite, strict_json
 
@@ -208,3 +209,12 @@ def test_a_numerical_failure_is_an_error_not_a_nan_output():
     P[2, 1, 1] = math.nan
     with pytest.raises(ValueError, match="the smoother's estimate or covariance is not finite from t = 2 s on"):
         _check_finite("the smoother", t, x, P)
+
+
+def test_the_printed_table_wraps_the_heading():
+    """A heading that went round many times is printed wrapped, as filter.csv holds it (it was
+    printed as 4126.33 deg)."""
+    bank = type("Bank", (), {"n": 1, "n_ranges": np.array([5]), "diverged": np.array([False]), "rho0": 3.0, "t0": 0.0})
+    rule = RuleSummary("chi", 0, 1.0, np.array([1.0, 2.0, math.radians(4126.33)]))
+    row = _table(bank, [rule]).splitlines()[-1].split()
+    assert float(row[-1]) == pytest.approx(4126.33 - 11 * 360, abs=0.01)
