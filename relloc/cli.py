@@ -12,7 +12,7 @@ from pathlib import Path
 
 from relloc.evaluation.metrics import BLIND_S, rule_summaries
 from relloc.geometry import wrap
-from relloc.io.log import HEADING, ODOM, RANGE, LogError, read_log, read_truth, write_log, write_truth
+from relloc.io.log import HEADING, ODOM, RANGE, LogError, check_out, read_log, read_truth, write_log, write_truth
 from relloc.io.mrclam import read_mrclam
 from relloc.settings import CHOICES, RULE_ALIASES, RULES, Settings
 from relloc.sim import dropouts
@@ -96,8 +96,10 @@ def cmd_filter(args) -> int:
 
 
 def cmd_process(args) -> int:
-    from relloc.pipeline import process, write_outputs  # deferred: gtsam and numba load slowly
+    check_out(args.out)  # before the work
+    from relloc.pipeline import OUTPUTS, process, write_outputs  # deferred: gtsam and numba load slowly
 
+    check_out(args.out, OUTPUTS)
     log = read_log(args.log)
     truth = read_truth(args.truth) if args.truth else None
     result = process(log, _settings(args), truth, auto_noise=args.auto_noise, progress=None if args.progress else False)

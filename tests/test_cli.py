@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from relloc.cli import _table, main
+from relloc.evaluation import plots
 from relloc.evaluation.metrics import RuleSummary
 from relloc.io.log import ESTIMATE_COLUMNS
 from relloc.pipeline import _check_finite, strict_json
@@ -218,3 +219,37 @@ def test_the_printed_table_wraps_the_heading():
     rule = RuleSummary("chi", 0, 1.0, np.array([1.0, 2.0, math.radians(4126.33)]))
     row = _table(bank, [rule]).splitlines()[-1].split()
     assert float(row[-1]) == pytest.approx(4126.33 - 11 * 360, abs=0.01)
+
+
+def test_process_into_an_earlier_out_leaves_no_stale_file_and_a_failure_leaves_it_as_it_was(tmp_path, monkeypatch):
+    """Twice into one --out, first with --truth, then without: truth.tum goes (it once stayed). A
+    run that fails while writing leaves the folder as the last good run left it, and no staging folder."""
+    assert main(["simulate", "paper-mhekf", "--seed", "3", "--out", str(tmp_path / "sim")]) == 0
+    log, truth, out = str(tmp_path / "sim" / "log.csv"), str(tmp_path / "sim" / "truth.csv"), tmp_path / "out"
+    assert main(["process", log, "--truth", truth, "--out", str(out), "--n-eta", "12", "--no-progress"]) == 0
+    assert (out / "truth.tum").exists()
+    assert main(["process", log, "--out", str(out), "--n-eta", "12", "--no-progress"]) == 0
+    assert not (out / "truth.tum").exists() and (out / "smoother.tum").exists()
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+
+    def broken(*args, **kwargs):
+        raise ValueError("the disk is full")
+
+    monkeypatch.setattr(plots, "relative_paths", broken)
+    assert main(["process", log, "--truth", truth, "--out", str(out), "--n-eta", "24", "--no-progress"]) == 2
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out", "sim"]
+
+
+@pytest.mark.parametrize("make, message", [
+    (lambda d: (d / "out").write_text("x"), "exists and is not a folder"),
+    (lambda d: (d / "afile").write_text("x"), "afile is not a folder"),
+    (lambda d: (d / "out" / "summary.json").mkdir(parents=True), "is a folder, where the output file summary.json goes"),
+])
+def test_a_bad_out_is_one_line_before_any_work(tmp_path, make, message):
+    assert main(["simulate", "paper-single", "--seed", "1", "--out", str(tmp_path)]) == 0
+    make(tmp_path)
+    target = "afile/sub" if "afile" in message else "out"
+    run = relloc("process", "log.csv", "--out", target, cwd=tmp_path)
+    lines = run.stderr.strip().splitlines()
+    assert run.returncode == 2 and len(lines) == 1 and message in lines[0], run.stderr

@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import math
 import os
+import shutil
 import tempfile
 import warnings
 from contextlib import contextmanager
@@ -264,6 +265,46 @@ def atomic_write(path, binary: bool = False):
     except BaseException:
         os.unlink(tmp)
         raise
+
+
+def check_out(out, names=()) -> Path:
+    """An output folder a run can write `names` into, checked before the run's work: a ValueError
+    naming --out where it is a file, lies under one, cannot be written, or holds a folder where an
+    output file goes."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out}: exists and is not a folder")
+    above = out.parent
+    while not above.exists():
+        above = above.parent
+    if not above.is_dir():
+        raise ValueError(f"--out {out}: {above} is not a folder")
+    if not os.access(above, os.W_OK | os.X_OK):
+        raise ValueError(f"--out {out}: cannot write in {above}")
+    for name in names:
+        if (out / name).is_dir():
+            raise ValueError(f"--out {out}: {out / name} is a folder, where the output file {name} goes")
+    return out
+
+
+@contextmanager
+def staged_folder(out, names):
+    """A temporary folder beside `out` that a run writes its outputs into. Once the run is done, each
+    of `names` it wrote is moved into `out`, and one an earlier run left there that this run did not
+    write is removed; if the run fails, nothing of it reaches `out`."""
+    out = check_out(out, names)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
+    try:
+        yield staging
+        out.mkdir(exist_ok=True)
+        for name in names:
+            if (staging / name).exists():
+                os.replace(staging / name, out / name)
+            elif (out / name).exists():
+                (out / name).unlink()
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
 
 
 def write_log(log: Log, path) -> None:
