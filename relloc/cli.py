@@ -96,10 +96,9 @@ def cmd_filter(args) -> int:
 
 
 def cmd_process(args) -> int:
-    check_out(args.out)  # before the work
     from relloc.pipeline import OUTPUTS, process, write_outputs  # deferred: gtsam and numba load slowly
 
-    check_out(args.out, OUTPUTS)
+    check_out(args.out, OUTPUTS)  # before the work
     log = read_log(args.log)
     truth = read_truth(args.truth) if args.truth else None
     result = process(log, _settings(args), truth, auto_noise=args.auto_noise, progress=None if args.progress else False)

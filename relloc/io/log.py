@@ -122,13 +122,16 @@ def _fail(path, line, column, what) -> LogError:
     return LogError(f"{where}: {what}")
 
 
-def _number(text, path, line, column) -> float:
+def _number(text, path, line, column, limit: float = math.inf) -> float:
+    """A field's finite number, within +-limit (a log's LIMITS)."""
     try:
         value = float(text)
     except ValueError:
         raise _fail(path, line, column, f"not a number: {text!r}") from None
     if not math.isfinite(value):
         raise _fail(path, line, column, f"not finite: {text!r}")
+    if abs(value) > limit:
+        raise _fail(path, line, column, f"{value:g} is beyond the plausible |{column}| <= {limit:g}")
     return value
 
 
@@ -164,12 +167,6 @@ def _header(rows, path, required):
     return {name: header.index(name) for name in required}, len(header), header
 
 
-def _plausible(value: float, path, line, column) -> float:
-    if abs(value) > LIMITS[column]:
-        raise _fail(path, line, column, f"{value:g} is beyond the plausible |{column}| <= {LIMITS[column]:g}")
-    return value
-
-
 def read_log(path) -> Log:
     """Read a contract log strictly: any fault raises LogError naming file, line and column."""
     rows = _csv_rows(path)
@@ -186,7 +183,7 @@ def read_log(path) -> Log:
         if type_name not in TYPE_NAMES:
             raise _fail(path, line, "type", f"unknown type {type_name!r} (odom, range or heading)")
         kind = TYPE_NAMES[type_name]
-        t = _plausible(_number(get["t"], path, line, "t"), path, line, "t")
+        t = _number(get["t"], path, line, "t", LIMITS["t"])
         vehicle = 0
         if "vehicle" in NEEDS[kind]:
             if get["vehicle"] not in ("1", "2"):
@@ -196,7 +193,7 @@ def read_log(path) -> Log:
         for name in NEEDS[kind]:
             if name != "vehicle":
                 # a range at or below zero is noise, not a fault
-                values[name] = _plausible(_number(get[name], path, line, name), path, line, name)
+                values[name] = _number(get[name], path, line, name, LIMITS[name])
         key = tuple(fields)
         if key in seen:
             duplicates += 1
