@@ -12,7 +12,18 @@ from pathlib import Path
 
 from relloc.evaluation.metrics import BLIND_S, rule_summaries
 from relloc.geometry import wrap
-from relloc.io.log import HEADING, ODOM, RANGE, LogError, check_out, read_log, read_truth, write_log, write_truth
+from relloc.io.log import (
+    HEADING,
+    ODOM,
+    PROCESS_OUTPUTS,
+    RANGE,
+    LogError,
+    check_out,
+    read_log,
+    read_truth,
+    write_log,
+    write_truth,
+)
 from relloc.io.mrclam import read_mrclam
 from relloc.settings import CHOICES, RULE_ALIASES, RULES, Settings
 from relloc.sim import dropouts
@@ -81,10 +92,10 @@ def cmd_simulate(args) -> int:
 
 
 def cmd_filter(args) -> int:
-    from relloc.filter.mhekf import run_mhekf  # deferred: numba takes a second to load
-
-    log = read_log(args.log)
+    log = read_log(args.log, args.lenient)
     truth = read_truth(args.truth) if args.truth else None
+    from relloc.filter.mhekf import run_mhekf  # deferred: numba takes a second to load (a bad log's error needs none)
+
     start = time.perf_counter()
     result = run_mhekf(log, _settings(args), None if args.progress else False)
     elapsed = time.perf_counter() - start
@@ -96,11 +107,11 @@ def cmd_filter(args) -> int:
 
 
 def cmd_process(args) -> int:
-    from relloc.pipeline import OUTPUTS, process, write_outputs  # deferred: gtsam and numba load slowly
-
-    check_out(args.out, OUTPUTS)  # before the work
-    log = read_log(args.log)
+    check_out(args.out, PROCESS_OUTPUTS)  # before the work
+    log = read_log(args.log, args.lenient)
     truth = read_truth(args.truth) if args.truth else None
+    from relloc.pipeline import process, write_outputs  # deferred: gtsam and numba load slowly (a bad log needs none)
+
     result = process(log, _settings(args), truth, auto_noise=args.auto_noise, progress=None if args.progress else False)
     written = write_outputs(result, args.out, truth)
     s = result.summary
@@ -260,6 +271,7 @@ def _estimator_parser(sub, name: str, help_text: str) -> argparse.ArgumentParser
     p.add_argument("--settings", help="a scenario file whose [estimator] settings are used")
     p.add_argument("--n-eta", type=_count(1, MAX_N_ETA), help="bearing hypotheses (default: sized from P0 and the first range)")
     p.add_argument("--n-psi", type=_count(1, MAX_N_PSI), help="heading hypotheses")
+    p.add_argument("--lenient", action="store_true", help="a log column the contract does not know is a warning, not an error")
     p.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bars (shown on a terminal)")
     return p
 

@@ -13,7 +13,7 @@ from relloc.evaluation import plots
 from relloc.evaluation.metrics import Accuracy, score
 from relloc.filter.bank import BankResult
 from relloc.filter.mhekf import run_mhekf
-from relloc.io.log import ODOM, RANGE, Log, Truth, atomic_write, staged_folder, write_tum
+from relloc.io.log import ODOM, PROCESS_OUTPUTS, RANGE, Log, Truth, atomic_write, staged_folder, write_tum
 from relloc.settings import RULES, Settings
 from relloc.sim import dropouts
 from relloc.smoother.graph import Problem
@@ -162,17 +162,13 @@ def process(log: Log, settings: Settings = Settings(), truth: Truth | None = Non
     return Processed(bank, choice, summary, spans, problem)
 
 
-OUTPUTS = ("filter.csv", "smoother.csv", "filter.tum", "smoother.tum", "truth.tum", "summary.json", "errors.png",
-           "paths.png")  # what write_outputs writes (truth.tum only with a truth)
-
-
 def write_outputs(result: Processed, out, truth: Truth | None = None) -> list[Path]:
     """filter.csv, smoother.csv, their TUM trajectories (and the truth's), summary.json and two
     figures, staged beside `out` and moved in together at the end (io.log.staged_folder): a failure
     leaves `out` as it was, and a truth.tum of an earlier run with a truth does not stay."""
     filt = result.bank.estimate("chi")
     best = result.choice.best
-    with staged_folder(out, OUTPUTS) as stage:
+    with staged_folder(out, PROCESS_OUTPUTS) as stage:
         result.bank.write_filter_csv(stage / "filter.csv")
         best.write_csv(stage / "smoother.csv")
         tum = [("filter.tum", filt[0], filt[1]), ("smoother.tum", best.t, best.x)]
@@ -189,5 +185,5 @@ def write_outputs(result: Processed, out, truth: Truth | None = None) -> list[Pa
         smooth = (best.t, best.x, best.P)
         plots.filter_vs_smoother(filt, smooth, truth, stage / "errors.png", result.spans)
         plots.relative_paths(filt, smooth, truth, stage / "paths.png")
-        written = [name for name in OUTPUTS if (stage / name).exists()]
+        written = [name for name in PROCESS_OUTPUTS if (stage / name).exists()]
     return [Path(out) / name for name in written]

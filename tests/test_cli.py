@@ -71,6 +71,7 @@ def test_simulate_then_filter_writes_the_contract_file(tmp_path):
     assert np.all(data[:, [4, 7, 9]] > 0)  # variances
 
 
+HEAD = "t,type,vehicle,v,omega,range,psi\n0,odom,1,1,0,,\n"
 BAD_LOGS = {
     "unknown type": ("t,type,vehicle,v,omega,range,psi\n0,odom,1,1,0,,\n0,odom,2,1,0,,\n0.1,rnage,,,,5,\n", ":4: column 'type'"),
     "not a number": ("t,type,vehicle,v,omega,range,psi\n0,odom,1,fast,0,,\n", ":2: column 'v'"),
@@ -81,6 +82,22 @@ BAD_LOGS = {
     "no odometry of vehicle 1": ("t,type,vehicle,v,omega,range,psi\n0,odom,2,1,0,,\n0,range,,,,5,\n", "no odom row for vehicle 1"),
     "empty": ("", "empty file"),
     "nan": ("t,type,vehicle,v,omega,range,psi\nnan,odom,1,1,0,,\n", ":2: column 't': not finite"),
+    # issue 21's rows that were accepted silently
+    "misspelt optional column": ("t,type,vehicle,v,omega,range,psi,arival\n0,odom,1,1,0,,,\n",
+                                 ":1: unknown column(s) 'arival'"),
+    "long row": (HEAD + "0,odom,2,1,0,,,7\n", ":3: long row: 8 fields, header has 7"),
+    "odom row with a range": (HEAD + "0,odom,2,1,0,5,\n", ":3: column 'range': a odom row leaves range empty"),
+    "range row with a vehicle": (HEAD + "0,odom,2,1,0,,\n0.1,range,1,,,5,\n",
+                                 ":4: column 'vehicle': a range row leaves vehicle empty"),
+    "two vehicle-2 odom rows at one t": (HEAD + "0,odom,2,1,0,,\n0.1,range,,,,5,\n0,odom,2,2,0,,\n",
+                                         ":5: vehicle 2 has two different odom rows at t = 0.0 s (the other: line 3)"),
+    "all rows at one t": (HEAD + "0,odom,2,1,0,,\n0,range,,,,5,\n", "every row is at t = 0.0 s"),
+    "ranges before odometry": ("t,type,vehicle,v,omega,range,psi\n0,range,,,,5,\n10,odom,1,1,0,,\n10,odom,2,1,0,,\n"
+                               "10.1,range,,,,5,\n", ":2: a range at t = 0.0 s, before any odom row (the first: line 3"),
+    "a fleet log": ("t,type,vehicle,v,omega,range,psi,peer\n0,odom,1,1,0,,,\n0,odom,2,1,0,,,\n0.1,range,1,,,5,,3\n",
+                    ":4: column 'peer': a fleet log"),
+    "underscore digits": (HEAD + "0,odom,2,1_00,0,,\n", ":3: column 'v': not a number: '1_00'"),
+    "unicode digits": (HEAD + "0,odom,2,\u0661,0,,\n", ":3: column 'v': not a number"),
 }
 
 
@@ -99,6 +116,31 @@ def test_binary_log_is_refused(tmp_path):
     (tmp_path / "log.csv").write_bytes(b"t,type\n\xff\xfe\x00\x01")
     run = relloc("filter", "log.csv", "--out", "est", cwd=tmp_path)
     assert run.returncode == 2 and len(run.stderr.strip().splitlines()) == 1 and "not a text file" in run.stderr
+
+
+def test_a_huge_sparse_or_one_line_file_is_refused_from_its_first_bytes(tmp_path):
+    """Issue 21: a 2 GB sparse file was read whole (2.2 GB of memory, 24 s) before its error."""
+    with open(tmp_path / "sparse.csv", "wb") as handle:
+        handle.truncate(2 * 1024**3)  # all NUL, no disk used
+    (tmp_path / "one-line.csv").write_bytes(b"t,type,vehicle,v,omega,range,psi\n" + b"1" * 50_000_000)
+    for name, expected in (("sparse.csv", "sparse.csv:1: not a text file (NUL bytes)"),
+                           ("one-line.csv", "one-line.csv:2: not a log line (longer than 65536 bytes)")):
+        code = ("import sys; from relloc.cli import main; status = main(sys.argv[1:]); "  # peak memory, in kB
+                "print(next(line.split()[1] for line in open('/proc/self/status') if line.startswith('VmHWM'))); "
+                "sys.exit(status)")
+        run = subprocess.run([sys.executable, "-c", code, "process", name, "--out", "out"], cwd=tmp_path,
+                             capture_output=True, text=True)
+        assert run.returncode == 2 and run.stderr.strip() == f"relloc: error: {expected}", run.stderr
+        assert int(run.stdout) < 200_000, "kB: the file was read whole"  # the interpreter and numpy: ~30 MB
+
+
+def test_lenient_turns_an_unknown_column_into_a_warning(tmp_path):
+    text = ("t,type,vehicle,v,omega,range,psi,note\n0,odom,1,1,0,,,a\n0,odom,2,1,0,,,b\n0.1,range,,,,5,,c\n"
+            "0.2,odom,1,1,0,,,\n0.2,odom,2,1,0,,,\n0.3,range,,,,5.1,,\n")
+    (tmp_path / "log.csv").write_text(text)
+    run = relloc("filter", "log.csv", "--out", "est", "--lenient", cwd=tmp_path)
+    assert run.returncode == 0, run.stderr
+    assert "relloc: warning: log.csv:1: unknown column(s) 'note'" in run.stderr and (tmp_path / "est" / "filter.csv").exists()
 
 
 BAD_SCENARIOS = {

@@ -106,9 +106,19 @@ def test_the_filter_and_the_smoother_know_no_importer_nor_evaluation():
                 assert not target.startswith(banned), f"{name}:{line} imports {target}"
 
 
-def test_the_command_line_starts_without_gtsam_numba_or_matplotlib():
-    """`relloc --help`, a bad option or a bad input's error need none of the heavy libraries."""
+HEAVY = ("gtsam", "numba", "matplotlib", "rosbags")
+
+
+@pytest.mark.parametrize("args", [
+    [], ["--help"], ["process", "--n-eta", "0", "log.csv", "--out", "o"], ["process", "bad.csv", "--out", "o"],
+    ["filter", "bad.csv", "--out", "o"], ["simulate", "paper-single", "--out", "sim"],
+])
+def test_the_command_line_starts_without_gtsam_numba_or_matplotlib(tmp_path, args):
+    """`relloc --help`, `relloc simulate`, a bad option or a bad log's error need none of the heavy libraries."""
+    (tmp_path / "bad.csv").write_text("t,type,vehicle,v,omega,range,psi\n0,odom,1,1_0,0,,\n")
     code = ("import sys, relloc.cli, relloc\n"
-            "print(' '.join(m for m in ('gtsam', 'numba', 'matplotlib', 'rosbags') if m in sys.modules))")
-    loaded = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
-    assert loaded == []
+            "try:\n    relloc.cli.main(sys.argv[1:]) if sys.argv[1:] else None\nexcept SystemExit:\n    pass\n"
+            f"print('loaded:', *(m for m in {HEAVY!r} if m in sys.modules))")
+    run = subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True, cwd=tmp_path)
+    assert run.stdout.splitlines()[-1] == "loaded:", (run.stdout, run.stderr)
+    assert ("error" in run.stderr) == ("bad.csv" in args or "0" in args), run.stderr

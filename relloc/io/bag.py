@@ -41,7 +41,7 @@ from rosbags.rosbag1 import ReaderError as Reader1Error
 from rosbags.rosbag2 import ReaderError as Reader2Error
 from rosbags.typesys import Stores, get_typestore
 
-from relloc.io.log import HEADING, ODOM, RANGE, Log, LogError, Truth, check_log
+from relloc.io.log import HEADING, ODOM, RANGE, Log, LogError, Truth, check_log, check_times, tidy_import
 from relloc.io.toml import read_toml
 
 RANGE_TYPES = {"range": ("sensor_msgs/msg/Range",), "data": ("std_msgs/msg/Float32", "std_msgs/msg/Float64")}
@@ -258,9 +258,10 @@ def read_bag(bag_path, topics: Topics) -> tuple[Log, Truth | None]:
     if no_header:
         warnings.warn(f"{bag}: {', '.join(sorted(no_header))} have no header: used bag time, which may be "
                       "another clock than the header stamps", stacklevel=2)
-    log = rows.log()
+    log = tidy_import(rows.log(), bag)
     try:
         check_log(log, bag)
+        check_times(log, bag)
     except LogError as err:
         raise BagError(str(err)) from None
     return log, (Truth.from_records(poses[1], poses[2], bag) if topics.has_truth else None)

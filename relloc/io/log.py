@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import math
 import os
+import re
 import shutil
 import tempfile
 import warnings
@@ -19,6 +20,7 @@ from relloc.geometry import interp_pose, relative_pose, wrap
 ODOM, RANGE, HEADING = 0, 1, 2
 TYPE_NAMES = {"odom": ODOM, "range": RANGE, "heading": HEADING}
 LOG_COLUMNS = ("t", "type", "vehicle", "v", "omega", "range", "psi")
+OPTIONAL_COLUMNS = ("arrival", "peer")  # peer: a fleet log's (docs/formats.md), empty in a pair log
 # the value fields each row type needs, besides t
 NEEDS = {ODOM: ("vehicle", "v", "omega"), RANGE: ("range",), HEADING: ("vehicle", "psi")}
 # plausibility limits of a log's values (docs/formats.md): beyond them a row is an error naming its
@@ -122,12 +124,20 @@ def _fail(path, line, column, what) -> LogError:
     return LogError(f"{where}: {what}")
 
 
+# a number as a log writes one: ASCII digits, an optional point and exponent (float() would also take
+# "1_00", " 1", Unicode digits and "infinity")
+NUMBER = re.compile(r"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?", re.ASCII)
+NON_FINITE = re.compile(r"[+-]?(?:nan|inf|infinity)", re.ASCII | re.IGNORECASE)
+MAX_LINE_BYTES = 65536  # a longer line is not a log's (a row of numbers is about a hundred bytes)
+
+
 def _number(text, path, line, column, limit: float = math.inf) -> float:
     """A field's finite number, within +-limit (a log's LIMITS)."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise _fail(path, line, column, f"not a number: {text!r}") from None
+    if NON_FINITE.fullmatch(text):
+        raise _fail(path, line, column, f"not finite: {text!r}")
+    if not NUMBER.fullmatch(text):
+        raise _fail(path, line, column, f"not a number: {text!r}")
+    value = float(text)
     if not math.isfinite(value):
         raise _fail(path, line, column, f"not finite: {text!r}")
     if abs(value) > limit:
@@ -136,26 +146,39 @@ def _number(text, path, line, column, limit: float = math.inf) -> float:
 
 
 def _csv_rows(path):
-    """Yield (line number, fields) of a CSV file's non-comment, non-blank lines."""
+    """Yield (line number, fields) of a CSV file's non-comment, non-blank lines, read a line at a
+    time: a binary file is refused at its first NUL byte, an over-long line before it is all read."""
     try:
-        raw = Path(path).read_bytes()
+        handle = open(path, "rb")
     except OSError as err:
         raise LogError(f"{path}: cannot read: {err.strerror}") from None
-    if b"\x00" in raw:
-        line = raw[: raw.index(b"\x00")].count(b"\n") + 1
-        raise LogError(f"{path}:{line}: not a text file (NUL bytes)")
-    try:
-        text = raw.decode("utf-8-sig")
-    except UnicodeDecodeError as err:
-        line = raw[: err.start].count(b"\n") + 1
-        raise LogError(f"{path}:{line}: not UTF-8 text") from None
-    for number, line in enumerate(text.splitlines(), start=1):
-        if not line.strip() or line.lstrip().startswith("#"):
-            continue
-        yield number, next(csv.reader([line]))
+    with handle:
+        head = handle.peek(8192)[:8192]
+        if b"\x00" in head:  # refused from its first bytes, not after reading it all
+            line = head[: head.index(b"\x00")].count(b"\n") + 1
+            raise LogError(f"{path}:{line}: not a text file (NUL bytes)")
+        number = 0
+        while True:
+            raw = handle.readline(MAX_LINE_BYTES + 1)
+            if not raw:
+                return
+            number += 1
+            if b"\x00" in raw:
+                raise LogError(f"{path}:{number}: not a text file (NUL bytes)")
+            if len(raw) > MAX_LINE_BYTES:
+                raise LogError(f"{path}:{number}: not a log line (longer than {MAX_LINE_BYTES} bytes)")
+            try:
+                line = raw.decode("utf-8-sig" if number == 1 else "utf-8").rstrip("\r\n")
+            except UnicodeDecodeError:
+                raise LogError(f"{path}:{number}: not UTF-8 text") from None
+            if not line.strip() or line.lstrip().startswith("#"):
+                continue
+            yield number, next(csv.reader([line]))
 
 
-def _header(rows, path, required):
+def _header(rows, path, required, optional=(), lenient=False):
+    """Each column's index. A column that is neither required nor optional is an error (a misspelt
+    optional column would otherwise be ignored), or with `lenient` a warning."""
     try:
         line, header = next(rows)
     except StopIteration:
@@ -164,25 +187,43 @@ def _header(rows, path, required):
     missing = [name for name in required if name not in header]
     if missing:
         raise _fail(path, line, None, f"header lacks column(s) {', '.join(missing)}")
-    return {name: header.index(name) for name in required}, len(header), header
+    repeated = sorted({name for name in header if header.count(name) > 1})
+    if repeated:
+        raise _fail(path, line, None, f"header repeats column(s) {', '.join(repeated)}")
+    unknown = [name for name in header if name not in required and name not in optional]
+    if unknown:
+        what = (f"unknown column(s) {', '.join(map(repr, unknown))}; known: "
+                f"{', '.join(tuple(required) + tuple(optional))}")
+        if not lenient:
+            raise _fail(path, line, None, what + " (--lenient ignores them)")
+        warnings.warn(f"{path}:{line}: {what}: ignored", stacklevel=3)
+    return {name: header.index(name) for name in header}, len(header), header
 
 
-def read_log(path) -> Log:
-    """Read a contract log strictly: any fault raises LogError naming file, line and column."""
+def _width(fields, width, path, line) -> None:
+    if len(fields) != width:
+        what = "short" if len(fields) < width else "long"
+        raise _fail(path, line, None, f"{what} row: {len(fields)} fields, header has {width}")
+
+
+def read_log(path, lenient: bool = False) -> Log:
+    """Read a contract log strictly: any fault raises LogError naming file, line and column.
+    `lenient`: a column the contract does not know is a warning, not an error."""
     rows = _csv_rows(path)
-    index, width, header = _header(rows, path, LOG_COLUMNS)
-    arrival_at = header.index("arrival") if "arrival" in header else None
-    cols = {name: [] for name in LOG_COLUMNS + ("arrival",)}
-    seen = {}
+    index, width, header = _header(rows, path, LOG_COLUMNS, OPTIONAL_COLUMNS, lenient)
+    cols = {name: [] for name in LOG_COLUMNS + ("arrival", "line")}
+    seen = set()
     duplicates = 0
     for line, fields in rows:
-        if len(fields) < width:
-            raise _fail(path, line, None, f"short row: {len(fields)} fields, header has {width}")
-        get = {name: fields[i].strip() for name, i in index.items()}
+        _width(fields, width, path, line)
+        get = {name: fields[index[name]].strip() for name in LOG_COLUMNS}
         type_name = get["type"]
         if type_name not in TYPE_NAMES:
             raise _fail(path, line, "type", f"unknown type {type_name!r} (odom, range or heading)")
         kind = TYPE_NAMES[type_name]
+        if "peer" in index and fields[index["peer"]].strip():
+            raise _fail(path, line, "peer", "a fleet log (a range naming its peer): not read by this version, "
+                        "which reads pair logs")
         t = _number(get["t"], path, line, "t", LIMITS["t"])
         vehicle = 0
         if "vehicle" in NEEDS[kind]:
@@ -190,24 +231,27 @@ def read_log(path) -> Log:
                 raise _fail(path, line, "vehicle", f"must be 1 or 2 for {type_name}, got {get['vehicle']!r}")
             vehicle = int(get["vehicle"])
         values = {"v": math.nan, "omega": math.nan, "range": math.nan, "psi": math.nan}
-        for name in NEEDS[kind]:
-            if name != "vehicle":
-                # a range at or below zero is noise, not a fault
-                values[name] = _number(get[name], path, line, name, LIMITS[name])
+        for name in LOG_COLUMNS[2:]:
+            if name in NEEDS[kind]:
+                if name != "vehicle":  # a range at or below zero is noise, not a fault
+                    values[name] = _number(get[name], path, line, name, LIMITS[name])
+            elif get[name]:  # a value where the row type has none: a row of another type, or a shifted one
+                raise _fail(path, line, name, f"a {type_name} row leaves {name} empty, got {get[name]!r}")
         key = tuple(fields)
         if key in seen:
             duplicates += 1
             continue
-        seen[key] = line
+        seen.add(key)
         arrival = t
-        if arrival_at is not None and fields[arrival_at].strip():
-            arrival = _number(fields[arrival_at].strip(), path, line, "arrival")
+        if "arrival" in index and fields[index["arrival"]].strip():
+            arrival = _number(fields[index["arrival"]].strip(), path, line, "arrival", LIMITS["t"])
             if arrival < t:
                 raise _fail(path, line, "arrival", f"a message cannot arrive ({arrival}) before it was measured ({t})")
         cols["arrival"].append(arrival)
         cols["t"].append(t)
         cols["type"].append(kind)
         cols["vehicle"].append(vehicle)
+        cols["line"].append(line)
         for name, value in values.items():
             cols[name].append(value)
     if duplicates:
@@ -215,6 +259,7 @@ def read_log(path) -> Log:
     log = Log.from_rows(cols["t"], cols["type"], cols["vehicle"], cols["v"], cols["omega"], cols["range"], cols["psi"],
                         cols["arrival"])
     check_log(log, path)
+    check_times(log, path, np.asarray(cols["line"])[np.argsort(cols["t"], kind="stable")])
     return log
 
 
@@ -227,6 +272,56 @@ def check_log(log: Log, path="log") -> None:
     for vehicle in (1, 2):
         if not np.any((log.kind == ODOM) & (log.vehicle == vehicle)):
             raise LogError(f"{path}: no odom row for vehicle {vehicle}")
+
+
+def check_times(log: Log, path="log", lines=None) -> None:
+    """A log's times make sense: some time between its rows, no range before all odometry (the
+    motion before it is unknown), one odom row per vehicle and time.
+    `lines`: each (sorted) row's line in the file, for the message."""
+    def where(i) -> str:
+        return f"line {lines[i]}" if lines is not None else f"row {i + 1} (sorted by t)"
+
+    def at(i) -> str:
+        return f"{path}:{lines[i]}" if lines is not None else f"{path}: {where(i)}"
+
+    if log.t[-1] == log.t[0]:
+        raise LogError(f"{path}: every row is at t = {_time(log.t[0])} s: no time to estimate over")
+    first = {}
+    for vehicle in (1, 2):
+        odom = np.flatnonzero((log.kind == ODOM) & (log.vehicle == vehicle))
+        same = np.flatnonzero(np.diff(log.t[odom]) == 0)
+        if len(same):
+            i, j = odom[same[0]], odom[same[0] + 1]
+            raise LogError(f"{at(j)}: vehicle {vehicle} has two different odom rows at t = {_time(log.t[j])} s "
+                           f"(the other: {where(i)})")
+        first[vehicle] = odom[0]
+    begin = min(first.values(), key=lambda i: log.t[i])
+    early = np.flatnonzero((log.kind == RANGE) & (log.t < log.t[begin]))
+    if len(early):
+        raise LogError(f"{at(early[0])}: a range at t = {_time(log.t[early[0]])} s, before any odom row (the first: "
+                       f"{where(begin)}, t = {_time(log.t[begin])} s): the motion before then is unknown")
+
+
+def _time(t: float) -> str:
+    return repr(round(float(t), 6))
+
+
+def tidy_import(log: Log, source) -> Log:
+    """An imported log made one that check_times accepts, each change warned of: of odometry
+    messages sharing a time stamp, the last (the one the estimators hold; the earlier ones hold
+    for no time); ranges before any odometry dropped."""
+    keep = np.ones(len(log), dtype=bool)
+    for vehicle in (1, 2):
+        rows = np.flatnonzero((log.kind == ODOM) & (log.vehicle == vehicle))
+        keep[rows[:-1][np.diff(log.t[rows]) == 0]] = False
+    if not keep.all():
+        warnings.warn(f"{source}: kept the last of odometry messages sharing a time stamp "
+                      f"({int((~keep).sum())} dropped)", stacklevel=2)
+    odom = log.kind == ODOM
+    early = (log.kind == RANGE) & (log.t < (log.t[odom].min() if odom.any() else np.inf))
+    if early.any():
+        warnings.warn(f"{source}: dropped {int(early.sum())} range(s) before any odometry", stacklevel=2)
+    return log.select(keep & ~early)
 
 
 def _fmt(value) -> str:
@@ -304,6 +399,10 @@ def staged_folder(out, names):
         shutil.rmtree(staging, ignore_errors=True)
 
 
+PROCESS_OUTPUTS = ("filter.csv", "smoother.csv", "filter.tum", "smoother.tum", "truth.tum", "summary.json",
+                   "errors.png", "paths.png")  # what relloc process writes into --out (truth.tum only with a truth)
+
+
 def write_log(log: Log, path) -> None:
     """Write a contract log; the optional `arrival` column only where some message is late."""
     names = {code: name for name, code in TYPE_NAMES.items()}
@@ -334,8 +433,7 @@ def read_truth(path) -> Truth:
     index, width, _ = _header(rows, path, TRUTH_COLUMNS)
     data = []
     for line, fields in rows:
-        if len(fields) < width:
-            raise _fail(path, line, None, f"short row: {len(fields)} fields, header has {width}")
+        _width(fields, width, path, line)
         data.append([_number(fields[index[c]].strip(), path, line, c) for c in TRUTH_COLUMNS])
     if not data:
         raise LogError(f"{path}: no data rows")

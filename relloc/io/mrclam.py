@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from relloc.geometry import interp_pose, wrap
-from relloc.io.log import HEADING, ODOM, RANGE, Log, LogError, Truth, check_log
+from relloc.io.log import HEADING, ODOM, RANGE, Log, LogError, Truth, check_log, check_times, tidy_import
 
 ROBOTS = (1, 2, 3, 4, 5)
 
@@ -139,7 +139,9 @@ def read_mrclam(folder, pair: tuple[int, int], heading_sigma: float | None = Non
                 raise LogError(f"{folder}: no Vicon heading of robot {pair[veh - 1]} at the first range (t = {t0})")
             add(t0, HEADING, veh, pp=float(wrap(interp_pose([t0], g[:, 0], g[:, 1:])[0, 2] + noise[veh - 1])))
     log = Log.from_rows(*(np.concatenate(seq) for seq in (t, kind, vehicle, v, w, rng, psi)))
+    log = tidy_import(log, folder)
     check_log(log, folder)
+    check_times(log, folder)
     return log, truth
 
 
