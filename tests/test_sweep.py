@@ -1,6 +1,7 @@
 """Sweeps: strict sweep files, the resumable store, workers and Dask agreeing, the report."""
 
 import csv
+import json
 import os
 import signal
 import sqlite3
@@ -8,6 +9,7 @@ import subprocess
 import sys
 import time
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -233,3 +235,100 @@ def test_progress_shows_runs_done_and_the_time_left(tiny, tmp_path, capsys):
         run_sweep(load_sweep(tiny, seeds="0:2"), store, workers=1, progress=True)
     err = capsys.readouterr().err
     assert "tiny: 100%" in err and "4/4" in err and "run/s" in err and "<00:00" in err
+
+
+def _session(sid: int) -> list[int]:
+    """The live processes of a session (a sweep started with start_new_session: it and its workers)."""
+    alive = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:  # gone meanwhile
+            continue
+        if int(fields[3]) == sid and fields[0] != "Z":
+            alive.append(int(stat.parent.name))
+    return alive
+
+
+def _stored(path) -> int:
+    try:
+        return sqlite3.connect(path).execute("SELECT count(*) FROM runs").fetchone()[0]
+    except sqlite3.OperationalError:  # not created yet
+        return 0
+
+
+def _sweep_until(tiny, tmp_path, runs: int):
+    """`relloc sweep` of 40 runs of 120 s on 2 workers in its own session, once `runs` of them are stored
+    (the 40 take about 30 s)."""
+    tiny.write_text(TINY.replace('seeds = "0:5"', 'seeds = "0:20"').replace("duration = 20.0", "duration = 120.0"))
+    out = tmp_path / "s.sqlite"
+    cmd = [sys.executable, "-m", "relloc.cli", "sweep", str(tiny), "--out", str(out), "--workers", "2", "--no-progress"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    deadline = time.monotonic() + 120
+    while _stored(out) < runs and time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.05)
+    assert proc.poll() is None and len(_session(proc.pid)) >= 3, "the sweep and its two workers"
+    return proc, out
+
+
+def test_ctrl_c_stops_the_workers_within_seconds_and_keeps_every_finished_run(tiny, tmp_path):
+    """Issue 21: Ctrl-C (SIGINT to the process group, as a terminal sends it) once printed
+    `interrupted` while both workers carried on with every queued run for 45 s."""
+    proc, out = _sweep_until(tiny, tmp_path, 3)
+    before = _stored(out)
+    os.killpg(proc.pid, signal.SIGINT)
+    sent = time.monotonic()
+    _, stderr = proc.communicate(timeout=60)
+    assert time.monotonic() - sent < 5, "the sweep took too long to stop"
+    assert proc.returncode == 130 and stderr.strip().splitlines() == ["relloc: interrupted"], stderr
+    deadline = time.monotonic() + 5
+    while _session(proc.pid) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert _session(proc.pid) == [], "a worker outlived the sweep"
+    with Store(out, create=False) as store:
+        runs = store.runs()
+    assert before <= len(runs) < 40 and all(r.status == "ok" for r in runs)
+
+
+def test_a_killed_sweep_leaves_no_orphan(tiny, tmp_path):
+    """Issue 21: after SIGKILL of the sweep, its workers and the resource tracker lived on for minutes."""
+    proc, _ = _sweep_until(tiny, tmp_path, 1)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    deadline = time.monotonic() + 10
+    while _session(proc.pid) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert _session(proc.pid) == [], "orphans of the killed sweep"
+
+
+def crashing_run(sim_config, settings, p, seed):
+    """experiment.run, except that seed 2's worker dies of a segfault and seed 3 runs out of memory."""
+    if seed == 2:
+        os.kill(os.getpid(), signal.SIGSEGV)
+    if seed == 3:
+        def no_memory(*args, **kwargs):
+            raise MemoryError("cannot allocate the bank")
+        real, experiment.evaluate = experiment.evaluate, no_memory
+        try:
+            return experiment.run(sim_config, settings, p, seed)
+        finally:
+            experiment.evaluate = real
+    return experiment.run(sim_config, settings, p, seed)
+
+
+def test_a_worker_crash_is_that_runs_failure_and_the_sweep_goes_on(tiny, tmp_path):
+    sweep = load_sweep(tiny, "0:6")
+    with Store(tmp_path / "crash.sqlite") as store:
+        outcome = run_sweep(sweep, store, workers=2, progress=False, runner=crashing_run)
+        runs = {(r.params["range_loss"], r.seed): r for r in store.runs()}
+    with Store(tmp_path / "serial.sqlite") as store:
+        run_sweep(sweep, store, workers=1, progress=False)
+        serial = {(r.params["range_loss"], r.seed): r for r in store.runs()}
+    assert len(runs) == 12 and outcome.done == 12 and outcome.failed == 4
+    for (loss, seed), r in runs.items():
+        if seed == 2:
+            assert r.status == "failed" and "the worker process died" in r.error
+        elif seed == 3:
+            assert r.status == "failed" and r.error == "MemoryError: cannot allocate the bank"
+        else:
+            assert r.status == "ok" and json.dumps(r.metrics) == json.dumps(serial[loss, seed].metrics)

@@ -7,14 +7,19 @@ A..B-1. Every combination of the axes' values is run for every seed (relloc.stud
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import itertools
 import json
 import multiprocessing
 import os
+import signal
+import tempfile
+import threading
 import time
 import typing
 from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass, fields, replace
 
 from relloc.io.toml import read_toml
@@ -22,7 +27,7 @@ from relloc.progress import bar as progress_bar
 from relloc.settings import RULE_ALIASES, RULES
 from relloc.sim.dropouts import TARGETS
 from relloc.sim.scenario import Scenario, ScenarioError, find_scenario, parse_scenario
-from relloc.studies.experiment import Params, run
+from relloc.studies.experiment import METRICS, Params, run
 from relloc.studies.store import Store
 
 RESULTS_VERSION = 1  # part of the scenario hash: bump when a run's metrics change meaning
@@ -155,22 +160,80 @@ def default_workers() -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
 
 
-def _serial(jobs):
+def _serial(jobs, runner=run):
     for i, job in enumerate(jobs):
-        yield i, run(*job)
+        yield i, runner(*job)
 
 
-def _pool(jobs, workers: int):
-    pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"))
-    try:
-        futures = {pool.submit(run, *job): i for i, job in enumerate(jobs)}
-        for future in as_completed(futures):
-            yield futures[future], future.result()
-    finally:
-        pool.shutdown(wait=False, cancel_futures=True)
+def _worker_start(parent: int) -> None:
+    """A worker leaves Ctrl-C to the sweep, which stops it, and exits once the sweep is gone (killed,
+    say): no orphan carries on with its runs."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+    def watch():
+        while os.getppid() == parent:
+            time.sleep(0.5)
+        os._exit(1)
+
+    threading.Thread(target=watch, daemon=True).start()
 
 
-def _dask(jobs, address: str):
+def _tracked(folder: str, i: int, runner, job):
+    """run(*job) in a worker, leaving a mark while it runs: a worker that dies leaves it behind."""
+    mark = os.path.join(folder, str(i))
+    open(mark, "w").close()
+    result = runner(*job)
+    os.unlink(mark)
+    return result
+
+
+def _crashed(seconds: float) -> dict:
+    return {"status": "failed", "error": "the worker process died during this run (a crash: a segfault, an abort "
+            "or the kernel's out-of-memory killer)", "metrics": {k: float("nan") for k in METRICS}, "seconds": seconds}
+
+
+def _stop(pool: ProcessPoolExecutor, kill: bool) -> None:
+    pool.shutdown(wait=not kill, cancel_futures=True)
+    if kill:  # an interrupt: the runs in progress are not waited for (Python 3.14 has pool.kill_workers())
+        for process in list((getattr(pool, "_processes", None) or {}).values()):
+            process.kill()
+
+
+def _pool(jobs, workers: int, runner=run):
+    """Yield (index, result) of each job, run `workers` at a time in spawned processes. A run whose
+    worker dies is recorded as failed: the runs in progress when a worker died are each run again
+    alone, the one that dies there is the crash; the runs not yet started go on together."""
+    together, alone = list(range(len(jobs))), []
+    context = multiprocessing.get_context("spawn")
+    with tempfile.TemporaryDirectory(prefix="relloc-sweep-") as marks:
+        while together or alone:
+            batch, size = (together, min(workers, len(together))) if together else ([alone.pop(0)], 1)
+            together, broken = [], []
+            pool = ProcessPoolExecutor(size, mp_context=context, initializer=_worker_start, initargs=(os.getpid(),))
+            start, interrupted = time.perf_counter(), True
+            try:
+                futures = {pool.submit(_tracked, marks, i, runner, jobs[i]): i for i in batch}
+                for future in as_completed(futures):
+                    try:
+                        result = future.result()
+                    except BrokenProcessPool:
+                        broken.append(futures[future])
+                        continue
+                    yield futures[future], result
+                interrupted = False
+            finally:
+                _stop(pool, kill=interrupted)
+            if size == 1 and broken:
+                yield broken[0], _crashed(time.perf_counter() - start)
+            elif broken:
+                running = {int(name) for name in os.listdir(marks)}
+                for name in os.listdir(marks):
+                    os.unlink(os.path.join(marks, name))
+                alone += sorted(i for i in broken if i in running)
+                together = sorted(i for i in broken if i not in running)
+
+
+def _dask(jobs, address: str, runner=run):
     try:
         from distributed import Client, as_completed  # optional (the cluster extra), and slow to import
     except ImportError:
@@ -180,7 +243,7 @@ def _dask(jobs, address: str):
     except (OSError, TimeoutError) as err:
         raise ValueError(f"cannot reach the Dask scheduler at {address}: {err}") from None
     try:
-        futures = [client.submit(run, *job, pure=False) for job in jobs]
+        futures = [client.submit(runner, *job, pure=False) for job in jobs]
         index = {f.key: i for i, f in enumerate(futures)}
         for future in as_completed(futures):
             yield index[future.key], future.result()
@@ -189,12 +252,12 @@ def _dask(jobs, address: str):
 
 
 def run_sweep(sweep: Sweep, store: Store, workers: int | None = None, scheduler: str | None = None,
-              progress: bool | None = None, retry_failed: bool = False) -> Outcome:
+              progress: bool | None = None, retry_failed: bool = False, runner=run) -> Outcome:
     """Do the sweep's runs missing from `store` (and its failed ones, with retry_failed),
-    committing each as it ends.
+    committing each as it ends: an interrupt keeps every finished run and stops the workers.
 
     workers 1 runs here; more, a local process pool; `scheduler`, a Dask cluster. progress: a bar
-    on stderr (None: only on a terminal)."""
+    on stderr (None: only on a terminal). runner: one run (experiment.run), a module-level function."""
     start = time.perf_counter()
     key = sweep.key
     store.add_scenario(key, sweep.scenario.name, sweep.definition())
@@ -205,13 +268,14 @@ def run_sweep(sweep: Sweep, store: Store, workers: int | None = None, scheduler:
     jobs = [(sweep.scenario.sim, sweep.scenario.settings, p, seed) for p, seed in todo]
     workers = workers or default_workers()
     if scheduler:
-        results = _dask(jobs, scheduler)
+        results = _dask(jobs, scheduler, runner)
     elif workers == 1 or len(jobs) <= 1:
-        results = _serial(jobs)
+        results = _serial(jobs, runner)
     else:
-        results = _pool(jobs, min(workers, len(jobs)))
+        results = _pool(jobs, min(workers, len(jobs)), runner)
     failed, first_error = 0, ""
-    with progress_bar(len(jobs), "run", sweep.scenario.name, progress, leave=True, smoothing=0.1) as bar:
+    with progress_bar(len(jobs), "run", sweep.scenario.name, progress, leave=True, smoothing=0.1) as bar, \
+            contextlib.closing(results):  # on an interrupt, the workers stop here
         for i, result in results:
             p, seed = todo[i]
             store.add(key, params_key(p), seed, result)
