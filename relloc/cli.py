@@ -12,15 +12,18 @@ from pathlib import Path
 
 from relloc.evaluation.metrics import BLIND_S, rule_summaries
 from relloc.geometry import wrap
+from relloc.interrupts import forward_from_finalisers, held
 from relloc.io.log import (
     HEADING,
     ODOM,
     PROCESS_OUTPUTS,
     RANGE,
     LogError,
+    check_file_out,
     check_out,
     read_log,
     read_truth,
+    staged_folder,
     write_log,
     write_truth,
 )
@@ -75,6 +78,7 @@ def _versus(demo) -> str:
 
 
 def cmd_simulate(args) -> int:
+    check_out(args.out, ("log.csv", "truth.csv"))  # before the work
     scenario = load_scenario(args.scenario)
     if scenario.sim is None:
         raise ScenarioError(f"{scenario.path}: no [simulation] table: these are settings for real logs")
@@ -85,16 +89,19 @@ def cmd_simulate(args) -> int:
                             burst_target=args.burst_target, late_share=args.late, late_delay=args.late_delay
                             ).apply(sim.log, args.seed)
     out = Path(args.out)
-    write_log(log, out / "log.csv")
-    write_truth(sim.truth, out / "truth.csv")
+    with staged_folder(out, ("log.csv", "truth.csv")) as stage:  # both or neither
+        write_log(log, stage / "log.csv")
+        write_truth(sim.truth, stage / "truth.csv")
     print(f"wrote {out / 'log.csv'} ({len(log)} rows) and {out / 'truth.csv'}")
     return 0
 
 
 def cmd_filter(args) -> int:
+    check_out(args.out, ("filter.csv",))  # before the work
     log = read_log(args.log, args.lenient)
     truth = read_truth(args.truth) if args.truth else None
-    from relloc.filter.mhekf import run_mhekf  # deferred: numba takes a second to load (a bad log's error needs none)
+    with held():  # Ctrl-C waits for the import's end (relloc.interrupts)
+        from relloc.filter.mhekf import run_mhekf  # deferred: numba loads slowly; a bad log needs none
 
     start = time.perf_counter()
     result = run_mhekf(log, _settings(args), None if args.progress else False)
@@ -110,7 +117,8 @@ def cmd_process(args) -> int:
     check_out(args.out, PROCESS_OUTPUTS)  # before the work
     log = read_log(args.log, args.lenient)
     truth = read_truth(args.truth) if args.truth else None
-    from relloc.pipeline import process, write_outputs  # deferred: gtsam and numba load slowly (a bad log needs none)
+    with held():  # Ctrl-C waits for the import's end (relloc.interrupts)
+        from relloc.pipeline import process, write_outputs  # deferred: gtsam, numba load slowly; a bad log needs none
 
     result = process(log, _settings(args), truth, auto_noise=args.auto_noise, progress=None if args.progress else False)
     written = write_outputs(result, args.out, truth)
@@ -148,11 +156,17 @@ def _pair(text: str) -> tuple[int, int]:
 
 
 def cmd_import(args) -> int:
+    check_file_out(args.out)  # before the work
+    if args.truth:
+        check_file_out(args.truth, "--truth")
+    if args.truth and Path(args.truth).resolve() == Path(args.out).resolve():
+        raise ValueError(f"--truth {args.truth}: the same file as --out")
     if args.source == "mrclam":
         log, truth = read_mrclam(args.path, args.pair, args.heading_sigma, args.seed, args.odom_rate)
         what = f"robots {args.pair[0]} (vehicle 1) and {args.pair[1]} (vehicle 2)"
     else:
-        from relloc.io.bag import load_topics, read_bag  # deferred: rosbags is needed only here
+        with held():  # Ctrl-C waits for the import's end (relloc.interrupts)
+            from relloc.io.bag import load_topics, read_bag  # deferred: rosbags is needed only here
 
         log, truth = read_bag(args.path, load_topics(args.topics))
         what = args.path
@@ -169,7 +183,9 @@ def cmd_import(args) -> int:
 
 
 def cmd_demo(args) -> int:
-    from relloc.studies.demo import run_demo  # deferred: gtsam, numba and matplotlib take seconds to load
+    check_out(args.out)  # before the work
+    with held():  # Ctrl-C waits for the import's end (relloc.interrupts)
+        from relloc.studies.demo import run_demo  # deferred: gtsam, numba and matplotlib take seconds to load
 
     demo = run_demo(args.out, args.seed, None if args.progress else False)
     print(f"relloc demo: {demo.scenario.description}, seed {args.seed}")
@@ -185,7 +201,9 @@ def cmd_demo(args) -> int:
 
 
 def cmd_figures(args) -> int:
-    from relloc.studies.figures import paper_figures  # deferred: gtsam, numba and matplotlib load slowly
+    check_out(args.out)  # before the work
+    with held():  # Ctrl-C waits for the import's end (relloc.interrupts)
+        from relloc.studies.figures import paper_figures  # deferred: gtsam, numba and matplotlib load slowly
 
     written = paper_figures(args.out, args.seed)
     print(f"wrote {len(written)} figures to {Path(args.out).resolve()}/")
@@ -193,8 +211,9 @@ def cmd_figures(args) -> int:
 
 
 def cmd_sweep(args) -> int:
-    from relloc.studies.store import Store  # deferred: a sweep's runs load gtsam and numba
-    from relloc.studies.sweep import load_sweep, run_sweep
+    with held():  # Ctrl-C waits for the import's end (relloc.interrupts)
+        from relloc.studies.store import Store  # deferred: a sweep's runs load gtsam and numba
+        from relloc.studies.sweep import load_sweep, run_sweep
 
     sweep = load_sweep(args.scenario, args.seeds)  # a bad file stops here, before the store is touched
     total = len(sweep.runs())
@@ -212,8 +231,10 @@ def cmd_sweep(args) -> int:
 
 
 def cmd_report(args) -> int:
-    from relloc.studies.report import report  # deferred: matplotlib loads slowly
-    from relloc.studies.store import Store
+    check_out(args.out)  # before the work
+    with held():  # Ctrl-C waits for the import's end (relloc.interrupts)
+        from relloc.studies.report import report  # deferred: matplotlib loads slowly
+        from relloc.studies.store import Store
 
     with Store(args.results, create=False) as store:
         written = report(store, args.out)
@@ -352,6 +373,7 @@ def parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    forward_from_finalisers()
     args = parser().parse_args(argv)
     with warnings.catch_warnings():
         warnings.simplefilter("always")
@@ -360,6 +382,10 @@ def main(argv=None) -> int:
             return args.func(args)
         except (LogError, ScenarioError, ValueError) as err:
             print(f"relloc: error: {err}", file=sys.stderr)
+            return 2
+        except OSError as err:  # the disk full, a file that vanished: one line, not a traceback
+            print(f"relloc: error: {err.filename or ''}{': ' if err.filename else ''}{err.strerror or err}",
+                  file=sys.stderr)
             return 2
         except KeyboardInterrupt:
             print("relloc: interrupted", file=sys.stderr)

@@ -4,8 +4,10 @@ import csv
 import json
 import math
 import os
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -295,3 +297,61 @@ def test_a_bad_out_is_one_line_before_any_work(tmp_path, make, message):
     run = relloc("process", "log.csv", "--out", target, cwd=tmp_path)
     lines = run.stderr.strip().splitlines()
     assert run.returncode == 2 and len(lines) == 1 and message in lines[0], run.stderr
+
+
+@pytest.mark.slow
+def test_ctrl_c_at_any_moment_of_process_is_one_line_and_130(tmp_path):
+    """Issue 21: Ctrl-C in the first two seconds of `relloc process` once gave, one try in seven, a
+    traceback from inside `import gtsam` or numba's llvmlite; later ones left some outputs behind.
+    (From 0.3 s on: the interpreter's own start, before relloc's first line, is Python's.)"""
+    assert main(["simulate", "paper-mhekf", "--seed", "2", "--out", str(tmp_path / "sim")]) == 0
+    endings = []
+    for i, delay in enumerate((0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0, 1.2, 1.4, 1.7, 2.0, 2.4, 2.9, 3.5, 4.2)):
+        out = tmp_path / f"out{i}"
+        proc = subprocess.Popen([sys.executable, "-m", "relloc", "process", str(tmp_path / "sim" / "log.csv"),
+                                 "--out", str(out), "--n-eta", "36", "--no-progress"],
+                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True)
+        time.sleep(delay)
+        os.killpg(proc.pid, signal.SIGINT)  # as a terminal sends it: to the process group
+        _, stderr = proc.communicate(timeout=120)
+        endings.append(proc.returncode)
+        if proc.returncode == 130:
+            assert stderr == "relloc: interrupted\n", (delay, stderr)
+            assert not out.exists(), (delay, sorted(p.name for p in out.iterdir()))
+        else:  # finished before the interrupt
+            assert proc.returncode == 0 and "Traceback" not in stderr, (delay, stderr)
+    assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []  # no staging folder left
+    assert endings.count(130) >= 8, endings
+
+
+@pytest.mark.parametrize("args, message", [
+    (["simulate", "paper-single", "--out", "afile"], "--out afile: exists and is not a folder"),
+    (["simulate", "paper-single", "--out", "afile/sub"], "--out afile/sub: afile is not a folder"),
+    (["filter", "log.csv", "--out", "afile"], "--out afile: exists and is not a folder"),
+    (["import", "mrclam", "nowhere", "--pair", "1,2", "--out", "adir"], "--out adir: is a folder; give the file"),
+    (["import", "mrclam", "nowhere", "--pair", "1,2", "--out", "afile/log.csv"], "afile is not a folder"),
+    (["import", "mrclam", "nowhere", "--pair", "1,2", "--out", "l.csv", "--truth", "adir"], "--truth adir: is a folder"),
+    (["demo", "--out", "afile"], "--out afile: exists and is not a folder"),
+    (["figures", "--out", "afile"], "--out afile: exists and is not a folder"),
+    (["report", "r.sqlite", "--out", "afile"], "--out afile: exists and is not a folder"),
+])
+def test_every_command_checks_its_out_before_any_work(tmp_path, args, message):
+    """Issue 21: `--out` an existing file or under one, `import --out` a folder: a traceback, after the work."""
+    (tmp_path / "afile").write_text("x")
+    (tmp_path / "adir").mkdir()
+    run = relloc(*args, cwd=tmp_path)
+    lines = run.stderr.strip().splitlines()
+    assert run.returncode == 2 and lines == [f"relloc: error: {message}"] or (
+        run.returncode == 2 and len(lines) == 1 and message in lines[0]), run.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["adir", "afile"]
+
+
+def test_simulate_writes_both_files_or_neither(tmp_path, monkeypatch):
+    from relloc import cli
+
+    def broken(*args, **kwargs):
+        raise OSError(28, "No space left on device", "truth.csv")
+
+    monkeypatch.setattr(cli, "write_truth", broken)
+    assert main(["simulate", "paper-single", "--out", str(tmp_path / "sim")]) == 2
+    assert sorted(p.name for p in tmp_path.iterdir()) == []

@@ -10,7 +10,7 @@ import pytest
 PACKAGE = Path(__file__).resolve().parent.parent / "relloc"
 # each layer may import only from itself and the layers before it
 LAYERS = (
-    ("relloc.settings", "relloc.geometry", "relloc.progress"),
+    ("relloc.settings", "relloc.geometry", "relloc.progress", "relloc.interrupts"),
     ("relloc.io",),
     ("relloc.odometry",),
     ("relloc.filter",),
@@ -19,7 +19,7 @@ LAYERS = (
     ("relloc.evaluation",),
     ("relloc.pipeline",),
     ("relloc.studies",),
-    ("relloc.cli", "relloc.__init__"),
+    ("relloc.cli", "relloc.__init__", "relloc.__main__"),
 )
 
 

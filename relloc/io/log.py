@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from relloc.geometry import interp_pose, relative_pose, wrap
+from relloc.interrupts import held
 
 ODOM, RANGE, HEADING = 0, 1, 2
 TYPE_NAMES = {"odom": ODOM, "range": RANGE, "heading": HEADING}
@@ -359,6 +360,16 @@ def atomic_write(path, binary: bool = False):
         raise
 
 
+def _writable_above(path: Path, option: str) -> None:
+    above = path.parent
+    while not above.exists():
+        above = above.parent
+    if not above.is_dir():
+        raise ValueError(f"{option} {path}: {above} is not a folder")
+    if not os.access(above, os.W_OK | os.X_OK):
+        raise ValueError(f"{option} {path}: cannot write in {above}")
+
+
 def check_out(out, names=()) -> Path:
     """An output folder a run can write `names` into, checked before the run's work: a ValueError
     naming --out where it is a file, lies under one, cannot be written, or holds a folder where an
@@ -366,17 +377,22 @@ def check_out(out, names=()) -> Path:
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out {out}: exists and is not a folder")
-    above = out.parent
-    while not above.exists():
-        above = above.parent
-    if not above.is_dir():
-        raise ValueError(f"--out {out}: {above} is not a folder")
-    if not os.access(above, os.W_OK | os.X_OK):
-        raise ValueError(f"--out {out}: cannot write in {above}")
+    _writable_above(out, "--out")  # the outputs are staged beside it
+    if out.exists() and not os.access(out, os.W_OK | os.X_OK):
+        raise ValueError(f"--out {out}: cannot write in it")
     for name in names:
         if (out / name).is_dir():
             raise ValueError(f"--out {out}: {out / name} is a folder, where the output file {name} goes")
     return out
+
+
+def check_file_out(path, option: str = "--out") -> Path:
+    """An output file a run can write, checked before the run's work (a ValueError naming the option)."""
+    path = Path(path)
+    if path.is_dir():
+        raise ValueError(f"{option} {path}: is a folder; give the file to write")
+    _writable_above(path, option)
+    return path
 
 
 @contextmanager
@@ -386,17 +402,20 @@ def staged_folder(out, names):
     write is removed; if the run fails, nothing of it reaches `out`."""
     out = check_out(out, names)
     out.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
+    with held():  # Ctrl-C waits until the staging folder is made, moved in, or removed
+        staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
     try:
         yield staging
-        out.mkdir(exist_ok=True)
-        for name in names:
-            if (staging / name).exists():
-                os.replace(staging / name, out / name)
-            elif (out / name).exists():
-                (out / name).unlink()
+        with held():
+            out.mkdir(exist_ok=True)
+            for name in names:
+                if (staging / name).exists():
+                    os.replace(staging / name, out / name)
+                elif (out / name).exists():
+                    (out / name).unlink()
     finally:
-        shutil.rmtree(staging, ignore_errors=True)
+        with held():
+            shutil.rmtree(staging, ignore_errors=True)
 
 
 PROCESS_OUTPUTS = ("filter.csv", "smoother.csv", "filter.tum", "smoother.tum", "truth.tum", "summary.json",
