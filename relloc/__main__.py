@@ -1,24 +1,35 @@
-"""`relloc` and `python -m relloc`: the command line (relloc.cli), with Ctrl-C while it loads
-ending in one line and status 130 like Ctrl-C anywhere else, and ignored once the command has
-ended (Python's shutdown restores the default action, which would kill it without a word)."""
+"""`relloc` and `python -m relloc`: the command line (relloc.cli), with Ctrl-C at any moment, while
+it loads included, ending in one line and status 130 (relloc.interrupts)."""
 
-import signal
+import os
 import sys
 
-from relloc.interrupts import held
+from relloc import interrupts
 
 
 def main(argv=None) -> int:
+    interrupts.install()
     try:
-        with held():
+        with interrupts.held():
             from relloc import cli  # deferred: numpy loads here, with Ctrl-C held until it has
         status = cli.main(argv)
     except KeyboardInterrupt:
         status = 130
         print("relloc: interrupted", file=sys.stderr)
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the command has ended: its status stands
+    interrupts.ended()
     return status
 
 
+def run() -> None:
+    """The `relloc` script: an interrupted command exits at once, without the interpreter's shutdown
+    (where a library's teardown can meet the interrupt again and end the process by SIGINT)."""
+    status = main()
+    if status == 130:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(status)
+    sys.exit(status)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    run()

@@ -12,7 +12,7 @@ from pathlib import Path
 
 from relloc.evaluation.metrics import BLIND_S, rule_summaries
 from relloc.geometry import wrap
-from relloc.interrupts import forward_from_finalisers, held
+from relloc.interrupts import held
 from relloc.io.log import (
     HEADING,
     ODOM,
@@ -373,7 +373,6 @@ def parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    forward_from_finalisers()
     args = parser().parse_args(argv)
     with warnings.catch_warnings():
         warnings.simplefilter("always")
@@ -393,4 +392,6 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from relloc.__main__ import run  # deferred: python -m relloc.cli runs as `relloc` does
+
+    run()
