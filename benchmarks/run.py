@@ -41,6 +41,8 @@ BENCHMARKS = [
     ("bench_incremental.py", ["--seconds", "60", "--lag", "5"], None, "incremental-60s-lag-5.json", None, {}),
     ("bench_incremental.py", ["--seconds", "60", "--lag", "10"], None, "incremental-60s-lag-10.json", None, {}),
     ("bench_incremental.py", ["--seconds", "60", "--lag", "inf"], None, "incremental-60s-lag-all.json", None, {}),
+    ("bench_blind.py", ["--hour"], ["--quick"], "blind.json", "blind-quick.json",
+     {"mostly blind log, whole-graph LM vs relloc's, 600 s": ("rows", 0, "speedup_vs_whole")}),
     ("bench_sweep.py", [], ["--quick"], "sweep.json", "sweep-quick.json",
      {"sweep, 2 workers vs 1": ("median_speedup",), "machine ceiling, 2 vs 1": ("median_ceiling",)}),
 ]
@@ -193,6 +195,19 @@ def sweep_table(data) -> str:
           f"{_sig(min(walls), 2)}-{_sig(max(walls), 2)} s"]])
 
 
+def blind_table(data) -> str:
+    rows = []
+    for r in data["rows"]:
+        rows.append([f"{r['log_seconds']:,.0f} s at 50 Hz, seed {r['seed']}",
+                     f"{_sig(r['blind_solve_s'], 2)} s (cost {r['blind_cost']:.3f})",
+                     f"{_sig(r['blind_whole_s'], 2)} s (cost {r['blind_whole_cost']:.3f}, "
+                     f"{r['blind_whole_iterations']} iterations)",
+                     f"{r['speedup_vs_whole']:.1f}x", f"{_sig(r['ranged_solve_s'], 2)} s",
+                     f"{r['blind_vs_ranged']:.2f}"])
+    return _markdown(["log (ranged 5 s)", "relloc (LM to the last range)", "LM over the whole graph", "speed-up",
+                      "the log fully ranged", "blind / ranged"], rows)
+
+
 # table name on the page -> (its renderer, the JSON files it is rendered from)
 TABLES = {
     "bench-bank": (bank_table, ["bank.json"]),
@@ -203,6 +218,7 @@ TABLES = {
                                ["incremental-60s-lag-5.json", "incremental-60s-lag-10.json",
                                 "incremental-60s-lag-all.json"]),
     "bench-sweep": (sweep_table, ["sweep.json"]),
+    "bench-blind": (blind_table, ["blind.json"]),
 }
 MACHINE_KEYS = ("cpu_count", "processor", "python", "numpy", "numpy_blas")  # what tables.machine_line names
 

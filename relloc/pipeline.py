@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import json
 import time
+import warnings
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 
 from relloc.evaluation import plots
-from relloc.evaluation.metrics import Accuracy, score
+from relloc.evaluation.metrics import BLIND_S, Accuracy, score, seconds_from
 from relloc.filter.bank import BankResult
 from relloc.filter.mhekf import run_mhekf
 from relloc.io.log import ODOM, PROCESS_OUTPUTS, RANGE, Log, Truth, atomic_write, staged_folder, write_tum
@@ -68,6 +69,7 @@ class Summary:
     dropouts: dict  # spans, seconds: gaps in the ranges or in vehicle 1's odometry
     auto_noise: NoiseEstimate | None = None  # with auto_noise
     nonpositive_ranges: int = 0  # ranges at or below zero (noise on close passes), used as measured
+    blind_share: float = 0.0  # share of the estimates further than BLIND_S from any range: dead reckoning
 
     def to_json(self) -> dict:
         def part(obj) -> dict:
@@ -79,6 +81,7 @@ class Summary:
             out["auto_noise"] = self.auto_noise.to_json()
         out["dropouts"] = dict(self.dropouts)
         out["nonpositive_ranges"] = self.nonpositive_ranges
+        out["blind_share"] = self.blind_share
         return out
 
 
@@ -92,10 +95,15 @@ class Processed:
 
 
 def dropout_spans(log: Log, min_seconds: float = 1.0) -> np.ndarray:
-    """Where the ranges or vehicle 1's odometry stop for more than three of their periods and a second."""
-    found = [dropouts.gaps(log.t[log.kind == RANGE], min_seconds=min_seconds),
-             dropouts.gaps(log.t[(log.kind == ODOM) & (log.vehicle == 1)], min_seconds=min_seconds)]
-    return np.concatenate(found) if len(found[0]) + len(found[1]) else np.empty((0, 2))
+    """Where the ranges or vehicle 1's odometry stop for more than three of their periods and a
+    second, between two messages or from the last one to the log's end."""
+    found = []
+    for times in (log.t[log.kind == RANGE], log.t[(log.kind == ODOM) & (log.vehicle == 1)]):
+        found.append(dropouts.gaps(times, min_seconds=min_seconds))
+        period = np.median(np.diff(np.unique(times))) if len(np.unique(times)) > 1 else 0.0
+        if log.t[-1] - times[-1] > max(3.0 * period, min_seconds):
+            found.append(np.array([[times[-1], log.t[-1]]]))
+    return np.concatenate(found) if sum(map(len, found)) else np.empty((0, 2))
 
 
 def _check_finite(who: str, t, x, P) -> None:
@@ -149,6 +157,10 @@ def process(log: Log, settings: Settings = Settings(), truth: Truth | None = Non
     if noise is not None:
         seconds["auto_noise"] = noise_seconds
     spans = dropout_spans(log)
+    blind = float(np.mean(seconds_from(log.t[log.kind == RANGE], best.t) > BLIND_S))
+    if blind > 0.5:
+        warnings.warn(f"{100 * blind:.1f} % of the estimates are more than {BLIND_S:g} s from any range: there "
+                      "the answer is odometry alone, its uncertainty growing", stacklevel=2)
     summary = Summary(
         bank.n,
         FilterSummary(k, bank.winner("likelihood"), int(bank.chi[-1, k]), int(bank.n_ranges[-1]),
@@ -158,7 +170,7 @@ def process(log: Log, settings: Settings = Settings(), truth: Truth | None = Non
                         [CandidateSummary(c.hypothesis, c.cost, int(bank.chi[-1, c.hypothesis]), c.x[-1].tolist())
                          for c in choice.candidates], accuracy[1]),
         seconds, settings, {"spans": len(spans), "seconds": float(np.sum(spans[:, 1] - spans[:, 0]))},
-        noise, int(np.count_nonzero((log.kind == RANGE) & (log.range <= 0))))
+        noise, int(np.count_nonzero((log.kind == RANGE) & (log.range <= 0))), blind)
     return Processed(bank, choice, summary, spans, problem)
 
 

@@ -4,10 +4,12 @@ import csv
 import json
 import math
 import os
+import re
 import signal
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -355,3 +357,27 @@ def test_simulate_writes_both_files_or_neither(tmp_path, monkeypatch):
     monkeypatch.setattr(cli, "write_truth", broken)
     assert main(["simulate", "paper-single", "--out", str(tmp_path / "sim")]) == 2
     assert sorted(p.name for p in tmp_path.iterdir()) == []
+
+
+def test_a_mostly_blind_log_warns_and_says_its_blind_share(tmp_path):
+    """Issue 21: odometry with ranges only at the start was processed with `dropouts: spans 0` and
+    no word that nearly all of it is blind (the smoother's crawl there: tests/test_smoother.py)."""
+    from relloc.io.log import RANGE, write_log
+    from relloc.sim.scenario import load_scenario
+    from relloc.sim.simulator import simulate
+
+    sim = simulate(replace(load_scenario("paper-mhekf").sim, duration=600.0), seed=1)
+    ranges = sim.log.t[sim.log.kind == RANGE]
+    blind = sim.log.select((sim.log.kind != RANGE) | (sim.log.t <= ranges[0] + 5.0))
+    summaries = {}
+    for name, log in (("ranged", sim.log), ("blind", blind)):
+        write_log(log, tmp_path / f"{name}.csv")
+        run = relloc("process", f"{name}.csv", "--out", name, "--n-eta", "12", "--no-progress", cwd=tmp_path)
+        assert run.returncode == 0, run.stderr
+        summaries[name] = json.loads((tmp_path / name / "summary.json").read_text())
+        assert ("% of the estimates are more than 10 s from any range" in run.stderr) == (name == "blind")
+        assert re.search(r"smoother: hypothesis \d+ chosen of \d+ candidates smoothed", run.stdout)
+    assert summaries["ranged"]["blind_share"] == 0.0
+    assert summaries["blind"]["blind_share"] == pytest.approx((600 - 5 - 10) / 600, abs=0.002)
+    spans = summaries["blind"]["dropouts"]
+    assert spans["spans"] == 1 and spans["seconds"] == pytest.approx(595.0, abs=1.0)  # from the last range on

@@ -12,7 +12,7 @@ from relloc.cli import main
 from relloc.evaluation.bound import cramer_rao
 from relloc.evaluation.metrics import errors, rms_sigmas, rmse
 from relloc.geometry import wrap
-from relloc.io.log import ODOM
+from relloc.io.log import ODOM, RANGE
 from relloc.settings import PAPER_FILTER
 from relloc.smoother import marginals
 from relloc.smoother.covariance import with_covariance
@@ -385,3 +385,30 @@ def test_restarts_across_a_gap_leave_a_local_optimum(gap_case):
     assert math.isclose(again.restarts[0]["gap_seconds"], 40.0, abs_tol=0.2)
     never = Problem(problem.log, problem.settings.replace(restart_gap=math.inf))
     assert never.range_gaps() == [] and restarted(never, bad).cost == bad.cost
+
+
+def test_after_the_last_range_the_smoother_dead_reckons_from_it_at_the_optimum():
+    """Issue 21: on a log ranged only in its first 5 s, LM over the whole log crawled (an hour: 26 to
+    63 iterations, 600 s, against 94 s for the ranged hour) and stopped above the optimum. After the
+    last range only odometry holds either vehicle, so its optimum there is dead reckoning from the
+    last range's poses: the smoother optimises up to it (Problem.core) and completes the rest."""
+    sim = simulate(SimConfig(duration=300.0, separation=100.0), seed=3)
+    ranges = sim.log.t[sim.log.kind == RANGE]
+    log = sim.log.select((sim.log.kind != RANGE) | (sim.log.t <= ranges[0] + 5.0))
+    settings = Settings(n_eta=12)
+    bank = run_mhekf(log, settings)
+    problem = Problem(log, settings)
+    core, _ = problem.core
+    assert problem.k1 < len(problem.grid) // 10 and core.size() < problem.graph.size() // 10
+    t, x = bank.t, bank.x[:, bank.winner("chi")]
+    fast = solve(problem, t, x, covariance=False)
+    # the tail adds no cost: every odometry factor after the last range is met exactly
+    assert fast.cost == pytest.approx(float(core.error(problem.core_values(fast.values))), abs=1e-9)
+    # LM over the whole graph from the same start reaches no lower cost
+    params = gtsam.LevenbergMarquardtParams()
+    params.setOrdering(problem.ordering)
+    whole = gtsam.LevenbergMarquardtOptimizer(problem.graph, problem.initial(t, x), params).optimize()
+    assert fast.cost <= float(problem.graph.error(whole)) + 1e-6
+    # a fully ranged log keeps the whole graph
+    full = Problem(sim.log, settings)
+    assert full.core[0] is full.graph

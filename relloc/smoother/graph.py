@@ -93,6 +93,7 @@ class Problem:
             self.steps[k].append(self.range_factors[-1])
         first = int(np.argmax(log.kind == RANGE))
         self.k0 = index[log.t[first]]
+        self.k1 = index[log.t[np.flatnonzero(log.kind == RANGE)[-1]]]  # the last range's step
         dpsi0 = log.initial_heading()
         if dpsi0 is not None:  # the relative heading only: zero precision on the translation
             prior = gtsam.noiseModel.Diagonal.Precisions(np.array([0.0, 0.0, settings.p0_sigma_dpsi**-2]))
@@ -112,6 +113,7 @@ class Problem:
         self.out_index = np.array([index[t] for t in np.unique(log.t[(log.kind == ODOM) & (log.vehicle == 2)])])
         self._vehicle2 = None  # vehicle 2's dead reckoning as gtsam.Values, once asked for
         self._ordering = None
+        self._core = None
         self.build_seconds = time.perf_counter() - start
 
     @property
@@ -124,6 +126,48 @@ class Problem:
                 self._ordering.push_back(X(k))
                 self._ordering.push_back(Y(k))
         return self._ordering
+
+    @property
+    def core(self) -> tuple:
+        """(graph, ordering) up to the last range. After it only odometry holds either vehicle, so
+        their optimum there is dead reckoning from the last range's poses (completed): the same
+        optimum, at no cost. Optimising those steps too is not only slower per iteration: a move
+        along the bearing the few ranges leave loose swings the whole blind chain, a lever of
+        kilometres; LM's full steps then fail and it crawls at a larger lambda (an hour at 50 Hz,
+        5 s of it ranged: 26 to 63 iterations and 600 s, against 5 iterations without the tail)."""
+        if self.k1 == len(self.grid) - 1:
+            return self.graph, self.ordering
+        if self._core is None:
+            graph, ordering = gtsam.NonlinearFactorGraph(), gtsam.Ordering()
+            for k in range(self.k1 + 1):
+                for f in self.steps[k]:
+                    graph.add(f)
+                ordering.push_back(X(k))
+                ordering.push_back(Y(k))
+            self._core = graph, ordering
+        return self._core
+
+    def core_values(self, values) -> gtsam.Values:
+        """`values` at the core's steps only."""
+        if self.k1 == len(self.grid) - 1:
+            return values
+        out = gtsam.Values()
+        for k in range(self.k1 + 1):
+            out.insert(X(k), values.atPose2(X(k)))
+            out.insert(Y(k), values.atPose2(Y(k)))
+        return out
+
+    def completed(self, core) -> gtsam.Values:
+        """The core's values with both vehicles after the last range dead-reckoned from it."""
+        if self.k1 == len(self.grid) - 1:
+            return core
+        out = gtsam.Values(core)
+        for key, dead_reckoning in ((X, self.dead_reckoning2), (Y, self.dead_reckoning1)):
+            hold = core.atPose2(key(self.k1)).compose(gtsam.Pose2(*dead_reckoning[self.k1]).inverse())
+            tail = compose([hold.x(), hold.y(), hold.theta()], dead_reckoning[self.k1 + 1:])
+            for k, pose in enumerate(tail, start=self.k1 + 1):
+                out.insert(key(k), gtsam.Pose2(*pose))
+        return out
 
     def initial(self, t_rel, x_rel) -> gtsam.Values:
         """Vehicle 2 dead-reckoned, vehicle 1 placed from a relative trajectory."""

@@ -84,14 +84,15 @@ def optimise(problem: Problem, initial, tolerance: float | None = None) -> tuple
     # its 100-iteration limit where METIS's converged in 12 to a lower cost, 7 times faster; time
     # order takes METIS's iterations to its optimum 15-20 % faster (simulated, paper case to 600 s
     # at 50 Hz; MR.CLAM 1-4 and 3-4 the same but one candidate of 3-4, which stopped 0.035 higher)
-    params.setOrdering(problem.ordering)
+    graph, ordering = problem.core  # after the last range: dead reckoning from it (Problem.core)
+    params.setOrdering(ordering)
     # sequential elimination: the same optimum, 12 % faster and a third less memory than the
     # multifrontal default on 600 s at 50 Hz (three rounds each, alternating); on a poorly
     # conditioned graph (equal circles) it goes on to the lower cost QR finds where that stops
     params.setLinearSolverType("SEQUENTIAL_CHOLESKY")
-    optimizer = gtsam.LevenbergMarquardtOptimizer(problem.graph, initial, params)
+    optimizer = gtsam.LevenbergMarquardtOptimizer(graph, problem.core_values(initial), params)
     try:
-        return optimizer.optimize(), int(optimizer.iterations())
+        return problem.completed(optimizer.optimize()), int(optimizer.iterations())
     except RuntimeError:
         raise ValueError("the optimisation met an undetermined system from this starting point") from None
     finally:
