@@ -1,7 +1,6 @@
 """`relloc` and `python -m relloc`: the command line (relloc.cli), with Ctrl-C at any moment, while
 it loads included, ending in one line and status 130 (relloc.interrupts)."""
 
-import os
 import sys
 
 from relloc import interrupts
@@ -21,14 +20,8 @@ def main(argv=None) -> int:
 
 
 def run() -> None:
-    """The `relloc` script: an interrupted command exits at once, without the interpreter's shutdown
-    (where a library's teardown can meet the interrupt again and end the process by SIGINT)."""
-    status = main()
-    if status == 130:
-        sys.stdout.flush()
-        sys.stderr.flush()
-        os._exit(status)
-    sys.exit(status)
+    """The `relloc` script."""
+    sys.exit(main())
 
 
 if __name__ == "__main__":

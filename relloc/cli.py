@@ -392,6 +392,6 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    from relloc.__main__ import run  # deferred: python -m relloc.cli runs as `relloc` does
+    import runpy  # deferred: python -m relloc.cli runs as `python -m relloc` does (relloc/__main__.py)
 
-    run()
+    runpy.run_module("relloc", run_name="__main__", alter_sys=True)

@@ -18,7 +18,7 @@ import pytest
 from relloc.cli import _table, main
 from relloc.evaluation import plots
 from relloc.evaluation.metrics import RuleSummary
-from relloc.io.log import ESTIMATE_COLUMNS
+from relloc.io.log import ESTIMATE_COLUMNS, PROCESS_OUTPUTS
 from relloc.pipeline import _check_finite, strict_json
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -218,12 +218,13 @@ def test_settings_values_are_checked_at_load(tmp_path, line):
     naming the file and the key, exit 2, nothing written, before any filtering."""
     (tmp_path / "bad.toml").write_text(f"[estimator]\n{line}\n")
     assert main(["simulate", "paper-single", "--seed", "1", "--out", str(tmp_path)]) == 0
-    run = relloc("filter", "log.csv", "--settings", "bad.toml", "--out", "o", cwd=tmp_path)
-    lines = run.stderr.strip().splitlines()
-    key = line.split()[0]
-    assert run.returncode == 2 and len(lines) == 1, run.stderr
-    assert "bad.toml: [estimator] " + key + " must be" in lines[0], lines[0]
-    assert not (tmp_path / "o").exists()
+    for command in ("filter", "process"):  # process once hung in the marginals, or wrote `cost nan`
+        run = relloc(command, "log.csv", "--settings", "bad.toml", "--out", "o", cwd=tmp_path)
+        lines = run.stderr.strip().splitlines()
+        key = line.split()[0]
+        assert run.returncode == 2 and len(lines) == 1, run.stderr
+        assert "bad.toml: [estimator] " + key + " must be" in lines[0], lines[0]
+        assert not (tmp_path / "o").exists()
 
 
 @pytest.mark.parametrize("value", ["1e300", "-1e308", "5000"])
@@ -319,7 +320,9 @@ def test_ctrl_c_at_any_moment_of_process_is_one_line_and_130(tmp_path):
         endings.append(proc.returncode)
         if proc.returncode == 130:
             assert stderr == "relloc: interrupted\n", (delay, stderr)
-            assert not out.exists(), (delay, sorted(p.name for p in out.iterdir()))
+            # nothing, or (interrupted once the outputs were moved in, while printing) all of them
+            written = sorted(p.name for p in out.iterdir()) if out.exists() else []
+            assert written in ([], sorted(set(PROCESS_OUTPUTS) - {"truth.tum"})), (delay, written)
         else:  # finished before the interrupt
             assert proc.returncode == 0 and "Traceback" not in stderr, (delay, stderr)
     assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []  # no staging folder left

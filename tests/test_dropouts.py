@@ -11,6 +11,7 @@ from relloc import Settings, simulate
 from relloc.cli import main
 from relloc.evaluation.metrics import errors, rmse
 from relloc.filter.arrival import as_received
+from relloc.geometry import wrap
 from relloc.io.log import ODOM, RANGE, read_log, write_log
 from relloc.pipeline import process
 from relloc.sim import dropouts as D
@@ -160,3 +161,19 @@ def test_ranges_at_or_below_zero_are_noisy_measurements(tmp_path):
     assert result.summary.smoother.accuracy.position_rmse < 0.02  # measured 3.4 mm (3.6 mm without them)
     # the paper's EKF over the whole run: 11.8 cm on this seed with and without them
     assert abs(result.summary.filter.accuracy.position_rmse - plain.summary.filter.accuracy.position_rmse) < 1e-3
+
+
+def test_the_heading_rows_are_carried_to_the_first_range_by_the_turn_rates():
+    """Heading rows at t = 0 and the first range 60 s later: the relative heading at that range
+    (where the filter and the smoother start from it) is the truth's there, to the odometry's noise,
+    not the one at t = 0 (a helper's finding while measuring mostly blind logs)."""
+    sim = simulate(seed=2)
+    log = sim.log.select((sim.log.kind != RANGE) | (sim.log.t >= 60.0))
+    t0 = float(log.t[np.argmax(log.kind == RANGE)])
+    truth = float(sim.truth.at([t0])[0, 2])
+    at_zero = float(sim.truth.at([0.0])[0, 2])
+    rows = sim.log.initial_heading()  # at t = 0: the heading rows' own noise
+    assert abs(float(wrap(truth - at_zero))) > 0.5  # the vehicles turned apart meanwhile
+    # the error at the first range is the rows' own, plus 60 s of turn-rate noise (0.035 rad sd)
+    assert abs(float(wrap((log.initial_heading() - truth) - (rows - at_zero)))) < 0.1
+    assert log.turned(1, t0, 0.0) == -log.turned(1, 0.0, t0)

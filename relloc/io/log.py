@@ -66,12 +66,28 @@ class Log:
         return bool(np.any(h & (self.vehicle == 1)) and np.any(h & (self.vehicle == 2)))
 
     def initial_heading(self) -> float | None:
-        """The relative heading psi1 - psi2 from each vehicle's first heading row, wrapped (the
+        """The relative heading psi1 - psi2 at the first range (where both estimators start), from
+        each vehicle's first heading row carried there by its odometry's turn rate, wrapped (the
         paper's erratum: not psi2 - psi1); None without heading rows of both vehicles."""
         if not self.has_headings:
             return None
-        first = {v: self.psi[np.argmax((self.kind == HEADING) & (self.vehicle == v))] for v in (1, 2)}
-        return float(wrap(first[1] - first[2]))
+        t0 = float(self.t[np.argmax(self.kind == RANGE)])
+        at = {}
+        for v in (1, 2):
+            i = int(np.argmax((self.kind == HEADING) & (self.vehicle == v)))
+            at[v] = float(self.psi[i]) + self.turned(v, float(self.t[i]), t0)
+        return float(wrap(at[1] - at[2]))
+
+    def turned(self, vehicle: int, a: float, b: float) -> float:
+        """The vehicle's heading change from time a to time b by its held turn rates (standing
+        still before its first odom row, as the estimators take it)."""
+        rows = (self.kind == ODOM) & (self.vehicle == vehicle)
+        tm, wm = self.t[rows], self.omega[rows]
+        lo, hi = min(a, b), max(a, b)
+        cuts = np.concatenate([[lo], tm[(tm > lo) & (tm < hi)], [hi]])
+        j = np.searchsorted(tm, cuts[:-1], side="right") - 1
+        total = float(np.sum(np.where(j >= 0, wm[np.maximum(j, 0)], 0.0) * np.diff(cuts)))
+        return total if b >= a else -total
 
     @staticmethod
     def from_rows(t, kind, vehicle, v, omega, rng, psi, arrival=None) -> "Log":
