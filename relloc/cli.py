@@ -28,7 +28,7 @@ from relloc.io.log import (
     write_truth,
 )
 from relloc.io.mrclam import read_mrclam
-from relloc.settings import CHOICES, RULE_ALIASES, RULES, Settings
+from relloc.settings import CHOICES, MAX_N_ETA, MAX_N_PSI, RULE_ALIASES, RULES, Settings
 from relloc.sim import dropouts
 from relloc.sim.scenario import ScenarioError, load_scenario
 from relloc.sim.simulator import simulate
@@ -187,7 +187,8 @@ def cmd_demo(args) -> int:
     with held():  # Ctrl-C waits for the import's end (relloc.interrupts)
         from relloc.studies.demo import run_demo  # deferred: gtsam, numba and matplotlib take seconds to load
 
-    demo = run_demo(args.out, args.seed, None if args.progress else False)
+    with staged_folder(args.out) as stage:  # every output moved in at the end, or none
+        demo = run_demo(stage, args.seed, None if args.progress else False)
     print(f"relloc demo: {demo.scenario.description}, seed {args.seed}")
     print(_table(demo.result.bank, rule_summaries(demo.result.bank, demo.sim.truth)))
     print()
@@ -205,7 +206,8 @@ def cmd_figures(args) -> int:
     with held():  # Ctrl-C waits for the import's end (relloc.interrupts)
         from relloc.studies.figures import paper_figures  # deferred: gtsam, numba and matplotlib load slowly
 
-    written = paper_figures(args.out, args.seed)
+    with staged_folder(args.out) as stage:
+        written = paper_figures(stage, args.seed)
     print(f"wrote {len(written)} figures to {Path(args.out).resolve()}/")
     return 0
 
@@ -236,8 +238,8 @@ def cmd_report(args) -> int:
         from relloc.studies.report import report  # deferred: matplotlib loads slowly
         from relloc.studies.store import Store
 
-    with Store(args.results, create=False) as store:
-        written = report(store, args.out)
+    with Store(args.results, create=False) as store, staged_folder(args.out) as stage:
+        written = report(store, stage)
     print(f"wrote {', '.join(p.name for p in written)} to {Path(args.out).resolve()}/")
     return 0
 
@@ -280,7 +282,6 @@ def _number(low: float = 0.0, high: float = math.inf, high_open: bool = False, l
 
 
 SHARE, OPEN_SHARE, NONNEGATIVE = _number(0.0, 1.0), _number(0.0, 1.0, high_open=True), _number(0.0)
-MAX_N_ETA, MAX_N_PSI = 100_000, 3_600  # beyond these a bank does not fit in any machine's memory over a log
 
 
 def _estimator_parser(sub, name: str, help_text: str) -> argparse.ArgumentParser:

@@ -39,6 +39,10 @@ SIGMAS = ("sigma_rho", "sigma_v", "sigma_omega", "p0_sigma_xy", "p0_sigma_dpsi")
 POSITIVE = ("c", "diverge_nis", "range_kernel_k", "speed_scale", "turn_scale")
 NONNEGATIVE = ("gap_accel", "gap_turn_accel", "candidate_spacing", "ambiguity_cost", "slip")
 COUNTS = ("nn", "coverage", "diverge_window", "n_psi_auto", "top_k", "n_eta", "n_psi")  # n_eta, n_psi may be None
+MAX_N_ETA, MAX_N_PSI = 100_000, 3_600  # beyond these a bank does not fit in any machine's memory over a log
+# counts' upper bounds, where a larger one is no setting but a typo: a bank or a filter step no machine runs
+COUNT_MAX = {"n_eta": MAX_N_ETA, "n_psi": MAX_N_PSI, "n_psi_auto": MAX_N_PSI, "coverage": 1_000, "nn": 10_000,
+             "top_k": 1_000}
 
 
 def _check_value(name: str, value) -> str | None:
@@ -55,8 +59,8 @@ def _check_value(name: str, value) -> str | None:
     if name == "restart_gap" and not (number and value > 0):  # inf: never restart
         return "a number > 0 (inf: never)"
     if name in COUNTS and not (value is None and name in ("n_eta", "n_psi")) and not (
-            isinstance(value, int) and not isinstance(value, bool) and value >= 1):
-        return "a whole number >= 1"
+            isinstance(value, int) and not isinstance(value, bool) and 1 <= value <= COUNT_MAX.get(name, math.inf)):
+        return f"a whole number in [1, {COUNT_MAX[name]}]" if name in COUNT_MAX else "a whole number >= 1"
     return None
 
 

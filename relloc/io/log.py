@@ -412,11 +412,12 @@ def check_file_out(path, option: str = "--out") -> Path:
 
 
 @contextmanager
-def staged_folder(out, names):
+def staged_folder(out, names=None):
     """A temporary folder beside `out` that a run writes its outputs into. Once the run is done, each
     of `names` it wrote is moved into `out`, and one an earlier run left there that this run did not
-    write is removed; if the run fails, nothing of it reaches `out`."""
-    out = check_out(out, names)
+    write is removed (names None: every file it wrote is moved in); if the run fails, nothing of it
+    reaches `out`."""
+    out = check_out(out, names or ())
     out.parent.mkdir(parents=True, exist_ok=True)
     with held():  # Ctrl-C waits until the staging folder is made, moved in, or removed
         staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
@@ -424,7 +425,7 @@ def staged_folder(out, names):
         yield staging
         with held():
             out.mkdir(exist_ok=True)
-            for name in names:
+            for name in sorted(p.name for p in staging.iterdir()) if names is None else names:
                 if (staging / name).exists():
                     os.replace(staging / name, out / name)
                 elif (out / name).exists():
