@@ -13,21 +13,17 @@ Run:  python benchmarks/bench_blind.py [--quick | --hour]
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from dataclasses import replace
-from pathlib import Path
 
 import gtsam
-from machine import machine
+from machine import write_results
 
 from relloc import Settings, run_mhekf, simulate
 from relloc.io.log import RANGE
 from relloc.sim.scenario import load_scenario
 from relloc.smoother.graph import Problem
 from relloc.smoother.solve import solve
-
-RESULTS = Path(__file__).resolve().parent / "results"
 
 
 def whole_graph_lm(problem, t, x) -> tuple[float, float, int]:
@@ -78,10 +74,7 @@ def main():
                   f"(cost {r['blind_cost']:.4f}), whole-graph LM {r['blind_whole_s']:.2f} s (cost "
                   f"{r['blind_whole_cost']:.4f}, {r['blind_whole_iterations']} iterations): {r['speedup_vs_whole']:.1f}x "
                   f"| ranged: solve {r['ranged_solve_s']:.2f} s | blind / ranged {r['blind_vs_ranged']:.2f}", flush=True)
-    RESULTS.mkdir(exist_ok=True)
-    out = RESULTS / ("blind-quick.json" if args.quick else "blind.json")
-    out.write_text(json.dumps({"machine": machine(), "rows": rows}, indent=2))
-    print(f"wrote {out}")
+    write_results("blind", args.quick, {"rows": rows})
 
 
 if __name__ == "__main__":

@@ -15,21 +15,17 @@ Run:  python benchmarks/bench_marginals.py [--quick]
 from __future__ import annotations
 
 import argparse
-import json
 import time
-from pathlib import Path
 
 import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import X, Y
-from machine import machine
+from machine import write_results
 
 from relloc import Settings, SimConfig, run_mhekf, simulate
 from relloc.smoother.graph import Problem
 from relloc.smoother.marginals import ChainMarginals
 from relloc.smoother.solve import solve
-
-RESULTS = Path(__file__).resolve().parent / "results"
 
 
 def per_row_bayes_tree(problem, values):
@@ -97,10 +93,7 @@ def main():
         print(f"{seconds:>6.0f} s at 50 Hz, {r['rows']} rows | chain {r['chain_s']:.2f} s | Bayes tree per row "
               f"{r['bayes_tree_per_row_s']:.2f} s ({r['speedup_vs_bayes_tree']:.1f}x, differs {r['bayes_tree_vs_chain']:.1e})"
               f"{extra} | one optimisation {r['optimise_s']:.2f} s", flush=True)
-    RESULTS.mkdir(exist_ok=True)
-    out = RESULTS / ("marginals-quick.json" if args.quick else "marginals.json")
-    out.write_text(json.dumps({"machine": machine(), "rows": rows}, indent=2))
-    print(f"wrote {out}")
+    write_results("marginals", args.quick, {"rows": rows})
 
 
 if __name__ == "__main__":

@@ -19,16 +19,12 @@ Run:  python benchmarks/bench_process.py [--quick | --hour]
 from __future__ import annotations
 
 import argparse
-import json
 import resource
 import time
 from concurrent.futures import ProcessPoolExecutor
-from pathlib import Path
 
 import numpy as np
-from machine import Stolen, machine, share_text
-
-RESULTS = Path(__file__).resolve().parent / "results"
+from machine import Stolen, share_text, write_results
 
 
 def one_case(case):
@@ -98,10 +94,7 @@ def main():
             met = r["wall_s"] < 120 and gb < 2.0
             print(f"one hour at 50 Hz: {r['wall_s']:.0f} s, {gb:.2f} GB: goal < 120 s and < 2 GB "
                   f"{'met' if met else 'NOT met'}")
-    RESULTS.mkdir(exist_ok=True)
-    out = RESULTS / ("process-quick.json" if args.quick else "process.json")
-    out.write_text(json.dumps({"machine": machine(), "rows": rows, "growth_exponent": growth}, indent=2))
-    print(f"wrote {out}")
+    write_results("process", args.quick, {"rows": rows, "growth_exponent": growth})
 
 
 if __name__ == "__main__":

@@ -2,7 +2,12 @@
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 from relloc.studies import tables
+
+RESULTS = Path(__file__).resolve().parent / "results"
 
 
 def machine() -> dict:
@@ -15,6 +20,15 @@ def machine() -> dict:
     except ImportError:
         pass
     return info
+
+
+def write_results(name: str, quick: bool, data: dict) -> Path:
+    """A benchmark's JSON in benchmarks/results/ (NAME-quick.json for its short mode), with the machine."""
+    RESULTS.mkdir(exist_ok=True)
+    out = RESULTS / (f"{name}-quick.json" if quick else f"{name}.json")
+    out.write_text(json.dumps({"machine": machine(), **data}, indent=2))
+    print(f"wrote {out}")
+    return out
 
 
 class Stolen:
