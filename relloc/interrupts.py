@@ -3,16 +3,20 @@
 Left to itself Python prints a traceback in three places: an interrupt inside a library's import
 (inside `import gtsam` it surfaces as "ImportError: initialization failed"), one inside a
 finaliser (llvmlite's: "Exception ignored in ..."; Python drops it and the command carries on),
-and a second interrupt while the first is being handled or the interpreter shuts down.
+and a second interrupt while the first is being handled or the interpreter shuts down; and one
+that passed through exec()'d code ends the process by SIGINT at exit (see `ended`).
 """
 
 from __future__ import annotations
 
+import _thread
 import contextlib
 import signal
 import sys
+import threading
 
 _running = [False]  # a command installed these and has not ended
+_in_hook = [False]  # the unraisable hook is sending an interrupt on
 
 
 @contextlib.contextmanager
@@ -26,8 +30,18 @@ def held():
 
 
 def _interrupt(signum, frame):
+    if _in_hook[0]:  # not inside the hook that sends it on: once it has returned
+        _later()
+        return
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # one interrupt is enough: the ones after it are ignored
     raise KeyboardInterrupt
+
+
+def _later() -> None:
+    """An interrupt of the main thread in 10 ms, from another thread: outside the hook that asks."""
+    timer = threading.Timer(0.01, _thread.interrupt_main)
+    timer.daemon = True
+    timer.start()
 
 
 def _unraisable(hook):
@@ -35,8 +49,12 @@ def _unraisable(hook):
         if not issubclass(unraisable.exc_type, KeyboardInterrupt):
             hook(unraisable)
         elif _running[0]:  # the interrupt a finaliser swallowed, sent again to the command
-            signal.signal(signal.SIGINT, _interrupt)
-            signal.raise_signal(signal.SIGINT)
+            _in_hook[0] = True
+            try:
+                signal.signal(signal.SIGINT, _interrupt)
+                _later()
+            finally:
+                _in_hook[0] = False
     return handle
 
 
@@ -52,3 +70,7 @@ def ended() -> None:
     """The command has ended: its status stands, whatever Ctrl-C comes during the shutdown."""
     _running[0] = False
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    # An interrupt that passed through code run by exec() of a string (numba's generated code,
+    # dataclasses) leaves CPython 3.11 flagged to end the process by SIGINT at exit, status -2 and
+    # no word, though the command caught it; exec() of a string clears that flag on entry.
+    exec("pass")
