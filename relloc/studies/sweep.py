@@ -227,6 +227,8 @@ def _pool(jobs, workers: int, runner=run):
                 yield broken[0], _crashed(time.perf_counter() - start)
             elif broken:
                 running = {int(name) for name in os.listdir(marks)}
+                if not running:  # died before any run began: the same would happen again
+                    raise ValueError("the sweep's worker processes died before running anything")
                 for name in os.listdir(marks):
                     os.unlink(os.path.join(marks, name))
                 alone += sorted(i for i in broken if i in running)
