@@ -223,33 +223,64 @@ def _width(fields, width, path, line) -> None:
         raise _fail(path, line, None, f"{what} row: {len(fields)} fields, header has {width}")
 
 
-def read_log(path, lenient: bool = False) -> Log:
-    """Read a contract log strictly: any fault raises LogError naming file, line and column.
-    `lenient`: a column the contract does not know is a warning, not an error."""
+VEHICLE_ID = re.compile(r"[A-Za-z0-9_.-]+", re.ASCII)  # a fleet log's vehicle ids (docs/formats.md)
+
+
+@dataclass(frozen=True)
+class Row:
+    """One data row of a log, checked: its line, time, kind, ends (vehicle, peer: ids, "" where
+    none), values (NaN where the type has none) and arrival."""
+
+    line: int
+    t: float
+    kind: int
+    vehicle: str
+    peer: str
+    v: float
+    omega: float
+    range: float
+    psi: float
+    arrival: float
+
+
+def read_rows(path, lenient: bool = False, fleet: bool = False):
+    """Yield a log's rows (Row), each checked as its own: any fault raises LogError naming file, line
+    and column; exact duplicate rows are dropped with a warning. A pair log's vehicles are 1 and 2
+    and its ranges name no end; a fleet log's (`fleet`) vehicles are any ids, and a range names both
+    its ends, in `vehicle` and `peer`, or neither (then it is between 1 and 2)."""
     rows = _csv_rows(path)
-    index, width, header = _header(rows, path, LOG_COLUMNS, OPTIONAL_COLUMNS, lenient)
-    cols = {name: [] for name in LOG_COLUMNS + ("arrival", "line")}
+    index, width, _ = _header(rows, path, LOG_COLUMNS, OPTIONAL_COLUMNS, lenient)
     seen = set()
     duplicates = 0
     for line, fields in rows:
         _width(fields, width, path, line)
-        get = {name: fields[index[name]].strip() for name in LOG_COLUMNS}
+        get = {name: fields[index[name]].strip() for name in index}
+        get.setdefault("peer", "")
         type_name = get["type"]
         if type_name not in TYPE_NAMES:
             raise _fail(path, line, "type", f"unknown type {type_name!r} (odom, range or heading)")
         kind = TYPE_NAMES[type_name]
-        if "peer" in index and fields[index["peer"]].strip():
-            raise _fail(path, line, "peer", "a fleet log (a range naming its peer): not read by this version, "
-                        "which reads pair logs")
+        if get["peer"] and not fleet:
+            raise _fail(path, line, "peer", "a fleet log (a range naming its peer): relloc process reads pair logs; "
+                        "the fleet estimator is planned")
+        if get["peer"] and kind != RANGE:
+            raise _fail(path, line, "peer", f"only a range row names a peer, got {get['peer']!r} on a {type_name} row")
         t = _number(get["t"], path, line, "t", LIMITS["t"])
-        vehicle = 0
-        if "vehicle" in NEEDS[kind]:
-            if get["vehicle"] not in ("1", "2"):
-                raise _fail(path, line, "vehicle", f"must be 1 or 2 for {type_name}, got {get['vehicle']!r}")
-            vehicle = int(get["vehicle"])
+        if fleet and kind == RANGE and (get["vehicle"] or get["peer"]):  # a fleet range names both its ends
+            needs, ends = NEEDS[kind] + ("vehicle",), ("vehicle", "peer")
+        else:
+            needs = NEEDS[kind]
+            ends = ("vehicle",) if "vehicle" in needs else ()
+        for end in ends:
+            if fleet and not VEHICLE_ID.fullmatch(get[end]):
+                raise _fail(path, line, end, f"a vehicle id (letters, digits, _ - .) for {type_name}, got {get[end]!r}")
+            if not fleet and get[end] not in ("1", "2"):
+                raise _fail(path, line, end, f"must be 1 or 2 for {type_name}, got {get[end]!r}")
+        if fleet and kind == RANGE and get["vehicle"] and get["vehicle"] == get["peer"]:
+            raise _fail(path, line, "peer", f"a range between vehicle {get['vehicle']!r} and itself")
         values = {"v": math.nan, "omega": math.nan, "range": math.nan, "psi": math.nan}
         for name in LOG_COLUMNS[2:]:
-            if name in NEEDS[kind]:
+            if name in needs:
                 if name != "vehicle":  # a range at or below zero is noise, not a fault
                     values[name] = _number(get[name], path, line, name, LIMITS[name])
             elif get[name]:  # a value where the row type has none: a row of another type, or a shifted one
@@ -260,23 +291,25 @@ def read_log(path, lenient: bool = False) -> Log:
             continue
         seen.add(key)
         arrival = t
-        if "arrival" in index and fields[index["arrival"]].strip():
-            arrival = _number(fields[index["arrival"]].strip(), path, line, "arrival", LIMITS["t"])
+        if "arrival" in index and get["arrival"]:
+            arrival = _number(get["arrival"], path, line, "arrival", LIMITS["t"])
             if arrival < t:
                 raise _fail(path, line, "arrival", f"a message cannot arrive ({arrival}) before it was measured ({t})")
-        cols["arrival"].append(arrival)
-        cols["t"].append(t)
-        cols["type"].append(kind)
-        cols["vehicle"].append(vehicle)
-        cols["line"].append(line)
-        for name, value in values.items():
-            cols[name].append(value)
+        yield Row(line, t, kind, get["vehicle"] if ends else "", get["peer"] if len(ends) == 2 else "",
+                  values["v"], values["omega"], values["range"], values["psi"], arrival)
     if duplicates:
-        warnings.warn(f"{path}: dropped {duplicates} exact duplicate row(s)", stacklevel=2)
-    log = Log.from_rows(cols["t"], cols["type"], cols["vehicle"], cols["v"], cols["omega"], cols["range"], cols["psi"],
-                        cols["arrival"])
+        warnings.warn(f"{path}: dropped {duplicates} exact duplicate row(s)", stacklevel=3)
+
+
+def read_log(path, lenient: bool = False) -> Log:
+    """Read a contract pair log strictly: any fault raises LogError naming file, line and column.
+    `lenient`: a column the contract does not know is a warning, not an error."""
+    rows = list(read_rows(path, lenient))
+    log = Log.from_rows([r.t for r in rows], [r.kind for r in rows], [int(r.vehicle or 0) for r in rows],
+                        [r.v for r in rows], [r.omega for r in rows], [r.range for r in rows], [r.psi for r in rows],
+                        [r.arrival for r in rows])
     check_log(log, path)
-    check_times(log, path, np.asarray(cols["line"])[np.argsort(cols["t"], kind="stable")])
+    check_times(log, path, np.asarray([r.line for r in rows])[np.argsort([r.t for r in rows], kind="stable")])
     return log
 
 

@@ -1,0 +1,139 @@
+"""Fleet logs (docs/formats.md, "Fleets"): three or more vehicles with any ids, each range naming
+its two ends; the world truth of a fleet; a fleet's pair as the pair Log the estimators read."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from relloc.io.log import (  # the reader's parts, shared in io
+    ODOM,
+    RANGE,
+    VEHICLE_ID,
+    Log,
+    LogError,
+    Truth,
+    _csv_rows,
+    _fail,
+    _header,
+    _number,
+    _width,
+    read_rows,
+)
+
+WORLD_TRUTH_COLUMNS = ("t", "vehicle", "x", "y", "psi")
+
+
+def ordered(ids) -> tuple[str, ...]:
+    """Vehicle ids in the frame's default order: numeric where every id is an integer, else text."""
+    ids = set(ids)
+    numeric = all(i.lstrip("-").isdigit() for i in ids)
+    return tuple(sorted(ids, key=int if numeric else str))
+
+
+@dataclass(frozen=True)
+class FleetLog:
+    """One message a row, sorted by time; `vehicle` and `peer` index `vehicles` (peer -1 but on ranges)."""
+
+    vehicles: tuple[str, ...]  # every vehicle with odometry, in ordered() order: the first is the default frame
+    t: np.ndarray
+    kind: np.ndarray
+    vehicle: np.ndarray
+    peer: np.ndarray
+    v: np.ndarray
+    omega: np.ndarray
+    range: np.ndarray
+    psi: np.ndarray
+    arrival: np.ndarray
+
+    def frame(self, name: str | None = None) -> str:
+        """The vehicle whose body frame holds the estimates: `name` (--frame), or the first id."""
+        if name is None:
+            return self.vehicles[0]
+        if name not in self.vehicles:
+            raise LogError(f"--frame {name}: no such vehicle; the log's: {', '.join(self.vehicles)}")
+        return name
+
+    def ranged_pairs(self) -> list[tuple[str, str, int]]:
+        """(a, b, number of ranges) of every pair that has ranges, the best connected first."""
+        r = self.kind == RANGE
+        lo, hi = np.minimum(self.vehicle[r], self.peer[r]), np.maximum(self.vehicle[r], self.peer[r])
+        pairs, counts = np.unique(np.stack([lo, hi], axis=1), axis=0, return_counts=True)
+        order = np.lexsort((pairs[:, 1], pairs[:, 0], -counts))
+        return [(self.vehicles[pairs[i, 0]], self.vehicles[pairs[i, 1]], int(counts[i])) for i in order]
+
+    def pair(self, one: str, two: str) -> Log:
+        """The pair log of vehicle `one` (vehicle 1) and `two` (vehicle 2): their odometry and
+        headings, and the ranges between them."""
+        a, b = self.vehicles.index(one), self.vehicles.index(two)
+        own = (self.kind != RANGE) & np.isin(self.vehicle, (a, b))
+        between = (self.kind == RANGE) & (((self.vehicle == a) & (self.peer == b)) |
+                                          ((self.vehicle == b) & (self.peer == a)))
+        keep = own | between
+        vehicle = np.where(self.kind == RANGE, 0, np.where(self.vehicle == a, 1, 2))[keep]
+        return Log(self.t[keep], self.kind[keep], vehicle.astype(np.int8), self.v[keep], self.omega[keep],
+                   self.range[keep], self.psi[keep], self.arrival[keep])
+
+
+def read_fleet_log(path, lenient: bool = False) -> FleetLog:
+    """Read a fleet log (or a pair log, as the fleet of vehicles 1 and 2) strictly: any fault raises
+    LogError naming file, line and column."""
+    rows = list(read_rows(path, lenient, fleet=True))
+    if not rows:
+        raise LogError(f"{path}: no data rows")
+    ends = [(r.vehicle, r.peer) if r.kind != RANGE or r.vehicle else ("1", "2") for r in rows]
+    vehicles = ordered(e[0] for r, e in zip(rows, ends) if r.kind == ODOM)
+    for r, (one, two) in zip(rows, ends):
+        for column, end in (("vehicle", one), ("peer", two)) if r.kind == RANGE else (("vehicle", one),):
+            if end not in vehicles:
+                raise _fail(path, r.line, column if r.vehicle else None,
+                            f"vehicle {end!r} has no odom row" + ("" if r.vehicle else " (a range naming no ends is "
+                                                                  "between vehicles 1 and 2)"))
+    if len(vehicles) < 2:
+        raise LogError(f"{path}: odometry of {len(vehicles)} vehicle(s): a fleet needs two or more")
+    if not any(r.kind == RANGE for r in rows):
+        raise LogError(f"{path}: no range row at all")
+    order = np.argsort([r.t for r in rows], kind="stable")
+    rows, ends = [rows[i] for i in order], [ends[i] for i in order]
+    last = {}
+    for r, (one, _) in zip(rows, ends):
+        if r.kind == ODOM:
+            if last.get(one, (None,))[0] == r.t:
+                raise _fail(path, r.line, None, f"vehicle {one} has two different odom rows at t = {r.t!r} s "
+                            f"(the other: line {last[one][1]})")
+            last[one] = (r.t, r.line)
+    index = {name: i for i, name in enumerate(vehicles)}
+    column = {name: np.array([getattr(r, name) for r in rows])
+              for name in ("t", "v", "omega", "range", "psi", "arrival")}
+    return FleetLog(vehicles, column["t"], np.array([r.kind for r in rows], dtype=np.int8),
+                    np.array([index[e[0]] for e in ends]),
+                    np.array([index[e[1]] if r.kind == RANGE else -1 for r, e in zip(rows, ends)]),
+                    column["v"], column["omega"], column["range"], column["psi"], column["arrival"])
+
+
+def read_world_truth(path) -> dict[str, np.ndarray]:
+    """A fleet's truth in the world form (t, vehicle, x, y, psi): each vehicle's (n, 4) record of
+    t, x, y, psi, sorted by t."""
+    rows = _csv_rows(path)
+    index, width, _ = _header(rows, path, WORLD_TRUTH_COLUMNS)
+    records = {}
+    for line, fields in rows:
+        _width(fields, width, path, line)
+        vehicle = fields[index["vehicle"]].strip()
+        if not VEHICLE_ID.fullmatch(vehicle):
+            raise _fail(path, line, "vehicle", f"a vehicle id (letters, digits, _ - .), got {vehicle!r}")
+        records.setdefault(vehicle, []).append(
+            [_number(fields[index[c]].strip(), path, line, c) for c in ("t", "x", "y", "psi")])
+    if not records:
+        raise LogError(f"{path}: no data rows")
+    return {v: np.asarray(r)[np.argsort(np.asarray(r)[:, 0], kind="stable")] for v, r in records.items()}
+
+
+def pair_truth(records: dict[str, np.ndarray], one: str, two: str, source="truth") -> Truth:
+    """Vehicle `one`'s true pose in vehicle `two`'s frame from a fleet's world truth."""
+    for name in (one, two):
+        if name not in records:
+            raise LogError(f"{source}: no truth rows of vehicle {name!r}")
+    return Truth.from_records(records[one], records[two], source)
+

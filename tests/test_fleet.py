@@ -1,0 +1,88 @@
+"""Fleet logs (docs/formats.md, "Fleets"): the reader, its errors, a fleet's pairs and its truth."""
+
+import numpy as np
+import pytest
+
+from relloc.io.fleet import ordered, pair_truth, read_fleet_log, read_world_truth
+from relloc.io.log import ODOM, RANGE, LogError, Truth, read_log, write_log
+from relloc.sim.simulator import simulate
+
+EXAMPLE = """t,type,vehicle,v,omega,range,psi,peer
+0.00,odom,r1,0.08,0.01,,,
+0.00,odom,r2,0.05,-0.20,,,
+0.00,odom,r3,0.07,0.00,,,
+0.24,range,r1,,,2.31,,r3
+0.31,range,r3,,,2.29,,r1
+0.40,range,r2,,,4.02,,r1
+0.50,odom,r2,0.06,-0.10,,,
+"""
+
+
+def test_the_formats_example_reads_and_gives_its_pairs(tmp_path):
+    (tmp_path / "fleet.csv").write_text(EXAMPLE)
+    fleet = read_fleet_log(tmp_path / "fleet.csv")
+    assert fleet.vehicles == ("r1", "r2", "r3") and fleet.frame() == "r1" and fleet.frame("r3") == "r3"
+    assert fleet.ranged_pairs() == [("r1", "r3", 2), ("r1", "r2", 1)]  # the best connected first
+    pair = fleet.pair("r3", "r1")  # either order of a range's ends
+    assert np.array_equal(pair.range[pair.kind == RANGE], [2.31, 2.29])
+    assert np.array_equal(pair.vehicle[pair.kind == ODOM], [2, 1])  # r1 is vehicle 2, r3 vehicle 1
+    other = fleet.pair("r2", "r1")
+    assert np.array_equal(other.t[(other.kind == ODOM) & (other.vehicle == 1)], [0.0, 0.5])
+
+
+def test_ids_order_numerically_when_all_are_integers():
+    assert ordered(["10", "9", "2"]) == ("2", "9", "10")
+    assert ordered(["r10", "r9", "r2"]) == ("r10", "r2", "r9")
+
+
+def test_a_pair_log_reads_as_the_fleet_of_vehicles_1_and_2(tmp_path):
+    sim = simulate(seed=1)
+    write_log(sim.log, tmp_path / "log.csv")
+    fleet = read_fleet_log(tmp_path / "log.csv")
+    assert fleet.vehicles == ("1", "2") and fleet.ranged_pairs()[0][:2] == ("1", "2")
+    back, direct = fleet.pair("1", "2"), read_log(tmp_path / "log.csv")
+    for name in ("t", "kind", "vehicle", "v", "omega", "range", "psi", "arrival"):
+        np.testing.assert_array_equal(getattr(back, name), getattr(direct, name), err_msg=name)
+
+
+BAD = {
+    "range to a vehicle without odometry": ("0.3,range,r1,,,2.0,,r4\n",
+                                            ":9: column 'peer': vehicle 'r4' has no odom row"),
+    "range between a vehicle and itself": ("0.3,range,r2,,,2.0,,r2\n",
+                                           ":9: column 'peer': a range between vehicle 'r2' and itself"),
+    "peer on an odom row": ("0.6,odom,r1,0.1,0.0,,,r2\n", ":9: column 'peer': only a range row names a peer"),
+    "a range naming one end": ("0.3,range,r1,,,2.0,,\n", ":9: column 'peer': a vehicle id"),
+    "a bad id": ("0.6,odom,r 1,0.1,0.0,,,\n", ":9: column 'vehicle': a vehicle id"),
+    "two odom rows of a vehicle at one t": ("0.5,odom,r2,0.07,-0.10,,,\n",
+                                            ":9: vehicle r2 has two different odom rows"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD))
+def test_bad_fleet_input_names_its_line_and_column(tmp_path, case):
+    row, expected = BAD[case]
+    (tmp_path / "fleet.csv").write_text(EXAMPLE + row)
+    with pytest.raises(LogError) as err:
+        read_fleet_log(tmp_path / "fleet.csv")
+    assert str(err.value).startswith(str(tmp_path / "fleet.csv")) and expected in str(err.value), str(err.value)
+
+
+def test_an_unknown_frame_names_the_vehicles(tmp_path):
+    (tmp_path / "fleet.csv").write_text(EXAMPLE)
+    with pytest.raises(LogError, match="--frame r9: no such vehicle; the log's: r1, r2, r3"):
+        read_fleet_log(tmp_path / "fleet.csv").frame("r9")
+
+
+def test_world_truth_gives_each_pairs_relative_truth(tmp_path):
+    sim = simulate(seed=2)
+    lines = ["t,vehicle,x,y,psi"]
+    for name, k in (("b", 0), ("a", 1)):  # world poses (T, 2, 3): vehicle 1 first
+        lines += [f"{float(t)!r},{name},{float(x)!r},{float(y)!r},{float(p)!r}"
+                  for t, (x, y, p) in zip(sim.t, sim.world[:, k])]
+    (tmp_path / "truth.csv").write_text("\n".join(lines) + "\n")
+    records = read_world_truth(tmp_path / "truth.csv")
+    truth = pair_truth(records, "b", "a")
+    expected = Truth.from_records(np.column_stack([sim.t, sim.world[:, 0]]), np.column_stack([sim.t, sim.world[:, 1]]))
+    np.testing.assert_allclose(truth.x, expected.x)
+    with pytest.raises(LogError, match="no truth rows of vehicle 'c'"):
+        pair_truth(records, "c", "a")
