@@ -62,7 +62,7 @@ def one_case(seconds: float, seed: int) -> dict:
 def main():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="120 s only")
-    p.add_argument("--hour", action="store_true", help="add an hour, one seed (its whole-graph LM takes about ten minutes)")
+    p.add_argument("--hour", action="store_true", help="add an hour, one seed")
     args = p.parse_args()
     cases = [120.0] if args.quick else [600.0] + ([3600.0] if args.hour else [])
     rows = []
