@@ -15,7 +15,8 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         status = 130
         print("relloc: interrupted", file=sys.stderr)
-    interrupts.ended()
+    finally:  # --help and argparse's errors end by SystemExit
+        interrupts.ended()
     return status
 
 

@@ -96,14 +96,21 @@ class Processed:
 
 def dropout_spans(log: Log, min_seconds: float = 1.0) -> np.ndarray:
     """Where the ranges or vehicle 1's odometry stop for more than three of their periods and a
-    second, between two messages or from the last one to the log's end."""
+    second, between two messages or from the last one to the log's end; overlapping ones merged."""
     found = []
     for times in (log.t[log.kind == RANGE], log.t[(log.kind == ODOM) & (log.vehicle == 1)]):
         found.append(dropouts.gaps(times, min_seconds=min_seconds))
         period = np.median(np.diff(np.unique(times))) if len(np.unique(times)) > 1 else 0.0
         if log.t[-1] - times[-1] > max(3.0 * period, min_seconds):
             found.append(np.array([[times[-1], log.t[-1]]]))
-    return np.concatenate(found) if sum(map(len, found)) else np.empty((0, 2))
+    spans = np.concatenate(found) if sum(map(len, found)) else np.empty((0, 2))
+    merged = []  # a gap in the ranges and one in the odometry may overlap: their union
+    for start, end in spans[np.argsort(spans[:, 0], kind="stable")]:
+        if merged and start <= merged[-1][1]:
+            merged[-1][1] = max(merged[-1][1], end)
+        else:
+            merged.append([start, end])
+    return np.array(merged).reshape(-1, 2)
 
 
 def _check_finite(who: str, t, x, P) -> None:

@@ -18,8 +18,9 @@ import pytest
 from relloc.cli import _table, main
 from relloc.evaluation import plots
 from relloc.evaluation.metrics import RuleSummary
-from relloc.io.log import ESTIMATE_COLUMNS, PROCESS_OUTPUTS
+from relloc.io.log import ESTIMATE_COLUMNS, ODOM, PROCESS_OUTPUTS, RANGE
 from relloc.pipeline import _check_finite, strict_json
+from relloc.sim.simulator import simulate
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -102,6 +103,7 @@ BAD_LOGS = {
                     ":4: column 'peer': a fleet log"),
     "underscore digits": (HEAD + "0,odom,2,1_00,0,,\n", ":3: column 'v': not a number: '1_00'"),
     "unicode digits": (HEAD + "0,odom,2,\u0661,0,,\n", ":3: column 'v': not a number"),
+    "carriage returns only": ("t,type,vehicle,v,omega,range,psi\r0,odom,1,1,0,,\r", ":1: a carriage return inside a line"),
 }
 
 
@@ -366,9 +368,8 @@ def test_simulate_writes_both_files_or_neither(tmp_path, monkeypatch):
 def test_a_mostly_blind_log_warns_and_says_its_blind_share(tmp_path):
     """Issue 21: odometry with ranges only at the start was processed with `dropouts: spans 0` and
     no word that nearly all of it is blind (the smoother's crawl there: tests/test_smoother.py)."""
-    from relloc.io.log import RANGE, write_log
+    from relloc.io.log import write_log
     from relloc.sim.scenario import load_scenario
-    from relloc.sim.simulator import simulate
 
     sim = simulate(replace(load_scenario("paper-mhekf").sim, duration=600.0), seed=1)
     ranges = sim.log.t[sim.log.kind == RANGE]
@@ -385,3 +386,32 @@ def test_a_mostly_blind_log_warns_and_says_its_blind_share(tmp_path):
     assert summaries["blind"]["blind_share"] == pytest.approx((600 - 5 - 10) / 600, abs=0.002)
     spans = summaries["blind"]["dropouts"]
     assert spans["spans"] == 1 and spans["seconds"] == pytest.approx(595.0, abs=1.0)  # from the last range on
+
+
+def test_held_holds_ctrl_c_whichever_thread_the_signal_reaches():
+    """A review's finding: blocking SIGINT in the main thread alone let another thread take it, and
+    the interrupt came inside the held block (the staging folder's moves)."""
+    code = ("import os, signal, sys, threading, time\n"
+            "from relloc import interrupts\n"
+            "interrupts.install()\n"
+            "threading.Thread(target=time.sleep, args=(5,), daemon=True).start()\n"
+            "try:\n"
+            "    with interrupts.held():\n"
+            "        os.kill(os.getpid(), signal.SIGINT)\n"
+            "        time.sleep(0.3)\n"
+            "        print('held to the end')\n"
+            "    print('not interrupted')\n"
+            "except KeyboardInterrupt:\n"
+            "    print('interrupted after it')\n")
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert run.stdout.split("\n")[:2] == ["held to the end", "interrupted after it"], (run.stdout, run.stderr)
+
+
+def test_dropout_spans_of_ranges_and_odometry_that_stop_are_their_union():
+    from relloc.pipeline import dropout_spans
+
+    sim = simulate(seed=1)  # 100 s
+    log = sim.log
+    stop = ((log.kind == RANGE) & (log.t > 5.0)) | ((log.kind == ODOM) & (log.vehicle == 1) & (log.t > 60.0))
+    spans = dropout_spans(log.select(~stop))
+    assert spans.shape == (1, 2) and spans[0, 1] == 100.0 and spans[0, 0] == pytest.approx(5.0, abs=0.11)

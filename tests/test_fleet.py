@@ -33,6 +33,8 @@ def test_the_formats_example_reads_and_gives_its_pairs(tmp_path):
 def test_ids_order_numerically_when_all_are_integers():
     assert ordered(["10", "9", "2"]) == ("2", "9", "10")
     assert ordered(["r10", "r9", "r2"]) == ("r10", "r2", "r9")
+    assert ordered(["1", "01", "2"]) == ordered(["2", "01", "1"]) == ("01", "1", "2")  # one order, whatever the hash
+    assert ordered(["--1", "2"]) == ("--1", "2")  # not an integer: text order
 
 
 def test_a_pair_log_reads_as_the_fleet_of_vehicles_1_and_2(tmp_path):
@@ -69,8 +71,13 @@ def test_bad_fleet_input_names_its_line_and_column(tmp_path, case):
 
 def test_an_unknown_frame_names_the_vehicles(tmp_path):
     (tmp_path / "fleet.csv").write_text(EXAMPLE)
+    fleet = read_fleet_log(tmp_path / "fleet.csv")
     with pytest.raises(LogError, match="--frame r9: no such vehicle; the log's: r1, r2, r3"):
-        read_fleet_log(tmp_path / "fleet.csv").frame("r9")
+        fleet.frame("r9")
+    with pytest.raises(LogError, match="no vehicle 'r9'; the log's: r1, r2, r3"):
+        fleet.pair("r1", "r9")
+    with pytest.raises(LogError, match="got 'r1' twice"):
+        fleet.pair("r1", "r1")
 
 
 def test_world_truth_gives_each_pairs_relative_truth(tmp_path):

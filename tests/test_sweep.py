@@ -257,10 +257,10 @@ def _stored(path) -> int:
         return 0
 
 
-def _sweep_until(tiny, tmp_path, runs: int):
-    """`relloc sweep` of 40 runs of 120 s on 2 workers in its own session, once `runs` of them are stored
-    (the 40 take about 30 s)."""
-    tiny.write_text(TINY.replace('seeds = "0:5"', 'seeds = "0:20"').replace("duration = 20.0", "duration = 120.0"))
+def _sweep_until(tiny, tmp_path, runs: int, duration: float = 120.0):
+    """`relloc sweep` of 40 runs of `duration` s on 2 workers in its own session, once `runs` of them
+    are stored (runs of 120 s take about 1.5 s each here)."""
+    tiny.write_text(TINY.replace('seeds = "0:5"', 'seeds = "0:20"').replace("duration = 20.0", f"duration = {duration}"))
     out = tmp_path / "s.sqlite"
     cmd = [sys.executable, "-m", "relloc.cli", "sweep", str(tiny), "--out", str(out), "--workers", "2", "--no-progress"]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
@@ -274,12 +274,12 @@ def _sweep_until(tiny, tmp_path, runs: int):
 def test_ctrl_c_stops_the_workers_within_seconds_and_keeps_every_finished_run(tiny, tmp_path):
     """Issue 21: Ctrl-C (SIGINT to the process group, as a terminal sends it) once printed
     `interrupted` while both workers carried on with every queued run for 45 s."""
-    proc, out = _sweep_until(tiny, tmp_path, 3)
+    proc, out = _sweep_until(tiny, tmp_path, 1, duration=900.0)  # runs of about 10 s each
     before = _stored(out)
     os.killpg(proc.pid, signal.SIGINT)
     sent = time.monotonic()
     _, stderr = proc.communicate(timeout=60)
-    assert time.monotonic() - sent < 5, "the sweep took too long to stop"
+    assert time.monotonic() - sent < 4, "the sweep waited for its runs in progress"
     assert proc.returncode == 130 and stderr.strip().splitlines() == ["relloc: interrupted"], stderr
     deadline = time.monotonic() + 5
     while _session(proc.pid) and time.monotonic() < deadline:

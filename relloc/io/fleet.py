@@ -3,6 +3,7 @@ its two ends; the world truth of a fleet; a fleet's pair as the pair Log the est
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 
 import numpy as np
@@ -28,8 +29,9 @@ WORLD_TRUTH_COLUMNS = ("t", "vehicle", "x", "y", "psi")
 def ordered(ids) -> tuple[str, ...]:
     """Vehicle ids in the frame's default order: numeric where every id is an integer, else text."""
     ids = set(ids)
-    numeric = all(i.lstrip("-").isdigit() for i in ids)
-    return tuple(sorted(ids, key=int if numeric else str))
+    if all(re.fullmatch(r"-?[0-9]+", i) for i in ids):
+        return tuple(sorted(ids, key=lambda i: (int(i), i)))  # "01" and "1": both, in one order
+    return tuple(sorted(ids))
 
 
 @dataclass(frozen=True)
@@ -66,6 +68,11 @@ class FleetLog:
     def pair(self, one: str, two: str) -> Log:
         """The pair log of vehicle `one` (vehicle 1) and `two` (vehicle 2): their odometry and
         headings, and the ranges between them."""
+        for name in (one, two):
+            if name not in self.vehicles:
+                raise LogError(f"no vehicle {name!r}; the log's: {', '.join(self.vehicles)}")
+        if one == two:
+            raise LogError(f"a pair of two vehicles, got {one!r} twice")
         a, b = self.vehicles.index(one), self.vehicles.index(two)
         own = (self.kind != RANGE) & np.isin(self.vehicle, (a, b))
         between = (self.kind == RANGE) & (((self.vehicle == a) & (self.peer == b)) |

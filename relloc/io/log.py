@@ -9,7 +9,7 @@ import re
 import shutil
 import tempfile
 import warnings
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -190,6 +190,9 @@ def _csv_rows(path):
                 raise LogError(f"{path}:{number}: not UTF-8 text") from None
             if not line.strip() or line.lstrip().startswith("#"):
                 continue
+            if "\r" in line:  # csv would fail on it with its own error
+                raise LogError(f"{path}:{number}: a carriage return inside a line (old Mac line endings?): "
+                               "lines end with a newline")
             yield number, next(csv.reader([line]))
 
 
@@ -426,8 +429,9 @@ def check_out(out, names=()) -> Path:
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out {out}: exists and is not a folder")
-    _writable_above(out, "--out")  # the outputs are staged beside it
-    if out.exists() and not os.access(out, os.W_OK | os.X_OK):
+    if not out.exists():
+        _writable_above(out, "--out")
+    elif not os.access(out, os.W_OK | os.X_OK):
         raise ValueError(f"--out {out}: cannot write in it")
     for name in names:
         if (out / name).is_dir():
@@ -446,26 +450,30 @@ def check_file_out(path, option: str = "--out") -> Path:
 
 @contextmanager
 def staged_folder(out, names=None):
-    """A temporary folder beside `out` that a run writes its outputs into. Once the run is done, each
-    of `names` it wrote is moved into `out`, and one an earlier run left there that this run did not
-    write is removed (names None: every file it wrote is moved in); if the run fails, nothing of it
-    reaches `out`."""
+    """A temporary folder inside `out` (so on its file system, a mount point's too) that a run writes
+    its outputs into. Once the run is done, each of `names` it wrote is moved into `out`, and one an
+    earlier run left there that this run did not write is removed (names None: every file it wrote
+    is moved in); if the run fails, nothing of it reaches `out` (made for it: removed again)."""
     out = check_out(out, names or ())
-    out.parent.mkdir(parents=True, exist_ok=True)
+    made = not out.exists()
     with held():  # Ctrl-C waits until the staging folder is made, moved in, or removed
-        staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
+        out.mkdir(parents=True, exist_ok=True)
+        staging = Path(tempfile.mkdtemp(prefix=".relloc-staging.", suffix=".tmp", dir=out))
     try:
         yield staging
         with held():
-            out.mkdir(exist_ok=True)
             for name in sorted(p.name for p in staging.iterdir()) if names is None else names:
                 if (staging / name).exists():
                     os.replace(staging / name, out / name)
                 elif (out / name).exists():
                     (out / name).unlink()
+            made = False
     finally:
         with held():
             shutil.rmtree(staging, ignore_errors=True)
+            if made:
+                with suppress(OSError):
+                    out.rmdir()
 
 
 PROCESS_OUTPUTS = ("filter.csv", "smoother.csv", "filter.tum", "smoother.tum", "truth.tum", "summary.json",

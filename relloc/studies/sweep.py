@@ -193,10 +193,20 @@ def _crashed(seconds: float) -> dict:
 
 
 def _stop(pool: ProcessPoolExecutor, kill: bool) -> None:
-    pool.shutdown(wait=not kill, cancel_futures=True)
     if kill:  # an interrupt: the runs in progress are not waited for (Python 3.14 has pool.kill_workers())
-        for process in list((getattr(pool, "_processes", None) or {}).values()):
+        for process in list((getattr(pool, "_processes", None) or {}).values()):  # before shutdown clears it
             process.kill()
+    pool.shutdown(wait=not kill, cancel_futures=True)
+
+
+def _quiet_resource_tracker() -> None:
+    """multiprocessing's resource tracker (a process of its own, started with the first pool, taking
+    this environment) warns of the semaphores of workers an interrupt killed, then frees them: a
+    warning with nothing for a user to do, after the sweep's one line."""
+    quiet = "ignore::UserWarning:multiprocessing.resource_tracker"
+    current = os.environ.get("PYTHONWARNINGS", "")
+    if quiet not in current:
+        os.environ["PYTHONWARNINGS"] = ",".join(filter(None, (current, quiet)))
 
 
 def _pool(jobs, workers: int, runner=run):
@@ -205,6 +215,7 @@ def _pool(jobs, workers: int, runner=run):
     alone, the one that dies there is the crash; the runs not yet started go on together."""
     together, alone = list(range(len(jobs))), []
     context = multiprocessing.get_context("spawn")
+    _quiet_resource_tracker()
     with tempfile.TemporaryDirectory(prefix="relloc-sweep-") as marks:
         while together or alone:
             batch, size = (together, min(workers, len(together))) if together else ([alone.pop(0)], 1)
