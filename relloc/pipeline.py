@@ -183,7 +183,7 @@ def process(log: Log, settings: Settings = Settings(), truth: Truth | None = Non
 
 def write_outputs(result: Processed, out, truth: Truth | None = None) -> list[Path]:
     """filter.csv, smoother.csv, their TUM trajectories (and the truth's), summary.json and two
-    figures, staged beside `out` and moved in together at the end (io.log.staged_folder): a failure
+    figures, staged inside `out` and moved in together at the end (io.log.staged_folder): a failure
     leaves `out` as it was, and a truth.tum of an earlier run with a truth does not stay."""
     filt = result.bank.estimate("chi")
     best = result.choice.best
