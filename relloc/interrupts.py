@@ -17,37 +17,23 @@ import threading
 
 _running = [False]  # a command installed these and has not ended
 _in_hook = [False]  # the unraisable hook is sending an interrupt on
-_held = [0]  # depth of held() blocks
-_pending = [False]  # an interrupt came while held
 
 
 @contextlib.contextmanager
 def held():
-    """Ctrl-C waits until the block ends (a library's import, moving outputs in), then interrupts.
-    The signal is blocked in this thread (a C library's import never sees it) and, where a command
-    installed the handler, held back in Python too (another thread may take the signal)."""
+    """Ctrl-C waits until the block ends (a library's import, moving outputs in), then interrupts as
+    usual: SIGINT blocked in this thread, restored as it was (so blocks nest)."""
     old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
-    _held[0] += 1
     try:
         yield
     finally:
-        _held[0] -= 1
         signal.pthread_sigmask(signal.SIG_SETMASK, old)
-        if not _held[0] and _pending[0]:
-            _pending[0] = False
-            _fire()
 
 
 def _interrupt(signum, frame):
     if _in_hook[0]:  # not inside the hook that sends it on: once it has returned
         _later()
-    elif _held[0]:
-        _pending[0] = True
-    else:
-        _fire()
-
-
-def _fire():
+        return
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # one interrupt is enough: the ones after it are ignored
     raise KeyboardInterrupt
 

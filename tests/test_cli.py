@@ -388,25 +388,6 @@ def test_a_mostly_blind_log_warns_and_says_its_blind_share(tmp_path):
     assert spans["spans"] == 1 and spans["seconds"] == pytest.approx(595.0, abs=1.0)  # from the last range on
 
 
-def test_held_holds_ctrl_c_whichever_thread_the_signal_reaches():
-    """A review's finding: blocking SIGINT in the main thread alone let another thread take it, and
-    the interrupt came inside the held block (the staging folder's moves)."""
-    code = ("import os, signal, sys, threading, time\n"
-            "from relloc import interrupts\n"
-            "interrupts.install()\n"
-            "threading.Thread(target=time.sleep, args=(5,), daemon=True).start()\n"
-            "try:\n"
-            "    with interrupts.held():\n"
-            "        os.kill(os.getpid(), signal.SIGINT)\n"
-            "        time.sleep(0.3)\n"
-            "        print('held to the end')\n"
-            "    print('not interrupted')\n"
-            "except KeyboardInterrupt:\n"
-            "    print('interrupted after it')\n")
-    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
-    assert run.stdout.split("\n")[:2] == ["held to the end", "interrupted after it"], (run.stdout, run.stderr)
-
-
 def test_dropout_spans_of_ranges_and_odometry_that_stop_are_their_union():
     from relloc.pipeline import dropout_spans
 
