@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from relloc.evaluation import plots
-from relloc.evaluation.metrics import BLIND_S, Accuracy, score, seconds_from
+from relloc.evaluation.metrics import BLIND_S, Accuracy, blind_at, score
 from relloc.filter.bank import BankResult
 from relloc.filter.mhekf import run_mhekf
 from relloc.io.log import ODOM, PROCESS_OUTPUTS, RANGE, Log, Truth, atomic_write, staged_folder, write_tum
@@ -164,7 +164,7 @@ def process(log: Log, settings: Settings = Settings(), truth: Truth | None = Non
     if noise is not None:
         seconds["auto_noise"] = noise_seconds
     spans = dropout_spans(log)
-    blind = float(np.mean(seconds_from(log.t[log.kind == RANGE], best.t) > BLIND_S))
+    blind = float(np.mean(blind_at(log.t[log.kind == RANGE], best.t)))
     if blind > 0.5:
         warnings.warn(f"{100 * blind:.1f} % of the estimates are more than {BLIND_S:g} s from any range: there "
                       "the answer is odometry alone, its uncertainty growing", stacklevel=2)

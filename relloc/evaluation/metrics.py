@@ -56,6 +56,11 @@ def seconds_from(events, t) -> np.ndarray:
     return np.minimum(before, after)
 
 
+def blind_at(range_times, t) -> np.ndarray:
+    """Which of the times `t` are blind: further than BLIND_S from every one of the sorted range times."""
+    return seconds_from(range_times, t) > BLIND_S
+
+
 def nees(e: np.ndarray, P: np.ndarray) -> np.ndarray:
     """Normalised estimation error squared e^T P^-1 e at each time."""
     return np.einsum("...i,...i->...", e, np.linalg.solve(P, e[..., None])[..., 0])
@@ -138,7 +143,7 @@ def score(t, x, P, truth: Truth, range_times=None) -> Accuracy:
     distance = np.hypot(e[:, 0], e[:, 1])
     seen = blind = share = None
     if range_times is not None:
-        far = seconds_from(range_times, t) > BLIND_S
+        far = blind_at(range_times, t)
         seen, blind = (rmse(e[rows])[0] if rows.any() else None for rows in (~far, far))
         share = float(np.mean(far))
     consistency = (None, None)

@@ -327,6 +327,12 @@ def check_log(log: Log, path="log") -> None:
             raise LogError(f"{path}: no odom row for vehicle {vehicle}")
 
 
+def _repeated_odometry(log: Log, vehicle: int) -> tuple[np.ndarray, np.ndarray]:
+    """A vehicle's odom rows, and the positions among them whose next row has the same t."""
+    rows = np.flatnonzero((log.kind == ODOM) & (log.vehicle == vehicle))
+    return rows, np.flatnonzero(np.diff(log.t[rows]) == 0)
+
+
 def check_times(log: Log, path="log", lines=None) -> None:
     """A log's times make sense: some time between its rows, no range before all odometry (the
     motion before it is unknown), one odom row per vehicle and time.
@@ -341,8 +347,7 @@ def check_times(log: Log, path="log", lines=None) -> None:
         raise LogError(f"{path}: every row is at t = {_time(log.t[0])} s: no time to estimate over")
     first = {}
     for vehicle in (1, 2):
-        odom = np.flatnonzero((log.kind == ODOM) & (log.vehicle == vehicle))
-        same = np.flatnonzero(np.diff(log.t[odom]) == 0)
+        odom, same = _repeated_odometry(log, vehicle)
         if len(same):
             i, j = odom[same[0]], odom[same[0] + 1]
             raise LogError(f"{at(j)}: vehicle {vehicle} has two different odom rows at t = {_time(log.t[j])} s "
@@ -365,8 +370,8 @@ def tidy_import(log: Log, source) -> Log:
     for no time); ranges before any odometry dropped."""
     keep = np.ones(len(log), dtype=bool)
     for vehicle in (1, 2):
-        rows = np.flatnonzero((log.kind == ODOM) & (log.vehicle == vehicle))
-        keep[rows[:-1][np.diff(log.t[rows]) == 0]] = False
+        rows, same = _repeated_odometry(log, vehicle)
+        keep[rows[same]] = False
     if not keep.all():
         warnings.warn(f"{source}: kept the last of odometry messages sharing a time stamp "
                       f"({int((~keep).sum())} dropped)", stacklevel=2)
