@@ -13,7 +13,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from relloc.cli import main
-from relloc.io.log import write_log
+from relloc.io.log import NUMBER, write_log
 from relloc.sim.simulator import SimConfig, simulate
 
 SIM = simulate(SimConfig(duration=6.0, rate=5.0, separation=30.0), seed=7)
@@ -65,6 +65,7 @@ def edited_log(draw) -> bytes:
         how = draw(st.sampled_from(["extreme", "delete", "duplicate", "near-duplicate", "shuffle", "time", "bytes",
                                     "cut", "empty-field", "header"]))
         fields = lines[i].split(",")
+        fields += [""] * (7 - len(fields))  # an earlier edit may have cut this line short
         if how == "extreme":
             j = draw(st.sampled_from([0, 3, 4, 5, 6]))
             fields[j] = draw(st.sampled_from(EXTREMES))
@@ -81,7 +82,7 @@ def edited_log(draw) -> bytes:
             body = lines[1:]
             order = draw(st.permutations(range(len(body))))
             lines = [lines[0]] + [body[k] for k in order]
-        elif how == "time":
+        elif how == "time" and NUMBER.fullmatch(fields[0]):
             fields[0] = repr(float(fields[0]) + draw(st.sampled_from([-100.0, -1.0, 0.1, 3.0, 1e4])))
             lines[i] = ",".join(fields)
         elif how == "bytes":
