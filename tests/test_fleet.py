@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from relloc.io.fleet import ordered, pair_truth, read_fleet_log, read_world_truth
+from relloc.io.fleet import ordered, pair_truth, read_fleet_log, read_world_truth, write_fleet_log, write_world_truth
 from relloc.io.log import ODOM, RANGE, LogError, Truth, read_log, write_log
 from relloc.sim.simulator import simulate
 
@@ -93,3 +93,20 @@ def test_world_truth_gives_each_pairs_relative_truth(tmp_path):
     np.testing.assert_allclose(truth.x, expected.x)
     with pytest.raises(LogError, match="no truth rows of vehicle 'c'"):
         pair_truth(records, "c", "a")
+
+
+def test_a_written_fleet_log_and_truth_read_back_as_they_were(tmp_path):
+    path = tmp_path / "fleet.csv"
+    path.write_text(EXAMPLE)
+    log = read_fleet_log(path)
+    write_fleet_log(log, tmp_path / "again.csv")
+    again = read_fleet_log(tmp_path / "again.csv")
+    assert again.vehicles == log.vehicles
+    for name in ("t", "kind", "vehicle", "peer", "v", "omega", "range", "psi"):
+        np.testing.assert_array_equal(getattr(again, name), getattr(log, name))
+    records = {"r2": np.array([[0.0, 1.0, 2.0, 0.5], [1.0, 1.5, 2.0, 0.6]]), "r1": np.array([[0.5, 0.0, 0.0, 0.0]])}
+    write_world_truth(records, tmp_path / "truth.csv")
+    back = read_world_truth(tmp_path / "truth.csv")
+    assert sorted(back) == ["r1", "r2"]
+    for name, r in records.items():
+        np.testing.assert_allclose(back[name], r)

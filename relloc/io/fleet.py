@@ -8,18 +8,22 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from relloc.io.log import (  # the reader's parts, shared in io
+from relloc.io.log import (  # the reader's and writer's parts, shared in io
+    LOG_COLUMNS,
     ODOM,
     RANGE,
+    TYPE_NAMES,
     VEHICLE_ID,
     Log,
     LogError,
     Truth,
     _csv_rows,
     _fail,
+    _fmt,
     _header,
     _number,
     _width,
+    atomic_write,
     read_rows,
 )
 
@@ -144,3 +148,32 @@ def pair_truth(records: dict[str, np.ndarray], one: str, two: str, source="truth
             raise LogError(f"{source}: no truth rows of vehicle {name!r}")
     return Truth.from_records(records[one], records[two], source)
 
+
+
+FLEET_LOG_COLUMNS = LOG_COLUMNS + ("peer",)
+
+
+def write_fleet_log(log: FleetLog, path) -> None:
+    """Write a fleet log (docs/formats.md, "Fleets"): each range names both ends; `arrival` only where
+    some message is late."""
+    names = {code: name for name, code in TYPE_NAMES.items()}
+    late = bool(np.any(log.arrival > log.t))
+    with atomic_write(path) as out:
+        out.write(",".join(FLEET_LOG_COLUMNS + (("arrival",) if late else ())) + "\n")
+        for i in range(len(log.t)):
+            fields = [_fmt(log.t[i]), names[int(log.kind[i])], log.vehicles[log.vehicle[i]]]
+            fields += [_fmt(log.v[i]), _fmt(log.omega[i]), _fmt(log.range[i]), _fmt(log.psi[i])]
+            fields.append(log.vehicles[log.peer[i]] if log.kind[i] == RANGE else "")
+            if late:
+                fields.append(_fmt(log.arrival[i]) if log.arrival[i] > log.t[i] else "")
+            out.write(",".join(fields) + "\n")
+
+
+def write_world_truth(records: dict[str, np.ndarray], path) -> None:
+    """Write a fleet's truth in the world form: every vehicle's (t, x, y, psi) rows, sorted by t then id."""
+    rows = [(float(r[0]), i, name, r) for i, name in enumerate(ordered(records)) for r in records[name]]
+    rows.sort(key=lambda row: (row[0], row[1]))
+    with atomic_write(path) as out:
+        out.write(",".join(WORLD_TRUTH_COLUMNS) + "\n")
+        for _, _, name, r in rows:
+            out.write(",".join([_fmt(r[0]), name, *map(_fmt, r[1:4])]) + "\n")
