@@ -1,11 +1,12 @@
-"""The factor-graph smoother (GTSAM): both vehicles' trajectories, seeded by an MHEKF hypothesis.
+"""The factor-graph smoother (GTSAM): the vehicles' trajectories, seeded by an MHEKF hypothesis.
 
 Pose2 variables for vehicle 2 (X) and vehicle 1 (Y) in vehicle 2's initial frame, at every time a
 vehicle-2 odometry message or a range arrives (so each range sits on its own variables); each
 vehicle's odometry integrated between neighbouring times into a BetweenFactorPose2 with the
 propagated covariance; a RangeFactorPose2 per range; the relative-heading prior from the heading
 rows; a gauge prior on vehicle 2's first pose. The frame is (north, east, heading): the algebra
-of Pose2 is the same, and X^-1 Y is exactly the contract's [px, py, dpsi].
+of Pose2 is the same, and X^-1 Y is exactly the contract's [px, py, dpsi]. A fleet's graph is the
+same chain with every vehicle's pose at each step (Chain; smoother.fleet).
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from relloc import odometry
 from relloc.geometry import compose, interp_pose, relative_pose
 from relloc.io.log import ODOM, RANGE, Log, check_log
 from relloc.settings import Settings, check_choice
+from relloc.smoother.marginals import PAIR, Layout
 
 GAUGE_SIGMA = 0.01  # vehicle 2's first pose; the relative poses do not depend on it
 
@@ -48,11 +50,6 @@ def range_noise_model(settings: Settings):
     return gtsam.noiseModel.Robust.Create(KERNELS[settings.range_kernel].Create(settings.range_kernel_k), base)
 
 
-def _grid(log: Log) -> np.ndarray:
-    use = ((log.kind == ODOM) & (log.vehicle == 2)) | (log.kind == RANGE)
-    return np.unique(log.t[use])
-
-
 def _odometry_factors(log, vehicle, grid, settings, key):
     """Between factors of one vehicle, and its dead reckoning from the origin."""
     deltas, covs = odometry.integrate(log, vehicle, grid, settings)
@@ -65,144 +62,258 @@ def _odometry_factors(log, vehicle, grid, settings, key):
     return factors, odometry.dead_reckoning(deltas)
 
 
-class Problem:
-    """The graph of a log without the initial values: shared by every hypothesis smoothed."""
+class Chain:
+    """The graph of m vehicles' trajectories on one time grid, without initial values: every
+    member's odometry, the ranges between members, a gauge on member 0's first pose. The grid is
+    member 0's odometry times and every range's, so each range sits on its own variables; the
+    graph is a chain in time (smoother.marginals). Shared by the pair's Problem and the fleet's."""
+
+    def __init__(self, log, settings: Settings, layout: Layout, members, ends, extra=()):
+        """`log`: a Log or a FleetLog (its odometry calibrated here); `members`: the log's vehicle
+        codes in layout order, member 0 (the frame) first; `ends`: (members of) each range row's two
+        ends, in row order; `extra`: a function of the chain giving (step, factor) pairs to add,
+        such as priors at the first range."""
+        start = time.perf_counter()
+        log = odometry.calibrated(log, settings)
+        self.log, self.settings, self.layout, self.members = log, settings, layout, tuple(members)
+        rows = np.flatnonzero(log.kind == RANGE)
+        self.range_t, self.range_ends = log.t[rows], np.asarray(ends, np.int64).reshape(len(rows), 2)
+        use = ((log.kind == ODOM) & (log.vehicle == self.members[0])) | (log.kind == RANGE)
+        self.grid = grid = np.unique(log.t[use])
+        self.index = {t: k for k, t in enumerate(grid)}
+        # factors by the grid step at which they become available (for the incremental mode)
+        self.steps = [[] for _ in grid]
+        self.steps[0].append(gtsam.PriorFactorPose2(self.key(0, 0), gtsam.Pose2(),
+                                                    gtsam.noiseModel.Isotropic.Sigma(3, GAUGE_SIGMA)))
+        built = [_odometry_factors(log, code, grid, settings, lambda k, j=j: self.key(j, k))
+                 for j, code in enumerate(self.members)]
+        self.dead_reckoning = [d for _, d in built]
+        for k, step in enumerate(zip(*(f for f, _ in built)), start=1):
+            self.steps[k] += step
+        self.odometry_factors = [f for factors, _ in built for f in factors]
+        range_noise = range_noise_model(settings)
+        self.range_factors = []
+        for i, (a, b) in zip(rows, self.range_ends):
+            k = self.index[log.t[i]]
+            self.range_factors.append(gtsam.RangeFactorPose2(self.key(a, k), self.key(b, k), float(log.range[i]),
+                                                             range_noise))
+            self.steps[k].append(self.range_factors[-1])
+        self.k1 = self.index[self.range_t[-1]]  # the last range's step
+        for k, factor in extra(self) if callable(extra) else extra:
+            self.steps[k].append(factor)
+        self.graph = gtsam.NonlinearFactorGraph()
+        for factors in self.steps:
+            for f in factors:
+                self.graph.add(f)
+        self.out_index = np.array([self.index[t] for t in
+                                   np.unique(log.t[(log.kind == ODOM) & (log.vehicle == self.members[0])])])
+        self._ordering = None
+        self._whole = None
+        self.build_seconds = time.perf_counter() - start
+
+    def key(self, member: int, k: int) -> int:
+        return self.layout.key(member, k)
+
+    @property
+    def ordering(self) -> gtsam.Ordering:
+        """Elimination in time order, every member's pose at step k before step k + 1: the graph is
+        a chain, so each step's poses are eliminated with no fill beyond the next step's."""
+        if self._ordering is None:
+            self._ordering = gtsam.Ordering()
+            for k in range(len(self.grid)):
+                for j in range(self.layout.m):
+                    self._ordering.push_back(self.key(j, k))
+        return self._ordering
+
+    @property
+    def core(self) -> tuple:
+        """(graph, ordering) up to the last range (Part)."""
+        return self.whole.core
+
+    def core_values(self, values) -> gtsam.Values:
+        return self.whole.core_values(values)
+
+    def completed(self, core) -> gtsam.Values:
+        return self.whole.completed(core)
+
+    @property
+    def whole(self) -> "Part":
+        if self._whole is None:
+            self._whole = Part(self, range(self.layout.m))
+        return self._whole
+
+    def dead_reckoned(self, member: int, values=None, hold=gtsam.Pose2()) -> gtsam.Values:
+        """`values` (or new ones) with the member's dead reckoning started from `hold`."""
+        out = gtsam.Values() if values is None else gtsam.Values(values)
+        for k, pose in enumerate(self.dead_reckoning[member]):
+            out.insert(self.key(member, k), hold.compose(gtsam.Pose2(*pose)))
+        return out
+
+    def placed(self, values, member: int, anchor: int, t_rel, x_rel) -> gtsam.Values:
+        """`values` with `member` placed from a relative trajectory (t_rel, x_rel: its pose in member
+        `anchor`'s frame, interpolated, held at the ends) on the anchor's poses in `values`."""
+        out = gtsam.Values(values)
+        poses = gtsam.utilities.extractPose2(values)[self._rows(values, anchor)]
+        for k, pose in enumerate(compose(poses, interp_pose(self.grid, t_rel, x_rel))):
+            if out.exists(self.key(member, k)):
+                out.update(self.key(member, k), gtsam.Pose2(*pose))
+            else:
+                out.insert(self.key(member, k), gtsam.Pose2(*pose))
+        return out
+
+    def _rows(self, values, member: int) -> np.ndarray:
+        """Rows of gtsam.utilities.extractPose2(values) (key order) holding the member's poses."""
+        keys = np.fromiter(gtsam.utilities.allPose2s(values).keys(), np.uint64)
+        steps, who = self.layout.decode(np.sort(keys), len(self.grid))
+        rows = np.flatnonzero(who == member)
+        if len(rows) != len(self.grid) or np.any(steps[rows] != np.arange(len(self.grid))):
+            raise ValueError("the values do not hold the member's pose at every grid step")
+        return rows
+
+    def range_gaps(self, member: int | None = None) -> list[tuple[int, int]]:
+        """Grid steps (last range before, first range after) of the gaps between the ranges (of
+        `member`, or all) longer than settings.restart_gap, latest first."""
+        mine = np.ones(len(self.range_t), bool) if member is None else np.any(self.range_ends == member, axis=1)
+        t = np.unique(self.range_t[mine])
+        return [(self.index[t[g]], self.index[t[g + 1]])
+                for g in np.flatnonzero(np.diff(t) > self.settings.restart_gap)[::-1]]
+
+    def replaced(self, values, anchor: int, moved, member: int = 1) -> gtsam.Values:
+        """`values` with `member` (the pair's vehicle 1 by default) at the grid steps `moved` placed
+        by its dead reckoning, held to its pose at step `anchor`."""
+        out = gtsam.Values(values)
+        dead_reckoning = self.dead_reckoning[member]
+        hold = values.atPose2(self.key(member, anchor)).compose(gtsam.Pose2(*dead_reckoning[anchor]).inverse())
+        for k in moved:
+            out.update(self.key(member, k), hold.compose(gtsam.Pose2(*dead_reckoning[k])))
+        return out
+
+    def relative_poses(self, values, member: int = 1) -> np.ndarray:
+        """The member's pose in member 0's frame at the output times (K, 3) (the pair: X^-1 Y,
+        vehicle 1's pose in vehicle 2's frame)."""
+        poses = gtsam.utilities.extractPose2(values)  # in key order: member by member, each by step
+        n, m = len(self.grid), self.layout.m
+        if poses.shape != (m * n, 3):
+            raise ValueError("the values are not one pose per member and grid step")
+        poses = poses.reshape(m, n, 3)
+        return relative_pose(np.stack([poses[member], poses[0]], axis=-2)[self.out_index])
+
+
+class Part:
+    """Some members' share of a chain's graph, up to the last range among them: what optimise()
+    solves (a fleet's search grows its graph a vehicle at a time). The chain's gauge, or without
+    member 0 one on the first member's first pose.
+
+    After the last range only odometry holds these vehicles, so their optimum there is dead
+    reckoning from the last range's poses (completed): the same optimum, at no cost. Optimising
+    those steps too is not only slower per iteration: a move along the bearing the few ranges
+    leave loose swings the whole blind chain, a lever of kilometres; LM's full steps then fail and
+    it crawls at a larger lambda (an hour at 50 Hz, 5 s of it ranged: 26 to 63 iterations and
+    600 s, against 5 iterations without the tail)."""
+
+    def __init__(self, chain: Chain, members):
+        self.chain, self.members = chain, tuple(sorted(members))
+        self.inside = inside = np.zeros(chain.layout.m, bool)
+        inside[list(self.members)] = True
+        among = inside[chain.range_ends].all(axis=1)
+        if not among.any():
+            raise ValueError("no range between these vehicles")
+        self.k1 = chain.index[chain.range_t[among][-1]]
+        self.everything = len(self.members) == chain.layout.m and self.k1 == len(chain.grid) - 1
+        self._core = None
+
+    @property
+    def core(self) -> tuple:
+        """(graph, ordering) up to the last range among the members."""
+        if self.everything:
+            return self.chain.graph, self.chain.ordering
+        if self._core is None:
+            chain, n = self.chain, len(self.chain.grid)
+            graph, ordering = gtsam.NonlinearFactorGraph(), gtsam.Ordering()
+            if 0 not in self.members:
+                graph.add(gtsam.PriorFactorPose2(chain.key(self.members[0], 0), gtsam.Pose2(),
+                                                 gtsam.noiseModel.Isotropic.Sigma(3, GAUGE_SIGMA)))
+            whole = len(self.members) == chain.layout.m
+            for k in range(self.k1 + 1):
+                for f in chain.steps[k]:
+                    if whole or self.inside[chain.layout.decode(f.keys(), n)[1]].all():
+                        graph.add(f)
+                for j in self.members:
+                    ordering.push_back(chain.key(j, k))
+            self._core = graph, ordering
+        return self._core
+
+    def core_values(self, values) -> gtsam.Values:
+        """`values` at the core's steps and members only."""
+        if self.everything:
+            return values
+        out = gtsam.Values()
+        for k in range(self.k1 + 1):
+            for j in self.members:
+                out.insert(self.chain.key(j, k), values.atPose2(self.chain.key(j, k)))
+        return out
+
+    def completed(self, core) -> gtsam.Values:
+        """The core's values with the members after the last range dead-reckoned from it."""
+        if self.everything:
+            return core
+        chain = self.chain
+        out = gtsam.Values(core)
+        for j in self.members:
+            dead_reckoning = chain.dead_reckoning[j]
+            hold = core.atPose2(chain.key(j, self.k1)).compose(gtsam.Pose2(*dead_reckoning[self.k1]).inverse())
+            tail = compose([hold.x(), hold.y(), hold.theta()], dead_reckoning[self.k1 + 1:])
+            for k, pose in enumerate(tail, start=self.k1 + 1):
+                out.insert(chain.key(j, k), gtsam.Pose2(*pose))
+        return out
+
+
+class Problem(Chain):
+    """The pair's graph: vehicle 2 (X, the frame) and vehicle 1 (Y), the relative-heading prior from
+    the heading rows, an optional seed; shared by every hypothesis smoothed."""
 
     def __init__(self, log: Log, settings: Settings, seed=None):
         """`seed`: an optional (x0, P0) of one hypothesis, added as a prior on the relative pose at the
         first range (the incremental mode needs it: one range alone does not fix vehicle 1)."""
         check_log(log)
-        start = time.perf_counter()
-        log = odometry.calibrated(log, settings)
-        self.log, self.settings = log, settings
-        self.grid = grid = _grid(log)
-        index = {t: k for k, t in enumerate(grid)}
-        # factors by the grid step at which they become available (for the incremental mode)
-        self.steps = [[] for _ in grid]
-        self.steps[0].append(gtsam.PriorFactorPose2(X(0), gtsam.Pose2(), gtsam.noiseModel.Isotropic.Sigma(3, GAUGE_SIGMA)))
-        f2, self.dead_reckoning2 = _odometry_factors(log, 2, grid, settings, X)
-        f1, self.dead_reckoning1 = _odometry_factors(log, 1, grid, settings, Y)
-        for k, (a, b) in enumerate(zip(f2, f1), start=1):
-            self.steps[k] += [a, b]
-        self.odometry_factors = f2 + f1
-        range_noise = range_noise_model(settings)
-        self.range_factors = []
-        for i in np.flatnonzero(log.kind == RANGE):
-            k = index[log.t[i]]
-            self.range_factors.append(gtsam.RangeFactorPose2(X(k), Y(k), float(log.range[i]), range_noise))
-            self.steps[k].append(self.range_factors[-1])
-        first = int(np.argmax(log.kind == RANGE))
-        self.k0 = index[log.t[first]]
-        self.k1 = index[log.t[np.flatnonzero(log.kind == RANGE)[-1]]]  # the last range's step
-        dpsi0 = log.initial_heading()
-        if dpsi0 is not None:  # the relative heading only: zero precision on the translation
-            prior = gtsam.noiseModel.Diagonal.Precisions(np.array([0.0, 0.0, settings.p0_sigma_dpsi**-2]))
-            self.steps[self.k0].append(
-                gtsam.BetweenFactorPose2(X(self.k0), Y(self.k0), gtsam.Pose2(0, 0, dpsi0), prior))
+        n_ranges = int(np.count_nonzero(log.kind == RANGE))
+        super().__init__(log, settings, PAIR, (2, 1), np.tile([0, 1], (n_ranges, 1)),
+                         lambda chain: self._first_range_priors(seed))
+        self._vehicle2 = None  # vehicle 2's dead reckoning as gtsam.Values, once asked for
+
+    def _first_range_priors(self, seed) -> list:
+        """The relative-heading prior (zero precision on the translation) and the seed, at the first range."""
+        self.k0 = k0 = self.index[self.range_t[0]]
+        out = []
+        dpsi0 = self.log.initial_heading()
+        if dpsi0 is not None:
+            prior = gtsam.noiseModel.Diagonal.Precisions(np.array([0.0, 0.0, self.settings.p0_sigma_dpsi**-2]))
+            out.append((k0, gtsam.BetweenFactorPose2(X(k0), Y(k0), gtsam.Pose2(0, 0, dpsi0), prior)))
         if seed is not None:
             x0, p0 = np.asarray(seed[0], float), np.asarray(seed[1], float)
             rot = np.eye(3)
             rot[:2, :2] = [[math.cos(x0[2]), -math.sin(x0[2])], [math.sin(x0[2]), math.cos(x0[2])]]
             local = rot.T @ p0 @ rot  # contract coordinates to Pose2's local ones
-            self.steps[self.k0].append(gtsam.BetweenFactorPose2(
-                X(self.k0), Y(self.k0), gtsam.Pose2(*x0), gtsam.noiseModel.Gaussian.Covariance(local)))
-        self.graph = gtsam.NonlinearFactorGraph()
-        for factors in self.steps:
-            for f in factors:
-                self.graph.add(f)
-        self.out_index = np.array([index[t] for t in np.unique(log.t[(log.kind == ODOM) & (log.vehicle == 2)])])
-        self._vehicle2 = None  # vehicle 2's dead reckoning as gtsam.Values, once asked for
-        self._ordering = None
-        self._core = None
-        self.build_seconds = time.perf_counter() - start
-
-    @property
-    def ordering(self) -> gtsam.Ordering:
-        """Elimination in time order, X(k) then Y(k): the graph is a chain, so each step's pair is
-        eliminated with no fill beyond the next step's."""
-        if self._ordering is None:
-            self._ordering = gtsam.Ordering()
-            for k in range(len(self.grid)):
-                self._ordering.push_back(X(k))
-                self._ordering.push_back(Y(k))
-        return self._ordering
-
-    @property
-    def core(self) -> tuple:
-        """(graph, ordering) up to the last range. After it only odometry holds either vehicle, so
-        their optimum there is dead reckoning from the last range's poses (completed): the same
-        optimum, at no cost. Optimising those steps too is not only slower per iteration: a move
-        along the bearing the few ranges leave loose swings the whole blind chain, a lever of
-        kilometres; LM's full steps then fail and it crawls at a larger lambda (an hour at 50 Hz,
-        5 s of it ranged: 26 to 63 iterations and 600 s, against 5 iterations without the tail)."""
-        if self.k1 == len(self.grid) - 1:
-            return self.graph, self.ordering
-        if self._core is None:
-            graph, ordering = gtsam.NonlinearFactorGraph(), gtsam.Ordering()
-            for k in range(self.k1 + 1):
-                for f in self.steps[k]:
-                    graph.add(f)
-                ordering.push_back(X(k))
-                ordering.push_back(Y(k))
-            self._core = graph, ordering
-        return self._core
-
-    def core_values(self, values) -> gtsam.Values:
-        """`values` at the core's steps only."""
-        if self.k1 == len(self.grid) - 1:
-            return values
-        out = gtsam.Values()
-        for k in range(self.k1 + 1):
-            out.insert(X(k), values.atPose2(X(k)))
-            out.insert(Y(k), values.atPose2(Y(k)))
+            out.append((k0, gtsam.BetweenFactorPose2(X(k0), Y(k0), gtsam.Pose2(*x0),
+                                                     gtsam.noiseModel.Gaussian.Covariance(local))))
         return out
 
-    def completed(self, core) -> gtsam.Values:
-        """The core's values with both vehicles after the last range dead-reckoned from it."""
-        if self.k1 == len(self.grid) - 1:
-            return core
-        out = gtsam.Values(core)
-        for key, dead_reckoning in ((X, self.dead_reckoning2), (Y, self.dead_reckoning1)):
-            hold = core.atPose2(key(self.k1)).compose(gtsam.Pose2(*dead_reckoning[self.k1]).inverse())
-            tail = compose([hold.x(), hold.y(), hold.theta()], dead_reckoning[self.k1 + 1:])
-            for k, pose in enumerate(tail, start=self.k1 + 1):
-                out.insert(key(k), gtsam.Pose2(*pose))
-        return out
+    @property
+    def dead_reckoning2(self) -> np.ndarray:
+        return self.dead_reckoning[0]
+
+    @property
+    def dead_reckoning1(self) -> np.ndarray:
+        return self.dead_reckoning[1]
 
     def initial(self, t_rel, x_rel) -> gtsam.Values:
         """Vehicle 2 dead-reckoned, vehicle 1 placed from a relative trajectory."""
         if self._vehicle2 is None:  # the same for every hypothesis: built once
-            self._vehicle2 = gtsam.Values()
-            for k, p2 in enumerate(self.dead_reckoning2):
-                self._vehicle2.insert(X(k), gtsam.Pose2(*p2))
+            self._vehicle2 = self.dead_reckoned(0)
         values = gtsam.Values(self._vehicle2)
         for k, p1 in enumerate(compose(self.dead_reckoning2, interp_pose(self.grid, t_rel, x_rel))):
             values.insert(Y(k), gtsam.Pose2(*p1))
         return values
-
-    def range_gaps(self) -> list[tuple[int, int]]:
-        """Grid steps (last range before, first range after) of the gaps between ranges longer than
-        settings.restart_gap, latest first."""
-        t = np.unique(self.log.t[self.log.kind == RANGE])
-        index = {v: k for k, v in enumerate(self.grid)}
-        return [(index[t[g]], index[t[g + 1]]) for g in np.flatnonzero(np.diff(t) > self.settings.restart_gap)[::-1]]
-
-    def replaced(self, values, anchor: int, moved) -> gtsam.Values:
-        """`values` with vehicle 1 at the grid steps `moved` placed by its dead reckoning, held to
-        its pose at step `anchor`."""
-        out = gtsam.Values(values)
-        hold = values.atPose2(Y(anchor)).compose(gtsam.Pose2(*self.dead_reckoning1[anchor]).inverse())
-        for k in moved:
-            out.update(Y(k), hold.compose(gtsam.Pose2(*self.dead_reckoning1[k])))
-        return out
-
-    def relative_poses(self, values) -> np.ndarray:
-        """X^-1 Y at the output times (K, 3): vehicle 1's pose in vehicle 2's frame."""
-        poses = gtsam.utilities.extractPose2(values)  # in key order: X(0..n-1), then Y(0..n-1)
-        n = len(self.grid)
-        if poses.shape != (2 * n, 3):
-            raise ValueError("the values are not one X and one Y pose per grid step")
-        return relative_pose(np.stack([poses[n:], poses[:n]], axis=-2)[self.out_index])
 
     @property
     def first_range(self) -> float:

@@ -16,7 +16,7 @@ from relloc.io.log import Log, write_estimates
 from relloc.progress import bar as progress_bar
 from relloc.settings import Settings
 from relloc.smoother.covariance import with_covariance
-from relloc.smoother.graph import Problem
+from relloc.smoother.graph import Chain, Problem
 
 RESTART_GAIN = 1e-3  # graph cost a restart must save to be kept (LM stops within about this)
 RESTART_TOLERANCE = 1e-3  # the restarts' LM stops at this relative decrease (the one kept is then polished)
@@ -73,7 +73,7 @@ def solve(problem: Problem, t_rel, x_rel, hypothesis: int = -1, covariance: bool
     return with_covariance(problem, result) if covariance else result
 
 
-def optimise(problem: Problem, initial, tolerance: float | None = None) -> tuple:
+def optimise(problem: Chain, initial, tolerance: float | None = None) -> tuple:
     """Levenberg-Marquardt from `initial`: (the optimum, iterations); `tolerance`: a relative
     decrease of the cost under which it stops (GTSAM's default 1e-5 if None)."""
     params = gtsam.LevenbergMarquardtParams()
@@ -100,28 +100,32 @@ def optimise(problem: Problem, initial, tolerance: float | None = None) -> tuple
         release_free_memory()
 
 
-def restarted(problem: Problem, result: SmoothResult) -> SmoothResult:
+def restarted(problem: Chain, result: SmoothResult) -> SmoothResult:
     """The result re-optimised across long gaps between ranges, kept where the cost falls.
 
-    Across a gap only odometry ties vehicle 1 to its other side, so one side can settle where
-    the other does not fit it: a local optimum (three of MR.CLAM's ten pairs). For each gap,
-    vehicle 1 on all of one side is re-placed by its dead reckoning held to its pose at the gap's
-    other end, and optimised again: the side before from the side after, then the reverse."""
+    Across a gap only odometry ties a vehicle to its other side, so one side can settle where
+    the other does not fit it: a local optimum (three of MR.CLAM's ten pairs). For each vehicle
+    but the frame (the pair's vehicle 1) and each gap in its ranges, the vehicle on all of one
+    side is re-placed by its dead reckoning held to its pose at the gap's other end, and
+    optimised again: the side before from the side after, then the reverse."""
     values, cost, iterations, kept = result.values, result.cost, result.iterations, []
     start = time.perf_counter()
     n = len(problem.grid)
-    for before, after in problem.range_gaps():
-        for side, anchor, moved in (("before", after, range(0, after)), ("after", before, range(before + 1, n))):
-            try:
-                candidate, steps = optimise(problem, problem.replaced(values, anchor, moved), RESTART_TOLERANCE)
-            except ValueError:
-                continue
-            iterations += steps
-            c = float(problem.graph.error(candidate))
-            if c < cost - RESTART_GAIN:
-                kept.append({"gap_start": float(problem.grid[before]),
-                             "gap_seconds": float(problem.grid[after] - problem.grid[before]), "moved": side, "cost": c})
-                values, cost = candidate, c
+    for member in range(1, problem.layout.m):
+        for before, after in problem.range_gaps(member):
+            for side, anchor, moved in (("before", after, range(0, after)), ("after", before, range(before + 1, n))):
+                try:
+                    candidate, steps = optimise(problem, problem.replaced(values, anchor, moved, member),
+                                                RESTART_TOLERANCE)
+                except ValueError:
+                    continue
+                iterations += steps
+                c = float(problem.graph.error(candidate))
+                if c < cost - RESTART_GAIN:
+                    kept.append({"gap_start": float(problem.grid[before]),
+                                 "gap_seconds": float(problem.grid[after] - problem.grid[before]), "moved": side,
+                                 "cost": c, "vehicle": str(problem.members[member])})
+                    values, cost = candidate, c
     if kept:  # to the full tolerance from the last one kept
         values, steps = optimise(problem, values)
         iterations += steps
