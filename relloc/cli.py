@@ -13,6 +13,7 @@ from pathlib import Path
 from relloc.evaluation.metrics import BLIND_S, rule_summaries
 from relloc.geometry import wrap
 from relloc.interrupts import held
+from relloc.io.fleet import write_fleet_log, write_world_truth
 from relloc.io.log import (
     HEADING,
     ODOM,
@@ -30,6 +31,7 @@ from relloc.io.log import (
 from relloc.io.mrclam import read_mrclam
 from relloc.settings import CHOICES, MAX_N_ETA, MAX_N_PSI, RULE_ALIASES, RULES, Settings
 from relloc.sim import dropouts
+from relloc.sim import fleet as fleet_sim
 from relloc.sim.scenario import ScenarioError, load_scenario
 from relloc.sim.simulator import simulate
 
@@ -83,12 +85,21 @@ def cmd_simulate(args) -> int:
     if scenario.sim is None:
         raise ScenarioError(f"{scenario.path}: no [simulation] table: these are settings for real logs")
     cfg = scenario.sim if args.outliers is None else replace(scenario.sim, outlier_share=args.outliers)
-    sim = simulate(cfg, args.seed)
-    log = dropouts.Dropouts(range_loss=args.range_loss, odom1_loss=args.odom1_loss, burst_count=args.bursts,
-                            burst_length=args.burst_length,
-                            burst_target=args.burst_target, late_share=args.late, late_delay=args.late_delay
-                            ).apply(sim.log, args.seed)
+    drops = dropouts.Dropouts(range_loss=args.range_loss, odom1_loss=args.odom1_loss, burst_count=args.bursts,
+                              burst_length=args.burst_length,
+                              burst_target=args.burst_target, late_share=args.late, late_delay=args.late_delay)
     out = Path(args.out)
+    if scenario.fleet is not None:  # a fleet log and its world truth; the dropouts per link
+        fleet = fleet_sim.simulate_fleet(replace(scenario.fleet, motion=cfg), args.seed)
+        log = fleet_sim.apply_dropouts(drops, fleet.log, args.seed)
+        with staged_folder(out, ("log.csv", "truth.csv")) as stage:  # both or neither
+            write_fleet_log(log, stage / "log.csv")
+            write_world_truth(fleet.truth, stage / "truth.csv")
+        print(f"wrote {out / 'log.csv'} ({len(log.t)} rows, {len(log.vehicles)} vehicles, "
+              f"{len(log.ranged_pairs())} pairs ranged) and {out / 'truth.csv'} (world poses)")
+        return 0
+    sim = simulate(cfg, args.seed)
+    log = drops.apply(sim.log, args.seed)
     with staged_folder(out, ("log.csv", "truth.csv")) as stage:  # both or neither
         write_log(log, stage / "log.csv")
         write_truth(sim.truth, stage / "truth.csv")
@@ -302,13 +313,15 @@ def parser() -> argparse.ArgumentParser:
     p = _Parser(prog="relloc", description="relloc: where another vehicle is, and which way it points, from ranges and shared odometry.")
     sub = p.add_subparsers(dest="command", required=True)
 
-    s = sub.add_parser("simulate", help="simulate a scenario: DIR/log.csv and DIR/truth.csv")
-    s.add_argument("scenario", help="a scenario file, or the name of one in scenarios/ (e.g. paper-mhekf)")
+    s = sub.add_parser("simulate", help="simulate a scenario (a pair or a fleet): DIR/log.csv and DIR/truth.csv")
+    s.add_argument("scenario", help="a scenario file, or the name of one in scenarios/ (e.g. paper-mhekf, fleet-4)")
     s.add_argument("--seed", type=_count(0), default=0)
     s.add_argument("--out", required=True, help="output folder")
-    s.add_argument("--range-loss", type=OPEN_SHARE, default=0.0, help="share of ranges lost at random")
-    s.add_argument("--odom1-loss", type=OPEN_SHARE, default=0.0, help="share of vehicle 1's odometry messages lost at random")
-    s.add_argument("--bursts", type=_count(0), default=0, help="bursts of total loss")
+    s.add_argument("--range-loss", type=OPEN_SHARE, default=0.0,
+                   help="share of ranges lost at random (a fleet's: of each link's)")
+    s.add_argument("--odom1-loss", type=OPEN_SHARE, default=0.0,
+                   help="share of vehicle 1's odometry messages lost at random (a pair's only)")
+    s.add_argument("--bursts", type=_count(0), default=0, help="bursts of total loss (a pair's only)")
     s.add_argument("--burst-length", type=_number(0.0, low_open=True), default=10.0, help="length of each burst [s]")
     s.add_argument("--burst-target", choices=dropouts.TARGETS, default="both",
                    help="what a burst loses: ranges, vehicle 1's odometry, or both")

@@ -19,25 +19,24 @@ def _first_range(log: Log) -> int:
     return int(np.argmax(log.kind == RANGE))
 
 
+def lost(rows: np.ndarray, rate: float, seed, what: str = "range") -> np.ndarray:
+    """Which of the `rows` (a mask) are lost: each but the first independently with probability
+    `rate` (one draw per row of the mask, whether in it or not)."""
+    if not 0.0 <= rate < 1.0:
+        raise ValueError(f"{what} loss rate must be in [0, 1), got {rate}")
+    out = rows & (np.random.default_rng(seed).random(len(rows)) < rate)
+    out[int(np.argmax(rows))] = False
+    return out
+
+
 def lose_ranges(log: Log, rate: float, seed) -> Log:
     """Each range but the first lost independently with probability `rate`."""
-    if not 0.0 <= rate < 1.0:
-        raise ValueError(f"range loss rate must be in [0, 1), got {rate}")
-    rng = np.random.default_rng(seed)
-    lost = (log.kind == RANGE) & (rng.random(len(log)) < rate)
-    lost[_first_range(log)] = False
-    return log.select(~lost)
+    return log.select(~lost(log.kind == RANGE, rate, seed))
 
 
 def lose_odometry(log: Log, rate: float, seed, vehicle: int = 1) -> Log:
     """Each odometry message of `vehicle` but its first lost independently with probability `rate`."""
-    if not 0.0 <= rate < 1.0:
-        raise ValueError(f"odometry loss rate must be in [0, 1), got {rate}")
-    rng = np.random.default_rng(seed)
-    mine = (log.kind == ODOM) & (log.vehicle == vehicle)
-    lost = mine & (rng.random(len(log)) < rate)
-    lost[int(np.argmax(mine))] = False
-    return log.select(~lost)
+    return log.select(~lost((log.kind == ODOM) & (log.vehicle == vehicle), rate, seed, "odometry"))
 
 
 def burst_spans(log: Log, count: int, length: float, seed) -> np.ndarray:
@@ -79,15 +78,15 @@ def gaps(times: np.ndarray, factor: float = 3.0, min_seconds: float = 0.0) -> np
     return np.column_stack([times[:-1][long], times[1:][long]])
 
 
-def delay(log: Log, share: float, mean: float, seed: int, kinds=(RANGE, ODOM)) -> Log:
+def delay(log, share: float, mean: float, seed: int, kinds=(RANGE, ODOM)) -> Log:
     """A `share` of the rows of `kinds` (but the first range) arrive late by an exponential delay
     of `mean` seconds; the measurement times stay, `arrival` records when each message came."""
     if not 0.0 <= share <= 1.0 or mean < 0:
         raise ValueError(f"late share must be in [0, 1] and mean delay >= 0, got {share}, {mean}")
-    rng = np.random.default_rng(seed)
-    late = np.isin(log.kind, kinds) & (rng.random(len(log)) < share)
+    rng, n = np.random.default_rng(seed), len(log.t)  # len(log.t): a FleetLog too
+    late = np.isin(log.kind, kinds) & (rng.random(n) < share)
     late[_first_range(log)] = False
-    return replace(log, arrival=log.arrival + np.where(late, rng.exponential(mean, len(log)), 0.0))
+    return replace(log, arrival=log.arrival + np.where(late, rng.exponential(mean, n), 0.0))
 
 
 @dataclass(frozen=True)

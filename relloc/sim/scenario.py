@@ -1,4 +1,5 @@
-"""Scenario files (scenarios/*.toml): a simulation case and the estimator settings to run on it."""
+"""Scenario files (scenarios/*.toml): a simulation case (a pair, or a fleet with [fleet]) and the estimator
+settings to run on it."""
 
 from __future__ import annotations
 
@@ -9,13 +10,15 @@ from pathlib import Path
 
 from relloc.io.toml import read_toml
 from relloc.settings import CHOICES, Settings
+from relloc.sim.fleet import FleetConfig
 from relloc.sim.simulator import KINDS, SimConfig
 
 SCENARIO_DIR = Path(str(resources.files("relloc.scenarios")))  # scenarios/, shipped as relloc.scenarios
-TOP_KEYS = {"name", "description", "simulation", "estimator"}
+TOP_KEYS = {"name", "description", "simulation", "estimator", "fleet"}
 REQUIRED = {  # [estimator]: any subset of Settings' fields, the rest at their defaults
     "simulation": ("kind", "duration", "rate", "sigma_v", "sigma_omega", "sigma_rho"),
     "estimator": (),
+    "fleet": ("n_vehicles",),  # with [simulation]: each vehicle's motion, rates and noise
 }
 
 
@@ -30,14 +33,15 @@ class Scenario:
     sim: SimConfig | None  # None: estimator settings only, for real logs
     settings: Settings
     path: Path | None = None
+    fleet: FleetConfig | None = None  # a fleet's case, its motion `sim`; None: a pair's
 
     def with_settings(self, **changes) -> "Scenario":
         return replace(self, settings=self.settings.replace(**changes))
 
 
-def _typed(cls, table: dict, section: str, path) -> dict:
+def _typed(cls, table: dict, section: str, path, exclude=()) -> dict:
     hints = typing.get_type_hints(cls)
-    known = {f.name for f in fields(cls)}
+    known = {f.name for f in fields(cls)} - set(exclude)
     unknown = sorted(set(table) - known)
     if unknown:
         raise ScenarioError(f"{path}: [{section}] unknown key(s) {', '.join(unknown)}; "
@@ -90,7 +94,7 @@ def parse_scenario(data: dict, path, extra: tuple[str, ...] = ()) -> Scenario:
         raise ScenarioError(f"{path}: unknown key(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
     if "simulation" not in data and "estimator" not in data:
         raise ScenarioError(f"{path}: neither an [estimator] nor a [simulation] table")
-    for section in ("simulation", "estimator"):
+    for section in ("simulation", "estimator", "fleet"):
         if not isinstance(data.get(section, {}), dict):
             raise ScenarioError(f"{path}: {section} must be a table [{section}]")
     sim = None
@@ -99,6 +103,7 @@ def parse_scenario(data: dict, path, extra: tuple[str, ...] = ()) -> Scenario:
         if table["kind"] not in KINDS:
             raise ScenarioError(f"{path}: [simulation] kind must be one of {', '.join(KINDS)}, got {table['kind']!r}")
         sim = SimConfig(**table)
+    fleet = _fleet(data, sim, path) if "fleet" in data else None
     est = _typed(Settings, data.get("estimator", {}), "estimator", path)
     for key, options in CHOICES.items():
         if key in est and est[key] not in options:
@@ -108,7 +113,20 @@ def parse_scenario(data: dict, path, extra: tuple[str, ...] = ()) -> Scenario:
         settings = Settings(**est)
     except ValueError as err:
         raise ScenarioError(f"{path}: [estimator] {err}") from None
-    return Scenario(name, str(data.get("description", "")), sim, settings, path)
+    return Scenario(name, str(data.get("description", "")), sim, settings, path, fleet)
+
+
+def _fleet(data: dict, sim: SimConfig | None, path) -> FleetConfig:
+    """The [fleet] table: the fleet's own keys; [simulation] gives each vehicle's motion."""
+    if sim is None:
+        raise ScenarioError(f"{path}: a [fleet] table needs a [simulation] table (each vehicle's motion, rates, noise)")
+    if "separation" in data["simulation"]:
+        raise ScenarioError(f"{path}: [simulation] separation is a pair's; a fleet starts [fleet] spacing apart")
+    table = _typed(FleetConfig, data["fleet"], "fleet", path, exclude=("motion",))
+    try:
+        return FleetConfig(motion=sim, **table)
+    except ValueError as err:
+        raise ScenarioError(f"{path}: [fleet] {err}") from None
 
 
 def paper_scenarios() -> dict[str, Scenario]:

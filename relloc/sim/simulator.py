@@ -53,65 +53,104 @@ class Simulation:
     world: np.ndarray  # (T, 2, 3): [pn, pe, psi] of vehicle 1 and 2 at the sample times
 
 
+def sines(amplitude: float, rng, n: int = 3):
+    """A smooth random profile: `n` sines' wavenumbers, amplitudes and phases (periods 33-200 s)."""
+    k = 2 * np.pi * rng.uniform(0.005, 0.03, n)
+    a = amplitude * rng.uniform(0.3, 1.0, n) / 1.5
+    p = rng.uniform(0, 2 * np.pi, n)
+    return k, a, p
+
+
+def random_profile(cfg: SimConfig, common, rng):
+    """One vehicle on a smooth random path: v(t), omega(t) and the integral of omega; the turns
+    `common` (sines()) are shared with the other vehicles, the rest are its own."""
+    kv, av, pv = sines(cfg.speed_variation, rng)
+    turns = [common, sines(cfg.turn_rate_relative, rng)]
+
+    def v(t):
+        return cfg.speed + np.sum(av * np.sin(kv * t[..., None] + pv), axis=-1)
+
+    def w(t):
+        return sum(np.sum(a * np.sin(k * t[..., None] + p), axis=-1) for k, a, p in turns)
+
+    def w_int(t):
+        return sum(np.sum(a / k * (np.cos(p) - np.cos(k * t[..., None] + p)), axis=-1) for k, a, p in turns)
+
+    return v, w, w_int
+
+
+def circle_profile(cfg: SimConfig, radius: float):
+    """One vehicle on a circle of `radius` at the constant speed, anticlockwise seen with east right
+    and north up."""
+    w = -cfg.speed / radius
+    return lambda t: np.full_like(t, cfg.speed), lambda t: np.full_like(t, w), lambda t: w * t
+
+
 def _profiles(cfg: SimConfig, rng):
     """Per vehicle: functions v(t), omega(t) and the integral of omega, plus the start pose."""
     if cfg.kind == "circles":
         radii = (cfg.radius1, cfg.radius2)
-        out = []
-        for i, r in enumerate(radii):
-            w = -cfg.speed / r  # anticlockwise seen with east right and north up
-            out.append((lambda t: np.full_like(t, cfg.speed), lambda t, w=w: np.full_like(t, w),
-                        lambda t, w=w: w * t))
         # both start at the top of their circles heading west; centres `separation` apart east-west
         starts = [(r, cfg.separation if i == 0 else 0.0, -math.pi / 2) for i, r in enumerate(radii)]
-        return out, starts
-    def sines(amplitude, n=3):
-        k = 2 * np.pi * rng.uniform(0.005, 0.03, n)
-        a = amplitude * rng.uniform(0.3, 1.0, n) / 1.5
-        p = rng.uniform(0, 2 * np.pi, n)
-        return k, a, p
-
-    common = sines(cfg.turn_rate)
-    out = []
-    for _ in range(2):
-        kv, av, pv = sines(cfg.speed_variation)
-        turns = [common, sines(cfg.turn_rate_relative)]
-
-        def v(t, kv=kv, av=av, pv=pv):
-            return cfg.speed + np.sum(av * np.sin(kv * t[..., None] + pv), axis=-1)
-
-        def w(t, turns=turns):
-            return sum(np.sum(a * np.sin(k * t[..., None] + p), axis=-1) for k, a, p in turns)
-
-        def w_int(t, turns=turns):
-            return sum(np.sum(a / k * (np.cos(p) - np.cos(k * t[..., None] + p)), axis=-1) for k, a, p in turns)
-
-        out.append((v, w, w_int))
+        return [circle_profile(cfg, r) for r in radii], starts
+    common = sines(cfg.turn_rate, rng)
+    out = [random_profile(cfg, common, rng) for _ in range(2)]
     starts = [(0.0, cfg.separation, rng.uniform(-1, 1) * cfg.heading_spread),
               (0.0, 0.0, rng.uniform(-1, 1) * cfg.heading_spread)]
     return out, starts
 
 
+def sample_times(cfg: SimConfig) -> tuple[np.ndarray, np.ndarray]:
+    """The fine integration grid and the log's sample times."""
+    tf = np.linspace(0.0, cfg.duration, int(round(cfg.duration * cfg.fine_rate)) + 1)
+    return tf, np.arange(int(round(cfg.duration * cfg.rate)) + 1) / cfg.rate
+
+
+def integrate(profile, start, tf: np.ndarray, ts: np.ndarray) -> np.ndarray:
+    """A vehicle's world poses (T, 3) [pn, pe, psi] at times ts: the position by the trapezoid rule
+    on the fine grid tf, the heading exact."""
+    v, _, w_int = profile
+    pn0, pe0, psi0 = start
+    psi = psi0 + w_int(tf)
+    speed = v(tf)
+    dt = np.diff(tf)
+
+    def trapezoid(rate):
+        return np.concatenate([[0.0], np.cumsum(0.5 * dt * (rate[1:] + rate[:-1]))])
+
+    pn = pn0 + trapezoid(speed * np.cos(psi))
+    pe = pe0 + trapezoid(speed * np.sin(psi))
+    return np.stack([np.interp(ts, tf, pn), np.interp(ts, tf, pe), psi0 + w_int(ts)], axis=-1)
+
+
+def odometry(cfg: SimConfig, profiles, ts: np.ndarray, rng) -> tuple[np.ndarray, np.ndarray]:
+    """Measured speeds and turn rates (T, vehicles): the profiles at ts plus white noise."""
+    v_true = np.stack([p[0](ts) for p in profiles], axis=1)
+    w_true = np.stack([p[1](ts) for p in profiles], axis=1)
+    return v_true + rng.normal(0, cfg.sigma_v, v_true.shape), w_true + rng.normal(0, cfg.sigma_omega, w_true.shape)
+
+
+def measure_ranges(cfg: SimConfig, rho: np.ndarray, rng) -> np.ndarray:
+    """Measured ranges of true ranges `rho`: noise, a share of non-line-of-sight outliers (never the
+    first, which seeds the MHEKF), and never negative."""
+    r_meas = rho + rng.normal(0, cfg.sigma_rho, rho.shape)
+    outlier = rng.random(rho.shape) < cfg.outlier_share
+    outlier[:1] = False
+    r_meas = r_meas + np.where(outlier, rng.exponential(cfg.outlier_bias, rho.shape), 0.0)
+    return np.abs(r_meas)  # a radio never reports a negative distance
+
+
+def check_kind(kind: str) -> None:
+    if kind not in KINDS:
+        raise ValueError(f"unknown trajectory kind {kind!r} (one of {', '.join(KINDS)})")
+
+
 def simulate(cfg: SimConfig = SimConfig(), seed: int = 0) -> Simulation:
-    if cfg.kind not in KINDS:
-        raise ValueError(f"unknown trajectory kind {cfg.kind!r} (one of {', '.join(KINDS)})")
+    check_kind(cfg.kind)
     rng = np.random.default_rng(seed)
     profiles, starts = _profiles(cfg, rng)
-    n_fine = int(round(cfg.duration * cfg.fine_rate)) + 1
-    tf = np.linspace(0.0, cfg.duration, n_fine)
-    n_log = int(round(cfg.duration * cfg.rate)) + 1
-    ts = np.arange(n_log) / cfg.rate
-    world = np.empty((n_log, 2, 3))
-    for i, ((v, w, w_int), (pn0, pe0, psi0)) in enumerate(zip(profiles, starts)):
-        psi = psi0 + w_int(tf)
-        speed = v(tf)
-        dt = np.diff(tf)
-        # trapezoid on the fine grid; the heading is exact
-        pn = pn0 + np.concatenate([[0.0], np.cumsum(0.5 * dt * (speed[1:] * np.cos(psi[1:]) + speed[:-1] * np.cos(psi[:-1])))])
-        pe = pe0 + np.concatenate([[0.0], np.cumsum(0.5 * dt * (speed[1:] * np.sin(psi[1:]) + speed[:-1] * np.sin(psi[:-1])))])
-        world[:, i, 0] = np.interp(ts, tf, pn)
-        world[:, i, 1] = np.interp(ts, tf, pe)
-        world[:, i, 2] = psi0 + w_int(ts)
+    tf, ts = sample_times(cfg)
+    world = np.stack([integrate(p, s, tf, ts) for p, s in zip(profiles, starts)], axis=1)
     truth = relative_pose(world)
     rho = np.hypot(world[:, 0, 0] - world[:, 1, 0], world[:, 0, 1] - world[:, 1, 1])
 
@@ -123,16 +162,9 @@ def simulate(cfg: SimConfig = SimConfig(), seed: int = 0) -> Simulation:
     if cfg.headings:
         for vehicle in (1, 2):
             add(0.0, HEADING, vehicle, p=float(wrap(world[0, vehicle - 1, 2] + rng.normal(0, cfg.heading_sigma))))
-    v_true = np.stack([profiles[i][0](ts) for i in range(2)], axis=1)
-    w_true = np.stack([profiles[i][1](ts) for i in range(2)], axis=1)
-    v_meas = v_true + rng.normal(0, cfg.sigma_v, v_true.shape)
-    w_meas = w_true + rng.normal(0, cfg.sigma_omega, w_true.shape)
-    r_meas = rho + rng.normal(0, cfg.sigma_rho, rho.shape)
-    outlier = rng.random(rho.shape) < cfg.outlier_share
-    outlier[0] = False  # the first range seeds the MHEKF
-    r_meas = r_meas + np.where(outlier, rng.exponential(cfg.outlier_bias, rho.shape), 0.0)
-    r_meas = np.abs(r_meas)  # a radio never reports a negative distance
-    for k in range(n_log):
+    v_meas, w_meas = odometry(cfg, profiles, ts, rng)
+    r_meas = measure_ranges(cfg, rho, rng)
+    for k in range(len(ts)):
         for vehicle in (1, 2):
             add(ts[k], ODOM, vehicle, v=v_meas[k, vehicle - 1], w=w_meas[k, vehicle - 1])
         add(ts[k], RANGE, 0, r=r_meas[k])

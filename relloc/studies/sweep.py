@@ -107,6 +107,8 @@ def parse_sweep(data: dict, path, seeds: str | None = None) -> Sweep:
     scenario = parse_scenario(data, path, extra=("sweep",))
     if scenario.sim is None:
         raise ScenarioError(f"{path}: a sweep needs a [simulation] table")
+    if scenario.fleet is not None:
+        raise ScenarioError(f"{path}: a sweep of a fleet ([fleet]) needs the fleet estimator, not in relloc yet")
     table = data.get("sweep")
     if not isinstance(table, dict) or not table:
         raise ScenarioError(f"{path}: a sweep needs a [sweep] table with at least one axis or seeds")
