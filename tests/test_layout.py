@@ -17,7 +17,7 @@ LAYERS = (
     ("relloc.smoother",),
     ("relloc.sim",),
     ("relloc.evaluation",),
-    ("relloc.pipeline",),
+    ("relloc.pipeline", "relloc.fleet_pipeline"),
     ("relloc.studies",),
     ("relloc.cli", "relloc.__init__", "relloc.__main__"),
 )

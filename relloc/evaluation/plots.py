@@ -137,10 +137,29 @@ def filter_vs_smoother(filt, smooth, truth, path, spans=(), title=None):
     with their bands when there is no truth), dropout `spans` (start, end) shaded grey.
     `filt` and `smooth` are (t, x, P) triples."""
     fig, axes = plt.subplots(3, 1, figsize=(8, 7.5), sharex=True)
+    _error_panels(axes, filt, smooth, truth, spans)
+    axes[0].set_title(title or ("Filter and smoother" + (" errors" if truth is not None else "") + ", shaded: 3 sigma"))
+    _save(fig, path)
+
+
+def fleet_errors(vehicles: dict, path, frame: str):
+    """A column of filter and smoother panels (filter_vs_smoother's) per vehicle: `vehicles` maps
+    a name to (filt or None, smooth, truth or None, spans)."""
+    fig, axes = plt.subplots(3, len(vehicles), figsize=(4.5 * len(vehicles), 7.5), sharex=True, squeeze=False)
+    for column, (name, (filt, smooth, truth, spans)) in zip(axes.T, vehicles.items()):
+        _error_panels(column, filt, smooth, truth, spans)
+        column[0].set_title(f"vehicle {name} in {frame}'s frame" + ("" if filt is not None else " (smoother only)"),
+                            fontsize=9)
+    _save(fig, path)
+
+
+def _error_panels(axes, filt, smooth, truth, spans):
+    """Three panels (px, py, dpsi) of filter (may be None) and smoother errors with 3-sigma bands."""
     t0 = float(smooth[0][0]) if abs(smooth[0][0]) > 1e5 else 0.0  # a real log's epoch clock: time since its start
     for ax in axes:
         for i, (start, end) in enumerate(spans):
             ax.axvspan(start - t0, end - t0, color="tab:red", alpha=0.12, lw=0, label="dropout" if i == 0 else None)
+
     def error_or_estimate(t, x):
         """Errors, left blank where the truth does not reach; the estimate itself without truth."""
         if truth is None:
@@ -149,7 +168,10 @@ def filter_vs_smoother(filt, smooth, truth, path, spans=(), title=None):
         e[~truth.covers(t)] = np.nan
         return e
 
-    for (t, x, P), name, color in ((filt, "filter", "tab:orange"), (smooth, "smoother", "tab:blue")):
+    for estimate, name, color in ((filt, "filter", "tab:orange"), (smooth, "smoother", "tab:blue")):
+        if estimate is None:
+            continue
+        t, x, P = estimate
         y = error_or_estimate(t, x)
         sig = 3 * np.sqrt(np.diagonal(P, axis1=1, axis2=2))
         for k, ax in enumerate(axes):
@@ -165,8 +187,24 @@ def filter_vs_smoother(filt, smooth, truth, path, spans=(), title=None):
             lim = 4 * max(np.nanpercentile(np.abs(_scale(k)(e)), 99), 3 * _scale(k)(np.sqrt(np.median(smooth[2][:, k, k]))))
             ax.set_ylim(-lim, lim)
     axes[0].legend(fontsize=8, loc="upper right")
-    axes[0].set_title(title or ("Filter and smoother" + (" errors" if truth is not None else "") + ", shaded: 3 sigma"))
     axes[-1].set_xlabel(f"t - {t0:.3f} [s]" if t0 else "t [s]")
+
+
+def fleet_map(paths: dict, truths: dict, path, frame: str):
+    """Every vehicle's smoothed path and (dashed) its truth in the frame vehicle's initial frame
+    (x, its forward, drawn up): `paths` and `truths` map a name to (K, 3) poses."""
+    fig, ax = plt.subplots(figsize=(7, 7))
+    for i, (name, x) in enumerate(paths.items()):
+        color = f"C{i % 10}"
+        ax.plot(x[:, 1], x[:, 0], color=color, lw=1.0, label=f"{name}" + (" (frame)" if name == frame else ""))
+        ax.plot(x[0, 1], x[0, 0], "o", color=color, ms=4)
+        if name in truths:
+            ax.plot(truths[name][:, 1], truths[name][:, 0], "--", color=color, lw=0.8, alpha=0.7)
+    ax.set_xlabel(f"y in {frame}'s initial frame [m] (right in NED frames, left in ROS ones)")
+    ax.set_ylabel(f"x (forward) in {frame}'s initial frame [m]")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.legend(fontsize=8, title="smoothed" + (", dashed: truth" if truths else ""), title_fontsize=8)
+    ax.set_title("The fleet's smoothed paths, dots: starts")
     _save(fig, path)
 
 

@@ -9,6 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from relloc.io.log import (  # the reader's and writer's parts, shared in io
+    ESTIMATE_COLUMNS,
     LOG_COLUMNS,
     ODOM,
     RANGE,
@@ -24,7 +25,10 @@ from relloc.io.log import (  # the reader's and writer's parts, shared in io
     _number,
     _width,
     atomic_write,
+    check_times,
+    estimate_fields,
     read_rows,
+    tidy_import,
 )
 
 WORLD_TRUTH_COLUMNS = ("t", "vehicle", "x", "y", "psi")
@@ -53,10 +57,28 @@ class FleetLog:
     psi: np.ndarray
     arrival: np.ndarray
 
+    @staticmethod
+    def from_rows(vehicles, t, kind, vehicle, peer, v, omega, rng, psi) -> "FleetLog":
+        """A FleetLog from equal-length sequences, sorted stably by t: `vehicle` and `peer` are ids
+        of `vehicles` (peer any value but on ranges), as an importer builds them."""
+        names = ordered(vehicles)
+        index = {name: i for i, name in enumerate(names)}
+        kind_ = np.asarray(kind, dtype=np.int8)
+        t_, v_, w_, r_, p_ = (np.asarray(a, dtype=float) for a in (t, v, omega, rng, psi))
+        veh_ = np.array([index[name] for name in vehicle], dtype=int)
+        peer_ = np.array([index[name] if k == RANGE else -1 for name, k in zip(peer, kind_)], dtype=int)
+        order = np.argsort(t_, kind="stable")
+        return FleetLog(names, t_[order], kind_[order], veh_[order], peer_[order], v_[order], w_[order], r_[order],
+                        p_[order], t_[order].copy())
+
+    def select(self, mask) -> "FleetLog":
+        return FleetLog(self.vehicles, *(getattr(self, name)[mask] for name in list(self.__dataclass_fields__)[1:]))
+
     def frame(self, name: str | None = None) -> str:
-        """The vehicle whose body frame holds the estimates: `name` (--frame), or the first id."""
+        """The vehicle whose body frame holds the estimates: `name` (--frame), or the first id; of
+        vehicles 1 and 2 alone, a pair log's, vehicle 2."""
         if name is None:
-            return self.vehicles[0]
+            return "2" if self.vehicles == ("1", "2") else self.vehicles[0]
         if name not in self.vehicles:
             raise LogError(f"--frame {name}: no such vehicle; the log's: {', '.join(self.vehicles)}")
         return name
@@ -85,6 +107,27 @@ class FleetLog:
         vehicle = np.where(self.kind == RANGE, 0, np.where(self.vehicle == a, 1, 2))[keep]
         return Log(self.t[keep], self.kind[keep], vehicle.astype(np.int8), self.v[keep], self.omega[keep],
                    self.range[keep], self.psi[keep], self.arrival[keep])
+
+
+def tidy_fleet(log: FleetLog, source) -> FleetLog:
+    """An imported fleet log tidied by the pair importers' rules (relloc.io.log.tidy_import), each
+    range held to the odometry of its own two ends."""
+    return tidy_import(log, source, range(len(log.vehicles)), np.stack([log.vehicle, log.peer], axis=1))
+
+
+def check_fleet(log: FleetLog, source) -> None:
+    """An imported fleet log the estimators can use: every vehicle has odometry and a range, and
+    every ranged pair's log passes the pair checks (relloc.io.log.check_times)."""
+    if not np.any(log.kind == RANGE):
+        raise LogError(f"{source}: no range row at all")
+    pairs = log.ranged_pairs()
+    for i, name in enumerate(log.vehicles):
+        if not np.any((log.kind == ODOM) & (log.vehicle == i)):
+            raise LogError(f"{source}: no odom row for vehicle {name}")
+        if not any(name in (a, b) for a, b, _ in pairs):
+            raise LogError(f"{source}: vehicle {name} has no range to any other")
+    for a, b, _ in pairs:
+        check_times(log.pair(a, b), source)
 
 
 def read_fleet_log(path, lenient: bool = False) -> FleetLog:
@@ -177,3 +220,15 @@ def write_world_truth(records: dict[str, np.ndarray], path) -> None:
         out.write(",".join(WORLD_TRUTH_COLUMNS) + "\n")
         for _, _, name, r in rows:
             out.write(",".join([_fmt(r[0]), name, *map(_fmt, r[1:4])]) + "\n")
+
+
+def write_fleet_estimates(estimates: dict, path) -> None:
+    """A fleet estimate file (docs/formats.md, "Fleet estimates"): `estimates` maps a vehicle to
+    its (t, x, P) in the frame; rows sorted by t, then vehicle (in the order given)."""
+    rows = [(float(t[k]), i, name, fields) for i, (name, (t, x, P)) in enumerate(estimates.items())
+            for k, fields in enumerate(estimate_fields(t, x, P))]
+    rows.sort(key=lambda row: row[:2])
+    with atomic_write(path) as out:
+        out.write(",".join(("t", "vehicle") + ESTIMATE_COLUMNS[1:]) + "\n")
+        for _, _, name, fields in rows:
+            out.write(",".join([fields[0], name, *fields[1:]]) + "\n")

@@ -364,22 +364,29 @@ def _time(t: float) -> str:
     return repr(round(float(t), 6))
 
 
-def tidy_import(log: Log, source) -> Log:
+def tidy_import(log, source, vehicles=(1, 2), ends=None):
     """An imported log made one that check_times accepts, each change warned of: of odometry
     messages sharing a time stamp, the last (the one the estimators hold; the earlier ones hold
-    for no time); ranges before any odometry dropped."""
-    keep = np.ones(len(log), dtype=bool)
-    for vehicle in (1, 2):
+    for no time); ranges before any odometry of their two ends dropped. A pair Log's ranges are
+    between vehicles 1 and 2; a fleet log (relloc.io.fleet.tidy_fleet) gives its `vehicles` and
+    each row's two `ends` ((n, 2), read on range rows only)."""
+    keep = np.ones(len(log.t), dtype=bool)
+    first = {}
+    for vehicle in vehicles:
         rows, same = _repeated_odometry(log, vehicle)
         keep[rows[same]] = False
+        first[vehicle] = log.t[rows[0]] if len(rows) else np.inf
     if not keep.all():
         warnings.warn(f"{source}: kept the last of odometry messages sharing a time stamp "
                       f"({int((~keep).sum())} dropped)", stacklevel=2)
-    odom = log.kind == ODOM
-    early = (log.kind == RANGE) & (log.t < (log.t[odom].min() if odom.any() else np.inf))
-    if early.any():
-        warnings.warn(f"{source}: dropped {int(early.sum())} range(s) before any odometry", stacklevel=2)
-    return log.select(keep & ~early)
+    ranges = np.flatnonzero(log.kind == RANGE)
+    ends = np.broadcast_to((1, 2), (len(log.t), 2)) if ends is None else ends
+    start = [min(first.get(one, np.inf), first.get(two, np.inf)) for one, two in ends[ranges]]
+    early = ranges[log.t[ranges] < np.asarray(start, dtype=float)]
+    if len(early):
+        warnings.warn(f"{source}: dropped {len(early)} range(s) before any odometry", stacklevel=2)
+    keep[early] = False
+    return log.select(keep)
 
 
 def _fmt(value) -> str:
@@ -530,15 +537,19 @@ ESTIMATE_COLUMNS = (
 )
 
 
-def write_estimates(t, x, P, path) -> None:
-    """Write an estimate file (filter.csv / smoother.csv) exactly as docs/formats.md says."""
+def estimate_fields(t, x, P) -> list[list[str]]:
+    """An estimate file's fields, row by row (ESTIMATE_COLUMNS)."""
     iu = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
     dpsi = wrap(x[:, 2])
+    return [list(map(_fmt, [t[k], x[k, 0], x[k, 1], dpsi[k]] + [P[k, i, j] for i, j in iu])) for k in range(len(t))]
+
+
+def write_estimates(t, x, P, path) -> None:
+    """Write an estimate file (filter.csv / smoother.csv) exactly as docs/formats.md says."""
     with atomic_write(path) as out:
         out.write(",".join(ESTIMATE_COLUMNS) + "\n")
-        for k in range(len(t)):
-            values = [t[k], x[k, 0], x[k, 1], dpsi[k]] + [P[k, i, j] for i, j in iu]
-            out.write(",".join(map(_fmt, values)) + "\n")
+        for fields in estimate_fields(t, x, P):
+            out.write(",".join(fields) + "\n")
 
 
 def write_tum(t, x, path) -> None:

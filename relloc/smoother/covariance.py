@@ -41,10 +41,12 @@ def covariances(problem: Problem, values, rel):
     raise ValueError("the ranges and odometry leave vehicle 1's pose undetermined: no covariance can be given")
 
 
-def mapped(problem: Problem, marginals, rel) -> np.ndarray:
-    """The joint marginals at the output times mapped to the relative poses `rel`, symmetric."""
+def mapped(problem, marginals, rel, member: int = 1) -> np.ndarray:
+    """The joint marginals at the output times mapped to the relative poses `rel` of `member` in
+    member 0's frame (the pair: vehicle 1 in vehicle 2's), symmetric."""
     J = relative_jacobian(rel)
-    P = J @ marginals.blocks[problem.out_index] @ np.swapaxes(J, -1, -2)
+    index = np.concatenate([np.arange(3), 3 * member + np.arange(3)])
+    P = J @ marginals.blocks[problem.out_index][:, index][:, :, index] @ np.swapaxes(J, -1, -2)
     return 0.5 * (P + np.swapaxes(P, -1, -2))
 
 

@@ -67,7 +67,7 @@ def solve(problem: Problem, t_rel, x_rel, hypothesis: int = -1, covariance: bool
     start = time.perf_counter()
     values, iterations = optimise(problem, initial)
     seconds = {"build": problem.build_seconds, "optimise": time.perf_counter() - start, "marginals": 0.0}
-    result = SmoothResult(problem.grid[problem.out_index], problem.relative_poses(values), None, hypothesis,
+    result = SmoothResult(problem.grid[problem.out_index], problem.estimate(values), None, hypothesis,
                           float(problem.graph.error(values)), float(problem.graph.error(initial)),
                           iterations, seconds, False, values)
     return with_covariance(problem, result) if covariance else result
@@ -133,7 +133,7 @@ def restarted(problem: Chain, result: SmoothResult) -> SmoothResult:
     seconds = {**result.seconds, "optimise": result.seconds["optimise"] + time.perf_counter() - start}
     if not kept:
         return replace(result, iterations=iterations, seconds=seconds)
-    return replace(result, x=problem.relative_poses(values), P=None, cost=cost, iterations=iterations,
+    return replace(result, x=problem.estimate(values), P=None, cost=cost, iterations=iterations,
                    seconds=seconds, values=values, restarts=result.restarts + tuple(kept))
 
 

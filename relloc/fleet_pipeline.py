@@ -1,0 +1,176 @@
+"""relloc process of a fleet log: the pairwise MHEKFs, the fleet smoother seeded by them, files,
+summary and figures (docs/formats.md, "Fleets")."""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from relloc.evaluation import plots
+from relloc.evaluation.metrics import score
+from relloc.filter.mhekf import run_mhekf
+from relloc.geometry import interp_pose, relative_pose
+from relloc.io.fleet import FleetLog, pair_truth, write_fleet_estimates
+from relloc.io.log import RANGE, atomic_write, staged_folder, write_tum
+from relloc.pipeline import dropout_spans, strict_json
+from relloc.progress import bar as progress_bar
+from relloc.settings import Settings
+from relloc.smoother.fleet import Candidate, FleetProblem, FleetResult, smooth_fleet
+
+FLEET_OUTPUTS = ("filter.csv", "smoother.csv", "summary.json", "errors.png", "map.png")  # and TUM files per vehicle
+
+
+@dataclass(frozen=True)
+class FleetProcessed:
+    fleet: FleetLog
+    problem: FleetProblem
+    banks: dict  # (one, two) -> BankResult of the pair log (one vehicle 1, two vehicle 2)
+    result: FleetResult
+    filters: dict  # name -> (t, x, P): the pairwise filter of each vehicle ranged directly to the frame
+    summary: dict  # summary.json
+
+
+def pairwise_banks(fleet: FleetLog, settings: Settings, frame: str, progress: bool | None = False) -> dict:
+    """The MHEKF of every pair that has ranges, the frame (where in the pair) as vehicle 2."""
+    pairs = fleet.ranged_pairs()
+    bar = progress_bar(len(pairs), "pair", "pairwise MHEKFs", progress)
+    banks = {}
+    for a, b, _ in pairs:
+        one, two = (b, a) if a == frame else (a, b)
+        bar.set_postfix_str(f"{one}-{two}")
+        banks[one, two] = run_mhekf(fleet.pair(one, two), settings, False, covariances=False)
+        bar.update()
+    bar.close()
+    return banks
+
+
+def process_fleet(fleet: FleetLog, settings: Settings = Settings(), frame: str | None = None, truth: dict | None = None,
+                  progress: bool | None = False) -> FleetProcessed:
+    """The pairwise MHEKFs, their top candidates (settings.top_k by the chi-count) the fleet
+    smoother's search starts; `truth`: world records (io.fleet.read_world_truth), for the scores."""
+    frame = fleet.frame(frame)
+    start = time.perf_counter()
+    banks = pairwise_banks(fleet, settings, frame, progress)
+    filtered = time.perf_counter()
+    candidates = [Candidate(one, two, i, bank.t, bank.x[:, i])
+                  for (one, two), bank in banks.items()
+                  for i in bank.candidates(settings.top_k, "chi", settings.candidate_spacing)]
+    problem = FleetProblem(fleet, settings, frame)
+    result = smooth_fleet(problem, candidates, progress)
+    smoothed = time.perf_counter()
+    filters = {}
+    for (one, two), bank in banks.items():
+        if two == frame:
+            k = bank.winner("chi")
+            bank = bank.with_covariances(fleet.pair(one, two), settings, [k])
+            banks[one, two] = bank
+            filters[one] = bank.estimate("chi")
+    for name, (t, x, P) in {**filters, **{n: (result.t, result.x[j], result.P[j])
+                                        for j, n in enumerate(result.vehicles[1:])}}.items():
+        if not (np.isfinite(x).all() and np.isfinite(P).all()):
+            raise ValueError(f"vehicle {name}: an estimate or covariance is not finite: a numerical failure")
+    seconds = {"filter": filtered - start, "smoother": smoothed - filtered, **result.seconds}
+    summary = _summary(fleet, problem, banks, result, filters, truth, settings, seconds)
+    return FleetProcessed(fleet, problem, banks, result, filters, summary)
+
+
+def _pair_estimate(result: FleetResult, one: str, two: str) -> np.ndarray:
+    """Vehicle `one`'s smoothed pose in vehicle `two`'s frame (K, 3), from the fleet's estimates."""
+    def in_frame(name):
+        return np.zeros_like(result.x[0]) if name == result.frame else result.x[result.vehicles.index(name) - 1]
+    return relative_pose(np.stack([in_frame(one), in_frame(two)], axis=-2))
+
+
+def _summary(fleet, problem, banks, result, filters, truth, settings, seconds) -> dict:
+    frame = result.frame
+    links = problem.links()
+    placements = {p["vehicle"]: p for p in result.placements}
+    vehicles = {}
+    for j, name in enumerate(result.vehicles[1:], start=1):
+        mine = np.any(problem.range_ends == j, axis=1)
+        entry = {"ranges": int(mine.sum()), "ranged_to_frame": bool(links[0, j]), "placement": placements.get(name),
+                 "final": result.x[j - 1, -1].tolist(),
+                 "final_sigma": math.sqrt(max(result.P[j - 1, -1, 0, 0], result.P[j - 1, -1, 1, 1]))}
+        rel = pair_truth(truth, name, frame) if truth is not None else None
+        if rel is not None:
+            entry["smoother_accuracy"] = score(result.t, result.x[j - 1], result.P[j - 1], rel,
+                                               problem.range_t[mine]).to_json()
+            if name in filters:
+                entry["filter_accuracy"] = score(*filters[name], rel, problem.range_t[mine]).to_json()
+        if name in filters:
+            bank = banks[name, frame]
+            entry["filter_hypothesis"] = bank.winner("chi")
+        vehicles[name] = entry
+    pairs = []
+    for (one, two), bank in banks.items():
+        entry = {"one": one, "two": two, "ranges": int(bank.n_ranges[-1]), "hypotheses": bank.n,
+                 "candidates": [int(i) for i in bank.candidates(settings.top_k, "chi", settings.candidate_spacing)]}
+        if truth is not None:
+            rel = pair_truth(truth, one, two)
+            pair_ranges = fleet.pair(one, two)
+            accuracy = score(result.t, _pair_estimate(result, one, two), None, rel,
+                             pair_ranges.t[pair_ranges.kind == RANGE])
+            entry["smoother_accuracy"] = accuracy.to_json()
+        pairs.append(entry)
+    spans = {name: dropout_spans(fleet.pair(name, frame)) if links[0, j] else np.empty((0, 2))
+             for j, name in enumerate(result.vehicles[1:], start=1)}
+    return {"frame": frame, "vehicles": vehicles, "pairs": pairs,
+            "smoother": {"cost": result.cost, "iterations": result.iterations, "placements": list(result.placements),
+                         "restarts": list(result.restarts)},
+            "seconds": seconds, "settings": dict(settings.__dict__),
+            "dropouts": {name: {"spans": len(s), "seconds": float(np.sum(s[:, 1] - s[:, 0]))}
+                         for name, s in spans.items()}}
+
+
+def frame_truth(truth: dict, frame: str, t0: float) -> dict:
+    """Each vehicle's truth in the frame vehicle's pose at t0 (the map's frame)."""
+    rec = truth[frame]
+    origin = interp_pose([t0], rec[:, 0], rec[:, 1:])[0]
+    out = {}
+    for name, r in truth.items():
+        world = np.stack([r[:, 1:], np.broadcast_to(origin, r[:, 1:].shape)], axis=-2)
+        out[name] = relative_pose(world)
+    return out
+
+
+def write_fleet_outputs(processed: FleetProcessed, out, truth: dict | None = None) -> list[Path]:
+    """smoother.csv and filter.csv (a leading vehicle column), a TUM file per vehicle (smoother_ID.tum,
+    filter_ID.tum, truth_ID.tum), summary.json, errors.png (per vehicle) and map.png, staged inside
+    `out` and moved in together (io.log.staged_folder)."""
+    result, frame = processed.result, processed.result.frame
+    names = result.vehicles[1:]
+    with staged_folder(out) as stage:
+        write_fleet_estimates({n: (result.t, result.x[j], result.P[j]) for j, n in enumerate(names)},
+                              stage / "smoother.csv")
+        if processed.filters:
+            write_fleet_estimates(processed.filters, stage / "filter.csv")
+        for j, name in enumerate(names):
+            write_tum(result.t, result.x[j], stage / f"smoother_{name}.tum")
+            if name in processed.filters:
+                t, x, _ = processed.filters[name]
+                write_tum(t, x, stage / f"filter_{name}.tum")
+            if truth is not None:
+                rel = pair_truth(truth, name, frame)
+                write_tum(rel.t, rel.x, stage / f"truth_{name}.tum")
+        with atomic_write(stage / "summary.json") as handle:
+            nulls = {}
+            summary = strict_json(processed.summary, nulls=nulls)
+            if nulls:
+                summary["null_because"] = nulls
+            json.dump(summary, handle, indent=2, allow_nan=False)
+        rels = {name: pair_truth(truth, name, frame) if truth is not None else None for name in names}
+        spans = {name: dropout_spans(processed.fleet.pair(name, frame)) if name in processed.filters
+                 else np.empty((0, 2)) for name in names}
+        plots.fleet_errors({name: (processed.filters.get(name), (result.t, result.x[j], result.P[j]), rels[name],
+                                   spans[name]) for j, name in enumerate(names)}, stage / "errors.png", frame)
+        paths = {name: processed.problem.poses(result.values, j) for j, name in enumerate(result.vehicles)}
+        truths = frame_truth(truth, frame, float(processed.problem.grid[0])) if truth is not None else {}
+        plots.fleet_map(paths, truths, stage / "map.png", frame)
+        written = sorted(p.name for p in stage.iterdir())
+    return [Path(out) / name for name in written]
+

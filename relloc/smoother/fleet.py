@@ -1,0 +1,208 @@
+"""The fleet smoother: every vehicle's trajectory in one graph (a Chain of all of them), its start
+searched over the pairwise MHEKFs' candidates a vehicle at a time, then restarts across each
+vehicle's range gaps and the joint covariances.
+
+No one spanning tree of pairwise answers is trusted: chained along one and solved once, MR.CLAM
+Dataset 6 reached a worse optimum (graph cost 3641 against 1455, the two differing by up to 6 m
+and 180 degrees). The search grows the graph from the best-connected pair, placing each newcomer
+(the vehicle with most ranges to those already in) by every candidate of its pair with every
+vehicle already in, solving the grown graph from each and keeping the least cost.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, replace
+
+import gtsam
+import numpy as np
+
+from relloc.filter import polar
+from relloc.geometry import relative_pose
+from relloc.io.fleet import FleetLog
+from relloc.io.log import RANGE
+from relloc.progress import bar as progress_bar
+from relloc.settings import Settings
+from relloc.smoother.covariance import mapped
+from relloc.smoother.graph import Chain, Part
+from relloc.smoother.marginals import ChainMarginals, fleet_layout
+from relloc.smoother.solve import optimise, release_free_memory, restarted
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """One pairwise start: vehicle `one`'s trajectory in vehicle `two`'s frame (an MHEKF hypothesis)."""
+
+    one: str
+    two: str
+    hypothesis: int
+    t: np.ndarray
+    x: np.ndarray  # (T, 3)
+
+
+@dataclass(frozen=True)
+class FleetResult:
+    """Every vehicle but the frame: its pose in the frame vehicle's body frame at the frame's odometry times."""
+
+    t: np.ndarray  # (K,)
+    vehicles: tuple[str, ...]  # the frame first, then the estimated ones in x's order
+    x: np.ndarray  # (m - 1, K, 3)
+    P: np.ndarray | None  # (m - 1, K, 3, 3)
+    cost: float
+    iterations: int
+    seconds: dict  # build, search, optimise, marginals
+    placements: tuple = ()  # how each vehicle joined: vehicle, anchor, hypothesis, cost, of how many tried
+    restarts: tuple = ()
+    values: object = None
+
+    @property
+    def frame(self) -> str:
+        return self.vehicles[0]
+
+
+class FleetProblem(Chain):
+    """A fleet log's graph: the frame vehicle is member 0 (the gauge, its odometry times the output
+    times), the others follow in the log's order; relative-heading priors where a vehicle and the
+    frame both have heading rows and range to each other (at their first range)."""
+
+    def __init__(self, fleet: FleetLog, settings: Settings, frame: str | None = None):
+        frame = fleet.frame(frame)
+        codes = (fleet.vehicles.index(frame),) + tuple(i for i, v in enumerate(fleet.vehicles) if v != frame)
+        self.names = tuple(fleet.vehicles[c] for c in codes)
+        member = np.empty(len(codes), np.int64)
+        member[list(codes)] = np.arange(len(codes))
+        r = fleet.kind == RANGE
+        ends = np.stack([member[fleet.vehicle[r]], member[fleet.peer[r]]], axis=1)
+        super().__init__(fleet, settings, fleet_layout(len(codes)), codes, ends, self._heading_priors)
+
+    def _heading_priors(self, chain) -> list:
+        out = []
+        precision = gtsam.noiseModel.Diagonal.Precisions(np.array([0.0, 0.0, self.settings.p0_sigma_dpsi**-2]))
+        for j in range(1, self.layout.m):
+            between = np.all(np.sort(self.range_ends, axis=1) == [0, j], axis=1)
+            if not between.any():
+                continue
+            dpsi = self.log.pair(self.names[j], self.names[0]).initial_heading()
+            if dpsi is not None:
+                k = self.index[self.range_t[between][0]]
+                out.append((k, gtsam.BetweenFactorPose2(self.key(0, k), self.key(j, k), gtsam.Pose2(0, 0, dpsi),
+                                                        precision)))
+        return out
+
+    def estimate(self, values) -> np.ndarray:
+        """(m - 1, K, 3): each member's pose in the frame's at the output times."""
+        poses = self.poses(values)
+        return relative_pose(np.stack([poses[1:], np.broadcast_to(poses[0], poses[1:].shape)], axis=-2))
+
+    def links(self) -> np.ndarray:
+        """(m, m) number of ranges between each two members."""
+        counts = np.zeros((self.layout.m,) * 2, np.int64)
+        np.add.at(counts, (self.range_ends[:, 0], self.range_ends[:, 1]), 1)
+        return counts + counts.T
+
+
+def _relative_start(candidate: Candidate, newcomer: str) -> tuple[np.ndarray, np.ndarray]:
+    """The candidate as the newcomer's trajectory in the other vehicle's frame."""
+    if candidate.one == newcomer:
+        return candidate.t, candidate.x
+    origin = np.zeros_like(candidate.x)
+    return candidate.t, relative_pose(np.stack([origin, candidate.x], axis=-2))  # two in one's frame
+
+
+def _regauged(problem: FleetProblem, values) -> gtsam.Values:
+    """`values` moved rigidly so that the frame's first pose is the origin (the gauge)."""
+    shift = values.atPose2(problem.key(0, 0)).inverse()
+    out = gtsam.Values()
+    for j in range(problem.layout.m):
+        for k in range(len(problem.grid)):
+            out.insert(problem.key(j, k), shift.compose(values.atPose2(problem.key(j, k))))
+    return out
+
+
+def search(problem: FleetProblem, candidates: list[Candidate], progress: bool | None = False):
+    """The start of the whole graph: (values, placements, iterations, the member grown from). Grows from the pair with the
+    most ranges, the first member of it placed by dead reckoning from the origin; each newcomer is
+    the vehicle with the most ranges to those already in, tried at every candidate of its pairs with
+    them, kept at the least cost of the grown graph."""
+    links = problem.links()
+    m = problem.layout.m
+    member = {name: j for j, name in enumerate(problem.names)}
+    by_pair = {}
+    for c in candidates:
+        by_pair.setdefault(frozenset((member[c.one], member[c.two])), []).append(c)
+    a, b = np.unravel_index(np.argmax(np.triu(links, 1)), links.shape)
+    root = 0 if 0 in (a, b) else int(min(a, b))
+    inside = [root]
+    values = problem.dead_reckoned(root)
+    placements, iterations = [], 0
+    bar = progress_bar(m - 1, "vehicle", "fleet search", progress)
+    while len(inside) < m:
+        out = [j for j in range(m) if j not in inside]
+        reach = links[np.ix_(out, inside)].sum(axis=1)
+        if reach.max() == 0:
+            lost = [problem.names[j] for j in out]
+            raise ValueError(f"vehicle(s) {', '.join(lost)} never range to the others: no estimate can place them")
+        newcomer = out[int(np.argmax(reach))]
+        part = Part(problem, inside + [newcomer], root)
+        best, tried = None, 0
+        for anchor in inside:
+            for c in by_pair.get(frozenset((newcomer, anchor)), ()):
+                t_rel, x_rel = _relative_start(c, problem.names[newcomer])
+                start = problem.placed(values, newcomer, anchor, t_rel, x_rel)
+                tried += 1
+                try:
+                    solved, steps = optimise(part, start)
+                except ValueError:
+                    continue
+                iterations += steps
+                cost = float(part.core[0].error(solved))
+                if best is None or cost < best[0]:
+                    best = cost, solved, {"vehicle": problem.names[newcomer], "anchor": problem.names[anchor],
+                                          "hypothesis": c.hypothesis, "cost": cost}
+        if best is None:
+            raise ValueError(f"vehicle {problem.names[newcomer]}: no pairwise candidate with the vehicles already "
+                             f"placed could be solved ({tried} tried)")
+        values = best[1]
+        placements.append({**best[2], "tried": tried})
+        inside.append(newcomer)
+        bar.update()
+    bar.close()
+    return (values if root == 0 else _regauged(problem, values)), placements, iterations, root
+
+
+def smooth_fleet(problem: FleetProblem, candidates: list[Candidate], progress: bool | None = False,
+                 covariance: bool = True) -> FleetResult:
+    """The fleet's optimum from the searched start, re-optimised across every vehicle's long range
+    gaps (smoother.solve.restarted), with the joint covariances of each vehicle's pose in the frame."""
+    begin = time.perf_counter()
+    start, placements, steps, root = search(problem, candidates, progress)
+    searched = time.perf_counter()
+    # grown from the frame, the last step solved the whole graph; otherwise the gauge moves to it
+    values, more = (start, 0) if root == 0 else optimise(problem, start)
+    t = problem.grid[problem.out_index]
+    result = FleetResult(t, problem.names, problem.estimate(values), None, float(problem.graph.error(values)),
+                         steps + more, {"build": problem.build_seconds, "search": searched - begin,
+                                        "optimise": time.perf_counter() - searched, "marginals": 0.0},
+                         tuple(placements), (), values)
+    result = restarted(problem, result)
+    return with_fleet_covariance(problem, result) if covariance else result
+
+
+def with_fleet_covariance(problem: FleetProblem, result: FleetResult) -> FleetResult:
+    """The result with each vehicle's covariance in the frame, from the joint marginals of the whole
+    graph at its optimum (one pass over the chain), as the pair's: the second moment of the Gaussian
+    in range, bearing and heading (relloc.filter.polar)."""
+    start = time.perf_counter()
+    try:
+        marginals = ChainMarginals(problem.graph, result.values, len(problem.grid), problem.layout)
+    except RuntimeError:
+        raise ValueError("the ranges and odometry leave some vehicle's pose undetermined: "
+                         "no covariance can be given") from None
+    P = np.stack([polar.curved_covariance(result.x[j - 1], mapped(problem, marginals, result.x[j - 1], j))
+                  for j in range(1, problem.layout.m)])
+    del marginals
+    release_free_memory()
+    if not np.all(np.isfinite(P)):
+        raise ValueError("the fleet's covariances are not finite: a numerical failure")
+    return replace(result, P=P, seconds={**result.seconds, "marginals": time.perf_counter() - start})
+
