@@ -13,7 +13,14 @@ from pathlib import Path
 from relloc.evaluation.metrics import BLIND_S, rule_summaries
 from relloc.geometry import wrap
 from relloc.interrupts import held
-from relloc.io.fleet import write_fleet_log, write_world_truth
+from relloc.io.fleet import (
+    check_fleet,
+    pair_truth,
+    read_any_truth,
+    read_fleet_log,
+    write_fleet_log,
+    write_world_truth,
+)
 from relloc.io.log import (
     HEADING,
     ODOM,
@@ -22,6 +29,7 @@ from relloc.io.log import (
     LogError,
     check_file_out,
     check_out,
+    columns,
     read_log,
     read_truth,
     staged_folder,
@@ -126,8 +134,15 @@ def cmd_filter(args) -> int:
 
 def cmd_process(args) -> int:
     check_out(args.out, PROCESS_OUTPUTS)  # before the work
+    if "peer" in columns(args.log):  # a fleet log (docs/formats.md, "Fleets")
+        return _process_fleet(args)
+    if args.frame not in (None, "2"):
+        raise LogError(f"--frame {args.frame}: a pair log's frame is vehicle 2 (a fleet log, with a peer column, "
+                       "may name any)")
     log = read_log(args.log, args.lenient)
-    truth = read_truth(args.truth) if args.truth else None
+    truth = read_any_truth(args.truth) if args.truth else None
+    if isinstance(truth, dict):
+        truth = pair_truth(truth, "1", "2", args.truth)
     with held():  # Ctrl-C waits for the import's end (relloc.interrupts)
         from relloc.pipeline import process, write_outputs  # deferred: gtsam, numba load slowly; a bad log needs none
 
@@ -154,6 +169,46 @@ def cmd_process(args) -> int:
     if s.nonpositive_ranges:
         print(f"{s.nonpositive_ranges} ranges at or below zero (noise on close passes) used as measured")
     print(f"filter {s.seconds['filter']:.2f} s, smoother {s.seconds['smoother']:.2f} s; "
+          f"wrote {', '.join(p.name for p in written)} to {Path(args.out).resolve()}/")
+    return 0
+
+
+def _process_fleet(args) -> int:
+    """relloc process of a fleet log: every vehicle in the frame vehicle's body frame."""
+    if args.auto_noise:
+        raise LogError("--auto-noise: not yet for fleet logs (give the noise in --settings)")
+    fleet = read_fleet_log(args.log, args.lenient)
+    check_fleet(fleet, args.log)
+    frame = fleet.frame(args.frame)
+    truth = read_any_truth(args.truth) if args.truth else None
+    if truth is not None and not isinstance(truth, dict):
+        raise LogError(f"{args.truth}: a fleet's truth is in the world form (t,vehicle,x,y,psi)")
+    for name in fleet.vehicles if truth is not None else ():
+        if name not in truth:
+            raise LogError(f"{args.truth}: no truth rows of vehicle {name!r}")
+    with held():  # Ctrl-C waits for the import's end (relloc.interrupts)
+        from relloc.fleet_pipeline import process_fleet, write_fleet_outputs  # deferred: gtsam, numba
+
+    print(f"fleet of {len(fleet.vehicles)} vehicles ({', '.join(fleet.vehicles)}), frame: vehicle {frame}; "
+          f"{len(fleet.ranged_pairs())} pairs range")
+    result = process_fleet(fleet, _settings(args), frame, truth, progress=None if args.progress else False)
+    written = write_fleet_outputs(result, args.out, truth)
+    s = result.summary
+    for name, v in s["vehicles"].items():
+        p = v["placement"]
+        line = (f"vehicle {name}: placed against {p['anchor']} by hypothesis {p['hypothesis']} "
+                f"({p['tried']} tried), final sigma {v['final_sigma']:.2f} m")
+        for who in ("filter", "smoother"):
+            if f"{who}_accuracy" in v:
+                a = v[f"{who}_accuracy"]
+                line += (f"; {who} position RMSE {a['position_rmse']:.2f} m, heading "
+                         f"{math.degrees(a['heading_rmse']):.2f} deg, NEES {a['mean_nees']:.2f}")
+        print(line + ("" if v["ranged_to_frame"] else " (never ranged to the frame: through the others)"))
+    for pair in s["pairs"] if truth is not None else ():
+        a = pair["smoother_accuracy"]
+        print(f"pair {pair['one']}-{pair['two']} ({pair['ranges']} ranges): smoother position RMSE "
+              f"{a['position_rmse']:.2f} m, heading {math.degrees(a['heading_rmse']):.2f} deg")
+    print(f"filters {s['seconds']['filter']:.2f} s, smoother {s['seconds']['smoother']:.2f} s; "
           f"wrote {', '.join(p.name for p in written)} to {Path(args.out).resolve()}/")
     return 0
 
@@ -336,6 +391,7 @@ def parser() -> argparse.ArgumentParser:
 
     r = _estimator_parser(sub, "process", "MHEKF and factor-graph smoother: filter.csv, smoother.csv, summary.json, figures")
     r.add_argument("--kernel", choices=CHOICES["range_kernel"], help="robust kernel on the range factors")
+    r.add_argument("--frame", metavar="ID", help="a fleet log's frame vehicle (default: its smallest id)")
     r.add_argument("--auto-noise", action="store_true",
                    help="estimate sigma_rho (and the odometry noise, where the log determines it) from the log")
     r.set_defaults(func=cmd_process)

@@ -26,8 +26,10 @@ from relloc.io.log import (  # the reader's and writer's parts, shared in io
     _width,
     atomic_write,
     check_times,
+    columns,
     estimate_fields,
     read_rows,
+    read_truth,
     tidy_import,
 )
 
@@ -182,6 +184,12 @@ def read_world_truth(path) -> dict[str, np.ndarray]:
     if not records:
         raise LogError(f"{path}: no data rows")
     return {v: np.asarray(r)[np.argsort(np.asarray(r)[:, 0], kind="stable")] for v, r in records.items()}
+
+
+def read_any_truth(path):
+    """A truth CSV in either form (docs/formats.md): the pair's (a Truth), or the world form (each
+    vehicle's records, read_world_truth's), told apart by the header."""
+    return read_world_truth(path) if "vehicle" in columns(path) else read_truth(path)
 
 
 def pair_truth(records: dict[str, np.ndarray], one: str, two: str, source="truth") -> Truth:

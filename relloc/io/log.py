@@ -196,6 +196,13 @@ def _csv_rows(path):
             yield number, next(csv.reader([line]))
 
 
+def columns(path) -> tuple[str, ...]:
+    """The header's column names of a CSV file (a log or a truth): which form it is in."""
+    for _, fields in _csv_rows(path):
+        return tuple(f.strip() for f in fields)
+    raise LogError(f"{path}: empty file (no header)")
+
+
 def _header(rows, path, required, optional=(), lenient=False):
     """Each column's index. A column that is neither required nor optional is an error (a misspelt
     optional column would otherwise be ignored), or with `lenient` a warning."""
@@ -264,8 +271,8 @@ def read_rows(path, lenient: bool = False, fleet: bool = False):
             raise _fail(path, line, "type", f"unknown type {type_name!r} (odom, range or heading)")
         kind = TYPE_NAMES[type_name]
         if get["peer"] and not fleet:
-            raise _fail(path, line, "peer", "a fleet log (a range naming its peer): relloc process reads pair logs; "
-                        "the fleet estimator is planned")
+            raise _fail(path, line, "peer", "a fleet log (a range naming its peer): this reads pair logs; "
+                        "relloc process reads fleet logs too")
         if get["peer"] and kind != RANGE:
             raise _fail(path, line, "peer", f"only a range row names a peer, got {get['peer']!r} on a {type_name} row")
         t = _number(get["t"], path, line, "t", LIMITS["t"])
