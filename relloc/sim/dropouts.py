@@ -78,12 +78,13 @@ def gaps(times: np.ndarray, factor: float = 3.0, min_seconds: float = 0.0) -> np
     return np.column_stack([times[:-1][long], times[1:][long]])
 
 
-def delay(log, share: float, mean: float, seed: int, kinds=(RANGE, ODOM)) -> Log:
-    """A `share` of the rows of `kinds` (but the first range) arrive late by an exponential delay
-    of `mean` seconds; the measurement times stay, `arrival` records when each message came."""
+def delay(log, share: float, mean: float, seed: int, kinds=(RANGE, ODOM)):
+    """A `share` of the rows of `kinds` (but the first range) of a Log or a FleetLog arrive late by
+    an exponential delay of `mean` seconds; the measurement times stay, `arrival` records when each
+    message came."""
     if not 0.0 <= share <= 1.0 or mean < 0:
         raise ValueError(f"late share must be in [0, 1] and mean delay >= 0, got {share}, {mean}")
-    rng, n = np.random.default_rng(seed), len(log.t)  # len(log.t): a FleetLog too
+    rng, n = np.random.default_rng(seed), len(log.t)
     late = np.isin(log.kind, kinds) & (rng.random(n) < share)
     late[_first_range(log)] = False
     return replace(log, arrival=log.arrival + np.where(late, rng.exponential(mean, n), 0.0))

@@ -9,7 +9,7 @@ link), less a share of each link's ranges lost at random.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -110,11 +110,6 @@ def inside(t: np.ndarray, spans: np.ndarray) -> np.ndarray:
     return (i >= 0) & (t <= spans[np.maximum(i, 0), 1])
 
 
-def select(log: FleetLog, keep: np.ndarray) -> FleetLog:
-    """The fleet log's rows where `keep`."""
-    return replace(log, **{name: getattr(log, name)[keep] for name in log.__dataclass_fields__ if name != "vehicles"})
-
-
 def lose_link_ranges(log: FleetLog, rate: float, seed) -> FleetLog:
     """Each link's ranges but its first lost independently with probability `rate`, each link from
     its own stream of `seed` (a list of ints)."""
@@ -125,7 +120,7 @@ def lose_link_ranges(log: FleetLog, rate: float, seed) -> FleetLog:
     gone = np.zeros(len(log.t), bool)
     for i, (a, b) in enumerate(links(len(log.vehicles))):
         gone |= lost(r & (lo == a) & (hi == b), rate, [*seed, i])
-    return select(log, ~gone)
+    return log.select(~gone)
 
 
 def apply_dropouts(drops: Dropouts, log: FleetLog, seed: int) -> FleetLog:
@@ -168,8 +163,6 @@ def simulate_fleet(cfg: FleetConfig = FleetConfig(), seed: int = 0) -> FleetSimu
         ends = np.where(np.arange(len(k)) % 2 == 0, a, b)[on]  # the two ends take turns to start a range
         block(ts[k][on], RANGE, ends, a + b - ends, r=measure_ranges(m, rho[on], np.random.default_rng([seed, 3, i])))
     t, kind, vehicle, peer, v, w, r, p = (np.concatenate([np.ravel(c[j]) for c in parts]) for j in range(8))
-    order = np.argsort(t, kind="stable")
-    log = FleetLog(ids, t[order], kind[order].astype(np.int8), vehicle[order].astype(int), peer[order].astype(int),
-                   v[order], w[order], r[order], p[order], t[order].copy())
+    log = FleetLog.from_rows(ids, t, kind, [ids[i] for i in vehicle], [ids[i] for i in peer], v, w, r, p)
     truth = {ids[i]: np.column_stack([ts, world[:, i, 0], world[:, i, 1], wrap(world[:, i, 2])]) for i in range(n)}
     return FleetSimulation(lose_link_ranges(log, cfg.loss, [seed, 4]), truth, windows)
