@@ -23,6 +23,19 @@ is given by a small, strictly checked TOML topics file:
     stamp = "header"      # optional: "header" (the message's header stamp, the default; bag time for
                           #   a message type without a header) or "bag" (recording time)
 
+A fleet (two or more vehicles, any ids) is named instead by one table per vehicle and one per
+range topic with its two ends (a bag does not say which UWB node is on which robot):
+
+    [vehicles.turtle01]   # the vehicle id, as in the fleet log
+    odom = "/cali/turtle01/odom"      # heading and truth as above
+    [vehicles.turtle03]
+    odom = "/cali/turtle03/odom"
+    [[ranges]]
+    topic = "/uwb/tof/n_3/n_7/distance"
+    one = "turtle01"      # the range's two ends, ids of [vehicles]
+    two = "turtle03"
+    field = "range"       # optional, as above
+
 Times are seconds on the chosen clock, stamp sec + nanosec * 1e-9 (header stamps of a real robot
 may be far from the recording time: keep every topic on one clock). x, y and yaw are taken in the
 frames as recorded; relloc's vehicle frame is ROS's x forward, y left, yaw from x towards y.
@@ -41,7 +54,8 @@ from rosbags.rosbag1 import ReaderError as Reader1Error
 from rosbags.rosbag2 import ReaderError as Reader2Error
 from rosbags.typesys import Stores, get_typestore
 
-from relloc.io.log import HEADING, ODOM, RANGE, Log, LogError, Truth, check_log, check_times, tidy_import
+from relloc.io.fleet import FleetLog, check_fleet, pair_truth, tidy_fleet
+from relloc.io.log import HEADING, ODOM, RANGE, VEHICLE_ID, Log, LogError, Truth
 from relloc.io.toml import read_toml
 
 RANGE_TYPES = {"range": ("sensor_msgs/msg/Range",), "data": ("std_msgs/msg/Float32", "std_msgs/msg/Float64")}
@@ -49,14 +63,17 @@ ODOM_TYPES = ("nav_msgs/msg/Odometry",)
 TRUTH_TYPES = ("geometry_msgs/msg/PoseStamped", "geometry_msgs/msg/PoseWithCovarianceStamped",
                "nav_msgs/msg/Odometry")
 STAMPS = ("header", "bag")
-# section -> {key: (type, required)}
+# table -> {key: (type, required)}
+VEHICLE_SCHEMA = {"odom": (str, True), "heading": (bool, False), "truth": (str, False)}
 SCHEMA = {
     "range": {"topic": (str, True), "field": (str, False)},
-    "vehicle1": {"odom": (str, True), "heading": (bool, False), "truth": (str, False)},
-    "vehicle2": {"odom": (str, True), "heading": (bool, False), "truth": (str, False)},
+    "vehicle1": VEHICLE_SCHEMA,
+    "vehicle2": VEHICLE_SCHEMA,
     "time": {"stamp": (str, False)},
 }
 REQUIRED_SECTIONS = ("range", "vehicle1", "vehicle2")
+FLEET_SECTIONS = ("vehicles", "ranges")  # the fleet form: [vehicles.NAME] tables, [[ranges]] tables
+FLEET_RANGE_SCHEMA = SCHEMA["range"] | {"one": (str, True), "two": (str, True)}
 
 
 class BagError(LogError):
@@ -68,6 +85,34 @@ class VehicleTopics:
     odom: str
     heading: bool = False
     truth: str | None = None
+
+
+@dataclass(frozen=True)
+class RangeTopic:
+    """A range topic and its two ends, vehicle ids."""
+
+    topic: str
+    one: str
+    two: str
+    field: str = "range"
+
+
+@dataclass(frozen=True)
+class FleetTopics:
+    """What a fleet topics file says: each vehicle's topics by id, each range topic's two ends.
+    `pair`: made from a pair topics file (Topics.fleet), whose table names the messages use."""
+
+    vehicles: dict[str, VehicleTopics]
+    ranges: tuple[RangeTopic, ...]
+    stamp: str = "header"
+    path: Path | None = None
+    pair: bool = False
+
+    def key(self, vehicle: str | None = None, index: int = 0) -> str:
+        """Where the file names a vehicle's topics, or (vehicle None) the index-th range topic."""
+        if vehicle is not None:
+            return f"[vehicle{vehicle}]" if self.pair else f"[vehicles.{vehicle}]"
+        return "[range]" if self.pair else f"[[ranges]] #{index + 1}"
 
 
 @dataclass(frozen=True)
@@ -85,50 +130,117 @@ class Topics:
     def has_truth(self) -> bool:
         return self.vehicle1.truth is not None and self.vehicle2.truth is not None
 
+    def fleet(self) -> FleetTopics:
+        """The same topics as the fleet of vehicles "1" and "2", the range between them."""
+        return FleetTopics({"1": self.vehicle1, "2": self.vehicle2},
+                           (RangeTopic(self.range, "1", "2", self.range_field),), self.stamp, self.path, pair=True)
+
+
+def _checked(table: dict, label: str, schema: dict, path) -> dict:
+    """A topics file's table, its keys checked against `schema`; `label` names it in messages."""
+    unknown = sorted(set(table) - set(schema))
+    if unknown:
+        raise BagError(f"{path}: {label} unknown key(s) {', '.join(unknown)}; known: {', '.join(sorted(schema))}")
+    for key, (kind, required) in schema.items():
+        if key not in table:
+            if required:
+                raise BagError(f"{path}: {label} missing key {key!r}")
+            continue
+        value = table[key]
+        if not isinstance(value, kind) or (kind is str and not value.strip()):
+            wanted = "true or false" if kind is bool else "a non-empty string"
+            raise BagError(f"{path}: {label} {key} must be {wanted}, got {value!r}")
+    return table
+
 
 def _section(data: dict, name: str, path) -> dict:
     table = data.get(name, {})
     if not isinstance(table, dict):
         raise BagError(f"{path}: {name} must be a table [{name}]")
-    schema = SCHEMA[name]
-    unknown = sorted(set(table) - set(schema))
-    if unknown:
-        raise BagError(f"{path}: [{name}] unknown key(s) {', '.join(unknown)}; known: {', '.join(sorted(schema))}")
-    for key, (kind, required) in schema.items():
-        if key not in table:
-            if required:
-                raise BagError(f"{path}: [{name}] missing key {key!r}")
-            continue
-        value = table[key]
-        if not isinstance(value, kind) or (kind is str and not value.strip()):
-            wanted = "true or false" if kind is bool else "a non-empty string"
-            raise BagError(f"{path}: [{name}] {key} must be {wanted}, got {value!r}")
-    return table
+    return _checked(table, f"[{name}]", SCHEMA[name], path)
 
 
-def load_topics(path) -> Topics:
-    """Read a topics file strictly: unknown or missing keys and wrong types raise BagError."""
+def _field(table: dict, label: str, path) -> str:
+    field = table.get("field", "range")
+    if field not in RANGE_TYPES:
+        raise BagError(f"{path}: {label} field must be one of {', '.join(RANGE_TYPES)}, got {field!r}")
+    return field
+
+
+def _stamp(data: dict, path) -> str:
+    stamp = _section(data, "time", path).get("stamp", "header")
+    if stamp not in STAMPS:
+        raise BagError(f"{path}: [time] stamp must be one of {', '.join(STAMPS)}, got {stamp!r}")
+    return stamp
+
+
+def load_topics(path) -> Topics | FleetTopics:
+    """Read a topics file strictly: unknown or missing keys and wrong types raise BagError. The
+    pair form ([range], [vehicle1], [vehicle2]) gives Topics, the fleet form FleetTopics."""
     path = Path(path)
     data = read_toml(path, BagError, "topics")
-    unknown = sorted(set(data) - set(SCHEMA))
+    unknown = sorted(set(data) - set(SCHEMA) - set(FLEET_SECTIONS))
     if unknown:
-        raise BagError(f"{path}: unknown key(s) {', '.join(unknown)}; known: {', '.join(sorted(SCHEMA))}")
+        raise BagError(f"{path}: unknown key(s) {', '.join(unknown)}; "
+                       f"known: {', '.join(sorted(set(SCHEMA) | set(FLEET_SECTIONS)))}")
+    if any(name in data for name in FLEET_SECTIONS):
+        both = [f"[{name}]" for name in REQUIRED_SECTIONS if name in data]
+        if both:
+            raise BagError(f"{path}: {', '.join(both)} beside [vehicles.NAME] or [[ranges]]: a topics file "
+                           "names a pair ([range], [vehicle1], [vehicle2]) or a fleet, not both")
+        return _fleet_topics(data, path)
     for name in REQUIRED_SECTIONS:
         if name not in data:
             raise BagError(f"{path}: missing table [{name}]")
-    rng, v1, v2, time = (_section(data, name, path) for name in ("range", "vehicle1", "vehicle2", "time"))
-    field = rng.get("field", "range")
-    if field not in RANGE_TYPES:
-        raise BagError(f"{path}: [range] field must be one of {', '.join(RANGE_TYPES)}, got {field!r}")
-    stamp = time.get("stamp", "header")
-    if stamp not in STAMPS:
-        raise BagError(f"{path}: [time] stamp must be one of {', '.join(STAMPS)}, got {stamp!r}")
+    rng, v1, v2 = (_section(data, name, path) for name in REQUIRED_SECTIONS)
+    field, stamp = _field(rng, "[range]", path), _stamp(data, path)
     if v1["odom"] == v2["odom"]:
         raise BagError(f"{path}: [vehicle1] and [vehicle2] odom are the same topic {v1['odom']!r}")
     if ("truth" in v1) != ("truth" in v2):
         raise BagError(f"{path}: truth needs a truth topic for both vehicles, "
                        f"only [{'vehicle1' if 'truth' in v1 else 'vehicle2'}] has one")
     return Topics(rng["topic"], VehicleTopics(**v1), VehicleTopics(**v2), field, stamp, path)
+
+
+def _fleet_topics(data: dict, path: Path) -> FleetTopics:
+    """The fleet form: [vehicles.NAME] tables (two or more) and [[ranges]] tables, each range's
+    ends vehicles of the file and every vehicle an end of some range."""
+    tables = data.get("vehicles")
+    if not isinstance(tables, dict) or not all(isinstance(t, dict) for t in tables.values()):
+        raise BagError(f"{path}: a fleet needs [vehicles.NAME] tables, one per vehicle")
+    vehicles, odom = {}, {}
+    for name, table in tables.items():
+        label = f"[vehicles.{name}]"
+        if not VEHICLE_ID.fullmatch(name):
+            raise BagError(f"{path}: {label}: a vehicle id is letters, digits, _ - or .")
+        vehicles[name] = VehicleTopics(**_checked(table, label, VEHICLE_SCHEMA, path))
+        topic = vehicles[name].odom
+        if topic in odom:
+            raise BagError(f"{path}: [vehicles.{odom[topic]}] and {label} odom are the same topic {topic!r}")
+        odom[topic] = name
+    if len(vehicles) < 2:
+        raise BagError(f"{path}: [vehicles.NAME] names {len(vehicles)} vehicle(s): a fleet needs two or more")
+    tables = data.get("ranges")
+    if not isinstance(tables, list) or not tables or not all(isinstance(t, dict) for t in tables):
+        raise BagError(f"{path}: a fleet needs [[ranges]] tables, one per range topic")
+    ranges = []
+    for i, table in enumerate(tables):
+        label = f"[[ranges]] #{i + 1}"
+        _checked(table, label, FLEET_RANGE_SCHEMA, path)
+        for end in ("one", "two"):
+            if table[end] not in vehicles:
+                raise BagError(f"{path}: {label} {end} {table[end]!r} is not a vehicle of the file "
+                               f"({', '.join(vehicles)})")
+        if table["one"] == table["two"]:
+            raise BagError(f"{path}: {label} one and two are the same vehicle {table['one']!r}")
+        earlier = [j for j, r in enumerate(ranges) if r.topic == table["topic"]]
+        if earlier:
+            raise BagError(f"{path}: {label} topic {table['topic']!r} is [[ranges]] #{earlier[0] + 1}'s too")
+        ranges.append(RangeTopic(table["topic"], table["one"], table["two"], _field(table, label, path)))
+    for name in vehicles:
+        if not any(name in (r.one, r.two) for r in ranges):
+            raise BagError(f"{path}: [vehicles.{name}]: no [[ranges]] table names it (one or two)")
+    return FleetTopics(vehicles, tuple(ranges), _stamp(data, path), path)
 
 
 def _seconds(sec: int, nanosec: int) -> float:
@@ -160,7 +272,7 @@ def _open(bag: Path):
     return reader
 
 
-def _messages(reader, bag: Path, topics: Topics, key: str, topic: str, types: tuple[str, ...]):
+def _messages(reader, bag: Path, topics: FleetTopics, key: str, topic: str, types: tuple[str, ...]):
     """Yield (bag time [s], header time [s] or None, message) of one topic, after checking it."""
     where = f"{bag}: {key} topic {topic!r}"
     source = f" (topics file {topics.path})" if topics.path else ""
@@ -186,17 +298,17 @@ def _messages(reader, bag: Path, topics: Topics, key: str, topic: str, types: tu
 
 
 class _Rows:
-    """Columns for Log.from_rows."""
+    """Columns for FleetLog.from_rows."""
 
     def __init__(self):
-        self.cols = {name: [] for name in ("t", "kind", "vehicle", "v", "omega", "rng", "psi")}
+        self.cols = {name: [] for name in ("t", "kind", "vehicle", "peer", "v", "omega", "rng", "psi")}
 
-    def add(self, t, kind, vehicle=0, v=math.nan, omega=math.nan, rng=math.nan, psi=math.nan):
-        for name, value in zip(self.cols, (t, kind, vehicle, v, omega, rng, psi)):
+    def add(self, t, kind, vehicle, peer="", v=math.nan, omega=math.nan, rng=math.nan, psi=math.nan):
+        for name, value in zip(self.cols, (t, kind, vehicle, peer, v, omega, rng, psi)):
             self.cols[name].append(value)
 
-    def log(self) -> Log:
-        return Log.from_rows(**self.cols)
+    def log(self, vehicles) -> FleetLog:
+        return FleetLog.from_rows(vehicles, **self.cols)
 
 
 def _valid_range(msg, value: float) -> bool:
@@ -207,7 +319,15 @@ def _valid_range(msg, value: float) -> bool:
 
 
 def read_bag(bag_path, topics: Topics) -> tuple[Log, Truth | None]:
-    """Read ranges, both vehicles' odometry and (if both truth topics are given) truth from a bag."""
+    """Read ranges, both vehicles' odometry and (if both truth topics are given) truth from a bag
+    (read_fleet_bag of the fleet of vehicles 1 and 2, as a pair)."""
+    fleet, world = read_fleet_bag(bag_path, topics.fleet())
+    return fleet.pair("1", "2"), (pair_truth(world, "1", "2", Path(bag_path)) if topics.has_truth else None)
+
+
+def read_fleet_bag(bag_path, topics: FleetTopics) -> tuple[FleetLog, dict[str, np.ndarray] | None]:
+    """Read every range topic (between its two ends), each vehicle's odometry and the truth poses
+    of the vehicles with a truth topic (the world form: id -> (n, 4) t, x, y, yaw; None if none)."""
     bag = Path(bag_path)
     reader = _open(bag)
     rows = _Rows()
@@ -220,21 +340,22 @@ def read_bag(bag_path, topics: Topics) -> tuple[Log, Truth | None]:
             yield (head_t if topics.stamp == "header" and head_t is not None else bag_t), msg
 
     try:
-        total = dropped = 0
-        for t, msg in read("[range]", topics.range, RANGE_TYPES[topics.range_field]):
-            value = float(getattr(msg, topics.range_field))
-            total += 1
-            if _valid_range(msg, value):
-                rows.add(t, RANGE, rng=value)
-            else:
-                dropped += 1
-        if dropped:
-            warnings.warn(f"{bag}: dropped {dropped} of {total} range message(s) on {topics.range}: "
-                          "not finite, <= 0 or outside [min_range, max_range]", stacklevel=2)
+        for i, rt in enumerate(topics.ranges):
+            total = dropped = 0
+            for t, msg in read(topics.key(index=i), rt.topic, RANGE_TYPES[rt.field]):
+                value = float(getattr(msg, rt.field))
+                total += 1
+                if _valid_range(msg, value):
+                    rows.add(t, RANGE, rt.one, rt.two, rng=value)
+                else:
+                    dropped += 1
+            if dropped:
+                warnings.warn(f"{bag}: dropped {dropped} of {total} range message(s) on {rt.topic}: "
+                              "not finite, <= 0 or outside [min_range, max_range]", stacklevel=2)
         poses = {}
-        for vehicle, vt in ((1, topics.vehicle1), (2, topics.vehicle2)):
+        for vehicle, vt in topics.vehicles.items():
             bad, first = 0, None
-            for t, msg in read(f"[vehicle{vehicle}] odom", vt.odom, ODOM_TYPES):
+            for t, msg in read(f"{topics.key(vehicle)} odom", vt.odom, ODOM_TYPES):
                 if first is None or t < first[0]:
                     first = (t, msg.pose.pose.orientation)
                 v, omega = msg.twist.twist.linear.x, msg.twist.twist.angular.z
@@ -247,9 +368,9 @@ def read_bag(bag_path, topics: Topics) -> tuple[Log, Truth | None]:
             if bad:
                 warnings.warn(f"{bag}: dropped {bad} odometry message(s) on {vt.odom}: non-finite twist",
                               stacklevel=2)
-            if topics.has_truth:
+            if vt.truth is not None:
                 pose = []
-                for t, msg in read(f"[vehicle{vehicle}] truth", vt.truth, TRUTH_TYPES):
+                for t, msg in read(f"{topics.key(vehicle)} truth", vt.truth, TRUTH_TYPES):
                     p = msg.pose.pose if hasattr(msg.pose, "pose") else msg.pose
                     pose.append((t, p.position.x, p.position.y, _yaw(p.orientation)))
                 poses[vehicle] = np.asarray(pose)
@@ -258,10 +379,9 @@ def read_bag(bag_path, topics: Topics) -> tuple[Log, Truth | None]:
     if no_header:
         warnings.warn(f"{bag}: {', '.join(sorted(no_header))} have no header: used bag time, which may be "
                       "another clock than the header stamps", stacklevel=2)
-    log = tidy_import(rows.log(), bag)
+    log = tidy_fleet(rows.log(topics.vehicles), bag)
     try:
-        check_log(log, bag)
-        check_times(log, bag)
+        check_fleet(log, bag)
     except LogError as err:
         raise BagError(str(err)) from None
-    return log, (Truth.from_records(poses[1], poses[2], bag) if topics.has_truth else None)
+    return log, poses or None

@@ -8,6 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from relloc.geometry import interp_pose, relative_pose
 from relloc.io.log import (  # the reader's and writer's parts, shared in io
     ESTIMATE_COLUMNS,
     LOG_COLUMNS,
@@ -190,6 +191,15 @@ def read_any_truth(path):
     """A truth CSV in either form (docs/formats.md): the pair's (a Truth), or the world form (each
     vehicle's records, read_world_truth's), told apart by the header."""
     return read_world_truth(path) if "vehicle" in columns(path) else read_truth(path)
+
+
+def frame_truth(records: dict[str, np.ndarray], frame: str, t0: float) -> dict[str, np.ndarray]:
+    """Each vehicle's true poses (n, 3), at its own record times, in the frame vehicle's true pose at
+    t0: the fleet graph's frame (its gauge holds the frame vehicle's first pose at the origin)."""
+    rec = records[frame]
+    origin = interp_pose([t0], rec[:, 0], rec[:, 1:])[0]
+    return {name: relative_pose(np.stack([r[:, 1:], np.broadcast_to(origin, r[:, 1:].shape)], axis=-2))
+            for name, r in records.items()}
 
 
 def pair_truth(records: dict[str, np.ndarray], one: str, two: str, source="truth") -> Truth:

@@ -1,9 +1,11 @@
-"""MR.CLAM (UTIAS multi-robot dataset) into a contract log: robot A is vehicle 1, robot B vehicle 2.
+"""MR.CLAM (UTIAS multi-robot dataset) into a contract log: robot A is vehicle 1, robot B vehicle 2;
+or two or more robots into a fleet log, each robot's number its vehicle id.
 
 Ranges are the camera's robot-to-robot detections in both robots' measurement files (bearing
 ignored); odometry is the commanded velocity, thinned to one message per 1/odom_rate seconds
 (each kept message carrying the mean until the next, so the integral is kept; a bin without a
-message stays empty, so dropouts stay dropouts); times stay on the dataset's Unix-epoch clock. Truth is robot A's Vicon pose in robot B's frame.
+message stays empty, so dropouts stay dropouts); times stay on the dataset's Unix-epoch clock. Truth is
+robot A's Vicon pose in robot B's frame; a fleet's, each robot's Vicon record (the world form).
 """
 
 from __future__ import annotations
@@ -15,7 +17,8 @@ from pathlib import Path
 import numpy as np
 
 from relloc.geometry import interp_pose, wrap
-from relloc.io.log import HEADING, ODOM, RANGE, Log, LogError, Truth, check_log, check_times, tidy_import
+from relloc.io.fleet import FleetLog, check_fleet, pair_truth, tidy_fleet
+from relloc.io.log import HEADING, ODOM, RANGE, Log, LogError, Truth
 
 ROBOTS = (1, 2, 3, 4, 5)
 
@@ -77,72 +80,96 @@ def _barcodes(folder: Path) -> dict[int, int]:
     return {int(subject): int(code) for subject, code in table}
 
 
-def _ranges(folder: Path, observer: int, subject: int, codes: dict[int, int]) -> np.ndarray:
-    """(t, range) of `observer`'s detections of `subject`, the bearing dropped."""
-    m = _table(folder / f"Robot{observer}_Measurement.dat", 4)
-    hit = m[:, 1] == codes[subject]
-    return m[hit][:, [0, 2]]
+def _ranges(measurements: np.ndarray, subject: int, codes: dict[int, int]) -> np.ndarray:
+    """(t, range) of one robot's detections (its Measurement table) of `subject`, the bearing dropped."""
+    hit = measurements[:, 1] == codes[subject]
+    return measurements[hit][:, [0, 2]]
 
 
 def vicon(folder: Path, pair) -> list[np.ndarray]:
-    """The pair's Vicon records (t, x, y, yaw), sorted by time."""
+    """The robots' (`pair`, any number) Vicon records (t, x, y, yaw), sorted by time."""
     vicon = [_table(folder / f"Robot{robot}_Groundtruth.dat", 4) for robot in pair]
     return [g[np.argsort(g[:, 0], kind="stable")] for g in vicon]
 
 
+def read_mrclam_fleet(folder, robots, heading_sigma: float | None = None, seed: int = 0,
+                      odom_rate: float = 10.0) -> tuple[FleetLog, dict[str, np.ndarray]]:
+    """Robots `robots` (two or more) as vehicles "1".."5": the fleet log, each range from its
+    observer (vehicle) to the robot it saw (peer), and each robot's Vicon record (world truth).
+
+    With heading_sigma, one heading row per robot at the fleet's first range, its Vicon heading
+    plus Gaussian noise of that sigma (an emulated magnetometer; drawn in the order of `robots`);
+    otherwise none. Rows at one time keep the order of `robots`, so that robots = (A, B) is the
+    pair import (read_mrclam) exactly.
+    """
+    folder = Path(folder)
+    robots = tuple(robots)
+    if len(robots) < 2 or len(set(robots)) != len(robots) or not set(robots) <= set(ROBOTS):
+        raise LogError(f"--robots {','.join(map(str, robots))}: two or more different robots of "
+                       f"{ROBOTS[0]}..{ROBOTS[-1]}")
+    if not folder.is_dir():
+        raise LogError(f"{folder}: not a folder")
+    codes = _barcodes(folder)
+    for robot in robots:
+        if robot not in codes:
+            raise LogError(f"{folder / 'Barcodes.dat'}: no barcode for robot {robot}")
+    seen = {robot: _table(folder / f"Robot{robot}_Measurement.dat", 4) for robot in robots}
+    ends, ranges = [], []
+    for observer in robots:
+        for subject in robots:
+            if subject != observer:
+                found = _ranges(seen[observer], subject, codes)
+                ranges.append(found)
+                ends += [(str(observer), str(subject))] * len(found)
+    ranges, ends = np.concatenate(ranges), np.array(ends, dtype=str).reshape(-1, 2)
+    if np.any(ranges[:, 1] <= 0):
+        warnings.warn(f"{folder}: dropped {int(np.sum(ranges[:, 1] <= 0))} range(s) <= 0", stacklevel=2)
+        ranges, ends = ranges[ranges[:, 1] > 0], ends[ranges[:, 1] > 0]
+    if not len(ranges):
+        raise LogError(f"{folder}: robots {', '.join(map(str, robots[:-1]))} and {robots[-1]} never see each other")
+    names = [str(robot) for robot in robots]
+    records = dict(zip(names, vicon(folder, robots)))
+
+    t, kind, vehicle, peer, v, w, rng, psi = ([] for _ in range(8))
+
+    def add(tt, k, veh, pr="", vv=np.nan, ww=np.nan, rr=np.nan, pp=np.nan):
+        n = np.size(tt)
+        for seq, value in ((t, tt), (kind, k), (vehicle, veh), (peer, pr), (v, vv), (w, ww), (rng, rr), (psi, pp)):
+            seq.append(np.broadcast_to(value, (n,)))
+
+    for robot, name in zip(robots, names):
+        raw = _table(folder / f"Robot{robot}_Odometry.dat", 3)
+        raw = raw[np.argsort(raw[:, 0], kind="stable")]
+        tt, vv, ww = binned_odometry(raw[:, 0], raw[:, 1], raw[:, 2], odom_rate)
+        add(tt, ODOM, name, vv=vv, ww=ww)
+    add(ranges[:, 0], RANGE, ends[:, 0], ends[:, 1], rr=ranges[:, 1])
+    if heading_sigma is not None:
+        t0 = float(ranges[:, 0].min())
+        noise = np.random.default_rng(seed).normal(0.0, heading_sigma, len(robots))
+        for robot, name, e in zip(robots, names, noise):
+            g = records[name]
+            if not g[0, 0] <= t0 <= g[-1, 0]:
+                raise LogError(f"{folder}: no Vicon heading of robot {robot} at the first range (t = {t0})")
+            add(t0, HEADING, name, pp=float(wrap(interp_pose([t0], g[:, 0], g[:, 1:])[0, 2] + e)))
+    log = FleetLog.from_rows(names, *(np.concatenate(seq) for seq in (t, kind, vehicle, peer, v, w, rng, psi)))
+    log = tidy_fleet(log, folder)
+    check_fleet(log, folder)
+    return log, records
+
+
 def read_mrclam(folder, pair: tuple[int, int], heading_sigma: float | None = None, seed: int = 0,
                 odom_rate: float = 10.0) -> tuple[Log, Truth]:
-    """Robots `pair` = (A, B) as vehicles 1 and 2: the contract log and A's Vicon pose in B's frame.
+    """Robots `pair` = (A, B) as vehicles 1 and 2: the contract log and A's Vicon pose in B's frame
+    (the fleet import of the two robots, read_mrclam_fleet, as a pair).
 
     With heading_sigma, one heading row per robot at the first range, its Vicon heading plus
     Gaussian noise of that sigma (an emulated magnetometer); otherwise none.
     """
-    folder = Path(folder)
     a, b = pair
     if a == b or a not in ROBOTS or b not in ROBOTS:
         raise LogError(f"--pair {a},{b}: two different robots of {ROBOTS[0]}..{ROBOTS[-1]}")
-    if not folder.is_dir():
-        raise LogError(f"{folder}: not a folder")
-    codes = _barcodes(folder)
-    for robot in pair:
-        if robot not in codes:
-            raise LogError(f"{folder / 'Barcodes.dat'}: no barcode for robot {robot}")
-    ranges = np.concatenate([_ranges(folder, a, b, codes), _ranges(folder, b, a, codes)])
-    if np.any(ranges[:, 1] <= 0):
-        warnings.warn(f"{folder}: dropped {int(np.sum(ranges[:, 1] <= 0))} range(s) <= 0", stacklevel=2)
-        ranges = ranges[ranges[:, 1] > 0]
-    if not len(ranges):
-        raise LogError(f"{folder}: robots {a} and {b} never see each other")
-    odom = {}
-    for vehicle, robot in ((1, a), (2, b)):
-        raw = _table(folder / f"Robot{robot}_Odometry.dat", 3)
-        raw = raw[np.argsort(raw[:, 0], kind="stable")]
-        odom[vehicle] = binned_odometry(raw[:, 0], raw[:, 1], raw[:, 2], odom_rate)
-    records = vicon(folder, pair)
-    truth = Truth.from_records(*records, source=folder)
-
-    t, kind, vehicle, v, w, rng, psi = ([] for _ in range(7))
-
-    def add(tt, k, veh, vv=np.nan, ww=np.nan, rr=np.nan, pp=np.nan):
-        n = np.size(tt)
-        for seq, value in ((t, tt), (kind, k), (vehicle, veh), (v, vv), (w, ww), (rng, rr), (psi, pp)):
-            seq.append(np.broadcast_to(value, (n,)))
-
-    for veh in (1, 2):
-        add(odom[veh][0], ODOM, veh, odom[veh][1], odom[veh][2])
-    add(ranges[:, 0], RANGE, 0, rr=ranges[:, 1])
-    if heading_sigma is not None:
-        t0 = float(ranges[:, 0].min())
-        noise = np.random.default_rng(seed).normal(0.0, heading_sigma, 2)
-        for veh, g in ((1, records[0]), (2, records[1])):
-            if not g[0, 0] <= t0 <= g[-1, 0]:
-                raise LogError(f"{folder}: no Vicon heading of robot {pair[veh - 1]} at the first range (t = {t0})")
-            add(t0, HEADING, veh, pp=float(wrap(interp_pose([t0], g[:, 0], g[:, 1:])[0, 2] + noise[veh - 1])))
-    log = Log.from_rows(*(np.concatenate(seq) for seq in (t, kind, vehicle, v, w, rng, psi)))
-    log = tidy_import(log, folder)
-    check_log(log, folder)
-    check_times(log, folder)
-    return log, truth
+    fleet, records = read_mrclam_fleet(folder, pair, heading_sigma, seed, odom_rate)
+    return fleet.pair(str(a), str(b)), pair_truth(records, str(a), str(b), Path(folder))
 
 
 def range_errors(log: Log, truth: Truth) -> np.ndarray:
