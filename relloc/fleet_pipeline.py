@@ -14,8 +14,8 @@ import numpy as np
 from relloc.evaluation import plots
 from relloc.evaluation.metrics import score
 from relloc.filter.mhekf import run_mhekf
-from relloc.geometry import interp_pose, relative_pose
-from relloc.io.fleet import FleetLog, pair_truth, write_fleet_estimates
+from relloc.geometry import relative_pose
+from relloc.io.fleet import FleetLog, frame_truth, pair_truth, write_fleet_estimates
 from relloc.io.log import RANGE, atomic_write, staged_folder, write_tum
 from relloc.pipeline import dropout_spans, strict_json
 from relloc.progress import bar as progress_bar
@@ -125,17 +125,6 @@ def _summary(fleet, problem, banks, result, filters, truth, settings, seconds) -
             "seconds": seconds, "settings": dict(settings.__dict__),
             "dropouts": {name: {"spans": len(s), "seconds": float(np.sum(s[:, 1] - s[:, 0]))}
                          for name, s in spans.items()}}
-
-
-def frame_truth(truth: dict, frame: str, t0: float) -> dict:
-    """Each vehicle's truth in the frame vehicle's pose at t0 (the map's frame)."""
-    rec = truth[frame]
-    origin = interp_pose([t0], rec[:, 0], rec[:, 1:])[0]
-    out = {}
-    for name, r in truth.items():
-        world = np.stack([r[:, 1:], np.broadcast_to(origin, r[:, 1:].shape)], axis=-2)
-        out[name] = relative_pose(world)
-    return out
 
 
 def write_fleet_outputs(processed: FleetProcessed, out, truth: dict | None = None) -> list[Path]:

@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
+import gtsam
 import numpy as np
 
+from relloc.geometry import interp_pose
+from relloc.io.fleet import frame_truth
 from relloc.io.log import Truth
+from relloc.smoother.fleet import FleetProblem, FleetResult, solved
 from relloc.smoother.graph import Problem
 from relloc.smoother.solve import SmoothResult, solve
 
@@ -25,3 +29,19 @@ def same_basin(a: SmoothResult, b: SmoothResult) -> bool:
     """Two smoothed trajectories are the same optimum: never apart by more than one position sigma of b."""
     sigma = np.sqrt(b.P[:, 0, 0] + b.P[:, 1, 1])
     return bool(np.all(np.hypot(*(a.x[:, :2] - b.x[:, :2]).T) < sigma))
+
+
+def fleet_truth_optimum(problem: FleetProblem, truth: dict) -> FleetResult:
+    """The optimum the fleet's graph reaches when started from the truth (world records): the right basin's."""
+    poses = frame_truth(truth, problem.names[0], float(problem.grid[0]))
+    start = gtsam.Values()
+    for j, name in enumerate(problem.names):
+        for k, pose in enumerate(interp_pose(problem.grid, truth[name][:, 0], poses[name])):
+            start.insert(problem.key(j, k), gtsam.Pose2(*pose))
+    return solved(problem, start, covariance=True)
+
+
+def same_fleet_basin(a: FleetResult, b: FleetResult) -> bool:
+    """Two fleet optima are the same: no vehicle ever apart by more than one position sigma of b."""
+    sigma = np.sqrt(b.P[..., 0, 0] + b.P[..., 1, 1])
+    return bool(np.all(np.hypot(*np.moveaxis(a.x[..., :2] - b.x[..., :2], -1, 0)) < sigma))

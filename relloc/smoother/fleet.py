@@ -120,10 +120,10 @@ def _regauged(problem: FleetProblem, values) -> gtsam.Values:
 
 
 def search(problem: FleetProblem, candidates: list[Candidate], progress: bool | None = False):
-    """The start of the whole graph: (values, placements, iterations, the member grown from). Grows from the pair with the
-    most ranges, the first member of it placed by dead reckoning from the origin; each newcomer is
-    the vehicle with the most ranges to those already in, tried at every candidate of its pairs with
-    them, kept at the least cost of the grown graph."""
+    """The start of the whole graph: (values, placements, iterations, the member grown from). Grows
+    from the pair with the most ranges, one of it (the frame, if in it) placed by dead reckoning
+    from the origin; each newcomer is the vehicle with the most ranges to those already in, tried
+    at every candidate of its pairs with them, kept at the least cost of the grown graph."""
     links = problem.links()
     m = problem.layout.m
     member = {name: j for j, name in enumerate(problem.names)}
@@ -134,7 +134,8 @@ def search(problem: FleetProblem, candidates: list[Candidate], progress: bool | 
     root = 0 if 0 in (a, b) else int(min(a, b))
     inside = [root]
     values = problem.dead_reckoned(root)
-    placements, iterations = [], 0
+    placements = [{"vehicle": problem.names[root], "anchor": None, "hypothesis": None, "cost": None, "tried": 0}]
+    iterations = 0
     bar = progress_bar(m - 1, "vehicle", "fleet search", progress)
     while len(inside) < m:
         out = [j for j in range(m) if j not in inside]
@@ -176,15 +177,23 @@ def smooth_fleet(problem: FleetProblem, candidates: list[Candidate], progress: b
     gaps (smoother.solve.restarted), with the joint covariances of each vehicle's pose in the frame."""
     begin = time.perf_counter()
     start, placements, steps, root = search(problem, candidates, progress)
-    searched = time.perf_counter()
+    searched = time.perf_counter() - begin
     # grown from the frame, the last step solved the whole graph; otherwise the gauge moves to it
-    values, more = (start, 0) if root == 0 else optimise(problem, start)
-    t = problem.grid[problem.out_index]
-    result = FleetResult(t, problem.names, problem.estimate(values), None, float(problem.graph.error(values)),
-                         steps + more, {"build": problem.build_seconds, "search": searched - begin,
-                                        "optimise": time.perf_counter() - searched, "marginals": 0.0},
-                         tuple(placements), (), values)
+    result = solved(problem, start, optimised=root == 0)
+    result = replace(result, iterations=result.iterations + steps, placements=tuple(placements),
+                     seconds={**result.seconds, "search": searched})
     result = restarted(problem, result)
+    return with_fleet_covariance(problem, result) if covariance else result
+
+
+def solved(problem: FleetProblem, start, optimised: bool = False, covariance: bool = False) -> FleetResult:
+    """The fleet's optimum from `start` (gtsam.Values of every member; `optimised`: it is one already)."""
+    begin = time.perf_counter()
+    values, iterations = (start, 0) if optimised else optimise(problem, start)
+    result = FleetResult(problem.grid[problem.out_index], problem.names, problem.estimate(values), None,
+                         float(problem.graph.error(values)), iterations,
+                         {"build": problem.build_seconds, "optimise": time.perf_counter() - begin, "marginals": 0.0},
+                         values=values)
     return with_fleet_covariance(problem, result) if covariance else result
 
 

@@ -1,0 +1,139 @@
+"""The fleet smoother (relloc.smoother.fleet) and relloc process of a fleet log: the pair's answer
+through the fleet path, the joint marginals, the search's basin and consistency over simulated fleets."""
+
+import gtsam
+import numpy as np
+import pytest
+
+from relloc.evaluation.basin import fleet_truth_optimum, same_fleet_basin
+from relloc.evaluation.metrics import nees_band, share_interval
+from relloc.fleet_pipeline import process_fleet
+from relloc.io.fleet import read_fleet_log, read_world_truth, write_fleet_log, write_world_truth
+from relloc.io.log import write_log
+from relloc.pipeline import process
+from relloc.settings import Settings
+from relloc.sim.fleet import simulate_fleet
+from relloc.sim.scenario import load_scenario
+from relloc.sim.simulator import simulate
+from relloc.smoother.fleet import FleetProblem
+from relloc.smoother.marginals import ChainMarginals
+
+
+def test_a_pair_log_through_the_fleet_path_gives_the_pair_answer(tmp_path):
+    sim = simulate(seed=1)
+    write_log(sim.log, tmp_path / "log.csv")
+    fleet = read_fleet_log(tmp_path / "log.csv")
+    assert fleet.frame() == "2"  # vehicles 1 and 2 alone: a pair's frame
+    pair = process(sim.log, Settings())
+    mine = process_fleet(fleet, Settings())
+    best = pair.choice.best
+    assert mine.result.vehicles == ("2", "1")
+    np.testing.assert_array_equal(mine.result.t, best.t)
+    np.testing.assert_allclose(mine.result.x[0], best.x, atol=1e-6)
+    np.testing.assert_allclose(mine.result.P[0], best.P, atol=1e-6 * np.abs(best.P).max())
+    assert mine.result.cost == pytest.approx(best.cost, rel=1e-9)
+    t, x, P = pair.bank.estimate("chi")
+    np.testing.assert_array_equal(mine.filters["1"][1], x)
+    np.testing.assert_array_equal(mine.filters["1"][2], P)
+
+
+def _fleet_case(n=3, duration=30.0, seed=0, spacing=100.0):
+    cfg = load_scenario("fleet-4").fleet
+    return simulate_fleet(type(cfg)(**{**cfg.__dict__, "n_vehicles": n, "radius": np.inf, "unseen_mean": 0.0,
+                                       "spacing": spacing,
+                                       "motion": type(cfg.motion)(**{**cfg.motion.__dict__, "duration": duration})}),
+                          seed)
+
+
+def test_the_fleets_chain_marginals_are_the_dense_inverse():
+    """Every step's 9 x 9 block and the joints across steps against the inverse of the whole
+    information matrix by a dense QR."""
+    sim = _fleet_case(n=3, duration=20.0, spacing=10.0)  # measured 1.2e-11 (100 m apart, 6 s: 1.8e-10)
+    settings = load_scenario("fleet-4").settings
+    problem = FleetProblem(sim.log, settings)
+    values = fleet_truth_optimum(problem, sim.truth).values
+    ordering = gtsam.Ordering()
+    for key in values.keys():
+        ordering.push_back(key)
+    jacobian, _ = problem.graph.linearize(values).jacobian(ordering)
+    r_inv = np.linalg.inv(np.linalg.qr(jacobian, mode="r"))
+    dense = r_inv @ r_inv.T
+    where = {key: 3 * i for i, key in enumerate(values.keys())}
+    marginals = ChainMarginals(problem.graph, values, len(problem.grid), problem.layout)
+    n, worst = len(problem.grid), 0.0
+    for k in range(n):
+        keys = [problem.key(j, k) for j in range(3)] + ([problem.key(2, k + 1), problem.key(0, k + 1)] if k < n - 1
+                                                         else [])
+        index = np.concatenate([np.arange(3) + where[key] for key in keys])
+        want = dense[np.ix_(index, index)]
+        worst = max(worst, np.abs(marginals.joint(keys) - want).max() / np.abs(want).max())
+    assert worst <= 1e-10
+
+
+def test_process_of_a_fleet_log_writes_every_vehicle_and_reads_the_world_truth(tmp_path):
+    from relloc.cli import main
+
+    sim = _fleet_case(n=3, duration=40.0, seed=2)
+    write_fleet_log(sim.log, tmp_path / "log.csv")
+    write_world_truth(sim.truth, tmp_path / "truth.csv")
+    out = tmp_path / "out"
+    assert main(["process", str(tmp_path / "log.csv"), "--truth", str(tmp_path / "truth.csv"), "--settings",
+                 "fleet-4", "--frame", "2", "--out", str(out), "--no-progress"]) == 0
+    names = {p.name for p in out.iterdir()}
+    assert {"smoother.csv", "filter.csv", "summary.json", "errors.png", "map.png", "smoother_1.tum",
+            "smoother_3.tum", "truth_1.tum"} <= names
+    rows = np.genfromtxt(out / "smoother.csv", delimiter=",", names=True, dtype=None, encoding="utf-8")
+    assert set(rows["vehicle"]) == {1, 3}  # every vehicle but the frame
+    order = np.lexsort((rows["vehicle"], rows["t"]))
+    assert np.array_equal(order, np.arange(len(rows)))  # sorted by t, then vehicle
+    assert read_world_truth(tmp_path / "truth.csv").keys() == sim.truth.keys()
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--frame", "9"], "--frame 9: no such vehicle"),
+    (["--auto-noise"], "--auto-noise: not yet for fleet logs"),
+    (["--truth", "PAIRTRUTH"], "a fleet's truth is in the world form"),
+])
+def test_bad_fleet_options_are_one_line_and_write_nothing(tmp_path, capsys, args, message):
+    from relloc.cli import main
+
+    sim = _fleet_case(n=3, duration=6.0)
+    write_fleet_log(sim.log, tmp_path / "log.csv")
+    (tmp_path / "pair.csv").write_text("t,px,py,dpsi\n0,1,2,0\n")
+    args = [str(tmp_path / "pair.csv") if a == "PAIRTRUTH" else a for a in args]
+    assert main(["process", str(tmp_path / "log.csv"), "--out", str(tmp_path / "out"), *args]) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and len(err.splitlines()) == 1
+    assert not (tmp_path / "out").exists()
+
+
+def _fleet_runs(seeds):
+    """fleet-4 (vehicle 4 never ranged to vehicle 1): per seed, whether the search reached the
+    truth's optimum, and each vehicle's mean NEES and position RMSE."""
+    scenario = load_scenario("fleet-4")
+    basin, nees, rmse = [], [], []
+    for seed in seeds:
+        sim = simulate_fleet(scenario.fleet, seed)
+        got = process_fleet(sim.log, scenario.settings, truth=sim.truth)
+        basin.append(same_fleet_basin(got.result, fleet_truth_optimum(got.problem, sim.truth)))
+        nees.append([v["smoother_accuracy"]["mean_nees"] for v in got.summary["vehicles"].values()])
+        rmse.append([v["smoother_accuracy"]["position_rmse"] for v in got.summary["vehicles"].values()])
+    return np.array(basin), np.array(nees), np.array(rmse)
+
+
+def test_the_search_reaches_the_right_basin_on_simulated_fleets():
+    basin, nees, _ = _fleet_runs(range(4))
+    assert basin.all()
+    assert np.all(np.isfinite(nees))
+
+
+@pytest.mark.slow
+def test_over_fifty_fleets_the_basin_share_and_the_nees():
+    basin, nees, rmse = _fleet_runs(range(50))
+    low, _ = share_interval(basin.mean(), len(basin))
+    assert low >= 0.9, f"right basin {basin.sum()} of {len(basin)}"
+    lo, hi = nees_band(int(basin.sum()))  # per vehicle: its runs are independent, the vehicles of a run are not
+    for vehicle, mean in zip("234", nees[basin].mean(axis=0)):
+        assert lo <= mean <= hi, f"vehicle {vehicle}: mean NEES {mean:.2f} outside [{lo:.2f}, {hi:.2f}]"
+    # vehicle 4, never ranged to the frame, within twice the fleet's median RMSE (issue 19's goal)
+    assert np.median(rmse[:, 2]) <= 2.0 * np.median(rmse)
