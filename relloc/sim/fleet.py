@@ -54,9 +54,11 @@ class FleetConfig:
             raise ValueError("spacing, radius and seen_mean must be > 0 and unseen_mean >= 0")
         if not 0.0 <= self.loss < 1.0:
             raise ValueError(f"loss must be in [0, 1), got {self.loss}")
-        step = 1.0 if self.range_rate is None else self.motion.rate / self.range_rate if self.range_rate > 0 else 0.0
-        if not (step >= 1 and abs(step - round(step)) < 1e-9 * step):
-            raise ValueError(f"range_rate {self.range_rate:g} Hz must divide the odometry rate {self.motion.rate:g} Hz")
+        if self.range_rate is not None:
+            step = self.motion.rate / self.range_rate if self.range_rate > 0 else 0.0
+            if not (step >= 1 and abs(step - round(step)) < 1e-9 * step):
+                raise ValueError(f"range_rate {self.range_rate:g} Hz must divide the odometry rate "
+                                 f"{self.motion.rate:g} Hz")
 
     @property
     def range_step(self) -> int:
