@@ -14,6 +14,7 @@ from relloc.evaluation.metrics import BLIND_S, rule_summaries
 from relloc.geometry import wrap
 from relloc.interrupts import held
 from relloc.io.fleet import (
+    FleetLog,
     check_fleet,
     pair_truth,
     read_any_truth,
@@ -36,7 +37,7 @@ from relloc.io.log import (
     write_log,
     write_truth,
 )
-from relloc.io.mrclam import read_mrclam
+from relloc.io.mrclam import read_mrclam, read_mrclam_fleet
 from relloc.settings import CHOICES, MAX_N_ETA, MAX_N_PSI, RULE_ALIASES, RULES, Settings
 from relloc.sim import dropouts
 from relloc.sim import fleet as fleet_sim
@@ -222,30 +223,54 @@ def _pair(text: str) -> tuple[int, int]:
     return a, b
 
 
+def _robots(text: str) -> tuple[int, ...]:
+    try:
+        return tuple(int(x) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected robot numbers like 1,2,3, got {text!r}") from None
+
+
+def _import_counts(log) -> str:
+    """What an import printed: ranges (a fleet's by pair), odom rows per vehicle, headings."""
+    fleet = isinstance(log, FleetLog)
+    names = log.vehicles if fleet else ("1", "2")
+    codes = range(len(names)) if fleet else (1, 2)
+    ranges = f"ranges {int((log.kind == RANGE).sum())}"
+    if fleet:
+        ranges += f" ({', '.join(f'{a}-{b} {n}' for a, b, n in log.ranged_pairs())})"
+    odom = [f"odom {name} {int(((log.kind == ODOM) & (log.vehicle == c)).sum())}" for name, c in zip(names, codes)]
+    return ", ".join([ranges, *odom, f"headings {int((log.kind == HEADING).sum())}"])
+
+
 def cmd_import(args) -> int:
     check_file_out(args.out)  # before the work
     if args.truth:
         check_file_out(args.truth, "--truth")
     if args.truth and Path(args.truth).resolve() == Path(args.out).resolve():
         raise ValueError(f"--truth {args.truth}: the same file as --out")
-    if args.source == "mrclam":
+    if args.source == "mrclam" and args.robots:
+        log, truth = read_mrclam_fleet(args.path, args.robots, args.heading_sigma, args.seed, args.odom_rate)
+        what = f"robots {', '.join(map(str, args.robots))}"
+    elif args.source == "mrclam":
         log, truth = read_mrclam(args.path, args.pair, args.heading_sigma, args.seed, args.odom_rate)
         what = f"robots {args.pair[0]} (vehicle 1) and {args.pair[1]} (vehicle 2)"
     else:
         with held():  # Ctrl-C waits for the import's end (relloc.interrupts)
-            from relloc.io.bag import load_topics, read_bag  # deferred: rosbags is needed only here
+            from relloc.io.bag import FleetTopics, load_topics, read_bag, read_fleet_bag  # deferred: rosbags
 
-        log, truth = read_bag(args.path, load_topics(args.topics))
-        what = args.path
-    if args.truth and truth is None:
-        raise LogError(f"{args.topics}: --truth needs a truth topic for both vehicles")
-    write_log(log, args.out)
+        topics = load_topics(args.topics)
+        fleet = isinstance(topics, FleetTopics)
+        log, truth = (read_fleet_bag if fleet else read_bag)(args.path, topics)
+        what = f"vehicles {', '.join(log.vehicles)} of {args.path}" if fleet else args.path
+        if args.truth and truth is None:
+            raise LogError(f"{args.topics}: --truth needs a truth topic for "
+                           + ("a vehicle at least" if fleet else "both vehicles"))
+    fleet = isinstance(log, FleetLog)
+    (write_fleet_log if fleet else write_log)(log, args.out)
     if args.truth:
-        write_truth(truth, args.truth)
-    counts = {"ranges": log.kind == RANGE, "odom 1": (log.kind == ODOM) & (log.vehicle == 1),
-              "odom 2": (log.kind == ODOM) & (log.vehicle == 2), "headings": log.kind == HEADING}
-    print(f"imported {what}: {', '.join(f'{n} {int(c.sum())}' for n, c in counts.items())}, "
-          f"{log.t[-1] - log.t[0]:.1f} s; wrote {args.out}" + (f" and {args.truth}" if args.truth else ""))
+        (write_world_truth if fleet else write_truth)(truth, args.truth)
+    print(f"imported {what}: {_import_counts(log)}, {log.t[-1] - log.t[0]:.1f} s; wrote {args.out}"
+          + (f" and {args.truth}" if args.truth else ""))
     return 0
 
 
@@ -399,9 +424,12 @@ def parser() -> argparse.ArgumentParser:
 
     imp = sub.add_parser("import", help="a real recording into a contract log: an MR.CLAM dataset or a ROS bag")
     src = imp.add_subparsers(dest="source", required=True)
-    m = src.add_parser("mrclam", help="two robots of an MR.CLAM dataset (UTIAS): ranges only, commanded odometry")
+    m = src.add_parser("mrclam", help="robots of an MR.CLAM dataset (UTIAS): ranges only, commanded odometry")
     m.add_argument("path", metavar="DATASET_DIR")
-    m.add_argument("--pair", type=_pair, required=True, metavar="A,B", help="robot A is vehicle 1, robot B vehicle 2")
+    which = m.add_mutually_exclusive_group(required=True)
+    which.add_argument("--pair", type=_pair, metavar="A,B", help="a pair log: robot A is vehicle 1, robot B vehicle 2")
+    which.add_argument("--robots", type=_robots, metavar="A,B,...",
+                       help="a fleet log of these robots (two or more), each robot's number its vehicle id")
     m.add_argument("--heading-sigma", type=NONNEGATIVE, metavar="S",
                    help="add each robot's Vicon heading at the first range with this noise [rad] (a magnetometer)")
     m.add_argument("--seed", type=_count(0), default=0, help="seed of the heading noise")
@@ -409,10 +437,12 @@ def parser() -> argparse.ArgumentParser:
                    help="odometry thinned to this rate, distance and turn kept (default 10; 0 keeps all ~100 Hz)")
     b = src.add_parser("bag", help="a ROS 1 or ROS 2 bag (sqlite3 or MCAP), topics named in a TOML file")
     b.add_argument("path", metavar="BAG")
-    b.add_argument("--topics", required=True, help="a topics file (docs/formats.md; relloc.io.bag)")
+    b.add_argument("--topics", required=True,
+                   help="a topics file, of a pair or of a fleet (docs/formats.md; relloc.io.bag)")
     for q in (m, b):
-        q.add_argument("--out", required=True, metavar="LOG.csv", help="the contract log to write")
-        q.add_argument("--truth", metavar="TRUTH.csv", help="also write vehicle 1's true pose in vehicle 2's frame")
+        q.add_argument("--out", required=True, metavar="LOG.csv", help="the contract log (a pair's or a fleet's) to write")
+        q.add_argument("--truth", metavar="TRUTH.csv", help="also write the truth: a pair's vehicle 1 in vehicle 2's "
+                       "frame, a fleet's world poses")
     imp.set_defaults(func=cmd_import)
 
     w = sub.add_parser("sweep", help="run a sweep file's experiments into a result store (resumable)")
