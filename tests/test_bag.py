@@ -13,7 +13,8 @@ from rosbags.rosbag2 import Writer as Writer2
 from rosbags.typesys import Stores, get_typestore
 
 from relloc.geometry import wrap
-from relloc.io.bag import BagError, load_topics, read_bag
+from relloc.io.bag import BagError, FleetTopics, load_topics, read_bag, read_fleet_bag
+from relloc.io.fleet import pair_truth, read_fleet_log, read_world_truth
 from relloc.io.log import HEADING, ODOM, RANGE, LogError
 
 FIXTURE = Path(__file__).parent / "fixtures" / "tiers-short"
@@ -355,3 +356,181 @@ def test_import_bag_errors_are_one_line(tmp_path, capsys):
                  "--out", str(tmp_path / "log.csv")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "missing.bag" in err[0] and not (tmp_path / "log.csv").exists()
+
+
+# --- fleet topics files ----------------------------------------------------------------------
+
+FLEET_TIERS = """
+[vehicles.turtle01]
+odom = "/cali/turtle01/odom"
+truth = "/vrpn_client_node/turtlebot1_cap/pose"
+[vehicles.turtle03]
+odom = "/cali/turtle03/odom"
+truth = "/vrpn_client_node/turtlebot3_cap/pose"
+[[ranges]]
+topic = "/uwb/tof/n_3/n_7/distance"
+one = "turtle03"
+two = "turtle01"
+"""
+
+
+def test_the_fixture_as_a_fleet_is_the_pair_import(tiers, topics_file):
+    """The TIERS fixture holds one UWB pair's ranges: its fleet form (named ends) gives the pair log."""
+    _, pair, truth = tiers
+    topics = load_topics(topics_file(FLEET_TIERS))
+    assert isinstance(topics, FleetTopics) and list(topics.vehicles) == ["turtle01", "turtle03"]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        fleet, world = read_fleet_bag(FIXTURE, topics)
+    assert fleet.vehicles == ("turtle01", "turtle03") and fleet.ranged_pairs() == [("turtle01", "turtle03", 67)]
+    r = fleet.kind == RANGE
+    assert np.all(fleet.vehicle[r] == 1) and np.all(fleet.peer[r] == 0)  # one = turtle03, two = turtle01
+    log = fleet.pair("turtle01", "turtle03")
+    for name in ("t", "kind", "vehicle", "v", "omega", "range", "psi", "arrival"):
+        np.testing.assert_array_equal(getattr(log, name), getattr(pair, name), err_msg=name, strict=True)
+    relative = pair_truth(world, "turtle01", "turtle03", FIXTURE)
+    np.testing.assert_array_equal(relative.t, truth.t)
+    np.testing.assert_array_equal(relative.x, truth.x)
+
+
+def write_fleet_bag(path):
+    """A ROS 2 bag of three vehicles a, b, c: odometry of each (c's every 0.2 s), ranges a-b and
+    b-c on two topics, truth of a and b only. Returns what it wrote: {topic: [(ns, payload)]}."""
+    store = get_typestore(Stores.ROS2_HUMBLE)
+    m = Msgs(store, ros1=False)
+    base = T0 * 10**9
+    msgs = {f"/{v}/odom": [(base + k * step, (0.1 * k, -0.01 * k, 0.5 * i)) for k in range(n)]
+            for i, (v, n, step) in enumerate((("a", 10, 10**8), ("b", 10, 10**8), ("c", 5, 2 * 10**8)))}
+    msgs["/uwb/ab"] = [(base + 50_000_000 + k * 10**8, 2.0 + 0.25 * k) for k in range(8)]
+    msgs["/uwb/bc"] = [(base + 120_000_000 + k * 2 * 10**8, 4.0 + 0.5 * k) for k in range(4)]
+    msgs["/a/pose"] = [(base + k * 50_000_000, (0.1 * k, 0.0, 0.0)) for k in range(20)]
+    msgs["/b/pose"] = [(base + k * 50_000_000, (0.0, 2.0, math.pi / 2)) for k in range(20)]
+    types = {"odom": "nav_msgs/msg/Odometry", "uwb": "sensor_msgs/msg/Range", "pose": "geometry_msgs/msg/PoseStamped"}
+    make = {"odom": lambda ns, p: m.odom(ns, *p), "uwb": m.range, "pose": lambda ns, p: m.pose_stamped(ns, *p)}
+    kind = {topic: next(k for k in types if k in topic) for topic in msgs}
+    with Writer2(path, version=9) as writer:
+        conns = {t: writer.add_connection(t, types[kind[t]], typestore=store) for t in msgs}
+        for ns, topic, payload in sorted((ns, t, p) for t, items in msgs.items() for ns, p in items):
+            writer.write(conns[topic], ns, store.serialize_cdr(make[kind[topic]](ns, payload), types[kind[topic]]))
+    return msgs
+
+
+FLEET_ABC = """
+[vehicles.c]
+odom = "/c/odom"
+heading = true
+[vehicles.a]
+odom = "/a/odom"
+truth = "/a/pose"
+[vehicles.b]
+odom = "/b/odom"
+truth = "/b/pose"
+[[ranges]]
+topic = "/uwb/ab"
+one = "a"
+two = "b"
+[[ranges]]
+topic = "/uwb/bc"
+one = "c"
+two = "b"
+"""
+
+
+def test_a_three_vehicle_bag_message_by_message(tmp_path, topics_file):
+    msgs = write_fleet_bag(tmp_path / "fleet")
+    fleet, world = read_fleet_bag(tmp_path / "fleet", load_topics(topics_file(FLEET_ABC)))
+    assert fleet.vehicles == ("a", "b", "c")
+    index = {name: i for i, name in enumerate(fleet.vehicles)}
+    for topic, one, two in (("/uwb/ab", "a", "b"), ("/uwb/bc", "c", "b")):
+        rows = (fleet.kind == RANGE) & (fleet.vehicle == index[one]) & (fleet.peer == index[two])
+        assert fleet.t[rows].tolist() == [seconds(ns) for ns, _ in msgs[topic]]
+        assert fleet.range[rows].tolist() == [r for _, r in msgs[topic]]
+    assert np.sum(fleet.kind == RANGE) == 12 and fleet.ranged_pairs() == [("a", "b", 8), ("b", "c", 4)]
+    for name in ("a", "b", "c"):
+        o = (fleet.kind == ODOM) & (fleet.vehicle == index[name])
+        assert fleet.t[o].tolist() == [seconds(ns) for ns, _ in msgs[f"/{name}/odom"]]
+        assert fleet.v[o].tolist() == [p[0] for _, p in msgs[f"/{name}/odom"]]
+        assert fleet.omega[o].tolist() == [p[1] for _, p in msgs[f"/{name}/odom"]]
+    h = fleet.kind == HEADING
+    assert fleet.vehicle[h].tolist() == [index["c"]] and fleet.psi[h][0] == pytest.approx(1.0, abs=1e-12)
+    assert sorted(world) == ["a", "b"]  # truth where a vehicle has a truth topic
+    np.testing.assert_allclose(world["a"][:, 1], [0.1 * k for k in range(20)], atol=1e-12)
+    # b at (0, 2) facing +y sees a, moving along x from (0, 0), behind it and to its right
+    x = pair_truth(world, "a", "b").x
+    np.testing.assert_allclose(x[:, 0], -2.0, atol=1e-9)
+    np.testing.assert_allclose(x[:, 1], -np.array([0.1 * k for k in range(20)]), atol=1e-9)
+    with pytest.raises(LogError, match="no truth rows of vehicle 'c'"):
+        pair_truth(world, "c", "b")
+
+
+def test_import_bag_of_a_fleet_writes_a_fleet_log_and_world_truth(tmp_path, topics_file, capsys):
+    from relloc.cli import main
+
+    write_fleet_bag(tmp_path / "fleet")
+    log, truth = tmp_path / "log.csv", tmp_path / "truth.csv"
+    assert main(["import", "bag", str(tmp_path / "fleet"), "--topics", str(topics_file(FLEET_ABC)), "--out", str(log),
+                 "--truth", str(truth)]) == 0
+    printed = capsys.readouterr().out
+    assert printed.startswith(f"imported vehicles a, b, c of {tmp_path / 'fleet'}: ranges 12 (a-b 8, b-c 4), "
+                              "odom a 10, odom b 10, odom c 5, headings 1, 0.9 s;"), printed
+    fleet, expected = read_fleet_log(log), read_fleet_bag(tmp_path / "fleet", load_topics(topics_file(FLEET_ABC)))
+    for name in ("t", "kind", "vehicle", "peer", "v", "omega", "range", "psi"):
+        np.testing.assert_array_equal(getattr(fleet, name), getattr(expected[0], name), err_msg=name)
+    world = read_world_truth(truth)
+    assert sorted(world) == ["a", "b"]
+    np.testing.assert_allclose(world["b"], expected[1]["b"])
+    no_truth = topics_file(FLEET_ABC.replace('truth = "/a/pose"\n', "").replace('truth = "/b/pose"\n', ""))
+    assert main(["import", "bag", str(tmp_path / "fleet"), "--topics", str(no_truth), "--out", str(tmp_path / "l2.csv"),
+                 "--truth", str(tmp_path / "t2.csv")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"relloc: error: {no_truth}: --truth needs a truth topic for a vehicle at least"]
+    assert not (tmp_path / "l2.csv").exists()
+
+
+@pytest.mark.parametrize("old, new, match", [
+    ('two = "turtle01"', 'two = "turtle05"',
+     r"\[\[ranges\]\] #1 two 'turtle05' is not a vehicle of the file \(turtle01, turtle03\)"),
+    ('two = "turtle01"', 'two = "turtle03"', r"\[\[ranges\]\] #1 one and two are the same vehicle 'turtle03'"),
+    ('two = "turtle01"\n', "", r"\[\[ranges\]\] #1 missing key 'two'"),
+    ('two = "turtle01"', 'two = "turtle01"\nnode = 7', r"\[\[ranges\]\] #1 unknown key\(s\) node"),
+    ('two = "turtle01"', 'two = "turtle01"\nfield = "value"', r"\[\[ranges\]\] #1 field must be one of range, data"),
+    ('two = "turtle01"', 'two = "turtle01"\n[[ranges]]\ntopic = "/uwb/tof/n_3/n_7/distance"\none = "turtle01"\n'
+                         'two = "turtle03"', r"\[\[ranges\]\] #2 topic '/uwb/tof/n_3/n_7/distance' is \[\[ranges\]\] #1's"),
+    ('"/cali/turtle03/odom"', '"/cali/turtle01/odom"',
+     r"\[vehicles.turtle01\] and \[vehicles.turtle03\] odom are the same topic"),
+    ("[vehicles.turtle03]", "[vehicles.turtle03]\ncolour = 1", r"\[vehicles.turtle03\] unknown key\(s\) colour"),
+    ("[vehicles.turtle03]", '[vehicles."turtle 03"]', r"\[vehicles.turtle 03\]: a vehicle id is letters"),
+    ("[[ranges]]", "[vehicles.turtle05]\nodom = \"/cali/turtle05/odom\"\n[[ranges]]",
+     r"\[vehicles.turtle05\]: no \[\[ranges\]\] table names it"),
+    ("[[ranges]]", "[range]\ntopic = \"/uwb\"\n[[ranges]]", r"\[range\] beside \[vehicles.NAME\] or \[\[ranges\]\]"),
+    ("[[ranges]]", "[vehicles2]\n[[ranges]]", r"unknown key\(s\) vehicles2"),
+])
+def test_bad_fleet_topics_file(topics_file, old, new, match):
+    assert old in FLEET_TIERS
+    path = topics_file(FLEET_TIERS.replace(old, new))
+    with pytest.raises(BagError, match=match) as err:
+        load_topics(path)
+    assert str(err.value).startswith(f"{path}: ") and "\n" not in str(err.value)
+
+
+@pytest.mark.parametrize("text, match", [
+    ('[vehicles.a]\nodom = "/a"\n[[ranges]]\ntopic = "/r"\none = "a"\ntwo = "a"\n', "names 1 vehicle"),
+    ('[[ranges]]\ntopic = "/r"\none = "a"\ntwo = "b"\n', r"a fleet needs \[vehicles.NAME\] tables"),
+    ('[vehicles.a]\nodom = "/a"\n[vehicles.b]\nodom = "/b"\n', r"a fleet needs \[\[ranges\]\] tables"),
+    ('ranges = 3\n[vehicles.a]\nodom = "/a"\n[vehicles.b]\nodom = "/b"\n', r"a fleet needs \[\[ranges\]\] tables"),
+])
+def test_a_fleet_topics_file_needs_vehicles_and_ranges(topics_file, text, match):
+    with pytest.raises(BagError, match=match):
+        load_topics(topics_file(text))
+
+
+def test_a_fleet_topic_not_in_the_bag_names_its_table(tmp_path, topics_file):
+    write_fleet_bag(tmp_path / "fleet")
+    path = topics_file(FLEET_ABC.replace('"/uwb/bc"', '"/uwb/cb"'))
+    with pytest.raises(BagError, match=r"\[\[ranges\]\] #2 topic '/uwb/cb' is not in the bag; sensor_msgs/msg/Range "
+                                       r"topics there: /uwb/ab, /uwb/bc") as err:
+        read_fleet_bag(tmp_path / "fleet", load_topics(path))
+    assert str(err.value).endswith(f"(topics file {path})")
+    path = topics_file(FLEET_ABC.replace('"/b/pose"', '"/b/odom"').replace('"/a/odom"', '"/a/pose"'))
+    with pytest.raises(BagError, match=r"\[vehicles.a\] odom topic '/a/pose' has type geometry_msgs/msg/PoseStamped"):
+        read_fleet_bag(tmp_path / "fleet", load_topics(path))

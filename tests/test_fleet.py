@@ -110,3 +110,34 @@ def test_a_written_fleet_log_and_truth_read_back_as_they_were(tmp_path):
     assert sorted(back) == ["r1", "r2"]
     for name, r in records.items():
         np.testing.assert_allclose(back[name], r)
+
+
+def test_an_imported_fleet_is_tidied_by_the_pair_rules_each_range_by_its_own_ends():
+    from relloc.io.fleet import FleetLog, check_fleet, tidy_fleet
+
+    nan = np.nan
+    rows = [  # t, kind, vehicle, peer, v, omega, range
+        (0.0, ODOM, "r1", "", 0.1, 0.0, nan), (1.0, ODOM, "r2", "", 0.1, 0.0, nan), (1.0, ODOM, "r3", "", 0.1, 0.0, nan),
+        (0.5, RANGE, "r1", "r2", nan, nan, 2.0),  # before r2's odometry, after r1's: kept, as in the pair r1, r2
+        (0.6, RANGE, "r3", "r2", nan, nan, 3.0),  # before either end's odometry: dropped
+        (2.0, ODOM, "r2", "", 0.2, 0.0, nan), (2.0, ODOM, "r2", "", 0.3, 0.0, nan),  # one stamp twice: the last kept
+        (2.5, RANGE, "r2", "r3", nan, nan, 3.5), (3.0, ODOM, "r1", "", 0.1, 0.0, nan),
+    ]
+    t, kind, vehicle, peer, v, omega, rng = zip(*rows)
+    fleet = FleetLog.from_rows(("r3", "r1", "r2"), t, kind, vehicle, peer, v, omega, rng, [nan] * len(rows))
+    assert fleet.vehicles == ("r1", "r2", "r3") and np.all(np.diff(fleet.t) >= 0)
+    with pytest.warns(UserWarning) as caught:
+        tidy = tidy_fleet(fleet, "src")
+    assert sorted(str(w.message) for w in caught) == [
+        "src: dropped 1 range(s) before any odometry",
+        "src: kept the last of odometry messages sharing a time stamp (1 dropped)"]
+    assert tidy.range[tidy.kind == RANGE].tolist() == [2.0, 3.5]
+    assert tidy.v[(tidy.kind == ODOM) & (tidy.vehicle == 1)].tolist() == [0.1, 0.3]
+    check_fleet(tidy, "src")  # every ranged pair passes check_times
+    untidied = fleet.select(~((fleet.kind == ODOM) & (fleet.t == 2.0) & (fleet.v == 0.2)))
+    with pytest.raises(LogError, match=r"^src: row 1 \(sorted by t\): a range at t = 0.6 s, before any odom row"):
+        check_fleet(untidied, "src")  # the pair r2, r3: its range before its odometry
+    with pytest.raises(LogError, match="^src: vehicle r3 has no range to any other$"):
+        check_fleet(tidy.select(~((tidy.kind == RANGE) & (tidy.range == 3.5))), "src")
+    with pytest.raises(LogError, match="^src: no range row at all$"):
+        check_fleet(tidy.select(tidy.kind != RANGE), "src")
