@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import math
 import time
+from concurrent.futures import as_completed
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -21,6 +22,8 @@ from relloc.pipeline import dropout_spans, strict_json
 from relloc.progress import bar as progress_bar
 from relloc.settings import Settings
 from relloc.smoother.fleet import Candidate, FleetProblem, FleetResult, smooth_fleet
+from relloc.workers import default_workers, stop
+from relloc.workers import pool as workers_pool
 
 FLEET_OUTPUTS = ("filter.csv", "smoother.csv", "summary.json", "errors.png", "map.png")  # and TUM files per vehicle
 
@@ -35,27 +38,44 @@ class FleetProcessed:
     summary: dict  # summary.json
 
 
-def pairwise_banks(fleet: FleetLog, settings: Settings, frame: str, progress: bool | None = False) -> dict:
-    """The MHEKF of every pair that has ranges, the frame (where in the pair) as vehicle 2."""
-    pairs = fleet.ranged_pairs()
-    bar = progress_bar(len(pairs), "pair", "pairwise MHEKFs", progress)
-    banks = {}
-    for a, b, _ in pairs:
+def pairwise_banks(fleet: FleetLog, settings: Settings, frame: str, progress: bool | None = False,
+                   workers: int | None = None) -> dict:
+    """The MHEKF of every pair that has ranges, the frame (where in the pair) as vehicle 2; the pairs
+    are independent, so run `workers` at a time (default: a worker per core) in spawned processes."""
+    jobs = {}
+    for a, b, _ in fleet.ranged_pairs():
         one, two = (b, a) if a == frame else (a, b)
-        bar.set_postfix_str(f"{one}-{two}")
-        banks[one, two] = run_mhekf(fleet.pair(one, two), settings, False, covariances=False)
-        bar.update()
+        jobs[one, two] = fleet.pair(one, two)
+    bar = progress_bar(len(jobs), "pair", "pairwise MHEKFs", progress)
+    workers = min(workers or default_workers(), len(jobs))
+    banks = {}
+    if workers <= 1:
+        for key, log in jobs.items():
+            banks[key] = run_mhekf(log, settings, False, covariances=False)
+            bar.update()
+    else:
+        executor, interrupted = workers_pool(workers), True
+        try:
+            futures = {executor.submit(run_mhekf, log, settings, False, covariances=False): key
+                       for key, log in jobs.items()}
+            for future in as_completed(futures):
+                banks[futures[future]] = future.result()
+                bar.update()
+            interrupted = False
+        finally:
+            stop(executor, kill=interrupted)
     bar.close()
-    return banks
+    return {key: banks[key] for key in jobs}  # in the pairs' order, whichever finished first
 
 
 def process_fleet(fleet: FleetLog, settings: Settings = Settings(), frame: str | None = None, truth: dict | None = None,
-                  progress: bool | None = False) -> FleetProcessed:
+                  progress: bool | None = False, workers: int | None = None) -> FleetProcessed:
     """The pairwise MHEKFs, their top candidates (settings.top_k by the chi-count) the fleet
-    smoother's search starts; `truth`: world records (io.fleet.read_world_truth), for the scores."""
+    smoother's search starts; `truth`: world records (io.fleet.read_world_truth), for the scores;
+    `workers`: processes for the pairwise MHEKFs (1: none)."""
     frame = fleet.frame(frame)
     start = time.perf_counter()
-    banks = pairwise_banks(fleet, settings, frame, progress)
+    banks = pairwise_banks(fleet, settings, frame, progress, workers)
     filtered = time.perf_counter()
     candidates = [Candidate(one, two, i, bank.t, bank.x[:, i])
                   for (one, two), bank in banks.items()

@@ -29,9 +29,13 @@ def test_a_pair_log_through_the_fleet_path_gives_the_pair_answer(tmp_path):
     best = pair.choice.best
     assert mine.result.vehicles == ("2", "1")
     np.testing.assert_array_equal(mine.result.t, best.t)
-    np.testing.assert_allclose(mine.result.x[0], best.x, atol=1e-6)
-    np.testing.assert_allclose(mine.result.P[0], best.P, atol=1e-6 * np.abs(best.P).max())
-    assert mine.result.cost == pytest.approx(best.cost, rel=1e-9)
+    # the same optimum, reached by another path of Levenberg-Marquardt steps: equal to its stopping
+    # tolerance (a relative decrease of the cost of 1e-5): the cost to 1e-6, every pose within a
+    # thousandth of its standard deviation, the covariances within 0.1 %
+    assert mine.result.cost == pytest.approx(best.cost, rel=1e-6)
+    sigma = np.sqrt(np.diagonal(best.P, axis1=1, axis2=2))
+    assert np.all(np.abs(mine.result.x[0] - best.x) <= 1e-3 * sigma)
+    np.testing.assert_allclose(mine.result.P[0], best.P, rtol=1e-3, atol=1e-3 * np.abs(best.P).max())
     t, x, P = pair.bank.estimate("chi")
     np.testing.assert_array_equal(mine.filters["1"][1], x)
     np.testing.assert_array_equal(mine.filters["1"][2], P)

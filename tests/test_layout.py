@@ -10,7 +10,7 @@ import pytest
 PACKAGE = Path(__file__).resolve().parent.parent / "relloc"
 # each layer may import only from itself and the layers before it
 LAYERS = (
-    ("relloc.settings", "relloc.geometry", "relloc.progress", "relloc.interrupts"),
+    ("relloc.settings", "relloc.geometry", "relloc.progress", "relloc.interrupts", "relloc.workers"),
     ("relloc.io",),
     ("relloc.odometry",),
     ("relloc.filter",),

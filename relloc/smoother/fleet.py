@@ -24,9 +24,9 @@ from relloc.io.log import RANGE
 from relloc.progress import bar as progress_bar
 from relloc.settings import Settings
 from relloc.smoother.covariance import mapped
-from relloc.smoother.graph import Chain, Part
+from relloc.smoother.graph import Chain, Part, range_noise_model
 from relloc.smoother.marginals import ChainMarginals, fleet_layout
-from relloc.smoother.solve import optimise, release_free_memory, restarted
+from relloc.smoother.solve import RESTART_TOLERANCE, optimise, release_free_memory, restarted
 
 
 @dataclass(frozen=True)
@@ -101,6 +101,67 @@ class FleetProblem(Chain):
         return counts + counts.T
 
 
+HELD_SIGMA = 1e-6  # [m] the other members' positions, held in a member's solve alone
+PROXY_KEPT = 1  # placements of a newcomer solved with the whole grown graph, the best by its solve alone
+
+
+def solve_alone(problem: FleetProblem, start, member: int, inside, tolerance: float | None = RESTART_TOLERANCE):
+    """`start` with one member re-optimised, the members `inside` held where `start` has them:
+    (values, iterations). Its odometry, and its ranges to those members as ranges to fixed points,
+    up to its last such range (dead reckoning after it). A few times cheaper per iteration than the
+    whole graph's solve, it ranks a newcomer's placements and a restart's moves."""
+    inside = set(inside) - {member}
+    n = len(problem.grid)
+    ends = problem.range_ends
+    mine = np.flatnonzero(np.any(ends == member, axis=1) & np.isin(np.where(ends[:, 0] == member, ends[:, 1],
+                                                                              ends[:, 0]), list(inside)))
+    if not len(mine):
+        raise ValueError("no range to the members held")
+    last = problem.index[problem.range_t[mine[-1]]]
+    graph, initial = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    first = member * (n - 1)  # Chain.odometry_factors: each member's n - 1 in step order
+    for f in problem.odometry_factors[first:first + last]:
+        graph.add(f)
+    noise = range_noise_model(problem.settings)
+    held = gtsam.noiseModel.Isotropic.Sigma(2, HELD_SIGMA)
+    at = {}  # each step's landmarks, eliminated just before its pose: no fill between steps
+    for i in mine:
+        other = ends[i, 1] if ends[i, 0] == member else ends[i, 0]
+        k = problem.index[problem.range_t[i]]
+        point = start.atPose2(problem.key(other, k)).translation()
+        landmark = int(i)  # a key of character 0: no member's (fleet_layout's codes start at 1)
+        graph.add(gtsam.RangeFactor2D(problem.key(member, k), landmark, float(problem.range_r[i]), noise))
+        graph.add(gtsam.PriorFactorPoint2(landmark, point, held))
+        initial.insert(landmark, point)
+        at.setdefault(k, []).append(landmark)
+    ordering = gtsam.Ordering()
+    for k in range(last + 1):
+        key = problem.key(member, k)
+        initial.insert(key, start.atPose2(key))
+        for landmark in at.get(k, ()):
+            ordering.push_back(landmark)
+        ordering.push_back(key)
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(100)
+    if tolerance is not None:
+        params.setRelativeErrorTol(tolerance)
+    params.setOrdering(ordering)
+    params.setLinearSolverType("SEQUENTIAL_CHOLESKY")
+    optimizer = gtsam.LevenbergMarquardtOptimizer(graph, initial, params)
+    try:
+        solved = optimizer.optimize()
+    except RuntimeError:
+        raise ValueError("the optimisation met an undetermined system from this starting point") from None
+    out = gtsam.Values(start)
+    for k in range(last + 1):
+        out.update(problem.key(member, k), solved.atPose2(problem.key(member, k)))
+    dead_reckoning = problem.dead_reckoning[member]
+    hold = solved.atPose2(problem.key(member, last)).compose(gtsam.Pose2(*dead_reckoning[last]).inverse())
+    for k in range(last + 1, n):
+        out.update(problem.key(member, k), hold.compose(gtsam.Pose2(*dead_reckoning[k])))
+    return out, int(optimizer.iterations())
+
+
 def _relative_start(candidate: Candidate, newcomer: str) -> tuple[np.ndarray, np.ndarray]:
     """The candidate as the newcomer's trajectory in the other vehicle's frame."""
     if candidate.one == newcomer:
@@ -120,7 +181,7 @@ def _regauged(problem: FleetProblem, values) -> gtsam.Values:
 
 
 def search(problem: FleetProblem, candidates: list[Candidate], progress: bool | None = False):
-    """The start of the whole graph: (values, placements, iterations, the member grown from). Grows
+    """The start of the whole graph: (values, placements, iterations). Grows
     from the pair with the most ranges, one of it (the frame, if in it) placed by dead reckoning
     from the origin; each newcomer is the vehicle with the most ranges to those already in, tried
     at every candidate of its pairs with them, kept at the least cost of the grown graph."""
@@ -145,21 +206,29 @@ def search(problem: FleetProblem, candidates: list[Candidate], progress: bool | 
             raise ValueError(f"vehicle(s) {', '.join(lost)} never range to the others: no estimate can place them")
         newcomer = out[int(np.argmax(reach))]
         part = Part(problem, inside + [newcomer], root)
-        best, tried = None, 0
+        ranked, tried = [], 0
         for anchor in inside:
             for c in by_pair.get(frozenset((newcomer, anchor)), ()):
                 t_rel, x_rel = _relative_start(c, problem.names[newcomer])
-                start = problem.placed(values, newcomer, anchor, t_rel, x_rel)
                 tried += 1
-                try:
-                    solved, steps = optimise(part, start)
+                try:  # the newcomer alone first, the others held: its fit to them
+                    alone, steps = solve_alone(problem, problem.placed(values, newcomer, anchor, t_rel, x_rel),
+                                               newcomer, inside)
                 except ValueError:
                     continue
                 iterations += steps
-                cost = float(part.core[0].error(solved))
-                if best is None or cost < best[0]:
-                    best = cost, solved, {"vehicle": problem.names[newcomer], "anchor": problem.names[anchor],
-                                          "hypothesis": c.hypothesis, "cost": cost}
+                ranked.append((float(part.core[0].error(alone)), alone, anchor, c))
+        best = None
+        for _, alone, anchor, c in sorted(ranked, key=lambda r: r[0])[:PROXY_KEPT]:  # then with the whole grown graph
+            try:  # to the restarts' tolerance: the whole graph is polished at the end
+                solved, steps = optimise(part, alone, RESTART_TOLERANCE)
+            except ValueError:
+                continue
+            iterations += steps
+            cost = float(part.core[0].error(solved))
+            if best is None or cost < best[0]:
+                best = cost, solved, {"vehicle": problem.names[newcomer], "anchor": problem.names[anchor],
+                                      "hypothesis": c.hypothesis, "cost": cost}
         if best is None:
             raise ValueError(f"vehicle {problem.names[newcomer]}: no pairwise candidate with the vehicles already "
                              f"placed could be solved ({tried} tried)")
@@ -168,7 +237,7 @@ def search(problem: FleetProblem, candidates: list[Candidate], progress: bool | 
         inside.append(newcomer)
         bar.update()
     bar.close()
-    return (values if root == 0 else _regauged(problem, values)), placements, iterations, root
+    return (values if root == 0 else _regauged(problem, values)), placements, iterations
 
 
 def smooth_fleet(problem: FleetProblem, candidates: list[Candidate], progress: bool | None = False,
@@ -176,20 +245,21 @@ def smooth_fleet(problem: FleetProblem, candidates: list[Candidate], progress: b
     """The fleet's optimum from the searched start, re-optimised across every vehicle's long range
     gaps (smoother.solve.restarted), with the joint covariances of each vehicle's pose in the frame."""
     begin = time.perf_counter()
-    start, placements, steps, root = search(problem, candidates, progress)
+    start, placements, steps = search(problem, candidates, progress)
     searched = time.perf_counter() - begin
-    # grown from the frame, the last step solved the whole graph; otherwise the gauge moves to it
-    result = solved(problem, start, optimised=root == 0)
+    result = solved(problem, start)  # to the full tolerance, the gauge on the frame
     result = replace(result, iterations=result.iterations + steps, placements=tuple(placements),
                      seconds={**result.seconds, "search": searched})
-    result = restarted(problem, result)
+    # each restart's move solved with that vehicle alone, the others held; the kept ones polished together
+    result = restarted(problem, result, lambda values, member: solve_alone(problem, values, member,
+                                                                            range(problem.layout.m)))
     return with_fleet_covariance(problem, result) if covariance else result
 
 
-def solved(problem: FleetProblem, start, optimised: bool = False, covariance: bool = False) -> FleetResult:
-    """The fleet's optimum from `start` (gtsam.Values of every member; `optimised`: it is one already)."""
+def solved(problem: FleetProblem, start, covariance: bool = False) -> FleetResult:
+    """The fleet's optimum from `start` (gtsam.Values of every member)."""
     begin = time.perf_counter()
-    values, iterations = (start, 0) if optimised else optimise(problem, start)
+    values, iterations = optimise(problem, start)
     result = FleetResult(problem.grid[problem.out_index], problem.names, problem.estimate(values), None,
                          float(problem.graph.error(values)), iterations,
                          {"build": problem.build_seconds, "optimise": time.perf_counter() - begin, "marginals": 0.0},

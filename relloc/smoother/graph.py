@@ -77,7 +77,8 @@ class Chain:
         log = odometry.calibrated(log, settings)
         self.log, self.settings, self.layout, self.members = log, settings, layout, tuple(members)
         rows = np.flatnonzero(log.kind == RANGE)
-        self.range_t, self.range_ends = log.t[rows], np.asarray(ends, np.int64).reshape(len(rows), 2)
+        self.range_t, self.range_r = log.t[rows], log.range[rows]
+        self.range_ends = np.asarray(ends, np.int64).reshape(len(rows), 2)
         use = ((log.kind == ODOM) & (log.vehicle == self.members[0])) | (log.kind == RANGE)
         self.grid = grid = np.unique(log.t[use])
         self.index = {t: k for k, t in enumerate(grid)}

@@ -100,14 +100,17 @@ def optimise(problem: Chain, initial, tolerance: float | None = None) -> tuple:
         release_free_memory()
 
 
-def restarted(problem: Chain, result: SmoothResult) -> SmoothResult:
+def restarted(problem: Chain, result: SmoothResult, move=None) -> SmoothResult:
     """The result re-optimised across long gaps between ranges, kept where the cost falls.
 
     Across a gap only odometry ties a vehicle to its other side, so one side can settle where
     the other does not fit it: a local optimum (three of MR.CLAM's ten pairs). For each vehicle
     but the frame (the pair's vehicle 1) and each gap in its ranges, the vehicle on all of one
     side is re-placed by its dead reckoning held to its pose at the gap's other end, and
-    optimised again: the side before from the side after, then the reverse."""
+    optimised again: the side before from the side after, then the reverse. `move(values, member)`:
+    how a move is solved, (values, iterations) (default: the whole graph to RESTART_TOLERANCE); the
+    ones kept are polished together at the end."""
+    move = move or (lambda values, member: optimise(problem, values, RESTART_TOLERANCE))
     values, cost, iterations, kept = result.values, result.cost, result.iterations, []
     start = time.perf_counter()
     n = len(problem.grid)
@@ -115,8 +118,7 @@ def restarted(problem: Chain, result: SmoothResult) -> SmoothResult:
         for before, after in problem.range_gaps(member):
             for side, anchor, moved in (("before", after, range(0, after)), ("after", before, range(before + 1, n))):
                 try:
-                    candidate, steps = optimise(problem, problem.replaced(values, anchor, moved, member),
-                                                RESTART_TOLERANCE)
+                    candidate, steps = move(problem.replaced(values, anchor, moved, member), member)
                 except ValueError:
                     continue
                 iterations += steps

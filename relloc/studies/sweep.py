@@ -11,14 +11,11 @@ import contextlib
 import hashlib
 import itertools
 import json
-import multiprocessing
 import os
-import signal
 import tempfile
-import threading
 import time
 import typing
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import as_completed
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass, fields, replace
 
@@ -29,6 +26,8 @@ from relloc.sim.dropouts import TARGETS
 from relloc.sim.scenario import Scenario, ScenarioError, find_scenario, parse_scenario
 from relloc.studies.experiment import METRICS, Params, run
 from relloc.studies.store import Store
+from relloc.workers import default_workers, stop
+from relloc.workers import pool as workers_pool
 
 RESULTS_VERSION = 1  # part of the scenario hash: bump when a run's metrics change meaning
 PARAM_NAMES = tuple(f.name for f in fields(Params))
@@ -158,26 +157,9 @@ class Outcome:
     seconds: float
 
 
-def default_workers() -> int:
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-
-
 def _serial(jobs, runner=run):
     for i, job in enumerate(jobs):
         yield i, runner(*job)
-
-
-def _worker_start(parent: int) -> None:
-    """A worker leaves Ctrl-C to the sweep, which stops it, and exits once the sweep is gone (killed,
-    say): no orphan carries on with its runs."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-
-    def watch():
-        while os.getppid() == parent:
-            time.sleep(0.5)
-        os._exit(1)
-
-    threading.Thread(target=watch, daemon=True).start()
 
 
 def _tracked(folder: str, i: int, runner, job):
@@ -194,35 +176,16 @@ def _crashed(seconds: float) -> dict:
             "or the kernel's out-of-memory killer)", "metrics": {k: float("nan") for k in METRICS}, "seconds": seconds}
 
 
-def _stop(pool: ProcessPoolExecutor, kill: bool) -> None:
-    if kill:  # an interrupt: the runs in progress are not waited for (Python 3.14 has pool.kill_workers())
-        for process in list((getattr(pool, "_processes", None) or {}).values()):  # before shutdown clears it
-            process.kill()
-    pool.shutdown(wait=not kill, cancel_futures=True)
-
-
-def _quiet_resource_tracker() -> None:
-    """multiprocessing's resource tracker (a process of its own, started with the first pool, taking
-    this environment) warns of the semaphores of workers an interrupt killed, then frees them: a
-    warning with nothing for a user to do, after the sweep's one line."""
-    quiet = "ignore::UserWarning:multiprocessing.resource_tracker"
-    current = os.environ.get("PYTHONWARNINGS", "")
-    if quiet not in current:
-        os.environ["PYTHONWARNINGS"] = ",".join(filter(None, (current, quiet)))
-
-
 def _pool(jobs, workers: int, runner=run):
     """Yield (index, result) of each job, run `workers` at a time in spawned processes. A run whose
     worker dies is recorded as failed: the runs in progress when a worker died are each run again
     alone, the one that dies there is the crash; the runs not yet started go on together."""
     together, alone = list(range(len(jobs))), []
-    context = multiprocessing.get_context("spawn")
-    _quiet_resource_tracker()
     with tempfile.TemporaryDirectory(prefix="relloc-sweep-") as marks:
         while together or alone:
             batch, size = (together, min(workers, len(together))) if together else ([alone.pop(0)], 1)
             together, broken = [], []
-            pool = ProcessPoolExecutor(size, mp_context=context, initializer=_worker_start, initargs=(os.getpid(),))
+            pool = workers_pool(size)
             start, interrupted = time.perf_counter(), True
             try:
                 futures = {pool.submit(_tracked, marks, i, runner, jobs[i]): i for i in batch}
@@ -235,7 +198,7 @@ def _pool(jobs, workers: int, runner=run):
                     yield futures[future], result
                 interrupted = False
             finally:
-                _stop(pool, kill=interrupted)
+                stop(pool, kill=interrupted)
             if size == 1 and broken:
                 yield broken[0], _crashed(time.perf_counter() - start)
             elif broken:

@@ -1,0 +1,53 @@
+"""Worker processes for independent runs (a sweep's, a fleet's pairwise MHEKFs): spawned, leaving
+Ctrl-C to the parent, which kills them on an interrupt, and exiting once the parent is gone."""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+import signal
+import threading
+import time
+from concurrent.futures import ProcessPoolExecutor
+
+
+def default_workers() -> int:
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
+def worker_start(parent: int) -> None:
+    """A worker leaves Ctrl-C to its parent, which stops it, and exits once the parent is gone (killed,
+    say): no orphan carries on with its runs."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+    def watch():
+        while os.getppid() == parent:
+            time.sleep(0.5)
+        os._exit(1)
+
+    threading.Thread(target=watch, daemon=True).start()
+
+
+def pool(size: int) -> ProcessPoolExecutor:
+    """`size` spawned workers (not forked: GTSAM's and numba's state is not shared)."""
+    quiet_resource_tracker()
+    return ProcessPoolExecutor(size, mp_context=multiprocessing.get_context("spawn"), initializer=worker_start,
+                               initargs=(os.getpid(),))
+
+
+def stop(executor: ProcessPoolExecutor, kill: bool) -> None:
+    """Shut the pool down; `kill` (an interrupt): the runs in progress are not waited for."""
+    if kill:  # Python 3.14 has executor.kill_workers()
+        for process in list((getattr(executor, "_processes", None) or {}).values()):  # before shutdown clears it
+            process.kill()
+    executor.shutdown(wait=not kill, cancel_futures=True)
+
+
+def quiet_resource_tracker() -> None:
+    """multiprocessing's resource tracker (a process of its own, started with the first pool, taking
+    this environment) warns of the semaphores of workers an interrupt killed, then frees them: a
+    warning with nothing for a user to do, after the command's one line."""
+    quiet = "ignore::UserWarning:multiprocessing.resource_tracker"
+    current = os.environ.get("PYTHONWARNINGS", "")
+    if quiet not in current:
+        os.environ["PYTHONWARNINGS"] = ",".join(filter(None, (current, quiet)))
