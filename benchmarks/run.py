@@ -43,6 +43,8 @@ BENCHMARKS = [
     ("bench_incremental.py", ["--seconds", "60", "--lag", "inf"], None, "incremental-60s-lag-all.json", None, {}),
     ("bench_blind.py", ["--hour"], ["--quick"], "blind.json", "blind-quick.json",
      {"mostly blind log, whole-graph LM vs relloc's, 600 s": ("rows", 0, "speedup_vs_whole")}),
+    ("bench_fleet.py", [], ["--quick"], "fleet.json", "fleet-quick.json",
+     {"fleet over its pairwise runs, time": ("rows", 0, "fleet_over_pairwise_s")}),
     ("bench_sweep.py", [], ["--quick"], "sweep.json", "sweep-quick.json",
      {"sweep, 2 workers vs 1": ("median_speedup",), "machine ceiling, 2 vs 1": ("median_ceiling",)}),
 ]
@@ -208,6 +210,18 @@ def blind_table(data) -> str:
                       "the log fully ranged", "blind / ranged"], rows)
 
 
+def fleet_table(data) -> str:
+    rows = []
+    for r in data["rows"]:
+        rows.append([r["case"], f"{r['vehicles']} / {r['pairs']}", f"{r['log_seconds']:,.0f} s",
+                     f"{_sig(r['fleet_s'], 1)} s, {r['fleet_peak_mb']:,.0f} MB",
+                     f"{_sig(r['pairwise_s'], 1)} s, {r['pairwise_peak_mb']:,.0f} MB", f"{r['fleet_over_pairwise_s']:.2f}",
+                     f"{r['fleet_median_rmse']:.2f} m", f"{r['pairwise_median_rmse']:.2f} m"])
+    return _markdown(["case", "vehicles / pairs ranged", "log", "fleet: wall, peak memory",
+                      "pairwise runs: wall in all, peak memory", "fleet / pairwise time",
+                      "fleet: median RMSE of the pairs", "pairwise: median RMSE"], rows)
+
+
 # table name on the page -> (its renderer, the JSON files it is rendered from)
 TABLES = {
     "bench-bank": (bank_table, ["bank.json"]),
@@ -219,6 +233,7 @@ TABLES = {
                                 "incremental-60s-lag-all.json"]),
     "bench-sweep": (sweep_table, ["sweep.json"]),
     "bench-blind": (blind_table, ["blind.json"]),
+    "bench-fleet": (fleet_table, ["fleet.json"]),
 }
 MACHINE_KEYS = ("cpu_count", "processor", "python", "numpy", "numpy_blas")  # what tables.machine_line names
 

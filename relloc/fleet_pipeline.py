@@ -25,7 +25,7 @@ from relloc.smoother.fleet import Candidate, FleetProblem, FleetResult, smooth_f
 from relloc.workers import default_workers, stop
 from relloc.workers import pool as workers_pool
 
-FLEET_OUTPUTS = ("filter.csv", "smoother.csv", "summary.json", "errors.png", "map.png")  # and TUM files per vehicle
+POOL_ROWS = 20_000  # a smaller log's pairwise MHEKFs take less than a worker's start (about 2 s): run here
 
 
 @dataclass(frozen=True)
@@ -41,13 +41,14 @@ class FleetProcessed:
 def pairwise_banks(fleet: FleetLog, settings: Settings, frame: str, progress: bool | None = False,
                    workers: int | None = None) -> dict:
     """The MHEKF of every pair that has ranges, the frame (where in the pair) as vehicle 2; the pairs
-    are independent, so run `workers` at a time (default: a worker per core) in spawned processes."""
+    are independent, so run `workers` at a time in spawned processes (default: a worker per core
+    from POOL_ROWS rows, none below)."""
     jobs = {}
     for a, b, _ in fleet.ranged_pairs():
         one, two = (b, a) if a == frame else (a, b)
         jobs[one, two] = fleet.pair(one, two)
     bar = progress_bar(len(jobs), "pair", "pairwise MHEKFs", progress)
-    workers = min(workers or default_workers(), len(jobs))
+    workers = min(workers or (default_workers() if len(fleet.t) >= POOL_ROWS else 1), len(jobs))
     banks = {}
     if workers <= 1:
         for key, log in jobs.items():

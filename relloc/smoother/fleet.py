@@ -102,7 +102,7 @@ class FleetProblem(Chain):
 
 
 HELD_SIGMA = 1e-6  # [m] the other members' positions, held in a member's solve alone
-PROXY_KEPT = 1  # placements of a newcomer solved with the whole grown graph, the best by its solve alone
+PROXY_KEPT = 2  # placements of a newcomer solved with the whole grown graph, the best by its solve alone
 
 
 def solve_alone(problem: FleetProblem, start, member: int, inside, tolerance: float | None = RESTART_TOLERANCE):
@@ -211,17 +211,18 @@ def search(problem: FleetProblem, candidates: list[Candidate], progress: bool | 
             for c in by_pair.get(frozenset((newcomer, anchor)), ()):
                 t_rel, x_rel = _relative_start(c, problem.names[newcomer])
                 tried += 1
+                placed = problem.placed(values, newcomer, anchor, t_rel, x_rel)
                 try:  # the newcomer alone first, the others held: its fit to them
-                    alone, steps = solve_alone(problem, problem.placed(values, newcomer, anchor, t_rel, x_rel),
-                                               newcomer, inside)
+                    alone, steps = solve_alone(problem, placed, newcomer, inside)
                 except ValueError:
                     continue
                 iterations += steps
-                ranked.append((float(part.core[0].error(alone)), alone, anchor, c))
+                ranked.append((float(part.core[0].error(alone)), placed, anchor, c))
         best = None
-        for _, alone, anchor, c in sorted(ranked, key=lambda r: r[0])[:PROXY_KEPT]:  # then with the whole grown graph
-            try:  # to the restarts' tolerance: the whole graph is polished at the end
-                solved, steps = optimise(part, alone, RESTART_TOLERANCE)
+        for _, placed, anchor, c in sorted(ranked, key=lambda r: r[0])[:PROXY_KEPT]:  # then with the whole grown graph
+            try:  # from the placement itself (from the alone optimum, fleet-4 seed 6 ends in another basin),
+                # to the restarts' tolerance: the whole graph is polished at the end
+                solved, steps = optimise(part, placed, RESTART_TOLERANCE)
             except ValueError:
                 continue
             iterations += steps

@@ -1,0 +1,120 @@
+"""Benchmark: relloc process of a fleet log against the pairwise runs on the same pairs, time and
+peak memory, each run a `relloc process` of its own (as a user runs it), side by side in one run.
+
+Cases: MR.CLAM Dataset 6's five robots (with RELLOC_MRCLAM, `--settings mrclam`); simulated fleets
+(`fleet-4`'s motion and noise, every link in radio range, seen in windows) growing in N at 300 s,
+and four vehicles growing in length; `--hour` adds ten vehicles for an hour at 10 Hz (the issue's
+case). Pairwise: every ranged pair's log (`FleetLog.pair`) processed alone, the frame vehicle as
+vehicle 2 where it is in the pair. Reported: wall seconds and peak resident memory of each, the
+fleet's over the pairwise runs' sum, and with truth the median over the pairs of the position RMSE.
+
+Run:  python benchmarks/bench_fleet.py [--quick | --hour]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+from machine import write_results
+
+from relloc.io.fleet import pair_truth, write_fleet_log, write_world_truth
+from relloc.io.log import write_log, write_truth
+from relloc.io.mrclam import read_mrclam_fleet
+from relloc.sim.fleet import simulate_fleet
+from relloc.sim.scenario import load_scenario
+
+
+def timed_process(log: Path, truth: Path, settings: str, out: Path) -> dict:
+    """`relloc process` in a process of its own: wall seconds, peak resident memory (MB), summary."""
+    start = time.perf_counter()
+    child = subprocess.Popen([sys.executable, "-m", "relloc", "process", str(log), "--truth", str(truth),
+                              "--settings", settings, "--out", str(out), "--no-progress"],
+                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    _, status, usage = os.wait4(child.pid, 0)
+    seconds = time.perf_counter() - start
+    if status != 0:
+        raise RuntimeError(f"relloc process {log} failed: {child.stderr.read().decode()}")
+    return {"seconds": seconds, "peak_mb": usage.ru_maxrss / 1024.0,
+            "summary": json.loads((out / "summary.json").read_text())}
+
+
+def one_case(name: str, fleet, truth: dict, settings: str, folder: Path) -> dict:
+    """The fleet's run and its pairs' runs, side by side."""
+    write_fleet_log(fleet, folder / "fleet.csv")
+    write_world_truth(truth, folder / "truth.csv")
+    got = timed_process(folder / "fleet.csv", folder / "truth.csv", settings, folder / "fleet")
+    frame = got["summary"]["frame"]
+    fleet_rmse, pair_rmse, pair_s, pair_mb = [], [], 0.0, 0.0
+    for pair in got["summary"]["pairs"]:
+        one, two = pair["one"], pair["two"]
+        write_log(fleet.pair(one, two), folder / f"pair-{one}-{two}.csv")
+        write_truth(pair_truth(truth, one, two), folder / f"truth-{one}-{two}.csv")
+        alone = timed_process(folder / f"pair-{one}-{two}.csv", folder / f"truth-{one}-{two}.csv", settings,
+                              folder / f"pair-{one}-{two}")
+        pair_s, pair_mb = pair_s + alone["seconds"], max(pair_mb, alone["peak_mb"])
+        pair_rmse.append(alone["summary"]["smoother"]["accuracy"]["position_rmse"])
+        fleet_rmse.append(pair["smoother_accuracy"]["position_rmse"])
+    row = {"case": name, "vehicles": len(fleet.vehicles), "log_seconds": float(fleet.t[-1] - fleet.t[0]),
+           "pairs": len(pair_rmse), "frame": frame, "fleet_s": got["seconds"], "fleet_peak_mb": got["peak_mb"],
+           "fleet_seconds": got["summary"]["seconds"], "pairwise_s": pair_s, "pairwise_peak_mb": pair_mb,
+           "fleet_over_pairwise_s": got["seconds"] / pair_s, "fleet_median_rmse": float(np.median(fleet_rmse)),
+           "pairwise_median_rmse": float(np.median(pair_rmse)),
+           "fleet_rmse": fleet_rmse, "pairwise_rmse": pair_rmse}
+    print(f"{name}: {row['vehicles']} vehicles, {row['log_seconds']:.0f} s, {row['pairs']} pairs | fleet "
+          f"{row['fleet_s']:.1f} s, {row['fleet_peak_mb']:.0f} MB, median RMSE {row['fleet_median_rmse']:.2f} m | "
+          f"pairwise {pair_s:.1f} s in all, {pair_mb:.0f} MB, median RMSE {row['pairwise_median_rmse']:.2f} m | "
+          f"fleet / pairwise time {row['fleet_over_pairwise_s']:.2f}", flush=True)
+    return row
+
+
+def simulated(n: int, seconds: float, seed: int = 0, rate: float = 10.0):
+    """fleet-4's motion and noise for n vehicles over `seconds`, every link within radio range."""
+    scenario = load_scenario("fleet-4")
+    cfg = scenario.fleet
+    cfg = replace(cfg, n_vehicles=n, radius=float("inf"), columns=None,
+                  motion=replace(cfg.motion, duration=seconds, rate=rate))
+    return simulate_fleet(cfg, seed)
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--quick", action="store_true", help="three vehicles for 100 s only")
+    p.add_argument("--hour", action="store_true", help="add ten vehicles for an hour at 10 Hz")
+    args = p.parse_args()
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="relloc-bench-fleet-") as tmp:
+        def case(name, fleet, truth, settings):
+            folder = Path(tmp) / name
+            folder.mkdir()
+            rows.append(one_case(name, fleet, truth, settings, folder))
+
+        if args.quick:
+            sim = simulated(3, 100.0)
+            case("sim-3x100", sim.log, sim.truth, "fleet-4")
+        else:
+            if os.environ.get("RELLOC_MRCLAM"):
+                log, truth = read_mrclam_fleet(os.environ["RELLOC_MRCLAM"], (1, 2, 3, 4, 5))
+                case("mrclam6-5", log, truth, "mrclam")
+            for n in (3, 4, 6, 8):
+                sim = simulated(n, 300.0)
+                case(f"sim-{n}x300", sim.log, sim.truth, "fleet-4")
+            for seconds in (100.0, 900.0):
+                sim = simulated(4, seconds)
+                case(f"sim-4x{seconds:.0f}", sim.log, sim.truth, "fleet-4")
+            if args.hour:
+                sim = simulated(10, 3600.0)
+                case("sim-10x3600", sim.log, sim.truth, "fleet-4")
+    write_results("fleet", args.quick, {"rows": rows})
+
+
+if __name__ == "__main__":
+    main()
