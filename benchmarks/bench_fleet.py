@@ -4,7 +4,7 @@ peak memory, each run a `relloc process` of its own (as a user runs it), side by
 Cases: MR.CLAM Dataset 6's five robots (with RELLOC_MRCLAM, `--settings mrclam`); simulated fleets
 (`fleet-4`'s motion and noise, every link in radio range, seen in windows) growing in N at 300 s,
 and four vehicles growing in length; `--hour` adds ten vehicles for an hour at 10 Hz (the issue's
-case). Pairwise: every ranged pair's log (`FleetLog.pair`) processed alone, the frame vehicle as
+case). With MR.CLAM it writes the fleet table of docs/real-data.md. Pairwise: every ranged pair's log (`FleetLog.pair`) processed alone, the frame vehicle as
 vehicle 2 where it is in the pair. Reported: wall seconds and peak resident memory of each, the
 fleet's over the pairwise runs' sum, and with truth the median over the pairs of the position RMSE.
 
@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import subprocess
 import sys
@@ -31,6 +32,9 @@ from relloc.io.log import write_log, write_truth
 from relloc.io.mrclam import read_mrclam_fleet
 from relloc.sim.fleet import simulate_fleet
 from relloc.sim.scenario import load_scenario
+from relloc.studies.tables import machine, write_tables
+
+REAL_DATA = Path(__file__).resolve().parent.parent / "docs" / "real-data.md"
 
 
 def timed_process(log: Path, truth: Path, settings: str, out: Path) -> dict:
@@ -53,7 +57,7 @@ def one_case(name: str, fleet, truth: dict, settings: str, folder: Path) -> dict
     write_world_truth(truth, folder / "truth.csv")
     got = timed_process(folder / "fleet.csv", folder / "truth.csv", settings, folder / "fleet")
     frame = got["summary"]["frame"]
-    fleet_rmse, pair_rmse, pair_s, pair_mb = [], [], 0.0, 0.0
+    fleet_rmse, pair_rmse, pair_s, pair_mb, pair_rows = [], [], 0.0, 0.0, []
     for pair in got["summary"]["pairs"]:
         one, two = pair["one"], pair["two"]
         write_log(fleet.pair(one, two), folder / f"pair-{one}-{two}.csv")
@@ -63,17 +67,53 @@ def one_case(name: str, fleet, truth: dict, settings: str, folder: Path) -> dict
         pair_s, pair_mb = pair_s + alone["seconds"], max(pair_mb, alone["peak_mb"])
         pair_rmse.append(alone["summary"]["smoother"]["accuracy"]["position_rmse"])
         fleet_rmse.append(pair["smoother_accuracy"]["position_rmse"])
+        pair_rows.append({"one": one, "two": two, "ranges": pair["ranges"],
+                          "fleet": [fleet_rmse[-1], math.degrees(pair["smoother_accuracy"]["heading_rmse"])],
+                          "pairwise": [pair_rmse[-1],
+                                       math.degrees(alone["summary"]["smoother"]["accuracy"]["heading_rmse"])]})
     row = {"case": name, "vehicles": len(fleet.vehicles), "log_seconds": float(fleet.t[-1] - fleet.t[0]),
            "pairs": len(pair_rmse), "frame": frame, "fleet_s": got["seconds"], "fleet_peak_mb": got["peak_mb"],
            "fleet_seconds": got["summary"]["seconds"], "pairwise_s": pair_s, "pairwise_peak_mb": pair_mb,
            "fleet_over_pairwise_s": got["seconds"] / pair_s, "fleet_median_rmse": float(np.median(fleet_rmse)),
            "pairwise_median_rmse": float(np.median(pair_rmse)),
-           "fleet_rmse": fleet_rmse, "pairwise_rmse": pair_rmse}
+           "fleet_rmse": fleet_rmse, "pairwise_rmse": pair_rmse, "pair_rows": pair_rows}
     print(f"{name}: {row['vehicles']} vehicles, {row['log_seconds']:.0f} s, {row['pairs']} pairs | fleet "
           f"{row['fleet_s']:.1f} s, {row['fleet_peak_mb']:.0f} MB, median RMSE {row['fleet_median_rmse']:.2f} m | "
           f"pairwise {pair_s:.1f} s in all, {pair_mb:.0f} MB, median RMSE {row['pairwise_median_rmse']:.2f} m | "
           f"fleet / pairwise time {row['fleet_over_pairwise_s']:.2f}", flush=True)
     return row
+
+
+def right_basin(folder: Path, fleet, truth: dict, settings: str) -> bool:
+    """The fleet run's smoothed poses (its smoother.csv) within one position sigma, everywhere, of the
+    optimum the same graph reaches from the truth (evaluation.basin)."""
+    from relloc.evaluation.basin import fleet_truth_optimum
+    from relloc.smoother.fleet import FleetProblem
+
+    problem = FleetProblem(fleet, load_scenario(settings).settings)
+    optimum = fleet_truth_optimum(problem, truth)
+    rows = np.genfromtxt(folder / "fleet" / "smoother.csv", delimiter=",", names=True, dtype=None, encoding="utf-8")
+    for j, name in enumerate(optimum.vehicles[1:]):
+        mine = rows[rows["vehicle"].astype(str) == name]
+        sigma = np.sqrt(optimum.P[j, :, 0, 0] + optimum.P[j, :, 1, 1])
+        if not np.all(np.hypot(mine["px"] - optimum.x[j, :, 0], mine["py"] - optimum.x[j, :, 1]) < sigma):
+            return False
+    return True
+
+
+def real_data_table(row: dict) -> str:
+    """docs/real-data.md's fleet table: each pair from the fleet's run beside its pairwise run."""
+    lines = ["| pair | ranges | fleet pos / hdg RMSE | pairwise pos / hdg RMSE |", "|---|---|---|---|"]
+    for p in row["pair_rows"]:
+        lines.append(f"| {p['one']},{p['two']} | {p['ranges']} | {p['fleet'][0]:.2f} m / {p['fleet'][1]:.0f} deg | "
+                     f"{p['pairwise'][0]:.2f} m / {p['pairwise'][1]:.0f} deg |")
+    lines.append("")
+    lines.append(f"median position RMSE over the {row['pairs']} pairs: fleet {row['fleet_median_rmse']:.2f} m (goal "
+                 f"0.55 m), pairwise {row['pairwise_median_rmse']:.2f} m; the fleet in the right basin (the optimum "
+                 f"reached from the Vicon start): {'yes' if row['right_basin'] else 'no'}; fleet "
+                 f"{row['fleet_s']:.0f} s and {row['fleet_peak_mb']:,.0f} MB peak (goal 120 s, 2 GB), the pairwise "
+                 f"runs {row['pairwise_s']:.0f} s in all, one at a time")
+    return "\n".join(lines)
 
 
 def simulated(n: int, seconds: float, seed: int = 0, rate: float = 10.0):
@@ -104,6 +144,8 @@ def main():
             if os.environ.get("RELLOC_MRCLAM"):
                 log, truth = read_mrclam_fleet(os.environ["RELLOC_MRCLAM"], (1, 2, 3, 4, 5))
                 case("mrclam6-5", log, truth, "mrclam")
+                rows[-1]["right_basin"] = right_basin(Path(tmp) / "mrclam6-5", log, truth, "mrclam")
+                write_tables(REAL_DATA, {"mrclam-fleet": real_data_table(rows[-1])}, machine())
             for n in (3, 4, 6, 8):
                 sim = simulated(n, 300.0)
                 case(f"sim-{n}x300", sim.log, sim.truth, "fleet-4")

@@ -8,6 +8,8 @@ input's error need not load numba, GTSAM or matplotlib):
 - the filter (relloc.filter): run_mhekf, run_bank, BankResult
 - the smoother (relloc.smoother): Problem, choose, SmoothResult, Choice
 - the pipeline (relloc.pipeline): process, write_outputs, Processed, Summary
+- fleets (relloc.io.fleet, relloc.fleet_pipeline): FleetLog, read_fleet_log, read_world_truth,
+  process_fleet, write_fleet_outputs
 - scoring (relloc.evaluation.metrics): score, Accuracy
 - simulation (relloc.sim.simulator): SimConfig, simulate
 """
@@ -22,6 +24,8 @@ _HOMES = {
     "relloc.smoother.graph": ("Problem",),
     "relloc.smoother.solve": ("Choice", "SmoothResult", "choose"),
     "relloc.pipeline": ("Processed", "Summary", "process", "write_outputs"),
+    "relloc.io.fleet": ("FleetLog", "read_fleet_log", "read_world_truth"),
+    "relloc.fleet_pipeline": ("process_fleet", "write_fleet_outputs"),
     "relloc.evaluation.metrics": ("Accuracy", "score"),
     "relloc.sim.simulator": ("SimConfig", "simulate"),
 }

@@ -184,9 +184,10 @@ def _process_fleet(args) -> int:
     truth = read_any_truth(args.truth) if args.truth else None
     if truth is not None and not isinstance(truth, dict):
         raise LogError(f"{args.truth}: a fleet's truth is in the world form (t,vehicle,x,y,psi)")
-    for name in fleet.vehicles if truth is not None else ():
-        if name not in truth:
-            raise LogError(f"{args.truth}: no truth rows of vehicle {name!r}")
+    for name in fleet.vehicles if truth is not None else ():  # every relative truth the scores use, before the work
+        pair_truth(truth, name, frame, args.truth)
+    for a, b, _ in fleet.ranged_pairs() if truth is not None else ():
+        pair_truth(truth, a, b, args.truth)
     with held():  # Ctrl-C waits for the import's end (relloc.interrupts)
         from relloc.fleet_pipeline import process_fleet, write_fleet_outputs  # deferred: gtsam, numba
 
@@ -197,9 +198,8 @@ def _process_fleet(args) -> int:
     s = result.summary
     for name, v in s["vehicles"].items():
         p = v["placement"]
-        line = (f"vehicle {name}: " + ("the search grew from it" if p["anchor"] is None else
-                                        f"placed against {p['anchor']} by hypothesis {p['hypothesis']} ({p['tried']} "
-                                        "tried)") + f", final sigma {v['final_sigma']:.2f} m")
+        line = (f"vehicle {name}: placed against {p['anchor']} by hypothesis {p['hypothesis']} ({p['tried']} tried), "
+                f"final sigma {v['final_sigma']:.2f} m")
         for who in ("filter", "smoother"):
             if f"{who}_accuracy" in v:
                 a = v[f"{who}_accuracy"]
@@ -417,7 +417,7 @@ def parser() -> argparse.ArgumentParser:
 
     r = _estimator_parser(sub, "process", "MHEKF and factor-graph smoother: filter.csv, smoother.csv, summary.json, figures")
     r.add_argument("--kernel", choices=CHOICES["range_kernel"], help="robust kernel on the range factors")
-    r.add_argument("--frame", metavar="ID", help="a fleet log's frame vehicle (default: its smallest id)")
+    r.add_argument("--frame", metavar="ID", help="a fleet log's frame vehicle (default: its smallest id; of vehicles 1 and 2 alone, 2)")
     r.add_argument("--auto-noise", action="store_true",
                    help="estimate sigma_rho (and the odometry noise, where the log determines it) from the log")
     r.set_defaults(func=cmd_process)

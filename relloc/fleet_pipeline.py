@@ -7,6 +7,7 @@ import json
 import math
 import time
 from concurrent.futures import as_completed
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -60,7 +61,12 @@ def pairwise_banks(fleet: FleetLog, settings: Settings, frame: str, progress: bo
             futures = {executor.submit(run_mhekf, log, settings, False, covariances=False): key
                        for key, log in jobs.items()}
             for future in as_completed(futures):
-                banks[futures[future]] = future.result()
+                try:
+                    banks[futures[future]] = future.result()
+                except BrokenProcessPool:
+                    one, two = futures[future]
+                    raise ValueError(f"the worker process of the pairwise MHEKF {one}-{two} died (a crash, or the "
+                                     "kernel's out-of-memory killer)") from None
                 bar.update()
             interrupted = False
         finally:
@@ -138,8 +144,8 @@ def _summary(fleet, problem, banks, result, filters, truth, settings, seconds) -
                              pair_ranges.t[pair_ranges.kind == RANGE])
             entry["smoother_accuracy"] = accuracy.to_json()
         pairs.append(entry)
-    spans = {name: dropout_spans(fleet.pair(name, frame)) if links[0, j] else np.empty((0, 2))
-             for j, name in enumerate(result.vehicles[1:], start=1)}
+    spans = {name: dropout_spans(fleet.pair(name, frame)) for j, name in enumerate(result.vehicles[1:], start=1)
+             if links[0, j]}
     return {"frame": frame, "vehicles": vehicles, "pairs": pairs,
             "smoother": {"cost": result.cost, "iterations": result.iterations, "placements": list(result.placements),
                          "restarts": list(result.restarts)},
@@ -175,7 +181,7 @@ def write_fleet_outputs(processed: FleetProcessed, out, truth: dict | None = Non
             json.dump(summary, handle, indent=2, allow_nan=False)
         rels = {name: pair_truth(truth, name, frame) if truth is not None else None for name in names}
         spans = {name: dropout_spans(processed.fleet.pair(name, frame)) if name in processed.filters
-                 else np.empty((0, 2)) for name in names}
+                 else np.empty((0, 2)) for name in names}  # a vehicle not ranged to the frame: none shaded
         plots.fleet_errors({name: (processed.filters.get(name), (result.t, result.x[j], result.P[j]), rels[name],
                                    spans[name]) for j, name in enumerate(names)}, stage / "errors.png", frame)
         paths = {name: processed.problem.poses(result.values, j) for j, name in enumerate(result.vehicles)}

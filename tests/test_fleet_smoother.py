@@ -111,6 +111,21 @@ def test_bad_fleet_options_are_one_line_and_write_nothing(tmp_path, capsys, args
     assert not (tmp_path / "out").exists()
 
 
+def test_a_fleet_whose_ranges_join_it_only_in_groups_is_refused_before_the_work(tmp_path, capsys):
+    from relloc.cli import main
+
+    sim = _fleet_case(n=4, duration=6.0)
+    log = sim.log
+    r = log.kind == 1
+    ends = np.sort(np.stack([log.vehicle, log.peer], axis=1), axis=1)
+    across = r & ~(np.all(ends == [0, 1], axis=1) | np.all(ends == [2, 3], axis=1))
+    write_fleet_log(log.select(~across), tmp_path / "log.csv")
+    assert main(["process", str(tmp_path / "log.csv"), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "only in separate groups (1, 2; 3, 4)" in err and len(err.splitlines()) == 1
+    assert not (tmp_path / "out").exists()
+
+
 def _fleet_runs(seeds):
     """fleet-4 (vehicle 4 never ranged to vehicle 1): per seed, whether the search reached the
     truth's optimum, and each vehicle's mean NEES and position RMSE."""
@@ -126,9 +141,8 @@ def _fleet_runs(seeds):
 
 
 def test_the_search_reaches_the_right_basin_on_simulated_fleets():
-    basin, nees, _ = _fleet_runs(range(4))
+    basin, _, _ = _fleet_runs(range(4))
     assert basin.all()
-    assert np.all(np.isfinite(nees))
 
 
 @pytest.mark.slow

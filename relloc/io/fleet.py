@@ -119,8 +119,9 @@ def tidy_fleet(log: FleetLog, source) -> FleetLog:
 
 
 def check_fleet(log: FleetLog, source) -> None:
-    """An imported fleet log the estimators can use: every vehicle has odometry and a range, and
-    every ranged pair's log passes the pair checks (relloc.io.log.check_times)."""
+    """A fleet log the estimators can use: every vehicle has odometry and a range, the ranges join
+    them all (no group ranges only among itself), and every ranged pair's log passes the pair
+    checks (relloc.io.log.check_times)."""
     if not np.any(log.kind == RANGE):
         raise LogError(f"{source}: no range row at all")
     pairs = log.ranged_pairs()
@@ -129,6 +130,17 @@ def check_fleet(log: FleetLog, source) -> None:
             raise LogError(f"{source}: no odom row for vehicle {name}")
         if not any(name in (a, b) for a, b, _ in pairs):
             raise LogError(f"{source}: vehicle {name} has no range to any other")
+    group = {name: {name} for name in log.vehicles}  # the vehicles each is joined to by ranges
+    for a, b, _ in pairs:
+        if group[a] is not group[b]:
+            joined = group[a] | group[b]
+            for name in joined:
+                group[name] = joined
+    groups = {frozenset(g) for g in group.values()}
+    if len(groups) > 1:
+        listed = "; ".join(", ".join(ordered(g)) for g in sorted(groups, key=lambda g: ordered(g)))
+        raise LogError(f"{source}: the ranges join the vehicles only in separate groups ({listed}): no estimate can "
+                       "place one group in another's frame")
     for a, b, _ in pairs:
         check_times(log.pair(a, b), source)
 

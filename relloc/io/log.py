@@ -79,15 +79,7 @@ class Log:
         return float(wrap(at[1] - at[2]))
 
     def turned(self, vehicle: int, a: float, b: float) -> float:
-        """The vehicle's heading change from time a to time b by its held turn rates (standing
-        still before its first odom row, as the estimators take it)."""
-        rows = (self.kind == ODOM) & (self.vehicle == vehicle)
-        tm, wm = self.t[rows], self.omega[rows]
-        lo, hi = min(a, b), max(a, b)
-        cuts = np.concatenate([[lo], tm[(tm > lo) & (tm < hi)], [hi]])
-        j = np.searchsorted(tm, cuts[:-1], side="right") - 1
-        total = float(np.sum(np.where(j >= 0, wm[np.maximum(j, 0)], 0.0) * np.diff(cuts)))
-        return total if b >= a else -total
+        return turned(self, vehicle, a, b)
 
     @staticmethod
     def from_rows(t, kind, vehicle, v, omega, rng, psi, arrival=None) -> "Log":
@@ -98,6 +90,18 @@ class Log:
         veh_ = np.asarray(vehicle, dtype=np.int8)
         order = np.argsort(t_, kind="stable")
         return Log(t_[order], kind_[order], veh_[order], v_[order], w_[order], r_[order], p_[order], a_[order])
+
+
+def turned(log, vehicle: int, a: float, b: float) -> float:
+    """A vehicle's heading change from time a to time b by its held turn rates (standing still
+    before its first odom row, as the estimators take it), in a Log or a FleetLog."""
+    rows = (log.kind == ODOM) & (log.vehicle == vehicle)
+    tm, wm = log.t[rows], log.omega[rows]
+    lo, hi = min(a, b), max(a, b)
+    cuts = np.concatenate([[lo], tm[(tm > lo) & (tm < hi)], [hi]])
+    j = np.searchsorted(tm, cuts[:-1], side="right") - 1
+    total = float(np.sum(np.where(j >= 0, wm[np.maximum(j, 0)], 0.0) * np.diff(cuts)))
+    return total if b >= a else -total
 
 
 def world_records(record1: np.ndarray, record2: np.ndarray, source="truth") -> tuple[np.ndarray, np.ndarray]:

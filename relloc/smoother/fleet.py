@@ -11,6 +11,8 @@ vehicle already in, solving the grown graph from each and keeping the least cost
 
 from __future__ import annotations
 
+import itertools
+import math
 import time
 from dataclasses import dataclass, replace
 
@@ -18,9 +20,9 @@ import gtsam
 import numpy as np
 
 from relloc.filter import polar
-from relloc.geometry import relative_pose
+from relloc.geometry import relative_pose, wrap
 from relloc.io.fleet import FleetLog
-from relloc.io.log import RANGE
+from relloc.io.log import HEADING, RANGE, turned
 from relloc.progress import bar as progress_bar
 from relloc.settings import Settings
 from relloc.smoother.covariance import mapped
@@ -68,26 +70,36 @@ class FleetProblem(Chain):
     def __init__(self, fleet: FleetLog, settings: Settings, frame: str | None = None):
         frame = fleet.frame(frame)
         codes = (fleet.vehicles.index(frame),) + tuple(i for i, v in enumerate(fleet.vehicles) if v != frame)
-        self.names = tuple(fleet.vehicles[c] for c in codes)
+        names = tuple(fleet.vehicles[c] for c in codes)
+        self.names = names  # read by the heading priors, built during Chain's construction
         member = np.empty(len(codes), np.int64)
         member[list(codes)] = np.arange(len(codes))
         r = fleet.kind == RANGE
         ends = np.stack([member[fleet.vehicle[r]], member[fleet.peer[r]]], axis=1)
-        super().__init__(fleet, settings, fleet_layout(len(codes)), codes, ends, self._heading_priors)
+        super().__init__(fleet, settings, fleet_layout(len(codes)), codes, ends, self._heading_priors, names)
 
     def _heading_priors(self, chain) -> list:
-        out = []
-        precision = gtsam.noiseModel.Diagonal.Precisions(np.array([0.0, 0.0, self.settings.p0_sigma_dpsi**-2]))
-        for j in range(1, self.layout.m):
-            between = np.all(np.sort(self.range_ends, axis=1) == [0, j], axis=1)
-            if not between.any():
-                continue
-            dpsi = self.log.pair(self.names[j], self.names[0]).initial_heading()
-            if dpsi is not None:
-                k = self.index[self.range_t[between][0]]
-                out.append((k, gtsam.BetweenFactorPose2(self.key(0, k), self.key(j, k), gtsam.Pose2(0, 0, dpsi),
-                                                        precision)))
-        return out
+        """Each vehicle's first heading row carried to the fleet's first range by its turn rates; a
+        prior on the differences of those headings. The rows' errors are independent, each of
+        variance p0_sigma_dpsi^2 / 2 (the pair's p0_sigma_dpsi is a difference's), so the differences
+        to one vehicle share its error: their information is exactly that of every pair's
+        difference at h times that variance (h vehicles with rows), no error counted twice, and for
+        two vehicles the pair's prior."""
+        rows = self.log.kind == HEADING
+        have = [j for j, code in enumerate(self.members) if np.any(rows & (self.log.vehicle == code))]
+        if len(have) < 2:
+            return []
+        t0 = float(self.range_t[0])
+        k0 = self.index[self.range_t[0]]
+        psi = {}
+        for j in have:
+            i = int(np.argmax(rows & (self.log.vehicle == self.members[j])))
+            psi[j] = float(self.log.psi[i]) + turned(self.log, self.members[j], float(self.log.t[i]), t0)
+        variance = len(have) * self.settings.p0_sigma_dpsi ** 2 / 2
+        precision = gtsam.noiseModel.Diagonal.Precisions(np.array([0.0, 0.0, 1.0 / variance]))
+        return [(k0, gtsam.BetweenFactorPose2(self.key(a, k0), self.key(b, k0),
+                                              gtsam.Pose2(0, 0, float(wrap(psi[b] - psi[a]))), precision))
+                for a, b in itertools.combinations(have, 2)]
 
     def estimate(self, values) -> np.ndarray:
         """(m - 1, K, 3): each member's pose in the frame's at the output times."""
@@ -170,32 +182,21 @@ def _relative_start(candidate: Candidate, newcomer: str) -> tuple[np.ndarray, np
     return candidate.t, relative_pose(np.stack([origin, candidate.x], axis=-2))  # two in one's frame
 
 
-def _regauged(problem: FleetProblem, values) -> gtsam.Values:
-    """`values` moved rigidly so that the frame's first pose is the origin (the gauge)."""
-    shift = values.atPose2(problem.key(0, 0)).inverse()
-    out = gtsam.Values()
-    for j in range(problem.layout.m):
-        for k in range(len(problem.grid)):
-            out.insert(problem.key(j, k), shift.compose(values.atPose2(problem.key(j, k))))
-    return out
-
-
 def search(problem: FleetProblem, candidates: list[Candidate], progress: bool | None = False):
-    """The start of the whole graph: (values, placements, iterations). Grows
-    from the pair with the most ranges, one of it (the frame, if in it) placed by dead reckoning
-    from the origin; each newcomer is the vehicle with the most ranges to those already in, tried
-    at every candidate of its pairs with them, kept at the least cost of the grown graph."""
+    """The start of the whole graph: (values, placements, iterations). Grows from the frame vehicle,
+    dead-reckoned from the origin (the pairwise MHEKFs hold it as vehicle 2: grown from another
+    vehicle, the frame joins late, placed only by inverted candidates, and a short simulated fleet
+    ended in another basin); each newcomer is the vehicle with the most ranges to those already in,
+    tried at every candidate of its pairs with them, kept at the least cost of the grown graph."""
     links = problem.links()
     m = problem.layout.m
     member = {name: j for j, name in enumerate(problem.names)}
     by_pair = {}
     for c in candidates:
         by_pair.setdefault(frozenset((member[c.one], member[c.two])), []).append(c)
-    a, b = np.unravel_index(np.argmax(np.triu(links, 1)), links.shape)
-    root = 0 if 0 in (a, b) else int(min(a, b))
-    inside = [root]
-    values = problem.dead_reckoned(root)
-    placements = [{"vehicle": problem.names[root], "anchor": None, "hypothesis": None, "cost": None, "tried": 0}]
+    inside = [0]  # the frame, its dead reckoning from the origin (the gauge)
+    values = problem.dead_reckoned(0)
+    placements = [{"vehicle": problem.names[0], "anchor": None, "hypothesis": None, "cost": None, "tried": 0}]
     iterations = 0
     bar = progress_bar(m - 1, "vehicle", "fleet search", progress)
     while len(inside) < m:
@@ -205,7 +206,7 @@ def search(problem: FleetProblem, candidates: list[Candidate], progress: bool | 
             lost = [problem.names[j] for j in out]
             raise ValueError(f"vehicle(s) {', '.join(lost)} never range to the others: no estimate can place them")
         newcomer = out[int(np.argmax(reach))]
-        part = Part(problem, inside + [newcomer], root)
+        part = Part(problem, inside + [newcomer])
         ranked, tried = [], 0
         for anchor in inside:
             for c in by_pair.get(frozenset((newcomer, anchor)), ()):
@@ -217,7 +218,9 @@ def search(problem: FleetProblem, candidates: list[Candidate], progress: bool | 
                 except ValueError:
                     continue
                 iterations += steps
-                ranked.append((float(part.core[0].error(alone)), placed, anchor, c))
+                cost = float(part.core[0].error(alone))
+                if math.isfinite(cost):
+                    ranked.append((cost, placed, anchor, c))
         best = None
         for _, placed, anchor, c in sorted(ranked, key=lambda r: r[0])[:PROXY_KEPT]:  # then with the whole grown graph
             try:  # from the placement itself (from the alone optimum, fleet-4 seed 6 ends in another basin),
@@ -227,7 +230,7 @@ def search(problem: FleetProblem, candidates: list[Candidate], progress: bool | 
                 continue
             iterations += steps
             cost = float(part.core[0].error(solved))
-            if best is None or cost < best[0]:
+            if math.isfinite(cost) and (best is None or cost < best[0]):
                 best = cost, solved, {"vehicle": problem.names[newcomer], "anchor": problem.names[anchor],
                                       "hypothesis": c.hypothesis, "cost": cost}
         if best is None:
@@ -238,7 +241,7 @@ def search(problem: FleetProblem, candidates: list[Candidate], progress: bool | 
         inside.append(newcomer)
         bar.update()
     bar.close()
-    return (values if root == 0 else _regauged(problem, values)), placements, iterations
+    return values, placements, iterations
 
 
 def smooth_fleet(problem: FleetProblem, candidates: list[Candidate], progress: bool | None = False,

@@ -126,7 +126,7 @@ def restarted(problem: Chain, result: SmoothResult, move=None) -> SmoothResult:
                 if c < cost - RESTART_GAIN:
                     kept.append({"gap_start": float(problem.grid[before]),
                                  "gap_seconds": float(problem.grid[after] - problem.grid[before]), "moved": side,
-                                 "cost": c, "vehicle": str(problem.members[member])})
+                                 "cost": c, "vehicle": problem.names[member]})
                     values, cost = candidate, c
     if kept:  # to the full tolerance from the last one kept
         values, steps = optimise(problem, values)
