@@ -198,8 +198,9 @@ def _process_fleet(args) -> int:
     s = result.summary
     for name, v in s["vehicles"].items():
         p = v["placement"]
-        line = (f"vehicle {name}: placed against {p['anchor']} by hypothesis {p['hypothesis']} ({p['tried']} tried), "
-                f"final sigma {v['final_sigma']:.2f} m")
+        line = (f"vehicle {name}: " + ("the search grew from it" if p["anchor"] is None else
+                                        f"placed against {p['anchor']} by hypothesis {p['hypothesis']} ({p['tried']} "
+                                        "tried)") + f", final sigma {v['final_sigma']:.2f} m")
         for who in ("filter", "smoother"):
             if f"{who}_accuracy" in v:
                 a = v[f"{who}_accuracy"]

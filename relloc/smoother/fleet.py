@@ -183,20 +183,24 @@ def _relative_start(candidate: Candidate, newcomer: str) -> tuple[np.ndarray, np
 
 
 def search(problem: FleetProblem, candidates: list[Candidate], progress: bool | None = False):
-    """The start of the whole graph: (values, placements, iterations). Grows from the frame vehicle,
-    dead-reckoned from the origin (the pairwise MHEKFs hold it as vehicle 2: grown from another
-    vehicle, the frame joins late, placed only by inverted candidates, and a short simulated fleet
-    ended in another basin); each newcomer is the vehicle with the most ranges to those already in,
-    tried at every candidate of its pairs with them, kept at the least cost of the grown graph."""
+    """The start of the whole graph: (values, placements, iterations). Grows from the pair with the
+    most ranges, one of it (the frame, if in it) dead-reckoned from the origin; each newcomer is the
+    vehicle with the most ranges to those already in, tried at every candidate of its pairs with
+    them, kept at the least cost of the grown graph; at the end moved rigidly to the gauge (the
+    frame's first pose at the origin). Grown from the frame instead, fleet-4 seed 8 ended in another
+    basin (a chain 1-2-3-4 placed from its end); grown this way the frame may join late, placed by
+    inverted candidates, which a review found to end a 20 s three-vehicle fleet in another basin."""
     links = problem.links()
     m = problem.layout.m
     member = {name: j for j, name in enumerate(problem.names)}
     by_pair = {}
     for c in candidates:
         by_pair.setdefault(frozenset((member[c.one], member[c.two])), []).append(c)
-    inside = [0]  # the frame, its dead reckoning from the origin (the gauge)
-    values = problem.dead_reckoned(0)
-    placements = [{"vehicle": problem.names[0], "anchor": None, "hypothesis": None, "cost": None, "tried": 0}]
+    a, b = np.unravel_index(np.argmax(np.triu(links, 1)), links.shape)
+    root = 0 if 0 in (a, b) else int(min(a, b))
+    inside = [root]
+    values = problem.dead_reckoned(root)
+    placements = [{"vehicle": problem.names[root], "anchor": None, "hypothesis": None, "cost": None, "tried": 0}]
     iterations = 0
     bar = progress_bar(m - 1, "vehicle", "fleet search", progress)
     while len(inside) < m:
@@ -206,7 +210,7 @@ def search(problem: FleetProblem, candidates: list[Candidate], progress: bool | 
             lost = [problem.names[j] for j in out]
             raise ValueError(f"vehicle(s) {', '.join(lost)} never range to the others: no estimate can place them")
         newcomer = out[int(np.argmax(reach))]
-        part = Part(problem, inside + [newcomer])
+        part = Part(problem, inside + [newcomer], root)
         ranked, tried = [], 0
         for anchor in inside:
             for c in by_pair.get(frozenset((newcomer, anchor)), ()):
@@ -241,6 +245,13 @@ def search(problem: FleetProblem, candidates: list[Candidate], progress: bool | 
         inside.append(newcomer)
         bar.update()
     bar.close()
+    if root != 0:  # the gauge: the frame's first pose at the origin
+        shift = values.atPose2(problem.key(0, 0)).inverse()
+        moved = gtsam.Values()
+        for j in range(problem.layout.m):
+            for k in range(len(problem.grid)):
+                moved.insert(problem.key(j, k), shift.compose(values.atPose2(problem.key(j, k))))
+        values = moved
     return values, placements, iterations
 
 

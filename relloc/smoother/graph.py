@@ -213,8 +213,8 @@ class Chain:
 
 class Part:
     """Some members' share of a chain's graph, up to the last range among them: what optimise()
-    solves (a fleet's search grows its graph a vehicle at a time, from member 0, which holds the
-    chain's gauge).
+    solves (a fleet's search grows its graph a vehicle at a time). The gauge is on member `root`'s
+    first pose (the chain's own for member 0), which the values must hold at the origin.
 
     After the last range only odometry holds these vehicles, so their optimum there is dead
     reckoning from the last range's poses (completed): the same optimum, at no cost. Optimising
@@ -223,17 +223,17 @@ class Part:
     it crawls at a larger lambda (an hour at 50 Hz, 5 s of it ranged: 26 to 63 iterations and
     600 s, against 5 iterations without the tail)."""
 
-    def __init__(self, chain: Chain, members):
-        self.chain, self.members = chain, tuple(sorted(members))
-        if 0 not in self.members:
-            raise ValueError("a part holds member 0, the gauge's")
+    def __init__(self, chain: Chain, members, root: int = 0):
+        self.chain, self.members, self.root = chain, tuple(sorted(members)), root
+        if root not in self.members:
+            raise ValueError("the gauge's member is not in the part")
         self.inside = inside = np.zeros(chain.layout.m, bool)
         inside[list(self.members)] = True
         among = inside[chain.range_ends].all(axis=1)
         if not among.any():
             raise ValueError("no range between these vehicles")
         self.k1 = chain.index[chain.range_t[among][-1]]
-        self.everything = len(self.members) == chain.layout.m and self.k1 == len(chain.grid) - 1
+        self.everything = len(self.members) == chain.layout.m and self.k1 == len(chain.grid) - 1 and root == 0
         self._core = None
 
     @property
@@ -244,9 +244,15 @@ class Part:
         if self._core is None:
             chain, n = self.chain, len(self.chain.grid)
             graph, ordering = gtsam.NonlinearFactorGraph(), gtsam.Ordering()
+            gauge = chain.steps[0][0]  # the chain's, on member 0
+            if self.root != 0:
+                graph.add(gtsam.PriorFactorPose2(chain.key(self.root, 0), gtsam.Pose2(),
+                                                 gtsam.noiseModel.Isotropic.Sigma(3, GAUGE_SIGMA)))
             whole = len(self.members) == chain.layout.m
             for k in range(self.k1 + 1):
                 for f in chain.steps[k]:
+                    if f is gauge and self.root != 0:
+                        continue
                     if whole or self.inside[chain.layout.decode(f.keys(), n)[1]].all():
                         graph.add(f)
                 for j in self.members:
