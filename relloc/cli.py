@@ -118,6 +118,9 @@ def cmd_simulate(args) -> int:
 
 def cmd_filter(args) -> int:
     check_out(args.out, ("filter.csv",))  # before the work
+    if "peer" in columns(args.log):
+        raise LogError(f"{args.log}: a fleet log (a peer column): relloc filter reads pair logs; relloc process "
+                       "reads fleet logs (its filter.csv holds each pairwise MHEKF to the frame vehicle)")
     log = read_log(args.log, args.lenient)
     truth = read_truth(args.truth) if args.truth else None
     with held():  # Ctrl-C waits for the import's end (relloc.interrupts)

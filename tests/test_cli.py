@@ -100,7 +100,7 @@ BAD_LOGS = {
     "ranges before odometry": ("t,type,vehicle,v,omega,range,psi\n0,range,,,,5,\n10,odom,1,1,0,,\n10,odom,2,1,0,,\n"
                                "10.1,range,,,,5,\n", ":2: a range at t = 0.0 s, before any odom row (the first: line 3"),
     "a fleet log": ("t,type,vehicle,v,omega,range,psi,peer\n0,odom,1,1,0,,,\n0,odom,2,1,0,,,\n0.1,range,1,,,5,,3\n",
-                    ":4: column 'peer': a fleet log"),
+                    "log.csv: a fleet log (a peer column): relloc filter reads pair logs; relloc process reads fleet logs"),
     "underscore digits": (HEAD + "0,odom,2,1_00,0,,\n", ":3: column 'v': not a number: '1_00'"),
     "unicode digits": (HEAD + "0,odom,2,\u0661,0,,\n", ":3: column 'v': not a number"),
     "carriage returns only": ("t,type,vehicle,v,omega,range,psi\r0,odom,1,1,0,,\r", ":1: a carriage return inside a line"),
