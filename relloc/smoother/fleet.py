@@ -28,7 +28,7 @@ from relloc.settings import Settings
 from relloc.smoother.covariance import mapped
 from relloc.smoother.graph import Chain, Part, range_noise_model
 from relloc.smoother.marginals import ChainMarginals, fleet_layout
-from relloc.smoother.solve import RESTART_TOLERANCE, optimise, release_free_memory, restarted
+from relloc.smoother.solve import RESTART_TOLERANCE, levenberg_marquardt, optimise, release_free_memory, restarted
 
 
 @dataclass(frozen=True)
@@ -153,25 +153,11 @@ def solve_alone(problem: FleetProblem, start, member: int, inside, tolerance: fl
         for landmark in at.get(k, ()):
             ordering.push_back(landmark)
         ordering.push_back(key)
-    params = gtsam.LevenbergMarquardtParams()
-    params.setMaxIterations(100)
-    if tolerance is not None:
-        params.setRelativeErrorTol(tolerance)
-    params.setOrdering(ordering)
-    params.setLinearSolverType("SEQUENTIAL_CHOLESKY")
-    optimizer = gtsam.LevenbergMarquardtOptimizer(graph, initial, params)
-    try:
-        solved = optimizer.optimize()
-    except RuntimeError:
-        raise ValueError("the optimisation met an undetermined system from this starting point") from None
+    solved, iterations = levenberg_marquardt(graph, initial, ordering, tolerance)
     out = gtsam.Values(start)
     for k in range(last + 1):
         out.update(problem.key(member, k), solved.atPose2(problem.key(member, k)))
-    dead_reckoning = problem.dead_reckoning[member]
-    hold = solved.atPose2(problem.key(member, last)).compose(gtsam.Pose2(*dead_reckoning[last]).inverse())
-    for k in range(last + 1, n):
-        out.update(problem.key(member, k), hold.compose(gtsam.Pose2(*dead_reckoning[k])))
-    return out, int(optimizer.iterations())
+    return problem.replaced(out, last, range(last + 1, n), member), iterations  # dead reckoning after
 
 
 def _relative_start(candidate: Candidate, newcomer: str) -> tuple[np.ndarray, np.ndarray]:

@@ -76,23 +76,30 @@ def solve(problem: Problem, t_rel, x_rel, hypothesis: int = -1, covariance: bool
 def optimise(problem: Chain, initial, tolerance: float | None = None) -> tuple:
     """Levenberg-Marquardt from `initial`: (the optimum, iterations); `tolerance`: a relative
     decrease of the cost under which it stops (GTSAM's default 1e-5 if None)."""
-    params = gtsam.LevenbergMarquardtParams()
-    params.setMaxIterations(100)
-    if tolerance is not None:
-        params.setRelativeErrorTol(tolerance)
     # the chain in time order: on long logs (MR.CLAM, 15 000 poses) COLAMD's ordering left LM at
     # its 100-iteration limit where METIS's converged in 12 to a lower cost, 7 times faster; time
     # order takes METIS's iterations to its optimum 15-20 % faster (simulated, paper case to 600 s
     # at 50 Hz; MR.CLAM 1-4 and 3-4 the same but one candidate of 3-4, which stopped 0.035 higher)
     graph, ordering = problem.core  # after the last range: dead reckoning from it (Problem.core)
+    values, iterations = levenberg_marquardt(graph, problem.core_values(initial), ordering, tolerance)
+    return problem.completed(values), iterations
+
+
+def levenberg_marquardt(graph, initial, ordering, tolerance: float | None = None) -> tuple:
+    """GTSAM's Levenberg-Marquardt in the given elimination order: (the optimum, iterations); an
+    undetermined system is a ValueError."""
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(100)
+    if tolerance is not None:
+        params.setRelativeErrorTol(tolerance)
     params.setOrdering(ordering)
     # sequential elimination: the same optimum, 12 % faster and a third less memory than the
     # multifrontal default on 600 s at 50 Hz (three rounds each, alternating); on a poorly
     # conditioned graph (equal circles) it goes on to the lower cost QR finds where that stops
     params.setLinearSolverType("SEQUENTIAL_CHOLESKY")
-    optimizer = gtsam.LevenbergMarquardtOptimizer(graph, problem.core_values(initial), params)
+    optimizer = gtsam.LevenbergMarquardtOptimizer(graph, initial, params)
     try:
-        return problem.completed(optimizer.optimize()), int(optimizer.iterations())
+        return optimizer.optimize(), int(optimizer.iterations())
     except RuntimeError:
         raise ValueError("the optimisation met an undetermined system from this starting point") from None
     finally:
