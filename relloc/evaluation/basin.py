@@ -2,11 +2,9 @@
 
 from __future__ import annotations
 
-import gtsam
 import numpy as np
 
-from relloc.geometry import interp_pose
-from relloc.io.fleet import frame_truth
+from relloc.evaluation.bound import truth_values
 from relloc.io.log import Truth
 from relloc.smoother.fleet import FleetProblem, FleetResult, solved
 from relloc.smoother.graph import Problem
@@ -33,12 +31,7 @@ def same_basin(a: SmoothResult, b: SmoothResult) -> bool:
 
 def fleet_truth_optimum(problem: FleetProblem, truth: dict) -> FleetResult:
     """The optimum the fleet's graph reaches when started from the truth (world records): the right basin's."""
-    poses = frame_truth(truth, problem.names[0], float(problem.grid[0]))
-    start = gtsam.Values()
-    for j, name in enumerate(problem.names):
-        for k, pose in enumerate(interp_pose(problem.grid, truth[name][:, 0], poses[name])):
-            start.insert(problem.key(j, k), gtsam.Pose2(*pose))
-    return solved(problem, start, covariance=True)
+    return solved(problem, truth_values(problem, truth), covariance=True)
 
 
 def same_fleet_basin(a: FleetResult, b: FleetResult) -> bool:

@@ -1,14 +1,39 @@
-"""The Cramer-Rao bound of the smoother's batch problem: the graph linearised at the true trajectories."""
+"""The Cramer-Rao bound of the smoother's batch problem: the graph linearised at the true trajectories.
+
+One path for a pair (cramer_rao) and a fleet (fleet_cramer_rao): the true poses as the graph's
+values (truth_values), its joint marginals there, mapped to each member's pose in member 0's frame."""
 
 from __future__ import annotations
 
 import gtsam
 import numpy as np
-from gtsam.symbol_shorthand import X, Y
 
 from relloc.geometry import interp_pose
+from relloc.io.fleet import frame_truth
 from relloc.smoother.covariance import eliminated, mapped
-from relloc.smoother.graph import Problem
+from relloc.smoother.graph import Chain, Problem
+
+
+def truth_values(chain: Chain, truth: dict) -> gtsam.Values:
+    """Every member's true pose at every grid step in the graph's frame (member 0's true pose at the
+    grid's start at the origin); `truth`: world records id -> (T, 4) t, x, y, psi (io.fleet's form)."""
+    poses = frame_truth(truth, chain.names[0], float(chain.grid[0]))
+    values = gtsam.Values()
+    for j, name in enumerate(chain.names):
+        for k, pose in enumerate(interp_pose(chain.grid, truth[name][:, 0], poses[name])):
+            values.insert(chain.key(j, k), gtsam.Pose2(*pose))
+    return values
+
+
+def chain_bound(chain: Chain, truth: dict) -> np.ndarray:
+    """The bound (m - 1, K, 3, 3) of each member but 0 (in chain order) in member 0's frame at the
+    output times; inf where the graph at the truth cannot be solved."""
+    values = truth_values(chain, truth)
+    marginals = eliminated(chain, chain.graph, values)
+    members = range(1, chain.layout.m)
+    if marginals is None:
+        return np.full((len(members), len(chain.out_index), 3, 3), np.inf)
+    return np.stack([mapped(chain, marginals, chain.relative_poses(values, j), j) for j in members])
 
 
 def cramer_rao(problem: Problem, t_world, world) -> np.ndarray:
@@ -18,13 +43,13 @@ def cramer_rao(problem: Problem, t_world, world) -> np.ndarray:
 
     The graph's own marginals however wide (where the data leave the bearing undetermined the
     bound says so), never the covariances' regularised fallback; inf where the graph cannot be solved."""
-    values = gtsam.Values()
-    poses = [interp_pose(problem.grid, t_world, world[:, v]) for v in range(2)]
-    origin = gtsam.Pose2(*poses[1][0]).inverse()
-    for k in range(len(problem.grid)):
-        values.insert(X(k), origin.compose(gtsam.Pose2(*poses[1][k])))
-        values.insert(Y(k), origin.compose(gtsam.Pose2(*poses[0][k])))
-    marginals = eliminated(problem, problem.graph, values)
-    if marginals is None:
-        return np.full((len(problem.out_index), 3, 3), np.inf)
-    return mapped(problem, marginals, problem.relative_poses(values))
+    t_world = np.asarray(t_world, dtype=float)
+    records = {name: np.column_stack([t_world, world[:, v]]) for v, name in enumerate(("1", "2"))}
+    return chain_bound(problem, records)[0]  # the pair's members: vehicle 2 ("2"), vehicle 1 ("1")
+
+
+def fleet_cramer_rao(problem, truth: dict) -> np.ndarray:
+    """Cramer-Rao bound (m - 1, K, 3, 3) of each vehicle's pose in the frame vehicle's frame at the
+    output times, in problem.names[1:] order (a FleetResult's P's): the fleet's graph (a
+    smoother.fleet.FleetProblem) linearised at the world truth `truth` (id -> t, x, y, psi)."""
+    return chain_bound(problem, truth)

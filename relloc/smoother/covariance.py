@@ -51,9 +51,10 @@ def mapped(problem, marginals, rel, member: int = 1) -> np.ndarray:
 
 
 def eliminated(problem: Problem, graph, values):
-    """The chain marginals of `graph` at `values`, or None where it cannot be solved."""
+    """The chain marginals of `graph` (on `problem`'s grid and layout) at `values`, or None where it
+    cannot be solved."""
     try:
-        return ChainMarginals(graph, values, len(problem.grid))
+        return ChainMarginals(graph, values, len(problem.grid), problem.layout)
     except RuntimeError:
         return None
 
