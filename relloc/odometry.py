@@ -77,8 +77,9 @@ def stale_sigmas(age, period: float, settings):
     return settings.sigma_v + settings.gap_accel * extra, settings.sigma_omega + settings.gap_turn_accel * extra
 
 
-def integrate(log: Log, vehicle: int, grid: np.ndarray, settings):
-    """Increments (K-1, 3) and covariances (K-1, 3, 3) of `vehicle` between consecutive grid times.
+def integrate(log: Log, vehicle: int, grid: np.ndarray, settings, offset: float = 0.0):
+    """Increments (K-1, 3) and covariances (K-1, 3, 3) of `vehicle` between consecutive grid times;
+    `offset` [s]: the odometry's clock behind the grid's, each message applied that much later.
 
     A message holds until the next; once stale its noise grows (stale_sigmas). Before the vehicle's
     first message it is taken to stand still, with the noise of a message that old. The held
@@ -86,6 +87,7 @@ def integrate(log: Log, vehicle: int, grid: np.ndarray, settings):
     in order within each interval, one position in the interval at a time.
     """
     tm, vm, wm, period = messages(log, vehicle)
+    tm = tm + offset
     n = len(grid) - 1
     cuts = np.union1d(grid, tm[(tm > grid[0]) & (tm < grid[-1])])
     start, stop = cuts[:-1], cuts[1:]

@@ -15,7 +15,7 @@ import pytest
 from relloc.cli import main
 from relloc.geometry import wrap
 from relloc.io.log import HEADING, ODOM, RANGE, read_log, read_truth
-from relloc.io.mrclam import ROBOTS, _table, binned_odometry, odometry_scales, range_errors, read_mrclam
+from relloc.io.mrclam import ROBOTS, _table, binned_odometry, odometry_lead, odometry_scales, range_errors, read_mrclam
 from relloc.sim.scenario import load_scenario
 from relloc.studies.real_data import evaluate_pair
 
@@ -67,6 +67,14 @@ def test_mrclam_settings_hold_the_fleets_measured_odometry_scales():
     assert np.all((0.9 < scales) & (scales < 1.0))
     settings = load_scenario("mrclam").settings
     assert abs(settings.speed_scale - scales[:, 0].mean()) < 1e-3 and abs(settings.turn_scale - scales[:, 1].mean()) < 1e-3
+
+
+def test_every_robots_commands_lead_its_vicon_motion_by_a_fifth_of_a_second():
+    """The commands' lead found by fitting them to the Vicon motion over 2 s stretches (what the
+    calibration table of docs/real-data.md applies as a time offset): 0.2-0.3 s on every robot,
+    and not the edge of the lags searched."""
+    leads = [odometry_lead(DATA, robot) for robot in ROBOTS]
+    assert all(0.15 <= lead <= 0.35 for lead in leads), leads
 
 
 def test_import_command_writes_a_contract_log_with_emulated_headings(tmp_path):

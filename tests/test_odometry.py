@@ -126,3 +126,40 @@ def test_integration_equals_a_segment_by_segment_loop():
     for k, d in enumerate(got[0], start=1):
         pose = compose(pose, d)
         assert np.allclose(poses[k], pose, rtol=0, atol=1e-12)
+
+
+def test_time_offset_applies_each_message_later():
+    """integrate's offset: the same increments as the log with every odometry time moved by it."""
+    times = np.arange(0.0, 5.0, 0.1)
+    v, w = 1.0 + 0.5 * np.sin(times), 0.3 * np.cos(2 * times)
+    grid = np.array([0.0, 0.37, 1.0, 2.55, 4.0])
+    settings = Settings()
+    got = integrate(odom_log(times, v, w), 1, grid, settings, offset=0.23)
+    want = integrate(odom_log(times + 0.23, v, w), 1, grid, settings)
+    assert np.allclose(got[0], want[0], atol=1e-12) and np.allclose(got[1], want[1], atol=1e-12)
+    assert np.abs(got[0] - integrate(odom_log(times, v, w), 1, grid, settings)[0]).max() > 1e-3
+
+
+def test_graph_calibration_is_the_log_calibrated_by_hand():
+    """A Problem's calibration (each vehicle's speed and turn scales and turn bias, a range bias, a
+    time offset) builds the graph of the log changed so: the same cost at any values; the nominal
+    calibration changes nothing."""
+    from dataclasses import replace
+
+    from relloc import SimConfig, simulate
+    from relloc.io.log import RANGE
+    from relloc.smoother.graph import nominal
+
+    log = simulate(SimConfig(duration=20.0), seed=3).log
+    settings = Settings(speed_scale=0.95)
+    plain = Problem(log, settings)
+    values = plain.initial(np.array([0.0, 20.0]), np.array([[60.0, 80.0, 0.1], [50.0, 85.0, 0.2]]))
+    assert Problem(log, settings, calibration=nominal(2)).graph.error(values) == plain.graph.error(values)
+    theta = np.array([1.02, 0.97, 0.001, 0.99, 1.03, -0.002, 0.05, 0.0])  # vehicle 2, vehicle 1, range bias
+    odom2, odom1 = (log.kind == ODOM) & (log.vehicle == 2), (log.kind == ODOM) & (log.vehicle == 1)
+    by_hand = replace(log, v=np.where(odom2, log.v * 1.02, np.where(odom1, log.v * 0.99, log.v)),
+                      omega=np.where(odom2, log.omega * 0.97 + 0.001, np.where(odom1, log.omega * 1.03 - 0.002, log.omega)),
+                      range=np.where(log.kind == RANGE, log.range - 0.05, log.range))
+    calibrated = Problem(log, settings, calibration=theta).graph.error(values)
+    assert calibrated == pytest.approx(Problem(by_hand, settings).graph.error(values), rel=1e-12)
+    assert abs(calibrated - plain.graph.error(values)) > 1.0

@@ -179,9 +179,9 @@ def range_errors(log: Log, truth: Truth) -> np.ndarray:
     return log.range[rows] - np.hypot(x[:, 0], x[:, 1])
 
 
-def odometry_scales(folder, robot: int, window: float = 5.0, step: float = 0.5) -> tuple[float, float]:
-    """(distance, turn) scale of a robot's Vicon motion against its commanded odometry: the
-    least-squares ratio over `window`-second stretches (those that move 0.2 m or turn 0.2 rad).
+def _motion_windows(folder, robot: int, window: float, step: float, lags, least: float = 0.2) -> list:
+    """For each lag: the commanded and the Vicon (distance, turn) over `window`-second stretches
+    (those that command `least` m or rad), the command taken `lag` seconds before the motion.
     Vicon is resampled every `step` seconds for the path length (its jitter would lengthen it);
     the turn is the unwrapped Vicon heading's change."""
     folder = Path(folder)
@@ -189,15 +189,36 @@ def odometry_scales(folder, robot: int, window: float = 5.0, step: float = 0.5) 
     t = od[:, 0]
     held = np.minimum(np.diff(t), 0.5)  # a gap's last command is not held through it
     commanded = [np.concatenate([[0.0], np.cumsum(od[:-1, c] * held)]) for c in (1, 2)]  # at each t
-    ts = np.arange(max(t[0], gt[0, 0]), min(t[-1], gt[-1, 0]), step)
+    edge = max(abs(lag) for lag in lags)
+    ts = np.arange(max(t[0], gt[0, 0]) + edge, min(t[-1], gt[-1, 0]) - edge, step)
     xs, ys = np.interp(ts, gt[:, 0], gt[:, 1]), np.interp(ts, gt[:, 0], gt[:, 2])
     heading = np.concatenate([[0.0], np.cumsum(wrap(np.diff(gt[:, 3])))])
     seen = [np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(xs), np.diff(ys)))]), np.interp(ts, gt[:, 0], heading)]
     n = int(round(window / step))
-    scales = []
-    for cmd, vic in zip(commanded, seen):
-        c = np.interp(ts, t, cmd)
-        a, b = c[n:] - c[:-n], vic[n:] - vic[:-n]
-        use = np.abs(a) > 0.2
-        scales.append(float(np.sum(a[use] * b[use]) / np.sum(a[use] ** 2)))
-    return scales[0], scales[1]
+    out = []
+    for lag in lags:
+        pairs = []
+        for cmd, vic in zip(commanded, seen):
+            c = np.interp(ts - lag, t, cmd)
+            a, b = c[n:] - c[:-n], vic[n:] - vic[:-n]
+            use = np.abs(a) > least
+            pairs.append((a[use], b[use]))
+        out.append(pairs)
+    return out
+
+
+def odometry_scales(folder, robot: int, window: float = 5.0, step: float = 0.5) -> tuple[float, float]:
+    """(distance, turn) scale of a robot's Vicon motion against its commanded odometry: the
+    least-squares ratio over `window`-second stretches."""
+    (distance, turn), = _motion_windows(folder, robot, window, step, [0.0])
+    return tuple(float(np.sum(a * b) / np.sum(a * a)) for a, b in (distance, turn))
+
+
+def odometry_lead(folder, robot: int, window: float = 2.0, step: float = 0.05) -> float:
+    """Seconds by which a robot's commanded odometry leads its Vicon motion: the lag (in steps of
+    `step`, within a second) whose scaled commands fit the motion best over short stretches."""
+    lags = np.arange(-1.0, 1.0 + step / 2, step)
+    misfit = []
+    for channels in _motion_windows(folder, robot, window, step, lags, least=0.1):
+        misfit.append(sum(np.sum((b - a * np.sum(a * b) / np.sum(a * a)) ** 2) / np.sum(b * b) for a, b in channels))
+    return round(float(lags[int(np.nanargmin(misfit))]), 6)

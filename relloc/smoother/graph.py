@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 import time
+from dataclasses import replace
 
 import gtsam
 import numpy as np
@@ -50,9 +51,9 @@ def range_noise_model(settings: Settings):
     return gtsam.noiseModel.Robust.Create(KERNELS[settings.range_kernel].Create(settings.range_kernel_k), base)
 
 
-def _odometry_factors(log, vehicle, grid, settings, key):
+def _odometry_factors(log, vehicle, grid, settings, key, offset=0.0):
     """Between factors of one vehicle, and its dead reckoning from the origin."""
-    deltas, covs = odometry.integrate(log, vehicle, grid, settings)
+    deltas, covs = odometry.integrate(log, vehicle, grid, settings, offset)
     dt = np.diff(grid)
     covs = covs.copy()
     covs[:, 1, 1] += (settings.slip * settings.sigma_v * dt) ** 2  # lateral slip: keeps each covariance full rank
@@ -62,19 +63,45 @@ def _odometry_factors(log, vehicle, grid, settings, key):
     return factors, odometry.dead_reckoning(deltas)
 
 
+EACH = ("speed_scale", "turn_scale", "turn_bias")  # a calibration's parameters of each member, in member order
+SHARED = ("range_bias", "time_offset")  # and then the log's: [m], and the odometry's clock behind the ranges' [s]
+
+
+def nominal(m: int) -> np.ndarray:
+    """The calibration that changes nothing, for m members (EACH per member, then SHARED)."""
+    return np.array([1.0, 1.0, 0.0] * m + [0.0, 0.0])
+
+
+def calibrated(log, members, theta):
+    """The log with a calibration (nominal's layout) applied: each member's speeds and turn rates
+    scaled, its turn rates offset by the bias, the ranges less the range bias (the time offset is
+    applied as the odometry is integrated)."""
+    v, omega, rng = log.v.copy(), log.omega.copy(), log.range - theta[-2]
+    for j, code in enumerate(members):
+        rows = (log.kind == ODOM) & (log.vehicle == code)
+        v[rows] *= theta[3 * j]
+        omega[rows] = omega[rows] * theta[3 * j + 1] + theta[3 * j + 2]
+    return replace(log, v=v, omega=omega, range=np.where(log.kind == RANGE, rng, log.range))
+
+
 class Chain:
     """The graph of m vehicles' trajectories on one time grid, without initial values: every
     member's odometry, the ranges between members, a gauge on member 0's first pose. The grid is
     member 0's odometry times and every range's, so each range sits on its own variables; the
     graph is a chain in time (smoother.marginals). Shared by the pair's Problem and the fleet's."""
 
-    def __init__(self, log, settings: Settings, layout: Layout, members, ends, extra=(), names=None):
+    def __init__(self, log, settings: Settings, layout: Layout, members, ends, extra=(), names=None,
+                 calibration=None):
         """`log`: a Log or a FleetLog (its odometry calibrated here); `members`: the log's vehicle
         codes in layout order, member 0 (the frame) first; `ends`: (members of) each range row's two
         ends, in row order; `extra`: a function of the chain giving (step, factor) pairs to add,
-        such as priors at the first range; `names`: the members' vehicle ids (default: their codes)."""
+        such as priors at the first range; `names`: the members' vehicle ids (default: their codes);
+        `calibration`: parameters (nominal's layout) applied on top of the settings' scales."""
         start = time.perf_counter()
         log = odometry.calibrated(log, settings)
+        self.calibration = nominal(len(members)) if calibration is None else np.asarray(calibration, float)
+        if calibration is not None:
+            log = calibrated(log, members, self.calibration)
         self.log, self.settings, self.layout, self.members = log, settings, layout, tuple(members)
         self.names = tuple(names) if names is not None else tuple(str(c) for c in self.members)
         rows = np.flatnonzero(log.kind == RANGE)
@@ -87,7 +114,7 @@ class Chain:
         self.steps = [[] for _ in grid]
         self.steps[0].append(gtsam.PriorFactorPose2(self.key(0, 0), gtsam.Pose2(),
                                                     gtsam.noiseModel.Isotropic.Sigma(3, GAUGE_SIGMA)))
-        built = [_odometry_factors(log, code, grid, settings, lambda k, j=j: self.key(j, k))
+        built = [_odometry_factors(log, code, grid, settings, lambda k, j=j: self.key(j, k), self.calibration[-1])
                  for j, code in enumerate(self.members)]
         self.dead_reckoning = [d for _, d in built]
         for k, step in enumerate(zip(*(f for f, _ in built)), start=1):
@@ -289,13 +316,13 @@ class Problem(Chain):
     """The pair's graph: vehicle 2 (X, the frame) and vehicle 1 (Y), the relative-heading prior from
     the heading rows, an optional seed; shared by every hypothesis smoothed."""
 
-    def __init__(self, log: Log, settings: Settings, seed=None):
+    def __init__(self, log: Log, settings: Settings, seed=None, calibration=None):
         """`seed`: an optional (x0, P0) of one hypothesis, added as a prior on the relative pose at the
         first range (the incremental mode needs it: one range alone does not fix vehicle 1)."""
         check_log(log)
         n_ranges = int(np.count_nonzero(log.kind == RANGE))
         super().__init__(log, settings, PAIR, (2, 1), np.tile([0, 1], (n_ranges, 1)),
-                         lambda chain: self._first_range_priors(seed))
+                         lambda chain: self._first_range_priors(seed), calibration=calibration)
         self._vehicle2 = None  # vehicle 2's dead reckoning as gtsam.Values, once asked for
 
     def _first_range_priors(self, seed) -> list:
