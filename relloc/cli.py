@@ -331,11 +331,14 @@ def cmd_sweep(args) -> int:
 def cmd_report(args) -> int:
     check_out(args.out)  # before the work
     with held():  # Ctrl-C waits for the import's end (relloc.interrupts)
-        from relloc.studies.report import report  # deferred: matplotlib loads slowly
+        from relloc.studies.report import report, write_markdown  # deferred: matplotlib loads slowly
         from relloc.studies.store import Store
 
     with Store(args.results, create=False) as store, staged_folder(args.out) as stage:
         written = report(store, stage)
+        for page in args.markdown:
+            names = write_markdown(store, page)
+            print(f"wrote table(s) {', '.join(names)} into {page}")
     print(f"wrote {', '.join(p.name for p in written)} to {Path(args.out).resolve()}/")
     return 0
 
@@ -462,6 +465,8 @@ def parser() -> argparse.ArgumentParser:
     rp = sub.add_parser("report", help="a result store as DIR/runs.csv, DIR/summary.md and plots")
     rp.add_argument("results", metavar="RESULTS.sqlite")
     rp.add_argument("--out", required=True, help="output folder")
+    rp.add_argument("--markdown", nargs="+", default=[], metavar="PAGE",
+                    help="docs pages whose sweep tables (markers table:sweep-NAME) to rewrite from the store")
     rp.set_defaults(func=cmd_report)
 
     d = sub.add_parser("demo", help="the paper's MHEKF case simulated, filtered and smoothed: filter against smoother")

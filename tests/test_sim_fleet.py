@@ -190,11 +190,13 @@ def test_a_bad_fleet_table_names_the_file_and_the_key(tmp_path, text, message):
     assert str(err.value).startswith(f"{path}: ") and message in str(err.value)
 
 
-def test_a_fleet_sweep_is_refused_until_the_fleet_estimator_is_there(tmp_path):
+def test_a_sweep_of_a_fleet_scenario_is_a_fleet_sweep(tmp_path):
+    """Its runs are fleet runs (tests/test_fleet_studies.py runs them), the fleet's size their parameter."""
     path = tmp_path / "s.toml"
     path.write_text(SIM + "[fleet]\nn_vehicles = 3\n[sweep]\nrange_loss = [0.0, 0.5]\n")
-    with pytest.raises(ScenarioError, match="needs the fleet estimator"):
-        load_sweep(path)
+    sweep = load_sweep(path)
+    assert sweep.case == sweep.scenario.fleet and sweep.case.n_vehicles == 3
+    assert [(p.n_vehicles, p.range_loss) for p, _ in sweep.runs()[::10]] == [(3, 0.0), (3, 0.5)]
 
 
 def test_relloc_simulate_writes_a_fleet_log_and_its_world_truth(tmp_path, capsys):

@@ -8,7 +8,7 @@ from __future__ import annotations
 import gtsam
 import numpy as np
 
-from relloc.geometry import interp_pose
+from relloc.geometry import interp_pose, relative_pose
 from relloc.io.fleet import frame_truth
 from relloc.smoother.covariance import eliminated, mapped
 from relloc.smoother.graph import Chain, Problem
@@ -25,15 +25,18 @@ def truth_values(chain: Chain, truth: dict) -> gtsam.Values:
     return values
 
 
-def chain_bound(chain: Chain, truth: dict) -> np.ndarray:
-    """The bound (m - 1, K, 3, 3) of each member but 0 (in chain order) in member 0's frame at the
-    output times; inf where the graph at the truth cannot be solved."""
+def chain_bound(chain: Chain, truth: dict, pairs=None) -> np.ndarray:
+    """The bound (len(pairs), K, 3, 3) at the output times of each (member, reference)'s pose in the
+    reference's frame (default: every member but 0 in member 0's, in chain order); inf where the
+    graph at the truth cannot be solved."""
+    pairs = [(j, 0) for j in range(1, chain.layout.m)] if pairs is None else list(pairs)
     values = truth_values(chain, truth)
     marginals = eliminated(chain, chain.graph, values)
-    members = range(1, chain.layout.m)
     if marginals is None:
-        return np.full((len(members), len(chain.out_index), 3, 3), np.inf)
-    return np.stack([mapped(chain, marginals, chain.relative_poses(values, j), j) for j in members])
+        return np.full((len(pairs), len(chain.out_index), 3, 3), np.inf)
+    poses = chain.poses(values)
+    return np.stack([mapped(chain, marginals, relative_pose(np.stack([poses[j], poses[ref]], axis=-2)), j, ref)
+                     for j, ref in pairs])
 
 
 def cramer_rao(problem: Problem, t_world, world) -> np.ndarray:
@@ -48,8 +51,11 @@ def cramer_rao(problem: Problem, t_world, world) -> np.ndarray:
     return chain_bound(problem, records)[0]  # the pair's members: vehicle 2 ("2"), vehicle 1 ("1")
 
 
-def fleet_cramer_rao(problem, truth: dict) -> np.ndarray:
+def fleet_cramer_rao(problem, truth: dict, pairs=None) -> np.ndarray:
     """Cramer-Rao bound (m - 1, K, 3, 3) of each vehicle's pose in the frame vehicle's frame at the
     output times, in problem.names[1:] order (a FleetResult's P's): the fleet's graph (a
-    smoother.fleet.FleetProblem) linearised at the world truth `truth` (id -> t, x, y, psi)."""
-    return chain_bound(problem, truth)
+    smoother.fleet.FleetProblem) linearised at the world truth `truth` (id -> t, x, y, psi).
+    `pairs`: (one, two) vehicle ids instead, one's pose in two's frame for each."""
+    if pairs is not None:
+        pairs = [(problem.names.index(one), problem.names.index(two)) for one, two in pairs]
+    return chain_bound(problem, truth, pairs)

@@ -227,17 +227,34 @@ def relative_paths(filt, smooth, truth, path):
 def sweep_axis(series: dict, axis: str, title: str, path):
     """A sweep along one axis: median position RMSE of filter and smoother and the bound (90th
     percentiles dashed), and each estimator's success rate; one colour per series."""
+    _axis_plot(series, axis, title, path, (("filter", "filter", "o-"), ("smoother", "smoother", "s-")),
+               "{}_position_rmse", "{}_right_basin", "bound_position_rms_median", "Cramer-Rao bound")
+
+
+def fleet_sweep_axis(series: dict, axis: str, title: str, path):
+    """A fleet sweep along one axis: on the directly ranged pairs, the median position RMSE of the
+    fleet and of the pairwise smoother and the fleet graph's bound there (90th percentiles dashed),
+    and the fleet's runs in the right basin; one colour per series."""
+    _axis_plot(series, axis, title, path, (("fleet", "fleet", "s-"), ("pairwise", "pairwise smoother", "o-")),
+               "{}_pair_rmse", "{}_right_basin", "bound_pair_rms_median", "fleet's Cramer-Rao bound")
+
+
+def _axis_plot(series, axis, title, path, estimators, rmse, basin, bound, bound_label):
+    """sweep_axis's figure: `estimators` (name, label, style), `rmse` and `basin` the stats' keys of
+    each (formats of its name), `bound` the bound's; an estimator without a basin key has no success line."""
     fig, (ax, bx) = plt.subplots(1, 2, figsize=(11, 4.2))
     colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     many = len(series) > 1
     for i, (label, (xs, st)) in enumerate(series.items()):
         tag = f" ({label})" if many and label else ""
-        for j, (name, style) in enumerate((("filter", "o-"), ("smoother", "s-"))):
+        for j, (name, shown, style) in enumerate(estimators):
             c = colours[(2 * i + j) % len(colours)]
-            ax.plot(xs, [s[f"{name}_position_rmse_median"] for s in st], style, color=c, label=f"{name}, median{tag}")
-            ax.plot(xs, [s[f"{name}_position_rmse_p90"] for s in st], "--", color=c, lw=0.8)
-            bx.plot(xs, [100 * s[f"{name}_right_basin"] for s in st], style, color=c, label=f"{name}{tag}")
-        ax.plot(xs, [s["bound_position_rms_median"] for s in st], "k:", label=f"Cramer-Rao bound{tag}" if i == 0 or many else None)
+            key = rmse.format(name)
+            ax.plot(xs, [s[f"{key}_median"] for s in st], style, color=c, label=f"{shown}, median{tag}")
+            ax.plot(xs, [s[f"{key}_p90"] for s in st], "--", color=c, lw=0.8)
+            if basin.format(name) in st[0]:
+                bx.plot(xs, [100 * s[basin.format(name)] for s in st], style, color=c, label=f"{shown}{tag}")
+        ax.plot(xs, [s[bound] for s in st], "k:", label=f"{bound_label}{tag}" if i == 0 or many else None)
     ax.set_yscale("log")
     ax.yaxis.set_major_formatter(matplotlib.ticker.ScalarFormatter())
     ax.yaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())

@@ -41,11 +41,11 @@ def covariances(problem: Problem, values, rel):
     raise ValueError("the ranges and odometry leave vehicle 1's pose undetermined: no covariance can be given")
 
 
-def mapped(problem, marginals, rel, member: int = 1) -> np.ndarray:
+def mapped(problem, marginals, rel, member: int = 1, reference: int = 0) -> np.ndarray:
     """The joint marginals at the output times mapped to the relative poses `rel` of `member` in
-    member 0's frame (the pair: vehicle 1 in vehicle 2's), symmetric."""
+    member `reference`'s frame (the pair: vehicle 1 in vehicle 2's), symmetric."""
     J = relative_jacobian(rel)
-    index = np.concatenate([np.arange(3), 3 * member + np.arange(3)])
+    index = np.concatenate([3 * reference + np.arange(3), 3 * member + np.arange(3)])
     P = J @ marginals.blocks[problem.out_index][:, index][:, :, index] @ np.swapaxes(J, -1, -2)
     return 0.5 * (P + np.swapaxes(P, -1, -2))
 

@@ -11,15 +11,19 @@ from dataclasses import dataclass, fields, replace
 
 import numpy as np
 
-from relloc.evaluation.basin import ends_in_basin, same_basin, truth_optimum
-from relloc.evaluation.bound import cramer_rao
+from relloc.evaluation.basin import ends_in_basin, fleet_truth_optimum, same_basin, same_fleet_basin, truth_optimum
+from relloc.evaluation.bound import cramer_rao, fleet_cramer_rao
 from relloc.evaluation.metrics import rms_sigmas, score
 from relloc.filter.bank import BankResult
 from relloc.filter.mhekf import run_mhekf
+from relloc.fleet_pipeline import FleetProcessed, process_fleet
+from relloc.io.fleet import FleetLog, pair_truth
 from relloc.io.log import RANGE, Log
 from relloc.settings import Settings, rule_name
 from relloc.sim import dropouts
+from relloc.sim.fleet import FleetConfig, FleetSimulation, apply_dropouts, simulate_fleet
 from relloc.sim.simulator import SimConfig, Simulation, simulate
+from relloc.smoother.fleet import FleetResult
 from relloc.smoother.graph import Problem
 from relloc.smoother.solve import Choice, SmoothResult, choose
 
@@ -29,6 +33,12 @@ METRICS = ("ranges", "hypotheses",
            "smoother_hypothesis", "smoother_position_rmse", "smoother_heading_rmse", "smoother_final_error",
            "smoother_nees", "smoother_right_basin", "ambiguous",
            "bound_position_rms", "bound_heading_rms")
+# a fleet run's (evaluate_fleet): medians over the directly ranged pairs ("pair") or over the vehicles
+# but the frame, each in the frame's frame ("position", "bound", "nees")
+FLEET_METRICS = ("ranges", "ranged_pairs", "unranged_vehicles",
+                 "fleet_pair_rmse", "pairwise_pair_rmse", "fleet_over_pairwise", "bound_pair_rms",
+                 "fleet_position_rmse", "fleet_heading_rmse", "fleet_right_basin", "fleet_nees", "fleet_nees_max",
+                 "bound_position_rms", "fleet_over_bound", "unranged_position_rmse")
 
 
 @dataclass(frozen=True)
@@ -66,6 +76,65 @@ def evaluate(sim: Simulation, log: Log, settings: Settings, rule: str = "chi") -
 
 
 @dataclass(frozen=True)
+class FleetEvaluation:
+    metrics: dict  # FLEET_METRICS, and per vehicle (lists in the order of processed.result.vehicles[1:]):
+    # vehicle_position_rmse, vehicle_nees, vehicle_bound_rms
+    processed: FleetProcessed
+    pairwise: dict  # (one, two) -> Choice: the pair smoother on that pair's log alone
+    truth_seeded: FleetResult  # the fleet's graph started from the truth: the right basin's optimum
+
+
+def evaluate_fleet(sim: FleetSimulation, log: FleetLog, settings: Settings) -> FleetEvaluation:
+    """The fleet estimator (fleet_pipeline.process_fleet) and, on every directly ranged pair of the
+    same log, the pair smoother alone (seeded by the same pairwise MHEKF), scored against sim's truth.
+
+    Right basin: the fleet's answer is the optimum its graph reaches from the truth
+    (basin.same_fleet_basin). The bound is the fleet graph's Cramer-Rao bound (of the log as given),
+    of each vehicle in the frame and of each ranged pair. fleet_over_bound pools a run's vehicles:
+    sqrt(sum of squared RMSEs / sum of squared bound RMSs), 1 for an efficient estimator (a mean of
+    per-vehicle ratios would sit near E|z| = 0.8: a run's error is a few slow modes)."""
+    got = process_fleet(log, settings, truth=sim.truth, workers=1)  # a sweep's worker spawns no pool of its own
+    result, summary = got.result, got.summary
+    names = result.vehicles[1:]
+    pairs = list(got.banks)
+    pairwise, fleet_rmse, pair_rmse = {}, [], []
+    for ((one, two), bank), entry in zip(got.banks.items(), summary["pairs"]):
+        pair_log = log.pair(one, two)
+        pairwise[one, two] = choice = choose(pair_log, bank, settings, Problem(pair_log, settings))
+        times = pair_log.t[pair_log.kind == RANGE]
+        pair_rmse.append(score(choice.best.t, choice.best.x, None, pair_truth(sim.truth, one, two), times).position_rmse)
+        fleet_rmse.append(entry["smoother_accuracy"]["position_rmse"])
+    accuracy = [summary["vehicles"][n]["smoother_accuracy"] for n in names]
+    rmse = np.array([a["position_rmse"] for a in accuracy])
+    nees = np.array([a["mean_nees"] for a in accuracy])
+    crb = fleet_cramer_rao(got.problem, sim.truth)
+    bound = np.array([rms_sigmas(b)[0] for b in crb])
+    pair_bound = [rms_sigmas(b)[0] for b in fleet_cramer_rao(got.problem, sim.truth, pairs)]
+    unranged = [i for i, n in enumerate(names) if not summary["vehicles"][n]["ranged_to_frame"]]
+    truth_seeded = fleet_truth_optimum(got.problem, sim.truth)
+    row = {"ranges": int(np.count_nonzero(log.kind == RANGE)), "ranged_pairs": len(pairs),
+           "unranged_vehicles": len(unranged),
+           "fleet_pair_rmse": float(np.median(fleet_rmse)), "pairwise_pair_rmse": float(np.median(pair_rmse)),
+           "bound_pair_rms": float(np.median(pair_bound)),
+           "fleet_position_rmse": float(np.median(rmse)),
+           "fleet_heading_rmse": float(np.median([a["heading_rmse"] for a in accuracy])),
+           "fleet_right_basin": int(same_fleet_basin(result, truth_seeded)),
+           "fleet_nees": float(np.mean(nees)), "fleet_nees_max": float(np.max(nees)),
+           "bound_position_rms": float(np.median(bound)),
+           "fleet_over_bound": float(np.sqrt(np.sum(rmse ** 2) / np.sum(bound ** 2))),
+           "unranged_position_rmse": float(np.median(rmse[unranged])) if unranged else float("nan")}
+    row["fleet_over_pairwise"] = row["fleet_pair_rmse"] / row["pairwise_pair_rmse"]
+    row["vehicle_position_rmse"], row["vehicle_nees"], row["vehicle_bound_rms"] = rmse.tolist(), nees.tolist(), \
+        bound.tolist()
+    return FleetEvaluation(row, got, pairwise, truth_seeded)
+
+
+def metric_names(case) -> tuple:
+    """The metrics of a run of `case`: a pair's (a SimConfig) or a fleet's (a FleetConfig)."""
+    return FLEET_METRICS if isinstance(case, FleetConfig) else METRICS
+
+
+@dataclass(frozen=True)
 class Params:
     """What a sweep varies between runs (besides the seed); defaults are the base case's. The
     first five are the run's dropouts (sim.dropouts.Dropouts, which says what each means); the
@@ -79,6 +148,7 @@ class Params:
     outlier_share: float | None = None  # share of non-line-of-sight ranges (None: the base's)
     n_eta: int | None = None  # bearing hypotheses (None: the base's)
     rule: str = "chi"  # selection rule of the filter's answer and the smoother's candidates
+    n_vehicles: int | None = None  # a fleet's size (None: a pair's run); range_loss is then each link's
 
     @property
     def dropouts(self) -> dropouts.Dropouts:
@@ -91,22 +161,30 @@ class Params:
         object.__setattr__(self, "rule", rule_name(self.rule))
 
 
-def run(sim_config: SimConfig, settings: Settings, p: Params, seed: int) -> dict:
-    """One run: {"status": "ok" or "failed", "error", "metrics" (METRICS), "seconds"}.
+def run(sim_config: SimConfig | FleetConfig, settings: Settings, p: Params, seed: int) -> dict:
+    """One run: {"status": "ok" or "failed", "error", "metrics" (METRICS; a fleet's, FLEET_METRICS),
+    "seconds"}; a FleetConfig is a fleet's run (evaluate_fleet), its dropouts per link.
 
     A run that raises is recorded as failed with its error, so that one bad seed does not stop a
     sweep of thousands; its metrics are NaN."""
     start = time.perf_counter()
     try:
-        if p.outlier_share is not None:
-            sim_config = replace(sim_config, outlier_share=p.outlier_share)
         if p.n_eta is not None:
             settings = settings.replace(n_eta=p.n_eta)
-        sim = simulate(sim_config, seed)
-        metrics = evaluate(sim, p.dropouts.apply(sim.log, seed), settings, p.rule).metrics
+        if isinstance(sim_config, FleetConfig):
+            cfg = sim_config if p.n_vehicles is None else replace(sim_config, n_vehicles=p.n_vehicles)
+            if p.outlier_share is not None:
+                cfg = replace(cfg, motion=replace(cfg.motion, outlier_share=p.outlier_share))
+            sim = simulate_fleet(cfg, seed)
+            metrics = evaluate_fleet(sim, apply_dropouts(p.dropouts, sim.log, seed), settings).metrics
+        else:
+            if p.outlier_share is not None:
+                sim_config = replace(sim_config, outlier_share=p.outlier_share)
+            sim = simulate(sim_config, seed)
+            metrics = evaluate(sim, p.dropouts.apply(sim.log, seed), settings, p.rule).metrics
         status, error = "ok", ""
     except Exception as err:  # noqa: BLE001 - recorded, counted and shown by the sweep
         text = " ".join(str(err).split())  # GTSAM's messages run over many lines
-        metrics, status, error = {k: float("nan") for k in METRICS}, "failed", f"{type(err).__name__}: {text}"[:300]
+        metrics = {k: float("nan") for k in metric_names(sim_config)}
+        status, error = "failed", f"{type(err).__name__}: {text}"[:300]
     return {"status": status, "error": error, "metrics": metrics, "seconds": time.perf_counter() - start}
-

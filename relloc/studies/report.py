@@ -1,5 +1,8 @@
 """relloc report: a result store as runs.csv, a summary table per axis, and plots along each axis.
 
+A fleet sweep's runs (their params name n_vehicles) have their own metrics, table and plot: the fleet
+against the pairwise smoother on the directly ranged pairs, with the fleet graph's bound.
+
 runs.csv holds only what a run's inputs determine (its wall time is in the store and the
 summary), so the same sweep gives the same file byte for byte however it was run.
 """
@@ -15,13 +18,20 @@ import numpy as np
 
 from relloc.evaluation import plots
 from relloc.io.log import _fmt, atomic_write
-from relloc.studies.experiment import METRICS
-from relloc.studies.store import Run, Store
-from relloc.studies.sweep import PARAM_NAMES
+from relloc.studies.experiment import FLEET_METRICS, METRICS
+from relloc.studies.store import Run, Store, StoreError
+from relloc.studies.sweep import FLEET_PARAMS, PARAM_NAMES
+from relloc.studies.tables import names_on, write_tables
 
 AXIS_LABELS = {"range_loss": "share of ranges lost at random", "odom1_loss": "share of vehicle 1's odometry lost",
                "burst_count": "bursts of lost messages", "burst_length": "length of each burst [s]",
-               "outlier_share": "share of non-line-of-sight ranges", "n_eta": "bearing hypotheses N_eta"}
+               "outlier_share": "share of non-line-of-sight ranges", "n_eta": "bearing hypotheses N_eta",
+               "n_vehicles": "vehicles in the fleet"}
+FLEET_AXIS_LABELS = {"range_loss": "share of each link's ranges lost at random"}
+
+
+def is_fleet(run: Run) -> bool:
+    return run.params.get("n_vehicles") is not None
 
 
 def _cell(value) -> str:
@@ -38,21 +48,31 @@ def _sortable(values) -> tuple:
 
 
 def _order(run: Run):
-    return (run.scenario, run.scenario_hash, _sortable(run.params[n] for n in PARAM_NAMES), run.seed)
+    return (run.scenario, run.scenario_hash, _sortable(run.params.get(n) for n in PARAM_NAMES), run.seed)
+
+
+def columns(runs: list[Run]) -> tuple[list[str], list[str]]:
+    """runs.csv's parameter and metric columns: a pair's, and a fleet's where the store holds fleet runs
+    (a store of pair runs gives the file it gave before fleets)."""
+    fleet, pair = any(is_fleet(r) for r in runs), not all(is_fleet(r) for r in runs)
+    params = [n for n in PARAM_NAMES if fleet or n not in FLEET_PARAMS]
+    metrics = list(METRICS if pair else ()) + [m for m in (FLEET_METRICS if fleet else ()) if not pair or m not in METRICS]
+    return params, metrics
 
 
 def write_runs_csv(runs: list[Run], path) -> None:
+    params, metrics = columns(runs)
     with atomic_write(path) as handle:
         w = csv.writer(handle, lineterminator="\n")
-        w.writerow(["scenario", "scenario_hash", *PARAM_NAMES, "seed", "status", *METRICS, "error"])
+        w.writerow(["scenario", "scenario_hash", *params, "seed", "status", *metrics, "error"])
         for r in sorted(runs, key=_order):
-            w.writerow([r.scenario, r.scenario_hash, *(_cell(r.params[n]) for n in PARAM_NAMES), r.seed, r.status,
-                        *(_cell(r.metrics[m]) for m in METRICS), r.error])
+            w.writerow([r.scenario, r.scenario_hash, *(_cell(r.params.get(n)) for n in params), r.seed, r.status,
+                        *(_cell(r.metrics.get(m)) for m in metrics), r.error])
 
 
 def axes_of(runs: list[Run]) -> list[str]:
     """The parameters that vary among these runs."""
-    return [n for n in PARAM_NAMES if len({r.params[n] for r in runs}) > 1]
+    return [n for n in PARAM_NAMES if len({r.params.get(n) for r in runs}) > 1]
 
 
 def stats(runs: list[Run]) -> dict:
@@ -73,6 +93,33 @@ def stats(runs: list[Run]) -> dict:
     return out
 
 
+def fleet_stats(runs: list[Run]) -> dict:
+    """A fleet sweep's: medians and 90th percentiles over the runs that completed (the error of the
+    vehicles never ranged to the frame over the runs that have some); over the runs in the right
+    basin, where a Gaussian's consistency applies, RMSE over the bound pooled over every vehicle (the
+    root of the ratio of mean squares: 1 for an efficient estimator) and the mean NEES (one run in
+    another basin, thousands, would hide the rest); the right basin's share over all runs."""
+    ok = [r for r in runs if r.status == "ok"]
+
+    def col(name):
+        c = np.array([r.metrics[name] for r in ok], dtype=float)
+        return c[np.isfinite(c)]
+
+    out = {"runs": len(runs), "failed": len(runs) - len(ok)}
+    for name in ("fleet_pair_rmse", "pairwise_pair_rmse", "bound_pair_rms", "fleet_position_rmse",
+                 "bound_position_rms", "unranged_position_rmse", "fleet_over_pairwise"):
+        c = col(name)
+        out[f"{name}_median"] = float(np.median(c)) if len(c) else math.nan
+        out[f"{name}_p90"] = float(np.percentile(c, 90)) if len(c) else math.nan
+    right = [r for r in ok if r.metrics["fleet_right_basin"] == 1]
+    out["fleet_nees_mean"] = float(np.mean([r.metrics["fleet_nees"] for r in right])) if right else math.nan
+    squares = [x ** 2 for r in right for x in r.metrics["vehicle_position_rmse"]]
+    bounds = [x ** 2 for r in right for x in r.metrics["vehicle_bound_rms"]]
+    out["fleet_over_bound"] = float(np.sqrt(np.mean(squares) / np.mean(bounds))) if right else math.nan
+    out["fleet_right_basin"] = float(np.sum(col("fleet_right_basin")) / len(runs))
+    return out
+
+
 def _groups(runs: list[Run], keys: list[str]) -> dict[tuple, list[Run]]:
     groups = defaultdict(list)
     for r in runs:
@@ -89,26 +136,56 @@ COLUMNS = (("runs", "runs", "{:d}"), ("filter_position_rmse_median", "filter RMS
            ("ambiguous", "ambiguous", "{:.0%}"), ("failed", "failed", "{:d}"))
 
 
+FLEET_COLUMNS = (("runs", "runs", "{:d}"),
+                 ("fleet_pair_rmse_median", "fleet: ranged pairs' RMSE median [m]", "{:.2f}"),
+                 ("fleet_pair_rmse_p90", "fleet p90 [m]", "{:.2f}"),
+                 ("pairwise_pair_rmse_median", "pairwise: median [m]", "{:.2f}"),
+                 ("pairwise_pair_rmse_p90", "pairwise p90 [m]", "{:.2f}"),
+                 ("fleet_over_pairwise_median", "fleet / pairwise, median", "{:.2f}"),
+                 ("bound_pair_rms_median", "pairs' bound median [m]", "{:.2f}"),
+                 ("fleet_position_rmse_median", "vehicles in the frame: RMSE median [m]", "{:.2f}"),
+                 ("fleet_over_bound", "RMSE / bound, pooled (right basin)", "{:.2f}"),
+                 ("unranged_position_rmse_median", "never ranged to the frame: RMSE median [m]", "{:.2f}"),
+                 ("fleet_nees_mean", "NEES mean (right basin)", "{:.2f}"),
+                 ("fleet_right_basin", "right basin", "{:.0%}"), ("failed", "failed", "{:d}"))
+
+
 def _table(runs: list[Run], keys: list[str]) -> list[str]:
-    lines = ["| " + " | ".join([*keys, *(c[1] for c in COLUMNS)]) + " |",
-             "|" + "---|" * (len(keys) + len(COLUMNS))]
+    fleet = any(is_fleet(r) for r in runs)
+    table, summarise = (FLEET_COLUMNS, fleet_stats) if fleet else (COLUMNS, stats)
+    lines = ["| " + " | ".join([*keys, *(c[1] for c in table)]) + " |",
+             "|" + "---|" * (len(keys) + len(table))]
     for values, group in _groups(runs, keys).items():
-        s = stats(group)
+        s = summarise(group)
         cells = [_cell(v) for v in values] + [fmt.format(s[k]) if not (isinstance(s[k], float) and math.isnan(s[k]))
-                                              else "-" for k, _, fmt in COLUMNS]
+                                              else "-" for k, _, fmt in table]
         lines.append("| " + " | ".join(cells) + " |")
     return lines
 
 
 def _plot(runs: list[Run], axis: str, others: list[str], title: str, path: Path) -> Path:
     """Median (and 90th percentile) RMSE and success along `axis`, one series per value of the others."""
+    fleet = any(is_fleet(r) for r in runs)
     series = {}
     for values, group in _groups(runs, others).items():
         label = ", ".join(f"{k} {_cell(v)}" for k, v in zip(others, values))
         by_x = _groups(group, [axis])
-        series[label] = ([x for (x,) in by_x], [stats(g) for g in by_x.values()])
-    plots.sweep_axis(series, AXIS_LABELS[axis], title, path)
+        series[label] = ([x for (x,) in by_x], [(fleet_stats if fleet else stats)(g) for g in by_x.values()])
+    if fleet:
+        plots.fleet_sweep_axis(series, FLEET_AXIS_LABELS.get(axis, AXIS_LABELS[axis]), title, path)
+    else:
+        plots.sweep_axis(series, AXIS_LABELS[axis], title, path)
     return path
+
+
+FLEET_NOTE = ("A fleet sweep's runs: the fleet estimator and, on every directly ranged pair of the same run, "
+              "the pair smoother alone; the pairs' RMSE is the median over those pairs of one's position in the "
+              "other's frame, the pairs' bound the fleet graph's Cramer-Rao bound there. The vehicles' RMSE and "
+              "bound are each vehicle's in the frame vehicle's frame; RMSE / bound is the root of the ratio of "
+              "their mean squares over every vehicle of the runs in the right basin (1 for an efficient "
+              "estimator); NEES is the mean over those runs of the vehicles' mean NEES (3 when consistent). "
+              "Right basin: the fleet's answer is the "
+              "optimum its graph reaches from the truth.")
 
 
 def report(store: Store, out) -> list[Path]:
@@ -131,6 +208,8 @@ def report(store: Store, out) -> list[Path]:
              "position error within 5 m; the smoother: the optimum its graph reaches from the truth). "
              "The bound is the Cramer-Rao bound's position RMS of each run's log. Wall times are in the store, "
              "not in runs.csv, so that runs.csv depends only on the runs' inputs.", ""]
+    if any(is_fleet(r) for r in runs):
+        lines += [FLEET_NOTE, ""]
     for (name, key), group in sorted(by_key.items()):
         label = name if names.count(name) == 1 else f"{name}-{key[:6]}"
         d = definitions.get(key, {})
@@ -156,3 +235,28 @@ def report(store: Store, out) -> list[Path]:
     written.insert(1, out / "summary.md")
     return written
 
+
+
+def write_markdown(store: Store, page) -> list[str]:
+    """Write into a docs page the table of each scenario in the store that the page has markers for
+    (table:sweep-NAME, studies.tables): its summary table along its first axis, the runs' count and
+    median wall time under it; the names written. A page with markers for none of them is an error."""
+    by_name = defaultdict(list)
+    for r in store.runs():
+        by_name[r.scenario].append(r)
+    wanted = {f"sweep-{name}": runs for name, runs in by_name.items()}
+    names = sorted(set(wanted) & names_on(page))
+    if not names:
+        raise StoreError(f"{page}: no table markers for {', '.join(sorted(wanted))} (<!-- table:NAME begin ... -->)")
+    tables = {}
+    for name in names:
+        runs = wanted[name]
+        if len({r.scenario_hash for r in runs}) > 1:
+            raise StoreError(f"{store.path}: {name[6:]} has runs of more than one base case: report them apart")
+        axes = axes_of(runs)
+        seconds = np.median([r.seconds for r in runs])
+        tables[name] = "\n".join(_table(runs, axes[:1] + axes[1:]) + [
+            "", f"{len(runs)} runs, {sum(r.status != 'ok' for r in runs)} failed, median wall time per run "
+            f"{seconds:.1f} s (`{store.path.name}`, scenario hash `{runs[0].scenario_hash}`)."])
+    write_tables(page, tables)
+    return names

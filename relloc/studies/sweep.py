@@ -3,6 +3,8 @@
 A sweep file is a scenario file (scenarios/) whose [sweep] table sets the experiment's Params:
 a value is fixed for every run, a list of values is an axis, and `seeds = "A:B"` gives the seeds
 A..B-1. Every combination of the axes' values is run for every seed (relloc.studies.experiment.run).
+A scenario with a [fleet] table is a fleet sweep: its runs are fleet runs, `n_vehicles` one more
+axis, `range_loss` each link's, and the pair's other dropouts refused.
 """
 
 from __future__ import annotations
@@ -21,10 +23,10 @@ from dataclasses import asdict, dataclass, fields, replace
 
 from relloc.io.toml import read_toml
 from relloc.progress import bar as progress_bar
-from relloc.settings import RULE_ALIASES, RULES
+from relloc.settings import RULE_ALIASES, RULES, rule_name
 from relloc.sim.dropouts import TARGETS
 from relloc.sim.scenario import Scenario, ScenarioError, find_scenario, parse_scenario
-from relloc.studies.experiment import METRICS, Params, run
+from relloc.studies.experiment import Params, metric_names, run
 from relloc.studies.store import Store
 from relloc.workers import default_workers, stop
 from relloc.workers import pool as workers_pool
@@ -34,6 +36,10 @@ PARAM_NAMES = tuple(f.name for f in fields(Params))
 CHOICES = {"burst_target": TARGETS, "rule": RULES + tuple(RULE_ALIASES)}
 RATES = {"range_loss": (0.0, 1.0, False), "odom1_loss": (0.0, 1.0, False), "outlier_share": (0.0, 1.0, True)}
 OVERRIDES = {"outlier_share": "simulation", "n_eta": "estimator"}  # set here or there, not both
+FLEET_PARAMS = ("n_vehicles",)  # a fleet sweep's only (None in a pair's run, and then not in its key)
+PAIR_PARAMS = ("odom1_loss", "burst_count", "burst_length", "burst_target")  # a pair's dropouts only
+LOWEST = {"n_eta": 1, "n_vehicles": 2}  # whole numbers' least values (others: 0)
+MOST_VEHICLES = 255  # relloc.smoother.marginals.fleet_layout's
 
 
 @dataclass(frozen=True)
@@ -49,7 +55,14 @@ class Sweep:
         a sweep given more values or seeds does only the new runs."""
         base = {"name": self.scenario.name, "simulation": asdict(self.scenario.sim),
                 "estimator": asdict(self.scenario.settings), "version": RESULTS_VERSION}
+        if self.scenario.fleet is not None:  # a pair sweep's hash stays what it was
+            base["fleet"] = asdict(self.scenario.fleet)
         return hashlib.sha256(json.dumps(base, sort_keys=True).encode()).hexdigest()[:16]
+
+    @property
+    def case(self):
+        """What a run simulates: the fleet's FleetConfig, or the pair's SimConfig."""
+        return self.scenario.fleet if self.scenario.fleet is not None else self.scenario.sim
 
     def runs(self) -> list[tuple[Params, int]]:
         names = list(self.axes)
@@ -57,14 +70,19 @@ class Sweep:
                 for values in itertools.product(*self.axes.values()) for seed in self.seeds]
 
     def definition(self) -> dict:
-        return {"name": self.scenario.name, "description": self.scenario.description,
-                "simulation": asdict(self.scenario.sim), "estimator": asdict(self.scenario.settings),
-                "fixed": asdict(self.fixed), "axes": {k: list(v) for k, v in self.axes.items()},
-                "seeds": [self.seeds.start, self.seeds.stop]}
+        out = {"name": self.scenario.name, "description": self.scenario.description,
+               "simulation": asdict(self.scenario.sim), "estimator": asdict(self.scenario.settings),
+               "fixed": asdict(self.fixed), "axes": {k: list(v) for k, v in self.axes.items()},
+               "seeds": [self.seeds.start, self.seeds.stop]}
+        if self.scenario.fleet is not None:
+            out["fleet"] = {k: v for k, v in asdict(self.scenario.fleet).items() if k != "motion"}
+        return out
 
 
 def params_key(p: Params) -> str:
-    return json.dumps(asdict(p), sort_keys=True)
+    """The store's key of a run's parameters; a pair's leaves out the fleet's (None), so that the
+    keys of pair runs stored before fleets existed still match."""
+    return json.dumps({k: v for k, v in asdict(p).items() if not (k in FLEET_PARAMS and v is None)}, sort_keys=True)
 
 
 def parse_seeds(text, where: str) -> range:
@@ -88,9 +106,11 @@ def _value(name: str, value, where: str):
             raise ScenarioError(f"{where} must be one of {', '.join(CHOICES[name])}, got {value!r}")
         return value
     if wanted[0] is int:
-        low = 1 if name == "n_eta" else 0
+        low = LOWEST.get(name, 0)
         if not (number and isinstance(value, int)) or value < low:
             raise ScenarioError(f"{where} must be a whole number >= {low}, got {value!r}")
+        if name == "n_vehicles" and value > MOST_VEHICLES:
+            raise ScenarioError(f"{where} must be at most {MOST_VEHICLES}, got {value!r}")
         return value
     if not number:
         raise ScenarioError(f"{where} must be a number, got {value!r}")
@@ -106,8 +126,6 @@ def parse_sweep(data: dict, path, seeds: str | None = None) -> Sweep:
     scenario = parse_scenario(data, path, extra=("sweep",))
     if scenario.sim is None:
         raise ScenarioError(f"{path}: a sweep needs a [simulation] table")
-    if scenario.fleet is not None:
-        raise ScenarioError(f"{path}: a sweep of a fleet ([fleet]) needs the fleet estimator, not in relloc yet")
     table = data.get("sweep")
     if not isinstance(table, dict) or not table:
         raise ScenarioError(f"{path}: a sweep needs a [sweep] table with at least one axis or seeds")
@@ -116,6 +134,20 @@ def parse_sweep(data: dict, path, seeds: str | None = None) -> Sweep:
         raise ScenarioError(f"{path}: [sweep] unknown key(s) {', '.join(unknown)}; "
                             f"known: seeds, {', '.join(PARAM_NAMES)}")
     fixed = {"outlier_share": scenario.sim.outlier_share, "n_eta": scenario.settings.n_eta}
+    fleet = scenario.fleet is not None
+    if fleet:
+        fixed["n_vehicles"] = scenario.fleet.n_vehicles
+        refused = [k for k in PAIR_PARAMS if k in table]
+        if refused:
+            raise ScenarioError(f"{path}: [sweep] {refused[0]} is a pair's dropout; a fleet's links come and go "
+                                "by its [fleet] windows, and range_loss loses each link's ranges")
+        rules = table.get("rule", "chi")
+        if any(rule_name(r) != "chi" for r in (rules if isinstance(rules, list) else [rules]) if r in CHOICES["rule"]):
+            raise ScenarioError(f"{path}: [sweep] rule: a fleet's candidates are the chi-count's; only chi")
+    else:
+        refused = [k for k in FLEET_PARAMS if k in table]
+        if refused:
+            raise ScenarioError(f"{path}: [sweep] {refused[0]} is a fleet's: the scenario has no [fleet] table")
     axes = {}
     for name, value in table.items():
         if name == "seeds":
@@ -135,7 +167,7 @@ def parse_sweep(data: dict, path, seeds: str | None = None) -> Sweep:
             fixed[name] = _value(name, value, where)
     sweep = Sweep(scenario, Params(**fixed), axes, parse_seeds(seeds or table.get("seeds", "0:10"),
                                                                   "--seeds" if seeds else f"{path}: [sweep] seeds"))
-    for p, _ in sweep.runs()[:: len(sweep.seeds)]:
+    for p, _ in sweep.runs()[:: len(sweep.seeds)] if not fleet else ():
         if p.burst_count and p.burst_count * p.burst_length >= scenario.sim.duration:
             raise ScenarioError(f"{path}: [sweep] {p.burst_count} bursts of {p.burst_length:g} s do not fit "
                                 f"in the {scenario.sim.duration:g} s simulation")
@@ -171,9 +203,10 @@ def _tracked(folder: str, i: int, runner, job):
     return result
 
 
-def _crashed(seconds: float) -> dict:
+def _crashed(seconds: float, case) -> dict:
     return {"status": "failed", "error": "the worker process died during this run (a crash: a segfault, an abort "
-            "or the kernel's out-of-memory killer)", "metrics": {k: float("nan") for k in METRICS}, "seconds": seconds}
+            "or the kernel's out-of-memory killer)", "metrics": {k: float("nan") for k in metric_names(case)},
+            "seconds": seconds}
 
 
 def _pool(jobs, workers: int, runner=run):
@@ -200,7 +233,7 @@ def _pool(jobs, workers: int, runner=run):
             finally:
                 stop(pool, kill=interrupted)
             if size == 1 and broken:
-                yield broken[0], _crashed(time.perf_counter() - start)
+                yield broken[0], _crashed(time.perf_counter() - start, jobs[broken[0]][0])
             elif broken:
                 running = {int(name) for name in os.listdir(marks)}
                 if not running:  # died before any run began: the same would happen again
@@ -243,7 +276,7 @@ def run_sweep(sweep: Sweep, store: Store, workers: int | None = None, scheduler:
         store.forget_failed(key)
     done = store.done(key)
     todo = [(p, seed) for p, seed in sweep.runs() if (params_key(p), seed) not in done]
-    jobs = [(sweep.scenario.sim, sweep.scenario.settings, p, seed) for p, seed in todo]
+    jobs = [(sweep.case, sweep.scenario.settings, p, seed) for p, seed in todo]
     workers = workers or default_workers()
     if scheduler:
         results = _dask(jobs, scheduler, runner)
