@@ -16,11 +16,11 @@ from __future__ import annotations
 import argparse
 import itertools
 import json
-import os
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
+from mrclam_table import add_data_options
 
 from relloc.evaluation.metrics import score
 from relloc.io.log import RANGE
@@ -84,9 +84,7 @@ def table(rows: list[dict]) -> str:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--data", default=os.environ.get("RELLOC_MRCLAM", str(ROOT.parent / "shared" / "data" / "mrclam6")),
-                    help="the MR.CLAM Dataset 6 folder (default: $RELLOC_MRCLAM)")
-    ap.add_argument("--workers", type=int, default=2)
+    add_data_options(ap)
     args = ap.parse_args()
     with ProcessPoolExecutor(args.workers) as pool:
         rows = []

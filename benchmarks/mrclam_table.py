@@ -109,11 +109,16 @@ def filters_table(runs: dict) -> str:
     return "\n".join(out)
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def add_data_options(ap: argparse.ArgumentParser) -> None:
+    """--data (the MR.CLAM folder) and --workers, as every MR.CLAM benchmark takes them."""
     ap.add_argument("--data", default=os.environ.get("RELLOC_MRCLAM", str(ROOT.parent / "shared" / "data" / "mrclam6")),
                     help="the MR.CLAM Dataset 6 folder (default: $RELLOC_MRCLAM)")
     ap.add_argument("--workers", type=int, default=2)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    add_data_options(ap)
     ap.add_argument("--configs", nargs="*", default=list(CONFIGS), choices=list(CONFIGS))
     args = ap.parse_args()
     measured = measure(args.data)
