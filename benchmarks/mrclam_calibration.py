@@ -7,8 +7,9 @@ Each pair is processed as shipped (scenarios/mrclam.toml: the fleet's mean odome
 its smoother's graph is rebuilt with, in turn, each robot's own distance and turn scales, the
 pair's median range error as a range bias, and the robots' mean lead of their commands over their
 Vicon motion as the odometry's time offset (relloc.io.mrclam.odometry_scales, odometry_lead), and
-solved again from the shipped optimum with the restarts across range gaps. The parameters are the
-truth's, not estimates: the gains are what an estimator of these parameters could reach at most.
+solved again from the shipped optimum (Levenberg-Marquardt; without the restarts across range gaps,
+which would triple the time). The parameters are the truth's, not estimates: the gains are what an
+estimator of these parameters could reach, near the shipped optimum.
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ from relloc.pipeline import process
 from relloc.sim.scenario import load_scenario
 from relloc.smoother.covariance import with_covariance
 from relloc.smoother.graph import Problem, nominal
-from relloc.smoother.solve import SmoothResult, optimise, restarted
+from relloc.smoother.solve import SmoothResult, optimise
 from relloc.studies.tables import machine, write_tables
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -64,7 +65,7 @@ def measure(job) -> dict:
         result = SmoothResult(problem.grid[problem.out_index], problem.estimate(values), None, shipped.hypothesis,
                               float(problem.graph.error(values)), float(problem.graph.error(shipped.values)),
                               iterations, {"build": 0.0, "optimise": 0.0, "marginals": 0.0}, False, values)
-        result = with_covariance(problem, restarted(problem, result))
+        result = with_covariance(problem, result)
         row[name] = score(result.t, result.x, result.P, truth, ranges).position_rmse
         row[f"{name} parameters"] = theta.tolist()
     return row
