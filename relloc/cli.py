@@ -209,7 +209,8 @@ def _process_fleet(args) -> int:
                 a = v[f"{who}_accuracy"]
                 line += (f"; {who} position RMSE {a['position_rmse']:.2f} m, heading "
                          f"{math.degrees(a['heading_rmse']):.2f} deg, NEES {a['mean_nees']:.2f}")
-        print(line + ("" if v["ranged_to_frame"] else " (never ranged to the frame: through the others)"))
+        print(line + ("" if v["ranged_to_frame"] else " (never ranged to the frame: through the others)")
+              + (" (AMBIGUOUS: another placement fits about as well)" if v["ambiguous"] else ""))
     for pair in s["pairs"] if truth is not None else ():
         a = pair["smoother_accuracy"]
         print(f"pair {pair['one']}-{pair['two']} ({pair['ranges']} ranges): smoother position RMSE "

@@ -39,6 +39,33 @@ def test_a_pair_log_through_the_fleet_path_gives_the_pair_answer(tmp_path):
     t, x, P = pair.bank.estimate("chi")
     np.testing.assert_array_equal(mine.filters["1"][1], x)
     np.testing.assert_array_equal(mine.filters["1"][2], P)
+    assert mine.result.ambiguous == (pair.choice.ambiguous,) == (False,)
+    assert mine.summary["vehicles"]["1"]["ambiguous"] is False
+
+
+def test_a_vehicle_is_ambiguous_where_its_other_placement_fits_about_as_well():
+    """The rule of fleet.ambiguous on placements as the search records them: a runner-up within
+    ambiguity_cost that ends over 1 m and 3 sigma away flags the vehicle; the frame's flags all."""
+    from relloc.smoother.fleet import FleetResult, ambiguous
+
+    def result(vehicles, placements, sigma=0.1):
+        k = 4
+        return FleetResult(np.arange(k, dtype=float), vehicles, np.zeros((2, k, 3)),
+                           np.tile(np.eye(3) * sigma**2, (2, k, 1, 1)), 0.0, 0, {}, tuple(placements))
+
+    def placed(vehicle, anchor, cost=100.0, runner_up=None, distance=None):
+        return {"vehicle": vehicle, "anchor": anchor, "hypothesis": 0, "cost": cost, "tried": 3,
+                "runner_up_cost": runner_up, "runner_up_distance": distance}
+
+    root = placed("2", None)
+    settings = Settings()  # ambiguity_cost 3
+    close = [root, placed("1", "2", 100.0, 101.0, 5.0), placed("3", "1", 120.0, 130.0, 5.0)]
+    assert ambiguous(result(("2", "1", "3"), close), settings) == (True, False)
+    assert ambiguous(result(("2", "1", "3"), close, sigma=3.0), settings) == (False, False)  # within 3 sigma
+    same_place = [root, placed("1", "2", 100.0, 100.5, 0.5), placed("3", "1", 120.0, None, None)]
+    assert ambiguous(result(("2", "1", "3"), same_place), settings) == (False, False)
+    frame_late = [placed("2", None), placed("3", "2", 50.0, 80.0, 9.0), placed("1", "2", 100.0, 101.0, 5.0)]
+    assert ambiguous(result(("1", "2", "3"), frame_late), settings) == (True, True)
 
 
 def _fleet_case(n=3, duration=30.0, seed=0, spacing=100.0):

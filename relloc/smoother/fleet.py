@@ -53,9 +53,10 @@ class FleetResult:
     cost: float
     iterations: int
     seconds: dict  # build, search, optimise, marginals
-    placements: tuple = ()  # how each vehicle joined: vehicle, anchor, hypothesis, cost, of how many tried
+    placements: tuple = ()  # how each vehicle joined: vehicle, anchor, hypothesis, cost, of how many tried, runner-up
     restarts: tuple = ()
     values: object = None
+    ambiguous: tuple = ()  # per estimated vehicle, in x's order (fleet.ambiguous; empty without covariances)
 
     @property
     def frame(self) -> str:
@@ -67,7 +68,7 @@ class FleetProblem(Chain):
     times), the others follow in the log's order; relative-heading priors where a vehicle and the
     frame both have heading rows and range to each other (at their first range)."""
 
-    def __init__(self, fleet: FleetLog, settings: Settings, frame: str | None = None):
+    def __init__(self, fleet: FleetLog, settings: Settings, frame: str | None = None, calibration=None):
         frame = fleet.frame(frame)
         codes = (fleet.vehicles.index(frame),) + tuple(i for i, v in enumerate(fleet.vehicles) if v != frame)
         names = tuple(fleet.vehicles[c] for c in codes)
@@ -76,7 +77,8 @@ class FleetProblem(Chain):
         member[list(codes)] = np.arange(len(codes))
         r = fleet.kind == RANGE
         ends = np.stack([member[fleet.vehicle[r]], member[fleet.peer[r]]], axis=1)
-        super().__init__(fleet, settings, fleet_layout(len(codes)), codes, ends, self._heading_priors, names)
+        super().__init__(fleet, settings, fleet_layout(len(codes)), codes, ends, self._heading_priors, names,
+                         calibration)
 
     def _heading_priors(self, chain) -> list:
         """Each vehicle's first heading row carried to the fleet's first range by its turn rates; a
@@ -211,7 +213,7 @@ def search(problem: FleetProblem, candidates: list[Candidate], progress: bool | 
                 cost = float(part.core[0].error(alone))
                 if math.isfinite(cost):
                     ranked.append((cost, placed, anchor, c))
-        best = None
+        polished = []
         for _, placed, anchor, c in sorted(ranked, key=lambda r: r[0])[:PROXY_KEPT]:  # then with the whole grown graph
             try:  # from the placement itself (from the alone optimum, fleet-4 seed 6 ends in another basin),
                 # to the restarts' tolerance: the whole graph is polished at the end
@@ -220,14 +222,20 @@ def search(problem: FleetProblem, candidates: list[Candidate], progress: bool | 
                 continue
             iterations += steps
             cost = float(part.core[0].error(solved))
-            if math.isfinite(cost) and (best is None or cost < best[0]):
-                best = cost, solved, {"vehicle": problem.names[newcomer], "anchor": problem.names[anchor],
-                                      "hypothesis": c.hypothesis, "cost": cost}
-        if best is None:
+            if math.isfinite(cost):
+                polished.append((cost, solved, {"vehicle": problem.names[newcomer], "anchor": problem.names[anchor],
+                                                "hypothesis": c.hypothesis, "cost": cost}))
+        if not polished:
             raise ValueError(f"vehicle {problem.names[newcomer]}: no pairwise candidate with the vehicles already "
                              f"placed could be solved ({tried} tried)")
-        values = best[1]
-        placements.append({**best[2], "tried": tried})
+        polished.sort(key=lambda r: r[0])
+        values = polished[0][1]
+        runner_up = {"runner_up_cost": None, "runner_up_distance": None}  # the other placement polished
+        if len(polished) > 1:
+            last = problem.key(newcomer, len(problem.grid) - 1)
+            runner_up = {"runner_up_cost": polished[1][0], "runner_up_distance": float(np.hypot(
+                *(values.atPose2(last).translation() - polished[1][1].atPose2(last).translation())))}
+        placements.append({**polished[0][2], "tried": tried, **runner_up})
         inside.append(newcomer)
         bar.update()
     bar.close()
@@ -254,7 +262,31 @@ def smooth_fleet(problem: FleetProblem, candidates: list[Candidate], progress: b
     # each restart's move solved with that vehicle alone, the others held; the kept ones polished together
     result = restarted(problem, result, lambda values, member: solve_alone(problem, values, member,
                                                                             range(problem.layout.m)))
-    return with_fleet_covariance(problem, result) if covariance else result
+    if not covariance:
+        return result
+    result = with_fleet_covariance(problem, result)
+    return replace(result, ambiguous=ambiguous(result, problem.settings))
+
+
+def ambiguous(result: FleetResult, settings) -> tuple[bool, ...]:
+    """Per estimated vehicle, as the pair's choice flags it (smoother.solve.choose): where it joined
+    the search, the other placement polished with the grown graph cost less than
+    settings.ambiguity_cost more and put it elsewhere at the end (over 1 m and 3 of its final
+    sigmas); each vehicle also where the frame's own placement (when it joined late) was so."""
+    placed = {p["vehicle"]: p for p in result.placements}
+    sigma = {name: math.sqrt(max(result.P[j, -1, 0, 0], result.P[j, -1, 1, 1]))
+             for j, name in enumerate(result.vehicles[1:])}
+
+    def flagged(name: str) -> bool:
+        p = placed.get(name)
+        if p is None or p.get("runner_up_cost") is None:
+            return False
+        spread = sigma.get(name, sigma.get(p["anchor"], 0.0))  # the frame: its anchor's sigma in the frame
+        return (p["runner_up_cost"] - p["cost"] < settings.ambiguity_cost
+                and p["runner_up_distance"] > max(1.0, 3.0 * spread))
+
+    frame = flagged(result.vehicles[0])
+    return tuple(frame or flagged(name) for name in result.vehicles[1:])
 
 
 def solved(problem: FleetProblem, start, covariance: bool = False) -> FleetResult:
