@@ -121,7 +121,8 @@ def _summary(fleet, problem, banks, result, filters, truth, settings, seconds) -
     for j, name in enumerate(result.vehicles[1:], start=1):
         mine = np.any(problem.range_ends == j, axis=1)
         entry = {"ranges": int(mine.sum()), "ranged_to_frame": bool(links[0, j]), "placement": placements.get(name),
-                 "ambiguous": bool(result.ambiguous[j - 1]), "final": result.x[j - 1, -1].tolist(),
+                 "ambiguous": bool(result.ambiguous[j - 1]), "regularised": bool(result.regularised[j - 1]),
+                 "final": result.x[j - 1, -1].tolist(),
                  "final_sigma": math.sqrt(max(result.P[j - 1, -1, 0, 0], result.P[j - 1, -1, 1, 1]))}
         rel = pair_truth(truth, name, frame) if truth is not None else None
         if rel is not None:

@@ -1,6 +1,8 @@
 """The fleet smoother (relloc.smoother.fleet) and relloc process of a fleet log: the pair's answer
 through the fleet path, the joint marginals, the search's basin and consistency over simulated fleets."""
 
+import math
+
 import gtsam
 import numpy as np
 import pytest
@@ -14,7 +16,7 @@ from relloc.pipeline import process
 from relloc.settings import Settings
 from relloc.sim.fleet import simulate_fleet
 from relloc.sim.scenario import load_scenario
-from relloc.sim.simulator import simulate
+from relloc.sim.simulator import SimConfig, simulate
 from relloc.smoother.fleet import FleetProblem
 from relloc.smoother.marginals import ChainMarginals
 
@@ -39,8 +41,24 @@ def test_a_pair_log_through_the_fleet_path_gives_the_pair_answer(tmp_path):
     t, x, P = pair.bank.estimate("chi")
     np.testing.assert_array_equal(mine.filters["1"][1], x)
     np.testing.assert_array_equal(mine.filters["1"][2], P)
-    assert mine.result.ambiguous == (pair.choice.ambiguous,) == (False,)
+    assert mine.result.ambiguous == (pair.choice.ambiguous,) == (False,) and mine.result.regularised == (False,)
     assert mine.summary["vehicles"]["1"]["ambiguous"] is False
+
+
+def test_a_vehicle_the_ranges_leave_undetermined_is_regularised_and_flagged_as_the_pair(tmp_path):
+    """The pair's equal circles (tests/test_smoother.py) through the fleet path: QR's finite but
+    meaningless covariance is not taken; vehicle 1 gets the pair's regularised covariance and flags."""
+    cfg = SimConfig(kind="circles", duration=20.0, rate=10.0, separation=10.0, speed=1.0, radius1=5.0,
+                    radius2=5.0, sigma_v=0.01, sigma_omega=0.001, sigma_rho=0.05)
+    sim = simulate(cfg, seed=0)
+    settings = Settings(n_eta=12, p0_sigma_xy=1.0, sigma_rho=0.05, sigma_v=0.01, sigma_omega=0.001)
+    write_log(sim.log, tmp_path / "log.csv")
+    got = process_fleet(read_fleet_log(tmp_path / "log.csv"), settings).result
+    pair = process(sim.log, settings).choice
+    assert got.regularised == (True,) and got.ambiguous == (True,) and pair.best.regularised
+    sigma = math.sqrt(got.P[0, -1, 0, 0] + got.P[0, -1, 1, 1])
+    assert sigma > 5.0 and math.hypot(*(got.x[0, -1, :2] - sim.truth.x[-1, :2])) < 3.0 * sigma
+    assert sigma == pytest.approx(math.sqrt(pair.best.P[-1, 0, 0] + pair.best.P[-1, 1, 1]), rel=1e-3)
 
 
 def test_a_vehicle_is_ambiguous_where_its_other_placement_fits_about_as_well():

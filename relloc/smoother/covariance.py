@@ -1,5 +1,5 @@
-"""The smoother's covariances: the chain marginals at an optimum mapped to vehicle 2's frame, with a
-regularised fallback where the ranges leave the relative pose undetermined."""
+"""The smoother's covariances: the chain marginals at an optimum mapped to the frame vehicle's frame,
+with a regularised fallback where the ranges leave a vehicle's pose undetermined."""
 
 from __future__ import annotations
 
@@ -9,7 +9,6 @@ from dataclasses import replace
 
 import gtsam
 import numpy as np
-from gtsam.symbol_shorthand import X, Y
 
 from relloc.filter import polar
 from relloc.smoother.graph import Problem, relative_jacobian
@@ -27,18 +26,22 @@ def with_covariance(problem: Problem, result):
     return replace(result, P=P, regularised=regularised, seconds=seconds)
 
 
-def covariances(problem: Problem, values, rel):
-    """Covariances (K, 3, 3) of the relative poses `rel` in vehicle 2's frame, from the joint
-    marginals of the graph linearised at `values`; and whether it was regularised."""
-    for marginals, regularised in _marginals(problem, values):
-        P = mapped(problem, marginals, rel)
+def covariances(problem, values, rel, member: int = 1, plain=None):
+    """Covariances (K, 3, 3) of `member`'s poses `rel` in member 0's frame (the pair: vehicle 1's in
+    vehicle 2's), from the joint marginals of the graph linearised at `values` (`plain`: those
+    marginals if already computed, False if they could not be); and whether it was regularised."""
+    first = int(np.argmax(np.any(problem.range_ends == member, axis=1)))  # the member's first range
+    radius = max(float(problem.range_r[first]), problem.settings.sigma_rho)
+    for marginals, regularised in _marginals(problem, values, member, first, plain):
+        P = mapped(problem, marginals, rel, member)
         # QR answers even for a truly undetermined bearing: take its answer only if somewhere it
-        # places vehicle 1 better than anywhere on the first range's circle (a bearing left
+        # places the member better than anywhere on its first range's circle (a bearing left
         # undetermined leaves every row wider than that; a long blind spell widens only its own)
-        if not regularised and not np.min(P[:, 0, 0] + P[:, 1, 1]) < max(problem.first_range, problem.settings.sigma_rho) ** 2:
+        if not regularised and not np.min(P[:, 0, 0] + P[:, 1, 1]) < radius ** 2:
             continue
         return P, regularised
-    raise ValueError("the ranges and odometry leave vehicle 1's pose undetermined: no covariance can be given")
+    raise ValueError(f"the ranges and odometry leave vehicle {problem.names[member]}'s pose undetermined: "
+                     "no covariance can be given")
 
 
 def mapped(problem, marginals, rel, member: int = 1, reference: int = 0) -> np.ndarray:
@@ -59,21 +62,23 @@ def eliminated(problem: Problem, graph, values):
         return None
 
 
-def _marginals(problem: Problem, values):
-    """Marginals of the graph, then, where the ranges leave the relative pose undetermined (a
-    singular or too poorly conditioned system), those of the graph with a prior that holds
-    the optimum's relative pose at the first range, ever tighter (from one first range down to
-    sigma_rho): the covariances then say how little is known, and the result is flagged.
-    Yields (marginals, regularised) for each that can be solved."""
-    plain = eliminated(problem, problem.graph, values)
-    if plain is not None:
+def _marginals(problem, values, member: int, first: int, plain=None):
+    """Marginals of the graph, then, where the ranges leave the member's pose undetermined (a
+    singular or too poorly conditioned system), those of the graph with a prior that holds the
+    optimum's pose of the member against the other end of its first range (row `first`), ever
+    tighter (from one first range down to sigma_rho): the covariances then say how little is
+    known, and the result is flagged. Yields (marginals, regularised) for each that can be solved."""
+    plain = eliminated(problem, problem.graph, values) if plain is None else plain
+    if plain is not None and plain is not False:
         yield plain, False
-    k0 = problem.k0
-    rel = values.atPose2(X(k0)).between(values.atPose2(Y(k0)))
-    wide = max(problem.first_range, 1.0)
+    a, b = problem.range_ends[first]
+    other = b if a == member else a
+    k0 = problem.index[problem.range_t[first]]
+    rel = values.atPose2(problem.key(other, k0)).between(values.atPose2(problem.key(member, k0)))
+    wide = max(float(problem.range_r[first]), 1.0)
     while wide >= problem.settings.sigma_rho:
         graph = gtsam.NonlinearFactorGraph(problem.graph)
-        graph.add(gtsam.BetweenFactorPose2(X(k0), Y(k0), rel,
+        graph.add(gtsam.BetweenFactorPose2(problem.key(other, k0), problem.key(member, k0), rel,
                                            gtsam.noiseModel.Diagonal.Sigmas(np.array([wide, wide, math.pi]))))
         held = eliminated(problem, graph, values)
         if held is not None:

@@ -25,9 +25,9 @@ from relloc.io.fleet import FleetLog
 from relloc.io.log import HEADING, RANGE, turned
 from relloc.progress import bar as progress_bar
 from relloc.settings import Settings
-from relloc.smoother.covariance import mapped
+from relloc.smoother.covariance import covariances, eliminated
 from relloc.smoother.graph import Chain, Part, range_noise_model
-from relloc.smoother.marginals import ChainMarginals, fleet_layout
+from relloc.smoother.marginals import fleet_layout
 from relloc.smoother.solve import RESTART_TOLERANCE, levenberg_marquardt, optimise, release_free_memory, restarted
 
 
@@ -57,6 +57,7 @@ class FleetResult:
     restarts: tuple = ()
     values: object = None
     ambiguous: tuple = ()  # per estimated vehicle, in x's order (fleet.ambiguous; empty without covariances)
+    regularised: tuple = ()  # per estimated vehicle: its pose undetermined, its covariances regularised
 
     @property
     def frame(self) -> str:
@@ -272,7 +273,8 @@ def ambiguous(result: FleetResult, settings) -> tuple[bool, ...]:
     """Per estimated vehicle, as the pair's choice flags it (smoother.solve.choose): where it joined
     the search, the other placement polished with the grown graph cost less than
     settings.ambiguity_cost more and put it elsewhere at the end (over 1 m and 3 of its final
-    sigmas); each vehicle also where the frame's own placement (when it joined late) was so."""
+    sigmas), or its pose is undetermined (regularised); each vehicle also where the frame's own
+    placement (when it joined late) was so."""
     placed = {p["vehicle"]: p for p in result.placements}
     sigma = {name: math.sqrt(max(result.P[j, -1, 0, 0], result.P[j, -1, 1, 1]))
              for j, name in enumerate(result.vehicles[1:])}
@@ -286,7 +288,8 @@ def ambiguous(result: FleetResult, settings) -> tuple[bool, ...]:
                 and p["runner_up_distance"] > max(1.0, 3.0 * spread))
 
     frame = flagged(result.vehicles[0])
-    return tuple(frame or flagged(name) for name in result.vehicles[1:])
+    held = result.regularised or (False,) * (len(result.vehicles) - 1)
+    return tuple(frame or flagged(name) or h for name, h in zip(result.vehicles[1:], held))
 
 
 def solved(problem: FleetProblem, start, covariance: bool = False) -> FleetResult:
@@ -303,18 +306,19 @@ def solved(problem: FleetProblem, start, covariance: bool = False) -> FleetResul
 def with_fleet_covariance(problem: FleetProblem, result: FleetResult) -> FleetResult:
     """The result with each vehicle's covariance in the frame, from the joint marginals of the whole
     graph at its optimum (one pass over the chain), as the pair's: the second moment of the Gaussian
-    in range, bearing and heading (relloc.filter.polar)."""
+    in range, bearing and heading (relloc.filter.polar); a vehicle whose pose the ranges leave
+    undetermined gets the pair's regularised covariances, and is flagged."""
     start = time.perf_counter()
-    try:
-        marginals = ChainMarginals(problem.graph, result.values, len(problem.grid), problem.layout)
-    except RuntimeError:
-        raise ValueError("the ranges and odometry leave some vehicle's pose undetermined: "
-                         "no covariance can be given") from None
-    P = np.stack([polar.curved_covariance(result.x[j - 1], mapped(problem, marginals, result.x[j - 1], j))
-                  for j in range(1, problem.layout.m)])
-    del marginals
+    plain = eliminated(problem, problem.graph, result.values) or False  # False: it could not be solved
+    P, regularised = [], []
+    for j in range(1, problem.layout.m):
+        Pj, held = covariances(problem, result.values, result.x[j - 1], j, plain)
+        P.append(polar.curved_covariance(result.x[j - 1], Pj))
+        regularised.append(held)
+    del plain
     release_free_memory()
+    P = np.stack(P)
     if not np.all(np.isfinite(P)):
         raise ValueError("the fleet's covariances are not finite: a numerical failure")
-    return replace(result, P=P, seconds={**result.seconds, "marginals": time.perf_counter() - start})
-
+    return replace(result, P=P, regularised=tuple(regularised),
+                   seconds={**result.seconds, "marginals": time.perf_counter() - start})
