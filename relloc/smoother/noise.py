@@ -17,7 +17,7 @@ from relloc.filter.mhekf import run_mhekf
 from relloc.settings import Settings
 from relloc.smoother.graph import Problem
 from relloc.smoother.marginals import ChainMarginals
-from relloc.smoother.solve import choose, solve
+from relloc.smoother.solve import choose, optimise
 
 
 @dataclass(frozen=True)
@@ -77,13 +77,12 @@ def estimate_noise(log, settings: Settings = Settings(), rounds: int = 6, tolera
     error; on the paper case its redundancy is about 7 against about 990 for the ranges)."""
     history = []
     bank = run_mhekf(log, settings, progress)
-    start = choose(log, bank, settings, progress=progress).best
-    t_rel, x_rel, hypothesis = start.t, start.x, start.hypothesis
+    values = choose(log, bank, settings, progress=progress).best.values
     s = settings
     for _ in range(rounds):
-        problem = Problem(log, s)
-        result = solve(problem, t_rel, x_rel, hypothesis, covariance=False)
-        scales = variance_scales(problem, result.values)
+        problem = Problem(log, s)  # the same grid and keys: each round from the last one's optimum
+        values, _ = optimise(problem, values)
+        scales = variance_scales(problem, values)
         if scales["range_redundancy"] < MIN_REDUNDANCY:
             raise ValueError(f"too few ranges to estimate sigma_rho from the log "
                              f"(redundancy {scales['range_redundancy']:.1f})")
@@ -92,7 +91,6 @@ def estimate_noise(log, settings: Settings = Settings(), rounds: int = 6, tolera
         k_odom = scales["odometry_scale"] if estimated else 1.0
         s = s.replace(sigma_rho=s.sigma_rho * k_rho, sigma_v=s.sigma_v * k_odom, sigma_omega=s.sigma_omega * k_odom)
         history.append(NoiseRound(s.sigma_rho, s.sigma_v, s.sigma_omega, estimated, **scales))
-        t_rel, x_rel = result.t, result.x
         if abs(k_rho - 1) < tolerance and abs(k_odom - 1) < tolerance:
             break
     return NoiseEstimate(s, history)
