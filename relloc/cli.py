@@ -166,10 +166,7 @@ def cmd_process(args) -> int:
                      f"{100 * a.blind_share:.0f} % of its estimates further from one)")
     print(line + (" (AMBIGUOUS: another answer fits about as well)" if sm.ambiguous else ""))
     if s.auto_noise is not None:
-        last = s.auto_noise.rounds[-1]
-        odom = (f"sigma_v {last.sigma_v:.4g} m/s, sigma_omega {last.sigma_omega:.4g} rad/s" if last.odometry_estimated
-                else f"odometry noise kept (the log does not determine it: redundancy {last.odometry_redundancy:.1f})")
-        print(f"auto-noise after {len(s.auto_noise.rounds)} rounds: sigma_rho {last.sigma_rho:.4g} m, {odom}")
+        print(_noise_line(s.auto_noise.to_json()["rounds"]))
     if s.nonpositive_ranges:
         print(f"{s.nonpositive_ranges} ranges at or below zero (noise on close passes) used as measured")
     print(f"filter {s.seconds['filter']:.2f} s, smoother {s.seconds['smoother']:.2f} s; "
@@ -177,10 +174,17 @@ def cmd_process(args) -> int:
     return 0
 
 
+def _noise_line(rounds: list[dict]) -> str:
+    """What --auto-noise found (summary.json's auto_noise.rounds), in a line."""
+    last = rounds[-1]
+    odom = (f"sigma_v {last['sigma_v']:.4g} m/s, sigma_omega {last['sigma_omega']:.4g} rad/s"
+            if last["odometry_estimated"] else
+            f"odometry noise kept (the log does not determine it: redundancy {last['odometry_redundancy']:.1f})")
+    return f"auto-noise after {len(rounds)} rounds: sigma_rho {last['sigma_rho']:.4g} m, {odom}"
+
+
 def _process_fleet(args) -> int:
     """relloc process of a fleet log: every vehicle in the frame vehicle's body frame."""
-    if args.auto_noise:
-        raise LogError("--auto-noise: not yet for fleet logs (give the noise in --settings)")
     fleet = read_fleet_log(args.log, args.lenient)
     check_fleet(fleet, args.log)
     frame = fleet.frame(args.frame)
@@ -196,9 +200,12 @@ def _process_fleet(args) -> int:
 
     print(f"fleet of {len(fleet.vehicles)} vehicles ({', '.join(fleet.vehicles)}), frame: vehicle {frame}; "
           f"{len(fleet.ranged_pairs())} pairs range")
-    result = process_fleet(fleet, _settings(args), frame, truth, progress=None if args.progress else False)
+    result = process_fleet(fleet, _settings(args), frame, truth, progress=None if args.progress else False,
+                           auto_noise=args.auto_noise)
     written = write_fleet_outputs(result, args.out, truth)
     s = result.summary
+    if "auto_noise" in s:
+        print(_noise_line(s["auto_noise"]["rounds"]))
     for name, v in s["vehicles"].items():
         p = v["placement"]
         line = (f"vehicle {name}: " + ("the search grew from it" if p["anchor"] is None else

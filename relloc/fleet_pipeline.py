@@ -23,6 +23,7 @@ from relloc.pipeline import dropout_spans, strict_json
 from relloc.progress import bar as progress_bar
 from relloc.settings import Settings
 from relloc.smoother.fleet import Candidate, FleetProblem, FleetResult, smooth_fleet
+from relloc.smoother.noise import noise_rounds
 from relloc.workers import default_workers, stop
 from relloc.workers import pool as workers_pool
 
@@ -76,19 +77,26 @@ def pairwise_banks(fleet: FleetLog, settings: Settings, frame: str, progress: bo
 
 
 def process_fleet(fleet: FleetLog, settings: Settings = Settings(), frame: str | None = None, truth: dict | None = None,
-                  progress: bool | None = False, workers: int | None = None) -> FleetProcessed:
+                  progress: bool | None = False, workers: int | None = None, auto_noise: bool = False) -> FleetProcessed:
     """The pairwise MHEKFs, their top candidates (settings.top_k by the chi-count) the fleet
     smoother's search starts; `truth`: world records (io.fleet.read_world_truth), for the scores;
-    `workers`: processes for the pairwise MHEKFs (1: none)."""
+    `workers`: processes for the pairwise MHEKFs (1: none); with auto_noise, first the noise levels
+    estimated from the fleet graph's residuals (smoother.noise, as for a pair), then all of it with them."""
     frame = fleet.frame(frame)
+    noise, noise_seconds = None, 0.0
+    if auto_noise:
+        begin = time.perf_counter()
+        banks = pairwise_banks(fleet, settings, frame, progress, workers)
+        first = smooth_fleet(FleetProblem(fleet, settings, frame), _candidates(banks, settings), progress,
+                             covariance=False)
+        noise = noise_rounds(lambda s: FleetProblem(fleet, s, frame), first.values, settings)
+        settings = noise.settings
+        noise_seconds = time.perf_counter() - begin
     start = time.perf_counter()
     banks = pairwise_banks(fleet, settings, frame, progress, workers)
     filtered = time.perf_counter()
-    candidates = [Candidate(one, two, i, bank.t, bank.x[:, i])
-                  for (one, two), bank in banks.items()
-                  for i in bank.candidates(settings.top_k, "chi", settings.candidate_spacing)]
     problem = FleetProblem(fleet, settings, frame)
-    result = smooth_fleet(problem, candidates, progress)
+    result = smooth_fleet(problem, _candidates(banks, settings), progress)
     smoothed = time.perf_counter()
     filters = {}
     for (one, two), bank in banks.items():
@@ -102,8 +110,18 @@ def process_fleet(fleet: FleetLog, settings: Settings = Settings(), frame: str |
         if not (np.isfinite(x).all() and np.isfinite(P).all()):
             raise ValueError(f"vehicle {name}: an estimate or covariance is not finite: a numerical failure")
     seconds = {"filter": filtered - start, "smoother": smoothed - filtered, **result.seconds}
+    if noise is not None:
+        seconds["auto_noise"] = noise_seconds
     summary = _summary(fleet, problem, banks, result, filters, truth, settings, seconds)
+    if noise is not None:
+        summary["auto_noise"] = noise.to_json()
     return FleetProcessed(fleet, problem, banks, result, filters, summary)
+
+
+def _candidates(banks: dict, settings: Settings) -> list:
+    """Every pair's top candidates (settings.top_k by the chi-count), where the search starts."""
+    return [Candidate(one, two, i, bank.t, bank.x[:, i]) for (one, two), bank in banks.items()
+            for i in bank.candidates(settings.top_k, "chi", settings.candidate_spacing)]
 
 
 def _pair_estimate(result: FleetResult, one: str, two: str) -> np.ndarray:

@@ -1,6 +1,7 @@
 """The fleet smoother (relloc.smoother.fleet) and relloc process of a fleet log: the pair's answer
 through the fleet path, the joint marginals, the search's basin and consistency over simulated fleets."""
 
+import json
 import math
 
 import gtsam
@@ -43,6 +44,22 @@ def test_a_pair_log_through_the_fleet_path_gives_the_pair_answer(tmp_path):
     np.testing.assert_array_equal(mine.filters["1"][2], P)
     assert mine.result.ambiguous == (pair.choice.ambiguous,) == (False,) and mine.result.regularised == (False,)
     assert mine.summary["vehicles"]["1"]["ambiguous"] is False
+
+
+def test_auto_noise_recovers_a_fleets_range_sigma(tmp_path, capsys):
+    """relloc process --auto-noise of a fleet log: sigma_rho from the fleet graph's residuals, from a
+    wrong start, as for a pair (tests/test_noise.py), in summary.json and the printed line."""
+    from relloc.cli import main
+
+    sim = _fleet_case(n=3, duration=40.0, seed=2)
+    write_fleet_log(sim.log, tmp_path / "log.csv")
+    (tmp_path / "s.toml").write_text("[estimator]\nsigma_rho = 3.0\nsigma_v = 0.1\nsigma_omega = 0.01\n")
+    assert main(["process", str(tmp_path / "log.csv"), "--settings", str(tmp_path / "s.toml"), "--auto-noise",
+                 "--out", str(tmp_path / "out")]) == 0
+    s = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert abs(s["auto_noise"]["sigma_rho"] - 1.0) < 0.1, s["auto_noise"]  # simulated with sigma_rho = 1 m
+    assert s["settings"]["sigma_rho"] == s["auto_noise"]["sigma_rho"] and s["seconds"]["auto_noise"] > 0
+    assert "auto-noise after" in capsys.readouterr().out
 
 
 def test_a_vehicle_the_ranges_leave_undetermined_is_regularised_and_flagged_as_the_pair(tmp_path):
@@ -140,7 +157,6 @@ def test_process_of_a_fleet_log_writes_every_vehicle_and_reads_the_world_truth(t
 
 @pytest.mark.parametrize("args, message", [
     (["--frame", "9"], "--frame 9: no such vehicle"),
-    (["--auto-noise"], "--auto-noise: not yet for fleet logs"),
     (["--truth", "PAIRTRUTH"], "a fleet's truth is in the world form"),
 ])
 def test_bad_fleet_options_are_one_line_and_write_nothing(tmp_path, capsys, args, message):

@@ -15,7 +15,7 @@ import numpy as np
 
 from relloc.filter.mhekf import run_mhekf
 from relloc.settings import Settings
-from relloc.smoother.graph import Problem
+from relloc.smoother.graph import Chain, Problem
 from relloc.smoother.marginals import ChainMarginals
 from relloc.smoother.solve import choose, optimise
 
@@ -60,9 +60,9 @@ def _group(factors, values, marginals) -> tuple[float, float]:
 MIN_REDUNDANCY = 30.0  # below this a group's scale is too uncertain (about 13 %) to apply
 
 
-def variance_scales(problem: Problem, values) -> dict:
+def variance_scales(problem: Chain, values) -> dict:
     """The factors by which sigma_rho and the odometry sigmas are off, with each group's redundancy."""
-    marginals = ChainMarginals(problem.graph, values, len(problem.grid))
+    marginals = ChainMarginals(problem.graph, values, len(problem.grid), problem.layout)
     (r2, r_red), (o2, o_red) = (_group(g, values, marginals) for g in (problem.range_factors, problem.odometry_factors))
     return {"range_scale": float(np.sqrt(r2 / r_red)) if r_red > 0 else 1.0, "range_redundancy": r_red,
             "odometry_scale": float(np.sqrt(o2 / o_red)) if o_red > 0 else 1.0, "odometry_redundancy": o_red}
@@ -75,12 +75,19 @@ def estimate_noise(log, settings: Settings = Settings(), rounds: int = 6, tolera
     A group whose redundancy is under MIN_REDUNDANCY keeps its sigmas: typically the odometry,
     whose errors the ranges barely check (each interval's increment is free to absorb its own
     error; on the paper case its redundancy is about 7 against about 990 for the ranges)."""
-    history = []
     bank = run_mhekf(log, settings, progress)
     values = choose(log, bank, settings, progress=progress).best.values
+    return noise_rounds(lambda s: Problem(log, s), values, settings, rounds, tolerance)
+
+
+def noise_rounds(build, values, settings: Settings, rounds: int = 6, tolerance: float = 0.02) -> NoiseEstimate:
+    """estimate_noise's rounds from an optimum `values` of the graph `build(settings)` (a Chain:
+    the pair's Problem or a fleet's), each solved from the last round's optimum: the graph's keys
+    do not change with its noise."""
+    history = []
     s = settings
     for _ in range(rounds):
-        problem = Problem(log, s)  # the same grid and keys: each round from the last one's optimum
+        problem = build(s)
         values, _ = optimise(problem, values)
         scales = variance_scales(problem, values)
         if scales["range_redundancy"] < MIN_REDUNDANCY:
