@@ -80,7 +80,8 @@ def test_a_vehicle_the_ranges_leave_undetermined_is_regularised_and_flagged_as_t
 
 def test_a_vehicle_is_ambiguous_where_its_other_placement_fits_about_as_well():
     """The rule of fleet.ambiguous on placements as the search records them: a runner-up within
-    ambiguity_cost that ends over 1 m and 3 sigma away flags the vehicle; the frame's flags all."""
+    ambiguity_cost that ends over 1 m and 3 sigma away puts in doubt every vehicle whose path to
+    the frame in the search's tree runs through that placement."""
     from relloc.smoother.fleet import FleetResult, ambiguous
 
     def result(vehicles, placements, sigma=0.1):
@@ -94,13 +95,20 @@ def test_a_vehicle_is_ambiguous_where_its_other_placement_fits_about_as_well():
 
     root = placed("2", None)
     settings = Settings()  # ambiguity_cost 3
-    close = [root, placed("1", "2", 100.0, 101.0, 5.0), placed("3", "1", 120.0, 130.0, 5.0)]
+    close = [root, placed("1", "2", 100.0, 101.0, 5.0), placed("3", "2", 120.0, 130.0, 5.0)]
     assert ambiguous(result(("2", "1", "3"), close), settings) == (True, False)
     assert ambiguous(result(("2", "1", "3"), close, sigma=3.0), settings) == (False, False)  # within 3 sigma
     same_place = [root, placed("1", "2", 100.0, 100.5, 0.5), placed("3", "1", 120.0, None, None)]
     assert ambiguous(result(("2", "1", "3"), same_place), settings) == (False, False)
     frame_late = [placed("2", None), placed("3", "2", 50.0, 80.0, 9.0), placed("1", "2", 100.0, 101.0, 5.0)]
     assert ambiguous(result(("1", "2", "3"), frame_late), settings) == (True, True)
+    # placed through an ambiguous vehicle (a review's cases): a chain 1-2-3 from the frame 1, 2 in
+    # doubt: 3 too; grown from 3, 2 in doubt against 3, the frame 1 placed uniquely against 2: 2's
+    # pose in the frame is not in doubt, 3's is
+    through = [placed("1", None), placed("2", "1", 100.0, 100.5, 50.0), placed("3", "2", 120.0, None, None)]
+    assert ambiguous(result(("1", "2", "3"), through), settings) == (True, True)
+    from_three = [placed("3", None), placed("2", "3", 100.0, 100.5, 50.0), placed("1", "2", 120.0, None, None)]
+    assert ambiguous(result(("1", "2", "3"), from_three), settings) == (False, True)
 
 
 def _fleet_case(n=3, duration=30.0, seed=0, spacing=100.0):

@@ -189,7 +189,8 @@ def search(problem: FleetProblem, candidates: list[Candidate], progress: bool | 
     root = 0 if 0 in (a, b) else int(min(a, b))
     inside = [root]
     values = problem.dead_reckoned(root)
-    placements = [{"vehicle": problem.names[root], "anchor": None, "hypothesis": None, "cost": None, "tried": 0}]
+    placements = [{"vehicle": problem.names[root], "anchor": None, "hypothesis": None, "cost": None, "tried": 0,
+                   "runner_up_cost": None, "runner_up_distance": None}]
     iterations = 0
     bar = progress_bar(m - 1, "vehicle", "fleet search", progress)
     while len(inside) < m:
@@ -270,11 +271,12 @@ def smooth_fleet(problem: FleetProblem, candidates: list[Candidate], progress: b
 
 
 def ambiguous(result: FleetResult, settings) -> tuple[bool, ...]:
-    """Per estimated vehicle, as the pair's choice flags it (smoother.solve.choose): where it joined
-    the search, the other placement polished with the grown graph cost less than
-    settings.ambiguity_cost more and put it elsewhere at the end (over 1 m and 3 of its final
-    sigmas), or its pose is undetermined (regularised); each vehicle also where the frame's own
-    placement (when it joined late) was so."""
+    """Per estimated vehicle, as the pair's choice flags it (smoother.solve.choose): its pose in the
+    frame rests on the placements along the search's tree between it and the frame (each vehicle
+    placed against its anchor); one of them is in doubt where the other placement polished with the
+    grown graph cost less than settings.ambiguity_cost more and put that vehicle elsewhere at the
+    end (over 1 m and 3 of its final sigmas). A vehicle whose pose is undetermined (regularised) is
+    flagged too."""
     placed = {p["vehicle"]: p for p in result.placements}
     sigma = {name: math.sqrt(max(result.P[j, -1, 0, 0], result.P[j, -1, 1, 1]))
              for j, name in enumerate(result.vehicles[1:])}
@@ -287,9 +289,16 @@ def ambiguous(result: FleetResult, settings) -> tuple[bool, ...]:
         return (p["runner_up_cost"] - p["cost"] < settings.ambiguity_cost
                 and p["runner_up_distance"] > max(1.0, 3.0 * spread))
 
-    frame = flagged(result.vehicles[0])
+    def up(name):  # the vehicle and those it was placed through, to the one the search grew from
+        out = []
+        while name is not None and name not in out:
+            out.append(name)
+            name = placed.get(name, {}).get("anchor")
+        return set(out)
+
+    to_frame = up(result.vehicles[0])
     held = result.regularised or (False,) * (len(result.vehicles) - 1)
-    return tuple(frame or flagged(name) or h for name, h in zip(result.vehicles[1:], held))
+    return tuple(h or any(flagged(v) for v in up(name) ^ to_frame) for name, h in zip(result.vehicles[1:], held))
 
 
 def solved(problem: FleetProblem, start, covariance: bool = False) -> FleetResult:
