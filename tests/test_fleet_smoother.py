@@ -78,6 +78,52 @@ def test_a_vehicle_the_ranges_leave_undetermined_is_regularised_and_flagged_as_t
     assert sigma == pytest.approx(math.sqrt(pair.best.P[-1, 0, 0] + pair.best.P[-1, 1, 1]), rel=1e-3)
 
 
+def test_beside_an_undetermined_vehicle_the_others_keep_their_covariances_and_the_bound_no_nan(tmp_path):
+    """The equal circles' vehicles 1 and 2 and a vehicle 3 on a wavy path ranging to 2 (a review's
+    case): 1 regularised and flagged, 3 neither, its covariance symmetric positive definite; the
+    bound of the singular graph at the truth, which QR still answers, is a covariance or inf at
+    every row, never NaN or negative."""
+    import csv
+
+    from relloc.evaluation.bound import fleet_cramer_rao
+
+    cfg = SimConfig(kind="circles", duration=20.0, rate=10.0, separation=10.0, speed=1.0, radius1=5.0,
+                    radius2=5.0, sigma_v=0.01, sigma_omega=0.001, sigma_rho=0.05)
+    sim = simulate(cfg, seed=0)
+    write_log(sim.log, tmp_path / "pair.csv")
+    rows = list(csv.DictReader(open(tmp_path / "pair.csv")))
+    t, w2, rng = sim.t, sim.world[:, 1], np.random.default_rng(5)
+    omega = 0.3 * np.sin(0.5 * t)
+    psi = np.concatenate([[0.0], np.cumsum(omega[:-1] * np.diff(t))]) + 0.5
+    step = np.column_stack([np.cos(psi), np.sin(psi)])[:-1] * np.diff(t)[:, None]
+    xy = w2[0, :2] + [8.0, 0.0] + np.concatenate([[[0.0, 0.0]], np.cumsum(step, axis=0)])
+    for r in rows:  # the pair's ranges: between 1 and 2
+        r["vehicle"], r["peer"] = ("1", "2") if r["type"] == "range" else (r["vehicle"], "")
+    for k, tk in enumerate(t):
+        rows.append({"t": repr(float(tk)), "type": "odom", "vehicle": "3", "v": "1.0", "omega": repr(float(omega[k]))})
+        if k % 2 == 0:
+            d = math.hypot(*(xy[k] - w2[k, :2])) + rng.normal(0, 0.05)
+            rows.append({"t": repr(float(tk)), "type": "range", "vehicle": "3", "peer": "2", "range": repr(d)})
+    rows.sort(key=lambda r: float(r["t"]))
+    with open(tmp_path / "fleet.csv", "w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(rows[0]) + ["peer"] * ("peer" not in rows[0]))
+        writer.writeheader()
+        writer.writerows({k: r.get(k, "") for k in writer.fieldnames} for r in rows)
+    settings = Settings(n_eta=12, p0_sigma_xy=1.0, sigma_rho=0.05, sigma_v=0.01, sigma_omega=0.001)
+    got = process_fleet(read_fleet_log(tmp_path / "fleet.csv"), settings, frame="2")
+    r = got.result
+    assert r.vehicles == ("2", "1", "3") and r.regularised == (True, False) and r.ambiguous == (True, False)
+    P3 = r.P[1]
+    assert np.abs(P3 - np.swapaxes(P3, -1, -2)).max() < 1e-12 and np.linalg.eigvalsh(P3).min() > 0
+    assert math.sqrt(P3[-1, 0, 0] + P3[-1, 1, 1]) < 0.2  # measured 0.064 m
+    truth = {"1": np.column_stack([t, sim.world[:, 0]]), "2": np.column_stack([t, w2]),
+             "3": np.column_stack([t, xy, psi])}
+    crb = fleet_cramer_rao(got.problem, truth)
+    assert not np.isnan(crb).any()
+    rows_finite = np.isfinite(crb).all(axis=(-2, -1))
+    assert np.all(np.linalg.eigvalsh(crb[rows_finite])[:, 0] > 0)
+
+
 def test_a_vehicle_is_ambiguous_where_its_other_placement_fits_about_as_well():
     """The rule of fleet.ambiguous on placements as the search records them: a runner-up within
     ambiguity_cost that ends over 1 m and 3 sigma away puts in doubt every vehicle whose path to

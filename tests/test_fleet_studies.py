@@ -35,7 +35,7 @@ def test_a_two_vehicle_fleets_bound_is_the_pairs():
 
 
 def test_the_fleet_bound_is_finite_and_the_smoothers_errors_are_of_its_size():
-    """fleet-4 (vehicle 4 never ranged to the frame), 8 seeds: the bound is positive definite; the
+    """fleet-4 (vehicles 3 and 4 never ranged to the frame), 8 seeds: the bound is positive definite; the
     smoother's mean squared position error over the runs and vehicles against the bound's mean
     trace. A run's errors are dominated by a few slow modes (each vehicle's placement), so its RMSE
     is about |z| sigma: the mean of per-run ratios would sit near E|z| = 0.8 even for an efficient

@@ -74,3 +74,13 @@ def test_cramer_rao_is_positive_definite_and_shrinks_with_better_ranges():
     fine = cramer_rao(Problem(sim.log, Settings(sigma_rho=0.1)), sim.t, sim.world)
     assert np.all(np.linalg.eigvalsh(coarse) > 0)
     assert np.all(np.trace(fine[:, :2, :2], axis1=1, axis2=2) < np.trace(coarse[:, :2, :2], axis1=1, axis2=2))
+
+
+def test_pooled_over_bound_counts_only_finite_pairs():
+    """RMSE over bound pooled over vehicles or runs: an inf bound (the graph at the truth unsolved) or
+    a NaN is left out, not counted as a perfect estimator (0) or a NaN for the whole group."""
+    from relloc.evaluation.metrics import pooled_over_bound
+
+    assert pooled_over_bound([1.0, 2.0, 3.0], [1.0, 2.0, 3.0]) == 1.0
+    assert pooled_over_bound([1.0, 2.0, float("nan")], [2.0, float("inf"), 1.0]) == 0.5
+    assert math.isnan(pooled_over_bound([1.0], [float("inf")]))

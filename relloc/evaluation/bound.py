@@ -28,15 +28,21 @@ def truth_values(chain: Chain, truth: dict) -> gtsam.Values:
 def chain_bound(chain: Chain, truth: dict, pairs=None) -> np.ndarray:
     """The bound (len(pairs), K, 3, 3) at the output times of each (member, reference)'s pose in the
     reference's frame (default: every member but 0 in member 0's, in chain order); inf where the
-    graph at the truth cannot be solved."""
+    graph at the truth cannot be solved, and at the rows where its marginals are not a covariance
+    (a singular graph that QR still answers: not finite or not positive definite)."""
     pairs = [(j, 0) for j in range(1, chain.layout.m)] if pairs is None else list(pairs)
     values = truth_values(chain, truth)
     marginals = eliminated(chain, chain.graph, values)
     if marginals is None:
         return np.full((len(pairs), len(chain.out_index), 3, 3), np.inf)
     poses = chain.poses(values)
-    return np.stack([mapped(chain, marginals, relative_pose(np.stack([poses[j], poses[ref]], axis=-2)), j, ref)
-                     for j, ref in pairs])
+    out = np.stack([mapped(chain, marginals, relative_pose(np.stack([poses[j], poses[ref]], axis=-2)), j, ref)
+                    for j, ref in pairs])
+    finite = np.isfinite(out).all(axis=(-2, -1))
+    bad = ~finite
+    bad[finite] = np.linalg.eigvalsh(out[finite])[:, 0] <= 0
+    out[bad] = np.inf
+    return out
 
 
 def cramer_rao(problem: Problem, t_world, world) -> np.ndarray:

@@ -39,6 +39,18 @@ def rms_sigmas(P: np.ndarray) -> tuple[float, float]:
     return float(np.sqrt(np.mean(P[:, 0, 0] + P[:, 1, 1]))), float(np.sqrt(np.mean(P[:, 2, 2])))
 
 
+def pooled_over_bound(rmse, bound) -> float:
+    """sqrt(sum of squared RMSEs / sum of squared bound RMSs) over the (RMSE, bound) pairs where both
+    are finite (a bound is inf where the graph at the truth cannot be solved): 1 for an efficient
+    estimator (a mean of per-vehicle ratios sits near E|z| = 0.8, a run's error being a few slow
+    modes); NaN where no pair is finite."""
+    rmse, bound = np.asarray(rmse, dtype=float), np.asarray(bound, dtype=float)
+    use = np.isfinite(rmse) & np.isfinite(bound)
+    if not use.any() or np.sum(bound[use] ** 2) <= 0:
+        return math.nan
+    return float(np.sqrt(np.sum(rmse[use] ** 2) / np.sum(bound[use] ** 2)))
+
+
 def rmse_over_time(e: np.ndarray) -> np.ndarray:
     """Position and heading RMSE at each time over runs: errors (runs, T, 3) -> (T, 2)."""
     e = np.asarray(e, dtype=float)

@@ -13,7 +13,7 @@ import numpy as np
 
 from relloc.evaluation.basin import ends_in_basin, fleet_truth_optimum, same_basin, same_fleet_basin, truth_optimum
 from relloc.evaluation.bound import cramer_rao, fleet_cramer_rao
-from relloc.evaluation.metrics import rms_sigmas, score
+from relloc.evaluation.metrics import pooled_over_bound, rms_sigmas, score
 from relloc.filter.bank import BankResult
 from relloc.filter.mhekf import run_mhekf
 from relloc.fleet_pipeline import FleetProcessed, process_fleet
@@ -90,9 +90,8 @@ def evaluate_fleet(sim: FleetSimulation, log: FleetLog, settings: Settings) -> F
 
     Right basin: the fleet's answer is the optimum its graph reaches from the truth
     (basin.same_fleet_basin). The bound is the fleet graph's Cramer-Rao bound (of the log as given),
-    of each vehicle in the frame and of each ranged pair. fleet_over_bound pools a run's vehicles:
-    sqrt(sum of squared RMSEs / sum of squared bound RMSs), 1 for an efficient estimator (a mean of
-    per-vehicle ratios would sit near E|z| = 0.8: a run's error is a few slow modes)."""
+    of each vehicle in the frame and of each ranged pair. fleet_over_bound pools a run's vehicles
+    (evaluation.metrics.pooled_over_bound)."""
     got = process_fleet(log, settings, truth=sim.truth, workers=1)  # a sweep's worker spawns no pool of its own
     result, summary = got.result, got.summary
     names = result.vehicles[1:]
@@ -121,7 +120,7 @@ def evaluate_fleet(sim: FleetSimulation, log: FleetLog, settings: Settings) -> F
            "fleet_right_basin": int(same_fleet_basin(result, truth_seeded)),
            "fleet_nees": float(np.mean(nees)), "fleet_nees_max": float(np.max(nees)),
            "bound_position_rms": float(np.median(bound)),
-           "fleet_over_bound": float(np.sqrt(np.sum(rmse ** 2) / np.sum(bound ** 2))),
+           "fleet_over_bound": pooled_over_bound(rmse, bound),
            "unranged_position_rmse": float(np.median(rmse[unranged])) if unranged else float("nan")}
     row["fleet_over_pairwise"] = row["fleet_pair_rmse"] / row["pairwise_pair_rmse"]
     row["vehicle_position_rmse"], row["vehicle_nees"], row["vehicle_bound_rms"] = rmse.tolist(), nees.tolist(), \

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from relloc.evaluation import plots
+from relloc.evaluation.metrics import pooled_over_bound
 from relloc.io.log import _fmt, atomic_write
 from relloc.studies.experiment import FLEET_METRICS, METRICS
 from relloc.studies.store import Run, Store, StoreError
@@ -113,9 +114,8 @@ def fleet_stats(runs: list[Run]) -> dict:
         out[f"{name}_p90"] = float(np.percentile(c, 90)) if len(c) else math.nan
     right = [r for r in ok if r.metrics["fleet_right_basin"] == 1]
     out["fleet_nees_mean"] = float(np.mean([r.metrics["fleet_nees"] for r in right])) if right else math.nan
-    squares = [x ** 2 for r in right for x in r.metrics["vehicle_position_rmse"]]
-    bounds = [x ** 2 for r in right for x in r.metrics["vehicle_bound_rms"]]
-    out["fleet_over_bound"] = float(np.sqrt(np.mean(squares) / np.mean(bounds))) if right else math.nan
+    out["fleet_over_bound"] = pooled_over_bound([x for r in right for x in r.metrics["vehicle_position_rmse"]],
+                                                [x for r in right for x in r.metrics["vehicle_bound_rms"]])
     out["fleet_right_basin"] = float(np.sum(col("fleet_right_basin")) / len(runs))
     return out
 
