@@ -97,7 +97,9 @@ def evaluate_fleet(sim: FleetSimulation, log: FleetLog, settings: Settings) -> F
     names = result.vehicles[1:]
     pairs = list(got.banks)
     pairwise, fleet_rmse, pair_rmse = {}, [], []
-    for ((one, two), bank), entry in zip(got.banks.items(), summary["pairs"]):
+    entries = {(e["one"], e["two"]): e for e in summary["pairs"]}
+    for (one, two), bank in got.banks.items():
+        entry = entries[one, two]
         pair_log = log.pair(one, two)
         pairwise[one, two] = choice = choose(pair_log, bank, settings, Problem(pair_log, settings))
         times = pair_log.t[pair_log.kind == RANGE]
