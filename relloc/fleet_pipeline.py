@@ -4,7 +4,6 @@ summary and figures (docs/formats.md, "Fleets")."""
 from __future__ import annotations
 
 import json
-import math
 import time
 from concurrent.futures import as_completed
 from concurrent.futures.process import BrokenProcessPool
@@ -24,6 +23,7 @@ from relloc.progress import bar as progress_bar
 from relloc.settings import Settings
 from relloc.smoother.fleet import Candidate, FleetProblem, FleetResult, smooth_fleet
 from relloc.smoother.noise import noise_rounds
+from relloc.smoother.solve import final_sigma
 from relloc.workers import default_workers, stop
 from relloc.workers import pool as workers_pool
 
@@ -141,7 +141,7 @@ def _summary(fleet, problem, banks, result, filters, truth, settings, seconds) -
         entry = {"ranges": int(mine.sum()), "ranged_to_frame": bool(links[0, j]), "placement": placements.get(name),
                  "ambiguous": bool(result.ambiguous[j - 1]), "regularised": bool(result.regularised[j - 1]),
                  "final": result.x[j - 1, -1].tolist(),
-                 "final_sigma": math.sqrt(max(result.P[j - 1, -1, 0, 0], result.P[j - 1, -1, 1, 1]))}
+                 "final_sigma": final_sigma(result.P[j - 1])}
         rel = pair_truth(truth, name, frame) if truth is not None else None
         if rel is not None:
             entry["smoother_accuracy"] = score(result.t, result.x[j - 1], result.P[j - 1], rel,

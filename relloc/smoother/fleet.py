@@ -28,7 +28,15 @@ from relloc.settings import Settings
 from relloc.smoother.covariance import covariances, eliminated
 from relloc.smoother.graph import Chain, Part, range_noise_model
 from relloc.smoother.marginals import fleet_layout
-from relloc.smoother.solve import RESTART_TOLERANCE, levenberg_marquardt, optimise, release_free_memory, restarted
+from relloc.smoother.solve import (
+    RESTART_TOLERANCE,
+    final_sigma,
+    levenberg_marquardt,
+    optimise,
+    release_free_memory,
+    restarted,
+    rivals,
+)
 
 
 @dataclass(frozen=True)
@@ -278,16 +286,14 @@ def ambiguous(result: FleetResult, settings) -> tuple[bool, ...]:
     end (over 1 m and 3 of its final sigmas). A vehicle whose pose is undetermined (regularised) is
     flagged too."""
     placed = {p["vehicle"]: p for p in result.placements}
-    sigma = {name: math.sqrt(max(result.P[j, -1, 0, 0], result.P[j, -1, 1, 1]))
-             for j, name in enumerate(result.vehicles[1:])}
+    sigma = {name: final_sigma(result.P[j]) for j, name in enumerate(result.vehicles[1:])}
 
     def flagged(name: str) -> bool:
         p = placed.get(name)
         if p is None or p.get("runner_up_cost") is None:
             return False
         spread = sigma.get(name, sigma.get(p["anchor"], 0.0))  # the frame: its anchor's sigma in the frame
-        return (p["runner_up_cost"] - p["cost"] < settings.ambiguity_cost
-                and p["runner_up_distance"] > max(1.0, 3.0 * spread))
+        return rivals(p["cost"], p["runner_up_cost"], p["runner_up_distance"], spread, settings)
 
     def up(name):  # the vehicle and those it was placed through, to the one the search grew from
         out = []

@@ -146,6 +146,17 @@ def restarted(problem: Chain, result: SmoothResult, move=None) -> SmoothResult:
                    seconds=seconds, values=values, restarts=result.restarts + tuple(kept))
 
 
+def final_sigma(P) -> float:
+    """The larger position standard deviation of the last of covariances P (K, 3, 3)."""
+    return math.sqrt(max(P[-1, 0, 0], P[-1, 1, 1]))
+
+
+def rivals(cost: float, other_cost: float, distance: float, sigma: float, settings: Settings) -> bool:
+    """Whether another answer makes one ambiguous: it costs less than settings.ambiguity_cost more
+    and ends elsewhere, `distance` away: over 1 m and 3 of the answer's final sigmas."""
+    return other_cost - cost < settings.ambiguity_cost and distance > max(1.0, 3.0 * sigma)
+
+
 def smooth(log: Log, bank: BankResult, settings: Settings = Settings(), hypothesis: int | None = None) -> SmoothResult:
     """Smooth the log from one hypothesis's filtered trajectory (default: the chi-count winner)."""
     k = bank.winner("chi") if hypothesis is None else hypothesis
@@ -197,10 +208,9 @@ def choose(log: Log, bank: BankResult, settings: Settings = Settings(), problem:
     if best is None:
         raise ValueError(f"the smoother could not solve the graph from any of hypotheses {order}")
     candidates = [best if c.hypothesis == best.hypothesis else c for c in candidates]
-    sigma = math.sqrt(max(best.P[-1, 0, 0], best.P[-1, 1, 1]))
     ambiguous = best.regularised or any(
-        c is not best and c.cost - best.cost < settings.ambiguity_cost
-        and math.hypot(*(c.x[-1, :2] - best.x[-1, :2])) > max(1.0, 3.0 * sigma)
+        c is not best and rivals(best.cost, c.cost, math.hypot(*(c.x[-1, :2] - best.x[-1, :2])), final_sigma(best.P),
+                                 settings)
         for c in candidates)
     return Choice(best, tuple(candidates), ambiguous, tuple(failed))
 
