@@ -213,10 +213,7 @@ def report(store: Store, out) -> list[Path]:
     for (name, key), group in sorted(by_key.items()):
         label = name if names.count(name) == 1 else f"{name}-{key[:6]}"
         d = definitions.get(key, {})
-        seconds = np.median([r.seconds for r in group])
-        lines += [f"## {label}", "", d.get("description", ""), "",
-                  f"{len(group)} runs, {sum(r.status != 'ok' for r in group)} failed; median wall time per run "
-                  f"{seconds:.2f} s. Scenario hash `{key}`.", ""]
+        lines += [f"## {label}", "", d.get("description", ""), "", f"{_counts(group)}. Scenario hash `{key}`.", ""]
         axes = axes_of(group)
         if not axes:
             lines += _table(group, []) + [""]
@@ -236,6 +233,11 @@ def report(store: Store, out) -> list[Path]:
     return written
 
 
+def _counts(runs: list[Run]) -> str:
+    """The runs' count, the failed ones', and the median wall time per run."""
+    return (f"{len(runs)} runs, {sum(r.status != 'ok' for r in runs)} failed, median wall time per run "
+            f"{np.median([r.seconds for r in runs]):.1f} s")
+
 
 def write_markdown(store: Store, page) -> list[str]:
     """Write into a docs page the table of each scenario in the store that the page has markers for
@@ -253,10 +255,7 @@ def write_markdown(store: Store, page) -> list[str]:
         runs = wanted[name]
         if len({r.scenario_hash for r in runs}) > 1:
             raise StoreError(f"{store.path}: {name[6:]} has runs of more than one base case: report them apart")
-        axes = axes_of(runs)
-        seconds = np.median([r.seconds for r in runs])
-        tables[name] = "\n".join(_table(runs, axes[:1] + axes[1:]) + [
-            "", f"{len(runs)} runs, {sum(r.status != 'ok' for r in runs)} failed, median wall time per run "
-            f"{seconds:.1f} s (`{store.path.name}`, scenario hash `{runs[0].scenario_hash}`)."])
+        tables[name] = "\n".join(_table(runs, axes_of(runs)) + [
+            "", f"{_counts(runs)} (`{store.path.name}`, scenario hash `{runs[0].scenario_hash}`)."])
     write_tables(page, tables)
     return names
