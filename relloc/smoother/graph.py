@@ -112,13 +112,16 @@ class Chain:
         self.index = {t: k for k, t in enumerate(grid)}
         # factors by the grid step at which they become available (for the incremental mode)
         self.steps = [[] for _ in grid]
+        self.masks = [[] for _ in grid]  # beside each step's factors, the members it joins (bit j: member j)
         self.steps[0].append(gtsam.PriorFactorPose2(self.key(0, 0), gtsam.Pose2(),
                                                     gtsam.noiseModel.Isotropic.Sigma(3, GAUGE_SIGMA)))
+        self.masks[0].append(1)
         built = [_odometry_factors(log, code, grid, settings, lambda k, j=j: self.key(j, k), self.calibration[-1])
                  for j, code in enumerate(self.members)]
         self.dead_reckoning = [d for _, d in built]
         for k, step in enumerate(zip(*(f for f, _ in built)), start=1):
             self.steps[k] += step
+            self.masks[k] += [1 << j for j in range(len(step))]
         self.odometry_factors = [f for factors, _ in built for f in factors]
         range_noise = range_noise_model(settings)
         self.range_factors = []
@@ -127,9 +130,11 @@ class Chain:
             self.range_factors.append(gtsam.RangeFactorPose2(self.key(a, k), self.key(b, k), float(log.range[i]),
                                                              range_noise))
             self.steps[k].append(self.range_factors[-1])
+            self.masks[k].append((1 << int(a)) | (1 << int(b)))
         self.k1 = self.index[self.range_t[-1]]  # the last range's step
         for k, factor in extra(self) if callable(extra) else extra:
             self.steps[k].append(factor)
+            self.masks[k].append(int(np.bitwise_or.reduce(1 << self.layout.decode(factor.keys(), len(grid))[1])))
         self.graph = gtsam.NonlinearFactorGraph()
         for factors in self.steps:
             for f in factors:
@@ -269,18 +274,18 @@ class Part:
         if self.everything:
             return self.chain.graph, self.chain.ordering
         if self._core is None:
-            chain, n = self.chain, len(self.chain.grid)
+            chain = self.chain
             graph, ordering = gtsam.NonlinearFactorGraph(), gtsam.Ordering()
             gauge = chain.steps[0][0]  # the chain's, on member 0
             if self.root != 0:
                 graph.add(gtsam.PriorFactorPose2(chain.key(self.root, 0), gtsam.Pose2(),
                                                  gtsam.noiseModel.Isotropic.Sigma(3, GAUGE_SIGMA)))
-            whole = len(self.members) == chain.layout.m
+            outside = ~sum(1 << j for j in self.members)
             for k in range(self.k1 + 1):
-                for f in chain.steps[k]:
+                for f, mask in zip(chain.steps[k], chain.masks[k]):
                     if f is gauge and self.root != 0:
                         continue
-                    if whole or self.inside[chain.layout.decode(f.keys(), n)[1]].all():
+                    if not mask & outside:
                         graph.add(f)
                 for j in self.members:
                     ordering.push_back(chain.key(j, k))
