@@ -3,9 +3,9 @@
     python benchmarks/mrclam_table.py [--data DIR] [--workers 2] [--configs NAME ...]
 
 Runs `relloc process` (scenarios/mrclam.toml) on every pair: as is, with --auto-noise, with
-emulated magnetometer heading rows (--heading-sigma 0.05), and with each of the other three
-filters seeding the smoother; measures the data's range error and each robot's odometry scale
-first. Writes benchmarks/results/mrclam.json and the tables of docs/real-data.md (configurations
+emulated magnetometer heading rows (--heading-sigma 0.05), with each of the other three filters
+seeding the smoother, and with no settings (the log's: relloc.settings.for_log); measures the
+data's range error and each robot's odometry scale first. Writes benchmarks/results/mrclam.json and the tables of docs/real-data.md (configurations
 not run this time are taken from the JSON).
 """
 
@@ -21,7 +21,9 @@ from pathlib import Path
 
 import numpy as np
 
+from relloc.io.log import first_range
 from relloc.io.mrclam import ROBOTS, odometry_scales, range_errors, read_mrclam
+from relloc.settings import for_log
 from relloc.sim.scenario import load_scenario
 from relloc.studies.real_data import evaluate_pair
 from relloc.studies.tables import machine, write_tables
@@ -29,6 +31,7 @@ from relloc.studies.tables import machine, write_tables
 ROOT = Path(__file__).resolve().parent.parent
 PAIRS = list(itertools.combinations(ROBOTS, 2))
 CONFIGS = {"ranges only": {}, "auto-noise": {"auto_noise": True}, "heading-sigma 0.05": {"heading_sigma": 0.05},
+           "no settings": {"log_defaults": True},  # what `relloc process LOG` uses: relloc.settings.for_log
            # the filter that seeds the smoother (scenarios/mrclam.toml: Cartesian, held noise)
            "paper EKF": {"filter": {"input_noise": "rate"}}, "polar, held": {"filter": {"coordinates": "polar"}},
            "polar, rate": {"filter": {"coordinates": "polar", "input_noise": "rate"}}}
@@ -36,7 +39,8 @@ FILTER_ROWS = (("ranges only", "Cartesian, held noise (`scenarios/mrclam.toml`)"
                ("paper EKF", "Cartesian, rate noise (the paper's EKF)"),
                ("polar, held", "polar, held noise (relloc's default)"), ("polar, rate", "polar, rate noise"))
 PAGE = ROOT / "docs" / "real-data.md"
-TABLES = {"mrclam-pairs": "ranges only", "mrclam-auto-noise": "auto-noise", "mrclam-heading": "heading-sigma 0.05"}
+TABLES = {"mrclam-pairs": "ranges only", "mrclam-auto-noise": "auto-noise", "mrclam-heading": "heading-sigma 0.05",
+          "mrclam-no-settings": "no settings"}
 
 
 def measure(folder) -> list[dict]:
@@ -52,7 +56,10 @@ def measure(folder) -> list[dict]:
 def _run(job):
     folder, pair, config = job
     options = dict(CONFIGS[config])
-    settings = load_scenario("mrclam").settings.replace(**options.pop("filter", {}))
+    if options.pop("log_defaults", False):
+        settings = for_log(first_range(read_mrclam(folder, pair)[0]))
+    else:
+        settings = load_scenario("mrclam").settings.replace(**options.pop("filter", {}))
     return config, evaluate_pair(folder, pair, settings, **options)
 
 

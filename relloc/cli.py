@@ -31,6 +31,7 @@ from relloc.io.log import (
     check_file_out,
     check_out,
     columns,
+    first_range,
     read_log,
     read_truth,
     staged_folder,
@@ -38,15 +39,17 @@ from relloc.io.log import (
     write_truth,
 )
 from relloc.io.mrclam import read_mrclam, read_mrclam_fleet
-from relloc.settings import CHOICES, MAX_N_ETA, MAX_N_PSI, RULE_ALIASES, RULES, Settings
+from relloc.settings import CHOICES, MAX_N_ETA, MAX_N_PSI, P0_SHARE, RULE_ALIASES, RULES, Settings, for_log
 from relloc.sim import dropouts
 from relloc.sim import fleet as fleet_sim
 from relloc.sim.scenario import ScenarioError, load_scenario
 from relloc.sim.simulator import simulate
 
 
-def _settings(args) -> Settings:
-    settings = load_scenario(args.settings).settings if args.settings else Settings()
+def _settings(args, log) -> Settings:
+    """--settings' estimator settings, or without them the log's (settings.for_log: scaled to its
+    first range), with the options' changes."""
+    settings = load_scenario(args.settings).settings if args.settings else for_log(first_range(log))
     if args.n_eta is not None:
         settings = settings.replace(n_eta=args.n_eta)
     if args.n_psi is not None:
@@ -127,7 +130,7 @@ def cmd_filter(args) -> int:
         from relloc.filter.mhekf import run_mhekf  # deferred: numba loads slowly; a bad log needs none
 
     start = time.perf_counter()
-    result = run_mhekf(log, _settings(args), None if args.progress else False)
+    result = run_mhekf(log, _settings(args, log), None if args.progress else False)
     elapsed = time.perf_counter() - start
     out = Path(args.out)
     result.write_filter_csv(out / "filter.csv", args.rule)
@@ -150,7 +153,10 @@ def cmd_process(args) -> int:
     with held():  # Ctrl-C waits for the import's end (relloc.interrupts)
         from relloc.pipeline import process, write_outputs  # deferred: gtsam, numba load slowly; a bad log needs none
 
-    result = process(log, _settings(args), truth, auto_noise=args.auto_noise, progress=None if args.progress else False)
+    settings = _settings(args, log)
+    print(_defaults_line(args, settings))
+    result = process(log, settings, truth, auto_noise=args.auto_noise, progress=None if args.progress else False)
+    result = replace(result, summary=replace(result.summary, settings_source=args.settings or "log"))
     written = write_outputs(result, args.out, truth)
     s = result.summary
     print(_table(result.bank, rule_summaries(result.bank, truth)))
@@ -166,7 +172,7 @@ def cmd_process(args) -> int:
                      f"{100 * a.blind_share:.0f} % of its estimates further from one)")
     print(line + (" (AMBIGUOUS: another answer fits about as well)" if sm.ambiguous else ""))
     if s.auto_noise is not None:
-        print(_noise_line(s.auto_noise.to_json()["rounds"]))
+        print(_noise_line(s.auto_noise.to_json()))
     if s.nonpositive_ranges:
         print(f"{s.nonpositive_ranges} ranges at or below zero (noise on close passes) used as measured")
     print(f"filter {s.seconds['filter']:.2f} s, smoother {s.seconds['smoother']:.2f} s; "
@@ -174,13 +180,18 @@ def cmd_process(args) -> int:
     return 0
 
 
-def _noise_line(rounds: list[dict]) -> str:
-    """What --auto-noise found (summary.json's auto_noise.rounds), in a line."""
-    last = rounds[-1]
-    odom = (f"sigma_v {last['sigma_v']:.4g} m/s, sigma_omega {last['sigma_omega']:.4g} rad/s"
-            if last["odometry_estimated"] else
-            f"odometry noise kept (the log does not determine it: redundancy {last['odometry_redundancy']:.1f})")
-    return f"auto-noise after {len(rounds)} rounds: sigma_rho {last['sigma_rho']:.4g} m, {odom}"
+def _defaults_line(args, settings: Settings) -> str:
+    """Where the estimator's settings came from, in a line."""
+    if args.settings:
+        return f"settings: {args.settings}"
+    return (f"settings: none given, the log's: each guess's position sigma {settings.p0_sigma_xy:.3g} m ({P0_SHARE:g} "
+            f"of the first range), a {settings.range_kernel} kernel on the ranges, the paper's noise levels")
+
+
+def _noise_line(noise: dict) -> str:
+    """What --auto-noise found (summary.json's auto_noise), in a line."""
+    return (f"auto-noise ({len(noise['trials'])} trials, {noise['held_out']} ranges left out): sigma_rho "
+            f"{noise['sigma_rho']:.4g} m, sigma_v {noise['sigma_v']:.4g} m/s, sigma_omega {noise['sigma_omega']:.4g} rad/s")
 
 
 def _process_fleet(args) -> int:
@@ -200,12 +211,15 @@ def _process_fleet(args) -> int:
 
     print(f"fleet of {len(fleet.vehicles)} vehicles ({', '.join(fleet.vehicles)}), frame: vehicle {frame}; "
           f"{len(fleet.ranged_pairs())} pairs range")
-    result = process_fleet(fleet, _settings(args), frame, truth, progress=None if args.progress else False,
+    settings = _settings(args, fleet)
+    print(_defaults_line(args, settings))
+    result = process_fleet(fleet, settings, frame, truth, progress=None if args.progress else False,
                            auto_noise=args.auto_noise)
+    result.summary["settings_source"] = args.settings or "log"
     written = write_fleet_outputs(result, args.out, truth)
     s = result.summary
     if "auto_noise" in s:
-        print(_noise_line(s["auto_noise"]["rounds"]))
+        print(_noise_line(s["auto_noise"]))
     for name, v in s["vehicles"].items():
         p = v["placement"]
         line = (f"vehicle {name}: " + ("the search grew from it" if p["anchor"] is None else
@@ -434,7 +448,7 @@ def parser() -> argparse.ArgumentParser:
     r.add_argument("--kernel", choices=CHOICES["range_kernel"], help="robust kernel on the range factors")
     r.add_argument("--frame", metavar="ID", help="a fleet log's frame vehicle (default: its smallest id; of vehicles 1 and 2 alone, 2)")
     r.add_argument("--auto-noise", action="store_true",
-                   help="estimate sigma_rho (and the odometry noise, where the log determines it) from the log")
+                   help="estimate the noise levels from the log: the odometry's by predicting left-out ranges")
     r.set_defaults(func=cmd_process)
 
     imp = sub.add_parser("import", help="a real recording into a contract log: an MR.CLAM dataset or a ROS bag")

@@ -22,7 +22,7 @@ from relloc.pipeline import dropout_spans, strict_json
 from relloc.progress import bar as progress_bar
 from relloc.settings import Settings
 from relloc.smoother.fleet import Candidate, FleetProblem, FleetResult, smooth_fleet
-from relloc.smoother.noise import noise_rounds
+from relloc.smoother.noise import held_out_folds, validated
 from relloc.smoother.solve import final_sigma
 from relloc.workers import default_workers, stop
 from relloc.workers import pool as workers_pool
@@ -81,15 +81,16 @@ def process_fleet(fleet: FleetLog, settings: Settings = Settings(), frame: str |
     """The pairwise MHEKFs, their top candidates (settings.top_k by the chi-count) the fleet
     smoother's search starts; `truth`: world records (io.fleet.read_world_truth), for the scores;
     `workers`: processes for the pairwise MHEKFs (1: none); with auto_noise, first the noise levels
-    estimated from the fleet graph's residuals (smoother.noise, as for a pair), then all of it with them."""
+    estimated from the fleet graph (smoother.noise.validated, as for a pair), then all of it with them."""
     frame = fleet.frame(frame)
     noise, noise_seconds = None, 0.0
     if auto_noise:
         begin = time.perf_counter()
+        held_out_folds(fleet.t[fleet.kind == RANGE])  # enough ranges, before the work
         banks = pairwise_banks(fleet, settings, frame, progress, workers)
         first = smooth_fleet(FleetProblem(fleet, settings, frame), _candidates(banks, settings), progress,
                              covariance=False)
-        noise = noise_rounds(lambda s: FleetProblem(fleet, s, frame), first.values, settings)
+        noise = validated(lambda s: FleetProblem(fleet, s, frame), first.values, settings)
         settings = noise.settings
         noise_seconds = time.perf_counter() - begin
     start = time.perf_counter()

@@ -70,6 +70,7 @@ class Summary:
     auto_noise: NoiseEstimate | None = None  # with auto_noise
     nonpositive_ranges: int = 0  # ranges at or below zero (noise on close passes), used as measured
     blind_share: float = 0.0  # share of the estimates further than BLIND_S from any range: dead reckoning
+    settings_source: str = "given"  # where the settings came from: "log" (settings.for_log) or --settings' file
 
     def to_json(self) -> dict:
         def part(obj) -> dict:
@@ -82,6 +83,7 @@ class Summary:
         out["dropouts"] = dict(self.dropouts)
         out["nonpositive_ranges"] = self.nonpositive_ranges
         out["blind_share"] = self.blind_share
+        out["settings_source"] = self.settings_source
         return out
 
 

@@ -108,3 +108,15 @@ class Settings:
     @classmethod
     def names(cls) -> tuple[str, ...]:
         return tuple(f.name for f in fields(cls))
+
+
+P0_SHARE = 0.1  # each guess's position sigma as a share of the first range: the paper's 10 m at 100 m
+
+
+def for_log(first_range: float) -> Settings:
+    """The settings of a log given none: the paper's, each guess's position sigma P0_SHARE of the
+    first range (the overlap rule then spaces 32 guesses around its circle at any scale; the paper's
+    10 m at 100 m is 36) and a Huber kernel on the ranges (real ranges have outliers); the noise
+    levels the paper's (--auto-noise estimates them: relloc.smoother.noise)."""
+    scale = first_range if math.isfinite(first_range) and first_range > 0 else 1.0
+    return Settings(p0_sigma_xy=max(P0_SHARE * scale, SIGMA_FLOOR), range_kernel="huber")

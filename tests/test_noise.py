@@ -1,10 +1,15 @@
-"""--auto-noise: the range noise recovered from the log; the odometry's left alone where the log
-cannot tell it."""
+"""Noise levels from the log (--auto-noise, on without --settings): sigma_rho from ranges left out,
+recovered where the range errors are white and where they are correlated over seconds; the
+odometry's left as given where predicting left-out ranges does not tell it."""
 
 import json
+from dataclasses import replace
+
+import numpy as np
 
 from relloc import Settings, simulate
 from relloc.cli import main
+from relloc.io.log import RANGE
 from relloc.smoother.noise import estimate_noise
 
 
@@ -12,12 +17,31 @@ def test_sigma_rho_is_recovered_from_a_wrong_start():
     sim = simulate(seed=3)  # simulated with sigma_rho = 1 m
     for wrong in (3.0, 0.5):
         est = estimate_noise(sim.log, Settings(n_eta=36, sigma_rho=wrong))
-        assert abs(est.settings.sigma_rho - 1.0) < 0.05, est.rounds  # measured 1.014 from both
-        last = est.rounds[-1]
-        assert last.range_redundancy > 900
-        # each interval's increment absorbs its own error: the ranges check the odometry on ~7 dof
-        assert last.odometry_redundancy < 30 and not last.odometry_estimated
-        assert (est.settings.sigma_v, est.settings.sigma_omega) == (0.1, 0.01)
+        # measured 1.047 and 1.056: a left-out range's error holds the prediction's own too
+        assert 1.0 <= est.settings.sigma_rho < 1.08, est.trials
+        assert est.held_out > 400
+        # the ranges barely check the odometry here: it stays as simulated (0.1 m/s, 0.01 rad/s)
+        assert est.settings.sigma_v == 0.1 and abs(est.settings.sigma_omega - 0.01) < 0.001
+
+
+def test_correlated_range_errors_are_not_absorbed():
+    """Range errors of 0.88 m correlated over 5 s (the kind MR.CLAM's cameras make): the left-out
+    blocks are longer, so their errors are seen. Variance components from the residuals found
+    0.48 m here (a loose fit absorbs what is correlated); this finds 0.79 m."""
+    sim = simulate(seed=3)
+    rows = sim.log.kind == RANGE
+    t = sim.log.t[rows]
+    rng = np.random.default_rng(0)
+    e = np.zeros(len(t))
+    for i in range(1, len(t)):  # a first-order Gauss-Markov error, 5 s correlation, 1 m sigma
+        a = np.exp(-(t[i] - t[i - 1]) / 5.0)
+        e[i] = a * e[i - 1] + np.sqrt(1 - a * a) * rng.standard_normal()
+    truth = sim.truth.at(t)
+    r = sim.log.range.copy()
+    r[rows] = np.hypot(truth[:, 0], truth[:, 1]) + e + 0.1 * rng.standard_normal(len(t))
+    spread = float(np.std(r[rows] - np.hypot(truth[:, 0], truth[:, 1])))
+    est = estimate_noise(replace(sim.log, range=r), Settings(n_eta=36, sigma_rho=3.0))
+    assert 0.8 * spread < est.settings.sigma_rho < 1.1 * spread, (est.settings.sigma_rho, spread)
 
 
 def test_process_reports_the_estimate(tmp_path):
@@ -29,6 +53,7 @@ def test_process_reports_the_estimate(tmp_path):
     assert main(["process", str(tmp_path / "sim" / "log.csv"), "--settings", str(tmp_path / "s.toml"),
                  "--auto-noise", "--out", str(tmp_path / "out")]) == 0
     s = json.loads((tmp_path / "out" / "summary.json").read_text())
-    assert abs(s["auto_noise"]["sigma_rho"] - 1.0) < 0.05
+    assert 1.0 <= s["auto_noise"]["sigma_rho"] < 1.08
     assert abs(s["settings"]["sigma_rho"] - s["auto_noise"]["sigma_rho"]) < 1e-12  # the run used it
-    assert s["seconds"]["auto_noise"] > 0
+    assert s["seconds"]["auto_noise"] > 0 and s["auto_noise"]["held_out"] > 400
+    assert s["settings_source"].endswith("s.toml")

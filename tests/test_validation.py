@@ -11,7 +11,13 @@ import pytest
 
 from relloc.evaluation.basin import BASIN_M
 from relloc.evaluation.metrics import nees_band, share_interval
-from relloc.studies.validation import mhekf_basin_share, nees_monte_carlo, single_divergence_rate, smoother_study
+from relloc.studies.validation import (
+    mhekf_basin_share,
+    nees_monte_carlo,
+    no_settings_study,
+    single_divergence_rate,
+    smoother_study,
+)
 
 pytestmark = pytest.mark.slow
 
@@ -106,3 +112,17 @@ def test_smoother_over_100_seeds():
     drop = np.median(c("dropout_smoother_position_rmse") / c("smoother_position_rmse"))
     assert 1.6 <= drop <= 2.3  # measured 1.92
     assert np.median(c("dropout_smoother_position_rmse")) < 0.4 * np.median(c("dropout_filter_position_rmse"))  # 3.09 vs 11.56
+
+
+def test_the_paper_case_with_no_settings_does_as_well_as_with_its_own():
+    """Issue 20's goal: the paper case without heading rows processed with no settings (the log's:
+    relloc.settings.for_log: each guess's sigma a tenth of the first range, a Huber kernel, relloc's
+    filter) against the scenario's own, 50 seeds, paired: the right-basin share within the
+    scenario's 95 % interval, and the mean difference of position RMSE over the bound within 0.05
+    of zero at 95 %."""
+    study = no_settings_study(range(50))
+    lo, hi = share_interval(study.share("scenario_right_basin"), 50)
+    assert lo <= study.share("log_right_basin") <= hi, (study.share("log_right_basin"), lo, hi)
+    d = study.column("log_over_bound") - study.column("scenario_over_bound")
+    half = 1.96 * d.std(ddof=1) / np.sqrt(len(d))
+    assert -0.05 <= d.mean() - half and d.mean() + half <= 0.05, (d.mean(), half)

@@ -8,7 +8,7 @@ import numpy as np
 
 from relloc.filter.bank import BankResult, check_memory, run_bank
 from relloc.geometry import wrap
-from relloc.io.log import ODOM, RANGE, Log, check_log
+from relloc.io.log import ODOM, Log, check_log, first_range
 from relloc.settings import Settings
 
 
@@ -30,7 +30,7 @@ def initial_guesses(log: Log, settings: Settings):
     """The MHEKF's x0 (N, 3) and P0 (N, 3, 3) from the first range and the heading rows."""
     # the guesses' circle: the first range; where it is at or below zero (noise on a close pass:
     # vehicle 1 is near, its bearing unknown), a circle of one guess's sigma
-    rho0 = float(log.range[np.argmax(log.kind == RANGE)])
+    rho0 = first_range(log)
     rho0 = rho0 if rho0 > 0 else settings.p0_sigma_xy
     dpsi0 = log.initial_heading()
     if dpsi0 is not None:

@@ -92,6 +92,12 @@ class Log:
         return Log(t_[order], kind_[order], veh_[order], v_[order], w_[order], r_[order], p_[order], a_[order])
 
 
+def first_range(log) -> float:
+    """The first range of a Log or a FleetLog (NaN where it has none): the scale of its geometry."""
+    rows = np.flatnonzero(log.kind == RANGE)
+    return float(log.range[rows[0]]) if len(rows) else math.nan
+
+
 def turned(log, vehicle: int, a: float, b: float) -> float:
     """A vehicle's heading change from time a to time b by its held turn rates (standing still
     before its first odom row, as the estimators take it), in a Log or a FleetLog."""

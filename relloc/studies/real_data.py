@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import time
-from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -34,5 +33,5 @@ def evaluate_pair(folder, pair, settings, heading_sigma=None, auto_noise=False) 
     crb = cramer_rao(result.problem, *world_records(*vicon(Path(folder), pair), folder))
     row["bound_position_rms"], row["bound_heading_rms"] = rms_sigmas(crb[truth.covers(result.choice.best.t)])
     if auto_noise:
-        row["auto_noise"] = asdict(result.summary.auto_noise.rounds[-1])
+        row["auto_noise"] = result.summary.auto_noise.to_json()
     return row

@@ -16,6 +16,8 @@ import numpy as np
 from relloc.evaluation.basin import BASIN_M, ends_in_basin, same_basin
 from relloc.evaluation.metrics import errors, nees, nees_band, polar_nees, position_error, score
 from relloc.filter.mhekf import run_mhekf
+from relloc.io.log import first_range
+from relloc.settings import for_log
 from relloc.sim import dropouts
 from relloc.sim.scenario import load_scenario
 from relloc.sim.simulator import simulate
@@ -144,6 +146,25 @@ class SmootherStudy:
 
 def smoother_study(seeds=range(100), workers=2, **changes) -> SmootherStudy:
     return SmootherStudy(_map(_smoother_run, list(seeds), changes, workers))
+
+
+def _no_settings_run(args):
+    """One paper-case seed without heading rows, processed with the scenario's settings and with
+    none (the log's: settings.for_log): each one's right basin and position RMSE over the bound."""
+    seed, _ = args
+    scenario = load_scenario("paper-mhekf")
+    sim = simulate(replace(scenario.sim, headings=False), seed)
+    row = {}
+    for name, settings in (("scenario", scenario.settings), ("log", for_log(first_range(sim.log)))):
+        m = evaluate(sim, sim.log, settings).metrics
+        row[f"{name}_right_basin"] = m["smoother_right_basin"]
+        row[f"{name}_over_bound"] = m["smoother_position_rmse"] / m["bound_position_rms"]
+    return row
+
+
+def no_settings_study(seeds=range(50), workers=2) -> SmootherStudy:
+    """The paper case without heading rows, with its scenario's settings and with none, per seed."""
+    return SmootherStudy(_map(_no_settings_run, list(seeds), {}, workers))
 
 
 POLAR_HELD = {"coordinates": "polar", "input_noise": "held"}  # relloc's default filter
