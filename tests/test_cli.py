@@ -18,8 +18,9 @@ import pytest
 from relloc.cli import _table, main
 from relloc.evaluation import plots
 from relloc.evaluation.metrics import RuleSummary
-from relloc.io.log import ESTIMATE_COLUMNS, ODOM, PROCESS_OUTPUTS, RANGE
+from relloc.io.log import ESTIMATE_COLUMNS, ODOM, PROCESS_OUTPUTS, RANGE, first_range, read_log
 from relloc.pipeline import _check_finite, strict_json
+from relloc.settings import Settings
 from relloc.sim.simulator import simulate
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -396,3 +397,18 @@ def test_dropout_spans_of_ranges_and_odometry_that_stop_are_their_union():
     stop = ((log.kind == RANGE) & (log.t > 5.0)) | ((log.kind == ODOM) & (log.vehicle == 1) & (log.t > 60.0))
     spans = dropout_spans(log.select(~stop))
     assert spans.shape == (1, 2) and spans[0, 1] == 100.0 and spans[0, 0] == pytest.approx(5.0, abs=0.11)
+
+
+def test_process_without_settings_uses_the_logs_and_says_so(tmp_path, capsys):
+    """No --settings: each guess's position sigma a tenth of the first range, a Huber kernel, the
+    paper's noise levels; printed first, and summary.json names the source."""
+    assert main(["simulate", "paper-hardware", "--seed", "1", "--out", str(tmp_path / "sim")]) == 0
+    log = read_log(tmp_path / "sim" / "log.csv")
+    capsys.readouterr()
+    assert main(["process", str(tmp_path / "sim" / "log.csv"), "--out", str(tmp_path / "out"), "--no-progress"]) == 0
+    s = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert s["settings_source"] == "log" and s["settings"]["range_kernel"] == "huber"
+    assert s["settings"]["p0_sigma_xy"] == pytest.approx(0.1 * first_range(log), rel=1e-12)
+    assert (s["settings"]["sigma_rho"], s["settings"]["sigma_v"]) == (Settings().sigma_rho, Settings().sigma_v)
+    first = capsys.readouterr().out.splitlines()[0]
+    assert first.startswith("settings: none given, the log's") and f"{0.1 * first_range(log):.3g} m" in first
