@@ -190,8 +190,9 @@ def _defaults_line(args, settings: Settings) -> str:
 
 def _noise_line(noise: dict) -> str:
     """What --auto-noise found (summary.json's auto_noise), in a line."""
-    return (f"auto-noise ({len(noise['trials'])} trials, {noise['held_out']} ranges left out): sigma_rho "
-            f"{noise['sigma_rho']:.4g} m, sigma_v {noise['sigma_v']:.4g} m/s, sigma_omega {noise['sigma_omega']:.4g} rad/s")
+    return (f"auto-noise: sigma_rho {noise['sigma_rho']:.4g} m after {len(noise['rounds'])} rounds, from "
+            f"{noise['held_out']} ranges left out (the odometry's kept: sigma_v {noise['sigma_v']:.4g} m/s, "
+            f"sigma_omega {noise['sigma_omega']:.4g} rad/s)")
 
 
 def _process_fleet(args) -> int:
@@ -448,7 +449,7 @@ def parser() -> argparse.ArgumentParser:
     r.add_argument("--kernel", choices=CHOICES["range_kernel"], help="robust kernel on the range factors")
     r.add_argument("--frame", metavar="ID", help="a fleet log's frame vehicle (default: its smallest id; of vehicles 1 and 2 alone, 2)")
     r.add_argument("--auto-noise", action="store_true",
-                   help="estimate the noise levels from the log: the odometry's by predicting left-out ranges")
+                   help="estimate sigma_rho from the log: how far off the graph predicts ranges left out of it")
     r.set_defaults(func=cmd_process)
 
     imp = sub.add_parser("import", help="a real recording into a contract log: an MR.CLAM dataset or a ROS bag")

@@ -59,7 +59,7 @@ def test_auto_noise_recovers_a_fleets_range_sigma(tmp_path, capsys):
     s = json.loads((tmp_path / "out" / "summary.json").read_text())
     assert abs(s["auto_noise"]["sigma_rho"] - 1.0) < 0.1, s["auto_noise"]  # simulated with sigma_rho = 1 m
     assert s["settings"]["sigma_rho"] == s["auto_noise"]["sigma_rho"] and s["seconds"]["auto_noise"] > 0
-    assert "auto-noise (" in capsys.readouterr().out
+    assert "auto-noise: sigma_rho" in capsys.readouterr().out
 
 
 def test_a_vehicle_the_ranges_leave_undetermined_is_regularised_and_flagged_as_the_pair(tmp_path):

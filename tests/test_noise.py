@@ -1,6 +1,5 @@
-"""Noise levels from the log (--auto-noise, on without --settings): sigma_rho from ranges left out,
-recovered where the range errors are white and where they are correlated over seconds; the
-odometry's left as given where predicting left-out ranges does not tell it."""
+"""Noise from the log (--auto-noise): sigma_rho from ranges left out of the graph, recovered where
+the range errors are white and where they are correlated over seconds; the odometry's kept."""
 
 import json
 from dataclasses import replace
@@ -17,17 +16,16 @@ def test_sigma_rho_is_recovered_from_a_wrong_start():
     sim = simulate(seed=3)  # simulated with sigma_rho = 1 m
     for wrong in (3.0, 0.5):
         est = estimate_noise(sim.log, Settings(n_eta=36, sigma_rho=wrong))
-        # measured 1.047 and 1.056: a left-out range's error holds the prediction's own too
-        assert 1.0 <= est.settings.sigma_rho < 1.08, est.trials
-        assert est.held_out > 400
-        # the ranges barely check the odometry here: it stays as simulated (0.1 m/s, 0.01 rad/s)
-        assert est.settings.sigma_v == 0.1 and abs(est.settings.sigma_omega - 0.01) < 0.001
+        # measured 1.048 and 1.049: a left-out range's error holds the prediction's own too
+        assert 1.0 <= est.settings.sigma_rho < 1.08, est.rounds
+        assert est.held_out > 400 and len(est.rounds) >= 2
+        assert (est.settings.sigma_v, est.settings.sigma_omega) == (0.1, 0.01)
 
 
 def test_correlated_range_errors_are_not_absorbed():
     """Range errors of 0.88 m correlated over 5 s (the kind MR.CLAM's cameras make): the left-out
     blocks are longer, so their errors are seen. Variance components from the residuals found
-    0.48 m here (a loose fit absorbs what is correlated); this finds 0.79 m."""
+    0.48 m here (a fit absorbs what is correlated); this finds 0.79 m."""
     sim = simulate(seed=3)
     rows = sim.log.kind == RANGE
     t = sim.log.t[rows]
