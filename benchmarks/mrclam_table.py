@@ -4,9 +4,10 @@
 
 Runs `relloc process` (scenarios/mrclam.toml) on every pair: as is, with --auto-noise, with
 emulated magnetometer heading rows (--heading-sigma 0.05), with each of the other three filters
-seeding the smoother, and with no settings (the log's: relloc.settings.for_log); measures the
-data's range error and each robot's odometry scale first. Writes benchmarks/results/mrclam.json and the tables of docs/real-data.md (configurations
-not run this time are taken from the JSON).
+seeding the smoother, and with no settings (the log's: relloc.settings.for_log), also with
+--auto-noise; measures the data's range error and each robot's odometry scale first. Writes
+benchmarks/results/mrclam.json and the tables of docs/real-data.md (configurations not run this
+time are taken from the JSON).
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ ROOT = Path(__file__).resolve().parent.parent
 PAIRS = list(itertools.combinations(ROBOTS, 2))
 CONFIGS = {"ranges only": {}, "auto-noise": {"auto_noise": True}, "heading-sigma 0.05": {"heading_sigma": 0.05},
            "no settings": {"log_defaults": True},  # what `relloc process LOG` uses: relloc.settings.for_log
+           "no settings, auto-noise": {"log_defaults": True, "auto_noise": True},
            # the filter that seeds the smoother (scenarios/mrclam.toml: Cartesian, held noise)
            "paper EKF": {"filter": {"input_noise": "rate"}}, "polar, held": {"filter": {"coordinates": "polar"}},
            "polar, rate": {"filter": {"coordinates": "polar", "input_noise": "rate"}}}
@@ -40,7 +42,7 @@ FILTER_ROWS = (("ranges only", "Cartesian, held noise (`scenarios/mrclam.toml`)"
                ("polar, held", "polar, held noise (relloc's default)"), ("polar, rate", "polar, rate noise"))
 PAGE = ROOT / "docs" / "real-data.md"
 TABLES = {"mrclam-pairs": "ranges only", "mrclam-auto-noise": "auto-noise", "mrclam-heading": "heading-sigma 0.05",
-          "mrclam-no-settings": "no settings"}
+          "mrclam-no-settings": "no settings", "mrclam-no-settings-auto-noise": "no settings, auto-noise"}
 
 
 def measure(folder) -> list[dict]:
