@@ -118,14 +118,16 @@ def validated(build, values, settings: Settings) -> NoiseEstimate:
     """sigma_rho from an optimum `values` of the graph `build(settings)` (a Chain: the pair's Problem
     or a fleet's; its keys do not change with its noise): rounds of the left-out ranges' robust
     spread, each from the last round's optimum."""
-    folds = held_out_folds(build(settings).range_t)
+    chain = build(settings)
+    folds = held_out_folds(chain.range_t)
     s, rounds = settings, []
     for _ in range(ROUNDS):
-        errors, values = held_out_error(build(s), values, folds)
+        errors, values = held_out_error(chain, values, folds)
         rounds.append(NoiseRound(s.sigma_rho, float(np.median(np.abs(errors)))))
         sigma = max(1.4826 * rounds[-1].held_out_error, SIGMA_FLOOR)
         done = abs(sigma / s.sigma_rho - 1.0) < TOLERANCE
         s = s.replace(sigma_rho=sigma)
         if done:
             break
+        chain = build(s)
     return NoiseEstimate(s, rounds, sum(len(f) for f in folds))
