@@ -12,7 +12,7 @@ from relloc.cli import main
 from relloc.evaluation.bound import cramer_rao
 from relloc.evaluation.metrics import errors, rms_sigmas, rmse
 from relloc.geometry import wrap
-from relloc.io.log import ODOM, RANGE
+from relloc.io.log import ODOM, RANGE, first_range
 from relloc.settings import PAPER_FILTER
 from relloc.smoother import marginals
 from relloc.smoother.covariance import with_covariance
@@ -258,7 +258,7 @@ def test_bound_where_the_data_leave_the_bearing_open_says_so():
     sim = simulate(sweep.scenario.sim, seed)
     problem = Problem(p.dropouts.apply(sim.log, seed), sweep.scenario.settings)
     position = rms_sigmas(cramer_rao(problem, sim.t, sim.world))[0]
-    assert position > problem.first_range  # measured 152.4 m against 100.0 m
+    assert position > first_range(problem.log)  # measured 152.4 m against 100.0 m
 
 
 def test_chain_marginals_equal_gtsams_marginals_and_a_dense_inverse(monkeypatch):

@@ -259,7 +259,7 @@ class Part:
         self.chain, self.members, self.root = chain, tuple(sorted(members)), root
         if root not in self.members:
             raise ValueError("the gauge's member is not in the part")
-        self.inside = inside = np.zeros(chain.layout.m, bool)
+        inside = np.zeros(chain.layout.m, bool)
         inside[list(self.members)] = True
         among = inside[chain.range_ends].all(axis=1)
         if not among.any():
@@ -363,8 +363,4 @@ class Problem(Chain):
         for k, p1 in enumerate(compose(self.dead_reckoning2, interp_pose(self.grid, t_rel, x_rel))):
             values.insert(Y(k), gtsam.Pose2(*p1))
         return values
-
-    @property
-    def first_range(self) -> float:
-        return float(self.log.range[np.argmax(self.log.kind == RANGE)])
 
