@@ -37,7 +37,7 @@ def check_choice(settings: "Settings", name: str) -> str:
 SIGMA_FLOOR = 1e-6  # below this a sigma is no noise model the filter or the graph can use
 SIGMAS = ("sigma_rho", "sigma_v", "sigma_omega", "p0_sigma_xy", "p0_sigma_dpsi")
 POSITIVE = ("c", "diverge_nis", "range_kernel_k", "speed_scale", "turn_scale")
-NONNEGATIVE = ("gap_accel", "gap_turn_accel", "candidate_spacing", "ambiguity_cost", "slip")
+NONNEGATIVE = ("gap_accel", "gap_turn_accel", "candidate_spacing", "ambiguity_cost", "slip", "search_step")
 COUNTS = ("nn", "coverage", "diverge_window", "n_psi_auto", "top_k", "n_eta", "n_psi")  # n_eta, n_psi may be None
 MAX_N_ETA, MAX_N_PSI = 100_000, 3_600  # beyond these a bank does not fit in any machine's memory over a log
 # counts' upper bounds, where a larger one is no setting but a typo: a bank or a filter step no machine runs
@@ -95,6 +95,7 @@ class Settings:
     slip: float = 0.1  # lateral slip noise of the odometry factors, as a share of sigma_v
     speed_scale: float = 1.0  # multiplies both vehicles' odometry speeds (a calibration of commanded or wheel odometry)
     turn_scale: float = 1.0  # multiplies both vehicles' odometry turn rates
+    search_step: float = 1.0  # the fleet search's grid [s]: the frame's odometry times this far apart, and every range's (0: the log's grid)
 
     def __post_init__(self):
         for name, value in self.__dict__.items():

@@ -3,6 +3,7 @@ through the fleet path, the joint marginals, the search's basin and consistency 
 
 import json
 import math
+from dataclasses import replace
 
 import gtsam
 import numpy as np
@@ -12,7 +13,7 @@ from relloc.evaluation.basin import fleet_truth_optimum, same_fleet_basin
 from relloc.evaluation.metrics import nees_band, share_interval
 from relloc.fleet_pipeline import process_fleet
 from relloc.io.fleet import read_fleet_log, read_world_truth, write_fleet_log, write_world_truth
-from relloc.io.log import write_log
+from relloc.io.log import RANGE, write_log
 from relloc.pipeline import process
 from relloc.settings import Settings
 from relloc.sim.fleet import simulate_fleet
@@ -20,6 +21,7 @@ from relloc.sim.scenario import load_scenario
 from relloc.sim.simulator import SimConfig, simulate
 from relloc.smoother.fleet import FleetProblem
 from relloc.smoother.marginals import ChainMarginals
+from relloc.smoother.solve import optimise
 
 
 def test_a_pair_log_through_the_fleet_path_gives_the_pair_answer(tmp_path):
@@ -163,6 +165,40 @@ def _fleet_case(n=3, duration=30.0, seed=0, spacing=100.0):
                                        "spacing": spacing,
                                        "motion": type(cfg.motion)(**{**cfg.motion.__dict__, "duration": duration})}),
                           seed)
+
+
+def test_the_search_grid_keeps_every_range_and_carries_back_by_dead_reckoning():
+    """settings.search_step: the coarse graph's grid is part of the full one, the frame's odometry
+    times a step apart and every range's time on it, and values carried back are each vehicle's
+    dead reckoning between the coarse steps (the full graph's dead reckoning from the coarse one's)."""
+    sim = _fleet_case(n=3, duration=30.0)
+    sim = replace(sim, log=sim.log.select((sim.log.kind != RANGE) | (np.arange(len(sim.log.t)) % 4 == 0)))
+    settings = load_scenario("fleet-4").settings
+    problem = FleetProblem(sim.log, settings)
+    coarse = problem.coarse()
+    assert np.all(np.isin(coarse.grid, problem.grid)) and 2 * len(coarse.grid) <= len(problem.grid)
+    assert np.all(np.diff(coarse.grid[coarse.out_index]) >= 1.0 - 1e-9)
+    np.testing.assert_array_equal(coarse.range_t, problem.range_t)
+    np.testing.assert_array_equal(coarse.range_ends, problem.range_ends)
+    start = gtsam.Values()
+    for j in range(3):
+        start = coarse.dead_reckoned(j, start, gtsam.Pose2(10.0 * j, -5.0 * j, 0.3 * j))
+    fine = gtsam.Values()
+    for j in range(3):
+        fine = problem.dead_reckoned(j, fine, gtsam.Pose2(10.0 * j, -5.0 * j, 0.3 * j))
+    np.testing.assert_allclose(gtsam.utilities.extractPose2(problem.refined(coarse, start)),
+                               gtsam.utilities.extractPose2(fine), atol=1e-9)
+    # the same problem: the optima from the truth, converged far below LM's default tolerance (at
+    # which the full graph's own optimum moves 0.07 sigma), agree within 0.03 sigma (measured 0.017:
+    # the odometry composed between the coarse steps is linearised there)
+    full, small = fleet_truth_optimum(problem, sim.truth), fleet_truth_optimum(coarse, sim.truth)
+    x_full = problem.estimate(optimise(problem, full.values, 1e-12)[0])
+    x_small = coarse.estimate(optimise(coarse, small.values, 1e-12)[0])
+    at = np.searchsorted(full.t, small.t)
+    sigma = np.sqrt(full.P[:, at, 0, 0] + full.P[:, at, 1, 1])
+    assert np.max(np.hypot(*np.moveaxis(x_full[:, at, :2] - x_small[..., :2], -1, 0)) / sigma) < 0.03
+    assert FleetProblem(sim.log, settings.replace(search_step=0.0)).coarse() is None
+    assert FleetProblem(_fleet_case(n=2, duration=30.0).log, settings).coarse() is None  # a pair: its own grid
 
 
 def test_the_fleets_chain_marginals_are_the_dense_inverse():

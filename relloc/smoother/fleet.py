@@ -20,7 +20,7 @@ import gtsam
 import numpy as np
 
 from relloc.filter import polar
-from relloc.geometry import relative_pose, wrap
+from relloc.geometry import compose, relative_pose, wrap
 from relloc.io.fleet import FleetLog
 from relloc.io.log import HEADING, RANGE, turned
 from relloc.progress import bar as progress_bar
@@ -77,8 +77,10 @@ class FleetProblem(Chain):
     times), the others follow in the log's order; relative-heading priors where a vehicle and the
     frame both have heading rows and range to each other (at their first range)."""
 
-    def __init__(self, fleet: FleetLog, settings: Settings, frame: str | None = None, calibration=None):
+    def __init__(self, fleet: FleetLog, settings: Settings, frame: str | None = None, calibration=None,
+                 grid_step: float = 0.0):
         frame = fleet.frame(frame)
+        self.fleet, self.frame = fleet, frame  # as given (Chain's log has the settings' scales applied)
         codes = (fleet.vehicles.index(frame),) + tuple(i for i, v in enumerate(fleet.vehicles) if v != frame)
         names = tuple(fleet.vehicles[c] for c in codes)
         self.names = names  # read by the heading priors, built during Chain's construction
@@ -87,7 +89,37 @@ class FleetProblem(Chain):
         r = fleet.kind == RANGE
         ends = np.stack([member[fleet.vehicle[r]], member[fleet.peer[r]]], axis=1)
         super().__init__(fleet, settings, fleet_layout(len(codes)), codes, ends, self._heading_priors, names,
-                         calibration)
+                         calibration, grid_step)
+
+    def coarse(self) -> "FleetProblem | None":
+        """The graph the search grows (settings.search_step): only the frame's odometry times a step
+        apart and every range's time on its grid, so every factor of the full graph is in it,
+        each vehicle's odometry integrated between its steps; None where it would not halve the
+        grid. Where the ranges are sparser than the odometry it is the same problem, smaller.
+        Two vehicles are searched on their own grid: the search is then the pair's choice among
+        its candidates, and gives its answer."""
+        step = self.settings.search_step
+        if not step or self.layout.m < 3:
+            return None
+        coarse = FleetProblem(self.fleet, self.settings, self.frame, self.calibration, step)
+        return coarse if 2 * len(coarse.grid) <= len(self.grid) else None
+
+    def refined(self, coarse: "FleetProblem", values) -> gtsam.Values:
+        """Values of the coarse graph carried to this one's grid: each member at every step by its
+        dead reckoning from its pose at the last coarse step before."""
+        n, m = len(self.grid), self.layout.m
+        at = np.searchsorted(self.grid, coarse.grid)
+        if np.any(self.grid[np.minimum(at, n - 1)] != coarse.grid):
+            raise ValueError("the coarse grid is not part of this one")
+        before = np.searchsorted(coarse.grid, self.grid, side="right") - 1
+        poses = gtsam.utilities.extractPose2(values).reshape(m, len(coarse.grid), 3)  # key order: member, step
+        out = gtsam.Values()
+        for j in range(m):
+            dead_reckoning = self.dead_reckoning[j]
+            moved = relative_pose(np.stack([dead_reckoning, dead_reckoning[at[before]]], axis=-2))
+            for k, pose in enumerate(compose(poses[j, before], moved)):
+                out.insert(self.key(j, k), gtsam.Pose2(*pose))
+        return out
 
     def _heading_priors(self, chain) -> list:
         """Each vehicle's first heading row carried to the fleet's first range by its turn rates; a
@@ -264,14 +296,20 @@ def smooth_fleet(problem: FleetProblem, candidates: list[Candidate], progress: b
     """The fleet's optimum from the searched start, re-optimised across every vehicle's long range
     gaps (smoother.solve.restarted), with the joint covariances of each vehicle's pose in the frame."""
     begin = time.perf_counter()
-    start, placements, steps = search(problem, candidates, progress)
+    coarse = problem.coarse()
+    on = coarse or problem  # the search and the restarts; then the full graph solved from there
+    start, placements, steps = search(on, candidates, progress)
     searched = time.perf_counter() - begin
-    result = solved(problem, start)  # to the full tolerance, the gauge on the frame
+    result = solved(on, start)  # to the full tolerance, the gauge on the frame
+    # each restart's move solved with that vehicle alone, the others held; the kept ones polished together
+    result = restarted(on, result, lambda values, member: solve_alone(on, values, member, range(on.layout.m)))
+    if coarse is not None:
+        full = solved(problem, problem.refined(coarse, result.values))
+        result = replace(full, iterations=full.iterations + result.iterations, restarts=result.restarts,
+                         seconds={**full.seconds, "build": problem.build_seconds + coarse.build_seconds,
+                                  "optimise": full.seconds["optimise"] + result.seconds["optimise"]})
     result = replace(result, iterations=result.iterations + steps, placements=tuple(placements),
                      seconds={**result.seconds, "search": searched})
-    # each restart's move solved with that vehicle alone, the others held; the kept ones polished together
-    result = restarted(problem, result, lambda values, member: solve_alone(problem, values, member,
-                                                                            range(problem.layout.m)))
     if not covariance:
         return result
     result = with_fleet_covariance(problem, result)

@@ -63,6 +63,11 @@ def _odometry_factors(log, vehicle, grid, settings, key, offset=0.0):
     return factors, odometry.dead_reckoning(deltas)
 
 
+def first_per_bin(t: np.ndarray, step: float) -> np.ndarray:
+    """Indices of the sorted times t that are the first in each `step` seconds from t[0]."""
+    return np.unique(np.floor((t - t[0]) / step), return_index=True)[1] if len(t) else np.arange(0)
+
+
 EACH = ("speed_scale", "turn_scale", "turn_bias")  # a calibration's parameters of each member, in member order
 SHARED = ("range_bias", "time_offset")  # and then the log's: [m], and the odometry's clock behind the ranges' [s]
 
@@ -91,12 +96,14 @@ class Chain:
     graph is a chain in time (smoother.marginals). Shared by the pair's Problem and the fleet's."""
 
     def __init__(self, log, settings: Settings, layout: Layout, members, ends, extra=(), names=None,
-                 calibration=None):
+                 calibration=None, grid_step: float = 0.0):
         """`log`: a Log or a FleetLog (its odometry calibrated here); `members`: the log's vehicle
         codes in layout order, member 0 (the frame) first; `ends`: (members of) each range row's two
         ends, in row order; `extra`: a function of the chain giving (step, factor) pairs to add,
         such as priors at the first range; `names`: the members' vehicle ids (default: their codes);
-        `calibration`: parameters (nominal's layout) applied on top of the settings' scales."""
+        `calibration`: parameters (nominal's layout) applied on top of the settings' scales;
+        `grid_step` [s]: member 0's odometry times on the grid thinned to the first of each step
+        (the others' odometry is integrated between the grid's times whatever they are)."""
         start = time.perf_counter()
         log = odometry.calibrated(log, settings)
         self.calibration = nominal(len(members)) if calibration is None else np.asarray(calibration, float)
@@ -107,8 +114,9 @@ class Chain:
         rows = np.flatnonzero(log.kind == RANGE)
         self.range_t, self.range_r = log.t[rows], log.range[rows]
         self.range_ends = np.asarray(ends, np.int64).reshape(len(rows), 2)
-        use = ((log.kind == ODOM) & (log.vehicle == self.members[0])) | (log.kind == RANGE)
-        self.grid = grid = np.unique(log.t[use])
+        frame_t = np.unique(log.t[(log.kind == ODOM) & (log.vehicle == self.members[0])])
+        nodes = frame_t if not grid_step else frame_t[first_per_bin(frame_t, grid_step)]
+        self.grid = grid = np.union1d(nodes, log.t[rows])
         self.index = {t: k for k, t in enumerate(grid)}
         # factors by the grid step at which they become available (for the incremental mode)
         self.steps = [[] for _ in grid]
@@ -139,8 +147,7 @@ class Chain:
         for factors in self.steps:
             for f in factors:
                 self.graph.add(f)
-        self.out_index = np.array([self.index[t] for t in
-                                   np.unique(log.t[(log.kind == ODOM) & (log.vehicle == self.members[0])])])
+        self.out_index = np.array([self.index[t] for t in nodes])
         self._ordering = None
         self._whole = None
         self.build_seconds = time.perf_counter() - start
