@@ -167,7 +167,7 @@ def _fleet_case(n=3, duration=30.0, seed=0, spacing=100.0):
                           seed)
 
 
-def test_the_search_grid_keeps_every_range_and_carries_back_by_dead_reckoning():
+def test_the_coarse_grid_keeps_every_range_and_carries_values_by_dead_reckoning():
     """settings.search_step: the coarse graph's grid is part of the full one, the frame's odometry
     times a step apart and every range's time on it, and values carried back are each vehicle's
     dead reckoning between the coarse steps (the full graph's dead reckoning from the coarse one's)."""
@@ -186,8 +186,10 @@ def test_the_search_grid_keeps_every_range_and_carries_back_by_dead_reckoning():
     fine = gtsam.Values()
     for j in range(3):
         fine = problem.dead_reckoned(j, fine, gtsam.Pose2(10.0 * j, -5.0 * j, 0.3 * j))
-    np.testing.assert_allclose(gtsam.utilities.extractPose2(problem.refined(coarse, start)),
+    np.testing.assert_allclose(gtsam.utilities.extractPose2(problem.carried(coarse, start)),
                                gtsam.utilities.extractPose2(fine), atol=1e-9)
+    np.testing.assert_allclose(gtsam.utilities.extractPose2(coarse.carried(problem, fine)),
+                               gtsam.utilities.extractPose2(start), atol=1e-9)  # and back: its steps picked
     # the same problem: the optima from the truth, converged far below LM's default tolerance (at
     # which the full graph's own optimum moves 0.07 sigma), agree within 0.03 sigma (measured 0.017:
     # the odometry composed between the coarse steps is linearised there)

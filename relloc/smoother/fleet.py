@@ -20,7 +20,7 @@ import gtsam
 import numpy as np
 
 from relloc.filter import polar
-from relloc.geometry import compose, relative_pose, wrap
+from relloc.geometry import relative_pose, wrap
 from relloc.io.fleet import FleetLog
 from relloc.io.log import HEADING, RANGE, turned
 from relloc.progress import bar as progress_bar
@@ -103,23 +103,6 @@ class FleetProblem(Chain):
             return None
         coarse = FleetProblem(self.fleet, self.settings, self.frame, self.calibration, step)
         return coarse if 2 * len(coarse.grid) <= len(self.grid) else None
-
-    def refined(self, coarse: "FleetProblem", values) -> gtsam.Values:
-        """Values of the coarse graph carried to this one's grid: each member at every step by its
-        dead reckoning from its pose at the last coarse step before."""
-        n, m = len(self.grid), self.layout.m
-        at = np.searchsorted(self.grid, coarse.grid)
-        if np.any(self.grid[np.minimum(at, n - 1)] != coarse.grid):
-            raise ValueError("the coarse grid is not part of this one")
-        before = np.searchsorted(coarse.grid, self.grid, side="right") - 1
-        poses = gtsam.utilities.extractPose2(values).reshape(m, len(coarse.grid), 3)  # key order: member, step
-        out = gtsam.Values()
-        for j in range(m):
-            dead_reckoning = self.dead_reckoning[j]
-            moved = relative_pose(np.stack([dead_reckoning, dead_reckoning[at[before]]], axis=-2))
-            for k, pose in enumerate(compose(poses[j, before], moved)):
-                out.insert(self.key(j, k), gtsam.Pose2(*pose))
-        return out
 
     def _heading_priors(self, chain) -> list:
         """Each vehicle's first heading row carried to the fleet's first range by its turn rates; a
@@ -304,7 +287,7 @@ def smooth_fleet(problem: FleetProblem, candidates: list[Candidate], progress: b
     # each restart's move solved with that vehicle alone, the others held; the kept ones polished together
     result = restarted(on, result, lambda values, member: solve_alone(on, values, member, range(on.layout.m)))
     if coarse is not None:
-        full = solved(problem, problem.refined(coarse, result.values))
+        full = solved(problem, problem.carried(coarse, result.values))
         result = replace(full, iterations=full.iterations + result.iterations, restarts=result.restarts,
                          seconds={**full.seconds, "build": problem.build_seconds + coarse.build_seconds,
                                   "optimise": full.seconds["optimise"] + result.seconds["optimise"]})

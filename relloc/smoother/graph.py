@@ -211,6 +211,24 @@ class Chain:
             raise ValueError("the values do not hold the member's pose at every grid step")
         return rows
 
+    def carried(self, source: "Chain", values) -> gtsam.Values:
+        """`values` of another chain of the same members, on a grid that is part of this one's or
+        holds it, carried to this one's grid: each member at each step by its dead reckoning from
+        its pose at the last of the other grid's steps at or before it."""
+        before = np.searchsorted(source.grid, self.grid, side="right") - 1
+        here = np.searchsorted(self.grid, source.grid[np.maximum(before, 0)])  # that step on this grid
+        if np.any(before < 0) or np.any(self.grid[np.minimum(here, len(self.grid) - 1)] != source.grid[before]):
+            raise ValueError("neither grid is part of the other")
+        m = self.layout.m
+        poses = gtsam.utilities.extractPose2(values).reshape(m, len(source.grid), 3)  # key order: member, step
+        out = gtsam.Values()
+        for j in range(m):
+            dead_reckoning = self.dead_reckoning[j]
+            moved = relative_pose(np.stack([dead_reckoning, dead_reckoning[here]], axis=-2))
+            for k, pose in enumerate(compose(poses[j, before], moved)):
+                out.insert(self.key(j, k), gtsam.Pose2(*pose))
+        return out
+
     def range_gaps(self, member: int | None = None) -> list[tuple[int, int]]:
         """Grid steps (last range before, first range after) of the gaps between the ranges (of
         `member`, or all) longer than settings.restart_gap, latest first."""
