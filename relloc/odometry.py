@@ -99,7 +99,15 @@ def integrate(log: Log, vehicle: int, grid: np.ndarray, settings, offset: float 
     age = np.where(held, stop - tm[jj], tm[0] - start)
     sv, sw = stale_sigmas(age, period, settings)
     seg, jac = arc(v, w, stop - start)
-    noise = np.einsum("sik,sk,sjk->sij", jac, np.stack([sv * sv, sw * sw], axis=-1), jac)
+    # a message cut by the grid is one draw in every piece: each piece's variance is its length
+    # times the message's span, so the pieces sum to the uncut message's (d^2), as the filter's
+    # rate (sigma^2 T per second); taken as independent they would sum to less, the more so the
+    # finer the grid. Stale messages (dropouts) keep independent pieces: their growing noise is
+    # a model of its own (stale_sigmas)
+    span = np.where(held, np.where(jj + 1 < len(tm), tm[np.minimum(jj + 1, len(tm) - 1)], np.inf), tm[0])
+    span = np.minimum(span, grid[-1]) - np.maximum(np.where(held, tm[jj], -np.inf), grid[0])
+    share = np.where(held & (span <= 2.0 * period), span / (stop - start), 1.0)
+    noise = np.einsum("sik,sk,sjk->sij", jac, np.stack([sv * sv, sw * sw], axis=-1), jac) * share[:, None, None]
     ad = adjoint_inverse(seg)
     first = np.searchsorted(interval, np.arange(n), side="left")
     place = np.arange(len(start)) - first[interval]  # a segment's position within its interval

@@ -59,6 +59,26 @@ def test_increment_covariance_matches_monte_carlo():
     assert np.allclose(np.sqrt(np.diag(mc)), sd, rtol=0.05)  # 4000 samples: ~2 % sigma spread
 
 
+def test_a_grid_that_cuts_every_message_composes_to_the_uncut_covariance():
+    """Each message one draw, cut by the grid's steps into pieces: the pieces' covariances composed
+    over the steps equal the uncut interval's (checked against a Monte Carlo above); taken as
+    independent draws of their own length the pieces composed to 0.72-0.77 of its sigmas."""
+    from relloc.odometry import adjoint_inverse
+
+    times = np.arange(0.0, 2.0, 0.1)
+    log = odom_log(times, 3.0 + 0.5 * np.sin(times), 0.4 * np.cos(times))
+    settings = Settings(sigma_v=0.1, sigma_omega=0.02)
+    (whole,), (uncut,) = integrate(log, 1, np.array([0.05, 1.25]), settings)
+    for share in (0.5, 0.3):  # where in each message the grid cuts it
+        deltas, covs = integrate(log, 1, np.sort(np.r_[0.05, 1.25, np.arange(0.1 + share * 0.1, 1.2, 0.1)]), settings)
+        pose, cov = np.zeros(3), np.zeros((3, 3))
+        for d, c in zip(deltas, covs):
+            a = adjoint_inverse(d)
+            pose, cov = compose(pose, d), a @ cov @ a.T + c
+        assert np.allclose(pose, whole, atol=1e-12)
+        np.testing.assert_allclose(np.sqrt(np.diag(cov)), np.sqrt(np.diag(uncut)), rtol=5e-3)
+
+
 def test_dead_reckoning_composes_increments():
     deltas = np.array([[1.0, 0.0, math.pi / 2], [1.0, 0.0, 0.0]])
     poses = dead_reckoning(deltas)
@@ -101,7 +121,10 @@ def _integrate_one_segment_at_a_time(log, vehicle, grid, settings):
             sv, sw = stale_sigmas(age, period, settings)
             seg, jac = arc(v, w, stop - t)
             ad = adjoint_inverse(seg)
-            cov = ad @ cov @ ad.T + jac @ np.diag([sv * sv, sw * sw]) @ jac.T
+            # a fresh message's span within the grid over this piece's length: its pieces sum to it
+            span = min(nxt, grid[-1]) - max(tm[j], grid[0]) if j >= 0 else math.inf
+            share = span / (stop - t) if j >= 0 and span <= 2 * period and stop > t else 1.0  # stop == t: 0 s
+            cov = ad @ cov @ ad.T + jac @ np.diag([sv * sv, sw * sw]) @ jac.T * share
             pose = compose(pose, seg)
             t = stop
             j += stop == nxt

@@ -55,8 +55,11 @@ def _odometry_factors(log, vehicle, grid, settings, key, offset=0.0):
     """Between factors of one vehicle, and its dead reckoning from the origin."""
     deltas, covs = odometry.integrate(log, vehicle, grid, settings, offset)
     dt = np.diff(grid)
+    period = odometry.messages(log, vehicle)[3]
     covs = covs.copy()
-    covs[:, 1, 1] += (settings.slip * settings.sigma_v * dt) ** 2  # lateral slip: keeps each covariance full rank
+    # lateral slip, keeping each covariance full rank: a rate of (slip sigma_v)^2 T per second (T
+    # the message period), as the held noise, so the grid's steps do not change its sum
+    covs[:, 1, 1] += (settings.slip * settings.sigma_v) ** 2 * dt * (period if math.isfinite(period) else dt)
     factors = [gtsam.BetweenFactorPose2(key(k), key(k + 1), gtsam.Pose2(*deltas[k]),
                                         gtsam.noiseModel.Gaussian.Covariance(covs[k]))
                for k in range(len(deltas))]
