@@ -100,13 +100,14 @@ def integrate(log: Log, vehicle: int, grid: np.ndarray, settings, offset: float 
     sv, sw = stale_sigmas(age, period, settings)
     seg, jac = arc(v, w, stop - start)
     # a message cut by the grid is one draw in every piece: each piece's variance is its length
-    # times the message's span, so the pieces sum to the uncut message's (d^2), as the filter's
-    # rate (sigma^2 T per second); taken as independent they would sum to less, the more so the
-    # finer the grid. Stale messages (dropouts) keep independent pieces: their growing noise is
-    # a model of its own (stale_sigmas)
+    # times the message's span, so the pieces sum to the uncut message's (d^2); taken as
+    # independent they would sum to less, the more so the finer the grid. A stale one (a dropout,
+    # and the time before the first message) is a draw per period T, as the filter's rate
+    # (sigma^2 T per second): its pieces, of growing noise (stale_sigmas), sum to the same on any grid
     span = np.where(held, np.where(jj + 1 < len(tm), tm[np.minimum(jj + 1, len(tm) - 1)], np.inf), tm[0])
     span = np.minimum(span, grid[-1]) - np.maximum(np.where(held, tm[jj], -np.inf), grid[0])
-    share = np.where(held & (span <= 2.0 * period), span / (stop - start), 1.0)
+    fresh = held & (span <= 2.0 * period)
+    share = np.where(fresh, span, period if math.isfinite(period) else stop - start) / (stop - start)
     noise = np.einsum("sik,sk,sjk->sij", jac, np.stack([sv * sv, sw * sw], axis=-1), jac) * share[:, None, None]
     ad = adjoint_inverse(seg)
     first = np.searchsorted(interval, np.arange(n), side="left")

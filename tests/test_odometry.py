@@ -121,9 +121,10 @@ def _integrate_one_segment_at_a_time(log, vehicle, grid, settings):
             sv, sw = stale_sigmas(age, period, settings)
             seg, jac = arc(v, w, stop - t)
             ad = adjoint_inverse(seg)
-            # a fresh message's span within the grid over this piece's length: its pieces sum to it
+            # a fresh message's span within the grid over this piece's length (its pieces sum to its
+            # whole), a stale one's period (a draw per period)
             span = min(nxt, grid[-1]) - max(tm[j], grid[0]) if j >= 0 else math.inf
-            share = span / (stop - t) if j >= 0 and span <= 2 * period and stop > t else 1.0  # stop == t: 0 s
+            share = (span if span <= 2 * period else period) / (stop - t) if stop > t else 0.0  # stop == t: 0 s
             cov = ad @ cov @ ad.T + jac @ np.diag([sv * sv, sw * sw]) @ jac.T * share
             pose = compose(pose, seg)
             t = stop
