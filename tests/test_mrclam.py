@@ -130,7 +130,7 @@ def test_all_ten_pairs_end_to_end():
     assert seen > 0.5 and seen <= 1.1 * MEASURED_MEDIAN_SEEN
 
 
-MEASURED_MEDIAN_RMSE = 0.94  # m, benchmarks/results/mrclam.json, "ranges only" (1.05 before the restarts across gaps)
-MEASURED_MEDIAN_BOUND = 0.67  # m, RMS position sigma of the bound, median over the pairs (0.54-1.31 m)
-MEASURED_MEDIAN_SEEN = 0.87  # m, RMSE within 10 s of a range, median over the pairs (0.95 m further)
+MEASURED_MEDIAN_RMSE = 0.91  # m, benchmarks/results/mrclam.json, "ranges only" (1.05 before the restarts across gaps, 0.94 before the odometry kept a cut message's variance)
+MEASURED_MEDIAN_BOUND = 0.62  # m, RMS position sigma of the bound, median over the pairs (0.51-0.95 m)
+MEASURED_MEDIAN_SEEN = 0.85  # m, RMSE within 10 s of a range, median over the pairs (0.94 m further)
 MEASURED_RIGHT_BASIN = 10  # of 10 (9 with the paper's rate noise in the filter: 2-5 out; 6 before the restarts across gaps)
