@@ -80,7 +80,7 @@ class FleetProblem(Chain):
     def __init__(self, fleet: FleetLog, settings: Settings, frame: str | None = None, calibration=None,
                  grid_step: float = 0.0):
         frame = fleet.frame(frame)
-        self.fleet, self.frame = fleet, frame  # as given (Chain's log has the settings' scales applied)
+        self.fleet = fleet  # as given (Chain's log has the settings' scales applied)
         codes = (fleet.vehicles.index(frame),) + tuple(i for i, v in enumerate(fleet.vehicles) if v != frame)
         names = tuple(fleet.vehicles[c] for c in codes)
         self.names = names  # read by the heading priors, built during Chain's construction
@@ -101,7 +101,7 @@ class FleetProblem(Chain):
         step = self.settings.search_step
         if not step or self.layout.m < 3:
             return None
-        coarse = FleetProblem(self.fleet, self.settings, self.frame, self.calibration, step)
+        coarse = FleetProblem(self.fleet, self.settings, self.names[0], self.calibration, step)
         return coarse if 2 * len(coarse.grid) <= len(self.grid) else None
 
     def _heading_priors(self, chain) -> list:
