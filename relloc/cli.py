@@ -152,10 +152,12 @@ def cmd_process(args) -> int:
         truth = pair_truth(truth, "1", "2", args.truth)
     with held():  # Ctrl-C waits for the import's end (relloc.interrupts)
         from relloc.pipeline import process, write_outputs  # deferred: gtsam, numba load slowly; a bad log needs none
+        from relloc.smoother.noise import enough_ranges
 
     settings = _settings(args, log)
-    print(_defaults_line(args, settings))
-    result = process(log, settings, truth, auto_noise=args.auto_noise, progress=None if args.progress else False)
+    auto_noise = _auto_noise(args, enough_ranges(log.t[log.kind == RANGE]))
+    print(_defaults_line(args, settings, auto_noise))
+    result = process(log, settings, truth, auto_noise=auto_noise, progress=None if args.progress else False)
     result = replace(result, summary=replace(result.summary, settings_source=args.settings or "log"))
     written = write_outputs(result, args.out, truth)
     s = result.summary
@@ -180,12 +182,23 @@ def cmd_process(args) -> int:
     return 0
 
 
-def _defaults_line(args, settings: Settings) -> str:
+def _auto_noise(args, enough: bool) -> bool:
+    """Whether to estimate the noise from the log: as --auto-noise or --no-auto-noise say, else
+    where no --settings are given and the log has `enough` ranges to leave out."""
+    return args.auto_noise if args.auto_noise is not None else (not args.settings and enough)
+
+
+def _defaults_line(args, settings: Settings, auto_noise: bool) -> str:
     """Where the estimator's settings came from, in a line."""
+    noise = "sigma_rho from the log" if auto_noise else "the paper's noise levels"
     if args.settings:
-        return f"settings: {args.settings}"
+        return f"settings: {args.settings}" + (f", {noise}" if auto_noise else "")
+    if auto_noise:
+        noise += " (--no-auto-noise: the paper's), the paper's odometry noise"
+    elif args.auto_noise is None:
+        noise += " (too few ranges to estimate sigma_rho from the log)"
     return (f"settings: none given, the log's: each guess's position sigma {settings.p0_sigma_xy:.3g} m ({P0_SHARE:g} "
-            f"of the first range), a {settings.range_kernel} kernel on the ranges, the paper's noise levels")
+            f"of the first range), a {settings.range_kernel} kernel on the ranges, {noise}")
 
 
 def _noise_line(noise: dict) -> str:
@@ -209,13 +222,15 @@ def _process_fleet(args) -> int:
         pair_truth(truth, a, b, args.truth)
     with held():  # Ctrl-C waits for the import's end (relloc.interrupts)
         from relloc.fleet_pipeline import process_fleet, write_fleet_outputs  # deferred: gtsam, numba
+        from relloc.smoother.noise import enough_ranges
 
     print(f"fleet of {len(fleet.vehicles)} vehicles ({', '.join(fleet.vehicles)}), frame: vehicle {frame}; "
           f"{len(fleet.ranged_pairs())} pairs range")
     settings = _settings(args, fleet)
-    print(_defaults_line(args, settings))
+    auto_noise = _auto_noise(args, enough_ranges(fleet.t[fleet.kind == RANGE]))
+    print(_defaults_line(args, settings, auto_noise))
     result = process_fleet(fleet, settings, frame, truth, progress=None if args.progress else False,
-                           auto_noise=args.auto_noise)
+                           auto_noise=auto_noise)
     result.summary["settings_source"] = args.settings or "log"
     written = write_fleet_outputs(result, args.out, truth)
     s = result.summary
@@ -448,8 +463,9 @@ def parser() -> argparse.ArgumentParser:
     r = _estimator_parser(sub, "process", "MHEKF and factor-graph smoother: filter.csv, smoother.csv, summary.json, figures")
     r.add_argument("--kernel", choices=CHOICES["range_kernel"], help="robust kernel on the range factors")
     r.add_argument("--frame", metavar="ID", help="a fleet log's frame vehicle (default: its smallest id; of vehicles 1 and 2 alone, 2)")
-    r.add_argument("--auto-noise", action="store_true",
-                   help="estimate sigma_rho from the log: how far off the graph predicts ranges left out of it")
+    r.add_argument("--auto-noise", action=argparse.BooleanOptionalAction, default=None,
+                   help="estimate sigma_rho from the log: how far off the graph predicts ranges left out of it "
+                        "(default: on without --settings)")
     r.set_defaults(func=cmd_process)
 
     imp = sub.add_parser("import", help="a real recording into a contract log: an MR.CLAM dataset or a ROS bag")

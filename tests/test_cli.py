@@ -18,7 +18,7 @@ import pytest
 from relloc.cli import _table, main
 from relloc.evaluation import plots
 from relloc.evaluation.metrics import RuleSummary
-from relloc.io.log import ESTIMATE_COLUMNS, ODOM, PROCESS_OUTPUTS, RANGE, first_range, read_log
+from relloc.io.log import ESTIMATE_COLUMNS, ODOM, PROCESS_OUTPUTS, RANGE, first_range, read_log, write_log
 from relloc.pipeline import _check_finite, strict_json
 from relloc.settings import Settings
 from relloc.sim.simulator import simulate
@@ -400,8 +400,9 @@ def test_dropout_spans_of_ranges_and_odometry_that_stop_are_their_union():
 
 
 def test_process_without_settings_uses_the_logs_and_says_so(tmp_path, capsys):
-    """No --settings: each guess's position sigma a tenth of the first range, a Huber kernel, the
-    paper's noise levels; printed first, and summary.json names the source."""
+    """No --settings: each guess's position sigma a tenth of the first range, a Huber kernel, and
+    sigma_rho from the log (--auto-noise on; --no-auto-noise and a log too short to leave ranges
+    out keep the paper's); printed first, and summary.json names the source."""
     assert main(["simulate", "paper-hardware", "--seed", "1", "--out", str(tmp_path / "sim")]) == 0
     log = read_log(tmp_path / "sim" / "log.csv")
     capsys.readouterr()
@@ -409,6 +410,18 @@ def test_process_without_settings_uses_the_logs_and_says_so(tmp_path, capsys):
     s = json.loads((tmp_path / "out" / "summary.json").read_text())
     assert s["settings_source"] == "log" and s["settings"]["range_kernel"] == "huber"
     assert s["settings"]["p0_sigma_xy"] == pytest.approx(0.1 * first_range(log), rel=1e-12)
-    assert (s["settings"]["sigma_rho"], s["settings"]["sigma_v"]) == (Settings().sigma_rho, Settings().sigma_v)
+    # simulated with sigma_rho 0.01 m; the paper's default is 1 m, its odometry noise kept
+    assert 0.008 < s["auto_noise"]["sigma_rho"] == s["settings"]["sigma_rho"] < 0.012, s["auto_noise"]
+    assert s["settings"]["sigma_v"] == Settings().sigma_v and s["seconds"]["auto_noise"] > 0
     first = capsys.readouterr().out.splitlines()[0]
     assert first.startswith("settings: none given, the log's") and f"{0.1 * first_range(log):.3g} m" in first
+    assert "sigma_rho from the log" in first
+
+    short = tmp_path / "short.csv"  # 0.5 s: too few ranges to leave out
+    write_log(log.select(log.t <= log.t[log.kind == RANGE][0] + 0.5), short)
+    for path, options in ((tmp_path / "sim" / "log.csv", ["--no-auto-noise"]), (short, [])):
+        assert main(["process", str(path), "--out", str(tmp_path / "plain"), "--no-progress", *options]) == 0
+        s = json.loads((tmp_path / "plain" / "summary.json").read_text())
+        assert "auto_noise" not in s and s["settings"]["sigma_rho"] == Settings().sigma_rho
+        first = capsys.readouterr().out.splitlines()[0]
+        assert "the paper's noise levels" in first and ("too few ranges" in first) == (path == short)

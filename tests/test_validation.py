@@ -115,9 +115,10 @@ def test_smoother_over_100_seeds():
 
 
 def test_the_paper_case_with_no_settings_does_as_well_as_with_its_own():
-    """Issue 20's goal: the paper case without heading rows processed with no settings (the log's:
-    relloc.settings.for_log: each guess's sigma a tenth of the first range, a Huber kernel, relloc's
-    filter) against the scenario's own, 50 seeds, paired: the right-basin share within the
+    """Issue 20's goal: the paper case without heading rows processed with no settings, as `relloc
+    process LOG` does (the log's: relloc.settings.for_log: each guess's sigma a tenth of the first
+    range, a Huber kernel, relloc's filter; then sigma_rho from the log) against the scenario's own,
+    50 seeds, paired: the right-basin share within the
     scenario's 95 % interval, and the mean difference of position RMSE over the bound within 0.05
     of zero at 95 %."""
     study = no_settings_study(range(50))
@@ -125,5 +126,5 @@ def test_the_paper_case_with_no_settings_does_as_well_as_with_its_own():
     assert lo <= study.share("log_right_basin") <= hi, (study.share("log_right_basin"), lo, hi)  # 50 and 50 of 50
     d = study.column("log_over_bound") - study.column("scenario_over_bound")
     half = 1.96 * d.std(ddof=1) / np.sqrt(len(d))
-    assert -0.05 <= d.mean() - half and d.mean() + half <= 0.05, (d.mean(), half)  # measured -0.009 +- 0.011
+    assert -0.05 <= d.mean() - half and d.mean() + half <= 0.05, (d.mean(), half)  # measured -0.012 +- 0.010
     # (median RMSE over the bound 0.89 with no settings, 0.92 with the scenario's)

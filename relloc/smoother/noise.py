@@ -73,6 +73,15 @@ def held_out_folds(range_t: np.ndarray) -> list[np.ndarray]:
     return folds
 
 
+def enough_ranges(range_t: np.ndarray) -> bool:
+    """Whether ranges at times `range_t` leave out enough to estimate the noise from (held_out_folds)."""
+    try:
+        held_out_folds(range_t)
+    except ValueError:
+        return False
+    return True
+
+
 def _without(chain: Chain, held: np.ndarray) -> gtsam.NonlinearFactorGraph:
     """The chain's graph less the range factors of rows `held`."""
     skip = {id(chain.range_factors[i]) for i in held}

@@ -22,6 +22,7 @@ from relloc.sim import dropouts
 from relloc.sim.scenario import load_scenario
 from relloc.sim.simulator import simulate
 from relloc.smoother.covariance import covariances
+from relloc.smoother.noise import estimate_noise
 from relloc.smoother.solve import choose, solve
 from relloc.studies.experiment import evaluate
 from relloc.studies.figures import run_case
@@ -150,12 +151,14 @@ def smoother_study(seeds=range(100), workers=2, **changes) -> SmootherStudy:
 
 def _no_settings_run(args):
     """One paper-case seed without heading rows, processed with the scenario's settings and with
-    none (the log's: settings.for_log): each one's right basin and position RMSE over the bound."""
+    none, as `relloc process LOG` does (the log's, settings.for_log, and sigma_rho estimated from
+    it): each one's right basin and position RMSE over the bound."""
     seed, _ = args
     scenario = load_scenario("paper-mhekf")
     sim = simulate(replace(scenario.sim, headings=False), seed)
     row = {}
-    for name, settings in (("scenario", scenario.settings), ("log", for_log(first_range(sim.log)))):
+    own = estimate_noise(sim.log, for_log(first_range(sim.log))).settings
+    for name, settings in (("scenario", scenario.settings), ("log", own)):
         m = evaluate(sim, sim.log, settings).metrics
         row[f"{name}_right_basin"] = m["smoother_right_basin"]
         row[f"{name}_over_bound"] = m["smoother_position_rmse"] / m["bound_position_rms"]
