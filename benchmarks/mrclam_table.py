@@ -4,8 +4,8 @@
 
 Runs `relloc process` (scenarios/mrclam.toml) on every pair: as is, with --auto-noise, with
 emulated magnetometer heading rows (--heading-sigma 0.05), with each of the other three filters
-seeding the smoother, and with no settings (the log's: relloc.settings.for_log), also with
---auto-noise; measures the data's range error and each robot's odometry scale first. Writes
+seeding the smoother, and with no settings as `relloc process LOG` runs (the log's settings,
+relloc.settings.for_log, and sigma_rho from the log), also with --no-auto-noise; measures the data's range error and each robot's odometry scale first. Writes
 benchmarks/results/mrclam.json and the tables of docs/real-data.md (configurations not run this
 time are taken from the JSON).
 """
@@ -32,8 +32,9 @@ from relloc.studies.tables import machine, write_tables
 ROOT = Path(__file__).resolve().parent.parent
 PAIRS = list(itertools.combinations(ROBOTS, 2))
 CONFIGS = {"ranges only": {}, "auto-noise": {"auto_noise": True}, "heading-sigma 0.05": {"heading_sigma": 0.05},
-           "no settings": {"log_defaults": True},  # what `relloc process LOG` uses: relloc.settings.for_log
-           "no settings, auto-noise": {"log_defaults": True, "auto_noise": True},
+           # what `relloc process LOG` does: the log's settings (relloc.settings.for_log), sigma_rho from the log
+           "no settings": {"log_defaults": True, "auto_noise": True},
+           "no settings, --no-auto-noise": {"log_defaults": True},
            # the filter that seeds the smoother (scenarios/mrclam.toml: Cartesian, held noise)
            "paper EKF": {"filter": {"input_noise": "rate"}}, "polar, held": {"filter": {"coordinates": "polar"}},
            "polar, rate": {"filter": {"coordinates": "polar", "input_noise": "rate"}}}
@@ -42,7 +43,7 @@ FILTER_ROWS = (("ranges only", "Cartesian, held noise (`scenarios/mrclam.toml`)"
                ("polar, held", "polar, held noise (relloc's default)"), ("polar, rate", "polar, rate noise"))
 PAGE = ROOT / "docs" / "real-data.md"
 TABLES = {"mrclam-pairs": "ranges only", "mrclam-auto-noise": "auto-noise", "mrclam-heading": "heading-sigma 0.05",
-          "mrclam-no-settings": "no settings", "mrclam-no-settings-auto-noise": "no settings, auto-noise"}
+          "mrclam-no-settings": "no settings", "mrclam-no-settings-paper-noise": "no settings, --no-auto-noise"}
 
 
 def measure(folder) -> list[dict]:
@@ -152,7 +153,7 @@ def main() -> None:
     info = machine()
     machines = {config: earlier.get("machines", {}).get(config, earlier.get("machine", {})) for config in earlier["runs"]}
     machines.update({config: info for config in results})
-    runs = {**earlier["runs"], **results}
+    runs = {config: rows for config, rows in {**earlier["runs"], **results}.items() if config in CONFIGS}
     out.write_text(json.dumps({"machines": machines, "range_error": measured, "odometry_scales": scales, "runs": runs},
                               indent=2))
     write_tables(PAGE, {"mrclam-noise": noise_table(measured)}, info)
