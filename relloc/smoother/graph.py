@@ -110,7 +110,7 @@ class Chain:
         start = time.perf_counter()
         log = odometry.calibrated(log, settings)
         self.calibration = nominal(len(members)) if calibration is None else np.asarray(calibration, float)
-        if calibration is not None:
+        if not np.array_equal(self.calibration, nominal(len(members))):  # nominal: the log as it is
             log = calibrated(log, members, self.calibration)
         self.log, self.settings, self.layout, self.members = log, settings, layout, tuple(members)
         self.names = tuple(names) if names is not None else tuple(str(c) for c in self.members)
