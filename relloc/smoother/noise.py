@@ -25,6 +25,7 @@ import numpy as np
 
 from relloc.filter.mhekf import run_mhekf
 from relloc.io.log import RANGE
+from relloc.progress import bar as progress_bar
 from relloc.settings import SIGMA_FLOOR, Settings
 from relloc.smoother.graph import Chain, Problem
 from relloc.smoother.solve import choose, levenberg_marquardt
@@ -120,23 +121,27 @@ def estimate_noise(log, settings: Settings = Settings(), progress: bool | None =
     held_out_folds(log.t[log.kind == RANGE])  # enough ranges, before the work
     bank = run_mhekf(log, settings, progress)
     values = choose(log, bank, settings, progress=progress).best.values
-    return validated(lambda s: Problem(log, s), values, settings)
+    return validated(lambda s: Problem(log, s), values, settings, progress)
 
 
-def validated(build, values, settings: Settings) -> NoiseEstimate:
+def validated(build, values, settings: Settings, progress: bool | None = False) -> NoiseEstimate:
     """sigma_rho from an optimum `values` of the graph `build(settings)` (a Chain: the pair's Problem
     or a fleet's; its keys do not change with its noise): rounds of the left-out ranges' robust
-    spread, each from the last round's optimum."""
+    spread, each from the last round's optimum. progress: a bar of the rounds on stderr."""
     chain = build(settings)
     folds = held_out_folds(chain.range_t)
     s, rounds = settings, []
+    bar = progress_bar(ROUNDS, "round", "noise from the log", progress)
     for _ in range(ROUNDS):
         errors, values = held_out_error(chain, values, folds)
         rounds.append(NoiseRound(s.sigma_rho, float(np.median(np.abs(errors)))))
         sigma = max(1.4826 * rounds[-1].held_out_error, SIGMA_FLOOR)
         done = abs(sigma / s.sigma_rho - 1.0) < TOLERANCE
         s = s.replace(sigma_rho=sigma)
+        bar.update()
+        bar.set_postfix(sigma_rho=f"{sigma:.4g} m")
         if done:
             break
         chain = build(s)
+    bar.close()
     return NoiseEstimate(s, rounds, sum(len(f) for f in folds))
