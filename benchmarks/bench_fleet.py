@@ -1,7 +1,8 @@
 """Benchmark: relloc process of a fleet log against the pairwise runs on the same pairs, time and
 peak memory, each run a `relloc process` of its own (as a user runs it), side by side in one run.
 
-Cases: MR.CLAM Dataset 6's five robots (with RELLOC_MRCLAM, `--settings mrclam`); simulated fleets
+Cases: MR.CLAM Dataset 6's five robots (with RELLOC_MRCLAM, `--settings mrclam`, and the fleet
+alone with `--auto-noise` too); simulated fleets
 (`fleet-4`'s motion and noise, every link in radio range, seen in windows) growing in N at 300 s,
 and four vehicles growing in length; `--hour` adds ten vehicles for an hour at 10 Hz (the issue's
 case). With MR.CLAM it writes the fleet table of docs/real-data.md. Pairwise: every ranged pair's log (`FleetLog.pair`) processed alone, the frame vehicle as
@@ -37,11 +38,11 @@ from relloc.studies.tables import machine, write_tables
 REAL_DATA = Path(__file__).resolve().parent.parent / "docs" / "real-data.md"
 
 
-def timed_process(log: Path, truth: Path, settings: str, out: Path) -> dict:
+def timed_process(log: Path, truth: Path, settings: str, out: Path, *options: str) -> dict:
     """`relloc process` in a process of its own: wall seconds, peak resident memory (MB), summary."""
     start = time.perf_counter()
     child = subprocess.Popen([sys.executable, "-m", "relloc", "process", str(log), "--truth", str(truth),
-                              "--settings", settings, "--out", str(out), "--no-progress"],
+                              "--settings", settings, "--out", str(out), "--no-progress", *options],
                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     _, status, usage = os.wait4(child.pid, 0)
     seconds = time.perf_counter() - start
@@ -84,15 +85,18 @@ def one_case(name: str, fleet, truth: dict, settings: str, folder: Path) -> dict
     return row
 
 
-def right_basin(folder: Path, fleet, truth: dict, settings: str) -> bool:
+def right_basin(run: Path, fleet, truth: dict) -> bool:
     """The fleet run's smoothed poses (its smoother.csv) within one position sigma, everywhere, of the
-    optimum the same graph reaches from the truth (evaluation.basin)."""
+    optimum the same graph (at the run's settings, from its summary.json) reaches from the truth
+    (evaluation.basin)."""
     from relloc.evaluation.basin import fleet_truth_optimum
+    from relloc.settings import Settings
     from relloc.smoother.fleet import FleetProblem
 
-    problem = FleetProblem(fleet, load_scenario(settings).settings)
+    settings = Settings(**json.loads((run / "summary.json").read_text())["settings"])
+    problem = FleetProblem(fleet, settings)
     optimum = fleet_truth_optimum(problem, truth)
-    rows = np.genfromtxt(folder / "fleet" / "smoother.csv", delimiter=",", names=True, dtype=None, encoding="utf-8")
+    rows = np.genfromtxt(run / "smoother.csv", delimiter=",", names=True, dtype=None, encoding="utf-8")
     for j, name in enumerate(optimum.vehicles[1:]):
         mine = rows[rows["vehicle"].astype(str) == name]
         sigma = np.sqrt(optimum.P[j, :, 0, 0] + optimum.P[j, :, 1, 1])
@@ -113,6 +117,13 @@ def real_data_table(row: dict) -> str:
                  f"reached from the Vicon start): {'yes' if row['right_basin'] else 'no'}; fleet "
                  f"{row['fleet_s']:.0f} s and {row['fleet_peak_mb']:,.0f} MB peak (goal 120 s, 2 GB), the pairwise "
                  f"runs {row['pairwise_s']:.0f} s in all, one at a time")
+    if "auto_noise" in row:
+        a = row["auto_noise"]
+        lines.append("")
+        lines.append(f"the fleet with `--auto-noise` too: sigma_rho {a['sigma_rho']:.3f} m estimated; median position "
+                     f"RMSE {a['median_rmse']:.2f} m (pairs {min(a['rmse']):.2f}-{max(a['rmse']):.2f} m); right basin: "
+                     f"{'yes' if a['right_basin'] else 'no'}; {a['seconds']:.0f} s ({a['estimate_s']:.0f} s of it the "
+                     f"estimate) and {a['peak_mb']:,.0f} MB peak")
     return "\n".join(lines)
 
 
@@ -144,7 +155,18 @@ def main():
             if os.environ.get("RELLOC_MRCLAM"):
                 log, truth = read_mrclam_fleet(os.environ["RELLOC_MRCLAM"], (1, 2, 3, 4, 5))
                 case("mrclam6-5", log, truth, "mrclam")
-                rows[-1]["right_basin"] = right_basin(Path(tmp) / "mrclam6-5", log, truth, "mrclam")
+                folder = Path(tmp) / "mrclam6-5"
+                rows[-1]["right_basin"] = right_basin(folder / "fleet", log, truth)
+                auto = timed_process(folder / "fleet.csv", folder / "truth.csv", "mrclam", folder / "auto",
+                                     "--auto-noise")
+                rmse = [p["smoother_accuracy"]["position_rmse"] for p in auto["summary"]["pairs"]]
+                rows[-1]["auto_noise"] = {
+                    "seconds": auto["seconds"], "peak_mb": auto["peak_mb"], "rmse": rmse,
+                    "median_rmse": float(np.median(rmse)), "sigma_rho": auto["summary"]["auto_noise"]["sigma_rho"],
+                    "estimate_s": auto["summary"]["seconds"]["auto_noise"],
+                    "right_basin": right_basin(folder / "auto", log, truth)}
+                print(f"mrclam6-5 --auto-noise: {auto['seconds']:.0f} s, median RMSE {np.median(rmse):.2f} m, "
+                      f"right basin {rows[-1]['auto_noise']['right_basin']}", flush=True)
                 write_tables(REAL_DATA, {"mrclam-fleet": real_data_table(rows[-1])}, machine())
             for n in (3, 4, 6, 8):
                 sim = simulated(n, 300.0)
