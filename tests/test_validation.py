@@ -118,9 +118,8 @@ def test_the_paper_case_with_no_settings_does_as_well_as_with_its_own():
     """Issue 20's goal: the paper case without heading rows processed with no settings, as `relloc
     process LOG` does (the log's: relloc.settings.for_log: each guess's sigma a tenth of the first
     range, a Huber kernel, relloc's filter; then sigma_rho from the log) against the scenario's own,
-    50 seeds, paired: the right-basin share within the
-    scenario's 95 % interval, and the mean difference of position RMSE over the bound within 0.05
-    of zero at 95 %."""
+    50 seeds, paired: the right-basin share within the scenario's 95 % interval, and the mean
+    difference of position RMSE over the bound within 0.05 of zero at 95 %."""
     study = no_settings_study(range(50))
     lo, hi = share_interval(study.share("scenario_right_basin"), 50)
     assert lo <= study.share("log_right_basin") <= hi, (study.share("log_right_basin"), lo, hi)  # 50 and 50 of 50
