@@ -5,9 +5,9 @@
 Runs `relloc process` (scenarios/mrclam.toml) on every pair: as is, with --auto-noise, with
 emulated magnetometer heading rows (--heading-sigma 0.05), with each of the other three filters
 seeding the smoother, and with no settings as `relloc process LOG` runs (the log's settings,
-relloc.settings.for_log, and sigma_rho from the log), also with --no-auto-noise; measures the data's range error and each robot's odometry scale first. Writes
-benchmarks/results/mrclam.json and the tables of docs/real-data.md (configurations not run this
-time are taken from the JSON).
+relloc.settings.for_log, and sigma_rho from the log), also with --no-auto-noise; measures the
+data's range error and each robot's odometry scale first. Writes benchmarks/results/mrclam.json and
+the tables of docs/real-data.md (configurations not run this time are taken from the JSON).
 """
 
 from __future__ import annotations
