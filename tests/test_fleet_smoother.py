@@ -50,18 +50,24 @@ def test_a_pair_log_through_the_fleet_path_gives_the_pair_answer(tmp_path):
 
 def test_auto_noise_recovers_a_fleets_range_sigma(tmp_path, capsys):
     """relloc process --auto-noise of a fleet log: sigma_rho from the fleet graph's residuals, from a
-    wrong start, as for a pair (tests/test_noise.py), in summary.json and the printed line."""
+    wrong start, as for a pair (tests/test_noise.py), in summary.json and the printed line; on by
+    default without --settings, off by default with them."""
     from relloc.cli import main
 
     sim = _fleet_case(n=3, duration=40.0, seed=2)
     write_fleet_log(sim.log, tmp_path / "log.csv")
     (tmp_path / "s.toml").write_text("[estimator]\nsigma_rho = 3.0\nsigma_v = 0.1\nsigma_omega = 0.01\n")
-    assert main(["process", str(tmp_path / "log.csv"), "--settings", str(tmp_path / "s.toml"), "--auto-noise",
+    for options in (["--settings", str(tmp_path / "s.toml"), "--auto-noise"], []):
+        assert main(["process", str(tmp_path / "log.csv"), *options, "--out", str(tmp_path / "out")]) == 0
+        s = json.loads((tmp_path / "out" / "summary.json").read_text())
+        assert abs(s["auto_noise"]["sigma_rho"] - 1.0) < 0.1, s["auto_noise"]  # simulated with sigma_rho = 1 m
+        assert s["settings"]["sigma_rho"] == s["auto_noise"]["sigma_rho"] and s["seconds"]["auto_noise"] > 0
+        out = capsys.readouterr().out
+        assert "auto-noise: sigma_rho" in out and ("settings: none given" in out) == (not options)
+    assert main(["process", str(tmp_path / "log.csv"), "--settings", str(tmp_path / "s.toml"),
                  "--out", str(tmp_path / "out")]) == 0
     s = json.loads((tmp_path / "out" / "summary.json").read_text())
-    assert abs(s["auto_noise"]["sigma_rho"] - 1.0) < 0.1, s["auto_noise"]  # simulated with sigma_rho = 1 m
-    assert s["settings"]["sigma_rho"] == s["auto_noise"]["sigma_rho"] and s["seconds"]["auto_noise"] > 0
-    assert "auto-noise: sigma_rho" in capsys.readouterr().out
+    assert "auto_noise" not in s and s["settings"]["sigma_rho"] == 3.0
 
 
 def test_a_vehicle_the_ranges_leave_undetermined_is_regularised_and_flagged_as_the_pair(tmp_path):
