@@ -89,6 +89,14 @@ def table(rows: list[dict]) -> str:
                f"median bound {bound:.2f} m, {sum(r['bound_position_rms'] > 0.5 for r in rows)} of {len(rows)} pairs' bounds above 0.5 m; right basin "
                f"{sum(r['right_basin'] for r in rows)} of {len(rows)}; median filter position RMSE "
                f"{np.median([r['filter_position_rmse'] for r in rows]):.2f} m")
+    noise = [r["auto_noise"] for r in rows if "auto_noise" in r]
+    if noise and all("seconds" in n["rounds"][0] for n in noise):
+        sigma = [n["sigma_rho"] for n in noise]
+        each = [round_["seconds"] for n in noise for round_ in n["rounds"]]
+        whole = [sum(round_["seconds"] for round_ in n["rounds"]) for n in noise]
+        out.append(f"\nnoise from the log: sigma_rho {min(sigma):.2f}-{max(sigma):.2f} m (median {np.median(sigma):.2f} m) in "
+                   f"{min(len(n['rounds']) for n in noise)}-{max(len(n['rounds']) for n in noise)} rounds; a round "
+                   f"{min(each):.0f}-{max(each):.0f} s, a pair's rounds {min(whole):.0f}-{max(whole):.0f} s in all")
     return "\n".join(out)
 
 

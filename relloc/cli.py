@@ -203,7 +203,8 @@ def _defaults_line(args, settings: Settings, auto_noise: bool) -> str:
 
 def _noise_line(noise: dict) -> str:
     """What --auto-noise found (summary.json's auto_noise), in a line."""
-    return (f"auto-noise: sigma_rho {noise['sigma_rho']:.4g} m after {len(noise['rounds'])} rounds, from "
+    return (f"auto-noise: sigma_rho {noise['sigma_rho']:.4g} m after {len(noise['rounds'])} rounds "
+            f"({sum(r['seconds'] for r in noise['rounds']):.1f} s), from "
             f"{noise['held_out']} ranges left out (the odometry's kept: sigma_v {noise['sigma_v']:.4g} m/s, "
             f"sigma_omega {noise['sigma_omega']:.4g} rad/s)")
 

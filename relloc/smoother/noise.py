@@ -18,6 +18,7 @@ odometry look better.
 
 from __future__ import annotations
 
+import time
 from dataclasses import asdict, dataclass
 
 import gtsam
@@ -40,10 +41,12 @@ SOLVE_TOLERANCE = 1e-5  # the left-out solves' relative cost decrease (stopped e
 
 @dataclass(frozen=True)
 class NoiseRound:
-    """One round: sigma_rho as it was, the left-out ranges' median absolute error there [m]."""
+    """One round: sigma_rho as it was, the left-out ranges' median absolute error there [m], and
+    the round's wall time [s]."""
 
     sigma_rho: float
     held_out_error: float
+    seconds: float
 
 
 @dataclass(frozen=True)
@@ -133,8 +136,9 @@ def validated(build, values, settings: Settings, progress: bool | None = False) 
     s, rounds = settings, []
     bar = progress_bar(ROUNDS, "round", "noise from the log", progress)
     for _ in range(ROUNDS):
+        begin = time.perf_counter()
         errors, values = held_out_error(chain, values, folds)
-        rounds.append(NoiseRound(s.sigma_rho, float(np.median(np.abs(errors)))))
+        rounds.append(NoiseRound(s.sigma_rho, float(np.median(np.abs(errors))), time.perf_counter() - begin))
         sigma = max(1.4826 * rounds[-1].held_out_error, SIGMA_FLOOR)
         done = abs(sigma / s.sigma_rho - 1.0) < TOLERANCE
         s = s.replace(sigma_rho=sigma)
