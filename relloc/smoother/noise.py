@@ -13,7 +13,10 @@ sigma_rho = 0.01-0.04 m there, where the errors against Vicon spread 0.1 m (docs
 The odometry sigmas are kept as given. Choosing them by the same prediction was tried: the left-out
 solves of a loose odometry converge slowly (20-55 s each on an MR.CLAM pair, against 1-2 s), and
 stopped early they fit the left-out ranges from the optimum that saw them, which made ever looser
-odometry look better.
+odometry look better; converged, and by variance components of the odometry alone, MR.CLAM's
+ranges do not tell its turn-rate noise (docs/smoother.md, "Noise from the log").
+
+`relloc process` runs this by default when given no settings (cli._auto_noise).
 """
 
 from __future__ import annotations
