@@ -90,7 +90,7 @@ def table(rows: list[dict]) -> str:
                f"{sum(r['right_basin'] for r in rows)} of {len(rows)}; median filter position RMSE "
                f"{np.median([r['filter_position_rmse'] for r in rows]):.2f} m")
     noise = [r["auto_noise"] for r in rows if "auto_noise" in r]
-    if noise and all("seconds" in n["rounds"][0] for n in noise):
+    if noise:
         sigma = [n["sigma_rho"] for n in noise]
         each = [round_["seconds"] for n in noise for round_ in n["rounds"]]
         whole = [sum(round_["seconds"] for round_ in n["rounds"]) for n in noise]
