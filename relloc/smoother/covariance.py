@@ -73,7 +73,7 @@ def _marginals(problem, values, member: int, first: int, plain=None):
         yield plain, False
     a, b = problem.range_ends[first]
     other = b if a == member else a
-    k0 = problem.index[problem.range_t[first]]
+    k0 = int(problem.range_k[first])
     rel = values.atPose2(problem.key(other, k0)).between(values.atPose2(problem.key(member, k0)))
     wide = max(float(problem.range_r[first]), 1.0)
     while wide >= problem.settings.sigma_rho:

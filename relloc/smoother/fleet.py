@@ -26,7 +26,7 @@ from relloc.io.log import HEADING, RANGE, turned
 from relloc.progress import bar as progress_bar
 from relloc.settings import Settings
 from relloc.smoother.covariance import covariances, eliminated
-from relloc.smoother.graph import Chain, Part, range_noise_model
+from relloc.smoother.graph import Chain, Part, first_per_bin, range_noise_model
 from relloc.smoother.marginals import fleet_layout
 from relloc.smoother.solve import (
     RESTART_TOLERANCE,
@@ -78,7 +78,7 @@ class FleetProblem(Chain):
     frame both have heading rows and range to each other (at their first range)."""
 
     def __init__(self, fleet: FleetLog, settings: Settings, frame: str | None = None, calibration=None,
-                 grid_step: float = 0.0):
+                 grid_step: float = 0.0, snap: bool = False):
         frame = fleet.frame(frame)
         self.fleet = fleet  # as given (Chain's log has the settings' scales applied)
         codes = (fleet.vehicles.index(frame),) + tuple(i for i, v in enumerate(fleet.vehicles) if v != frame)
@@ -89,20 +89,25 @@ class FleetProblem(Chain):
         r = fleet.kind == RANGE
         ends = np.stack([member[fleet.vehicle[r]], member[fleet.peer[r]]], axis=1)
         super().__init__(fleet, settings, fleet_layout(len(codes)), codes, ends, self._heading_priors, names,
-                         calibration, grid_step)
+                         calibration, grid_step, snap)
 
     def coarse(self) -> "FleetProblem | None":
         """The graph the search grows (settings.search_step): only the frame's odometry times a step
         apart and every range's time on its grid, so every factor of the full graph is in it,
-        each vehicle's odometry integrated between its steps; None where it would not halve the
-        grid. Where the ranges are sparser than the odometry it is the same problem, smaller.
-        Two vehicles are searched on their own grid: the search is then the pair's choice among
-        its candidates, and gives its answer."""
+        each vehicle's odometry integrated between its steps. Where the ranges' times alone would
+        leave the grid over half the full one's (ranges denser than the step), the ranges are
+        snapped to the steps instead (Chain's snap); None where neither halves the grid. Two
+        vehicles are searched on their own grid: the search is then the pair's choice among its
+        candidates, and gives its answer."""
         step = self.settings.search_step
         if not step or self.layout.m < 3:
             return None
-        coarse = FleetProblem(self.fleet, self.settings, self.names[0], self.calibration, step)
-        return coarse if 2 * len(coarse.grid) <= len(self.grid) else None
+        frame_t = self.grid[self.out_index]
+        steps = frame_t[first_per_bin(frame_t, step)]
+        for snap, size in ((False, len(np.union1d(steps, self.range_t))), (True, len(steps))):
+            if 2 * size <= len(self.grid):
+                return FleetProblem(self.fleet, self.settings, self.names[0], self.calibration, step, snap)
+        return None
 
     def _heading_priors(self, chain) -> list:
         """Each vehicle's first heading row carried to the fleet's first range by its turn rates; a
@@ -115,8 +120,8 @@ class FleetProblem(Chain):
         have = [j for j, code in enumerate(self.members) if np.any(rows & (self.log.vehicle == code))]
         if len(have) < 2:
             return []
-        t0 = float(self.range_t[0])
-        k0 = self.index[self.range_t[0]]
+        k0 = int(self.range_k[0])
+        t0 = float(self.grid[k0])  # the first range's step
         psi = {}
         for j in have:
             i = int(np.argmax(rows & (self.log.vehicle == self.members[j])))
@@ -155,7 +160,7 @@ def solve_alone(problem: FleetProblem, start, member: int, inside, tolerance: fl
                                                                               ends[:, 0]), list(inside)))
     if not len(mine):
         raise ValueError("no range to the members held")
-    last = problem.index[problem.range_t[mine[-1]]]
+    last = int(problem.range_k[mine[-1]])
     graph, initial = gtsam.NonlinearFactorGraph(), gtsam.Values()
     first = member * (n - 1)  # Chain.odometry_factors: each member's n - 1 in step order
     for f in problem.odometry_factors[first:first + last]:
@@ -164,11 +169,13 @@ def solve_alone(problem: FleetProblem, start, member: int, inside, tolerance: fl
     held = gtsam.noiseModel.Isotropic.Sigma(2, HELD_SIGMA)
     at = {}  # each step's landmarks, eliminated just before its pose: no fill between steps
     for i in mine:
-        other = ends[i, 1] if ends[i, 0] == member else ends[i, 0]
-        k = problem.index[problem.range_t[i]]
-        point = start.atPose2(problem.key(other, k)).translation()
+        end = 0 if ends[i, 0] == member else 1  # the member's end, and the other's
+        k = int(problem.range_k[i])
+        offsets = problem.range_offsets[i]  # each end at the range's time (a snapped range's off its step)
+        point = start.atPose2(problem.key(ends[i, 1 - end], k)).compose(gtsam.Pose2(*offsets[1 - end])).translation()
         landmark = int(i)  # a key of character 0: no member's (fleet_layout's codes start at 1)
-        graph.add(gtsam.RangeFactor2D(problem.key(member, k), landmark, float(problem.range_r[i]), noise))
+        graph.add(gtsam.RangeFactorWithTransform2D(problem.key(member, k), landmark, float(problem.range_r[i]), noise,
+                                                   gtsam.Pose2(*offsets[end])))
         graph.add(gtsam.PriorFactorPoint2(landmark, point, held))
         initial.insert(landmark, point)
         at.setdefault(k, []).append(landmark)

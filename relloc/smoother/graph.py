@@ -92,6 +92,40 @@ def calibrated(log, members, theta):
     return replace(log, v=v, omega=omega, range=np.where(log.kind == RANGE, rng, log.range))
 
 
+def nearest_step(grid: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Index of the grid time nearest each of the times t (the earlier at a tie)."""
+    after = np.clip(np.searchsorted(grid, t), 1, max(len(grid) - 1, 1))
+    return np.where(np.abs(grid[after] - t) < np.abs(t - grid[after - 1]), after, after - 1).astype(np.int64)
+
+
+def _snapped_ranges(chain, settings) -> list:
+    """Range factors of a chain whose ranges are off its grid (Chain's snap), each on its step:
+    the end that moves further between the step and the range's time is carried there exactly
+    by its odometry (a RangeFactorWithTransformPose2), the other's move is noise added to the
+    range's (its square over two: a move of that length in a direction unknown). Fills the
+    chain's range_offsets from the odometry on the grid and the ranges' times together."""
+    fine = np.union1d(chain.grid, chain.range_t)
+    at_step, at_range = np.searchsorted(fine, chain.grid[chain.range_k]), np.searchsorted(fine, chain.range_t)
+    for j, code in enumerate(chain.members):
+        if not np.any(chain.range_ends == j):
+            continue
+        dead_reckoning = odometry.dead_reckoning(odometry.integrate(chain.log, code, fine, settings,
+                                                                    chain.calibration[-1])[0])
+        for end in range(2):
+            mine = chain.range_ends[:, end] == j
+            chain.range_offsets[mine, end] = relative_pose(np.stack(
+                [dead_reckoning[at_range[mine]], dead_reckoning[at_step[mine]]], axis=-2))
+    moved = np.hypot(chain.range_offsets[..., 0], chain.range_offsets[..., 1])
+    factors = []
+    for (a, b), k, r, offsets, (da, db) in zip(chain.range_ends, chain.range_k, chain.range_r,
+                                               chain.range_offsets, moved):
+        carried, other, offset, rest = (a, b, offsets[0], db) if da >= db else (b, a, offsets[1], da)
+        noise = range_noise_model(replace(settings, sigma_rho=math.sqrt(settings.sigma_rho ** 2 + rest ** 2 / 2)))
+        factors.append(gtsam.RangeFactorWithTransformPose2(chain.key(carried, k), chain.key(other, k), float(r),
+                                                           noise, gtsam.Pose2(*offset)))
+    return factors
+
+
 class Chain:
     """The graph of m vehicles' trajectories on one time grid, without initial values: every
     member's odometry, the ranges between members, a gauge on member 0's first pose. The grid is
@@ -99,14 +133,15 @@ class Chain:
     graph is a chain in time (smoother.marginals). Shared by the pair's Problem and the fleet's."""
 
     def __init__(self, log, settings: Settings, layout: Layout, members, ends, extra=(), names=None,
-                 calibration=None, grid_step: float = 0.0):
+                 calibration=None, grid_step: float = 0.0, snap: bool = False):
         """`log`: a Log or a FleetLog (its odometry calibrated here); `members`: the log's vehicle
         codes in layout order, member 0 (the frame) first; `ends`: (members of) each range row's two
         ends, in row order; `extra`: a function of the chain giving (step, factor) pairs to add,
         such as priors at the first range; `names`: the members' vehicle ids (default: their codes);
         `calibration`: parameters (nominal's layout) applied on top of the settings' scales;
         `grid_step` [s]: member 0's odometry times on the grid thinned to the first of each step
-        (the others' odometry is integrated between the grid's times whatever they are)."""
+        (the others' odometry is integrated between the grid's times whatever they are); `snap`:
+        the ranges' times left off the grid, each range on its nearest step (snapped)."""
         start = time.perf_counter()
         log = odometry.calibrated(log, settings)
         self.calibration = nominal(len(members)) if calibration is None else np.asarray(calibration, float)
@@ -119,8 +154,12 @@ class Chain:
         self.range_ends = np.asarray(ends, np.int64).reshape(len(rows), 2)
         frame_t = np.unique(log.t[(log.kind == ODOM) & (log.vehicle == self.members[0])])
         nodes = frame_t if not grid_step else frame_t[first_per_bin(frame_t, grid_step)]
-        self.grid = grid = np.union1d(nodes, log.t[rows])
+        self.grid = grid = nodes if snap else np.union1d(nodes, log.t[rows])
         self.index = {t: k for k, t in enumerate(grid)}
+        # each range's step, and each end's pose at the range's time in its pose at that step
+        self.range_k = nearest_step(grid, self.range_t) if snap else np.array([self.index[t] for t in self.range_t],
+                                                                               np.int64)
+        self.range_offsets = np.zeros((len(rows), 2, 3))
         # factors by the grid step at which they become available (for the incremental mode)
         self.steps = [[] for _ in grid]
         self.masks = [[] for _ in grid]  # beside each step's factors, the members it joins (bit j: member j)
@@ -135,14 +174,13 @@ class Chain:
             self.masks[k] += [1 << j for j in range(len(step))]
         self.odometry_factors = [f for factors, _ in built for f in factors]
         range_noise = range_noise_model(settings)
-        self.range_factors = []
-        for i, (a, b) in zip(rows, self.range_ends):
-            k = self.index[log.t[i]]
-            self.range_factors.append(gtsam.RangeFactorPose2(self.key(a, k), self.key(b, k), float(log.range[i]),
-                                                             range_noise))
-            self.steps[k].append(self.range_factors[-1])
+        self.range_factors = _snapped_ranges(self, settings) if snap else [
+            gtsam.RangeFactorPose2(self.key(a, k), self.key(b, k), float(r), range_noise)
+            for (a, b), k, r in zip(self.range_ends, self.range_k, self.range_r)]
+        for (a, b), k, factor in zip(self.range_ends, self.range_k, self.range_factors):
+            self.steps[k].append(factor)
             self.masks[k].append((1 << int(a)) | (1 << int(b)))
-        self.k1 = self.index[self.range_t[-1]]  # the last range's step
+        self.k1 = int(self.range_k[-1])  # the last range's step
         for k, factor in extra(self) if callable(extra) else extra:
             self.steps[k].append(factor)
             self.masks[k].append(int(np.bitwise_or.reduce(1 << self.layout.decode(factor.keys(), len(grid))[1])))
@@ -236,9 +274,9 @@ class Chain:
         """Grid steps (last range before, first range after) of the gaps between the ranges (of
         `member`, or all) longer than settings.restart_gap, latest first."""
         mine = np.ones(len(self.range_t), bool) if member is None else np.any(self.range_ends == member, axis=1)
-        t = np.unique(self.range_t[mine])
-        return [(self.index[t[g]], self.index[t[g + 1]])
-                for g in np.flatnonzero(np.diff(t) > self.settings.restart_gap)[::-1]]
+        t, first = np.unique(self.range_t[mine], return_index=True)
+        k = self.range_k[mine][first]
+        return [(int(k[g]), int(k[g + 1])) for g in np.flatnonzero(np.diff(t) > self.settings.restart_gap)[::-1]]
 
     def replaced(self, values, anchor: int, moved, member: int = 1) -> gtsam.Values:
         """`values` with `member` (the pair's vehicle 1 by default) at the grid steps `moved` placed
@@ -292,7 +330,7 @@ class Part:
         among = inside[chain.range_ends].all(axis=1)
         if not among.any():
             raise ValueError("no range between these vehicles")
-        self.k1 = chain.index[chain.range_t[among][-1]]
+        self.k1 = int(chain.range_k[among][-1])
         self.everything = len(self.members) == chain.layout.m and self.k1 == len(chain.grid) - 1 and root == 0
         self._core = None
 
@@ -360,7 +398,7 @@ class Problem(Chain):
 
     def _first_range_priors(self, seed) -> list:
         """The relative-heading prior (zero precision on the translation) and the seed, at the first range."""
-        self.k0 = k0 = self.index[self.range_t[0]]
+        self.k0 = k0 = int(self.range_k[0])
         out = []
         dpsi0 = self.log.initial_heading()
         if dpsi0 is not None:

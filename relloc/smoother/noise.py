@@ -102,12 +102,7 @@ def _without(chain: Chain, held: np.ndarray) -> gtsam.NonlinearFactorGraph:
 
 def predicted_errors(chain: Chain, values, rows: np.ndarray) -> np.ndarray:
     """Measured less predicted range at each of the rows, from `values`."""
-    out = np.empty(len(rows))
-    for n, i in enumerate(rows):
-        k = chain.index[chain.range_t[i]]
-        a, b = (values.atPose2(chain.key(int(j), k)).translation() for j in chain.range_ends[i])
-        out[n] = chain.range_r[i] - np.hypot(*(a - b))
-    return out
+    return np.array([-chain.range_factors[i].unwhitenedError(values)[0] for i in rows])
 
 
 def held_out_error(chain: Chain, values, folds: list[np.ndarray]) -> tuple[np.ndarray, object]:
