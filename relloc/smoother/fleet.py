@@ -148,49 +148,63 @@ HELD_SIGMA = 1e-6  # [m] the other members' positions, held in a member's solve 
 PROXY_KEPT = 2  # placements of a newcomer solved with the whole grown graph, the best by its solve alone
 
 
+class Alone:
+    """One member's share of the graph, the members `inside` held where `values` has them: its
+    odometry, and its ranges to those members as ranges to fixed points, up to its last such range
+    (dead reckoning after it). A few times cheaper per iteration than the whole graph's solve, it
+    ranks a newcomer's placements and a restart's moves; built once for the held members (the
+    graph, their points) and solved from any placement of the member."""
+
+    def __init__(self, problem: FleetProblem, values, member: int, inside):
+        inside = set(inside) - {member}
+        ends = problem.range_ends
+        mine = np.flatnonzero(np.any(ends == member, axis=1) & np.isin(np.where(ends[:, 0] == member, ends[:, 1],
+                                                                                  ends[:, 0]), list(inside)))
+        if not len(mine):
+            raise ValueError("no range to the members held")
+        self.problem, self.member, self.last = problem, member, int(problem.range_k[mine[-1]])
+        self.graph, self.fixed = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        first = member * (len(problem.grid) - 1)  # Chain.odometry_factors: each member's n - 1 in step order
+        for f in problem.odometry_factors[first:first + self.last]:
+            self.graph.add(f)
+        noise = range_noise_model(problem.settings)
+        held = gtsam.noiseModel.Isotropic.Sigma(2, HELD_SIGMA)
+        at = {}  # each step's landmarks, eliminated just before its pose: no fill between steps
+        for i in mine:
+            end = 0 if ends[i, 0] == member else 1  # the member's end, and the other's
+            k = int(problem.range_k[i])
+            offsets = problem.range_offsets[i]  # each end at the range's time (a snapped range's off its step)
+            point = values.atPose2(problem.key(ends[i, 1 - end], k)).compose(
+                gtsam.Pose2(*offsets[1 - end])).translation()
+            landmark = int(i)  # a key of character 0: no member's (fleet_layout's codes start at 1)
+            self.graph.add(gtsam.RangeFactorWithTransform2D(problem.key(member, k), landmark,
+                                                            float(problem.range_r[i]), noise, gtsam.Pose2(*offsets[end])))
+            self.graph.add(gtsam.PriorFactorPoint2(landmark, point, held))
+            self.fixed.insert(landmark, point)
+            at.setdefault(k, []).append(landmark)
+        self.ordering = gtsam.Ordering()
+        for k in range(self.last + 1):
+            for landmark in at.get(k, ()):
+                self.ordering.push_back(landmark)
+            self.ordering.push_back(problem.key(member, k))
+
+    def solve(self, start, tolerance: float | None = RESTART_TOLERANCE):
+        """`start` (the held members where this was built from) with the member re-optimised:
+        (values, iterations)."""
+        problem, keys = self.problem, [self.problem.key(self.member, k) for k in range(self.last + 1)]
+        initial = gtsam.Values(self.fixed)
+        for key in keys:
+            initial.insert(key, start.atPose2(key))
+        solved, iterations = levenberg_marquardt(self.graph, initial, self.ordering, tolerance)
+        out = gtsam.Values(start)
+        for key in keys:
+            out.update(key, solved.atPose2(key))
+        return problem.replaced(out, self.last, range(self.last + 1, len(problem.grid)), self.member), iterations
+
+
 def solve_alone(problem: FleetProblem, start, member: int, inside, tolerance: float | None = RESTART_TOLERANCE):
-    """`start` with one member re-optimised, the members `inside` held where `start` has them:
-    (values, iterations). Its odometry, and its ranges to those members as ranges to fixed points,
-    up to its last such range (dead reckoning after it). A few times cheaper per iteration than the
-    whole graph's solve, it ranks a newcomer's placements and a restart's moves."""
-    inside = set(inside) - {member}
-    n = len(problem.grid)
-    ends = problem.range_ends
-    mine = np.flatnonzero(np.any(ends == member, axis=1) & np.isin(np.where(ends[:, 0] == member, ends[:, 1],
-                                                                              ends[:, 0]), list(inside)))
-    if not len(mine):
-        raise ValueError("no range to the members held")
-    last = int(problem.range_k[mine[-1]])
-    graph, initial = gtsam.NonlinearFactorGraph(), gtsam.Values()
-    first = member * (n - 1)  # Chain.odometry_factors: each member's n - 1 in step order
-    for f in problem.odometry_factors[first:first + last]:
-        graph.add(f)
-    noise = range_noise_model(problem.settings)
-    held = gtsam.noiseModel.Isotropic.Sigma(2, HELD_SIGMA)
-    at = {}  # each step's landmarks, eliminated just before its pose: no fill between steps
-    for i in mine:
-        end = 0 if ends[i, 0] == member else 1  # the member's end, and the other's
-        k = int(problem.range_k[i])
-        offsets = problem.range_offsets[i]  # each end at the range's time (a snapped range's off its step)
-        point = start.atPose2(problem.key(ends[i, 1 - end], k)).compose(gtsam.Pose2(*offsets[1 - end])).translation()
-        landmark = int(i)  # a key of character 0: no member's (fleet_layout's codes start at 1)
-        graph.add(gtsam.RangeFactorWithTransform2D(problem.key(member, k), landmark, float(problem.range_r[i]), noise,
-                                                   gtsam.Pose2(*offsets[end])))
-        graph.add(gtsam.PriorFactorPoint2(landmark, point, held))
-        initial.insert(landmark, point)
-        at.setdefault(k, []).append(landmark)
-    ordering = gtsam.Ordering()
-    for k in range(last + 1):
-        key = problem.key(member, k)
-        initial.insert(key, start.atPose2(key))
-        for landmark in at.get(k, ()):
-            ordering.push_back(landmark)
-        ordering.push_back(key)
-    solved, iterations = levenberg_marquardt(graph, initial, ordering, tolerance)
-    out = gtsam.Values(start)
-    for k in range(last + 1):
-        out.update(problem.key(member, k), solved.atPose2(problem.key(member, k)))
-    return problem.replaced(out, last, range(last + 1, n), member), iterations  # dead reckoning after
+    """`start` with one member re-optimised, the members `inside` held where `start` has them (Alone)."""
+    return Alone(problem, start, member, inside).solve(start, tolerance)
 
 
 def _relative_start(candidate: Candidate, newcomer: str) -> tuple[np.ndarray, np.ndarray]:
@@ -232,13 +246,14 @@ def search(problem: FleetProblem, candidates: list[Candidate], progress: bool | 
         newcomer = out[int(np.argmax(reach))]
         part = Part(problem, inside + [newcomer], root)
         ranked, tried = [], 0
+        held = Alone(problem, values, newcomer, inside)  # the newcomer alone first, the others held: its fit to them
         for anchor in inside:
             for c in by_pair.get(frozenset((newcomer, anchor)), ()):
                 t_rel, x_rel = _relative_start(c, problem.names[newcomer])
                 tried += 1
                 placed = problem.placed(values, newcomer, anchor, t_rel, x_rel)
-                try:  # the newcomer alone first, the others held: its fit to them
-                    alone, steps = solve_alone(problem, placed, newcomer, inside)
+                try:
+                    alone, steps = held.solve(placed)
                 except ValueError:
                     continue
                 iterations += steps
