@@ -85,9 +85,12 @@ def test_a_tiny_fleet_sweep_through_the_cli_stores_its_runs_and_reports_them(tmp
         assert math.isnan(m["unranged_position_rmse"])  # no vehicle out of the frame's reach
         assert len(m["vehicle_position_rmse"]) == len(m["vehicle_bound_rms"]) == n - 1
         assert m["fleet_over_pairwise"] == pytest.approx(m["fleet_pair_rmse"] / m["pairwise_pair_rmse"])
+        # the fleet's graph holds each pair's and more: its bound on the pairs is the pair graph's alone or less
+        assert m["bound_pair_rms"] <= m["pairwise_bound_pair_rms"] * (1 + 1e-9)
         if n == 2:  # the one pair is vehicle 1 in the frame's frame: the same error and bound either way
             assert m["fleet_pair_rmse"] == pytest.approx(m["fleet_position_rmse"], rel=1e-12)
             assert m["bound_pair_rms"] == pytest.approx(m["bound_position_rms"], rel=1e-12)
+            assert m["pairwise_bound_pair_rms"] == pytest.approx(m["bound_pair_rms"], rel=1e-6)
     # again: every run is in the store under its parameters, none done twice
     assert main(["sweep", str(path), "--out", str(out), "--workers", "1", "--no-progress"]) == 0
     assert capsys.readouterr().out.splitlines()[-1].startswith("0 runs done")

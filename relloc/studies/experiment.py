@@ -12,7 +12,7 @@ from dataclasses import dataclass, fields, replace
 import numpy as np
 
 from relloc.evaluation.basin import ends_in_basin, fleet_truth_optimum, same_basin, same_fleet_basin, truth_optimum
-from relloc.evaluation.bound import cramer_rao, fleet_cramer_rao
+from relloc.evaluation.bound import chain_bound, cramer_rao, fleet_cramer_rao
 from relloc.evaluation.metrics import pooled_over_bound, rms_sigmas, score
 from relloc.filter.bank import BankResult
 from relloc.filter.mhekf import run_mhekf
@@ -36,7 +36,7 @@ METRICS = ("ranges", "hypotheses",
 # a fleet run's (evaluate_fleet): medians over the directly ranged pairs ("pair") or over the vehicles
 # but the frame, each in the frame's frame ("position", "bound", "nees")
 FLEET_METRICS = ("ranges", "ranged_pairs", "unranged_vehicles",
-                 "fleet_pair_rmse", "pairwise_pair_rmse", "fleet_over_pairwise", "bound_pair_rms",
+                 "fleet_pair_rmse", "pairwise_pair_rmse", "fleet_over_pairwise", "bound_pair_rms", "pairwise_bound_pair_rms",
                  "fleet_position_rmse", "fleet_heading_rmse", "fleet_right_basin", "fleet_nees", "fleet_nees_max",
                  "bound_position_rms", "fleet_over_bound", "unranged_position_rmse")
 
@@ -96,12 +96,15 @@ def evaluate_fleet(sim: FleetSimulation, log: FleetLog, settings: Settings) -> F
     result, summary = got.result, got.summary
     names = result.vehicles[1:]
     pairs = list(got.banks)
-    pairwise, fleet_rmse, pair_rmse = {}, [], []
+    pairwise, fleet_rmse, pair_rmse, alone_bound = {}, [], [], []
     entries = {(e["one"], e["two"]): e for e in summary["pairs"]}
     for (one, two), bank in got.banks.items():
         entry = entries[one, two]
         pair_log = log.pair(one, two)
-        pairwise[one, two] = choice = choose(pair_log, bank, settings, Problem(pair_log, settings))
+        alone = Problem(pair_log, settings)
+        pairwise[one, two] = choice = choose(pair_log, bank, settings, alone)
+        # the pair's graph alone at the truth: what its own ranges and odometry allow
+        alone_bound.append(rms_sigmas(chain_bound(alone, {"1": sim.truth[one], "2": sim.truth[two]})[0])[0])
         times = pair_log.t[pair_log.kind == RANGE]
         pair_rmse.append(score(choice.best.t, choice.best.x, None, pair_truth(sim.truth, one, two), times).position_rmse)
         fleet_rmse.append(entry["smoother_accuracy"]["position_rmse"])
@@ -116,7 +119,7 @@ def evaluate_fleet(sim: FleetSimulation, log: FleetLog, settings: Settings) -> F
     row = {"ranges": int(np.count_nonzero(log.kind == RANGE)), "ranged_pairs": len(pairs),
            "unranged_vehicles": len(unranged),
            "fleet_pair_rmse": float(np.median(fleet_rmse)), "pairwise_pair_rmse": float(np.median(pair_rmse)),
-           "bound_pair_rms": float(np.median(pair_bound)),
+           "bound_pair_rms": float(np.median(pair_bound)), "pairwise_bound_pair_rms": float(np.median(alone_bound)),
            "fleet_position_rmse": float(np.median(rmse)),
            "fleet_heading_rmse": float(np.median([a["heading_rmse"] for a in accuracy])),
            "fleet_right_basin": int(same_fleet_basin(result, truth_seeded)),

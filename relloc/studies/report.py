@@ -102,12 +102,12 @@ def fleet_stats(runs: list[Run]) -> dict:
     another basin, thousands, would hide the rest); the right basin's share over all runs."""
     ok = [r for r in runs if r.status == "ok"]
 
-    def col(name):
-        c = np.array([r.metrics[name] for r in ok], dtype=float)
+    def col(name):  # a store written before a metric was added has none of it
+        c = np.array([r.metrics.get(name, math.nan) for r in ok], dtype=float)
         return c[np.isfinite(c)]
 
     out = {"runs": len(runs), "failed": len(runs) - len(ok)}
-    for name in ("fleet_pair_rmse", "pairwise_pair_rmse", "bound_pair_rms", "fleet_position_rmse",
+    for name in ("fleet_pair_rmse", "pairwise_pair_rmse", "bound_pair_rms", "pairwise_bound_pair_rms", "fleet_position_rmse",
                  "bound_position_rms", "unranged_position_rmse", "fleet_over_pairwise"):
         c = col(name)
         out[f"{name}_median"] = float(np.median(c)) if len(c) else math.nan
@@ -143,6 +143,7 @@ FLEET_COLUMNS = (("runs", "runs", "{:d}"),
                  ("pairwise_pair_rmse_p90", "pairwise p90 [m]", "{:.2f}"),
                  ("fleet_over_pairwise_median", "fleet / pairwise, median", "{:.2f}"),
                  ("bound_pair_rms_median", "pairs' bound median [m]", "{:.2f}"),
+                 ("pairwise_bound_pair_rms_median", "pairs' bound alone: median [m]", "{:.2f}"),
                  ("fleet_position_rmse_median", "vehicles in the frame: RMSE median [m]", "{:.2f}"),
                  ("fleet_over_bound", "RMSE / bound, pooled (right basin)", "{:.2f}"),
                  ("unranged_position_rmse_median", "never ranged to the frame: RMSE median [m]", "{:.2f}"),
