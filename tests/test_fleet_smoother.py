@@ -223,6 +223,8 @@ def test_ranges_denser_than_the_search_step_are_snapped_to_it():
     np.testing.assert_array_equal(coarse.grid, frame_t[::10])  # 10 Hz odometry, a step of 1 s
     assert len(np.union1d(coarse.grid, problem.range_t)) * 2 > len(problem.grid)  # the ranges' times would not halve it
     np.testing.assert_array_equal(coarse.range_t, problem.range_t)
+    nearest = np.argmin(np.abs(coarse.grid[None, :] - coarse.range_t[:, None]), axis=1)  # the earlier at a tie
+    np.testing.assert_array_equal(coarse.range_k, nearest)
     assert np.all(np.abs(coarse.grid[coarse.range_k] - coarse.range_t) <= 0.5 + 1e-9)
     truth = truth_values(problem, sim.truth)  # every pose at every range's time
     at = truth_values(coarse, sim.truth)

@@ -94,7 +94,9 @@ def calibrated(log, members, theta):
 
 def nearest_step(grid: np.ndarray, t: np.ndarray) -> np.ndarray:
     """Index of the grid time nearest each of the times t (the earlier at a tie)."""
-    after = np.clip(np.searchsorted(grid, t), 1, max(len(grid) - 1, 1))
+    if len(grid) < 2:
+        return np.zeros(len(t), np.int64)
+    after = np.clip(np.searchsorted(grid, t), 1, len(grid) - 1)
     return np.where(np.abs(grid[after] - t) < np.abs(t - grid[after - 1]), after, after - 1).astype(np.int64)
 
 
