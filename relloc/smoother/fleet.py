@@ -26,7 +26,7 @@ from relloc.io.log import HEADING, RANGE, turned
 from relloc.progress import bar as progress_bar
 from relloc.settings import Settings
 from relloc.smoother.covariance import covariances, eliminated
-from relloc.smoother.graph import Chain, Part, first_per_bin, range_noise_model
+from relloc.smoother.graph import Chain, Part, first_per_bin
 from relloc.smoother.marginals import fleet_layout
 from relloc.smoother.solve import (
     RESTART_TOLERANCE,
@@ -151,9 +151,11 @@ PROXY_KEPT = 2  # placements of a newcomer solved with the whole grown graph, th
 class Alone:
     """One member's share of the graph, the members `inside` held where `values` has them: its
     odometry, and its ranges to those members as ranges to fixed points, up to its last such range
-    (dead reckoning after it). A few times cheaper per iteration than the whole graph's solve, it
-    ranks a newcomer's placements and a restart's moves; built once for the held members (the
-    graph, their points) and solved from any placement of the member."""
+    (dead reckoning after it); each range the graph's own (a snapped range's end carried where the
+    graph carries it, its noise widened as there), so its optimum is the graph's with the others
+    held. A few times cheaper per iteration than the whole graph's solve, it ranks a newcomer's
+    placements and a restart's moves; built once for the held members (the graph, their points)
+    and solved from any placement of the member."""
 
     def __init__(self, problem: FleetProblem, values, member: int, inside):
         inside = set(inside) - {member}
@@ -167,18 +169,18 @@ class Alone:
         first = member * (len(problem.grid) - 1)  # Chain.odometry_factors: each member's n - 1 in step order
         for f in problem.odometry_factors[first:first + self.last]:
             self.graph.add(f)
-        noise = range_noise_model(problem.settings)
         held = gtsam.noiseModel.Isotropic.Sigma(2, HELD_SIGMA)
         at = {}  # each step's landmarks, eliminated just before its pose: no fill between steps
         for i in mine:
             end = 0 if ends[i, 0] == member else 1  # the member's end, and the other's
             k = int(problem.range_k[i])
-            offsets = problem.range_offsets[i]  # each end at the range's time (a snapped range's off its step)
+            offsets = problem.range_offsets[i] * problem.range_carried[i][:, None]  # as the graph has them
             point = values.atPose2(problem.key(ends[i, 1 - end], k)).compose(
                 gtsam.Pose2(*offsets[1 - end])).translation()
             landmark = int(i)  # a key of character 0: no member's (fleet_layout's codes start at 1)
-            self.graph.add(gtsam.RangeFactorWithTransform2D(problem.key(member, k), landmark,
-                                                            float(problem.range_r[i]), noise, gtsam.Pose2(*offsets[end])))
+            self.graph.add(gtsam.RangeFactorWithTransform2D(problem.key(member, k), landmark, float(problem.range_r[i]),
+                                                            problem.range_factors[i].noiseModel(),
+                                                            gtsam.Pose2(*offsets[end])))
             self.graph.add(gtsam.PriorFactorPoint2(landmark, point, held))
             self.fixed.insert(landmark, point)
             at.setdefault(k, []).append(landmark)

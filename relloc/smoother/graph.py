@@ -105,7 +105,8 @@ def _snapped_ranges(chain, settings) -> list:
     the end that moves further between the step and the range's time is carried there exactly
     by its odometry (a RangeFactorWithTransformPose2), the other's move is noise added to the
     range's (its square over two: a move of that length in a direction unknown). Fills the
-    chain's range_offsets from the odometry on the grid and the ranges' times together."""
+    chain's range_offsets from the odometry on the grid and the ranges' times together, and
+    range_carried with the end each factor carries."""
     fine = np.union1d(chain.grid, chain.range_t)
     at_step, at_range = np.searchsorted(fine, chain.grid[chain.range_k]), np.searchsorted(fine, chain.range_t)
     for j, code in enumerate(chain.members):
@@ -118,6 +119,7 @@ def _snapped_ranges(chain, settings) -> list:
             chain.range_offsets[mine, end] = relative_pose(np.stack(
                 [dead_reckoning[at_range[mine]], dead_reckoning[at_step[mine]]], axis=-2))
     moved = np.hypot(chain.range_offsets[..., 0], chain.range_offsets[..., 1])
+    chain.range_carried = np.stack([moved[:, 0] >= moved[:, 1], moved[:, 0] < moved[:, 1]], axis=1)
     factors = []
     for (a, b), k, r, offsets, (da, db) in zip(chain.range_ends, chain.range_k, chain.range_r,
                                                chain.range_offsets, moved):
@@ -158,10 +160,12 @@ class Chain:
         nodes = frame_t if not grid_step else frame_t[first_per_bin(frame_t, grid_step)]
         self.grid = grid = nodes if snap else np.union1d(nodes, log.t[rows])
         self.index = {t: k for k, t in enumerate(grid)}
-        # each range's step, and each end's pose at the range's time in its pose at that step
+        # each range's step, each end's pose at the range's time in its pose at that step, and
+        # the ends its factor carries there (on the range's own step: both, by nothing)
         self.range_k = nearest_step(grid, self.range_t) if snap else np.array([self.index[t] for t in self.range_t],
                                                                                np.int64)
         self.range_offsets = np.zeros((len(rows), 2, 3))
+        self.range_carried = np.ones((len(rows), 2), bool)
         # factors by the grid step at which they become available (for the incremental mode)
         self.steps = [[] for _ in grid]
         self.masks = [[] for _ in grid]  # beside each step's factors, the members it joins (bit j: member j)
