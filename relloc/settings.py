@@ -95,7 +95,7 @@ class Settings:
     slip: float = 0.1  # lateral slip noise of the odometry factors, as a share of sigma_v
     speed_scale: float = 1.0  # multiplies both vehicles' odometry speeds (a calibration of commanded or wheel odometry)
     turn_scale: float = 1.0  # multiplies both vehicles' odometry turn rates
-    search_step: float = 1.0  # the fleet search's grid [s]: the frame's odometry times this far apart, and every range's or each snapped to them (0: the log's grid)
+    search_step: float = 1.0  # the fleet search's grid [s]: the frame's odometry times this far apart, and every range's (0: the log's grid)
 
     def __post_init__(self):
         for name, value in self.__dict__.items():

@@ -10,7 +10,6 @@ import numpy as np
 import pytest
 
 from relloc.evaluation.basin import fleet_truth_optimum, same_fleet_basin
-from relloc.evaluation.bound import truth_values
 from relloc.evaluation.metrics import nees_band, share_interval
 from relloc.fleet_pipeline import process_fleet
 from relloc.io.fleet import read_fleet_log, read_world_truth, write_fleet_log, write_world_truth
@@ -207,41 +206,9 @@ def test_the_coarse_grid_keeps_every_range_and_carries_values_by_dead_reckoning(
     sigma = np.sqrt(full.P[:, at, 0, 0] + full.P[:, at, 1, 1])
     assert np.max(np.hypot(*np.moveaxis(x_full[:, at, :2] - x_small[..., :2], -1, 0)) / sigma) < 0.03
     assert FleetProblem(sim.log, settings.replace(search_step=0.0)).coarse() is None
+    # every range kept: links at 2 Hz at every phase of the 10 Hz odometry, a grid not halved
+    assert FleetProblem(_fleet_case(n=3, duration=30.0).log, settings).coarse() is None
     assert FleetProblem(_fleet_case(n=2, duration=30.0).log, settings).coarse() is None  # a pair: its own grid
-
-
-def test_ranges_denser_than_the_search_step_are_snapped_to_it():
-    """Where every range's time on the coarse grid would not halve it (each link at 2 Hz, at any
-    phase of the 10 Hz odometry), the coarse graph is the frame's odometry a step apart, each range
-    on its nearest step: the end that moves further carried to the range's time exactly, so at the
-    truth a range is off by no more than the other end's move in that time, the noise added for it."""
-    sim = _fleet_case(n=3, duration=30.0)
-    settings = load_scenario("fleet-4").settings
-    problem = FleetProblem(sim.log, settings)
-    coarse = problem.coarse()
-    frame_t = problem.grid[problem.out_index]
-    np.testing.assert_array_equal(coarse.grid, frame_t[::10])  # 10 Hz odometry, a step of 1 s
-    assert len(np.union1d(coarse.grid, problem.range_t)) * 2 > len(problem.grid)  # the ranges' times would not halve it
-    np.testing.assert_array_equal(coarse.range_t, problem.range_t)
-    nearest = np.argmin(np.abs(coarse.grid[None, :] - coarse.range_t[:, None]), axis=1)  # the earlier at a tie
-    np.testing.assert_array_equal(coarse.range_k, nearest)
-    assert np.all(np.abs(coarse.grid[coarse.range_k] - coarse.range_t) <= 0.5 + 1e-9)
-    truth = truth_values(problem, sim.truth)  # every pose at every range's time
-    at = truth_values(coarse, sim.truth)
-    moved = np.hypot(coarse.range_offsets[..., 0], coarse.range_offsets[..., 1])
-    rest = moved.min(axis=1)
-    off = np.array([f.unwhitenedError(at)[0] for f in coarse.range_factors])
-    exact = np.array([f.unwhitenedError(truth)[0] for f in problem.range_factors])
-    assert rest.max() > 1.0  # the vehicles move metres in half a second
-    assert np.all(np.abs(off - exact) <= rest + 0.05)  # and their odometry's error over that time
-    widened = np.array([f.noiseModel().sigmas()[0] for f in coarse.range_factors])
-    np.testing.assert_allclose(widened, np.sqrt(settings.sigma_rho ** 2 + rest ** 2 / 2))
-    # the search on it reaches the optimum the search on the full grid does: equal to LM's stopping
-    # tolerance (a relative decrease of the cost of 1e-5), every position within 0.01 of its sigma (0.0007)
-    fast, full = (process_fleet(sim.log, replace(settings, search_step=step)).result for step in (1.0, 0.0))
-    assert fast.cost == pytest.approx(full.cost, rel=1e-5)
-    sigma = np.sqrt(full.P[..., 0, 0] + full.P[..., 1, 1])
-    assert np.all(np.hypot(*np.moveaxis(fast.x[..., :2] - full.x[..., :2], -1, 0)) < 0.01 * sigma)
 
 
 def test_the_fleets_chain_marginals_are_the_dense_inverse():

@@ -26,7 +26,7 @@ from relloc.io.log import HEADING, RANGE, turned
 from relloc.progress import bar as progress_bar
 from relloc.settings import Settings
 from relloc.smoother.covariance import covariances, eliminated
-from relloc.smoother.graph import Chain, Part, first_per_bin
+from relloc.smoother.graph import Chain, Part, first_per_bin, range_noise_model
 from relloc.smoother.marginals import fleet_layout
 from relloc.smoother.solve import (
     RESTART_TOLERANCE,
@@ -78,7 +78,7 @@ class FleetProblem(Chain):
     frame both have heading rows and range to each other (at their first range)."""
 
     def __init__(self, fleet: FleetLog, settings: Settings, frame: str | None = None, calibration=None,
-                 grid_step: float = 0.0, snap: bool = False):
+                 grid_step: float = 0.0):
         frame = fleet.frame(frame)
         self.fleet = fleet  # as given (Chain's log has the settings' scales applied)
         codes = (fleet.vehicles.index(frame),) + tuple(i for i, v in enumerate(fleet.vehicles) if v != frame)
@@ -89,25 +89,23 @@ class FleetProblem(Chain):
         r = fleet.kind == RANGE
         ends = np.stack([member[fleet.vehicle[r]], member[fleet.peer[r]]], axis=1)
         super().__init__(fleet, settings, fleet_layout(len(codes)), codes, ends, self._heading_priors, names,
-                         calibration, grid_step, snap)
+                         calibration, grid_step)
 
     def coarse(self) -> "FleetProblem | None":
         """The graph the search grows (settings.search_step): only the frame's odometry times a step
         apart and every range's time on its grid, so every factor of the full graph is in it,
-        each vehicle's odometry integrated between its steps. Where the ranges' times alone would
-        leave the grid over half the full one's (ranges denser than the step), the ranges are
-        snapped to the steps instead (Chain's snap); None where neither halves the grid. Two
-        vehicles are searched on their own grid: the search is then the pair's choice among its
-        candidates, and gives its answer."""
+        each vehicle's odometry integrated between its steps; None where it would not halve the
+        grid (ranges on most odometry times), known before it is built. Where the ranges are
+        sparser than the odometry it is the same problem, smaller. Two vehicles are searched on
+        their own grid: the search is then the pair's choice among its candidates, and gives its
+        answer."""
         step = self.settings.search_step
         if not step or self.layout.m < 3:
             return None
         frame_t = self.grid[self.out_index]
-        steps = frame_t[first_per_bin(frame_t, step)]
-        for snap, size in ((False, len(np.union1d(steps, self.range_t))), (True, len(steps))):
-            if 2 * size <= len(self.grid):
-                return FleetProblem(self.fleet, self.settings, self.names[0], self.calibration, step, snap)
-        return None
+        if 2 * len(np.union1d(frame_t[first_per_bin(frame_t, step)], self.range_t)) > len(self.grid):
+            return None
+        return FleetProblem(self.fleet, self.settings, self.names[0], self.calibration, step)
 
     def _heading_priors(self, chain) -> list:
         """Each vehicle's first heading row carried to the fleet's first range by its turn rates; a
@@ -151,9 +149,7 @@ PROXY_KEPT = 2  # placements of a newcomer solved with the whole grown graph, th
 class Alone:
     """One member's share of the graph, the members `inside` held where `values` has them: its
     odometry, and its ranges to those members as ranges to fixed points, up to its last such range
-    (dead reckoning after it); each range the graph's own (a snapped range's end carried where the
-    graph carries it, its noise widened as there), so its optimum is the graph's with the others
-    held. A few times cheaper per iteration than the whole graph's solve, it ranks a newcomer's
+    (dead reckoning after it). A few times cheaper per iteration than the whole graph's solve, it ranks a newcomer's
     placements and a restart's moves; built once for the held members (the graph, their points)
     and solved from any placement of the member."""
 
@@ -169,18 +165,15 @@ class Alone:
         first = member * (len(problem.grid) - 1)  # Chain.odometry_factors: each member's n - 1 in step order
         for f in problem.odometry_factors[first:first + self.last]:
             self.graph.add(f)
+        noise = range_noise_model(problem.settings)
         held = gtsam.noiseModel.Isotropic.Sigma(2, HELD_SIGMA)
         at = {}  # each step's landmarks, eliminated just before its pose: no fill between steps
         for i in mine:
-            end = 0 if ends[i, 0] == member else 1  # the member's end, and the other's
+            other = ends[i, 1] if ends[i, 0] == member else ends[i, 0]
             k = int(problem.range_k[i])
-            offsets = problem.range_offsets[i] * problem.range_carried[i][:, None]  # as the graph has them
-            point = values.atPose2(problem.key(ends[i, 1 - end], k)).compose(
-                gtsam.Pose2(*offsets[1 - end])).translation()
+            point = values.atPose2(problem.key(other, k)).translation()
             landmark = int(i)  # a key of character 0: no member's (fleet_layout's codes start at 1)
-            self.graph.add(gtsam.RangeFactorWithTransform2D(problem.key(member, k), landmark, float(problem.range_r[i]),
-                                                            problem.range_factors[i].noiseModel(),
-                                                            gtsam.Pose2(*offsets[end])))
+            self.graph.add(gtsam.RangeFactor2D(problem.key(member, k), landmark, float(problem.range_r[i]), noise))
             self.graph.add(gtsam.PriorFactorPoint2(landmark, point, held))
             self.fixed.insert(landmark, point)
             at.setdefault(k, []).append(landmark)

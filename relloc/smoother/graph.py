@@ -92,44 +92,6 @@ def calibrated(log, members, theta):
     return replace(log, v=v, omega=omega, range=np.where(log.kind == RANGE, rng, log.range))
 
 
-def nearest_step(grid: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """Index of the grid time nearest each of the times t (the earlier at a tie)."""
-    if len(grid) < 2:
-        return np.zeros(len(t), np.int64)
-    after = np.clip(np.searchsorted(grid, t), 1, len(grid) - 1)
-    return np.where(np.abs(grid[after] - t) < np.abs(t - grid[after - 1]), after, after - 1).astype(np.int64)
-
-
-def _snapped_ranges(chain, settings) -> list:
-    """Range factors of a chain whose ranges are off its grid (Chain's snap), each on its step:
-    the end that moves further between the step and the range's time is carried there exactly
-    by its odometry (a RangeFactorWithTransformPose2), the other's move is noise added to the
-    range's (its square over two: a move of that length in a direction unknown). Fills the
-    chain's range_offsets from the odometry on the grid and the ranges' times together, and
-    range_carried with the end each factor carries."""
-    fine = np.union1d(chain.grid, chain.range_t)
-    at_step, at_range = np.searchsorted(fine, chain.grid[chain.range_k]), np.searchsorted(fine, chain.range_t)
-    for j, code in enumerate(chain.members):
-        if not np.any(chain.range_ends == j):
-            continue
-        dead_reckoning = odometry.dead_reckoning(odometry.integrate(chain.log, code, fine, settings,
-                                                                    chain.calibration[-1])[0])
-        for end in range(2):
-            mine = chain.range_ends[:, end] == j
-            chain.range_offsets[mine, end] = relative_pose(np.stack(
-                [dead_reckoning[at_range[mine]], dead_reckoning[at_step[mine]]], axis=-2))
-    moved = np.hypot(chain.range_offsets[..., 0], chain.range_offsets[..., 1])
-    chain.range_carried = np.stack([moved[:, 0] >= moved[:, 1], moved[:, 0] < moved[:, 1]], axis=1)
-    factors = []
-    for (a, b), k, r, offsets, (da, db) in zip(chain.range_ends, chain.range_k, chain.range_r,
-                                               chain.range_offsets, moved):
-        carried, other, offset, rest = (a, b, offsets[0], db) if da >= db else (b, a, offsets[1], da)
-        noise = range_noise_model(replace(settings, sigma_rho=math.sqrt(settings.sigma_rho ** 2 + rest ** 2 / 2)))
-        factors.append(gtsam.RangeFactorWithTransformPose2(chain.key(carried, k), chain.key(other, k), float(r),
-                                                           noise, gtsam.Pose2(*offset)))
-    return factors
-
-
 class Chain:
     """The graph of m vehicles' trajectories on one time grid, without initial values: every
     member's odometry, the ranges between members, a gauge on member 0's first pose. The grid is
@@ -137,15 +99,14 @@ class Chain:
     graph is a chain in time (smoother.marginals). Shared by the pair's Problem and the fleet's."""
 
     def __init__(self, log, settings: Settings, layout: Layout, members, ends, extra=(), names=None,
-                 calibration=None, grid_step: float = 0.0, snap: bool = False):
+                 calibration=None, grid_step: float = 0.0):
         """`log`: a Log or a FleetLog (its odometry calibrated here); `members`: the log's vehicle
         codes in layout order, member 0 (the frame) first; `ends`: (members of) each range row's two
         ends, in row order; `extra`: a function of the chain giving (step, factor) pairs to add,
         such as priors at the first range; `names`: the members' vehicle ids (default: their codes);
         `calibration`: parameters (nominal's layout) applied on top of the settings' scales;
         `grid_step` [s]: member 0's odometry times on the grid thinned to the first of each step
-        (the others' odometry is integrated between the grid's times whatever they are); `snap`:
-        the ranges' times left off the grid, each range on its nearest step (snapped)."""
+        (the others' odometry is integrated between the grid's times whatever they are)."""
         start = time.perf_counter()
         log = odometry.calibrated(log, settings)
         self.calibration = nominal(len(members)) if calibration is None else np.asarray(calibration, float)
@@ -158,14 +119,9 @@ class Chain:
         self.range_ends = np.asarray(ends, np.int64).reshape(len(rows), 2)
         frame_t = np.unique(log.t[(log.kind == ODOM) & (log.vehicle == self.members[0])])
         nodes = frame_t if not grid_step else frame_t[first_per_bin(frame_t, grid_step)]
-        self.grid = grid = nodes if snap else np.union1d(nodes, log.t[rows])
+        self.grid = grid = np.union1d(nodes, log.t[rows])
         self.index = {t: k for k, t in enumerate(grid)}
-        # each range's step, each end's pose at the range's time in its pose at that step, and
-        # the ends its factor carries there (on the range's own step: both, by nothing)
-        self.range_k = nearest_step(grid, self.range_t) if snap else np.array([self.index[t] for t in self.range_t],
-                                                                               np.int64)
-        self.range_offsets = np.zeros((len(rows), 2, 3))
-        self.range_carried = np.ones((len(rows), 2), bool)
+        self.range_k = np.array([self.index[t] for t in self.range_t], np.int64)  # each range's step
         # factors by the grid step at which they become available (for the incremental mode)
         self.steps = [[] for _ in grid]
         self.masks = [[] for _ in grid]  # beside each step's factors, the members it joins (bit j: member j)
@@ -180,9 +136,8 @@ class Chain:
             self.masks[k] += [1 << j for j in range(len(step))]
         self.odometry_factors = [f for factors, _ in built for f in factors]
         range_noise = range_noise_model(settings)
-        self.range_factors = _snapped_ranges(self, settings) if snap else [
-            gtsam.RangeFactorPose2(self.key(a, k), self.key(b, k), float(r), range_noise)
-            for (a, b), k, r in zip(self.range_ends, self.range_k, self.range_r)]
+        self.range_factors = [gtsam.RangeFactorPose2(self.key(a, k), self.key(b, k), float(r), range_noise)
+                              for (a, b), k, r in zip(self.range_ends, self.range_k, self.range_r)]
         for (a, b), k, factor in zip(self.range_ends, self.range_k, self.range_factors):
             self.steps[k].append(factor)
             self.masks[k].append((1 << int(a)) | (1 << int(b)))

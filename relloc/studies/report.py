@@ -181,7 +181,8 @@ def _plot(runs: list[Run], axis: str, others: list[str], title: str, path: Path)
 
 FLEET_NOTE = ("A fleet sweep's runs: the fleet estimator and, on every directly ranged pair of the same run, "
               "the pair smoother alone; the pairs' RMSE is the median over those pairs of one's position in the "
-              "other's frame, the pairs' bound the fleet graph's Cramer-Rao bound there. The vehicles' RMSE and "
+              "other's frame, the pairs' bound the fleet graph's Cramer-Rao bound there (alone: each pair's own "
+              "graph's, what its ranges and odometry allow). The vehicles' RMSE and "
               "bound are each vehicle's in the frame vehicle's frame; RMSE / bound is the root of the ratio of "
               "their mean squares over every vehicle of the runs in the right basin (1 for an efficient "
               "estimator); NEES is the mean over those runs of the vehicles' mean NEES (3 when consistent). "
