@@ -36,9 +36,9 @@ METRICS = ("ranges", "hypotheses",
 # a fleet run's (evaluate_fleet): medians over the directly ranged pairs ("pair") or over the vehicles
 # but the frame, each in the frame's frame ("position", "bound", "nees")
 FLEET_METRICS = ("ranges", "ranged_pairs", "unranged_vehicles",
-                 "fleet_pair_rmse", "pairwise_pair_rmse", "fleet_over_pairwise", "bound_pair_rms", "pairwise_bound_pair_rms",
-                 "fleet_position_rmse", "fleet_heading_rmse", "fleet_right_basin", "fleet_nees", "fleet_nees_max",
-                 "bound_position_rms", "fleet_over_bound", "unranged_position_rmse")
+                 "fleet_pair_rmse", "pairwise_pair_rmse", "fleet_over_pairwise", "bound_pair_rms",
+                 "pairwise_bound_pair_rms", "fleet_position_rmse", "fleet_heading_rmse", "fleet_right_basin",
+                 "fleet_nees", "fleet_nees_max", "bound_position_rms", "fleet_over_bound", "unranged_position_rmse")
 
 
 @dataclass(frozen=True)

@@ -107,8 +107,8 @@ def fleet_stats(runs: list[Run]) -> dict:
         return c[np.isfinite(c)]
 
     out = {"runs": len(runs), "failed": len(runs) - len(ok)}
-    for name in ("fleet_pair_rmse", "pairwise_pair_rmse", "bound_pair_rms", "pairwise_bound_pair_rms", "fleet_position_rmse",
-                 "bound_position_rms", "unranged_position_rmse", "fleet_over_pairwise"):
+    for name in ("fleet_pair_rmse", "pairwise_pair_rmse", "bound_pair_rms", "pairwise_bound_pair_rms",
+                 "fleet_position_rmse", "bound_position_rms", "unranged_position_rmse", "fleet_over_pairwise"):
         c = col(name)
         out[f"{name}_median"] = float(np.median(c)) if len(c) else math.nan
         out[f"{name}_p90"] = float(np.percentile(c, 90)) if len(c) else math.nan
