@@ -149,9 +149,9 @@ PROXY_KEPT = 2  # placements of a newcomer solved with the whole grown graph, th
 class Alone:
     """One member's share of the graph, the members `inside` held where `values` has them: its
     odometry, and its ranges to those members as ranges to fixed points, up to its last such range
-    (dead reckoning after it). A few times cheaper per iteration than the whole graph's solve, it ranks a newcomer's
-    placements and a restart's moves; built once for the held members (the graph, their points)
-    and solved from any placement of the member."""
+    (dead reckoning after it). A few times cheaper per iteration than the whole graph's solve, it
+    ranks a newcomer's placements and a restart's moves; built once for the held members (the
+    graph, their points) and solved from any placement of the member."""
 
     def __init__(self, problem: FleetProblem, values, member: int, inside):
         inside = set(inside) - {member}
