@@ -25,8 +25,11 @@ def test_paper_scenarios_hold_table_one():
     assert abs(2 * math.pi * 100 / mhekf.settings.n_eta - 17.45) < 0.01  # Table I's 17.4 m
 
 
-def test_a_name_finds_the_shipped_file():
+def test_a_name_finds_the_shipped_file(tmp_path, monkeypatch):
     assert load_scenario("paper-mhekf").name == "paper-mhekf"
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "fleet-size").mkdir()  # a report's folder named after its sweep, where the sweep is run again
+    assert load_scenario("fleet-size").name == "fleet-size"
 
 
 def test_a_settings_file_may_hold_any_subset_of_the_settings(tmp_path):

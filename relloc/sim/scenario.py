@@ -79,9 +79,10 @@ def load_scenario(path) -> Scenario:
 
 
 def find_scenario(path) -> Path:
-    """A scenario file's path; a name without a path is looked up in scenarios/."""
+    """A scenario file's path; a name without a path is looked up in scenarios/ (where no file of
+    that name is here: a folder of a sweep's report named after it is not one)."""
     path = Path(path)
-    if not path.exists() and not path.suffix and (SCENARIO_DIR / f"{path}.toml").exists():
+    if not path.is_file() and not path.suffix and (SCENARIO_DIR / f"{path}.toml").exists():
         return SCENARIO_DIR / f"{path}.toml"
     return path
 
