@@ -118,8 +118,8 @@ class FleetProblem(Chain):
         have = [j for j, code in enumerate(self.members) if np.any(rows & (self.log.vehicle == code))]
         if len(have) < 2:
             return []
+        t0 = float(self.range_t[0])
         k0 = int(self.range_k[0])
-        t0 = float(self.grid[k0])  # the first range's step
         psi = {}
         for j in have:
             i = int(np.argmax(rows & (self.log.vehicle == self.members[j])))

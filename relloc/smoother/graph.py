@@ -235,9 +235,9 @@ class Chain:
         """Grid steps (last range before, first range after) of the gaps between the ranges (of
         `member`, or all) longer than settings.restart_gap, latest first."""
         mine = np.ones(len(self.range_t), bool) if member is None else np.any(self.range_ends == member, axis=1)
-        t, first = np.unique(self.range_t[mine], return_index=True)
-        k = self.range_k[mine][first]
-        return [(int(k[g]), int(k[g + 1])) for g in np.flatnonzero(np.diff(t) > self.settings.restart_gap)[::-1]]
+        t = np.unique(self.range_t[mine])
+        return [(self.index[t[g]], self.index[t[g + 1]])
+                for g in np.flatnonzero(np.diff(t) > self.settings.restart_gap)[::-1]]
 
     def replaced(self, values, anchor: int, moved, member: int = 1) -> gtsam.Values:
         """`values` with `member` (the pair's vehicle 1 by default) at the grid steps `moved` placed
