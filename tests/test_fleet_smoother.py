@@ -1,6 +1,7 @@
 """The fleet smoother (relloc.smoother.fleet) and relloc process of a fleet log: the pair's answer
 through the fleet path, the joint marginals, the search's basin and consistency over simulated fleets."""
 
+import itertools
 import json
 import math
 from dataclasses import replace
@@ -209,6 +210,40 @@ def test_the_coarse_grid_keeps_every_range_and_carries_values_by_dead_reckoning(
     # every range kept: links at 2 Hz at every phase of the 10 Hz odometry, a grid not halved
     assert FleetProblem(_fleet_case(n=3, duration=30.0).log, settings).coarse() is None
     assert FleetProblem(_fleet_case(n=2, duration=30.0).log, settings).coarse() is None  # a pair: its own grid
+
+
+def test_the_softened_graph_widens_the_ranges_only_and_its_solve_never_costs_more():
+    """Chain.softened: every range factor's error 1 / factor^2 of the graph's (no kernel), every other
+    factor the graph's own; the graph itself unchanged and itself at 1. fleet.softened_again keeps
+    the solve through the softer cost only where the cost falls, and says so in summary.json."""
+    from relloc.smoother.fleet import softened_again, solved
+
+    sim = _fleet_case(n=3, duration=20.0)
+    settings = load_scenario("fleet-4").settings
+    assert settings.range_kernel == "none"
+    problem = FleetProblem(sim.log, settings)
+    values = fleet_truth_optimum(problem, sim.truth).values
+    before = problem.graph.error(values)
+    soft = problem.softened(2.0)
+    assert problem.softened(1.0) is problem and soft.settings.sigma_rho == 2.0 * settings.sigma_rho
+    ranges = {id(f) for f in problem.range_factors}
+    assert soft.graph.size() == problem.graph.size() and len(soft.range_factors) == len(problem.range_factors) > 0
+    for mine, theirs in zip(itertools.chain(*soft.steps), itertools.chain(*problem.steps)):
+        if id(theirs) in ranges:
+            assert mine.error(values) == pytest.approx(theirs.error(values) / 4.0, rel=1e-12)
+        else:
+            assert mine is theirs
+    assert problem.graph.error(values) == before
+    # from a start off the optimum: the re-solve kept only where it costs less
+    start = solved(problem, problem.dead_reckoned(2, problem.dead_reckoned(1, problem.dead_reckoned(0), gtsam.Pose2(
+        90.0, 10.0, 0.2)), gtsam.Pose2(0.0, 110.0, -0.1)))
+    again = softened_again(problem, start)
+    assert again.cost <= start.cost and again.softened["kept"] == (again.softened["cost"] < start.cost)
+    assert again.cost == (again.softened["cost"] if again.softened["kept"] else start.cost)
+    assert softened_again(FleetProblem(sim.log, settings.replace(soften=1.0)), start) is start
+    got = process_fleet(sim.log, settings)
+    assert got.summary["smoother"]["softened"]["factor"] == settings.soften
+    assert got.result.cost <= got.summary["smoother"]["softened"]["cost"] + 1e-9
 
 
 def test_the_fleets_chain_marginals_are_the_dense_inverse():

@@ -142,3 +142,18 @@ def test_the_fleets_range_counts_sum_the_pairs(fleet):
     counts = {(a, b): n for a, b, n in log.ranged_pairs()}
     assert len(counts) == 10 and sum(counts.values()) == np.sum(log.kind == RANGE) == 3988
     assert math.isclose(log.t[-1] - log.t[0], 887.9, abs_tol=0.1)
+
+
+def test_the_five_robots_reach_the_optimum_of_the_vicon_start(fleet):
+    """Issue 19's goal: all five robots as one fleet with --settings mrclam end in the optimum their
+    graph reaches from the Vicon start (the search alone ends 1.3 above it: fleet.softened_again).
+    The accuracy is then that optimum's (docs/real-data.md's fleet table, by benchmarks/bench_fleet.py)."""
+    from relloc.evaluation.basin import fleet_truth_optimum, same_fleet_basin
+    from relloc.fleet_pipeline import process_fleet
+    from relloc.sim.scenario import load_scenario
+
+    log, truth = fleet
+    got = process_fleet(log, load_scenario("mrclam").settings, truth=truth)
+    best = fleet_truth_optimum(got.problem, truth)
+    assert same_fleet_basin(got.result, best), f"cost {got.result.cost:.2f} against {best.cost:.2f} from Vicon"
+    assert got.result.cost == pytest.approx(best.cost, abs=0.01)

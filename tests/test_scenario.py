@@ -50,6 +50,7 @@ def test_a_settings_file_may_hold_any_subset_of_the_settings(tmp_path):
 @pytest.mark.parametrize("text, message", [
     ("[estimator]\nsigma_rh = 0.2\n", "[estimator] unknown key(s) sigma_rh"),
     ("[estimator]\nsigma_rho = \"wide\"\n", "[estimator] sigma_rho must be float"),
+    ("[estimator]\nsoften = 0.5\n", "soften must be a finite number >= 1, got 0.5"),
     ('name = "x"\n', "neither an [estimator] nor a [simulation] table"),
 ])
 def test_a_bad_settings_file_names_the_file_and_the_key(tmp_path, text, message):

@@ -63,6 +63,7 @@ class FleetResult:
     seconds: dict  # build, search, optimise, marginals
     placements: tuple = ()  # how each vehicle joined: vehicle, anchor, hypothesis, cost, of how many tried, runner-up
     restarts: tuple = ()
+    softened: dict | None = None  # the optimum solved again through a softer cost (fleet.softened_again)
     values: object = None
     ambiguous: tuple = ()  # per estimated vehicle, in x's order (fleet.ambiguous; empty without covariances)
     regularised: tuple = ()  # per estimated vehicle: its pose undetermined, its covariances regularised
@@ -308,12 +309,32 @@ def smooth_fleet(problem: FleetProblem, candidates: list[Candidate], progress: b
         result = replace(full, iterations=full.iterations + result.iterations, restarts=result.restarts,
                          seconds={**full.seconds, "build": problem.build_seconds + coarse.build_seconds,
                                   "optimise": full.seconds["optimise"] + result.seconds["optimise"]})
+    result = softened_again(problem, result)
     result = replace(result, iterations=result.iterations + steps, placements=tuple(placements),
                      seconds={**result.seconds, "search": searched})
     if not covariance:
         return result
     result = with_fleet_covariance(problem, result)
     return replace(result, ambiguous=ambiguous(result, problem.settings))
+
+
+def softened_again(problem: FleetProblem, result: FleetResult) -> FleetResult:
+    """The optimum solved again from itself with the ranges' sigma settings.soften times wider,
+    then with the graph as it is, kept where its cost falls. The softer cost lets the whole fleet
+    move where the stiff ranges hold it in a local optimum: on MR.CLAM's five robots the search
+    ends 1.3 above the optimum the Vicon start reaches (the fleet's heading after 420 s turned
+    16 degrees); through sigma_rho 1.5, 2 or 3 times wider it reaches that optimum. Not for two
+    vehicles: the pair's answer, as the pair smoother gives it."""
+    factor = problem.settings.soften
+    if factor == 1.0 or problem.layout.m < 3:
+        return result
+    begin = time.perf_counter()
+    soft, steps = optimise(problem.softened(factor), result.values)  # to RESTART_TOLERANCE: another optimum
+    again = solved(problem, soft)
+    kept = again.cost < result.cost
+    return replace(again if kept else result, iterations=result.iterations + steps + again.iterations,
+                   restarts=result.restarts, softened={"factor": factor, "cost": again.cost, "kept": kept},
+                   seconds={**result.seconds, "optimise": result.seconds["optimise"] + time.perf_counter() - begin})
 
 
 def ambiguous(result: FleetResult, settings) -> tuple[bool, ...]:

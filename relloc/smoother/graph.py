@@ -11,6 +11,7 @@ same chain with every vehicle's pose at each step (Chain; smoother.fleet).
 
 from __future__ import annotations
 
+import copy
 import math
 import time
 from dataclasses import replace
@@ -229,6 +230,25 @@ class Chain:
             moved = relative_pose(np.stack([dead_reckoning, dead_reckoning[here]], axis=-2))
             for k, pose in enumerate(compose(poses[j, before], moved)):
                 out.insert(self.key(j, k), gtsam.Pose2(*pose))
+        return out
+
+    def softened(self, factor: float) -> "Chain":
+        """The same graph with the ranges' sigma `factor` times sigma_rho (the fleet's search),
+        sharing every other factor; itself where `factor` is 1."""
+        if factor == 1.0:
+            return self
+        out = copy.copy(self)
+        out.settings = self.settings.replace(sigma_rho=self.settings.sigma_rho * factor)
+        noise = range_noise_model(out.settings)
+        out.range_factors = [gtsam.RangeFactorPose2(self.key(a, k), self.key(b, k), float(r), noise)
+                             for (a, b), k, r in zip(self.range_ends, self.range_k, self.range_r)]
+        swap = {id(old): new for old, new in zip(self.range_factors, out.range_factors)}
+        out.steps = [[swap.get(id(f), f) for f in factors] for factors in self.steps]
+        out.graph = gtsam.NonlinearFactorGraph()
+        for factors in out.steps:
+            for f in factors:
+                out.graph.add(f)
+        out._whole = None
         return out
 
     def range_gaps(self, member: int | None = None) -> list[tuple[int, int]]:
