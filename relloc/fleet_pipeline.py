@@ -168,7 +168,7 @@ def _summary(fleet, problem, banks, result, filters, truth, settings, seconds) -
              if links[0, j]}
     return {"frame": frame, "vehicles": vehicles, "pairs": pairs,
             "smoother": {"cost": result.cost, "iterations": result.iterations, "placements": list(result.placements),
-                         "restarts": list(result.restarts), "softened": result.softened},
+                         "restarts": list(result.restarts), "softened": list(result.softened)},
             "seconds": seconds, "settings": dict(settings.__dict__),
             "dropouts": {name: {"spans": len(s), "seconds": float(np.sum(s[:, 1] - s[:, 0]))}
                          for name, s in spans.items()}}

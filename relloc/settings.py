@@ -58,8 +58,9 @@ def _check_value(name: str, value) -> str | None:
         return "in [0, 1]"
     if name == "restart_gap" and not (number and value > 0):  # inf: never restart
         return "a number > 0 (inf: never)"
-    if name == "soften" and not (number and math.isfinite(value) and value >= 1):
-        return "a finite number >= 1"
+    if name == "soften" and not (isinstance(value, tuple) and all(
+            isinstance(f, (int, float)) and not isinstance(f, bool) and math.isfinite(f) and f >= 1 for f in value)):
+        return "a list of finite numbers >= 1"
     if name in COUNTS and not (value is None and name in ("n_eta", "n_psi")) and not (
             isinstance(value, int) and not isinstance(value, bool) and 1 <= value <= COUNT_MAX.get(name, math.inf)):
         return f"a whole number in [1, {COUNT_MAX[name]}]" if name in COUNT_MAX else "a whole number >= 1"
@@ -98,7 +99,7 @@ class Settings:
     speed_scale: float = 1.0  # multiplies both vehicles' odometry speeds (a calibration of commanded or wheel odometry)
     turn_scale: float = 1.0  # multiplies both vehicles' odometry turn rates
     search_step: float = 1.0  # the fleet search's grid [s]: the frame's odometry times this far apart, and every range's (0: the log's grid)
-    soften: float = 2.0  # a fleet's optimum solved again with the ranges' sigma this many times wider, then as it is, kept where the cost falls (1: not)
+    soften: tuple[float, ...] = (2.0, 10.0)  # a fleet's optimum solved again with the ranges' sigma each of these times wider, then as it is, kept where the cost falls (empty: not)
 
     def __post_init__(self):
         for name, value in self.__dict__.items():

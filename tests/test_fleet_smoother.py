@@ -234,16 +234,20 @@ def test_the_softened_graph_widens_the_ranges_only_and_its_solve_never_costs_mor
         else:
             assert mine is theirs
     assert problem.graph.error(values) == before
-    # from a start off the optimum: the re-solve kept only where it costs less
+    # from a solve of a start off the optimum: each factor from the best so far, kept only where it costs less
     start = solved(problem, problem.dead_reckoned(2, problem.dead_reckoned(1, problem.dead_reckoned(0), gtsam.Pose2(
         90.0, 10.0, 0.2)), gtsam.Pose2(0.0, 110.0, -0.1)))
-    again = softened_again(problem, start)
-    assert again.cost <= start.cost and again.softened["kept"] == (again.softened["cost"] < start.cost)
-    assert again.cost == (again.softened["cost"] if again.softened["kept"] else start.cost)
-    assert softened_again(FleetProblem(sim.log, settings.replace(soften=1.0)), start) is start
+    again = softened_again(FleetProblem(sim.log, settings.replace(soften=(2.0, 10.0, 1.0))), start)
+    assert [t["factor"] for t in again.softened] == [2.0, 10.0, 1.0]
+    best = start.cost
+    for tried in again.softened:
+        assert tried["kept"] == (tried["cost"] < best)
+        best = min(best, tried["cost"])
+    assert again.cost == best <= start.cost
+    assert softened_again(FleetProblem(sim.log, settings.replace(soften=())), start) is start
     got = process_fleet(sim.log, settings)
-    assert got.summary["smoother"]["softened"]["factor"] == settings.soften
-    assert got.result.cost <= got.summary["smoother"]["softened"]["cost"] + 1e-9
+    assert [t["factor"] for t in got.summary["smoother"]["softened"]] == list(settings.soften)
+    assert got.result.cost <= min(t["cost"] for t in got.summary["smoother"]["softened"]) + 1e-9
 
 
 def test_the_fleets_chain_marginals_are_the_dense_inverse():

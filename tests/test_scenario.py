@@ -44,13 +44,14 @@ def test_a_settings_file_may_hold_any_subset_of_the_settings(tmp_path):
     assert main(["process", str(tmp_path / "sim" / "log.csv"), "--settings", str(path), "--n-eta", "12",
                  "--out", str(tmp_path / "out")]) == 0
     used = json.loads((tmp_path / "out" / "summary.json").read_text())["settings"]
-    assert used == {**asdict(Settings(sigma_rho=0.2)), "n_eta": 12}
+    assert used == json.loads(json.dumps({**asdict(Settings(sigma_rho=0.2)), "n_eta": 12}))  # soften: a list
 
 
 @pytest.mark.parametrize("text, message", [
     ("[estimator]\nsigma_rh = 0.2\n", "[estimator] unknown key(s) sigma_rh"),
     ("[estimator]\nsigma_rho = \"wide\"\n", "[estimator] sigma_rho must be float"),
-    ("[estimator]\nsoften = 0.5\n", "soften must be a finite number >= 1, got 0.5"),
+    ("[estimator]\nsoften = [2.0, 0.5]\n", "soften must be a list of finite numbers >= 1, got (2.0, 0.5)"),
+    ("[estimator]\nsoften = 2.0\n", "[estimator] soften must be a list of numbers, got 2.0"),
     ('name = "x"\n', "neither an [estimator] nor a [simulation] table"),
 ])
 def test_a_bad_settings_file_names_the_file_and_the_key(tmp_path, text, message):

@@ -53,6 +53,13 @@ def _typed(cls, table: dict, section: str, path, exclude=()) -> dict:
     for key, value in table.items():
         hint = hints[key]
         wanted = tuple(t for t in typing.get_args(hint) if t is not type(None)) or (hint,)
+        if typing.get_origin(hint) is tuple:  # a list of numbers
+            good = isinstance(value, list) and all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                                                    for v in value)
+            if not good:
+                raise ScenarioError(f"{path}: [{section}] {key} must be a list of numbers, got {value!r}")
+            out[key] = tuple(float(v) for v in value)
+            continue
         if bool in wanted:
             good = isinstance(value, bool)
         elif int in wanted:

@@ -63,7 +63,7 @@ class FleetResult:
     seconds: dict  # build, search, optimise, marginals
     placements: tuple = ()  # how each vehicle joined: vehicle, anchor, hypothesis, cost, of how many tried, runner-up
     restarts: tuple = ()
-    softened: dict | None = None  # the optimum solved again through a softer cost (fleet.softened_again)
+    softened: tuple = ()  # the optimum solved again through softer costs: factor, cost, kept (softened_again)
     values: object = None
     ambiguous: tuple = ()  # per estimated vehicle, in x's order (fleet.ambiguous; empty without covariances)
     regularised: tuple = ()  # per estimated vehicle: its pose undetermined, its covariances regularised
@@ -319,21 +319,21 @@ def smooth_fleet(problem: FleetProblem, candidates: list[Candidate], progress: b
 
 
 def softened_again(problem: FleetProblem, result: FleetResult) -> FleetResult:
-    """The optimum solved again from itself with the ranges' sigma settings.soften times wider,
-    then with the graph as it is, kept where its cost falls. The softer cost lets the whole fleet
-    move where the stiff ranges hold it in a local optimum: on MR.CLAM's five robots the search
-    ends 1.3 above the optimum the Vicon start reaches (the fleet's heading after 420 s turned
-    16 degrees); through sigma_rho 1.5, 2 or 3 times wider it reaches that optimum. Not for two
-    vehicles: the pair's answer, as the pair smoother gives it."""
-    factor = problem.settings.soften
-    if factor == 1.0 or problem.layout.m < 3:
+    """The optimum solved again, for each of settings.soften in turn from the best so far, with the
+    ranges' sigma that many times wider, then with the graph as it is, kept where its cost falls.
+    The softer cost lets the whole fleet move where the stiff ranges hold it in a local optimum
+    (smoother.md, Fleets: which factor reaches the better optimum differs from fleet to fleet).
+    Not for two vehicles: the pair's answer, as the pair smoother gives it."""
+    if problem.layout.m < 3 or not problem.settings.soften:
         return result
-    begin = time.perf_counter()
-    soft, steps = optimise(problem.softened(factor), result.values)  # to RESTART_TOLERANCE: another optimum
-    again = solved(problem, soft)
-    kept = again.cost < result.cost
-    return replace(again if kept else result, iterations=result.iterations + steps + again.iterations,
-                   restarts=result.restarts, softened={"factor": factor, "cost": again.cost, "kept": kept},
+    begin, best, tried, steps = time.perf_counter(), result, [], 0
+    for factor in problem.settings.soften:  # each solve converged: stopped early, MR.CLAM's fell back
+        soft, iterations = optimise(problem.softened(factor), best.values)
+        again = solved(problem, soft)
+        steps += iterations + again.iterations
+        tried.append({"factor": factor, "cost": again.cost, "kept": again.cost < best.cost})
+        best = again if again.cost < best.cost else best
+    return replace(best, iterations=result.iterations + steps, restarts=result.restarts, softened=tuple(tried),
                    seconds={**result.seconds, "optimise": result.seconds["optimise"] + time.perf_counter() - begin})
 
 
