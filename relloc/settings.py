@@ -58,7 +58,7 @@ def _check_value(name: str, value) -> str | None:
         return "in [0, 1]"
     if name == "restart_gap" and not (number and value > 0):  # inf: never restart
         return "a number > 0 (inf: never)"
-    if name == "soften" and not (isinstance(value, tuple) and all(
+    if name == "soften" and not (isinstance(value, (tuple, list)) and all(
             isinstance(f, (int, float)) and not isinstance(f, bool) and math.isfinite(f) and f >= 1 for f in value)):
         return "a list of finite numbers >= 1"
     if name in COUNTS and not (value is None and name in ("n_eta", "n_psi")) and not (
@@ -102,6 +102,8 @@ class Settings:
     soften: tuple[float, ...] = (2.0, 10.0)  # a fleet's optimum solved again with the ranges' sigma each of these times wider, then as it is, kept where the cost falls (empty: not)
 
     def __post_init__(self):
+        if isinstance(self.soften, list):  # frozen and hashable: a tuple
+            object.__setattr__(self, "soften", tuple(self.soften))
         for name, value in self.__dict__.items():
             problem = _check_value(name, value)
             if problem:

@@ -244,7 +244,8 @@ def test_the_softened_graph_widens_the_ranges_only_and_its_solve_never_costs_mor
         assert tried["kept"] == (tried["cost"] < best)
         best = min(best, tried["cost"])
     assert again.cost == best <= start.cost
-    assert softened_again(FleetProblem(sim.log, settings.replace(soften=())), start) is start
+    assert softened_again(FleetProblem(sim.log, settings.replace(soften=[])), start) is start
+    assert settings.replace(soften=[2, 3.0]).soften == (2, 3.0)
     got = process_fleet(sim.log, settings)
     assert [t["factor"] for t in got.summary["smoother"]["softened"]] == list(settings.soften)
     assert got.result.cost <= min(t["cost"] for t in got.summary["smoother"]["softened"]) + 1e-9

@@ -233,8 +233,8 @@ class Chain:
         return out
 
     def softened(self, factor: float) -> "Chain":
-        """The same graph with the ranges' sigma `factor` times sigma_rho (the fleet's search),
-        sharing every other factor; itself where `factor` is 1."""
+        """The same graph with the ranges' sigma `factor` times sigma_rho (a fleet's softer solves,
+        fleet.softened_again), sharing every other factor; itself where `factor` is 1."""
         if factor == 1.0:
             return self
         out = copy.copy(self)
