@@ -331,8 +331,9 @@ def softened_again(problem: FleetProblem, result: FleetResult) -> FleetResult:
         soft, iterations = optimise(problem.softened(factor), best.values)
         again = solved(problem, soft)
         steps += iterations + again.iterations
-        tried.append({"factor": factor, "cost": again.cost, "kept": again.cost < best.cost})
-        best = again if again.cost < best.cost else best
+        kept = again.cost < best.cost
+        tried.append({"factor": factor, "cost": again.cost, "kept": kept})
+        best = again if kept else best
     return replace(best, iterations=result.iterations + steps, restarts=result.restarts, softened=tuple(tried),
                    seconds={**result.seconds, "optimise": result.seconds["optimise"] + time.perf_counter() - begin})
 

@@ -44,6 +44,15 @@ def relative_jacobian(rel: np.ndarray) -> np.ndarray:
 KERNELS = {"huber": gtsam.noiseModel.mEstimator.Huber, "cauchy": gtsam.noiseModel.mEstimator.Cauchy}
 
 
+def _graph_of(steps) -> gtsam.NonlinearFactorGraph:
+    """Every step's factors in one graph, in step order."""
+    graph = gtsam.NonlinearFactorGraph()
+    for factors in steps:
+        for f in factors:
+            graph.add(f)
+    return graph
+
+
 def range_noise_model(settings: Settings):
     """sigma_rho, optionally behind a Huber or Cauchy kernel (outliers: non-line-of-sight ranges)."""
     base = gtsam.noiseModel.Isotropic.Sigma(1, settings.sigma_rho)
@@ -136,9 +145,7 @@ class Chain:
             self.steps[k] += step
             self.masks[k] += [1 << j for j in range(len(step))]
         self.odometry_factors = [f for factors, _ in built for f in factors]
-        range_noise = range_noise_model(settings)
-        self.range_factors = [gtsam.RangeFactorPose2(self.key(a, k), self.key(b, k), float(r), range_noise)
-                              for (a, b), k, r in zip(self.range_ends, self.range_k, self.range_r)]
+        self.range_factors = self._range_factors(settings)
         for (a, b), k, factor in zip(self.range_ends, self.range_k, self.range_factors):
             self.steps[k].append(factor)
             self.masks[k].append((1 << int(a)) | (1 << int(b)))
@@ -146,14 +153,17 @@ class Chain:
         for k, factor in extra(self) if callable(extra) else extra:
             self.steps[k].append(factor)
             self.masks[k].append(int(np.bitwise_or.reduce(1 << self.layout.decode(factor.keys(), len(grid))[1])))
-        self.graph = gtsam.NonlinearFactorGraph()
-        for factors in self.steps:
-            for f in factors:
-                self.graph.add(f)
+        self.graph = _graph_of(self.steps)
         self.out_index = np.array([self.index[t] for t in nodes])
         self._ordering = None
         self._whole = None
         self.build_seconds = time.perf_counter() - start
+
+    def _range_factors(self, settings: Settings) -> list:
+        """A RangeFactorPose2 per range, in row order, with the settings' range noise."""
+        noise = range_noise_model(settings)
+        return [gtsam.RangeFactorPose2(self.key(a, k), self.key(b, k), float(r), noise)
+                for (a, b), k, r in zip(self.range_ends, self.range_k, self.range_r)]
 
     def key(self, member: int, k: int) -> int:
         return self.layout.key(member, k)
@@ -239,15 +249,10 @@ class Chain:
             return self
         out = copy.copy(self)
         out.settings = self.settings.replace(sigma_rho=self.settings.sigma_rho * factor)
-        noise = range_noise_model(out.settings)
-        out.range_factors = [gtsam.RangeFactorPose2(self.key(a, k), self.key(b, k), float(r), noise)
-                             for (a, b), k, r in zip(self.range_ends, self.range_k, self.range_r)]
+        out.range_factors = self._range_factors(out.settings)
         swap = {id(old): new for old, new in zip(self.range_factors, out.range_factors)}
         out.steps = [[swap.get(id(f), f) for f in factors] for factors in self.steps]
-        out.graph = gtsam.NonlinearFactorGraph()
-        for factors in out.steps:
-            for f in factors:
-                out.graph.add(f)
+        out.graph = _graph_of(out.steps)
         out._whole = None
         return out
 
