@@ -32,9 +32,12 @@ from relloc.studies.tables import machine, write_tables
 ROOT = Path(__file__).resolve().parent.parent
 PAIRS = list(itertools.combinations(ROBOTS, 2))
 CONFIGS = {"ranges only": {}, "auto-noise": {"auto_noise": True}, "heading-sigma 0.05": {"heading_sigma": 0.05},
-           # what `relloc process LOG` does: the log's settings (relloc.settings.for_log), sigma_rho from the log
-           "no settings": {"log_defaults": True, "auto_noise": True},
-           "no settings, --no-auto-noise": {"log_defaults": True},
+           # what `relloc process LOG` does: the log's settings (relloc.settings.for_log), sigma_rho and the
+           # calibration from the log
+           "no settings": {"log_defaults": True, "auto_noise": True, "calibrate": True},
+           "no settings, --no-calibrate": {"log_defaults": True, "auto_noise": True},
+           "no settings, --no-auto-noise --no-calibrate": {"log_defaults": True},
+           "calibrated": {"calibrate": True},  # --calibrate
            # the filter that seeds the smoother (scenarios/mrclam.toml: Cartesian, held noise)
            "paper EKF": {"filter": {"input_noise": "rate"}}, "polar, held": {"filter": {"coordinates": "polar"}},
            "polar, rate": {"filter": {"coordinates": "polar", "input_noise": "rate"}}}
@@ -43,7 +46,8 @@ FILTER_ROWS = (("ranges only", "Cartesian, held noise (`scenarios/mrclam.toml`)"
                ("polar, held", "polar, held noise (relloc's default)"), ("polar, rate", "polar, rate noise"))
 PAGE = ROOT / "docs" / "real-data.md"
 TABLES = {"mrclam-pairs": "ranges only", "mrclam-auto-noise": "auto-noise", "mrclam-heading": "heading-sigma 0.05",
-          "mrclam-no-settings": "no settings", "mrclam-no-settings-paper-noise": "no settings, --no-auto-noise"}
+          "mrclam-no-settings": "no settings", "mrclam-no-settings-uncalibrated": "no settings, --no-calibrate",
+          "mrclam-no-settings-paper-noise": "no settings, --no-auto-noise --no-calibrate", "mrclam-calibrated": "calibrated"}
 
 
 def measure(folder) -> list[dict]:

@@ -157,7 +157,8 @@ def cmd_process(args) -> int:
     settings = _settings(args, log)
     auto_noise = _auto_noise(args, enough_ranges(log.t[log.kind == RANGE]))
     print(_defaults_line(args, settings, auto_noise))
-    result = process(log, settings, truth, auto_noise=auto_noise, progress=None if args.progress else False)
+    result = process(log, settings, truth, auto_noise=auto_noise, progress=None if args.progress else False,
+                     calibrate=_calibrate(args))
     result = replace(result, summary=replace(result.summary, settings_source=args.settings or "log"))
     written = write_outputs(result, args.out, truth)
     s = result.summary
@@ -175,6 +176,8 @@ def cmd_process(args) -> int:
     print(line + (" (AMBIGUOUS: another answer fits about as well)" if sm.ambiguous else ""))
     if s.auto_noise is not None:
         print(_noise_line(s.auto_noise.to_json()))
+    if s.calibration is not None:
+        print(s.calibration.line())
     if s.nonpositive_ranges:
         print(f"{s.nonpositive_ranges} ranges at or below zero (noise on close passes) used as measured")
     print(f"filter {s.seconds['filter']:.2f} s, smoother {s.seconds['smoother']:.2f} s; "
@@ -186,6 +189,11 @@ def _auto_noise(args, enough: bool) -> bool:
     """Whether to estimate the noise from the log: as --auto-noise or --no-auto-noise say, else
     where no --settings are given and the log has `enough` ranges to leave out."""
     return args.auto_noise if args.auto_noise is not None else (not args.settings and enough)
+
+
+def _calibrate(args) -> bool:
+    """Whether to calibrate: as --calibrate or --no-calibrate say, else where no --settings are given."""
+    return args.calibrate if args.calibrate is not None else not args.settings
 
 
 def _defaults_line(args, settings: Settings, auto_noise: bool) -> str:
@@ -231,12 +239,14 @@ def _process_fleet(args) -> int:
     auto_noise = _auto_noise(args, enough_ranges(fleet.t[fleet.kind == RANGE]))
     print(_defaults_line(args, settings, auto_noise))
     result = process_fleet(fleet, settings, frame, truth, progress=None if args.progress else False,
-                           auto_noise=auto_noise)
+                           auto_noise=auto_noise, calibrate=_calibrate(args))
     result.summary["settings_source"] = args.settings or "log"
     written = write_fleet_outputs(result, args.out, truth)
     s = result.summary
     if "auto_noise" in s:
         print(_noise_line(s["auto_noise"]))
+    if result.calibration is not None:
+        print(result.calibration.line())
     for name, v in s["vehicles"].items():
         p = v["placement"]
         line = (f"vehicle {name}: " + ("the search grew from it" if p["anchor"] is None else
@@ -467,6 +477,10 @@ def parser() -> argparse.ArgumentParser:
     r.add_argument("--auto-noise", action=argparse.BooleanOptionalAction, default=None,
                    help="estimate sigma_rho from the log: how far off the graph predicts ranges left out of it "
                         "(default: on without --settings)")
+    r.add_argument("--calibrate", action=argparse.BooleanOptionalAction, default=None,
+                   help="estimate each vehicle's odometry scales and turn bias, a range bias and the odometry's "
+                        "time offset with the trajectories, each where the log determines it (default: on "
+                        "without --settings)")
     r.set_defaults(func=cmd_process)
 
     imp = sub.add_parser("import", help="a real recording into a contract log: an MR.CLAM dataset or a ROS bag")

@@ -7,7 +7,7 @@ import json
 import time
 from concurrent.futures import as_completed
 from concurrent.futures.process import BrokenProcessPool
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -21,7 +21,9 @@ from relloc.io.log import RANGE, atomic_write, staged_folder, write_tum
 from relloc.pipeline import dropout_spans, strict_json
 from relloc.progress import bar as progress_bar
 from relloc.settings import Settings
-from relloc.smoother.fleet import Candidate, FleetProblem, FleetResult, smooth_fleet
+from relloc.smoother.calibration import CalibrationEstimate, estimate_calibration
+from relloc.smoother.fleet import Candidate, FleetProblem, FleetResult, smooth_fleet, with_fleet_covariance
+from relloc.smoother.fleet import ambiguous as fleet_ambiguous
 from relloc.smoother.noise import held_out_folds, validated
 from relloc.smoother.solve import final_sigma
 from relloc.workers import default_workers, stop
@@ -38,6 +40,7 @@ class FleetProcessed:
     result: FleetResult
     filters: dict  # name -> (t, x, P): the pairwise filter of each vehicle ranged directly to the frame
     summary: dict  # summary.json
+    calibration: CalibrationEstimate | None = None  # with calibrate
 
 
 def pairwise_banks(fleet: FleetLog, settings: Settings, frame: str, progress: bool | None = False,
@@ -77,11 +80,13 @@ def pairwise_banks(fleet: FleetLog, settings: Settings, frame: str, progress: bo
 
 
 def process_fleet(fleet: FleetLog, settings: Settings = Settings(), frame: str | None = None, truth: dict | None = None,
-                  progress: bool | None = False, workers: int | None = None, auto_noise: bool = False) -> FleetProcessed:
+                  progress: bool | None = False, workers: int | None = None, auto_noise: bool = False,
+                  calibrate: bool = False) -> FleetProcessed:
     """The pairwise MHEKFs, their top candidates (settings.top_k by the chi-count) the fleet
     smoother's search starts; `truth`: world records (io.fleet.read_world_truth), for the scores;
     `workers`: processes for the pairwise MHEKFs (1: none); with auto_noise, first the noise levels
-    estimated from the fleet graph (smoother.noise.validated, as for a pair), then all of it with them."""
+    estimated from the fleet graph (smoother.noise.validated, as for a pair), then all of it with them;
+    with calibrate, the fleet's optimum then calibrated (smoother.calibration, as for a pair)."""
     frame = fleet.frame(frame)
     noise, noise_seconds = None, 0.0
     if auto_noise:
@@ -97,7 +102,16 @@ def process_fleet(fleet: FleetLog, settings: Settings = Settings(), frame: str |
     banks = pairwise_banks(fleet, settings, frame, progress, workers)
     filtered = time.perf_counter()
     problem = FleetProblem(fleet, settings, frame)
-    result = smooth_fleet(problem, _candidates(banks, settings), progress)
+    result = smooth_fleet(problem, _candidates(banks, settings), progress, covariance=not calibrate)
+    calibration = None
+    if calibrate:
+        calibration, problem, values = estimate_calibration(
+            lambda theta: FleetProblem(fleet, settings, frame, calibration=theta), result.values, problem.names,
+            progress)
+        if calibration.kept:
+            result = replace(result, x=problem.estimate(values), cost=calibration.costs[-1], values=values)
+        result = with_fleet_covariance(problem, result)
+        result = replace(result, ambiguous=fleet_ambiguous(result, settings))
     smoothed = time.perf_counter()
     filters = {}
     for (one, two), bank in banks.items():
@@ -113,10 +127,14 @@ def process_fleet(fleet: FleetLog, settings: Settings = Settings(), frame: str |
     seconds = {"filter": filtered - start, "smoother": smoothed - filtered, **result.seconds}
     if noise is not None:
         seconds["auto_noise"] = noise_seconds
+    if calibration is not None:
+        seconds["calibration"] = sum(calibration.seconds)
     summary = _summary(fleet, problem, banks, result, filters, truth, settings, seconds)
     if noise is not None:
         summary["auto_noise"] = noise.to_json()
-    return FleetProcessed(fleet, problem, banks, result, filters, summary)
+    if calibration is not None:
+        summary["calibration"] = calibration.to_json()
+    return FleetProcessed(fleet, problem, banks, result, filters, summary, calibration)
 
 
 def _candidates(banks: dict, settings: Settings) -> list:

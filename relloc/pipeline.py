@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import time
 import warnings
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -17,6 +17,8 @@ from relloc.filter.mhekf import run_mhekf
 from relloc.io.log import ODOM, PROCESS_OUTPUTS, RANGE, Log, Truth, atomic_write, staged_folder, write_tum
 from relloc.settings import RULES, Settings
 from relloc.sim import dropouts
+from relloc.smoother.calibration import CalibrationEstimate, estimate_calibration
+from relloc.smoother.covariance import with_covariance
 from relloc.smoother.graph import Problem
 from relloc.smoother.noise import NoiseEstimate, estimate_noise
 from relloc.smoother.solve import Choice, choose
@@ -71,6 +73,7 @@ class Summary:
     nonpositive_ranges: int = 0  # ranges at or below zero (noise on close passes), used as measured
     blind_share: float = 0.0  # share of the estimates further than BLIND_S from any range: dead reckoning
     settings_source: str = "given"  # where the settings came from: "log" (settings.for_log) or --settings' file
+    calibration: CalibrationEstimate | None = None  # with calibrate
 
     def to_json(self) -> dict:
         def part(obj) -> dict:
@@ -84,6 +87,8 @@ class Summary:
         out["nonpositive_ranges"] = self.nonpositive_ranges
         out["blind_share"] = self.blind_share
         out["settings_source"] = self.settings_source
+        if self.calibration is not None:
+            out["calibration"] = self.calibration.to_json()
         return out
 
 
@@ -93,7 +98,7 @@ class Processed:
     choice: Choice
     summary: Summary
     spans: np.ndarray  # (n, 2) dropouts found in the log: gaps in the ranges or in vehicle 1's odometry
-    problem: Problem  # the smoother's graph, with the settings used (as estimated, with auto_noise)
+    problem: Problem  # the smoother's graph, with the settings used (as estimated, with auto_noise) and the calibration
 
 
 def dropout_spans(log: Log, min_seconds: float = 1.0) -> np.ndarray:
@@ -138,8 +143,9 @@ def strict_json(value, where: str = "", nulls: dict | None = None):
 
 
 def process(log: Log, settings: Settings = Settings(), truth: Truth | None = None, auto_noise: bool = False,
-            progress: bool | None = False) -> Processed:
-    """The MHEKF and the smoother; with auto_noise, first the noise levels estimated from the log.
+            progress: bool | None = False, calibrate: bool = False) -> Processed:
+    """The MHEKF and the smoother; with auto_noise, first the noise levels estimated from the log;
+    with calibrate, the smoother's answer then calibrated (smoother.calibration).
     progress: bars on stderr for the filter and the smoother (None: only on a terminal)."""
     noise, noise_seconds = None, 0.0
     if auto_noise:
@@ -153,6 +159,9 @@ def process(log: Log, settings: Settings = Settings(), truth: Truth | None = Non
     filtered = time.perf_counter()
     problem = Problem(log, settings)
     choice = choose(log, bank, settings, problem, progress=progress)
+    calibration = None
+    if calibrate:
+        choice, problem, calibration = calibrated(log, settings, choice, problem, progress)
     smoothed = time.perf_counter()
     best, k = choice.best, bank.winner("chi")
     for who, (t, x, P) in (("the filter", bank.estimate("chi")), ("the smoother", (best.t, best.x, best.P))):
@@ -165,6 +174,8 @@ def process(log: Log, settings: Settings = Settings(), truth: Truth | None = Non
         f"smoother_{name}": sum(c.seconds[name] for c in choice.candidates) for name in ("optimise", "marginals")}}
     if noise is not None:
         seconds["auto_noise"] = noise_seconds
+    if calibration is not None:
+        seconds["calibration"] = sum(calibration.seconds)
     spans = dropout_spans(log)
     blind = float(np.mean(blind_at(log.t[log.kind == RANGE], best.t)))
     if blind > 0.5:
@@ -179,8 +190,22 @@ def process(log: Log, settings: Settings = Settings(), truth: Truth | None = Non
                         [CandidateSummary(c.hypothesis, c.cost, int(bank.chi[-1, c.hypothesis]), c.x[-1].tolist())
                          for c in choice.candidates], accuracy[1]),
         seconds, settings, {"spans": len(spans), "seconds": float(np.sum(spans[:, 1] - spans[:, 0]))},
-        noise, int(np.count_nonzero((log.kind == RANGE) & (log.range <= 0))), blind)
+        noise, int(np.count_nonzero((log.kind == RANGE) & (log.range <= 0))), blind, calibration=calibration)
     return Processed(bank, choice, summary, spans, problem)
+
+
+def calibrated(log: Log, settings: Settings, choice: Choice, problem: Problem, progress) -> tuple:
+    """The choice's best answer with the calibration estimated from it (its graph solved again with
+    the calibration, the covariances at that optimum): (choice, the calibrated graph, CalibrationEstimate)."""
+    best = choice.best
+    estimate, problem, values = estimate_calibration(lambda theta: Problem(log, settings, calibration=theta),
+                                                     best.values, problem.names, progress)
+    if estimate.kept:
+        best = with_covariance(problem, replace(best, x=problem.estimate(values), P=None, cost=estimate.costs[-1],
+                                                values=values))
+        choice = replace(choice, best=best, candidates=tuple(
+            best if c.hypothesis == best.hypothesis else c for c in choice.candidates))
+    return choice, problem, estimate
 
 
 def write_outputs(result: Processed, out, truth: Truth | None = None) -> list[Path]:

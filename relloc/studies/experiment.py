@@ -19,6 +19,7 @@ from relloc.filter.mhekf import run_mhekf
 from relloc.fleet_pipeline import FleetProcessed, process_fleet
 from relloc.io.fleet import FleetLog, pair_truth
 from relloc.io.log import RANGE, Log
+from relloc.pipeline import calibrated
 from relloc.settings import Settings, rule_name
 from relloc.sim import dropouts
 from relloc.sim.fleet import FleetConfig, FleetSimulation, apply_dropouts, simulate_fleet
@@ -50,8 +51,9 @@ class Evaluation:
     truth_seeded: SmoothResult  # the smoother started from the truth: the right basin's optimum
 
 
-def evaluate(sim: Simulation, log: Log, settings: Settings, rule: str = "chi") -> Evaluation:
-    """Filter and smoother on `log` (sim's log, perhaps with dropouts), scored against sim's truth.
+def evaluate(sim: Simulation, log: Log, settings: Settings, rule: str = "chi", calibrate: bool = False) -> Evaluation:
+    """Filter and smoother on `log` (sim's log, perhaps with dropouts), scored against sim's truth;
+    with calibrate, the smoother's answer calibrated as relloc process does (pipeline.calibrated).
 
     Right basin: the filter's final position error is within BASIN_M; the smoother's answer is the
     optimum its graph reaches when started from the truth (basin.same_basin). The bound is the
@@ -59,6 +61,8 @@ def evaluate(sim: Simulation, log: Log, settings: Settings, rule: str = "chi") -
     bank = run_mhekf(log, settings)
     problem = Problem(log, settings)
     choice = choose(log, bank, settings, problem, rule)
+    if calibrate:
+        choice, problem, _ = calibrated(log, settings, choice, problem, False)
     best = choice.best
     truth_seeded = truth_optimum(problem, sim.truth)
     row = {"ranges": int(np.count_nonzero(log.kind == RANGE)), "hypotheses": bank.n,

@@ -15,13 +15,13 @@ from relloc.io.mrclam import read_mrclam, vicon
 from relloc.pipeline import process
 
 
-def evaluate_pair(folder, pair, settings, heading_sigma=None, auto_noise=False) -> dict:
+def evaluate_pair(folder, pair, settings, heading_sigma=None, auto_noise=False, calibrate=False) -> dict:
     """Import one pair, run relloc process on it, and measure filter and smoother against Vicon,
     with the Cramer-Rao bound of its graph at the Vicon trajectories (what no estimator beats
     on average if the noise settings are right)."""
     start = time.perf_counter()
     log, truth = read_mrclam(folder, pair, heading_sigma)
-    result = process(log, settings, truth, auto_noise=auto_noise)
+    result = process(log, settings, truth, auto_noise=auto_noise, calibrate=calibrate)
     seconds = time.perf_counter() - start
     row = {"pair": f"{pair[0]},{pair[1]}", "ranges": int(np.sum(log.kind == RANGE)), "seconds": seconds,
            "split": dict(result.summary.seconds),
@@ -34,4 +34,6 @@ def evaluate_pair(folder, pair, settings, heading_sigma=None, auto_noise=False) 
     row["bound_position_rms"], row["bound_heading_rms"] = rms_sigmas(crb[truth.covers(result.choice.best.t)])
     if auto_noise:
         row["auto_noise"] = result.summary.auto_noise.to_json()
+    if calibrate:
+        row["calibration"] = result.summary.calibration.to_json()
     return row

@@ -151,15 +151,15 @@ def smoother_study(seeds=range(100), workers=2, **changes) -> SmootherStudy:
 
 def _no_settings_run(args):
     """One paper-case seed without heading rows, processed with the scenario's settings and with
-    none, as `relloc process LOG` does (the log's, settings.for_log, and sigma_rho estimated from
-    it): each one's right basin and position RMSE over the bound."""
+    none, as `relloc process LOG` does (the log's, settings.for_log, sigma_rho estimated from it,
+    then the calibration): each one's right basin and position RMSE over the bound."""
     seed, _ = args
     scenario = load_scenario("paper-mhekf")
     sim = simulate(replace(scenario.sim, headings=False), seed)
     row = {}
     own = estimate_noise(sim.log, for_log(first_range(sim.log))).settings
     for name, settings in (("scenario", scenario.settings), ("log", own)):
-        m = evaluate(sim, sim.log, settings).metrics
+        m = evaluate(sim, sim.log, settings, calibrate=name == "log").metrics
         row[f"{name}_right_basin"] = m["smoother_right_basin"]
         row[f"{name}_over_bound"] = m["smoother_position_rmse"] / m["bound_position_rms"]
     return row

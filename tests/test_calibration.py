@@ -1,0 +1,153 @@
+"""Calibration from the log (--calibrate): odometry scales, turn biases, a range bias and a time
+offset estimated with the trajectories; recovered where the log was miscalibrated, kept nowhere
+else but at the test's level."""
+
+import json
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from relloc import Settings
+from relloc.cli import main
+from relloc.evaluation.metrics import score
+from relloc.filter.mhekf import run_mhekf
+from relloc.io.log import ODOM, write_log
+from relloc.sim.simulator import SimConfig, simulate
+from relloc.smoother.calibration import _projected_columns, chance_fall, estimate_calibration, residuals
+from relloc.smoother.graph import Problem, nominal
+from relloc.smoother.solve import choose, optimise
+
+# robots a few metres apart, ranges to 10 cm, for five minutes: where a few per cent of odometry scale matter
+ROBOTS = SimConfig(duration=300.0, rate=10.0, separation=5.0, speed=0.3, speed_variation=0.1, turn_rate=0.1,
+                   turn_rate_relative=0.1, sigma_v=0.02, sigma_omega=0.02, sigma_rho=0.1, headings=False)
+SETTINGS = Settings(sigma_rho=0.1, sigma_v=0.02, sigma_omega=0.02, p0_sigma_xy=0.5, range_kernel="huber")
+SPEED_1, TURN_BIAS_2 = 1.08, 0.004  # vehicle 1's odometry overstates its speed; vehicle 2's turn rate reads high
+# the calibration that undoes them, in nominal(2)'s layout (vehicle 2 first)
+UNDO = {3: 1 / SPEED_1, 2: -TURN_BIAS_2}
+
+
+def miscalibrated(log):
+    """The log with vehicle 1's speeds SPEED_1 times and vehicle 2's turn rates TURN_BIAS_2 more."""
+    v, w = log.v.copy(), log.omega.copy()
+    v[(log.kind == ODOM) & (log.vehicle == 1)] *= SPEED_1
+    w[(log.kind == ODOM) & (log.vehicle == 2)] += TURN_BIAS_2
+    return replace(log, v=v, omega=w)
+
+
+def _calibrated_run(args) -> dict:
+    """One seed: the smoother's choice at nominal, then calibrated; both scored against the truth."""
+    seed, wrong = args
+    sim = simulate(ROBOTS, seed)
+    log = miscalibrated(sim.log) if wrong else sim.log
+    problem = Problem(log, SETTINGS)
+    best = choose(log, run_mhekf(log, SETTINGS), SETTINGS, problem).best
+    estimate, chain, values = estimate_calibration(lambda th: Problem(log, SETTINGS, calibration=th), best.values,
+                                                   problem.names)
+    after = score(chain.grid[chain.out_index], chain.estimate(values), None, sim.truth).position_rmse
+    return {"before": score(best.t, best.x, None, sim.truth).position_rmse, "after": after, "kept": estimate.kept,
+            "theta": estimate.theta, "sigma": estimate.sigma, "on": estimate.on, "fall": estimate.fall}
+
+
+def _runs(seeds, wrong: bool) -> list[dict]:
+    with ProcessPoolExecutor(2) as pool:
+        return list(pool.map(_calibrated_run, [(s, wrong) for s in seeds]))
+
+
+def test_chance_fall_is_half_the_chi_square_quantile():
+    for p, quantile in ((1, 6.635), (3, 11.345), (8, 20.090), (17, 33.409)):  # chi-square's 0.99 quantiles
+        assert 2 * chance_fall(p) == pytest.approx(quantile, rel=0.01)
+
+
+def test_residuals_give_the_graph_cost():
+    sim = simulate(replace(ROBOTS, duration=60.0), 0)
+    settings = SETTINGS.replace(range_kernel="none")
+    problem = Problem(sim.log, settings)
+    best = choose(sim.log, run_mhekf(sim.log, settings), settings, problem).best
+    r, roots = residuals(problem, best.values)
+    assert np.all(roots == 1.0) and 0.5 * r @ r == pytest.approx(problem.graph.error(best.values), rel=1e-9)
+
+
+def test_projected_columns_are_the_optimum_costs_derivatives():
+    """Each parameter's column of the projected Jacobian against finite differences of the graph's
+    cost minimised over the trajectories (re-solved to convergence on either side)."""
+    sim = simulate(replace(ROBOTS, duration=120.0), 1)
+    log, settings = miscalibrated(sim.log), SETTINGS.replace(range_kernel="none")
+    problem = Problem(log, settings)
+    values = choose(log, run_mhekf(log, settings), settings, problem).best.values
+    values, _ = optimise(problem, values, 1e-12)
+    theta = nominal(2)
+    build = lambda th: Problem(log, settings, calibration=th)  # noqa: E731
+    which = [0, 2, 3, 6, 7]  # speed scale and turn bias of vehicle 2, speed scale of 1, range bias, time offset
+    r0, columns = _projected_columns(build, problem, values, theta, np.array(which))
+    base = problem.graph.error(values)
+    for col, (i, h) in enumerate(zip(which, (1e-3, 1e-4, 1e-3, 1e-3, 1e-3))):
+        costs = []
+        for sign in (1, -1):
+            moved = theta.copy()
+            moved[i] += sign * h
+            chain = build(moved)
+            costs.append(chain.graph.error(optimise(chain, values, 1e-12)[0]))
+        t = columns[:, col]
+        if i == 7:  # the time offset's cost has a kink at 0, where the messages fall on the grid's
+            # times (a shift either way brings in the message before or the one after): the column
+            # is the secant of a step forward, so against the cost's forward difference (its
+            # gradient and half the step's curvature)
+            predicted, numeric = t @ r0 + 0.5 * h * t @ t, (costs[0] - base) / h
+        else:
+            predicted, numeric = t @ r0, (costs[0] - costs[1]) / (2 * h)
+        assert predicted == pytest.approx(numeric, rel=0.02, abs=0.02), (i, predicted, numeric)
+
+
+@pytest.mark.slow
+def test_a_miscalibrated_log_is_calibrated():
+    """Vehicle 1's speed 8 % high and vehicle 2's turn rate 0.004 rad/s high, six seeds: each
+    recovered within its standard deviations (median over the seeds under 2), kept on every seed, the
+    smoother's RMSE lower on five or more and its median ratio under 0.6 (measured: 0.27)."""
+    runs = _runs(range(6), True)
+    assert all(r["kept"] for r in runs)
+    for i, value in UNDO.items():
+        z = [abs(r["theta"][i] - value) / r["sigma"][i] for r in runs]
+        assert np.median(z) < 2.0, (i, z)  # measured 0.6 and 0.75
+    ratio = np.array([r["after"] / r["before"] for r in runs])
+    assert np.sum(ratio < 1) >= 5 and np.median(ratio) < 0.6, ratio
+
+
+@pytest.mark.slow
+def test_a_calibrated_log_keeps_nominal():
+    """Nothing to calibrate, ten seeds: kept on at most one (the test's level is 1 %), the cost's fall
+    as fitting noise makes it (its mean within three standard errors of half a chi-square's, p / 2)."""
+    runs = _runs(range(10), False)
+    assert sum(r["kept"] for r in runs) <= 1
+    p = np.array([r["on"].sum() for r in runs])
+    falls = np.array([r["fall"] for r in runs])
+    assert abs(falls.mean() - p.mean() / 2) < 3 * np.sqrt(2 * p.mean()) / 2 / np.sqrt(len(runs)), (falls, p)
+    for r in runs:
+        if not r["kept"]:
+            assert r["after"] == r["before"]
+
+
+def test_process_calibrates_without_settings_and_says_so(tmp_path, capsys):
+    """relloc process: calibration on without --settings, off with them unless --calibrate; its
+    estimate in summary.json and a line."""
+    sim = simulate(replace(ROBOTS, duration=120.0), 2)
+    write_log(miscalibrated(sim.log), tmp_path / "log.csv")
+    (tmp_path / "s.toml").write_text("[estimator]\nsigma_rho = 0.1\nsigma_v = 0.02\nsigma_omega = 0.02\n"
+                                     "p0_sigma_xy = 0.5\nrange_kernel = \"huber\"\n")
+    for options, on in (([], True), (["--settings", str(tmp_path / "s.toml")], False),
+                        (["--settings", str(tmp_path / "s.toml"), "--calibrate"], True), (["--no-calibrate"], False)):
+        capsys.readouterr()
+        assert main(["process", str(tmp_path / "log.csv"), "--out", str(tmp_path / "out"), "--no-progress",
+                     *options]) == 0
+        s = json.loads((tmp_path / "out" / "summary.json").read_text())
+        out = capsys.readouterr().out
+        assert ("calibration" in s) == on and ("calibration:" in out) == on, options
+        if on:
+            c = s["calibration"]
+            assert c["kept"] and c["cost_fall"] > c["needed"] > 0 and s["seconds"]["calibration"] > 0
+            assert set(c["vehicles"]) == {"1", "2"} and set(c["vehicles"]["1"]) == {"speed_scale", "turn_scale",
+                                                                                   "turn_bias"}
+            speed = c["vehicles"]["1"]["speed_scale"]
+            assert speed["on"] and abs(speed["value"] - 1 / SPEED_1) < 3 * speed["sigma"], speed
+            assert {"range_bias", "time_offset"} <= set(c) and "calibration: " in out and "kept" in out
