@@ -13,7 +13,9 @@ from relloc import Settings
 from relloc.cli import main
 from relloc.evaluation.metrics import score
 from relloc.filter.mhekf import run_mhekf
+from relloc.fleet_pipeline import process_fleet
 from relloc.io.log import ODOM, write_log
+from relloc.sim.fleet import FleetConfig, simulate_fleet
 from relloc.sim.simulator import SimConfig, simulate
 from relloc.smoother.calibration import _projected_columns, chance_fall, estimate_calibration, residuals
 from relloc.smoother.graph import Problem, nominal
@@ -151,3 +153,24 @@ def test_process_calibrates_without_settings_and_says_so(tmp_path, capsys):
             speed = c["vehicles"]["1"]["speed_scale"]
             assert speed["on"] and abs(speed["value"] - 1 / SPEED_1) < 3 * speed["sigma"], speed
             assert {"range_bias", "time_offset"} <= set(c) and "calibration: " in out and "kept" in out
+
+
+@pytest.mark.slow
+def test_a_fleets_miscalibrated_vehicle_is_calibrated():
+    """Three robots, vehicle 2's odometry speed 8 % high: the fleet graph's calibration finds its
+    scale within three standard deviations, the others' within three of nominal, and every vehicle's
+    RMSE falls (measured: 0.48 and 1.67 m to 0.09 and 0.32 m)."""
+    sim = simulate_fleet(FleetConfig(motion=ROBOTS, n_vehicles=3, spacing=5.0), 1)
+    log = sim.log
+    v = log.v.copy()
+    v[(log.kind == ODOM) & (log.vehicle == log.vehicles.index("2"))] *= SPEED_1
+    log = replace(log, v=v)
+    runs = [process_fleet(log, SETTINGS, truth=sim.truth, workers=1, calibrate=c) for c in (False, True)]
+    c = runs[1].calibration
+    assert c.kept and runs[1].summary["calibration"]["kept"]
+    for j, name in enumerate(c.names):
+        want = 1 / SPEED_1 if name == "2" else 1.0
+        assert abs(c.theta[3 * j] - want) < 3 * c.sigma[3 * j], (name, c.theta[3 * j], c.sigma[3 * j])
+    rmse = [[r.summary["vehicles"][n]["smoother_accuracy"]["position_rmse"] for n in r.result.vehicles[1:]]
+            for r in runs]
+    assert np.all(np.array(rmse[1]) < np.array(rmse[0])), rmse
