@@ -101,6 +101,15 @@ def table(rows: list[dict]) -> str:
         out.append(f"\nnoise from the log: sigma_rho {min(sigma):.2f}-{max(sigma):.2f} m (median {np.median(sigma):.2f} m) in "
                    f"{min(len(n['rounds']) for n in noise)}-{max(len(n['rounds']) for n in noise)} rounds; a round "
                    f"{min(each):.0f}-{max(each):.0f} s, a pair's rounds {min(whole):.0f}-{max(whole):.0f} s in all")
+    calibration = [(r["pair"].replace(",", "-"), r["calibration"]) for r in rows if "calibration" in r]
+    if calibration:
+        kept = [p for p, c in calibration if c["kept"]]
+        flat = [p for p, c in calibration if not c["converged"]]
+        chance = [p for p, c in calibration if c["converged"] and not c["kept"]]
+        whole = [sum(c["seconds"]) for _, c in calibration]
+        out.append(f"\ncalibration kept on {len(kept)} of {len(calibration)} pairs ({', '.join(kept) or 'none'}); "
+                   f"not converged on {', '.join(flat) or 'none'}; a fall under chance's on {', '.join(chance) or 'none'}; "
+                   f"a pair's rounds {min(whole):.0f}-{max(whole):.0f} s in all")
     return "\n".join(out)
 
 
