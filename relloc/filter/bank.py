@@ -110,6 +110,10 @@ class BankResult:
         write_estimates(t, x, P, path)
 
 
+MAX_SUBSTEPS = 100_000  # per event: a longer gap is crossed in longer Euler steps (a row's clock off
+# by days, t = 1e6 s in a log of seconds, would otherwise step the whole gap at the range rate, for an hour)
+
+
 def _substep(log: Log, nn: int) -> float:
     """Euler step length Ts / NN, Ts the median interval between ranges."""
     tr = log.t[log.kind == RANGE]
@@ -215,7 +219,7 @@ def _inputs(log: Log, times, t0: float, settings: Settings):
     its noise rate is Qu times that period (the paper's "rate" takes Qu as the rate itself)."""
     per_message = check_choice(settings, "input_noise") == "held"
     dt = np.diff(times, prepend=t0)
-    steps = np.maximum(1, np.ceil(dt / _substep(log, settings.nn) - 1e-9)).astype(np.int64)
+    steps = np.clip(np.ceil(dt / _substep(log, settings.nn) - 1e-9), 1, MAX_SUBSTEPS).astype(np.int64)
     t_prev = np.concatenate([[t0], times[:-1]])
     u, q = np.zeros((len(times), 4)), np.zeros((len(times), 4))
     for vehicle in (1, 2):
