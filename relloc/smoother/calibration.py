@@ -60,7 +60,7 @@ class CalibrationEstimate:
     @property
     def fall(self) -> float:
         """The graph cost's fall, less the prior's share at theta."""
-        return self.costs[0] - self.costs[-1] - _prior_cost(self.theta, np.array([PRIOR[k] for k in kinds(len(self.names))]))
+        return self.costs[0] - self.costs[-1] - _prior_cost(self.theta, _priors(len(self.names)))
 
     def to_json(self) -> dict:
         def entry(i, kind):
@@ -76,9 +76,9 @@ class CalibrationEstimate:
 
     def line(self) -> str:
         """What was estimated, in a line."""
-        kinds = [k for j in range(len(self.names)) for k in (f"{e} {self.names[j]}" for e in EACH)] + list(SHARED)
-        on = [f"{k} {v:.4g} ± {s:.2g}" for k, v, s, o in zip(kinds, self.theta, self.sigma, self.on) if o]
-        off = [k for k, o in zip(kinds, self.on) if not o]
+        labels = [f"{kind} {name}" for name in self.names for kind in EACH] + list(SHARED)
+        on = [f"{k} {v:.4g} ± {s:.2g}" for k, v, s, o in zip(labels, self.theta, self.sigma, self.on) if o]
+        off = [k for k, o in zip(labels, self.on) if not o]
         if not on:
             return "calibration: nothing determined by the log (left nominal)"
         verdict = ("kept" if self.kept else
@@ -93,6 +93,11 @@ class CalibrationEstimate:
 def kinds(m: int) -> list[str]:
     """Each parameter's kind, in nominal(m)'s layout."""
     return list(EACH) * m + list(SHARED)
+
+
+def _priors(m: int) -> np.ndarray:
+    """Each parameter's prior standard deviation, in nominal(m)'s layout."""
+    return np.array([PRIOR[k] for k in kinds(m)])
 
 
 def residuals(chain: Chain, values, root_weights=None) -> tuple[np.ndarray, np.ndarray]:
@@ -166,7 +171,7 @@ def estimate_calibration(build, values, names, progress: bool | None = False) ->
     `values` at nominal: (CalibrationEstimate, the calibrated chain, its optimum).
     progress: a bar of the rounds on stderr."""
     m = len(names)
-    theta, prior = nominal(m), np.array([PRIOR[k] for k in kinds(m)])
+    theta, prior = nominal(m), _priors(m)
     chain = build(theta)
     start = chain, values
     free = np.arange(len(theta))
