@@ -12,8 +12,8 @@ covariance. A parameter is determined where its posterior standard deviation is 
 its prior's; the others stay nominal (reported, off). Rounds, each from the last optimum, until no
 step exceeds STOP of its standard deviation. The calibration is kept only if the rounds converge
 and it lowers the cost by more than fitting noise would with as many parameters (the
-likelihood-ratio test at 1 %): on the paper's simulated case, which has nothing to calibrate, the
-parameters' marginal deviations looked determined (2-4 % on the scales) while the rounds walked
+likelihood-ratio test at 1 %): on the paper's simulated case, which has nothing to calibrate,
+every parameter looked determined (the scales 5-6 % off at 3-4 % sigmas) while the rounds walked
 for all six along a nearly flat direction, the cost falling by 5, and moved the answer from 2.9 to
 37 m RMSE; on MR.CLAM pair 2-3 with its measured settings they walked to speed scales of 1.13 and
 1.17 and a range bias of -0.44 m (the cost falling by 15.7, RMSE 1.22 to 1.57 m).
