@@ -106,8 +106,7 @@ def process_fleet(fleet: FleetLog, settings: Settings = Settings(), frame: str |
     calibration = None
     if calibrate:
         calibration, problem, values = estimate_calibration(
-            lambda theta: FleetProblem(fleet, settings, frame, calibration=theta), result.values, problem.names,
-            progress)
+            lambda theta: FleetProblem(fleet, settings, frame, calibration=theta), problem, result.values, progress)
         if calibration.kept:
             result = replace(result, x=problem.estimate(values), cost=calibration.costs[-1], values=values)
         result = with_fleet_covariance(problem, result)

@@ -199,7 +199,7 @@ def calibrated(log: Log, settings: Settings, choice: Choice, problem: Problem, p
     the calibration, the covariances at that optimum): (choice, the calibrated graph, CalibrationEstimate)."""
     best = choice.best
     estimate, problem, values = estimate_calibration(lambda theta: Problem(log, settings, calibration=theta),
-                                                     best.values, problem.names, progress)
+                                                     problem, best.values, progress)
     if estimate.kept:
         best = with_covariance(problem, replace(best, x=problem.estimate(values), P=None, cost=estimate.costs[-1],
                                                 values=values))

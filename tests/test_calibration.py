@@ -45,8 +45,8 @@ def _calibrated_run(args) -> dict:
     log = miscalibrated(sim.log) if wrong else sim.log
     problem = Problem(log, SETTINGS)
     best = choose(log, run_mhekf(log, SETTINGS), SETTINGS, problem).best
-    estimate, chain, values = estimate_calibration(lambda th: Problem(log, SETTINGS, calibration=th), best.values,
-                                                   problem.names)
+    estimate, chain, values = estimate_calibration(lambda th: Problem(log, SETTINGS, calibration=th), problem,
+                                                   best.values)
     after = score(chain.grid[chain.out_index], chain.estimate(values), None, sim.truth).position_rmse
     return {"before": score(best.t, best.x, None, sim.truth).position_rmse, "after": after, "kept": estimate.kept,
             "theta": estimate.theta, "sigma": estimate.sigma, "on": estimate.on, "fall": estimate.fall}

@@ -98,9 +98,9 @@ def edited_log(draw) -> bytes:
     return ("\n".join(lines) + "\n").encode()
 
 
-@FUZZ
-@given(edited_log())
-def test_an_edited_log_runs_to_valid_outputs_or_is_one_line(data):
+def _processed_or_one_line(data: bytes) -> None:
+    """relloc process of a log's bytes: finite, valid outputs, or status 2, one error line (warnings
+    aside) and nothing written."""
     with tempfile.TemporaryDirectory() as tmp:
         log, out = Path(tmp) / "log.csv", Path(tmp) / "out"
         log.write_bytes(data)
@@ -113,6 +113,12 @@ def test_an_edited_log_runs_to_valid_outputs_or_is_one_line(data):
             assert not out.exists()
 
 
+@FUZZ
+@given(edited_log())
+def test_an_edited_log_runs_to_valid_outputs_or_is_one_line(data):
+    _processed_or_one_line(data)
+
+
 def test_a_row_whose_clock_is_off_by_days_runs_or_is_one_line():
     """A range row at t = 1e6 s or 5e11 s in a log of seconds (a clock glitch): the filter crosses the
     gap in at most bank.MAX_SUBSTEPS Euler steps (it stepped the whole gap at the range rate, for
@@ -122,14 +128,7 @@ def test_a_row_whose_clock_is_off_by_days_runs_or_is_one_line():
         fields = lines[5].split(",")
         assert fields[1] == "range"
         lines[5] = ",".join([when] + fields[1:])
-        with tempfile.TemporaryDirectory() as tmp:
-            log, out = Path(tmp) / "log.csv", Path(tmp) / "out"
-            log.write_text("\n".join(lines) + "\n")
-            status, message = _run(["process", str(log), "--out", str(out), "--n-eta", "12", "--no-progress"])
-            if status == 0:
-                _check_outputs(out, ("filter.csv", "smoother.csv", "filter.tum", "smoother.tum", "summary.json"))
-            else:
-                assert status == 2 and message.startswith("relloc: error: ") and message.count("\n") == 1, message
+        _processed_or_one_line(("\n".join(lines) + "\n").encode())
 
 
 ESTIMATOR = {"sigma_rho": "1.0", "sigma_v": "0.1", "sigma_omega": "0.01", "p0_sigma_xy": "10.0",

@@ -166,13 +166,13 @@ def _projected_columns(build, chain, values, theta, free) -> tuple[np.ndarray, n
     return r0, columns
 
 
-def estimate_calibration(build, values, names, progress: bool | None = False) -> tuple:
-    """The calibration of the graph `build(theta)` (a Chain with calibration theta) from its optimum
-    `values` at nominal: (CalibrationEstimate, the calibrated chain, its optimum).
-    progress: a bar of the rounds on stderr."""
+def estimate_calibration(build, chain: Chain, values, progress: bool | None = False) -> tuple:
+    """The calibration of the graph `build(theta)` (a Chain with calibration theta) from `chain`,
+    that graph at its own calibration (relloc process: nominal), and its optimum `values`: (CalibrationEstimate, the calibrated chain,
+    its optimum; `chain` and `values` where it is not kept). progress: a bar of the rounds on stderr."""
+    names = chain.names
     m = len(names)
-    theta, prior = nominal(m), _priors(m)
-    chain = build(theta)
+    theta, prior = np.array(chain.calibration, float), _priors(m)
     start = chain, values
     free = np.arange(len(theta))
     sigma, on, converged = prior.copy(), np.zeros(len(theta), bool), False
