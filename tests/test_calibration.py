@@ -21,8 +21,8 @@ from relloc.smoother.calibration import _projected_columns, chance_fall, estimat
 from relloc.smoother.graph import Problem, nominal
 from relloc.smoother.solve import choose, optimise
 
-# robots a few metres apart, ranges to 10 cm, for five minutes: where a few per cent of odometry scale matter
-ROBOTS = SimConfig(duration=300.0, rate=10.0, separation=5.0, speed=0.3, speed_variation=0.1, turn_rate=0.1,
+# robots a few metres apart, ranges to 10 cm, for 200 s: where a few per cent of odometry scale matter
+ROBOTS = SimConfig(duration=200.0, rate=10.0, separation=5.0, speed=0.3, speed_variation=0.1, turn_rate=0.1,
                    turn_rate_relative=0.1, sigma_v=0.02, sigma_omega=0.02, sigma_rho=0.1, headings=False)
 SETTINGS = Settings(sigma_rho=0.1, sigma_v=0.02, sigma_omega=0.02, p0_sigma_xy=0.5, range_kernel="huber")
 SPEED_1, TURN_BIAS_2 = 1.08, 0.004  # vehicle 1's odometry overstates its speed; vehicle 2's turn rate reads high
@@ -106,12 +106,12 @@ def test_projected_columns_are_the_optimum_costs_derivatives():
 def test_a_miscalibrated_log_is_calibrated():
     """Vehicle 1's speed 8 % high and vehicle 2's turn rate 0.004 rad/s high, six seeds: each
     recovered within its standard deviations (median over the seeds under 2), kept on every seed, the
-    smoother's RMSE lower on five or more and its median ratio under 0.6 (measured: 0.27)."""
+    smoother's RMSE lower on five or more and its median ratio under 0.6 (measured: 0.35)."""
     runs = _runs(range(6), True)
     assert all(r["kept"] for r in runs)
     for i, value in UNDO.items():
         z = [abs(r["theta"][i] - value) / r["sigma"][i] for r in runs]
-        assert np.median(z) < 2.0, (i, z)  # measured 0.6 and 0.75
+        assert np.median(z) < 2.0, (i, z)  # measured 1.03 and 0.86
     ratio = np.array([r["after"] / r["before"] for r in runs])
     assert np.sum(ratio < 1) >= 5 and np.median(ratio) < 0.6, ratio
 
@@ -159,7 +159,7 @@ def test_process_calibrates_without_settings_and_says_so(tmp_path, capsys):
 def test_a_fleets_miscalibrated_vehicle_is_calibrated():
     """Three robots, vehicle 2's odometry speed 8 % high: the fleet graph's calibration finds its
     scale within three standard deviations, the others' within three of nominal, and every vehicle's
-    RMSE falls (measured: 0.48 and 1.67 m to 0.09 and 0.32 m)."""
+    RMSE falls (measured: 0.35 and 1.26 m to 0.09 and 0.27 m; its scale 0.923 +- 0.005)."""
     sim = simulate_fleet(FleetConfig(motion=ROBOTS, n_vehicles=3, spacing=5.0), 1)
     log = sim.log
     v = log.v.copy()
