@@ -17,7 +17,8 @@ from relloc.io.log import NUMBER, write_log
 from relloc.sim.simulator import SimConfig, simulate
 
 SIM = simulate(SimConfig(duration=6.0, rate=5.0, separation=30.0), seed=7)
-FUZZ = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+# derandomized: the same examples every run, so a run is reproducible and its time known
+FUZZ = settings(max_examples=40, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
 
 
 def _lines() -> list[str]:

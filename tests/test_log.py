@@ -88,7 +88,7 @@ def corrupted(draw):
     return b"".join(raw), i + 1
 
 
-@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=150, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
 @given(corrupted())
 def test_any_corruption_is_one_clean_line_naming_its_line(case):
     data, line = case
