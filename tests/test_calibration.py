@@ -119,7 +119,8 @@ def test_a_miscalibrated_log_is_calibrated():
 @pytest.mark.slow
 def test_a_calibrated_log_keeps_nominal():
     """Nothing to calibrate, ten seeds: kept on at most one (the test's level is 1 %), the cost's fall
-    as fitting noise makes it (its mean within three standard errors of half a chi-square's, p / 2)."""
+    as fitting noise makes it (its mean within three standard errors of half a chi-square's, p / 2;
+    measured: kept on one, the mean fall 5.2 against 4)."""
     runs = _runs(range(10), False)
     assert sum(r["kept"] for r in runs) <= 1
     p = np.array([r["on"].sum() for r in runs])
