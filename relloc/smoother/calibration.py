@@ -168,8 +168,9 @@ def _projected_columns(build, chain, values, theta, free) -> tuple[np.ndarray, n
 
 def estimate_calibration(build, chain: Chain, values, progress: bool | None = False) -> tuple:
     """The calibration of the graph `build(theta)` (a Chain with calibration theta) from `chain`,
-    that graph at its own calibration (relloc process: nominal), and its optimum `values`: (CalibrationEstimate, the calibrated chain,
-    its optimum; `chain` and `values` where it is not kept). progress: a bar of the rounds on stderr."""
+    that graph at its own calibration (relloc process: nominal), and its optimum `values`:
+    (CalibrationEstimate, the calibrated chain, its optimum; `chain` and `values` where it is not
+    kept). progress: a bar of the rounds on stderr."""
     names = chain.names
     m = len(names)
     theta, prior = np.array(chain.calibration, float), _priors(m)
