@@ -355,6 +355,20 @@ def test_every_command_checks_its_out_before_any_work(tmp_path, args, message):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["adir", "afile"]
 
 
+@pytest.mark.parametrize("row, message", [
+    ("1.0 5 2.5", "Robot1_Measurement.dat:3: 3 fields, expected 4"),
+    ("1.0 5 x 0.1", "Robot1_Measurement.dat:3: not a number in '1.0 5 x 0.1'"),
+    ("1.0 5 inf 0.1", "Robot1_Measurement.dat:3: not finite: '1.0 5 inf 0.1'"),
+])
+def test_a_fault_in_an_mrclam_table_names_its_file_and_line(tmp_path, capsys, row, message):
+    """The tables are read by numpy's parser; a fault is found again line by line, to be named."""
+    (tmp_path / "Barcodes.dat").write_text("# subject barcode\n1 5\n2 14\n")
+    (tmp_path / "Robot1_Measurement.dat").write_text(f"# t subject range bearing\n0.5 14 2.0 0.1\n{row}\n")
+    assert main(["import", "mrclam", str(tmp_path), "--pair", "1,2", "--out", str(tmp_path / "log.csv")]) == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "log.csv").exists()
+
+
 def test_simulate_writes_both_files_or_neither(tmp_path, monkeypatch):
     from relloc import cli
 

@@ -36,6 +36,14 @@ def _table(path: Path, columns: int) -> np.ndarray:
     except UnicodeDecodeError as err:
         line = raw[: err.start].count(b"\n") + 1
         raise LogError(f"{path}:{line}: not text") from None
+    try:  # numpy's parser; where it refuses or finds a value not finite, the scan below says where
+        with warnings.catch_warnings():  # a table of comments only: the scan's error, not numpy's warning
+            warnings.simplefilter("ignore")
+            table = np.loadtxt(text.splitlines(), comments="#", ndmin=2)
+        if table.shape[0] and table.shape[1] == columns and np.isfinite(table).all():
+            return table
+    except ValueError:
+        pass
     rows = []
     for number, line in enumerate(text.splitlines(), start=1):
         if not line.strip() or line.lstrip().startswith("#"):
