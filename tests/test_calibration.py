@@ -102,16 +102,43 @@ def test_projected_columns_are_the_optimum_costs_derivatives():
         assert predicted == pytest.approx(numeric, rel=0.02, abs=0.02), (i, predicted, numeric)
 
 
+def test_projected_columns_give_the_optimum_costs_curvature_under_the_huber_kernel():
+    """The normal matrix's diagonal (Gauss-Newton's curvature) against the second difference of the
+    graph's cost minimised over the trajectories, with the range kernel relloc uses without settings.
+    Each column was once taken from a Gauss-Newton step of the graph rebuilt with the parameter,
+    which under this kernel put the range bias's curvature at 2176 where the cost's is 45: a range
+    bias the log leaves loose looked determined to 2 cm (measured now: 41 against 45)."""
+    sim = simulate(replace(ROBOTS, duration=120.0), 1)
+    log = miscalibrated(sim.log)
+    problem = Problem(log, SETTINGS)
+    values = choose(log, run_mhekf(log, SETTINGS), SETTINGS, problem).best.values
+    values, _ = optimise(problem, values, 1e-12)
+    theta = nominal(2)
+    build = lambda th: Problem(log, SETTINGS, calibration=th)  # noqa: E731
+    which = [3, 6]  # vehicle 1's speed scale, the range bias
+    _, columns = _projected_columns(build, problem, values, theta, np.array(which))
+    base = problem.graph.error(values)
+    for col, (i, h) in enumerate(zip(which, (5e-3, 2e-2))):
+        costs = []
+        for sign in (1, -1):
+            moved = theta.copy()
+            moved[i] += sign * h
+            chain = build(moved)
+            costs.append(chain.graph.error(optimise(chain, values, 1e-12)[0]))
+        curvature = (costs[0] + costs[1] - 2 * base) / h ** 2
+        assert columns[:, col] @ columns[:, col] == pytest.approx(curvature, rel=0.15), (i, curvature)
+
+
 @pytest.mark.slow
 def test_a_miscalibrated_log_is_calibrated():
     """Vehicle 1's speed 8 % high and vehicle 2's turn rate 0.004 rad/s high, six seeds: each
     recovered within its standard deviations (median over the seeds under 2), kept on every seed, the
-    smoother's RMSE lower on five or more and its median ratio under 0.6 (measured: 0.35)."""
+    smoother's RMSE lower on five or more and its median ratio under 0.6 (measured: 0.37)."""
     runs = _runs(range(6), True)
     assert all(r["kept"] for r in runs)
     for i, value in UNDO.items():
         z = [abs(r["theta"][i] - value) / r["sigma"][i] for r in runs]
-        assert np.median(z) < 2.0, (i, z)  # measured 1.03 and 0.86
+        assert np.median(z) < 2.0, (i, z)  # measured 0.93 and 0.81
     ratio = np.array([r["after"] / r["before"] for r in runs])
     assert np.sum(ratio < 1) >= 5 and np.median(ratio) < 0.6, ratio
 
@@ -120,7 +147,7 @@ def test_a_miscalibrated_log_is_calibrated():
 def test_a_calibrated_log_keeps_nominal():
     """Nothing to calibrate, ten seeds: kept on at most one (the test's level is 1 %), the cost's fall
     as fitting noise makes it (its mean within three standard errors of half a chi-square's, p / 2;
-    measured: kept on one, the mean fall 5.2 against 4)."""
+    measured: kept on one, the mean fall 5.3 against 3.8)."""
     runs = _runs(range(10), False)
     assert sum(r["kept"] for r in runs) <= 1
     p = np.array([r["on"].sum() for r in runs])

@@ -5,18 +5,19 @@ the log determines it.
 The parameters change the odometry factors' measurements (the log re-integrated: graph.calibrated)
 or the ranges, which GTSAM's Python factors cannot take as variables; so they are found by
 Gauss-Newton on the graph's cost minimised over the trajectories (variable projection): at the
-optimum, each parameter's step moves the optimum by one Gauss-Newton step of the graph rebuilt with
-it, and the residuals' change along that move is the parameter's column of the projected Jacobian.
-Its normal matrix, with a prior of plausible sizes (PRIOR), gives the step and the parameters'
-covariance. A parameter is determined where its posterior standard deviation is under DETERMINED of
-its prior's; the others stay nominal (reported, off). Rounds, each from the last optimum, until no
-step exceeds STOP of its standard deviation. The calibration is kept only if the rounds converge
-and it lowers the cost by more than fitting noise would with as many parameters (the
-likelihood-ratio test at 1 %): on the paper's simulated case, which has nothing to calibrate,
-every parameter looked determined (the scales 5-6 % off at 3-4 % sigmas) while the rounds walked
-for all six along a nearly flat direction, the cost falling by 5, and moved the answer from 2.9 to
-37 m RMSE; on MR.CLAM pair 2-3 with its measured settings they walked to speed scales of 1.13 and
-1.17 and a range bias of -0.44 m (the cost falling by 15.7, RMSE 1.22 to 1.57 m).
+optimum, the residuals' change with each parameter (the graph rebuilt with its step), less what the
+trajectories' move absorbs (the projection off the graph's Jacobian, one factorisation per round),
+is the parameter's column of the projected Jacobian. Its normal matrix, with a prior of plausible
+sizes (PRIOR), gives the step and the parameters' covariance. A parameter is determined where its
+posterior standard deviation is under DETERMINED of its prior's; the others stay nominal (reported,
+off). Rounds, each from the last optimum, until no step exceeds STOP of its standard deviation. The
+calibration is kept only if the rounds converge and it lowers the cost by more than fitting noise
+would with as many parameters (the likelihood-ratio test at 1 %): on the paper's simulated case,
+which has nothing to calibrate, every parameter looked determined (the scales 5-6 % off at 3-4 %
+sigmas) while the rounds walked for all six along a nearly flat direction, the cost falling by 5,
+and moved the answer from 2.9 to 37 m RMSE; on MR.CLAM pair 2-3 with its measured settings they
+walked to speed scales of 1.13 and 1.17 and a range bias of -0.44 m (the cost falling by 15.7, RMSE
+1.22 to 1.57 m).
 """
 
 from __future__ import annotations
@@ -136,33 +137,57 @@ def _prior_cost(theta, prior) -> float:
     return 0.5 * float(np.sum(((theta - nominal(m)) / prior) ** 2))
 
 
-def _gauss_newton_step(chain, values):
-    """`values` moved by one Gauss-Newton step of the chain's graph (its core: Part), the poses
-    after the last range dead-reckoned from it as the optimum's are."""
-    graph, ordering = chain.core
-    core = chain.core_values(values)
-    linear = graph.linearize(core)
-    # GTSAM's Cholesky, then QR where that meets a poor conditioning
-    for solve in (lambda: linear.optimize(ordering), lambda: linear.optimize(ordering, gtsam.EliminateQR)):
-        try:
-            return chain.completed(core.retract(solve()))
-        except RuntimeError:  # GTSAM's indeterminate system
-            continue
-    raise ValueError("the graph is undetermined at this optimum")
+class _Projection:
+    """The residuals' projection off the trajectories' moves at `values`: a vector d of residual
+    changes becomes (I - A A+) d, the part no move of the poses absorbs (A: the whitened Jacobian of
+    the chain's core, Part; its rows first in `residuals`' order). The rows after the last range
+    are their poses' dead reckoning alone, which absorbs any change: zero. One factorisation for
+    every parameter's column (GTSAM's elimination, then its back-substitutions per column)."""
+
+    def __init__(self, chain, values):
+        graph, ordering = chain.core
+        linear = graph.linearize(chain.core_values(values))
+        for eliminate in (lambda: linear.eliminateSequential(ordering),  # Cholesky, then QR where that fails
+                          lambda: linear.eliminateSequential(ordering, gtsam.EliminateQR)):
+            try:
+                self.bayes = eliminate()
+                break
+            except RuntimeError:  # GTSAM's indeterminate system
+                continue
+        else:
+            raise ValueError("the graph is undetermined at this optimum")
+        i, j, a = linear.sparseJacobian_()  # 1-based triplets of [A | b], columns by sorted key
+        self.rows = int(i.max())
+        columns = int(j.max()) - 1
+        of_a = j <= columns
+        self.i, self.j, self.a = i[of_a].astype(np.int64) - 1, j[of_a].astype(np.int64) - 1, a[of_a]
+        self.keys = sorted(graph.keyVector())  # every one a Pose2: three columns each
+
+    def __call__(self, d: np.ndarray) -> np.ndarray:
+        out = np.zeros_like(d)
+        head = d[:self.rows]
+        g = np.bincount(self.j, self.a * head[self.i], minlength=3 * len(self.keys))  # A^T d
+        gradient = gtsam.VectorValues()
+        for n, key in enumerate(self.keys):
+            gradient.insert(key, g[3 * n:3 * n + 3])
+        # (A^T A)^-1 A^T d, by sorted key as the triplets' columns
+        x = self.bayes.backSubstitute(self.bayes.backSubstituteTranspose(gradient)).vector()
+        out[:self.rows] = head - np.bincount(self.i, self.a * x[self.j], minlength=self.rows)
+        return out
 
 
 def _projected_columns(build, chain, values, theta, free) -> tuple[np.ndarray, np.ndarray]:
     """The residuals at `values` and their derivatives along the optimum's move with each free
-    parameter (columns in `free`'s order)."""
+    parameter (columns in `free`'s order): each parameter's change of the residuals at `values`,
+    projected off what the trajectories' move absorbs (_Projection)."""
     r0, roots = residuals(chain, values)
-    rb, _ = residuals(chain, _gauss_newton_step(chain, values), roots)  # ~ r0 at an optimum
+    project = _Projection(chain, values)
     columns = np.empty((len(r0), len(free)))
     for col, i in enumerate(free):
         step = STEP[kinds(len(chain.members))[i]]
         moved = theta.copy()
         moved[i] += step
-        other = build(moved)
-        columns[:, col] = (residuals(other, _gauss_newton_step(other, values), roots)[0] - rb) / step
+        columns[:, col] = project((residuals(build(moved), values, roots)[0] - r0) / step)
     return r0, columns
 
 
