@@ -348,10 +348,17 @@ class Part:
         """`values` at the core's steps and members only."""
         if self.everything:
             return values
+        chain, n = self.chain, len(self.chain.grid)
+        if len(self.members) == chain.layout.m and values.size() == chain.layout.m * n and n - self.k1 < self.k1:
+            out = gtsam.Values(values)  # every member's every pose: copied whole, the shorter tail erased
+            for k in range(self.k1 + 1, n):
+                for j in self.members:
+                    out.erase(chain.key(j, k))
+            return out
         out = gtsam.Values()
         for k in range(self.k1 + 1):
             for j in self.members:
-                out.insert(self.chain.key(j, k), values.atPose2(self.chain.key(j, k)))
+                out.insert(chain.key(j, k), values.atPose2(chain.key(j, k)))
         return out
 
     def completed(self, core) -> gtsam.Values:
