@@ -276,9 +276,10 @@ def test_process_into_an_earlier_out_leaves_no_stale_file_and_a_failure_leaves_i
     run that fails while writing leaves the folder as the last good run left it, and no staging folder."""
     assert main(["simulate", "paper-mhekf", "--seed", "3", "--out", str(tmp_path / "sim")]) == 0
     log, truth, out = str(tmp_path / "sim" / "log.csv"), str(tmp_path / "sim" / "truth.csv"), tmp_path / "out"
-    assert main(["process", log, "--truth", truth, "--out", str(out), "--n-eta", "12", "--no-progress"]) == 0
+    quick = ["--no-progress", "--no-auto-noise", "--no-calibrate"]  # what is written where is the test, not the noise
+    assert main(["process", log, "--truth", truth, "--out", str(out), "--n-eta", "12", *quick]) == 0
     assert (out / "truth.tum").exists()
-    assert main(["process", log, "--out", str(out), "--n-eta", "12", "--no-progress"]) == 0
+    assert main(["process", log, "--out", str(out), "--n-eta", "12", *quick]) == 0
     assert not (out / "truth.tum").exists() and (out / "smoother.tum").exists()
     before = {p.name: p.read_bytes() for p in out.iterdir()}
 
@@ -286,7 +287,7 @@ def test_process_into_an_earlier_out_leaves_no_stale_file_and_a_failure_leaves_i
         raise ValueError("the disk is full")
 
     monkeypatch.setattr(plots, "relative_paths", broken)
-    assert main(["process", log, "--truth", truth, "--out", str(out), "--n-eta", "24", "--no-progress"]) == 2
+    assert main(["process", log, "--truth", truth, "--out", str(out), "--n-eta", "24", *quick]) == 2
     assert {p.name: p.read_bytes() for p in out.iterdir()} == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out", "sim"]
 
@@ -392,7 +393,9 @@ def test_a_mostly_blind_log_warns_and_says_its_blind_share(tmp_path):
     summaries = {}
     for name, log in (("ranged", sim.log), ("blind", blind)):
         write_log(log, tmp_path / f"{name}.csv")
-        run = relloc("process", f"{name}.csv", "--out", name, "--n-eta", "12", "--no-progress", cwd=tmp_path)
+        # the share and the warning are the log's, not the noise estimate's or the calibration's: both off
+        run = relloc("process", f"{name}.csv", "--out", name, "--n-eta", "12", "--no-progress", "--no-auto-noise",
+                     "--no-calibrate", cwd=tmp_path)
         assert run.returncode == 0, run.stderr
         summaries[name] = json.loads((tmp_path / name / "summary.json").read_text())
         assert ("% of the estimates are more than 10 s from any range" in run.stderr) == (name == "blind")
