@@ -157,11 +157,10 @@ class _Projection:
         else:
             raise ValueError("the graph is undetermined at this optimum")
         i, j, a = linear.sparseJacobian_()  # 1-based triplets of [A | b], columns by sorted key
-        self.rows = int(i.max())
-        columns = int(j.max()) - 1
-        of_a = j <= columns
-        self.i, self.j, self.a = i[of_a].astype(np.int64) - 1, j[of_a].astype(np.int64) - 1, a[of_a]
+        self.rows = sum(graph.at(f).dim() for f in range(graph.size()))  # a last row of zeros has no triplet
         self.keys = sorted(graph.keyVector())  # every one a Pose2: three columns each
+        of_a = j <= 3 * len(self.keys)
+        self.i, self.j, self.a = i[of_a].astype(np.int64) - 1, j[of_a].astype(np.int64) - 1, a[of_a]
 
     def __call__(self, d: np.ndarray) -> np.ndarray:
         out = np.zeros_like(d)
