@@ -71,26 +71,37 @@ def test_residuals_give_the_graph_cost():
     assert np.all(roots == 1.0) and 0.5 * r @ r == pytest.approx(problem.graph.error(best.values), rel=1e-9)
 
 
-def test_projected_columns_are_the_optimum_costs_derivatives():
-    """Each parameter's column of the projected Jacobian against finite differences of the graph's
-    cost minimised over the trajectories (re-solved to convergence on either side)."""
+def _against_the_resolved_cost(settings, which, steps):
+    """The miscalibrated 120 s log's optimum under `settings`: its residuals, the projected columns
+    of the parameters `which`, its cost, and the cost re-solved to convergence with each parameter
+    moved by + and - its step."""
     sim = simulate(replace(ROBOTS, duration=120.0), 1)
-    log, settings = miscalibrated(sim.log), SETTINGS.replace(range_kernel="none")
+    log = miscalibrated(sim.log)
     problem = Problem(log, settings)
     values = choose(log, run_mhekf(log, settings), settings, problem).best.values
     values, _ = optimise(problem, values, 1e-12)
     theta = nominal(2)
     build = lambda th: Problem(log, settings, calibration=th)  # noqa: E731
-    which = [0, 2, 3, 6, 7]  # speed scale and turn bias of vehicle 2, speed scale of 1, range bias, time offset
     r0, columns = _projected_columns(build, problem, values, theta, np.array(which))
-    base = problem.graph.error(values)
-    for col, (i, h) in enumerate(zip(which, (1e-3, 1e-4, 1e-3, 1e-3, 1e-3))):
+    moved_costs = []
+    for i, h in zip(which, steps):
         costs = []
         for sign in (1, -1):
             moved = theta.copy()
             moved[i] += sign * h
             chain = build(moved)
             costs.append(chain.graph.error(optimise(chain, values, 1e-12)[0]))
+        moved_costs.append(costs)
+    return r0, columns, problem.graph.error(values), moved_costs
+
+
+def test_projected_columns_are_the_optimum_costs_derivatives():
+    """Each parameter's column of the projected Jacobian against finite differences of the graph's
+    cost minimised over the trajectories (re-solved to convergence on either side)."""
+    which = [0, 2, 3, 6, 7]  # speed scale and turn bias of vehicle 2, speed scale of 1, range bias, time offset
+    steps = (1e-3, 1e-4, 1e-3, 1e-3, 1e-3)
+    r0, columns, base, moved = _against_the_resolved_cost(SETTINGS.replace(range_kernel="none"), which, steps)
+    for col, (i, h, costs) in enumerate(zip(which, steps, moved)):
         t = columns[:, col]
         if i == 7:  # the time offset's cost has a kink at 0, where the messages fall on the grid's
             # times (a shift either way brings in the message before or the one after): the column
@@ -108,23 +119,9 @@ def test_projected_columns_give_the_optimum_costs_curvature_under_the_huber_kern
     Each column was once taken from a Gauss-Newton step of the graph rebuilt with the parameter,
     which under this kernel put the range bias's curvature at 2176 where the cost's is 45: a range
     bias the log leaves loose looked determined to 2 cm (measured now: 41 against 45)."""
-    sim = simulate(replace(ROBOTS, duration=120.0), 1)
-    log = miscalibrated(sim.log)
-    problem = Problem(log, SETTINGS)
-    values = choose(log, run_mhekf(log, SETTINGS), SETTINGS, problem).best.values
-    values, _ = optimise(problem, values, 1e-12)
-    theta = nominal(2)
-    build = lambda th: Problem(log, SETTINGS, calibration=th)  # noqa: E731
-    which = [3, 6]  # vehicle 1's speed scale, the range bias
-    _, columns = _projected_columns(build, problem, values, theta, np.array(which))
-    base = problem.graph.error(values)
-    for col, (i, h) in enumerate(zip(which, (5e-3, 2e-2))):
-        costs = []
-        for sign in (1, -1):
-            moved = theta.copy()
-            moved[i] += sign * h
-            chain = build(moved)
-            costs.append(chain.graph.error(optimise(chain, values, 1e-12)[0]))
+    which, steps = [3, 6], (5e-3, 2e-2)  # vehicle 1's speed scale, the range bias
+    _, columns, base, moved = _against_the_resolved_cost(SETTINGS, which, steps)
+    for col, (i, h, costs) in enumerate(zip(which, steps, moved)):
         curvature = (costs[0] + costs[1] - 2 * base) / h ** 2
         assert columns[:, col] @ columns[:, col] == pytest.approx(curvature, rel=0.15), (i, curvature)
 
