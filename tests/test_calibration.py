@@ -17,7 +17,8 @@ from relloc.fleet_pipeline import process_fleet
 from relloc.io.log import ODOM, write_log
 from relloc.sim.fleet import FleetConfig, simulate_fleet
 from relloc.sim.simulator import SimConfig, simulate
-from relloc.smoother.calibration import _projected_columns, chance_fall, estimate_calibration, residuals
+from relloc.smoother import calibration
+from relloc.smoother.calibration import _projected_columns, chance_fall, estimate_calibration, kinds, residuals
 from relloc.smoother.graph import Problem, nominal
 from relloc.smoother.solve import choose, optimise
 
@@ -153,6 +154,35 @@ def test_a_calibrated_log_keeps_nominal():
     for r in runs:
         if not r["kept"]:
             assert r["after"] == r["before"]
+
+
+def test_a_parameter_the_log_stops_determining_returns_to_nominal(monkeypatch):
+    """A parameter determined in the first round whose column vanishes in a later one (the log no
+    longer determines it at the new optimum) goes back to nominal and off, the graph re-solved
+    without it; the rest go on and are kept."""
+    sim = simulate(replace(ROBOTS, duration=120.0), 2)
+    log = miscalibrated(sim.log)
+    problem = Problem(log, SETTINGS)
+    best = choose(log, run_mhekf(log, SETTINGS), SETTINGS, problem).best
+    offset = kinds(2).index("time_offset")
+    real, calls = calibration._projected_columns, []
+
+    def vanishing(build, chain, values, theta, free):
+        r0, columns = real(build, chain, values, theta, free)
+        calls.append(list(free))
+        if len(calls) > 1 and offset in free:
+            columns[:, list(free).index(offset)] = 0.0
+        return r0, columns
+
+    monkeypatch.setattr(calibration, "_projected_columns", vanishing)
+    estimate, chain, values = estimate_calibration(lambda th: Problem(log, SETTINGS, calibration=th), problem,
+                                                   best.values)
+    assert offset in calls[0] and offset in calls[1] and all(offset not in free for free in calls[2:])
+    assert not estimate.on[offset] and estimate.theta[offset] == 0.0 and chain.calibration[offset] == 0.0
+    assert estimate.sigma[offset] == pytest.approx(calibration.PRIOR["time_offset"])  # the prior alone
+    assert estimate.kept and estimate.on[3] and abs(estimate.theta[3] - UNDO[3]) < 3 * estimate.sigma[3]
+    assert len(estimate.costs) == len(estimate.seconds) + 1
+    assert chain.graph.error(values) == pytest.approx(estimate.costs[-1])
 
 
 def test_process_calibrates_without_settings_and_says_so(tmp_path, capsys):

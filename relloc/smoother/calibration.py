@@ -215,16 +215,28 @@ def estimate_calibration(build, chain: Chain, values, progress: bool | None = Fa
         cov = np.linalg.inv(normal)
         sd = np.sqrt(np.diag(cov))
         sigma[free] = sd
-        if round_ == 0:  # which the log determines: those alone from here on
-            keep = sd < DETERMINED * prior[free]
-            on[free[keep]] = True
-            if not keep.any():
+        keep = sd < DETERMINED * prior[free]  # which the log determines: those alone from here on
+        on[free] = keep
+        if not keep.any():
+            seconds.append(time.perf_counter() - begin)
+            bar.update()
+            break
+        if not keep.all():
+            free = free[keep]
+            if round_ > 0:  # one no longer determined at this optimum: back to nominal, the rest re-solved
+                theta = np.where(on, theta, nominal(m))
+                chain = build(theta)
+                try:
+                    values, _ = optimise(chain, values)
+                except ValueError:
+                    seconds.append(time.perf_counter() - begin)
+                    break
+                costs.append(float(chain.graph.error(values)))
                 seconds.append(time.perf_counter() - begin)
                 bar.update()
-                break
-            if not keep.all():
-                cov = np.linalg.inv(normal[np.ix_(keep, keep)])
-                gradient, free = gradient[keep], free[keep]
+                continue
+            cov = np.linalg.inv(normal[np.ix_(keep, keep)])
+            gradient = gradient[keep]
         step = -cov @ gradient
         for _ in range(HALVINGS + 1):  # a step that raises the cost (with the prior's) is halved
             trial = theta.copy()
