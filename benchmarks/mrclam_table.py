@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from relloc.io.log import first_range
+from relloc.io.log import first_range, odometry_scatter
 from relloc.io.mrclam import ROBOTS, odometry_scales, range_errors, read_mrclam
 from relloc.settings import for_log
 from relloc.sim.scenario import load_scenario
@@ -64,7 +64,8 @@ def _run(job):
     folder, pair, config = job
     options = dict(CONFIGS[config])
     if options.pop("log_defaults", False):
-        settings = for_log(first_range(read_mrclam(folder, pair)[0]))
+        log = read_mrclam(folder, pair)[0]
+        settings = for_log(first_range(log), odometry_scatter(log))
     else:
         settings = load_scenario("mrclam").settings.replace(**options.pop("filter", {}))
     return config, evaluate_pair(folder, pair, settings, **options)

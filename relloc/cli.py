@@ -32,6 +32,7 @@ from relloc.io.log import (
     check_out,
     columns,
     first_range,
+    odometry_scatter,
     read_log,
     read_truth,
     staged_folder,
@@ -48,8 +49,11 @@ from relloc.sim.simulator import simulate
 
 def _settings(args, log) -> Settings:
     """--settings' estimator settings, or without them the log's (settings.for_log: scaled to its
-    first range), with the options' changes."""
-    settings = load_scenario(args.settings).settings if args.settings else for_log(first_range(log))
+    first range, odometry sigmas no tighter than its scatter), with the options' changes."""
+    if args.settings:
+        settings = load_scenario(args.settings).settings
+    else:
+        settings = for_log(first_range(log), odometry_scatter(log))
     if args.n_eta is not None:
         settings = settings.replace(n_eta=args.n_eta)
     if args.n_psi is not None:
@@ -198,15 +202,15 @@ def _calibrate(args) -> bool:
 
 def _defaults_line(args, settings: Settings, auto_noise: bool) -> str:
     """Where the estimator's settings came from, in a line."""
-    noise = "sigma_rho from the log" if auto_noise else "the paper's noise levels"
     if args.settings:
-        return f"settings: {args.settings}" + (f", {noise}" if auto_noise else "")
-    if auto_noise:
-        noise += " (--no-auto-noise: the paper's), the paper's odometry noise"
-    elif args.auto_noise is None:
-        noise += " (too few ranges to estimate sigma_rho from the log)"
+        return f"settings: {args.settings}" + (", sigma_rho from the log" if auto_noise else "")
+    rho = "sigma_rho from the log (--no-auto-noise: the paper's)" if auto_noise else "the paper's sigma_rho"
+    if not auto_noise and args.auto_noise is None:
+        rho += " (too few ranges to estimate it from the log)"
     return (f"settings: none given, the log's: each guess's position sigma {settings.p0_sigma_xy:.3g} m ({P0_SHARE:g} "
-            f"of the first range), a {settings.range_kernel} kernel on the ranges, {noise}")
+            f"of the first range), a {settings.range_kernel} kernel on the ranges, {rho}, odometry sigma_v "
+            f"{settings.sigma_v:.3g} m/s and sigma_omega {settings.sigma_omega:.3g} rad/s (each the larger of the "
+            f"paper's and the log's scatter)")
 
 
 def _noise_line(noise: dict) -> str:

@@ -120,10 +120,18 @@ class Settings:
 P0_SHARE = 0.1  # each guess's position sigma as a share of the first range: the paper's 10 m at 100 m
 
 
-def for_log(first_range: float) -> Settings:
-    """The settings of a log given none: the paper's, each guess's position sigma P0_SHARE of the
-    first range (the overlap rule then spaces 32 guesses around its circle at any scale; the paper's
-    10 m at 100 m is 36) and a Huber kernel on the ranges (real ranges have outliers); the noise
-    levels the paper's (--auto-noise estimates them: relloc.smoother.noise)."""
+def for_log(first_range: float, scatter: tuple[float, float] = (math.nan, math.nan)) -> Settings:
+    """The settings of a log given none, from its first range and its odometry's scatter
+    (relloc.io.log's first_range and odometry_scatter): the paper's, each guess's position sigma
+    P0_SHARE of the first range (the overlap rule then spaces 32 guesses around its circle at any
+    scale; the paper's 10 m at 100 m is 36), a Huber kernel on the ranges (real ranges have
+    outliers), and each odometry sigma the larger of the paper's and the scatter's: the scatter
+    shows part of the readings' error, not all of it (MR.CLAM's commanded speeds scatter
+    0.006-0.012 m/s and are off by 0.05 m/s a message against Vicon: the scatter alone was worse
+    there; its turn rates scatter 0.04-0.06 rad/s, where the paper's 0.01 rad/s is ten times tighter
+    than Vicon's 0.1). sigma_rho the paper's (--auto-noise estimates it: relloc.smoother.noise)."""
     scale = first_range if math.isfinite(first_range) and first_range > 0 else 1.0
-    return Settings(p0_sigma_xy=max(P0_SHARE * scale, SIGMA_FLOOR), range_kernel="huber")
+    paper = Settings()
+    speed, turn = (x if math.isfinite(x) else 0.0 for x in scatter)
+    return Settings(p0_sigma_xy=max(P0_SHARE * scale, SIGMA_FLOOR), range_kernel="huber",
+                    sigma_v=max(paper.sigma_v, speed), sigma_omega=max(paper.sigma_omega, turn))

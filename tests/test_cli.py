@@ -429,10 +429,12 @@ def test_process_without_settings_uses_the_logs_and_says_so(tmp_path, capsys):
     assert s["settings"]["p0_sigma_xy"] == pytest.approx(0.1 * first_range(log), rel=1e-12)
     # simulated with sigma_rho 0.01 m; the paper's default is 1 m, its odometry noise kept
     assert 0.008 < s["auto_noise"]["sigma_rho"] == s["settings"]["sigma_rho"] < 0.012, s["auto_noise"]
-    assert s["settings"]["sigma_v"] == Settings().sigma_v and s["seconds"]["auto_noise"] > 0
+    # the log's odometry scatter (0.01 m/s, 0.001 rad/s, as simulated) is under the paper's sigmas
+    assert s["settings"]["sigma_v"] == Settings().sigma_v and s["settings"]["sigma_omega"] == Settings().sigma_omega
+    assert s["seconds"]["auto_noise"] > 0
     first = capsys.readouterr().out.splitlines()[0]
     assert first.startswith("settings: none given, the log's") and f"{0.1 * first_range(log):.3g} m" in first
-    assert "sigma_rho from the log" in first
+    assert "sigma_rho from the log" in first and f"sigma_v {Settings().sigma_v:.3g} m/s" in first
 
     short = tmp_path / "short.csv"  # 0.5 s: too few ranges to leave out
     write_log(log.select(log.t <= log.t[log.kind == RANGE][0] + 0.5), short)
@@ -441,4 +443,4 @@ def test_process_without_settings_uses_the_logs_and_says_so(tmp_path, capsys):
         s = json.loads((tmp_path / "plain" / "summary.json").read_text())
         assert "auto_noise" not in s and s["settings"]["sigma_rho"] == Settings().sigma_rho
         first = capsys.readouterr().out.splitlines()[0]
-        assert "the paper's noise levels" in first and ("too few ranges" in first) == (path == short)
+        assert "the paper's sigma_rho" in first and ("too few ranges" in first) == (path == short)

@@ -98,6 +98,22 @@ def first_range(log) -> float:
     return float(log.range[rows[0]]) if len(rows) else math.nan
 
 
+def odometry_scatter(log) -> tuple[float, float]:
+    """The odometry's message-to-message scatter, the largest over the vehicles, of speed [m/s] and
+    turn rate [rad/s]: the root of half the mean squared difference of a vehicle's successive
+    readings (von Neumann's successive differences): the readings' white noise where the motion is
+    smooth at the message rate (the motion's own change adds in squares), and where the readings
+    step (commanded odometry) the steps, which a reading held until the next misses. NaN where no
+    vehicle has two readings."""
+    out = []
+    for vehicle in np.unique(log.vehicle[log.kind == ODOM]):
+        rows = (log.kind == ODOM) & (log.vehicle == vehicle)
+        if np.count_nonzero(rows) > 1:
+            out.append([np.sqrt(np.mean(np.diff(log.v[rows]) ** 2) / 2),
+                        np.sqrt(np.mean(np.diff(log.omega[rows]) ** 2) / 2)])
+    return tuple(float(x) for x in np.max(out, axis=0)) if out else (math.nan, math.nan)
+
+
 def turned(log, vehicle: int, a: float, b: float) -> float:
     """A vehicle's heading change from time a to time b by its held turn rates (standing still
     before its first odom row, as the estimators take it), in a Log or a FleetLog."""
