@@ -108,9 +108,10 @@ def table(rows: list[dict]) -> str:
         flat = [p for p, c in calibration if not c["converged"]]
         chance = [p for p, c in calibration if c["converged"] and not c["kept"]]
         whole = [sum(c["seconds"]) for _, c in calibration]
+        why = [f"{what} on {', '.join(pairs)}" for what, pairs in (("not converged", flat), ("a fall under chance's",
+                                                                                           chance)) if pairs]
         out.append(f"\ncalibration kept on {len(kept)} of {len(calibration)} pairs ({', '.join(kept) or 'none'}); "
-                   f"not converged on {', '.join(flat) or 'none'}; a fall under chance's on {', '.join(chance) or 'none'}; "
-                   f"a pair's rounds {min(whole):.0f}-{max(whole):.0f} s in all")
+                   + "".join(f"{w}; " for w in why) + f"a pair's rounds {min(whole):.0f}-{max(whole):.0f} s in all")
     return "\n".join(out)
 
 

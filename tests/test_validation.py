@@ -125,5 +125,5 @@ def test_the_paper_case_with_no_settings_does_as_well_as_with_its_own():
     assert lo <= study.share("log_right_basin") <= hi, (study.share("log_right_basin"), lo, hi)  # 50 and 50 of 50
     d = study.column("log_over_bound") - study.column("scenario_over_bound")
     half = 1.96 * d.std(ddof=1) / np.sqrt(len(d))
-    assert -0.05 <= d.mean() - half and d.mean() + half <= 0.05, (d.mean(), half)  # measured -0.012 +- 0.010
-    # (median RMSE over the bound 0.89 with no settings, 0.92 with the scenario's)
+    assert -0.05 <= d.mean() - half and d.mean() + half <= 0.05, (d.mean(), half)  # measured -0.031 +- 0.011
+    # (median RMSE over the bound 0.88 with no settings, 0.92 with the scenario's)
