@@ -105,17 +105,15 @@ def predicted_errors(chain: Chain, values, rows: np.ndarray) -> np.ndarray:
     return np.array([-chain.range_factors[i].unwhitenedError(values)[0] for i in rows])
 
 
-def held_out_error(chain: Chain, values, folds: list[np.ndarray], starts=None) -> tuple[np.ndarray, object, list]:
-    """Each left-out range's error predicted by the graph solved without its fold, each from its
-    `starts` (the last round's optimum without it; else the whole graph's optimum), that optimum and
-    the folds' own: (errors, values, optima)."""
+def held_out_error(chain: Chain, values, folds: list[np.ndarray]) -> tuple[np.ndarray, object]:
+    """Each left-out range's error predicted by the graph solved without its fold (from the whole
+    graph's optimum), and that optimum: (errors, values)."""
     values, _ = levenberg_marquardt(chain.graph, values, chain.ordering, SOLVE_TOLERANCE)
-    errors, optima = [], []
-    for held, start in zip(folds, starts or [values] * len(folds)):
-        without, _ = levenberg_marquardt(_without(chain, held), start, chain.ordering, SOLVE_TOLERANCE)
+    errors = []
+    for held in folds:
+        without, _ = levenberg_marquardt(_without(chain, held), values, chain.ordering, SOLVE_TOLERANCE)
         errors.append(predicted_errors(chain, without, held))
-        optima.append(without)
-    return np.concatenate(errors), values, optima
+    return np.concatenate(errors), values
 
 
 def estimate_noise(log, settings: Settings = Settings(), progress: bool | None = False) -> NoiseEstimate:
@@ -133,11 +131,11 @@ def validated(build, values, settings: Settings, progress: bool | None = False) 
     spread, each from the last round's optimum. progress: a bar of the rounds on stderr."""
     chain = build(settings)
     folds = held_out_folds(chain.range_t)
-    s, rounds, optima = settings, [], None
+    s, rounds = settings, []
     bar = progress_bar(ROUNDS, "round", "noise from the log", progress)
     for _ in range(ROUNDS):
         begin = time.perf_counter()
-        errors, values, optima = held_out_error(chain, values, folds, optima)
+        errors, values = held_out_error(chain, values, folds)
         rounds.append(NoiseRound(s.sigma_rho, float(np.median(np.abs(errors))), time.perf_counter() - begin))
         sigma = max(1.4826 * rounds[-1].held_out_error, SIGMA_FLOOR)
         done = abs(sigma / s.sigma_rho - 1.0) < TOLERANCE
