@@ -159,7 +159,7 @@ def test_a_calibrated_log_keeps_nominal():
 def test_a_parameter_the_log_stops_determining_returns_to_nominal(monkeypatch):
     """A parameter determined in the first round whose column vanishes in a later one (the log no
     longer determines it at the new optimum) goes back to nominal and off, the graph re-solved
-    without it; the rest go on and are kept."""
+    without it; the rest go on and are kept. Where none is left, all are nominal and none kept."""
     sim = simulate(replace(ROBOTS, duration=120.0), 2)
     log = miscalibrated(sim.log)
     problem = Problem(log, SETTINGS)
@@ -183,6 +183,18 @@ def test_a_parameter_the_log_stops_determining_returns_to_nominal(monkeypatch):
     assert estimate.kept and estimate.on[3] and abs(estimate.theta[3] - UNDO[3]) < 3 * estimate.sigma[3]
     assert len(estimate.costs) == len(estimate.seconds) + 1
     assert chain.graph.error(values) == pytest.approx(estimate.costs[-1])
+
+    def all_vanishing(build, chain, values, theta, free):  # from the second round none determined
+        r0, columns = real(build, chain, values, theta, free)
+        calls.append(list(free))
+        return r0, columns * (len(calls) == 1)
+
+    calls.clear()
+    monkeypatch.setattr(calibration, "_projected_columns", all_vanishing)
+    estimate, chain, _ = estimate_calibration(lambda th: Problem(log, SETTINGS, calibration=th), problem,
+                                              best.values)
+    assert len(calls) == 2 and not estimate.kept and not estimate.on.any() and chain is problem
+    assert np.array_equal(estimate.theta, nominal(2))
 
 
 def test_process_calibrates_without_settings_and_says_so(tmp_path, capsys):

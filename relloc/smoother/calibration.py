@@ -217,7 +217,8 @@ def estimate_calibration(build, chain: Chain, values, progress: bool | None = Fa
         sigma[free] = sd
         keep = sd < DETERMINED * prior[free]  # which the log determines: those alone from here on
         on[free] = keep
-        if not keep.any():
+        if not keep.any():  # none left: all nominal, as reported
+            theta = nominal(m)
             seconds.append(time.perf_counter() - begin)
             bar.update()
             break
