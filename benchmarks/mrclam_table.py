@@ -22,9 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
-from relloc.io.log import first_range, odometry_scatter
+from relloc.io.log import log_settings
 from relloc.io.mrclam import ROBOTS, odometry_scales, range_errors, read_mrclam
-from relloc.settings import for_log
 from relloc.sim.scenario import load_scenario
 from relloc.studies.real_data import evaluate_pair
 from relloc.studies.tables import machine, write_tables
@@ -64,8 +63,7 @@ def _run(job):
     folder, pair, config = job
     options = dict(CONFIGS[config])
     if options.pop("log_defaults", False):
-        log = read_mrclam(folder, pair)[0]
-        settings = for_log(first_range(log), odometry_scatter(log))
+        settings = log_settings(read_mrclam(folder, pair)[0])
     else:
         settings = load_scenario("mrclam").settings.replace(**options.pop("filter", {}))
     return config, evaluate_pair(folder, pair, settings, **options)

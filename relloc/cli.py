@@ -31,8 +31,7 @@ from relloc.io.log import (
     check_file_out,
     check_out,
     columns,
-    first_range,
-    odometry_scatter,
+    log_settings,
     read_log,
     read_truth,
     staged_folder,
@@ -40,7 +39,7 @@ from relloc.io.log import (
     write_truth,
 )
 from relloc.io.mrclam import read_mrclam, read_mrclam_fleet
-from relloc.settings import CHOICES, MAX_N_ETA, MAX_N_PSI, P0_SHARE, RULE_ALIASES, RULES, Settings, for_log
+from relloc.settings import CHOICES, MAX_N_ETA, MAX_N_PSI, P0_SHARE, RULE_ALIASES, RULES, Settings
 from relloc.sim import dropouts
 from relloc.sim import fleet as fleet_sim
 from relloc.sim.scenario import ScenarioError, load_scenario
@@ -48,12 +47,9 @@ from relloc.sim.simulator import simulate
 
 
 def _settings(args, log) -> Settings:
-    """--settings' estimator settings, or without them the log's (settings.for_log: scaled to its
+    """--settings' estimator settings, or without them the log's (io.log.log_settings: scaled to its
     first range, odometry sigmas no tighter than its scatter), with the options' changes."""
-    if args.settings:
-        settings = load_scenario(args.settings).settings
-    else:
-        settings = for_log(first_range(log), odometry_scatter(log))
+    settings = load_scenario(args.settings).settings if args.settings else log_settings(log)
     if args.n_eta is not None:
         settings = settings.replace(n_eta=args.n_eta)
     if args.n_psi is not None:

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from relloc import Settings
-from relloc.io.log import ODOM, first_range, odometry_scatter
+from relloc.io.log import ODOM, first_range, log_settings, odometry_scatter
 from relloc.settings import for_log
 from relloc.sim.fleet import FleetConfig, simulate_fleet
 from relloc.sim.simulator import SimConfig, simulate
@@ -46,10 +46,9 @@ def test_a_logs_settings_take_the_larger_of_the_papers_and_its_scatter():
     tight = simulate(SimConfig(duration=60.0, sigma_v=0.01, sigma_omega=0.001), 0).log  # the hardware case's
     loose = simulate(SimConfig(duration=60.0, sigma_v=0.3, sigma_omega=0.05), 0).log
     for log in (tight, loose):
-        s = for_log(first_range(log), odometry_scatter(log))
+        s = log_settings(log)
         speed, turn = odometry_scatter(log)
         assert s.sigma_v == max(paper.sigma_v, speed) and s.sigma_omega == max(paper.sigma_omega, turn)
         assert s.p0_sigma_xy == pytest.approx(0.1 * first_range(log)) and s.range_kernel == "huber"
-    assert for_log(first_range(tight), odometry_scatter(tight)).sigma_v == paper.sigma_v
-    assert for_log(first_range(loose), odometry_scatter(loose)).sigma_omega > 0.045
+    assert log_settings(tight).sigma_v == paper.sigma_v and log_settings(loose).sigma_omega > 0.045
     assert for_log(float("nan")).sigma_omega == paper.sigma_omega  # no odometry: the paper's

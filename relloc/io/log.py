@@ -17,6 +17,7 @@ import numpy as np
 
 from relloc.geometry import interp_pose, relative_pose, wrap
 from relloc.interrupts import held
+from relloc.settings import Settings, for_log
 
 ODOM, RANGE, HEADING = 0, 1, 2
 TYPE_NAMES = {"odom": ODOM, "range": RANGE, "heading": HEADING}
@@ -112,6 +113,12 @@ def odometry_scatter(log) -> tuple[float, float]:
             out.append([np.sqrt(np.mean(np.diff(log.v[rows]) ** 2) / 2),
                         np.sqrt(np.mean(np.diff(log.omega[rows]) ** 2) / 2)])
     return tuple(float(x) for x in np.max(out, axis=0)) if out else (math.nan, math.nan)
+
+
+def log_settings(log) -> Settings:
+    """The settings of a Log or a FleetLog given none: settings.for_log's rule on its first range
+    and its odometry's scatter."""
+    return for_log(first_range(log), odometry_scatter(log))
 
 
 def turned(log, vehicle: int, a: float, b: float) -> float:

@@ -16,8 +16,7 @@ import numpy as np
 from relloc.evaluation.basin import BASIN_M, ends_in_basin, same_basin
 from relloc.evaluation.metrics import errors, nees, nees_band, polar_nees, position_error, score
 from relloc.filter.mhekf import run_mhekf
-from relloc.io.log import first_range, odometry_scatter
-from relloc.settings import for_log
+from relloc.io.log import log_settings
 from relloc.sim import dropouts
 from relloc.sim.scenario import load_scenario
 from relloc.sim.simulator import simulate
@@ -157,7 +156,7 @@ def _no_settings_run(args):
     scenario = load_scenario("paper-mhekf")
     sim = simulate(replace(scenario.sim, headings=False), seed)
     row = {}
-    own = estimate_noise(sim.log, for_log(first_range(sim.log), odometry_scatter(sim.log))).settings
+    own = estimate_noise(sim.log, log_settings(sim.log)).settings
     for name, settings in (("scenario", scenario.settings), ("log", own)):
         m = evaluate(sim, sim.log, settings, calibrate=name == "log").metrics
         row[f"{name}_right_basin"] = m["smoother_right_basin"]
