@@ -24,7 +24,7 @@ from relloc.settings import Settings
 from relloc.smoother.calibration import CalibrationEstimate, estimate_calibration
 from relloc.smoother.fleet import Candidate, FleetProblem, FleetResult, smooth_fleet, with_fleet_covariance
 from relloc.smoother.fleet import ambiguous as fleet_ambiguous
-from relloc.smoother.noise import held_out_folds, validated
+from relloc.smoother.noise import GRID_STEP, held_out_folds, validated
 from relloc.smoother.solve import final_sigma
 from relloc.workers import default_workers, stop
 from relloc.workers import pool as workers_pool
@@ -93,9 +93,10 @@ def process_fleet(fleet: FleetLog, settings: Settings = Settings(), frame: str |
         begin = time.perf_counter()
         held_out_folds(fleet.t[fleet.kind == RANGE])  # enough ranges, before the work
         banks = pairwise_banks(fleet, settings, frame, progress, workers)
-        first = smooth_fleet(FleetProblem(fleet, settings, frame), _candidates(banks, settings), progress,
-                             covariance=False)
-        noise = validated(lambda s: FleetProblem(fleet, s, frame), first.values, settings, progress)
+        first = smooth_fleet(FleetProblem(fleet, settings, frame, grid_step=GRID_STEP), _candidates(banks, settings),
+                             progress, covariance=False)
+        noise = validated(lambda s: FleetProblem(fleet, s, frame, grid_step=GRID_STEP), first.values, settings,
+                          progress)
         settings = noise.settings
         noise_seconds = time.perf_counter() - begin
     start = time.perf_counter()

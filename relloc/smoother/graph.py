@@ -380,13 +380,14 @@ class Problem(Chain):
     """The pair's graph: vehicle 2 (X, the frame) and vehicle 1 (Y), the relative-heading prior from
     the heading rows, an optional seed; shared by every hypothesis smoothed."""
 
-    def __init__(self, log: Log, settings: Settings, seed=None, calibration=None):
+    def __init__(self, log: Log, settings: Settings, seed=None, calibration=None, grid_step: float = 0.0):
         """`seed`: an optional (x0, P0) of one hypothesis, added as a prior on the relative pose at the
-        first range (the incremental mode needs it: one range alone does not fix vehicle 1)."""
+        first range (the incremental mode needs it: one range alone does not fix vehicle 1);
+        `grid_step`: as Chain's."""
         check_log(log)
         n_ranges = int(np.count_nonzero(log.kind == RANGE))
         super().__init__(log, settings, PAIR, (2, 1), np.tile([0, 1], (n_ranges, 1)),
-                         lambda chain: self._first_range_priors(seed), calibration=calibration)
+                         lambda chain: self._first_range_priors(seed), calibration=calibration, grid_step=grid_step)
         self._vehicle2 = None  # vehicle 2's dead reckoning as gtsam.Values, once asked for
 
     def _first_range_priors(self, seed) -> list:

@@ -40,6 +40,11 @@ MIN_HELD = 30  # left-out ranges fewer than this say too little to estimate from
 ROUNDS = 6  # at most
 TOLERANCE = 0.02  # a round that changes sigma_rho by less than this share is the last
 SOLVE_TOLERANCE = 1e-5  # the left-out solves' relative cost decrease (stopped earlier, they keep what they left out)
+# [s] the graph of the estimate: the frame's odometry times this far apart, and every range's (Chain's
+# grid_step). On MR.CLAM's ten pairs sigma_rho came within 4 % of the full grid's (within 13 % at
+# 1 s), the estimate 3-15 s instead of 28-89 s: the ranges are all there, and each step's odometry
+# is integrated between them as on the full grid
+GRID_STEP = 0.5
 
 
 @dataclass(frozen=True)
@@ -118,11 +123,11 @@ def held_out_error(chain: Chain, values, folds: list[np.ndarray]) -> tuple[np.nd
 
 def estimate_noise(log, settings: Settings = Settings(), progress: bool | None = False) -> NoiseEstimate:
     """The pair's noise levels from its log: the MHEKF and the smoother's choice with `settings`,
-    then validated() from that optimum."""
+    then validated() from that optimum, both on the graph of GRID_STEP."""
     held_out_folds(log.t[log.kind == RANGE])  # enough ranges, before the work
     bank = run_mhekf(log, settings, progress)
-    values = choose(log, bank, settings, progress=progress).best.values
-    return validated(lambda s: Problem(log, s), values, settings, progress)
+    values = choose(log, bank, settings, Problem(log, settings, grid_step=GRID_STEP), progress=progress).best.values
+    return validated(lambda s: Problem(log, s, grid_step=GRID_STEP), values, settings, progress)
 
 
 def validated(build, values, settings: Settings, progress: bool | None = False) -> NoiseEstimate:
