@@ -17,7 +17,7 @@ from relloc.settings import PAPER_FILTER
 from relloc.smoother import marginals
 from relloc.smoother.covariance import with_covariance
 from relloc.smoother.graph import Problem, relative_jacobian
-from relloc.smoother.solve import choose, restarted, smooth, solve
+from relloc.smoother.solve import choose, restarted, restarted_coarse, smooth, solve
 
 
 def contract(p2, p1):
@@ -385,6 +385,33 @@ def test_restarts_across_a_gap_leave_a_local_optimum(gap_case):
     assert math.isclose(again.restarts[0]["gap_seconds"], 40.0, abs_tol=0.2)
     never = Problem(problem.log, problem.settings.replace(restart_gap=math.inf))
     assert never.range_gaps() == [] and restarted(never, bad).cost == bad.cost
+
+
+def test_restarts_on_the_search_grid_leave_a_local_optimum():
+    """The gap case with one range a second (as MR.CLAM's, sparser than the 10 Hz odometry): the
+    restarts' moves on the search grid (a tenth of the steps) and the one kept solved on the full
+    graph reach the truth-started optimum (measured 28.501 against 28.512); the moves on the full
+    grid stop in another (36.34, up to 32 m away). From the truth-started optimum nothing moves."""
+    from relloc.sim import dropouts
+    from relloc.sim.scenario import load_scenario
+
+    scenario = load_scenario("paper-mhekf")
+    sim = simulate(scenario.sim, 2)
+    log = dropouts.lose_bursts(sim.log, np.array([[40.0, 80.0]]), "both")
+    log = log.select((log.kind != RANGE) | (np.round(log.t * 10).astype(int) % 10 == 0))
+    problem = Problem(log, scenario.settings)
+    assert len(problem.coarse().grid) * 5 < len(problem.grid)
+    x = sim.truth.x.copy()
+    after = sim.truth.t > 60.0
+    x[after, :2] *= -1
+    x[after, 2] = wrap(x[after, 2] + math.pi)
+    good, bad = (solve(problem, sim.truth.t, start, covariance=False) for start in (sim.truth.x, x))
+    assert bad.cost > 100 * good.cost
+    again = restarted_coarse(problem, bad)
+    assert again.cost <= good.cost + 1e-3 and math.isclose(again.cost, problem.graph.error(again.values))
+    assert [r["moved"] for r in again.restarts] == ["after"]
+    kept = restarted_coarse(problem, good)
+    assert kept.restarts == () and kept.cost == good.cost and np.array_equal(kept.x, good.x)
 
 
 def test_after_the_last_range_the_smoother_dead_reckons_from_it_at_the_optimum():

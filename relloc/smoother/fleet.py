@@ -26,7 +26,7 @@ from relloc.io.log import HEADING, RANGE, turned
 from relloc.progress import bar as progress_bar
 from relloc.settings import Settings
 from relloc.smoother.covariance import covariances, eliminated
-from relloc.smoother.graph import Chain, Part, first_per_bin, range_noise_model
+from relloc.smoother.graph import Chain, Part, range_noise_model
 from relloc.smoother.marginals import fleet_layout
 from relloc.smoother.solve import (
     RESTART_TOLERANCE,
@@ -101,10 +101,7 @@ class FleetProblem(Chain):
         their own grid: the search is then the pair's choice among its candidates, and gives its
         answer."""
         step = self.settings.search_step
-        if not step or self.layout.m < 3:
-            return None
-        frame_t = self.grid[self.out_index]
-        if 2 * len(np.union1d(frame_t[first_per_bin(frame_t, step)], self.range_t)) > len(self.grid):
+        if not step or self.layout.m < 3 or not self.thins(step):
             return None
         return FleetProblem(self.fleet, self.settings, self.names[0], self.calibration, step)
 

@@ -256,6 +256,12 @@ class Chain:
         out._whole = None
         return out
 
+    def thins(self, step: float) -> bool:
+        """Whether the grid of `step` (grid_step) would hold at most half this one's times: the
+        ranges sparser than the frame's odometry, known before it is built."""
+        frame_t = self.grid[self.out_index]
+        return 2 * len(np.union1d(frame_t[first_per_bin(frame_t, step)], self.range_t)) <= len(self.grid)
+
     def range_gaps(self, member: int | None = None) -> list[tuple[int, int]]:
         """Grid steps (last range before, first range after) of the gaps between the ranges (of
         `member`, or all) longer than settings.restart_gap, latest first."""
@@ -385,6 +391,7 @@ class Problem(Chain):
         first range (the incremental mode needs it: one range alone does not fix vehicle 1);
         `grid_step`: as Chain's."""
         check_log(log)
+        self.given, self.seed = log, seed  # for coarse()
         n_ranges = int(np.count_nonzero(log.kind == RANGE))
         super().__init__(log, settings, PAIR, (2, 1), np.tile([0, 1], (n_ranges, 1)),
                          lambda chain: self._first_range_priors(seed), calibration=calibration, grid_step=grid_step)
@@ -406,6 +413,15 @@ class Problem(Chain):
             out.append((k0, gtsam.BetweenFactorPose2(X(k0), Y(k0), gtsam.Pose2(*x0),
                                                      gtsam.noiseModel.Gaussian.Covariance(local))))
         return out
+
+    def coarse(self) -> "Problem | None":
+        """The same graph on the search grid (settings.search_step, as a fleet's search: the frame's
+        odometry times a step apart and every range's), for the restarts' moves; None where it
+        would not halve the grid."""
+        step = self.settings.search_step
+        if not step or not self.thins(step):
+            return None
+        return Problem(self.given, self.settings, self.seed, self.calibration, step)
 
     @property
     def dead_reckoning2(self) -> np.ndarray:

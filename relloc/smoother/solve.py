@@ -146,6 +146,30 @@ def restarted(problem: Chain, result: SmoothResult, move=None) -> SmoothResult:
                    seconds=seconds, values=values, restarts=result.restarts + tuple(kept))
 
 
+def restarted_coarse(problem: Problem, result: SmoothResult) -> SmoothResult:
+    """restarted(), its moves on the problem's search grid (Problem.coarse) where it has one: the
+    answer carried there and solved, the moves tried from it, and where one is kept the full graph
+    solved from the coarse answer, kept where its cost falls. On MR.CLAM pair 1-5 the moves took
+    22 s on the full grid (14 whole-graph solves, none kept)."""
+    coarse = problem.coarse()
+    if coarse is None:
+        return restarted(problem, result)
+    start = time.perf_counter()
+    values, iterations = optimise(coarse, coarse.carried(problem, result.values))
+    found = restarted(coarse, replace(result, values=values, cost=float(coarse.graph.error(values)),
+                                      iterations=iterations, restarts=()))
+    iterations = result.iterations + found.iterations
+    if found.restarts:
+        values, steps = optimise(problem, problem.carried(coarse, found.values))
+        iterations += steps
+        cost = float(problem.graph.error(values))
+        if cost < result.cost - RESTART_GAIN:
+            result = replace(result, x=problem.estimate(values), P=None, cost=cost, values=values,
+                             restarts=result.restarts + found.restarts)
+    seconds = {**result.seconds, "optimise": result.seconds["optimise"] + time.perf_counter() - start}
+    return replace(result, iterations=iterations, seconds=seconds)
+
+
 def final_sigma(P) -> float:
     """The larger position standard deviation of the last of covariances P (K, 3, 3)."""
     return math.sqrt(max(P[-1, 0, 0], P[-1, 1, 1]))
@@ -166,7 +190,7 @@ def smooth(log: Log, bank: BankResult, settings: Settings = Settings(), hypothes
 def choose(log: Log, bank: BankResult, settings: Settings = Settings(), problem: Problem | None = None,
            rule: str = "chi", progress: bool | None = False) -> Choice:
     """Smooth the top settings.top_k hypotheses by `rule` (chi-count or likelihood) and keep the
-    one of least cost, re-optimised across long gaps between ranges (restarted).
+    one of least cost, re-optimised across long gaps between ranges (restarted_coarse).
 
     Only the best gets covariances. A candidate whose graph cannot be solved from its start is
     left out (Choice.failed).
@@ -191,7 +215,7 @@ def choose(log: Log, bank: BankResult, settings: Settings = Settings(), problem:
     if candidates:  # the least cost re-optimised across long gaps between ranges
         bar.set_postfix_str(f"restarts across {len(problem.range_gaps())} gaps")
         least = min(candidates, key=lambda r: r.cost)
-        candidates = [restarted(problem, c) if c is least else c for c in candidates]
+        candidates = [restarted_coarse(problem, c) if c is least else c for c in candidates]
     bar.update()
     best = None
     bar.set_postfix_str("covariances")
