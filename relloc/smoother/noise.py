@@ -42,8 +42,8 @@ TOLERANCE = 0.02  # a round that changes sigma_rho by less than this share is th
 SOLVE_TOLERANCE = 1e-5  # the left-out solves' relative cost decrease (stopped earlier, they keep what they left out)
 # [s] the graph of the estimate: the frame's odometry times this far apart, and every range's (Chain's
 # grid_step). On MR.CLAM's ten pairs sigma_rho came within 4 % of the full grid's (within 13 % at
-# 1 s), the estimate 3-15 s instead of 28-89 s: the ranges are all there, and each step's odometry
-# is integrated between them as on the full grid
+# 1 s), its choice and rounds 4-15 s a pair against 28-89 s for the whole estimate on the full grid:
+# the ranges are all there, and each step's odometry is integrated between them as on the full grid
 GRID_STEP = 0.5
 
 
