@@ -21,10 +21,11 @@ from relloc.io.log import RANGE, atomic_write, staged_folder, write_tum
 from relloc.pipeline import dropout_spans, strict_json
 from relloc.progress import bar as progress_bar
 from relloc.settings import Settings
-from relloc.smoother.calibration import CalibrationEstimate, estimate_calibration
+from relloc.smoother.calibration import CalibrationEstimate, calibrate_thinned
 from relloc.smoother.fleet import Candidate, FleetProblem, FleetResult, smooth_fleet, with_fleet_covariance
 from relloc.smoother.fleet import ambiguous as fleet_ambiguous
-from relloc.smoother.noise import GRID_STEP, held_out_folds, validated
+from relloc.smoother.graph import ESTIMATE_STEP
+from relloc.smoother.noise import held_out_folds, validated
 from relloc.smoother.solve import final_sigma
 from relloc.workers import default_workers, stop
 from relloc.workers import pool as workers_pool
@@ -93,9 +94,9 @@ def process_fleet(fleet: FleetLog, settings: Settings = Settings(), frame: str |
         begin = time.perf_counter()
         held_out_folds(fleet.t[fleet.kind == RANGE])  # enough ranges, before the work
         banks = pairwise_banks(fleet, settings, frame, progress, workers)
-        first = smooth_fleet(FleetProblem(fleet, settings, frame, grid_step=GRID_STEP), _candidates(banks, settings),
+        first = smooth_fleet(FleetProblem(fleet, settings, frame, grid_step=ESTIMATE_STEP), _candidates(banks, settings),
                              progress, covariance=False)
-        noise = validated(lambda s: FleetProblem(fleet, s, frame, grid_step=GRID_STEP), first.values, settings,
+        noise = validated(lambda s: FleetProblem(fleet, s, frame, grid_step=ESTIMATE_STEP), first.values, settings,
                           progress)
         settings = noise.settings
         noise_seconds = time.perf_counter() - begin
@@ -106,10 +107,10 @@ def process_fleet(fleet: FleetLog, settings: Settings = Settings(), frame: str |
     result = smooth_fleet(problem, _candidates(banks, settings), progress, covariance=not calibrate)
     calibration = None
     if calibrate:
-        calibration, problem, values = estimate_calibration(
-            lambda theta: FleetProblem(fleet, settings, frame, calibration=theta), problem, result.values, progress)
+        calibration, problem, values = calibrate_thinned(
+            lambda theta, step: FleetProblem(fleet, settings, frame, theta, step), problem, result.values, progress)
         if calibration.kept:
-            result = replace(result, x=problem.estimate(values), cost=calibration.costs[-1], values=values)
+            result = replace(result, x=problem.estimate(values), cost=float(problem.graph.error(values)), values=values)
         result = with_fleet_covariance(problem, result)
         result = replace(result, ambiguous=fleet_ambiguous(result, settings))
     smoothed = time.perf_counter()

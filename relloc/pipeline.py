@@ -17,7 +17,7 @@ from relloc.filter.mhekf import run_mhekf
 from relloc.io.log import ODOM, PROCESS_OUTPUTS, RANGE, Log, Truth, atomic_write, staged_folder, write_tum
 from relloc.settings import RULES, Settings
 from relloc.sim import dropouts
-from relloc.smoother.calibration import CalibrationEstimate, estimate_calibration
+from relloc.smoother.calibration import CalibrationEstimate, calibrate_thinned
 from relloc.smoother.covariance import with_covariance
 from relloc.smoother.graph import Problem
 from relloc.smoother.noise import NoiseEstimate, estimate_noise
@@ -198,11 +198,11 @@ def calibrated(log: Log, settings: Settings, choice: Choice, problem: Problem, p
     """The choice's best answer with the calibration estimated from it (its graph solved again with
     the calibration, the covariances at that optimum): (choice, the calibrated graph, CalibrationEstimate)."""
     best = choice.best
-    estimate, problem, values = estimate_calibration(lambda theta: Problem(log, settings, calibration=theta),
-                                                     problem, best.values, progress)
+    estimate, problem, values = calibrate_thinned(
+        lambda theta, step: Problem(log, settings, calibration=theta, grid_step=step), problem, best.values, progress)
     if estimate.kept:
-        best = with_covariance(problem, replace(best, x=problem.estimate(values), P=None, cost=estimate.costs[-1],
-                                                values=values))
+        best = with_covariance(problem, replace(best, x=problem.estimate(values), P=None,
+                                                cost=float(problem.graph.error(values)), values=values))
         choice = replace(choice, best=best, candidates=tuple(
             best if c.hypothesis == best.hypothesis else c for c in choice.candidates))
     return choice, problem, estimate

@@ -14,12 +14,19 @@ from relloc.cli import main
 from relloc.evaluation.metrics import score
 from relloc.filter.mhekf import run_mhekf
 from relloc.fleet_pipeline import process_fleet
-from relloc.io.log import ODOM, write_log
+from relloc.io.log import ODOM, RANGE, write_log
 from relloc.sim.fleet import FleetConfig, simulate_fleet
 from relloc.sim.simulator import SimConfig, simulate
 from relloc.smoother import calibration
-from relloc.smoother.calibration import _projected_columns, chance_fall, estimate_calibration, kinds, residuals
-from relloc.smoother.graph import Problem, nominal
+from relloc.smoother.calibration import (
+    _projected_columns,
+    calibrate_thinned,
+    chance_fall,
+    estimate_calibration,
+    kinds,
+    residuals,
+)
+from relloc.smoother.graph import ESTIMATE_STEP, Problem, nominal
 from relloc.smoother.solve import choose, optimise
 
 # robots a few metres apart, ranges to 10 cm, for 200 s: where a few per cent of odometry scale matter
@@ -195,6 +202,32 @@ def test_a_parameter_the_log_stops_determining_returns_to_nominal(monkeypatch):
                                               best.values)
     assert len(calls) == 2 and not estimate.kept and not estimate.on.any() and chain is problem
     assert np.array_equal(estimate.theta, nominal(2))
+
+
+def test_the_calibration_on_the_thinned_grid_is_the_full_grids():
+    """A range a second (as MR.CLAM's, sparser than the 10 Hz odometry): the calibration estimated on
+    the grid thinned to ESTIMATE_STEP, then the full graph solved with it, gives the full grid's
+    estimate (measured: the same parameters on and kept, theta within 0.001 of its sigmas; 2.0 s
+    against 4.9 s) and its optimum."""
+    sim = simulate(ROBOTS, 0)
+    log = miscalibrated(sim.log)
+    log = log.select((log.kind != RANGE) | (np.round(log.t * 10).astype(int) % 10 == 0))
+    problem = Problem(log, SETTINGS)
+    best = choose(log, run_mhekf(log, SETTINGS), SETTINGS, problem).best
+    full, full_chain, full_values = estimate_calibration(lambda th: Problem(log, SETTINGS, calibration=th), problem,
+                                                         best.values)
+    steps = []
+
+    def build(theta, step):
+        steps.append(step)
+        return Problem(log, SETTINGS, calibration=theta, grid_step=step)
+
+    thin, chain, values = calibrate_thinned(build, problem, best.values)
+    assert set(steps) == {ESTIMATE_STEP, 0.0} and steps[-1] == 0.0  # rounds on the thinned grid, then the full
+    assert full.kept and thin.kept and np.array_equal(full.on, thin.on)
+    assert np.all(np.abs(thin.theta - full.theta) < 0.05 * full.sigma), (thin.theta, full.theta)
+    assert np.array_equal(chain.grid, problem.grid) and np.array_equal(chain.calibration, thin.theta)
+    assert chain.graph.error(values) == pytest.approx(full_chain.graph.error(full_values), rel=1e-4)
 
 
 def test_process_calibrates_without_settings_and_says_so(tmp_path, capsys):

@@ -27,6 +27,11 @@ from relloc.settings import Settings, check_choice
 from relloc.smoother.marginals import PAIR, Layout
 
 GAUGE_SIGMA = 0.01  # vehicle 2's first pose; the relative poses do not depend on it
+# [s] the grid the noise and calibration estimates solve on: the frame's odometry times this far
+# apart and every range's (Chain's grid_step; each step's odometry integrated between them as on
+# the full grid). On MR.CLAM's ten pairs with no settings sigma_rho came within 4 % of the full
+# grid's (within 13 % a second apart), the calibration to the same decisions and within 0.1 sigma
+ESTIMATE_STEP = 0.5
 
 
 def relative_jacobian(rel: np.ndarray) -> np.ndarray:

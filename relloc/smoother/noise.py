@@ -31,7 +31,7 @@ from relloc.filter.mhekf import run_mhekf
 from relloc.io.log import RANGE
 from relloc.progress import bar as progress_bar
 from relloc.settings import SIGMA_FLOOR, Settings
-from relloc.smoother.graph import Chain, Problem
+from relloc.smoother.graph import ESTIMATE_STEP, Chain, Problem
 from relloc.smoother.solve import choose, levenberg_marquardt
 
 HELD_BLOCK = 20.0  # [s] ranges left out together (at most an eighth of the ranges' span)
@@ -40,11 +40,6 @@ MIN_HELD = 30  # left-out ranges fewer than this say too little to estimate from
 ROUNDS = 6  # at most
 TOLERANCE = 0.02  # a round that changes sigma_rho by less than this share is the last
 SOLVE_TOLERANCE = 1e-5  # the left-out solves' relative cost decrease (stopped earlier, they keep what they left out)
-# [s] the graph of the estimate: the frame's odometry times this far apart, and every range's (Chain's
-# grid_step). On MR.CLAM's ten pairs sigma_rho came within 4 % of the full grid's (within 13 % at
-# 1 s), its choice and rounds 4-15 s a pair against 28-89 s for the whole estimate on the full grid:
-# the ranges are all there, and each step's odometry is integrated between them as on the full grid
-GRID_STEP = 0.5
 
 
 @dataclass(frozen=True)
@@ -123,11 +118,11 @@ def held_out_error(chain: Chain, values, folds: list[np.ndarray]) -> tuple[np.nd
 
 def estimate_noise(log, settings: Settings = Settings(), progress: bool | None = False) -> NoiseEstimate:
     """The pair's noise levels from its log: the MHEKF and the smoother's choice with `settings`,
-    then validated() from that optimum, both on the graph of GRID_STEP."""
+    then validated() from that optimum, both on the graph of ESTIMATE_STEP."""
     held_out_folds(log.t[log.kind == RANGE])  # enough ranges, before the work
     bank = run_mhekf(log, settings, progress)
-    values = choose(log, bank, settings, Problem(log, settings, grid_step=GRID_STEP), progress=progress).best.values
-    return validated(lambda s: Problem(log, s, grid_step=GRID_STEP), values, settings, progress)
+    values = choose(log, bank, settings, Problem(log, settings, grid_step=ESTIMATE_STEP), progress=progress).best.values
+    return validated(lambda s: Problem(log, s, grid_step=ESTIMATE_STEP), values, settings, progress)
 
 
 def validated(build, values, settings: Settings, progress: bool | None = False) -> NoiseEstimate:
