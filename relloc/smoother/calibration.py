@@ -278,7 +278,7 @@ def calibrate_thinned(build, chain: Chain, values, progress: bool | None = False
     `values` carried there and solved (where the thinned grid is at most half the full one: the
     ranges sparser than the odometry); where kept, the full graph `build(theta, 0)` then solved from
     its optimum carried back. The same returns as estimate_calibration's; the estimate's costs are
-    the thinned graph's. On MR.CLAM pairs with no settings: the same decisions, theta within 0.1 of
+    the thinned graph's. On MR.CLAM pairs with no settings: the same decisions, theta within 0.2 of
     its sigmas, in 6-10 s against 13-65 s."""
     if not chain.thins(ESTIMATE_STEP):
         return estimate_calibration(lambda theta: build(theta, 0.0), chain, values, progress)

@@ -30,7 +30,7 @@ GAUGE_SIGMA = 0.01  # vehicle 2's first pose; the relative poses do not depend o
 # [s] the grid the noise and calibration estimates solve on: the frame's odometry times this far
 # apart and every range's (Chain's grid_step; each step's odometry integrated between them as on
 # the full grid). On MR.CLAM's ten pairs with no settings sigma_rho came within 4 % of the full
-# grid's (within 13 % a second apart), the calibration to the same decisions and within 0.1 sigma
+# grid's (within 13 % a second apart), the calibration to the same decisions and within 0.2 sigma
 ESTIMATE_STEP = 0.5
 
 
