@@ -85,9 +85,10 @@ def process_fleet(fleet: FleetLog, settings: Settings = Settings(), frame: str |
                   calibrate: bool = False) -> FleetProcessed:
     """The pairwise MHEKFs, their top candidates (settings.top_k by the chi-count) the fleet
     smoother's search starts; `truth`: world records (io.fleet.read_world_truth), for the scores;
-    `workers`: processes for the pairwise MHEKFs (1: none); with auto_noise, first the noise levels
-    estimated from the fleet graph (smoother.noise.validated, as for a pair), then all of it with them;
-    with calibrate, the fleet's optimum then calibrated (smoother.calibration, as for a pair)."""
+    `workers`: processes for the pairwise MHEKFs and a large fleet's search (1: none); with
+    auto_noise, first the noise levels estimated from the fleet graph (smoother.noise.validated, as
+    for a pair), then all of it with them; with calibrate, the fleet's optimum then calibrated
+    (smoother.calibration, as for a pair)."""
     frame = fleet.frame(frame)
     noise, noise_seconds = None, 0.0
     if auto_noise:
@@ -95,7 +96,7 @@ def process_fleet(fleet: FleetLog, settings: Settings = Settings(), frame: str |
         held_out_folds(fleet.t[fleet.kind == RANGE])  # enough ranges, before the work
         banks = pairwise_banks(fleet, settings, frame, progress, workers)
         first = smooth_fleet(FleetProblem(fleet, settings, frame, grid_step=ESTIMATE_STEP), _candidates(banks, settings),
-                             progress, covariance=False)
+                             progress, covariance=False, workers=workers)
         noise = validated(lambda s: FleetProblem(fleet, s, frame, grid_step=ESTIMATE_STEP), first.values, settings,
                           progress)
         settings = noise.settings
@@ -104,7 +105,7 @@ def process_fleet(fleet: FleetLog, settings: Settings = Settings(), frame: str |
     banks = pairwise_banks(fleet, settings, frame, progress, workers)
     filtered = time.perf_counter()
     problem = FleetProblem(fleet, settings, frame)
-    result = smooth_fleet(problem, _candidates(banks, settings), progress, covariance=not calibrate)
+    result = smooth_fleet(problem, _candidates(banks, settings), progress, covariance=not calibrate, workers=workers)
     calibration = None
     if calibrate:
         calibration, problem, values = calibrate_thinned(

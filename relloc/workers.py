@@ -1,5 +1,6 @@
 """Worker processes for independent runs (a sweep's, a fleet's pairwise MHEKFs): spawned, leaving
-Ctrl-C to the parent, which kills them on an interrupt, and exiting once the parent is gone."""
+Ctrl-C to the parent, which kills them on an interrupt, and exiting once the parent is gone; forked
+ones for a large fleet search's placements, which read a graph too large to send."""
 
 from __future__ import annotations
 
@@ -32,6 +33,15 @@ def pool(size: int) -> ProcessPoolExecutor:
     """`size` spawned workers (not forked: GTSAM's and numba's state is not shared)."""
     quiet_resource_tracker()
     return ProcessPoolExecutor(size, mp_context=multiprocessing.get_context("spawn"), initializer=worker_start,
+                               initargs=(os.getpid(),))
+
+
+def forked(size: int) -> ProcessPoolExecutor:
+    """`size` forked workers, for work on state too large to send (a fleet's graph): each inherits
+    the parent's memory as it was at the first submit and only reads it. Leaves Ctrl-C to the
+    parent as pool()'s do."""
+    quiet_resource_tracker()
+    return ProcessPoolExecutor(size, mp_context=multiprocessing.get_context("fork"), initializer=worker_start,
                                initargs=(os.getpid(),))
 
 

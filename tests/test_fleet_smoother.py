@@ -174,6 +174,22 @@ def _fleet_case(n=3, duration=30.0, seed=0, spacing=100.0):
                           seed)
 
 
+def test_the_search_ranks_placements_on_forked_workers_as_here():
+    """A large fleet's search ranks each newcomer's placements on forked workers (FORK_POSES): the
+    same placements, costs and start, pose for pose, as ranked in this process."""
+    from relloc.fleet_pipeline import _candidates, pairwise_banks
+    from relloc.smoother.fleet import search
+
+    sim = _fleet_case(n=5, duration=40.0, seed=1)
+    settings = load_scenario("fleet-4").settings
+    problem = FleetProblem(sim.log, settings, "1")
+    candidates = _candidates(pairwise_banks(sim.log, settings, "1", workers=1), settings)
+    here, forked = (search(problem, candidates, workers=w) for w in (1, 2))
+    assert [p["tried"] for p in here[1]] == [0, 3, 6, 9, 12]
+    assert here[1] == forked[1] and here[2] == forked[2]
+    assert np.array_equal(gtsam.utilities.extractPose2(here[0]), gtsam.utilities.extractPose2(forked[0]))
+
+
 def test_the_coarse_grid_keeps_every_range_and_carries_values_by_dead_reckoning():
     """settings.search_step: the coarse graph's grid is part of the full one, the frame's odometry
     times a step apart and every range's time on it, and values carried back are each vehicle's

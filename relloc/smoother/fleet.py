@@ -14,6 +14,7 @@ from __future__ import annotations
 import itertools
 import math
 import time
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, replace
 
 import gtsam
@@ -37,6 +38,7 @@ from relloc.smoother.solve import (
     restarted,
     rivals,
 )
+from relloc.workers import default_workers, forked, stop
 
 
 @dataclass(frozen=True)
@@ -142,6 +144,10 @@ class FleetProblem(Chain):
 
 HELD_SIGMA = 1e-6  # [m] the other members' positions, held in a member's solve alone
 PROXY_KEPT = 2  # placements of a newcomer solved with the whole grown graph, the best by its solve alone
+# [poses] a search whose graph has at least this many ranks each newcomer's placements on forked
+# workers, a core each (ten vehicles for an hour at 10 Hz: 360,010 poses, 135 placements of 3.6 s
+# each); a smaller one's placements take less than the workers' start
+FORK_POSES = 100_000
 
 
 class Alone:
@@ -208,14 +214,52 @@ def _relative_start(candidate: Candidate, newcomer: str) -> tuple[np.ndarray, np
     return candidate.t, relative_pose(np.stack([origin, candidate.x], axis=-2))  # two in one's frame
 
 
-def search(problem: FleetProblem, candidates: list[Candidate], progress: bool | None = False):
+_RANKING = None  # (problem, values, held, part, newcomer, jobs) while a newcomer's placements are ranked
+
+
+def _placed(problem: FleetProblem, values, newcomer: int, anchor: int, candidate: Candidate) -> gtsam.Values:
+    """`values` with the newcomer placed by a candidate of its pair with `anchor`."""
+    return problem.placed(values, newcomer, anchor, *_relative_start(candidate, problem.names[newcomer]))
+
+
+def _ranked(i: int) -> tuple | None:
+    """Placement i (of the jobs: anchor, candidate) solved alone, its cost in the grown graph:
+    (cost, iterations), or None where it cannot be solved (here or in a forked worker, both reading
+    _RANKING: nothing large is sent)."""
+    problem, values, held, part, newcomer, jobs = _RANKING
+    try:
+        alone, steps = held.solve(_placed(problem, values, newcomer, *jobs[i]))
+    except ValueError:
+        return None
+    return float(part.core[0].error(alone)), steps
+
+
+def _rank(n: int, workers: int) -> list:
+    """_ranked of each of n placements, in order, on `workers` forked processes (1: here)."""
+    if workers <= 1 or n < 2:
+        return [_ranked(i) for i in range(n)]
+    executor, interrupted = forked(min(workers, n)), True
+    try:
+        out = list(executor.map(_ranked, range(n)))
+        interrupted = False
+        return out
+    except BrokenProcessPool:
+        raise ValueError("a worker of the fleet search died (a crash, or the kernel's out-of-memory killer)") from None
+    finally:
+        stop(executor, kill=interrupted)
+
+
+def search(problem: FleetProblem, candidates: list[Candidate], progress: bool | None = False,
+           workers: int | None = None):
     """The start of the whole graph: (values, placements, iterations). Grows from the pair with the
     most ranges, one of it (the frame, if in it) dead-reckoned from the origin; each newcomer is the
     vehicle with the most ranges to those already in, tried at every candidate of its pairs with
     them, kept at the least cost of the grown graph; at the end moved rigidly to the gauge (the
     frame's first pose at the origin). Grown from the frame instead, fleet-4 seed 8 ended in another
     basin (a chain 1-2-3-4 placed from its end); grown this way the frame may join late, placed by
-    inverted candidates, which a review found to end a 20 s three-vehicle fleet in another basin."""
+    inverted candidates, which a review found to end a 20 s three-vehicle fleet in another basin.
+    `workers`: processes ranking a newcomer's placements (None: a core each from FORK_POSES poses)."""
+    global _RANKING
     links = problem.links()
     m = problem.layout.m
     member = {name: j for j, name in enumerate(problem.names)}
@@ -229,6 +273,8 @@ def search(problem: FleetProblem, candidates: list[Candidate], progress: bool | 
     placements = [{"vehicle": problem.names[root], "anchor": None, "hypothesis": None, "cost": None, "tried": 0,
                    "runner_up_cost": None, "runner_up_distance": None}]
     iterations = 0
+    if workers is None:
+        workers = default_workers() if m * len(problem.grid) >= FORK_POSES else 1
     bar = progress_bar(m - 1, "vehicle", "fleet search", progress)
     while len(inside) < m:
         out = [j for j in range(m) if j not in inside]
@@ -238,23 +284,23 @@ def search(problem: FleetProblem, candidates: list[Candidate], progress: bool | 
             raise ValueError(f"vehicle(s) {', '.join(lost)} never range to the others: no estimate can place them")
         newcomer = out[int(np.argmax(reach))]
         part = Part(problem, inside + [newcomer], root)
-        ranked, tried = [], 0
-        held = Alone(problem, values, newcomer, inside)  # the newcomer alone first, the others held: its fit to them
-        for anchor in inside:
-            for c in by_pair.get(frozenset((newcomer, anchor)), ()):
-                t_rel, x_rel = _relative_start(c, problem.names[newcomer])
-                tried += 1
-                placed = problem.placed(values, newcomer, anchor, t_rel, x_rel)
-                try:
-                    alone, steps = held.solve(placed)
-                except ValueError:
-                    continue
-                iterations += steps
-                cost = float(part.core[0].error(alone))
-                if math.isfinite(cost):
-                    ranked.append((cost, placed, anchor, c))
+        part.core  # built before the workers fork, so that they inherit it
+        jobs = [(anchor, c) for anchor in inside for c in by_pair.get(frozenset((newcomer, anchor)), ())]
+        # the newcomer alone first, the others held: its fit to them
+        _RANKING = problem, values, Alone(problem, values, newcomer, inside), part, newcomer, jobs
+        try:
+            got = _rank(len(jobs), workers)
+        finally:
+            _RANKING = None
+        tried, ranked = len(jobs), []
+        for job, one in zip(jobs, got):
+            if one is not None:
+                iterations += one[1]
+                if math.isfinite(one[0]):
+                    ranked.append((one[0], *job))
         polished = []
-        for _, placed, anchor, c in sorted(ranked, key=lambda r: r[0])[:PROXY_KEPT]:  # then with the whole grown graph
+        for _, anchor, c in sorted(ranked, key=lambda r: r[0])[:PROXY_KEPT]:  # then with the whole grown graph
+            placed = _placed(problem, values, newcomer, anchor, c)
             try:  # from the placement itself (from the alone optimum, fleet-4 seed 6 ends in another basin),
                 # to the restarts' tolerance: the whole graph is polished at the end
                 solved, steps = optimise(part, placed, RESTART_TOLERANCE)
@@ -290,13 +336,14 @@ def search(problem: FleetProblem, candidates: list[Candidate], progress: bool | 
 
 
 def smooth_fleet(problem: FleetProblem, candidates: list[Candidate], progress: bool | None = False,
-                 covariance: bool = True) -> FleetResult:
+                 covariance: bool = True, workers: int | None = None) -> FleetResult:
     """The fleet's optimum from the searched start, re-optimised across every vehicle's long range
-    gaps (smoother.solve.restarted), with the joint covariances of each vehicle's pose in the frame."""
+    gaps (smoother.solve.restarted), with the joint covariances of each vehicle's pose in the frame.
+    `workers`: as search()'s."""
     begin = time.perf_counter()
     coarse = problem.coarse()
     on = coarse or problem  # the search and the restarts; then the full graph solved from there
-    start, placements, steps = search(on, candidates, progress)
+    start, placements, steps = search(on, candidates, progress, workers)
     searched = time.perf_counter() - begin
     result = solved(on, start)  # to the full tolerance, the gauge on the frame
     # each restart's move solved with that vehicle alone, the others held; the kept ones polished together
