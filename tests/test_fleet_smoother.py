@@ -175,8 +175,8 @@ def _fleet_case(n=3, duration=30.0, seed=0, spacing=100.0):
 
 
 def test_the_search_ranks_placements_on_forked_workers_as_here():
-    """A large fleet's search ranks each newcomer's placements on forked workers (FORK_POSES): the
-    same placements, costs and start, pose for pose, as ranked in this process."""
+    """A large fleet's search ranks each newcomer's placements and polishes the best two on forked
+    workers (FORK_POSES): the same placements, costs and start, pose for pose, as here."""
     from relloc.fleet_pipeline import _candidates, pairwise_banks
     from relloc.smoother.fleet import search
 

@@ -16,6 +16,7 @@ import math
 import time
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, replace
+from functools import partial
 
 import gtsam
 import numpy as np
@@ -144,9 +145,9 @@ class FleetProblem(Chain):
 
 HELD_SIGMA = 1e-6  # [m] the other members' positions, held in a member's solve alone
 PROXY_KEPT = 2  # placements of a newcomer solved with the whole grown graph, the best by its solve alone
-# [poses] a search whose graph has at least this many ranks each newcomer's placements on forked
-# workers, a core each (ten vehicles for an hour at 10 Hz: 360,010 poses, 135 placements of 3.6 s
-# each); a smaller one's placements take less than the workers' start
+# [poses] a search whose graph has at least this many ranks each newcomer's placements, and
+# polishes the best two, on forked workers, a core each (ten vehicles for an hour at 10 Hz: 360,010
+# poses, 135 placements of 3.6 s each); a smaller one's take less than the workers' start
 FORK_POSES = 100_000
 
 
@@ -214,7 +215,7 @@ def _relative_start(candidate: Candidate, newcomer: str) -> tuple[np.ndarray, np
     return candidate.t, relative_pose(np.stack([origin, candidate.x], axis=-2))  # two in one's frame
 
 
-_RANKING = None  # (problem, values, held, part, newcomer, jobs) while a newcomer's placements are ranked
+_RANKING = None  # (problem, values, held, part, newcomer, jobs) while a newcomer's placements are tried
 
 
 def _placed(problem: FleetProblem, values, newcomer: int, anchor: int, candidate: Candidate) -> gtsam.Values:
@@ -222,10 +223,9 @@ def _placed(problem: FleetProblem, values, newcomer: int, anchor: int, candidate
     return problem.placed(values, newcomer, anchor, *_relative_start(candidate, problem.names[newcomer]))
 
 
-def _ranked(i: int) -> tuple | None:
+def _ranked(i: int, sent: bool = False) -> tuple | None:
     """Placement i (of the jobs: anchor, candidate) solved alone, its cost in the grown graph:
-    (cost, iterations), or None where it cannot be solved (here or in a forked worker, both reading
-    _RANKING: nothing large is sent)."""
+    (cost, iterations), or None where it cannot be solved."""
     problem, values, held, part, newcomer, jobs = _RANKING
     try:
         alone, steps = held.solve(_placed(problem, values, newcomer, *jobs[i]))
@@ -234,19 +234,41 @@ def _ranked(i: int) -> tuple | None:
     return float(part.core[0].error(alone)), steps
 
 
-def _rank(n: int, workers: int) -> list:
-    """_ranked of each of n placements, in order, on `workers` forked processes (1: here)."""
-    if workers <= 1 or n < 2:
-        return [_ranked(i) for i in range(n)]
-    executor, interrupted = forked(min(workers, n)), True
+def _polished(i: int, sent: bool = False) -> tuple | None:
+    """Placement i solved with the whole grown graph from itself (from the alone optimum, fleet-4
+    seed 6 ends in another basin), to the restarts' tolerance (the whole graph is polished at the
+    end): (cost, iterations, optimum; `sent`: serialised), or None where it cannot be solved."""
+    problem, values, _, part, newcomer, jobs = _RANKING
     try:
-        out = list(executor.map(_ranked, range(n)))
+        solved, steps = optimise(part, _placed(problem, values, newcomer, *jobs[i]), RESTART_TOLERANCE)
+    except ValueError:
+        return None
+    return float(part.core[0].error(solved)), steps, solved.serialize() if sent else solved
+
+
+def _each(work, items: list, workers: int) -> list:
+    """work(i) for each item, in order: here, or on `workers` forked processes, which read _RANKING
+    as it was when they forked and send back only work's result (`sent`)."""
+    if workers <= 1 or len(items) < 2:
+        return [work(i) for i in items]
+    executor, interrupted = forked(min(workers, len(items))), True
+    try:
+        out = list(executor.map(partial(work, sent=True), items))
         interrupted = False
         return out
     except BrokenProcessPool:
         raise ValueError("a worker of the fleet search died (a crash, or the kernel's out-of-memory killer)") from None
     finally:
         stop(executor, kill=interrupted)
+
+
+def _received(values) -> gtsam.Values:
+    """Values as _polished sent them."""
+    if isinstance(values, gtsam.Values):
+        return values
+    out = gtsam.Values()
+    out.deserialize(values)
+    return out
 
 
 def search(problem: FleetProblem, candidates: list[Candidate], progress: bool | None = False,
@@ -258,7 +280,8 @@ def search(problem: FleetProblem, candidates: list[Candidate], progress: bool | 
     frame's first pose at the origin). Grown from the frame instead, fleet-4 seed 8 ended in another
     basin (a chain 1-2-3-4 placed from its end); grown this way the frame may join late, placed by
     inverted candidates, which a review found to end a 20 s three-vehicle fleet in another basin.
-    `workers`: processes ranking a newcomer's placements (None: a core each from FORK_POSES poses)."""
+    `workers`: processes ranking and polishing a newcomer's placements (None: a core each from
+    FORK_POSES poses)."""
     global _RANKING
     links = problem.links()
     m = problem.layout.m
@@ -289,28 +312,27 @@ def search(problem: FleetProblem, candidates: list[Candidate], progress: bool | 
         # the newcomer alone first, the others held: its fit to them
         _RANKING = problem, values, Alone(problem, values, newcomer, inside), part, newcomer, jobs
         try:
-            got = _rank(len(jobs), workers)
+            ranked = []
+            for i, got in enumerate(_each(_ranked, list(range(len(jobs))), workers)):
+                if got is not None:
+                    iterations += got[1]
+                    if math.isfinite(got[0]):
+                        ranked.append((got[0], i))
+            best = [i for _, i in sorted(ranked, key=lambda r: r[0])[:PROXY_KEPT]]  # then with the whole grown graph
+            done = _each(_polished, best, workers)
         finally:
             _RANKING = None
-        tried, ranked = len(jobs), []
-        for job, one in zip(jobs, got):
-            if one is not None:
-                iterations += one[1]
-                if math.isfinite(one[0]):
-                    ranked.append((one[0], *job))
-        polished = []
-        for _, anchor, c in sorted(ranked, key=lambda r: r[0])[:PROXY_KEPT]:  # then with the whole grown graph
-            placed = _placed(problem, values, newcomer, anchor, c)
-            try:  # from the placement itself (from the alone optimum, fleet-4 seed 6 ends in another basin),
-                # to the restarts' tolerance: the whole graph is polished at the end
-                solved, steps = optimise(part, placed, RESTART_TOLERANCE)
-            except ValueError:
+        tried, polished = len(jobs), []
+        for i, got in zip(best, done):
+            if got is None:
                 continue
+            cost, steps, solved = got
             iterations += steps
-            cost = float(part.core[0].error(solved))
             if math.isfinite(cost):
-                polished.append((cost, solved, {"vehicle": problem.names[newcomer], "anchor": problem.names[anchor],
-                                                "hypothesis": c.hypothesis, "cost": cost}))
+                anchor, c = jobs[i]
+                polished.append((cost, _received(solved), {"vehicle": problem.names[newcomer],
+                                                           "anchor": problem.names[anchor],
+                                                           "hypothesis": c.hypothesis, "cost": cost}))
         if not polished:
             raise ValueError(f"vehicle {problem.names[newcomer]}: no pairwise candidate with the vehicles already "
                              f"placed could be solved ({tried} tried)")
