@@ -225,7 +225,7 @@ def _placed(problem: FleetProblem, values, newcomer: int, anchor: int, candidate
 
 def _ranked(i: int, sent: bool = False) -> tuple | None:
     """Placement i (of the jobs: anchor, candidate) solved alone, its cost in the grown graph:
-    (cost, iterations), or None where it cannot be solved."""
+    (cost, iterations), or None where it cannot be solved (`sent` changes nothing: _each's call)."""
     problem, values, held, part, newcomer, jobs = _RANKING
     try:
         alone, steps = held.solve(_placed(problem, values, newcomer, *jobs[i]))
