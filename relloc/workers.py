@@ -29,19 +29,12 @@ def worker_start(parent: int) -> None:
     threading.Thread(target=watch, daemon=True).start()
 
 
-def pool(size: int) -> ProcessPoolExecutor:
-    """`size` spawned workers (not forked: GTSAM's and numba's state is not shared)."""
+def pool(size: int, start: str = "spawn") -> ProcessPoolExecutor:
+    """`size` workers, spawned (not forked: GTSAM's and numba's state is not shared), or with
+    start="fork" for work on state too large to send (a fleet's graph): each then inherits the
+    parent's memory as it was at the first submit and only reads it."""
     quiet_resource_tracker()
-    return ProcessPoolExecutor(size, mp_context=multiprocessing.get_context("spawn"), initializer=worker_start,
-                               initargs=(os.getpid(),))
-
-
-def forked(size: int) -> ProcessPoolExecutor:
-    """`size` forked workers, for work on state too large to send (a fleet's graph): each inherits
-    the parent's memory as it was at the first submit and only reads it. Leaves Ctrl-C to the
-    parent as pool()'s do."""
-    quiet_resource_tracker()
-    return ProcessPoolExecutor(size, mp_context=multiprocessing.get_context("fork"), initializer=worker_start,
+    return ProcessPoolExecutor(size, mp_context=multiprocessing.get_context(start), initializer=worker_start,
                                initargs=(os.getpid(),))
 
 

@@ -39,7 +39,7 @@ from relloc.smoother.solve import (
     restarted,
     rivals,
 )
-from relloc.workers import default_workers, forked, stop
+from relloc.workers import default_workers, pool, stop
 
 
 @dataclass(frozen=True)
@@ -223,9 +223,9 @@ def _placed(problem: FleetProblem, values, newcomer: int, anchor: int, candidate
     return problem.placed(values, newcomer, anchor, *_relative_start(candidate, problem.names[newcomer]))
 
 
-def _ranked(i: int, sent: bool = False) -> tuple | None:
+def _ranked(i: int) -> tuple | None:
     """Placement i (of the jobs: anchor, candidate) solved alone, its cost in the grown graph:
-    (cost, iterations), or None where it cannot be solved (`sent` changes nothing: _each's call)."""
+    (cost, iterations), or None where it cannot be solved."""
     problem, values, held, part, newcomer, jobs = _RANKING
     try:
         alone, steps = held.solve(_placed(problem, values, newcomer, *jobs[i]))
@@ -234,26 +234,32 @@ def _ranked(i: int, sent: bool = False) -> tuple | None:
     return float(part.core[0].error(alone)), steps
 
 
-def _polished(i: int, sent: bool = False) -> tuple | None:
+def _polished(i: int) -> tuple | None:
     """Placement i solved with the whole grown graph from itself (from the alone optimum, fleet-4
     seed 6 ends in another basin), to the restarts' tolerance (the whole graph is polished at the
-    end): (cost, iterations, optimum; `sent`: serialised), or None where it cannot be solved."""
+    end): (cost, iterations, optimum), or None where it cannot be solved."""
     problem, values, _, part, newcomer, jobs = _RANKING
     try:
         solved, steps = optimise(part, _placed(problem, values, newcomer, *jobs[i]), RESTART_TOLERANCE)
     except ValueError:
         return None
-    return float(part.core[0].error(solved)), steps, solved.serialize() if sent else solved
+    return float(part.core[0].error(solved)), steps, solved
+
+
+def _sent(work, i: int) -> tuple | None:
+    """work(i) in a forked worker, any gtsam.Values of its result serialised to send back."""
+    got = work(i)
+    return None if got is None else tuple(v.serialize() if isinstance(v, gtsam.Values) else v for v in got)
 
 
 def _each(work, items: list, workers: int) -> list:
     """work(i) for each item, in order: here, or on `workers` forked processes, which read _RANKING
-    as it was when they forked and send back only work's result (`sent`)."""
+    as it was when they forked and send back only work's result (_sent)."""
     if workers <= 1 or len(items) < 2:
         return [work(i) for i in items]
-    executor, interrupted = forked(min(workers, len(items))), True
+    executor, interrupted = pool(min(workers, len(items)), "fork"), True
     try:
-        out = list(executor.map(partial(work, sent=True), items))
+        out = list(executor.map(partial(_sent, work), items))
         interrupted = False
         return out
     except BrokenProcessPool:
@@ -263,7 +269,7 @@ def _each(work, items: list, workers: int) -> list:
 
 
 def _received(values) -> gtsam.Values:
-    """Values as _polished sent them."""
+    """Values as _sent sent them, or as work(i) gave them here."""
     if isinstance(values, gtsam.Values):
         return values
     out = gtsam.Values()
