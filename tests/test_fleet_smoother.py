@@ -190,6 +190,44 @@ def test_the_search_ranks_placements_on_forked_workers_as_here():
     assert np.array_equal(gtsam.utilities.extractPose2(here[0]), gtsam.utilities.extractPose2(forked[0]))
 
 
+def test_a_placements_ranking_cost_is_the_grown_graphs_cost_of_it_solved_alone():
+    """Ranking costs a placement by the factors on the newcomer and the rest counted once: the grown
+    graph's cost of the placement solved alone (Alone.solve, every pose written), the same
+    iterations; grown from a member other than the frame, the frame among the newcomers, and a
+    newcomer whose last range to those in comes before theirs (dead-reckoned after it)."""
+    from relloc.fleet_pipeline import _candidates, pairwise_banks
+    from relloc.smoother.fleet import Alone, Ranking, _placed
+    from relloc.smoother.graph import Part
+
+    sim = _fleet_case(n=4, duration=30.0, seed=2)
+    four = sim.log.vehicles.index("4")
+    late = (sim.log.kind == RANGE) & ((sim.log.vehicle == four) | (sim.log.peer == four)) & (sim.log.t > 20.0)
+    sim = replace(sim, log=sim.log.select(~late))
+    settings = load_scenario("fleet-4").settings
+    problem = FleetProblem(sim.log, settings, "1")
+    candidates = _candidates(pairwise_banks(sim.log, settings, "1", workers=1), settings)
+    member = {name: j for j, name in enumerate(problem.names)}
+    inside, values = [1, 2], gtsam.Values()
+    for j in inside:
+        values = problem.dead_reckoned(j, values, gtsam.Pose2(20.0 * j, -10.0 * j, 0.5 * j))
+    compared = 0
+    for newcomer in (0, 3):
+        part = Part(problem, inside + [newcomer], root=1)
+        ranking, alone = Ranking(problem, values, part, newcomer, inside), Alone(problem, values, newcomer, inside)
+        assert newcomer != 3 or alone.last < part.k1
+        for c in candidates:
+            ends = {member[c.one], member[c.two]}
+            if newcomer not in ends or not ends - {newcomer} <= set(inside):
+                continue
+            anchor = (ends - {newcomer}).pop()
+            whole, steps = alone.solve(_placed(problem, values, newcomer, anchor, c))
+            cost, iterations = ranking.ranked(anchor, c)
+            assert iterations == steps
+            assert cost == pytest.approx(part.core[0].error(whole), rel=1e-9)
+            compared += 1
+    assert compared >= 4 and problem.names[3] == "4"
+
+
 def test_the_coarse_grid_keeps_every_range_and_carries_values_by_dead_reckoning():
     """settings.search_step: the coarse graph's grid is part of the full one, the frame's odometry
     times a step apart and every range's time on it, and values carried back are each vehicle's

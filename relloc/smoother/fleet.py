@@ -188,14 +188,19 @@ class Alone:
                 self.ordering.push_back(landmark)
             self.ordering.push_back(problem.key(member, k))
 
+    def fit(self, poses: np.ndarray, tolerance: float | None = RESTART_TOLERANCE):
+        """The member's optimum from its poses (an array, a row a step from the first): (values of
+        its poses to the last range and of the held points, iterations)."""
+        initial = gtsam.Values(self.fixed)
+        for k, pose in enumerate(poses[:self.last + 1]):
+            initial.insert(self.problem.key(self.member, k), gtsam.Pose2(*pose))
+        return levenberg_marquardt(self.graph, initial, self.ordering, tolerance)
+
     def solve(self, start, tolerance: float | None = RESTART_TOLERANCE):
         """`start` (the held members where this was built from) with the member re-optimised:
         (values, iterations)."""
         problem, keys = self.problem, [self.problem.key(self.member, k) for k in range(self.last + 1)]
-        initial = gtsam.Values(self.fixed)
-        for key in keys:
-            initial.insert(key, start.atPose2(key))
-        solved, iterations = levenberg_marquardt(self.graph, initial, self.ordering, tolerance)
+        solved, iterations = self.fit(problem.member_poses(start, self.member), tolerance)
         out = gtsam.Values(start)
         for key in keys:
             out.update(key, solved.atPose2(key))
@@ -215,7 +220,34 @@ def _relative_start(candidate: Candidate, newcomer: str) -> tuple[np.ndarray, np
     return candidate.t, relative_pose(np.stack([origin, candidate.x], axis=-2))  # two in one's frame
 
 
-_RANKING = None  # (problem, values, held, part, newcomer, jobs) while a newcomer's placements are tried
+class Ranking:
+    """A newcomer's placements, each solved alone (Alone) and costed in the grown graph (`part`):
+    the cost of its factors on the newcomer, with the others held where `values` has them, plus
+    that of the rest, which no placement changes, counted once. Only the newcomer's poses are
+    written and read: copying every vehicle's poses for each placement took 40 % of the ranking
+    (ten vehicles, 1020 s)."""
+
+    def __init__(self, problem: FleetProblem, values, part: Part, newcomer: int, inside):
+        self.problem, self.newcomer = problem, newcomer
+        self.alone = Alone(problem, values, newcomer, inside)
+        self.share, rest = part.split(newcomer, self.alone.last)
+        self.rest = float(rest.error(values))
+        keys = np.array(self.share.keyVector(), np.uint64)
+        self.held = gtsam.Values()  # the other members' poses the share's factors read
+        for key in keys[problem.layout.decode(keys, len(problem.grid))[1] != newcomer]:
+            self.held.insert(int(key), values.atPose2(int(key)))
+        self.anchors = {j: problem.member_poses(values, j) for j in inside}
+
+    def ranked(self, anchor: int, candidate: Candidate) -> tuple:
+        """The placement by a candidate of the newcomer's pair with `anchor`, solved alone:
+        (its cost in the grown graph, iterations); a ValueError where it cannot be solved."""
+        t_rel, x_rel = _relative_start(candidate, self.problem.names[self.newcomer])
+        solved, steps = self.alone.fit(self.problem.placement(self.anchors[anchor], t_rel, x_rel))
+        solved.insert(self.held)
+        return self.rest + float(self.share.error(solved)), steps
+
+
+_RANKING = None  # (problem, values, ranking, part, newcomer, jobs) while a newcomer's placements are tried
 
 
 def _placed(problem: FleetProblem, values, newcomer: int, anchor: int, candidate: Candidate) -> gtsam.Values:
@@ -226,12 +258,10 @@ def _placed(problem: FleetProblem, values, newcomer: int, anchor: int, candidate
 def _ranked(i: int) -> tuple | None:
     """Placement i (of the jobs: anchor, candidate) solved alone, its cost in the grown graph:
     (cost, iterations), or None where it cannot be solved."""
-    problem, values, held, part, newcomer, jobs = _RANKING
     try:
-        alone, steps = held.solve(_placed(problem, values, newcomer, *jobs[i]))
+        return _RANKING[2].ranked(*_RANKING[5][i])
     except ValueError:
         return None
-    return float(part.core[0].error(alone)), steps
 
 
 def _polished(i: int) -> tuple | None:
@@ -316,7 +346,7 @@ def search(problem: FleetProblem, candidates: list[Candidate], progress: bool | 
         part.core  # built before the workers fork, so that they inherit it
         jobs = [(anchor, c) for anchor in inside for c in by_pair.get(frozenset((newcomer, anchor)), ())]
         # the newcomer alone first, the others held: its fit to them
-        _RANKING = problem, values, Alone(problem, values, newcomer, inside), part, newcomer, jobs
+        _RANKING = problem, values, Ranking(problem, values, part, newcomer, inside), part, newcomer, jobs
         try:
             ranked = []
             for i, got in enumerate(_each(_ranked, list(range(len(jobs))), workers)):

@@ -208,12 +208,20 @@ class Chain:
             out.insert(self.key(member, k), hold.compose(gtsam.Pose2(*pose)))
         return out
 
+    def placement(self, anchor_poses: np.ndarray, t_rel, x_rel) -> np.ndarray:
+        """(n, 3): a member's poses placed from a relative trajectory (t_rel, x_rel: its pose in an
+        anchor's frame, interpolated, held at the ends) on the anchor's poses (n, 3) at every step."""
+        return compose(anchor_poses, interp_pose(self.grid, t_rel, x_rel))
+
+    def member_poses(self, values, member: int) -> np.ndarray:
+        """(n, 3): the member's pose at every grid step in `values`."""
+        return gtsam.utilities.extractPose2(values)[self._rows(values, member)]
+
     def placed(self, values, member: int, anchor: int, t_rel, x_rel) -> gtsam.Values:
-        """`values` with `member` placed from a relative trajectory (t_rel, x_rel: its pose in member
-        `anchor`'s frame, interpolated, held at the ends) on the anchor's poses in `values`."""
+        """`values` with `member` placed from a relative trajectory (placement) on the anchor's
+        poses in `values`."""
         out = gtsam.Values(values)
-        poses = gtsam.utilities.extractPose2(values)[self._rows(values, anchor)]
-        for k, pose in enumerate(compose(poses, interp_pose(self.grid, t_rel, x_rel))):
+        for k, pose in enumerate(self.placement(self.member_poses(values, anchor), t_rel, x_rel)):
             if out.exists(self.key(member, k)):
                 out.update(self.key(member, k), gtsam.Pose2(*pose))
             else:
@@ -337,23 +345,44 @@ class Part:
         if self.everything:
             return self.chain.graph, self.chain.ordering
         if self._core is None:
-            chain = self.chain
-            graph, ordering = gtsam.NonlinearFactorGraph(), gtsam.Ordering()
-            gauge = chain.steps[0][0]  # the chain's, on member 0
-            if self.root != 0:
-                graph.add(gtsam.PriorFactorPose2(chain.key(self.root, 0), gtsam.Pose2(),
-                                                 gtsam.noiseModel.Isotropic.Sigma(3, GAUGE_SIGMA)))
-            outside = ~sum(1 << j for j in self.members)
+            graph, ordering = self._gauged(), gtsam.Ordering()
+            for _, f, _ in self._factors():
+                graph.add(f)
             for k in range(self.k1 + 1):
-                for f, mask in zip(chain.steps[k], chain.masks[k]):
-                    if f is gauge and self.root != 0:
-                        continue
-                    if not mask & outside:
-                        graph.add(f)
                 for j in self.members:
-                    ordering.push_back(chain.key(j, k))
+                    ordering.push_back(self.chain.key(j, k))
             self._core = graph, ordering
         return self._core
+
+    def _gauged(self) -> gtsam.NonlinearFactorGraph:
+        """A graph holding only the gauge on the root, where it is not the chain's (member 0's)."""
+        graph = gtsam.NonlinearFactorGraph()
+        if self.root != 0:
+            graph.add(gtsam.PriorFactorPose2(self.chain.key(self.root, 0), gtsam.Pose2(),
+                                             gtsam.noiseModel.Isotropic.Sigma(3, GAUGE_SIGMA)))
+        return graph
+
+    def _factors(self):
+        """The core's factors but the root's gauge, in step order: (step, factor, members' mask)."""
+        chain = self.chain
+        gauge = chain.steps[0][0]  # the chain's, on member 0
+        outside = ~sum(1 << j for j in self.members)
+        for k in range(self.k1 + 1):
+            for f, mask in zip(chain.steps[k], chain.masks[k]):
+                if not (mask & outside or (f is gauge and self.root != 0)):
+                    yield k, f, mask
+
+    def split(self, member: int, last: int) -> tuple:
+        """The core in two: (the factors on `member` up to step `last`, the rest). Where `member`
+        is dead-reckoned after `last` its factors there cost nothing, so the two costs sum to the
+        core's."""
+        share, rest = gtsam.NonlinearFactorGraph(), self._gauged()
+        for k, f, mask in self._factors():
+            if not mask >> member & 1:
+                rest.add(f)
+            elif k <= last:
+                share.add(f)
+        return share, rest
 
     def core_values(self, values) -> gtsam.Values:
         """`values` at the core's steps and members only."""
