@@ -27,7 +27,7 @@ from relloc.smoother.fleet import ambiguous as fleet_ambiguous
 from relloc.smoother.graph import ESTIMATE_STEP
 from relloc.smoother.noise import held_out_folds, validated
 from relloc.smoother.solve import final_sigma
-from relloc.workers import default_workers, stop
+from relloc.workers import default_workers
 from relloc.workers import pool as workers_pool
 
 POOL_ROWS = 20_000  # a smaller log's pairwise MHEKFs take less than a worker's start (about 2 s): run here
@@ -61,8 +61,7 @@ def pairwise_banks(fleet: FleetLog, settings: Settings, frame: str, progress: bo
             banks[key] = run_mhekf(log, settings, False, covariances=False)
             bar.update()
     else:
-        executor, interrupted = workers_pool(workers), True
-        try:
+        with workers_pool(workers) as executor:
             futures = {executor.submit(run_mhekf, log, settings, False, covariances=False): key
                        for key, log in jobs.items()}
             for future in as_completed(futures):
@@ -73,9 +72,6 @@ def pairwise_banks(fleet: FleetLog, settings: Settings, frame: str, progress: bo
                     raise ValueError(f"the worker process of the pairwise MHEKF {one}-{two} died (a crash, or the "
                                      "kernel's out-of-memory killer)") from None
                 bar.update()
-            interrupted = False
-        finally:
-            stop(executor, kill=interrupted)
     bar.close()
     return {key: banks[key] for key in jobs}  # in the pairs' order, whichever finished first
 

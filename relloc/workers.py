@@ -10,6 +10,7 @@ import signal
 import threading
 import time
 from concurrent.futures import ProcessPoolExecutor
+from contextlib import contextmanager
 
 
 def default_workers() -> int:
@@ -29,21 +30,24 @@ def worker_start(parent: int) -> None:
     threading.Thread(target=watch, daemon=True).start()
 
 
-def pool(size: int, start: str = "spawn") -> ProcessPoolExecutor:
+@contextmanager
+def pool(size: int, start: str = "spawn"):
     """`size` workers, spawned (not forked: GTSAM's and numba's state is not shared), or with
     start="fork" for work on state too large to send (a fleet's graph): each then inherits the
-    parent's memory as it was at the first submit and only reads it."""
+    parent's memory as it was at the first submit and only reads it. Left normally, the pool is
+    shut down; left by an exception (an interrupt), its workers are killed, the runs in progress
+    not waited for."""
     quiet_resource_tracker()
-    return ProcessPoolExecutor(size, mp_context=multiprocessing.get_context(start), initializer=worker_start,
-                               initargs=(os.getpid(),))
-
-
-def stop(executor: ProcessPoolExecutor, kill: bool) -> None:
-    """Shut the pool down; `kill` (an interrupt): the runs in progress are not waited for."""
-    if kill:  # Python 3.14 has executor.kill_workers()
+    executor = ProcessPoolExecutor(size, mp_context=multiprocessing.get_context(start), initializer=worker_start,
+                                   initargs=(os.getpid(),))
+    try:
+        yield executor
+    except BaseException:
         for process in list((getattr(executor, "_processes", None) or {}).values()):  # before shutdown clears it
-            process.kill()
-    executor.shutdown(wait=not kill, cancel_futures=True)
+            process.kill()  # Python 3.14 has executor.kill_workers()
+        executor.shutdown(wait=False, cancel_futures=True)
+        raise
+    executor.shutdown(wait=True, cancel_futures=True)
 
 
 def quiet_resource_tracker() -> None:

@@ -39,7 +39,7 @@ from relloc.smoother.solve import (
     restarted,
     rivals,
 )
-from relloc.workers import default_workers, pool, stop
+from relloc.workers import default_workers, pool
 
 
 @dataclass(frozen=True)
@@ -287,15 +287,11 @@ def _each(work, items: list, workers: int) -> list:
     as it was when they forked and send back only work's result (_sent)."""
     if workers <= 1 or len(items) < 2:
         return [work(i) for i in items]
-    executor, interrupted = pool(min(workers, len(items)), "fork"), True
     try:
-        out = list(executor.map(partial(_sent, work), items))
-        interrupted = False
-        return out
+        with pool(min(workers, len(items)), "fork") as executor:
+            return list(executor.map(partial(_sent, work), items))
     except BrokenProcessPool:
         raise ValueError("a worker of the fleet search died (a crash, or the kernel's out-of-memory killer)") from None
-    finally:
-        stop(executor, kill=interrupted)
 
 
 def _received(values) -> gtsam.Values:

@@ -28,7 +28,7 @@ from relloc.sim.dropouts import TARGETS
 from relloc.sim.scenario import Scenario, ScenarioError, find_scenario, parse_scenario
 from relloc.studies.experiment import Params, metric_names, run
 from relloc.studies.store import Store
-from relloc.workers import default_workers, stop
+from relloc.workers import default_workers
 from relloc.workers import pool as workers_pool
 
 RESULTS_VERSION = 1  # part of the scenario hash: bump when a run's metrics change meaning
@@ -218,9 +218,8 @@ def _pool(jobs, workers: int, runner=run):
         while together or alone:
             batch, size = (together, min(workers, len(together))) if together else ([alone.pop(0)], 1)
             together, broken = [], []
-            pool = workers_pool(size)
-            start, interrupted = time.perf_counter(), True
-            try:
+            start = time.perf_counter()
+            with workers_pool(size) as pool:
                 futures = {pool.submit(_tracked, marks, i, runner, jobs[i]): i for i in batch}
                 for future in as_completed(futures):
                     try:
@@ -229,9 +228,6 @@ def _pool(jobs, workers: int, runner=run):
                         broken.append(futures[future])
                         continue
                     yield futures[future], result
-                interrupted = False
-            finally:
-                stop(pool, kill=interrupted)
             if size == 1 and broken:
                 yield broken[0], _crashed(time.perf_counter() - start, jobs[broken[0]][0])
             elif broken:
