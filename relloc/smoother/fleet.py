@@ -200,7 +200,7 @@ class Alone:
         """`start` (the held members where this was built from) with the member re-optimised:
         (values, iterations)."""
         problem, keys = self.problem, [self.problem.key(self.member, k) for k in range(self.last + 1)]
-        solved, iterations = self.fit(problem.member_poses(start, self.member), tolerance)
+        solved, iterations = self.fit(problem.member_poses(start, [self.member])[self.member], tolerance)
         out = gtsam.Values(start)
         for key in keys:
             out.update(key, solved.atPose2(key))
@@ -236,7 +236,7 @@ class Ranking:
         self.held = gtsam.Values()  # the other members' poses the share's factors read
         for key in keys[problem.layout.decode(keys, len(problem.grid))[1] != newcomer]:
             self.held.insert(int(key), values.atPose2(int(key)))
-        self.anchors = {j: problem.member_poses(values, j) for j in inside}
+        self.anchors = problem.member_poses(values, inside)
 
     def ranked(self, anchor: int, candidate: Candidate) -> tuple:
         """The placement by a candidate of the newcomer's pair with `anchor`, solved alone:
@@ -267,13 +267,15 @@ def _ranked(i: int) -> tuple | None:
 def _polished(i: int) -> tuple | None:
     """Placement i solved with the whole grown graph from itself (from the alone optimum, fleet-4
     seed 6 ends in another basin), to the restarts' tolerance (the whole graph is polished at the
-    end): (cost, iterations, optimum), or None where it cannot be solved."""
+    end): (cost, iterations, optimum, the newcomer's last position), or None where it cannot be
+    solved."""
     problem, values, _, part, newcomer, jobs = _RANKING
     try:
         solved, steps = optimise(part, _placed(problem, values, newcomer, *jobs[i]), RESTART_TOLERANCE)
     except ValueError:
         return None
-    return float(part.core[0].error(solved)), steps, solved
+    last = solved.atPose2(problem.key(newcomer, len(problem.grid) - 1)).translation()
+    return float(part.core[0].error(solved)), steps, solved, last
 
 
 def _sent(work, i: int) -> tuple | None:
@@ -358,24 +360,23 @@ def search(problem: FleetProblem, candidates: list[Candidate], progress: bool | 
         for i, got in zip(best, done):
             if got is None:
                 continue
-            cost, steps, solved = got
+            cost, steps, solved, last = got
             iterations += steps
             if math.isfinite(cost):
                 anchor, c = jobs[i]
-                polished.append((cost, _received(solved), {"vehicle": problem.names[newcomer],
-                                                           "anchor": problem.names[anchor],
-                                                           "hypothesis": c.hypothesis, "cost": cost}))
+                polished.append((cost, solved, last, {"vehicle": problem.names[newcomer],
+                                                      "anchor": problem.names[anchor],
+                                                      "hypothesis": c.hypothesis, "cost": cost}))
         if not polished:
             raise ValueError(f"vehicle {problem.names[newcomer]}: no pairwise candidate with the vehicles already "
                              f"placed could be solved ({tried} tried)")
         polished.sort(key=lambda r: r[0])
-        values = polished[0][1]
+        values = _received(polished[0][1])  # only the one kept (0.9 s for ten vehicles' hour)
         runner_up = {"runner_up_cost": None, "runner_up_distance": None}  # the other placement polished
         if len(polished) > 1:
-            last = problem.key(newcomer, len(problem.grid) - 1)
-            runner_up = {"runner_up_cost": polished[1][0], "runner_up_distance": float(np.hypot(
-                *(values.atPose2(last).translation() - polished[1][1].atPose2(last).translation())))}
-        placements.append({**polished[0][2], "tried": tried, **runner_up})
+            runner_up = {"runner_up_cost": polished[1][0],
+                         "runner_up_distance": float(np.hypot(*(polished[0][2] - polished[1][2])))}
+        placements.append({**polished[0][3], "tried": tried, **runner_up})
         inside.append(newcomer)
         bar.update()
     bar.close()

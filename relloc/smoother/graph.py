@@ -213,29 +213,29 @@ class Chain:
         anchor's frame, interpolated, held at the ends) on the anchor's poses (n, 3) at every step."""
         return compose(anchor_poses, interp_pose(self.grid, t_rel, x_rel))
 
-    def member_poses(self, values, member: int) -> np.ndarray:
-        """(n, 3): the member's pose at every grid step in `values`."""
-        return gtsam.utilities.extractPose2(values)[self._rows(values, member)]
+    def member_poses(self, values, members) -> dict:
+        """{member: (n, 3) its pose at every grid step in `values`} for each of `members`."""
+        keys = np.sort(np.fromiter(gtsam.utilities.allPose2s(values).keys(), np.uint64))
+        steps, who = self.layout.decode(keys, len(self.grid))
+        poses = gtsam.utilities.extractPose2(values)  # in key order
+        out = {}
+        for member in members:
+            rows = np.flatnonzero(who == member)
+            if len(rows) != len(self.grid) or np.any(steps[rows] != np.arange(len(self.grid))):
+                raise ValueError("the values do not hold the member's pose at every grid step")
+            out[member] = poses[rows]
+        return out
 
     def placed(self, values, member: int, anchor: int, t_rel, x_rel) -> gtsam.Values:
         """`values` with `member` placed from a relative trajectory (placement) on the anchor's
         poses in `values`."""
         out = gtsam.Values(values)
-        for k, pose in enumerate(self.placement(self.member_poses(values, anchor), t_rel, x_rel)):
+        for k, pose in enumerate(self.placement(self.member_poses(values, [anchor])[anchor], t_rel, x_rel)):
             if out.exists(self.key(member, k)):
                 out.update(self.key(member, k), gtsam.Pose2(*pose))
             else:
                 out.insert(self.key(member, k), gtsam.Pose2(*pose))
         return out
-
-    def _rows(self, values, member: int) -> np.ndarray:
-        """Rows of gtsam.utilities.extractPose2(values) (key order) holding the member's poses."""
-        keys = np.fromiter(gtsam.utilities.allPose2s(values).keys(), np.uint64)
-        steps, who = self.layout.decode(np.sort(keys), len(self.grid))
-        rows = np.flatnonzero(who == member)
-        if len(rows) != len(self.grid) or np.any(steps[rows] != np.arange(len(self.grid))):
-            raise ValueError("the values do not hold the member's pose at every grid step")
-        return rows
 
     def carried(self, source: "Chain", values) -> gtsam.Values:
         """`values` of another chain of the same members, on a grid that is part of this one's or
