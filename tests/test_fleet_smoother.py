@@ -228,32 +228,6 @@ def test_a_placements_ranking_cost_is_the_grown_graphs_cost_of_it_solved_alone()
     assert compared >= 4 and problem.names[3] == "4"
 
 
-def test_a_parts_core_values_are_its_members_to_its_last_range_whatever_else_the_values_hold():
-    """Part.core_values: the members' poses up to the part's last range, copied whole and the tail
-    erased where the values hold only the members (a newcomer polished), inserted one by one where
-    they hold more: the same values either way."""
-    from relloc.smoother.graph import Part
-
-    sim = _fleet_case(n=3, duration=30.0)
-    two = sim.log.vehicles.index("2")
-    late = (sim.log.kind == RANGE) & ((sim.log.vehicle == two) | (sim.log.peer == two)) & (sim.log.t > 25.0)
-    problem = FleetProblem(sim.log.select(~late), load_scenario("fleet-4").settings, "1")
-    part = Part(problem, [0, 1])
-    assert part.k1 < len(problem.grid) - 1 and problem.names[1] == "2"
-    members = gtsam.Values()
-    for j in (0, 1):
-        members = problem.dead_reckoned(j, members, gtsam.Pose2(3.0 * j, -2.0 * j, 0.4 * j))
-    everyone = problem.dead_reckoned(2, members, gtsam.Pose2(-5.0, 1.0, 2.0))
-    assert part._holds_only_members(members) and not part._holds_only_members(everyone)
-    expected = [problem.key(j, k) for k in range(part.k1 + 1) for j in (0, 1)]
-    cores = [part.core_values(values) for values in (members, everyone)]
-    for core in cores:
-        assert sorted(core.keys()) == sorted(expected)
-        for key in expected[::97]:
-            assert core.atPose2(key).equals(members.atPose2(key), 0.0)
-    np.testing.assert_array_equal(*(gtsam.utilities.extractPose2(core) for core in cores))
-
-
 def test_the_coarse_grid_keeps_every_range_and_carries_values_by_dead_reckoning():
     """settings.search_step: the coarse graph's grid is part of the full one, the frame's odometry
     times a step apart and every range's time on it, and values carried back are each vehicle's

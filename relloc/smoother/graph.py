@@ -389,8 +389,8 @@ class Part:
         if self.everything:
             return values
         chain, n = self.chain, len(self.chain.grid)
-        if n - self.k1 < self.k1 and self._holds_only_members(values):
-            out = gtsam.Values(values)  # the members' every pose: copied whole, the shorter tail erased
+        if len(self.members) == chain.layout.m and values.size() == chain.layout.m * n and n - self.k1 < self.k1:
+            out = gtsam.Values(values)  # every member's every pose: copied whole, the shorter tail erased
             for k in range(self.k1 + 1, n):
                 for j in self.members:
                     out.erase(chain.key(j, k))
@@ -400,19 +400,6 @@ class Part:
             for j in self.members:
                 out.insert(chain.key(j, k), values.atPose2(chain.key(j, k)))
         return out
-
-    def _holds_only_members(self, values) -> bool:
-        """Whether `values` is the members' pose at every grid step and nothing else (a search's
-        values while a newcomer is polished: the vehicles in and it)."""
-        n = len(self.chain.grid)
-        if values.size() != len(self.members) * n:
-            return False
-        try:
-            _, who = self.chain.layout.decode(np.array(values.keys(), np.uint64), n)
-        except ValueError:
-            return False
-        counts = np.bincount(who, minlength=self.chain.layout.m)
-        return bool(np.all(counts[list(self.members)] == n))
 
     def completed(self, core) -> gtsam.Values:
         """The core's values with the members after the last range dead-reckoned from it."""
