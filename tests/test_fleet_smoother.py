@@ -196,7 +196,7 @@ def test_a_placements_ranking_cost_is_the_grown_graphs_cost_of_it_solved_alone()
     iterations; grown from a member other than the frame, the frame among the newcomers, and a
     newcomer whose last range to those in comes before theirs (dead-reckoned after it)."""
     from relloc.fleet_pipeline import _candidates, pairwise_banks
-    from relloc.smoother.fleet import Alone, Ranking, _placed
+    from relloc.smoother.fleet import Alone, Ranking, _relative_start
     from relloc.smoother.graph import Part
 
     sim = _fleet_case(n=4, duration=30.0, seed=2)
@@ -213,15 +213,18 @@ def test_a_placements_ranking_cost_is_the_grown_graphs_cost_of_it_solved_alone()
     compared = 0
     for newcomer in (0, 3):
         part = Part(problem, inside + [newcomer], root=1)
-        ranking, alone = Ranking(problem, values, part, newcomer, inside), Alone(problem, values, newcomer, inside)
-        assert newcomer != 3 or alone.last < part.k1
+        jobs = []
         for c in candidates:
             ends = {member[c.one], member[c.two]}
-            if newcomer not in ends or not ends - {newcomer} <= set(inside):
-                continue
-            anchor = (ends - {newcomer}).pop()
-            whole, steps = alone.solve(_placed(problem, values, newcomer, anchor, c))
-            cost, iterations = ranking.ranked(anchor, c)
+            if newcomer in ends and ends - {newcomer} <= set(inside):
+                jobs.append(((ends - {newcomer}).pop(), c))
+        ranking = Ranking(problem, values, part, newcomer, inside, jobs)
+        alone = Alone(problem, values, newcomer, inside)
+        assert newcomer != 3 or alone.last < part.k1
+        for i, (anchor, c) in enumerate(jobs):
+            t_rel, x_rel = _relative_start(c, problem.names[newcomer])
+            whole, steps = alone.solve(problem.placed(values, newcomer, anchor, t_rel, x_rel))
+            cost, iterations = ranking.ranked(i)
             assert iterations == steps
             assert cost == pytest.approx(part.core[0].error(whole), rel=1e-9)
             compared += 1

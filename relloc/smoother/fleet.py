@@ -221,14 +221,15 @@ def _relative_start(candidate: Candidate, newcomer: str) -> tuple[np.ndarray, np
 
 
 class Ranking:
-    """A newcomer's placements, each solved alone (Alone) and costed in the grown graph (`part`):
-    the cost of its factors on the newcomer, with the others held where `values` has them, plus
-    that of the rest, which no placement changes, counted once. Only the newcomer's poses are
-    written and read: copying every vehicle's poses for each placement took 40 % of the ranking
-    (ten vehicles, 1020 s)."""
+    """A newcomer's placements (`jobs`: anchor, candidate of its pair with the anchor), tried with
+    the vehicles in where `values` has them. Ranked: each solved alone (Alone) and costed in the
+    grown graph (`part`) as its factors on the newcomer, the others held, plus those of the rest,
+    which no placement changes, counted once; only the newcomer's poses are written and read
+    (copying every vehicle's poses for each placement took 40 % of the ranking, ten vehicles for
+    1020 s). Polished: solved with the whole grown graph."""
 
-    def __init__(self, problem: FleetProblem, values, part: Part, newcomer: int, inside):
-        self.problem, self.newcomer = problem, newcomer
+    def __init__(self, problem: FleetProblem, values, part: Part, newcomer: int, inside, jobs: list):
+        self.problem, self.values, self.part, self.newcomer, self.jobs = problem, values, part, newcomer, jobs
         self.alone = Alone(problem, values, newcomer, inside)
         self.share, rest = part.split(newcomer, self.alone.last)
         self.rest = float(rest.error(values))
@@ -238,44 +239,45 @@ class Ranking:
             self.held.insert(int(key), values.atPose2(int(key)))
         self.anchors = problem.member_poses(values, inside)
 
-    def ranked(self, anchor: int, candidate: Candidate) -> tuple:
-        """The placement by a candidate of the newcomer's pair with `anchor`, solved alone:
-        (its cost in the grown graph, iterations); a ValueError where it cannot be solved."""
-        t_rel, x_rel = _relative_start(candidate, self.problem.names[self.newcomer])
-        solved, steps = self.alone.fit(self.problem.placement(self.anchors[anchor], t_rel, x_rel))
+    def _relative(self, i: int) -> tuple:
+        """Placement i's (anchor, t_rel, x_rel)."""
+        anchor, candidate = self.jobs[i]
+        return (anchor, *_relative_start(candidate, self.problem.names[self.newcomer]))
+
+    def ranked(self, i: int) -> tuple | None:
+        """Placement i solved alone: (its cost in the grown graph, iterations), or None where it
+        cannot be solved."""
+        anchor, t_rel, x_rel = self._relative(i)
+        try:
+            solved, steps = self.alone.fit(self.problem.placement(self.anchors[anchor], t_rel, x_rel))
+        except ValueError:
+            return None
         solved.insert(self.held)
         return self.rest + float(self.share.error(solved)), steps
 
+    def polished(self, i: int) -> tuple | None:
+        """Placement i solved with the whole grown graph from itself (from the alone optimum,
+        fleet-4 seed 6 ends in another basin), to the restarts' tolerance (the whole graph is
+        polished at the end): (cost, iterations, optimum, the newcomer's last position), or None
+        where it cannot be solved."""
+        try:
+            solved, steps = optimise(self.part, self.problem.placed(self.values, self.newcomer, *self._relative(i)),
+                                    RESTART_TOLERANCE)
+        except ValueError:
+            return None
+        last = solved.atPose2(self.problem.key(self.newcomer, len(self.problem.grid) - 1)).translation()
+        return float(self.part.core[0].error(solved)), steps, solved, last
 
-_RANKING = None  # (problem, values, ranking, part, newcomer, jobs) while a newcomer's placements are tried
 
-
-def _placed(problem: FleetProblem, values, newcomer: int, anchor: int, candidate: Candidate) -> gtsam.Values:
-    """`values` with the newcomer placed by a candidate of its pair with `anchor`."""
-    return problem.placed(values, newcomer, anchor, *_relative_start(candidate, problem.names[newcomer]))
+_RANKING = None  # the newcomer's Ranking while its placements are tried, which forked workers inherit
 
 
 def _ranked(i: int) -> tuple | None:
-    """Placement i (of the jobs: anchor, candidate) solved alone, its cost in the grown graph:
-    (cost, iterations), or None where it cannot be solved."""
-    try:
-        return _RANKING[2].ranked(*_RANKING[5][i])
-    except ValueError:
-        return None
+    return _RANKING.ranked(i)
 
 
 def _polished(i: int) -> tuple | None:
-    """Placement i solved with the whole grown graph from itself (from the alone optimum, fleet-4
-    seed 6 ends in another basin), to the restarts' tolerance (the whole graph is polished at the
-    end): (cost, iterations, optimum, the newcomer's last position), or None where it cannot be
-    solved."""
-    problem, values, _, part, newcomer, jobs = _RANKING
-    try:
-        solved, steps = optimise(part, _placed(problem, values, newcomer, *jobs[i]), RESTART_TOLERANCE)
-    except ValueError:
-        return None
-    last = solved.atPose2(problem.key(newcomer, len(problem.grid) - 1)).translation()
-    return float(part.core[0].error(solved)), steps, solved, last
+    return _RANKING.polished(i)
 
 
 def _sent(work, i: int) -> tuple | None:
@@ -344,7 +346,7 @@ def search(problem: FleetProblem, candidates: list[Candidate], progress: bool | 
         part.core  # built before the workers fork, so that they inherit it
         jobs = [(anchor, c) for anchor in inside for c in by_pair.get(frozenset((newcomer, anchor)), ())]
         # the newcomer alone first, the others held: its fit to them
-        _RANKING = problem, values, Ranking(problem, values, part, newcomer, inside), part, newcomer, jobs
+        _RANKING = Ranking(problem, values, part, newcomer, inside, jobs)
         try:
             ranked = []
             for i, got in enumerate(_each(_ranked, list(range(len(jobs))), workers)):
