@@ -99,7 +99,7 @@ class Settings:
     speed_scale: float = 1.0  # multiplies both vehicles' odometry speeds (a calibration of commanded or wheel odometry)
     turn_scale: float = 1.0  # multiplies both vehicles' odometry turn rates
     search_step: float = 1.0  # the grid of a fleet's search and of the restarts' moves [s]: the frame's odometry times this far apart, and every range's (0: the log's grid)
-    soften: tuple[float, ...] = (2.0, 10.0)  # a fleet's optimum solved again with the ranges' sigma each of these times wider, then as it is, kept where the cost falls (empty: not)
+    soften: tuple[float, ...] = (2.0, 10.0)  # a fleet's optimum solved again from itself with the ranges' sigma each of these times wider, then as it is, the least cost kept where it falls (empty: not)
 
     def __post_init__(self):
         if isinstance(self.soften, list):  # frozen and hashable: a tuple

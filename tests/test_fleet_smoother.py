@@ -291,16 +291,20 @@ def test_the_softened_graph_widens_the_ranges_only_and_its_solve_never_costs_mor
         else:
             assert mine is theirs
     assert problem.graph.error(values) == before
-    # from a solve of a start off the optimum: each factor from the best so far, kept only where it costs less
+    # from a solve of a start off the optimum: each factor from it, the least cost kept only where it is less
     start = solved(problem, problem.dead_reckoned(2, problem.dead_reckoned(1, problem.dead_reckoned(0), gtsam.Pose2(
         90.0, 10.0, 0.2)), gtsam.Pose2(0.0, 110.0, -0.1)))
-    again = softened_again(FleetProblem(sim.log, settings.replace(soften=(2.0, 10.0, 1.0))), start)
+    wide = FleetProblem(sim.log, settings.replace(soften=(2.0, 10.0, 1.0)))
+    again = softened_again(wide, start)
     assert [t["factor"] for t in again.softened] == [2.0, 10.0, 1.0]
-    best = start.cost
-    for tried in again.softened:
-        assert tried["kept"] == (tried["cost"] < best)
-        best = min(best, tried["cost"])
-    assert again.cost == best <= start.cost
+    costs = [t["cost"] for t in again.softened]
+    assert [t["kept"] for t in again.softened] == [c == min(costs) < start.cost for c in costs]
+    assert again.cost == min(costs) < start.cost  # factor 2 kept here
+    assert again.cost == pytest.approx(wide.graph.error(again.values), rel=1e-12)
+    assert np.array_equal(again.x, wide.estimate(again.values))
+    assert costs[2] == pytest.approx(solved(wide, start.values).cost, rel=1e-9)  # factor 1: the graph's own solve
+    forked = softened_again(wide, start, workers=2)  # side by side on forked workers: the same
+    assert forked.softened == again.softened and np.array_equal(forked.x, again.x)
     assert softened_again(FleetProblem(sim.log, settings.replace(soften=[])), start) is start
     assert settings.replace(soften=[2, 3.0]).soften == (2, 3.0)
     got = process_fleet(sim.log, settings)

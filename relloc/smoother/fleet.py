@@ -269,33 +269,37 @@ class Ranking:
         return float(self.part.core[0].error(solved)), steps, solved, last
 
 
-_RANKING = None  # the newcomer's Ranking while its placements are tried, which forked workers inherit
+def fleet_workers(problem: FleetProblem, workers: int | None = None) -> int:
+    """The processes for a fleet's search and softer solves: `workers`, or where None a core each
+    from FORK_POSES poses, one below."""
+    if workers is not None:
+        return workers
+    return default_workers() if problem.layout.m * len(problem.grid) >= FORK_POSES else 1
 
 
-def _ranked(i: int) -> tuple | None:
-    return _RANKING.ranked(i)
+_SHARED = None  # what forked workers run a method of (each): a newcomer's Ranking, the Softer solves
 
 
-def _polished(i: int) -> tuple | None:
-    return _RANKING.polished(i)
-
-
-def _sent(work, i: int) -> tuple | None:
-    """work(i) in a forked worker, any gtsam.Values of its result serialised to send back."""
-    got = work(i)
+def _run(method: str, i: int) -> tuple | None:
+    """_SHARED's method(i) in a forked worker, any gtsam.Values of its result serialised to send back."""
+    got = getattr(_SHARED, method)(i)
     return None if got is None else tuple(v.serialize() if isinstance(v, gtsam.Values) else v for v in got)
 
 
-def _each(work, items: list, workers: int) -> list:
-    """work(i) for each item, in order: here, or on `workers` forked processes, which read _RANKING
-    as it was when they forked and send back only work's result (_sent)."""
+def each(shared, method: str, items: list, workers: int) -> list:
+    """shared.method(i) for each item, in order: here, or on `workers` forked processes, which read
+    `shared` as it was when they forked and send back only the results (_run)."""
+    global _SHARED
     if workers <= 1 or len(items) < 2:
-        return [work(i) for i in items]
+        return [getattr(shared, method)(i) for i in items]
+    _SHARED = shared
     try:
         with pool(min(workers, len(items)), "fork") as executor:
-            return list(executor.map(partial(_sent, work), items))
+            return list(executor.map(partial(_run, method), items))
     except BrokenProcessPool:
-        raise ValueError("a worker of the fleet search died (a crash, or the kernel's out-of-memory killer)") from None
+        raise ValueError("a worker of the fleet smoother died (a crash, or the kernel's out-of-memory killer)") from None
+    finally:
+        _SHARED = None
 
 
 def _received(values) -> gtsam.Values:
@@ -318,7 +322,6 @@ def search(problem: FleetProblem, candidates: list[Candidate], progress: bool | 
     inverted candidates, which a review found to end a 20 s three-vehicle fleet in another basin.
     `workers`: processes ranking and polishing a newcomer's placements (None: a core each from
     FORK_POSES poses)."""
-    global _RANKING
     links = problem.links()
     m = problem.layout.m
     member = {name: j for j, name in enumerate(problem.names)}
@@ -332,8 +335,7 @@ def search(problem: FleetProblem, candidates: list[Candidate], progress: bool | 
     placements = [{"vehicle": problem.names[root], "anchor": None, "hypothesis": None, "cost": None, "tried": 0,
                    "runner_up_cost": None, "runner_up_distance": None}]
     iterations = 0
-    if workers is None:
-        workers = default_workers() if m * len(problem.grid) >= FORK_POSES else 1
+    workers = fleet_workers(problem, workers)
     bar = progress_bar(m - 1, "vehicle", "fleet search", progress)
     while len(inside) < m:
         out = [j for j in range(m) if j not in inside]
@@ -346,18 +348,16 @@ def search(problem: FleetProblem, candidates: list[Candidate], progress: bool | 
         part.core  # built before the workers fork, so that they inherit it
         jobs = [(anchor, c) for anchor in inside for c in by_pair.get(frozenset((newcomer, anchor)), ())]
         # the newcomer alone first, the others held: its fit to them
-        _RANKING = Ranking(problem, values, part, newcomer, inside, jobs)
-        try:
-            ranked = []
-            for i, got in enumerate(_each(_ranked, list(range(len(jobs))), workers)):
-                if got is not None:
-                    iterations += got[1]
-                    if math.isfinite(got[0]):
-                        ranked.append((got[0], i))
-            best = [i for _, i in sorted(ranked, key=lambda r: r[0])[:PROXY_KEPT]]  # then with the whole grown graph
-            done = _each(_polished, best, workers)
-        finally:
-            _RANKING = None
+        ranking = Ranking(problem, values, part, newcomer, inside, jobs)
+        ranked = []
+        for i, got in enumerate(each(ranking, "ranked", list(range(len(jobs))), workers)):
+            if got is not None:
+                iterations += got[1]
+                if math.isfinite(got[0]):
+                    ranked.append((got[0], i))
+        best = [i for _, i in sorted(ranked, key=lambda r: r[0])[:PROXY_KEPT]]  # then with the whole grown graph
+        done = each(ranking, "polished", best, workers)
+        del ranking
         tried, polished = len(jobs), []
         for i, got in zip(best, done):
             if got is None:
@@ -410,7 +410,7 @@ def smooth_fleet(problem: FleetProblem, candidates: list[Candidate], progress: b
         result = replace(full, iterations=full.iterations + result.iterations, restarts=result.restarts,
                          seconds={**full.seconds, "build": problem.build_seconds + coarse.build_seconds,
                                   "optimise": full.seconds["optimise"] + result.seconds["optimise"]})
-    result = softened_again(problem, result)
+    result = softened_again(problem, result, workers)
     result = replace(result, iterations=result.iterations + steps, placements=tuple(placements),
                      seconds={**result.seconds, "search": searched})
     if not covariance:
@@ -419,23 +419,42 @@ def smooth_fleet(problem: FleetProblem, candidates: list[Candidate], progress: b
     return replace(result, ambiguous=ambiguous(result, problem.settings))
 
 
-def softened_again(problem: FleetProblem, result: FleetResult) -> FleetResult:
-    """The optimum solved again, for each of settings.soften in turn from the best so far, with the
-    ranges' sigma that many times wider, then with the graph as it is, kept where its cost falls.
+class Softer:
+    """The optimum solved again through each of settings.soften's softer costs (Chain.softened),
+    then with the graph as it is, each from the same `values`: independent, so side by side."""
+
+    def __init__(self, problem: FleetProblem, values):
+        self.problem, self.values = problem, values
+
+    def solved(self, i: int) -> tuple:
+        """Through the i-th factor: (cost, iterations, optimum)."""
+        soft, first = optimise(self.problem.softened(self.problem.settings.soften[i]), self.values)
+        stiff, second = optimise(self.problem, soft)
+        return float(self.problem.graph.error(stiff)), first + second, stiff
+
+
+def softened_again(problem: FleetProblem, result: FleetResult, workers: int | None = None) -> FleetResult:
+    """The optimum solved again from itself through each of settings.soften, the ranges' sigma that
+    many times wider, then with the graph as it is (Softer), the least cost kept where it falls.
     The softer cost lets the whole fleet move where the stiff ranges hold it in a local optimum
     (smoother.md, Fleets: which factor reaches the better optimum differs from fleet to fleet).
-    Not for two vehicles: the pair's answer, as the pair smoother gives it."""
-    if problem.layout.m < 3 or not problem.settings.soften:
+    Not for two vehicles: the pair's answer, as the pair smoother gives it. `workers`: as search()'s."""
+    factors = problem.settings.soften
+    if problem.layout.m < 3 or not factors:
         return result
-    begin, best, tried, steps = time.perf_counter(), result, [], 0
-    for factor in problem.settings.soften:  # each solve converged: stopped early, MR.CLAM's fell back
-        soft, iterations = optimise(problem.softened(factor), best.values)
-        again = solved(problem, soft)
-        steps += iterations + again.iterations
-        kept = again.cost < best.cost
-        tried.append({"factor": factor, "cost": again.cost, "kept": kept})
-        best = again if kept else best
-    return replace(best, iterations=result.iterations + steps, restarts=result.restarts, softened=tuple(tried),
+    begin = time.perf_counter()
+    # each solve converged: stopped early, MR.CLAM's fell back
+    done = each(Softer(problem, result.values), "solved", list(range(len(factors))), fleet_workers(problem, workers))
+    costs = [cost for cost, _, _ in done]
+    best = int(np.argmin(costs))
+    kept = costs[best] < result.cost
+    tried = tuple({"factor": factor, "cost": cost, "kept": kept and i == best}
+                  for i, (factor, cost) in enumerate(zip(factors, costs)))
+    out = result
+    if kept:
+        values = _received(done[best][2])
+        out = replace(result, x=problem.estimate(values), cost=costs[best], values=values)
+    return replace(out, iterations=result.iterations + sum(d[1] for d in done), softened=tried,
                    seconds={**result.seconds, "optimise": result.seconds["optimise"] + time.perf_counter() - begin})
 
 
