@@ -122,3 +122,15 @@ def test_shuffled_and_duplicated_rows_read_as_the_stably_sorted_log(order, copie
     else:
         assert not caught
     assert back[1:] == sorted(rows, key=lambda row: float(row.split(",")[0]))  # Python's sort is stable
+
+
+@given(st.lists(st.floats(allow_nan=True, allow_infinity=True) | st.sampled_from([0.0, -0.0, 1e16, 1e-5, 5e-324]),
+                max_size=40))
+def test_a_column_is_written_as_each_value_alone(values):
+    """io.log.formatted, the estimate and TUM writers' column at once: each value's text as _fmt
+    gives it (the shortest that reads back to the same float, NaN empty)."""
+    from relloc.io.log import _fmt, formatted
+
+    got = formatted(values)
+    assert got == [_fmt(v) for v in values]
+    assert all(float(text) == v or (v != v and text == "") for text, v in zip(got, values))

@@ -255,10 +255,12 @@ def write_world_truth(records: dict[str, np.ndarray], path) -> None:
 def write_fleet_estimates(estimates: dict, path) -> None:
     """A fleet estimate file (docs/formats.md, "Fleet estimates"): `estimates` maps a vehicle to
     its (t, x, P) in the frame; rows sorted by t, then vehicle (in the order given)."""
-    rows = [(float(t[k]), i, name, fields) for i, (name, (t, x, P)) in enumerate(estimates.items())
-            for k, fields in enumerate(estimate_fields(t, x, P))]
-    rows.sort(key=lambda row: row[:2])
+    lines, times, which = [], [], []
+    for i, (name, (t, x, P)) in enumerate(estimates.items()):
+        lines += [",".join((fields[0], name) + fields[1:]) + "\n" for fields in estimate_fields(t, x, P)]
+        times.append(np.asarray(t, dtype=float))
+        which.append(np.full(len(t), i))
+    order = np.lexsort((np.concatenate(which), np.concatenate(times))) if lines else []  # stable: each in its order
     with atomic_write(path) as out:
         out.write(",".join(("t", "vehicle") + ESTIMATE_COLUMNS[1:]) + "\n")
-        for _, _, name, fields in rows:
-            out.write(",".join([fields[0], name, *fields[1:]]) + "\n")
+        out.writelines(lines[k] for k in order)

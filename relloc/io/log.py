@@ -434,6 +434,16 @@ def _fmt(value) -> str:
     return "" if value != value else repr(float(value))
 
 
+def formatted(values) -> list[str]:
+    """Each of an array's values as _fmt writes it, a column at once (an hour's estimates: a few
+    million values)."""
+    values = np.asarray(values, dtype=float)
+    out = list(map(repr, values.tolist()))
+    for i in np.flatnonzero(np.isnan(values)):
+        out[i] = ""
+    return out
+
+
 def _umask() -> int:
     """The process's umask: from /proc where Linux gives it, else by setting it and setting it back."""
     try:
@@ -577,11 +587,11 @@ ESTIMATE_COLUMNS = (
 )
 
 
-def estimate_fields(t, x, P) -> list[list[str]]:
+def estimate_fields(t, x, P) -> list[tuple[str, ...]]:
     """An estimate file's fields, row by row (ESTIMATE_COLUMNS)."""
     iu = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
-    dpsi = wrap(x[:, 2])
-    return [list(map(_fmt, [t[k], x[k, 0], x[k, 1], dpsi[k]] + [P[k, i, j] for i, j in iu])) for k in range(len(t))]
+    columns = [t, x[:, 0], x[:, 1], wrap(x[:, 2])] + [P[:, i, j] for i, j in iu]
+    return list(zip(*map(formatted, columns)))
 
 
 def write_estimates(t, x, P, path) -> None:
@@ -595,8 +605,9 @@ def write_estimates(t, x, P, path) -> None:
 def write_tum(t, x, path) -> None:
     """A TUM trajectory file (`t x y z qx qy qz qw`, z = 0, the heading as a yaw quaternion), the
     format evo and most SLAM evaluation tools read: relative poses in vehicle 2's body frame."""
+    half = [0.5 * h for h in np.asarray(x[:, 2], dtype=float).tolist()]
+    zero = [_fmt(0.0)] * len(t)
+    columns = zip(*map(formatted, (t, x[:, 0], x[:, 1])), zero, zero, zero,
+                  formatted([math.sin(h) for h in half]), formatted([math.cos(h) for h in half]))
     with atomic_write(path) as out:
-        for k in range(len(t)):
-            half = 0.5 * float(x[k, 2])
-            values = (t[k], x[k, 0], x[k, 1], 0.0, 0.0, 0.0, math.sin(half), math.cos(half))
-            out.write(" ".join(map(_fmt, values)) + "\n")
+        out.writelines(" ".join(fields) + "\n" for fields in columns)
