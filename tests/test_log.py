@@ -133,4 +133,4 @@ def test_a_column_is_written_as_each_value_alone(values):
 
     got = formatted(values)
     assert got == [_fmt(v) for v in values]
-    assert all(float(text) == v or (v != v and text == "") for text, v in zip(got, values))
+    assert all(text == "" if v != v else float(text) == v for text, v in zip(got, values))

@@ -12,6 +12,7 @@ import warnings
 from contextlib import contextmanager, suppress
 from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -183,10 +184,9 @@ MAX_LINE_BYTES = 65536  # a longer line is not a log's (a row of numbers is abou
 
 def _number(text, path, line, column, limit: float = math.inf) -> float:
     """A field's finite number, within +-limit (a log's LIMITS)."""
-    if NON_FINITE.fullmatch(text):
-        raise _fail(path, line, column, f"not finite: {text!r}")
     if not NUMBER.fullmatch(text):
-        raise _fail(path, line, column, f"not a number: {text!r}")
+        what = "not finite" if NON_FINITE.fullmatch(text) else "not a number"
+        raise _fail(path, line, column, f"{what}: {text!r}")
     value = float(text)
     if not math.isfinite(value):
         raise _fail(path, line, column, f"not finite: {text!r}")
@@ -226,7 +226,7 @@ def _csv_rows(path):
             if "\r" in line:  # csv would fail on it with its own error
                 raise LogError(f"{path}:{number}: a carriage return inside a line (old Mac line endings?): "
                                "lines end with a newline")
-            yield number, next(csv.reader([line]))
+            yield number, next(csv.reader([line])) if '"' in line else line.split(",")  # csv's split where unquoted
 
 
 def columns(path) -> tuple[str, ...]:
@@ -269,8 +269,7 @@ def _width(fields, width, path, line) -> None:
 VEHICLE_ID = re.compile(r"[A-Za-z0-9_.-]+", re.ASCII)  # a fleet log's vehicle ids (docs/formats.md)
 
 
-@dataclass(frozen=True)
-class Row:
+class Row(NamedTuple):  # a tuple: a log's half a million built in a third of a frozen dataclass's time
     """One data row of a log, checked: its line, time, kind, ends (vehicle, peer: ids, "" where
     none), values (NaN where the type has none) and arrival."""
 
