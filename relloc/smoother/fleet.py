@@ -145,9 +145,9 @@ class FleetProblem(Chain):
 
 HELD_SIGMA = 1e-6  # [m] the other members' positions, held in a member's solve alone
 PROXY_KEPT = 2  # placements of a newcomer solved with the whole grown graph, the best by its solve alone
-# [poses] a search whose graph has at least this many ranks each newcomer's placements, and
-# polishes the best two, on forked workers, a core each (ten vehicles for an hour at 10 Hz: 360,010
-# poses, 135 placements of 3.6 s each); a smaller one's take less than the workers' start
+# [poses] a fleet whose graph has at least this many ranks each newcomer's placements, polishes the
+# best two and solves the softer costs on forked workers, a core each (ten vehicles for an hour at
+# 10 Hz: 360,010 poses, 135 placements of 3.6 s each); a smaller one's take less than the workers' start
 FORK_POSES = 100_000
 
 
@@ -320,8 +320,7 @@ def search(problem: FleetProblem, candidates: list[Candidate], progress: bool | 
     frame's first pose at the origin). Grown from the frame instead, fleet-4 seed 8 ended in another
     basin (a chain 1-2-3-4 placed from its end); grown this way the frame may join late, placed by
     inverted candidates, which a review found to end a 20 s three-vehicle fleet in another basin.
-    `workers`: processes ranking and polishing a newcomer's placements (None: a core each from
-    FORK_POSES poses)."""
+    `workers`: processes ranking and polishing a newcomer's placements (fleet_workers)."""
     links = problem.links()
     m = problem.layout.m
     member = {name: j for j, name in enumerate(problem.names)}
@@ -395,8 +394,9 @@ def search(problem: FleetProblem, candidates: list[Candidate], progress: bool | 
 def smooth_fleet(problem: FleetProblem, candidates: list[Candidate], progress: bool | None = False,
                  covariance: bool = True, workers: int | None = None) -> FleetResult:
     """The fleet's optimum from the searched start, re-optimised across every vehicle's long range
-    gaps (smoother.solve.restarted), with the joint covariances of each vehicle's pose in the frame.
-    `workers`: as search()'s."""
+    gaps (smoother.solve.restarted), solved again through softer costs (softened_again), with the
+    joint covariances of each vehicle's pose in the frame. `workers`: for the search and the softer
+    solves (fleet_workers)."""
     begin = time.perf_counter()
     coarse = problem.coarse()
     on = coarse or problem  # the search and the restarts; then the full graph solved from there
@@ -427,7 +427,8 @@ class Softer:
         self.problem, self.values = problem, values
 
     def solved(self, i: int) -> tuple:
-        """Through the i-th factor: (cost, iterations, optimum)."""
+        """Through the i-th factor: (cost, iterations, optimum). Each solve to convergence: stopped
+        at a relative decrease of 1e-3, MR.CLAM's fell back into the other optimum."""
         soft, first = optimise(self.problem.softened(self.problem.settings.soften[i]), self.values)
         stiff, second = optimise(self.problem, soft)
         return float(self.problem.graph.error(stiff)), first + second, stiff
@@ -438,12 +439,11 @@ def softened_again(problem: FleetProblem, result: FleetResult, workers: int | No
     many times wider, then with the graph as it is (Softer), the least cost kept where it falls.
     The softer cost lets the whole fleet move where the stiff ranges hold it in a local optimum
     (smoother.md, Fleets: which factor reaches the better optimum differs from fleet to fleet).
-    Not for two vehicles: the pair's answer, as the pair smoother gives it. `workers`: as search()'s."""
+    Not for two vehicles: the pair's answer, as the pair smoother gives it. `workers`: fleet_workers'."""
     factors = problem.settings.soften
     if problem.layout.m < 3 or not factors:
         return result
     begin = time.perf_counter()
-    # each solve converged: stopped early, MR.CLAM's fell back
     done = each(Softer(problem, result.values), "solved", list(range(len(factors))), fleet_workers(problem, workers))
     costs = [cost for cost, _, _ in done]
     best = int(np.argmin(costs))
