@@ -5,8 +5,9 @@ vehicle's range gaps and the joint covariances.
 No one spanning tree of pairwise answers is trusted: chained along one and solved once, MR.CLAM
 Dataset 6 reached a worse optimum (graph cost 3641 against 1455, the two differing by up to 6 m
 and 180 degrees). The search grows the graph from the best-connected pair, placing each newcomer
-(the vehicle with most ranges to those already in) by every candidate of its pair with every
-vehicle already in, solving the grown graph from each and keeping the least cost.
+(the vehicle with most ranges to those already in) by every candidate of its pairs with the
+vehicles already in that it ranges to most (ANCHORS), solving the grown graph from each and
+keeping the least cost.
 """
 
 from __future__ import annotations
@@ -145,6 +146,10 @@ class FleetProblem(Chain):
 
 HELD_SIGMA = 1e-6  # [m] the other members' positions, held in a member's solve alone
 PROXY_KEPT = 2  # placements of a newcomer solved with the whole grown graph, the best by its solve alone
+# vehicles already in that a newcomer is placed through, those with the most ranges to it: on ten
+# vehicles for 600 s (three seeds), through four of up to nine the search ends at the same cost
+# (to 1e-3), its ranking 26-41 % and all of it 13-26 % faster; through two the polishes took longer
+ANCHORS = 4
 # [poses] a fleet whose graph has at least this many ranks each newcomer's placements, polishes the
 # best two and solves the softer costs on forked workers, a core each (ten vehicles for an hour at
 # 10 Hz: 360,010 poses, 135 placements of 3.6 s each); a smaller one's take less than the workers' start
@@ -312,15 +317,16 @@ def _received(values) -> gtsam.Values:
 
 
 def search(problem: FleetProblem, candidates: list[Candidate], progress: bool | None = False,
-           workers: int | None = None):
+           workers: int | None = None, anchors: int = ANCHORS):
     """The start of the whole graph: (values, placements, iterations). Grows from the pair with the
     most ranges, one of it (the frame, if in it) dead-reckoned from the origin; each newcomer is the
     vehicle with the most ranges to those already in, tried at every candidate of its pairs with
-    them, kept at the least cost of the grown graph; at the end moved rigidly to the gauge (the
-    frame's first pose at the origin). Grown from the frame instead, fleet-4 seed 8 ended in another
-    basin (a chain 1-2-3-4 placed from its end); grown this way the frame may join late, placed by
-    inverted candidates, which a review found to end a 20 s three-vehicle fleet in another basin.
-    `workers`: processes ranking and polishing a newcomer's placements (fleet_workers)."""
+    the `anchors` of them it has most ranges to, kept at the least cost of the grown graph; at the
+    end moved rigidly to the gauge (the frame's first pose at the origin). Grown from the frame
+    instead, fleet-4 seed 8 ended in another basin (a chain 1-2-3-4 placed from its end); grown
+    this way the frame may join late, placed by inverted candidates, which a review found to end a
+    20 s three-vehicle fleet in another basin. `workers`: processes ranking and polishing a
+    newcomer's placements (fleet_workers)."""
     links = problem.links()
     m = problem.layout.m
     member = {name: j for j, name in enumerate(problem.names)}
@@ -345,7 +351,10 @@ def search(problem: FleetProblem, candidates: list[Candidate], progress: bool | 
         newcomer = out[int(np.argmax(reach))]
         part = Part(problem, inside + [newcomer], root)
         part.core  # built before the workers fork, so that they inherit it
-        jobs = [(anchor, c) for anchor in inside for c in by_pair.get(frozenset((newcomer, anchor)), ())]
+        paired = [j for j in inside if by_pair.get(frozenset((newcomer, j)))]
+        through = set(sorted(paired, key=lambda j: -links[newcomer, j])[:anchors])  # ties: the first in
+        jobs = [(anchor, c) for anchor in inside if anchor in through
+                for c in by_pair.get(frozenset((newcomer, anchor)), ())]
         # the newcomer alone first, the others held: its fit to them
         ranking = Ranking(problem, values, part, newcomer, inside, jobs)
         ranked = []
