@@ -7,6 +7,7 @@ import tempfile
 import warnings
 from pathlib import Path
 
+import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -134,3 +135,52 @@ def test_a_column_is_written_as_each_value_alone(values):
     got = formatted(values)
     assert got == [_fmt(v) for v in values]
     assert all(text == "" if v != v else float(text) == v for text, v in zip(got, values))
+
+
+def test_the_log_and_truth_writers_write_what_a_row_at_a_time_wrote():
+    """The log, fleet log and truth writers format a column at once (io.log.log_lines, formatted):
+    the same bytes as each value written alone with _fmt, row by row, on a pair log and a fleet log
+    with late messages and a heading row's NaN fields, a pair truth, and a fleet's world truth
+    with tied times (sorted by time, then the vehicles' order, each vehicle's tie in its order)."""
+    from relloc.io.fleet import ordered, write_fleet_log, write_world_truth
+    from relloc.io.log import RANGE, TYPE_NAMES, _fmt, write_truth
+    from relloc.sim.dropouts import delay
+    from relloc.sim.fleet import FleetConfig, simulate_fleet
+
+    names = {code: name for name, code in TYPE_NAMES.items()}
+
+    def rows(log, vehicle, peer=None):
+        late = bool((log.arrival > log.t).any())
+        for i in range(len(log.t)):
+            fields = [_fmt(log.t[i]), names[int(log.kind[i])], vehicle(i)]
+            fields += [_fmt(log.v[i]), _fmt(log.omega[i]), _fmt(log.range[i]), _fmt(log.psi[i])]
+            if peer is not None:
+                fields.append(peer(i))
+            if late:
+                fields.append(_fmt(log.arrival[i]) if log.arrival[i] > log.t[i] else "")
+            yield ",".join(fields)
+
+    sim = simulate(SimConfig(duration=5.0), seed=2)
+    pair = delay(sim.log, 0.3, 0.2, seed=1)
+    fleet_sim = simulate_fleet(FleetConfig(n_vehicles=3), seed=1)
+    fleet = delay(fleet_sim.log, 0.3, 0.2, seed=1)
+    world = {name: r.copy() for name, r in fleet_sim.truth.items()}
+    first = ordered(world)[0]
+    world[first] = np.concatenate([world[first][:3], world[first][2:3] + [0, 1, 2, 3], world[first][3:]])
+    with tempfile.TemporaryDirectory() as tmp:
+        write_log(pair, Path(tmp) / "log.csv")
+        write_fleet_log(fleet, Path(tmp) / "fleet.csv")
+        write_truth(sim.truth, Path(tmp) / "truth.csv")
+        write_world_truth(world, Path(tmp) / "world.csv")
+        got = {name: (Path(tmp) / f"{name}.csv").read_text().splitlines()[1:]
+               for name in ("log", "fleet", "truth", "world")}
+    assert pair.has_late and np.isnan(pair.psi).any() and np.isnan(fleet.psi).any()
+    assert any(line.endswith(",") for line in got["log"]) and any("," + "," in line for line in got["fleet"])
+    assert got["log"] == list(rows(pair, lambda i: str(int(pair.vehicle[i])) if pair.vehicle[i] else ""))
+    assert got["fleet"] == list(rows(fleet, lambda i: fleet.vehicles[fleet.vehicle[i]],
+                                     lambda i: fleet.vehicles[fleet.peer[i]] if fleet.kind[i] == RANGE else ""))
+    assert got["truth"] == [",".join(map(_fmt, (t, *x))) for t, x in zip(sim.truth.t, sim.truth.x)]
+    world_rows = sorted(((float(r[0]), i, name, r) for i, name in enumerate(ordered(world)) for r in world[name]),
+                        key=lambda row: (row[0], row[1]))
+    assert len({row[0] for row in world_rows}) < len(world_rows)  # tied times
+    assert got["world"] == [",".join([_fmt(r[0]), name, *map(_fmt, r[1:4])]) for _, _, name, r in world_rows]

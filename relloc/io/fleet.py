@@ -14,14 +14,12 @@ from relloc.io.log import (  # the reader's and writer's parts, shared in io
     LOG_COLUMNS,
     ODOM,
     RANGE,
-    TYPE_NAMES,
     VEHICLE_ID,
     Log,
     LogError,
     Truth,
     _csv_rows,
     _fail,
-    _fmt,
     _header,
     _number,
     _width,
@@ -29,6 +27,8 @@ from relloc.io.log import (  # the reader's and writer's parts, shared in io
     check_times,
     columns,
     estimate_fields,
+    formatted,
+    log_lines,
     read_rows,
     read_truth,
     tidy_import,
@@ -229,27 +229,25 @@ FLEET_LOG_COLUMNS = LOG_COLUMNS + ("peer",)
 def write_fleet_log(log: FleetLog, path) -> None:
     """Write a fleet log (docs/formats.md, "Fleets"): each range names both ends; `arrival` only where
     some message is late."""
-    names = {code: name for name, code in TYPE_NAMES.items()}
     late = bool(np.any(log.arrival > log.t))
+    ids = np.asarray(log.vehicles, dtype=object)
+    peer = np.where(log.kind == RANGE, ids[np.where(log.kind == RANGE, log.peer, 0)], "")
     with atomic_write(path) as out:
         out.write(",".join(FLEET_LOG_COLUMNS + (("arrival",) if late else ())) + "\n")
-        for i in range(len(log.t)):
-            fields = [_fmt(log.t[i]), names[int(log.kind[i])], log.vehicles[log.vehicle[i]]]
-            fields += [_fmt(log.v[i]), _fmt(log.omega[i]), _fmt(log.range[i]), _fmt(log.psi[i])]
-            fields.append(log.vehicles[log.peer[i]] if log.kind[i] == RANGE else "")
-            if late:
-                fields.append(_fmt(log.arrival[i]) if log.arrival[i] > log.t[i] else "")
-            out.write(",".join(fields) + "\n")
+        out.writelines(log_lines(log, ids[log.vehicle].tolist(), peer.tolist(), late))
 
 
 def write_world_truth(records: dict[str, np.ndarray], path) -> None:
     """Write a fleet's truth in the world form: every vehicle's (t, x, y, psi) rows, sorted by t then id."""
-    rows = [(float(r[0]), i, name, r) for i, name in enumerate(ordered(records)) for r in records[name]]
-    rows.sort(key=lambda row: (row[0], row[1]))
+    names = ordered(records)
+    rows = np.concatenate([np.asarray(records[name], dtype=float)[:, :4] for name in names])
+    which = np.concatenate([np.full(len(records[name]), i) for i, name in enumerate(names)])
+    order = np.lexsort((which, rows[:, 0]))  # stable: a vehicle's tied times in its order
+    ids = np.asarray(names, dtype=object)[which[order]].tolist()
+    t, x, y, psi = map(formatted, rows[order].T)
     with atomic_write(path) as out:
         out.write(",".join(WORLD_TRUTH_COLUMNS) + "\n")
-        for _, _, name, r in rows:
-            out.write(",".join([_fmt(r[0]), name, *map(_fmt, r[1:4])]) + "\n")
+        out.writelines(",".join(fields) + "\n" for fields in zip(t, ids, x, y, psi))
 
 
 def write_fleet_estimates(estimates: dict, path) -> None:

@@ -541,19 +541,25 @@ PROCESS_OUTPUTS = ("filter.csv", "smoother.csv", "filter.tum", "smoother.tum", "
                    "errors.png", "paths.png")  # what relloc process writes into --out (truth.tum only with a truth)
 
 
+def log_lines(log, vehicle: list, peer: list | None = None, late: bool = False):
+    """A log's (or a fleet log's) rows as text lines, formatted a column at once: `vehicle` (and a
+    fleet's `peer`) each row's id as written; `arrival` where `late`, empty where not late."""
+    names = {code: name for name, code in TYPE_NAMES.items()}
+    columns = [formatted(log.t), [names[k] for k in log.kind.tolist()], vehicle,
+               *map(formatted, (log.v, log.omega, log.range, log.psi))]
+    if peer is not None:
+        columns.append(peer)
+    if late:
+        columns.append(formatted(np.where(log.arrival > log.t, log.arrival, np.nan)))
+    return (",".join(fields) + "\n" for fields in zip(*columns))
+
+
 def write_log(log: Log, path) -> None:
     """Write a contract log; the optional `arrival` column only where some message is late."""
-    names = {code: name for name, code in TYPE_NAMES.items()}
     late = log.has_late
     with atomic_write(path) as out:
         out.write(",".join(LOG_COLUMNS + (("arrival",) if late else ())) + "\n")
-        for i in range(len(log)):
-            vehicle = str(int(log.vehicle[i])) if log.vehicle[i] else ""
-            fields = [_fmt(log.t[i]), names[int(log.kind[i])], vehicle]
-            fields += [_fmt(log.v[i]), _fmt(log.omega[i]), _fmt(log.range[i]), _fmt(log.psi[i])]
-            if late:
-                fields.append(_fmt(log.arrival[i]) if log.arrival[i] > log.t[i] else "")
-            out.write(",".join(fields) + "\n")
+        out.writelines(log_lines(log, [str(c) if c else "" for c in log.vehicle.astype(int).tolist()], late=late))
 
 
 TRUTH_COLUMNS = ("t", "px", "py", "dpsi")
@@ -562,8 +568,7 @@ TRUTH_COLUMNS = ("t", "px", "py", "dpsi")
 def write_truth(truth: Truth, path) -> None:
     with atomic_write(path) as out:
         out.write(",".join(TRUTH_COLUMNS) + "\n")
-        for t, row in zip(truth.t, truth.x):
-            out.write(",".join(map(_fmt, (t, *row))) + "\n")
+        out.writelines(",".join(fields) + "\n" for fields in zip(*map(formatted, (truth.t, *np.asarray(truth.x).T))))
 
 
 def read_truth(path) -> Truth:
