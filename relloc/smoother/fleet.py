@@ -152,7 +152,7 @@ PROXY_KEPT = 2  # placements of a newcomer solved with the whole grown graph, th
 ANCHORS = 4
 # [poses] a fleet whose graph has at least this many ranks each newcomer's placements, polishes the
 # best two and solves the softer costs on forked workers, a core each (ten vehicles for an hour at
-# 10 Hz: 360,010 poses, 135 placements of 3.6 s each); a smaller one's take less than the workers' start
+# 10 Hz: 360,010 poses, 90 placements of 3.6 s each); a smaller one's take less than the workers' start
 FORK_POSES = 100_000
 
 
