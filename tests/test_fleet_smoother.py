@@ -190,28 +190,39 @@ def test_the_search_ranks_placements_on_forked_workers_as_here():
     assert np.array_equal(gtsam.utilities.extractPose2(here[0]), gtsam.utilities.extractPose2(forked[0]))
 
 
-def test_a_newcomer_is_placed_through_the_four_vehicles_in_it_ranges_to_most():
+def test_a_newcomer_is_placed_through_the_four_vehicles_in_it_ranges_to_most(monkeypatch):
     """From the sixth vehicle on a newcomer's placements are through the ANCHORS (four) vehicles in
-    with the most ranges to it, not all: each placement kept is through one of them, and on this
-    fleet the search ends where it does through every one."""
+    with the most ranges to it, not all (here not the first four in, for some newcomer), and on
+    this fleet the search ends where it does through every one; fewer than one is refused."""
+    import relloc.smoother.fleet as fleet
     from relloc.fleet_pipeline import _candidates, pairwise_banks
-    from relloc.smoother.fleet import ANCHORS, search
 
     sim = _fleet_case(n=7, duration=30.0, seed=3)
     settings = load_scenario("fleet-4").settings
     problem = FleetProblem(sim.log, settings, "1")
     candidates = _candidates(pairwise_banks(sim.log, settings, "1", workers=1), settings)
-    capped, every = search(problem, candidates, workers=1), search(problem, candidates, workers=1, anchors=6)
-    assert ANCHORS == 4
+    tried, init = [], fleet.Ranking.__init__
+
+    def recorded(self, problem, values, part, newcomer, inside, jobs):
+        tried.append((newcomer, list(inside), {anchor for anchor, _ in jobs}))
+        init(self, problem, values, part, newcomer, inside, jobs)
+
+    monkeypatch.setattr(fleet.Ranking, "__init__", recorded)
+    capped = fleet.search(problem, candidates, workers=1)
+    monkeypatch.undo()
+    every = fleet.search(problem, candidates, workers=1, anchors=6)
     assert [p["tried"] for p in capped[1]] == [0, 3, 6, 9, 12, 12, 12]
     assert [p["tried"] for p in every[1]] == [0, 3, 6, 9, 12, 15, 18]
-    links, member = problem.links(), {name: j for j, name in enumerate(problem.names)}
-    for i, p in enumerate(capped[1][5:], start=5):
-        inside = [member[q["vehicle"]] for q in capped[1][:i]]
-        most = sorted(inside, key=lambda j: -links[member[p["vehicle"]], j])[:4]
-        assert member[p["anchor"]] in most
+    links, not_first = problem.links(), 0
+    for newcomer, inside, anchors in tried:
+        most = set(sorted(inside, key=lambda j: -links[newcomer, j])[:fleet.ANCHORS])  # every pair ranges here
+        assert anchors == most
+        not_first += most != set(inside[:fleet.ANCHORS])
+    assert not_first >= 1
     assert [q["vehicle"] for q in capped[1]] == [q["vehicle"] for q in every[1]]
     assert abs(problem.graph.error(capped[0]) - problem.graph.error(every[0])) < 1e-3
+    with pytest.raises(ValueError, match="at least one vehicle"):
+        fleet.search(problem, candidates, workers=1, anchors=0)
 
 
 def test_a_placements_ranking_cost_is_the_grown_graphs_cost_of_it_solved_alone():

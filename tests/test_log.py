@@ -175,7 +175,7 @@ def test_the_log_and_truth_writers_write_what_a_row_at_a_time_wrote():
         got = {name: (Path(tmp) / f"{name}.csv").read_text().splitlines()[1:]
                for name in ("log", "fleet", "truth", "world")}
     assert pair.has_late and np.isnan(pair.psi).any() and np.isnan(fleet.psi).any()
-    assert any(line.endswith(",") for line in got["log"]) and any("," + "," in line for line in got["fleet"])
+    assert any(line.endswith(",") for line in got["log"])  # a message not late: its arrival empty
     assert got["log"] == list(rows(pair, lambda i: str(int(pair.vehicle[i])) if pair.vehicle[i] else ""))
     assert got["fleet"] == list(rows(fleet, lambda i: fleet.vehicles[fleet.vehicle[i]],
                                      lambda i: fleet.vehicles[fleet.peer[i]] if fleet.kind[i] == RANGE else ""))
@@ -184,3 +184,8 @@ def test_the_log_and_truth_writers_write_what_a_row_at_a_time_wrote():
                         key=lambda row: (row[0], row[1]))
     assert len({row[0] for row in world_rows}) < len(world_rows)  # tied times
     assert got["world"] == [",".join([_fmt(r[0]), name, *map(_fmt, r[1:4])]) for _, _, name, r in world_rows]
+    with tempfile.TemporaryDirectory() as tmp:  # a vehicle without rows, or none: the others, or the header
+        write_world_truth({**world, "late": np.empty((0, 4))}, Path(tmp) / "world.csv")
+        assert (Path(tmp) / "world.csv").read_text().splitlines()[1:] == got["world"]
+        write_world_truth({}, Path(tmp) / "none.csv")
+        assert (Path(tmp) / "none.csv").read_text() == "t,vehicle,x,y,psi\n"

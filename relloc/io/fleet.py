@@ -240,8 +240,10 @@ def write_fleet_log(log: FleetLog, path) -> None:
 def write_world_truth(records: dict[str, np.ndarray], path) -> None:
     """Write a fleet's truth in the world form: every vehicle's (t, x, y, psi) rows, sorted by t then id."""
     names = ordered(records)
-    rows = np.concatenate([np.asarray(records[name], dtype=float)[:, :4] for name in names])
-    which = np.concatenate([np.full(len(records[name]), i) for i, name in enumerate(names)])
+    given = [np.asarray(records[name], dtype=float).reshape(len(records[name]), -1)[:, :4] if len(records[name])
+             else np.empty((0, 4)) for name in names]
+    rows = np.concatenate([np.empty((0, 4)), *given])
+    which = np.concatenate([np.empty(0, int), *(np.full(len(g), i) for i, g in enumerate(given))])
     order = np.lexsort((which, rows[:, 0]))  # stable: a vehicle's tied times in its order
     ids = np.asarray(names, dtype=object)[which[order]].tolist()
     t, x, y, psi = map(formatted, rows[order].T)

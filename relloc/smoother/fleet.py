@@ -146,9 +146,10 @@ class FleetProblem(Chain):
 
 HELD_SIGMA = 1e-6  # [m] the other members' positions, held in a member's solve alone
 PROXY_KEPT = 2  # placements of a newcomer solved with the whole grown graph, the best by its solve alone
-# vehicles already in that a newcomer is placed through, those with the most ranges to it: on ten
-# vehicles for 600 s (three seeds), through four of up to nine the search ends at the same cost
-# (to 1e-3), its ranking 26-41 % and all of it 13-26 % faster; through two the polishes took longer
+# vehicles already in that a newcomer is placed through, of those with pairwise candidates the ones
+# with the most ranges to it: on ten vehicles for 600 s (three seeds), through four of up to nine
+# the search ends within 1e-3 of the cost, its ranking 26-41 % and all of it 13-26 % faster;
+# through two (seed 0) the polishes took longer
 ANCHORS = 4
 # [poses] a fleet whose graph has at least this many ranks each newcomer's placements, polishes the
 # best two and solves the softer costs on forked workers, a core each (ten vehicles for an hour at
@@ -327,6 +328,8 @@ def search(problem: FleetProblem, candidates: list[Candidate], progress: bool | 
     this way the frame may join late, placed by inverted candidates, which a review found to end a
     20 s three-vehicle fleet in another basin. `workers`: processes ranking and polishing a
     newcomer's placements (fleet_workers)."""
+    if anchors < 1:
+        raise ValueError(f"a newcomer must be placed through at least one vehicle, got anchors = {anchors}")
     links = problem.links()
     m = problem.layout.m
     member = {name: j for j, name in enumerate(problem.names)}
@@ -378,8 +381,8 @@ def search(problem: FleetProblem, candidates: list[Candidate], progress: bool | 
                                                       "anchor": problem.names[anchor],
                                                       "hypothesis": c.hypothesis, "cost": cost}))
         if not polished:
-            raise ValueError(f"vehicle {problem.names[newcomer]}: no pairwise candidate with the vehicles already "
-                             f"placed could be solved ({tried} tried)")
+            raise ValueError(f"vehicle {problem.names[newcomer]}: no pairwise candidate with the {len(through)} "
+                             f"vehicle(s) already placed that it ranges to most could be solved ({tried} tried)")
         polished.sort(key=lambda r: r[0])
         values = _received(polished[0][1])  # only the one kept (0.9 s for ten vehicles' hour)
         runner_up = {"runner_up_cost": None, "runner_up_distance": None}  # the other placement polished
