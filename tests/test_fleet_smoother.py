@@ -193,7 +193,8 @@ def test_the_search_ranks_placements_on_forked_workers_as_here():
 def test_a_newcomer_is_placed_through_the_four_vehicles_in_it_ranges_to_most(monkeypatch):
     """From the sixth vehicle on a newcomer's placements are through the ANCHORS (four) vehicles in
     with the most ranges to it, not all (here not the first four in, for some newcomer), and on
-    this fleet the search ends where it does through every one; fewer than one is refused."""
+    this fleet the search ends where it does through every one; through the next ones where none
+    of those placements can be solved; fewer than one is refused."""
     import relloc.smoother.fleet as fleet
     from relloc.fleet_pipeline import _candidates, pairwise_banks
 
@@ -223,6 +224,14 @@ def test_a_newcomer_is_placed_through_the_four_vehicles_in_it_ranges_to_most(mon
     assert abs(problem.graph.error(capped[0]) - problem.graph.error(every[0])) < 1e-3
     with pytest.raises(ValueError, match="at least one vehicle"):
         fleet.search(problem, candidates, workers=1, anchors=0)
+    # where none of the last newcomer's placements through those four can be solved: through the other two
+    last, four = tried[-1][0], tried[-1][2]
+    ranked = fleet.Ranking.ranked
+    monkeypatch.setattr(fleet.Ranking, "ranked",
+                        lambda self, i: None if self.newcomer == last and self.jobs[i][0] in four else ranked(self, i))
+    fallen = fleet.search(problem, candidates, workers=1)
+    assert fallen[1][:-1] == capped[1][:-1]
+    assert fallen[1][-1]["tried"] == 18 and problem.names.index(fallen[1][-1]["anchor"]) not in four
 
 
 def test_a_placements_ranking_cost_is_the_grown_graphs_cost_of_it_solved_alone():

@@ -317,13 +317,39 @@ def _received(values) -> gtsam.Values:
     return out
 
 
+def _placed(problem: FleetProblem, values, part: Part, newcomer: int, inside, jobs: list, workers: int) -> tuple:
+    """A newcomer's placements (`jobs`) ranked alone, the best PROXY_KEPT polished with the grown
+    graph: ([(cost, optimum, its last position, placement record)] of those solved, iterations)."""
+    ranking = Ranking(problem, values, part, newcomer, inside, jobs)
+    ranked, iterations = [], 0
+    for i, got in enumerate(each(ranking, "ranked", list(range(len(jobs))), workers)):
+        if got is not None:
+            iterations += got[1]
+            if math.isfinite(got[0]):
+                ranked.append((got[0], i))
+    best = [i for _, i in sorted(ranked, key=lambda r: r[0])[:PROXY_KEPT]]  # then with the whole grown graph
+    done = each(ranking, "polished", best, workers)
+    del ranking
+    polished = []
+    for i, got in zip(best, done):
+        if got is None:
+            continue
+        cost, steps, solved, last = got
+        iterations += steps
+        if math.isfinite(cost):
+            anchor, c = jobs[i]
+            polished.append((cost, solved, last, {"vehicle": problem.names[newcomer], "anchor": problem.names[anchor],
+                                                  "hypothesis": c.hypothesis, "cost": cost}))
+    return polished, iterations
+
+
 def search(problem: FleetProblem, candidates: list[Candidate], progress: bool | None = False,
            workers: int | None = None, anchors: int = ANCHORS):
     """The start of the whole graph: (values, placements, iterations). Grows from the pair with the
     most ranges, one of it (the frame, if in it) dead-reckoned from the origin; each newcomer is the
     vehicle with the most ranges to those already in, tried at every candidate of its pairs with
-    the `anchors` of them it has most ranges to, kept at the least cost of the grown graph; at the
-    end moved rigidly to the gauge (the frame's first pose at the origin). Grown from the frame
+    the `anchors` of them it has most ranges to (the next `anchors` where none of those placements
+    could be solved), kept at the least cost of the grown graph; at the end moved rigidly to the gauge (the frame's first pose at the origin). Grown from the frame
     instead, fleet-4 seed 8 ended in another basin (a chain 1-2-3-4 placed from its end); grown
     this way the frame may join late, placed by inverted candidates, which a review found to end a
     20 s three-vehicle fleet in another basin. `workers`: processes ranking and polishing a
@@ -355,34 +381,19 @@ def search(problem: FleetProblem, candidates: list[Candidate], progress: bool | 
         part = Part(problem, inside + [newcomer], root)
         part.core  # built before the workers fork, so that they inherit it
         paired = [j for j in inside if by_pair.get(frozenset((newcomer, j)))]
-        through = set(sorted(paired, key=lambda j: -links[newcomer, j])[:anchors])  # ties: the first in
-        jobs = [(anchor, c) for anchor in inside if anchor in through
-                for c in by_pair.get(frozenset((newcomer, anchor)), ())]
-        # the newcomer alone first, the others held: its fit to them
-        ranking = Ranking(problem, values, part, newcomer, inside, jobs)
-        ranked = []
-        for i, got in enumerate(each(ranking, "ranked", list(range(len(jobs))), workers)):
-            if got is not None:
-                iterations += got[1]
-                if math.isfinite(got[0]):
-                    ranked.append((got[0], i))
-        best = [i for _, i in sorted(ranked, key=lambda r: r[0])[:PROXY_KEPT]]  # then with the whole grown graph
-        done = each(ranking, "polished", best, workers)
-        del ranking
-        tried, polished = len(jobs), []
-        for i, got in zip(best, done):
-            if got is None:
-                continue
-            cost, steps, solved, last = got
-            iterations += steps
-            if math.isfinite(cost):
-                anchor, c = jobs[i]
-                polished.append((cost, solved, last, {"vehicle": problem.names[newcomer],
-                                                      "anchor": problem.names[anchor],
-                                                      "hypothesis": c.hypothesis, "cost": cost}))
+        order = sorted(paired, key=lambda j: -links[newcomer, j])  # ties: the first in
+        polished, tried = [], 0
+        for first in range(0, len(order), anchors):  # the next ones only where none of these could be solved
+            through = set(order[first:first + anchors])
+            jobs = [(anchor, c) for anchor in inside if anchor in through
+                    for c in by_pair.get(frozenset((newcomer, anchor)), ())]
+            polished, steps = _placed(problem, values, part, newcomer, inside, jobs, workers)
+            iterations, tried = iterations + steps, tried + len(jobs)
+            if polished:
+                break
         if not polished:
-            raise ValueError(f"vehicle {problem.names[newcomer]}: no pairwise candidate with the {len(through)} "
-                             f"vehicle(s) already placed that it ranges to most could be solved ({tried} tried)")
+            raise ValueError(f"vehicle {problem.names[newcomer]}: no pairwise candidate with the vehicles already "
+                             f"placed could be solved ({tried} tried)")
         polished.sort(key=lambda r: r[0])
         values = _received(polished[0][1])  # only the one kept (0.9 s for ten vehicles' hour)
         runner_up = {"runner_up_cost": None, "runner_up_distance": None}  # the other placement polished
