@@ -31,6 +31,7 @@ from relloc.io.log import (  # the reader's and writer's parts, shared in io
     log_lines,
     read_rows,
     read_truth,
+    text_lines,
     tidy_import,
 )
 
@@ -240,16 +241,14 @@ def write_fleet_log(log: FleetLog, path) -> None:
 def write_world_truth(records: dict[str, np.ndarray], path) -> None:
     """Write a fleet's truth in the world form: every vehicle's (t, x, y, psi) rows, sorted by t then id."""
     names = ordered(records)
-    given = [np.asarray(records[name], dtype=float).reshape(len(records[name]), -1)[:, :4] if len(records[name])
-             else np.empty((0, 4)) for name in names]
+    given = [np.asarray(records[name], dtype=float).reshape(-1, 4) for name in names]  # (T, 4) each, T may be 0
     rows = np.concatenate([np.empty((0, 4)), *given])
-    which = np.concatenate([np.empty(0, int), *(np.full(len(g), i) for i, g in enumerate(given))])
+    which = np.repeat(np.arange(len(given)), [len(g) for g in given])
     order = np.lexsort((which, rows[:, 0]))  # stable: a vehicle's tied times in its order
-    ids = np.asarray(names, dtype=object)[which[order]].tolist()
     t, x, y, psi = map(formatted, rows[order].T)
     with atomic_write(path) as out:
         out.write(",".join(WORLD_TRUTH_COLUMNS) + "\n")
-        out.writelines(",".join(fields) + "\n" for fields in zip(t, ids, x, y, psi))
+        out.writelines(text_lines((t, np.asarray(names, dtype=object)[which[order]].tolist(), x, y, psi)))
 
 
 def write_fleet_estimates(estimates: dict, path) -> None:

@@ -541,6 +541,11 @@ PROCESS_OUTPUTS = ("filter.csv", "smoother.csv", "filter.tum", "smoother.tum", "
                    "errors.png", "paths.png")  # what relloc process writes into --out (truth.tum only with a truth)
 
 
+def text_lines(columns):
+    """Columns of field texts (each a list, one text a row) as a CSV file's lines."""
+    return (",".join(fields) + "\n" for fields in zip(*columns))
+
+
 def log_lines(log, vehicle: list, peer: list | None = None, late: bool = False):
     """A log's (or a fleet log's) rows as text lines, formatted a column at once: `vehicle` (and a
     fleet's `peer`) each row's id as written; `arrival` where `late`, empty where not late."""
@@ -551,7 +556,7 @@ def log_lines(log, vehicle: list, peer: list | None = None, late: bool = False):
         columns.append(peer)
     if late:
         columns.append(formatted(np.where(log.arrival > log.t, log.arrival, np.nan)))
-    return (",".join(fields) + "\n" for fields in zip(*columns))
+    return text_lines(columns)
 
 
 def write_log(log: Log, path) -> None:
@@ -568,7 +573,7 @@ TRUTH_COLUMNS = ("t", "px", "py", "dpsi")
 def write_truth(truth: Truth, path) -> None:
     with atomic_write(path) as out:
         out.write(",".join(TRUTH_COLUMNS) + "\n")
-        out.writelines(",".join(fields) + "\n" for fields in zip(*map(formatted, (truth.t, *np.asarray(truth.x).T))))
+        out.writelines(text_lines(map(formatted, (truth.t, *np.asarray(truth.x).T))))
 
 
 def read_truth(path) -> Truth:

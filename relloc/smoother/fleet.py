@@ -347,13 +347,13 @@ def search(problem: FleetProblem, candidates: list[Candidate], progress: bool | 
            workers: int | None = None, anchors: int = ANCHORS):
     """The start of the whole graph: (values, placements, iterations). Grows from the pair with the
     most ranges, one of it (the frame, if in it) dead-reckoned from the origin; each newcomer is the
-    vehicle with the most ranges to those already in, tried at every candidate of its pairs with
-    the `anchors` of them it has most ranges to (the next `anchors` where none of those placements
-    could be solved), kept at the least cost of the grown graph; at the end moved rigidly to the gauge (the frame's first pose at the origin). Grown from the frame
-    instead, fleet-4 seed 8 ended in another basin (a chain 1-2-3-4 placed from its end); grown
-    this way the frame may join late, placed by inverted candidates, which a review found to end a
-    20 s three-vehicle fleet in another basin. `workers`: processes ranking and polishing a
-    newcomer's placements (fleet_workers)."""
+    vehicle with the most ranges to those already in, tried at every candidate of its pairs with the
+    `anchors` of them it has most ranges to (the next `anchors` where none of those placements could
+    be solved), kept at the least cost of the grown graph; at the end moved rigidly to the gauge
+    (the frame's first pose at the origin). Grown from the frame instead, fleet-4 seed 8 ended in
+    another basin (a chain 1-2-3-4 placed from its end); grown this way the frame may join late,
+    placed by inverted candidates, which a review found to end a 20 s three-vehicle fleet in another
+    basin. `workers`: processes ranking and polishing a newcomer's placements (fleet_workers)."""
     if anchors < 1:
         raise ValueError(f"a newcomer must be placed through at least one vehicle, got anchors = {anchors}")
     links = problem.links()
@@ -386,7 +386,7 @@ def search(problem: FleetProblem, candidates: list[Candidate], progress: bool | 
         for first in range(0, len(order), anchors):  # the next ones only where none of these could be solved
             through = set(order[first:first + anchors])
             jobs = [(anchor, c) for anchor in inside if anchor in through
-                    for c in by_pair.get(frozenset((newcomer, anchor)), ())]
+                    for c in by_pair[frozenset((newcomer, anchor))]]
             polished, steps = _placed(problem, values, part, newcomer, inside, jobs, workers)
             iterations, tried = iterations + steps, tried + len(jobs)
             if polished:
