@@ -152,9 +152,10 @@ PROXY_KEPT = 2  # placements of a newcomer solved with the whole grown graph, th
 # through two (seed 0) the polishes took longer
 ANCHORS = 4
 # [poses] a fleet whose graph has at least this many ranks each newcomer's placements, polishes the
-# best two and solves the softer costs on forked workers, a core each (ten vehicles for an hour at
-# 10 Hz: 360,010 poses, 90 placements of 3.6 s each); a smaller one's take less than the workers' start
-FORK_POSES = 100_000
+# best two and solves the softer costs on forked workers, a core each: on 2 cores four vehicles for
+# 300 s (12,004 poses) 7.6 -> 5.9 s, MR.CLAM's five robots (59,505) 111 -> 67 s, the same answers;
+# four vehicles for 100 s (4,004) 2.1 -> 2.0 s, within a run's spread
+FORK_POSES = 10_000
 
 
 class Alone:
