@@ -190,6 +190,22 @@ def test_the_search_ranks_placements_on_forked_workers_as_here():
     assert np.array_equal(gtsam.utilities.extractPose2(here[0]), gtsam.utilities.extractPose2(forked[0]))
 
 
+def test_a_fleet_forks_workers_from_fork_poses_and_only_where_it_can(monkeypatch):
+    """A core each from FORK_POSES poses, one below; as asked where asked; one where processes
+    cannot be forked (Windows), asked or not."""
+    import relloc.smoother.fleet as fleet
+
+    problem = FleetProblem(_fleet_case(n=3, duration=20.0, seed=0).log, load_scenario("fleet-4").settings, "1")
+    poses = problem.layout.m * len(problem.grid)
+    monkeypatch.setattr(fleet, "default_workers", lambda: 2)
+    monkeypatch.setattr(fleet, "FORK_POSES", poses + 1)
+    assert fleet.fleet_workers(problem) == 1 and fleet.fleet_workers(problem, 2) == 2
+    monkeypatch.setattr(fleet, "FORK_POSES", poses)
+    assert fleet.fleet_workers(problem) == 2 and fleet.fleet_workers(problem, 1) == 1
+    monkeypatch.setattr(fleet.multiprocessing, "get_all_start_methods", lambda: ["spawn"])
+    assert fleet.fleet_workers(problem) == 1 and fleet.fleet_workers(problem, 2) == 1
+
+
 def test_a_newcomer_is_placed_through_the_four_vehicles_in_it_ranges_to_most(monkeypatch):
     """From the sixth vehicle on a newcomer's placements are through the ANCHORS (four) vehicles in
     with the most ranges to it, not all (here not the first four in, for some newcomer), and on

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import multiprocessing
 import time
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, replace
@@ -278,7 +279,9 @@ class Ranking:
 
 def fleet_workers(problem: FleetProblem, workers: int | None = None) -> int:
     """The processes for a fleet's search and softer solves: `workers`, or where None a core each
-    from FORK_POSES poses, one below."""
+    from FORK_POSES poses, one below; one where processes cannot be forked (Windows)."""
+    if "fork" not in multiprocessing.get_all_start_methods():
+        return 1
     if workers is not None:
         return workers
     return default_workers() if problem.layout.m * len(problem.grid) >= FORK_POSES else 1
