@@ -1,6 +1,6 @@
 """Worker processes for independent runs (a sweep's, a fleet's pairwise MHEKFs): spawned, leaving
 Ctrl-C to the parent, which kills them on an interrupt, and exiting once the parent is gone; forked
-ones for a large fleet search's placements, which read a graph too large to send."""
+ones for a fleet's search and softer solves, which read a graph too large to send."""
 
 from __future__ import annotations
 
