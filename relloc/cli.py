@@ -540,6 +540,9 @@ def main(argv=None) -> int:
     args = parser().parse_args(argv)
     with warnings.catch_warnings():
         warnings.simplefilter("always")
+        # a file an interrupted import left open (numba's .pyc, Ctrl-C while it compiles): Python's own
+        # default ignores these, and a command's one line on Ctrl-C must stay one line
+        warnings.simplefilter("ignore", ResourceWarning)
         warnings.formatwarning = lambda message, *a, **k: f"relloc: warning: {message}\n"
         try:
             return args.func(args)

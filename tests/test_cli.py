@@ -337,6 +337,28 @@ def test_ctrl_c_at_any_moment_of_process_is_one_line_and_130(tmp_path):
     assert endings.count(130) >= 8, endings
 
 
+def test_a_command_shows_its_warnings_and_not_unclosed_files():
+    """Ctrl-C inside numba's first compilation left a .pyc it was reading unclosed, and the command's
+    'always' filter printed Python's ResourceWarning for it above `relloc: interrupted` (found with
+    numba's cache emptied before each interrupt); Python itself ignores these by default. (In a
+    process of its own: pytest records the warnings of the tests it runs.)"""
+    script = """if True:
+        import sys, warnings
+        import relloc.cli as cli
+
+        def command(args):
+            warnings.warn("unclosed file <_io.BufferedReader name='x.pyc'>", ResourceWarning)
+            warnings.warn("3 ranges dropped", UserWarning)
+            warnings.warn("3 ranges dropped", UserWarning)  # each time, not once
+            return 0
+
+        cli.cmd_demo = command
+        sys.exit(cli.main(["demo"]))
+    """
+    run = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0 and run.stderr == "relloc: warning: 3 ranges dropped\n" * 2, run.stderr
+
+
 @pytest.mark.parametrize("args, message", [
     (["simulate", "paper-single", "--out", "afile"], "--out afile: exists and is not a folder"),
     (["simulate", "paper-single", "--out", "afile/sub"], "--out afile/sub: afile is not a folder"),
