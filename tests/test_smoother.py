@@ -17,7 +17,15 @@ from relloc.settings import PAPER_FILTER
 from relloc.smoother import marginals
 from relloc.smoother.covariance import with_covariance
 from relloc.smoother.graph import Problem, relative_jacobian
-from relloc.smoother.solve import choose, restarted, restarted_coarse, smooth, solve
+from relloc.smoother.solve import (
+    choose,
+    gauss_newton,
+    levenberg_marquardt,
+    restarted,
+    restarted_coarse,
+    smooth,
+    solve,
+)
 
 
 def contract(p2, p1):
@@ -39,6 +47,38 @@ def test_relative_jacobian_against_finite_differences():
             minus = contract(p2.retract(-d[:3]), p1.retract(-d[3:]))
             fd[:, i] = (plus - minus) / 2e-6
         assert np.allclose(J, fd, rtol=1e-6, atol=1e-6)
+
+
+def _range_fix(start) -> tuple:
+    """One pose ranged to three held points from `start`: (graph, values, ordering)."""
+    graph, values, ordering = gtsam.NonlinearFactorGraph(), gtsam.Values(), gtsam.Ordering()
+    truth = np.array([3.0, 4.0])
+    for i, point in enumerate(np.array([[0.0, 0.0], [10.0, 0.0], [0.0, 10.0]])):
+        key = gtsam.symbol("l", i)
+        graph.add(gtsam.PriorFactorPoint2(key, point, gtsam.noiseModel.Isotropic.Sigma(2, 1e-3)))
+        graph.add(gtsam.RangeFactor2D(1, key, float(np.hypot(*(truth - point))), gtsam.noiseModel.Isotropic.Sigma(1, 0.1)))
+        values.insert(key, point)
+        ordering.push_back(key)
+    graph.add(gtsam.PriorFactorPose2(1, gtsam.Pose2(), gtsam.noiseModel.Diagonal.Sigmas([1e3, 1e3, 0.1])))
+    values.insert(1, gtsam.Pose2(*start, 0.0))
+    ordering.push_back(1)
+    return graph, values, ordering
+
+
+@pytest.mark.parametrize("start, overshoots", [((5.0, 6.0), False), ((11.44, 0.32), True)])
+def test_gauss_newton_reaches_levenberg_marquardts_optimum_and_falls_back_where_a_step_overshoots(start, overshoots):
+    """The fleet search's solver: Gauss-Newton's full steps while they lower the cost, LM from the
+    last lower point where one does not (from (11.44, 0.32) the first full step raises the cost)."""
+    graph, values, ordering = _range_fix(start)
+    first = gtsam.GaussNewtonOptimizer(graph, values, gtsam.GaussNewtonParams())
+    before = first.error()
+    first.iterate()
+    assert (first.error() > before) == overshoots
+    got, iterations = gauss_newton(graph, values, ordering)
+    want, _ = levenberg_marquardt(graph, values, ordering)
+    assert iterations >= 1 and graph.error(got) <= graph.error(want) + 1e-9
+    assert np.allclose(got.atPose2(1).translation(), [3.0, 4.0], atol=1e-6)
+    assert np.allclose(got.atPose2(1).translation(), want.atPose2(1).translation(), atol=1e-6)
 
 
 def test_smoother_beats_the_filter_and_writes_one_row_per_vehicle2_odom():

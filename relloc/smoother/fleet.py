@@ -35,7 +35,7 @@ from relloc.smoother.marginals import fleet_layout
 from relloc.smoother.solve import (
     RESTART_TOLERANCE,
     final_sigma,
-    levenberg_marquardt,
+    gauss_newton,
     optimise,
     release_free_memory,
     restarted,
@@ -202,7 +202,7 @@ class Alone:
         initial = gtsam.Values(self.fixed)
         for k, pose in enumerate(poses[:self.last + 1]):
             initial.insert(self.problem.key(self.member, k), gtsam.Pose2(*pose))
-        return levenberg_marquardt(self.graph, initial, self.ordering, tolerance)
+        return gauss_newton(self.graph, initial, self.ordering, tolerance)
 
     def solve(self, start, tolerance: float | None = RESTART_TOLERANCE):
         """`start` (the held members where this was built from) with the member re-optimised:
@@ -270,7 +270,7 @@ class Ranking:
         where it cannot be solved."""
         try:
             solved, steps = optimise(self.part, self.problem.placed(self.values, self.newcomer, *self._relative(i)),
-                                    RESTART_TOLERANCE)
+                                    RESTART_TOLERANCE, gauss_newton)
         except ValueError:
             return None
         last = solved.atPose2(self.problem.key(self.newcomer, len(self.problem.grid) - 1)).translation()

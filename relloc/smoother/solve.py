@@ -73,15 +73,15 @@ def solve(problem: Problem, t_rel, x_rel, hypothesis: int = -1, covariance: bool
     return with_covariance(problem, result) if covariance else result
 
 
-def optimise(problem: Chain, initial, tolerance: float | None = None) -> tuple:
-    """Levenberg-Marquardt from `initial`: (the optimum, iterations); `tolerance`: a relative
-    decrease of the cost under which it stops (GTSAM's default 1e-5 if None)."""
+def optimise(problem: Chain, initial, tolerance: float | None = None, method=None) -> tuple:
+    """Levenberg-Marquardt from `initial` (or `method`: gauss_newton): (the optimum, iterations);
+    `tolerance`: a relative decrease of the cost under which it stops (GTSAM's default 1e-5 if None)."""
     # the chain in time order: on long logs (MR.CLAM, 15 000 poses) COLAMD's ordering left LM at
     # its 100-iteration limit where METIS's converged in 12 to a lower cost, 7 times faster; time
     # order takes METIS's iterations to its optimum 15-20 % faster (simulated, paper case to 600 s
     # at 50 Hz; MR.CLAM 1-4 and 3-4 the same but one candidate of 3-4, which stopped 0.035 higher)
     graph, ordering = problem.core  # after the last range: dead reckoning from it (Problem.core)
-    values, iterations = levenberg_marquardt(graph, problem.core_values(initial), ordering, tolerance)
+    values, iterations = (method or levenberg_marquardt)(graph, problem.core_values(initial), ordering, tolerance)
     return problem.completed(values), iterations
 
 
@@ -100,6 +100,39 @@ def levenberg_marquardt(graph, initial, ordering, tolerance: float | None = None
     optimizer = gtsam.LevenbergMarquardtOptimizer(graph, initial, params)
     try:
         return optimizer.optimize(), int(optimizer.iterations())
+    except RuntimeError:
+        raise ValueError("the optimisation met an undetermined system from this starting point") from None
+    finally:
+        del optimizer
+        release_free_memory()
+
+
+def gauss_newton(graph, initial, ordering, tolerance: float | None = None) -> tuple:
+    """Gauss-Newton's full steps while each lowers the cost, then Levenberg-Marquardt from the last
+    point where one does not: (the optimum, iterations). Where LM's every step is taken at its
+    first lambda (a fleet search's solves from the pairwise candidates) this is its path without
+    the damped system it builds each iteration: 20-30 % faster per iteration, to the same optimum
+    or a little further (ten simulated vehicles for 600 s, 54 alone fits and 18 polishes); a
+    full step that raises the cost is where LM would have damped it. Stops as GTSAM's optimisers
+    do: a relative decrease under `tolerance` (1e-5 if None) or an absolute one under 1e-5."""
+    relative = 1e-5 if tolerance is None else tolerance
+    params = gtsam.GaussNewtonParams()
+    params.setOrdering(ordering)
+    params.setLinearSolverType("SEQUENTIAL_CHOLESKY")  # as levenberg_marquardt's
+    optimizer = gtsam.GaussNewtonOptimizer(graph, initial, params)
+    error, values = optimizer.error(), initial
+    try:
+        for iteration in range(1, 101):
+            optimizer.iterate()
+            new = optimizer.error()
+            if not new <= error:  # the full step raised the cost (or it is not finite)
+                solved, more = levenberg_marquardt(graph, values, ordering, tolerance)
+                return solved, iteration - 1 + more
+            values = gtsam.Values(optimizer.values())  # a copy: values() is the optimiser's own, replaced by a step
+            if error - new <= max(relative * error, 1e-5):
+                return values, iteration
+            error = new
+        return values, 100
     except RuntimeError:
         raise ValueError("the optimisation met an undetermined system from this starting point") from None
     finally:
