@@ -49,17 +49,18 @@ def test_relative_jacobian_against_finite_differences():
         assert np.allclose(J, fd, rtol=1e-6, atol=1e-6)
 
 
-def _range_fix(start) -> tuple:
-    """One pose ranged to three held points from `start`: (graph, values, ordering)."""
+def _range_fix(start, points=((0.0, 0.0), (10.0, 0.0), (0.0, 10.0))) -> tuple:
+    """One pose ranged to held points from `start`, its heading held: (graph, values, ordering)."""
     graph, values, ordering = gtsam.NonlinearFactorGraph(), gtsam.Values(), gtsam.Ordering()
     truth = np.array([3.0, 4.0])
-    for i, point in enumerate(np.array([[0.0, 0.0], [10.0, 0.0], [0.0, 10.0]])):
+    for i, point in enumerate(np.array(points)):
         key = gtsam.symbol("l", i)
         graph.add(gtsam.PriorFactorPoint2(key, point, gtsam.noiseModel.Isotropic.Sigma(2, 1e-3)))
         graph.add(gtsam.RangeFactor2D(1, key, float(np.hypot(*(truth - point))), gtsam.noiseModel.Isotropic.Sigma(1, 0.1)))
         values.insert(key, point)
         ordering.push_back(key)
-    graph.add(gtsam.PriorFactorPose2(1, gtsam.Pose2(), gtsam.noiseModel.Diagonal.Sigmas([1e3, 1e3, 0.1])))
+    if len(points) > 1:
+        graph.add(gtsam.PriorFactorPose2(1, gtsam.Pose2(), gtsam.noiseModel.Diagonal.Sigmas([1e3, 1e3, 0.1])))
     values.insert(1, gtsam.Pose2(*start, 0.0))
     ordering.push_back(1)
     return graph, values, ordering
@@ -79,6 +80,18 @@ def test_gauss_newton_reaches_levenberg_marquardts_optimum_and_falls_back_where_
     assert iterations >= 1 and graph.error(got) <= graph.error(want) + 1e-9
     assert np.allclose(got.atPose2(1).translation(), [3.0, 4.0], atol=1e-6)
     assert np.allclose(got.atPose2(1).translation(), want.atPose2(1).translation(), atol=1e-6)
+
+
+def test_gauss_newton_solves_what_only_damping_determines():
+    """One range alone leaves the pose undetermined: Gauss-Newton's system cannot be solved, LM's
+    damped one can, and the search's solver goes on with it rather than give the start up."""
+    graph, values, ordering = _range_fix((1.0, 1.0), points=((0.0, 0.0),))
+    with pytest.raises(RuntimeError):
+        gtsam.GaussNewtonOptimizer(graph, values, gtsam.GaussNewtonParams()).iterate()
+    got, _ = gauss_newton(graph, values, ordering)
+    want, _ = levenberg_marquardt(graph, values, ordering)
+    assert graph.error(got) < 1e-12 and np.allclose(got.atPose2(1).translation(), want.atPose2(1).translation())
+    assert np.hypot(*got.atPose2(1).translation()) == pytest.approx(5.0)
 
 
 def test_smoother_beats_the_filter_and_writes_one_row_per_vehicle2_odom():

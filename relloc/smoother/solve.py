@@ -109,35 +109,39 @@ def levenberg_marquardt(graph, initial, ordering, tolerance: float | None = None
 
 def gauss_newton(graph, initial, ordering, tolerance: float | None = None) -> tuple:
     """Gauss-Newton's full steps while each lowers the cost, then Levenberg-Marquardt from the last
-    point where one does not: (the optimum, iterations). Where LM's every step is taken at its
-    first lambda (a fleet search's solves from the pairwise candidates) this is its path without
-    the damped system it builds each iteration: 20-30 % faster per iteration, to the same optimum
-    or a little further (ten simulated vehicles for 600 s, 54 alone fits and 18 polishes); a
-    full step that raises the cost is where LM would have damped it. Stops as GTSAM's optimisers
-    do: a relative decrease under `tolerance` (1e-5 if None) or an absolute one under 1e-5."""
+    point where one does not, or where the undamped system cannot be solved (a bearing the ranges
+    leave loose: LM's damping still solves it): (the optimum, iterations). Where LM's every step is
+    taken at its first lambda (a fleet search's solves from the pairwise candidates) this is its
+    path without the damped system it builds each iteration: 15-35 % faster per solve (ten
+    simulated vehicles for 600 s, the search's alone fits and polishes from the same starts, in
+    turn), to the same optimum or a little further. Stops as GTSAM's optimisers do: a relative
+    decrease under `tolerance` (1e-5 if None) or an absolute one under 1e-5."""
     relative = 1e-5 if tolerance is None else tolerance
     params = gtsam.GaussNewtonParams()
     params.setOrdering(ordering)
     params.setLinearSolverType("SEQUENTIAL_CHOLESKY")  # as levenberg_marquardt's
     optimizer = gtsam.GaussNewtonOptimizer(graph, initial, params)
-    error, values = optimizer.error(), initial
+    error, values, iteration = optimizer.error(), initial, 0
     try:
         for iteration in range(1, 101):
-            optimizer.iterate()
+            try:
+                optimizer.iterate()
+            except RuntimeError:  # an undetermined system
+                break
             new = optimizer.error()
             if not new <= error:  # the full step raised the cost (or it is not finite)
-                solved, more = levenberg_marquardt(graph, values, ordering, tolerance)
-                return solved, iteration - 1 + more
+                break
             values = gtsam.Values(optimizer.values())  # a copy: values() is the optimiser's own, replaced by a step
             if error - new <= max(relative * error, 1e-5):
                 return values, iteration
             error = new
-        return values, 100
-    except RuntimeError:
-        raise ValueError("the optimisation met an undetermined system from this starting point") from None
+        else:
+            return values, 100
     finally:
         del optimizer
         release_free_memory()
+    solved, more = levenberg_marquardt(graph, values, ordering, tolerance)
+    return solved, iteration - 1 + more
 
 
 def restarted(problem: Chain, result: SmoothResult, move=None) -> SmoothResult:
