@@ -143,6 +143,10 @@ def main():
     args = p.parse_args()
     rows = []
     with tempfile.TemporaryDirectory(prefix="relloc-bench-fleet-") as tmp:
+        # untimed: a new install's first run compiles the MHEKF into numba's cache (about 9 s)
+        subprocess.run([sys.executable, "-m", "relloc", "demo", "--out", str(Path(tmp) / "warm-up"), "--no-progress"],
+                       check=True, stdout=subprocess.DEVNULL)
+
         def case(name, fleet, truth, settings):
             folder = Path(tmp) / name
             folder.mkdir()

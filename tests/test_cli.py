@@ -312,16 +312,20 @@ def test_ctrl_c_at_any_moment_of_process_is_one_line_and_130(tmp_path):
     traceback from inside `import gtsam` or numba's llvmlite; later ones left some outputs behind.
     (From 0.5 s on: the interpreter's own start, before relloc's first line, is Python's; a loaded
     machine may take a few tenths of a second over it.) Python's fault handler on: a crash (twice in
-    many CI runs a SIGSEGV, not seen in 260 tries here) shows where it was in the message."""
+    many CI runs a SIGSEGV, not seen in 500 tries here, 240 of them with numba's cache emptied)
+    shows where it was in the message."""
     assert main(["simulate", "paper-mhekf", "--seed", "2", "--out", str(tmp_path / "sim")]) == 0
     env = dict(os.environ, PYTHONFAULTHANDLER="1")
     endings = []
-    for i, delay in enumerate((0.5, 0.6, 0.7, 0.8, 0.9, 1.0, 1.1, 1.2, 1.4, 1.6, 1.8, 2.1, 2.4, 2.9, 3.5, 4.2)):
+    warm = (0.5, 0.6, 0.7, 0.8, 0.9, 1.0, 1.1, 1.2, 1.4, 1.6, 1.8, 2.1, 2.4, 2.9, 3.5, 4.2)
+    cold = (1.5, 2.5, 3.5)  # with numba's cache empty: inside its first compilation
+    for i, delay in enumerate(warm + cold):
         out = tmp_path / f"out{i}"
+        cache = {"NUMBA_CACHE_DIR": str(tmp_path / f"numba{i}")} if i >= len(warm) else {}
         proc = subprocess.Popen([sys.executable, "-m", "relloc", "process", str(tmp_path / "sim" / "log.csv"),
                                  "--out", str(out), "--n-eta", "36", "--no-progress"],
                                 stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True,
-                                env=env)
+                                env={**env, **cache})
         time.sleep(delay)
         os.killpg(proc.pid, signal.SIGINT)  # as a terminal sends it: to the process group
         _, stderr = proc.communicate(timeout=120)
@@ -334,7 +338,7 @@ def test_ctrl_c_at_any_moment_of_process_is_one_line_and_130(tmp_path):
         else:  # finished before the interrupt
             assert proc.returncode == 0 and "Traceback" not in stderr, (delay, stderr)
     assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []  # no staging folder left
-    assert endings.count(130) >= 8, endings
+    assert endings.count(130) >= 8 and endings[len(warm):] == [130] * len(cold), endings
 
 
 def test_a_command_shows_its_warnings_and_not_unclosed_files():

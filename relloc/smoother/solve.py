@@ -112,10 +112,10 @@ def gauss_newton(graph, initial, ordering, tolerance: float | None = None) -> tu
     point where one does not, or where the undamped system cannot be solved (a bearing the ranges
     leave loose: LM's damping still solves it): (the optimum, iterations). Where LM's every step is
     taken at its first lambda (a fleet search's solves from the pairwise candidates) this is its
-    path without the damped system it builds each iteration: 15-35 % faster per solve (ten
-    simulated vehicles for 600 s, the search's alone fits and polishes from the same starts, in
-    turn), to the same optimum or a little further. Stops as GTSAM's optimisers do: a relative
-    decrease under `tolerance` (1e-5 if None) or an absolute one under 1e-5."""
+    path without the damped system it builds each iteration: about 0.7 of LM's time (ten simulated
+    vehicles for 600 s, the search's solves from the same starts, in turn), to the same optimum or
+    a little further. Stops as GTSAM's optimisers do: a relative decrease under `tolerance` (1e-5
+    if None) or an absolute one under 1e-5."""
     relative = 1e-5 if tolerance is None else tolerance
     params = gtsam.GaussNewtonParams()
     params.setOrdering(ordering)
