@@ -50,7 +50,8 @@ def test_relative_jacobian_against_finite_differences():
 
 
 def _range_fix(start, points=((0.0, 0.0), (10.0, 0.0), (0.0, 10.0))) -> tuple:
-    """One pose ranged to held points from `start`, its heading held: (graph, values, ordering)."""
+    """One pose ranged to held points from `start`, its heading held where there are several:
+    (graph, values, ordering)."""
     graph, values, ordering = gtsam.NonlinearFactorGraph(), gtsam.Values(), gtsam.Ordering()
     truth = np.array([3.0, 4.0])
     for i, point in enumerate(np.array(points)):
