@@ -85,10 +85,9 @@ def optimise(problem: Chain, initial, tolerance: float | None = None, method=Non
     return problem.completed(values), iterations
 
 
-def levenberg_marquardt(graph, initial, ordering, tolerance: float | None = None) -> tuple:
-    """GTSAM's Levenberg-Marquardt in the given elimination order: (the optimum, iterations); an
-    undetermined system is a ValueError."""
-    params = gtsam.LevenbergMarquardtParams()
+def _params(params, ordering, tolerance: float | None):
+    """`params` (either optimiser's) for the chain: at most 100 iterations, `tolerance` the
+    relative decrease to stop at (GTSAM's 1e-5 if None), the given elimination order."""
     params.setMaxIterations(100)
     if tolerance is not None:
         params.setRelativeErrorTol(tolerance)
@@ -97,7 +96,14 @@ def levenberg_marquardt(graph, initial, ordering, tolerance: float | None = None
     # multifrontal default on 600 s at 50 Hz (three rounds each, alternating); on a poorly
     # conditioned graph (equal circles) it goes on to the lower cost QR finds where that stops
     params.setLinearSolverType("SEQUENTIAL_CHOLESKY")
-    optimizer = gtsam.LevenbergMarquardtOptimizer(graph, initial, params)
+    return params
+
+
+def levenberg_marquardt(graph, initial, ordering, tolerance: float | None = None) -> tuple:
+    """GTSAM's Levenberg-Marquardt in the given elimination order: (the optimum, iterations); an
+    undetermined system is a ValueError."""
+    optimizer = gtsam.LevenbergMarquardtOptimizer(graph, initial,
+                                                  _params(gtsam.LevenbergMarquardtParams(), ordering, tolerance))
     try:
         return optimizer.optimize(), int(optimizer.iterations())
     except RuntimeError:
@@ -114,16 +120,14 @@ def gauss_newton(graph, initial, ordering, tolerance: float | None = None) -> tu
     taken at its first lambda (a fleet search's solves from the pairwise candidates) this is its
     path without the damped system it builds each iteration: about 0.7 of LM's time (ten simulated
     vehicles for 600 s, the search's solves from the same starts, in turn), to the same optimum or
-    a little further. Stops as GTSAM's optimisers do: a relative decrease under `tolerance` (1e-5
-    if None) or an absolute one under 1e-5."""
-    relative = 1e-5 if tolerance is None else tolerance
-    params = gtsam.GaussNewtonParams()
-    params.setOrdering(ordering)
-    params.setLinearSolverType("SEQUENTIAL_CHOLESKY")  # as levenberg_marquardt's
+    a little further. Stops as GTSAM's optimisers do: a relative decrease under the tolerance or an
+    absolute one under GTSAM's 1e-5."""
+    params = _params(gtsam.GaussNewtonParams(), ordering, tolerance)
+    relative, absolute = params.getRelativeErrorTol(), params.getAbsoluteErrorTol()
     optimizer = gtsam.GaussNewtonOptimizer(graph, initial, params)
     error, values, iteration = optimizer.error(), initial, 0
     try:
-        for iteration in range(1, 101):
+        for iteration in range(1, params.getMaxIterations() + 1):
             try:
                 optimizer.iterate()
             except RuntimeError:  # an undetermined system
@@ -132,11 +136,11 @@ def gauss_newton(graph, initial, ordering, tolerance: float | None = None) -> tu
             if not new <= error:  # the full step raised the cost (or it is not finite)
                 break
             values = gtsam.Values(optimizer.values())  # a copy: values() is the optimiser's own, replaced by a step
-            if error - new <= max(relative * error, 1e-5):
+            if error - new <= max(relative * error, absolute):
                 return values, iteration
             error = new
         else:
-            return values, 100
+            return values, iteration
     finally:
         del optimizer
         release_free_memory()
