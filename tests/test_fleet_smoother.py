@@ -324,9 +324,49 @@ def test_the_coarse_grid_keeps_every_range_and_carries_values_by_dead_reckoning(
     sigma = np.sqrt(full.P[:, at, 0, 0] + full.P[:, at, 1, 1])
     assert np.max(np.hypot(*np.moveaxis(x_full[:, at, :2] - x_small[..., :2], -1, 0)) / sigma) < 0.03
     assert FleetProblem(sim.log, settings.replace(search_step=0.0)).coarse() is None
-    # every range kept: links at 2 Hz at every phase of the 10 Hz odometry, a grid not halved
-    assert FleetProblem(_fleet_case(n=3, duration=30.0).log, settings).coarse() is None
     assert FleetProblem(_fleet_case(n=2, duration=30.0).log, settings).coarse() is None  # a pair: its own grid
+
+
+def test_a_dense_fleets_search_graph_keeps_one_time_a_step_every_link_in_turn_and_the_same_optimum(monkeypatch):
+    """Ranges on most odometry times (every link at 2 Hz at every phase of the 10 Hz odometry):
+    every range's time would not halve the grid, so the search's graph keeps, of each second, the
+    ranges at one time, the one whose links have waited longest since last kept (searched_ranges);
+    the smoother's answer from that search is the one searched on the whole graph."""
+    from relloc.fleet_pipeline import _candidates, pairwise_banks
+    from relloc.smoother.fleet import searched_ranges, smooth_fleet
+
+    # the first second: link 0-1 alone at 0.1 (a wait of 0.1), 0-1 and 1-2 at 0.4 (0.4 + 0.4), 2-3
+    # at 0.7 (0.7); the next: 0-1 and 1-2 at 1.2 (0.8 + 0.8), 2-3 at 1.7 (1.7); then 2.5 alone
+    t = np.array([0.1, 0.4, 0.4, 0.7, 1.2, 1.2, 1.7, 2.5, 2.5])
+    ends = np.array([[0, 1], [1, 0], [1, 2], [3, 2], [0, 1], [2, 1], [2, 3], [0, 1], [1, 2]])
+    np.testing.assert_array_equal(np.flatnonzero(searched_ranges(t, ends, 0.0, 1.0)), [1, 2, 6, 7, 8])
+    sim = _fleet_case(n=4, duration=60.0, seed=3)
+    settings = load_scenario("fleet-4").settings
+    problem = FleetProblem(sim.log, settings)
+    coarse = problem.coarse()
+    assert not problem.thins(settings.search_step) and coarse is not None
+    assert np.all(np.isin(coarse.grid, problem.grid)) and 2 * len(coarse.grid) <= len(problem.grid)
+    bins = np.floor((coarse.range_t - problem.grid[0]) / settings.search_step)
+    for b in np.unique(bins):  # one time a second, all of its ranges
+        at = np.unique(coarse.range_t[bins == b])
+        assert len(at) == 1
+        np.testing.assert_array_equal(coarse.range_ends[bins == b], problem.range_ends[problem.range_t == at[0]])
+    assert len(coarse.range_t) < 0.5 * len(problem.range_t)
+    # every link in turn: none waits a quarter of the restarts' gap (measured: 6.6 s at most)
+    link = np.unique(np.sort(coarse.range_ends, axis=1), axis=0, return_inverse=True)[1].ravel()
+    assert link.max() == 5
+    for j in range(6):
+        waits = np.diff(np.concatenate([[problem.grid[0]], coarse.range_t[link == j]]))
+        assert waits.max() < settings.restart_gap / 4
+    candidates = _candidates(pairwise_banks(sim.log, settings, "1", workers=1), settings)
+    thinned = smooth_fleet(problem, candidates, workers=1)
+    monkeypatch.setattr(FleetProblem, "coarse", lambda self: None)
+    whole = smooth_fleet(problem, candidates, workers=1)
+    # the same basin (relloc.evaluation.basin: every pose within a sigma) and cost: each answer
+    # stopped by LM's relative decrease of 1e-5 from its own start, along a flat direction where
+    # LM crawls (measured 1.8e-5 apart in cost, 0.09 sigma at most; solved on to 1e-12, both still
+    # moving after 20 iterations, 0.04 sigma apart)
+    assert thinned.cost == pytest.approx(whole.cost, rel=1e-4) and same_fleet_basin(thinned, whole)
 
 
 def test_the_softened_graph_widens_the_ranges_only_and_its_solve_never_costs_more():

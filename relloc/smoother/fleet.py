@@ -78,6 +78,26 @@ class FleetResult:
         return self.vehicles[0]
 
 
+def searched_ranges(t: np.ndarray, ends: np.ndarray, t0: float, step: float) -> np.ndarray:
+    """Which ranges (times t, sorted, and their two ends) a dense fleet's search keeps: of each
+    `step` seconds from t0, those at the one time whose links have waited longest in all since
+    each was last kept (from t0; ties: the earliest), so that every link comes in turn, the
+    busiest times first."""
+    link = np.unique(np.sort(ends, axis=1), axis=0, return_inverse=True)[1].ravel()
+    times, first = np.unique(t, return_index=True)
+    bounds = np.append(first, len(t))
+    bins = np.floor((times - t0) / step)
+    starts = np.flatnonzero(np.diff(bins, prepend=-np.inf))
+    last = np.full(link.max() + 1 if len(link) else 0, t0)
+    kept = np.zeros(len(t), bool)
+    for lo, hi in zip(starts, np.append(starts[1:], len(times))):
+        waits = [np.sum(times[i] - last[link[bounds[i]:bounds[i + 1]]]) for i in range(lo, hi)]
+        i = lo + int(np.argmax(waits))
+        kept[bounds[i]:bounds[i + 1]] = True
+        last[link[bounds[i]:bounds[i + 1]]] = times[i]
+    return kept
+
+
 class FleetProblem(Chain):
     """A fleet log's graph: the frame vehicle is member 0 (the gauge, its odometry times the output
     times), the others follow in the log's order; relative-heading priors where a vehicle and the
@@ -100,15 +120,22 @@ class FleetProblem(Chain):
     def coarse(self) -> "FleetProblem | None":
         """The graph the search grows (settings.search_step): only the frame's odometry times a step
         apart and every range's time on its grid, so every factor of the full graph is in it,
-        each vehicle's odometry integrated between its steps; None where it would not halve the
-        grid (ranges on most odometry times), known before it is built. Where the ranges are
-        sparser than the odometry it is the same problem, smaller. Two vehicles are searched on
-        their own grid: the search is then the pair's choice among its candidates, and gives its
-        answer."""
+        each vehicle's odometry integrated between its steps. Where the ranges are on most
+        odometry times, so that grid would not halve the full one, the search's graph keeps, of
+        each step, only the ranges at one time (searched_ranges: every link in turn); None where
+        even that would not halve it. Two vehicles are searched on their own grid: the search is then the
+        pair's choice among its candidates, and gives its answer."""
         step = self.settings.search_step
-        if not step or self.layout.m < 3 or not self.thins(step):
+        if not step or self.layout.m < 3:
             return None
-        return FleetProblem(self.fleet, self.settings, self.names[0], self.calibration, step)
+        fleet = self.fleet
+        if not self.thins(step):
+            kept = searched_ranges(self.range_t, self.range_ends, float(self.grid[0]), step)
+            if not self.thins(step, self.range_t[kept]):
+                return None
+            rows = np.flatnonzero(fleet.kind == RANGE)  # the chain's ranges, in row order
+            fleet = fleet.select(np.isin(np.arange(len(fleet.t)), rows[kept]) | (fleet.kind != RANGE))
+        return FleetProblem(fleet, self.settings, self.names[0], self.calibration, step)
 
     def _heading_priors(self, chain) -> list:
         """Each vehicle's first heading row carried to the fleet's first range by its turn rates; a

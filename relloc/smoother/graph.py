@@ -269,11 +269,13 @@ class Chain:
         out._whole = None
         return out
 
-    def thins(self, step: float) -> bool:
+    def thins(self, step: float, range_t=None) -> bool:
         """Whether the grid of `step` (grid_step) would hold at most half this one's times: the
-        ranges sparser than the frame's odometry, known before it is built."""
+        ranges (or those at the times `range_t`) sparser than the frame's odometry, known before
+        it is built."""
         frame_t = self.grid[self.out_index]
-        return 2 * len(np.union1d(frame_t[first_per_bin(frame_t, step)], self.range_t)) <= len(self.grid)
+        ranges = self.range_t if range_t is None else range_t
+        return 2 * len(np.union1d(frame_t[first_per_bin(frame_t, step)], ranges)) <= len(self.grid)
 
     def range_gaps(self, member: int | None = None) -> list[tuple[int, int]]:
         """Grid steps (last range before, first range after) of the gaps between the ranges (of
