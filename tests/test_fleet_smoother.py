@@ -330,9 +330,11 @@ def test_the_coarse_grid_keeps_every_range_and_carries_values_by_dead_reckoning(
 def test_a_dense_fleets_search_graph_keeps_one_time_a_step_every_link_in_turn_and_the_same_optimum(monkeypatch):
     """Ranges on most odometry times (every link at 2 Hz at every phase of the 10 Hz odometry):
     every range's time would not halve the grid, so the search's graph keeps, of each second, the
-    ranges at one time, the one whose links have waited longest since last kept (searched_ranges);
+    ranges at one time, the one whose links have waited longest since last kept (searched_ranges),
+    where that leaves enough on the median link (SEARCH_RANGES; here lowered to this short log's);
     the smoother's answer from that search is the one searched on the whole graph."""
     from relloc.fleet_pipeline import _candidates, pairwise_banks
+    from relloc.smoother import fleet
     from relloc.smoother.fleet import searched_ranges, smooth_fleet
 
     # the first second: link 0-1 alone at 0.1 (a wait of 0.1), 0-1 and 1-2 at 0.4 (0.4 + 0.4), 2-3
@@ -343,6 +345,8 @@ def test_a_dense_fleets_search_graph_keeps_one_time_a_step_every_link_in_turn_an
     sim = _fleet_case(n=4, duration=60.0, seed=3)
     settings = load_scenario("fleet-4").settings
     problem = FleetProblem(sim.log, settings)
+    assert problem.coarse() is None  # its median link would keep 10 ranges: too few to search on
+    monkeypatch.setattr(fleet, "SEARCH_RANGES", 10)
     coarse = problem.coarse()
     assert not problem.thins(settings.search_step) and coarse is not None
     assert np.all(np.isin(coarse.grid, problem.grid)) and 2 * len(coarse.grid) <= len(problem.grid)

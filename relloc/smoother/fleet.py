@@ -78,6 +78,14 @@ class FleetResult:
         return self.vehicles[0]
 
 
+# ranges on the median link that a dense fleet's thinned search graph must keep (FleetProblem.coarse):
+# on 120 fleet-size runs (3 to 8 vehicles for 100 s, 14-34 a link kept) the search on the thinned
+# graph ended in another basin once (a triangle placed in its mirror image, which its few ranges fit),
+# as often as the search on every range (on another run); ten vehicles for 600 s keep about 95, an
+# hour about 575, each searched to the same optimum as on every range
+SEARCH_RANGES = 50
+
+
 def searched_ranges(t: np.ndarray, ends: np.ndarray, t0: float, step: float) -> np.ndarray:
     """Which ranges (times t, sorted, and their two ends) a dense fleet's search keeps: of each
     `step` seconds from t0, those at the one time whose links have waited longest in all since
@@ -122,8 +130,9 @@ class FleetProblem(Chain):
         apart and every range's time on its grid, so every factor of the full graph is in it,
         each vehicle's odometry integrated between its steps. Where the ranges are on most
         odometry times, so that grid would not halve the full one, the search's graph keeps, of
-        each step, only the ranges at one time (searched_ranges: every link in turn); None where
-        even that would not halve it. Two vehicles are searched on their own grid: the search is then the
+        each step, only the ranges at one time (searched_ranges: every link in turn), where that
+        leaves the median link SEARCH_RANGES of them; None where it would leave fewer or where
+        even that would not halve the grid. Two vehicles are searched on their own grid: the search is then the
         pair's choice among its candidates, and gives its answer."""
         step = self.settings.search_step
         if not step or self.layout.m < 3:
@@ -131,7 +140,8 @@ class FleetProblem(Chain):
         fleet = self.fleet
         if not self.thins(step):
             kept = searched_ranges(self.range_t, self.range_ends, float(self.grid[0]), step)
-            if not self.thins(step, self.range_t[kept]):
+            per_link = np.unique(np.sort(self.range_ends[kept], axis=1), axis=0, return_counts=True)[1]
+            if np.median(per_link) < SEARCH_RANGES or not self.thins(step, self.range_t[kept]):
                 return None
             rows = np.flatnonzero(fleet.kind == RANGE)  # the chain's ranges, in row order
             fleet = fleet.select(np.isin(np.arange(len(fleet.t)), rows[kept]) | (fleet.kind != RANGE))
