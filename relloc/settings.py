@@ -98,7 +98,7 @@ class Settings:
     slip: float = 0.1  # lateral slip noise of the odometry factors, as a share of sigma_v
     speed_scale: float = 1.0  # multiplies both vehicles' odometry speeds (a calibration of commanded or wheel odometry)
     turn_scale: float = 1.0  # multiplies both vehicles' odometry turn rates
-    search_step: float = 1.0  # the grid of a fleet's search and of the restarts' moves [s]: the frame's odometry times this far apart, and every range's (0: the log's grid)
+    search_step: float = 1.0  # the grid of a fleet's search and of the restarts' moves [s]: the frame's odometry times this far apart, and every range's, or a dense fleet's at one time a step (0: the log's grid)
     soften: tuple[float, ...] = (2.0, 10.0)  # a fleet's optimum solved again from itself with the ranges' sigma each of these times wider, then as it is, the least cost kept where it falls (empty: not)
 
     def __post_init__(self):

@@ -132,8 +132,8 @@ class FleetProblem(Chain):
         odometry times, so that grid would not halve the full one, the search's graph keeps, of
         each step, only the ranges at one time (searched_ranges: every link in turn), where that
         leaves the median link SEARCH_RANGES of them; None where it would leave fewer or where
-        even that would not halve the grid. Two vehicles are searched on their own grid: the search is then the
-        pair's choice among its candidates, and gives its answer."""
+        even that would not halve the grid. Two vehicles are searched on their own grid: the
+        search is then the pair's choice among its candidates, and gives its answer."""
         step = self.settings.search_step
         if not step or self.layout.m < 3:
             return None
@@ -143,8 +143,9 @@ class FleetProblem(Chain):
             per_link = np.unique(np.sort(self.range_ends[kept], axis=1), axis=0, return_counts=True)[1]
             if np.median(per_link) < SEARCH_RANGES or not self.thins(step, self.range_t[kept]):
                 return None
-            rows = np.flatnonzero(fleet.kind == RANGE)  # the chain's ranges, in row order
-            fleet = fleet.select(np.isin(np.arange(len(fleet.t)), rows[kept]) | (fleet.kind != RANGE))
+            rows = fleet.kind != RANGE
+            rows[np.flatnonzero(fleet.kind == RANGE)[kept]] = True  # the chain's ranges are the log's, in order
+            fleet = fleet.select(rows)
         return FleetProblem(fleet, self.settings, self.names[0], self.calibration, step)
 
     def _heading_priors(self, chain) -> list:
