@@ -259,6 +259,7 @@ def _process_fleet(args) -> int:
                          f"{math.degrees(a['heading_rmse']):.2f} deg, NEES {a['mean_nees']:.2f}")
         print(line + ("" if v["ranged_to_frame"] else " (never ranged to the frame: through the others)")
               + (" (AMBIGUOUS: another placement fits about as well)" if v["ambiguous"] else ""))
+    _searches_line(s["smoother"])
     for pair in s["pairs"] if truth is not None else ():
         a = pair["smoother_accuracy"]
         print(f"pair {pair['one']}-{pair['two']} ({pair['ranges']} ranges): smoother position RMSE "
@@ -266,6 +267,16 @@ def _process_fleet(args) -> int:
     print(f"filters {s['seconds']['filter']:.2f} s, smoother {s['seconds']['smoother']:.2f} s; "
           f"wrote {', '.join(p.name for p in written)} to {Path(args.out).resolve()}/")
     return 0
+
+
+def _searches_line(smoother: dict) -> None:
+    """The fleet's searches, where the first one's optimum cost more than the noise model allows."""
+    fit, searches = smoother["fit"], smoother["searches"]
+    if len(searches) > 1:
+        print(f"searched again: the optimum grown from pair {'-'.join(searches[0]['pair'])} cost "
+              f"{searches[0]['cost']:.1f}, above the {fit['limit']:.1f} the noise model allows; "
+              + "; ".join(f"from pair {'-'.join(x['pair'])} {x['cost']:.1f}" + (" (kept)" if x["kept"] else "")
+                          for x in searches[1:]))
 
 
 def _pair(text: str) -> tuple[int, int]:

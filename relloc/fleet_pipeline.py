@@ -26,7 +26,7 @@ from relloc.smoother.fleet import Candidate, FleetProblem, FleetResult, smooth_f
 from relloc.smoother.fleet import ambiguous as fleet_ambiguous
 from relloc.smoother.graph import ESTIMATE_STEP
 from relloc.smoother.noise import held_out_folds, validated
-from relloc.smoother.solve import final_sigma
+from relloc.smoother.solve import final_sigma, fit
 from relloc.workers import default_workers
 from relloc.workers import pool as workers_pool
 
@@ -184,7 +184,8 @@ def _summary(fleet, problem, banks, result, filters, truth, settings, seconds) -
              if links[0, j]}
     return {"frame": frame, "vehicles": vehicles, "pairs": pairs,
             "smoother": {"cost": result.cost, "iterations": result.iterations, "placements": list(result.placements),
-                         "restarts": list(result.restarts), "softened": list(result.softened)},
+                         "restarts": list(result.restarts), "softened": list(result.softened),
+                         "searches": list(result.searches), "fit": fit(result.cost, problem.dof, "the fleet's optimum")},
             "seconds": seconds, "settings": dict(settings.__dict__),
             "dropouts": {name: {"spans": len(s), "seconds": float(np.sum(s[:, 1] - s[:, 0]))}
                          for name, s in spans.items()}}

@@ -21,7 +21,7 @@ from relloc.smoother.calibration import CalibrationEstimate, calibrate_thinned
 from relloc.smoother.covariance import with_covariance
 from relloc.smoother.graph import Problem
 from relloc.smoother.noise import NoiseEstimate, estimate_noise
-from relloc.smoother.solve import Choice, choose
+from relloc.smoother.solve import Choice, choose, fit
 
 
 @dataclass(frozen=True)
@@ -57,6 +57,7 @@ class SmootherSummary:
     restarts: list
     candidates: list  # CandidateSummary
     accuracy: Accuracy | None = None  # with truth
+    fit: dict | None = None  # the cost against what the noise model allows (smoother.solve.fit)
 
 
 @dataclass(frozen=True)
@@ -188,7 +189,7 @@ def process(log: Log, settings: Settings = Settings(), truth: Truth | None = Non
         SmootherSummary(best.hypothesis, best.cost, best.iterations, choice.ambiguous, best.regularised,
                         list(choice.failed), list(best.restarts),
                         [CandidateSummary(c.hypothesis, c.cost, int(bank.chi[-1, c.hypothesis]), c.x[-1].tolist())
-                         for c in choice.candidates], accuracy[1]),
+                         for c in choice.candidates], accuracy[1], fit(best.cost, problem.dof, "the smoother's optimum")),
         seconds, settings, {"spans": len(spans), "seconds": float(np.sum(spans[:, 1] - spans[:, 0]))},
         noise, int(np.count_nonzero((log.kind == RANGE) & (log.range <= 0))), blind, calibration=calibration)
     return Processed(bank, choice, summary, spans, problem)

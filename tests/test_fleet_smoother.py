@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from relloc.evaluation.basin import fleet_truth_optimum, same_fleet_basin
-from relloc.evaluation.metrics import nees_band, share_interval
+from relloc.evaluation.metrics import chi2_quantile, nees_band, share_interval
 from relloc.fleet_pipeline import process_fleet
 from relloc.io.fleet import read_fleet_log, read_world_truth, write_fleet_log, write_world_truth
 from relloc.io.log import RANGE, write_log
@@ -22,7 +22,7 @@ from relloc.sim.scenario import load_scenario
 from relloc.sim.simulator import SimConfig, simulate
 from relloc.smoother.fleet import FleetProblem
 from relloc.smoother.marginals import ChainMarginals
-from relloc.smoother.solve import optimise
+from relloc.smoother.solve import cost_limit, optimise
 
 
 def test_a_pair_log_through_the_fleet_path_gives_the_pair_answer(tmp_path):
@@ -494,26 +494,28 @@ def test_a_fleet_whose_ranges_join_it_only_in_groups_is_refused_before_the_work(
 
 def _fleet_runs(seeds):
     """fleet-4 (vehicle 4 never ranged to vehicle 1): per seed, whether the search reached the
-    truth's optimum, and each vehicle's mean NEES and position RMSE."""
+    truth's optimum, each vehicle's mean NEES and position RMSE, and how many searches it took."""
     scenario = load_scenario("fleet-4")
-    basin, nees, rmse = [], [], []
+    basin, nees, rmse, searches = [], [], [], []
     for seed in seeds:
         sim = simulate_fleet(scenario.fleet, seed)
         got = process_fleet(sim.log, scenario.settings, truth=sim.truth)
         basin.append(same_fleet_basin(got.result, fleet_truth_optimum(got.problem, sim.truth)))
         nees.append([v["smoother_accuracy"]["mean_nees"] for v in got.summary["vehicles"].values()])
         rmse.append([v["smoother_accuracy"]["position_rmse"] for v in got.summary["vehicles"].values()])
-    return np.array(basin), np.array(nees), np.array(rmse)
+        searches.append(len(got.result.searches))
+    return np.array(basin), np.array(nees), np.array(rmse), np.array(searches)
 
 
 def test_the_search_reaches_the_right_basin_on_simulated_fleets():
-    basin, _, _ = _fleet_runs(range(4))
+    basin, _, _, searches = _fleet_runs(range(4))
     assert basin.all()
+    assert (searches == 1).all()  # each first optimum within the cost the noise model allows
 
 
 @pytest.mark.slow
 def test_over_fifty_fleets_the_basin_share_and_the_nees():
-    basin, nees, rmse = _fleet_runs(range(50))
+    basin, nees, rmse, _ = _fleet_runs(range(50))
     low, _ = share_interval(basin.mean(), len(basin))
     assert low >= 0.9, f"right basin {basin.sum()} of {len(basin)}"
     lo, hi = nees_band(int(basin.sum()))  # per vehicle: its runs are independent, the vehicles of a run are not
@@ -521,3 +523,43 @@ def test_over_fifty_fleets_the_basin_share_and_the_nees():
         assert lo <= mean <= hi, f"vehicle {vehicle}: mean NEES {mean:.2f} outside [{lo:.2f}, {hi:.2f}]"
     # vehicle 4, never ranged to the frame, within twice the fleet's median RMSE (issue 19's goal)
     assert np.median(rmse[:, 2]) <= 2.0 * np.median(rmse)
+
+
+def test_the_right_optimums_cost_is_half_a_chi_square_of_the_graphs_degrees_of_freedom():
+    """Chain.dof: ranges and heading priors over what odometry and the gauge fix. Over 20 fleets
+    started from the truth (fleet-4: Gaussian ranges, heading rows), twice the pooled cost over the
+    pooled dof sits in the chi-square's 99 % band (measured 0.996 against 0.961-1.040)."""
+    scenario = load_scenario("fleet-4")
+    costs, dofs = [], []
+    for seed in range(20):
+        sim = simulate_fleet(scenario.fleet, seed)
+        problem = FleetProblem(sim.log, scenario.settings)
+        ranges = int(np.count_nonzero(sim.log.kind == RANGE))
+        assert problem.dof == ranges + math.comb(4, 2) - 3 * 3  # a heading prior a pair of the four
+        costs.append(fleet_truth_optimum(problem, sim.truth).cost)
+        dofs.append(problem.dof)
+    total = sum(dofs)
+    assert chi2_quantile(0.005, total) <= 2 * sum(costs) <= chi2_quantile(0.995, total)
+    assert all(cost <= cost_limit(dof) for cost, dof in zip(costs, dofs))
+
+
+def test_a_search_whose_optimum_costs_over_the_limit_is_searched_again_from_the_next_pair(capsys):
+    """Six vehicles on fleet-size's grid, seed 19: grown from the best-connected pair (2-4, whose
+    ranges leave it two optima 21 m apart, 0.3 in cost), the search places vehicle 1 in another
+    basin and ends at 1498 against the 806 the noise model allows; grown from the next pair it
+    reaches the truth's optimum (690)."""
+    scenario = load_scenario("fleet-size")
+    sim = simulate_fleet(replace(scenario.fleet, n_vehicles=6), 19)
+    got = process_fleet(sim.log, scenario.settings, truth=sim.truth)
+    searches, fit = got.summary["smoother"]["searches"], got.summary["smoother"]["fit"]
+    assert fit["limit"] == pytest.approx(cost_limit(got.problem.dof))
+    assert searches[0]["pair"] == ["2", "4"] and searches[0]["cost"] > fit["limit"]
+    assert searches[-1]["kept"] and searches[-1]["cost"] <= fit["limit"] and fit["fits"]
+    assert [s["kept"] for s in searches].count(True) == 1 and got.result.cost == searches[-1]["cost"]
+    assert same_fleet_basin(got.result, fleet_truth_optimum(got.problem, sim.truth))
+    from relloc.cli import _searches_line
+
+    _searches_line(got.summary["smoother"])
+    out = capsys.readouterr()
+    assert out.out.startswith("searched again: the optimum grown from pair 2-4 cost") and "(kept)" in out.out
+    assert not out.err

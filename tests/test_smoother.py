@@ -493,3 +493,19 @@ def test_after_the_last_range_the_smoother_dead_reckons_from_it_at_the_optimum()
     # a fully ranged log keeps the whole graph
     full = Problem(sim.log, settings)
     assert full.core[0] is full.graph
+
+
+def test_the_summary_says_whether_the_optimum_fits_its_noise_model_and_warns_where_not():
+    """Its cost against half a chi-square of the graph's residual degrees of freedom (the ranges and
+    the heading prior over the relative pose's 3): the simulated noise as set fits; ranges ten times
+    tighter than they were simulated do not, and say so."""
+    from relloc.pipeline import process
+
+    sim = simulate(SimConfig(duration=20.0), seed=1)
+    ranges = int(np.count_nonzero(sim.log.kind == RANGE))
+    fit = process(sim.log, Settings(n_eta=12)).summary.smoother.fit
+    assert fit["dof"] == ranges + (sim.log.initial_heading() is not None) - 3 and fit["expected"] == fit["dof"] / 2
+    assert fit["fits"] and fit["limit"] > fit["expected"]
+    with pytest.warns(UserWarning, match=r"the smoother's optimum costs .* above the .* its noise model allows"):
+        tight = process(sim.log, Settings(n_eta=12, sigma_rho=SimConfig().sigma_rho / 10)).summary
+    assert tight.smoother.fit["fits"] is False and tight.smoother.cost > tight.smoother.fit["limit"]

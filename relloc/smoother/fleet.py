@@ -34,6 +34,7 @@ from relloc.smoother.graph import Chain, Part, range_noise_model
 from relloc.smoother.marginals import fleet_layout
 from relloc.smoother.solve import (
     RESTART_TOLERANCE,
+    cost_limit,
     final_sigma,
     gauss_newton,
     optimise,
@@ -72,6 +73,7 @@ class FleetResult:
     values: object = None
     ambiguous: tuple = ()  # per estimated vehicle, in x's order (fleet.ambiguous; empty without covariances)
     regularised: tuple = ()  # per estimated vehicle: its pose undetermined, its covariances regularised
+    searches: tuple = ()  # each search's first pair, its optimum's cost, and whether it was kept (smooth_fleet)
 
     @property
     def frame(self) -> str:
@@ -195,6 +197,9 @@ ANCHORS = 4
 # 300 s (12,004 poses) 7.6 -> 5.9 s, MR.CLAM's five robots (59,505) 111 -> 67 s, the same answers;
 # four vehicles for 100 s (4,004) 2.1 -> 2.0 s, within a run's spread
 FORK_POSES = 10_000
+# searches from the next best-connected pairs where the first one's optimum costs more than the
+# noise model allows: on fleet-size's 120 runs (3 to 8 vehicles, seeds 10-29) ...
+RESEARCHES = 2
 
 
 class Alone:
@@ -385,11 +390,20 @@ def _placed(problem: FleetProblem, values, part: Part, newcomer: int, inside, jo
     return polished, iterations
 
 
+def first_pairs(links: np.ndarray) -> list[tuple[int, int]]:
+    """The pairs of members that range to each other, most ranges first (ties: in member order):
+    where the search may grow from."""
+    upper = np.triu(links, 1)
+    order = np.argsort(-upper, axis=None, kind="stable")
+    return [(int(a), int(b)) for a, b in zip(*np.unravel_index(order, links.shape)) if upper[a, b] > 0]
+
+
 def search(problem: FleetProblem, candidates: list[Candidate], progress: bool | None = False,
-           workers: int | None = None, anchors: int = ANCHORS):
+           workers: int | None = None, anchors: int = ANCHORS, first: int = 0):
     """The start of the whole graph: (values, placements, iterations). Grows from the pair with the
-    most ranges, one of it (the frame, if in it) dead-reckoned from the origin; each newcomer is the
-    vehicle with the most ranges to those already in, tried at every candidate of its pairs with the
+    most ranges (or the `first`-th of first_pairs), one of it (the frame, if in it) dead-reckoned
+    from the origin; each newcomer is the vehicle with the most ranges to those already in, tried
+    at every candidate of its pairs with the
     `anchors` of them it has most ranges to (the next `anchors` where none of those placements could
     be solved), kept at the least cost of the grown graph; at the end moved rigidly to the gauge
     (the frame's first pose at the origin). Grown from the frame instead, fleet-4 seed 8 ended in
@@ -404,8 +418,8 @@ def search(problem: FleetProblem, candidates: list[Candidate], progress: bool | 
     by_pair = {}
     for c in candidates:
         by_pair.setdefault(frozenset((member[c.one], member[c.two])), []).append(c)
-    a, b = np.unravel_index(np.argmax(np.triu(links, 1)), links.shape)
-    root = 0 if 0 in (a, b) else int(min(a, b))
+    a, b = first_pairs(links)[first]
+    root = 0 if 0 in (a, b) else a
     inside = [root]
     values = problem.dead_reckoned(root)
     placements = [{"vehicle": problem.names[root], "anchor": None, "hypothesis": None, "cost": None, "tried": 0,
@@ -419,7 +433,7 @@ def search(problem: FleetProblem, candidates: list[Candidate], progress: bool | 
         if reach.max() == 0:
             lost = [problem.names[j] for j in out]
             raise ValueError(f"vehicle(s) {', '.join(lost)} never range to the others: no estimate can place them")
-        newcomer = out[int(np.argmax(reach))]
+        newcomer = out[int(np.argmax(reach))] if len(inside) > 1 else a + b - root
         part = Part(problem, inside + [newcomer], root)
         part.core  # built before the workers fork, so that they inherit it
         paired = [j for j in inside if by_pair.get(frozenset((newcomer, j)))]
@@ -460,12 +474,36 @@ def smooth_fleet(problem: FleetProblem, candidates: list[Candidate], progress: b
                  covariance: bool = True, workers: int | None = None) -> FleetResult:
     """The fleet's optimum from the searched start, re-optimised across every vehicle's long range
     gaps (smoother.solve.restarted), solved again through softer costs (softened_again), with the
-    joint covariances of each vehicle's pose in the frame. `workers`: for the search and the softer
-    solves (fleet_workers)."""
-    begin = time.perf_counter()
+    joint covariances of each vehicle's pose in the frame. Where that optimum costs more than the
+    noise model allows (smoother.solve.cost_limit), searched again from the next pairs of
+    first_pairs, up to RESEARCHES more, the least cost kept. `workers`: for the search and the
+    softer solves (fleet_workers)."""
     coarse = problem.coarse()
+    pairs = first_pairs(problem.links())
+    limit = cost_limit(problem.dof)
+    results = []
+    for first in range(min(1 + RESEARCHES, len(pairs))):
+        if results and (limit is None or min(r.cost for r in results) <= limit):
+            break
+        results.append(_grown(problem, coarse, candidates, progress, workers, first))
+    best = min(results, key=lambda r: r.cost)
+    result = replace(best, iterations=sum(r.iterations for r in results),
+                     seconds={**best.seconds, **{key: sum(r.seconds[key] for r in results)
+                                                 for key in ("search", "optimise")}},
+                     searches=tuple({"pair": [problem.names[j] for j in pairs[i]], "cost": r.cost, "kept": r is best}
+                                    for i, r in enumerate(results)))
+    if not covariance:
+        return result
+    result = with_fleet_covariance(problem, result)
+    return replace(result, ambiguous=ambiguous(result, problem.settings))
+
+
+def _grown(problem: FleetProblem, coarse: FleetProblem | None, candidates: list[Candidate], progress, workers,
+           first: int) -> FleetResult:
+    """smooth_fleet's optimum from one search (grown from first_pairs' `first`), without covariances."""
+    begin = time.perf_counter()
     on = coarse or problem  # the search and the restarts; then the full graph solved from there
-    start, placements, steps = search(on, candidates, progress, workers)
+    start, placements, steps = search(on, candidates, progress, workers, first=first)
     searched = time.perf_counter() - begin
     result = solved(on, start)  # to the full tolerance, the gauge on the frame
     # each restart's move solved with that vehicle alone, the others held; the kept ones polished together
@@ -476,12 +514,8 @@ def smooth_fleet(problem: FleetProblem, candidates: list[Candidate], progress: b
                          seconds={**full.seconds, "build": problem.build_seconds + coarse.build_seconds,
                                   "optimise": full.seconds["optimise"] + result.seconds["optimise"]})
     result = softened_again(problem, result, workers)
-    result = replace(result, iterations=result.iterations + steps, placements=tuple(placements),
-                     seconds={**result.seconds, "search": searched})
-    if not covariance:
-        return result
-    result = with_fleet_covariance(problem, result)
-    return replace(result, ambiguous=ambiguous(result, problem.settings))
+    return replace(result, iterations=result.iterations + steps, placements=tuple(placements),
+                   seconds={**result.seconds, "search": searched})
 
 
 class Softer:

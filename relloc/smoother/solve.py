@@ -6,11 +6,13 @@ from __future__ import annotations
 import ctypes
 import math
 import time
+import warnings
 from dataclasses import dataclass, replace
 
 import gtsam
 import numpy as np
 
+from relloc.evaluation.metrics import chi2_quantile
 from relloc.filter.bank import BankResult
 from relloc.io.log import Log, write_estimates
 from relloc.progress import bar as progress_bar
@@ -214,6 +216,33 @@ def restarted_coarse(problem: Problem, result: SmoothResult) -> SmoothResult:
 def final_sigma(P) -> float:
     """The larger position standard deviation of the last of covariances P (K, 3, 3)."""
     return math.sqrt(max(P[-1, 0, 0], P[-1, 1, 1]))
+
+
+# the chance that the right optimum costs over cost_limit, where the noise model holds. Its cost is
+# a nonlinear least squares', only near a chi-square: on 120 fleet-size runs one right optimum cost
+# 3.9 sigma above its mean (285.5 against 226.5, 453 degrees of freedom), over the limit at 1e-3;
+# the other basins met cost far more (six vehicles: 1498 against 676)
+FIT_LEVEL = 1e-6
+
+
+def cost_limit(dof: int) -> float | None:
+    """The graph cost (GTSAM's: half a chi-square of `dof`, the graph's residual degrees of
+    freedom) that the right optimum exceeds with probability FIT_LEVEL where the noise model holds
+    (a robust kernel's cost is less); None where nothing is overdetermined. An optimum above it is
+    another basin's, or the sigmas are too small for the data."""
+    return 0.5 * chi2_quantile(1.0 - FIT_LEVEL, dof) if dof >= 1 else None
+
+
+def fit(cost: float, dof: int, what: str = "the optimum") -> dict:
+    """How an optimum's cost compares with what its noise model expects (summary.json's `fit`),
+    with a warning where it costs more than cost_limit."""
+    limit = cost_limit(dof)
+    fits = None if limit is None else cost <= limit
+    if fits is False:
+        warnings.warn(f"{what} costs {cost:.1f}, above the {limit:.1f} its noise model allows (expected "
+                      f"{0.5 * dof:.1f}): another basin, or the settings' sigmas too small for these data",
+                      stacklevel=2)
+    return {"dof": dof, "expected": 0.5 * dof, "limit": limit, "fits": fits}
 
 
 def rivals(cost: float, other_cost: float, distance: float, sigma: float, settings: Settings) -> bool:

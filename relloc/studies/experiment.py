@@ -39,7 +39,8 @@ METRICS = ("ranges", "hypotheses",
 FLEET_METRICS = ("ranges", "ranged_pairs", "unranged_vehicles",
                  "fleet_pair_rmse", "pairwise_pair_rmse", "fleet_over_pairwise", "bound_pair_rms",
                  "pairwise_bound_pair_rms", "fleet_position_rmse", "fleet_heading_rmse", "fleet_right_basin",
-                 "fleet_nees", "fleet_nees_max", "bound_position_rms", "fleet_over_bound", "unranged_position_rmse")
+                 "fleet_nees", "fleet_nees_max", "bound_position_rms", "fleet_over_bound", "unranged_position_rmse",
+                 "fleet_searches")
 
 
 @dataclass(frozen=True)
@@ -130,7 +131,8 @@ def evaluate_fleet(sim: FleetSimulation, log: FleetLog, settings: Settings) -> F
            "fleet_nees": float(np.mean(nees)), "fleet_nees_max": float(np.max(nees)),
            "bound_position_rms": float(np.median(bound)),
            "fleet_over_bound": pooled_over_bound(rmse, bound),
-           "unranged_position_rmse": float(np.median(rmse[unranged])) if unranged else float("nan")}
+           "unranged_position_rmse": float(np.median(rmse[unranged])) if unranged else float("nan"),
+           "fleet_searches": len(result.searches)}
     row["fleet_over_pairwise"] = row["fleet_pair_rmse"] / row["pairwise_pair_rmse"]
     row["vehicle_position_rmse"], row["vehicle_nees"], row["vehicle_bound_rms"] = rmse.tolist(), nees.tolist(), \
         bound.tolist()
