@@ -12,7 +12,6 @@ from dataclasses import dataclass, replace
 import gtsam
 import numpy as np
 
-from relloc.evaluation.metrics import chi2_quantile
 from relloc.filter.bank import BankResult
 from relloc.io.log import Log, write_estimates
 from relloc.progress import bar as progress_bar
@@ -218,19 +217,21 @@ def final_sigma(P) -> float:
     return math.sqrt(max(P[-1, 0, 0], P[-1, 1, 1]))
 
 
-# the chance that the right optimum costs over cost_limit, where the noise model holds. Its cost is
-# a nonlinear least squares', only near a chi-square: on 120 fleet-size runs one right optimum cost
-# 3.9 sigma above its mean (285.5 against 226.5, 453 degrees of freedom), over the limit at 1e-3;
-# the other basins met cost far more (six vehicles: 1498 against 676)
-FIT_LEVEL = 1e-6
+# [sigmas] how far above its mean (half the graph's residual degrees of freedom) an optimum's cost
+# may be before it is taken to be another basin's, or the sigmas too small (cost_limit). The cost is
+# a nonlinear least squares', only near a chi-square, and heavier-tailed: of 170 simulated fleets'
+# right optima (fleet-size 3-8 vehicles, fleet-loss) two cost 3.6 and 3.9 sigma above the mean,
+# which a chi-square exceeds with probability 7e-4 and 1.3e-4; the other basin met there cost 32
+# sigma above it (six vehicles: 1498 against 676)
+FIT_SIGMAS = 6.0
 
 
 def cost_limit(dof: int) -> float | None:
     """The graph cost (GTSAM's: half a chi-square of `dof`, the graph's residual degrees of
-    freedom) that the right optimum exceeds with probability FIT_LEVEL where the noise model holds
-    (a robust kernel's cost is less); None where nothing is overdetermined. An optimum above it is
+    freedom, where the noise model holds; a robust kernel's is less) FIT_SIGMAS of its standard
+    deviations above its mean; None where nothing is overdetermined. An optimum above it is
     another basin's, or the sigmas are too small for the data."""
-    return 0.5 * chi2_quantile(1.0 - FIT_LEVEL, dof) if dof >= 1 else None
+    return 0.5 * (dof + FIT_SIGMAS * math.sqrt(2.0 * dof)) if dof >= 1 else None
 
 
 def fit(cost: float, dof: int, what: str = "the optimum") -> dict:
