@@ -108,6 +108,7 @@ def test_a_tiny_fleet_sweep_through_the_cli_stores_its_runs_and_reports_them(tmp
         cells = [c.strip() for c in line.strip("|").split("|")]
         assert cells[1] == "2" and cells[2] == f"{np.median([float(r['fleet_pair_rmse']) for r in group]):.2f}"
         assert cells[4] == f"{np.median([float(r['pairwise_pair_rmse']) for r in group]):.2f}"
+        assert cells[-2] == f"{np.mean([float(r['fleet_searches']) > 1 for r in group]):.0%}"  # searched again
     assert (tmp_path / "rep" / "tiny-fleet-n_vehicles.png").stat().st_size > 10_000
     written = page.read_text()  # the summary's table along the first axis, on the page
     assert "old" not in written and next(x for x in summary.splitlines() if x.startswith("| 3 |")) in written

@@ -117,6 +117,8 @@ def fleet_stats(runs: list[Run]) -> dict:
     out["fleet_over_bound"] = pooled_over_bound([x for r in right for x in r.metrics["vehicle_position_rmse"]],
                                                 [x for r in right for x in r.metrics["vehicle_bound_rms"]])
     out["fleet_right_basin"] = float(np.sum(col("fleet_right_basin")) / len(runs))
+    searches = col("fleet_searches")
+    out["searched_again"] = float(np.mean(searches > 1)) if len(searches) else math.nan
     return out
 
 
@@ -148,7 +150,8 @@ FLEET_COLUMNS = (("runs", "runs", "{:d}"),
                  ("fleet_over_bound", "RMSE / bound, pooled (right basin)", "{:.2f}"),
                  ("unranged_position_rmse_median", "never ranged to the frame: RMSE median [m]", "{:.2f}"),
                  ("fleet_nees_mean", "NEES mean (right basin)", "{:.2f}"),
-                 ("fleet_right_basin", "right basin", "{:.0%}"), ("failed", "failed", "{:d}"))
+                 ("fleet_right_basin", "right basin", "{:.0%}"),
+                 ("searched_again", "searched again (fit)", "{:.0%}"), ("failed", "failed", "{:d}"))
 
 
 def _table(runs: list[Run], keys: list[str]) -> list[str]:
