@@ -197,8 +197,11 @@ ANCHORS = 4
 # 300 s (12,004 poses) 7.6 -> 5.9 s, MR.CLAM's five robots (59,505) 111 -> 67 s, the same answers;
 # four vehicles for 100 s (4,004) 2.1 -> 2.0 s, within a run's spread
 FORK_POSES = 10_000
-# searches from the next best-connected pairs where the first one's optimum costs more than the
-# noise model allows: on fleet-size's 120 runs (3 to 8 vehicles, seeds 10-29) ...
+# more searches, each from the next pair of first_pairs, where the answer costs more than the noise
+# model allows (solve.cost_limit): six vehicles of fleet-size (seed 19) grown from their best-
+# connected pair end in another basin at 1498 against a limit of 831; grown from any of the next
+# three pairs, at the truth's optimum (690). Of 120 fleet-size runs (3 to 8 vehicles, seeds 10-29)
+# no other was searched again at this limit
 RESEARCHES = 2
 
 
@@ -403,13 +406,13 @@ def search(problem: FleetProblem, candidates: list[Candidate], progress: bool | 
     """The start of the whole graph: (values, placements, iterations). Grows from the pair with the
     most ranges (or the `first`-th of first_pairs), one of it (the frame, if in it) dead-reckoned
     from the origin; each newcomer is the vehicle with the most ranges to those already in, tried
-    at every candidate of its pairs with the
-    `anchors` of them it has most ranges to (the next `anchors` where none of those placements could
-    be solved), kept at the least cost of the grown graph; at the end moved rigidly to the gauge
-    (the frame's first pose at the origin). Grown from the frame instead, fleet-4 seed 8 ended in
-    another basin (a chain 1-2-3-4 placed from its end); grown this way the frame may join late,
-    placed by inverted candidates, which a review found to end a 20 s three-vehicle fleet in another
-    basin. `workers`: processes ranking and polishing a newcomer's placements (fleet_workers)."""
+    at every candidate of its pairs with the `anchors` of them it has most ranges to (the next
+    `anchors` where none of those placements could be solved), kept at the least cost of the
+    grown graph; at the end moved rigidly to the gauge (the frame's first pose at the origin).
+    Grown from the frame instead, fleet-4 seed 8 ended in another basin (a chain 1-2-3-4 placed
+    from its end); grown this way the frame may join late, placed by inverted candidates, which a
+    review found to end a 20 s three-vehicle fleet in another basin. `workers`: processes ranking
+    and polishing a newcomer's placements (fleet_workers)."""
     if anchors < 1:
         raise ValueError(f"a newcomer must be placed through at least one vehicle, got anchors = {anchors}")
     links = problem.links()
