@@ -546,7 +546,7 @@ def test_the_right_optimums_cost_is_half_a_chi_square_of_the_graphs_degrees_of_f
 def test_a_search_whose_optimum_costs_over_the_limit_is_searched_again_from_the_next_pair(capsys):
     """Six vehicles on fleet-size's grid, seed 19: grown from the best-connected pair (2-4, whose
     ranges leave it two optima 21 m apart, 0.3 in cost), the search places vehicle 1 in another
-    basin and ends at 1498 against the 831 the noise model allows; grown from the next pair it
+    basin and ends at 1498 against the 840 the noise model allows; grown from the next pair it
     reaches the truth's optimum (690)."""
     scenario = load_scenario("fleet-size")
     sim = simulate_fleet(replace(scenario.fleet, n_vehicles=6), 19)

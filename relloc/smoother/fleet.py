@@ -199,7 +199,7 @@ ANCHORS = 4
 FORK_POSES = 10_000
 # more searches, each from the next pair of first_pairs, where the answer costs more than the noise
 # model allows (solve.cost_limit): six vehicles of fleet-size (seed 19) grown from their best-
-# connected pair end in another basin at 1498 against a limit of 831; grown from any of the next
+# connected pair end in another basin at 1498 against a limit of 840; grown from any of the next
 # three pairs, at the truth's optimum (690). Of 120 fleet-size runs (3 to 8 vehicles, seeds 10-29)
 # no other was searched again at this limit
 RESEARCHES = 2
