@@ -371,6 +371,10 @@ def test_a_dense_fleets_search_graph_keeps_one_time_a_step_every_link_in_turn_an
     # LM crawls (measured 1.8e-5 apart in cost, 0.09 sigma at most; solved on to 1e-12, both still
     # moving after 20 iterations, 0.04 sigma apart)
     assert thinned.cost == pytest.approx(whole.cost, rel=1e-4) and same_fleet_basin(thinned, whole)
+    # each names the pair it grew from, its graph's best-connected (here the thinned graph's 1-2, the whole's 3-4)
+    for result in (thinned, whole):
+        assert set(result.searches[0]["pair"]) == {p["vehicle"] for p in result.placements[:2]}
+    assert thinned.searches[0]["pair"] != whole.searches[0]["pair"]
 
 
 def test_the_softened_graph_widens_the_ranges_only_and_its_solve_never_costs_more():

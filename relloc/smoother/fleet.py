@@ -482,7 +482,7 @@ def smooth_fleet(problem: FleetProblem, candidates: list[Candidate], progress: b
     first_pairs, up to RESEARCHES more, the least cost kept. `workers`: for the search and the
     softer solves (fleet_workers)."""
     coarse = problem.coarse()
-    pairs = first_pairs(problem.links())
+    pairs = first_pairs((coarse or problem).links())  # the searched graph's: a thinned one's differ
     limit = cost_limit(problem.dof)
     results = []
     for first in range(min(1 + RESEARCHES, len(pairs))):
