@@ -272,11 +272,14 @@ def _process_fleet(args) -> int:
 def _searches_line(smoother: dict) -> None:
     """The fleet's searches, where the first one's optimum cost more than the noise model allows."""
     fit, searches = smoother["fit"], smoother["searches"]
+
+    def ended(x: dict) -> str:
+        return f"failed ({x['failed']})" if x["cost"] is None else f"{x['cost']:.1f}" + (" (kept)" if x["kept"] else "")
+
     if len(searches) > 1:
         print(f"searched again: the optimum grown from pair {'-'.join(searches[0]['pair'])} cost "
               f"{searches[0]['cost']:.1f}, above the {fit['limit']:.1f} the noise model allows; "
-              + "; ".join(f"from pair {'-'.join(x['pair'])} {x['cost']:.1f}" + (" (kept)" if x["kept"] else "")
-                          for x in searches[1:]))
+              + "; ".join(f"from pair {'-'.join(x['pair'])} {ended(x)}" for x in searches[1:]))
 
 
 def _pair(text: str) -> tuple[int, int]:

@@ -567,3 +567,38 @@ def test_a_search_whose_optimum_costs_over_the_limit_is_searched_again_from_the_
     out = capsys.readouterr()
     assert out.out.startswith("searched again: the optimum grown from pair 2-4 cost") and "(kept)" in out.out
     assert not out.err
+
+
+def test_a_search_again_that_cannot_be_done_leaves_the_answers_found(monkeypatch, capsys):
+    """Searched again (the limit forced to nothing), the second search raising: it is listed as
+    failed, with its error, and the least cost of the others kept; the first search's error is the
+    run's own."""
+    from relloc.cli import _searches_line
+    from relloc.fleet_pipeline import _candidates, pairwise_banks
+    from relloc.smoother import fleet
+
+    sim = _fleet_case(n=3, duration=20.0)
+    settings = load_scenario("fleet-4").settings
+    problem = FleetProblem(sim.log, settings)
+    candidates = _candidates(pairwise_banks(sim.log, settings, "1", workers=1), settings)
+    grown = fleet._grown
+
+    def second_fails(*args):
+        if args[-1] == 1:
+            raise ValueError("no placement")
+        return grown(*args)
+
+    monkeypatch.setattr(fleet, "cost_limit", lambda dof: 0.0)
+    monkeypatch.setattr(fleet, "_grown", second_fails)
+    result = fleet.smooth_fleet(problem, candidates, workers=1)
+    searches = result.searches
+    assert len(searches) == 3 and searches[1] == {"pair": searches[1]["pair"], "cost": None, "failed": "no placement",
+                                                  "kept": False}
+    costs = [searches[0]["cost"], searches[2]["cost"]]
+    assert result.cost == min(costs)
+    assert [s["kept"] for s in searches] == [costs[0] <= costs[1], False, costs[0] > costs[1]]
+    _searches_line({"fit": {"limit": 0.0}, "searches": list(searches)})
+    assert "failed (no placement)" in capsys.readouterr().out
+    monkeypatch.setattr(fleet, "_grown", lambda *args: (_ for _ in ()).throw(ValueError("first")))
+    with pytest.raises(ValueError, match="first"):
+        fleet.smooth_fleet(problem, candidates, workers=1)

@@ -484,17 +484,25 @@ def smooth_fleet(problem: FleetProblem, candidates: list[Candidate], progress: b
     coarse = problem.coarse()
     pairs = first_pairs((coarse or problem).links())  # the searched graph's: a thinned one's differ
     limit = cost_limit(problem.dof)
-    results = []
+    results, searches = [], []  # results: (its index in searches, the result)
     for first in range(min(1 + RESEARCHES, len(pairs))):
-        if results and (limit is None or min(r.cost for r in results) <= limit):
+        if results and (limit is None or min(r.cost for _, r in results) <= limit):
             break
-        results.append(_grown(problem, coarse, candidates, progress, workers, first))
-    best = min(results, key=lambda r: r.cost)
-    result = replace(best, iterations=sum(r.iterations for r in results),
-                     seconds={**best.seconds, **{key: sum(r.seconds[key] for r in results)
+        pair = [problem.names[j] for j in pairs[first]]
+        try:
+            got = _grown(problem, coarse, candidates, progress, workers, first)
+        except ValueError as err:  # the first search's error is the run's; a later one's leaves what was found
+            if not results:
+                raise
+            searches.append({"pair": pair, "cost": None, "failed": str(err)})
+            continue
+        results.append((len(searches), got))
+        searches.append({"pair": pair, "cost": got.cost})
+    kept, best = min(results, key=lambda r: r[1].cost)
+    result = replace(best, iterations=sum(r.iterations for _, r in results),
+                     seconds={**best.seconds, **{key: sum(r.seconds[key] for _, r in results)
                                                  for key in ("search", "optimise")}},
-                     searches=tuple({"pair": [problem.names[j] for j in pairs[i]], "cost": r.cost, "kept": r is best}
-                                    for i, r in enumerate(results)))
+                     searches=tuple({**x, "kept": i == kept} for i, x in enumerate(searches)))
     if not covariance:
         return result
     result = with_fleet_covariance(problem, result)
