@@ -196,6 +196,7 @@ def test_report_tables_match_runs_csv_and_failed_runs_are_counted(tiny, tmp_path
         cells = [c.strip() for c in line.strip("|").split("|")]
         assert cells[1] == str(len(group)) and cells[-1] == str(len(group) - len(ok))
         assert cells[4] == f"{np.median(ok):.2f}" and cells[8] == f"{success:.0%}"
+        assert cells[-2] == f"{sum(r['smoother_misfit'] == '1' for r in group) / len(group):.0%}"
     assert (tmp_path / "rep" / "tiny-range_loss.png").stat().st_size > 10_000
     assert "failed" in capsys.readouterr().err
     # fixed: --retry-failed does those runs again, and only those

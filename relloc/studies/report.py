@@ -81,15 +81,15 @@ def stats(runs: list[Run]) -> dict:
     run is not a success)."""
     ok = [r for r in runs if r.status == "ok"]
 
-    def col(name):
-        return np.array([r.metrics[name] for r in ok], dtype=float)
+    def col(name):  # a store written before a metric was added has none of it
+        return np.array([r.metrics.get(name, math.nan) for r in ok], dtype=float)
 
     out = {"runs": len(runs), "failed": len(runs) - len(ok)}
     for name in ("filter_position_rmse", "smoother_position_rmse", "bound_position_rms"):
         c = col(name)
         out[f"{name}_median"] = float(np.median(c)) if len(c) else math.nan
         out[f"{name}_p90"] = float(np.percentile(c, 90)) if len(c) else math.nan
-    for name in ("filter_right_basin", "smoother_right_basin", "ambiguous"):
+    for name in ("filter_right_basin", "smoother_right_basin", "ambiguous", "smoother_misfit"):
         out[name] = float(np.sum(col(name)) / len(runs))
     return out
 
@@ -135,7 +135,8 @@ COLUMNS = (("runs", "runs", "{:d}"), ("filter_position_rmse_median", "filter RMS
            ("smoother_position_rmse_p90", "smoother RMSE p90 [m]", "{:.2f}"),
            ("bound_position_rms_median", "bound median [m]", "{:.2f}"),
            ("filter_right_basin", "filter success", "{:.0%}"), ("smoother_right_basin", "smoother success", "{:.0%}"),
-           ("ambiguous", "ambiguous", "{:.0%}"), ("failed", "failed", "{:d}"))
+           ("ambiguous", "ambiguous", "{:.0%}"), ("smoother_misfit", "above the cost limit (fit)", "{:.0%}"),
+           ("failed", "failed", "{:d}"))
 
 
 FLEET_COLUMNS = (("runs", "runs", "{:d}"),
