@@ -599,6 +599,9 @@ def test_a_search_again_that_cannot_be_done_leaves_the_answers_found(monkeypatch
     assert [s["kept"] for s in searches] == [costs[0] <= costs[1], False, costs[0] > costs[1]]
     _searches_line({"fit": {"limit": 0.0}, "searches": list(searches)})
     assert "failed (no placement)" in capsys.readouterr().out
-    monkeypatch.setattr(fleet, "_grown", lambda *args: (_ for _ in ()).throw(ValueError("first")))
+    def first_fails(*args):
+        raise ValueError("first")
+
+    monkeypatch.setattr(fleet, "_grown", first_fails)
     with pytest.raises(ValueError, match="first"):
         fleet.smooth_fleet(problem, candidates, workers=1)
