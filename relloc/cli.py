@@ -12,7 +12,7 @@ from pathlib import Path
 
 from relloc.evaluation.metrics import BLIND_S, rule_summaries
 from relloc.geometry import wrap
-from relloc.interrupts import held
+from relloc.interrupts import held, received
 from relloc.io.fleet import (
     FleetLog,
     check_fleet,
@@ -560,16 +560,21 @@ def main(argv=None) -> int:
         warnings.formatwarning = lambda message, *a, **k: f"relloc: warning: {message}\n"
         try:
             return args.func(args)
-        except (LogError, ScenarioError, ValueError) as err:
-            print(f"relloc: error: {err}", file=sys.stderr)
-            return 2
-        except OSError as err:  # the disk full, a file that vanished: one line, not a traceback
-            print(f"relloc: error: {err.filename or ''}{': ' if err.filename else ''}{err.strerror or err}",
-                  file=sys.stderr)
-            return 2
         except KeyboardInterrupt:
             print("relloc: interrupted", file=sys.stderr)
             return 130
+        except Exception as err:
+            if received():  # Ctrl-C, which a library turned into an error of its own
+                print("relloc: interrupted", file=sys.stderr)
+                return 130
+            if isinstance(err, (LogError, ScenarioError, ValueError)):
+                print(f"relloc: error: {err}", file=sys.stderr)
+                return 2
+            if isinstance(err, OSError):  # the disk full, a file that vanished: one line, not a traceback
+                print(f"relloc: error: {err.filename or ''}{': ' if err.filename else ''}{err.strerror or err}",
+                      file=sys.stderr)
+                return 2
+            raise
 
 
 if __name__ == "__main__":

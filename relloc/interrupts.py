@@ -16,6 +16,7 @@ import sys
 import threading
 
 _running = [False]  # a command installed these and has not ended
+_received = [False]  # Ctrl-C has come since install()
 _in_hook = [False]  # the unraisable hook is sending an interrupt on
 
 
@@ -34,8 +35,16 @@ def _interrupt(signum, frame):
     if _in_hook[0]:  # not inside the hook that sends it on: once it has returned
         _later()
         return
+    _received[0] = True
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # one interrupt is enough: the ones after it are ignored
     raise KeyboardInterrupt
+
+
+def received() -> bool:
+    """Whether Ctrl-C has come to this command: a library may turn the KeyboardInterrupt into an
+    error of its own (numba, interrupted while it compiles, later raises "RuntimeError: no compiled
+    object yet"), which is then the interrupt's, not a failure of the command's."""
+    return _received[0]
 
 
 def _later() -> None:
@@ -48,7 +57,8 @@ def _later() -> None:
 def _unraisable(hook):
     def handle(unraisable):
         if not issubclass(unraisable.exc_type, KeyboardInterrupt):
-            hook(unraisable)
+            if not _received[0]:  # after Ctrl-C, a finaliser of a library cut off mid-way (llvmlite's) may fail
+                hook(unraisable)
         elif _running[0]:  # the interrupt a finaliser swallowed, sent again to the command
             _in_hook[0] = True
             try:

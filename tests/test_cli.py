@@ -311,14 +311,17 @@ def test_ctrl_c_at_any_moment_of_process_is_one_line_and_130(tmp_path):
     """Issue 21: Ctrl-C in the first two seconds of `relloc process` once gave, one try in seven, a
     traceback from inside `import gtsam` or numba's llvmlite; later ones left some outputs behind.
     (From 0.5 s on: the interpreter's own start, before relloc's first line, is Python's; a loaded
-    machine may take a few tenths of a second over it.) Python's fault handler on: a crash (twice in
-    many CI runs a SIGSEGV, not seen in 500 tries here, 240 of them with numba's cache emptied)
-    shows where it was in the message."""
+    machine may take a few tenths of a second over it.) Python's fault handler on: a crash shows
+    where it was in the message. Interrupted inside numba's first compilation, one try in about 30
+    ended by numba's "RuntimeError: no compiled object yet", or an llvmlite finaliser's error after
+    the one line, or "free(): double free" (SIGABRT) as the interpreter collected llvmlite's objects
+    at exit (CI saw SIGSEGV twice); now the interrupt is the command's whatever error it became,
+    finalisers' errors after it are dropped, and the process ends without the teardown (40 of 40)."""
     assert main(["simulate", "paper-mhekf", "--seed", "2", "--out", str(tmp_path / "sim")]) == 0
     env = dict(os.environ, PYTHONFAULTHANDLER="1")
     endings = []
     warm = (0.5, 0.6, 0.7, 0.8, 0.9, 1.0, 1.1, 1.2, 1.4, 1.6, 1.8, 2.1, 2.4, 2.9, 3.5, 4.2)
-    cold = (1.5, 2.5, 3.5)  # with numba's cache empty: inside its first compilation
+    cold = (1.5, 2.0, 2.5, 3.0, 3.5)  # with numba's cache empty: inside its first compilation
     for i, delay in enumerate(warm + cold):
         out = tmp_path / f"out{i}"
         cache = {"NUMBA_CACHE_DIR": str(tmp_path / f"numba{i}")} if i >= len(warm) else {}
