@@ -581,10 +581,11 @@ def test_a_search_again_that_cannot_be_done_leaves_the_answers_found(monkeypatch
     settings = load_scenario("fleet-4").settings
     problem = FleetProblem(sim.log, settings)
     candidates = _candidates(pairwise_banks(sim.log, settings, "1", workers=1), settings)
-    grown = fleet._grown
+    grown, calls = fleet._grown, []
 
     def second_fails(*args):
-        if args[-1] == 1:
+        calls.append(args[-1])  # the pair it grows from
+        if len(calls) == 2:
             raise ValueError("no placement")
         return grown(*args)
 
@@ -594,6 +595,7 @@ def test_a_search_again_that_cannot_be_done_leaves_the_answers_found(monkeypatch
     searches = result.searches
     assert len(searches) == 3 and searches[1] == {"pair": searches[1]["pair"], "cost": None, "failed": "no placement",
                                                   "kept": False}
+    assert calls == fleet.first_pairs(problem.links())[:3] and len(set(calls)) == 3
     costs = [searches[0]["cost"], searches[2]["cost"]]
     assert result.cost == min(costs)
     assert [s["kept"] for s in searches] == [costs[0] <= costs[1], False, costs[0] > costs[1]]

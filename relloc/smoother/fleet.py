@@ -402,9 +402,9 @@ def first_pairs(links: np.ndarray) -> list[tuple[int, int]]:
 
 
 def search(problem: FleetProblem, candidates: list[Candidate], progress: bool | None = False,
-           workers: int | None = None, anchors: int = ANCHORS, first: int = 0):
+           workers: int | None = None, anchors: int = ANCHORS, pair: tuple[int, int] | None = None):
     """The start of the whole graph: (values, placements, iterations). Grows from the pair with the
-    most ranges (or the `first`-th of first_pairs), one of it (the frame, if in it) dead-reckoned
+    most ranges (or the members `pair`, of first_pairs), one of it (the frame, if in it) dead-reckoned
     from the origin; each newcomer is the vehicle with the most ranges to those already in, tried
     at every candidate of its pairs with the `anchors` of them it has most ranges to (the next
     `anchors` where none of those placements could be solved), kept at the least cost of the
@@ -421,7 +421,7 @@ def search(problem: FleetProblem, candidates: list[Candidate], progress: bool | 
     by_pair = {}
     for c in candidates:
         by_pair.setdefault(frozenset((member[c.one], member[c.two])), []).append(c)
-    a, b = first_pairs(links)[first]
+    a, b = pair or first_pairs(links)[0]
     root = 0 if 0 in (a, b) else a
     inside = [root]
     values = problem.dead_reckoned(root)
@@ -490,7 +490,7 @@ def smooth_fleet(problem: FleetProblem, candidates: list[Candidate], progress: b
             break
         pair = [problem.names[j] for j in pairs[first]]
         try:
-            got = _grown(problem, coarse, candidates, progress, workers, first)
+            got = _grown(problem, coarse, candidates, progress, workers, pairs[first])
         except ValueError as err:  # the first search's error is the run's; a later one's leaves what was found
             if not results:
                 raise
@@ -510,11 +510,11 @@ def smooth_fleet(problem: FleetProblem, candidates: list[Candidate], progress: b
 
 
 def _grown(problem: FleetProblem, coarse: FleetProblem | None, candidates: list[Candidate], progress, workers,
-           first: int) -> FleetResult:
-    """smooth_fleet's optimum from one search (grown from first_pairs' `first`), without covariances."""
+           pair: tuple[int, int]) -> FleetResult:
+    """smooth_fleet's optimum from one search (grown from the members `pair`), without covariances."""
     begin = time.perf_counter()
     on = coarse or problem  # the search and the restarts; then the full graph solved from there
-    start, placements, steps = search(on, candidates, progress, workers, first=first)
+    start, placements, steps = search(on, candidates, progress, workers, pair=pair)
     searched = time.perf_counter() - begin
     result = solved(on, start)  # to the full tolerance, the gauge on the frame
     # each restart's move solved with that vehicle alone, the others held; the kept ones polished together
