@@ -589,7 +589,7 @@ def test_a_search_again_that_cannot_be_done_leaves_the_answers_found(monkeypatch
             raise ValueError("no placement")
         return grown(*args)
 
-    monkeypatch.setattr(fleet, "cost_limit", lambda dof: 0.0)
+    monkeypatch.setattr(fleet, "above_limit", lambda cost, dof: True)
     monkeypatch.setattr(fleet, "_grown", second_fails)
     result = fleet.smooth_fleet(problem, candidates, workers=1)
     searches = result.searches

@@ -34,7 +34,7 @@ from relloc.smoother.graph import Chain, Part, range_noise_model
 from relloc.smoother.marginals import fleet_layout
 from relloc.smoother.solve import (
     RESTART_TOLERANCE,
-    cost_limit,
+    above_limit,
     final_sigma,
     gauss_newton,
     optimise,
@@ -483,10 +483,9 @@ def smooth_fleet(problem: FleetProblem, candidates: list[Candidate], progress: b
     softer solves (fleet_workers)."""
     coarse = problem.coarse()
     pairs = first_pairs((coarse or problem).links())  # the searched graph's: a thinned one's differ
-    limit = cost_limit(problem.dof)
     results, searches = [], []  # results: (its index in searches, the result)
     for first in range(min(1 + RESEARCHES, len(pairs))):
-        if results and (limit is None or min(r.cost for _, r in results) <= limit):
+        if results and not above_limit(min(r.cost for _, r in results), problem.dof):
             break
         pair = [problem.names[j] for j in pairs[first]]
         try:

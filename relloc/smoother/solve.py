@@ -234,11 +234,17 @@ def cost_limit(dof: int) -> float | None:
     return 0.5 * (dof + FIT_SIGMAS * math.sqrt(2.0 * dof)) if dof >= 1 else None
 
 
+def above_limit(cost: float, dof: int) -> bool:
+    """Whether an optimum costs more than cost_limit (False where nothing is overdetermined)."""
+    limit = cost_limit(dof)
+    return limit is not None and cost > limit
+
+
 def fit(cost: float, dof: int, what: str = "the optimum") -> dict:
     """How an optimum's cost compares with what its noise model expects (summary.json's `fit`),
     with a warning where it costs more than cost_limit."""
     limit = cost_limit(dof)
-    fits = None if limit is None else cost <= limit
+    fits = None if limit is None else not above_limit(cost, dof)
     if fits is False:
         warnings.warn(f"{what} costs {cost:.1f}, above the {limit:.1f} its noise model allows (expected "
                       f"{0.5 * dof:.1f}): another basin, or the settings' sigmas too small for these data",

@@ -26,7 +26,7 @@ from relloc.sim.fleet import FleetConfig, FleetSimulation, apply_dropouts, simul
 from relloc.sim.simulator import SimConfig, Simulation, simulate
 from relloc.smoother.fleet import FleetResult
 from relloc.smoother.graph import Problem
-from relloc.smoother.solve import Choice, SmoothResult, choose, cost_limit
+from relloc.smoother.solve import Choice, SmoothResult, above_limit, choose
 
 METRICS = ("ranges", "hypotheses",
            "filter_hypothesis", "filter_position_rmse", "filter_heading_rmse", "filter_final_error", "filter_nees",
@@ -75,8 +75,7 @@ def evaluate(sim: Simulation, log: Log, settings: Settings, rule: str = "chi", c
     row["filter_right_basin"] = int(ends_in_basin(scores["filter"].final_position_error))
     row["smoother_right_basin"] = int(same_basin(best, truth_seeded))
     row["ambiguous"] = int(choice.ambiguous)
-    limit = cost_limit(problem.dof)  # above it the answer is another basin's (or the sigmas are too small)
-    row["smoother_misfit"] = int(limit is not None and best.cost > limit)
+    row["smoother_misfit"] = int(above_limit(best.cost, problem.dof))  # another basin's, or the sigmas too small
     crb = cramer_rao(problem, sim.t, sim.world)
     row["bound_position_rms"], row["bound_heading_rms"] = rms_sigmas(crb)
     return Evaluation(row, bank, choice, problem, truth_seeded)
