@@ -9,6 +9,7 @@ from dataclasses import replace
 import gtsam
 import numpy as np
 import pytest
+from dense import dense_joint
 
 from relloc.evaluation.basin import fleet_truth_optimum, same_fleet_basin
 from relloc.evaluation.metrics import chi2_quantile, nees_band, share_interval
@@ -427,20 +428,13 @@ def test_the_fleets_chain_marginals_are_the_dense_inverse():
     settings = load_scenario("fleet-4").settings
     problem = FleetProblem(sim.log, settings)
     values = fleet_truth_optimum(problem, sim.truth).values
-    ordering = gtsam.Ordering()
-    for key in values.keys():
-        ordering.push_back(key)
-    jacobian, _ = problem.graph.linearize(values).jacobian(ordering)
-    r_inv = np.linalg.inv(np.linalg.qr(jacobian, mode="r"))
-    dense = r_inv @ r_inv.T
-    where = {key: 3 * i for i, key in enumerate(values.keys())}
+    dense = dense_joint(problem.graph, values)
     marginals = ChainMarginals(problem.graph, values, len(problem.grid), problem.layout)
     n, worst = len(problem.grid), 0.0
     for k in range(n):
         keys = [problem.key(j, k) for j in range(3)] + ([problem.key(2, k + 1), problem.key(0, k + 1)] if k < n - 1
                                                          else [])
-        index = np.concatenate([np.arange(3) + where[key] for key in keys])
-        want = dense[np.ix_(index, index)]
+        want = dense(keys)
         worst = max(worst, np.abs(marginals.joint(keys) - want).max() / np.abs(want).max())
     assert worst <= 1e-10
 

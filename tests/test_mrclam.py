@@ -5,12 +5,11 @@ folder fails these tests; elsewhere they are skipped with the reason."""
 
 import itertools
 import math
-import os
 from concurrent.futures import ProcessPoolExecutor
-from pathlib import Path
 
 import numpy as np
 import pytest
+from mrclam_data import DATA
 
 from relloc.cli import main
 from relloc.geometry import wrap
@@ -19,21 +18,11 @@ from relloc.io.mrclam import ROBOTS, _table, binned_odometry, odometry_lead, odo
 from relloc.sim.scenario import load_scenario
 from relloc.studies.real_data import evaluate_pair
 
-DATA = Path(os.environ.get("RELLOC_MRCLAM", Path(__file__).resolve().parents[2] / "shared" / "data" / "mrclam6"))
 PAIRS = list(itertools.combinations(ROBOTS, 2))
 # robot-to-robot range counts, both directions together (the dataset's README)
 RANGE_COUNTS = {(1, 2): 312, (1, 3): 508, (1, 4): 209, (1, 5): 452, (2, 3): 397, (2, 4): 341, (2, 5): 623,
                 (3, 4): 308, (3, 5): 480, (4, 5): 358}
-pytestmark = pytest.mark.slow  # real data
-
-
-@pytest.fixture(scope="module", autouse=True)
-def data():
-    if not (DATA / "Barcodes.dat").exists():
-        message = f"MR.CLAM Dataset 6 not found at {DATA} (set RELLOC_MRCLAM to its folder)"
-        if os.environ.get("CI"):
-            pytest.fail(message)
-        pytest.skip(message)
+pytestmark = [pytest.mark.slow, pytest.mark.usefixtures("mrclam_present")]  # real data
 
 
 @pytest.mark.parametrize("pair", PAIRS)

@@ -5,11 +5,10 @@ The data is not part of the repository: skipped without it (failed under CI), as
 
 import itertools
 import math
-import os
-from pathlib import Path
 
 import numpy as np
 import pytest
+from mrclam_data import DATA
 
 from relloc.cli import main
 from relloc.geometry import wrap
@@ -17,18 +16,8 @@ from relloc.io.fleet import pair_truth, read_fleet_log, read_world_truth
 from relloc.io.log import HEADING, ODOM, RANGE
 from relloc.io.mrclam import ROBOTS, _barcodes, _table, read_mrclam, read_mrclam_fleet, vicon
 
-DATA = Path(os.environ.get("RELLOC_MRCLAM", Path(__file__).resolve().parents[2] / "shared" / "data" / "mrclam6"))
 FIELDS = ("t", "kind", "vehicle", "v", "omega", "range", "psi", "arrival")
-pytestmark = pytest.mark.slow  # real data
-
-
-@pytest.fixture(scope="module", autouse=True)
-def data():
-    if not (DATA / "Barcodes.dat").exists():
-        message = f"MR.CLAM Dataset 6 not found at {DATA} (set RELLOC_MRCLAM to its folder)"
-        if os.environ.get("CI"):
-            pytest.fail(message)
-        pytest.skip(message)
+pytestmark = [pytest.mark.slow, pytest.mark.usefixtures("mrclam_present")]  # real data
 
 
 @pytest.fixture(scope="module")

@@ -6,6 +6,7 @@ import math
 import gtsam
 import numpy as np
 import pytest
+from dense import dense_joint
 
 from relloc import Settings, SimConfig, run_mhekf, simulate
 from relloc.cli import main
@@ -330,24 +331,16 @@ def test_chain_marginals_equal_gtsams_marginals_and_a_dense_inverse(monkeypatch)
     bank = run_mhekf(sim.log, settings)
     # at a hypothesis's starting values: what is compared is the computations, not an optimiser
     values = problem.initial(bank.t, bank.x[:, bank.winner("likelihood")])
-    ordering = gtsam.Ordering()
-    for key in values.keys():
-        ordering.push_back(key)
-    jacobian, _ = problem.graph.linearize(values).jacobian(ordering)
-    r_inv = np.linalg.inv(np.linalg.qr(jacobian, mode="r"))
-    dense = r_inv @ r_inv.T
-    where = {key: 3 * i for i, key in enumerate(values.keys())}
+    dense = dense_joint(problem.graph, values)
     n = len(problem.grid)
     ours, theirs = ChainMarginals(problem.graph, values, n), gtsam.Marginals(problem.graph, values)
     for k in range(n):
-        index = np.concatenate([np.arange(3) + where[key] for key in (X(k), Y(k))])
-        want = dense[np.ix_(index, index)]
+        want = dense((X(k), Y(k)))
         assert np.abs(ours.blocks[k] - want).max() <= 1e-10 * np.abs(want).max()
     for k in (0, 7, 150, n - 2, n - 1):
         for keys in ((X(k), Y(k)), (Y(k), X(k)), (Y(k),), (X(k), X(k + 1)), (Y(k + 1), Y(k)), (X(k + 1), Y(k)))[
                 : 3 if k == n - 1 else 6]:
-            index = np.concatenate([np.arange(3) + where[key] for key in keys])
-            want = dense[np.ix_(index, index)]
+            want = dense(keys)
             scale = np.abs(want).max()
             assert np.abs(ours.joint(keys) - want).max() <= 1e-10 * scale
             gtsams = theirs.jointMarginalCovariance(gtsam.KeyVector(list(keys))).fullMatrix()
