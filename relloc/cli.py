@@ -125,7 +125,7 @@ def cmd_filter(args) -> int:
         raise LogError(f"{args.log}: a fleet log (a peer column): relloc filter reads pair logs; relloc process "
                        "reads fleet logs (its filter.csv holds each pairwise MHEKF to the frame vehicle)")
     log = read_log(args.log, args.lenient)
-    truth = read_truth(args.truth) if args.truth else None
+    truth = read_truth(args.truth).check_covers(log.t, args.truth) if args.truth else None
     with held():  # Ctrl-C waits for the import's end (relloc.interrupts)
         from relloc.filter.mhekf import run_mhekf  # deferred: numba loads slowly; a bad log needs none
 
@@ -150,6 +150,8 @@ def cmd_process(args) -> int:
     truth = read_any_truth(args.truth) if args.truth else None
     if isinstance(truth, dict):
         truth = pair_truth(truth, "1", "2", args.truth)
+    if truth is not None:
+        truth.check_covers(log.t, args.truth)
     with held():  # Ctrl-C waits for the import's end (relloc.interrupts)
         from relloc.pipeline import process, write_outputs  # deferred: gtsam, numba load slowly; a bad log needs none
         from relloc.smoother.noise import enough_ranges
@@ -226,9 +228,9 @@ def _process_fleet(args) -> int:
     if truth is not None and not isinstance(truth, dict):
         raise LogError(f"{args.truth}: a fleet's truth is in the world form (t,vehicle,x,y,psi)")
     for name in fleet.vehicles if truth is not None else ():  # every relative truth the scores use, before the work
-        pair_truth(truth, name, frame, args.truth)
+        pair_truth(truth, name, frame, args.truth).check_covers(fleet.t, args.truth)
     for a, b, _ in fleet.ranged_pairs() if truth is not None else ():
-        pair_truth(truth, a, b, args.truth)
+        pair_truth(truth, a, b, args.truth).check_covers(fleet.t, args.truth)
     with held():  # Ctrl-C waits for the import's end (relloc.interrupts)
         from relloc.fleet_pipeline import process_fleet, write_fleet_outputs  # deferred: gtsam, numba
         from relloc.smoother.noise import enough_ranges

@@ -14,7 +14,17 @@ from relloc.evaluation import plots
 from relloc.evaluation.metrics import BLIND_S, Accuracy, blind_at, score
 from relloc.filter.bank import BankResult
 from relloc.filter.mhekf import run_mhekf
-from relloc.io.log import ODOM, PROCESS_OUTPUTS, RANGE, Log, Truth, atomic_write, staged_folder, write_tum
+from relloc.io.log import (
+    ODOM,
+    PROCESS_LEFTOVERS,
+    PROCESS_OUTPUTS,
+    RANGE,
+    Log,
+    Truth,
+    atomic_write,
+    staged_folder,
+    write_tum,
+)
 from relloc.settings import RULES, Settings
 from relloc.sim import dropouts
 from relloc.smoother.calibration import CalibrationEstimate, calibrate_thinned
@@ -215,7 +225,7 @@ def write_outputs(result: Processed, out, truth: Truth | None = None) -> list[Pa
     leaves `out` as it was, and a truth.tum of an earlier run with a truth does not stay."""
     filt = result.bank.estimate("chi")
     best = result.choice.best
-    with staged_folder(out, PROCESS_OUTPUTS) as stage:
+    with staged_folder(out, PROCESS_OUTPUTS, PROCESS_LEFTOVERS) as stage:
         result.bank.write_filter_csv(stage / "filter.csv")
         best.write_csv(stage / "smoother.csv")
         tum = [("filter.tum", filt[0], filt[1]), ("smoother.tum", best.t, best.x)]

@@ -292,6 +292,38 @@ def test_process_into_an_earlier_out_leaves_no_stale_file_and_a_failure_leaves_i
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out", "sim"]
 
 
+def test_process_removes_what_an_earlier_fleet_run_wrote_and_keeps_other_files(tmp_path):
+    """A pair's run into a folder where a fleet's run was: the fleet's per-vehicle files and map go
+    (evo would read them as this run's); a file of the user's stays."""
+    assert main(["simulate", "paper-mhekf", "--seed", "3", "--out", str(tmp_path / "sim")]) == 0
+    out = tmp_path / "out"
+    out.mkdir()
+    earlier = ["smoother_3.tum", "filter_3.tum", "truth_4.tum", "map.png", "summary.json"]
+    for name in earlier + ["notes.txt", "smoother_3.tum.bak"]:
+        (out / name).write_text("an earlier run's")
+    assert main(["process", str(tmp_path / "sim" / "log.csv"), "--out", str(out), "--n-eta", "12", "--no-progress",
+                 "--no-auto-noise", "--no-calibrate"]) == 0
+    names = {p.name for p in out.iterdir()}
+    assert names == (set(PROCESS_OUTPUTS) - {"truth.tum"}) | {"notes.txt", "smoother_3.tum.bak"}
+    assert (out / "summary.json").read_text() != "an earlier run's"
+
+
+def test_a_truth_that_covers_none_of_the_log_is_one_line_before_any_work(tmp_path, capsys):
+    assert main(["simulate", "paper-mhekf", "--seed", "3", "--out", str(tmp_path / "sim")]) == 0
+    truth = tmp_path / "sim" / "truth.csv"
+    lines = truth.read_text().splitlines()
+    shifted = tmp_path / "shifted.csv"
+    shifted.write_text("\n".join([lines[0]] + [f"{float(line.split(',')[0]) + 1000:g},{line.split(',', 1)[1]}"
+                                                for line in lines[1:]]) + "\n")
+    for command in ("process", "filter"):
+        capsys.readouterr()
+        assert main([command, str(tmp_path / "sim" / "log.csv"), "--truth", str(shifted), "--out",
+                     str(tmp_path / command), "--no-progress"]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and f"{shifted}: the truth (t = 1000 to 1100 s) covers none of the log's" in err
+        assert not (tmp_path / command).exists()
+
+
 @pytest.mark.parametrize("make, message", [
     (lambda d: (d / "out").write_text("x"), "exists and is not a folder"),
     (lambda d: (d / "afile").write_text("x"), "afile is not a folder"),

@@ -60,6 +60,22 @@ def test_scores_are_recorded_over_time_and_the_winner_is_near_the_truth():
         res.winner("best")
 
 
+def test_ranges_after_vehicle_2s_last_odometry_are_recorded_at_the_last_range():
+    """A log whose ranges go on after vehicle 2's odometry ends (the TIERS bag: 2 of 126): the
+    filter holds the odometry and records at the last range too, as the smoother's grid has it;
+    it once left them out of its record, and a log whose only range came after crashed."""
+    sim = simulate(SimConfig(duration=30.0), seed=1)
+    log = sim.log
+    late = log.select(~((log.t > 25.0) & (log.vehicle == 2)))  # vehicle 2's odometry stops at 25 s
+    res = run_mhekf(late, Settings(n_eta=12))
+    ranges = late.t[late.kind == 1]
+    assert res.t[-1] == ranges[-1] > 25.0 and res.n_ranges[-1] == len(ranges)
+    assert res.t[-2] == 25.0  # vehicle 2's last odometry, then the last range
+    only = late.select((late.kind != 1) | (late.t == ranges[-1]))  # its one range after vehicle 2's last odometry
+    res = run_mhekf(only, Settings(n_eta=12))
+    assert res.t.tolist() == [ranges[-1]] and res.n_ranges.tolist() == [1]
+
+
 @pytest.mark.parametrize("paper", [True, False], ids=["paper EKF", "polar"])
 def test_diverging_hypotheses_are_frozen_finite_over_an_hour(paper):
     """One hour at 10 Hz: no NaN, no overflow warning, and the winner is as if it ran alone. The

@@ -21,7 +21,8 @@ from relloc.settings import Settings, check_choice, rule_name
 
 @dataclass(frozen=True)
 class BankResult:
-    """Every hypothesis's trajectory, covariance and scores at the record times (vehicle-2 odom);
+    """Every hypothesis's trajectory, covariance and scores at the record times (vehicle-2 odom,
+    and the last range's where it comes after them, as the smoother's grid);
     the covariances of all of them, or of those in `kept` (see with_covariances)."""
 
     t: np.ndarray  # (T,)
@@ -155,6 +156,8 @@ def run_bank(log: Log, x0, P0, settings: Settings = Settings(), progress: bool |
     rec_times = np.unique(log.t[idx][(log.kind[idx] == ODOM) & (log.vehicle[idx] == 2)])
     inputs = _inputs(log, times, t0, settings)
     ranges = idx[log.kind[idx] == RANGE]
+    if not len(rec_times) or log.t[ranges[-1]] > rec_times[-1]:  # ranges after vehicle 2's last odometry: held
+        rec_times = np.append(rec_times, log.t[ranges[-1]])
     range_start = np.searchsorted(group[log.kind[idx] == RANGE], np.arange(len(times) + 1))
     slots = np.full(len(times), -1, np.int64)
     slots[np.searchsorted(times, rec_times)] = np.arange(len(rec_times))

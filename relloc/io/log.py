@@ -163,6 +163,15 @@ class Truth:
         times = np.asarray(times, dtype=float)
         return (times >= self.t[0]) & (times <= self.t[-1])
 
+    def check_covers(self, times, source="truth") -> "Truth":
+        """This truth, or an error where it covers none of `times` (a log's): there would be nothing
+        to score, found before the work rather than after it."""
+        times = np.asarray(times, dtype=float)
+        if len(times) and not self.covers(times).any():
+            raise LogError(f"{source}: the truth (t = {self.t[0]:.10g} to {self.t[-1]:.10g} s) covers none of the "
+                           f"log's times (t = {times.min():.10g} to {times.max():.10g} s)")
+        return self
+
     def at(self, times) -> np.ndarray:
         """Truth interpolated at the given times (heading unwrapped, then wrapped)."""
         out = interp_pose(times, self.t, self.x)
@@ -510,11 +519,13 @@ def check_file_out(path, option: str = "--out") -> Path:
 
 
 @contextmanager
-def staged_folder(out, names=None):
+def staged_folder(out, names=None, leftovers=()):
     """A temporary folder inside `out` (so on its file system, a mount point's too) that a run writes
     its outputs into. Once the run is done, each of `names` it wrote is moved into `out`, and one an
     earlier run left there that this run did not write is removed (names None: every file it wrote
-    is moved in); if the run fails, nothing of it reaches `out` (made for it: removed again)."""
+    is moved in), as is every file matching one of the glob patterns `leftovers` that this run did
+    not write (an earlier run's of the same command: a fleet's per-vehicle files); if the run fails,
+    nothing of it reaches `out` (made for it: removed again)."""
     out = check_out(out, names or ())
     made = not out.exists()
     with held():  # Ctrl-C waits until the staging folder is made, moved in, or removed
@@ -523,11 +534,16 @@ def staged_folder(out, names=None):
     try:
         yield staging
         with held():
-            for name in sorted(p.name for p in staging.iterdir()) if names is None else names:
-                if (staging / name).exists():
+            wrote = {p.name for p in staging.iterdir()}
+            for name in sorted(wrote) if names is None else names:
+                if name in wrote:
                     os.replace(staging / name, out / name)
                 elif (out / name).exists():
                     (out / name).unlink()
+            for pattern in leftovers:
+                for path in out.glob(pattern):
+                    if path.name not in wrote and path.is_file():
+                        path.unlink()
             made = False
     finally:
         with held():
@@ -539,6 +555,9 @@ def staged_folder(out, names=None):
 
 PROCESS_OUTPUTS = ("filter.csv", "smoother.csv", "filter.tum", "smoother.tum", "truth.tum", "summary.json",
                    "errors.png", "paths.png")  # what relloc process writes into --out (truth.tum only with a truth)
+# what relloc process of a pair's or a fleet's log may have written into --out: a later run removes
+# those it does not write again (a fleet's vehicle gone, a pair's run where a fleet's was)
+PROCESS_LEFTOVERS = PROCESS_OUTPUTS + ("map.png", "smoother_*.tum", "filter_*.tum", "truth_*.tum")
 
 
 def text_lines(columns):

@@ -230,7 +230,7 @@ def cost_limit(dof: int) -> float | None:
     """The graph cost (GTSAM's: half a chi-square of `dof`, the graph's residual degrees of
     freedom, where the noise model holds; a robust kernel's is less) FIT_SIGMAS of its standard
     deviations above its mean; None where nothing is overdetermined. An optimum above it is
-    another basin's, or the sigmas are too small for the data."""
+    another basin's, or the data's errors are beyond the sigmas (outliers, or sigmas too small)."""
     return 0.5 * (dof + FIT_SIGMAS * math.sqrt(2.0 * dof)) if dof >= 1 else None
 
 
@@ -247,9 +247,10 @@ def fit(cost: float, dof: int, what: str = "the optimum") -> dict:
     fits = None if limit is None else not above_limit(cost, dof)
     if fits is False:
         warnings.warn(f"{what} costs {cost:.1f}, above the {limit:.1f} its noise model allows (expected "
-                      f"{0.5 * dof:.1f}): another basin, or the settings' sigmas too small for these data",
+                      f"{0.5 * dof:.1f}): another basin, or errors beyond the settings' sigmas (outliers, or sigmas "
+                      "too small for these data)",
                       stacklevel=2)
-    return {"dof": dof, "expected": 0.5 * dof, "limit": limit, "fits": fits}
+    return {"dof": dof, "expected": None if limit is None else 0.5 * dof, "limit": limit, "fits": fits}
 
 
 def rivals(cost: float, other_cost: float, distance: float, sigma: float, settings: Settings) -> bool:
