@@ -22,6 +22,7 @@ from relloc.io.fleet import (
     write_fleet_log,
     write_world_truth,
 )
+from relloc.io.gross import without_gross
 from relloc.io.log import (
     HEADING,
     ODOM,
@@ -62,7 +63,7 @@ def _settings(args, log) -> Settings:
 def _table(bank, rules) -> str:
     """The filter's answer by each selection rule (RuleSummary), with its errors where known."""
     lines = [f"hypotheses {bank.n}, ranges {int(bank.n_ranges[-1])}, diverged {int(bank.diverged.sum())}, "
-             f"first range {bank.rho0:.2f} m at t = {bank.t0:g} s"]
+             f"first range {bank.rho0:.2f} m at t = {bank.t0:.10g} s"]
     head = f"{'rule':<11}{'hyp':>5}{'chi %':>8}{'px':>10}{'py':>10}{'dpsi deg':>10}"
     has_truth = rules[0].accuracy is not None
     if has_truth:
@@ -129,8 +130,10 @@ def cmd_filter(args) -> int:
     with held():  # Ctrl-C waits for the import's end (relloc.interrupts)
         from relloc.filter.mhekf import run_mhekf  # deferred: numba loads slowly; a bad log needs none
 
+    settings = _settings(args, log)
+    log, _ = without_gross(log, settings.sigma_rho, args.log)
     start = time.perf_counter()
-    result = run_mhekf(log, _settings(args, log), None if args.progress else False)
+    result = run_mhekf(log, settings, None if args.progress else False)
     elapsed = time.perf_counter() - start
     out = Path(args.out)
     result.write_filter_csv(out / "filter.csv", args.rule)
@@ -160,10 +163,12 @@ def cmd_process(args) -> int:
     auto_noise = _auto_noise(args, enough_ranges(log.t[log.kind == RANGE]))
     print(_defaults_line(args, settings, auto_noise))
     result = process(log, settings, truth, auto_noise=auto_noise, progress=None if args.progress else False,
-                     calibrate=_calibrate(args))
+                     calibrate=_calibrate(args), source=args.log)
     result = replace(result, summary=replace(result.summary, settings_source=args.settings or "log"))
     written = write_outputs(result, args.out, truth)
     s = result.summary
+    if s.auto_noise is not None:  # first, as it ran: the filter and the smoother below are at its noise
+        print(_noise_line(s.auto_noise.to_json(), s.seconds["auto_noise"]))
     print(_table(result.bank, rule_summaries(result.bank, truth)))
     sm = s.smoother
     line = (f"smoother: hypothesis {sm.hypothesis} chosen of {len(sm.candidates)} candidates smoothed, "
@@ -173,16 +178,15 @@ def cmd_process(args) -> int:
         line += f", position RMSE {a.position_rmse:.2f} m, heading RMSE {math.degrees(a.heading_rmse):.2f} deg"
         if a.blind_share > 0:
             seen = "none" if a.position_rmse_seen is None else f"{a.position_rmse_seen:.2f} m"
+            share = 100 * a.blind_share
             line += (f" ({seen} within {BLIND_S:g} s of a range, {a.position_rmse_blind:.2f} m over the "
-                     f"{100 * a.blind_share:.0f} % of its estimates further from one)")
+                     f"{share:.{0 if share >= 1 else 1}f} % of the estimates the truth covers further from one)")
     print(line + (" (AMBIGUOUS: another answer fits about as well)" if sm.ambiguous else ""))
-    if s.auto_noise is not None:
-        print(_noise_line(s.auto_noise.to_json()))
     if s.calibration is not None:
         print(s.calibration.line())
     if s.nonpositive_ranges:
         print(f"{s.nonpositive_ranges} ranges at or below zero (noise on close passes) used as measured")
-    print(f"filter {s.seconds['filter']:.2f} s, smoother {s.seconds['smoother']:.2f} s; "
+    print(f"{_noise_seconds(s.seconds)}filter {s.seconds['filter']:.2f} s, smoother {s.seconds['smoother']:.2f} s; "
           f"wrote {', '.join(p.name for p in written)} to {Path(args.out).resolve()}/")
     return 0
 
@@ -211,10 +215,17 @@ def _defaults_line(args, settings: Settings, auto_noise: bool) -> str:
             f"paper's and the log's scatter)")
 
 
-def _noise_line(noise: dict) -> str:
-    """What --auto-noise found (summary.json's auto_noise), in a line."""
-    return (f"auto-noise: sigma_rho {noise['sigma_rho']:.4g} m after {len(noise['rounds'])} rounds "
-            f"({sum(r['seconds'] for r in noise['rounds']):.1f} s), from "
+def _noise_seconds(seconds: dict) -> str:
+    """The last line's first words where the noise was estimated: its time, before the filter's."""
+    return f"auto-noise {seconds['auto_noise']:.2f} s, " if "auto_noise" in seconds else ""
+
+
+def _noise_line(noise: dict, seconds: float) -> str:
+    """What --auto-noise found (summary.json's auto_noise) in `seconds` (the filter and smoother
+    run first at the given noise, and the rounds), in a line."""
+    return (f"auto-noise: sigma_rho {noise['sigma_rho']:.4g} m after {len(noise['rounds'])} rounds"
+            + ("" if noise["converged"] else " (NOT settled: the last round's)") + " "
+            f"({seconds:.1f} s, {sum(r['seconds'] for r in noise['rounds']):.1f} s of it the rounds), from "
             f"{noise['held_out']} ranges left out (the odometry's kept: sigma_v {noise['sigma_v']:.4g} m/s, "
             f"sigma_omega {noise['sigma_omega']:.4g} rad/s)")
 
@@ -241,12 +252,12 @@ def _process_fleet(args) -> int:
     auto_noise = _auto_noise(args, enough_ranges(fleet.t[fleet.kind == RANGE]))
     print(_defaults_line(args, settings, auto_noise))
     result = process_fleet(fleet, settings, frame, truth, progress=None if args.progress else False,
-                           auto_noise=auto_noise, calibrate=_calibrate(args))
+                           auto_noise=auto_noise, calibrate=_calibrate(args), source=args.log)
     result.summary["settings_source"] = args.settings or "log"
     written = write_fleet_outputs(result, args.out, truth)
     s = result.summary
     if "auto_noise" in s:
-        print(_noise_line(s["auto_noise"]))
+        print(_noise_line(s["auto_noise"], s["seconds"]["auto_noise"]))
     if result.calibration is not None:
         print(result.calibration.line())
     for name, v in s["vehicles"].items():
@@ -266,7 +277,8 @@ def _process_fleet(args) -> int:
         a = pair["smoother_accuracy"]
         print(f"pair {pair['one']}-{pair['two']} ({pair['ranges']} ranges): smoother position RMSE "
               f"{a['position_rmse']:.2f} m, heading {math.degrees(a['heading_rmse']):.2f} deg")
-    print(f"filters {s['seconds']['filter']:.2f} s, smoother {s['seconds']['smoother']:.2f} s; "
+    print(f"{_noise_seconds(s['seconds'])}filters {s['seconds']['filter']:.2f} s, smoother "
+          f"{s['seconds']['smoother']:.2f} s; "
           f"wrote {', '.join(p.name for p in written)} to {Path(args.out).resolve()}/")
     return 0
 

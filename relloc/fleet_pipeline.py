@@ -17,6 +17,7 @@ from relloc.evaluation.metrics import score
 from relloc.filter.mhekf import run_mhekf
 from relloc.geometry import relative_pose
 from relloc.io.fleet import FleetLog, frame_truth, pair_truth, write_fleet_estimates
+from relloc.io.gross import without_gross
 from relloc.io.log import PROCESS_LEFTOVERS, RANGE, atomic_write, staged_folder, write_tum
 from relloc.pipeline import dropout_spans, strict_json
 from relloc.progress import bar as progress_bar
@@ -78,14 +79,16 @@ def pairwise_banks(fleet: FleetLog, settings: Settings, frame: str, progress: bo
 
 def process_fleet(fleet: FleetLog, settings: Settings = Settings(), frame: str | None = None, truth: dict | None = None,
                   progress: bool | None = False, workers: int | None = None, auto_noise: bool = False,
-                  calibrate: bool = False) -> FleetProcessed:
+                  calibrate: bool = False, source: str = "the log") -> FleetProcessed:
     """The pairwise MHEKFs, their top candidates (settings.top_k by the chi-count) the fleet
-    smoother's search starts; `truth`: world records (io.fleet.read_world_truth), for the scores;
+    smoother's search starts, on the log less the ranges no motion explains (io.gross, warned of as
+    `source`'s); `truth`: world records (io.fleet.read_world_truth), for the scores;
     `workers`: processes for the pairwise MHEKFs and a large fleet's search (1: none); with
     auto_noise, first the noise levels estimated from the fleet graph (smoother.noise.validated, as
     for a pair), then all of it with them; with calibrate, the fleet's optimum then calibrated
     (smoother.calibration, as for a pair)."""
     frame = fleet.frame(frame)
+    fleet, gross_ranges = without_gross(fleet, settings.sigma_rho, source)
     noise, noise_seconds = None, 0.0
     if auto_noise:
         begin = time.perf_counter()
@@ -132,6 +135,7 @@ def process_fleet(fleet: FleetLog, settings: Settings = Settings(), frame: str |
         summary["auto_noise"] = noise.to_json()
     if calibration is not None:
         summary["calibration"] = calibration.to_json()
+    summary["gross_ranges"] = gross_ranges
     return FleetProcessed(fleet, problem, banks, result, filters, summary, calibration)
 
 

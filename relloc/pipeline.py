@@ -14,6 +14,7 @@ from relloc.evaluation import plots
 from relloc.evaluation.metrics import BLIND_S, Accuracy, blind_at, score
 from relloc.filter.bank import BankResult
 from relloc.filter.mhekf import run_mhekf
+from relloc.io.gross import without_gross
 from relloc.io.log import (
     ODOM,
     PROCESS_LEFTOVERS,
@@ -85,6 +86,7 @@ class Summary:
     blind_share: float = 0.0  # share of the estimates further than BLIND_S from any range: dead reckoning
     settings_source: str = "given"  # where the settings came from: "log" (settings.for_log) or --settings' file
     calibration: CalibrationEstimate | None = None  # with calibrate
+    gross_ranges: int = 0  # ranges no motion explains, left out before the work (io.gross)
 
     def to_json(self) -> dict:
         def part(obj) -> dict:
@@ -100,6 +102,7 @@ class Summary:
         out["settings_source"] = self.settings_source
         if self.calibration is not None:
             out["calibration"] = self.calibration.to_json()
+        out["gross_ranges"] = self.gross_ranges
         return out
 
 
@@ -154,10 +157,12 @@ def strict_json(value, where: str = "", nulls: dict | None = None):
 
 
 def process(log: Log, settings: Settings = Settings(), truth: Truth | None = None, auto_noise: bool = False,
-            progress: bool | None = False, calibrate: bool = False) -> Processed:
-    """The MHEKF and the smoother; with auto_noise, first the noise levels estimated from the log;
-    with calibrate, the smoother's answer then calibrated (smoother.calibration).
+            progress: bool | None = False, calibrate: bool = False, source: str = "the log") -> Processed:
+    """The MHEKF and the smoother, on the log less the ranges no motion explains (io.gross, warned
+    of as `source`'s); with auto_noise, first the noise levels estimated from the log; with
+    calibrate, the smoother's answer then calibrated (smoother.calibration).
     progress: bars on stderr for the filter and the smoother (None: only on a terminal)."""
+    log, gross_ranges = without_gross(log, settings.sigma_rho, source)
     noise, noise_seconds = None, 0.0
     if auto_noise:
         begin = time.perf_counter()
@@ -201,7 +206,8 @@ def process(log: Log, settings: Settings = Settings(), truth: Truth | None = Non
                         [CandidateSummary(c.hypothesis, c.cost, int(bank.chi[-1, c.hypothesis]), c.x[-1].tolist())
                          for c in choice.candidates], accuracy[1], fit(best.cost, problem.dof, "the smoother's optimum")),
         seconds, settings, {"spans": len(spans), "seconds": float(np.sum(spans[:, 1] - spans[:, 0]))},
-        noise, int(np.count_nonzero((log.kind == RANGE) & (log.range <= 0))), blind, calibration=calibration)
+        noise, int(np.count_nonzero((log.kind == RANGE) & (log.range <= 0))), blind, calibration=calibration,
+        gross_ranges=gross_ranges)
     return Processed(bank, choice, summary, spans, problem)
 
 

@@ -84,8 +84,8 @@ class CalibrationEstimate:
             return "calibration: nothing determined by the log (left nominal)"
         verdict = ("kept" if self.kept else
                    f"NOT kept (left nominal): not converged in {ROUNDS} rounds (a direction the log leaves flat)"
-                   if not self.converged else f"NOT kept (left nominal): under the {self.needed:.2f} that fitting "
-                   f"noise with {len(on)} parameters exceeds at 1 %")
+                   if not self.converged else f"NOT kept (left nominal): its fall {self.fall:.2f} (less its priors' "
+                   f"share) under the {self.needed:.2f} that fitting noise with {len(on)} parameters exceeds at 1 %")
         return (f"calibration: {', '.join(on)}" + (f"; not determined (left nominal): {', '.join(off)}" if off else "")
                 + f"; graph cost {self.costs[0]:.2f} -> {self.costs[-1]:.2f} in {len(self.seconds)} rounds "
                 f"({sum(self.seconds):.1f} s), {verdict}")

@@ -22,6 +22,7 @@ ranges do not tell its turn-rate noise (docs/smoother.md, "Noise from the log").
 from __future__ import annotations
 
 import time
+import warnings
 from dataclasses import asdict, dataclass
 
 import gtsam
@@ -57,11 +58,12 @@ class NoiseEstimate:
     settings: Settings  # the input settings with sigma_rho replaced
     rounds: list  # NoiseRound, in order
     held_out: int  # ranges left out over the folds
+    converged: bool = True  # the last round changed sigma_rho by under TOLERANCE (else ROUNDS ran out: warned)
 
     def to_json(self) -> dict:
         s = self.settings
         return {"sigma_rho": s.sigma_rho, "sigma_v": s.sigma_v, "sigma_omega": s.sigma_omega,
-                "held_out": self.held_out, "rounds": [asdict(r) for r in self.rounds]}
+                "held_out": self.held_out, "converged": self.converged, "rounds": [asdict(r) for r in self.rounds]}
 
 
 def held_out_folds(range_t: np.ndarray) -> list[np.ndarray]:
@@ -131,7 +133,7 @@ def validated(build, values, settings: Settings, progress: bool | None = False) 
     spread, each from the last round's optimum. progress: a bar of the rounds on stderr."""
     chain = build(settings)
     folds = held_out_folds(chain.range_t)
-    s, rounds = settings, []
+    s, rounds, done = settings, [], False
     bar = progress_bar(ROUNDS, "round", "noise from the log", progress)
     for _ in range(ROUNDS):
         begin = time.perf_counter()
@@ -146,4 +148,8 @@ def validated(build, values, settings: Settings, progress: bool | None = False) 
             break
         chain = build(s)
     bar.close()
-    return NoiseEstimate(s, rounds, sum(len(f) for f in folds))
+    if not done:
+        warnings.warn(f"the noise estimate did not settle in {ROUNDS} rounds (sigma_rho "
+                      f"{' -> '.join(f'{r.sigma_rho:.4g}' for r in rounds)} -> {s.sigma_rho:.4g} m): its last is "
+                      "used; gross outliers among the ranges, or a log that does not determine it", stacklevel=2)
+    return NoiseEstimate(s, rounds, sum(len(f) for f in folds), done)

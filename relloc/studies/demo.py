@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from relloc.evaluation.basin import ends_in_basin, same_basin, truth_optimum
@@ -35,6 +35,7 @@ def run_demo(out, seed: int = 1, progress: bool | None = False) -> Demo:
     start = time.perf_counter()
     sim = simulate(scenario.sim, seed)
     result = process(sim.log, scenario.settings, sim.truth, progress=progress)
+    result = replace(result, summary=replace(result.summary, settings_source=scenario.name))
     seconds = time.perf_counter() - start
     in_basin = same_basin(result.choice.best, truth_optimum(result.problem, sim.truth))
     written = write_outputs(result, out, sim.truth)

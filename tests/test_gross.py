@@ -1,0 +1,69 @@
+"""Ranges no motion explains (relloc.io.gross): left out before the work, counted and warned of."""
+
+import json
+import warnings
+
+import numpy as np
+import pytest
+
+from relloc.cli import main
+from relloc.io.gross import gross, without_gross
+from relloc.io.log import RANGE, write_log, write_truth
+from relloc.sim.scenario import load_scenario
+from relloc.sim.simulator import simulate
+
+
+def test_a_spike_is_gross_and_a_jump_the_motion_explains_is_not():
+    t = np.array([0.0, 1.0, 2.0, 3.0, 63.0, 64.0, 65.0])
+    r = np.array([100.0, 101.0, 900.0, 102.0, 500.0, 501.0, 502.0])  # a spike at 2 s; 60 s blind, then 400 m on
+    ends = np.tile([1, 2], (len(t), 1))
+    speeds = np.array([0.0, 5.0, 5.0])  # 10 m/s apart at most: 60 s explains 400 m
+    assert gross(t, r, ends, speeds, 1.0).tolist() == [False, False, True, False, False, False, False]
+    assert not gross(t, r, ends, np.zeros(3), 50.0).any()  # within 20 sigma_rho of its neighbours
+    first = np.array([5000.0, 101.0, 102.0, 103.0])  # the first range (the MHEKF's circle) against the next two
+    assert gross(t[:4], first, ends[:4], speeds, 1.0).tolist() == [True, False, False, False]
+    assert gross(t[:4], first[::-1], ends[:4], speeds, 1.0).tolist() == [False, False, False, True]  # the last
+    two = r.copy()
+    two[2:4] = 900.0  # two bad readings that agree with each other: the kernel's, not this
+    assert not gross(t, two, ends, speeds, 1.0)[2:4].any()
+    # ranges of other links are not neighbours
+    mixed = np.array([[1, 2], [1, 2], [2, 3], [1, 2], [1, 2], [1, 2], [1, 2]])
+    assert not gross(t, r, mixed, np.full(4, 5.0), 1.0)[2]
+
+
+@pytest.mark.parametrize("name", ["paper-mhekf", "paper-hardware", "dropout-rate"])
+def test_simulated_logs_have_no_gross_range(name):
+    scenario = load_scenario(name)
+    for seed in range(10):
+        log = simulate(scenario.sim, seed).log
+        assert without_gross(log, scenario.settings.sigma_rho)[1] == 0, seed
+
+
+def test_one_range_of_90_km_is_left_out_and_the_answer_is_the_logs_without_it(tmp_path):
+    """One corrupt range drove every hypothesis of the filter to diverge (433 m RMSE against 4.7 m)."""
+    sim = simulate(load_scenario("paper-mhekf").sim, seed=1)
+    log = sim.log
+    spiked = log.select(np.ones(len(log.t), bool))
+    at = np.flatnonzero(log.kind == RANGE)[299]
+    spiked.range[at] = 90000.0
+    keep = np.ones(len(log.t), bool)
+    keep[at] = False
+    write_log(log.select(keep), tmp_path / "clean.csv")  # the log without that range
+    write_log(spiked, tmp_path / "spiked.csv")
+    write_truth(sim.truth, tmp_path / "truth.csv")
+    summaries = {}
+    for name in ("clean", "spiked"):
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            assert main(["process", str(tmp_path / f"{name}.csv"), "--truth", str(tmp_path / "truth.csv"), "--out",
+                         str(tmp_path / name), "--settings", "paper-mhekf", "--no-progress"]) == 0
+        said = [str(w.message) for w in caught if "no motion explains" in str(w.message)]
+        assert said == ([] if name == "clean" else [
+            f"{tmp_path / 'spiked.csv'}: 1 range(s) no motion explains left out (each jumps from both its neighbours "
+            f"on its link by more than the vehicles could move): t = {log.t[at]:.10g} s: 90000 m"])
+        summaries[name] = json.loads((tmp_path / name / "summary.json").read_text())
+    clean, spiked = summaries["clean"], summaries["spiked"]
+    assert (clean["gross_ranges"], spiked["gross_ranges"]) == (0, 1)
+    for who in ("filter", "smoother"):
+        assert spiked[who]["accuracy"] == clean[who]["accuracy"]
+    assert spiked["smoother"]["cost"] == clean["smoother"]["cost"]
