@@ -10,6 +10,7 @@ import warnings
 from dataclasses import replace
 from pathlib import Path
 
+from relloc import __version__
 from relloc.evaluation.metrics import BLIND_S, rule_summaries
 from relloc.geometry import wrap
 from relloc.interrupts import held, received
@@ -460,10 +461,10 @@ def _number(low: float = 0.0, high: float = math.inf, high_open: bool = False, l
 SHARE, OPEN_SHARE, NONNEGATIVE = _number(0.0, 1.0), _number(0.0, 1.0, high_open=True), _number(0.0)
 
 
-def _estimator_parser(sub, name: str, help_text: str) -> argparse.ArgumentParser:
+def _estimator_parser(sub, name: str, help_text: str, log_help: str) -> argparse.ArgumentParser:
     """A command that estimates from a log: the log, the output folder, truth and settings."""
     p = sub.add_parser(name, help=help_text)
-    p.add_argument("log")
+    p.add_argument("log", help=log_help)
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--truth", help="a truth CSV: errors in the output")
     p.add_argument("--settings", help="a scenario file whose [estimator] settings are used")
@@ -476,6 +477,7 @@ def _estimator_parser(sub, name: str, help_text: str) -> argparse.ArgumentParser
 
 def parser() -> argparse.ArgumentParser:
     p = _Parser(prog="relloc", description="relloc: where another vehicle is, and which way it points, from ranges and shared odometry.")
+    p.add_argument("--version", action="version", version=f"relloc {__version__}")
     sub = p.add_subparsers(dest="command", required=True)
 
     s = sub.add_parser("simulate", help="simulate a scenario (a pair or a fleet): DIR/log.csv and DIR/truth.csv")
@@ -495,11 +497,13 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("--late-delay", type=NONNEGATIVE, default=0.5, help="mean delay of a late message [s], exponential")
     s.set_defaults(func=cmd_simulate)
 
-    f = _estimator_parser(sub, "filter", "run the MHEKF on a contract log: DIR/filter.csv")
+    f = _estimator_parser(sub, "filter", "run the MHEKF on a contract log: DIR/filter.csv",
+                          "a pair's log CSV (docs/formats.md)")
     f.add_argument("--rule", choices=RULES + tuple(RULE_ALIASES), default="chi", help="selection rule for filter.csv")
     f.set_defaults(func=cmd_filter)
 
-    r = _estimator_parser(sub, "process", "MHEKF and factor-graph smoother: filter.csv, smoother.csv, summary.json, figures")
+    r = _estimator_parser(sub, "process", "MHEKF and factor-graph smoother: filter.csv, smoother.csv, summary.json, figures",
+                          "a log CSV (docs/formats.md): a pair's, or a fleet's (with a peer column)")
     r.add_argument("--kernel", choices=CHOICES["range_kernel"], help="robust kernel on the range factors")
     r.add_argument("--frame", metavar="ID", help="a fleet log's frame vehicle (default: its smallest id; of vehicles 1 and 2 alone, 2)")
     r.add_argument("--auto-noise", action=argparse.BooleanOptionalAction, default=None,
@@ -558,7 +562,7 @@ def parser() -> argparse.ArgumentParser:
     d.set_defaults(func=cmd_demo)
 
     g = sub.add_parser("figures", help="regenerate the paper's figures from scenarios/")
-    g.add_argument("--out", default="graphs")
+    g.add_argument("--out", default="graphs", help="output folder (default: graphs)")
     g.add_argument("--seed", type=_count(0), default=1)
     g.set_defaults(func=cmd_figures)
     return p

@@ -83,6 +83,8 @@ BAD_LOGS = {
     "not a number": ("t,type,vehicle,v,omega,range,psi\n0,odom,1,fast,0,,\n", ":2: column 'v'"),
     "vehicle 3": ("t,type,vehicle,v,omega,range,psi\n0,odom,3,1,0,,\n", ":2: column 'vehicle'"),
     "missing column": ("t,type,vehicle,v,omega,range\n0,odom,1,1,0,\n", ":1: header lacks column(s) psi"),
+    "misspelt column": ("t,type,vehicle,v,omgea,range,psi\n0,odom,1,1,0,,\n",
+                        ":1: header lacks column(s) omega (it has 'omgea', which is no column)"),
     "short row": ("t,type,vehicle,v,omega,range,psi\n0,odom,1\n", ":2: short row"),
     "no range": ("t,type,vehicle,v,omega,range,psi\n0,odom,1,1,0,,\n0,odom,2,1,0,,\n", "no range row"),
     "no odometry of vehicle 1": ("t,type,vehicle,v,omega,range,psi\n0,odom,2,1,0,,\n0,range,,,,5,\n", "no odom row for vehicle 1"),
@@ -163,6 +165,16 @@ BAD_SCENARIOS = {
     "not toml": ("name = \n", "not valid TOML"),
     "no such file": (None, "no such scenario file"),
 }
+
+
+def test_a_settings_name_of_no_shipped_scenario_lists_the_shipped_ones(tmp_path):
+    """A scenario named, of none shipped (`paper`): the names there are, in one line; --version says the version."""
+    run = relloc("simulate", "paper", "--out", "o", cwd=tmp_path)
+    assert run.returncode == 2 and run.stderr.count("\n") == 1, run.stderr
+    assert "paper: no such scenario file, nor one of that name in scenarios/ (" in run.stderr
+    assert "paper-hardware, paper-mhekf, paper-single" in run.stderr
+    run = relloc("--version", cwd=tmp_path)
+    assert run.returncode == 0 and re.fullmatch(r"relloc \d+\.\d+\.\d+\n", run.stdout), run.stdout
 
 
 @pytest.mark.parametrize("case", sorted(BAD_SCENARIOS))

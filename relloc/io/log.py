@@ -255,7 +255,9 @@ def _header(rows, path, required, optional=(), lenient=False):
     header = [name.strip() for name in header]
     missing = [name for name in required if name not in header]
     if missing:
-        raise _fail(path, line, None, f"header lacks column(s) {', '.join(missing)}")
+        strange = [name for name in header if name not in required and name not in optional]
+        raise _fail(path, line, None, f"header lacks column(s) {', '.join(missing)}"
+                    + (f" (it has {', '.join(map(repr, strange))}, which is no column)" if strange else ""))
     repeated = sorted({name for name in header if header.count(name) > 1})
     if repeated:
         raise _fail(path, line, None, f"header repeats column(s) {', '.join(repeated)}")

@@ -82,6 +82,9 @@ def load_scenario(path) -> Scenario:
     """Read a scenario file strictly; a name without a path is looked up in scenarios/. A sweep
     file's [sweep] table (relloc.studies.sweep) is left to the sweep: here it is the base case."""
     path = find_scenario(path)
+    if not path.exists() and not path.suffix and path.parent == Path("."):  # a name, of none shipped
+        shipped = sorted(p.stem for p in SCENARIO_DIR.glob("*.toml"))
+        raise ScenarioError(f"{path}: no such scenario file, nor one of that name in scenarios/ ({', '.join(shipped)})")
     return parse_scenario(read_toml(path, ScenarioError, "scenario"), path, extra=("sweep",))
 
 
