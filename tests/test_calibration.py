@@ -163,6 +163,29 @@ def test_a_calibrated_log_keeps_nominal():
             assert r["after"] == r["before"]
 
 
+def test_a_log_of_one_range_determines_nothing():
+    """One range leaves even the relative pose undetermined (its covariances regularised): on the
+    thinned graph every parameter but two once read as determined (speed scales to 5e-5), and on
+    the full graph the calibration failed (GTSAM's IndeterminantLinearSystem)."""
+    from relloc.io.log import log_settings
+    from relloc.pipeline import process
+    from relloc.sim.scenario import load_scenario
+
+    sim = simulate(load_scenario("paper-mhekf").sim, 1)
+    first = np.flatnonzero(sim.log.kind == RANGE)[0]
+    log = sim.log.select((sim.log.kind != RANGE) | (np.arange(len(sim.log.t)) == first))
+    settings = log_settings(log)
+    got = process(log, settings, calibrate=True)
+    assert got.problem.dof < 1 and got.summary.smoother.regularised
+    assert not got.summary.calibration.on.any() and not got.summary.calibration.kept
+    problem = Problem(log, settings)
+    best = choose(log, run_mhekf(log, settings), settings, problem).best
+    estimate, chain, values = estimate_calibration(lambda th: Problem(log, settings, calibration=th), problem,
+                                                   best.values)
+    assert not estimate.on.any() and chain is problem and values is best.values
+    assert estimate.line() == "calibration: nothing determined by the log (left nominal)"
+
+
 def test_a_parameter_the_log_stops_determining_returns_to_nominal(monkeypatch):
     """A parameter determined in the first round whose column vanishes in a later one (the log no
     longer determines it at the new optimum) goes back to nominal and off, the graph re-solved

@@ -202,6 +202,8 @@ def estimate_calibration(build, chain: Chain, values, progress: bool | None = Fa
     free = np.arange(len(theta))
     sigma, on, converged = prior.copy(), np.zeros(len(theta), bool), False
     costs, seconds = [float(chain.graph.error(values))], []
+    if chain.dof < 1:  # nothing overdetermined (one range: the relative poses regularised): none determined
+        return CalibrationEstimate(tuple(names), theta, sigma, on, costs, seconds, needed=0.0), *start
     bar = progress_bar(ROUNDS, "round", "calibration", progress)
     for round_ in range(ROUNDS):
         begin = time.perf_counter()
