@@ -158,7 +158,9 @@ def _error_panels(axes, filt, smooth, truth, spans):
     t0 = float(smooth[0][0]) if abs(smooth[0][0]) > 1e5 else 0.0  # a real log's epoch clock: time since its start
     for ax in axes:
         for i, (start, end) in enumerate(spans):
-            ax.axvspan(start - t0, end - t0, color="tab:red", alpha=0.12, lw=0, label="dropout" if i == 0 else None)
+            # hatched grey behind the rest: apart from the filter's orange band and the smoother's blue one
+            ax.axvspan(start - t0, end - t0, facecolor="none", hatch="///", edgecolor="0.8", lw=0, zorder=0,
+                       label="dropout" if i == 0 else None)
 
     def error_or_estimate(t, x):
         """Errors, left blank where the truth does not reach; the estimate itself without truth."""
@@ -177,7 +179,8 @@ def _error_panels(axes, filt, smooth, truth, spans):
         for k, ax in enumerate(axes):
             s = _scale(k)
             centre = np.zeros_like(y[:, k]) if truth is not None else y[:, k]
-            ax.fill_between(t - t0, s(centre - sig[:, k]), s(centre + sig[:, k]), color=color, alpha=0.18, lw=0)
+            ax.fill_between(t - t0, s(centre - sig[:, k]), s(centre + sig[:, k]), color=color, alpha=0.18, lw=0,
+                            label=f"{name} 3-sigma")
             ax.plot(t - t0, s(y[:, k]), color=color, lw=1.0, label=f"{name}" + (" error" if truth is not None else ""))
     for k, ax in enumerate(axes):
         label = STATE_LABELS[k]
