@@ -67,3 +67,21 @@ def test_one_range_of_90_km_is_left_out_and_the_answer_is_the_logs_without_it(tm
     for who in ("filter", "smoother"):
         assert spiked[who]["accuracy"] == clean[who]["accuracy"]
     assert spiked["smoother"]["cost"] == clean["smoother"]["cost"]
+
+
+def test_a_gross_first_range_does_not_size_the_defaults():
+    """The defaults' guesses are sized from the first range (settings.for_log): from the first of
+    those motion explains, not a corrupt one (9 km a guess for a 90 km reading)."""
+    from relloc.io.log import log_settings
+
+    log = simulate(load_scenario("paper-mhekf").sim, seed=1).log
+    first = np.flatnonzero(log.kind == RANGE)[0]
+    spiked = log.select(np.ones(len(log.t), bool))
+    spiked.range[first] = 90000.0
+    keep = np.ones(len(log.t), bool)
+    keep[first] = False
+    assert log_settings(spiked) == log_settings(log.select(keep)) != log_settings(log)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        assert without_gross(spiked, 1.0)[1] == 1
+    assert len(caught) == 1

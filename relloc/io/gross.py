@@ -46,9 +46,9 @@ def gross(t: np.ndarray, r: np.ndarray, ends: np.ndarray, speeds: np.ndarray, si
     return out
 
 
-def without_gross(log, sigma_rho: float, source: str = "log"):
-    """The log (a pair's Log or a FleetLog, which names each range's `peer`) less the ranges no
-    motion explains (gross), and how many; a warning names the first three."""
+def gross_rows(log, sigma_rho: float) -> np.ndarray:
+    """The rows of the log (a pair's Log or a FleetLog, which names each range's `peer`) that are
+    ranges no motion explains (gross)."""
     ranges = np.flatnonzero(log.kind == RANGE)
     if hasattr(log, "peer"):
         ends = np.stack([log.vehicle[ranges], log.peer[ranges]], axis=1)
@@ -61,7 +61,12 @@ def without_gross(log, sigma_rho: float, source: str = "log"):
     for j in range(n_vehicles):
         v = np.abs(log.v[odom & (log.vehicle == j)])
         speeds[j] = v.max() if v.size else 0.0
-    bad = ranges[gross(log.t[ranges], log.range[ranges], ends, speeds, sigma_rho)]
+    return ranges[gross(log.t[ranges], log.range[ranges], ends, speeds, sigma_rho)]
+
+
+def without_gross(log, sigma_rho: float, source: str = "log"):
+    """The log less its gross_rows, and how many; a warning names the first three."""
+    bad = gross_rows(log, sigma_rho)
     if not len(bad):
         return log, 0
     shown = ", ".join(f"t = {log.t[i]:.10g} s: {log.range[i]:.6g} m" for i in bad[:3])
