@@ -8,9 +8,9 @@ import sys
 import time
 import warnings
 from dataclasses import replace
+from importlib import metadata
 from pathlib import Path
 
-from relloc import __version__
 from relloc.evaluation.metrics import BLIND_S, rule_summaries
 from relloc.geometry import wrap
 from relloc.interrupts import held, received
@@ -23,7 +23,7 @@ from relloc.io.fleet import (
     write_fleet_log,
     write_world_truth,
 )
-from relloc.io.gross import without_gross
+from relloc.io.gross import explained, without_gross
 from relloc.io.log import (
     HEADING,
     ODOM,
@@ -50,8 +50,10 @@ from relloc.sim.simulator import simulate
 
 def _settings(args, log) -> Settings:
     """--settings' estimator settings, or without them the log's (io.log.log_settings: scaled to its
-    first range, odometry sigmas no tighter than its scatter), with the options' changes."""
-    settings = load_scenario(args.settings).settings if args.settings else log_settings(log)
+    first range, of those motion explains at the paper's sigma_rho that it keeps (io.gross), odometry
+    sigmas no tighter than its scatter), with the options' changes."""
+    settings = (load_scenario(args.settings).settings if args.settings
+                else log_settings(explained(log, Settings().sigma_rho)))
     if args.n_eta is not None:
         settings = settings.replace(n_eta=args.n_eta)
     if args.n_psi is not None:
@@ -475,9 +477,17 @@ def _estimator_parser(sub, name: str, help_text: str, log_help: str) -> argparse
     return p
 
 
+def _version() -> str:
+    """The installed package's version (its metadata: pyproject.toml's)."""
+    try:
+        return metadata.version("relloc")
+    except metadata.PackageNotFoundError:  # run from a checkout that was never installed
+        return "(not installed)"
+
+
 def parser() -> argparse.ArgumentParser:
     p = _Parser(prog="relloc", description="relloc: where another vehicle is, and which way it points, from ranges and shared odometry.")
-    p.add_argument("--version", action="version", version=f"relloc {__version__}")
+    p.add_argument("--version", action="version", version=f"relloc {_version()}")
     sub = p.add_subparsers(dest="command", required=True)
 
     s = sub.add_parser("simulate", help="simulate a scenario (a pair or a fleet): DIR/log.csv and DIR/truth.csv")

@@ -1,12 +1,13 @@
 """Ranges no motion explains (relloc.io.gross): left out before the work, counted and warned of."""
 
+import argparse
 import json
 import warnings
 
 import numpy as np
 import pytest
 
-from relloc.cli import main
+from relloc.cli import _settings, main
 from relloc.io.gross import gross, without_gross
 from relloc.io.log import RANGE, write_log, write_truth
 from relloc.sim.scenario import load_scenario
@@ -72,15 +73,14 @@ def test_one_range_of_90_km_is_left_out_and_the_answer_is_the_logs_without_it(tm
 def test_a_gross_first_range_does_not_size_the_defaults():
     """The defaults' guesses are sized from the first range (settings.for_log): from the first of
     those motion explains, not a corrupt one (9 km a guess for a 90 km reading)."""
-    from relloc.io.log import log_settings
-
     log = simulate(load_scenario("paper-mhekf").sim, seed=1).log
     first = np.flatnonzero(log.kind == RANGE)[0]
     spiked = log.select(np.ones(len(log.t), bool))
     spiked.range[first] = 90000.0
     keep = np.ones(len(log.t), bool)
     keep[first] = False
-    assert log_settings(spiked) == log_settings(log.select(keep)) != log_settings(log)
+    args = argparse.Namespace(settings=None, n_eta=None, n_psi=None)
+    assert _settings(args, spiked) == _settings(args, log.select(keep)) != _settings(args, log)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         assert without_gross(spiked, 1.0)[1] == 1

@@ -64,6 +64,13 @@ def gross_rows(log, sigma_rho: float) -> np.ndarray:
     return ranges[gross(log.t[ranges], log.range[ranges], ends, speeds, sigma_rho)]
 
 
+def explained(log, sigma_rho: float, bad: np.ndarray | None = None):
+    """The log less its gross_rows (or the rows `bad`), without a word."""
+    keep = np.ones(len(log.t), bool)
+    keep[gross_rows(log, sigma_rho) if bad is None else bad] = False
+    return log.select(keep)
+
+
 def without_gross(log, sigma_rho: float, source: str = "log"):
     """The log less its gross_rows, and how many; a warning names the first three."""
     bad = gross_rows(log, sigma_rho)
@@ -73,6 +80,4 @@ def without_gross(log, sigma_rho: float, source: str = "log"):
     warnings.warn(f"{source}: {len(bad)} range(s) no motion explains left out (each jumps from both its "
                   f"neighbours on its link by more than the vehicles could move): {shown}"
                   + (", ..." if len(bad) > 3 else ""), stacklevel=2)
-    keep = np.ones(len(log.t), bool)
-    keep[bad] = False
-    return log.select(keep), len(bad)
+    return explained(log, sigma_rho, bad), len(bad)

@@ -118,13 +118,8 @@ def odometry_scatter(log) -> tuple[float, float]:
 
 def log_settings(log) -> Settings:
     """The settings of a Log or a FleetLog given none: settings.for_log's rule on its first range
-    (of those motion explains: relloc.io.gross, at the paper's sigma_rho that for_log keeps) and its
-    odometry's scatter."""
-    from relloc.io.gross import gross_rows  # here: relloc.io.gross reads this module's row kinds
-
-    keep = np.ones(len(log.t), bool)
-    keep[gross_rows(log, Settings().sigma_rho)] = False
-    return for_log(first_range(log.select(keep)), odometry_scatter(log))
+    and its odometry's scatter."""
+    return for_log(first_range(log), odometry_scatter(log))
 
 
 def turned(log, vehicle: int, a: float, b: float) -> float:
