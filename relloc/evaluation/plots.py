@@ -179,8 +179,10 @@ def _error_panels(axes, filt, smooth, truth, spans):
         for k, ax in enumerate(axes):
             s = _scale(k)
             centre = np.zeros_like(y[:, k]) if truth is not None else y[:, k]
-            ax.fill_between(t - t0, s(centre - sig[:, k]), s(centre + sig[:, k]), color=color, alpha=0.18, lw=0,
-                            label=f"{name} 3-sigma")
+            low, high = s(centre - sig[:, k]), s(centre + sig[:, k])
+            ax.fill_between(t - t0, low, high, color=color, alpha=0.18, lw=0, label=f"{name} 3-sigma")
+            for edge in (low, high):  # the band's edges in its colour: where the two bands overlap, their tints mix
+                ax.plot(t - t0, edge, color=color, lw=0.6, alpha=0.7)
             ax.plot(t - t0, s(y[:, k]), color=color, lw=1.0, label=f"{name}" + (" error" if truth is not None else ""))
     for k, ax in enumerate(axes):
         label = STATE_LABELS[k]
