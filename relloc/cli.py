@@ -411,10 +411,10 @@ def cmd_sweep(args) -> int:
 def cmd_report(args) -> int:
     check_out(args.out)  # before the work
     with held():  # Ctrl-C waits for the import's end (relloc.interrupts)
-        from relloc.studies.report import report, write_markdown  # deferred: matplotlib loads slowly
+        from relloc.studies.report import earlier_plots, report, write_markdown  # deferred: matplotlib loads slowly
         from relloc.studies.store import Store
 
-    with Store(args.results, create=False) as store, staged_folder(args.out) as stage:
+    with Store(args.results, create=False) as store, staged_folder(args.out, leftovers=earlier_plots(args.out)) as stage:
         written = report(store, stage)
         for page in args.markdown:
             names = write_markdown(store, page)

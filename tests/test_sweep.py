@@ -198,6 +198,13 @@ def test_report_tables_match_runs_csv_and_failed_runs_are_counted(tiny, tmp_path
         assert cells[4] == f"{np.median(ok):.2f}" and cells[8] == f"{success:.0%}"
         assert cells[-2] == f"{sum(r['smoother_misfit'] == '1' for r in group) / len(group):.0%}"
     assert (tmp_path / "rep" / "tiny-range_loss.png").stat().st_size > 10_000
+    # again into the same folder: a plot an earlier report listed and this one does not draw goes; a user's stays
+    rep = tmp_path / "rep"
+    (rep / "renamed-range_loss.png").write_bytes(b"an earlier report's")
+    (rep / "mine.png").write_bytes(b"the user's")
+    (rep / "summary.md").write_text(summary + "\n![renamed along range_loss](renamed-range_loss.png)\n")
+    assert main(["report", str(out), "--out", str(rep)]) == 0
+    assert sorted(p.name for p in rep.iterdir()) == ["mine.png", "runs.csv", "summary.md", "tiny-range_loss.png"]
     assert "failed" in capsys.readouterr().err
     # fixed: --retry-failed does those runs again, and only those
     monkeypatch.setattr(experiment, "evaluate", real)
