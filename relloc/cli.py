@@ -134,6 +134,7 @@ def cmd_filter(args) -> int:
         from relloc.filter.mhekf import run_mhekf  # deferred: numba loads slowly; a bad log needs none
 
     settings = _settings(args, log)
+    print(_defaults_line(args, settings, False))
     log, _ = without_gross(log, settings.sigma_rho, args.log)
     start = time.perf_counter()
     result = run_mhekf(log, settings, None if args.progress else False)
@@ -210,7 +211,7 @@ def _defaults_line(args, settings: Settings, auto_noise: bool) -> str:
     if args.settings:
         return f"settings: {args.settings}" + (", sigma_rho from the log" if auto_noise else "")
     rho = "sigma_rho from the log (--no-auto-noise: the paper's)" if auto_noise else "the paper's sigma_rho"
-    if not auto_noise and args.auto_noise is None:
+    if not auto_noise and getattr(args, "auto_noise", False) is None:  # relloc filter has no such option
         rho += " (too few ranges to estimate it from the log)"
     return (f"settings: none given, the log's: each guess's position sigma {settings.p0_sigma_xy:.3g} m ({P0_SHARE:g} "
             f"of the first range), a {settings.range_kernel} kernel on the ranges, {rho}, odometry sigma_v "

@@ -62,10 +62,12 @@ def test_demo_runs_from_a_clean_folder(tmp_path):
     assert run.stderr == ""
 
 
-def test_simulate_then_filter_writes_the_contract_file(tmp_path):
+def test_simulate_then_filter_writes_the_contract_file(tmp_path, capsys):
     assert main(["simulate", "paper-mhekf", "--seed", "3", "--out", str(tmp_path / "sim")]) == 0
+    capsys.readouterr()
     assert main(["filter", str(tmp_path / "sim" / "log.csv"), "--out", str(tmp_path / "est"),
                  "--truth", str(tmp_path / "sim" / "truth.csv"), "--settings", "paper-mhekf"]) == 0
+    assert capsys.readouterr().out.startswith("settings: paper-mhekf\n")  # which settings, as process says
     with open(tmp_path / "est" / "filter.csv") as handle:
         rows = list(csv.reader(handle))
     assert tuple(rows[0]) == ESTIMATE_COLUMNS
