@@ -36,6 +36,7 @@ from relloc.io.log import (
     log_settings,
     read_log,
     read_truth,
+    record_times,
     staged_folder,
     write_log,
     write_truth,
@@ -129,7 +130,7 @@ def cmd_filter(args) -> int:
         raise LogError(f"{args.log}: a fleet log (a peer column): relloc filter reads pair logs; relloc process "
                        "reads fleet logs (its filter.csv holds each pairwise MHEKF to the frame vehicle)")
     log = read_log(args.log, args.lenient)
-    truth = read_truth(args.truth).check_covers(log.t, args.truth) if args.truth else None
+    truth = read_truth(args.truth).check_covers(record_times(log), args.truth) if args.truth else None
     with held():  # Ctrl-C waits for the import's end (relloc.interrupts)
         from relloc.filter.mhekf import run_mhekf  # deferred: numba loads slowly; a bad log needs none
 
@@ -157,14 +158,15 @@ def cmd_process(args) -> int:
     truth = read_any_truth(args.truth) if args.truth else None
     if isinstance(truth, dict):
         truth = pair_truth(truth, "1", "2", args.truth)
-    if truth is not None:
-        truth.check_covers(log.t, args.truth)
+    if truth is not None:  # the filter's times: the smoother's hold them
+        truth.check_covers(record_times(log), args.truth)
     with held():  # Ctrl-C waits for the import's end (relloc.interrupts)
         from relloc.pipeline import process, write_outputs  # deferred: gtsam, numba load slowly; a bad log needs none
         from relloc.smoother.noise import enough_ranges
 
     settings = _settings(args, log)
-    auto_noise = _auto_noise(args, enough_ranges(log.t[log.kind == RANGE]))
+    used = explained(log, settings.sigma_rho)  # as process will use it: less its gross ranges
+    auto_noise = _auto_noise(args, enough_ranges(used.t[used.kind == RANGE]))
     print(_defaults_line(args, settings, auto_noise))
     result = process(log, settings, truth, auto_noise=auto_noise, progress=None if args.progress else False,
                      calibrate=_calibrate(args), source=args.log)
@@ -242,10 +244,16 @@ def _process_fleet(args) -> int:
     truth = read_any_truth(args.truth) if args.truth else None
     if truth is not None and not isinstance(truth, dict):
         raise LogError(f"{args.truth}: a fleet's truth is in the world form (t,vehicle,x,y,psi)")
-    for name in fleet.vehicles if truth is not None else ():  # every relative truth the scores use, before the work
-        pair_truth(truth, name, frame, args.truth).check_covers(fleet.t, args.truth)
+    # every relative truth the scores use, before the work, over the times scored: the frame's odometry
+    # (the smoother's) and, of a vehicle ranging to the frame, its filter's
+    frame_t = fleet.t[(fleet.kind == ODOM) & (fleet.vehicle == fleet.vehicles.index(frame))]
+    ranged = {n for a, b, _ in fleet.ranged_pairs() for n in (a, b) if frame in (a, b)} - {frame}
+    for name in fleet.vehicles if truth is not None else ():
+        rel = pair_truth(truth, name, frame, args.truth).check_covers(frame_t, args.truth)
+        if name in ranged:
+            rel.check_covers(record_times(fleet.pair(name, frame)), args.truth)
     for a, b, _ in fleet.ranged_pairs() if truth is not None else ():
-        pair_truth(truth, a, b, args.truth).check_covers(fleet.t, args.truth)
+        pair_truth(truth, a, b, args.truth).check_covers(frame_t, args.truth)
     with held():  # Ctrl-C waits for the import's end (relloc.interrupts)
         from relloc.fleet_pipeline import process_fleet, write_fleet_outputs  # deferred: gtsam, numba
         from relloc.smoother.noise import enough_ranges
@@ -253,7 +261,8 @@ def _process_fleet(args) -> int:
     print(f"fleet of {len(fleet.vehicles)} vehicles ({', '.join(fleet.vehicles)}), frame: vehicle {frame}; "
           f"{len(fleet.ranged_pairs())} pairs range")
     settings = _settings(args, fleet)
-    auto_noise = _auto_noise(args, enough_ranges(fleet.t[fleet.kind == RANGE]))
+    used = explained(fleet, settings.sigma_rho)  # as process_fleet will use it: less its gross ranges
+    auto_noise = _auto_noise(args, enough_ranges(used.t[used.kind == RANGE]))
     print(_defaults_line(args, settings, auto_noise))
     result = process_fleet(fleet, settings, frame, truth, progress=None if args.progress else False,
                            auto_noise=auto_noise, calibrate=_calibrate(args), source=args.log)

@@ -18,7 +18,7 @@ from relloc.filter.mhekf import run_mhekf
 from relloc.geometry import relative_pose
 from relloc.io.fleet import FleetLog, frame_truth, pair_truth, write_fleet_estimates
 from relloc.io.gross import without_gross
-from relloc.io.log import PROCESS_LEFTOVERS, RANGE, atomic_write, staged_folder, write_tum
+from relloc.io.log import RANGE, atomic_write, earlier_outputs, staged_folder, write_tum
 from relloc.pipeline import dropout_spans, strict_json
 from relloc.progress import bar as progress_bar
 from relloc.settings import Settings
@@ -201,7 +201,7 @@ def write_fleet_outputs(processed: FleetProcessed, out, truth: dict | None = Non
     `out` and moved in together (io.log.staged_folder)."""
     result, frame = processed.result, processed.result.frame
     names = result.vehicles[1:]
-    with staged_folder(out, leftovers=PROCESS_LEFTOVERS) as stage:
+    with staged_folder(out, leftovers=earlier_outputs(out)) as stage:
         write_fleet_estimates({n: (result.t, result.x[j], result.P[j]) for j, n in enumerate(names)},
                               stage / "smoother.csv")
         if processed.filters:

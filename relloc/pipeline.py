@@ -17,12 +17,12 @@ from relloc.filter.mhekf import run_mhekf
 from relloc.io.gross import without_gross
 from relloc.io.log import (
     ODOM,
-    PROCESS_LEFTOVERS,
     PROCESS_OUTPUTS,
     RANGE,
     Log,
     Truth,
     atomic_write,
+    earlier_outputs,
     staged_folder,
     write_tum,
 )
@@ -231,7 +231,7 @@ def write_outputs(result: Processed, out, truth: Truth | None = None) -> list[Pa
     leaves `out` as it was, and a truth.tum of an earlier run with a truth does not stay."""
     filt = result.bank.estimate("chi")
     best = result.choice.best
-    with staged_folder(out, PROCESS_OUTPUTS, PROCESS_LEFTOVERS) as stage:
+    with staged_folder(out, PROCESS_OUTPUTS, earlier_outputs(out)) as stage:
         result.bank.write_filter_csv(stage / "filter.csv")
         best.write_csv(stage / "smoother.csv")
         tum = [("filter.tum", filt[0], filt[1]), ("smoother.tum", best.t, best.x)]

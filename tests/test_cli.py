@@ -21,6 +21,7 @@ from relloc.evaluation.metrics import RuleSummary
 from relloc.io.log import ESTIMATE_COLUMNS, ODOM, PROCESS_OUTPUTS, RANGE, first_range, read_log, write_log
 from relloc.pipeline import _check_finite, strict_json
 from relloc.settings import Settings
+from relloc.sim.scenario import load_scenario
 from relloc.sim.simulator import simulate
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -307,19 +308,22 @@ def test_process_into_an_earlier_out_leaves_no_stale_file_and_a_failure_leaves_i
 
 
 def test_process_removes_what_an_earlier_fleet_run_wrote_and_keeps_other_files(tmp_path):
-    """A pair's run into a folder where a fleet's run was: the fleet's per-vehicle files and map go
-    (evo would read them as this run's); a file of the user's stays."""
+    """A pair's run into a folder where a fleet's run was: the fleet's per-vehicle files (those of
+    the vehicles its summary.json names) and map go (evo would read them as this run's); a file of
+    the user's stays, whatever its name."""
     assert main(["simulate", "paper-mhekf", "--seed", "3", "--out", str(tmp_path / "sim")]) == 0
     out = tmp_path / "out"
     out.mkdir()
-    earlier = ["smoother_3.tum", "filter_3.tum", "truth_4.tum", "map.png", "summary.json"]
-    for name in earlier + ["notes.txt", "smoother_3.tum.bak"]:
+    earlier = ["smoother_3.tum", "filter_3.tum", "truth_4.tum", "map.png"]
+    mine = ["notes.txt", "smoother_3.tum.bak", "truth_gt.tum", "smoother_9.tum"]
+    for name in earlier + mine:
         (out / name).write_text("an earlier run's")
+    (out / "summary.json").write_text(json.dumps({"frame": "1", "vehicles": {"3": {}, "4": {}}}))
     assert main(["process", str(tmp_path / "sim" / "log.csv"), "--out", str(out), "--n-eta", "12", "--no-progress",
                  "--no-auto-noise", "--no-calibrate"]) == 0
     names = {p.name for p in out.iterdir()}
-    assert names == (set(PROCESS_OUTPUTS) - {"truth.tum"}) | {"notes.txt", "smoother_3.tum.bak"}
-    assert (out / "summary.json").read_text() != "an earlier run's"
+    assert names == (set(PROCESS_OUTPUTS) - {"truth.tum"}) | set(mine)
+    assert "vehicles" not in json.loads((out / "summary.json").read_text())
 
 
 def test_a_truth_that_covers_none_of_the_log_is_one_line_before_any_work(tmp_path, capsys):
@@ -335,6 +339,18 @@ def test_a_truth_that_covers_none_of_the_log_is_one_line_before_any_work(tmp_pat
                      str(tmp_path / command), "--no-progress"]) == 2
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and f"{shifted}: the truth (t = 1000 to 1100 s) covers none of the log's" in err
+        assert not (tmp_path / command).exists()
+    # a truth of the log's start only, before its first range: it covers none of what is scored
+    sim = simulate(load_scenario("paper-mhekf").sim, seed=3)
+    write_log(sim.log.select((sim.log.kind != RANGE) | (sim.log.t >= 20.0)), tmp_path / "late.csv")
+    early = tmp_path / "early.csv"
+    early.write_text("\n".join([lines[0]] + [line for line in lines[1:] if float(line.split(",")[0]) < 15]) + "\n")
+    for command in ("process", "filter"):
+        capsys.readouterr()
+        assert main([command, str(tmp_path / "late.csv"), "--truth", str(early), "--out", str(tmp_path / command),
+                     "--no-progress"]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and "covers none of the log's times (t = 20 to 100 s)" in err, err
         assert not (tmp_path / command).exists()
 
 

@@ -10,6 +10,7 @@ import pytest
 from relloc.cli import _settings, main
 from relloc.io.gross import gross, without_gross
 from relloc.io.log import RANGE, write_log, write_truth
+from relloc.sim.fleet import simulate_fleet
 from relloc.sim.scenario import load_scenario
 from relloc.sim.simulator import simulate
 
@@ -85,3 +86,42 @@ def test_a_gross_first_range_does_not_size_the_defaults():
         warnings.simplefilter("always")
         assert without_gross(spiked, 1.0)[1] == 1
     assert len(caught) == 1
+
+
+def test_jumps_next_to_each_other_are_kept_and_their_link_named():
+    """Readings jumping back and forth, or a good one between two bad: no telling which are the bad,
+    so none is left out (all 8 of 10, or the good 100.1 with the two zeros, were)."""
+    ends, speeds = np.tile([1, 2], (10, 1)), np.ones(3)
+    erratic = []
+    assert not gross(np.arange(10) * 0.1, np.array([10.0, 40.0] * 5), ends, speeds, 1.0, erratic).any()
+    assert erratic == [(1, 2, 8)]
+    sentinel = np.array([100.0, 100.2, 0.0, 100.1, 0.0, 100.3, 100.2])
+    assert not gross(np.arange(7) * 0.1, sentinel, ends[:7], speeds, 1.0).any()
+    one = sentinel.copy()
+    one[4] = 100.0  # one zero alone: it goes
+    assert gross(np.arange(7) * 0.1, one, ends[:7], speeds, 1.0).tolist() == [False, False, True] + [False] * 4
+
+
+def test_a_fleets_gross_range_is_its_links_and_counted():
+    from relloc.fleet_pipeline import process_fleet
+
+    scenario = load_scenario("fleet-4")
+    cfg = scenario.fleet
+    sim = simulate_fleet(type(cfg)(**{**cfg.__dict__, "n_vehicles": 3, "radius": np.inf, "unseen_mean": 0.0,
+                                     "motion": type(cfg.motion)(**{**cfg.motion.__dict__, "duration": 30.0})}), 0)
+    log = sim.log
+    ranges = np.flatnonzero(log.kind == RANGE)
+    spiked = log.select(np.ones(len(log.t), bool))
+    at = ranges[len(ranges) // 2]
+    spiked.range[at] = 90000.0
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        cleaned, n = without_gross(spiked, scenario.settings.sigma_rho, "fleet.csv")
+    a, b = (log.vehicles[i] for i in (log.vehicle[at], log.peer[at]))
+    assert n == 1 and len(cleaned.t) == len(log.t) - 1 and not np.any(cleaned.range == 90000.0)
+    assert [str(w.message).split(":")[0] for w in caught] == ["fleet.csv"] and {a, b} <= set(log.vehicles)
+    assert without_gross(log, scenario.settings.sigma_rho)[1] == 0
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        got = process_fleet(spiked, scenario.settings, workers=1)
+    assert got.summary["gross_ranges"] == 1 and len(got.fleet.t) == len(log.t) - 1

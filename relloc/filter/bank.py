@@ -14,15 +14,15 @@ from relloc.filter import ekf
 from relloc.filter import polar as polar_coordinates
 from relloc.filter.arrival import as_received
 from relloc.geometry import wrap
-from relloc.io.log import ODOM, RANGE, Log, check_log, write_estimates
+from relloc.io.log import RANGE, Log, check_log, record_times, write_estimates
 from relloc.progress import bar as progress_bar
 from relloc.settings import Settings, check_choice, rule_name
 
 
 @dataclass(frozen=True)
 class BankResult:
-    """Every hypothesis's trajectory, covariance and scores at the record times (vehicle-2 odom,
-    and the last range's where it comes after them, as the smoother's grid);
+    """Every hypothesis's trajectory, covariance and scores at the record times (io.log.record_times:
+    vehicle-2 odom, and the last range's where it comes after them);
     the covariances of all of them, or of those in `kept` (see with_covariances)."""
 
     t: np.ndarray  # (T,)
@@ -153,11 +153,9 @@ def run_bank(log: Log, x0, P0, settings: Settings = Settings(), progress: bool |
     t0, rho0 = float(log.t[first]), float(log.range[first])
     idx = np.flatnonzero(log.t >= t0)
     times, group = np.unique(log.t[idx], return_inverse=True)  # the events, grouped by time
-    rec_times = np.unique(log.t[idx][(log.kind[idx] == ODOM) & (log.vehicle[idx] == 2)])
+    rec_times = record_times(log)
     inputs = _inputs(log, times, t0, settings)
     ranges = idx[log.kind[idx] == RANGE]
-    if not len(rec_times) or log.t[ranges[-1]] > rec_times[-1]:  # ranges after vehicle 2's last odometry: held
-        rec_times = np.append(rec_times, log.t[ranges[-1]])
     range_start = np.searchsorted(group[log.kind[idx] == RANGE], np.arange(len(times) + 1))
     slots = np.full(len(times), -1, np.int64)
     slots[np.searchsorted(times, rec_times)] = np.arange(len(rec_times))

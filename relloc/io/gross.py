@@ -20,13 +20,17 @@ SPEED_MARGIN = 2.0  # the odometry's largest speeds, doubled (scale errors, mess
 MARGIN_SIGMAS = 20.0  # and a jump beyond that motion by more than this many sigma_rho
 
 
-def gross(t: np.ndarray, r: np.ndarray, ends: np.ndarray, speeds: np.ndarray, sigma_rho: float) -> np.ndarray:
+def gross(t: np.ndarray, r: np.ndarray, ends: np.ndarray, speeds: np.ndarray, sigma_rho: float,
+          erratic: list | None = None) -> np.ndarray:
     """Which ranges (times `t`, values `r`, each between the vehicles `ends` (n, 2) whose largest
     speeds are `speeds` by vehicle index) no motion explains: apart from both neighbours on the
     link (the first and last: from the next two on their side), which are not apart from each other.
     Apart: by more than SPEED_MARGIN times the two vehicles' speeds over the time between, plus
-    MARGIN_SIGMAS sigma_rho."""
+    MARGIN_SIGMAS sigma_rho. Only isolated ones: on a link where one so found is next to another
+    (readings jumping back and forth, or a good one between two bad), none is, and the link's ends
+    and count are appended to `erratic`."""
     out = np.zeros(len(t), bool)
+    erratic = [] if erratic is None else erratic
     links, link = np.unique(np.sort(ends, axis=1), axis=0, return_inverse=True)
     for i, (a, b) in enumerate(links):
         rows = np.flatnonzero(link.ravel() == i)
@@ -42,13 +46,17 @@ def gross(t: np.ndarray, r: np.ndarray, ends: np.ndarray, speeds: np.ndarray, si
         k = np.arange(n)
         before = np.where(k == 0, 1, np.where(k == n - 1, n - 2, k - 1))
         after = np.where(k == 0, 2, np.where(k == n - 1, n - 3, k + 1))
-        out[rows] = apart(k, before) & apart(k, after) & ~apart(before, after)
+        flagged = apart(k, before) & apart(k, after) & ~apart(before, after)
+        if np.any(flagged & (flagged[before] | flagged[after])):  # not isolated: no telling which are the bad
+            erratic.append((int(a), int(b), int(flagged.sum())))
+            continue
+        out[rows] = flagged
     return out
 
 
-def gross_rows(log, sigma_rho: float) -> np.ndarray:
+def gross_rows(log, sigma_rho: float, erratic: list | None = None) -> np.ndarray:
     """The rows of the log (a pair's Log or a FleetLog, which names each range's `peer`) that are
-    ranges no motion explains (gross)."""
+    ranges no motion explains (gross; `erratic`: as gross's)."""
     ranges = np.flatnonzero(log.kind == RANGE)
     if hasattr(log, "peer"):
         ends = np.stack([log.vehicle[ranges], log.peer[ranges]], axis=1)
@@ -61,7 +69,7 @@ def gross_rows(log, sigma_rho: float) -> np.ndarray:
     for j in range(n_vehicles):
         v = np.abs(log.v[odom & (log.vehicle == j)])
         speeds[j] = v.max() if v.size else 0.0
-    return ranges[gross(log.t[ranges], log.range[ranges], ends, speeds, sigma_rho)]
+    return ranges[gross(log.t[ranges], log.range[ranges], ends, speeds, sigma_rho, erratic)]
 
 
 def explained(log, sigma_rho: float, bad: np.ndarray | None = None):
@@ -72,8 +80,15 @@ def explained(log, sigma_rho: float, bad: np.ndarray | None = None):
 
 
 def without_gross(log, sigma_rho: float, source: str = "log"):
-    """The log less its gross_rows, and how many; a warning names the first three."""
-    bad = gross_rows(log, sigma_rho)
+    """The log less its gross_rows, and how many; a warning names the first three, another the
+    links kept whole because their jumps are not isolated."""
+    erratic = []
+    bad = gross_rows(log, sigma_rho, erratic)
+    if erratic:
+        names = log.vehicles if hasattr(log, "peer") else ("", "1", "2")
+        links = ", ".join(f"{names[a]}-{names[b]} ({n})" for a, b, n in erratic)
+        warnings.warn(f"{source}: ranges that no motion explains next to each other, kept as they are (no telling "
+                      f"which are the bad; the range kernel's to weigh), on link(s) {links}", stacklevel=2)
     if not len(bad):
         return log, 0
     shown = ", ".join(f"t = {log.t[i]:.10g} s: {log.range[i]:.6g} m" for i in bad[:3])

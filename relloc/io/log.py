@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import csv
+import glob
+import json
 import math
 import os
 import re
@@ -92,6 +94,18 @@ class Log:
         veh_ = np.asarray(vehicle, dtype=np.int8)
         order = np.argsort(t_, kind="stable")
         return Log(t_[order], kind_[order], veh_[order], v_[order], w_[order], r_[order], p_[order], a_[order])
+
+
+def record_times(log: "Log") -> np.ndarray:
+    """The times a pair's filter records its estimates at (filter.csv's, and its scores'): vehicle
+    2's odometry times from the first range on, and the last range's where it comes after them
+    (vehicle 2's odometry held)."""
+    ranges = np.flatnonzero(log.kind == RANGE)
+    t0 = log.t[ranges[0]]
+    times = np.unique(log.t[(log.kind == ODOM) & (log.vehicle == 2) & (log.t >= t0)])
+    if not len(times) or log.t[ranges[-1]] > times[-1]:
+        times = np.append(times, log.t[ranges[-1]])
+    return times
 
 
 def first_range(log) -> float:
@@ -557,9 +571,21 @@ def staged_folder(out, names=None, leftovers=()):
 
 PROCESS_OUTPUTS = ("filter.csv", "smoother.csv", "filter.tum", "smoother.tum", "truth.tum", "summary.json",
                    "errors.png", "paths.png")  # what relloc process writes into --out (truth.tum only with a truth)
-# what relloc process of a pair's or a fleet's log may have written into --out: a later run removes
-# those it does not write again (a fleet's vehicle gone, a pair's run where a fleet's was)
-PROCESS_LEFTOVERS = PROCESS_OUTPUTS + ("map.png", "smoother_*.tum", "filter_*.tum", "truth_*.tum")
+
+
+def earlier_outputs(out) -> tuple[str, ...]:
+    """What an earlier relloc process may have written into `out`, as glob patterns of its names (a
+    later run removes those it does not write again: a fleet's vehicle gone, a pair's run where a
+    fleet's was): a pair's names, a fleet's map, and a TUM file of each vehicle its summary.json
+    names; no other file."""
+    names = PROCESS_OUTPUTS + ("map.png",)
+    try:
+        vehicles = json.loads((Path(out) / "summary.json").read_text(encoding="utf-8")).get("vehicles")
+    except (OSError, ValueError, AttributeError):  # none, not JSON, not a summary
+        vehicles = None
+    if isinstance(vehicles, dict):
+        names += tuple(f"{kind}_{name}.tum" for name in vehicles for kind in ("smoother", "filter", "truth"))
+    return tuple(glob.escape(name) for name in names)
 
 
 def text_lines(columns):

@@ -18,6 +18,7 @@ from relloc.filter.bank import BankResult
 from relloc.filter.mhekf import run_mhekf
 from relloc.fleet_pipeline import FleetProcessed, process_fleet
 from relloc.io.fleet import FleetLog, pair_truth
+from relloc.io.gross import without_gross
 from relloc.io.log import RANGE, Log
 from relloc.pipeline import calibrated
 from relloc.settings import Settings, rule_name
@@ -59,6 +60,7 @@ def evaluate(sim: Simulation, log: Log, settings: Settings, rule: str = "chi", c
     Right basin: the filter's final position error is within BASIN_M; the smoother's answer is the
     optimum its graph reaches when started from the truth (basin.same_basin). The bound is the
     Cramer-Rao bound of the log as given (so it counts the dropped messages)."""
+    log, _ = without_gross(log, settings.sigma_rho, "the simulated log")  # as relloc process does
     bank = run_mhekf(log, settings)
     problem = Problem(log, settings)
     choice = choose(log, bank, settings, problem, rule)
@@ -99,7 +101,7 @@ def evaluate_fleet(sim: FleetSimulation, log: FleetLog, settings: Settings) -> F
     of each vehicle in the frame and of each ranged pair. fleet_over_bound pools a run's vehicles
     (evaluation.metrics.pooled_over_bound)."""
     got = process_fleet(log, settings, truth=sim.truth, workers=1)  # a sweep's worker spawns no pool of its own
-    result, summary = got.result, got.summary
+    log, result, summary = got.fleet, got.result, got.summary  # the log as processed: less its gross ranges
     names = result.vehicles[1:]
     pairs = list(got.banks)
     pairwise, fleet_rmse, pair_rmse, alone_bound = {}, [], [], []
