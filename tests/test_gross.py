@@ -100,6 +100,10 @@ def test_jumps_next_to_each_other_are_kept_and_their_link_named():
     one = sentinel.copy()
     one[4] = 100.0  # one zero alone: it goes
     assert gross(np.arange(7) * 0.1, one, ends[:7], speeds, 1.0).tolist() == [False, False, True] + [False] * 4
+    both = np.concatenate([sentinel, [100.1, 100.2, 5000.0, 100.3, 100.2]])  # and a spike alone on the same link
+    erratic = []
+    flags = gross(np.arange(12) * 0.1, both, np.tile([1, 2], (12, 1)), speeds, 1.0, erratic)
+    assert np.flatnonzero(flags).tolist() == [9] and erratic == [(1, 2, 3)]
 
 
 def test_a_fleets_gross_range_is_its_links_and_counted():

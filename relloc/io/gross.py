@@ -26,9 +26,9 @@ def gross(t: np.ndarray, r: np.ndarray, ends: np.ndarray, speeds: np.ndarray, si
     speeds are `speeds` by vehicle index) no motion explains: apart from both neighbours on the
     link (the first and last: from the next two on their side), which are not apart from each other.
     Apart: by more than SPEED_MARGIN times the two vehicles' speeds over the time between, plus
-    MARGIN_SIGMAS sigma_rho. Only isolated ones: on a link where one so found is next to another
-    (readings jumping back and forth, or a good one between two bad), none is, and the link's ends
-    and count are appended to `erratic`."""
+    MARGIN_SIGMAS sigma_rho. Only isolated ones: those so found next to another (readings jumping
+    back and forth, or a good one between two bad) are not, and their link's ends and count are
+    appended to `erratic`."""
     out = np.zeros(len(t), bool)
     erratic = [] if erratic is None else erratic
     links, link = np.unique(np.sort(ends, axis=1), axis=0, return_inverse=True)
@@ -47,10 +47,10 @@ def gross(t: np.ndarray, r: np.ndarray, ends: np.ndarray, speeds: np.ndarray, si
         before = np.where(k == 0, 1, np.where(k == n - 1, n - 2, k - 1))
         after = np.where(k == 0, 2, np.where(k == n - 1, n - 3, k + 1))
         flagged = apart(k, before) & apart(k, after) & ~apart(before, after)
-        if np.any(flagged & (flagged[before] | flagged[after])):  # not isolated: no telling which are the bad
-            erratic.append((int(a), int(b), int(flagged.sum())))
-            continue
-        out[rows] = flagged
+        isolated = flagged & ~flagged[before] & ~flagged[after]  # next to another: no telling which are the bad
+        if np.any(flagged & ~isolated):
+            erratic.append((int(a), int(b), int(np.count_nonzero(flagged & ~isolated))))
+        out[rows] = isolated
     return out
 
 
@@ -81,7 +81,7 @@ def explained(log, sigma_rho: float, bad: np.ndarray | None = None):
 
 def without_gross(log, sigma_rho: float, source: str = "log"):
     """The log less its gross_rows, and how many; a warning names the first three, another the
-    links kept whole because their jumps are not isolated."""
+    links whose jumps next to each other were kept."""
     erratic = []
     bad = gross_rows(log, sigma_rho, erratic)
     if erratic:
