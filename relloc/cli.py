@@ -8,7 +8,6 @@ import sys
 import time
 import warnings
 from dataclasses import replace
-from importlib import metadata
 from pathlib import Path
 
 from relloc.evaluation.metrics import BLIND_S, rule_summaries
@@ -487,17 +486,26 @@ def _estimator_parser(sub, name: str, help_text: str, log_help: str) -> argparse
     return p
 
 
-def _version() -> str:
-    """The installed package's version (its metadata: pyproject.toml's)."""
-    try:
-        return metadata.version("relloc")
-    except metadata.PackageNotFoundError:  # run from a checkout that was never installed
-        return "(not installed)"
+class _Version(argparse.Action):
+    """--version: the installed package's version (its metadata: pyproject.toml's), read only when asked."""
+
+    def __init__(self, option_strings, dest=argparse.SUPPRESS, default=argparse.SUPPRESS, help=None):
+        super().__init__(option_strings, dest, nargs=0, default=default, help=help)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        from importlib import metadata  # deferred: 50 ms of every command's start, for --version alone
+
+        try:
+            version = metadata.version("relloc")
+        except metadata.PackageNotFoundError:  # run from a checkout that was never installed
+            version = "(not installed)"
+        print(f"relloc {version}")
+        parser.exit()
 
 
 def parser() -> argparse.ArgumentParser:
     p = _Parser(prog="relloc", description="relloc: where another vehicle is, and which way it points, from ranges and shared odometry.")
-    p.add_argument("--version", action="version", version=f"relloc {_version()}")
+    p.add_argument("--version", action=_Version, help="show the installed version and exit")
     sub = p.add_subparsers(dest="command", required=True)
 
     s = sub.add_parser("simulate", help="simulate a scenario (a pair or a fleet): DIR/log.csv and DIR/truth.csv")
