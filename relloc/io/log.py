@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import csv
-import glob
 import json
 import math
 import os
@@ -539,9 +538,9 @@ def staged_folder(out, names=None, leftovers=()):
     """A temporary folder inside `out` (so on its file system, a mount point's too) that a run writes
     its outputs into. Once the run is done, each of `names` it wrote is moved into `out`, and one an
     earlier run left there that this run did not write is removed (names None: every file it wrote
-    is moved in), as is every file matching one of the glob patterns `leftovers` that this run did
-    not write (an earlier run's of the same command: a fleet's per-vehicle files); if the run fails,
-    nothing of it reaches `out` (made for it: removed again)."""
+    is moved in), as is each file named in `leftovers` that this run did not write (an earlier
+    run's of the same command: a fleet's per-vehicle files); if the run fails, nothing of it
+    reaches `out` (made for it: removed again)."""
     out = check_out(out, names or ())
     made = not out.exists()
     with held():  # Ctrl-C waits until the staging folder is made, moved in, or removed
@@ -556,10 +555,9 @@ def staged_folder(out, names=None, leftovers=()):
                     os.replace(staging / name, out / name)
                 elif (out / name).exists():
                     (out / name).unlink()
-            for pattern in leftovers:
-                for path in out.glob(pattern):
-                    if path.name not in wrote and path.is_file():
-                        path.unlink()
+            for name in leftovers:
+                if name not in wrote and (out / name).is_file():
+                    (out / name).unlink()
             made = False
     finally:
         with held():
@@ -574,10 +572,9 @@ PROCESS_OUTPUTS = ("filter.csv", "smoother.csv", "filter.tum", "smoother.tum", "
 
 
 def earlier_outputs(out) -> tuple[str, ...]:
-    """What an earlier relloc process may have written into `out`, as glob patterns of its names (a
-    later run removes those it does not write again: a fleet's vehicle gone, a pair's run where a
-    fleet's was): a pair's names, a fleet's map, and a TUM file of each vehicle its summary.json
-    names; no other file."""
+    """The names of what an earlier relloc process may have written into `out` (a later run removes
+    those it does not write again: a fleet's vehicle gone, a pair's run where a fleet's was): a
+    pair's names, a fleet's map, and a TUM file of each vehicle its summary.json names; no other file."""
     names = PROCESS_OUTPUTS + ("map.png",)
     try:
         vehicles = json.loads((Path(out) / "summary.json").read_text(encoding="utf-8")).get("vehicles")
@@ -585,7 +582,7 @@ def earlier_outputs(out) -> tuple[str, ...]:
         vehicles = None
     if isinstance(vehicles, dict):
         names += tuple(f"{kind}_{name}.tum" for name in vehicles for kind in ("smoother", "filter", "truth"))
-    return tuple(glob.escape(name) for name in names)
+    return names
 
 
 def text_lines(columns):

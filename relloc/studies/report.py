@@ -10,7 +10,6 @@ summary), so the same sweep gives the same file byte for byte however it was run
 from __future__ import annotations
 
 import csv
-import glob
 import math
 import re
 from collections import defaultdict
@@ -242,13 +241,13 @@ def report(store: Store, out) -> list[Path]:
 
 
 def earlier_plots(out) -> tuple[str, ...]:
-    """The plots an earlier report into `out` listed in its summary.md (a report removes those it
-    does not draw again: another store's, or a sweep's since renamed), as glob patterns of their names."""
+    """The names of the plots an earlier report into `out` listed in its summary.md (a report removes
+    those it does not draw again: another store's, or a sweep's since renamed)."""
     try:
         text = (Path(out) / "summary.md").read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError):
         return ()
-    return tuple(glob.escape(name) for name in re.findall(r"!\[[^\]]*\]\(([^)/\\]+\.png)\)", text))
+    return tuple(re.findall(r"!\[[^\]]*\]\(([^)/\\]+\.png)\)", text))
 
 
 def _counts(runs: list[Run]) -> str:
