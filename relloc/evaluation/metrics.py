@@ -148,10 +148,7 @@ class Accuracy:
 
 def score(t, x, P, truth: Truth, range_times=None) -> Accuracy:
     """An estimate (t, x, P; P may be None) against the truth: see Accuracy."""
-    inside = truth.covers(t)
-    if not inside.any():  # the commands check this before the work (io.log.Truth.check_covers)
-        raise ValueError(f"the truth (t = {truth.t[0]:.10g} to {truth.t[-1]:.10g} s) covers none of the estimate's "
-                         f"times (t = {np.min(t):.10g} to {np.max(t):.10g} s): nothing to score")
+    inside = truth.check_covers(t).covers(t)  # the commands check it before the work
     t, x = np.asarray(t)[inside], np.asarray(x)[inside]
     e = errors(t, x, truth)
     pos, hdg = rmse(e)
