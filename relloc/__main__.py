@@ -14,8 +14,7 @@ def main(argv=None) -> int:
             from relloc import cli  # deferred: numpy loads here, with Ctrl-C held until it has
         status = cli.main(argv)
     except KeyboardInterrupt:
-        status = 130
-        print("relloc: interrupted", file=sys.stderr)
+        status = interrupts.stopped()
     finally:  # --help and argparse's errors end by SystemExit
         interrupts.ended()
     return status

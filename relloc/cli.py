@@ -12,7 +12,7 @@ from pathlib import Path
 
 from relloc.evaluation.metrics import BLIND_S, rule_summaries
 from relloc.geometry import wrap
-from relloc.interrupts import held, received
+from relloc.interrupts import held, received, stopped
 from relloc.io.fleet import (
     FleetLog,
     check_fleet,
@@ -607,12 +607,10 @@ def main(argv=None) -> int:
         try:
             return args.func(args)
         except KeyboardInterrupt:
-            print("relloc: interrupted", file=sys.stderr)
-            return 130
+            return stopped()
         except Exception as err:
             if received():  # Ctrl-C, which a library turned into an error of its own
-                print("relloc: interrupted", file=sys.stderr)
-                return 130
+                return stopped()
             if isinstance(err, (LogError, ScenarioError, ValueError)):
                 print(f"relloc: error: {err}", file=sys.stderr)
                 return 2

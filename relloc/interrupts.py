@@ -47,6 +47,12 @@ def received() -> bool:
     return _received[0]
 
 
+def stopped() -> int:
+    """A command's end on Ctrl-C: its one line, and the status a shell gives a SIGINT."""
+    print("relloc: interrupted", file=sys.stderr)
+    return 130
+
+
 def _later() -> None:
     """An interrupt of the main thread in 10 ms, from another thread: outside the hook that asks."""
     timer = threading.Timer(0.01, _thread.interrupt_main)
