@@ -88,6 +88,9 @@ def test_shipped_sweep_files_are_the_paper_case_along_their_axes():
     (("n_eta = 12", "n_eta = 2.5"), "n_eta must be a whole number >= 1, got 2.5"),
     (("n_eta = 12", 'rule = "best"'), "rule must be one of chi, likelihood, nis, got 'best'"),
     (("n_eta = 12", "burst_count = 2\nburst_length = [5.0, 10.0]"), "2 bursts of 10 s do not fit in the 20 s"),
+    # the review's: lengths without a count ran the same runs twice, reported as two cases
+    (("n_eta = 12", "burst_length = [2.0, 4.0]"), "burst_length is set but burst_count is 0 in every run"),
+    (("n_eta = 12", "burst_count = [0, 2]"), "burst_count is set but burst_length is 0 in every run"),
     (('seeds = "0:5"', 'seeds = "5:5"'), "seeds 'A:B' need 0 <= A < B"),
     (("top_k = 2", "top_k = 2\nn_eta = 24"), "n_eta: also set in [estimator]"),
     (("[sweep]", "[nothing]"), "unknown key(s) nothing"),

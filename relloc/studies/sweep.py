@@ -167,10 +167,17 @@ def parse_sweep(data: dict, path, seeds: str | None = None) -> Sweep:
             fixed[name] = _value(name, value, where)
     sweep = Sweep(scenario, Params(**fixed), axes, parse_seeds(seeds or table.get("seeds", "0:10"),
                                                                   "--seeds" if seeds else f"{path}: [sweep] seeds"))
-    for p, _ in sweep.runs()[:: len(sweep.seeds)] if not fleet else ():
+    cases = [p for p, _ in sweep.runs()[:: len(sweep.seeds)]] if not fleet else []
+    for p in cases:
         if p.burst_count and p.burst_count * p.burst_length >= scenario.sim.duration:
             raise ScenarioError(f"{path}: [sweep] {p.burst_count} bursts of {p.burst_length:g} s do not fit "
                                 f"in the {scenario.sim.duration:g} s simulation")
+    # bursts need both a count and a length: with one of them 0 in every run the other changes nothing,
+    # and its values would be reported as different cases of the same runs
+    for name, other in (("burst_length", "burst_count"), ("burst_count", "burst_length")):
+        if any(getattr(p, name) for p in cases) and not any(getattr(p, other) for p in cases):
+            raise ScenarioError(f"{path}: [sweep] {name} is set but {other} is 0 in every run, so no burst is "
+                                f"lost: set {other} too (fixed, or as an axis)")
     return sweep
 
 
