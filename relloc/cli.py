@@ -403,6 +403,7 @@ def cmd_sweep(args) -> int:
         from relloc.studies.sweep import load_sweep, run_sweep
 
     sweep = load_sweep(args.scenario, args.seeds)  # a bad file stops here, before the store is touched
+    check_file_out(args.out, in_place=True)
     total = len(sweep.runs())
     axes = ", ".join(f"{k} ({len(v)})" for k, v in sweep.axes.items()) or "no axes"
     print(f"{sweep.scenario.name}: {total} runs ({axes}; seeds {sweep.seeds.start}:{sweep.seeds.stop}), "

@@ -108,6 +108,16 @@ def test_a_bad_sweep_file_is_a_clear_error_and_nothing_is_written(tmp_path, caps
     assert not out.exists()
 
 
+def test_a_store_that_cannot_be_written_is_one_line_naming_out_before_anything(tiny, tmp_path, capsys):
+    (tmp_path / "a-file").write_text("")
+    for out, message in ((tmp_path, "is a folder; give the file to write"),
+                         (tmp_path / "a-file" / "s.sqlite", "is not a folder")):
+        assert main(["sweep", str(tiny), "--out", str(out)]) == 2
+        printed = capsys.readouterr()  # the review's: the header, then "not a relloc result store"
+        assert printed.out == "" and printed.err.startswith(f"relloc: error: --out {out}: ") and message in printed.err
+        assert len(printed.err.splitlines()) == 1
+
+
 def test_a_run_depends_only_on_its_inputs_and_drops_what_it_says(tiny):
     sweep = load_sweep(tiny)
     p0, seed = sweep.runs()[0]

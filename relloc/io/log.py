@@ -524,12 +524,15 @@ def check_out(out, names=()) -> Path:
     return out
 
 
-def check_file_out(path, option: str = "--out") -> Path:
-    """An output file a run can write, checked before the run's work (a ValueError naming the option)."""
+def check_file_out(path, option: str = "--out", in_place: bool = False) -> Path:
+    """An output file a run can write, checked before the run's work (a ValueError naming the option);
+    in_place: one written where it is (a result store), not replaced whole, so it must be writable."""
     path = Path(path)
     if path.is_dir():
         raise ValueError(f"{option} {path}: is a folder; give the file to write")
     _writable_above(path, option)
+    if in_place and path.exists() and not os.access(path, os.W_OK):
+        raise ValueError(f"{option} {path}: cannot write it (read-only)")
     return path
 
 
