@@ -408,9 +408,17 @@ def cmd_sweep(args) -> int:
     axes = ", ".join(f"{k} ({len(v)})" for k, v in sweep.axes.items()) or "no axes"
     print(f"{sweep.scenario.name}: {total} runs ({axes}; seeds {sweep.seeds.start}:{sweep.seeds.stop}), "
           f"store {args.out}")
-    with Store(args.out) as store:
-        outcome = run_sweep(sweep, store, args.workers, args.scheduler, progress=None if args.progress else False,
-                            retry_failed=args.retry_failed)
+    try:
+        with Store(args.out) as store:
+            outcome = run_sweep(sweep, store, args.workers, args.scheduler, progress=None if args.progress else False,
+                                retry_failed=args.retry_failed)
+    except BaseException:
+        if received() and Path(args.out).exists():  # Ctrl-C: what is kept, and how to go on
+            with Store(args.out, create=False) as store:
+                kept = len(store.done(sweep.key))
+            print(f"relloc: {kept} of {total} runs are in {args.out}; the same command goes on from there",
+                  file=sys.stderr)
+        raise
     print(f"{outcome.done} runs done in {outcome.seconds:.1f} s ({outcome.failed} failed), "
           f"{outcome.skipped} already in the store; next: relloc report {args.out} --out DIR")
     if outcome.failed:

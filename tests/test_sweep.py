@@ -301,7 +301,7 @@ def test_ctrl_c_stops_the_workers_within_seconds_and_keeps_every_finished_run(ti
     sent = time.monotonic()
     _, stderr = proc.communicate(timeout=60)
     assert time.monotonic() - sent < 4, "the sweep waited for its runs in progress"
-    assert proc.returncode == 130 and stderr.strip().splitlines() == ["relloc: interrupted"], stderr
+    assert proc.returncode == 130 and stderr.strip().splitlines()[-1] == "relloc: interrupted", stderr
     deadline = time.monotonic() + 5
     while _session(proc.pid) and time.monotonic() < deadline:
         time.sleep(0.1)
@@ -309,6 +309,9 @@ def test_ctrl_c_stops_the_workers_within_seconds_and_keeps_every_finished_run(ti
     with Store(out, create=False) as store:
         runs = store.runs()
     assert before <= len(runs) < 40 and all(r.status == "ok" for r in runs)
+    # what is kept and how to go on, before the interrupt's line (a review: it said only "interrupted")
+    assert stderr.strip().splitlines() == [f"relloc: {len(runs)} of 40 runs are in {out}; the same command goes on "
+                                           "from there", "relloc: interrupted"], stderr
 
 
 def test_a_killed_sweep_leaves_no_orphan(tiny, tmp_path):
