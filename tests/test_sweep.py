@@ -8,6 +8,7 @@ import sqlite3
 import subprocess
 import sys
 import time
+import warnings
 from dataclasses import replace
 from pathlib import Path
 
@@ -129,6 +130,26 @@ def test_a_run_depends_only_on_its_inputs_and_drops_what_it_says(tiny):
     assert a["metrics"]["ranges"] == 101 and 35 < half["ranges"] < 66
     assert a["metrics"]["hypotheses"] == 12
     assert params_key(replace(p0, range_loss=0)) == params_key(replace(p0, range_loss=0.0))
+
+
+def test_a_report_of_an_unfinished_sweep_says_what_is_missing(tiny, tmp_path):
+    """A review: a report of 10 of 16 runs said "10 runs", one case absent, another half there."""
+    sweep = load_sweep(tiny)
+    with Store(tmp_path / "s.sqlite") as store:
+        run_sweep(sweep, store, workers=1, progress=False)
+    lost = params_key(replace(sweep.fixed, range_loss=0.5))
+    with sqlite3.connect(tmp_path / "s.sqlite") as db:
+        db.execute("DELETE FROM runs WHERE params = ? AND seed >= 2", (lost,))
+    with Store(tmp_path / "s.sqlite", create=False) as store, pytest.warns(UserWarning) as warned:
+        report(store, tmp_path / "rep")
+    said = "7 of the 10 runs its sweep asks for (seeds 0:5): range_loss 0.5 has 2 of 5 seeds; `relloc sweep` of"
+    assert said in (tmp_path / "rep" / "summary.md").read_text() and said in str(warned[0].message)
+    with Store(tmp_path / "s.sqlite", create=False) as store:
+        run_sweep(sweep, store, workers=1, progress=False)  # the same file goes on: finished, nothing said
+    with Store(tmp_path / "s.sqlite", create=False) as store, warnings.catch_warnings():
+        warnings.simplefilter("error")
+        report(store, tmp_path / "rep")
+    assert "Not finished" not in (tmp_path / "rep" / "summary.md").read_text()
 
 
 def test_serial_and_pool_agree_and_a_second_run_does_only_what_is_missing(tiny, tmp_path):

@@ -10,8 +10,11 @@ summary), so the same sweep gives the same file byte for byte however it was run
 from __future__ import annotations
 
 import csv
+import itertools
+import json
 import math
 import re
+import warnings
 from collections import defaultdict
 from pathlib import Path
 
@@ -20,9 +23,9 @@ import numpy as np
 from relloc.evaluation import plots
 from relloc.evaluation.metrics import pooled_over_bound
 from relloc.io.log import _fmt, atomic_write
-from relloc.studies.experiment import FLEET_METRICS, METRICS
+from relloc.studies.experiment import FLEET_METRICS, METRICS, Params
 from relloc.studies.store import Run, Store, StoreError
-from relloc.studies.sweep import FLEET_PARAMS, PARAM_NAMES
+from relloc.studies.sweep import FLEET_PARAMS, PARAM_NAMES, params_key
 from relloc.studies.tables import names_on, write_tables
 
 AXIS_LABELS = {"range_loss": "share of ranges lost at random", "odom1_loss": "share of vehicle 1's odometry lost",
@@ -221,6 +224,10 @@ def report(store: Store, out) -> list[Path]:
         label = name if names.count(name) == 1 else f"{name}-{key[:6]}"
         d = definitions.get(key, {})
         lines += [f"## {label}", "", d.get("description", ""), "", f"{_counts(group)}. Scenario hash `{key}`.", ""]
+        partial = missing(group, d)
+        if partial:
+            lines += [f"**Not finished**: {partial}.", ""]
+            warnings.warn(f"{store.path}: {label} holds {partial}", stacklevel=2)
         axes = axes_of(group)
         if not axes:
             lines += _table(group, []) + [""]
@@ -248,6 +255,28 @@ def earlier_plots(out) -> tuple[str, ...]:
     except (OSError, UnicodeDecodeError):
         return ()
     return tuple(re.findall(r"!\[[^\]]*\]\(([^)/\\]+\.png)\)", text))
+
+
+def missing(runs: list[Run], definition: dict) -> str | None:
+    """What the sweep last run into the store for these runs' base case asks for and the store does
+    not hold yet: a sentence, the missing runs counted by their axes' values (None: none missing)."""
+    try:
+        axes, seeds, fixed = definition["axes"], range(*definition["seeds"]), definition["fixed"]
+        wanted = [(combo, params_key(Params(**{**fixed, **dict(zip(axes, combo))})))
+                  for combo in itertools.product(*axes.values())]
+    except (KeyError, TypeError):  # a store written before its definitions said all this
+        return None
+    have = {(json.dumps(r.params, sort_keys=True), r.seed) for r in runs}
+    gaps = [(combo, sum((key, seed) not in have for seed in seeds)) for combo, key in wanted]
+    gaps = [(combo, n) for combo, n in gaps if n]
+    if not gaps:
+        return None
+    absent = sum(n for _, n in gaps)
+    where = "; ".join(f"{', '.join(f'{a} {v:g}' if isinstance(v, float) else f'{a} {v}' for a, v in zip(axes, combo))}"
+                      f"{' has ' if combo else ''}{len(seeds) - n} of {len(seeds)} seeds" for combo, n in gaps[:5])
+    total = len(wanted) * len(seeds)
+    return (f"{total - absent} of the {total} runs its sweep asks for (seeds {seeds.start}:{seeds.stop}): "
+            f"{where}{'; ...' if len(gaps) > 5 else ''}; `relloc sweep` of the same file goes on")
 
 
 def _counts(runs: list[Run]) -> str:
