@@ -231,9 +231,11 @@ def relative_paths(filt, smooth, truth, path):
 
 def sweep_axis(series: dict, axis: str, title: str, path):
     """A sweep along one axis: median position RMSE of filter and smoother and the bound (90th
-    percentiles dashed), and each estimator's success rate; one colour per series."""
-    _axis_plot(series, axis, title, path, (("filter", "filter", "o-"), ("smoother", "smoother", "s-")),
-               "{}_position_rmse", "{}_right_basin", "bound_position_rms_median", "Cramer-Rao bound")
+    percentiles dashed), and each estimator's success rate; one colour per series (the smoother's
+    blue and the filter's orange, as in errors.png)."""
+    _axis_plot(series, axis, title, path, (("smoother", "smoother", "s-"), ("filter", "filter", "o-")),
+               "{}_position_rmse", "{}_right_basin", "bound_position_rms_median", "Cramer-Rao bound",
+               ("success [%]", "success: the smoother's answer in the right basin, the filter's final error within 5 m"))
 
 
 def fleet_sweep_axis(series: dict, axis: str, title: str, path):
@@ -241,12 +243,14 @@ def fleet_sweep_axis(series: dict, axis: str, title: str, path):
     fleet and of the pairwise smoother and the fleet graph's bound there (90th percentiles dashed),
     and the fleet's runs in the right basin; one colour per series."""
     _axis_plot(series, axis, title, path, (("fleet", "fleet", "s-"), ("pairwise", "pairwise smoother", "o-")),
-               "{}_pair_rmse", "{}_right_basin", "bound_pair_rms_median", "fleet's Cramer-Rao bound")
+               "{}_pair_rmse", "{}_right_basin", "bound_pair_rms_median", "fleet's Cramer-Rao bound",
+               ("runs in the right basin [%]", None))
 
 
-def _axis_plot(series, axis, title, path, estimators, rmse, basin, bound, bound_label):
+def _axis_plot(series, axis, title, path, estimators, rmse, basin, bound, bound_label, success):
     """sweep_axis's figure: `estimators` (name, label, style), `rmse` and `basin` the stats' keys of
-    each (formats of its name), `bound` the bound's; an estimator without a basin key has no success line."""
+    each (formats of its name), `bound` the bound's; an estimator without a basin key has no success line;
+    `success`: the success panel's label and what success is (None: the label says)."""
     fig, (ax, bx) = plt.subplots(1, 2, figsize=(11, 4.2))
     colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     many = len(series) > 1
@@ -269,7 +273,9 @@ def _axis_plot(series, axis, title, path, estimators, rmse, basin, bound, bound_
     ax.legend(fontsize=7, framealpha=0.85)
     ax.grid(True, which="both", alpha=0.3)
     bx.set_xlabel(axis)
-    bx.set_ylabel("runs in the right basin [%]")
+    bx.set_ylabel(success[0])
+    if success[1]:
+        bx.set_title(success[1], fontsize=8)
     bx.set_ylim(-3, 103)
     bx.legend(fontsize=7)
     bx.grid(True, alpha=0.3)
