@@ -405,9 +405,9 @@ def cmd_sweep(args) -> int:
     sweep = load_sweep(args.scenario, args.seeds)  # a bad file stops here, before the store is touched
     check_file_out(args.out, in_place=True)
     total = len(sweep.runs())
-    axes = ", ".join(f"{k} ({len(v)})" for k, v in sweep.axes.items()) or "no axes"
-    print(f"{sweep.scenario.name}: {total} runs ({axes}; seeds {sweep.seeds.start}:{sweep.seeds.stop}), "
-          f"store {args.out}")
+    axes = ", ".join(f"{k}: {len(v)} value{'s' * (len(v) != 1)}" for k, v in sweep.axes.items()) or "no axes"
+    print(f"{sweep.scenario.name}: {total} run{'s' * (total != 1)} ({axes}; seeds {sweep.seeds.start}:"
+          f"{sweep.seeds.stop}), store {args.out}")
     try:
         with Store(args.out) as store:
             outcome = run_sweep(sweep, store, args.workers, args.scheduler, progress=None if args.progress else False,
@@ -419,10 +419,11 @@ def cmd_sweep(args) -> int:
             print(f"relloc: {kept} of {total} runs are in {args.out}; the same command goes on from there",
                   file=sys.stderr)
         raise
-    print(f"{outcome.done} runs done in {outcome.seconds:.1f} s ({outcome.failed} failed), "
+    print(f"{outcome.done} run{'s' * (outcome.done != 1)} done in {outcome.seconds:.1f} s ({outcome.failed} failed), "
           f"{outcome.skipped} already in the store; next: relloc report {args.out} --out DIR")
     if outcome.failed:
-        print(f"relloc: warning: {outcome.failed} runs failed; the first: {outcome.first_error}", file=sys.stderr)
+        print(f"relloc: warning: {outcome.failed} run{'s' * (outcome.failed != 1)} failed; the first: "
+              f"{outcome.first_error}", file=sys.stderr)
     return 0
 
 
