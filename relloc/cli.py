@@ -410,6 +410,11 @@ def cmd_sweep(args) -> int:
           f"{sweep.seeds.stop}), store {args.out}")
     try:
         with Store(args.out) as store:
+            others = [k[:6] for k, d in store.definitions().items() if d.get("name") == sweep.scenario.name
+                      and k != sweep.key]
+            if others:
+                print(f"the store also holds {sweep.scenario.name} with another base case ({', '.join(others)}): "
+                      "this one's runs are kept apart, and relloc report says how the cases differ")
             outcome = run_sweep(sweep, store, args.workers, args.scheduler, progress=None if args.progress else False,
                                 retry_failed=args.retry_failed)
     except BaseException:

@@ -132,6 +132,21 @@ def test_a_run_depends_only_on_its_inputs_and_drops_what_it_says(tiny):
     assert params_key(replace(p0, range_loss=0)) == params_key(replace(p0, range_loss=0.0))
 
 
+def test_a_changed_base_case_in_the_same_store_is_said_and_reported_apart(tiny, tmp_path, capsys):
+    """A review: a sweep file edited and run into the same store began silently, and the report
+    showed two sections of one name with nothing saying how they differ."""
+    store = tmp_path / "s.sqlite"
+    assert main(["sweep", str(tiny), "--out", str(store), "--seeds", "0:1", "--workers", "1", "--no-progress"]) == 0
+    assert "another base case" not in capsys.readouterr().out
+    tiny.write_text(TINY.replace("sigma_rho = 1.0\n\n[estimator]", "sigma_rho = 0.5\n\n[estimator]"))  # the simulation's
+    assert main(["sweep", str(tiny), "--out", str(store), "--seeds", "0:1", "--workers", "1", "--no-progress"]) == 0
+    assert "the store also holds tiny with another base case" in capsys.readouterr().out
+    assert main(["report", str(store), "--out", str(tmp_path / "rep")]) == 0
+    summary = (tmp_path / "rep" / "summary.md").read_text()
+    assert summary.count("Differs from tiny-") == 2 and "simulation.sigma_rho 0.5 (there 1.0)" in summary
+    assert "simulation.sigma_rho 1.0 (there 0.5)" in summary and "estimator.sigma_rho" not in summary
+
+
 def test_a_report_of_an_unfinished_sweep_says_what_is_missing(tiny, tmp_path):
     """A review: a report of 10 of 16 runs said "10 runs", one case absent, another half there."""
     sweep = load_sweep(tiny)

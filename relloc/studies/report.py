@@ -224,6 +224,10 @@ def report(store: Store, out) -> list[Path]:
         label = name if names.count(name) == 1 else f"{name}-{key[:6]}"
         d = definitions.get(key, {})
         lines += [f"## {label}", "", d.get("description", ""), "", f"{_counts(group)}. Scenario hash `{key}`.", ""]
+        twins = {f"{n}-{k[:6]}": definitions.get(k, {}) for n, k in by_key if n == name and k != key}
+        told = differences(d, twins) if twins else None
+        if told:
+            lines += [f"{told}.", ""]
         partial = missing(group, d)
         if partial:
             lines += [f"**Not finished**: {partial}.", ""]
@@ -277,6 +281,31 @@ def missing(runs: list[Run], definition: dict) -> str | None:
     total = len(wanted) * len(seeds)
     return (f"{total - absent} of the {total} runs its sweep asks for (seeds {seeds.start}:{seeds.stop}): "
             f"{where}{'; ...' if len(gaps) > 5 else ''}; `relloc sweep` of the same file goes on")
+
+
+def _flat(definition: dict) -> dict:
+    """A base case's definition as section.key: value (the simulation, estimator, fixed parameters
+    and fleet), what two cases of one name may differ in."""
+    return {f"{section}.{k}": v for section in ("simulation", "estimator", "fixed", "fleet")
+            for k, v in definition.get(section, {}).items()}
+
+
+def differences(definition: dict, others: dict[str, dict]) -> str | None:
+    """How a base case differs from the others of its name (label: definition): a sentence, None
+    where there are none."""
+    mine = _flat(definition)
+    said = []
+
+    def shown(v):
+        return "unset" if v is None else _cell(v)
+
+    for label, other in others.items():
+        theirs = _flat(other)
+        changed = [f"{k} {shown(mine.get(k))} (there {shown(theirs.get(k))})"
+                   for k in sorted(set(mine) | set(theirs)) if mine.get(k) != theirs.get(k)]
+        if changed:
+            said.append(f"from {label} in {', '.join(changed[:6])}{', ...' if len(changed) > 6 else ''}")
+    return f"Differs {'; '.join(said)}" if said else None
 
 
 def _counts(runs: list[Run]) -> str:
