@@ -14,6 +14,7 @@ import hashlib
 import itertools
 import json
 import os
+import random
 import tempfile
 import time
 import typing
@@ -279,6 +280,9 @@ def run_sweep(sweep: Sweep, store: Store, workers: int | None = None, scheduler:
         store.forget_failed(key)
     done = store.done(key)
     todo = [(p, seed) for p, seed in sweep.runs() if (params_key(p), seed) not in done]
+    # in a fixed shuffled order, so that the bar's time left is the whole sweep's: in the axes' order
+    # a burst sweep's runs grew 1.7 s to 14-38 s long and the bar said 14 s where 91 s were left
+    random.Random(0).shuffle(todo)
     jobs = [(sweep.case, sweep.scenario.settings, p, seed) for p, seed in todo]
     workers = workers or default_workers()
     if scheduler:
