@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import sys
 import time
@@ -419,10 +420,9 @@ def cmd_sweep(args) -> int:
                                 retry_failed=args.retry_failed)
     except BaseException:
         if received() and Path(args.out).exists():  # Ctrl-C: what is kept, and how to go on
-            with Store(args.out, create=False) as store:
-                kept = len(store.done(sweep.key))
-            print(f"relloc: {kept} of {total} runs are in {args.out}; the same command goes on from there",
-                  file=sys.stderr)
+            with contextlib.suppress(Exception), Store(args.out, create=False) as store:  # never hides the interrupt
+                print(f"relloc: {len(store.done(sweep.key))} of {total} runs are in {args.out}; the same command "
+                      "goes on from there", file=sys.stderr)
         raise
     print(f"{outcome.done} run{'s' * (outcome.done != 1)} done in {outcome.seconds:.1f} s ({outcome.failed} failed), "
           f"{outcome.skipped} already in the store; next: relloc report {args.out} --out DIR")
