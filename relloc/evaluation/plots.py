@@ -267,7 +267,10 @@ def _axis_plot(series, axis, title, path, estimators, rmse, basin, bound, bound_
     ax.set_yscale("log")
     ax.yaxis.set_major_formatter(matplotlib.ticker.ScalarFormatter())
     ax.yaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
-    ax.set_yticks([t for t in (0.5, 1, 2, 5, 10, 20, 50, 100, 200) if ax.get_ylim()[0] <= t <= ax.get_ylim()[1]])
+    low, high = ax.get_ylim()
+    ticks = (0.5, 1, 2, 5, 10, 20, 50, 100, 200) if high / low > 10 else (  # within a decade, finer
+        0.2, 0.3, 0.5, 0.7, 1, 1.5, 2, 3, 5, 7, 10, 15, 20, 30, 50, 70, 100, 150, 200)
+    ax.set_yticks([t for t in ticks if low <= t <= high])
     ax.set_xlabel(axis)
     ax.set_ylabel("position RMSE [m] (dashed: 90th percentile)")
     ax.legend(fontsize=7, framealpha=0.85)
