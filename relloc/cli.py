@@ -412,7 +412,7 @@ def cmd_sweep(args) -> int:
     try:
         with Store(args.out) as store:
             others = [k[:6] for k, d in store.definitions().items() if d.get("name") == sweep.scenario.name
-                      and k != sweep.key]
+                      and k != sweep.key and store.done(k)]
             if others:
                 print(f"the store also holds {sweep.scenario.name} with another base case ({', '.join(others)}): "
                       "this one's runs are kept apart, and relloc report says how the cases differ")
@@ -421,8 +421,9 @@ def cmd_sweep(args) -> int:
     except BaseException:
         if received() and Path(args.out).exists():  # Ctrl-C: what is kept, and how to go on
             with contextlib.suppress(Exception), Store(args.out, create=False) as store:  # never hides the interrupt
-                print(f"relloc: {len(store.done(sweep.key))} of {total} runs are in {args.out}; the same command "
-                      "goes on from there", file=sys.stderr)
+                kept = total - len(sweep.missing(store.done(sweep.key)))
+                print(f"relloc: {kept} of {total} runs are in {args.out}; the same command goes on from there",
+                      file=sys.stderr)
         raise
     print(f"{outcome.done} run{'s' * (outcome.done != 1)} done in {outcome.seconds:.1f} s ({outcome.failed} failed), "
           f"{outcome.skipped} already in the store; next: relloc report {args.out} --out DIR")

@@ -1,4 +1,5 @@
-"""Ctrl-C at any moment of a command ends it with one line and status 130.
+"""Ctrl-C at any moment of a command ends it with "relloc: interrupted" and status 130 (after a
+sweep's line of what it kept), never a traceback.
 
 Left to itself Python prints a traceback in three places: an interrupt inside a library's import
 (inside `import gtsam` it surfaces as "ImportError: initialization failed"), one inside a
@@ -48,7 +49,7 @@ def received() -> bool:
 
 
 def stopped() -> int:
-    """A command's end on Ctrl-C: its one line, and the status a shell gives a SIGINT."""
+    """A command's end on Ctrl-C: "relloc: interrupted", and the status a shell gives a SIGINT."""
     print("relloc: interrupted", file=sys.stderr)
     return 130
 

@@ -19,7 +19,7 @@ from relloc.cli import main
 from relloc.io.log import RANGE
 from relloc.sim.scenario import ScenarioError, load_scenario
 from relloc.studies import experiment
-from relloc.studies.report import report, stats
+from relloc.studies.report import differences, report, stats
 from relloc.studies.store import Store
 from relloc.studies.sweep import load_sweep, params_key, run_sweep
 
@@ -147,6 +147,23 @@ def test_a_changed_base_case_in_the_same_store_is_said_and_reported_apart(tiny, 
     assert "simulation.sigma_rho 1.0 (there 0.5)" in summary and "estimator.sigma_rho" not in summary
 
 
+def test_base_cases_of_one_name_differ_in_what_their_key_hashes(tiny):
+    """A review: runs of another results version were kept apart and reported with nothing said."""
+    d = load_sweep(tiny).definition()
+    older = {k: v for k, v in d.items() if k != "version"}  # an older relloc's definition: version 1
+    assert differences({**d, "version": 2}, {"tiny-abc": older}) == "Differs from tiny-abc in results version 2 (there 1)"
+    assert differences(d, {"tiny-abc": {**d, "fixed": {}}}) == "Differs from tiny-abc in nothing its definition records"
+
+
+def test_a_sweeps_missing_runs_are_its_own_not_its_base_cases(tiny, tmp_path):
+    """A review: after 10 runs of seeds 0:5, Ctrl-C in a sweep of seeds 5:6 said "10 of 2 runs"."""
+    with Store(tmp_path / "s.sqlite") as store:
+        run_sweep(load_sweep(tiny), store, workers=1, progress=False)
+        later = load_sweep(tiny, seeds="5:6")
+        assert later.key == load_sweep(tiny).key and later.missing(store.done(later.key)) == later.runs()
+        assert load_sweep(tiny, seeds="3:6").missing(store.done(later.key)) == later.runs()
+
+
 def test_a_report_of_an_unfinished_sweep_says_what_is_missing(tiny, tmp_path):
     """A review: a report of 10 of 16 runs said "10 runs", one case absent, another half there."""
     sweep = load_sweep(tiny)
@@ -157,7 +174,7 @@ def test_a_report_of_an_unfinished_sweep_says_what_is_missing(tiny, tmp_path):
         db.execute("DELETE FROM runs WHERE params = ? AND seed >= 2", (lost,))
     with Store(tmp_path / "s.sqlite", create=False) as store, pytest.warns(UserWarning) as warned:
         report(store, tmp_path / "rep")
-    said = "7 of the 10 runs its sweep asks for (seeds 0:5): range_loss 0.5 has 2 of 5 seeds; `relloc sweep` of"
+    said = "7 of the 10 runs its sweep asks for (seeds 0:5): range_loss 0.5 has 2 of 5 seeds; the same `relloc sweep`"
     assert said in (tmp_path / "rep" / "summary.md").read_text() and said in str(warned[0].message)
     with Store(tmp_path / "s.sqlite", create=False) as store:
         run_sweep(sweep, store, workers=1, progress=False)  # the same file goes on: finished, nothing said

@@ -231,8 +231,8 @@ def relative_paths(filt, smooth, truth, path):
 
 def sweep_axis(series: dict, axis: str, title: str, path):
     """A sweep along one axis: median position RMSE of filter and smoother and the bound (90th
-    percentiles dashed), and each estimator's success rate; one colour per series (the smoother's
-    blue and the filter's orange, as in errors.png)."""
+    percentiles dashed), and each estimator's success rate; one colour per series (the first
+    series' smoother blue and filter orange, as in errors.png)."""
     _axis_plot(series, axis, title, path, (("smoother", "smoother", "s-"), ("filter", "filter", "o-")),
                "{}_position_rmse", "{}_right_basin", "bound_position_rms_median", "Cramer-Rao bound",
                ("success [%]", "success: the smoother's answer in the right basin, the filter's final error within 5 m"))
@@ -266,11 +266,15 @@ def _axis_plot(series, axis, title, path, estimators, rmse, basin, bound, bound_
         ax.plot(xs, [s[bound] for s in st], "k:", label=f"{bound_label}{tag}" if i == 0 or many else None)
     ax.set_yscale("log")
     ax.yaxis.set_major_formatter(matplotlib.ticker.ScalarFormatter())
-    ax.yaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
     low, high = ax.get_ylim()
     ticks = (0.5, 1, 2, 5, 10, 20, 50, 100, 200) if high / low > 10 else (  # within a decade, finer
         0.2, 0.3, 0.5, 0.7, 1, 1.5, 2, 3, 5, 7, 10, 15, 20, 30, 50, 70, 100, 150, 200)
-    ax.set_yticks([t for t in ticks if low <= t <= high])
+    ticks = [t for t in ticks if low <= t <= high]
+    if len(ticks) >= 2:  # else matplotlib's own, labelled (a span between two of these had none)
+        ax.set_yticks(ticks)
+        ax.yaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
+    else:
+        ax.yaxis.set_minor_formatter(matplotlib.ticker.ScalarFormatter())
     ax.set_xlabel(axis)
     ax.set_ylabel("position RMSE [m] (dashed: 90th percentile)")
     ax.legend(fontsize=7, framealpha=0.85)

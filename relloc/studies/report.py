@@ -225,9 +225,8 @@ def report(store: Store, out) -> list[Path]:
         d = definitions.get(key, {})
         lines += [f"## {label}", "", d.get("description", ""), "", f"{_counts(group)}. Scenario hash `{key}`.", ""]
         twins = {f"{n}-{k[:6]}": definitions.get(k, {}) for n, k in by_key if n == name and k != key}
-        told = differences(d, twins) if twins else None
-        if told:
-            lines += [f"{told}.", ""]
+        if twins:
+            lines += [f"{differences(d, twins)}.", ""]
         partial = missing(group, d)
         if partial:
             lines += [f"**Not finished**: {partial}.", ""]
@@ -242,7 +241,7 @@ def report(store: Store, out) -> list[Path]:
                 png = _plot(group, axis, others, f"{label}: along {axis}", out / f"{label}-{axis}.png")
                 lines += [f"![{label} along {axis}]({png.name})", ""]
                 written.append(png)
-        failures = [r for r in group if r.status != "ok"]
+        failures = sorted((r for r in group if r.status != "ok"), key=_order)
         if failures:
             lines += ["Failed runs (first five):", ""] + [f"- seed {r.seed}, {r.params}: {r.error}" for r in failures[:5]] + [""]
     with atomic_write(out / "summary.md") as handle:
@@ -268,7 +267,7 @@ def missing(runs: list[Run], definition: dict) -> str | None:
         axes, seeds, fixed = definition["axes"], range(*definition["seeds"]), definition["fixed"]
         wanted = [(combo, params_key(Params(**{**fixed, **dict(zip(axes, combo))})))
                   for combo in itertools.product(*axes.values())]
-    except (KeyError, TypeError):  # a store written before its definitions said all this
+    except (KeyError, TypeError, ValueError):  # a store written before its definitions said all this
         return None
     have = {(json.dumps(r.params, sort_keys=True), r.seed) for r in runs}
     gaps = [(combo, sum((key, seed) not in have for seed in seeds)) for combo, key in wanted]
@@ -280,19 +279,19 @@ def missing(runs: list[Run], definition: dict) -> str | None:
                       f"{' has ' if combo else ''}{len(seeds) - n} of {len(seeds)} seeds" for combo, n in gaps[:5])
     total = len(wanted) * len(seeds)
     return (f"{total - absent} of the {total} runs its sweep asks for (seeds {seeds.start}:{seeds.stop}): "
-            f"{where}{'; ...' if len(gaps) > 5 else ''}; `relloc sweep` of the same file goes on")
+            f"{where}{'; ...' if len(gaps) > 5 else ''}; the same `relloc sweep` command goes on")
 
 
 def _flat(definition: dict) -> dict:
-    """A base case's definition as section.key: value (the simulation, estimator, fixed parameters
-    and fleet), what two cases of one name may differ in."""
-    return {f"{section}.{k}": v for section in ("simulation", "estimator", "fixed", "fleet")
-            for k, v in definition.get(section, {}).items()}
+    """A base case's definition as section.key: value, what its store key hashes (the simulation,
+    the estimator, the fleet and the results version, 1 where an older relloc did not record it)."""
+    return {"results version": definition.get("version", 1),
+            **{f"{section}.{k}": v for section in ("simulation", "estimator", "fleet")
+               for k, v in definition.get(section, {}).items()}}
 
 
-def differences(definition: dict, others: dict[str, dict]) -> str | None:
-    """How a base case differs from the others of its name (label: definition): a sentence, None
-    where there are none."""
+def differences(definition: dict, others: dict[str, dict]) -> str:
+    """How a base case differs from the others of its name (label: definition), a sentence."""
     mine = _flat(definition)
     said = []
 
@@ -303,9 +302,9 @@ def differences(definition: dict, others: dict[str, dict]) -> str | None:
         theirs = _flat(other)
         changed = [f"{k} {shown(mine.get(k))} (there {shown(theirs.get(k))})"
                    for k in sorted(set(mine) | set(theirs)) if mine.get(k) != theirs.get(k)]
-        if changed:
-            said.append(f"from {label} in {', '.join(changed[:6])}{', ...' if len(changed) > 6 else ''}")
-    return f"Differs {'; '.join(said)}" if said else None
+        said.append(f"from {label} in {', '.join(changed[:6])}{', ...' if len(changed) > 6 else ''}" if changed else
+                    f"from {label} in nothing its definition records")
+    return f"Differs {'; '.join(said)}"
 
 
 def _counts(runs: list[Run]) -> str:

@@ -70,11 +70,15 @@ class Sweep:
         return [(replace(self.fixed, **dict(zip(names, values))), seed)
                 for values in itertools.product(*self.axes.values()) for seed in self.seeds]
 
+    def missing(self, done: set) -> list[tuple[Params, int]]:
+        """The sweep's runs not among `done`, a store's (params key, seed) of its base case (Store.done)."""
+        return [(p, seed) for p, seed in self.runs() if (params_key(p), seed) not in done]
+
     def definition(self) -> dict:
         out = {"name": self.scenario.name, "description": self.scenario.description,
                "simulation": asdict(self.scenario.sim), "estimator": asdict(self.scenario.settings),
                "fixed": asdict(self.fixed), "axes": {k: list(v) for k, v in self.axes.items()},
-               "seeds": [self.seeds.start, self.seeds.stop]}
+               "seeds": [self.seeds.start, self.seeds.stop], "version": RESULTS_VERSION}
         if self.scenario.fleet is not None:
             out["fleet"] = {k: v for k, v in asdict(self.scenario.fleet).items() if k != "motion"}
         return out
@@ -278,8 +282,7 @@ def run_sweep(sweep: Sweep, store: Store, workers: int | None = None, scheduler:
     store.add_scenario(key, sweep.scenario.name, sweep.definition())
     if retry_failed:
         store.forget_failed(key)
-    done = store.done(key)
-    todo = [(p, seed) for p, seed in sweep.runs() if (params_key(p), seed) not in done]
+    todo = sweep.missing(store.done(key))
     # in a fixed shuffled order, so that the bar's time left is the whole sweep's: in the axes' order
     # a burst sweep's runs grew 1.7 s to 14-38 s long and the bar said 14 s where 91 s were left
     random.Random(0).shuffle(todo)
