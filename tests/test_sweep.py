@@ -92,6 +92,7 @@ def test_shipped_sweep_files_are_the_paper_case_along_their_axes():
     # the review's: lengths without a count ran the same runs twice, reported as two cases
     (("n_eta = 12", "burst_length = [2.0, 4.0]"), "burst_length is set but burst_count is 0 in every run"),
     (("n_eta = 12", "burst_count = [0, 2]"), "burst_count is set but burst_length is 0 in every run"),
+    (("n_eta = 12", 'burst_target = ["both", "ranges"]'), "burst_target is an axis but no run has bursts"),
     (('seeds = "0:5"', 'seeds = "5:5"'), "seeds 'A:B' need 0 <= A < B"),
     (("top_k = 2", "top_k = 2\nn_eta = 24"), "n_eta: also set in [estimator]"),
     (("[sweep]", "[nothing]"), "unknown key(s) nothing"),

@@ -183,6 +183,9 @@ def parse_sweep(data: dict, path, seeds: str | None = None) -> Sweep:
         if any(getattr(p, name) for p in cases) and not any(getattr(p, other) for p in cases):
             raise ScenarioError(f"{path}: [sweep] {name} is set but {other} is 0 in every run, so no burst is "
                                 f"lost: set {other} too (fixed, or as an axis)")
+    if "burst_target" in sweep.axes and not any(p.burst_count and p.burst_length for p in cases):
+        raise ScenarioError(f"{path}: [sweep] burst_target is an axis but no run has bursts (burst_count and "
+                            "burst_length): its values would be the same runs")
     return sweep
 
 
