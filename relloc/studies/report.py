@@ -10,7 +10,6 @@ summary), so the same sweep gives the same file byte for byte however it was run
 from __future__ import annotations
 
 import csv
-import itertools
 import json
 import math
 import re
@@ -25,7 +24,7 @@ from relloc.evaluation.metrics import pooled_over_bound
 from relloc.io.log import _fmt, atomic_write
 from relloc.studies.experiment import FLEET_METRICS, METRICS, Params
 from relloc.studies.store import Run, Store, StoreError
-from relloc.studies.sweep import FLEET_PARAMS, PARAM_NAMES, params_key
+from relloc.studies.sweep import FLEET_PARAMS, PARAM_NAMES, axis_cases, params_key
 from relloc.studies.tables import names_on, write_tables
 
 AXIS_LABELS = {"range_loss": "share of ranges lost at random", "odom1_loss": "share of vehicle 1's odometry lost",
@@ -265,8 +264,7 @@ def missing(runs: list[Run], definition: dict) -> str | None:
     not hold yet: a sentence, the missing runs counted by their axes' values (None: none missing)."""
     try:
         axes, seeds, fixed = definition["axes"], range(*definition["seeds"]), definition["fixed"]
-        wanted = [(combo, params_key(Params(**{**fixed, **dict(zip(axes, combo))})))
-                  for combo in itertools.product(*axes.values())]
+        wanted = [(combo, params_key(p)) for combo, p in axis_cases(Params(**fixed), axes)]
     except (KeyError, TypeError, ValueError):  # a store written before its definitions said all this
         return None
     have = {(json.dumps(r.params, sort_keys=True), r.seed) for r in runs}

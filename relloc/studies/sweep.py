@@ -43,6 +43,11 @@ LOWEST = {"n_eta": 1, "n_vehicles": 2}  # whole numbers' least values (others: 0
 MOST_VEHICLES = 255  # relloc.smoother.marginals.fleet_layout's
 
 
+def axis_cases(fixed: Params, axes: dict) -> list[tuple[tuple, Params]]:
+    """Each combination of the axes' values (in the axes' order) and its parameters, the others fixed."""
+    return [(values, replace(fixed, **dict(zip(axes, values)))) for values in itertools.product(*axes.values())]
+
+
 @dataclass(frozen=True)
 class Sweep:
     scenario: Scenario
@@ -66,9 +71,7 @@ class Sweep:
         return self.scenario.fleet if self.scenario.fleet is not None else self.scenario.sim
 
     def runs(self) -> list[tuple[Params, int]]:
-        names = list(self.axes)
-        return [(replace(self.fixed, **dict(zip(names, values))), seed)
-                for values in itertools.product(*self.axes.values()) for seed in self.seeds]
+        return [(p, seed) for _, p in axis_cases(self.fixed, self.axes) for seed in self.seeds]
 
     def missing(self, done: set) -> list[tuple[Params, int]]:
         """The sweep's runs not among `done`, a store's (params key, seed) of its base case (Store.done)."""
@@ -172,7 +175,7 @@ def parse_sweep(data: dict, path, seeds: str | None = None) -> Sweep:
             fixed[name] = _value(name, value, where)
     sweep = Sweep(scenario, Params(**fixed), axes, parse_seeds(seeds or table.get("seeds", "0:10"),
                                                                   "--seeds" if seeds else f"{path}: [sweep] seeds"))
-    cases = [p for p, _ in sweep.runs()[:: len(sweep.seeds)]] if not fleet else []
+    cases = [p for _, p in axis_cases(sweep.fixed, axes)] if not fleet else []
     for p in cases:
         if p.burst_count and p.burst_count * p.burst_length >= scenario.sim.duration:
             raise ScenarioError(f"{path}: [sweep] {p.burst_count} bursts of {p.burst_length:g} s do not fit "
