@@ -35,7 +35,6 @@ from relloc.io.log import (
     columns,
     log_settings,
     read_log,
-    read_truth,
     record_times,
     staged_folder,
     write_log,
@@ -96,15 +95,34 @@ def _versus(demo) -> str:
     return "\n".join(lines)
 
 
+def _simulated_dropouts(args, fleet: bool) -> dropouts.Dropouts:
+    """simulate's dropouts; an option that would change nothing (a burst length without bursts, a
+    delay without late messages) or a pair's in a fleet is an error, as in a sweep file."""
+    given = [f"--{name.replace('_', '-')}" for name in ("odom1_loss", "bursts", "burst_length", "burst_target")
+             if getattr(args, name)]
+    if fleet and given:
+        raise ValueError(f"{' and '.join(given)}: a pair's dropout{'s' * (len(given) > 1)}; a fleet's links come "
+                         "and go by its [fleet] windows (seen_mean, unseen_mean) and loss")
+    for name, value in (("--burst-length", args.burst_length), ("--burst-target", args.burst_target)):
+        if value is not None and not args.bursts:
+            raise ValueError(f"{name} without --bursts: no burst is lost, so it changes nothing")
+    if args.late_delay is not None and not args.late:
+        raise ValueError("--late-delay without --late: no message is late, so it changes nothing")
+    if args.late and args.late_delay == 0:
+        raise ValueError("--late with --late-delay 0: no message is late")
+    return dropouts.Dropouts(range_loss=args.range_loss, odom1_loss=args.odom1_loss, burst_count=args.bursts,
+                             burst_length=dropouts.BURST_LENGTH if args.burst_length is None else args.burst_length,
+                             burst_target=args.burst_target or "both", late_share=args.late,
+                             late_delay=dropouts.LATE_DELAY if args.late_delay is None else args.late_delay)
+
+
 def cmd_simulate(args) -> int:
     check_out(args.out, ("log.csv", "truth.csv"))  # before the work
     scenario = load_scenario(args.scenario)
     if scenario.sim is None:
         raise ScenarioError(f"{scenario.path}: no [simulation] table: these are settings for real logs")
     cfg = scenario.sim if args.outliers is None else replace(scenario.sim, outlier_share=args.outliers)
-    drops = dropouts.Dropouts(range_loss=args.range_loss, odom1_loss=args.odom1_loss, burst_count=args.bursts,
-                              burst_length=args.burst_length,
-                              burst_target=args.burst_target, late_share=args.late, late_delay=args.late_delay)
+    drops = _simulated_dropouts(args, scenario.fleet is not None)
     out = Path(args.out)
     if scenario.fleet is not None:  # a fleet log and its world truth; the dropouts per link
         fleet = fleet_sim.simulate_fleet(replace(scenario.fleet, motion=cfg), args.seed)
@@ -113,7 +131,8 @@ def cmd_simulate(args) -> int:
             write_fleet_log(log, stage / "log.csv")
             write_world_truth(fleet.truth, stage / "truth.csv")
         print(f"wrote {out / 'log.csv'} ({len(log.t)} rows, {len(log.vehicles)} vehicles, "
-              f"{len(log.ranged_pairs())} pairs ranged) and {out / 'truth.csv'} (world poses)")
+              f"{len(log.ranged_pairs())} pair{'s' * (len(log.ranged_pairs()) != 1)} ranged) and {out / 'truth.csv'} "
+              "(world poses)")
         return 0
     sim = simulate(cfg, args.seed)
     log = drops.apply(sim.log, args.seed)
@@ -130,7 +149,7 @@ def cmd_filter(args) -> int:
         raise LogError(f"{args.log}: a fleet log (a peer column): relloc filter reads pair logs; relloc process "
                        "reads fleet logs (its filter.csv holds each pairwise MHEKF to the frame vehicle)")
     log = read_log(args.log, args.lenient)
-    truth = read_truth(args.truth).check_covers(record_times(log), args.truth) if args.truth else None
+    truth = _pair_truth(args.truth, log) if args.truth else None
     with held():  # Ctrl-C waits for the import's end (relloc.interrupts)
         from relloc.filter.mhekf import run_mhekf  # deferred: numba loads slowly; a bad log needs none
 
@@ -155,11 +174,7 @@ def cmd_process(args) -> int:
         raise LogError(f"--frame {args.frame}: a pair log's frame is vehicle 2 (a fleet log, with a peer column, "
                        "may name any)")
     log = read_log(args.log, args.lenient)
-    truth = read_any_truth(args.truth) if args.truth else None
-    if isinstance(truth, dict):
-        truth = pair_truth(truth, "1", "2", args.truth)
-    if truth is not None:  # the filter's times: the smoother's hold them
-        truth.check_covers(record_times(log), args.truth)
+    truth = _pair_truth(args.truth, log) if args.truth else None
     with held():  # Ctrl-C waits for the import's end (relloc.interrupts)
         from relloc.pipeline import process, write_outputs  # deferred: gtsam, numba load slowly; a bad log needs none
         from relloc.smoother.noise import enough_ranges
@@ -236,6 +251,15 @@ def _noise_line(noise: dict, seconds: float) -> str:
             f"sigma_omega {noise['sigma_omega']:.4g} rad/s)")
 
 
+def _pair_truth(path, log):
+    """A pair log's truth, in the pair's form or the world form (vehicles 1 and 2), checked to cover
+    the filter's times (the smoother's hold them)."""
+    truth = read_any_truth(path)
+    if isinstance(truth, dict):
+        truth = pair_truth(truth, "1", "2", path)
+    return truth.check_covers(record_times(log), path)
+
+
 def _process_fleet(args) -> int:
     """relloc process of a fleet log: every vehicle in the frame vehicle's body frame."""
     fleet = read_fleet_log(args.log, args.lenient)
@@ -248,18 +272,27 @@ def _process_fleet(args) -> int:
     # (the smoother's) and, of a vehicle ranging to the frame, its filter's
     frame_t = fleet.t[(fleet.kind == ODOM) & (fleet.vehicle == fleet.vehicles.index(frame))]
     ranged = {n for a, b, _ in fleet.ranged_pairs() for n in (a, b) if frame in (a, b)} - {frame}
+    if truth is not None:
+        if frame not in truth:
+            raise LogError(f"{args.truth}: no truth rows of the frame vehicle {frame!r} (every score is in its frame)")
+        unscored = [name for name in fleet.vehicles if name not in truth]
+        if unscored:  # a recording's truth may miss a vehicle (import bag writes those with a truth topic)
+            warnings.warn(f"{args.truth}: no truth rows of vehicle{'s' * (len(unscored) > 1)} {', '.join(unscored)}: "
+                          "not scored", UserWarning, stacklevel=1)
     for name in fleet.vehicles if truth is not None else ():
-        rel = pair_truth(truth, name, frame, args.truth).check_covers(frame_t, args.truth)
-        if name in ranged:
-            rel.check_covers(record_times(fleet.pair(name, frame)), args.truth)
+        if name in truth:
+            rel = pair_truth(truth, name, frame, args.truth).check_covers(frame_t, args.truth)
+            if name in ranged:
+                rel.check_covers(record_times(fleet.pair(name, frame)), args.truth)
     for a, b, _ in fleet.ranged_pairs() if truth is not None else ():
-        pair_truth(truth, a, b, args.truth).check_covers(frame_t, args.truth)
+        if a in truth and b in truth:
+            pair_truth(truth, a, b, args.truth).check_covers(frame_t, args.truth)
     with held():  # Ctrl-C waits for the import's end (relloc.interrupts)
         from relloc.fleet_pipeline import process_fleet, write_fleet_outputs  # deferred: gtsam, numba
         from relloc.smoother.noise import enough_ranges
 
     print(f"fleet of {len(fleet.vehicles)} vehicles ({', '.join(fleet.vehicles)}), frame: vehicle {frame}; "
-          f"{len(fleet.ranged_pairs())} pairs range")
+          + (f"{n} pairs range" if (n := len(fleet.ranged_pairs())) != 1 else "1 pair ranges"))
     settings = _settings(args, fleet)
     used = explained(fleet, settings.sigma_rho)  # as process_fleet will use it: less its gross ranges
     auto_noise = _auto_noise(args, enough_ranges(used.t[used.kind == RANGE]))
@@ -287,6 +320,8 @@ def _process_fleet(args) -> int:
               + (" (AMBIGUOUS: another placement fits about as well)" if v["ambiguous"] else ""))
     _searches_line(s["smoother"])
     for pair in s["pairs"] if truth is not None else ():
+        if "smoother_accuracy" not in pair:  # an end without truth
+            continue
         a = pair["smoother_accuracy"]
         print(f"pair {pair['one']}-{pair['two']} ({pair['ranges']} ranges): smoother position RMSE "
               f"{a['position_rmse']:.2f} m, heading {math.degrees(a['heading_rmse']):.2f} deg")
@@ -336,12 +371,30 @@ def _import_counts(log) -> str:
     return ", ".join([ranges, *odom, f"headings {int((log.kind == HEADING).sum())}"])
 
 
+def _read_by_import(args) -> set[Path]:
+    """The files an import reads: the dataset's (.dat) or the bag's (a folder's metadata and
+    storage files, or the file), and the topics file."""
+    path = Path(args.path)
+    if path.is_dir():
+        suffixes = (".dat",) if args.source == "mrclam" else (".db3", ".mcap", ".yaml", ".zstd")  # .db3.zstd too
+        files = {p.resolve() for p in path.iterdir() if p.suffix in suffixes}
+    else:
+        files = {path.resolve()}
+    if args.source == "bag":
+        files.add(Path(args.topics).resolve())
+    return files
+
+
 def cmd_import(args) -> int:
     check_file_out(args.out)  # before the work
     if args.truth:
         check_file_out(args.truth, "--truth")
     if args.truth and Path(args.truth).resolve() == Path(args.out).resolve():
         raise ValueError(f"--truth {args.truth}: the same file as --out")
+    inputs = _read_by_import(args)
+    for option, out in (("--out", args.out), ("--truth", args.truth)):
+        if out and Path(out).resolve() in inputs:
+            raise ValueError(f"{option} {out}: a file this import reads; write to another file")
     if args.source == "mrclam" and args.robots:
         log, truth = read_mrclam_fleet(args.path, args.robots, args.heading_sigma, args.seed, args.odom_rate)
         what = f"robots {', '.join(map(str, args.robots))}"
@@ -526,19 +579,21 @@ def parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("simulate", help="simulate a scenario (a pair or a fleet): DIR/log.csv and DIR/truth.csv")
     s.add_argument("scenario", help="a scenario file, or the name of one in scenarios/ (e.g. paper-mhekf, fleet-4)")
-    s.add_argument("--seed", type=_count(0), default=0)
+    s.add_argument("--seed", type=_count(0), default=0, help="the simulation's and the dropouts' seed (default 0)")
     s.add_argument("--out", required=True, help="output folder")
     s.add_argument("--range-loss", type=OPEN_SHARE, default=0.0,
                    help="share of ranges lost at random (a fleet's: of each link's)")
     s.add_argument("--odom1-loss", type=OPEN_SHARE, default=0.0,
                    help="share of vehicle 1's odometry messages lost at random (a pair's only)")
     s.add_argument("--bursts", type=_count(0), default=0, help="bursts of total loss (a pair's only)")
-    s.add_argument("--burst-length", type=_number(0.0, low_open=True), default=10.0, help="length of each burst [s]")
-    s.add_argument("--burst-target", choices=dropouts.TARGETS, default="both",
-                   help="what a burst loses: ranges, vehicle 1's odometry, or both")
+    s.add_argument("--burst-length", type=_number(0.0, low_open=True),
+                   help=f"length of each burst [s] (default {dropouts.BURST_LENGTH:g})")
+    s.add_argument("--burst-target", choices=dropouts.TARGETS,
+                   help="what a burst loses: ranges, vehicle 1's odometry, or both (default)")
     s.add_argument("--outliers", type=SHARE, help="share of ranges with a positive non-line-of-sight bias")
     s.add_argument("--late", type=SHARE, default=0.0, help="share of messages that arrive late (an arrival column)")
-    s.add_argument("--late-delay", type=NONNEGATIVE, default=0.5, help="mean delay of a late message [s], exponential")
+    s.add_argument("--late-delay", type=NONNEGATIVE,
+                   help=f"mean delay of a late message [s], exponential (default {dropouts.LATE_DELAY:g})")
     s.set_defaults(func=cmd_simulate)
 
     f = _estimator_parser(sub, "filter", "run the MHEKF on a contract log: DIR/filter.csv",

@@ -121,6 +121,7 @@ def process_fleet(fleet: FleetLog, settings: Settings = Settings(), frame: str |
             bank = bank.with_covariances(fleet.pair(one, two), settings, [k])
             banks[one, two] = bank
             filters[one] = bank.estimate("chi")
+    filters = {name: filters[name] for name in result.vehicles if name in filters}  # the fleet's order, as smoother.csv
     for name, (t, x, P) in {**filters, **{n: (result.t, result.x[j], result.P[j])
                                         for j, n in enumerate(result.vehicles[1:])}}.items():
         if not (np.isfinite(x).all() and np.isfinite(P).all()):
@@ -163,7 +164,7 @@ def _summary(fleet, problem, banks, result, filters, truth, settings, seconds) -
                  "ambiguous": bool(result.ambiguous[j - 1]), "regularised": bool(result.regularised[j - 1]),
                  "final": result.x[j - 1, -1].tolist(),
                  "final_sigma": final_sigma(result.P[j - 1])}
-        rel = pair_truth(truth, name, frame) if truth is not None else None
+        rel = pair_truth(truth, name, frame) if truth is not None and name in truth else None
         if rel is not None:
             entry["smoother_accuracy"] = score(result.t, result.x[j - 1], result.P[j - 1], rel,
                                                problem.range_t[mine]).to_json()
@@ -177,7 +178,7 @@ def _summary(fleet, problem, banks, result, filters, truth, settings, seconds) -
     for (one, two), bank in banks.items():
         entry = {"one": one, "two": two, "ranges": int(bank.n_ranges[-1]), "hypotheses": bank.n,
                  "candidates": [int(i) for i in bank.candidates(settings.top_k, "chi", settings.candidate_spacing)]}
-        if truth is not None:
+        if truth is not None and one in truth and two in truth:
             rel = pair_truth(truth, one, two)
             pair_ranges = fleet.pair(one, two)
             accuracy = score(result.t, _pair_estimate(result, one, two), None, rel,
@@ -211,7 +212,7 @@ def write_fleet_outputs(processed: FleetProcessed, out, truth: dict | None = Non
             if name in processed.filters:
                 t, x, _ = processed.filters[name]
                 write_tum(t, x, stage / f"filter_{name}.tum")
-            if truth is not None:
+            if truth is not None and name in truth:
                 rel = pair_truth(truth, name, frame)
                 write_tum(rel.t, rel.x, stage / f"truth_{name}.tum")
         with atomic_write(stage / "summary.json") as handle:
@@ -220,7 +221,7 @@ def write_fleet_outputs(processed: FleetProcessed, out, truth: dict | None = Non
             if nulls:
                 summary["null_because"] = nulls
             json.dump(summary, handle, indent=2, allow_nan=False)
-        rels = {name: pair_truth(truth, name, frame) if truth is not None else None for name in names}
+        rels = {name: pair_truth(truth, name, frame) if truth is not None and name in truth else None for name in names}
         spans = {name: dropout_spans(processed.fleet.pair(name, frame)) if name in processed.filters
                  else np.empty((0, 2)) for name in names}  # a vehicle not ranged to the frame: none shaded
         plots.fleet_errors({name: (processed.filters.get(name), (result.t, result.x[j], result.P[j]), rels[name],

@@ -2,10 +2,42 @@
 
 from __future__ import annotations
 
+import sys
+
 from tqdm import tqdm
 
+LINE_FORMAT = "{{desc}}: {{n_fmt}} of {{total_fmt}} {units} ({{percentage:.0f}} %), {{elapsed}} in, about {{remaining}} left"
 
-def bar(total, unit: str, desc: str, progress: bool | None, leave: bool = False, **options):
-    """A tqdm bar; progress None: shown only on a terminal, True: always, False: never."""
+
+def bar(total, unit: str, desc: str, progress: bool | None, leave: bool = False, lines: float | None = None,
+        **options):
+    """A tqdm bar; progress None: shown only on a terminal, True: always, False: never. With `lines`
+    and progress None off a terminal (a job's log file), a plain line every `lines` seconds instead."""
+    if lines and progress is None and not _terminal():
+        return tqdm(total=total, unit=unit, desc=desc, file=_Lines(), mininterval=lines, maxinterval=lines, delay=lines,
+                    bar_format=LINE_FORMAT.format(units=unit if unit.endswith("s") else unit + "s"), **options)
     return tqdm(total=total, unit=unit, desc=desc, leave=leave, disable=None if progress is None else not progress,
                 **options)
+
+
+def _terminal() -> bool:
+    try:
+        return sys.stderr.isatty()
+    except (AttributeError, ValueError):  # replaced or closed
+        return False
+
+
+class _Lines:
+    """A file for tqdm that writes each refresh as a line of its own on stderr, once."""
+
+    def __init__(self):
+        self.last = ""
+
+    def write(self, text: str):
+        text = text.replace("\r", "").strip()
+        if text and text != self.last:
+            self.last = text
+            sys.stderr.write(text + "\n")
+
+    def flush(self):
+        sys.stderr.flush()

@@ -107,7 +107,8 @@ class Settings:
         for name, value in self.__dict__.items():
             problem = _check_value(name, value)
             if problem:
-                raise ValueError(f"{name} must be {problem}, got {value!r}")
+                shown = list(value) if isinstance(value, tuple) else value  # as a settings file has it
+                raise ValueError(f"{name} must be {problem}, got {shown!r}")
 
     def replace(self, **changes) -> "Settings":
         return replace(self, **changes)

@@ -1,6 +1,7 @@
 """relloc.io.bag: ROS 1 / ROS 2 (sqlite3, MCAP) bags read message by message into a Log and Truth."""
 
 import math
+import shutil
 import warnings
 from pathlib import Path
 
@@ -269,6 +270,7 @@ def test_tiers_truth_is_plausible(tiers):
     (TOPICS + '[time]\nstamp = "wall"\n', r"\[time\] stamp must be one of header, bag"),
     (TOPICS.replace('truth = "/v2/pose"', ""), "truth needs a truth topic for both vehicles"),
     ("[range\n", "not valid TOML"),
+    ("range = 3\n", r"range must be a table \[range\], got 3"),  # a review's: it said "missing table [vehicle1]"
 ])
 def test_bad_topics_file(topics_file, text, match):
     path = topics_file(text)
@@ -279,12 +281,12 @@ def test_bad_topics_file(topics_file, text, match):
 
 
 @pytest.mark.parametrize("old, new, match", [
-    ('"/v2/odom"', '"/v2/odometry"', r"\[vehicle2\] odom topic '/v2/odometry' is not in the bag; "
+    ('"/v2/odom"', '"/v2/odometry"', r'\[vehicle2\] odom topic "/v2/odometry" is not in the bag; '
                                      r"nav_msgs/msg/Odometry topics there: /empty, /v1/odom, /v2/odom"),
-    ('"/uwb/range"', '"/v1/odom"', r"\[range\] topic '/v1/odom' has type nav_msgs/msg/Odometry, "
+    ('"/uwb/range"', '"/v1/odom"', r'\[range\] topic "/v1/odom" has type nav_msgs/msg/Odometry, '
                                    r"expected sensor_msgs/msg/Range"),
-    ('"/v1/pose"', '"/uwb/range"', r"\[vehicle1\] truth topic '/uwb/range' has type sensor_msgs/msg/Range"),
-    ('"/v1/odom"', '"/empty"', r"\[vehicle1\] odom topic '/empty' has no messages"),
+    ('"/v1/pose"', '"/uwb/range"', r'\[vehicle1\] truth topic "/uwb/range" has type sensor_msgs/msg/Range'),
+    ('"/v1/odom"', '"/empty"', r'\[vehicle1\] odom topic "/empty" has no messages'),
 ])
 def test_bad_topics_for_the_bag(bag, topics_file, old, new, match):
     path = topics_file(TOPICS.replace(old, new))
@@ -356,6 +358,43 @@ def test_import_bag_errors_are_one_line(tmp_path, capsys):
                  "--out", str(tmp_path / "log.csv")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "missing.bag" in err[0] and not (tmp_path / "log.csv").exists()
+
+
+def test_import_will_not_write_over_what_it_reads(tmp_path, capsys):
+    """A review's find: --out naming the bag, its topics file or a dataset file replaced it with the log."""
+    from relloc.cli import main
+
+    bag = tmp_path / "tiers"
+    shutil.copytree(FIXTURE, bag)
+    topics = bag / "topics.toml"
+    dataset = tmp_path / "mrclam"
+    dataset.mkdir()
+    (dataset / "Robot1_Odometry.dat").write_text("# not read: the check comes first\n")
+    cases = [(["bag", str(bag), "--topics", str(topics)], ["--out", str(bag / "tiers-short.db3")]),
+             (["bag", str(bag / "tiers-short.db3"), "--topics", str(topics)], ["--out", str(bag / "tiers-short.db3")]),
+             (["bag", str(bag), "--topics", str(topics)], ["--out", str(tmp_path / "l.csv"), "--truth", str(topics)]),
+             (["bag", str(bag), "--topics", str(topics)], ["--out", str(bag / "metadata.yaml")]),
+             (["bag", str(bag), "--topics", str(topics)], ["--out", str(bag / "old.db3.zstd")]),  # file-compressed
+             (["mrclam", str(dataset), "--pair", "1,2"], ["--out", str(dataset / "Robot1_Odometry.dat")])]
+    (bag / "old.db3.zstd").write_bytes(b"a compressed storage file")
+    before = {p: p.read_bytes() for p in [*bag.iterdir(), *dataset.iterdir()]}
+    for source, outputs in cases:
+        assert main(["import", *source, *outputs]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].endswith("a file this import reads; write to another file"), err
+    assert {p: p.read_bytes() for p in [*bag.iterdir(), *dataset.iterdir()]} == before
+    assert not (tmp_path / "l.csv").exists()
+    assert main(["import", "bag", str(bag), "--topics", str(topics), "--out", str(bag / "log.csv")]) == 0  # beside: fine
+
+
+def test_truth_poses_at_a_repeated_stamp_keep_the_first(tmp_path):
+    """A second review's: two poses at one stamp were imported, and the truth file then refused (io.log)."""
+    from relloc.io.bag import _one_per_stamp
+
+    pose = np.array([[1.0, 0, 0, 0], [0.5, 1, 1, 0], [1.0, 9, 9, 0], [2.0, 2, 2, 0]])
+    with pytest.warns(UserWarning, match=r"dropped 1 truth pose\(s\) on /a/pose at a stamp already seen"):
+        kept = _one_per_stamp(pose, tmp_path, "/a/pose")
+    assert kept.tolist() == [[0.5, 1, 1, 0], [1.0, 0, 0, 0], [2.0, 2, 2, 0]]
 
 
 # --- fleet topics files ----------------------------------------------------------------------
@@ -489,13 +528,13 @@ def test_import_bag_of_a_fleet_writes_a_fleet_log_and_world_truth(tmp_path, topi
 
 @pytest.mark.parametrize("old, new, match", [
     ('two = "turtle01"', 'two = "turtle05"',
-     r"\[\[ranges\]\] #1 two 'turtle05' is not a vehicle of the file \(turtle01, turtle03\)"),
-    ('two = "turtle01"', 'two = "turtle03"', r"\[\[ranges\]\] #1 one and two are the same vehicle 'turtle03'"),
+     r'\[\[ranges\]\] #1 two "turtle05" is not a vehicle of the file \(turtle01, turtle03\)'),
+    ('two = "turtle01"', 'two = "turtle03"', r'\[\[ranges\]\] #1 one and two are the same vehicle "turtle03"'),
     ('two = "turtle01"\n', "", r"\[\[ranges\]\] #1 missing key 'two'"),
     ('two = "turtle01"', 'two = "turtle01"\nnode = 7', r"\[\[ranges\]\] #1 unknown key\(s\) node"),
     ('two = "turtle01"', 'two = "turtle01"\nfield = "value"', r"\[\[ranges\]\] #1 field must be one of range, data"),
     ('two = "turtle01"', 'two = "turtle01"\n[[ranges]]\ntopic = "/uwb/tof/n_3/n_7/distance"\none = "turtle01"\n'
-                         'two = "turtle03"', r"\[\[ranges\]\] #2 topic '/uwb/tof/n_3/n_7/distance' is \[\[ranges\]\] #1's"),
+                         'two = "turtle03"', r'\[\[ranges\]\] #2 topic "/uwb/tof/n_3/n_7/distance" is \[\[ranges\]\] #1\'s'),
     ('"/cali/turtle03/odom"', '"/cali/turtle01/odom"',
      r"\[vehicles.turtle01\] and \[vehicles.turtle03\] odom are the same topic"),
     ("[vehicles.turtle03]", "[vehicles.turtle03]\ncolour = 1", r"\[vehicles.turtle03\] unknown key\(s\) colour"),
@@ -527,10 +566,10 @@ def test_a_fleet_topics_file_needs_vehicles_and_ranges(topics_file, text, match)
 def test_a_fleet_topic_not_in_the_bag_names_its_table(tmp_path, topics_file):
     write_fleet_bag(tmp_path / "fleet")
     path = topics_file(FLEET_ABC.replace('"/uwb/bc"', '"/uwb/cb"'))
-    with pytest.raises(BagError, match=r"\[\[ranges\]\] #2 topic '/uwb/cb' is not in the bag; sensor_msgs/msg/Range "
+    with pytest.raises(BagError, match=r'\[\[ranges\]\] #2 topic "/uwb/cb" is not in the bag; sensor_msgs/msg/Range '
                                        r"topics there: /uwb/ab, /uwb/bc") as err:
         read_fleet_bag(tmp_path / "fleet", load_topics(path))
     assert str(err.value).endswith(f"(topics file {path})")
     path = topics_file(FLEET_ABC.replace('"/b/pose"', '"/b/odom"').replace('"/a/odom"', '"/a/pose"'))
-    with pytest.raises(BagError, match=r"\[vehicles.a\] odom topic '/a/pose' has type geometry_msgs/msg/PoseStamped"):
+    with pytest.raises(BagError, match=r'\[vehicles.a\] odom topic "/a/pose" has type geometry_msgs/msg/PoseStamped'):
         read_fleet_bag(tmp_path / "fleet", load_topics(path))

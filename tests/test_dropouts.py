@@ -177,3 +177,19 @@ def test_the_heading_rows_are_carried_to_the_first_range_by_the_turn_rates():
     # the error at the first range is the rows' own, plus 60 s of turn-rate noise (0.035 rad sd)
     assert abs(float(wrap((log.initial_heading() - truth) - (rows - at_zero)))) < 0.1
     assert log.turned(1, t0, 0.0) == -log.turned(1, 0.0, t0)
+
+
+@pytest.mark.parametrize("options, message", [
+    (["--burst-length", "5"], "--burst-length without --bursts: no burst is lost"),
+    (["--burst-target", "odom1"], "--burst-target without --bursts"),
+    (["--late-delay", "1"], "--late-delay without --late: no message is late"),
+    (["--late", "0.3", "--late-delay", "0"], "--late with --late-delay 0: no message is late"),
+    (["--bursts", "1", "--burst-length", "200"], "1 burst of 200 s does not fit"),
+])
+def test_simulate_options_that_change_nothing_are_errors(tmp_path, capsys, options, message):
+    """A review's find: these wrote a log with no dropout at all, where a sweep file refuses them."""
+    from relloc.cli import main
+
+    assert main(["simulate", "paper-mhekf", "--out", str(tmp_path / "sim"), *options]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0] and not (tmp_path / "sim").exists()

@@ -3,8 +3,16 @@
 import numpy as np
 import pytest
 
-from relloc.io.fleet import ordered, pair_truth, read_fleet_log, read_world_truth, write_fleet_log, write_world_truth
-from relloc.io.log import ODOM, RANGE, LogError, Truth, read_log, write_log
+from relloc.io.fleet import (
+    ordered,
+    pair_truth,
+    read_any_truth,
+    read_fleet_log,
+    read_world_truth,
+    write_fleet_log,
+    write_world_truth,
+)
+from relloc.io.log import ODOM, RANGE, LogError, Truth, read_log, read_truth, write_log, write_truth
 from relloc.sim.simulator import simulate
 
 EXAMPLE = """t,type,vehicle,v,omega,range,psi,peer
@@ -93,6 +101,51 @@ def test_world_truth_gives_each_pairs_relative_truth(tmp_path):
     np.testing.assert_allclose(truth.x, expected.x)
     with pytest.raises(LogError, match="no truth rows of vehicle 'c'"):
         pair_truth(records, "c", "a")
+
+
+def test_truth_rows_at_one_time_are_one_row_or_an_error(tmp_path):
+    """A review's find: two different truth rows at one t were taken silently (the scores took either)."""
+    pair = "t,px,py,dpsi\n0,1,2,0.5\n1,1,2,0.5\n1,1,2,0.5\n2,1,2,0.5\n"
+    (tmp_path / "pair.csv").write_text(pair)
+    with pytest.warns(UserWarning, match="dropped 1 exact duplicate truth row"):
+        assert read_truth(tmp_path / "pair.csv").t.tolist() == [0.0, 1.0, 2.0]
+    (tmp_path / "pair.csv").write_text(pair.replace("1,1,2,0.5\n2", "1,1,2,0.0\n2"))
+    with pytest.raises(LogError, match=r"pair.csv:4: two different truth rows at t = 1.0 s \(the other: line 3\)"):
+        read_truth(tmp_path / "pair.csv")
+    world = "t,vehicle,x,y,psi\n0,a,0,0,0\n0,b,1,1,0\n1,a,0,0,0\n1,b,1,1,0\n1,a,0,0,0.3\n"
+    (tmp_path / "world.csv").write_text(world)
+    with pytest.raises(LogError, match=r"world.csv:6: two different truth rows of vehicle a at t = 1.0 s "
+                                       r"\(the other: line 4\)"):
+        read_world_truth(tmp_path / "world.csv")
+    (tmp_path / "world.csv").write_text(world.replace("0,0,0.3", "0,0,0"))
+    with pytest.warns(UserWarning, match="dropped 1 exact duplicate truth row.* of vehicle a"):
+        assert len(read_world_truth(tmp_path / "world.csv")["a"]) == 2
+
+
+def test_filter_takes_a_pair_logs_truth_in_the_world_form(tmp_path, capsys):
+    """formats.md says a pair log's truth may be in the world form: process took it, filter refused it
+    (a review's find). The filter's errors against it are those against the pair's form."""
+    from relloc.cli import main
+
+    sim = simulate(seed=2)
+    write_log(sim.log, tmp_path / "log.csv")
+    write_truth(sim.truth, tmp_path / "pair.csv")
+    lines = ["t,vehicle,x,y,psi"] + [f"{float(t)!r},{name},{float(x)!r},{float(y)!r},{float(p)!r}"
+                                     for name, k in (("1", 0), ("2", 1)) for t, (x, y, p) in zip(sim.t, sim.world[:, k])]
+    (tmp_path / "world.csv").write_text("\n".join(lines) + "\n")
+    printed = {}
+    for name in ("pair", "world"):
+        assert main(["filter", str(tmp_path / "log.csv"), "--truth", str(tmp_path / f"{name}.csv"), "--settings",
+                     "paper-mhekf", "--out", str(tmp_path / "f"), "--no-progress"]) == 0
+        printed[name] = [line for line in capsys.readouterr().out.splitlines() if "filtered in" not in line]
+    assert printed["pair"] == printed["world"] and any("RMSE" in line for line in printed["pair"])
+
+
+def test_a_log_given_as_truth_says_so(tmp_path):
+    (tmp_path / "log.csv").write_text("t,type,vehicle,v,omega,range,psi\n0,odom,1,1,0,,\n")
+    with pytest.raises(LogError, match="log.csv: a log, not a truth file: a truth CSV's header is t,px,py,dpsi "
+                                       r"\(a pair's\) or t,vehicle,x,y,psi \(a fleet's\)"):
+        read_any_truth(tmp_path / "log.csv")
 
 
 def test_a_written_fleet_log_and_truth_read_back_as_they_were(tmp_path):

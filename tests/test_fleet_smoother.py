@@ -4,6 +4,7 @@ through the fleet path, the joint marginals, the search's basin and consistency 
 import itertools
 import json
 import math
+import warnings
 from dataclasses import replace
 
 import gtsam
@@ -455,7 +456,58 @@ def test_process_of_a_fleet_log_writes_every_vehicle_and_reads_the_world_truth(t
     assert set(rows["vehicle"]) == {1, 3}  # every vehicle but the frame
     order = np.lexsort((rows["vehicle"], rows["t"]))
     assert np.array_equal(order, np.arange(len(rows)))  # sorted by t, then vehicle
+    # a review's find: filter.csv was in the pairs' order (the best ranged first: 1-3, then 1-2 here)
+    assert main(["process", str(tmp_path / "log.csv"), "--settings", "fleet-4", "--frame", "1", "--out",
+                 str(tmp_path / "out1"), "--no-progress"]) == 0
+    rows = np.genfromtxt(tmp_path / "out1" / "filter.csv", delimiter=",", names=True, dtype=None, encoding="utf-8")
+    assert set(rows["vehicle"]) == {2, 3}
+    assert np.array_equal(np.lexsort((rows["vehicle"], rows["t"])), np.arange(len(rows)))
     assert read_world_truth(tmp_path / "truth.csv").keys() == sim.truth.keys()
+
+
+def test_a_fleet_with_one_range_in_a_hundred_is_processed_and_flagged(tmp_path, capsys):
+    """A review's find: 99 % of each link's ranges lost (1-2 kept 5, 2-3 3, 3-4 1) ended in "the fleet's
+    covariances are not finite", numpy's overflow warnings first: the undetermined vehicle 4 spoiled
+    the others' marginals. Now each is held as the pair's regularised ones are, and flagged."""
+    from relloc.cli import main
+
+    assert main(["simulate", "fleet-4", "--out", str(tmp_path / "sim"), "--seed", "3", "--range-loss", "0.99"]) == 0
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)  # no overflow on the way
+        assert main(["process", str(tmp_path / "sim" / "log.csv"), "--truth", str(tmp_path / "sim" / "truth.csv"),
+                     "--settings", "fleet-4", "--out", str(tmp_path / "out"), "--no-progress"]) == 0
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert all(v["ambiguous"] for v in summary["vehicles"].values())
+    assert summary["vehicles"]["4"]["regularised"]
+    rows = np.genfromtxt(tmp_path / "out" / "smoother.csv", delimiter=",", names=True, dtype=None, encoding="utf-8")
+    P = np.stack([[rows["cov_px_px"], rows["cov_px_py"]], [rows["cov_px_py"], rows["cov_py_py"]]]).transpose(2, 0, 1)
+    assert np.all(np.isfinite(P)) and np.all(np.linalg.eigvalsh(P)[:, 0] > 0)
+    nees = [v["smoother_accuracy"]["mean_nees"] for v in summary["vehicles"].values()]
+    assert max(nees) < 10, nees  # the held covariances say how little is known
+
+
+def test_a_truth_missing_a_vehicle_scores_the_others(tmp_path, capsys):
+    """import bag writes the truth of the vehicles with a truth topic: process scored none (a review's
+    find: "no truth rows of vehicle '3'"); without the frame vehicle's truth nothing can be scored."""
+    from relloc.cli import main
+
+    sim = _fleet_case(n=3, duration=20.0, seed=2)
+    write_fleet_log(sim.log, tmp_path / "log.csv")
+    write_world_truth({k: v for k, v in sim.truth.items() if k != "3"}, tmp_path / "truth.csv")
+    out = tmp_path / "out"
+    with pytest.warns(UserWarning, match="no truth rows of vehicle 3: not scored"):
+        assert main(["process", str(tmp_path / "log.csv"), "--truth", str(tmp_path / "truth.csv"), "--settings",
+                     "fleet-4", "--frame", "2", "--out", str(out), "--no-progress"]) == 0
+    printed = capsys.readouterr()
+    assert "vehicle 1: " in printed.out and "pair 1-2" in printed.out.replace("pair 2-1", "pair 1-2")
+    summary = json.loads((out / "summary.json").read_text())
+    assert "smoother_accuracy" in summary["vehicles"]["1"] and "smoother_accuracy" not in summary["vehicles"]["3"]
+    assert all(("smoother_accuracy" in p) == ("3" not in (p["one"], p["two"])) for p in summary["pairs"])
+    assert (out / "truth_1.tum").exists() and not (out / "truth_3.tum").exists()
+    assert main(["process", str(tmp_path / "log.csv"), "--truth", str(tmp_path / "truth.csv"), "--settings",
+                 "fleet-4", "--frame", "3", "--out", str(tmp_path / "out3"), "--no-progress"]) == 2
+    assert "no truth rows of the frame vehicle '3'" in capsys.readouterr().err
+    assert not (tmp_path / "out3").exists()
 
 
 @pytest.mark.parametrize("args, message", [

@@ -122,7 +122,8 @@ def test_a_tiny_fleet_sweep_through_the_cli_stores_its_runs_and_reports_them(tmp
     (("n_vehicles = [2, 3]", "n_vehicles = [1, 3]"), "[sweep] n_vehicles[0] must be a whole number >= 2, got 1"),
     (("n_vehicles = [2, 3]", "n_vehicles = [2, 3.5]"), "[sweep] n_vehicles[1] must be a whole number >= 2, got 3.5"),
     (("n_vehicles = [2, 3]", "n_vehicles = 300"), "[sweep] n_vehicles must be at most 255, got 300"),
-    (("n_vehicles = [2, 3]", "n_vehicles = [2, 3]\nodom1_loss = 0.2"), "[sweep] odom1_loss is a pair's dropout"),
+    (("n_vehicles = [2, 3]", "n_vehicles = [2, 3]\nodom1_loss = 0.2"), "[sweep] odom1_loss is a pair sweep's only"),
+    (("n_vehicles = [2, 3]", 'n_vehicles = [2, 3]\nlate = "drop"'), "[sweep] late is a pair sweep's only"),
     (("n_vehicles = [2, 3]", 'n_vehicles = [2, 3]\nrule = ["chi", "likelihood"]'), "[sweep] rule: a fleet's"),
     (("n_vehicles = [2, 3]", "n_vehicles = [2, 3]\nrange_loss = [0.5, 1.0]"), "[sweep] range_loss[1] must be in [0, 1)"),
 ])

@@ -25,9 +25,25 @@ def test_a_spike_is_gross_and_a_jump_the_motion_explains_is_not():
     first = np.array([5000.0, 101.0, 102.0, 103.0])  # the first range (the MHEKF's circle) against the next two
     assert gross(t[:4], first, ends[:4], speeds, 1.0).tolist() == [True, False, False, False]
     assert gross(t[:4], first[::-1], ends[:4], speeds, 1.0).tolist() == [False, False, False, True]  # the last
-    two = r.copy()
-    two[2:4] = 900.0  # two bad readings that agree with each other: the kernel's, not this
-    assert not gross(t, two, ends, speeds, 1.0)[2:4].any()
+    two = np.array([100.0, 101.0, 900.0, 800.0, 102.0, 103.0, 104.0])  # two bad in a row (a review's: kept,
+    assert gross(np.arange(7.0), two, ends, speeds, 1.0).tolist() == [False, False, True, True, False, False, False]
+    two[4:] = 500.0, 501.0, 502.0  # every hypothesis diverged), but not where the motion could explain them
+    assert not gross(t, two, ends, speeds, 1.0).any()
+    three = np.array([100.0, 101.0, 900.0, 900.0, 900.0, 102.0, 103.0])
+    assert gross(np.arange(7.0), three, ends, speeds, 1.0).tolist() == [False, False, True, True, True, False, False]
+    four = np.array([100.0, 101.0, 900.0, 900.0, 900.0, 900.0, 102.0, 103.0])  # longer: the kernel's
+    assert not gross(np.arange(8.0), four, np.tile([1, 2], (8, 1)), speeds, 1.0).any()
+    second = np.array([100.0, 900.0, 900.0, 102.0, 103.0, 104.0])  # the first is judged by the next two, unless bad
+    assert gross(np.arange(6.0), second, ends[:6], speeds, 1.0).tolist() == [False, True, True, False, False, False]
+    # a second review's: two bad readings that agree made the good ones between them a run
+    for bad in ([100.0, 100.2, 0.0, 100.1, 100.0, 0.0, 100.3, 100.2],  # two sentinels three apart: them alone
+                [100.0, 100.2, 0.0, 100.1, 100.0, 0.0, 100.3, 100.2, 0.0, 100.1, 100.2, 0.0, 100.0]):
+        flags = gross(np.arange(len(bad)) * 0.1, np.array(bad), np.tile([1, 2], (len(bad), 1)), speeds, 1.0)
+        assert np.flatnonzero(flags).tolist() == [i for i, r in enumerate(bad) if r == 0.0]
+    for short in ([0.0, 100.0, 100.1, 0.0], [100.0, 0.0, 0.1, 100.1]):  # four readings, two and two: no telling
+        assert not gross(np.arange(4) * 0.1, np.array(short), ends[:4], speeds, 1.0).any(), short
+    five = np.array([0.0, 100.0, 100.1, 100.2, 0.0])  # three that agree: the two others go
+    assert gross(np.arange(5) * 0.1, five, ends[:5], speeds, 1.0).tolist() == [True, False, False, False, True]
     # ranges of other links are not neighbours
     mixed = np.array([[1, 2], [1, 2], [2, 3], [1, 2], [1, 2], [1, 2], [1, 2]])
     assert not gross(t, r, mixed, np.full(4, 5.0), 1.0)[2]
@@ -61,8 +77,9 @@ def test_one_range_of_90_km_is_left_out_and_the_answer_is_the_logs_without_it(tm
                          str(tmp_path / name), "--settings", "paper-mhekf", "--no-progress"]) == 0
         said = [str(w.message) for w in caught if "no motion explains" in str(w.message)]
         assert said == ([] if name == "clean" else [
-            f"{tmp_path / 'spiked.csv'}: 1 range(s) no motion explains left out (each jumps from both its neighbours "
-            f"on its link by more than the vehicles could move): t = {log.t[at]:.10g} s: 90000 m"])
+            f"{tmp_path / 'spiked.csv'}: 1 range(s) no motion explains left out (each, alone or in a run of up to 3, "
+            f"jumps from the readings beside it on its link by more than the vehicles could move): "
+            f"t = {log.t[at]:.13g} s: 90000 m"])
         summaries[name] = json.loads((tmp_path / name / "summary.json").read_text())
     clean, spiked = summaries["clean"], summaries["spiked"]
     assert (clean["gross_ranges"], spiked["gross_ranges"]) == (0, 1)

@@ -50,7 +50,7 @@ def test_a_settings_file_may_hold_any_subset_of_the_settings(tmp_path):
 @pytest.mark.parametrize("text, message", [
     ("[estimator]\nsigma_rh = 0.2\n", "[estimator] unknown key(s) sigma_rh"),
     ("[estimator]\nsigma_rho = \"wide\"\n", "[estimator] sigma_rho must be float"),
-    ("[estimator]\nsoften = [2.0, 0.5]\n", "soften must be a list of finite numbers >= 1, got (2.0, 0.5)"),
+    ("[estimator]\nsoften = [2.0, 0.5]\n", "soften must be a list of finite numbers >= 1, got [2.0, 0.5]"),
     ("[estimator]\nsoften = 2.0\n", "[estimator] soften must be a list of numbers, got 2.0"),
     ('name = "x"\n', "neither an [estimator] nor a [simulation] table"),
 ])

@@ -218,9 +218,10 @@ def test_relloc_simulate_writes_a_fleet_log_and_its_world_truth(tmp_path, capsys
     assert np.array_equal(lossy.v[lossy.kind == ODOM], log.v[log.kind == ODOM])  # odometry untouched
 
 
-@pytest.mark.parametrize("option", [["--bursts", "2"], ["--odom1-loss", "0.2"]])
+@pytest.mark.parametrize("option", [["--bursts", "2"], ["--odom1-loss", "0.2"], ["--burst-length", "3"],
+                                    ["--burst-target", "both"]])
 def test_a_pairs_dropouts_on_a_fleet_end_in_one_line(tmp_path, capsys, option):
     assert main(["simulate", "fleet-4", "--out", str(tmp_path / "sim"), *option]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "--odom1-loss and --bursts are a pair's dropouts" in err[0]
+    assert len(err) == 1 and f"{option[0]}: a pair's dropout;" in err[0]  # the option given, not both
     assert not (tmp_path / "sim").exists()

@@ -9,16 +9,20 @@ import subprocess
 import sys
 import time
 import warnings
-from dataclasses import replace
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from relloc.cli import main
-from relloc.io.log import RANGE
+from relloc.io.log import RANGE, read_log
+from relloc.sim import dropouts
 from relloc.sim.scenario import ScenarioError, load_scenario
+from relloc.sim.simulator import simulate
 from relloc.studies import experiment
+from relloc.studies import sweep as sweep_module
+from relloc.studies.experiment import Params
 from relloc.studies.report import differences, report, stats
 from relloc.studies.store import Store
 from relloc.studies.sweep import load_sweep, params_key, run_sweep
@@ -66,33 +70,43 @@ def _csv(store_path, out):
 
 def test_shipped_sweep_files_are_the_paper_case_along_their_axes():
     base = load_scenario("paper-mhekf")
-    rate, bursts, hyp = (load_sweep(n) for n in ("dropout-rate", "dropout-bursts", "hypotheses"))
+    rate, bursts, hyp, late = (load_sweep(n) for n in ("dropout-rate", "dropout-bursts", "hypotheses", "dropout-late"))
     assert rate.axes == {"range_loss": tuple(round(0.1 * i, 1) for i in range(10))}
     assert bursts.axes == {"burst_length": (0.0, 5.0, 10.0, 15.0, 20.0, 25.0, 30.0)}
     assert (bursts.fixed.burst_count, bursts.fixed.burst_target) == (3, "both")
     assert hyp.axes == {"n_eta": (6, 12, 18, 24, 36, 48, 72), "rule": ("chi", "likelihood")}
-    for sweep in (rate, bursts, hyp):
+    assert late.axes == {"late_share": (0.0, 0.1, 0.2, 0.3, 0.5), "late": ("use", "drop")}
+    assert late.fixed.late_delay == 1.0
+    for sweep in (rate, bursts, hyp, late):
         assert sweep.scenario.sim == base.sim
         assert sweep.scenario.settings == base.settings.replace(n_eta=sweep.scenario.settings.n_eta)
         assert sweep.seeds == range(0, 20)
-    assert len({rate.key, bursts.key, hyp.key}) == 3
+    assert len({rate.key, bursts.key, hyp.key, late.key}) == 4
     assert len(hyp.runs()) == 7 * 2 * 20
 
 
 @pytest.mark.parametrize("edit, message", [
     (("n_eta = 12", "n_eta = 12\nburst_size = 3"), "[sweep] unknown key(s) burst_size"),
     (("[sweep]", "colour = 1\n[sweep]"), "unknown key(s) colour"),
-    (("range_loss = [0.0, 0.5]", 'range_loss = "a lot"'), "range_loss must be a number, got 'a lot'"),
+    (("range_loss = [0.0, 0.5]", 'range_loss = "a lot"'), "range_loss must be a number, got \"a lot\""),
+    (("range_loss = [0.0, 0.5]", "range_loss = true"), "range_loss must be a number, got true"),  # TOML's spelling
     (("range_loss = [0.0, 0.5]", "range_loss = [0.0, 1.0]"), "range_loss[1] must be in [0, 1)"),
     (("range_loss = [0.0, 0.5]", "range_loss = []"), "range_loss is an empty axis"),
     (("range_loss = [0.0, 0.5]", "range_loss = [0.5, 0.5]"), "range_loss repeats a value"),
     (("n_eta = 12", "n_eta = 2.5"), "n_eta must be a whole number >= 1, got 2.5"),
-    (("n_eta = 12", 'rule = "best"'), "rule must be one of chi, likelihood, nis, got 'best'"),
+    (("n_eta = 12", 'rule = "best"'), "rule must be one of chi, likelihood, nis, got \"best\""),
     (("n_eta = 12", "burst_count = 2\nburst_length = [5.0, 10.0]"), "2 bursts of 10 s do not fit in the 20 s"),
     # the review's: lengths without a count ran the same runs twice, reported as two cases
-    (("n_eta = 12", "burst_length = [2.0, 4.0]"), "burst_length is set but burst_count is 0 in every run"),
-    (("n_eta = 12", "burst_count = [0, 2]"), "burst_count is set but burst_length is 0 in every run"),
-    (("n_eta = 12", 'burst_target = ["both", "ranges"]'), "burst_target is an axis but no run has bursts"),
+    (("n_eta = 12", "burst_length = [2.0, 4.0]"), "burst_length is set but no run has burst_count set"),
+    (("n_eta = 12", "burst_count = [0, 2]"), "burst_count is set but no run has burst_length set"),
+    (("n_eta = 12", 'burst_target = ["both", "ranges"]'), "burst_target is set but no run has burst_count and "
+                                                          "burst_length set"),
+    (("n_eta = 12", "late_share = [0.1, 0.2]"), "late_share is set but no run has late_delay set"),
+    (("n_eta = 12", 'n_eta = 12\nlate = ["use", "drop"]'), "late is set but no run has late_share and "
+                                                                 "late_delay set"),
+    (("n_eta = 12", 'late = "drop"'), "late is set but no run has late_share and late_delay set"),  # fixed too
+    (("n_eta = 12", "late_share = 1.5\nlate_delay = 1.0"), "late_share must be in [0, 1], got 1.5"),
+    (("n_eta = 12", 'late_share = 0.1\nlate_delay = 1.0\nlate = "keep"'), "late must be one of use, drop"),
     (('seeds = "0:5"', 'seeds = "5:5"'), "seeds 'A:B' need 0 <= A < B"),
     (("top_k = 2", "top_k = 2\nn_eta = 24"), "n_eta: also set in [estimator]"),
     (("[sweep]", "[nothing]"), "unknown key(s) nothing"),
@@ -183,6 +197,90 @@ def test_a_report_of_an_unfinished_sweep_says_what_is_missing(tiny, tmp_path):
         warnings.simplefilter("error")
         report(store, tmp_path / "rep")
     assert "Not finished" not in (tmp_path / "rep" / "summary.md").read_text()
+
+
+def test_a_late_message_sweep_runs_as_simulate_late_and_keeps_older_keys(tiny, tmp_path, monkeypatch, capsys):
+    """Late messages as sweep axes (late_share, late_delay, the filter's late policy): each run's log
+    is `relloc simulate --late S --late-delay D --seed N`'s, what the filter meets changes with the
+    policy, and a run without late messages keeps the key it had before these parameters existed."""
+    assert params_key(Params(range_loss=0.5)) == json.dumps(
+        {"burst_count": 0, "burst_length": 0.0, "burst_target": "both", "n_eta": None, "odom1_loss": 0.0,
+         "outlier_share": None, "range_loss": 0.5, "rule": "chi"}, sort_keys=True)
+    path = tmp_path / "late.toml"
+    path.write_text(TINY.replace("range_loss = [0.0, 0.5]", 'late_share = [0.0, 0.3]\nlate_delay = 2.0\n'
+                                                             'late = ["use", "drop"]'))
+    sweep = load_sweep(path, seeds="0:2")
+    assert len(sweep.runs()) == 6  # share 0: one case, whatever the policy (a second review: the same runs twice)
+    # and its key the base case's: late axes added to a sweep reuse its runs
+    base = replace(sweep.fixed, late_share=0.0, late_delay=0.0, late=None)
+    assert params_key(replace(sweep.fixed, late_share=0.0, late="drop")) == params_key(base)
+    assert "late" not in params_key(base)
+    seen = {}
+    real = experiment.evaluate
+
+    def spy(sim, log, settings, rule="chi"):
+        seen[int(np.count_nonzero(log.arrival > log.t)), settings.late] = log
+        return real(sim, log, settings, rule)
+
+    monkeypatch.setattr(experiment, "evaluate", spy)
+    with Store(tmp_path / "late.sqlite") as store:
+        assert run_sweep(sweep, store, workers=1, progress=False).failed == 0
+        keys = {params for params, _ in store.done(sweep.key)}
+    assert {k for k, _ in seen} >= {0} and len({k for k, _ in seen}) > 1  # runs with and without late messages
+    assert {policy for _, policy in seen} == {"use", "drop"}
+    assert {json.loads(k).get("late_share", "left out") for k in keys} == {0.3, "left out"}  # at 0, not in the key
+    # a run's log is relloc simulate's with the same dropouts and seed
+    assert main(["simulate", str(path), "--seed", "1", "--late", "0.3", "--late-delay", "2", "--out",
+                 str(tmp_path / "sim")]) == 0
+    simulated = read_log(tmp_path / "sim" / "log.csv")
+    late = dropouts.Dropouts(late_share=0.3, late_delay=2.0).apply(simulate(sweep.scenario.sim, 1).log, 1)
+    np.testing.assert_allclose(simulated.arrival, late.arrival, rtol=0, atol=1e-9)
+    capsys.readouterr()
+    drawn = {}
+    from relloc.evaluation import plots
+    real_plot = plots.sweep_axis
+    monkeypatch.setattr(plots, "sweep_axis", lambda series, *a: drawn.update({a[0]: series}) or real_plot(series, *a))
+    assert main(["report", str(tmp_path / "late.sqlite"), "--out", str(tmp_path / "rep")]) == 0
+    along = drawn["share of messages that arrive late"]  # the run without late messages starts each policy's line
+    assert sorted(along) == ["late drop", "late use"] and all(x == [0.0, 0.3] for x, _ in along.values())
+    with open(tmp_path / "rep" / "runs.csv", newline="") as handle:
+        rows = list(csv.DictReader(handle))
+    assert {r["late_share"] for r in rows} == {"0.0", "0.3"}
+    assert {r["late_delay"] for r in rows} == {"0.0", "2.0"}
+    assert {(r["late_share"], r["late"]) for r in rows} == {("0.0", ""), ("0.3", "use"), ("0.3", "drop")}
+    summary = (tmp_path / "rep" / "summary.md").read_text()
+    assert "### by late_share" in summary and "### by late\n" in summary and "### by late_delay" not in summary and (tmp_path / "rep" / "tiny-late_share.png").exists()
+    # a store of runs without late messages gives the columns it gave before
+    with Store(tmp_path / "plain.sqlite") as store:
+        run_sweep(load_sweep(tiny, seeds="0:1"), store, workers=1, progress=False)
+    assert main(["report", str(tmp_path / "plain.sqlite"), "--out", str(tmp_path / "rep2")]) == 0
+    header = (tmp_path / "rep2" / "runs.csv").read_text().splitlines()[0]
+    assert "late" not in header and "n_vehicles" not in header
+
+
+def test_runs_with_outliers_are_keyed_by_the_gross_range_rule(tmp_path):
+    """Which NLOS ranges io.gross leaves out changes a run's metrics (a review: resuming a sweep of
+    outliers mixed two rules' runs): a sweep with outliers hashes the rule's version, one without
+    keeps the hash it had."""
+    import hashlib
+
+    from relloc.io import gross
+
+    def old_key(sweep):
+        base = {"name": sweep.scenario.name, "simulation": asdict(sweep.scenario.sim),
+                "estimator": asdict(sweep.scenario.settings), "version": sweep_module.RESULTS_VERSION}
+        return hashlib.sha256(json.dumps(base, sort_keys=True).encode()).hexdigest()[:16]
+
+    plain = tmp_path / "plain.toml"
+    plain.write_text(TINY)
+    outliers = tmp_path / "outliers.toml"
+    outliers.write_text(TINY.replace("n_eta = 12", "n_eta = 12\noutlier_share = [0.0, 0.2]"))
+    assert load_sweep(plain).key == old_key(load_sweep(plain))
+    sweep = load_sweep(outliers)
+    assert sweep.key != old_key(sweep) and sweep.definition()["gross_rule"] == gross.RULE
+    assert "gross_rule" not in load_sweep(plain).definition()
+    assert differences(sweep.definition(), {"old": {**sweep.definition(), "gross_rule": None}}) == (
+        f"Differs from old in gross-range rule {gross.RULE} (there unset)")
 
 
 def test_serial_and_pool_agree_and_a_second_run_does_only_what_is_missing(tiny, tmp_path):
@@ -310,6 +408,21 @@ def test_progress_shows_runs_done_and_the_time_left(tiny, tmp_path, capsys):
         run_sweep(load_sweep(tiny, seeds="0:2"), store, workers=1, progress=True)
     err = capsys.readouterr().err
     assert "tiny: 100%" in err and "4/4" in err and "run/s" in err and "<00:00" in err
+
+
+def test_off_a_terminal_progress_is_a_line_now_and_then(tiny, tmp_path, capsys, monkeypatch):
+    """A sweep run as a job (its stderr a log file) says how far it is, in plain lines, not a bar's redraws."""
+    monkeypatch.setattr(sweep_module, "LINE_SECONDS", 1e-6)
+    with Store(tmp_path / "p.sqlite") as store:
+        run_sweep(load_sweep(tiny, seeds="0:2"), store, workers=1, progress=None)
+    err = capsys.readouterr().err
+    lines = err.splitlines()
+    assert "\r" not in err
+    assert lines[-1].startswith("tiny: 4 of 4 runs (100 %), 00:0") and lines[-1].endswith("about 00:00 left")
+    assert len(lines) == len(set(lines)) >= 2  # each refresh once
+    with Store(tmp_path / "q.sqlite") as store:
+        run_sweep(load_sweep(tiny, seeds="0:2"), store, workers=1, progress=False)
+    assert capsys.readouterr().err == ""
 
 
 def _session(sid: int) -> list[int]:

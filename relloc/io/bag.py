@@ -56,7 +56,7 @@ from rosbags.typesys import Stores, get_typestore
 
 from relloc.io.fleet import FleetLog, check_fleet, pair_truth, tidy_fleet
 from relloc.io.log import HEADING, ODOM, RANGE, VEHICLE_ID, Log, LogError, Truth
-from relloc.io.toml import read_toml
+from relloc.io.toml import as_toml, read_toml
 
 RANGE_TYPES = {"range": ("sensor_msgs/msg/Range",), "data": ("std_msgs/msg/Float32", "std_msgs/msg/Float64")}
 ODOM_TYPES = ("nav_msgs/msg/Odometry",)
@@ -149,28 +149,28 @@ def _checked(table: dict, label: str, schema: dict, path) -> dict:
         value = table[key]
         if not isinstance(value, kind) or (kind is str and not value.strip()):
             wanted = "true or false" if kind is bool else "a non-empty string"
-            raise BagError(f"{path}: {label} {key} must be {wanted}, got {value!r}")
+            raise BagError(f"{path}: {label} {key} must be {wanted}, got {as_toml(value)}")
     return table
 
 
 def _section(data: dict, name: str, path) -> dict:
     table = data.get(name, {})
     if not isinstance(table, dict):
-        raise BagError(f"{path}: {name} must be a table [{name}]")
+        raise BagError(f"{path}: {name} must be a table [{name}], got {as_toml(table)}")
     return _checked(table, f"[{name}]", SCHEMA[name], path)
 
 
 def _field(table: dict, label: str, path) -> str:
     field = table.get("field", "range")
     if field not in RANGE_TYPES:
-        raise BagError(f"{path}: {label} field must be one of {', '.join(RANGE_TYPES)}, got {field!r}")
+        raise BagError(f"{path}: {label} field must be one of {', '.join(RANGE_TYPES)}, got {as_toml(field)}")
     return field
 
 
 def _stamp(data: dict, path) -> str:
     stamp = _section(data, "time", path).get("stamp", "header")
     if stamp not in STAMPS:
-        raise BagError(f"{path}: [time] stamp must be one of {', '.join(STAMPS)}, got {stamp!r}")
+        raise BagError(f"{path}: [time] stamp must be one of {', '.join(STAMPS)}, got {as_toml(stamp)}")
     return stamp
 
 
@@ -189,13 +189,16 @@ def load_topics(path) -> Topics | FleetTopics:
             raise BagError(f"{path}: {', '.join(both)} beside [vehicles.NAME] or [[ranges]]: a topics file "
                            "names a pair ([range], [vehicle1], [vehicle2]) or a fleet, not both")
         return _fleet_topics(data, path)
+    for name in SCHEMA:  # a key where a table belongs, before the tables it leaves missing
+        if name in data and not isinstance(data[name], dict):
+            raise BagError(f"{path}: {name} must be a table [{name}], got {as_toml(data[name])}")
     for name in REQUIRED_SECTIONS:
         if name not in data:
             raise BagError(f"{path}: missing table [{name}]")
     rng, v1, v2 = (_section(data, name, path) for name in REQUIRED_SECTIONS)
     field, stamp = _field(rng, "[range]", path), _stamp(data, path)
     if v1["odom"] == v2["odom"]:
-        raise BagError(f"{path}: [vehicle1] and [vehicle2] odom are the same topic {v1['odom']!r}")
+        raise BagError(f"{path}: [vehicle1] and [vehicle2] odom are the same topic {as_toml(v1['odom'])}")
     if ("truth" in v1) != ("truth" in v2):
         raise BagError(f"{path}: truth needs a truth topic for both vehicles, "
                        f"only [{'vehicle1' if 'truth' in v1 else 'vehicle2'}] has one")
@@ -216,7 +219,7 @@ def _fleet_topics(data: dict, path: Path) -> FleetTopics:
         vehicles[name] = VehicleTopics(**_checked(table, label, VEHICLE_SCHEMA, path))
         topic = vehicles[name].odom
         if topic in odom:
-            raise BagError(f"{path}: [vehicles.{odom[topic]}] and {label} odom are the same topic {topic!r}")
+            raise BagError(f"{path}: [vehicles.{odom[topic]}] and {label} odom are the same topic {as_toml(topic)}")
         odom[topic] = name
     if len(vehicles) < 2:
         raise BagError(f"{path}: [vehicles.NAME] names {len(vehicles)} vehicle(s): a fleet needs two or more")
@@ -229,13 +232,13 @@ def _fleet_topics(data: dict, path: Path) -> FleetTopics:
         _checked(table, label, FLEET_RANGE_SCHEMA, path)
         for end in ("one", "two"):
             if table[end] not in vehicles:
-                raise BagError(f"{path}: {label} {end} {table[end]!r} is not a vehicle of the file "
+                raise BagError(f"{path}: {label} {end} {as_toml(table[end])} is not a vehicle of the file "
                                f"({', '.join(vehicles)})")
         if table["one"] == table["two"]:
-            raise BagError(f"{path}: {label} one and two are the same vehicle {table['one']!r}")
+            raise BagError(f"{path}: {label} one and two are the same vehicle {as_toml(table['one'])}")
         earlier = [j for j, r in enumerate(ranges) if r.topic == table["topic"]]
         if earlier:
-            raise BagError(f"{path}: {label} topic {table['topic']!r} is [[ranges]] #{earlier[0] + 1}'s too")
+            raise BagError(f"{path}: {label} topic {as_toml(table['topic'])} is [[ranges]] #{earlier[0] + 1}'s too")
         ranges.append(RangeTopic(table["topic"], table["one"], table["two"], _field(table, label, path)))
     for name in vehicles:
         if not any(name in (r.one, r.two) for r in ranges):
@@ -272,9 +275,21 @@ def _open(bag: Path):
     return reader
 
 
+def _one_per_stamp(pose: np.ndarray, bag: Path, topic: str) -> np.ndarray:
+    """Truth poses (t, x, y, psi) sorted by stamp, the first of each stamp kept with a warning for
+    the others: a truth file holds one pose a time (io.log.truth_records refuses two)."""
+    pose = pose[np.argsort(pose[:, 0], kind="stable")]
+    again = np.flatnonzero(pose[1:, 0] == pose[:-1, 0]) + 1
+    if len(again):
+        warnings.warn(f"{bag}: dropped {len(again)} truth pose(s) on {topic} at a stamp already seen (the first "
+                      "kept)", stacklevel=3)
+        pose = np.delete(pose, again, axis=0)
+    return pose
+
+
 def _messages(reader, bag: Path, topics: FleetTopics, key: str, topic: str, types: tuple[str, ...]):
     """Yield (bag time [s], header time [s] or None, message) of one topic, after checking it."""
-    where = f"{bag}: {key} topic {topic!r}"
+    where = f"{bag}: {key} topic {as_toml(topic)}"
     source = f" (topics file {topics.path})" if topics.path else ""
     info = reader.topics.get(topic)
     if info is None:
@@ -373,7 +388,7 @@ def read_fleet_bag(bag_path, topics: FleetTopics) -> tuple[FleetLog, dict[str, n
                 for t, msg in read(f"{topics.key(vehicle)} truth", vt.truth, TRUTH_TYPES):
                     p = msg.pose.pose if hasattr(msg.pose, "pose") else msg.pose
                     pose.append((t, p.position.x, p.position.y, _yaw(p.orientation)))
-                poses[vehicle] = np.asarray(pose)
+                poses[vehicle] = _one_per_stamp(np.asarray(pose).reshape(-1, 4), bag, vt.truth)
     finally:
         reader.close()
     if no_header:

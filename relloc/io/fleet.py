@@ -14,6 +14,7 @@ from relloc.io.log import (  # the reader's and writer's parts, shared in io
     LOG_COLUMNS,
     ODOM,
     RANGE,
+    TRUTH_COLUMNS,
     VEHICLE_ID,
     Log,
     LogError,
@@ -33,6 +34,7 @@ from relloc.io.log import (  # the reader's and writer's parts, shared in io
     read_truth,
     text_lines,
     tidy_import,
+    truth_records,
 )
 
 WORLD_TRUTH_COLUMNS = ("t", "vehicle", "x", "y", "psi")
@@ -187,7 +189,7 @@ def read_world_truth(path) -> dict[str, np.ndarray]:
     t, x, y, psi, sorted by t."""
     rows = _csv_rows(path)
     index, width, _ = _header(rows, path, WORLD_TRUTH_COLUMNS)
-    records = {}
+    records, lines = {}, {}
     for line, fields in rows:
         _width(fields, width, path, line)
         vehicle = fields[index["vehicle"]].strip()
@@ -195,15 +197,20 @@ def read_world_truth(path) -> dict[str, np.ndarray]:
             raise _fail(path, line, "vehicle", f"a vehicle id (letters, digits, _ - .), got {vehicle!r}")
         records.setdefault(vehicle, []).append(
             [_number(fields[index[c]].strip(), path, line, c) for c in ("t", "x", "y", "psi")])
+        lines.setdefault(vehicle, []).append(line)
     if not records:
         raise LogError(f"{path}: no data rows")
-    return {v: np.asarray(r)[np.argsort(np.asarray(r)[:, 0], kind="stable")] for v, r in records.items()}
+    return {v: truth_records(r, lines[v], path, f" of vehicle {v}") for v, r in records.items()}
 
 
 def read_any_truth(path):
     """A truth CSV in either form (docs/formats.md): the pair's (a Truth), or the world form (each
     vehicle's records, read_world_truth's), told apart by the header."""
-    return read_world_truth(path) if "vehicle" in columns(path) else read_truth(path)
+    header = columns(path)
+    if "type" in header and "vehicle" in header:  # a review's: a log given as --truth named only the world form
+        raise LogError(f"{path}: a log, not a truth file: a truth CSV's header is {','.join(TRUTH_COLUMNS)} (a pair's) "
+                       f"or {','.join(WORLD_TRUTH_COLUMNS)} (a fleet's)")
+    return read_world_truth(path) if "vehicle" in header else read_truth(path)
 
 
 def frame_truth(records: dict[str, np.ndarray], frame: str, t0: float) -> dict[str, np.ndarray]:

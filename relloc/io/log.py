@@ -270,7 +270,9 @@ def _header(rows, path, required, optional=(), lenient=False):
     if missing:
         strange = [name for name in header if name not in required and name not in optional]
         raise _fail(path, line, None, f"header lacks column(s) {', '.join(missing)}"
-                    + (f" (it has {', '.join(map(repr, strange))}, which is no column)" if strange else ""))
+                    + (f" (it has {', '.join(map(repr, strange))}, "
+                       f"{'which is not one of its' if len(strange) == 1 else 'which are not its'} columns)"
+                       if strange else ""))
     repeated = sorted({name for name in header if header.count(name) > 1})
     if repeated:
         raise _fail(path, line, None, f"header repeats column(s) {', '.join(repeated)}")
@@ -330,7 +332,8 @@ def read_rows(path, lenient: bool = False, fleet: bool = False):
             raise _fail(path, line, "peer", "a fleet log (a range naming its peer): this reads pair logs; "
                         "relloc process reads fleet logs too")
         if get["peer"] and kind != RANGE:
-            raise _fail(path, line, "peer", f"only a range row names a peer, got {get['peer']!r} on a {type_name} row")
+            raise _fail(path, line, "peer", f"only a range row names a peer, got {get['peer']!r} on "
+                        f"{_a(type_name)} row")
         t = _number(get["t"], path, line, "t", LIMITS["t"])
         if fleet and kind == RANGE and (get["vehicle"] or get["peer"]):  # a fleet range names both its ends
             needs, ends = NEEDS[kind] + ("vehicle",), ("vehicle", "peer")
@@ -350,7 +353,7 @@ def read_rows(path, lenient: bool = False, fleet: bool = False):
                 if name != "vehicle":  # a range at or below zero is noise, not a fault
                     values[name] = _number(get[name], path, line, name, LIMITS[name])
             elif get[name]:  # a value where the row type has none: a row of another type, or a shifted one
-                raise _fail(path, line, name, f"a {type_name} row leaves {name} empty, got {get[name]!r}")
+                raise _fail(path, line, name, f"{_a(type_name)} row leaves {name} empty, got {get[name]!r}")
         key = tuple(fields)
         if key in seen:
             duplicates += 1
@@ -421,6 +424,11 @@ def check_times(log: Log, path="log", lines=None) -> None:
     if len(early):
         raise LogError(f"{at(early[0])}: a range at t = {_time(log.t[early[0]])} s, before any odom row (the first: "
                        f"{where(begin)}, t = {_time(log.t[begin])} s): the motion before then is unknown")
+
+
+def _a(type_name: str) -> str:
+    """'an odom', 'a range', 'a heading'."""
+    return f"{'an' if type_name[0] in 'aeiou' else 'a'} {type_name}"
 
 
 def _time(t: float) -> str:
@@ -626,15 +634,34 @@ def write_truth(truth: Truth, path) -> None:
 def read_truth(path) -> Truth:
     rows = _csv_rows(path)
     index, width, _ = _header(rows, path, TRUTH_COLUMNS)
-    data = []
+    data, lines = [], []
     for line, fields in rows:
         _width(fields, width, path, line)
         data.append([_number(fields[index[c]].strip(), path, line, c) for c in TRUTH_COLUMNS])
+        lines.append(line)
     if not data:
         raise LogError(f"{path}: no data rows")
-    arr = np.asarray(data)
+    arr = truth_records(data, lines, path)
+    return Truth(arr[:, 0], arr[:, 1:])
+
+
+def truth_records(data: list, lines: list, path, whose: str = "") -> np.ndarray:
+    """Truth rows (t first) sorted by t: an exact repeat dropped with a warning, two different
+    rows at one time an error naming both lines (as the log's odometry: the scores would take
+    either); `whose`: " of vehicle ID" in the messages."""
+    arr, lines = np.asarray(data, dtype=float), np.asarray(lines)
     order = np.argsort(arr[:, 0], kind="stable")
-    return Truth(arr[order, 0], arr[order, 1:])
+    arr, lines = arr[order], lines[order]
+    same = np.flatnonzero(arr[1:, 0] == arr[:-1, 0])
+    differ = [i for i in same if not np.array_equal(arr[i], arr[i + 1])]
+    if differ:
+        i = differ[0]
+        raise LogError(f"{path}:{lines[i + 1]}: two different truth rows{whose} at t = {_time(arr[i, 0])} s "
+                       f"(the other: line {lines[i]})")
+    if len(same):
+        warnings.warn(f"{path}: dropped {len(same)} exact duplicate truth row(s){whose}", stacklevel=3)
+        arr = np.delete(arr, same + 1, axis=0)
+    return arr
 
 
 ESTIMATE_COLUMNS = (

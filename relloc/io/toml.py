@@ -2,8 +2,13 @@
 
 from __future__ import annotations
 
+import datetime
+import json
+import re
 import tomllib
 from pathlib import Path
+
+BARE_KEY = re.compile(r"[A-Za-z0-9_-]+")
 
 
 def read_toml(path: Path, error: type[Exception], what: str) -> dict:
@@ -16,3 +21,19 @@ def read_toml(path: Path, error: type[Exception], what: str) -> dict:
         raise error(f"{path}: cannot read: {err}") from None
     except tomllib.TOMLDecodeError as err:
         raise error(f"{path}: not valid TOML: {err}") from None
+
+
+def as_toml(value) -> str:
+    """A value as TOML writes it (true, "a lot", [1, 2]), for messages about a TOML file's values."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return json.dumps(value, ensure_ascii=False)
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(as_toml(v) for v in value) + "]"
+    if isinstance(value, dict):
+        return "{" + ", ".join(f"{k if BARE_KEY.fullmatch(k) else json.dumps(k)} = {as_toml(v)}"
+                               for k, v in value.items()) + "}"
+    if isinstance(value, (datetime.date, datetime.time)):  # datetime.datetime is a date
+        return value.isoformat()
+    return repr(value)

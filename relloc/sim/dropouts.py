@@ -44,7 +44,8 @@ def burst_spans(log: Log, count: int, length: float, seed) -> np.ndarray:
     t0, t1 = float(log.t[_first_range(log)]), float(log.t[-1])
     room = (t1 - t0) - count * length
     if count and room <= 0:
-        raise ValueError(f"{count} bursts of {length} s do not fit in a {t1 - t0:.1f} s log")
+        raise ValueError(f"{count} burst{'s' * (count != 1)} of {length:g} s {'do' if count != 1 else 'does'} not fit "
+                         f"in the {t1 - t0:.1f} s after the first range")
     rng = np.random.default_rng(seed)
     # spread the free time randomly between the bursts
     cuts = np.sort(rng.uniform(0.0, room, count))
@@ -115,4 +116,6 @@ class Dropouts:
         return log
 
 
+BURST_LENGTH = 10.0  # relloc simulate --bursts without --burst-length [s]
+LATE_DELAY = 0.5  # relloc simulate --late without --late-delay [s]
 PAPER_DROPOUTS = Dropouts(range_loss=0.5, burst_count=3, burst_length=10.0)  # the dropout case the docs quote

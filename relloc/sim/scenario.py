@@ -8,7 +8,7 @@ from dataclasses import dataclass, fields, replace
 from importlib import resources
 from pathlib import Path
 
-from relloc.io.toml import read_toml
+from relloc.io.toml import as_toml, read_toml
 from relloc.settings import CHOICES, Settings
 from relloc.sim.fleet import FleetConfig
 from relloc.sim.simulator import KINDS, SimConfig
@@ -57,7 +57,7 @@ def _typed(cls, table: dict, section: str, path, exclude=()) -> dict:
             good = isinstance(value, list) and all(isinstance(v, (int, float)) and not isinstance(v, bool)
                                                     for v in value)
             if not good:
-                raise ScenarioError(f"{path}: [{section}] {key} must be a list of numbers, got {value!r}")
+                raise ScenarioError(f"{path}: [{section}] {key} must be a list of numbers, got {as_toml(value)}")
             out[key] = tuple(float(v) for v in value)
             continue
         if bool in wanted:
@@ -71,9 +71,9 @@ def _typed(cls, table: dict, section: str, path, exclude=()) -> dict:
             good = isinstance(value, str)
         if not good:
             kind = "a whole number >= 1" if int in wanted else wanted[0].__name__
-            raise ScenarioError(f"{path}: [{section}] {key} must be {kind}, got {value!r}")
+            raise ScenarioError(f"{path}: [{section}] {key} must be {kind}, got {as_toml(value)}")
         if float in wanted and value < 0:
-            raise ScenarioError(f"{path}: [{section}] {key} must be >= 0, got {value!r}")
+            raise ScenarioError(f"{path}: [{section}] {key} must be >= 0, got {as_toml(value)}")
         out[key] = value
     return out
 
@@ -112,13 +112,13 @@ def parse_scenario(data: dict, path, extra: tuple[str, ...] = ()) -> Scenario:
     if "simulation" in data:
         table = _typed(SimConfig, data["simulation"], "simulation", path)
         if table["kind"] not in KINDS:
-            raise ScenarioError(f"{path}: [simulation] kind must be one of {', '.join(KINDS)}, got {table['kind']!r}")
+            raise ScenarioError(f"{path}: [simulation] kind must be one of {', '.join(KINDS)}, got {as_toml(table['kind'])}")
         sim = SimConfig(**table)
     fleet = _fleet(data, sim, path) if "fleet" in data else None
     est = _typed(Settings, data.get("estimator", {}), "estimator", path)
     for key, options in CHOICES.items():
         if key in est and est[key] not in options:
-            raise ScenarioError(f"{path}: [estimator] {key} must be one of {', '.join(options)}, got {est[key]!r}")
+            raise ScenarioError(f"{path}: [estimator] {key} must be one of {', '.join(options)}, got {as_toml(est[key])}")
     name = str(data.get("name", Path(path).stem))  # without a name: the file's
     try:
         settings = Settings(**est)

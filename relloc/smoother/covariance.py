@@ -3,6 +3,7 @@ with a regularised fallback where the ranges leave a vehicle's pose undetermined
 
 from __future__ import annotations
 
+import itertools
 import math
 import time
 from dataclasses import replace
@@ -32,8 +33,16 @@ def covariances(problem, values, rel, member: int = 1, plain=None):
     marginals if already computed, False if they could not be); and whether it was regularised."""
     first = int(np.argmax(np.any(problem.range_ends == member, axis=1)))  # the member's first range
     radius = max(float(problem.range_r[first]), problem.settings.sigma_rho)
-    for marginals, regularised in _marginals(problem, values, member, first, plain):
+    attempts = _marginals(problem, values, member, first, plain)
+    if problem.layout.m > 2:  # a fleet: another vehicle left undetermined spoils this one's too; hold every one
+        ranged = {m: _first_range(problem, m) for m in range(1, problem.layout.m)}
+        every = _tightened(problem, values, {m: k for m, k in ranged.items() if k is not None},
+                           max(float(np.max(problem.range_r)), 1.0))
+        attempts = itertools.chain(attempts, ((held, True) for held in every))
+    for marginals, regularised in attempts:
         P = mapped(problem, marginals, rel, member)
+        if not _positive(P):  # a system too poorly conditioned to solve honestly (a fleet's 1 % of ranges kept)
+            continue
         # QR answers even for a truly undetermined bearing: take its answer only if somewhere it
         # places the member better than anywhere on its first range's circle (a bearing left
         # undetermined leaves every row wider than that; a long blind spell widens only its own)
@@ -42,6 +51,14 @@ def covariances(problem, values, rel, member: int = 1, plain=None):
         return P, regularised
     raise ValueError(f"the ranges and odometry leave vehicle {problem.names[member]}'s pose undetermined: "
                      "no covariance can be given")
+
+
+def _positive(P: np.ndarray) -> bool:
+    """Whether covariances (K, 3, 3) are finite and positive semi-definite (to rounding)."""
+    if not np.all(np.isfinite(P)):
+        return False
+    scale = np.maximum(np.trace(P, axis1=-2, axis2=-1), 1e-300)
+    return bool(np.all(np.linalg.eigvalsh(P)[:, 0] >= -1e-9 * scale))
 
 
 def mapped(problem, marginals, rel, member: int = 1, reference: int = 0) -> np.ndarray:
@@ -62,6 +79,36 @@ def eliminated(problem: Problem, graph, values):
         return None
 
 
+def _first_range(problem, member: int) -> int | None:
+    """The row of the member's first range (None: it has none)."""
+    rows = np.flatnonzero(np.any(problem.range_ends == member, axis=1))
+    return int(rows[0]) if len(rows) else None
+
+
+def _tightened(problem, values, firsts: dict, wide: float):
+    """Marginals of the graph with each member of `firsts` (member: the row of a range of its) held
+    against that range's other end, `wide` metres wide, then ten times tighter each, down to
+    sigma_rho: those that can be solved."""
+    while wide >= problem.settings.sigma_rho:
+        graph = gtsam.NonlinearFactorGraph(problem.graph)
+        for member, first in firsts.items():
+            graph.add(_held(problem, values, member, first, wide))
+        held = eliminated(problem, graph, values)
+        if held is not None:
+            yield held
+        wide /= 10.0
+
+
+def _held(problem, values, member: int, first: int, wide: float):
+    """A prior holding the optimum's pose of `member` against the other end of its range `first`."""
+    a, b = problem.range_ends[first]
+    other = b if a == member else a
+    k0 = int(problem.range_k[first])
+    rel = values.atPose2(problem.key(other, k0)).between(values.atPose2(problem.key(member, k0)))
+    return gtsam.BetweenFactorPose2(problem.key(other, k0), problem.key(member, k0), rel,
+                                    gtsam.noiseModel.Diagonal.Sigmas(np.array([wide, wide, math.pi])))
+
+
 def _marginals(problem, values, member: int, first: int, plain=None):
     """Marginals of the graph, then, where the ranges leave the member's pose undetermined (a
     singular or too poorly conditioned system), those of the graph with a prior that holds the
@@ -71,16 +118,5 @@ def _marginals(problem, values, member: int, first: int, plain=None):
     plain = eliminated(problem, problem.graph, values) if plain is None else plain
     if plain is not None and plain is not False:
         yield plain, False
-    a, b = problem.range_ends[first]
-    other = b if a == member else a
-    k0 = int(problem.range_k[first])
-    rel = values.atPose2(problem.key(other, k0)).between(values.atPose2(problem.key(member, k0)))
-    wide = max(float(problem.range_r[first]), 1.0)
-    while wide >= problem.settings.sigma_rho:
-        graph = gtsam.NonlinearFactorGraph(problem.graph)
-        graph.add(gtsam.BetweenFactorPose2(problem.key(other, k0), problem.key(member, k0), rel,
-                                           gtsam.noiseModel.Diagonal.Sigmas(np.array([wide, wide, math.pi]))))
-        held = eliminated(problem, graph, values)
-        if held is not None:
-            yield held, True
-        wide /= 10.0
+    for held in _tightened(problem, values, {member: first}, max(float(problem.range_r[first]), 1.0)):
+        yield held, True

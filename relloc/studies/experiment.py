@@ -150,8 +150,9 @@ def metric_names(case) -> tuple:
 @dataclass(frozen=True)
 class Params:
     """What a sweep varies between runs (besides the seed); defaults are the base case's. The
-    first five are the run's dropouts (sim.dropouts.Dropouts, which says what each means); the
-    fields are flat because a sweep file names them as its axes and the store keys its runs by them."""
+    first five and late_share, late_delay are the run's dropouts (sim.dropouts.Dropouts, which says
+    what each means); the fields are flat because a sweep file names them as its axes and the store
+    keys its runs by them."""
 
     range_loss: float = 0.0
     odom1_loss: float = 0.0
@@ -162,13 +163,16 @@ class Params:
     n_eta: int | None = None  # bearing hypotheses (None: the base's)
     rule: str = "chi"  # selection rule of the filter's answer and the smoother's candidates
     n_vehicles: int | None = None  # a fleet's size (None: a pair's run); range_loss is then each link's
+    late_share: float = 0.0  # share of the messages that arrive late (a pair's), by late_delay on average [s]
+    late_delay: float = 0.0
+    late: str | None = None  # what the filter does with a late message (settings.late; None: the base's)
 
     @property
     def dropouts(self) -> dropouts.Dropouts:
         return dropouts.Dropouts(**{f.name: getattr(self, f.name) for f in fields(dropouts.Dropouts) if hasattr(self, f.name)})
 
     def __post_init__(self):  # 0 and 0.0 are one parameter value (and one store key); so are a rule and its alias
-        for name in ("range_loss", "odom1_loss", "burst_length", "outlier_share"):
+        for name in ("range_loss", "odom1_loss", "burst_length", "outlier_share", "late_share", "late_delay"):
             if getattr(self, name) is not None:
                 object.__setattr__(self, name, float(getattr(self, name)))
         object.__setattr__(self, "rule", rule_name(self.rule))
@@ -184,6 +188,8 @@ def run(sim_config: SimConfig | FleetConfig, settings: Settings, p: Params, seed
     try:
         if p.n_eta is not None:
             settings = settings.replace(n_eta=p.n_eta)
+        if p.late is not None:
+            settings = settings.replace(late=p.late)
         if isinstance(sim_config, FleetConfig):
             cfg = sim_config if p.n_vehicles is None else replace(sim_config, n_vehicles=p.n_vehicles)
             if p.outlier_share is not None:

@@ -10,11 +10,11 @@ summary), so the same sweep gives the same file byte for byte however it was run
 from __future__ import annotations
 
 import csv
-import json
 import math
 import re
 import warnings
 from collections import defaultdict
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -24,14 +24,29 @@ from relloc.evaluation.metrics import pooled_over_bound
 from relloc.io.log import _fmt, atomic_write
 from relloc.studies.experiment import FLEET_METRICS, METRICS, Params
 from relloc.studies.store import Run, Store, StoreError
-from relloc.studies.sweep import FLEET_PARAMS, PARAM_NAMES, axis_cases, params_key
+from relloc.studies.sweep import (
+    KEY_DEFAULTS,
+    PARAM_NAMES,
+    axis_cases,
+    keyed,
+    late_messages,
+    params_key,
+    run_params,
+    stored_key,
+)
 from relloc.studies.tables import names_on, write_tables
 
 AXIS_LABELS = {"range_loss": "share of ranges lost at random", "odom1_loss": "share of vehicle 1's odometry lost",
                "burst_count": "bursts of lost messages", "burst_length": "length of each burst [s]",
                "outlier_share": "share of non-line-of-sight ranges", "n_eta": "bearing hypotheses N_eta",
-               "n_vehicles": "vehicles in the fleet"}
+               "n_vehicles": "vehicles in the fleet", "late_share": "share of messages that arrive late",
+               "late_delay": "late messages' mean delay [s]"}
 FLEET_AXIS_LABELS = {"range_loss": "share of each link's ranges lost at random"}
+
+
+def stored_runs(store: Store) -> list[Run]:
+    """The store's runs, each with every parameter (run_params: those its key leaves out put back)."""
+    return [replace(r, params=run_params(r.params)) for r in store.runs()]
 
 
 def is_fleet(run: Run) -> bool:
@@ -59,7 +74,9 @@ def columns(runs: list[Run]) -> tuple[list[str], list[str]]:
     """runs.csv's parameter and metric columns: a pair's, and a fleet's where the store holds fleet runs
     (a store of pair runs gives the file it gave before fleets)."""
     fleet, pair = any(is_fleet(r) for r in runs), not all(is_fleet(r) for r in runs)
-    params = [n for n in PARAM_NAMES if fleet or n not in FLEET_PARAMS]
+    # a parameter added since stores were first written is a column where a run sets it (a fleet's n_vehicles)
+    params = [n for n in PARAM_NAMES
+              if n not in KEY_DEFAULTS or any(r.params.get(n, KEY_DEFAULTS[n]) != KEY_DEFAULTS[n] for r in runs)]
     metrics = list(METRICS if pair else ()) + [m for m in (FLEET_METRICS if fleet else ()) if not pair or m not in METRICS]
     return params, metrics
 
@@ -75,8 +92,12 @@ def write_runs_csv(runs: list[Run], path) -> None:
 
 
 def axes_of(runs: list[Run]) -> list[str]:
-    """The parameters that vary among these runs."""
-    return [n for n in PARAM_NAMES if len({r.params.get(n) for r in runs}) > 1]
+    """The parameters that vary among these runs (late_delay and late among those with late messages:
+    a run without them has neither, sweep.keyed)."""
+    def varies(n):
+        among = [r for r in runs if n not in ("late_delay", "late") or late_messages(r.params)]
+        return len({r.params.get(n) for r in among}) > 1
+    return [n for n in PARAM_NAMES if varies(n)]
 
 
 def stats(runs: list[Run]) -> dict:
@@ -175,7 +196,15 @@ def _plot(runs: list[Run], axis: str, others: list[str], title: str, path: Path)
     """Median (and 90th percentile) RMSE and success along `axis`, one series per value of the others."""
     fleet = any(is_fleet(r) for r in runs)
     series = {}
-    for values, group in _groups(runs, others).items():
+    groups = _groups(runs, others)
+    if "late" in others:  # a run without late messages has no policy: it is each policy's point (late_share 0)
+        at = others.index("late")
+        policies = {values: group for values, group in groups.items() if values[at] is not None}
+        if policies and len(policies) < len(groups):
+            groups = {values: group + [r for r in runs if not late_messages(r.params) and all(
+                r.params[k] == v for i, (k, v) in enumerate(zip(others, values)) if i != at)]
+                for values, group in policies.items()}
+    for values, group in groups.items():
         label = ", ".join(f"{k} {_cell(v)}" for k, v in zip(others, values))
         by_x = _groups(group, [axis])
         series[label] = ([x for (x,) in by_x], [(fleet_stats if fleet else stats)(g) for g in by_x.values()])
@@ -201,7 +230,7 @@ def report(store: Store, out) -> list[Path]:
     """runs.csv, summary.md and one plot per numeric axis of each scenario in the store."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    runs = store.runs()
+    runs = stored_runs(store)
     if not runs:
         raise ValueError(f"{store.path}: the result store holds no runs yet")
     definitions = store.definitions()
@@ -242,7 +271,7 @@ def report(store: Store, out) -> list[Path]:
                 written.append(png)
         failures = sorted((r for r in group if r.status != "ok"), key=_order)
         if failures:
-            lines += ["Failed runs (first five):", ""] + [f"- seed {r.seed}, {r.params}: {r.error}" for r in failures[:5]] + [""]
+            lines += ["Failed runs (first five):", ""] + [f"- seed {r.seed}, {dict(sorted(keyed(r.params).items()))}: {r.error}" for r in failures[:5]] + [""]
     with atomic_write(out / "summary.md") as handle:
         handle.write("\n".join(lines))
     written.insert(1, out / "summary.md")
@@ -267,7 +296,7 @@ def missing(runs: list[Run], definition: dict) -> str | None:
         wanted = [(combo, params_key(p)) for combo, p in axis_cases(Params(**fixed), axes)]
     except (KeyError, TypeError, ValueError):  # a store written before its definitions said all this
         return None
-    have = {(json.dumps(r.params, sort_keys=True), r.seed) for r in runs}
+    have = {(stored_key(r.params), r.seed) for r in runs}
     gaps = [(combo, sum((key, seed) not in have for seed in seeds)) for combo, key in wanted]
     gaps = [(combo, n) for combo, n in gaps if n]
     if not gaps:
@@ -282,8 +311,9 @@ def missing(runs: list[Run], definition: dict) -> str | None:
 
 def _flat(definition: dict) -> dict:
     """A base case's definition as section.key: value, what its store key hashes (the simulation,
-    the estimator, the fleet and the results version, 1 where an older relloc did not record it)."""
-    return {"results version": definition.get("version", 1),
+    the estimator, the fleet, the results version (1 where an older relloc did not record it) and,
+    where runs have outliers, the gross-range rule's)."""
+    return {"results version": definition.get("version", 1), "gross-range rule": definition.get("gross_rule"),
             **{f"{section}.{k}": v for section in ("simulation", "estimator", "fleet")
                for k, v in definition.get(section, {}).items()}}
 
@@ -316,7 +346,7 @@ def write_markdown(store: Store, page) -> list[str]:
     (table:sweep-NAME, studies.tables): its summary table along its first axis, the runs' count and
     median wall time under it; the names written. A page with markers for none of them is an error."""
     by_name = defaultdict(list)
-    for r in store.runs():
+    for r in stored_runs(store):
         by_name[r.scenario].append(r)
     wanted = {f"sweep-{name}": runs for name, runs in by_name.items()}
     names = sorted(set(wanted) & names_on(page))

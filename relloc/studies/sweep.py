@@ -22,8 +22,10 @@ from concurrent.futures import as_completed
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass, fields, replace
 
-from relloc.io.toml import read_toml
+from relloc.io.gross import RULE as GROSS_RULE
+from relloc.io.toml import as_toml, read_toml
 from relloc.progress import bar as progress_bar
+from relloc.settings import CHOICES as SETTING_CHOICES
 from relloc.settings import RULE_ALIASES, RULES, rule_name
 from relloc.sim.dropouts import TARGETS
 from relloc.sim.scenario import Scenario, ScenarioError, find_scenario, parse_scenario
@@ -34,18 +36,37 @@ from relloc.workers import pool as workers_pool
 
 RESULTS_VERSION = 1  # part of the scenario hash: bump when a run's metrics change meaning
 PARAM_NAMES = tuple(f.name for f in fields(Params))
-CHOICES = {"burst_target": TARGETS, "rule": RULES + tuple(RULE_ALIASES)}
-RATES = {"range_loss": (0.0, 1.0, False), "odom1_loss": (0.0, 1.0, False), "outlier_share": (0.0, 1.0, True)}
-OVERRIDES = {"outlier_share": "simulation", "n_eta": "estimator"}  # set here or there, not both
-FLEET_PARAMS = ("n_vehicles",)  # a fleet sweep's only (None in a pair's run, and then not in its key)
-PAIR_PARAMS = ("odom1_loss", "burst_count", "burst_length", "burst_target")  # a pair's dropouts only
+CHOICES = {"burst_target": TARGETS, "rule": RULES + tuple(RULE_ALIASES), "late": SETTING_CHOICES["late"]}
+RATES = {"range_loss": (0.0, 1.0, False), "odom1_loss": (0.0, 1.0, False), "outlier_share": (0.0, 1.0, True),
+         "late_share": (0.0, 1.0, True)}
+OVERRIDES = {"outlier_share": "simulation", "n_eta": "estimator", "late": "estimator"}  # set here or there, not both
+FLEET_PARAMS = ("n_vehicles",)  # a fleet sweep's only (None in a pair's run)
+PAIR_PARAMS = ("odom1_loss", "burst_count", "burst_length", "burst_target", "late_share", "late_delay",
+               "late")  # a pair sweep's only: its dropouts, and late messages' policy
+# parameters added after stores were first written: a run's key leaves each out at this value, so
+# that those stores' keys still match (run_params puts them back)
+KEY_DEFAULTS = {"n_vehicles": None, "late_share": 0.0, "late_delay": 0.0, "late": None}
+# a parameter that changes nothing unless each of these is set (not 0) in the same run: a sweep that
+# sets it where no run has them is refused (its values would be reported as cases of the same runs)
+NEEDS = {"burst_length": ("burst_count",), "burst_count": ("burst_length",), "burst_target": ("burst_count",
+         "burst_length"), "late_share": ("late_delay",), "late_delay": ("late_share",), "late": ("late_share",
+         "late_delay")}
 LOWEST = {"n_eta": 1, "n_vehicles": 2}  # whole numbers' least values (others: 0)
 MOST_VEHICLES = 255  # relloc.smoother.marginals.fleet_layout's
+LINE_SECONDS = 30.0  # off a terminal, a progress line this often (a job's log)
 
 
 def axis_cases(fixed: Params, axes: dict) -> list[tuple[tuple, Params]]:
-    """Each combination of the axes' values (in the axes' order) and its parameters, the others fixed."""
-    return [(values, replace(fixed, **dict(zip(axes, values)))) for values in itertools.product(*axes.values())]
+    """Each combination of the axes' values (in the axes' order) and its parameters, the others
+    fixed; one whose runs an earlier one's are (its key's: no late messages, any policy) is left out."""
+    cases, seen = [], set()
+    for values in itertools.product(*axes.values()):
+        p = replace(fixed, **dict(zip(axes, values)))
+        key = params_key(p)
+        if key not in seen:
+            seen.add(key)
+            cases.append((values, p))
+    return cases
 
 
 @dataclass(frozen=True)
@@ -58,12 +79,22 @@ class Sweep:
     @property
     def key(self) -> str:
         """The content hash of the sweep's name and base case; not of its axes or seeds, so that
-        a sweep given more values or seeds does only the new runs."""
+        a sweep given more values or seeds does only the new runs. Where a run has outliers, the
+        gross-range rule's version too (io.gross.RULE: it decides which of their ranges are left
+        out, so its runs' metrics change with it); a sweep without outliers keeps its hash."""
         base = {"name": self.scenario.name, "simulation": asdict(self.scenario.sim),
                 "estimator": asdict(self.scenario.settings), "version": RESULTS_VERSION}
         if self.scenario.fleet is not None:  # a pair sweep's hash stays what it was
             base["fleet"] = asdict(self.scenario.fleet)
+        if self.outliers:
+            base["gross_rule"] = GROSS_RULE
         return hashlib.sha256(json.dumps(base, sort_keys=True).encode()).hexdigest()[:16]
+
+    @property
+    def outliers(self) -> bool:
+        """Whether any run simulates non-line-of-sight ranges."""
+        motion = self.scenario.fleet.motion if self.scenario.fleet is not None else self.scenario.sim
+        return bool(motion.outlier_share or self.fixed.outlier_share or any(self.axes.get("outlier_share", ())))
 
     @property
     def case(self):
@@ -82,15 +113,40 @@ class Sweep:
                "simulation": asdict(self.scenario.sim), "estimator": asdict(self.scenario.settings),
                "fixed": asdict(self.fixed), "axes": {k: list(v) for k, v in self.axes.items()},
                "seeds": [self.seeds.start, self.seeds.stop], "version": RESULTS_VERSION}
+        if self.outliers:
+            out["gross_rule"] = GROSS_RULE
         if self.scenario.fleet is not None:
             out["fleet"] = {k: v for k, v in asdict(self.scenario.fleet).items() if k != "motion"}
         return out
 
 
 def params_key(p: Params) -> str:
-    """The store's key of a run's parameters; a pair's leaves out the fleet's (None), so that the
-    keys of pair runs stored before fleets existed still match."""
-    return json.dumps({k: v for k, v in asdict(p).items() if not (k in FLEET_PARAMS and v is None)}, sort_keys=True)
+    """The store's key of a run's parameters, less those at their KEY_DEFAULTS (a pair's n_vehicles,
+    no late messages), so that the keys of runs stored before those parameters existed still match."""
+    return stored_key(asdict(p))
+
+
+def late_messages(params: dict) -> bool:
+    """Whether a run's parameters (a dict) make messages late: a share and a delay."""
+    return bool(params.get("late_share") and params.get("late_delay"))
+
+
+def keyed(params: dict) -> dict:
+    """A run's parameters (a dict) less those at their KEY_DEFAULTS: what its key holds. Without
+    late messages it is one run whatever the late parameters: none kept."""
+    late = late_messages(params)
+    return {k: v for k, v in params.items()
+            if not (k in KEY_DEFAULTS and (v == KEY_DEFAULTS[k] or (k.startswith("late") and not late)))}
+
+
+def stored_key(params: dict) -> str:
+    """params_key of a run's parameters as a dict (a stored run's, or asdict of Params)."""
+    return json.dumps(keyed(params), sort_keys=True)
+
+
+def run_params(stored: dict) -> dict:
+    """A stored run's parameters with those its key leaves out at their defaults (KEY_DEFAULTS)."""
+    return {**KEY_DEFAULTS, **stored}
 
 
 def parse_seeds(text, where: str) -> range:
@@ -98,9 +154,9 @@ def parse_seeds(text, where: str) -> range:
     try:
         a, b = (int(x) for x in str(text).split(":"))
     except ValueError:
-        raise ScenarioError(f"{where}: seeds must be 'A:B' (seeds A to B-1), got {text!r}") from None
+        raise ScenarioError(f"{where}: seeds must be 'A:B' (seeds A to B-1), got {as_toml(text)}") from None
     if not 0 <= a < b:
-        raise ScenarioError(f"{where}: seeds 'A:B' need 0 <= A < B, got {text!r}")
+        raise ScenarioError(f"{where}: seeds 'A:B' need 0 <= A < B, got {as_toml(text)}")
     return range(a, b)
 
 
@@ -111,21 +167,21 @@ def _value(name: str, value, where: str):
     number = isinstance(value, (int, float)) and not isinstance(value, bool)
     if wanted[0] is str:
         if value not in CHOICES[name]:
-            raise ScenarioError(f"{where} must be one of {', '.join(CHOICES[name])}, got {value!r}")
+            raise ScenarioError(f"{where} must be one of {', '.join(CHOICES[name])}, got {as_toml(value)}")
         return value
     if wanted[0] is int:
         low = LOWEST.get(name, 0)
         if not (number and isinstance(value, int)) or value < low:
-            raise ScenarioError(f"{where} must be a whole number >= {low}, got {value!r}")
+            raise ScenarioError(f"{where} must be a whole number >= {low}, got {as_toml(value)}")
         if name == "n_vehicles" and value > MOST_VEHICLES:
-            raise ScenarioError(f"{where} must be at most {MOST_VEHICLES}, got {value!r}")
+            raise ScenarioError(f"{where} must be at most {MOST_VEHICLES}, got {as_toml(value)}")
         return value
     if not number:
-        raise ScenarioError(f"{where} must be a number, got {value!r}")
+        raise ScenarioError(f"{where} must be a number, got {as_toml(value)}")
     value = float(value)
     lo, hi, closed = RATES.get(name, (0.0, float("inf"), False))
     if not (lo <= value <= hi if closed else lo <= value < hi):
-        raise ScenarioError(f"{where} must be in [{lo:g}, {hi:g}{']' if closed else ')'}, got {value!r}")
+        raise ScenarioError(f"{where} must be in [{lo:g}, {hi:g}{']' if closed else ')'}, got {as_toml(value)}")
     return value
 
 
@@ -147,7 +203,7 @@ def parse_sweep(data: dict, path, seeds: str | None = None) -> Sweep:
         fixed["n_vehicles"] = scenario.fleet.n_vehicles
         refused = [k for k in PAIR_PARAMS if k in table]
         if refused:
-            raise ScenarioError(f"{path}: [sweep] {refused[0]} is a pair's dropout; a fleet's links come and go "
+            raise ScenarioError(f"{path}: [sweep] {refused[0]} is a pair sweep's only; a fleet's links come and go "
                                 "by its [fleet] windows, and range_loss loses each link's ranges")
         rules = table.get("rule", "chi")
         if any(rule_name(r) != "chi" for r in (rules if isinstance(rules, list) else [rules]) if r in CHOICES["rule"]):
@@ -180,15 +236,13 @@ def parse_sweep(data: dict, path, seeds: str | None = None) -> Sweep:
         if p.burst_count and p.burst_count * p.burst_length >= scenario.sim.duration:
             raise ScenarioError(f"{path}: [sweep] {p.burst_count} bursts of {p.burst_length:g} s do not fit "
                                 f"in the {scenario.sim.duration:g} s simulation")
-    # bursts need both a count and a length: with one of them 0 in every run the other changes nothing,
-    # and its values would be reported as different cases of the same runs
-    for name, other in (("burst_length", "burst_count"), ("burst_count", "burst_length")):
-        if any(getattr(p, name) for p in cases) and not any(getattr(p, other) for p in cases):
-            raise ScenarioError(f"{path}: [sweep] {name} is set but {other} is 0 in every run, so no burst is "
-                                f"lost: set {other} too (fixed, or as an axis)")
-    if "burst_target" in sweep.axes and not any(p.burst_count and p.burst_length for p in cases):
-        raise ScenarioError(f"{path}: [sweep] burst_target is an axis but no run has bursts (burst_count and "
-                            "burst_length): its values would be the same runs")
+    defaults = asdict(Params())
+    given = [{**defaults, **fixed, **dict(zip(axes, values))} for values in itertools.product(*axes.values())]
+    for name, needed in NEEDS.items() if not fleet else ():
+        if any(g[name] != defaults[name] for g in given) and not any(all(g[n] for n in needed) for g in given):
+            them = " and ".join(needed)
+            raise ScenarioError(f"{path}: [sweep] {name} is set but no run has {them} set, so it changes nothing: "
+                                f"set {them} too (fixed, or as an axis)")
     return sweep
 
 
@@ -301,7 +355,8 @@ def run_sweep(sweep: Sweep, store: Store, workers: int | None = None, scheduler:
     else:
         results = _pool(jobs, min(workers, len(jobs)), runner)
     failed, first_error = 0, ""
-    with progress_bar(len(jobs), "run", sweep.scenario.name, progress, leave=True, smoothing=0.1) as bar, \
+    with progress_bar(len(jobs), "run", sweep.scenario.name, progress, leave=True, lines=LINE_SECONDS,
+                      smoothing=0.1) as bar, \
             contextlib.closing(results):  # on an interrupt, the workers stop here
         for i, result in results:
             p, seed = todo[i]
