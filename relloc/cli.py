@@ -84,7 +84,8 @@ def _table(bank, rules) -> str:
 
 
 def _versus(demo) -> str:
-    """The demo's table: filter against smoother on the same run."""
+    """The demo's table: filter against smoother on the same run, and what its columns mean."""
+    from relloc.evaluation.basin import BASIN_M  # deferred: loaded with the demo already, gtsam with it
     s = demo.result.summary
     rows = [("filter", s.filter.hypothesis, s.filter.accuracy, demo.filter_in_basin),
             ("smoother", s.smoother.hypothesis, s.smoother.accuracy, demo.smoother_in_basin)]
@@ -92,6 +93,8 @@ def _versus(demo) -> str:
     for name, k, a, basin in rows:
         lines.append(f"{name:<10}{k:>11}{a.position_rmse:>12.2f}{math.degrees(a.heading_rmse):>14.2f}"
                      f"{a.mean_nees:>8.2f}{'yes' if basin else 'no':>13}")
+    lines.append(f"right basin: the filter's final position within {BASIN_M:g} m of the truth; the smoother's answer "
+                 "the optimum its graph reaches from the truth. NEES: mean over time in x, y, heading (3 if honest)")
     return "\n".join(lines)
 
 
