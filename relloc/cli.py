@@ -11,7 +11,7 @@ import warnings
 from dataclasses import replace
 from pathlib import Path
 
-from relloc.evaluation.metrics import BLIND_S, rule_summaries
+from relloc.evaluation.metrics import BLIND_S, rule_summaries, score
 from relloc.geometry import wrap
 from relloc.interrupts import held, received, stopped
 from relloc.io.fleet import (
@@ -81,6 +81,17 @@ def _table(bank, rules) -> str:
             line += f"{a.final_position_error:>13.2f}{a.position_rmse:>12.2f}{math.degrees(a.heading_rmse):>14.2f}"
         lines.append(line)
     return "\n".join(lines)
+
+
+def _online_line(bank, rule: str, truth) -> str:
+    """When `rule`'s winner took the lead (filter.csv shows it throughout, a running MHEKF only from
+    then) and, with a truth, how each time's leader scores."""
+    start = bank.leads_from(rule)
+    line = (f"online: hypothesis {bank.winner(rule)} leads from t = {start:.10g} s"
+            + (" (from the first range)" if start == bank.t[0] else ", others before (filter.csv shows it throughout)"))
+    if truth is not None:
+        line += f"; each time's leader: position RMSE {score(*bank.online(rule), None, truth).position_rmse:.2f} m"
+    return line
 
 
 def _versus(demo) -> str:
@@ -165,6 +176,7 @@ def cmd_filter(args) -> int:
     out = Path(args.out)
     result.write_filter_csv(out / "filter.csv", args.rule)
     print(_table(result, rule_summaries(result, truth)))
+    print(_online_line(result, args.rule, truth))
     print(f"filtered in {elapsed:.2f} s; wrote {out / 'filter.csv'} (rule: {args.rule})")
     return 0
 
@@ -194,6 +206,7 @@ def cmd_process(args) -> int:
     if s.auto_noise is not None:  # first, as it ran: the filter and the smoother below are at its noise
         print(_noise_line(s.auto_noise.to_json(), s.seconds["auto_noise"]))
     print(_table(result.bank, rule_summaries(result.bank, truth)))
+    print(_online_line(result.bank, "chi", truth))
     sm = s.smoother
     line = (f"smoother: hypothesis {sm.hypothesis} chosen of {len(sm.candidates)} candidates smoothed, "
             f"cost {sm.cost:.1f}")

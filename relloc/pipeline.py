@@ -45,6 +45,8 @@ class FilterSummary:
     ranges: int
     diverged: int
     accuracy: Accuracy | None = None  # with truth
+    leads_from: float | None = None  # the time from which the chi-count's winner leads (BankResult.leads_from)
+    online_accuracy: Accuracy | None = None  # with truth: each time's leader against it (BankResult.online)
 
 
 @dataclass(frozen=True)
@@ -90,8 +92,8 @@ class Summary:
 
     def to_json(self) -> dict:
         def part(obj) -> dict:
-            out = {k: v for k, v in asdict(obj).items() if k != "accuracy"}
-            return out if obj.accuracy is None else {**out, "accuracy": obj.accuracy.to_json()}
+            out = {k: v for k, v in asdict(obj).items() if not k.endswith("accuracy")}
+            return {**out, **{k: v.to_json() for k, v in vars(obj).items() if isinstance(v, Accuracy)}}  # last
         out = {"hypotheses": self.hypotheses, "filter": part(self.filter), "smoother": part(self.smoother),
                "seconds": dict(self.seconds), "settings": dict(self.settings.__dict__)}
         if self.auto_noise is not None:
@@ -182,10 +184,11 @@ def process(log: Log, settings: Settings = Settings(), truth: Truth | None = Non
     best, k = choice.best, bank.winner("chi")
     for who, (t, x, P) in (("the filter", bank.estimate("chi")), ("the smoother", (best.t, best.x, best.P))):
         _check_finite(who, t, x, P)
-    accuracy = (None, None)
+    accuracy, online = (None, None), None
     if truth is not None:
         ranges = log.t[log.kind == RANGE]
         accuracy = score(*bank.estimate("chi"), truth, ranges), score(best.t, best.x, best.P, truth, ranges)
+        online = score(*bank.online("chi"), None, truth, ranges)
     seconds = {"filter": filtered - start, "smoother": smoothed - filtered, **{
         f"smoother_{name}": sum(c.seconds[name] for c in choice.candidates) for name in ("optimise", "marginals")}}
     if noise is not None:
@@ -200,7 +203,7 @@ def process(log: Log, settings: Settings = Settings(), truth: Truth | None = Non
     summary = Summary(
         bank.n,
         FilterSummary(k, bank.winner("likelihood"), int(bank.chi[-1, k]), int(bank.n_ranges[-1]),
-                      int(bank.diverged.sum()), accuracy[0]),
+                      int(bank.diverged.sum()), accuracy[0], bank.leads_from("chi"), online),
         SmootherSummary(best.hypothesis, best.cost, best.iterations, choice.ambiguous, best.regularised,
                         list(choice.failed), list(best.restarts),
                         [CandidateSummary(c.hypothesis, c.cost, int(bank.chi[-1, c.hypothesis]), c.x[-1].tolist())

@@ -68,7 +68,9 @@ def test_simulate_then_filter_writes_the_contract_file(tmp_path, capsys):
     capsys.readouterr()
     assert main(["filter", str(tmp_path / "sim" / "log.csv"), "--out", str(tmp_path / "est"),
                  "--truth", str(tmp_path / "sim" / "truth.csv"), "--settings", "paper-mhekf"]) == 0
-    assert capsys.readouterr().out.startswith("settings: paper-mhekf\n")  # which settings, as process says
+    printed = capsys.readouterr().out
+    assert printed.startswith("settings: paper-mhekf\n")  # which settings, as process says
+    assert "\nonline: hypothesis " in printed and "each time's leader: position RMSE" in printed  # as process
     with open(tmp_path / "est" / "filter.csv") as handle:
         rows = list(csv.reader(handle))
     assert tuple(rows[0]) == ESTIMATE_COLUMNS
@@ -538,3 +540,25 @@ def test_process_without_settings_uses_the_logs_and_says_so(tmp_path, capsys):
         assert "auto_noise" not in s and s["settings"]["sigma_rho"] == Settings().sigma_rho
         first = capsys.readouterr().out.splitlines()[0]
         assert "the paper's sigma_rho" in first and ("too few ranges" in first) == (path == short)
+
+
+def test_process_says_when_the_filters_choice_took_the_lead(tmp_path, capsys):
+    """filter.csv shows the hypothesis chosen at the end throughout: process says from when it led, and
+    with a truth how each time's leader (a running MHEKF's answer) scores; summary.json has both."""
+    assert main(["simulate", "paper-mhekf", "--seed", "1", "--out", str(tmp_path / "sim")]) == 0
+    sim = tmp_path / "sim"
+    for truth in (["--truth", str(sim / "truth.csv")], []):
+        capsys.readouterr()
+        assert main(["process", str(sim / "log.csv"), "--out", str(tmp_path / "out"), "--settings", "paper-mhekf",
+                     "--no-progress", *truth]) == 0
+        f = json.loads((tmp_path / "out" / "summary.json").read_text())["filter"]
+        line = next(x for x in capsys.readouterr().out.splitlines() if x.startswith("online: "))
+        assert line.startswith(f"online: hypothesis {f['hypothesis']} leads from t = {f['leads_from']:.10g} s")
+        times = np.loadtxt(tmp_path / "out" / "filter.csv", delimiter=",", skiprows=1)[:, 0]
+        assert f["leads_from"] in times
+        if truth:
+            online = f["online_accuracy"]
+            assert line.endswith(f"each time's leader: position RMSE {online['position_rmse']:.2f} m")
+            assert online["mean_nees"] is None and online["position_rmse"] > 0
+        else:
+            assert "online_accuracy" not in f and "RMSE" not in line

@@ -77,6 +77,28 @@ def test_ranges_after_vehicle_2s_last_odometry_are_recorded_at_the_last_range():
 
 
 @pytest.mark.parametrize("paper", [True, False], ids=["paper EKF", "polar"])
+def test_the_online_leader_is_the_ranking_on_the_log_so_far(paper):
+    """leaders: at each record time, what ranking gives on the scores up to then, the hypotheses marked
+    diverged by then left out; the winner leads from leads_from on, and not just before it."""
+    from dataclasses import replace
+
+    sim = simulate(seed=1)
+    res = run_mhekf(sim.log, Settings(n_eta=36, **(PAPER_FILTER if paper else {})))
+    for rule in ("chi", "likelihood"):
+        leaders = res.leaders(rule)
+        for k in range(0, len(res.t), 37):
+            so_far = replace(res, chi=res.chi[: k + 1], loglik=res.loglik[: k + 1],
+                             diverged=res.diverged & (res.diverged_at <= res.t[k]))
+            assert leaders[k] == so_far.winner(rule), (rule, k)
+        assert leaders[-1] == res.winner(rule)
+        start = res.leads_from(rule)
+        assert np.all(leaders[res.t >= start] == res.winner(rule))
+        assert start > res.t[0] and leaders[np.flatnonzero(res.t < start)[-1]] != res.winner(rule)
+        t, x = res.online(rule)
+        assert np.array_equal(x, res.x[np.arange(len(t)), leaders])
+
+
+@pytest.mark.parametrize("paper", [True, False], ids=["paper EKF", "polar"])
 def test_diverging_hypotheses_are_frozen_finite_over_an_hour(paper):
     """One hour at 10 Hz: no NaN, no overflow warning, and the winner is as if it ran alone. The
     paper's EKF marks some hypotheses diverged; relloc's polar filter slides every one of them

@@ -97,6 +97,28 @@ class BankResult:
                 taken.append(i)
         return taken + [i for i in ranking if i not in taken][: k - len(taken)]  # none apart: the next
 
+    def leaders(self, rule: str = "chi") -> np.ndarray:
+        """(T,) the hypothesis `rule` ranks first at each record time, of those not marked diverged by
+        then (all where none is left), ties as in ranking: what a running MHEKF shows at that time.
+        filter.csv shows the winner at the end throughout; this is the online answer."""
+        rule = rule_name(rule)
+        alive = ~(self.diverged & (self.diverged_at <= self.t[:, None]))
+        alive |= ~alive.any(axis=1, keepdims=True)
+        ll = np.where(alive, self.loglik, -np.inf)
+        if rule == "chi":
+            chi = np.where(alive, self.chi, np.iinfo(self.chi.dtype).min)
+            ll = np.where(chi == chi.max(axis=1, keepdims=True), ll, -np.inf)
+        return np.argmax(ll, axis=1)
+
+    def leads_from(self, rule: str = "chi") -> float:
+        """The record time from which `rule`'s winner at the end leads at every time (leaders)."""
+        behind = np.flatnonzero(self.leaders(rule) != self.winner(rule))
+        return float(self.t[behind[-1] + 1]) if len(behind) else float(self.t[0])
+
+    def online(self, rule: str = "chi") -> tuple[np.ndarray, np.ndarray]:
+        """(t, x (T,3)) the leading hypothesis's estimate at each time (leaders)."""
+        return self.t, self.x[np.arange(len(self.t)), self.leaders(rule)]
+
     def winner(self, rule: str = "chi") -> int:
         """Index of the best hypothesis at the end by `rule` (see ranking)."""
         return self.ranking(rule)[0]
