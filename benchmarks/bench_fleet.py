@@ -4,8 +4,9 @@ peak memory, each run a `relloc process` of its own (as a user runs it), side by
 Cases: MR.CLAM Dataset 6's five robots (with RELLOC_MRCLAM, `--settings mrclam`, and the fleet
 alone with `--auto-noise` too); simulated fleets
 (`fleet-4`'s motion and noise, every link in radio range, seen in windows) growing in N at 300 s,
-and four vehicles growing in length; `--hour` adds ten vehicles for an hour at 10 Hz (the issue's
-case). With MR.CLAM it writes the fleet table of docs/real-data.md. Pairwise: every ranged pair's log (`FleetLog.pair`) processed alone, the frame vehicle as
+and four vehicles growing in length. `--hour` runs ten vehicles for an hour at 10 Hz alone (the issue's
+case, about 80 minutes with its 45 pairwise runs), into a JSON of its own (results/fleet-hour.json),
+whose row benchmarks/run.py adds to the same table. With MR.CLAM it writes the fleet table of docs/real-data.md. Pairwise: every ranged pair's log (`FleetLog.pair`) processed alone, the frame vehicle as
 vehicle 2 where it is in the pair. Reported: wall seconds and peak resident memory of each, the
 fleet's over the pairwise runs' sum, and with truth the median over the pairs of the position RMSE.
 
@@ -138,8 +139,9 @@ def simulated(n: int, seconds: float, seed: int = 0, rate: float = 10.0):
 
 def main():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--quick", action="store_true", help="three vehicles for 100 s only")
-    p.add_argument("--hour", action="store_true", help="add ten vehicles for an hour at 10 Hz")
+    mode = p.add_mutually_exclusive_group()
+    mode.add_argument("--quick", action="store_true", help="three vehicles for 100 s only")
+    mode.add_argument("--hour", action="store_true", help="ten vehicles for an hour at 10 Hz only (results/fleet-hour.json)")
     args = p.parse_args()
     rows = []
     with tempfile.TemporaryDirectory(prefix="relloc-bench-fleet-") as tmp:
@@ -155,6 +157,9 @@ def main():
         if args.quick:
             sim = simulated(3, 100.0)
             case("sim-3x100", sim.log, sim.truth, "fleet-4")
+        elif args.hour:
+            sim = simulated(10, 3600.0)
+            case("sim-10x3600", sim.log, sim.truth, "fleet-4")
         else:
             if os.environ.get("RELLOC_MRCLAM"):
                 log, truth = read_mrclam_fleet(os.environ["RELLOC_MRCLAM"], (1, 2, 3, 4, 5))
@@ -178,10 +183,7 @@ def main():
             for seconds in (100.0, 900.0):
                 sim = simulated(4, seconds)
                 case(f"sim-4x{seconds:.0f}", sim.log, sim.truth, "fleet-4")
-            if args.hour:
-                sim = simulated(10, 3600.0)
-                case("sim-10x3600", sim.log, sim.truth, "fleet-4")
-    write_results("fleet", args.quick, {"rows": rows})
+    write_results("fleet-hour" if args.hour else "fleet", args.quick, {"rows": rows})
 
 
 if __name__ == "__main__":

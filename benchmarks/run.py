@@ -45,6 +45,8 @@ BENCHMARKS = [
      {"mostly blind log, whole-graph LM vs relloc's, 600 s": ("rows", 0, "speedup_vs_whole")}),
     ("bench_fleet.py", [], ["--quick"], "fleet.json", "fleet-quick.json",
      {"fleet over its pairwise runs, time": ("rows", 0, "fleet_over_pairwise_s")}),
+    ("bench_fleet.py", ["--hour"], None, "fleet-hour.json", None,
+     {"ten vehicles for an hour, fleet s": ("rows", 0, "fleet_s")}),
     ("bench_sweep.py", [], ["--quick"], "sweep.json", "sweep-quick.json",
      {"sweep, 2 workers vs 1": ("median_speedup",), "machine ceiling, 2 vs 1": ("median_ceiling",)}),
 ]
@@ -210,9 +212,9 @@ def blind_table(data) -> str:
                       "the log fully ranged", "blind / ranged"], rows)
 
 
-def fleet_table(data) -> str:
+def fleet_table(*datas) -> str:
     rows = []
-    for r in data["rows"]:
+    for r in [r for data in datas for r in data["rows"]]:
         rows.append([r["case"], f"{r['vehicles']} / {r['pairs']}", f"{r['log_seconds']:,.0f} s",
                      f"{_sig(r['fleet_s'], 1)} s, {r['fleet_peak_mb']:,.0f} MB",
                      f"{_sig(r['pairwise_s'], 1)} s, {r['pairwise_peak_mb']:,.0f} MB", f"{r['fleet_over_pairwise_s']:.2f}",
@@ -233,7 +235,7 @@ TABLES = {
                                 "incremental-60s-lag-all.json"]),
     "bench-sweep": (sweep_table, ["sweep.json"]),
     "bench-blind": (blind_table, ["blind.json"]),
-    "bench-fleet": (fleet_table, ["fleet.json"]),
+    "bench-fleet": (fleet_table, ["fleet.json", "fleet-hour.json"]),
 }
 MACHINE_KEYS = ("cpu_count", "processor", "python", "numpy", "numpy_blas")  # what tables.machine_line names
 

@@ -175,7 +175,7 @@ def _summary(fleet, problem, banks, result, filters, truth, settings, seconds) -
             entry["filter_hypothesis"] = bank.winner("chi")
             entry["filter_leads_from"] = bank.leads_from("chi")
             if rel is not None:
-                entry["filter_online_accuracy"] = score(*bank.online("chi"), None, rel).to_json()
+                entry["filter_online_accuracy"] = score(*bank.online("chi"), None, rel, problem.range_t[mine]).to_json()
         vehicles[name] = entry
     pairs = []
     for (one, two), bank in banks.items():
