@@ -446,6 +446,7 @@ def cmd_demo(args) -> int:
         demo = run_demo(stage, args.seed, None if args.progress else False)
     print(f"relloc demo: {demo.scenario.description}, seed {args.seed}")
     print(_table(demo.result.bank, rule_summaries(demo.result.bank, demo.sim.truth)))
+    print(_online_line(demo.result.bank, "chi", demo.sim.truth))
     print()
     print(_versus(demo))
     sm = demo.result.summary.smoother

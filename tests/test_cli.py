@@ -55,6 +55,8 @@ def check_demo(run, out: Path) -> None:
     assert rows["smoother"][5] == "yes"
     assert summary["smoother"]["accuracy"]["position_rmse"] < summary["filter"]["accuracy"]["position_rmse"]
     assert "chi" in run.stdout and "likelihood" in run.stdout and str(out) in run.stdout
+    online = next(line for line in run.stdout.splitlines() if line.startswith("online: "))  # a running MHEKF's
+    assert online.endswith(f"position RMSE {summary['filter']['online_accuracy']['position_rmse']:.2f} m")
 
 
 def test_demo_runs_from_a_clean_folder(tmp_path):
