@@ -104,8 +104,9 @@ def _versus(demo) -> str:
     for name, k, a, basin in rows:
         lines.append(f"{name:<10}{k:>11}{a.position_rmse:>12.2f}{math.degrees(a.heading_rmse):>14.2f}"
                      f"{a.mean_nees:>8.2f}{'yes' if basin else 'no':>13}")
-    lines.append(f"right basin: the filter's final position within {BASIN_M:g} m of the truth; the smoother's answer "
-                 "the optimum its graph reaches from the truth. NEES: mean over time in x, y, heading (3 if honest)")
+    lines.append(f"right basin: the filter's final position within {BASIN_M:g} m of the truth; the smoother at the "
+                 "optimum its graph reaches from the truth")
+    lines.append("NEES: the mean over time in x, y and heading, 3 where the covariance is honest")
     return "\n".join(lines)
 
 
