@@ -5,7 +5,7 @@ Cases: MR.CLAM Dataset 6's five robots (with RELLOC_MRCLAM, `--settings mrclam`,
 alone with `--auto-noise` too); simulated fleets
 (`fleet-4`'s motion and noise, every link in radio range, seen in windows) growing in N at 300 s,
 and four vehicles growing in length. `--hour` runs ten vehicles for an hour at 10 Hz alone (the issue's
-case, about 80 minutes with its 45 pairwise runs), into a JSON of its own (results/fleet-hour.json),
+case, about 65 minutes with its 45 pairwise runs), into a JSON of its own (results/fleet-hour.json),
 whose row benchmarks/run.py adds to the same table. With MR.CLAM it writes the fleet table of docs/real-data.md. Pairwise: every ranged pair's log (`FleetLog.pair`) processed alone, the frame vehicle as
 vehicle 2 where it is in the pair. Reported: wall seconds and peak resident memory of each, the
 fleet's over the pairwise runs' sum, and with truth the median over the pairs of the position RMSE.
