@@ -122,6 +122,7 @@ def _smoother_run(args):
     best = ev.choice.best
     row = {**ev.metrics, "right_basin_chi": same_basin(from_chi, ev.truth_seeded),
            "right_basin_graph": bool(ev.metrics["smoother_right_basin"]),
+           "filter_online_position_rmse": score(*bank.online("chi"), None, sim.truth).position_rmse,
            "smoother_polar_nees": score(best.t, best.x, best.P, sim.truth).mean_polar_nees,
            "smoother_linear_nees": score(best.t, best.x, covariances(ev.problem, best.values, best.x)[0],
                                          sim.truth).mean_nees}
@@ -130,6 +131,7 @@ def _smoother_run(args):
     best_d = choose(log, bank_d, s).best
     row["dropout_smoother_position_rmse"] = score(best_d.t, best_d.x, None, sim.truth).position_rmse
     row["dropout_filter_position_rmse"] = score(*bank_d.estimate("chi")[:2], None, sim.truth).position_rmse
+    row["dropout_filter_online_position_rmse"] = score(*bank_d.online("chi"), None, sim.truth).position_rmse
     return row
 
 
@@ -231,12 +233,19 @@ def consistency_table(results: dict) -> str:
 
 
 def accuracy_table(studies: dict) -> str:
-    """The chosen hypothesis's position RMSE per filter (docs/estimator.md, filter-accuracy)."""
+    """The chosen hypothesis's position RMSE per filter, and each time's leader's (what a running
+    MHEKF shows: BankResult.online) (docs/estimator.md, filter-accuracy)."""
     labels = {"polar held": "polar, held noise (relloc's default)", "paper": "the paper's EKF (`cartesian`, `rate`)",
               "cartesian held": "Cartesian, held noise"}
-    rows = [(label, f"{np.median(studies[k].column('filter_position_rmse')):.2f} m",
-             f"{np.median(studies[k].column('dropout_filter_position_rmse')):.2f} m") for k, label in labels.items()]
-    return _table(("filter", "position RMSE, median", "with the smoother study's dropouts"), rows)
+
+    def median(k, column):
+        return f"{np.median(studies[k].column(column)):.2f} m"
+
+    rows = [(label, median(k, "filter_position_rmse"), median(k, "filter_online_position_rmse"),
+             median(k, "dropout_filter_position_rmse"), median(k, "dropout_filter_online_position_rmse"))
+            for k, label in labels.items()]
+    return _table(("filter", "position RMSE, median (the hypothesis chosen at the end)", "each time's leader",
+                   "with the smoother study's dropouts", "each time's leader, with them"), rows)
 
 
 def smoother_table(study: SmootherStudy) -> str:
@@ -283,22 +292,42 @@ def _table(head, rows) -> str:
                      + ["| " + " | ".join(str(v) for v in row) + " |" for row in rows])
 
 
+TABLES = ("mhekf-basin", "smoother-study", "filter-consistency", "filter-accuracy")  # the tables main writes
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m relloc.studies.validation",
                                  description="The Monte Carlo validation: MHEKF basins, filter consistency, the smoother study.")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--markdown", nargs="*", default=[], metavar="PAGE",
                     help="docs pages whose tables (between table markers) to rewrite, e.g. docs/validation.md docs/estimator.md")
+    ap.add_argument("--tables", nargs="+", choices=TABLES, default=list(TABLES), metavar="TABLE",
+                    help=f"only these tables, and only the studies they need ({', '.join(TABLES)}; default all)")
     args = ap.parse_args(argv)
     w = args.workers
-    shares = {name: mhekf_basin_share(workers=w, **FILTERS[name])
-              for name in ("paper", "second order", "polar held", "polar held alpha 0", "cartesian held", "polar rate")}
-    singles = {name: single_divergence_rate(workers=w, **FILTERS[name]) for name in ("paper", "polar held", "cartesian held")}
-    nees = {name: nees_monte_carlo(workers=w, **FILTERS[name])
-            for name in ("paper", "cartesian held", "polar rate", "polar held", "polar held alpha 0")}
-    studies = {name: smoother_study(workers=w, **FILTERS[name]) for name in ("paper", "polar held", "cartesian held")}
-    tables = {"mhekf-basin": basin_table(shares, singles), "smoother-study": smoother_table(studies["paper"]),
-              "filter-consistency": consistency_table(nees), "filter-accuracy": accuracy_table(studies)}
+
+    def basins():
+        shares = {name: mhekf_basin_share(workers=w, **FILTERS[name])
+                  for name in ("paper", "second order", "polar held", "polar held alpha 0", "cartesian held", "polar rate")}
+        singles = {name: single_divergence_rate(workers=w, **FILTERS[name])
+                   for name in ("paper", "polar held", "cartesian held")}
+        return basin_table(shares, singles)
+
+    def consistency():
+        return consistency_table({name: nees_monte_carlo(workers=w, **FILTERS[name])
+                                  for name in ("paper", "cartesian held", "polar rate", "polar held", "polar held alpha 0")})
+
+    studies = {}
+
+    def study(name):  # shared by the smoother-study and filter-accuracy tables
+        if name not in studies:
+            studies[name] = smoother_study(workers=w, **FILTERS[name])
+        return studies[name]
+
+    build = {"mhekf-basin": basins, "smoother-study": lambda: smoother_table(study("paper")),
+             "filter-consistency": consistency,
+             "filter-accuracy": lambda: accuracy_table({k: study(k) for k in ("paper", "polar held", "cartesian held")})}
+    tables = {name: build[name]() for name in TABLES if name in args.tables}
     for name, table in tables.items():
         print(f"\n{name}\n\n{table}")
     info = machine()
