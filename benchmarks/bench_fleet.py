@@ -40,7 +40,7 @@ REAL_DATA = Path(__file__).resolve().parent.parent / "docs" / "real-data.md"
 
 
 def timed_process(log: Path, truth: Path, settings: str, out: Path, *options: str) -> dict:
-    """`relloc process` in a process of its own: wall seconds, peak resident memory (MB), summary."""
+    """`relloc process` in a process of its own: wall seconds, peak resident memory (MiB), summary."""
     start = time.perf_counter()
     child = subprocess.Popen([sys.executable, "-m", "relloc", "process", str(log), "--truth", str(truth),
                               "--settings", settings, "--out", str(out), "--no-progress", *options],
@@ -80,8 +80,8 @@ def one_case(name: str, fleet, truth: dict, settings: str, folder: Path) -> dict
            "pairwise_median_rmse": float(np.median(pair_rmse)),
            "fleet_rmse": fleet_rmse, "pairwise_rmse": pair_rmse, "pair_rows": pair_rows}
     print(f"{name}: {row['vehicles']} vehicles, {row['log_seconds']:.0f} s, {row['pairs']} pairs | fleet "
-          f"{row['fleet_s']:.1f} s, {row['fleet_peak_mb']:.0f} MB, median RMSE {row['fleet_median_rmse']:.2f} m | "
-          f"pairwise {pair_s:.1f} s in all, {pair_mb:.0f} MB, median RMSE {row['pairwise_median_rmse']:.2f} m | "
+          f"{row['fleet_s']:.1f} s, {row['fleet_peak_mb']:.0f} MiB, median RMSE {row['fleet_median_rmse']:.2f} m | "
+          f"pairwise {pair_s:.1f} s in all, {pair_mb:.0f} MiB, median RMSE {row['pairwise_median_rmse']:.2f} m | "
           f"fleet / pairwise time {row['fleet_over_pairwise_s']:.2f}", flush=True)
     return row
 
@@ -116,7 +116,7 @@ def real_data_table(row: dict) -> str:
     lines.append(f"median position RMSE over the {row['pairs']} pairs: fleet {row['fleet_median_rmse']:.2f} m (goal "
                  f"0.55 m), pairwise {row['pairwise_median_rmse']:.2f} m; the fleet in the right basin (the optimum "
                  f"reached from the Vicon start): {'yes' if row['right_basin'] else 'no'}; fleet "
-                 f"{row['fleet_s']:.0f} s and {row['fleet_peak_mb']:,.0f} MB peak (goal 120 s, 2 GB), the pairwise "
+                 f"{row['fleet_s']:.0f} s and {row['fleet_peak_mb']:,.0f} MiB peak (goal 120 s, 2 GB), the pairwise "
                  f"runs {row['pairwise_s']:.0f} s in all, one at a time")
     if "auto_noise" in row:
         a = row["auto_noise"]
@@ -124,7 +124,7 @@ def real_data_table(row: dict) -> str:
         lines.append(f"the fleet with `--auto-noise` too: sigma_rho {a['sigma_rho']:.3f} m estimated; median position "
                      f"RMSE {a['median_rmse']:.2f} m (pairs {min(a['rmse']):.2f}-{max(a['rmse']):.2f} m); right basin: "
                      f"{'yes' if a['right_basin'] else 'no'}; {a['seconds']:.0f} s ({a['estimate_s']:.0f} s of it the "
-                     f"estimate) and {a['peak_mb']:,.0f} MB peak")
+                     f"estimate) and {a['peak_mb']:,.0f} MiB peak")
     return "\n".join(lines)
 
 

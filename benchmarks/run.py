@@ -216,8 +216,8 @@ def fleet_table(*datas) -> str:
     rows = []
     for r in [r for data in datas for r in data["rows"]]:
         rows.append([r["case"], f"{r['vehicles']} / {r['pairs']}", f"{r['log_seconds']:,.0f} s",
-                     f"{_sig(r['fleet_s'], 1)} s, {r['fleet_peak_mb']:,.0f} MB",
-                     f"{_sig(r['pairwise_s'], 1)} s, {r['pairwise_peak_mb']:,.0f} MB", f"{r['fleet_over_pairwise_s']:.2f}",
+                     f"{_sig(r['fleet_s'], 1)} s, {r['fleet_peak_mb']:,.0f} MiB",
+                     f"{_sig(r['pairwise_s'], 1)} s, {r['pairwise_peak_mb']:,.0f} MiB", f"{r['fleet_over_pairwise_s']:.2f}",
                      f"{r['fleet_median_rmse']:.2f} m", f"{r['pairwise_median_rmse']:.2f} m"])
     return _markdown(["case", "vehicles / pairs ranged", "log", "fleet: wall, peak memory",
                       "pairwise runs: wall in all, peak memory", "fleet / pairwise time",

@@ -83,14 +83,14 @@ def _table(bank, rules) -> str:
     return "\n".join(lines)
 
 
-def _online_line(bank, rule: str, truth) -> str:
+def _online_line(bank, rule: str, online) -> str:
     """When `rule`'s winner took the lead (filter.csv shows it throughout, a running MHEKF only from
-    then) and, with a truth, how each time's leader scores."""
+    then) and, with `online` (the Accuracy of each time's leader, BankResult.online), how it scores."""
     start = bank.leads_from(rule)
     line = (f"online: hypothesis {bank.winner(rule)} leads from t = {start:.10g} s"
-            + (" (from the first range)" if start == bank.t[0] else ", others before (filter.csv shows it throughout)"))
-    if truth is not None:
-        line += f"; each time's leader: position RMSE {score(*bank.online(rule), None, truth).position_rmse:.2f} m"
+            + (" (from the first estimate)" if start == bank.t[0] else ", others before (filter.csv shows it throughout)"))
+    if online is not None:
+        line += f"; each time's leader: position RMSE {online.position_rmse:.2f} m"
     return line
 
 
@@ -177,7 +177,7 @@ def cmd_filter(args) -> int:
     out = Path(args.out)
     result.write_filter_csv(out / "filter.csv", args.rule)
     print(_table(result, rule_summaries(result, truth)))
-    print(_online_line(result, args.rule, truth))
+    print(_online_line(result, args.rule, score(*result.online(args.rule), None, truth) if truth is not None else None))
     print(f"filtered in {elapsed:.2f} s; wrote {out / 'filter.csv'} (rule: {args.rule})")
     return 0
 
@@ -207,7 +207,7 @@ def cmd_process(args) -> int:
     if s.auto_noise is not None:  # first, as it ran: the filter and the smoother below are at its noise
         print(_noise_line(s.auto_noise.to_json(), s.seconds["auto_noise"]))
     print(_table(result.bank, rule_summaries(result.bank, truth)))
-    print(_online_line(result.bank, "chi", truth))
+    print(_online_line(result.bank, "chi", s.filter.online_accuracy))
     sm = s.smoother
     line = (f"smoother: hypothesis {sm.hypothesis} chosen of {len(sm.candidates)} candidates smoothed, "
             f"cost {sm.cost:.1f}")
@@ -447,7 +447,7 @@ def cmd_demo(args) -> int:
         demo = run_demo(stage, args.seed, None if args.progress else False)
     print(f"relloc demo: {demo.scenario.description}, seed {args.seed}")
     print(_table(demo.result.bank, rule_summaries(demo.result.bank, demo.sim.truth)))
-    print(_online_line(demo.result.bank, "chi", demo.sim.truth))
+    print(_online_line(demo.result.bank, "chi", demo.result.summary.filter.online_accuracy))
     print()
     print(_versus(demo))
     sm = demo.result.summary.smoother

@@ -55,6 +55,7 @@ def check_demo(run, out: Path) -> None:
     assert rows["smoother"][5] == "yes"
     assert summary["smoother"]["accuracy"]["position_rmse"] < summary["filter"]["accuracy"]["position_rmse"]
     assert "chi" in run.stdout and "likelihood" in run.stdout and str(out) in run.stdout
+    assert "\nright basin: the filter's final position within 5 m of the truth" in run.stdout  # the legend
     online = next(line for line in run.stdout.splitlines() if line.startswith("online: "))  # a running MHEKF's
     assert online.endswith(f"position RMSE {summary['filter']['online_accuracy']['position_rmse']:.2f} m")
 
@@ -557,10 +558,11 @@ def test_process_says_when_the_filters_choice_took_the_lead(tmp_path, capsys):
         line = next(x for x in capsys.readouterr().out.splitlines() if x.startswith("online: "))
         assert line.startswith(f"online: hypothesis {f['hypothesis']} leads from t = {f['leads_from']:.10g} s")
         times = np.loadtxt(tmp_path / "out" / "filter.csv", delimiter=",", skiprows=1)[:, 0]
-        assert f["leads_from"] in times
+        assert f["leads_from"] in times and f["leads_from"] > times[0]  # seed 1: from 46.6 s
         if truth:
             online = f["online_accuracy"]
             assert line.endswith(f"each time's leader: position RMSE {online['position_rmse']:.2f} m")
-            assert online["mean_nees"] is None and online["position_rmse"] > 0
+            # the leaders before 46.6 s lie elsewhere on the 100 m circle: 13.87 m against 5.42 m
+            assert online["mean_nees"] is None and online["position_rmse"] > 2 * f["accuracy"]["position_rmse"]
         else:
             assert "online_accuracy" not in f and "RMSE" not in line

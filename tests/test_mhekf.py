@@ -98,6 +98,36 @@ def test_the_online_leader_is_the_ranking_on_the_log_so_far(paper):
         assert np.array_equal(x, res.x[np.arange(len(t)), leaders])
 
 
+def _scored_bank(chi, loglik, diverged_at):
+    """A BankResult of len(chi) record times 0, 1, ... and three hypotheses with these scores."""
+    from relloc.filter.bank import BankResult
+
+    chi, loglik, at = np.asarray(chi, np.int32), np.asarray(loglik, float), np.asarray(diverged_at, float)
+    T, N = chi.shape
+    x = np.arange(T * N * 3, dtype=float).reshape(T, N, 3)
+    return BankResult(np.arange(T, dtype=float), x, np.zeros((T, N, 6)), chi, loglik, np.arange(T), np.isfinite(at),
+                      at, np.zeros(N, bool), x[0], np.tile(np.eye(3), (N, 1, 1)), 0.0, 1.0)
+
+
+def test_the_online_leader_where_hypotheses_diverge_or_tie():
+    """The cases a simulated run does not reach: a hypothesis marked diverged after the last record
+    time (out of the ranking, so not the last leader: leads_from crashed there), every one diverged,
+    a chi-count tie broken by the likelihood, and a winner that leads from the first estimate."""
+    nan = math.nan
+    chi = [[1, 0, 0], [2, 1, 1], [3, 2, 2]]
+    late = _scored_bank(chi, np.zeros((3, 3)), [2.05, nan, nan])  # hypothesis 0 marked after t = 2
+    assert late.winner("chi") == 1 and late.leaders("chi").tolist() == [0, 0, 1] and late.leads_from("chi") == 2.0
+    early = _scored_bank(chi, np.zeros((3, 3)), [1.0, nan, nan])  # marked at t = 1: out from then
+    assert early.leaders("chi").tolist() == [0, 1, 1] and early.leads_from("chi") == 1.0
+    every = _scored_bank(chi, np.zeros((3, 3)), [0.0, 0.0, 0.0])  # all diverged: all ranked, as ranking does
+    assert every.leaders("chi").tolist() == [0, 0, 0] == [every.winner("chi")] * 3 and every.leads_from("chi") == 0.0
+    tie = _scored_bank([[1, 1, 0], [2, 2, 0], [3, 3, 3]], [[-1, -2, 0], [-3, -2, 0], [-5, -4, -9]], [nan, nan, nan])
+    assert tie.leaders("chi").tolist() == [0, 1, 1] and tie.winner("chi") == 1 and tie.leads_from("chi") == 1.0
+    assert tie.leaders("likelihood").tolist() == [2, 2, 1] and tie.leads_from("likelihood") == 2.0
+    t, x = tie.online("chi")
+    assert np.array_equal(x, tie.x[[0, 1, 2], [0, 1, 1]])
+
+
 @pytest.mark.parametrize("paper", [True, False], ids=["paper EKF", "polar"])
 def test_diverging_hypotheses_are_frozen_finite_over_an_hour(paper):
     """One hour at 10 Hz: no NaN, no overflow warning, and the winner is as if it ran alone. The

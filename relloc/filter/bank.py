@@ -100,13 +100,15 @@ class BankResult:
     def leaders(self, rule: str = "chi") -> np.ndarray:
         """(T,) the hypothesis `rule` ranks first at each record time, of those not marked diverged by
         then (all where none is left), ties as in ranking: what a running MHEKF shows at that time.
-        filter.csv shows the winner at the end throughout; this is the online answer."""
+        filter.csv shows the winner at the end throughout; this is the online answer. The last row
+        is the winner: a hypothesis marked after the last record time is out of the ranking too."""
         rule = rule_name(rule)
         alive = ~(self.diverged & (self.diverged_at <= self.t[:, None]))
+        alive[-1] = ~self.diverged
         alive |= ~alive.any(axis=1, keepdims=True)
         ll = np.where(alive, self.loglik, -np.inf)
         if rule == "chi":
-            chi = np.where(alive, self.chi, np.iinfo(self.chi.dtype).min)
+            chi = np.where(alive, self.chi, -1)  # a count is never negative
             ll = np.where(chi == chi.max(axis=1, keepdims=True), ll, -np.inf)
         return np.argmax(ll, axis=1)
 
