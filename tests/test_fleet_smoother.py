@@ -457,8 +457,11 @@ def test_process_of_a_fleet_log_writes_every_vehicle_and_reads_the_world_truth(t
     filtered = np.genfromtxt(out / "filter.csv", delimiter=",", names=True, dtype=None, encoding="utf-8")
     for name, v in json.loads((out / "summary.json").read_text())["vehicles"].items():
         if "filter_hypothesis" in v:  # ranged to the frame: its own MHEKF's choice, when it led, each leader's score
-            assert v["filter_leads_from"] in filtered["t"][filtered["vehicle"] == int(name)]
-            assert v["filter_online_accuracy"]["position_rmse"] > 0 and v["filter_online_accuracy"]["mean_nees"] is None
+            times = filtered["t"][filtered["vehicle"] == int(name)]
+            assert v["filter_leads_from"] in times and v["filter_online_accuracy"]["mean_nees"] is None
+            # the leaders are the final choice throughout exactly when it led from the first estimate
+            same = v["filter_online_accuracy"]["position_rmse"] == pytest.approx(v["filter_accuracy"]["position_rmse"])
+            assert same == (v["filter_leads_from"] == times[0]), v
     order = np.lexsort((rows["vehicle"], rows["t"]))
     assert np.array_equal(order, np.arange(len(rows)))  # sorted by t, then vehicle
     # a review's find: filter.csv was in the pairs' order (the best ranged first: 1-3, then 1-2 here)
