@@ -112,6 +112,9 @@ def test_smoother_over_100_seeds():
     drop = np.median(c("dropout_smoother_position_rmse") / c("smoother_position_rmse"))
     assert 1.6 <= drop <= 2.3  # measured 1.92
     assert np.median(c("dropout_smoother_position_rmse")) < 0.4 * np.median(c("dropout_filter_position_rmse"))  # 3.09 vs 11.56
+    # what a running MHEKF shows (each time's leader) is far worse early on than the end choice seen throughout
+    assert np.median(c("filter_online_position_rmse")) > 3 * np.median(c("filter_position_rmse"))  # 30.73 vs 5.96 m
+    assert np.median(c("dropout_filter_online_position_rmse")) > 2 * np.median(c("dropout_filter_position_rmse"))  # 38.69 vs 11.35
 
 
 def test_the_paper_case_with_no_settings_does_as_well_as_with_its_own():
