@@ -205,6 +205,7 @@ def write_fleet_outputs(processed: FleetProcessed, out, truth: dict | None = Non
     `out` and moved in together (io.log.staged_folder)."""
     result, frame = processed.result, processed.result.frame
     names = result.vehicles[1:]
+    rels = {name: pair_truth(truth, name, frame) if truth is not None and name in truth else None for name in names}
     with staged_folder(out, leftovers=earlier_outputs(out)) as stage:
         write_fleet_estimates({n: (result.t, result.x[j], result.P[j]) for j, n in enumerate(names)},
                               stage / "smoother.csv")
@@ -215,16 +216,14 @@ def write_fleet_outputs(processed: FleetProcessed, out, truth: dict | None = Non
             if name in processed.filters:
                 t, x, _ = processed.filters[name]
                 write_tum(t, x, stage / f"filter_{name}.tum")
-            if truth is not None and name in truth:
-                rel = pair_truth(truth, name, frame)
-                write_tum(rel.t, rel.x, stage / f"truth_{name}.tum")
+            if rels[name] is not None:
+                write_tum(rels[name].t, rels[name].x, stage / f"truth_{name}.tum")
         with atomic_write(stage / "summary.json") as handle:
             nulls = {}
             summary = strict_json(processed.summary, nulls=nulls)
             if nulls:
                 summary["null_because"] = nulls
             json.dump(summary, handle, indent=2, allow_nan=False)
-        rels = {name: pair_truth(truth, name, frame) if truth is not None and name in truth else None for name in names}
         spans = {name: dropout_spans(processed.fleet.pair(name, frame)) if name in processed.filters
                  else np.empty((0, 2)) for name in names}  # a vehicle not ranged to the frame: none shaded
         plots.fleet_errors({name: (processed.filters.get(name), (result.t, result.x[j], result.P[j]), rels[name],

@@ -74,7 +74,7 @@ class BankResult:
         """Hypotheses best first, diverged ones left out (unless all diverged): by chi-count
         (ties: likelihood), or by likelihood."""
         rule = rule_name(rule)
-        alive = ~self.diverged if np.any(~self.diverged) else np.ones(self.n, bool)
+        alive = _or_all(~self.diverged)
         chi, ll = self.chi[-1], self.loglik[-1]
         if rule == "chi":
             order = np.lexsort((-ll, -chi))  # primary: chi descending, then loglik descending
@@ -105,7 +105,7 @@ class BankResult:
         rule = rule_name(rule)
         alive = ~(self.diverged & (self.diverged_at <= self.t[:, None]))
         alive[-1] = ~self.diverged
-        alive |= ~alive.any(axis=1, keepdims=True)
+        alive = _or_all(alive)
         ll = np.where(alive, self.loglik, -np.inf)
         if rule == "chi":
             chi = np.where(alive, self.chi, -1)  # a count is never negative
@@ -133,6 +133,11 @@ class BankResult:
     def write_filter_csv(self, path, rule: str = "chi") -> None:
         t, x, P = self.estimate(rule)
         write_estimates(t, x, P, path)
+
+
+def _or_all(alive: np.ndarray) -> np.ndarray:
+    """The hypotheses a ranking may choose from, by the last axis: those alive, or all where none is."""
+    return alive | ~alive.any(axis=-1, keepdims=True)
 
 
 MAX_SUBSTEPS = 100_000  # per event: a longer gap is crossed in longer Euler steps (a row's clock off

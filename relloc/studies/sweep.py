@@ -237,6 +237,7 @@ def parse_sweep(data: dict, path, seeds: str | None = None) -> Sweep:
             raise ScenarioError(f"{path}: [sweep] {p.burst_count} bursts of {p.burst_length:g} s do not fit "
                                 f"in the {scenario.sim.duration:g} s simulation")
     defaults = asdict(Params())
+    # every combination as given, not axis_cases': it merges those one run's key holds (late values without late messages)
     given = [{**defaults, **fixed, **dict(zip(axes, values))} for values in itertools.product(*axes.values())]
     for name, needed in NEEDS.items() if not fleet else ():
         if any(g[name] != defaults[name] for g in given) and not any(all(g[n] for n in needed) for g in given):

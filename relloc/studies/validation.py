@@ -7,6 +7,7 @@ every figure of those pages' tables, prints the tables and writes them into the 
 from __future__ import annotations
 
 import argparse
+import functools
 import sys
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, replace
@@ -317,12 +318,9 @@ def main(argv=None) -> int:
         return consistency_table({name: nees_monte_carlo(workers=w, **FILTERS[name])
                                   for name in ("paper", "cartesian held", "polar rate", "polar held", "polar held alpha 0")})
 
-    studies = {}
-
+    @functools.cache
     def study(name):  # shared by the smoother-study and filter-accuracy tables
-        if name not in studies:
-            studies[name] = smoother_study(workers=w, **FILTERS[name])
-        return studies[name]
+        return smoother_study(workers=w, **FILTERS[name])
 
     build = {"mhekf-basin": basins, "smoother-study": lambda: smoother_table(study("paper")),
              "filter-consistency": consistency,
