@@ -147,6 +147,24 @@ def test_a_run_depends_only_on_its_inputs_and_drops_what_it_says(tiny):
     assert params_key(replace(p0, range_loss=0)) == params_key(replace(p0, range_loss=0.0))
 
 
+def test_a_runs_online_filter_metric_is_each_times_leader_scored_against_the_truth():
+    """filter_online_*: the error of what a running MHEKF showed (each record time's leader), beside
+    the end choice's over the whole run; seed 1 of the paper case, where the winner leads from 46.6 s."""
+    case = load_scenario("paper-mhekf")
+    sim = simulate(case.sim, 1)
+    ev = experiment.evaluate(sim, sim.log, case.settings)
+    bank, m = ev.bank, ev.metrics
+    assert np.array_equal(bank.t, sim.truth.t)
+    lead = bank.leaders()
+    error = np.linalg.norm(bank.x[np.arange(len(bank.t)), lead, :2] - sim.truth.x[:, :2], axis=1)
+    assert m["filter_online_position_rmse"] == pytest.approx(np.sqrt(np.mean(error**2)), rel=1e-9)
+    end = np.linalg.norm(bank.x[:, bank.winner(), :2] - sim.truth.x[:, :2], axis=1)
+    assert m["filter_position_rmse"] == pytest.approx(np.sqrt(np.mean(end**2)), rel=1e-9)
+    after = bank.t >= bank.leads_from()
+    assert bank.leads_from() == pytest.approx(46.6) and np.array_equal(error[after], end[after])
+    assert m["filter_online_position_rmse"] > 2 * m["filter_position_rmse"]  # 13.87 m against 5.42 m
+
+
 def test_a_changed_base_case_in_the_same_store_is_said_and_reported_apart(tiny, tmp_path, capsys):
     """A review: a sweep file edited and run into the same store began silently, and the report
     showed two sections of one name with nothing saying how they differ."""
@@ -356,11 +374,13 @@ def test_report_tables_match_runs_csv_and_failed_runs_are_counted(tiny, tmp_path
     for loss in ("0.0", "0.5"):
         group = [r for r in rows if r["range_loss"] == loss]
         ok = [float(r["smoother_position_rmse"]) for r in group if r["status"] == "ok"]
+        online = [float(r["filter_online_position_rmse"]) for r in group if r["status"] == "ok"]
         success = sum(r["smoother_right_basin"] == "1" for r in group) / len(group)
         line = next(x for x in summary.splitlines() if x.startswith(f"| {loss} |"))
         cells = [c.strip() for c in line.strip("|").split("|")]
         assert cells[1] == str(len(group)) and cells[-1] == str(len(group) - len(ok))
-        assert cells[4] == f"{np.median(ok):.2f}" and cells[8] == f"{success:.0%}"
+        assert cells[4] == f"{np.median(online):.2f}"
+        assert cells[5] == f"{np.median(ok):.2f}" and cells[9] == f"{success:.0%}"
         assert cells[-2] == f"{sum(r['smoother_misfit'] == '1' for r in group) / len(group):.0%}"
     assert (tmp_path / "rep" / "tiny-range_loss.png").stat().st_size > 10_000
     # again into the same folder: a plot an earlier report listed and this one does not draw goes; a user's stays

@@ -230,10 +230,11 @@ def relative_paths(filt, smooth, truth, path):
 
 
 def sweep_axis(series: dict, axis: str, title: str, path):
-    """A sweep along one axis: median position RMSE of filter and smoother and the bound (90th
-    percentiles dashed), and each estimator's success rate; one colour per series (the first
-    series' smoother blue and filter orange, as in errors.png)."""
-    _axis_plot(series, axis, title, path, (("smoother", "smoother", "s-"), ("filter", "filter", "o-")),
+    """A sweep along one axis: median position RMSE of filter and smoother, of the filter's online
+    answer (each time's leader) and the bound (90th percentiles dashed), and each estimator's success
+    rate; one colour per series (the first series' smoother blue and filter orange, as in errors.png)."""
+    _axis_plot(series, axis, title, path, (("smoother", "smoother", "s-"), ("filter", "filter", "o-"),
+                                           ("filter_online", "filter, each time's leader", "^-")),
                "{}_position_rmse", "{}_right_basin", "bound_position_rms_median", "Cramer-Rao bound",
                ("success [%]", "success: the smoother's answer in the right basin, the filter's final error within 5 m"))
 
@@ -257,9 +258,12 @@ def _axis_plot(series, axis, title, path, estimators, rmse, basin, bound, bound_
     for i, (label, (xs, st)) in enumerate(series.items()):
         tag = f" ({label})" if many and label else ""
         for j, (name, shown, style) in enumerate(estimators):
-            c = colours[(2 * i + j) % len(colours)]
+            c = colours[(len(estimators) * i + j) % len(colours)]
             key = rmse.format(name)
-            ax.plot(xs, [s[f"{key}_median"] for s in st], style, color=c, label=f"{shown}, median{tag}")
+            medians = [s[f"{key}_median"] for s in st]
+            if np.all(np.isnan(medians)):  # a store older than the metric
+                continue
+            ax.plot(xs, medians, style, color=c, label=f"{shown}, median{tag}")
             ax.plot(xs, [s[f"{key}_p90"] for s in st], "--", color=c, lw=0.8)
             if basin.format(name) in st[0]:
                 bx.plot(xs, [100 * s[basin.format(name)] for s in st], style, color=c, label=f"{shown}{tag}")

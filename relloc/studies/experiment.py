@@ -31,7 +31,7 @@ from relloc.smoother.solve import Choice, SmoothResult, above_limit, choose
 
 METRICS = ("ranges", "hypotheses",
            "filter_hypothesis", "filter_position_rmse", "filter_heading_rmse", "filter_final_error", "filter_nees",
-           "filter_right_basin",
+           "filter_right_basin", "filter_online_position_rmse", "filter_online_heading_rmse",
            "smoother_hypothesis", "smoother_position_rmse", "smoother_heading_rmse", "smoother_final_error",
            "smoother_nees", "smoother_right_basin", "ambiguous", "smoother_misfit",
            "bound_position_rms", "bound_heading_rms")
@@ -57,7 +57,9 @@ def evaluate(sim: Simulation, log: Log, settings: Settings, rule: str = "chi", c
     """Filter and smoother on `log` (sim's log, perhaps with dropouts), scored against sim's truth;
     with calibrate, the smoother's answer calibrated as relloc process does (pipeline.calibrated).
 
-    Right basin: the filter's final position error is within BASIN_M; the smoother's answer is the
+    The filter's metrics are the hypothesis chosen at the end's over the whole run (filter.csv's);
+    filter_online_* are each record time's leader's (BankResult.online). Right basin: the filter's
+    final position error is within BASIN_M; the smoother's answer is the
     optimum its graph reaches when started from the truth (basin.same_basin). The bound is the
     Cramer-Rao bound of the log as given (so it counts the dropped messages)."""
     log, _ = without_gross(log, settings.sigma_rho, "the simulated log")  # as relloc process does
@@ -75,6 +77,8 @@ def evaluate(sim: Simulation, log: Log, settings: Settings, rule: str = "chi", c
         row[f"{name}_position_rmse"], row[f"{name}_heading_rmse"] = a.position_rmse, a.heading_rmse
         row[f"{name}_final_error"], row[f"{name}_nees"] = a.final_position_error, a.mean_nees
     row["filter_right_basin"] = int(ends_in_basin(scores["filter"].final_position_error))
+    online = score(*bank.online(rule), None, sim.truth)  # each time's leader: what a running MHEKF showed
+    row["filter_online_position_rmse"], row["filter_online_heading_rmse"] = online.position_rmse, online.heading_rmse
     row["smoother_right_basin"] = int(same_basin(best, truth_seeded))
     row["ambiguous"] = int(choice.ambiguous)
     row["smoother_misfit"] = int(above_limit(best.cost, problem.dof))  # another basin's, or the sigmas too small

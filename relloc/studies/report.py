@@ -109,7 +109,7 @@ def stats(runs: list[Run]) -> dict:
         return np.array([r.metrics.get(name, math.nan) for r in ok], dtype=float)
 
     out = {"runs": len(runs), "failed": len(runs) - len(ok)}
-    for name in ("filter_position_rmse", "smoother_position_rmse", "bound_position_rms"):
+    for name in ("filter_position_rmse", "filter_online_position_rmse", "smoother_position_rmse", "bound_position_rms"):
         c = col(name)
         out[f"{name}_median"] = float(np.median(c)) if len(c) else math.nan
         out[f"{name}_p90"] = float(np.percentile(c, 90)) if len(c) else math.nan
@@ -155,6 +155,7 @@ def _groups(runs: list[Run], keys: list[str]) -> dict[tuple, list[Run]]:
 
 COLUMNS = (("runs", "runs", "{:d}"), ("filter_position_rmse_median", "filter RMSE median [m]", "{:.2f}"),
            ("filter_position_rmse_p90", "filter RMSE p90 [m]", "{:.2f}"),
+           ("filter_online_position_rmse_median", "online filter RMSE median [m]", "{:.2f}"),
            ("smoother_position_rmse_median", "smoother RMSE median [m]", "{:.2f}"),
            ("smoother_position_rmse_p90", "smoother RMSE p90 [m]", "{:.2f}"),
            ("bound_position_rms_median", "bound median [m]", "{:.2f}"),

@@ -34,7 +34,7 @@ from relloc.studies.store import Store
 from relloc.workers import default_workers
 from relloc.workers import pool as workers_pool
 
-RESULTS_VERSION = 1  # part of the scenario hash: bump when a run's metrics change meaning
+RESULTS_VERSION = 2  # part of the scenario hash: bump when a run's metrics change meaning
 PARAM_NAMES = tuple(f.name for f in fields(Params))
 CHOICES = {"burst_target": TARGETS, "rule": RULES + tuple(RULE_ALIASES), "late": SETTING_CHOICES["late"]}
 RATES = {"range_loss": (0.0, 1.0, False), "odom1_loss": (0.0, 1.0, False), "outlier_share": (0.0, 1.0, True),
