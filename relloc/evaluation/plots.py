@@ -233,8 +233,8 @@ def sweep_axis(series: dict, axis: str, title: str, path):
     """A sweep along one axis: median position RMSE of filter and smoother, of the filter's online
     answer (each time's leader) and the bound (90th percentiles dashed), and each estimator's success
     rate; one colour per series (the first series' smoother blue and filter orange, as in errors.png)."""
-    _axis_plot(series, axis, title, path, (("smoother", "smoother", "s-"), ("filter", "filter", "o-"),
-                                           ("filter_online", "filter, each time's leader", "^-")),
+    _axis_plot(series, axis, title, path, (("smoother", "smoother", "s-"), ("filter", "filter (chosen at the end)", "o-"),
+                                           ("filter_online", "filter online (each time's leader)", "^-")),
                "{}_position_rmse", "{}_right_basin", "bound_position_rms_median", "Cramer-Rao bound",
                ("success [%]", "success: the smoother's answer in the right basin, the filter's final error within 5 m"))
 
