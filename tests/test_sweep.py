@@ -543,3 +543,29 @@ def test_a_worker_crash_is_that_runs_failure_and_the_sweep_goes_on(tiny, tmp_pat
             assert r.status == "failed" and r.error == "MemoryError: cannot allocate the bank"
         else:
             assert r.status == "ok" and json.dumps(r.metrics) == json.dumps(serial[loss, seed].metrics)
+
+
+def test_a_sweep_plot_draws_the_filter_online_and_one_legend_under_several_series(monkeypatch, tmp_path):
+    from relloc.evaluation import plots
+
+    figures = []
+    monkeypatch.setattr(plots, "_save", lambda fig, path, rect=None: figures.append(fig))
+
+    def point(online):
+        s = {f"{name}_{q}": 1.0 for name in ("filter_position_rmse", "smoother_position_rmse") for q in ("median", "p90")}
+        s.update(filter_online_position_rmse_median=online, filter_online_position_rmse_p90=online,
+                 bound_position_rms_median=0.5, filter_right_basin=0.4, smoother_right_basin=1.0)
+        return s
+
+    plots.sweep_axis({"late drop": ([0, 1], [point(20.0)] * 2), "late use": ([0, 1], [point(30.0)] * 2)},
+                     "share", "two series", tmp_path / "a.png")
+    plots.sweep_axis({"": ([0, 1], [point(20.0)] * 2)}, "share", "one", tmp_path / "b.png")
+    plots.sweep_axis({"": ([0, 1], [point(float("nan"))] * 2)}, "share", "an older store", tmp_path / "c.png")
+    two, one, older = ([t.get_text() for t in legend.get_texts()] for legend in (
+        figures[0].legends[0], figures[1].axes[0].get_legend(), figures[2].axes[0].get_legend()))
+    online = "filter online (each time's leader), median"
+    assert [x for x in two if x.startswith(online)] == [f"{online} (late drop)", f"{online} (late use)"]
+    assert len(two) == 8 and all(ax.get_legend() is None for ax in figures[0].axes)
+    assert online in one and len(one) == 4 and online not in older and len(older) == 3
+    drawn = {line.get_label(): line.get_ydata() for line in figures[1].axes[0].lines}
+    assert list(drawn[online]) == [20.0, 20.0]

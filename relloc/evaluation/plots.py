@@ -20,9 +20,10 @@ def _scale(k):
     return np.degrees if k == 2 else (lambda a: a)
 
 
-def _save(fig, path):
-    """Write the figure atomically (a failed run leaves no half-written image)."""
-    fig.tight_layout()
+def _save(fig, path, rect=None):
+    """Write the figure atomically (a failed run leaves no half-written image); `rect`: the part of
+    the figure the axes may take (tight_layout's; the rest is left to a figure legend)."""
+    fig.tight_layout(rect=rect)
     with atomic_write(path, binary=True) as handle:
         fig.savefig(handle, format=Path(path).suffix.lstrip(".") or "png", dpi=110)
     plt.close(fig)
@@ -252,9 +253,10 @@ def _axis_plot(series, axis, title, path, estimators, rmse, basin, bound, bound_
     """sweep_axis's figure: `estimators` (name, label, style), `rmse` and `basin` the stats' keys of
     each (formats of its name), `bound` the bound's; an estimator without a basin key has no success line;
     `success`: the success panel's label and what success is (None: the label says)."""
-    fig, (ax, bx) = plt.subplots(1, 2, figsize=(11, 4.2))
-    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     many = len(series) > 1
+    rows = len(estimators) + 1  # with several series, one legend under both panels (inside, it hid the lines)
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(11, 4.2 + (0.2 * rows if many else 0)))
+    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     for i, (label, (xs, st)) in enumerate(series.items()):
         tag = f" ({label})" if many and label else ""
         for j, (name, shown, style) in enumerate(estimators):
@@ -281,14 +283,18 @@ def _axis_plot(series, axis, title, path, estimators, rmse, basin, bound, bound_
         ax.yaxis.set_minor_formatter(matplotlib.ticker.ScalarFormatter())
     ax.set_xlabel(axis)
     ax.set_ylabel("position RMSE [m] (dashed: 90th percentile)")
-    ax.legend(fontsize=7, framealpha=0.85)
+    if many:  # a column for each series; the success panel's lines are the RMSE panel's colours and markers
+        fig.legend(*ax.get_legend_handles_labels(), loc="lower center", ncol=len(series), fontsize=7)
+    else:
+        ax.legend(fontsize=7, framealpha=0.85)
     ax.grid(True, which="both", alpha=0.3)
     bx.set_xlabel(axis)
     bx.set_ylabel(success[0])
     if success[1]:
         bx.set_title(success[1], fontsize=8)
     bx.set_ylim(-3, 103)
-    bx.legend(fontsize=7)
+    if not many:
+        bx.legend(fontsize=7)
     bx.grid(True, alpha=0.3)
     fig.suptitle(title)
-    _save(fig, path)
+    _save(fig, path, rect=(0, 0.2 * rows / fig.get_figheight() + 0.02, 1, 1) if many else None)
