@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import math
+import statistics
 import sys
 import time
 import warnings
@@ -33,6 +34,7 @@ from relloc.io.log import (
     check_file_out,
     check_out,
     columns,
+    into_log,
     log_settings,
     read_log,
     record_times,
@@ -48,12 +50,17 @@ from relloc.sim.scenario import ScenarioError, load_scenario
 from relloc.sim.simulator import simulate
 
 
-def _settings(args, log) -> Settings:
-    """--settings' estimator settings, or without them the log's (io.log.log_settings: scaled to its
-    first range, of those motion explains at the paper's sigma_rho that it keeps (io.gross), odometry
-    sigmas no tighter than its scatter), with the options' changes."""
-    settings = (load_scenario(args.settings).settings if args.settings
-                else log_settings(explained(log, Settings().sigma_rho)))
+def _given(args) -> Settings | None:
+    """--settings' estimator settings (None without them): read before the log, so that a misspelt
+    name is an error before any work."""
+    return load_scenario(args.settings).settings if args.settings else None
+
+
+def _settings(args, log, given: Settings | None) -> Settings:
+    """`given` (_given's), or without them the log's (io.log.log_settings: scaled to its first range,
+    of those motion explains at the paper's sigma_rho that it keeps (io.gross), odometry sigmas no
+    tighter than its scatter), with the options' changes."""
+    settings = given if given is not None else log_settings(explained(log, Settings().sigma_rho))
     if args.n_eta is not None:
         settings = settings.replace(n_eta=args.n_eta)
     if args.n_psi is not None:
@@ -66,7 +73,7 @@ def _settings(args, log) -> Settings:
 def _table(bank, rules) -> str:
     """The filter's answer by each selection rule (RuleSummary), with its errors where known."""
     lines = [f"hypotheses {bank.n}, ranges {int(bank.n_ranges[-1])}, diverged {int(bank.diverged.sum())}, "
-             f"first range {bank.rho0:.2f} m at t = {bank.t0:.10g} s"]
+             f"first range {bank.rho0:.2f} m at {into_log(bank.t0, bank.t[0])}"]
     head = f"{'rule':<11}{'hyp':>5}{'chi %':>8}{'px':>10}{'py':>10}{'dpsi deg':>10}"
     has_truth = rules[0].accuracy is not None
     if has_truth:
@@ -87,7 +94,7 @@ def _online_line(bank, rule: str, online) -> str:
     """When `rule`'s winner took the lead (filter.csv shows it throughout, a running MHEKF only from
     then) and, with `online` (the Accuracy of each time's leader, BankResult.online), how it scores."""
     start = bank.leads_from(rule)
-    line = (f"online: hypothesis {bank.winner(rule)} leads from t = {start:.10g} s"
+    line = (f"online: hypothesis {bank.winner(rule)} leads from {into_log(start, bank.t[0])}"
             + (" (from the first estimate)" if start == bank.t[0] else ", others before (filter.csv shows it throughout)"))
     if online is not None:
         line += f"; each time's leader: position RMSE {online.position_rmse:.2f} m"
@@ -160,6 +167,7 @@ def cmd_simulate(args) -> int:
 
 def cmd_filter(args) -> int:
     check_out(args.out, ("filter.csv",))  # before the work
+    given = _given(args)
     if "peer" in columns(args.log):
         raise LogError(f"{args.log}: a fleet log (a peer column): relloc filter reads pair logs; relloc process "
                        "reads fleet logs (its filter.csv holds each pairwise MHEKF to the frame vehicle)")
@@ -168,7 +176,7 @@ def cmd_filter(args) -> int:
     with held():  # Ctrl-C waits for the import's end (relloc.interrupts)
         from relloc.filter.mhekf import run_mhekf  # deferred: numba loads slowly; a bad log needs none
 
-    settings = _settings(args, log)
+    settings = _settings(args, log, given)
     print(_defaults_line(args, settings, False))
     log, _ = without_gross(log, settings.sigma_rho, args.log)
     start = time.perf_counter()
@@ -184,8 +192,9 @@ def cmd_filter(args) -> int:
 
 def cmd_process(args) -> int:
     check_out(args.out, PROCESS_OUTPUTS)  # before the work
+    given = _given(args)
     if "peer" in columns(args.log):  # a fleet log (docs/formats.md, "Fleets")
-        return _process_fleet(args)
+        return _process_fleet(args, given)
     if args.frame not in (None, "2"):
         raise LogError(f"--frame {args.frame}: a pair log's frame is vehicle 2 (a fleet log, with a peer column, "
                        "may name any)")
@@ -195,7 +204,7 @@ def cmd_process(args) -> int:
         from relloc.pipeline import process, write_outputs  # deferred: gtsam, numba load slowly; a bad log needs none
         from relloc.smoother.noise import enough_ranges
 
-    settings = _settings(args, log)
+    settings = _settings(args, log, given)
     used = explained(log, settings.sigma_rho)  # as process will use it: less its gross ranges
     auto_noise = _auto_noise(args, enough_ranges(used.t[used.kind == RANGE]))
     print(_defaults_line(args, settings, auto_noise))
@@ -244,7 +253,7 @@ def _defaults_line(args, settings: Settings, auto_noise: bool) -> str:
     """Where the estimator's settings came from, in a line."""
     if args.settings:
         return f"settings: {args.settings}" + (", sigma_rho from the log" if auto_noise else "")
-    rho = "sigma_rho from the log (--no-auto-noise: the paper's)" if auto_noise else "the paper's sigma_rho"
+    rho = "sigma_rho from the log (--no-auto-noise for the paper's)" if auto_noise else "the paper's sigma_rho"
     if not auto_noise and getattr(args, "auto_noise", False) is None:  # relloc filter has no such option
         rho += " (too few ranges to estimate it from the log)"
     return (f"settings: none given, the log's: each guess's position sigma {settings.p0_sigma_xy:.3g} m ({P0_SHARE:g} "
@@ -277,7 +286,7 @@ def _pair_truth(path, log):
     return truth.check_covers(record_times(log), path)
 
 
-def _process_fleet(args) -> int:
+def _process_fleet(args, given: Settings | None) -> int:
     """relloc process of a fleet log: every vehicle in the frame vehicle's body frame."""
     fleet = read_fleet_log(args.log, args.lenient)
     check_fleet(fleet, args.log)
@@ -310,7 +319,7 @@ def _process_fleet(args) -> int:
 
     print(f"fleet of {len(fleet.vehicles)} vehicles ({', '.join(fleet.vehicles)}), frame: vehicle {frame}; "
           + (f"{n} pairs range" if (n := len(fleet.ranged_pairs())) != 1 else "1 pair ranges"))
-    settings = _settings(args, fleet)
+    settings = _settings(args, fleet, given)
     used = explained(fleet, settings.sigma_rho)  # as process_fleet will use it: less its gross ranges
     auto_noise = _auto_noise(args, enough_ranges(used.t[used.kind == RANGE]))
     print(_defaults_line(args, settings, auto_noise))
@@ -323,11 +332,14 @@ def _process_fleet(args) -> int:
         print(_noise_line(s["auto_noise"], s["seconds"]["auto_noise"]))
     if result.calibration is not None:
         print(result.calibration.line())
+    def placed(p) -> str:
+        return ("the search grew from it" if p["anchor"] is None else
+                f"placed against {p['anchor']} by hypothesis {p['hypothesis']} ({p['tried']} tried)")
+
+    # the frame's own placement too: the others' estimates in its frame rest on it
+    print(f"vehicle {frame} (the frame): " + placed(next(p for p in s["smoother"]["placements"] if p["vehicle"] == frame)))
     for name, v in s["vehicles"].items():
-        p = v["placement"]
-        line = (f"vehicle {name}: " + ("the search grew from it" if p["anchor"] is None else
-                                        f"placed against {p['anchor']} by hypothesis {p['hypothesis']} ({p['tried']} "
-                                        "tried)") + f", final sigma {v['final_sigma']:.2f} m")
+        line = f"vehicle {name}: {placed(v['placement'])}, final sigma {v['final_sigma']:.2f} m"
         for who in ("filter", "smoother"):
             if f"{who}_accuracy" in v:
                 a = v[f"{who}_accuracy"]
@@ -336,12 +348,14 @@ def _process_fleet(args) -> int:
         print(line + ("" if v["ranged_to_frame"] else " (never ranged to the frame: through the others)")
               + (" (AMBIGUOUS: another placement fits about as well)" if v["ambiguous"] else ""))
     _searches_line(s["smoother"])
-    for pair in s["pairs"] if truth is not None else ():
-        if "smoother_accuracy" not in pair:  # an end without truth
-            continue
+    scored = [pair for pair in s["pairs"] if "smoother_accuracy" in pair]  # with truth of both ends
+    for pair in scored:
         a = pair["smoother_accuracy"]
         print(f"pair {pair['one']}-{pair['two']} ({pair['ranges']} ranges): smoother position RMSE "
               f"{a['position_rmse']:.2f} m, heading {math.degrees(a['heading_rmse']):.2f} deg")
+    if len(scored) > 1:
+        rmse = statistics.median(p["smoother_accuracy"]["position_rmse"] for p in scored)
+        print(f"pairs: median smoother position RMSE {rmse:.2f} m over the {len(scored)} pairs")
     print(f"{_noise_seconds(s['seconds'])}filters {s['seconds']['filter']:.2f} s, smoother "
           f"{s['seconds']['smoother']:.2f} s; "
           f"wrote {', '.join(p.name for p in written)} to {Path(args.out).resolve()}/")
@@ -564,10 +578,13 @@ def _estimator_parser(sub, name: str, help_text: str, log_help: str) -> argparse
     p = sub.add_parser(name, help=help_text)
     p.add_argument("log", help=log_help)
     p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--truth", help="a truth CSV: errors in the output")
-    p.add_argument("--settings", help="a scenario file whose [estimator] settings are used")
+    p.add_argument("--truth", help="a truth CSV: errors in the output (a pair's form or the world form; a fleet's: "
+                   "the world form)")
+    p.add_argument("--settings", help="a scenario file whose [estimator] settings are used, or the name of one in "
+                   "scenarios/ (e.g. mrclam; default: settings from the log)")
     p.add_argument("--n-eta", type=_count(1, MAX_N_ETA), help="bearing hypotheses (default: sized from P0 and the first range)")
-    p.add_argument("--n-psi", type=_count(1, MAX_N_PSI), help="heading hypotheses")
+    p.add_argument("--n-psi", type=_count(1, MAX_N_PSI),
+                   help=f"heading hypotheses (default: 1 with heading rows, else {Settings().n_psi_auto})")
     p.add_argument("--lenient", action="store_true", help="a log column the contract does not know is a warning, not an error")
     p.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bars (shown on a terminal)")
     return p
@@ -621,7 +638,8 @@ def parser() -> argparse.ArgumentParser:
 
     r = _estimator_parser(sub, "process", "MHEKF and factor-graph smoother: filter.csv, smoother.csv, summary.json, figures",
                           "a log CSV (docs/formats.md): a pair's, or a fleet's (with a peer column)")
-    r.add_argument("--kernel", choices=CHOICES["range_kernel"], help="robust kernel on the range factors")
+    r.add_argument("--kernel", choices=CHOICES["range_kernel"],
+                   help="robust kernel on the range factors (default: huber without --settings, else theirs)")
     r.add_argument("--frame", metavar="ID", help="a fleet log's frame vehicle (default: its smallest id; of vehicles 1 and 2 alone, 2)")
     r.add_argument("--auto-noise", action=argparse.BooleanOptionalAction, default=None,
                    help="estimate sigma_rho from the log: how far off the graph predicts ranges left out of it "
@@ -635,14 +653,14 @@ def parser() -> argparse.ArgumentParser:
     imp = sub.add_parser("import", help="a real recording into a contract log: an MR.CLAM dataset or a ROS bag")
     src = imp.add_subparsers(dest="source", required=True)
     m = src.add_parser("mrclam", help="robots of an MR.CLAM dataset (UTIAS): ranges only, commanded odometry")
-    m.add_argument("path", metavar="DATASET_DIR")
+    m.add_argument("path", metavar="DATASET_DIR", help="a dataset's folder (Robot1_Odometry.dat, ..., Barcodes.dat)")
     which = m.add_mutually_exclusive_group(required=True)
     which.add_argument("--pair", type=_pair, metavar="A,B", help="a pair log: robot A is vehicle 1, robot B vehicle 2")
     which.add_argument("--robots", type=_robots, metavar="A,B,...",
                        help="a fleet log of these robots (two or more), each robot's number its vehicle id")
     m.add_argument("--heading-sigma", type=NONNEGATIVE, metavar="S",
                    help="add each robot's Vicon heading at the first range with this noise [rad] (a magnetometer)")
-    m.add_argument("--seed", type=_count(0), default=0, help="seed of the heading noise")
+    m.add_argument("--seed", type=_count(0), default=0, help="seed of the heading noise (default 0)")
     m.add_argument("--odom-rate", type=NONNEGATIVE, default=10.0, metavar="HZ",
                    help="odometry thinned to this rate, distance and turn kept (default 10; 0 keeps all ~100 Hz)")
     b = src.add_parser("bag", help="a ROS 1 or ROS 2 bag (sqlite3 or MCAP), topics named in a TOML file")

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from relloc.evaluation import plots
-from relloc.evaluation.metrics import score
+from relloc.evaluation.metrics import blind_stretches, score
 from relloc.filter.mhekf import run_mhekf
 from relloc.geometry import relative_pose
 from relloc.io.fleet import FleetLog, frame_truth, pair_truth, write_fleet_estimates
@@ -190,13 +190,26 @@ def _summary(fleet, problem, banks, result, filters, truth, settings, seconds) -
         pairs.append(entry)
     spans = {name: dropout_spans(fleet.pair(name, frame)) for j, name in enumerate(result.vehicles[1:], start=1)
              if links[0, j]}
+    blind = {name: blind_spans(fleet, name) for name in result.vehicles}
     return {"frame": frame, "vehicles": vehicles, "pairs": pairs,
             "smoother": {"cost": result.cost, "iterations": result.iterations, "placements": list(result.placements),
                          "restarts": list(result.restarts), "softened": list(result.softened),
                          "searches": list(result.searches), "fit": fit(result.cost, problem.dof, "the fleet's optimum")},
             "seconds": seconds, "settings": dict(settings.__dict__),
-            "dropouts": {name: {"spans": len(s), "seconds": float(np.sum(s[:, 1] - s[:, 0]))}
-                         for name, s in spans.items()}}
+            "dropouts": {name: _spent(s) for name, s in spans.items()},
+            "blind": {name: _spent(s) for name, s in blind.items()}}
+
+
+def _spent(spans: np.ndarray) -> dict:
+    return {"spans": len(spans), "seconds": float(np.sum(spans[:, 1] - spans[:, 0]))}
+
+
+def blind_spans(fleet: FleetLog, name: str) -> np.ndarray:
+    """(n, 2) where vehicle `name` is blind: further than BLIND_S from any range of its, to any
+    vehicle (the accuracy's seen/blind split); there odometry alone holds its place in the fleet."""
+    i = fleet.vehicles.index(name)
+    return blind_stretches(fleet.t[(fleet.kind == RANGE) & ((fleet.vehicle == i) | (fleet.peer == i))],
+                           float(fleet.t[0]), float(fleet.t[-1]))
 
 
 def write_fleet_outputs(processed: FleetProcessed, out, truth: dict | None = None) -> list[Path]:
@@ -224,10 +237,9 @@ def write_fleet_outputs(processed: FleetProcessed, out, truth: dict | None = Non
             if nulls:
                 summary["null_because"] = nulls
             json.dump(summary, handle, indent=2, allow_nan=False)
-        spans = {name: dropout_spans(processed.fleet.pair(name, frame)) if name in processed.filters
-                 else np.empty((0, 2)) for name in names}  # a vehicle not ranged to the frame: none shaded
         plots.fleet_errors({name: (processed.filters.get(name), (result.t, result.x[j], result.P[j]), rels[name],
-                                   spans[name]) for j, name in enumerate(names)}, stage / "errors.png", frame)
+                                   blind_spans(processed.fleet, name)) for j, name in enumerate(names)},
+                           stage / "errors.png", frame)
         paths = {name: processed.problem.poses(result.values, j) for j, name in enumerate(result.vehicles)}
         truths = frame_truth(truth, frame, float(processed.problem.grid[0])) if truth is not None else {}
         plots.fleet_map(paths, truths, stage / "map.png", frame)

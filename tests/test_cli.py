@@ -185,6 +185,24 @@ def test_a_settings_name_of_no_shipped_scenario_lists_the_shipped_ones(tmp_path)
     assert run.returncode == 0 and re.fullmatch(r"relloc \d+\.\d+\.\d+\n", run.stdout), run.stdout
 
 
+@pytest.mark.parametrize("command", ["filter", "process"])
+def test_a_misspelt_settings_name_is_the_error_before_the_log_is_read(tmp_path, capsys, command):
+    """A review's: relloc process of a fleet log read the log and truth, printed its fleet line and
+    loaded GTSAM before it found --settings nosuch (6 s)."""
+    (tmp_path / "log.csv").write_text("t,type,vehicle,v,omega,range,psi,peer\nnot a log\n")
+    assert main([command, str(tmp_path / "log.csv"), "--settings", "nosuch", "--out", str(tmp_path / "o")]) == 2
+    printed = capsys.readouterr()
+    assert printed.out == "" and printed.err.startswith("relloc: error: nosuch: no such scenario file"), printed
+    assert not (tmp_path / "o").exists()
+
+
+def test_times_on_an_epoch_clock_are_printed_as_time_into_the_log_too():
+    from relloc.io.log import into_log
+
+    assert into_log(1248444190.25, 1248444187.156) == "t = 1248444190 s (3.1 s into the log)"  # a recording's
+    assert into_log(46.6, 0.0) == "t = 46.6 s"  # a simulation's clock starts at 0
+
+
 @pytest.mark.parametrize("case", sorted(BAD_SCENARIOS))
 def test_bad_scenarios_end_in_one_clear_line(tmp_path, case):
     text, expected = BAD_SCENARIOS[case]
@@ -285,7 +303,8 @@ def test_a_numerical_failure_is_an_error_not_a_nan_output():
 def test_the_printed_table_wraps_the_heading():
     """A heading that went round many times is printed wrapped, as filter.csv holds it (it was
     printed as 4126.33 deg)."""
-    bank = type("Bank", (), {"n": 1, "n_ranges": np.array([5]), "diverged": np.array([False]), "rho0": 3.0, "t0": 0.0})
+    bank = type("Bank", (), {"n": 1, "n_ranges": np.array([5]), "diverged": np.array([False]), "rho0": 3.0, "t0": 0.0,
+                             "t": np.array([0.0])})
     rule = RuleSummary("chi", 0, 1.0, np.array([1.0, 2.0, math.radians(4126.33)]))
     row = _table(bank, [rule]).splitlines()[-1].split()
     assert float(row[-1]) == pytest.approx(4126.33 - 11 * 360, abs=0.01)

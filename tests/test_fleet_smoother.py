@@ -440,8 +440,9 @@ def test_the_fleets_chain_marginals_are_the_dense_inverse():
     assert worst <= 1e-10
 
 
-def test_process_of_a_fleet_log_writes_every_vehicle_and_reads_the_world_truth(tmp_path):
+def test_process_of_a_fleet_log_writes_every_vehicle_and_reads_the_world_truth(tmp_path, capsys):
     from relloc.cli import main
+    from relloc.fleet_pipeline import blind_spans
 
     sim = _fleet_case(n=3, duration=40.0, seed=2)
     write_fleet_log(sim.log, tmp_path / "log.csv")
@@ -449,6 +450,31 @@ def test_process_of_a_fleet_log_writes_every_vehicle_and_reads_the_world_truth(t
     out = tmp_path / "out"
     assert main(["process", str(tmp_path / "log.csv"), "--truth", str(tmp_path / "truth.csv"), "--settings",
                  "fleet-4", "--frame", "2", "--out", str(out), "--no-progress"]) == 0
+    printed = capsys.readouterr().out.splitlines()
+    summary = json.loads((out / "summary.json").read_text())
+    frame_placement = next(p for p in summary["smoother"]["placements"] if p["vehicle"] == "2")
+    assert any(line.startswith("vehicle 2 (the frame): ") for line in printed), printed  # a review's: not printed
+    assert ("the search grew from it" in next(x for x in printed if x.startswith("vehicle 2 ("))) == (
+        frame_placement["anchor"] is None)
+    pair_rmse = [p["smoother_accuracy"]["position_rmse"] for p in summary["pairs"]]
+    assert f"pairs: median smoother position RMSE {np.median(pair_rmse):.2f} m over the {len(pair_rmse)} pairs" \
+        in printed and len(pair_rmse) > 1
+    # blind: where a vehicle has no range to anyone (errors.png hatches these), the frame's too
+    assert summary["blind"] == {name: {"spans": 0, "seconds": 0.0} for name in ("1", "2", "3")}  # ranged throughout
+    # blind: further than 10 s from any of its ranges, to anyone, as the accuracy's seen/blind split
+    three = sim.log.vehicles.index("3")
+    mine = (sim.log.kind == RANGE) & ((sim.log.vehicle == three) | (sim.log.peer == three))
+    gapped = sim.log.select(~(mine & (sim.log.t > 5.0) & (sim.log.t < 30.0)))
+    grid = np.linspace(gapped.t[0], gapped.t[-1], 4001)
+    for name in gapped.vehicles:
+        spans, i = blind_spans(gapped, name), gapped.vehicles.index(name)
+        seen = gapped.t[(gapped.kind == RANGE) & ((gapped.vehicle == i) | (gapped.peer == i))]
+        inside = np.any((grid[:, None] > spans[:, 0]) & (grid[:, None] < spans[:, 1]), axis=1)
+        far = np.min(np.abs(grid[:, None] - seen[None, :]), axis=1) > 10.0
+        edge = np.any(np.isclose(grid[:, None], spans.ravel(), atol=0.02), axis=1)
+        assert np.array_equal(inside[~edge], far[~edge]), name
+        assert (len(spans) == 1) == (name == "3")  # vehicle 3's gap of 25 s: its middle 5 s
+    assert blind_spans(gapped, "3")[0] == pytest.approx([15, 20], abs=0.5)  # 10 s after 5 s, 10 s before 30 s
     names = {p.name for p in out.iterdir()}
     assert {"smoother.csv", "filter.csv", "summary.json", "errors.png", "map.png", "smoother_1.tum",
             "smoother_3.tum", "truth_1.tum"} <= names

@@ -98,7 +98,7 @@ def test_a_gross_first_range_does_not_size_the_defaults():
     keep = np.ones(len(log.t), bool)
     keep[first] = False
     args = argparse.Namespace(settings=None, n_eta=None, n_psi=None)
-    assert _settings(args, spiked) == _settings(args, log.select(keep)) != _settings(args, log)
+    assert _settings(args, spiked, None) == _settings(args, log.select(keep), None) != _settings(args, log, None)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         assert without_gross(spiked, 1.0)[1] == 1

@@ -73,6 +73,18 @@ def blind_at(range_times, t) -> np.ndarray:
     return seconds_from(range_times, t) > BLIND_S
 
 
+def blind_stretches(range_times, start: float, end: float) -> np.ndarray:
+    """(n, 2) the stretches of [start, end] further than BLIND_S from every one of the sorted range
+    times (blind_at's times, as spans): all of it where there are none."""
+    r = np.asarray(range_times, dtype=float)
+    if not r.size:
+        return np.array([[start, end]]) if end > start else np.empty((0, 2))
+    edges = np.concatenate([[start - BLIND_S], r, [end + BLIND_S]])  # the log's ends as ranges beyond them
+    a, b = edges[:-1] + BLIND_S, edges[1:] - BLIND_S
+    keep = b > a
+    return np.stack([np.maximum(a[keep], start), np.minimum(b[keep], end)], axis=1).reshape(-1, 2)
+
+
 def nees(e: np.ndarray, P: np.ndarray) -> np.ndarray:
     """Normalised estimation error squared e^T P^-1 e at each time."""
     return np.einsum("...i,...i->...", e, np.linalg.solve(P, e[..., None])[..., 0])

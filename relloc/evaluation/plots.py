@@ -10,8 +10,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from relloc.evaluation.metrics import errors  # noqa: E402
-from relloc.io.log import atomic_write  # noqa: E402
+from relloc.evaluation.metrics import BLIND_S, errors  # noqa: E402
+from relloc.io.log import EPOCH_CLOCK, atomic_write  # noqa: E402
 
 STATE_LABELS = ("px [m]", "py [m]", "dpsi [deg]")
 
@@ -145,23 +145,29 @@ def filter_vs_smoother(filt, smooth, truth, path, spans=(), title=None):
 
 def fleet_errors(vehicles: dict, path, frame: str):
     """A column of filter and smoother panels (filter_vs_smoother's) per vehicle: `vehicles` maps
-    a name to (filt or None, smooth, truth or None, spans)."""
+    a name to (filt or None, smooth, truth or None, spans: where it is blind, fleet_pipeline.blind_spans)."""
     fig, axes = plt.subplots(3, len(vehicles), figsize=(4.5 * len(vehicles), 7.5), sharex=True, squeeze=False)
     for column, (name, (filt, smooth, truth, spans)) in zip(axes.T, vehicles.items()):
-        _error_panels(column, filt, smooth, truth, spans)
+        _error_panels(column, filt, smooth, truth, spans, f"over {BLIND_S:g} s from any range", legend=False)
         column[0].set_title(f"vehicle {name} in {frame}'s frame" + ("" if filt is not None else " (smoother only)"),
                             fontsize=9)
-    _save(fig, path)
+    shown = {}  # one legend above the columns (in each column it hid the errors), each entry once
+    for ax in axes[0]:
+        for handle, label in zip(*ax.get_legend_handles_labels()):
+            shown.setdefault(label, handle)
+    fig.legend(list(shown.values()), list(shown), loc="upper center", ncol=len(shown), fontsize=8)
+    _save(fig, path, rect=(0, 0, 1, 1 - 0.35 / fig.get_figheight()))
 
 
-def _error_panels(axes, filt, smooth, truth, spans):
-    """Three panels (px, py, dpsi) of filter (may be None) and smoother errors with 3-sigma bands."""
-    t0 = float(smooth[0][0]) if abs(smooth[0][0]) > 1e5 else 0.0  # a real log's epoch clock: time since its start
+def _error_panels(axes, filt, smooth, truth, spans, span_label="dropout", legend=True):
+    """Three panels (px, py, dpsi) of filter (may be None) and smoother errors with 3-sigma bands,
+    `spans` hatched (labelled `span_label`)."""
+    t0 = float(smooth[0][0]) if abs(smooth[0][0]) > EPOCH_CLOCK else 0.0  # a real log's epoch clock: time since its start
     for ax in axes:
         for i, (start, end) in enumerate(spans):
             # hatched grey behind the rest: apart from the filter's orange band and the smoother's blue one
             ax.axvspan(start - t0, end - t0, facecolor="none", hatch="///", edgecolor="0.8", lw=0, zorder=0,
-                       label="dropout" if i == 0 else None)
+                       label=span_label if i == 0 else None)
 
     def error_or_estimate(t, x):
         """Errors, left blank where the truth does not reach; the estimate itself without truth."""
@@ -192,8 +198,9 @@ def _error_panels(axes, filt, smooth, truth, spans):
             e = error_or_estimate(smooth[0], smooth[1])[:, k]
             lim = 4 * max(np.nanpercentile(np.abs(_scale(k)(e)), 99), 3 * _scale(k)(np.sqrt(np.median(smooth[2][:, k, k]))))
             ax.set_ylim(-lim, lim)
-    axes[0].legend(fontsize=8, loc="upper right")
-    axes[-1].set_xlabel(f"t - {t0:.3f} [s]" if t0 else "t [s]")
+    if legend:
+        axes[0].legend(fontsize=8, loc="upper right")
+    axes[-1].set_xlabel(f"time into the log [s] (t - {t0:.3f})" if t0 else "t [s]")
 
 
 def fleet_map(paths: dict, truths: dict, path, frame: str):
@@ -203,14 +210,16 @@ def fleet_map(paths: dict, truths: dict, path, frame: str):
     for i, (name, x) in enumerate(paths.items()):
         color = f"C{i % 10}"
         ax.plot(x[:, 1], x[:, 0], color=color, lw=1.0, label=f"{name}" + (" (frame)" if name == frame else ""))
-        ax.plot(x[0, 1], x[0, 0], "o", color=color, ms=4)
+        ax.plot(x[0, 1], x[0, 0], "o", color=color, ms=5, mec="k", mew=0.6, zorder=5)  # above every path
         if name in truths:
             ax.plot(truths[name][:, 1], truths[name][:, 0], "--", color=color, lw=0.8, alpha=0.7)
     ax.set_xlabel(f"y in {frame}'s initial frame [m] (right in NED frames, left in ROS ones)")
     ax.set_ylabel(f"x (forward) in {frame}'s initial frame [m]")
     ax.set_aspect("equal", adjustable="datalim")
     ax.legend(fontsize=8, title="smoothed" + (", dashed: truth" if truths else ""), title_fontsize=8)
-    ax.set_title("The fleet's smoothed paths, dots: starts")
+    ax.set_title(f"The fleet's smoothed paths in {frame}'s initial frame, dots: starts\n"
+                 "ranges fix the vehicles' places from each other, not the whole fleet's drift (odometry alone)",
+                 fontsize=8)
     _save(fig, path)
 
 

@@ -29,6 +29,14 @@ OPTIONAL_COLUMNS = ("arrival", "peer")  # peer: a fleet log's (docs/formats.md),
 NEEDS = {ODOM: ("vehicle", "v", "omega"), RANGE: ("range",), HEADING: ("vehicle", "psi")}
 # plausibility limits of a log's values (docs/formats.md): beyond them a row is an error naming its
 # line, not a number that overflows the filter and the graph
+EPOCH_CLOCK = 1e5  # [s] a log starting later than this keeps an epoch clock (a recording's): shown as time into it
+
+
+def into_log(t: float, start: float) -> str:
+    """A time as relloc prints it: the log's clock and, on an epoch clock, the seconds since `start`."""
+    return f"t = {t:.10g} s" + (f" ({t - start:.1f} s into the log)" if abs(start) > EPOCH_CLOCK else "")
+
+
 LIMITS = {"t": 1e12, "v": 1e3, "omega": 1e2, "range": 1e6, "psi": 1e3}  # |value| <= limit: s, m/s, rad/s, m, rad
 
 
