@@ -7,6 +7,8 @@ import numpy as np
 from relloc import Settings, simulate
 from relloc.evaluation.bound import cramer_rao
 from relloc.evaluation.metrics import (
+    blind_at,
+    blind_stretches,
     chi2_quantile,
     errors,
     nees,
@@ -84,3 +86,15 @@ def test_pooled_over_bound_counts_only_finite_pairs():
     assert pooled_over_bound([1.0, 2.0, 3.0], [1.0, 2.0, 3.0]) == 1.0
     assert pooled_over_bound([1.0, 2.0, float("nan")], [2.0, float("inf"), 1.0]) == 0.5
     assert math.isnan(pooled_over_bound([1.0], [float("inf")]))
+
+
+def test_blind_stretches_are_the_times_further_than_ten_seconds_from_every_range():
+    ranges = np.array([5.0, 6.0, 40.0, 41.0])
+    spans = blind_stretches(ranges, 0.0, 100.0)
+    np.testing.assert_allclose(spans, [[16.0, 30.0], [51.0, 100.0]])  # the log's start is within 10 s of 5
+    t = np.linspace(0.0, 100.0, 10_001)
+    inside = np.any((t[:, None] > spans[:, 0]) & (t[:, None] < spans[:, 1]), axis=1)
+    edge = np.any(np.isclose(t[:, None], spans.ravel()), axis=1)
+    assert np.array_equal(inside[~edge], blind_at(ranges, t)[~edge])
+    np.testing.assert_allclose(blind_stretches([], 2.0, 9.0), [[2.0, 9.0]])  # no range: all of it
+    assert blind_stretches(np.arange(0.0, 101.0, 5.0), 0.0, 100.0).shape == (0, 2)
