@@ -332,12 +332,14 @@ def _process_fleet(args, given: Settings | None) -> int:
         print(_noise_line(s["auto_noise"], s["seconds"]["auto_noise"]))
     if result.calibration is not None:
         print(result.calibration.line())
+
     def placed(p) -> str:
         return ("the search grew from it" if p["anchor"] is None else
                 f"placed against {p['anchor']} by hypothesis {p['hypothesis']} ({p['tried']} tried)")
 
     # the frame's own placement too: the others' estimates in its frame rest on it
-    print(f"vehicle {frame} (the frame): " + placed(next(p for p in s["smoother"]["placements"] if p["vehicle"] == frame)))
+    for p in (p for p in s["smoother"]["placements"] if p["vehicle"] == frame):
+        print(f"vehicle {frame} (the frame): {placed(p)}")
     for name, v in s["vehicles"].items():
         line = f"vehicle {name}: {placed(v['placement'])}, final sigma {v['final_sigma']:.2f} m"
         for who in ("filter", "smoother"):

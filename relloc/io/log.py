@@ -27,8 +27,6 @@ LOG_COLUMNS = ("t", "type", "vehicle", "v", "omega", "range", "psi")
 OPTIONAL_COLUMNS = ("arrival", "peer")  # peer: a fleet log's (docs/formats.md), empty in a pair log
 # the value fields each row type needs, besides t
 NEEDS = {ODOM: ("vehicle", "v", "omega"), RANGE: ("range",), HEADING: ("vehicle", "psi")}
-# plausibility limits of a log's values (docs/formats.md): beyond them a row is an error naming its
-# line, not a number that overflows the filter and the graph
 EPOCH_CLOCK = 1e5  # [s] a log starting later than this keeps an epoch clock (a recording's): shown as time into it
 
 
@@ -37,6 +35,8 @@ def into_log(t: float, start: float) -> str:
     return f"t = {t:.10g} s" + (f" ({t - start:.1f} s into the log)" if abs(start) > EPOCH_CLOCK else "")
 
 
+# plausibility limits of a log's values (docs/formats.md): beyond them a row is an error naming its
+# line, not a number that overflows the filter and the graph
 LIMITS = {"t": 1e12, "v": 1e3, "omega": 1e2, "range": 1e6, "psi": 1e3}  # |value| <= limit: s, m/s, rad/s, m, rad
 
 
