@@ -419,6 +419,8 @@ def _read_by_import(args) -> set[Path]:
 
 
 def cmd_import(args) -> int:
+    if getattr(args, "seed", None) is not None and args.heading_sigma is None:  # as simulate's no-op options
+        raise ValueError("--seed without --heading-sigma: no heading noise is drawn, so it changes nothing")
     check_file_out(args.out)  # before the work
     if args.truth:
         check_file_out(args.truth, "--truth")
@@ -429,10 +431,10 @@ def cmd_import(args) -> int:
         if out and Path(out).resolve() in inputs:
             raise ValueError(f"{option} {out}: a file this import reads; write to another file")
     if args.source == "mrclam" and args.robots:
-        log, truth = read_mrclam_fleet(args.path, args.robots, args.heading_sigma, args.seed, args.odom_rate)
+        log, truth = read_mrclam_fleet(args.path, args.robots, args.heading_sigma, args.seed or 0, args.odom_rate)
         what = f"robots {', '.join(map(str, args.robots))}"
     elif args.source == "mrclam":
-        log, truth = read_mrclam(args.path, args.pair, args.heading_sigma, args.seed, args.odom_rate)
+        log, truth = read_mrclam(args.path, args.pair, args.heading_sigma, args.seed or 0, args.odom_rate)
         what = f"robots {args.pair[0]} (vehicle 1) and {args.pair[1]} (vehicle 2)"
     else:
         with held():  # Ctrl-C waits for the import's end (relloc.interrupts)
@@ -662,7 +664,7 @@ def parser() -> argparse.ArgumentParser:
                        help="a fleet log of these robots (two or more), each robot's number its vehicle id")
     m.add_argument("--heading-sigma", type=NONNEGATIVE, metavar="S",
                    help="add each robot's Vicon heading at the first range with this noise [rad] (a magnetometer)")
-    m.add_argument("--seed", type=_count(0), default=0, help="seed of the heading noise (default 0)")
+    m.add_argument("--seed", type=_count(0), help="seed of the heading noise (with --heading-sigma; default 0)")
     m.add_argument("--odom-rate", type=NONNEGATIVE, default=10.0, metavar="HZ",
                    help="odometry thinned to this rate, distance and turn kept (default 10; 0 keeps all ~100 Hz)")
     b = src.add_parser("bag", help="a ROS 1 or ROS 2 bag (sqlite3 or MCAP), topics named in a TOML file")

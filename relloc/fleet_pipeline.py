@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import time
+import warnings
 from concurrent.futures import as_completed
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, replace
@@ -13,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from relloc.evaluation import plots
-from relloc.evaluation.metrics import blind_stretches, score
+from relloc.evaluation.metrics import BLIND_S, blind_at, blind_stretches, score
 from relloc.filter.mhekf import run_mhekf
 from relloc.geometry import relative_pose
 from relloc.io.fleet import FleetLog, frame_truth, pair_truth, write_fleet_estimates
@@ -132,6 +133,11 @@ def process_fleet(fleet: FleetLog, settings: Settings = Settings(), frame: str |
     if calibration is not None:
         seconds["calibration"] = sum(calibration.seconds)
     summary = _summary(fleet, problem, banks, result, filters, truth, settings, seconds)
+    for name in result.vehicles[1:]:  # as a pair's (pipeline.process), each vehicle by its own ranges
+        blind = float(np.mean(blind_at(ranges_of(fleet, name), result.t)))
+        if blind > 0.5:
+            warnings.warn(f"vehicle {name}: {100 * blind:.1f} % of its estimates are more than {BLIND_S:g} s from any "
+                          "range of its: there the answer is odometry alone, its uncertainty growing", stacklevel=2)
     if noise is not None:
         summary["auto_noise"] = noise.to_json()
     if calibration is not None:
@@ -204,12 +210,16 @@ def _spent(spans: np.ndarray) -> dict:
     return {"spans": len(spans), "seconds": float(np.sum(spans[:, 1] - spans[:, 0]))}
 
 
+def ranges_of(fleet: FleetLog, name: str) -> np.ndarray:
+    """The times of vehicle `name`'s ranges, to any vehicle."""
+    i = fleet.vehicles.index(name)
+    return fleet.t[(fleet.kind == RANGE) & ((fleet.vehicle == i) | (fleet.peer == i))]
+
+
 def blind_spans(fleet: FleetLog, name: str) -> np.ndarray:
     """(n, 2) where vehicle `name` is blind: further than BLIND_S from any range of its, to any
     vehicle (the accuracy's seen/blind split); there odometry alone holds its place in the fleet."""
-    i = fleet.vehicles.index(name)
-    return blind_stretches(fleet.t[(fleet.kind == RANGE) & ((fleet.vehicle == i) | (fleet.peer == i))],
-                           float(fleet.t[0]), float(fleet.t[-1]))
+    return blind_stretches(ranges_of(fleet, name), float(fleet.t[0]), float(fleet.t[-1]))
 
 
 def write_fleet_outputs(processed: FleetProcessed, out, truth: dict | None = None) -> list[Path]:

@@ -240,6 +240,16 @@ def test_bad_options_end_in_one_line_naming_the_option(tmp_path, command, option
     assert sorted(p.name for p in tmp_path.iterdir()) == ["log.csv"]  # nothing written
 
 
+def test_import_mrclam_refuses_a_seed_without_heading_noise(tmp_path, capsys):
+    """A review's: --seed without --heading-sigma was accepted, though it changes nothing (simulate
+    refuses its no-op options the same way)."""
+    out = tmp_path / "l.csv"
+    assert main(["import", "mrclam", str(tmp_path), "--pair", "1,2", "--out", str(out), "--seed", "3"]) == 2
+    err = capsys.readouterr().err
+    assert err == "relloc: error: --seed without --heading-sigma: no heading noise is drawn, so it changes nothing\n"
+    assert not out.exists()
+
+
 def test_a_bank_too_large_for_memory_is_refused_before_it_is_built(tmp_path):
     """--n-eta within its bound, but with --n-psi a bank no machine holds: one line, at once."""
     assert main(["simulate", "paper-single", "--seed", "1", "--out", str(tmp_path)]) == 0

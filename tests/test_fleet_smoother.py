@@ -687,3 +687,17 @@ def test_a_search_again_that_cannot_be_done_leaves_the_answers_found(monkeypatch
     monkeypatch.setattr(fleet, "_grown", first_fails)
     with pytest.raises(ValueError, match="first"):
         fleet.smooth_fleet(problem, candidates, workers=1)
+
+
+def test_a_vehicle_mostly_blind_is_warned_of_as_a_pair_is():
+    """A review's: a fleet of two gave no blind-share warning where the same pair's log gives one.
+    Vehicle 3's ranges stop at 5 s of 40: from 15 s on it is blind (62 %), the others are not."""
+    sim = _fleet_case(n=3, duration=40.0, seed=2)
+    three = sim.log.vehicles.index("3")
+    mine = (sim.log.kind == RANGE) & ((sim.log.vehicle == three) | (sim.log.peer == three))
+    log = sim.log.select(~(mine & (sim.log.t > 5.0)))
+    with pytest.warns(UserWarning) as caught:
+        processed = process_fleet(log, load_scenario("fleet-4").settings, "1", sim.truth, workers=1)
+    said = [str(w.message) for w in caught if "from any range of its" in str(w.message)]
+    assert len(said) == 1 and said[0].startswith("vehicle 3: 6"), said
+    assert processed.summary["blind"]["3"]["seconds"] == pytest.approx(25.0, abs=0.5)
