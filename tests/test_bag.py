@@ -268,7 +268,6 @@ def test_tiers_truth_is_plausible(tiers):
     (TOPICS.replace("heading = true", 'heading = "yes"'), r"\[vehicle1\] heading must be true or false"),
     (TOPICS.replace('odom = "/v2/odom"', "odom = 2"), r"\[vehicle2\] odom must be a non-empty string"),
     (TOPICS + '[time]\nstamp = "wall"\n', r"\[time\] stamp must be one of header, bag"),
-    (TOPICS.replace('truth = "/v2/pose"', ""), "truth needs a truth topic for both vehicles"),
     ("[range\n", "not valid TOML"),
     ("range = 3\n", r"range must be a table \[range\], got 3"),  # a review's: it said "missing table [vehicle1]"
 ])
@@ -573,3 +572,41 @@ def test_a_fleet_topic_not_in_the_bag_names_its_table(tmp_path, topics_file):
     path = topics_file(FLEET_ABC.replace('"/b/pose"', '"/b/odom"').replace('"/a/odom"', '"/a/pose"'))
     with pytest.raises(BagError, match=r'\[vehicles.a\] odom topic "/a/pose" has type geometry_msgs/msg/PoseStamped'):
         read_fleet_bag(tmp_path / "fleet", load_topics(path))
+
+
+def test_a_topic_on_another_clock_is_an_error_naming_it(tmp_path):
+    """A review's, on the whole TIERS bag: turtle05's odometry has every header stamp 0, and a
+    headerless topic falls back to bag time 48 days off the header stamps; both were imported (a
+    log of 1.6e9 s, processed as blind throughout)."""
+    from relloc.io.bag import FleetTopics, _one_clock
+
+    topics = FleetTopics({}, (), "header", tmp_path / "topics.toml")
+    good = {("[[ranges]] #1", "/uwb/a"): [100.0 + 0.1 * k for k in range(170)],
+            ("[vehicles.a] odom", "/a/odom"): [99.5 + 0.05 * k for k in range(350)],
+            ("[vehicles.b] odom", "/b/odom"): [100.2 + 0.05 * k for k in range(340)]}
+    _one_clock(good, tmp_path / "bag", topics)  # on one clock: nothing said
+    zero = {**good, ("[vehicles.c] odom", "/c/odom"): [0.0] * 338}
+    with pytest.raises(BagError, match=r'bag: \[vehicles.c\] odom topic "/c/odom": every one of its 338 messages '
+                                       r'has the stamp 0 s: another clock; \[time\] stamp = "bag" takes every '
+                                       r"topic's recording time instead \(topics file .*topics.toml\)$"):
+        _one_clock(zero, tmp_path / "bag", topics)
+    late = {**good, ("[[ranges]] #2", "/uwb/b"): [100.0 + 48 * 86400 + 0.1 * k for k in range(170)]}
+    with pytest.raises(BagError, match=r'\[\[ranges\]\] #2 topic "/uwb/b": its times \(4147300 to 4147316.9 s\) '
+                                       r"are far outside most topics' \(100.1 to 117.05 s\): another clock"):
+        _one_clock(late, tmp_path / "bag", topics)
+    slow = {**good, ("[vehicles.a] truth", "/a/pose"): [110.0 + 0.01 * k for k in range(2000)]}  # within: kept
+    _one_clock(slow, tmp_path / "bag", topics)
+
+
+def test_a_pair_topics_file_with_one_truth_topic_imports_the_log_alone(bag, topics_file, tmp_path, capsys):
+    """A review's: one truth topic made the file an error, though --truth alone needs both (formats.md)."""
+    from relloc.cli import main
+
+    full, _ = read_bag(bag, load_topics(topics_file()))
+    path = topics_file(TOPICS.replace('truth = "/v2/pose"', ""))  # the same file, rewritten
+    log, truth = read_bag(bag, load_topics(path))
+    assert truth is None and np.array_equal(log.t, full.t) and np.array_equal(log.range, full.range, equal_nan=True)
+    out = tmp_path / "out.csv"
+    assert main(["import", "bag", str(bag), "--topics", str(path), "--out", str(out), "--truth",
+                 str(tmp_path / "t.csv")]) == 2
+    assert "--truth needs a truth topic for both vehicles" in capsys.readouterr().err and not out.exists()

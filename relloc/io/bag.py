@@ -45,7 +45,7 @@ from __future__ import annotations
 
 import math
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -199,9 +199,6 @@ def load_topics(path) -> Topics | FleetTopics:
     field, stamp = _field(rng, "[range]", path), _stamp(data, path)
     if v1["odom"] == v2["odom"]:
         raise BagError(f"{path}: [vehicle1] and [vehicle2] odom are the same topic {as_toml(v1['odom'])}")
-    if ("truth" in v1) != ("truth" in v2):
-        raise BagError(f"{path}: truth needs a truth topic for both vehicles, "
-                       f"only [{'vehicle1' if 'truth' in v1 else 'vehicle2'}] has one")
     return Topics(rng["topic"], VehicleTopics(**v1), VehicleTopics(**v2), field, stamp, path)
 
 
@@ -312,6 +309,27 @@ def _messages(reader, bag: Path, topics: FleetTopics, key: str, topic: str, type
         raise BagError(f"{where} has no messages{source}")
 
 
+def _one_clock(times: dict, bag: Path, topics: FleetTopics) -> None:
+    """Every topic's times on the others' clock: a topic whose times all lie more than the log's
+    length outside the middle topics' span, or whose stamps are all one (never set: 0), is a
+    BagError naming it (a robot's unset header stamps, or bag time beside header stamps, would
+    otherwise make a log of 1.6e9 s that processes as blind throughout)."""
+    spans = {where: (min(t), max(t), len(set(t))) for where, t in times.items() if t}
+    start = float(np.median([a for a, _, _ in spans.values()]))
+    end = float(np.median([b for _, b, _ in spans.values()]))
+    slack = max(end - start, 1.0)
+    for (key, topic), (a, b, distinct) in spans.items():
+        alone = distinct == 1 and len(times[key, topic]) > 1
+        if alone or b < start - slack or a > end + slack:
+            what = (f"every one of its {len(times[key, topic])} messages has the stamp {a:.10g} s" if alone else
+                    f"its times ({a:.10g} to {b:.10g} s) are far outside most topics' ({start:.10g} to "
+                    f"{end:.10g} s)")
+            hint = ('; [time] stamp = "bag" takes every topic\'s recording time instead' if topics.stamp == "header"
+                    else "")
+            source = f" (topics file {topics.path})" if topics.path else ""
+            raise BagError(f"{bag}: {key} topic {as_toml(topic)}: {what}: another clock{hint}{source}")
+
+
 class _Rows:
     """Columns for FleetLog.from_rows."""
 
@@ -336,7 +354,10 @@ def _valid_range(msg, value: float) -> bool:
 def read_bag(bag_path, topics: Topics) -> tuple[Log, Truth | None]:
     """Read ranges, both vehicles' odometry and (if both truth topics are given) truth from a bag
     (read_fleet_bag of the fleet of vehicles 1 and 2, as a pair)."""
-    fleet, world = read_fleet_bag(bag_path, topics.fleet())
+    pair = topics.fleet()
+    if not topics.has_truth:  # one truth topic: no pair's truth, so not read
+        pair = replace(pair, vehicles={n: replace(v, truth=None) for n, v in pair.vehicles.items()})
+    fleet, world = read_fleet_bag(bag_path, pair)
     return fleet.pair("1", "2"), (pair_truth(world, "1", "2", Path(bag_path)) if topics.has_truth else None)
 
 
@@ -347,12 +368,15 @@ def read_fleet_bag(bag_path, topics: FleetTopics) -> tuple[FleetLog, dict[str, n
     reader = _open(bag)
     rows = _Rows()
     no_header = set()
+    times = {}  # (key, topic) -> the times taken, for the one-clock check
 
     def read(key, topic, types):
+        taken = times.setdefault((key, topic), [])
         for bag_t, head_t, msg in _messages(reader, bag, topics, key, topic, types):
             if topics.stamp == "header" and head_t is None:
                 no_header.add(topic)
-            yield (head_t if topics.stamp == "header" and head_t is not None else bag_t), msg
+            taken.append(head_t if topics.stamp == "header" and head_t is not None else bag_t)
+            yield taken[-1], msg
 
     try:
         for i, rt in enumerate(topics.ranges):
@@ -391,6 +415,7 @@ def read_fleet_bag(bag_path, topics: FleetTopics) -> tuple[FleetLog, dict[str, n
                 poses[vehicle] = _one_per_stamp(np.asarray(pose).reshape(-1, 4), bag, vt.truth)
     finally:
         reader.close()
+    _one_clock(times, bag, topics)
     if no_header:
         warnings.warn(f"{bag}: {', '.join(sorted(no_header))} have no header: used bag time, which may be "
                       "another clock than the header stamps", stacklevel=2)
