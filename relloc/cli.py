@@ -70,10 +70,11 @@ def _settings(args, log, given: Settings | None) -> Settings:
     return settings
 
 
-def _table(bank, rules) -> str:
-    """The filter's answer by each selection rule (RuleSummary), with its errors where known."""
+def _table(bank, rules, start: float = 0.0) -> str:
+    """The filter's answer by each selection rule (RuleSummary), with its errors where known; times
+    as into_log has them, from `start` (the log's first)."""
     lines = [f"hypotheses {bank.n}, ranges {int(bank.n_ranges[-1])}, diverged {int(bank.diverged.sum())}, "
-             f"first range {bank.rho0:.2f} m at {into_log(bank.t0, bank.t[0])}"]
+             f"first range {bank.rho0:.2f} m at {into_log(bank.t0, start)}"]
     head = f"{'rule':<11}{'hyp':>5}{'chi %':>8}{'px':>10}{'py':>10}{'dpsi deg':>10}"
     has_truth = rules[0].accuracy is not None
     if has_truth:
@@ -90,12 +91,13 @@ def _table(bank, rules) -> str:
     return "\n".join(lines)
 
 
-def _online_line(bank, rule: str, online) -> str:
+def _online_line(bank, rule: str, online, start: float = 0.0) -> str:
     """When `rule`'s winner took the lead (filter.csv shows it throughout, a running MHEKF only from
-    then) and, with `online` (the Accuracy of each time's leader, BankResult.online), how it scores."""
-    start = bank.leads_from(rule)
-    line = (f"online: hypothesis {bank.winner(rule)} leads from {into_log(start, bank.t[0])}"
-            + (" (from the first estimate)" if start == bank.t[0] else ", others before (filter.csv shows it throughout)"))
+    then) and, with `online` (the Accuracy of each time's leader, BankResult.online), how it scores;
+    times from `start` (the log's first)."""
+    lead = bank.leads_from(rule)
+    line = (f"online: hypothesis {bank.winner(rule)} leads from {into_log(lead, start)}"
+            + (" (from the first estimate)" if lead == bank.t[0] else ", others before (filter.csv shows it throughout)"))
     if online is not None:
         line += f"; each time's leader: position RMSE {online.position_rmse:.2f} m"
     return line
@@ -184,8 +186,9 @@ def cmd_filter(args) -> int:
     elapsed = time.perf_counter() - start
     out = Path(args.out)
     result.write_filter_csv(out / "filter.csv", args.rule)
-    print(_table(result, rule_summaries(result, truth)))
-    print(_online_line(result, args.rule, score(*result.online(args.rule), None, truth) if truth is not None else None))
+    print(_table(result, rule_summaries(result, truth), log.t[0]))
+    print(_online_line(result, args.rule, score(*result.online(args.rule), None, truth) if truth is not None else None,
+                       log.t[0]))
     print(f"filtered in {elapsed:.2f} s; wrote {out / 'filter.csv'} (rule: {args.rule})")
     return 0
 
@@ -215,8 +218,8 @@ def cmd_process(args) -> int:
     s = result.summary
     if s.auto_noise is not None:  # first, as it ran: the filter and the smoother below are at its noise
         print(_noise_line(s.auto_noise.to_json(), s.seconds["auto_noise"]))
-    print(_table(result.bank, rule_summaries(result.bank, truth)))
-    print(_online_line(result.bank, "chi", s.filter.online_accuracy))
+    print(_table(result.bank, rule_summaries(result.bank, truth), log.t[0]))
+    print(_online_line(result.bank, "chi", s.filter.online_accuracy, log.t[0]))
     sm = s.smoother
     line = (f"smoother: hypothesis {sm.hypothesis} chosen of {len(sm.candidates)} candidates smoothed, "
             f"cost {sm.cost:.1f}")

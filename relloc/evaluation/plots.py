@@ -197,6 +197,8 @@ def _error_panels(axes, filt, smooth, truth, spans, span_label="dropout", legend
         if truth is not None:
             e = error_or_estimate(smooth[0], smooth[1])[:, k]
             lim = 4 * max(np.nanpercentile(np.abs(_scale(k)(e)), 99), 3 * _scale(k)(np.sqrt(np.median(smooth[2][:, k, k]))))
+            if k == 2:  # a wrapped heading's error is within 180 degrees (the axis ran to 500)
+                lim = min(lim, 180.0)
             ax.set_ylim(-lim, lim)
     if legend:
         axes[0].legend(fontsize=8, loc="upper right")
