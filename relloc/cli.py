@@ -671,8 +671,8 @@ def parser() -> argparse.ArgumentParser:
     m.add_argument("--odom-rate", type=NONNEGATIVE, default=10.0, metavar="HZ",
                    help="odometry thinned to this rate, distance and turn kept (default 10; 0 keeps all ~100 Hz)")
     b = src.add_parser("bag", help="a ROS 1 or ROS 2 bag (sqlite3 or MCAP), topics named in a TOML file")
-    b.add_argument("path", metavar="BAG")
-    b.add_argument("--topics", required=True,
+    b.add_argument("path", metavar="BAG", help="a ROS 2 bag's folder, a .db3 or .mcap file, or a ROS 1 .bag")
+    b.add_argument("--topics", required=True, metavar="TOPICS.toml",
                    help="a topics file, of a pair or of a fleet (docs/formats.md; relloc.io.bag)")
     for q in (m, b):
         q.add_argument("--out", required=True, metavar="LOG.csv", help="the contract log (a pair's or a fleet's) to write")

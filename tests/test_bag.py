@@ -268,6 +268,8 @@ def test_tiers_truth_is_plausible(tiers):
     (TOPICS.replace("heading = true", 'heading = "yes"'), r"\[vehicle1\] heading must be true or false"),
     (TOPICS.replace('odom = "/v2/odom"', "odom = 2"), r"\[vehicle2\] odom must be a non-empty string"),
     (TOPICS + '[time]\nstamp = "wall"\n', r"\[time\] stamp must be one of header, bag"),
+    (TOPICS.replace('truth = "/v2/pose"', 'truth = "/v1/pose"'),
+     r'\[vehicle1\] and \[vehicle2\] truth are the same topic "/v1/pose"'),  # a review's: all-zero truth
     ("[range\n", "not valid TOML"),
     ("range = 3\n", r"range must be a table \[range\], got 3"),  # a review's: it said "missing table [vehicle1]"
 ])
@@ -281,7 +283,7 @@ def test_bad_topics_file(topics_file, text, match):
 
 @pytest.mark.parametrize("old, new, match", [
     ('"/v2/odom"', '"/v2/odometry"', r'\[vehicle2\] odom topic "/v2/odometry" is not in the bag; '
-                                     r"nav_msgs/msg/Odometry topics there: /empty, /v1/odom, /v2/odom"),
+                                     r"nav_msgs/msg/Odometry topics there: /v2/odom, /v1/odom, /empty"),  # the nearest first
     ('"/uwb/range"', '"/v1/odom"', r'\[range\] topic "/v1/odom" has type nav_msgs/msg/Odometry, '
                                    r"expected sensor_msgs/msg/Range"),
     ('"/v1/pose"', '"/uwb/range"', r'\[vehicle1\] truth topic "/uwb/range" has type sensor_msgs/msg/Range'),
@@ -536,6 +538,7 @@ def test_import_bag_of_a_fleet_writes_a_fleet_log_and_world_truth(tmp_path, topi
                          'two = "turtle03"', r'\[\[ranges\]\] #2 topic "/uwb/tof/n_3/n_7/distance" is \[\[ranges\]\] #1\'s'),
     ('"/cali/turtle03/odom"', '"/cali/turtle01/odom"',
      r"\[vehicles.turtle01\] and \[vehicles.turtle03\] odom are the same topic"),
+    ("turtlebot3_cap", "turtlebot1_cap", r"\[vehicles.turtle01\] and \[vehicles.turtle03\] truth are the same topic"),
     ("[vehicles.turtle03]", "[vehicles.turtle03]\ncolour = 1", r"\[vehicles.turtle03\] unknown key\(s\) colour"),
     ("[vehicles.turtle03]", '[vehicles."turtle 03"]', r"\[vehicles.turtle 03\]: a vehicle id is letters"),
     ("[[ranges]]", "[vehicles.turtle05]\nodom = \"/cali/turtle05/odom\"\n[[ranges]]",
@@ -566,7 +569,7 @@ def test_a_fleet_topic_not_in_the_bag_names_its_table(tmp_path, topics_file):
     write_fleet_bag(tmp_path / "fleet")
     path = topics_file(FLEET_ABC.replace('"/uwb/bc"', '"/uwb/cb"'))
     with pytest.raises(BagError, match=r'\[\[ranges\]\] #2 topic "/uwb/cb" is not in the bag; sensor_msgs/msg/Range '
-                                       r"topics there: /uwb/ab, /uwb/bc") as err:
+                                       r"topics there: /uwb/bc, /uwb/ab") as err:  # the nearest first
         read_fleet_bag(tmp_path / "fleet", load_topics(path))
     assert str(err.value).endswith(f"(topics file {path})")
     path = topics_file(FLEET_ABC.replace('"/b/pose"', '"/b/odom"').replace('"/a/odom"', '"/a/pose"'))

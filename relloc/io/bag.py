@@ -43,6 +43,7 @@ frames as recorded; relloc's vehicle frame is ROS's x forward, y left, yaw from 
 
 from __future__ import annotations
 
+import difflib
 import math
 import warnings
 from dataclasses import dataclass, replace
@@ -197,8 +198,9 @@ def load_topics(path) -> Topics | FleetTopics:
             raise BagError(f"{path}: missing table [{name}]")
     rng, v1, v2 = (_section(data, name, path) for name in REQUIRED_SECTIONS)
     field, stamp = _field(rng, "[range]", path), _stamp(data, path)
-    if v1["odom"] == v2["odom"]:
-        raise BagError(f"{path}: [vehicle1] and [vehicle2] odom are the same topic {as_toml(v1['odom'])}")
+    for what in ("odom", "truth"):
+        if what in v1 and v1[what] == v2.get(what):
+            raise BagError(f"{path}: [vehicle1] and [vehicle2] {what} are the same topic {as_toml(v1[what])}")
     return Topics(rng["topic"], VehicleTopics(**v1), VehicleTopics(**v2), field, stamp, path)
 
 
@@ -208,16 +210,18 @@ def _fleet_topics(data: dict, path: Path) -> FleetTopics:
     tables = data.get("vehicles")
     if not isinstance(tables, dict) or not all(isinstance(t, dict) for t in tables.values()):
         raise BagError(f"{path}: a fleet needs [vehicles.NAME] tables, one per vehicle")
-    vehicles, odom = {}, {}
+    vehicles, taken = {}, {}
     for name, table in tables.items():
         label = f"[vehicles.{name}]"
         if not VEHICLE_ID.fullmatch(name):
             raise BagError(f"{path}: {label}: a vehicle id is letters, digits, _ - or .")
         vehicles[name] = VehicleTopics(**_checked(table, label, VEHICLE_SCHEMA, path))
-        topic = vehicles[name].odom
-        if topic in odom:
-            raise BagError(f"{path}: [vehicles.{odom[topic]}] and {label} odom are the same topic {as_toml(topic)}")
-        odom[topic] = name
+        for what in ("odom", "truth"):  # one vehicle's each (a truth topic given twice wrote all zeros)
+            topic = getattr(vehicles[name], what)
+            if topic is not None and (what, topic) in taken:
+                raise BagError(f"{path}: [vehicles.{taken[what, topic]}] and {label} {what} are the same topic "
+                               f"{as_toml(topic)}")
+            taken[what, topic] = name
     if len(vehicles) < 2:
         raise BagError(f"{path}: [vehicles.NAME] names {len(vehicles)} vehicle(s): a fleet needs two or more")
     tables = data.get("ranges")
@@ -291,7 +295,8 @@ def _messages(reader, bag: Path, topics: FleetTopics, key: str, topic: str, type
     info = reader.topics.get(topic)
     if info is None:
         near = sorted(name for name, i in reader.topics.items() if i.msgtype in types)
-        hint = f"; {' or '.join(types)} topics there: {', '.join(near[:8])}{', ...' if len(near) > 8 else ''}" \
+        close = difflib.get_close_matches(topic, near, n=8, cutoff=0.0)  # the nearest names first
+        hint = f"; {' or '.join(types)} topics there: {', '.join(close)}{', ...' if len(near) > 8 else ''}" \
             if near else f"; the bag has no {' or '.join(types)} topic"
         raise BagError(f"{where} is not in the bag{hint}{source}")
     if info.msgtype not in types:
