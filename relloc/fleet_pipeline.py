@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import time
-import warnings
 from concurrent.futures import as_completed
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, replace
@@ -14,13 +13,13 @@ from pathlib import Path
 import numpy as np
 
 from relloc.evaluation import plots
-from relloc.evaluation.metrics import BLIND_S, blind_at, blind_stretches, score
+from relloc.evaluation.metrics import blind_stretches, score
 from relloc.filter.mhekf import run_mhekf
 from relloc.geometry import relative_pose
 from relloc.io.fleet import FleetLog, frame_truth, pair_truth, write_fleet_estimates
 from relloc.io.gross import without_gross
 from relloc.io.log import RANGE, atomic_write, earlier_outputs, staged_folder, write_tum
-from relloc.pipeline import dropout_spans, strict_json
+from relloc.pipeline import blind_share, dropout_spans, strict_json
 from relloc.progress import bar as progress_bar
 from relloc.settings import Settings
 from relloc.smoother.calibration import CalibrationEstimate, calibrate_thinned
@@ -133,11 +132,8 @@ def process_fleet(fleet: FleetLog, settings: Settings = Settings(), frame: str |
     if calibration is not None:
         seconds["calibration"] = sum(calibration.seconds)
     summary = _summary(fleet, problem, banks, result, filters, truth, settings, seconds)
-    for name in result.vehicles[1:]:  # as a pair's (pipeline.process), each vehicle by its own ranges
-        blind = float(np.mean(blind_at(ranges_of(fleet, name), result.t)))
-        if blind > 0.5:
-            warnings.warn(f"vehicle {name}: {100 * blind:.1f} % of its estimates are more than {BLIND_S:g} s from any "
-                          "range of its: there the answer is odometry alone, its uncertainty growing", stacklevel=2)
+    for name in result.vehicles[1:]:  # warned of as a pair is, each vehicle by its own ranges
+        blind_share(ranges_of(fleet, name), result.t, name)
     if noise is not None:
         summary["auto_noise"] = noise.to_json()
     if calibration is not None:

@@ -117,6 +117,17 @@ class Processed:
     problem: Problem  # the smoother's graph, with the settings used (as estimated, with auto_noise) and the calibration
 
 
+def blind_share(range_times, t, vehicle: str | None = None) -> float:
+    """The share of the estimates at `t` further than BLIND_S from every range, with a warning where
+    it is over half: a pair's, or a fleet `vehicle`'s by its own ranges."""
+    share = float(np.mean(blind_at(range_times, t)))
+    if share > 0.5:
+        who, whose, ranges = (f"vehicle {vehicle}: ", "its", "range of its") if vehicle else ("", "the", "range")
+        warnings.warn(f"{who}{100 * share:.1f} % of {whose} estimates are more than {BLIND_S:g} s from any {ranges}: "
+                      "there the answer is odometry alone, its uncertainty growing", stacklevel=3)
+    return share
+
+
 def dropout_spans(log: Log, min_seconds: float = 1.0) -> np.ndarray:
     """Where the ranges or vehicle 1's odometry stop for more than three of their periods and a
     second, between two messages or from the last one to the log's end; overlapping ones merged."""
@@ -196,10 +207,7 @@ def process(log: Log, settings: Settings = Settings(), truth: Truth | None = Non
     if calibration is not None:
         seconds["calibration"] = sum(calibration.seconds)
     spans = dropout_spans(log)
-    blind = float(np.mean(blind_at(log.t[log.kind == RANGE], best.t)))
-    if blind > 0.5:
-        warnings.warn(f"{100 * blind:.1f} % of the estimates are more than {BLIND_S:g} s from any range: there "
-                      "the answer is odometry alone, its uncertainty growing", stacklevel=2)
+    blind = blind_share(log.t[log.kind == RANGE], best.t)
     summary = Summary(
         bank.n,
         FilterSummary(k, bank.winner("likelihood"), int(bank.chi[-1, k]), int(bank.n_ranges[-1]),
