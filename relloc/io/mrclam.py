@@ -76,10 +76,10 @@ def binned_odometry(t, v, w, rate: float):
     knots = np.append(t, t[-1] + float(np.median(np.diff(t))))
     keep = np.flatnonzero(np.diff(np.floor(t * rate), prepend=-np.inf) > 0)
     edges = knots[np.append(keep, len(t))]
-    means = []
-    for values in (v, w):
-        area = np.concatenate([[0.0], np.cumsum(values * np.diff(knots))])
-        means.append(np.diff(area[np.append(keep, len(t))]) / np.diff(edges))
+    dt = np.diff(knots)
+    # each bin summed on its own (not as differences of one running sum) and rounded at 1e-12,
+    # so a bin of equal commands keeps the command as written (0.086, not 0.08599999999999998)
+    means = [np.round(np.add.reduceat(values * dt, keep) / np.diff(edges), 12) for values in (v, w)]
     return t[keep], means[0], means[1]
 
 
