@@ -212,14 +212,14 @@ def cmd_process(args) -> int:
     auto_noise = _auto_noise(args, enough_ranges(used.t[used.kind == RANGE]))
     print(_defaults_line(args, settings, auto_noise))
     result = process(log, settings, truth, auto_noise=auto_noise, progress=None if args.progress else False,
-                     calibrate=_calibrate(args), source=args.log)
+                     calibrate=_calibrate(args), source=args.log, rule=args.rule)
     result = replace(result, summary=replace(result.summary, settings_source=args.settings or "log"))
     written = write_outputs(result, args.out, truth)
     s = result.summary
     if s.auto_noise is not None:  # first, as it ran: the filter and the smoother below are at its noise
         print(_noise_line(s.auto_noise.to_json(), s.seconds["auto_noise"]))
     print(_table(result.bank, rule_summaries(result.bank, truth), log.t[0]))
-    print(_online_line(result.bank, "chi", s.filter.online_accuracy, log.t[0]))
+    print(_online_line(result.bank, args.rule, s.filter.online_accuracy, log.t[0]))
     sm = s.smoother
     line = (f"smoother: hypothesis {sm.hypothesis} chosen of {len(sm.candidates)} candidates smoothed, "
             f"cost {sm.cost:.1f}")
@@ -327,7 +327,7 @@ def _process_fleet(args, given: Settings | None) -> int:
     auto_noise = _auto_noise(args, enough_ranges(used.t[used.kind == RANGE]))
     print(_defaults_line(args, settings, auto_noise))
     result = process_fleet(fleet, settings, frame, truth, progress=None if args.progress else False,
-                           auto_noise=auto_noise, calibrate=_calibrate(args), source=args.log)
+                           auto_noise=auto_noise, calibrate=_calibrate(args), source=args.log, rule=args.rule)
     result.summary["settings_source"] = args.settings or "log"
     written = write_fleet_outputs(result, args.out, truth)
     s = result.summary
@@ -592,6 +592,10 @@ def _estimator_parser(sub, name: str, help_text: str, log_help: str) -> argparse
     p.add_argument("--n-eta", type=_count(1, MAX_N_ETA), help="bearing hypotheses (default: sized from P0 and the first range)")
     p.add_argument("--n-psi", type=_count(1, MAX_N_PSI),
                    help=f"heading hypotheses (default: 1 with heading rows, else {Settings().n_psi_auto})")
+    picks = "filter.csv's hypothesis" + (" and the smoother's candidates" if name == "process" else "")
+    p.add_argument("--rule", type=lambda r: RULE_ALIASES.get(r, r), choices=RULES, default="chi",
+                   help=f"what picks {picks}: chi, the chi-count of small residuals (default), or likelihood, "
+                        "the ranges' likelihood (docs/estimator.md)")
     p.add_argument("--lenient", action="store_true", help="a log column the contract does not know is a warning, not an error")
     p.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bars (shown on a terminal)")
     return p
@@ -640,7 +644,6 @@ def parser() -> argparse.ArgumentParser:
 
     f = _estimator_parser(sub, "filter", "run the MHEKF on a contract log: DIR/filter.csv",
                           "a pair's log CSV (docs/formats.md)")
-    f.add_argument("--rule", choices=RULES + tuple(RULE_ALIASES), default="chi", help="selection rule for filter.csv")
     f.set_defaults(func=cmd_filter)
 
     r = _estimator_parser(sub, "process", "MHEKF and factor-graph smoother: filter.csv, smoother.csv, summary.json, figures",

@@ -79,8 +79,8 @@ def pairwise_banks(fleet: FleetLog, settings: Settings, frame: str, progress: bo
 
 def process_fleet(fleet: FleetLog, settings: Settings = Settings(), frame: str | None = None, truth: dict | None = None,
                   progress: bool | None = False, workers: int | None = None, auto_noise: bool = False,
-                  calibrate: bool = False, source: str = "the log") -> FleetProcessed:
-    """The pairwise MHEKFs, their top candidates (settings.top_k by the chi-count) the fleet
+                  calibrate: bool = False, source: str = "the log", rule: str = "chi") -> FleetProcessed:
+    """The pairwise MHEKFs, their top candidates (settings.top_k by `rule`, settings.RULES) the fleet
     smoother's search starts, on the log less the ranges no motion explains (io.gross, warned of as
     `source`'s); `truth`: world records (io.fleet.read_world_truth), for the scores;
     `workers`: processes for the pairwise MHEKFs and a large fleet's search (1: none); with
@@ -94,7 +94,7 @@ def process_fleet(fleet: FleetLog, settings: Settings = Settings(), frame: str |
         begin = time.perf_counter()
         held_out_folds(fleet.t[fleet.kind == RANGE])  # enough ranges, before the work
         banks = pairwise_banks(fleet, settings, frame, progress, workers)
-        first = smooth_fleet(FleetProblem(fleet, settings, frame, grid_step=ESTIMATE_STEP), _candidates(banks, settings),
+        first = smooth_fleet(FleetProblem(fleet, settings, frame, grid_step=ESTIMATE_STEP), _candidates(banks, settings, rule),
                              progress, covariance=False, workers=workers)
         noise = validated(lambda s: FleetProblem(fleet, s, frame, grid_step=ESTIMATE_STEP), first.values, settings,
                           progress)
@@ -104,7 +104,7 @@ def process_fleet(fleet: FleetLog, settings: Settings = Settings(), frame: str |
     banks = pairwise_banks(fleet, settings, frame, progress, workers)
     filtered = time.perf_counter()
     problem = FleetProblem(fleet, settings, frame)
-    result = smooth_fleet(problem, _candidates(banks, settings), progress, covariance=not calibrate, workers=workers)
+    result = smooth_fleet(problem, _candidates(banks, settings, rule), progress, covariance=not calibrate, workers=workers)
     calibration = None
     if calibrate:
         calibration, problem, values = calibrate_thinned(
@@ -117,10 +117,10 @@ def process_fleet(fleet: FleetLog, settings: Settings = Settings(), frame: str |
     filters = {}
     for (one, two), bank in banks.items():
         if two == frame:
-            k = bank.winner("chi")
+            k = bank.winner(rule)
             bank = bank.with_covariances(fleet.pair(one, two), settings, [k])
             banks[one, two] = bank
-            filters[one] = bank.estimate("chi")
+            filters[one] = bank.estimate(rule)
     filters = {name: filters[name] for name in result.vehicles if name in filters}  # the fleet's order, as smoother.csv
     for name, (t, x, P) in {**filters, **{n: (result.t, result.x[j], result.P[j])
                                         for j, n in enumerate(result.vehicles[1:])}}.items():
@@ -131,7 +131,7 @@ def process_fleet(fleet: FleetLog, settings: Settings = Settings(), frame: str |
         seconds["auto_noise"] = noise_seconds
     if calibration is not None:
         seconds["calibration"] = sum(calibration.seconds)
-    summary = _summary(fleet, problem, banks, result, filters, truth, settings, seconds)
+    summary = _summary(fleet, problem, banks, result, filters, truth, settings, seconds, rule)
     for name in result.vehicles[1:]:  # warned of as a pair is, each vehicle by its own ranges
         blind_share(ranges_of(fleet, name), result.t, name)
     if noise is not None:
@@ -142,10 +142,10 @@ def process_fleet(fleet: FleetLog, settings: Settings = Settings(), frame: str |
     return FleetProcessed(fleet, problem, banks, result, filters, summary, calibration)
 
 
-def _candidates(banks: dict, settings: Settings) -> list:
-    """Every pair's top candidates (settings.top_k by the chi-count), where the search starts."""
+def _candidates(banks: dict, settings: Settings, rule: str = "chi") -> list:
+    """Every pair's top candidates (settings.top_k by `rule`), where the search starts."""
     return [Candidate(one, two, i, bank.t, bank.x[:, i]) for (one, two), bank in banks.items()
-            for i in bank.candidates(settings.top_k, "chi", settings.candidate_spacing)]
+            for i in bank.candidates(settings.top_k, rule, settings.candidate_spacing)]
 
 
 def _pair_estimate(result: FleetResult, one: str, two: str) -> np.ndarray:
@@ -155,7 +155,7 @@ def _pair_estimate(result: FleetResult, one: str, two: str) -> np.ndarray:
     return relative_pose(np.stack([in_frame(one), in_frame(two)], axis=-2))
 
 
-def _summary(fleet, problem, banks, result, filters, truth, settings, seconds) -> dict:
+def _summary(fleet, problem, banks, result, filters, truth, settings, seconds, rule) -> dict:
     frame = result.frame
     links = problem.links()
     placements = {p["vehicle"]: p for p in result.placements}
@@ -174,15 +174,15 @@ def _summary(fleet, problem, banks, result, filters, truth, settings, seconds) -
                 entry["filter_accuracy"] = score(*filters[name], rel, problem.range_t[mine]).to_json()
         if name in filters:
             bank = banks[name, frame]
-            entry["filter_hypothesis"] = bank.winner("chi")
-            entry["filter_leads_from"] = bank.leads_from("chi")
+            entry["filter_hypothesis"] = bank.winner(rule)
+            entry["filter_leads_from"] = bank.leads_from(rule)
             if rel is not None:
-                entry["filter_online_accuracy"] = score(*bank.online("chi"), None, rel, problem.range_t[mine]).to_json()
+                entry["filter_online_accuracy"] = score(*bank.online(rule), None, rel, problem.range_t[mine]).to_json()
         vehicles[name] = entry
     pairs = []
     for (one, two), bank in banks.items():
         entry = {"one": one, "two": two, "ranges": int(bank.n_ranges[-1]), "hypotheses": bank.n,
-                 "candidates": [int(i) for i in bank.candidates(settings.top_k, "chi", settings.candidate_spacing)]}
+                 "candidates": [int(i) for i in bank.candidates(settings.top_k, rule, settings.candidate_spacing)]}
         if truth is not None and one in truth and two in truth:
             rel = pair_truth(truth, one, two)
             pair_ranges = fleet.pair(one, two)
@@ -193,7 +193,7 @@ def _summary(fleet, problem, banks, result, filters, truth, settings, seconds) -
     spans = {name: dropout_spans(fleet.pair(name, frame)) for j, name in enumerate(result.vehicles[1:], start=1)
              if links[0, j]}
     blind = {name: blind_spans(fleet, name) for name in result.vehicles}
-    return {"frame": frame, "vehicles": vehicles, "pairs": pairs,
+    return {"frame": frame, "rule": rule, "vehicles": vehicles, "pairs": pairs,
             "smoother": {"cost": result.cost, "iterations": result.iterations, "placements": list(result.placements),
                          "restarts": list(result.restarts), "softened": list(result.softened),
                          "searches": list(result.searches), "fit": fit(result.cost, problem.dof, "the fleet's optimum")},

@@ -37,16 +37,18 @@ from relloc.smoother.solve import Choice, choose, fit
 
 @dataclass(frozen=True)
 class FilterSummary:
-    """The MHEKF's answer: the chi-count winner, the likelihood rule's, and its scores."""
+    """The MHEKF's answer: the chi-count winner, the likelihood rule's, and the scores of the
+    one `rule` picked (filter.csv's)."""
 
     hypothesis: int  # the chi-count's winner
     hypothesis_nis: int  # the likelihood rule's winner (the key keeps the rule's old name)
-    chi_count: int
+    chi_count: int  # of the rule's winner
     ranges: int
     diverged: int
-    accuracy: Accuracy | None = None  # with truth
-    leads_from: float | None = None  # the time from which the chi-count's winner leads (BankResult.leads_from)
-    online_accuracy: Accuracy | None = None  # with truth: each time's leader against it (BankResult.online)
+    accuracy: Accuracy | None = None  # with truth: the rule's winner, filter.csv
+    leads_from: float | None = None  # the time from which the rule's winner leads (BankResult.leads_from)
+    online_accuracy: Accuracy | None = None  # with truth: each time's leader by the rule against it (BankResult.online)
+    rule: str = "chi"  # the selection rule of filter.csv and of the smoother's candidates
 
 
 @dataclass(frozen=True)
@@ -170,10 +172,12 @@ def strict_json(value, where: str = "", nulls: dict | None = None):
 
 
 def process(log: Log, settings: Settings = Settings(), truth: Truth | None = None, auto_noise: bool = False,
-            progress: bool | None = False, calibrate: bool = False, source: str = "the log") -> Processed:
+            progress: bool | None = False, calibrate: bool = False, source: str = "the log",
+            rule: str = "chi") -> Processed:
     """The MHEKF and the smoother, on the log less the ranges no motion explains (io.gross, warned
     of as `source`'s); with auto_noise, first the noise levels estimated from the log; with
-    calibrate, the smoother's answer then calibrated (smoother.calibration).
+    calibrate, the smoother's answer then calibrated (smoother.calibration); `rule` (settings.RULES)
+    picks filter.csv's hypothesis and the smoother's candidates.
     progress: bars on stderr for the filter and the smoother (None: only on a terminal)."""
     log, gross_ranges = without_gross(log, settings.sigma_rho, source)
     noise, noise_seconds = None, 0.0
@@ -184,22 +188,22 @@ def process(log: Log, settings: Settings = Settings(), truth: Truth | None = Non
         noise_seconds = time.perf_counter() - begin
     start = time.perf_counter()
     bank = run_mhekf(log, settings, progress, covariances=False)
-    bank = bank.with_covariances(log, settings, [bank.winner(rule) for rule in RULES])  # all one reports
+    bank = bank.with_covariances(log, settings, [bank.winner(r) for r in RULES])  # all one reports
     filtered = time.perf_counter()
     problem = Problem(log, settings)
-    choice = choose(log, bank, settings, problem, progress=progress)
+    choice = choose(log, bank, settings, problem, rule, progress=progress)
     calibration = None
     if calibrate:
         choice, problem, calibration = calibrated(log, settings, choice, problem, progress)
     smoothed = time.perf_counter()
-    best, k = choice.best, bank.winner("chi")
-    for who, (t, x, P) in (("the filter", bank.estimate("chi")), ("the smoother", (best.t, best.x, best.P))):
+    best, k = choice.best, bank.winner(rule)
+    for who, (t, x, P) in (("the filter", bank.estimate(rule)), ("the smoother", (best.t, best.x, best.P))):
         _check_finite(who, t, x, P)
     accuracy, online = (None, None), None
     if truth is not None:
         ranges = log.t[log.kind == RANGE]
-        accuracy = score(*bank.estimate("chi"), truth, ranges), score(best.t, best.x, best.P, truth, ranges)
-        online = score(*bank.online("chi"), None, truth, ranges)
+        accuracy = score(*bank.estimate(rule), truth, ranges), score(best.t, best.x, best.P, truth, ranges)
+        online = score(*bank.online(rule), None, truth, ranges)
     seconds = {"filter": filtered - start, "smoother": smoothed - filtered, **{
         f"smoother_{name}": sum(c.seconds[name] for c in choice.candidates) for name in ("optimise", "marginals")}}
     if noise is not None:
@@ -210,8 +214,8 @@ def process(log: Log, settings: Settings = Settings(), truth: Truth | None = Non
     blind = blind_share(log.t[log.kind == RANGE], best.t)
     summary = Summary(
         bank.n,
-        FilterSummary(k, bank.winner("likelihood"), int(bank.chi[-1, k]), int(bank.n_ranges[-1]),
-                      int(bank.diverged.sum()), accuracy[0], bank.leads_from("chi"), online),
+        FilterSummary(bank.winner("chi"), bank.winner("likelihood"), int(bank.chi[-1, k]), int(bank.n_ranges[-1]),
+                      int(bank.diverged.sum()), accuracy[0], bank.leads_from(rule), online, rule),
         SmootherSummary(best.hypothesis, best.cost, best.iterations, choice.ambiguous, best.regularised,
                         list(choice.failed), list(best.restarts),
                         [CandidateSummary(c.hypothesis, c.cost, int(bank.chi[-1, c.hypothesis]), c.x[-1].tolist())
@@ -240,10 +244,11 @@ def write_outputs(result: Processed, out, truth: Truth | None = None) -> list[Pa
     """filter.csv, smoother.csv, their TUM trajectories (and the truth's), summary.json and two
     figures, staged inside `out` and moved in together at the end (io.log.staged_folder): a failure
     leaves `out` as it was, and a truth.tum of an earlier run with a truth does not stay."""
-    filt = result.bank.estimate("chi")
+    rule = result.summary.filter.rule
+    filt = result.bank.estimate(rule)
     best = result.choice.best
     with staged_folder(out, PROCESS_OUTPUTS, earlier_outputs(out)) as stage:
-        result.bank.write_filter_csv(stage / "filter.csv")
+        result.bank.write_filter_csv(stage / "filter.csv", rule)
         best.write_csv(stage / "smoother.csv")
         tum = [("filter.tum", filt[0], filt[1]), ("smoother.tum", best.t, best.x)]
         if truth is not None:

@@ -85,6 +85,36 @@ def test_simulate_then_filter_writes_the_contract_file(tmp_path, capsys):
     assert np.all(data[:, [4, 7, 9]] > 0)  # variances
 
 
+def test_process_by_the_likelihood_rule_picks_filter_csv_and_the_smoothers_candidates_by_it(tmp_path, capsys):
+    """relloc process --rule (as relloc filter's): paper case seed 5, where the chi-count's winner
+    (11) and the likelihood's (8) differ, and so do their top three."""
+    from relloc.cli import parser
+    from relloc.pipeline import run_mhekf
+
+    assert main(["simulate", "paper-mhekf", "--seed", "5", "--out", str(tmp_path / "sim")]) == 0
+    log = read_log(tmp_path / "sim" / "log.csv")
+    settings = load_scenario("paper-mhekf").settings
+    bank = run_mhekf(log, settings, False, covariances=False)
+    bank = bank.with_covariances(log, settings, [bank.winner("likelihood")])
+    chi, likelihood = (bank.candidates(settings.top_k, r, settings.candidate_spacing) for r in ("chi", "likelihood"))
+    assert bank.winner("chi") != bank.winner("likelihood") and set(chi) != set(likelihood)
+    assert parser().parse_args(["process", "x", "--out", "o", "--rule", "nis"]).rule == "likelihood"  # the old name
+    capsys.readouterr()
+    assert main(["process", str(tmp_path / "sim" / "log.csv"), "--settings", "paper-mhekf", "--rule", "nis",
+                 "--truth", str(tmp_path / "sim" / "truth.csv"), "--out", str(tmp_path / "out"), "--no-progress"]) == 0
+    printed = capsys.readouterr().out
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    f = summary["filter"]
+    assert f["rule"] == "likelihood" and f["hypothesis"] == bank.winner("chi")
+    assert f["hypothesis_nis"] == bank.winner("likelihood") and f["leads_from"] == bank.leads_from("likelihood")
+    assert sorted(c["hypothesis"] for c in summary["smoother"]["candidates"]) == sorted(likelihood)
+    assert f"online: hypothesis {bank.winner('likelihood')} leads from " in printed
+    rows = np.loadtxt(tmp_path / "out" / "filter.csv", delimiter=",", skiprows=1)
+    np.testing.assert_allclose(rows[:, 1:4], bank.estimate("likelihood")[1], rtol=0, atol=1e-9)
+    with pytest.raises(SystemExit):
+        main(["process", str(tmp_path / "sim" / "log.csv"), "--rule", "best", "--out", str(tmp_path / "o2")])
+    assert "invalid choice: 'best'" in capsys.readouterr().err and not (tmp_path / "o2").exists()
+
 HEAD = "t,type,vehicle,v,omega,range,psi\n0,odom,1,1,0,,\n"
 BAD_LOGS = {
     "unknown type": ("t,type,vehicle,v,omega,range,psi\n0,odom,1,1,0,,\n0,odom,2,1,0,,\n0.1,rnage,,,,5,\n", ":4: column 'type'"),

@@ -176,6 +176,23 @@ def _fleet_case(n=3, duration=30.0, seed=0, spacing=100.0):
                           seed)
 
 
+def test_a_fleet_by_the_likelihood_rule_offers_the_search_its_candidates():
+    """process_fleet(rule=...), as relloc process --rule: the pairs' candidates and the filters'
+    hypotheses by that rule (seed 0: pair 2-1's chi-count winner is 11, the likelihood's 8)."""
+    from relloc.fleet_pipeline import pairwise_banks
+
+    sim = _fleet_case(n=3, duration=30.0, seed=0)
+    settings = load_scenario("fleet-4").settings
+    banks = pairwise_banks(sim.log, settings, "1", workers=1)
+    assert banks["2", "1"].winner("chi") != banks["2", "1"].winner("likelihood")
+    got = process_fleet(sim.log, settings, "1", rule="likelihood", workers=1).summary
+    assert got["rule"] == "likelihood"
+    for pair in got["pairs"]:
+        bank = banks[pair["one"], pair["two"]]
+        assert pair["candidates"] == bank.candidates(settings.top_k, "likelihood", settings.candidate_spacing)
+    assert {n: v["filter_hypothesis"] for n, v in got["vehicles"].items()} == {
+        n: banks[n, "1"].winner("likelihood") for n in ("2", "3")}
+
 def test_the_search_ranks_placements_on_forked_workers_as_here():
     """A large fleet's search ranks each newcomer's placements and polishes the best two on forked
     workers (FORK_POSES): the same placements, costs and start, pose for pose, as here."""

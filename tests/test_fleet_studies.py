@@ -124,7 +124,7 @@ def test_a_tiny_fleet_sweep_through_the_cli_stores_its_runs_and_reports_them(tmp
     (("n_vehicles = [2, 3]", "n_vehicles = 300"), "[sweep] n_vehicles must be at most 255, got 300"),
     (("n_vehicles = [2, 3]", "n_vehicles = [2, 3]\nodom1_loss = 0.2"), "[sweep] odom1_loss is a pair sweep's only"),
     (("n_vehicles = [2, 3]", 'n_vehicles = [2, 3]\nlate = "drop"'), "[sweep] late is a pair sweep's only"),
-    (("n_vehicles = [2, 3]", 'n_vehicles = [2, 3]\nrule = ["chi", "likelihood"]'), "[sweep] rule: a fleet's"),
+    (("n_vehicles = [2, 3]", 'n_vehicles = [2, 3]\nrule = "best"'), "[sweep] rule must be one of chi, likelihood"),
     (("n_vehicles = [2, 3]", "n_vehicles = [2, 3]\nrange_loss = [0.5, 1.0]"), "[sweep] range_loss[1] must be in [0, 1)"),
 ])
 def test_a_bad_fleet_sweep_file_is_one_line_naming_the_file_and_key(tmp_path, capsys, edit, message):

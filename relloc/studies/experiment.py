@@ -96,15 +96,16 @@ class FleetEvaluation:
     truth_seeded: FleetResult  # the fleet's graph started from the truth: the right basin's optimum
 
 
-def evaluate_fleet(sim: FleetSimulation, log: FleetLog, settings: Settings) -> FleetEvaluation:
+def evaluate_fleet(sim: FleetSimulation, log: FleetLog, settings: Settings, rule: str = "chi") -> FleetEvaluation:
     """The fleet estimator (fleet_pipeline.process_fleet) and, on every directly ranged pair of the
-    same log, the pair smoother alone (seeded by the same pairwise MHEKF), scored against sim's truth.
+    same log, the pair smoother alone (seeded by the same pairwise MHEKF), scored against sim's
+    truth; `rule` picks both's candidates.
 
     Right basin: the fleet's answer is the optimum its graph reaches from the truth
     (basin.same_fleet_basin). The bound is the fleet graph's Cramer-Rao bound (of the log as given),
     of each vehicle in the frame and of each ranged pair. fleet_over_bound pools a run's vehicles
     (evaluation.metrics.pooled_over_bound)."""
-    got = process_fleet(log, settings, truth=sim.truth, workers=1)  # a sweep's worker spawns no pool of its own
+    got = process_fleet(log, settings, truth=sim.truth, workers=1, rule=rule)  # a sweep's worker spawns no pool of its own
     log, result, summary = got.fleet, got.result, got.summary  # the log as processed: less its gross ranges
     names = result.vehicles[1:]
     pairs = list(got.banks)
@@ -114,7 +115,7 @@ def evaluate_fleet(sim: FleetSimulation, log: FleetLog, settings: Settings) -> F
         entry = entries[one, two]
         pair_log = log.pair(one, two)
         alone = Problem(pair_log, settings)
-        pairwise[one, two] = choice = choose(pair_log, bank, settings, alone)
+        pairwise[one, two] = choice = choose(pair_log, bank, settings, alone, rule)
         # the pair's graph alone at the truth: what its own ranges and odometry allow
         alone_bound.append(rms_sigmas(chain_bound(alone, {"1": sim.truth[one], "2": sim.truth[two]})[0])[0])
         times = pair_log.t[pair_log.kind == RANGE]
@@ -199,7 +200,7 @@ def run(sim_config: SimConfig | FleetConfig, settings: Settings, p: Params, seed
             if p.outlier_share is not None:
                 cfg = replace(cfg, motion=replace(cfg.motion, outlier_share=p.outlier_share))
             sim = simulate_fleet(cfg, seed)
-            metrics = evaluate_fleet(sim, apply_dropouts(p.dropouts, sim.log, seed), settings).metrics
+            metrics = evaluate_fleet(sim, apply_dropouts(p.dropouts, sim.log, seed), settings, p.rule).metrics
         else:
             if p.outlier_share is not None:
                 sim_config = replace(sim_config, outlier_share=p.outlier_share)

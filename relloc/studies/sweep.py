@@ -26,7 +26,7 @@ from relloc.io.gross import RULE as GROSS_RULE
 from relloc.io.toml import as_toml, read_toml
 from relloc.progress import bar as progress_bar
 from relloc.settings import CHOICES as SETTING_CHOICES
-from relloc.settings import RULE_ALIASES, RULES, rule_name
+from relloc.settings import RULE_ALIASES, RULES
 from relloc.sim.dropouts import TARGETS
 from relloc.sim.scenario import Scenario, ScenarioError, find_scenario, parse_scenario
 from relloc.studies.experiment import Params, metric_names, run
@@ -205,9 +205,6 @@ def parse_sweep(data: dict, path, seeds: str | None = None) -> Sweep:
         if refused:
             raise ScenarioError(f"{path}: [sweep] {refused[0]} is a pair sweep's only; a fleet's links come and go "
                                 "by its [fleet] windows, and range_loss loses each link's ranges")
-        rules = table.get("rule", "chi")
-        if any(rule_name(r) != "chi" for r in (rules if isinstance(rules, list) else [rules]) if r in CHOICES["rule"]):
-            raise ScenarioError(f"{path}: [sweep] rule: a fleet's candidates are the chi-count's; only chi")
     else:
         refused = [k for k in FLEET_PARAMS if k in table]
         if refused:
