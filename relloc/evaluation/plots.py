@@ -200,9 +200,23 @@ def _error_panels(axes, filt, smooth, truth, spans, span_label="dropout", legend
             if k == 2:  # a wrapped heading's error is within 180 degrees (the axis ran to 500)
                 lim = min(lim, 180.0)
             ax.set_ylim(-lim, lim)
+            if filt is not None:  # the axis is the smoother's: say where the filter runs off it
+                _off_the_axis(ax, _scale(k)(error_or_estimate(filt[0], filt[1])[:, k]), lim,
+                              "deg" if k == 2 else "m")
     if legend:
         axes[0].legend(fontsize=8, loc="upper right")
     axes[-1].set_xlabel(f"time into the log [s] (t - {t0:.3f})" if t0 else "t [s]")
+
+
+def _off_the_axis(ax, error, lim: float, unit: str) -> None:
+    """A note in the panel's corner, in the filter's colour, where its `error` leaves the axis (+-lim)."""
+    finite = error[np.isfinite(error)]
+    off = np.abs(finite) > lim
+    if off.any():
+        share = 100 * off.mean()
+        ax.text(0.01, 0.04, f"filter off the axis {share:.{0 if share >= 1 else 1}f} % of the time, "
+                f"up to {np.abs(finite).max():.3g} {unit}", transform=ax.transAxes, color="tab:orange", fontsize=7,
+                bbox={"facecolor": "white", "alpha": 0.8, "lw": 0, "pad": 1})
 
 
 def fleet_map(paths: dict, truths: dict, path, frame: str):
