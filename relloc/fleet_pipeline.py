@@ -100,6 +100,8 @@ def process_fleet(fleet: FleetLog, settings: Settings = Settings(), frame: str |
                           progress)
         settings = noise.settings
         noise_seconds = time.perf_counter() - begin
+        fleet, more = without_gross(fleet, settings.sigma_rho, source)  # at the noise the log shows, as a pair's
+        gross_ranges += more
     start = time.perf_counter()
     banks = pairwise_banks(fleet, settings, frame, progress, workers)
     filtered = time.perf_counter()

@@ -175,7 +175,8 @@ def process(log: Log, settings: Settings = Settings(), truth: Truth | None = Non
             progress: bool | None = False, calibrate: bool = False, source: str = "the log",
             rule: str = "chi") -> Processed:
     """The MHEKF and the smoother, on the log less the ranges no motion explains (io.gross, warned
-    of as `source`'s); with auto_noise, first the noise levels estimated from the log; with
+    of as `source`'s); with auto_noise, first the noise levels estimated from the log (and the
+    ranges no motion explains at that noise left out too); with
     calibrate, the smoother's answer then calibrated (smoother.calibration); `rule` (settings.RULES)
     picks filter.csv's hypothesis and the smoother's candidates.
     progress: bars on stderr for the filter and the smoother (None: only on a terminal)."""
@@ -186,6 +187,10 @@ def process(log: Log, settings: Settings = Settings(), truth: Truth | None = Non
         noise = estimate_noise(log, settings, progress=progress)
         settings = noise.settings
         noise_seconds = time.perf_counter() - begin
+        # and again at the noise the log shows: at the given sigma_rho (without settings the paper's 1 m)
+        # a jump of 20 m passed on ranges of 0.1 m noise
+        log, more = without_gross(log, settings.sigma_rho, source)
+        gross_ranges += more
     start = time.perf_counter()
     bank = run_mhekf(log, settings, progress, covariances=False)
     bank = bank.with_covariances(log, settings, [bank.winner(r) for r in RULES])  # all one reports

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from relloc.cli import _settings, main
-from relloc.io.gross import gross, without_gross
+from relloc.io.gross import gross, gross_rows, without_gross
 from relloc.io.log import RANGE, write_log, write_truth
 from relloc.sim.fleet import simulate_fleet
 from relloc.sim.scenario import load_scenario
@@ -146,3 +146,23 @@ def test_a_fleets_gross_range_is_its_links_and_counted():
         warnings.simplefilter("ignore")
         got = process_fleet(spiked, scenario.settings, workers=1)
     assert got.summary["gross_ranges"] == 1 and len(got.fleet.t) == len(log.t) - 1
+
+
+def test_auto_noise_leaves_out_what_no_motion_explains_at_the_noise_it_found():
+    """A review's find: without settings the gross check ran at the paper's sigma_rho alone, so on
+    ranges of 0.1 m noise a 22 m reading among 3 m ones was kept. Here the paper case with a
+    sigma_rho five times its own given: a reading 60 m off passes the check at 5 m (100 m of
+    margin) and not at the 1 m the noise estimate finds."""
+    from relloc.pipeline import process
+    from relloc.settings import Settings
+
+    log = simulate(seed=1).log
+    ranges = np.flatnonzero(log.kind == RANGE)
+    bad = ranges[40]
+    log.range[bad] += 60.0
+    given = Settings(sigma_rho=5.0)
+    assert bad not in gross_rows(log, given.sigma_rho) and bad in gross_rows(log, 1.0)
+    with pytest.warns(UserWarning, match=r"1 range\(s\) no motion explains left out"):
+        got = process(log, given, auto_noise=True)
+    assert got.summary.gross_ranges == 1 and got.summary.settings.sigma_rho < 1.5
+    assert process(log, given).summary.gross_ranges == 0
