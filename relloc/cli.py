@@ -180,6 +180,7 @@ def cmd_filter(args) -> int:
 
     settings = _settings(args, log, given)
     print(_defaults_line(args, settings, False))
+    _compiled()
     log, _ = without_gross(log, settings.sigma_rho, args.log)
     start = time.perf_counter()
     result = run_mhekf(log, settings, None if args.progress else False)
@@ -211,6 +212,7 @@ def cmd_process(args) -> int:
     used = explained(log, settings.sigma_rho)  # as process will use it: less its gross ranges
     auto_noise = _auto_noise(args, enough_ranges(used.t[used.kind == RANGE]))
     print(_defaults_line(args, settings, auto_noise))
+    _compiled()
     result = process(log, settings, truth, auto_noise=auto_noise, progress=None if args.progress else False,
                      calibrate=_calibrate(args), source=args.log, rule=args.rule)
     result = replace(result, summary=replace(result.summary, settings_source=args.settings or "log"))
@@ -239,6 +241,16 @@ def cmd_process(args) -> int:
     print(f"{_noise_seconds(s.seconds)}filter {s.seconds['filter']:.2f} s, smoother {s.seconds['smoother']:.2f} s; "
           f"wrote {', '.join(p.name for p in written)} to {Path(args.out).resolve()}/")
     return 0
+
+
+def _compiled() -> None:
+    """The filter compiled before the work is timed, and said so where that took a while (an
+    install's first run): it was charged to the first timed step, auto-noise's 12.5 s against 1.4 s."""
+    from relloc.filter.mhekf import compile_filter  # deferred: numba loads slowly
+
+    spent = compile_filter()
+    if spent > 1.0:
+        print(f"compiled the filter in {spent:.1f} s (an install's first run: numba keeps it)")
 
 
 def _auto_noise(args, enough: bool) -> bool:
@@ -275,7 +287,8 @@ def _noise_line(noise: dict, seconds: float) -> str:
     run first at the given noise, and the rounds), in a line."""
     return (f"auto-noise: sigma_rho {noise['sigma_rho']:.4g} m after {len(noise['rounds'])} rounds"
             + ("" if noise["converged"] else " (NOT settled: the last round's)") + " "
-            f"({seconds:.1f} s, {sum(r['seconds'] for r in noise['rounds']):.1f} s of it the rounds), from "
+            f"({seconds:.1f} s: the filter and smoother at the given sigma_rho, then the rounds' "
+            f"{sum(r['seconds'] for r in noise['rounds']):.1f} s), from "
             f"{noise['held_out']} ranges left out (the odometry's kept: sigma_v {noise['sigma_v']:.4g} m/s, "
             f"sigma_omega {noise['sigma_omega']:.4g} rad/s)")
 
@@ -326,6 +339,7 @@ def _process_fleet(args, given: Settings | None) -> int:
     used = explained(fleet, settings.sigma_rho)  # as process_fleet will use it: less its gross ranges
     auto_noise = _auto_noise(args, enough_ranges(used.t[used.kind == RANGE]))
     print(_defaults_line(args, settings, auto_noise))
+    _compiled()
     result = process_fleet(fleet, settings, frame, truth, progress=None if args.progress else False,
                            auto_noise=auto_noise, calibrate=_calibrate(args), source=args.log, rule=args.rule)
     result.summary["settings_source"] = args.settings or "log"
@@ -464,6 +478,7 @@ def cmd_demo(args) -> int:
     with held():  # Ctrl-C waits for the import's end (relloc.interrupts)
         from relloc.studies.demo import run_demo  # deferred: gtsam, numba and matplotlib take seconds to load
 
+    _compiled()
     with staged_folder(args.out) as stage:  # every output moved in at the end, or none
         demo = run_demo(stage, args.seed, None if args.progress else False)
     print(f"relloc demo: {demo.scenario.description}, seed {args.seed}")

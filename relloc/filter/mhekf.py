@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import math
+import time
 
 import numpy as np
 
 from relloc.filter.bank import BankResult, check_memory, run_bank
 from relloc.geometry import wrap
-from relloc.io.log import ODOM, Log, check_log, first_range
+from relloc.io.log import ODOM, RANGE, Log, check_log, first_range
 from relloc.settings import Settings
 
 
@@ -58,3 +59,16 @@ def run_mhekf(log: Log, settings: Settings = Settings(), progress: bool | None =
     check_log(log)
     x0, P0 = initial_guesses(log, settings)
     return run_bank(log, x0, P0, settings, progress, covariances)
+
+
+def compile_filter() -> float:
+    """Seconds spent making the filter's compiled steps ready (numba: compiled on an install's first
+    run, about 10 s, then loaded from its cache in a fraction of one), on a log of four rows: the
+    commands call it before the work is timed, so that no step's time holds a compilation."""
+    begin = time.perf_counter()
+    nan = math.nan
+    log = Log.from_rows([0.0, 0.0, 0.5, 1.0], [ODOM, ODOM, RANGE, ODOM], [1, 2, 0, 2], [1.0, 1.0, nan, 1.0],
+                        [0.0, 0.0, nan, 0.0], [nan, nan, 5.0, nan], [nan] * 4)
+    for coordinates in ("polar", "cartesian"):
+        run_mhekf(log, Settings(coordinates=coordinates, n_eta=2, n_psi=1))
+    return time.perf_counter() - begin
