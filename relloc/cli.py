@@ -179,7 +179,7 @@ def cmd_filter(args) -> int:
         from relloc.filter.mhekf import run_mhekf  # deferred: numba loads slowly; a bad log needs none
 
     settings = _settings(args, log, given)
-    print(_defaults_line(args, settings, False))
+    print(_defaults_line(args, settings, False, log))
     _compiled()
     log, _ = without_gross(log, settings.sigma_rho, args.log)
     start = time.perf_counter()
@@ -211,7 +211,7 @@ def cmd_process(args) -> int:
     settings = _settings(args, log, given)
     used = explained(log, settings.sigma_rho)  # as process will use it: less its gross ranges
     auto_noise = _auto_noise(args, enough_ranges(used.t[used.kind == RANGE]))
-    print(_defaults_line(args, settings, auto_noise))
+    print(_defaults_line(args, settings, auto_noise, log))
     _compiled()
     result = process(log, settings, truth, auto_noise=auto_noise, progress=None if args.progress else False,
                      calibrate=_calibrate(args), source=args.log, rule=args.rule)
@@ -264,17 +264,44 @@ def _calibrate(args) -> bool:
     return args.calibrate if args.calibrate is not None else not args.settings
 
 
-def _defaults_line(args, settings: Settings, auto_noise: bool) -> str:
-    """Where the estimator's settings came from, in a line."""
+LOG_SCALED = {"p0_sigma_xy": "m", "range_kernel": "", "sigma_v": "m/s", "sigma_omega": "rad/s"}  # settings.for_log's
+
+
+def _defaults_line(args, settings: Settings, auto_noise: bool, log) -> str:
+    """Where the estimator's settings came from, in a line; of a settings file, where it leaves
+    relloc's defaults that the log's would change, and what it turns off (a review's find: a file of
+    sigma_rho alone took the rest from the paper's 100 m case, without a word)."""
+    smoother = hasattr(args, "calibrate")  # relloc process; relloc filter has no kernel and no calibration
     if args.settings:
-        return f"settings: {args.settings}" + (", sigma_rho from the log" if auto_noise else "")
+        line = f"settings: {args.settings}" + (", sigma_rho from the log" if auto_noise else "")
+        own, default = log_settings(explained(log, Settings().sigma_rho)), Settings()
+        left = [f"{name} {_shown(getattr(settings, name), unit)} (the log's {_shown(getattr(own, name), unit)})"
+                for name, unit in LOG_SCALED.items() if (smoother or name != "range_kernel")
+                and getattr(settings, name) == getattr(default, name) and _differs(getattr(own, name), getattr(default, name))]
+        if left:
+            line += "; where it leaves relloc's defaults (the paper's case), the log's differ: " + ", ".join(left)
+        off = [option for option, on in (("auto-noise", auto_noise), ("calibrate", _calibrate(args)))
+               if not on] if smoother else []
+        if off:
+            line += f"; off: {' and '.join(off)} ({', '.join('--' + o for o in off)} to turn on)"
+        return line
     rho = "sigma_rho from the log (--no-auto-noise for the paper's)" if auto_noise else "the paper's sigma_rho"
     if not auto_noise and getattr(args, "auto_noise", False) is None:  # relloc filter has no such option
         rho += " (too few ranges to estimate it from the log)"
+    kernel = f"a {settings.range_kernel} kernel on the ranges, " if smoother else ""
     return (f"settings: none given, the log's: each guess's position sigma {settings.p0_sigma_xy:.3g} m ({P0_SHARE:g} "
-            f"of the first range), a {settings.range_kernel} kernel on the ranges, {rho}, odometry sigma_v "
+            f"of the first range), {kernel}{rho}, odometry sigma_v "
             f"{settings.sigma_v:.3g} m/s and sigma_omega {settings.sigma_omega:.3g} rad/s (each the larger of the "
             f"paper's and the log's scatter)")
+
+
+def _differs(a, b) -> bool:
+    """Another kernel, or a sigma over 1.5 times the other (the paper's 10 m against a log's 10.1 m is not)."""
+    return a != b if isinstance(a, str) else max(a, b) > 1.5 * min(a, b)
+
+
+def _shown(value, unit: str) -> str:
+    return f"{value:.3g} {unit}" if unit else str(value)
 
 
 def _noise_seconds(seconds: dict) -> str:
@@ -338,7 +365,7 @@ def _process_fleet(args, given: Settings | None) -> int:
     settings = _settings(args, fleet, given)
     used = explained(fleet, settings.sigma_rho)  # as process_fleet will use it: less its gross ranges
     auto_noise = _auto_noise(args, enough_ranges(used.t[used.kind == RANGE]))
-    print(_defaults_line(args, settings, auto_noise))
+    print(_defaults_line(args, settings, auto_noise, fleet))
     _compiled()
     result = process_fleet(fleet, settings, frame, truth, progress=None if args.progress else False,
                            auto_noise=auto_noise, calibrate=_calibrate(args), source=args.log, rule=args.rule)

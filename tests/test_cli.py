@@ -18,7 +18,7 @@ import pytest
 from relloc.cli import _table, main
 from relloc.evaluation import plots
 from relloc.evaluation.metrics import RuleSummary
-from relloc.io.log import ESTIMATE_COLUMNS, ODOM, PROCESS_OUTPUTS, RANGE, first_range, read_log, write_log
+from relloc.io.log import ESTIMATE_COLUMNS, ODOM, PROCESS_OUTPUTS, RANGE, first_range, log_settings, read_log, write_log
 from relloc.pipeline import _check_finite, strict_json
 from relloc.settings import Settings
 from relloc.sim.scenario import load_scenario
@@ -603,6 +603,31 @@ def test_process_without_settings_uses_the_logs_and_says_so(tmp_path, capsys):
         first = capsys.readouterr().out.splitlines()[0]
         assert "the paper's sigma_rho" in first and ("too few ranges" in first) == (path == short)
 
+
+def test_a_settings_file_of_one_field_says_what_it_leaves_at_relloc_defaults_and_turns_off(tmp_path, capsys):
+    """A review's find: a file of sigma_rho alone took every other field from relloc.Settings (the
+    paper's 100 m case: each guess 10 m, no kernel) and turned auto-noise and calibration off, all
+    without a word; the first line now says where those defaults differ from the log's and what is off."""
+    assert main(["simulate", "paper-hardware", "--seed", "1", "--out", str(tmp_path / "sim")]) == 0
+    log = str(tmp_path / "sim" / "log.csv")
+    own = log_settings(read_log(log))
+    part = tmp_path / "part.toml"
+    part.write_text("[estimator]\nsigma_rho = 0.02\n")
+    capsys.readouterr()
+    assert main(["process", log, "--out", str(tmp_path / "out"), "--settings", str(part), "--no-progress"]) == 0
+    first = capsys.readouterr().out.splitlines()[0]
+    assert first.startswith(f"settings: {part}; where it leaves relloc's defaults (the paper's case), the log's "
+                            f"differ: p0_sigma_xy 10 m (the log's {own.p0_sigma_xy:.3g} m), range_kernel none (the "
+                            "log's huber)"), first
+    assert first.endswith("; off: auto-noise and calibrate (--auto-noise, --calibrate to turn on)")
+    assert main(["process", log, "--out", str(tmp_path / "out"), "--settings", "paper-hardware", "--calibrate",
+                 "--no-progress"]) == 0  # the hardware case's own file: its sigmas the log's scale
+    first = capsys.readouterr().out.splitlines()[0]
+    assert first.startswith("settings: paper-hardware") and "p0_sigma_xy" not in first
+    assert first.endswith("; off: auto-noise (--auto-noise to turn on)"), first
+    assert main(["filter", log, "--out", str(tmp_path / "f"), "--settings", str(part), "--no-progress"]) == 0
+    first = capsys.readouterr().out.splitlines()[0]  # a filter has no kernel and no calibration
+    assert "p0_sigma_xy 10 m" in first and "range_kernel" not in first and "off:" not in first
 
 def test_process_says_when_the_filters_choice_took_the_lead(tmp_path, capsys):
     """filter.csv shows the hypothesis chosen at the end throughout: process says from when it led, and
