@@ -52,7 +52,10 @@ from relloc.sim.simulator import simulate
 
 def _given(args) -> Settings | None:
     """--settings' estimator settings (None without them): read before the log, so that a misspelt
-    name is an error before any work."""
+    name is an error before any work; a --truth that is not there is one too, named as the option."""
+    if args.truth and not Path(args.truth).is_file():
+        raise LogError(f"--truth {args.truth}: " + ("a folder, not a truth file" if Path(args.truth).is_dir()
+                                                    else "no such file"))
     return load_scenario(args.settings).settings if args.settings else None
 
 
@@ -174,6 +177,7 @@ def cmd_filter(args) -> int:
         raise LogError(f"{args.log}: a fleet log (a peer column): relloc filter reads pair logs; relloc process "
                        "reads fleet logs (its filter.csv holds each pairwise MHEKF to the frame vehicle)")
     log = read_log(args.log, args.lenient)
+    _one_sided_headings(log, args.log)
     truth = _pair_truth(args.truth, log) if args.truth else None
     with held():  # Ctrl-C waits for the import's end (relloc.interrupts)
         from relloc.filter.mhekf import run_mhekf  # deferred: numba loads slowly; a bad log needs none
@@ -203,6 +207,7 @@ def cmd_process(args) -> int:
         raise LogError(f"--frame {args.frame}: a pair log's frame is vehicle 2 (a fleet log, with a peer column, "
                        "may name any)")
     log = read_log(args.log, args.lenient)
+    _one_sided_headings(log, args.log)
     truth = _pair_truth(args.truth, log) if args.truth else None
     with held():  # Ctrl-C waits for the import's end (relloc.interrupts)
         from relloc.pipeline import process, write_outputs  # deferred: gtsam, numba load slowly; a bad log needs none
@@ -237,10 +242,21 @@ def cmd_process(args) -> int:
     if s.calibration is not None:
         print(s.calibration.line())
     if s.nonpositive_ranges:
-        print(f"{s.nonpositive_ranges} ranges at or below zero (noise on close passes) used as measured")
+        print(f"{s.nonpositive_ranges} range{'s' * (s.nonpositive_ranges > 1)} at or below zero (noise on close "
+              "passes) used as measured")
     print(f"{_noise_seconds(s.seconds)}filter {s.seconds['filter']:.2f} s, smoother {s.seconds['smoother']:.2f} s; "
           f"wrote {', '.join(p.name for p in written)} to {Path(args.out).resolve()}/")
     return 0
+
+
+def _one_sided_headings(log, path) -> None:
+    """A warning where only one vehicle has heading rows: the relative heading needs both (a review's
+    find: they were left unused without a word)."""
+    rows = log.kind == HEADING
+    if rows.any() and not log.has_headings:
+        warnings.warn(f"{path}: heading rows of vehicle {int(log.vehicle[rows][0])} only: the relative heading "
+                      "needs both vehicles', so they are not used (the filter samples the heading)", UserWarning,
+                      stacklevel=2)
 
 
 def _compiled() -> None:
@@ -342,6 +358,10 @@ def _process_fleet(args, given: Settings | None) -> int:
     frame_t = fleet.t[(fleet.kind == ODOM) & (fleet.vehicle == fleet.vehicles.index(frame))]
     ranged = {n for a, b, _ in fleet.ranged_pairs() for n in (a, b) if frame in (a, b)} - {frame}
     if truth is not None:
+        strangers = sorted(set(truth) - set(fleet.vehicles))
+        if strangers:  # a misspelt id showed only as its vehicle's "not scored"
+            warnings.warn(f"{args.truth}: truth rows of vehicle{'s' * (len(strangers) > 1)} {', '.join(strangers)}, "
+                          f"not in the log (its: {', '.join(fleet.vehicles)}): not used", UserWarning, stacklevel=1)
         if frame not in truth:
             raise LogError(f"{args.truth}: no truth rows of the frame vehicle {frame!r} (every score is in its frame)")
         unscored = [name for name in fleet.vehicles if name not in truth]

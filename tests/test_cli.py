@@ -650,3 +650,26 @@ def test_process_says_when_the_filters_choice_took_the_lead(tmp_path, capsys):
             assert online["mean_nees"] is None and online["position_rmse"] > 2 * f["accuracy"]["position_rmse"]
         else:
             assert "online_accuracy" not in f and "RMSE" not in line
+
+
+def test_small_things_a_new_user_met(tmp_path, capsys):
+    """A review's finds: a --truth that is not there named as the option, before the work; a settings
+    file with a byte-order mark read (the CSV files are) and a folder named as one; heading rows of
+    one vehicle warned of (the relative heading needs both: they were left unused without a word)."""
+    assert main(["simulate", "paper-mhekf", "--seed", "1", "--out", str(tmp_path / "sim")]) == 0
+    log = str(tmp_path / "sim" / "log.csv")
+    capsys.readouterr()
+    for truth, message in (("nope.csv", "--truth nope.csv: no such file"),
+                           (str(tmp_path), f"--truth {tmp_path}: a folder, not a truth file")):
+        assert main(["process", log, "--truth", truth, "--out", str(tmp_path / "o"), "--settings", "nope"]) == 2
+        assert message in capsys.readouterr().err  # before the settings (misspelt here) and the log
+    bom = tmp_path / "bom.toml"
+    bom.write_bytes(b"\xef\xbb\xbf[estimator]\nsigma_rho = 2.0\n")
+    assert main(["filter", log, "--out", str(tmp_path / "f"), "--settings", str(bom), "--no-progress"]) == 0
+    assert main(["filter", log, "--out", str(tmp_path / "f"), "--settings", str(tmp_path)]) == 2
+    assert f"{tmp_path}: a folder, not a scenario file" in capsys.readouterr().err
+    one = tmp_path / "one.csv"  # the paper case's heading rows, vehicle 1's alone
+    one.write_text("".join(line for line in Path(log).read_text().splitlines(keepends=True) if ",heading,2," not in line))
+    with pytest.warns(UserWarning, match=f"{one}: heading rows of vehicle 1 only: the relative heading needs both"):
+        assert main(["filter", str(one), "--out", str(tmp_path / "f1"), "--settings", "paper-mhekf",
+                     "--no-progress"]) == 0

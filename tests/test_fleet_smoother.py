@@ -544,11 +544,13 @@ def test_a_truth_missing_a_vehicle_scores_the_others(tmp_path, capsys):
 
     sim = _fleet_case(n=3, duration=20.0, seed=2)
     write_fleet_log(sim.log, tmp_path / "log.csv")
-    write_world_truth({k: v for k, v in sim.truth.items() if k != "3"}, tmp_path / "truth.csv")
+    # vehicle 3's rows as if its id were misspelt: a truth of a vehicle not in the log is warned of too
+    write_world_truth({("33" if k == "3" else k): v for k, v in sim.truth.items()}, tmp_path / "truth.csv")
     out = tmp_path / "out"
-    with pytest.warns(UserWarning, match="no truth rows of vehicle 3: not scored"):
+    with pytest.warns(UserWarning, match="no truth rows of vehicle 3: not scored") as caught:
         assert main(["process", str(tmp_path / "log.csv"), "--truth", str(tmp_path / "truth.csv"), "--settings",
                      "fleet-4", "--frame", "2", "--out", str(out), "--no-progress"]) == 0
+    assert any("truth rows of vehicle 33, not in the log (its: " in str(w.message) for w in caught)
     printed = capsys.readouterr()
     assert "vehicle 1: " in printed.out and "pair 1-2" in printed.out.replace("pair 2-1", "pair 1-2")
     summary = json.loads((out / "summary.json").read_text())

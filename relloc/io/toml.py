@@ -14,9 +14,11 @@ BARE_KEY = re.compile(r"[A-Za-z0-9_-]+")
 def read_toml(path: Path, error: type[Exception], what: str) -> dict:
     """A TOML file's tables; a missing, unreadable or invalid file raises `error` naming it."""
     try:
-        return tomllib.loads(path.read_text(encoding="utf-8"))
+        return tomllib.loads(path.read_text(encoding="utf-8-sig"))  # a byte-order mark, as the CSV reader takes it
     except FileNotFoundError:
         raise error(f"{path}: no such {what} file") from None
+    except IsADirectoryError:
+        raise error(f"{path}: a folder, not a {what} file") from None
     except (OSError, UnicodeDecodeError) as err:
         raise error(f"{path}: cannot read: {err}") from None
     except tomllib.TOMLDecodeError as err:
