@@ -195,7 +195,7 @@ BAD_SCENARIOS = {
                     'sigma_omega = 0.01\nsigma_rho = 1.0\nspeeed = 3.0\n[estimator]\n', "unknown key(s) speeed"),
     "missing key": ('name = "x"\n[simulation]\nkind = "random"\n[estimator]\n', "missing key(s) duration"),
     "wrong type": ('name = "x"\n[simulation]\nkind = "random"\nduration = "long"\nrate = 10.0\nsigma_v = 0.1\n'
-                   'sigma_omega = 0.01\nsigma_rho = 1.0\n[estimator]\n', "duration must be float"),
+                   'sigma_omega = 0.01\nsigma_rho = 1.0\n[estimator]\n', "duration must be a number"),
     "unknown option": ('name = "x"\n[simulation]\nkind = "random"\nduration = 10.0\nrate = 10.0\nsigma_v = 0.1\n'
                        'sigma_omega = 0.01\nsigma_rho = 1.0\n[estimator]\nsigma_rho = 1.0\nsigma_v = 0.1\n'
                        'sigma_omega = 0.01\np0_sigma_xy = 10.0\np0_sigma_dpsi = 0.05\ncoordinates = "spherical"\n',

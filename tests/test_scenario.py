@@ -49,10 +49,15 @@ def test_a_settings_file_may_hold_any_subset_of_the_settings(tmp_path):
 
 @pytest.mark.parametrize("text, message", [
     ("[estimator]\nsigma_rh = 0.2\n", "[estimator] unknown key(s) sigma_rh"),
-    ("[estimator]\nsigma_rho = \"wide\"\n", "[estimator] sigma_rho must be float"),
+    ("[estimator]\nsigma_rho = \"wide\"\n", "[estimator] sigma_rho must be a number"),
     ("[estimator]\nsoften = [2.0, 0.5]\n", "soften must be a list of finite numbers >= 1, got [2.0, 0.5]"),
     ("[estimator]\nsoften = 2.0\n", "[estimator] soften must be a list of numbers, got 2.0"),
     ('name = "x"\n', "neither an [estimator] nor a [simulation] table"),
+    # a review's: say what to do
+    ("[estimator]\nsigma_roh = 0.2\n", "[estimator] unknown key(s) sigma_roh (did you mean sigma_rho?); known: "),
+    ("sigma_rho = 0.2\n[estimator]\n", "(sigma_rho is a key of [estimator]: put it under that table's header)"),
+    ("[estimator]\nsigma_rho = -0.2\n", "[estimator] sigma_rho must be a finite number >= 1e-06, got -0.2"),
+    ("[estimator]\nsigma_rho = 0.0\n", "[estimator] sigma_rho must be a finite number >= 1e-06, got 0.0"),
 ])
 def test_a_bad_settings_file_names_the_file_and_the_key(tmp_path, text, message):
     path = tmp_path / "bad.toml"

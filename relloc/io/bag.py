@@ -57,7 +57,7 @@ from rosbags.typesys import Stores, get_typestore
 
 from relloc.io.fleet import FleetLog, check_fleet, pair_truth, tidy_fleet
 from relloc.io.log import HEADING, ODOM, RANGE, VEHICLE_ID, Log, LogError, Truth
-from relloc.io.toml import as_toml, read_toml
+from relloc.io.toml import as_toml, read_toml, unknown_keys
 
 RANGE_TYPES = {"range": ("sensor_msgs/msg/Range",), "data": ("std_msgs/msg/Float32", "std_msgs/msg/Float64")}
 ODOM_TYPES = ("nav_msgs/msg/Odometry",)
@@ -141,7 +141,7 @@ def _checked(table: dict, label: str, schema: dict, path) -> dict:
     """A topics file's table, its keys checked against `schema`; `label` names it in messages."""
     unknown = sorted(set(table) - set(schema))
     if unknown:
-        raise BagError(f"{path}: {label} unknown key(s) {', '.join(unknown)}; known: {', '.join(sorted(schema))}")
+        raise BagError(f"{path}: {label} unknown key(s) {unknown_keys(unknown, schema)}; known: {', '.join(sorted(schema))}")
     for key, (kind, required) in schema.items():
         if key not in table:
             if required:
@@ -182,7 +182,7 @@ def load_topics(path) -> Topics | FleetTopics:
     data = read_toml(path, BagError, "topics")
     unknown = sorted(set(data) - set(SCHEMA) - set(FLEET_SECTIONS))
     if unknown:
-        raise BagError(f"{path}: unknown key(s) {', '.join(unknown)}; "
+        raise BagError(f"{path}: unknown key(s) {unknown_keys(unknown, set(SCHEMA) | set(FLEET_SECTIONS))}; "
                        f"known: {', '.join(sorted(set(SCHEMA) | set(FLEET_SECTIONS)))}")
     if any(name in data for name in FLEET_SECTIONS):
         both = [f"[{name}]" for name in REQUIRED_SECTIONS if name in data]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import datetime
+import difflib
 import json
 import re
 import tomllib
@@ -23,6 +24,12 @@ def read_toml(path: Path, error: type[Exception], what: str) -> dict:
         raise error(f"{path}: cannot read: {err}") from None
     except tomllib.TOMLDecodeError as err:
         raise error(f"{path}: not valid TOML: {err}") from None
+
+
+def unknown_keys(unknown, known) -> str:
+    """Unknown keys as an error lists them, each with the known one nearest its spelling where one is near."""
+    return ", ".join(key + (f" (did you mean {near[0]}?)" if (near := difflib.get_close_matches(key, list(known), 1))
+                            else "") for key in unknown)
 
 
 def as_toml(value) -> str:

@@ -8,7 +8,7 @@ from dataclasses import dataclass, fields, replace
 from importlib import resources
 from pathlib import Path
 
-from relloc.io.toml import as_toml, read_toml
+from relloc.io.toml import as_toml, read_toml, unknown_keys
 from relloc.settings import CHOICES, Settings
 from relloc.sim.fleet import FleetConfig
 from relloc.sim.simulator import KINDS, SimConfig
@@ -44,7 +44,7 @@ def _typed(cls, table: dict, section: str, path, exclude=()) -> dict:
     known = {f.name for f in fields(cls)} - set(exclude)
     unknown = sorted(set(table) - known)
     if unknown:
-        raise ScenarioError(f"{path}: [{section}] unknown key(s) {', '.join(unknown)}; "
+        raise ScenarioError(f"{path}: [{section}] unknown key(s) {unknown_keys(unknown, known)}; "
                             f"known: {', '.join(sorted(known))}")
     missing = [k for k in REQUIRED[section] if k not in table]
     if missing:
@@ -70,12 +70,15 @@ def _typed(cls, table: dict, section: str, path, exclude=()) -> dict:
         else:
             good = isinstance(value, str)
         if not good:
-            kind = "a whole number >= 1" if int in wanted else wanted[0].__name__
+            kind = "a whole number >= 1" if int in wanted else KINDS_SAID.get(wanted[0], wanted[0].__name__)
             raise ScenarioError(f"{path}: [{section}] {key} must be {kind}, got {as_toml(value)}")
-        if float in wanted and value < 0:
+        if float in wanted and value < 0 and cls is not Settings:  # Settings says its own bounds (sigmas >= 1e-06)
             raise ScenarioError(f"{path}: [{section}] {key} must be >= 0, got {as_toml(value)}")
         out[key] = value
     return out
+
+
+KINDS_SAID = {float: "a number", str: "text in quotes", bool: "true or false"}
 
 
 def load_scenario(path) -> Scenario:
@@ -102,7 +105,12 @@ def parse_scenario(data: dict, path, extra: tuple[str, ...] = ()) -> Scenario:
     known = TOP_KEYS | set(extra)
     unknown = sorted(set(data) - known)
     if unknown:
-        raise ScenarioError(f"{path}: unknown key(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
+        tables = {"estimator": set(Settings.names()), "simulation": {f.name for f in fields(SimConfig)},
+                  "fleet": {f.name for f in fields(FleetConfig)}}
+        home = next(((key, table) for key in unknown for table, names in tables.items() if key in names), None)
+        hint = f" ({home[0]} is a key of [{home[1]}]: put it under that table's header)" if home else ""
+        raise ScenarioError(f"{path}: unknown key(s) {unknown_keys(unknown, known)}; known: {', '.join(sorted(known))}"
+                            + hint)
     if "simulation" not in data and "estimator" not in data:
         raise ScenarioError(f"{path}: neither an [estimator] nor a [simulation] table")
     for section in ("simulation", "estimator", "fleet"):

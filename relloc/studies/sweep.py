@@ -23,7 +23,7 @@ from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass, fields, replace
 
 from relloc.io.gross import RULE as GROSS_RULE
-from relloc.io.toml import as_toml, read_toml
+from relloc.io.toml import as_toml, read_toml, unknown_keys
 from relloc.progress import bar as progress_bar
 from relloc.settings import CHOICES as SETTING_CHOICES
 from relloc.settings import RULE_ALIASES, RULES
@@ -195,7 +195,7 @@ def parse_sweep(data: dict, path, seeds: str | None = None) -> Sweep:
         raise ScenarioError(f"{path}: a sweep needs a [sweep] table with at least one axis or seeds")
     unknown = sorted(set(table) - set(PARAM_NAMES) - {"seeds"})
     if unknown:
-        raise ScenarioError(f"{path}: [sweep] unknown key(s) {', '.join(unknown)}; "
+        raise ScenarioError(f"{path}: [sweep] unknown key(s) {unknown_keys(unknown, [*PARAM_NAMES, 'seeds'])}; "
                             f"known: seeds, {', '.join(PARAM_NAMES)}")
     fixed = {"outlier_share": scenario.sim.outlier_share, "n_eta": scenario.settings.n_eta}
     fleet = scenario.fleet is not None
