@@ -34,6 +34,7 @@ from relloc.io.log import (
     check_file_out,
     check_out,
     columns,
+    first_range,
     into_log,
     log_settings,
     read_log,
@@ -240,7 +241,7 @@ def cmd_process(args) -> int:
                      f"{share:.{0 if share >= 1 else 1}f} % of the estimates the truth covers further from one)")
     print(line + (" (AMBIGUOUS: another answer fits about as well)" if sm.ambiguous else ""))
     if s.calibration is not None:
-        print(s.calibration.line())
+        print(s.calibration.line((s.settings.speed_scale, s.settings.turn_scale)))
     if s.nonpositive_ranges:
         print(f"{s.nonpositive_ranges} range{'s' * (s.nonpositive_ranges > 1)} at or below zero (noise on close "
               "passes) used as measured")
@@ -305,8 +306,9 @@ def _defaults_line(args, settings: Settings, auto_noise: bool, log) -> str:
     if not auto_noise and getattr(args, "auto_noise", False) is None:  # relloc filter has no such option
         rho += " (too few ranges to estimate it from the log)"
     kernel = f"a {settings.range_kernel} kernel on the ranges, " if smoother else ""
+    basis = "the first range" if first_range(log) > 0 else "1 m: the first range is not above zero"
     return (f"settings: none given, the log's: each guess's position sigma {settings.p0_sigma_xy:.3g} m ({P0_SHARE:g} "
-            f"of the first range), {kernel}{rho}, odometry sigma_v "
+            f"of {basis}), {kernel}{rho}, odometry sigma_v "
             f"{settings.sigma_v:.3g} m/s and sigma_omega {settings.sigma_omega:.3g} rad/s (each the larger of the "
             f"paper's and the log's scatter)")
 
@@ -395,7 +397,7 @@ def _process_fleet(args, given: Settings | None) -> int:
     if "auto_noise" in s:
         print(_noise_line(s["auto_noise"], s["seconds"]["auto_noise"]))
     if result.calibration is not None:
-        print(result.calibration.line())
+        print(result.calibration.line((settings.speed_scale, settings.turn_scale)))
 
     def placed(p) -> str:
         return ("the search grew from it" if p["anchor"] is None else
@@ -649,8 +651,8 @@ def _estimator_parser(sub, name: str, help_text: str, log_help: str) -> argparse
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--truth", help="a truth CSV: errors in the output (a pair's form or the world form; a fleet's: "
                    "the world form)")
-    p.add_argument("--settings", help="a scenario file whose [estimator] settings are used, or the name of one in "
-                   "scenarios/ (e.g. mrclam; default: settings from the log)")
+    p.add_argument("--settings", help="a scenario file whose [estimator] settings are used, or the name of one "
+                   "shipped with relloc (e.g. mrclam, paper-mhekf; default: settings from the log)")
     p.add_argument("--n-eta", type=_count(1, MAX_N_ETA), help="bearing hypotheses (default: sized from P0 and the first range)")
     p.add_argument("--n-psi", type=_count(1, MAX_N_PSI),
                    help=f"heading hypotheses (default: 1 with heading rows, else {Settings().n_psi_auto})")
@@ -718,8 +720,8 @@ def parser() -> argparse.ArgumentParser:
                         "(default: on without --settings)")
     r.add_argument("--calibrate", action=argparse.BooleanOptionalAction, default=None,
                    help="estimate each vehicle's odometry scales and turn bias, a range bias and the odometry's "
-                        "time offset with the trajectories, each where the log determines it (default: on "
-                        "without --settings)")
+                        "time offset with the trajectories, each where the log determines it, kept where it fits "
+                        "better than chance, applied to smoother.csv (default: on without --settings)")
     r.set_defaults(func=cmd_process)
 
     imp = sub.add_parser("import", help="a real recording into a contract log: an MR.CLAM dataset or a ROS bag")

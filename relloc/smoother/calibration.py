@@ -75,18 +75,22 @@ class CalibrationEstimate:
         out.update(kept=self.kept, converged=self.converged, cost_fall=self.fall, needed=self.needed)
         return out
 
-    def line(self) -> str:
-        """What was estimated, in a line."""
-        labels = [f"{kind} {name}" for name in self.names for kind in EACH] + list(SHARED)
+    def line(self, scales: tuple[float, float] = (1.0, 1.0)) -> str:
+        """What was estimated, in a line; `scales`: the settings' speed_scale and turn_scale, which
+        the vehicles' scales multiply."""
+        labels = [f"vehicle {name} {kind}" for name in self.names for kind in EACH] + list(SHARED)
         on = [f"{k} {v:.4g} ± {s:.2g}" for k, v, s, o in zip(labels, self.theta, self.sigma, self.on) if o]
         off = [k for k, o in zip(labels, self.on) if not o]
         if not on:
             return "calibration: nothing determined by the log (left nominal)"
-        verdict = ("kept" if self.kept else
+        verdict = ("kept: smoother.csv is calibrated (the filter's answer is not)" if self.kept else
                    f"NOT kept (left nominal): not converged in {ROUNDS} rounds (a direction the log leaves flat)"
-                   if not self.converged else f"NOT kept (left nominal): its fall {self.fall:.2f} (less its priors' "
-                   f"share) under the {self.needed:.2f} that fitting noise with {len(on)} parameters exceeds at 1 %")
-        return (f"calibration: {', '.join(on)}" + (f"; not determined (left nominal): {', '.join(off)}" if off else "")
+                   if not self.converged else f"NOT kept (left nominal): it lowers the cost by {self.fall:.2f} (its "
+                   f"priors' share taken off), where fitting pure noise with {len(on)} parameters lowers it by "
+                   f"{self.needed:.2f} one time in a hundred")
+        base = (f" (the scales on top of the settings' speed_scale {scales[0]:g} and turn_scale {scales[1]:g})"
+                if tuple(scales) != (1.0, 1.0) else "")
+        return (f"calibration: {', '.join(on)}{base}" + (f"; not determined (left nominal): {', '.join(off)}" if off else "")
                 + f"; graph cost {self.costs[0]:.2f} -> {self.costs[-1]:.2f} in {len(self.seconds)} rounds "
                 f"({sum(self.seconds):.1f} s), {verdict}")
 
