@@ -65,6 +65,10 @@ BAD = {
     "a bad id": ("0.6,odom,r 1,0.1,0.0,,,\n", ":9: column 'vehicle': a vehicle id"),
     "two odom rows of a vehicle at one t": ("0.5,odom,r2,0.07,-0.10,,,\n",
                                             ":9: vehicle r2 has two different odom rows"),
+    # a review's: it named "row 1 (sorted by t)", not the file's line
+    "a range before its ends' odometry": ("-0.5,range,r1,,,2.0,,r2\n",
+                                          ":9: a range at t = -0.5 s, before any odom row of its two ends (the first: "
+                                          "line 2, t = 0.0 s)"),
 }
 
 

@@ -175,6 +175,15 @@ def read_fleet_log(path, lenient: bool = False) -> FleetLog:
                 raise _fail(path, r.line, None, f"vehicle {one} has two different odom rows at t = {r.t!r} s "
                             f"(the other: line {last[one][1]})")
             last[one] = (r.t, r.line)
+    first = {}  # each vehicle's first odom row: (t, line)
+    for r, (one, _) in zip(rows, ends):
+        if r.kind == ODOM:
+            first.setdefault(one, (r.t, r.line))
+    for r, (one, two) in zip(rows, ends):  # here, where the lines are known (check_fleet's pair checks: rows)
+        if r.kind == RANGE and r.t < min(first[one][0], first[two][0]):
+            t, line = min(first[one], first[two])
+            raise _fail(path, r.line, None, f"a range at t = {r.t!r} s, before any odom row of its two ends (the "
+                        f"first: line {line}, t = {t!r} s): the motion before then is unknown")
     index = {name: i for i, name in enumerate(vehicles)}
     column = {name: np.array([getattr(r, name) for r in rows])
               for name in ("t", "v", "omega", "range", "psi", "arrival")}
