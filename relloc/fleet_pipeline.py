@@ -14,6 +14,7 @@ import numpy as np
 
 from relloc.evaluation import plots
 from relloc.evaluation.metrics import blind_stretches, score
+from relloc.filter.arrival import on_time
 from relloc.filter.mhekf import run_mhekf
 from relloc.geometry import relative_pose
 from relloc.io.fleet import FleetLog, frame_truth, pair_truth, write_fleet_estimates
@@ -39,6 +40,7 @@ class FleetProcessed:
     fleet: FleetLog
     problem: FleetProblem
     banks: dict  # (one, two) -> BankResult of the pair log (one vehicle 1, two vehicle 2)
+    starts: dict  # the same, whose candidates started the search: banks, or of the log in time order (filter.arrival)
     result: FleetResult
     filters: dict  # name -> (t, x, P): the pairwise filter of each vehicle ranged directly to the frame
     summary: dict  # summary.json
@@ -93,7 +95,7 @@ def process_fleet(fleet: FleetLog, settings: Settings = Settings(), frame: str |
     if auto_noise:
         begin = time.perf_counter()
         held_out_folds(fleet.t[fleet.kind == RANGE])  # enough ranges, before the work
-        banks = pairwise_banks(fleet, settings, frame, progress, workers)
+        banks = pairwise_banks(on_time(fleet), settings, frame, progress, workers)  # offline, as the starts below
         first = smooth_fleet(FleetProblem(fleet, settings, frame, grid_step=ESTIMATE_STEP), _candidates(banks, settings, rule),
                              progress, covariance=False, workers=workers)
         noise = validated(lambda s: FleetProblem(fleet, s, frame, grid_step=ESTIMATE_STEP), first.values, settings,
@@ -104,9 +106,11 @@ def process_fleet(fleet: FleetLog, settings: Settings = Settings(), frame: str |
         gross_ranges += more
     start = time.perf_counter()
     banks = pairwise_banks(fleet, settings, frame, progress, workers)
+    # the search's starts offline: of the log in time order where messages arrived late (filter.mhekf.offline_bank)
+    starts = banks if on_time(fleet) is fleet else pairwise_banks(on_time(fleet), settings, frame, progress, workers)
     filtered = time.perf_counter()
     problem = FleetProblem(fleet, settings, frame)
-    result = smooth_fleet(problem, _candidates(banks, settings, rule), progress, covariance=not calibrate, workers=workers)
+    result = smooth_fleet(problem, _candidates(starts, settings, rule), progress, covariance=not calibrate, workers=workers)
     calibration = None
     if calibrate:
         calibration, problem, values = calibrate_thinned(
@@ -133,7 +137,7 @@ def process_fleet(fleet: FleetLog, settings: Settings = Settings(), frame: str |
         seconds["auto_noise"] = noise_seconds
     if calibration is not None:
         seconds["calibration"] = sum(calibration.seconds)
-    summary = _summary(fleet, problem, banks, result, filters, truth, settings, seconds, rule)
+    summary = _summary(fleet, problem, banks, starts, result, filters, truth, settings, seconds, rule)
     for name in result.vehicles[1:]:  # warned of as a pair is, each vehicle by its own ranges
         blind_share(ranges_of(fleet, name), result.t, name)
     if noise is not None:
@@ -141,7 +145,7 @@ def process_fleet(fleet: FleetLog, settings: Settings = Settings(), frame: str |
     if calibration is not None:
         summary["calibration"] = calibration.to_json()
     summary["gross_ranges"] = gross_ranges
-    return FleetProcessed(fleet, problem, banks, result, filters, summary, calibration)
+    return FleetProcessed(fleet, problem, banks, starts, result, filters, summary, calibration)
 
 
 def _candidates(banks: dict, settings: Settings, rule: str = "chi") -> list:
@@ -157,7 +161,7 @@ def _pair_estimate(result: FleetResult, one: str, two: str) -> np.ndarray:
     return relative_pose(np.stack([in_frame(one), in_frame(two)], axis=-2))
 
 
-def _summary(fleet, problem, banks, result, filters, truth, settings, seconds, rule) -> dict:
+def _summary(fleet, problem, banks, starts, result, filters, truth, settings, seconds, rule) -> dict:
     frame = result.frame
     links = problem.links()
     placements = {p["vehicle"]: p for p in result.placements}
@@ -182,7 +186,7 @@ def _summary(fleet, problem, banks, result, filters, truth, settings, seconds, r
                 entry["filter_online_accuracy"] = score(*bank.online(rule), None, rel, problem.range_t[mine]).to_json()
         vehicles[name] = entry
     pairs = []
-    for (one, two), bank in banks.items():
+    for (one, two), bank in starts.items():
         entry = {"one": one, "two": two, "ranges": int(bank.n_ranges[-1]), "hypotheses": bank.n,
                  "candidates": [int(i) for i in bank.candidates(settings.top_k, rule, settings.candidate_spacing)]}
         if truth is not None and one in truth and two in truth:

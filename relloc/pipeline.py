@@ -13,7 +13,7 @@ import numpy as np
 from relloc.evaluation import plots
 from relloc.evaluation.metrics import BLIND_S, Accuracy, blind_at, score
 from relloc.filter.bank import BankResult
-from relloc.filter.mhekf import run_mhekf
+from relloc.filter.mhekf import offline_bank, run_mhekf
 from relloc.io.gross import without_gross
 from relloc.io.log import (
     ODOM,
@@ -194,9 +194,10 @@ def process(log: Log, settings: Settings = Settings(), truth: Truth | None = Non
     start = time.perf_counter()
     bank = run_mhekf(log, settings, progress, covariances=False)
     bank = bank.with_covariances(log, settings, [bank.winner(r) for r in RULES])  # all one reports
+    starts = offline_bank(log, bank, settings, progress)
     filtered = time.perf_counter()
     problem = Problem(log, settings)
-    choice = choose(log, bank, settings, problem, rule, progress=progress)
+    choice = choose(log, starts, settings, problem, rule, progress=progress)
     calibration = None
     if calibrate:
         choice, problem, calibration = calibrated(log, settings, choice, problem, progress)
@@ -223,7 +224,7 @@ def process(log: Log, settings: Settings = Settings(), truth: Truth | None = Non
                       int(bank.diverged.sum()), accuracy[0], bank.leads_from(rule), online, rule),
         SmootherSummary(best.hypothesis, best.cost, best.iterations, choice.ambiguous, best.regularised,
                         list(choice.failed), list(best.restarts),
-                        [CandidateSummary(c.hypothesis, c.cost, int(bank.chi[-1, c.hypothesis]), c.x[-1].tolist())
+                        [CandidateSummary(c.hypothesis, c.cost, int(starts.chi[-1, c.hypothesis]), c.x[-1].tolist())
                          for c in choice.candidates], accuracy[1], fit(best.cost, problem.dof, "the smoother's optimum")),
         seconds, settings, {"spans": len(spans), "seconds": float(np.sum(spans[:, 1] - spans[:, 0]))},
         noise, int(np.count_nonzero((log.kind == RANGE) & (log.range <= 0))), blind, calibration=calibration,

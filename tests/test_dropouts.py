@@ -97,6 +97,27 @@ def test_late_messages_filter_policies_and_the_smoother_ignores_them(tmp_path):
     np.testing.assert_allclose(on_time.x, delayed.x, atol=1e-9)
 
 
+def test_the_smoothers_starts_are_the_filter_on_the_log_in_time_order():
+    """A review's find: an arrival column alone changed the filter's candidates, so the smoother's
+    start, and sent a fleet's vehicle to another basin (163 m off). Offline every message is at hand
+    at its time: the smoother starts from the MHEKF on the log in time order, and its answer is the
+    on-time log's; filter.csv stays the online filter's. Here paper case seed 1, 30 % of messages
+    2 s late on average: the online candidates are 6, 5, 3, the on-time log's 8, 9, 11."""
+    from relloc.pipeline import process, run_mhekf
+
+    sim = simulate(seed=1)
+    late = D.delay(sim.log, 0.3, 2.0, seed=2)
+    settings = Settings()
+    online = run_mhekf(late, settings, covariances=False)
+    on_time = run_mhekf(sim.log, settings, covariances=False)
+    top = settings.top_k, "chi", settings.candidate_spacing
+    assert online.candidates(*top) != on_time.candidates(*top)
+    a, b = process(late, settings), process(sim.log, settings)
+    assert sorted(c.hypothesis for c in a.choice.candidates) == sorted(on_time.candidates(*top))
+    np.testing.assert_array_equal(a.choice.best.x, b.choice.best.x)
+    assert a.summary.smoother.cost == b.summary.smoother.cost
+    assert not np.array_equal(a.bank.x, b.bank.x) and a.summary.filter.hypothesis == online.winner("chi")
+
 def test_as_received_on_a_small_example():
     from relloc.io.log import Log
 

@@ -193,6 +193,22 @@ def test_a_fleet_by_the_likelihood_rule_offers_the_search_its_candidates():
     assert {n: v["filter_hypothesis"] for n, v in got["vehicles"].items()} == {
         n: banks[n, "1"].winner("likelihood") for n in ("2", "3")}
 
+def test_a_fleets_late_messages_change_its_filters_and_not_its_smoothed_answer():
+    """A review's find: an arrival column alone changed the pairwise MHEKFs' candidates and sent a
+    vehicle to another basin (163 m off, against 25 m on time). The search starts from the MHEKFs
+    on the log in time order (FleetProcessed.starts); filter.csv's filters meet messages as received."""
+    sim = _fleet_case(n=3, duration=30.0, seed=0)
+    rng = np.random.default_rng(5)
+    arrival = sim.log.t + np.where(rng.random(len(sim.log.t)) < 0.3, rng.exponential(2.0, len(sim.log.t)), 0.0)
+    arrival[np.argmax(sim.log.kind == RANGE)] = sim.log.t[np.argmax(sim.log.kind == RANGE)]  # the first on time
+    late = replace(sim.log, arrival=arrival)
+    settings = load_scenario("fleet-4").settings
+    a, b = (process_fleet(log, settings, "1", workers=1) for log in (late, sim.log))
+    assert all(not np.array_equal(a.banks[k].x, a.starts[k].x) for k in a.banks) and b.starts is b.banks
+    np.testing.assert_array_equal(a.result.x, b.result.x)
+    assert a.summary["pairs"] == b.summary["pairs"]
+    assert not np.array_equal(a.filters["2"][1], b.filters["2"][1])
+
 def test_the_search_ranks_placements_on_forked_workers_as_here():
     """A large fleet's search ranks each newcomer's placements and polishes the best two on forked
     workers (FORK_POSES): the same placements, costs and start, pose for pose, as here."""

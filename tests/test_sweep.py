@@ -117,6 +117,9 @@ def test_a_bad_sweep_file_is_a_clear_error_and_nothing_is_written(tmp_path, caps
     with pytest.raises(ScenarioError) as err:
         load_sweep(path)
     assert message in str(err.value) and str(path) in str(err.value)
+    with pytest.raises(ScenarioError) as err:  # the file's seeds too under --seeds (a review's: run without a word)
+        load_sweep(path, "0:1")
+    assert message in str(err.value)
     out = tmp_path / "results.sqlite"
     assert main(["sweep", str(path), "--out", str(out)]) == 2
     lines = capsys.readouterr().err.strip().splitlines()

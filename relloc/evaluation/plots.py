@@ -308,6 +308,9 @@ def _axis_plot(series, axis, title, path, estimators, rmse, basin, bound, bound_
         ax.yaxis.set_minor_formatter(matplotlib.ticker.ScalarFormatter())
     ax.set_xlabel(axis)
     ax.set_ylabel("position RMSE [m] (dashed: 90th percentile)")
+    if all(isinstance(x, (int, float)) and float(x).is_integer() for xs, _ in series.values() for x in xs):  # counts
+        for panel in (ax, bx):
+            panel.xaxis.set_major_locator(matplotlib.ticker.MaxNLocator(integer=True))
     if many:  # a column for each series; the success panel's lines are the RMSE panel's colours and markers
         fig.legend(*ax.get_legend_handles_labels(), loc="lower center", ncol=len(series), fontsize=7)
     else:

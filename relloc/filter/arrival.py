@@ -12,6 +12,12 @@ from relloc.settings import CHOICES
 LATE_POLICIES = CHOICES["late"]
 
 
+def on_time(log):
+    """The log (a pair's or a fleet's) with every message arrived when measured: what an offline
+    estimator has at hand, so the smoother's starts do not depend on when messages arrived."""
+    return replace(log, arrival=log.t.copy()) if np.any(log.arrival > log.t) else log
+
+
 def as_received(log: Log, policy: str = "use") -> Log:
     """The log as an online filter meets it: in order of arrival. "use": a late message is taken
     when it arrives, as if measured then (the filter cannot go back); "drop": a message measured

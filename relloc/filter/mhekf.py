@@ -7,6 +7,7 @@ import time
 
 import numpy as np
 
+from relloc.filter.arrival import on_time
 from relloc.filter.bank import BankResult, check_memory, run_bank
 from relloc.geometry import wrap
 from relloc.io.log import ODOM, RANGE, Log, check_log, first_range
@@ -59,6 +60,14 @@ def run_mhekf(log: Log, settings: Settings = Settings(), progress: bool | None =
     check_log(log)
     x0, P0 = initial_guesses(log, settings)
     return run_bank(log, x0, P0, settings, progress, covariances)
+
+
+def offline_bank(log: Log, bank: BankResult, settings: Settings, progress: bool | None = False) -> BankResult:
+    """The bank whose hypotheses start the smoother: `bank` (the MHEKF on the log as received), or
+    where messages arrived late, the MHEKF on the log in time order (relloc.filter.arrival.on_time;
+    a review's find: an arrival column alone changed the candidates and sent a fleet's vehicle to
+    another basin, 163 m off, though the graph places every message at its time)."""
+    return bank if on_time(log) is log else run_mhekf(on_time(log), settings, progress, covariances=False)
 
 
 def compile_filter() -> float:

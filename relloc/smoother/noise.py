@@ -28,6 +28,7 @@ from dataclasses import asdict, dataclass
 import gtsam
 import numpy as np
 
+from relloc.filter.arrival import on_time
 from relloc.filter.mhekf import run_mhekf
 from relloc.io.log import RANGE
 from relloc.progress import bar as progress_bar
@@ -122,6 +123,7 @@ def estimate_noise(log, settings: Settings = Settings(), progress: bool | None =
     """The pair's noise levels from its log: the MHEKF and the smoother's choice with `settings`,
     then validated() from that optimum, both on the graph of ESTIMATE_STEP."""
     held_out_folds(log.t[log.kind == RANGE])  # enough ranges, before the work
+    log = on_time(log)  # offline: every message at its time (the smoother's starts, filter.mhekf.offline_bank)
     bank = run_mhekf(log, settings, progress)
     values = choose(log, bank, settings, Problem(log, settings, grid_step=ESTIMATE_STEP), progress=progress).best.values
     return validated(lambda s: Problem(log, s, grid_step=ESTIMATE_STEP), values, settings, progress)

@@ -100,18 +100,29 @@ def _params(params, ordering, tolerance: float | None):
     return params
 
 
+LM_ROUNDS = 5  # rounds of LM's 100 iterations, each from the last, while one ends at that cap
+
+
 def levenberg_marquardt(graph, initial, ordering, tolerance: float | None = None) -> tuple:
     """GTSAM's Levenberg-Marquardt in the given elimination order: (the optimum, iterations); an
-    undetermined system is a ValueError."""
-    optimizer = gtsam.LevenbergMarquardtOptimizer(graph, initial,
-                                                  _params(gtsam.LevenbergMarquardtParams(), ordering, tolerance))
-    try:
-        return optimizer.optimize(), int(optimizer.iterations())
-    except RuntimeError:
-        raise ValueError("the optimisation met an undetermined system from this starting point") from None
-    finally:
-        del optimizer
-        release_free_memory()
+    undetermined system is a ValueError. Where it stops at its iteration cap it goes on from there,
+    up to LM_ROUNDS times (a review's find: a pair's LM stopped at 100 iterations, cost 43.61 and
+    34 m from the optimum that 50 more reach, 42.36, which the same log as a fleet found)."""
+    params = _params(gtsam.LevenbergMarquardtParams(), ordering, tolerance)
+    values, total = initial, 0
+    for _ in range(LM_ROUNDS):
+        optimizer = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
+        try:
+            values, iterations = optimizer.optimize(), int(optimizer.iterations())
+        except RuntimeError:
+            raise ValueError("the optimisation met an undetermined system from this starting point") from None
+        finally:
+            del optimizer
+            release_free_memory()
+        total += iterations
+        if iterations < params.getMaxIterations():
+            break
+    return values, total
 
 
 def gauss_newton(graph, initial, ordering, tolerance: float | None = None) -> tuple:

@@ -15,7 +15,7 @@ from relloc.evaluation.basin import ends_in_basin, fleet_truth_optimum, same_bas
 from relloc.evaluation.bound import chain_bound, cramer_rao, fleet_cramer_rao
 from relloc.evaluation.metrics import pooled_over_bound, rms_sigmas, score
 from relloc.filter.bank import BankResult
-from relloc.filter.mhekf import run_mhekf
+from relloc.filter.mhekf import offline_bank, run_mhekf
 from relloc.fleet_pipeline import FleetProcessed, process_fleet
 from relloc.io.fleet import FleetLog, pair_truth
 from relloc.io.gross import without_gross
@@ -65,7 +65,7 @@ def evaluate(sim: Simulation, log: Log, settings: Settings, rule: str = "chi", c
     log, _ = without_gross(log, settings.sigma_rho, "the simulated log")  # as relloc process does
     bank = run_mhekf(log, settings)
     problem = Problem(log, settings)
-    choice = choose(log, bank, settings, problem, rule)
+    choice = choose(log, offline_bank(log, bank, settings), settings, problem, rule)  # as relloc process does
     if calibrate:
         choice, problem, _ = calibrated(log, settings, choice, problem, False)
     best = choice.best
@@ -115,7 +115,7 @@ def evaluate_fleet(sim: FleetSimulation, log: FleetLog, settings: Settings, rule
         entry = entries[one, two]
         pair_log = log.pair(one, two)
         alone = Problem(pair_log, settings)
-        pairwise[one, two] = choice = choose(pair_log, bank, settings, alone, rule)
+        pairwise[one, two] = choice = choose(pair_log, got.starts[one, two], settings, alone, rule)
         # the pair's graph alone at the truth: what its own ranges and odometry allow
         alone_bound.append(rms_sigmas(chain_bound(alone, {"1": sim.truth[one], "2": sim.truth[two]})[0])[0])
         times = pair_log.t[pair_log.kind == RANGE]

@@ -313,8 +313,9 @@ def missing(runs: list[Run], definition: dict) -> str | None:
 def _flat(definition: dict) -> dict:
     """A base case's definition as section.key: value, what its store key hashes (the simulation,
     the estimator, the fleet, the results version (1 where an older relloc did not record it) and,
-    where runs have outliers, the gross-range rule's)."""
+    where runs have outliers, the gross-range rule's; where they have late messages, the starts')."""
     return {"results version": definition.get("version", 1), "gross-range rule": definition.get("gross_rule"),
+            "late messages' smoother starts": definition.get("late_starts"),
             **{f"{section}.{k}": v for section in ("simulation", "estimator", "fleet")
                for k, v in definition.get(section, {}).items()}}
 
@@ -338,7 +339,8 @@ def differences(definition: dict, others: dict[str, dict]) -> str:
 
 def _counts(runs: list[Run]) -> str:
     """The runs' count, the failed ones', and the median wall time per run."""
-    return (f"{len(runs)} runs, {sum(r.status != 'ok' for r in runs)} failed, median wall time per run "
+    return (f"{len(runs)} run{'s' * (len(runs) != 1)}, {sum(r.status != 'ok' for r in runs)} failed, median wall "
+            "time per run "
             f"{np.median([r.seconds for r in runs]):.1f} s")
 
 

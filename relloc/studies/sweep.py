@@ -45,6 +45,9 @@ PAIR_PARAMS = ("odom1_loss", "burst_count", "burst_length", "burst_target", "lat
                "late")  # a pair sweep's only: its dropouts, and late messages' policy
 # parameters added after stores were first written: a run's key leaves each out at this value, so
 # that those stores' keys still match (run_params puts them back)
+# the smoother's starts where messages arrive late: 2, the filter on the log in time order
+# (filter.mhekf.offline_bank; 1, the filter as it met them); in a store key where runs have late messages
+LATE_STARTS = 2
 KEY_DEFAULTS = {"n_vehicles": None, "late_share": 0.0, "late_delay": 0.0, "late": None}
 # a parameter that changes nothing unless each of these is set (not 0) in the same run: a sweep that
 # sets it where no run has them is refused (its values would be reported as cases of the same runs)
@@ -81,13 +84,16 @@ class Sweep:
         """The content hash of the sweep's name and base case; not of its axes or seeds, so that
         a sweep given more values or seeds does only the new runs. Where a run has outliers, the
         gross-range rule's version too (io.gross.RULE: it decides which of their ranges are left
-        out, so its runs' metrics change with it); a sweep without outliers keeps its hash."""
+        out, so its runs' metrics change with it); where a run has late messages, the version of the
+        smoother's starts (LATE_STARTS); a sweep without either keeps its hash."""
         base = {"name": self.scenario.name, "simulation": asdict(self.scenario.sim),
                 "estimator": asdict(self.scenario.settings), "version": RESULTS_VERSION}
         if self.scenario.fleet is not None:  # a pair sweep's hash stays what it was
             base["fleet"] = asdict(self.scenario.fleet)
         if self.outliers:
             base["gross_rule"] = GROSS_RULE
+        if self.late:
+            base["late_starts"] = LATE_STARTS
         return hashlib.sha256(json.dumps(base, sort_keys=True).encode()).hexdigest()[:16]
 
     @property
@@ -95,6 +101,11 @@ class Sweep:
         """Whether any run simulates non-line-of-sight ranges."""
         motion = self.scenario.fleet.motion if self.scenario.fleet is not None else self.scenario.sim
         return bool(motion.outlier_share or self.fixed.outlier_share or any(self.axes.get("outlier_share", ())))
+
+    @property
+    def late(self) -> bool:
+        """Whether any run has late messages."""
+        return bool(self.fixed.late_share or any(self.axes.get("late_share", ())))
 
     @property
     def case(self):
@@ -115,6 +126,8 @@ class Sweep:
                "seeds": [self.seeds.start, self.seeds.stop], "version": RESULTS_VERSION}
         if self.outliers:
             out["gross_rule"] = GROSS_RULE
+        if self.late:
+            out["late_starts"] = LATE_STARTS
         if self.scenario.fleet is not None:
             out["fleet"] = {k: v for k, v in asdict(self.scenario.fleet).items() if k != "motion"}
         return out
@@ -226,8 +239,8 @@ def parse_sweep(data: dict, path, seeds: str | None = None) -> Sweep:
             axes[name] = values
         else:
             fixed[name] = _value(name, value, where)
-    sweep = Sweep(scenario, Params(**fixed), axes, parse_seeds(seeds or table.get("seeds", "0:10"),
-                                                                  "--seeds" if seeds else f"{path}: [sweep] seeds"))
+    own = parse_seeds(table.get("seeds", "0:10"), f"{path}: [sweep] seeds")  # the file's, checked even under --seeds
+    sweep = Sweep(scenario, Params(**fixed), axes, parse_seeds(seeds, "--seeds") if seeds else own)
     cases = [p for _, p in axis_cases(sweep.fixed, axes)] if not fleet else []
     for p in cases:
         if p.burst_count and p.burst_count * p.burst_length >= scenario.sim.duration:
