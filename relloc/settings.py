@@ -34,6 +34,7 @@ def check_choice(settings: "Settings", name: str) -> str:
     return value
 
 
+MOST_VEHICLES = 255  # a fleet's most: the fleet graph's keys (relloc.smoother.marginals.fleet_layout)
 SIGMA_FLOOR = 1e-6  # below this a sigma is no noise model the filter or the graph can use
 SIGMAS = ("sigma_rho", "sigma_v", "sigma_omega", "p0_sigma_xy", "p0_sigma_dpsi")
 POSITIVE = ("c", "diverge_nis", "range_kernel_k", "speed_scale", "turn_scale")

@@ -173,7 +173,15 @@ SIM = ('[simulation]\nkind = "random"\nduration = 10.0\nrate = 10.0\nsigma_v = 0
 
 @pytest.mark.parametrize("text, message", [
     (SIM + "[fleet]\nn_vehicles = 3\nradius_m = 4.0\n", "[fleet] unknown key(s) radius_m"),
-    (SIM + "[fleet]\nn_vehicles = 1\n", "[fleet] n_vehicles must be 2 or more"),
+    (SIM + "[fleet]\nn_vehicles = 1\n", "[fleet] n_vehicles must be a whole number in [2, 255], got 1"),
+    # a review's: these had other words, or none of the value, or none of the key's bound
+    (SIM + "[fleet]\nn_vehicles = 0\n", "[fleet] n_vehicles must be a whole number in [2, 255], got 0"),
+    (SIM + "[fleet]\nn_vehicles = 300\n", "[fleet] n_vehicles must be a whole number in [2, 255], got 300"),
+    (SIM + "[fleet]\nn_vehicles = 3.0\n", "[fleet] n_vehicles must be a whole number, got 3.0"),
+    (SIM + "[fleet]\nn_vehicles = 3\nradius = 0.0\n", "[fleet] radius must be > 0, got 0.0"),
+    (SIM + "[fleet]\nn_vehicles = 3\nspacing = -5.0\n", "[fleet] spacing must be > 0, got -5.0"),
+    (SIM + "[fleet]\nn_vehicles = 3\nrange_rate = 0.0\n", "[fleet] range_rate must be > 0, got 0.0"),
+    (SIM + "[fleet]\nn_vehicles = 3\ncolumns = 0\n", "[fleet] columns must be a whole number >= 1, got 0"),
     (SIM + "[fleet]\nspacing = 10.0\n", "[fleet] missing key(s) n_vehicles"),
     (SIM + "[fleet]\nn_vehicles = 3\nloss = 1.0\n", "[fleet] loss must be in [0, 1)"),
     (SIM + "[fleet]\nn_vehicles = 3\nrange_rate = 3.0\n", "[fleet] range_rate 3 Hz must divide the odometry rate"),

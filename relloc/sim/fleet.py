@@ -16,6 +16,7 @@ import numpy as np
 from relloc.geometry import wrap
 from relloc.io.fleet import FleetLog
 from relloc.io.log import HEADING, ODOM, RANGE
+from relloc.settings import MOST_VEHICLES
 from relloc.sim.dropouts import Dropouts, delay, lost
 from relloc.sim.simulator import (
     SimConfig,
@@ -47,15 +48,20 @@ class FleetConfig:
     unseen_mean: float = 0.0  # mean blocked spell of a link [s] (0: always in sight)
     loss: float = 0.0  # share of each link's ranges lost at random (never its first)
 
-    def __post_init__(self):
-        if self.n_vehicles < 2:
-            raise ValueError(f"n_vehicles must be 2 or more, got {self.n_vehicles}")
-        if not (self.spacing > 0 and self.radius > 0 and self.seen_mean > 0 and self.unseen_mean >= 0):
-            raise ValueError("spacing, radius and seen_mean must be > 0 and unseen_mean >= 0")
+    def __post_init__(self):  # each bound its own message, with the value (a review's: they were lumped)
+        if not (isinstance(self.n_vehicles, int) and 2 <= self.n_vehicles <= MOST_VEHICLES):
+            raise ValueError(f"n_vehicles must be a whole number in [2, {MOST_VEHICLES}], got {self.n_vehicles}")
+        if self.columns is not None and not (isinstance(self.columns, int) and self.columns >= 1):
+            raise ValueError(f"columns must be a whole number >= 1, got {self.columns}")
+        for name in ("spacing", "radius", "seen_mean") + (("range_rate",) if self.range_rate is not None else ()):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        if not self.unseen_mean >= 0:
+            raise ValueError(f"unseen_mean must be >= 0, got {self.unseen_mean}")
         if not 0.0 <= self.loss < 1.0:
             raise ValueError(f"loss must be in [0, 1), got {self.loss}")
         if self.range_rate is not None:
-            step = self.motion.rate / self.range_rate if self.range_rate > 0 else 0.0
+            step = self.motion.rate / self.range_rate
             if not (step >= 1 and abs(step - round(step)) < 1e-9 * step):
                 raise ValueError(f"range_rate {self.range_rate:g} Hz must divide the odometry rate "
                                  f"{self.motion.rate:g} Hz")

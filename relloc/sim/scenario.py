@@ -62,23 +62,25 @@ def _typed(cls, table: dict, section: str, path, exclude=()) -> dict:
             continue
         if bool in wanted:
             good = isinstance(value, bool)
-        elif int in wanted:
-            good = isinstance(value, int) and not isinstance(value, bool) and value >= 1
+        elif int in wanted:  # Settings and FleetConfig say their own bounds
+            good = isinstance(value, int) and not isinstance(value, bool) and (value >= 1 or cls in OWN_BOUNDS)
         elif float in wanted:
             good = isinstance(value, (int, float)) and not isinstance(value, bool)
             value = float(value) if good else value
         else:
             good = isinstance(value, str)
         if not good:
-            kind = "a whole number >= 1" if int in wanted else KINDS_SAID.get(wanted[0], wanted[0].__name__)
+            kind = ("a whole number" + ("" if cls in OWN_BOUNDS else " >= 1") if int in wanted
+                    else KINDS_SAID.get(wanted[0], wanted[0].__name__))
             raise ScenarioError(f"{path}: [{section}] {key} must be {kind}, got {as_toml(value)}")
-        if float in wanted and value < 0 and cls is not Settings:  # Settings says its own bounds (sigmas >= 1e-06)
+        if float in wanted and value < 0 and cls not in OWN_BOUNDS:  # as Settings' sigmas >= 1e-06
             raise ScenarioError(f"{path}: [{section}] {key} must be >= 0, got {as_toml(value)}")
         out[key] = value
     return out
 
 
 KINDS_SAID = {float: "a number", str: "text in quotes", bool: "true or false"}
+OWN_BOUNDS = (Settings, FleetConfig)  # their values' bounds are their own checks', with their own messages
 
 
 def load_scenario(path) -> Scenario:

@@ -17,6 +17,8 @@ from __future__ import annotations
 import gtsam
 import numpy as np
 
+from relloc.settings import MOST_VEHICLES
+
 D = 3  # a Pose2's tangent dimension
 INDEX_BITS = 56  # a gtsam.Symbol key: its character above 56 bits of index
 
@@ -51,8 +53,8 @@ PAIR = Layout((ord("x"), ord("y")))  # gtsam.symbol_shorthand's X(k) (vehicle 2)
 
 def fleet_layout(m: int) -> Layout:
     """m members' keys (codes 1..m: no clash with the pair's letters)."""
-    if not 2 <= m <= 255:
-        raise ValueError(f"a fleet of 2 to 255 vehicles, got {m}")
+    if not 2 <= m <= MOST_VEHICLES:
+        raise ValueError(f"a fleet of 2 to {MOST_VEHICLES} vehicles, got {m}")
     return Layout(range(1, m + 1))
 
 

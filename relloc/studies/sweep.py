@@ -26,7 +26,7 @@ from relloc.io.gross import RULE as GROSS_RULE
 from relloc.io.toml import as_toml, read_toml, unknown_keys
 from relloc.progress import bar as progress_bar
 from relloc.settings import CHOICES as SETTING_CHOICES
-from relloc.settings import RULE_ALIASES, RULES
+from relloc.settings import MOST_VEHICLES, RULE_ALIASES, RULES
 from relloc.sim.dropouts import TARGETS
 from relloc.sim.scenario import Scenario, ScenarioError, find_scenario, parse_scenario
 from relloc.studies.experiment import Params, metric_names, run
@@ -55,7 +55,6 @@ NEEDS = {"burst_length": ("burst_count",), "burst_count": ("burst_length",), "bu
          "burst_length"), "late_share": ("late_delay",), "late_delay": ("late_share",), "late": ("late_share",
          "late_delay")}
 LOWEST = {"n_eta": 1, "n_vehicles": 2}  # whole numbers' least values (others: 0)
-MOST_VEHICLES = 255  # relloc.smoother.marginals.fleet_layout's
 LINE_SECONDS = 30.0  # off a terminal, a progress line this often (a job's log)
 
 
