@@ -101,6 +101,8 @@ def test_a_tiny_fleet_sweep_through_the_cli_stores_its_runs_and_reports_them(tmp
     with open(tmp_path / "rep" / "runs.csv", newline="") as handle:
         rows = list(csv.DictReader(handle))
     assert [r["n_vehicles"] for r in rows] == ["2", "2", "3", "3"] and "filter_position_rmse" not in rows[0]
+    assert not {"odom1_loss", "burst_count", "burst_target", "late_share"} & set(rows[0])  # a pair's dropouts'
+    assert "range_loss" in rows[0]
     summary = (tmp_path / "rep" / "summary.md").read_text()
     for n in ("2", "3"):
         group = [r for r in rows if r["n_vehicles"] == n]

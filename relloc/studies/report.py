@@ -26,6 +26,7 @@ from relloc.studies.experiment import FLEET_METRICS, METRICS, Params
 from relloc.studies.store import Run, Store, StoreError
 from relloc.studies.sweep import (
     KEY_DEFAULTS,
+    PAIR_PARAMS,
     PARAM_NAMES,
     axis_cases,
     keyed,
@@ -77,6 +78,8 @@ def columns(runs: list[Run]) -> tuple[list[str], list[str]]:
     # a parameter added since stores were first written is a column where a run sets it (a fleet's n_vehicles)
     params = [n for n in PARAM_NAMES
               if n not in KEY_DEFAULTS or any(r.params.get(n, KEY_DEFAULTS[n]) != KEY_DEFAULTS[n] for r in runs)]
+    if not pair:  # a store of fleet runs: no column of a pair's dropouts (burst_target "both" read as bursts)
+        params = [n for n in params if n not in PAIR_PARAMS]
     metrics = list(METRICS if pair else ()) + [m for m in (FLEET_METRICS if fleet else ()) if not pair or m not in METRICS]
     return params, metrics
 
