@@ -51,20 +51,22 @@ from relloc.sim.scenario import ScenarioError, load_scenario
 from relloc.sim.simulator import simulate
 
 
-def _given(args) -> Settings | None:
-    """--settings' estimator settings (None without them): read before the log, so that a misspelt
-    name is an error before any work; a --truth that is not there is one too, named as the option."""
-    if args.truth and not Path(args.truth).is_file():
-        raise LogError(f"--truth {args.truth}: " + ("a folder, not a truth file" if Path(args.truth).is_dir()
-                                                    else "no such file"))
-    return load_scenario(args.settings).settings if args.settings else None
+def _given(args):
+    """--settings' scenario, whose estimator settings are used (None without them): read before the
+    log, so that a misspelt name is an error before any work; a --truth that is not there is one
+    too, named as the option."""
+    if args.truth and not Path(args.truth).exists():
+        raise LogError(f"--truth {args.truth}: no such file")
+    if args.truth and Path(args.truth).is_dir():
+        raise LogError(f"--truth {args.truth}: a folder, not a truth file")
+    return load_scenario(args.settings) if args.settings else None
 
 
-def _settings(args, log, given: Settings | None) -> Settings:
-    """`given` (_given's), or without them the log's (io.log.log_settings: scaled to its first range,
-    of those motion explains at the paper's sigma_rho that it keeps (io.gross), odometry sigmas no
-    tighter than its scatter), with the options' changes."""
-    settings = given if given is not None else log_settings(explained(log, Settings().sigma_rho))
+def _settings(args, log, given) -> Settings:
+    """`given`'s settings (_given's scenario), or without them the log's (io.log.log_settings: scaled
+    to its first range, of those motion explains at the paper's sigma_rho that it keeps (io.gross),
+    odometry sigmas no tighter than its scatter), with the options' changes."""
+    settings = given.settings if given is not None else log_settings(explained(log, Settings().sigma_rho))
     if args.n_eta is not None:
         settings = settings.replace(n_eta=args.n_eta)
     if args.n_psi is not None:
@@ -184,7 +186,7 @@ def cmd_filter(args) -> int:
         from relloc.filter.mhekf import run_mhekf  # deferred: numba loads slowly; a bad log needs none
 
     settings = _settings(args, log, given)
-    print(_defaults_line(args, settings, False, log))
+    print(_defaults_line(args, settings, False, log, given))
     _compiled()
     log, _ = without_gross(log, settings.sigma_rho, args.log)
     start = time.perf_counter()
@@ -217,7 +219,7 @@ def cmd_process(args) -> int:
     settings = _settings(args, log, given)
     used = explained(log, settings.sigma_rho)  # as process will use it: less its gross ranges
     auto_noise = _auto_noise(args, enough_ranges(used.t[used.kind == RANGE]))
-    print(_defaults_line(args, settings, auto_noise, log))
+    print(_defaults_line(args, settings, auto_noise, log, given))
     _compiled()
     result = process(log, settings, truth, auto_noise=auto_noise, progress=None if args.progress else False,
                      calibrate=_calibrate(args), source=args.log, rule=args.rule)
@@ -229,8 +231,9 @@ def cmd_process(args) -> int:
     print(_table(result.bank, rule_summaries(result.bank, truth), log.t[0]))
     print(_online_line(result.bank, args.rule, s.filter.online_accuracy, log.t[0]))
     sm = s.smoother
-    line = (f"smoother: hypothesis {sm.hypothesis} chosen of {len(sm.candidates)} candidates smoothed, "
-            f"cost {sm.cost:.1f}")
+    line = (f"smoother: hypothesis {sm.hypothesis} chosen of {len(sm.candidates)} candidates smoothed"
+            + (" (the MHEKF's on the log in time order: messages arrived late)" if log.has_late else "")
+            + f", cost {sm.cost:.1f}")
     if sm.accuracy is not None:
         a = sm.accuracy
         line += f", position RMSE {a.position_rmse:.2f} m, heading RMSE {math.degrees(a.heading_rmse):.2f} deg"
@@ -284,17 +287,20 @@ def _calibrate(args) -> bool:
 LOG_SCALED = {"p0_sigma_xy": "m", "range_kernel": "", "sigma_v": "m/s", "sigma_omega": "rad/s"}  # settings.for_log's
 
 
-def _defaults_line(args, settings: Settings, auto_noise: bool, log) -> str:
-    """Where the estimator's settings came from, in a line; of a settings file, where it leaves
-    relloc's defaults that the log's would change, and what it turns off (a review's find: a file of
-    sigma_rho alone took the rest from the paper's 100 m case, without a word)."""
+def _defaults_line(args, settings: Settings, auto_noise: bool, log, given=None) -> str:
+    """Where the estimator's settings came from, in a line; of a settings file (`given`, its
+    scenario), the fields it leaves at relloc's defaults where the log's differ, and what it turns
+    off (a review's find: a file of sigma_rho alone took the rest from the paper's 100 m case,
+    without a word)."""
     smoother = hasattr(args, "calibrate")  # relloc process; relloc filter has no kernel and no calibration
-    if args.settings:
+    if given is not None:
         line = f"settings: {args.settings}" + (", sigma_rho from the log" if auto_noise else "")
-        own, default = log_settings(explained(log, Settings().sigma_rho)), Settings()
+        own = log_settings(explained(log, Settings().sigma_rho))
+        chosen = set(given.estimator_keys) | ({"range_kernel"} if getattr(args, "kernel", None) or not smoother
+                                              else set())
         left = [f"{name} {_shown(getattr(settings, name), unit)} (the log's {_shown(getattr(own, name), unit)})"
-                for name, unit in LOG_SCALED.items() if (smoother or name != "range_kernel")
-                and getattr(settings, name) == getattr(default, name) and _differs(getattr(own, name), getattr(default, name))]
+                for name, unit in LOG_SCALED.items()
+                if name not in chosen and _differs(getattr(own, name), getattr(settings, name))]
         if left:
             line += "; where it leaves relloc's defaults (the paper's case), the log's differ: " + ", ".join(left)
         off = [option for option, on in (("auto-noise", auto_noise), ("calibrate", _calibrate(args)))
@@ -347,7 +353,7 @@ def _pair_truth(path, log):
     return truth.check_covers(record_times(log), path)
 
 
-def _process_fleet(args, given: Settings | None) -> int:
+def _process_fleet(args, given) -> int:
     """relloc process of a fleet log: every vehicle in the frame vehicle's body frame."""
     fleet = read_fleet_log(args.log, args.lenient)
     check_fleet(fleet, args.log)
@@ -387,7 +393,7 @@ def _process_fleet(args, given: Settings | None) -> int:
     settings = _settings(args, fleet, given)
     used = explained(fleet, settings.sigma_rho)  # as process_fleet will use it: less its gross ranges
     auto_noise = _auto_noise(args, enough_ranges(used.t[used.kind == RANGE]))
-    print(_defaults_line(args, settings, auto_noise, fleet))
+    print(_defaults_line(args, settings, auto_noise, fleet, given))
     _compiled()
     result = process_fleet(fleet, settings, frame, truth, progress=None if args.progress else False,
                            auto_noise=auto_noise, calibrate=_calibrate(args), source=args.log, rule=args.rule)

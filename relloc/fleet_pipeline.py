@@ -100,14 +100,14 @@ def process_fleet(fleet: FleetLog, settings: Settings = Settings(), frame: str |
                              progress, covariance=False, workers=workers)
         noise = validated(lambda s: FleetProblem(fleet, s, frame, grid_step=ESTIMATE_STEP), first.values, settings,
                           progress)
-        settings = noise.settings
+        given, settings = settings.sigma_rho, noise.settings
         noise_seconds = time.perf_counter() - begin
-        fleet, more = without_gross(fleet, settings.sigma_rho, source)  # at the noise the log shows, as a pair's
+        fleet, more = without_gross(fleet, settings.sigma_rho, source, after=given)  # at the noise found, as a pair's
         gross_ranges += more
     start = time.perf_counter()
     banks = pairwise_banks(fleet, settings, frame, progress, workers)
     # the search's starts offline: of the log in time order where messages arrived late (filter.mhekf.offline_bank)
-    starts = banks if on_time(fleet) is fleet else pairwise_banks(on_time(fleet), settings, frame, progress, workers)
+    starts = pairwise_banks(on_time(fleet), settings, frame, progress, workers) if fleet.has_late else banks
     filtered = time.perf_counter()
     problem = FleetProblem(fleet, settings, frame)
     result = smooth_fleet(problem, _candidates(starts, settings, rule), progress, covariance=not calibrate, workers=workers)

@@ -40,7 +40,7 @@ class FilterSummary:
     """The MHEKF's answer: the chi-count winner, the likelihood rule's, and the scores of the
     one `rule` picked (filter.csv's)."""
 
-    hypothesis: int  # the chi-count's winner
+    hypothesis: int  # filter.csv's: the winner by `rule` (the chi-count's by default)
     hypothesis_nis: int  # the likelihood rule's winner (the key keeps the rule's old name)
     chi_count: int  # of the rule's winner
     ranges: int
@@ -184,12 +184,12 @@ def process(log: Log, settings: Settings = Settings(), truth: Truth | None = Non
     noise, noise_seconds = None, 0.0
     if auto_noise:
         begin = time.perf_counter()
-        noise = estimate_noise(log, settings, progress=progress)
+        given, noise = settings.sigma_rho, estimate_noise(log, settings, progress=progress, rule=rule)
         settings = noise.settings
         noise_seconds = time.perf_counter() - begin
         # and again at the noise the log shows: at the given sigma_rho (without settings the paper's 1 m)
         # a jump of 20 m passed on ranges of 0.1 m noise
-        log, more = without_gross(log, settings.sigma_rho, source)
+        log, more = without_gross(log, settings.sigma_rho, source, after=given)
         gross_ranges += more
     start = time.perf_counter()
     bank = run_mhekf(log, settings, progress, covariances=False)
@@ -220,7 +220,7 @@ def process(log: Log, settings: Settings = Settings(), truth: Truth | None = Non
     blind = blind_share(log.t[log.kind == RANGE], best.t)
     summary = Summary(
         bank.n,
-        FilterSummary(bank.winner("chi"), bank.winner("likelihood"), int(bank.chi[-1, k]), int(bank.n_ranges[-1]),
+        FilterSummary(k, bank.winner("likelihood"), int(bank.chi[-1, k]), int(bank.n_ranges[-1]),
                       int(bank.diverged.sum()), accuracy[0], bank.leads_from(rule), online, rule),
         SmootherSummary(best.hypothesis, best.cost, best.iterations, choice.ambiguous, best.regularised,
                         list(choice.failed), list(best.restarts),

@@ -87,7 +87,7 @@ def test_simulate_then_filter_writes_the_contract_file(tmp_path, capsys):
 
 def test_process_by_the_likelihood_rule_picks_filter_csv_and_the_smoothers_candidates_by_it(tmp_path, capsys):
     """relloc process --rule (as relloc filter's): paper case seed 5, where the chi-count's winner
-    (11) and the likelihood's (8) differ, and so do their top three."""
+    (10) and the likelihood's (9) differ, and so do their top three."""
     from relloc.cli import parser
     from relloc.pipeline import run_mhekf
 
@@ -105,8 +105,9 @@ def test_process_by_the_likelihood_rule_picks_filter_csv_and_the_smoothers_candi
     printed = capsys.readouterr().out
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())
     f = summary["filter"]
-    assert f["rule"] == "likelihood" and f["hypothesis"] == bank.winner("chi")
-    assert f["hypothesis_nis"] == bank.winner("likelihood") and f["leads_from"] == bank.leads_from("likelihood")
+    # filter.csv's hypothesis, as a fleet's filter_hypothesis (a review's: it was the chi-count's)
+    assert f["rule"] == "likelihood" and f["hypothesis"] == f["hypothesis_nis"] == bank.winner("likelihood")
+    assert f["chi_count"] == bank.chi[-1, bank.winner("likelihood")] and f["leads_from"] == bank.leads_from("likelihood")
     assert sorted(c["hypothesis"] for c in summary["smoother"]["candidates"]) == sorted(likelihood)
     assert f"online: hypothesis {bank.winner('likelihood')} leads from " in printed
     rows = np.loadtxt(tmp_path / "out" / "filter.csv", delimiter=",", skiprows=1)
@@ -628,6 +629,13 @@ def test_a_settings_file_of_one_field_says_what_it_leaves_at_relloc_defaults_and
     assert main(["filter", log, "--out", str(tmp_path / "f"), "--settings", str(part), "--no-progress"]) == 0
     first = capsys.readouterr().out.splitlines()[0]  # a filter has no kernel and no calibration
     assert "p0_sigma_xy 10 m" in first and "range_kernel" not in first and "off:" not in first
+    # what a file sets, or an option, is not a default left (a review's: paper-mhekf sets p0_sigma_xy = 10)
+    assert main(["filter", log, "--out", str(tmp_path / "f"), "--settings", "paper-mhekf", "--no-progress"]) == 0
+    assert capsys.readouterr().out.splitlines()[0] == "settings: paper-mhekf"
+    assert main(["process", log, "--out", str(tmp_path / "k"), "--settings", str(part), "--kernel", "none",
+                 "--no-auto-noise", "--no-calibrate", "--no-progress"]) == 0
+    first = capsys.readouterr().out.splitlines()[0]
+    assert "p0_sigma_xy 10 m" in first and "range_kernel" not in first
 
 def test_process_says_when_the_filters_choice_took_the_lead(tmp_path, capsys):
     """filter.csv shows the hypothesis chosen at the end throughout: process says from when it led, and

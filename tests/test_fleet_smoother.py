@@ -187,9 +187,16 @@ def test_a_fleet_by_the_likelihood_rule_offers_the_search_its_candidates():
     assert banks["2", "1"].winner("chi") != banks["2", "1"].winner("likelihood")
     got = process_fleet(sim.log, settings, "1", rule="likelihood", workers=1).summary
     assert got["rule"] == "likelihood"
+    top = {k: bank.candidates(settings.top_k, "likelihood", settings.candidate_spacing) for k, bank in banks.items()}
     for pair in got["pairs"]:
-        bank = banks[pair["one"], pair["two"]]
-        assert pair["candidates"] == bank.candidates(settings.top_k, "likelihood", settings.candidate_spacing)
+        assert pair["candidates"] == top[pair["one"], pair["two"]]
+    # the search placed each newcomer by its pair's likelihood candidates (a review's: the test above
+    # reads the summary's own list); pair 2-1's are 8, 9, 6, the chi-count's 11, 12, 17
+    placed = [p for p in got["smoother"]["placements"] if p["anchor"] is not None]
+    for p in placed:
+        key = (p["vehicle"], p["anchor"]) if (p["vehicle"], p["anchor"]) in top else (p["anchor"], p["vehicle"])
+        assert p["hypothesis"] in top[key], p
+    assert ("1", "2", 8) in [(p["vehicle"], p["anchor"], p["hypothesis"]) for p in placed]  # by the chi-count: 11
     assert {n: v["filter_hypothesis"] for n, v in got["vehicles"].items()} == {
         n: banks[n, "1"].winner("likelihood") for n in ("2", "3")}
 

@@ -160,9 +160,16 @@ def test_auto_noise_leaves_out_what_no_motion_explains_at_the_noise_it_found():
     ranges = np.flatnonzero(log.kind == RANGE)
     bad = ranges[40]
     log.range[bad] += 60.0
+    log.range[ranges[[80, 82]]] += 200.0  # two jumps with a good reading between: kept, warned of once
     given = Settings(sigma_rho=5.0)
     assert bad not in gross_rows(log, given.sigma_rho) and bad in gross_rows(log, 1.0)
-    with pytest.warns(UserWarning, match=r"1 range\(s\) no motion explains left out"):
+    with pytest.warns(UserWarning) as caught:
         got = process(log, given, auto_noise=True)
+    said = [str(w.message) for w in caught]
+    assert [m for m in said if "no motion explains left out" in m] == [
+        f"the log (at the sigma_rho estimated, {got.summary.settings.sigma_rho:.4g} m): 1 range(s) no motion "
+        f"explains left out (each, alone or in a run of up to 3, jumps from the readings beside it on its link by "
+        f"more than the vehicles could move): t = {log.t[bad]:.13g} s: {log.range[bad]:.6g} m"]
+    assert len([m for m in said if "next to each other" in m]) == 1, said  # a review's: twice, word for word
     assert got.summary.gross_ranges == 1 and got.summary.settings.sigma_rho < 1.5
     assert process(log, given).summary.gross_ranges == 0

@@ -123,3 +123,12 @@ MEASURED_MEDIAN_RMSE = 0.91  # m, benchmarks/results/mrclam.json, "ranges only" 
 MEASURED_MEDIAN_BOUND = 0.62  # m, RMS position sigma of the bound, median over the pairs (0.51-0.95 m)
 MEASURED_MEDIAN_SEEN = 0.85  # m, RMSE within 10 s of a range, median over the pairs (0.94 m further)
 MEASURED_RIGHT_BASIN = 10  # of 10 (9 with the paper's rate noise in the filter: 2-5 out; 6 before the restarts across gaps)
+
+
+def test_a_bin_of_equal_commands_keeps_the_command_as_written():
+    """Each bin's mean summed on its own and rounded at 1e-12: a review's log read
+    0.08599999999999998 where every command of the bin was 0.086 (the difference of a running sum)."""
+    t = 1248444187.0 + 0.0103 * np.arange(2000)  # an epoch clock, about 100 Hz
+    v, w = np.full(len(t), 0.086), np.full(len(t), -0.398)
+    kept, mean_v, mean_w = binned_odometry(t, v, w, 10.0)
+    assert len(kept) < len(t) / 5 and set(mean_v.tolist()) == {0.086} and set(mean_w.tolist()) == {-0.398}

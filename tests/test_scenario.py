@@ -55,7 +55,7 @@ def test_a_settings_file_may_hold_any_subset_of_the_settings(tmp_path):
     ('name = "x"\n', "neither an [estimator] nor a [simulation] table"),
     # a review's: say what to do
     ("[estimator]\nsigma_roh = 0.2\n", "[estimator] unknown key(s) sigma_roh (did you mean sigma_rho?); known: "),
-    ("sigma_rho = 0.2\n[estimator]\n", "(sigma_rho is a key of [estimator]: put it under that table's header)"),
+    ("sigma_rho = 0.2\n[estimator]\n", "(sigma_rho is a key of [estimator] or [simulation]: put it under that table's header)"),
     ("[estimator]\nsigma_rho = -0.2\n", "[estimator] sigma_rho must be a finite number >= 1e-06, got -0.2"),
     ("[estimator]\nsigma_rho = 0.0\n", "[estimator] sigma_rho must be a finite number >= 1e-06, got 0.0"),
 ])

@@ -502,3 +502,31 @@ def test_the_summary_says_whether_the_optimum_fits_its_noise_model_and_warns_whe
     with pytest.warns(UserWarning, match=r"the smoother's optimum costs .* above the .* its noise model allows"):
         tight = process(sim.log, Settings(n_eta=12, sigma_rho=SimConfig().sigma_rho / 10)).summary
     assert tight.smoother.fit["fits"] is False and tight.smoother.cost > tight.smoother.fit["limit"]
+
+
+def test_levenberg_marquardt_goes_on_from_its_iteration_cap(monkeypatch):
+    """A review's find: a pair's LM stopped at its 100 iterations, 34 m from the optimum 50 more
+    reach. Here the cap made 2: rounds of 2 reach the optimum of an uncapped solve; one
+    round (as before) stops short of it."""
+    from relloc.smoother import solve as S
+
+    sim = simulate(seed=1)
+    settings = Settings()
+    bank = run_mhekf(sim.log, settings)
+    problem = Problem(sim.log, settings)
+    k = bank.winner()
+    free = S.solve(problem, bank.t, bank.x[:, k], k, covariance=False)
+    assert free.iterations > 2  # seed 1 from the chi-count's winner: 4
+    real = S._params
+
+    def capped(params, ordering, tolerance):
+        out = real(params, ordering, tolerance)
+        out.setMaxIterations(2)
+        return out
+
+    monkeypatch.setattr(S, "_params", capped)
+    rounds = S.solve(problem, bank.t, bank.x[:, k], k, covariance=False)
+    assert 2 < rounds.iterations <= 2 * S.LM_ROUNDS and rounds.cost == pytest.approx(free.cost, abs=1e-3)
+    monkeypatch.setattr(S, "LM_ROUNDS", 1)
+    once = S.solve(problem, bank.t, bank.x[:, k], k, covariance=False)
+    assert once.iterations == 2 and once.cost > free.cost + 0.02  # 492.643 against 492.608

@@ -303,6 +303,15 @@ def test_runs_with_outliers_are_keyed_by_the_gross_range_rule(tmp_path):
     assert differences(sweep.definition(), {"old": {**sweep.definition(), "gross_rule": None}}) == (
         f"Differs from old in gross-range rule {gross.RULE} (there unset)")
 
+    # the same for late messages: the smoother's starts changed (filter.mhekf.offline_bank)
+    late = tmp_path / "late.toml"
+    late.write_text(TINY.replace("n_eta = 12", "n_eta = 12\nlate_share = [0.0, 0.2]\nlate_delay = 1.0"))
+    sweep = load_sweep(late)
+    assert sweep.key != old_key(sweep) and sweep.definition()["late_starts"] == sweep_module.LATE_STARTS
+    assert "late_starts" not in load_sweep(plain).definition()
+    assert differences(sweep.definition(), {"old": {**sweep.definition(), "late_starts": None}}) == (
+        f"Differs from old in late messages' smoother starts {sweep_module.LATE_STARTS} (there unset)")
+
 
 def test_serial_and_pool_agree_and_a_second_run_does_only_what_is_missing(tiny, tmp_path):
     sweep = load_sweep(tiny)

@@ -214,7 +214,8 @@ def _off_the_axis(ax, error, lim: float, unit: str) -> None:
     off = np.abs(finite) > lim
     if off.any():
         share = 100 * off.mean()
-        ax.text(0.01, 0.04, f"filter off the axis {share:.{0 if share >= 1 else 1}f} % of the time, "
+        said = f"{share:.{0 if share >= 1 else 1}f}" if share >= 0.05 else "<0.1"
+        ax.text(0.01, 0.04, f"filter off the axis {said} % of the time, "
                 f"up to {np.abs(finite).max():.3g} {unit}", transform=ax.transAxes, color="tab:orange", fontsize=7,
                 bbox={"facecolor": "white", "alpha": 0.8, "lw": 0, "pad": 1})
 

@@ -15,7 +15,7 @@ LATE_POLICIES = CHOICES["late"]
 def on_time(log):
     """The log (a pair's or a fleet's) with every message arrived when measured: what an offline
     estimator has at hand, so the smoother's starts do not depend on when messages arrived."""
-    return replace(log, arrival=log.t.copy()) if np.any(log.arrival > log.t) else log
+    return replace(log, arrival=log.t.copy()) if log.has_late else log
 
 
 def as_received(log: Log, policy: str = "use") -> Log:

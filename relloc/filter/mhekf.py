@@ -67,7 +67,7 @@ def offline_bank(log: Log, bank: BankResult, settings: Settings, progress: bool 
     where messages arrived late, the MHEKF on the log in time order (relloc.filter.arrival.on_time;
     a review's find: an arrival column alone changed the candidates and sent a fleet's vehicle to
     another basin, 163 m off, though the graph places every message at its time)."""
-    return bank if on_time(log) is log else run_mhekf(on_time(log), settings, progress, covariances=False)
+    return run_mhekf(on_time(log), settings, progress, covariances=False) if log.has_late else bank
 
 
 def compile_filter() -> float:

@@ -77,6 +77,10 @@ class FleetLog:
         return FleetLog(names, t_[order], kind_[order], veh_[order], peer_[order], v_[order], w_[order], r_[order],
                         p_[order], t_[order].copy())
 
+    @property
+    def has_late(self) -> bool:
+        return bool(np.any(self.arrival > self.t))
+
     def select(self, mask) -> "FleetLog":
         return FleetLog(self.vehicles, *(getattr(self, name)[mask] for name in list(self.__dataclass_fields__)[1:]))
 

@@ -122,11 +122,17 @@ def explained(log, sigma_rho: float, bad: np.ndarray | None = None):
     return log.select(keep)
 
 
-def without_gross(log, sigma_rho: float, source: str = "log"):
+def without_gross(log, sigma_rho: float, source: str = "log", after: float | None = None):
     """The log less its gross_rows, and how many; a warning names the first three, another the
-    links whose jumps next to each other were kept."""
-    erratic = []
+    links whose jumps next to each other were kept. `after`: the sigma_rho of a pass before this one
+    on the same log (less what that pass left out), whose erratic links are not named again; the
+    warnings say the sigma_rho of this one, the estimated (--auto-noise)."""
+    erratic, before = [], []
     bad = gross_rows(log, sigma_rho, erratic)
+    if after is not None:
+        gross_rows(log, after, before)
+        erratic = [e for e in erratic if e[:2] not in {b[:2] for b in before}]
+        source = f"{source} (at the sigma_rho estimated, {sigma_rho:.4g} m)"
     if erratic:
         names = log.vehicles if hasattr(log, "peer") else ("", "1", "2")
         links = ", ".join(f"{names[a]}-{names[b]} ({n})" for a, b, n in erratic)

@@ -9,6 +9,7 @@ link), less a share of each link's ranges lost at random.
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -49,9 +50,9 @@ class FleetConfig:
     loss: float = 0.0  # share of each link's ranges lost at random (never its first)
 
     def __post_init__(self):  # each bound its own message, with the value (a review's: they were lumped)
-        if not (isinstance(self.n_vehicles, int) and 2 <= self.n_vehicles <= MOST_VEHICLES):
+        if not (isinstance(self.n_vehicles, numbers.Integral) and 2 <= self.n_vehicles <= MOST_VEHICLES):
             raise ValueError(f"n_vehicles must be a whole number in [2, {MOST_VEHICLES}], got {self.n_vehicles}")
-        if self.columns is not None and not (isinstance(self.columns, int) and self.columns >= 1):
+        if self.columns is not None and not (isinstance(self.columns, numbers.Integral) and self.columns >= 1):
             raise ValueError(f"columns must be a whole number >= 1, got {self.columns}")
         for name in ("spacing", "radius", "seen_mean") + (("range_rate",) if self.range_rate is not None else ()):
             if not getattr(self, name) > 0:

@@ -34,6 +34,7 @@ class Scenario:
     settings: Settings
     path: Path | None = None
     fleet: FleetConfig | None = None  # a fleet's case, its motion `sim`; None: a pair's
+    estimator_keys: frozenset = frozenset()  # the [estimator] keys the file sets (the rest: Settings' defaults)
 
     def with_settings(self, **changes) -> "Scenario":
         return replace(self, settings=self.settings.replace(**changes))
@@ -109,8 +110,9 @@ def parse_scenario(data: dict, path, extra: tuple[str, ...] = ()) -> Scenario:
     if unknown:
         tables = {"estimator": set(Settings.names()), "simulation": {f.name for f in fields(SimConfig)},
                   "fleet": {f.name for f in fields(FleetConfig)}}
-        home = next(((key, table) for key in unknown for table, names in tables.items() if key in names), None)
-        hint = f" ({home[0]} is a key of [{home[1]}]: put it under that table's header)" if home else ""
+        key = next((k for k in unknown if any(k in names for names in tables.values())), None)
+        homes = " or ".join(f"[{table}]" for table, names in tables.items() if key in names)
+        hint = f" ({key} is a key of {homes}: put it under that table's header)" if key else ""
         raise ScenarioError(f"{path}: unknown key(s) {unknown_keys(unknown, known)}; known: {', '.join(sorted(known))}"
                             + hint)
     if "simulation" not in data and "estimator" not in data:
@@ -134,7 +136,7 @@ def parse_scenario(data: dict, path, extra: tuple[str, ...] = ()) -> Scenario:
         settings = Settings(**est)
     except ValueError as err:
         raise ScenarioError(f"{path}: [estimator] {err}") from None
-    return Scenario(name, str(data.get("description", "")), sim, settings, path, fleet)
+    return Scenario(name, str(data.get("description", "")), sim, settings, path, fleet, frozenset(est))
 
 
 def _fleet(data: dict, sim: SimConfig | None, path) -> FleetConfig:

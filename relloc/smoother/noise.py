@@ -119,13 +119,13 @@ def held_out_error(chain: Chain, values, folds: list[np.ndarray]) -> tuple[np.nd
     return np.concatenate(errors), values
 
 
-def estimate_noise(log, settings: Settings = Settings(), progress: bool | None = False) -> NoiseEstimate:
-    """The pair's noise levels from its log: the MHEKF and the smoother's choice with `settings`,
-    then validated() from that optimum, both on the graph of ESTIMATE_STEP."""
+def estimate_noise(log, settings: Settings = Settings(), progress: bool | None = False, rule: str = "chi") -> NoiseEstimate:
+    """The pair's noise levels from its log: the MHEKF and the smoother's choice with `settings`
+    (its candidates by `rule`), then validated() from that optimum, both on the graph of ESTIMATE_STEP."""
     held_out_folds(log.t[log.kind == RANGE])  # enough ranges, before the work
     log = on_time(log)  # offline: every message at its time (the smoother's starts, filter.mhekf.offline_bank)
     bank = run_mhekf(log, settings, progress)
-    values = choose(log, bank, settings, Problem(log, settings, grid_step=ESTIMATE_STEP), progress=progress).best.values
+    values = choose(log, bank, settings, Problem(log, settings, grid_step=ESTIMATE_STEP), rule, progress).best.values
     return validated(lambda s: Problem(log, s, grid_step=ESTIMATE_STEP), values, settings, progress)
 
 

@@ -43,11 +43,11 @@ OVERRIDES = {"outlier_share": "simulation", "n_eta": "estimator", "late": "estim
 FLEET_PARAMS = ("n_vehicles",)  # a fleet sweep's only (None in a pair's run)
 PAIR_PARAMS = ("odom1_loss", "burst_count", "burst_length", "burst_target", "late_share", "late_delay",
                "late")  # a pair sweep's only: its dropouts, and late messages' policy
-# parameters added after stores were first written: a run's key leaves each out at this value, so
-# that those stores' keys still match (run_params puts them back)
 # the smoother's starts where messages arrive late: 2, the filter on the log in time order
 # (filter.mhekf.offline_bank; 1, the filter as it met them); in a store key where runs have late messages
 LATE_STARTS = 2
+# parameters added after stores were first written: a run's key leaves each out at this value, so
+# that those stores' keys still match (run_params puts them back)
 KEY_DEFAULTS = {"n_vehicles": None, "late_share": 0.0, "late_delay": 0.0, "late": None}
 # a parameter that changes nothing unless each of these is set (not 0) in the same run: a sweep that
 # sets it where no run has them is refused (its values would be reported as cases of the same runs)
