@@ -395,7 +395,7 @@ def _process_fleet(args, given) -> int:
     auto_noise = _auto_noise(args, enough_ranges(used.t[used.kind == RANGE]))
     print(_defaults_line(args, settings, auto_noise, fleet, given))
     _compiled()
-    result = process_fleet(fleet, settings, frame, truth, progress=None if args.progress else False,
+    result = process_fleet(fleet, settings, frame=frame, truth=truth, progress=None if args.progress else False,
                            auto_noise=auto_noise, calibrate=_calibrate(args), source=args.log, rule=args.rule)
     result.summary["settings_source"] = args.settings or "log"
     written = write_fleet_outputs(result, args.out, truth)

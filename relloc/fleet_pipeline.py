@@ -19,7 +19,7 @@ from relloc.filter.mhekf import run_mhekf
 from relloc.geometry import relative_pose
 from relloc.io.fleet import FleetLog, frame_truth, pair_truth, write_fleet_estimates
 from relloc.io.gross import without_gross
-from relloc.io.log import RANGE, atomic_write, earlier_outputs, staged_folder, write_tum
+from relloc.io.log import RANGE, Log, atomic_write, check_values, earlier_outputs, staged_folder, write_tum
 from relloc.pipeline import blind_share, dropout_spans, strict_json
 from relloc.progress import bar as progress_bar
 from relloc.settings import Settings
@@ -79,8 +79,8 @@ def pairwise_banks(fleet: FleetLog, settings: Settings, frame: str, progress: bo
     return {key: banks[key] for key in jobs}  # in the pairs' order, whichever finished first
 
 
-def process_fleet(fleet: FleetLog, settings: Settings = Settings(), frame: str | None = None, truth: dict | None = None,
-                  progress: bool | None = False, workers: int | None = None, auto_noise: bool = False,
+def process_fleet(fleet: FleetLog, settings: Settings = Settings(), *, frame: str | None = None,
+                  truth: dict | None = None, progress: bool | None = False, workers: int | None = None, auto_noise: bool = False,
                   calibrate: bool = False, source: str = "the log", rule: str = "chi") -> FleetProcessed:
     """The pairwise MHEKFs, their top candidates (settings.top_k by `rule`, settings.RULES) the fleet
     smoother's search starts, on the log less the ranges no motion explains (io.gross, warned of as
@@ -89,6 +89,10 @@ def process_fleet(fleet: FleetLog, settings: Settings = Settings(), frame: str |
     auto_noise, first the noise levels estimated from the fleet graph (smoother.noise.validated, as
     for a pair), then all of it with them; with calibrate, the fleet's optimum then calibrated
     (smoother.calibration, as for a pair)."""
+    if not isinstance(fleet, FleetLog) or not isinstance(settings, Settings):
+        raise TypeError(f"process_fleet takes a FleetLog (read_fleet_log) and Settings, got {type(fleet).__name__} and "
+                        f"{type(settings).__name__}" + (" (a pair's Log goes to process)" if isinstance(fleet, Log) else ""))
+    check_values(fleet, source)  # a FleetLog built in Python: what read_fleet_log checks of a file's values
     frame = fleet.frame(frame)
     fleet, gross_ranges = without_gross(fleet, settings.sigma_rho, source)
     noise, noise_seconds = None, 0.0

@@ -14,6 +14,7 @@ from relloc.evaluation import plots
 from relloc.evaluation.metrics import BLIND_S, Accuracy, blind_at, score
 from relloc.filter.bank import BankResult
 from relloc.filter.mhekf import offline_bank, run_mhekf
+from relloc.io.fleet import FleetLog
 from relloc.io.gross import without_gross
 from relloc.io.log import (
     ODOM,
@@ -22,6 +23,7 @@ from relloc.io.log import (
     Log,
     Truth,
     atomic_write,
+    check_log,
     earlier_outputs,
     staged_folder,
     write_tum,
@@ -180,6 +182,8 @@ def process(log: Log, settings: Settings = Settings(), truth: Truth | None = Non
     calibrate, the smoother's answer then calibrated (smoother.calibration); `rule` (settings.RULES)
     picks filter.csv's hypothesis and the smoother's candidates.
     progress: bars on stderr for the filter and the smoother (None: only on a terminal)."""
+    _check_arguments(log, settings, truth)
+    check_log(log, source)  # a Log built in Python: what read_log checks of a file's values
     log, gross_ranges = without_gross(log, settings.sigma_rho, source)
     noise, noise_seconds = None, 0.0
     if auto_noise:
@@ -230,6 +234,19 @@ def process(log: Log, settings: Settings = Settings(), truth: Truth | None = Non
         noise, int(np.count_nonzero((log.kind == RANGE) & (log.range <= 0))), blind, calibration=calibration,
         gross_ranges=gross_ranges)
     return Processed(bank, choice, summary, spans, problem)
+
+
+def _check_arguments(log, settings, truth) -> None:
+    """A TypeError naming what was passed where process's arguments are not a Log, Settings and a
+    Truth or None (they failed deep inside: "'str' object has no attribute 'kind'")."""
+    if isinstance(log, FleetLog):
+        raise TypeError("process takes a pair's Log; a FleetLog goes to process_fleet")
+    for name, value, kind in (("log", log, Log), ("settings", settings, Settings)):
+        if not isinstance(value, kind):
+            raise TypeError(f"process: {name} must be a {kind.__name__} (read_log, Settings()), got "
+                            f"{type(value).__name__}")
+    if truth is not None and not isinstance(truth, Truth):
+        raise TypeError(f"process: truth must be a Truth (read_truth) or None, got {type(truth).__name__}")
 
 
 def calibrated(log: Log, settings: Settings, choice: Choice, problem: Problem, progress) -> tuple:

@@ -49,6 +49,10 @@ COUNT_MAX = {"n_eta": MAX_N_ETA, "n_psi": MAX_N_PSI, "n_psi_auto": MAX_N_PSI, "c
 def _check_value(name: str, value) -> str | None:
     """What a setting's value must be, where it is not that; None where it is fine."""
     number = isinstance(value, (int, float)) and not isinstance(value, bool)
+    if name in CHOICES and value not in CHOICES[name]:  # checked as made, not when first used (a review's find)
+        return f"one of {', '.join(CHOICES[name])}"
+    if name == "second_order" and not isinstance(value, bool):  # "no" switched it on
+        return "True or False"
     if name in SIGMAS and not (number and math.isfinite(value) and value >= SIGMA_FLOOR):
         return f"a finite number >= {SIGMA_FLOOR:g}"
     if name in POSITIVE and not (number and math.isfinite(value) and value > 0):

@@ -185,7 +185,7 @@ def test_a_fleet_by_the_likelihood_rule_offers_the_search_its_candidates():
     settings = load_scenario("fleet-4").settings
     banks = pairwise_banks(sim.log, settings, "1", workers=1)
     assert banks["2", "1"].winner("chi") != banks["2", "1"].winner("likelihood")
-    got = process_fleet(sim.log, settings, "1", rule="likelihood", workers=1).summary
+    got = process_fleet(sim.log, settings, frame="1", rule="likelihood", workers=1).summary
     assert got["rule"] == "likelihood"
     top = {k: bank.candidates(settings.top_k, "likelihood", settings.candidate_spacing) for k, bank in banks.items()}
     for pair in got["pairs"]:
@@ -210,7 +210,7 @@ def test_a_fleets_late_messages_change_its_filters_and_not_its_smoothed_answer()
     arrival[np.argmax(sim.log.kind == RANGE)] = sim.log.t[np.argmax(sim.log.kind == RANGE)]  # the first on time
     late = replace(sim.log, arrival=arrival)
     settings = load_scenario("fleet-4").settings
-    a, b = (process_fleet(log, settings, "1", workers=1) for log in (late, sim.log))
+    a, b = (process_fleet(log, settings, frame="1", workers=1) for log in (late, sim.log))
     assert all(not np.array_equal(a.banks[k].x, a.starts[k].x) for k in a.banks) and b.starts is b.banks
     np.testing.assert_array_equal(a.result.x, b.result.x)
     assert a.summary["pairs"] == b.summary["pairs"]
@@ -739,7 +739,7 @@ def test_a_vehicle_mostly_blind_is_warned_of_as_a_pair_is():
     mine = (sim.log.kind == RANGE) & ((sim.log.vehicle == three) | (sim.log.peer == three))
     log = sim.log.select(~(mine & (sim.log.t > 5.0)))
     with pytest.warns(UserWarning) as caught:
-        processed = process_fleet(log, load_scenario("fleet-4").settings, "1", sim.truth, workers=1)
+        processed = process_fleet(log, load_scenario("fleet-4").settings, frame="1", truth=sim.truth, workers=1)
     said = [str(w.message) for w in caught if "from any range of its" in str(w.message)]
     assert len(said) == 1 and said[0].startswith("vehicle 3: 6"), said
     assert processed.summary["blind"]["3"]["seconds"] == pytest.approx(25.0, abs=0.5)

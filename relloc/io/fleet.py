@@ -26,6 +26,7 @@ from relloc.io.log import (  # the reader's and writer's parts, shared in io
     _width,
     atomic_write,
     check_times,
+    check_values,
     columns,
     estimate_fields,
     formatted,
@@ -249,8 +250,9 @@ FLEET_LOG_COLUMNS = LOG_COLUMNS + ("peer",)
 
 def write_fleet_log(log: FleetLog, path) -> None:
     """Write a fleet log (docs/formats.md, "Fleets"): each range names both ends; `arrival` only where
-    some message is late."""
-    late = bool(np.any(log.arrival > log.t))
+    some message is late. A log whose values no file may hold (check_values) is refused."""
+    check_values(log, path)
+    late = log.has_late
     ids = np.asarray(log.vehicles, dtype=object)
     peer = np.where(log.kind == RANGE, ids[np.where(log.kind == RANGE, log.peer, 0)], "")
     with atomic_write(path) as out:

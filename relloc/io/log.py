@@ -390,10 +390,44 @@ def read_log(path, lenient: bool = False) -> Log:
     return log
 
 
+def check_values(log, path="log") -> None:
+    """The values a Log or a FleetLog built in Python may carry that a file could not: times that
+    are not finite or not sorted, a late arrival before its measurement, an unknown row type, an
+    odom row's speed or turn rate, a range or a heading that is not finite (a review's find: one NaN
+    range made every hypothesis diverge and the smoother end 95 m off without a word). Each names
+    the row (its index in the log)."""
+    def fail(rows, what):
+        i = int(np.flatnonzero(rows)[0])
+        raise LogError(f"{path}: row index {i} (t = {float(log.t[i])!r}): {what}")
+
+    t = np.asarray(log.t, dtype=float)
+    if not np.all(np.isfinite(t)):
+        fail(~np.isfinite(t), "t is not finite")
+    if np.any(np.diff(t) < 0):
+        fail(np.append(np.diff(t) < 0, False), "rows not sorted by t (Log.from_rows and read_log sort them)")
+    if not np.all(log.arrival >= t):  # NaN too
+        fail(~(log.arrival >= t), f"arrival {float(log.arrival[~(log.arrival >= t)][0])!r}: before t, or not finite")
+    known = np.isin(log.kind, (ODOM, RANGE, HEADING))
+    if not known.all():
+        fail(~known, f"row type {int(log.kind[~known][0])} is none of odom {ODOM}, range {RANGE}, heading {HEADING}")
+    for kind, name, values in ((ODOM, "v", log.v), (ODOM, "omega", log.omega), (RANGE, "range", log.range),
+                               (HEADING, "psi", log.psi)):
+        bad = (log.kind == kind) & ~np.isfinite(values)
+        if bad.any():
+            fail(bad, f"{name} is not finite ({float(values[bad][0])!r})")
+
+
 def check_log(log: Log, path="log") -> None:
-    """A log the estimator can use: at least one range and odometry of both vehicles."""
+    """A log the estimator can use: values a file could hold (check_values), the vehicles 1 and 2,
+    at least one range and odometry of both vehicles."""
     if len(log) == 0:
         raise LogError(f"{path}: no data rows")
+    check_values(log, path)
+    wrong = (log.kind != RANGE) & ~np.isin(log.vehicle, (1, 2))
+    if wrong.any():
+        i = int(np.flatnonzero(wrong)[0])
+        raise LogError(f"{path}: row index {i} (t = {float(log.t[i])!r}): vehicle {int(log.vehicle[i])}, not 1 or 2 (a fleet "
+                       "log is a FleetLog: read_fleet_log, process_fleet)")
     if not np.any(log.kind == RANGE):
         raise LogError(f"{path}: no range row at all")
     for vehicle in (1, 2):
@@ -623,7 +657,9 @@ def log_lines(log, vehicle: list, peer: list | None = None, late: bool = False):
 
 
 def write_log(log: Log, path) -> None:
-    """Write a contract log; the optional `arrival` column only where some message is late."""
+    """Write a contract log; the optional `arrival` column only where some message is late. A log
+    whose values no file may hold (check_values) is refused: read_log would refuse the file."""
+    check_values(log, path)
     late = log.has_late
     with atomic_write(path) as out:
         out.write(",".join(LOG_COLUMNS + (("arrival",) if late else ())) + "\n")

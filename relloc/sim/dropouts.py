@@ -6,6 +6,7 @@ MHEKF); bursts never start before it.
 
 from __future__ import annotations
 
+import numbers
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -91,18 +92,38 @@ def delay(log, share: float, mean: float, seed: int, kinds=(RANGE, ODOM)):
     return replace(log, arrival=log.arrival + np.where(late, rng.exponential(mean, n), 0.0))
 
 
+BURST_LENGTH = 10.0  # a burst's length where none is given (relloc simulate --bursts, Dropouts) [s]
+LATE_DELAY = 0.5  # a late message's mean delay where none is given (relloc simulate --late, Dropouts) [s]
+
+
 @dataclass(frozen=True)
 class Dropouts:
     """The dropouts of one run, each drawn from its own stream of the run's seed: `relloc simulate
-    ... --seed S` and a sweep's run S apply them alike, so the two give the same log."""
+    ... --seed S` and a sweep's run S apply them alike, so the two give the same log. The defaults
+    are the command's (a review's find: Dropouts(late_share=0.2) made no message late, its delay 0);
+    values are checked as it is made."""
 
     range_loss: float = 0.0  # share of ranges lost at random
     odom1_loss: float = 0.0  # share of vehicle 1's odometry messages lost at random
     burst_count: int = 0  # bursts of total loss
-    burst_length: float = 0.0  # each burst's length [s]
+    burst_length: float = BURST_LENGTH  # each burst's length [s] (0: the bursts lose nothing)
     burst_target: str = "both"  # what a burst loses: ranges, odom1 or both
     late_share: float = 0.0  # share of ranges and odometry messages that arrive late
-    late_delay: float = 0.0  # their mean delay [s], exponential
+    late_delay: float = LATE_DELAY  # their mean delay [s], exponential
+
+    def __post_init__(self):
+        for name, low, high in (("range_loss", 0.0, 1.0), ("odom1_loss", 0.0, 1.0)):
+            if not low <= getattr(self, name) < high:
+                raise ValueError(f"{name} must be in [0, 1), got {getattr(self, name)!r}")
+        if not 0.0 <= self.late_share <= 1.0:
+            raise ValueError(f"late_share must be in [0, 1], got {self.late_share!r}")
+        if not (isinstance(self.burst_count, numbers.Integral) and self.burst_count >= 0):
+            raise ValueError(f"burst_count must be a whole number >= 0, got {self.burst_count!r}")
+        for name in ("burst_length", "late_delay"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)!r}")
+        if self.burst_target not in TARGETS:
+            raise ValueError(f"burst_target must be one of {', '.join(TARGETS)}, got {self.burst_target!r}")
 
     def apply(self, log: Log, seed: int) -> Log:
         if self.range_loss:
@@ -116,6 +137,4 @@ class Dropouts:
         return log
 
 
-BURST_LENGTH = 10.0  # relloc simulate --bursts without --burst-length [s]
-LATE_DELAY = 0.5  # relloc simulate --late without --late-delay [s]
 PAPER_DROPOUTS = Dropouts(range_loss=0.5, burst_count=3, burst_length=10.0)  # the dropout case the docs quote

@@ -125,7 +125,10 @@ def parse_scenario(data: dict, path, extra: tuple[str, ...] = ()) -> Scenario:
         table = _typed(SimConfig, data["simulation"], "simulation", path)
         if table["kind"] not in KINDS:
             raise ScenarioError(f"{path}: [simulation] kind must be one of {', '.join(KINDS)}, got {as_toml(table['kind'])}")
-        sim = SimConfig(**table)
+        try:
+            sim = SimConfig(**table)
+        except ValueError as err:
+            raise ScenarioError(f"{path}: [simulation] {err}") from None
     fleet = _fleet(data, sim, path) if "fleet" in data else None
     est = _typed(Settings, data.get("estimator", {}), "estimator", path)
     for key, options in CHOICES.items():

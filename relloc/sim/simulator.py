@@ -40,6 +40,19 @@ class SimConfig:
     outlier_bias: float = 10.0  # mean of that bias, exponentially distributed [m]
     fine_rate: float = 1000.0  # integration rate [Hz]
 
+    def __post_init__(self):  # checked as made (a review's find: rate 0 simulated a log of NaN times)
+        if self.kind not in KINDS:
+            raise ValueError(f"kind must be one of {', '.join(KINDS)}, got {self.kind!r}")
+        for name in ("duration", "rate", "fine_rate"):
+            if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0):
+                raise ValueError(f"{name} must be a finite number > 0, got {getattr(self, name)!r}")
+        for name in ("separation", "sigma_v", "sigma_omega", "sigma_rho", "heading_sigma", "outlier_bias",
+                     "radius1", "radius2"):
+            if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
+                raise ValueError(f"{name} must be a finite number >= 0, got {getattr(self, name)!r}")
+        if not 0.0 <= self.outlier_share <= 1.0:
+            raise ValueError(f"outlier_share must be in [0, 1], got {self.outlier_share!r}")
+
     @classmethod
     def names(cls) -> tuple[str, ...]:
         return tuple(f.name for f in fields(cls))
@@ -146,6 +159,10 @@ def check_kind(kind: str) -> None:
 
 
 def simulate(cfg: SimConfig = SimConfig(), seed: int = 0) -> Simulation:
+    """A pair's case simulated with `seed`: its log (odometry, ranges, headings as the case says)
+    and the truth (vehicle 1 in vehicle 2's frame); the same seed, the same Simulation."""
+    if not isinstance(cfg, SimConfig):
+        raise TypeError(f"simulate takes a SimConfig (a scenario's .sim; load_scenario), got {type(cfg).__name__}")
     check_kind(cfg.kind)
     rng = np.random.default_rng(seed)
     profiles, starts = _profiles(cfg, rng)
