@@ -82,3 +82,24 @@ def test_dropouts_have_the_commands_defaults_and_are_checked():
                             ({"burst_target": "odom2"}, "burst_target must be one of ranges, odom1, both")):
         with pytest.raises(ValueError, match=message.replace("[", r"\[").replace(")", r"\)")):
             Dropouts(**kwargs)
+
+
+def test_the_api_pages_examples_run_as_written(tmp_path, monkeypatch):
+    """docs/api.md's code blocks, in order, in one namespace, from a folder holding a simulated
+    log.csv and truth.csv: what the page shows works."""
+    import re
+    from pathlib import Path
+
+    page = (Path(__file__).parent.parent / "docs" / "api.md").read_text()
+    blocks = re.findall(r"```python\n(.*?)```", page, re.S)
+    assert len(blocks) == 4
+    sim = relloc.simulate(seed=2)
+    monkeypatch.chdir(tmp_path)
+    relloc.write_log(sim.log, "log.csv")
+    relloc.write_truth(sim.truth, "truth.csv")
+    space = {}
+    for block in blocks:
+        exec(compile(block, "docs/api.md", "exec"), space)  # noqa: S102 - the page's own examples
+    assert (tmp_path / "out" / "summary.json").exists() and (tmp_path / "fleet-out" / "summary.json").exists()
+    assert len(space["rows"]) == 20 and all(np.isfinite(r[2:]).all() for r in space["rows"])
+    assert space["smoothed"].position_rmse < space["filtered"].position_rmse

@@ -94,10 +94,14 @@ class Log:
 
     @staticmethod
     def from_rows(t, kind, vehicle, v, omega, rng, psi, arrival=None) -> "Log":
-        """Build a Log from equal-length sequences, sorted stably by t."""
+        """Build a Log from equal-length sequences, sorted stably by t; `kind` as ODOM, RANGE,
+        HEADING or as the file's names ("odom", "range", "heading"); `rng` the ranges [m]."""
         t_, v_, w_, r_, p_ = (np.asarray(a, dtype=float) for a in (t, v, omega, rng, psi))
         a_ = t_.copy() if arrival is None else np.asarray(arrival, dtype=float)
-        kind_ = np.asarray(kind, dtype=np.int8)
+        unknown = [k for k in kind if isinstance(k, str) and k not in TYPE_NAMES]
+        if unknown:
+            raise ValueError(f"unknown row type {unknown[0]!r} (one of {', '.join(TYPE_NAMES)})")
+        kind_ = np.asarray([TYPE_NAMES[k] if isinstance(k, str) else k for k in kind], dtype=np.int8)
         veh_ = np.asarray(vehicle, dtype=np.int8)
         order = np.argsort(t_, kind="stable")
         return Log(t_[order], kind_[order], veh_[order], v_[order], w_[order], r_[order], p_[order], a_[order])
@@ -670,12 +674,15 @@ TRUTH_COLUMNS = ("t", "px", "py", "dpsi")
 
 
 def write_truth(truth: Truth, path) -> None:
+    """A pair's truth file (t,px,py,dpsi: vehicle 1 in vehicle 2's frame), written whole or not at all."""
     with atomic_write(path) as out:
         out.write(",".join(TRUTH_COLUMNS) + "\n")
         out.writelines(text_lines(map(formatted, (truth.t, *np.asarray(truth.x).T))))
 
 
 def read_truth(path) -> Truth:
+    """A pair's truth file read strictly (t,px,py,dpsi; a LogError names file, line and column).
+    Estimate files (filter.csv, smoother.csv) have covariance columns too: this refuses them."""
     rows = _csv_rows(path)
     index, width, _ = _header(rows, path, TRUTH_COLUMNS)
     data, lines = [], []

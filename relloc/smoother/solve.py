@@ -279,7 +279,8 @@ def smooth(log: Log, bank: BankResult, settings: Settings = Settings(), hypothes
 def choose(log: Log, bank: BankResult, settings: Settings = Settings(), problem: Problem | None = None,
            rule: str = "chi", progress: bool | None = False) -> Choice:
     """Smooth the top settings.top_k hypotheses by `rule` (chi-count or likelihood) and keep the
-    one of least cost, re-optimised across long gaps between ranges (restarted_coarse).
+    one of least cost, re-optimised across long gaps between ranges (restarted_coarse). `bank`:
+    the MHEKF's; where messages arrived late, relloc.filter.mhekf.offline_bank's, as process passes.
 
     Only the best gets covariances. A candidate whose graph cannot be solved from its start is
     left out (Choice.failed).
