@@ -4,6 +4,7 @@ The public API, by module (each name is loaded on first use, so that `relloc --h
 input's error need not load numba, GTSAM or matplotlib):
 
 - files (relloc.io.log): Log, Truth, LogError, read_log, read_truth, write_log, write_truth,
+  read_estimates (filter.csv and smoother.csv back),
   log_settings (the settings `relloc process` uses for a log given none), ODOM, RANGE, HEADING
   (a Log's row types)
 - settings (relloc.settings): Settings
@@ -23,8 +24,8 @@ input's error need not load numba, GTSAM or matplotlib):
 from importlib import import_module
 
 _HOMES = {
-    "relloc.io.log": ("HEADING", "Log", "LogError", "ODOM", "RANGE", "Truth", "log_settings", "read_log", "read_truth",
-                      "write_log", "write_truth"),
+    "relloc.io.log": ("HEADING", "Log", "LogError", "ODOM", "RANGE", "Truth", "log_settings", "read_estimates", "read_log",
+                      "read_truth", "write_log", "write_truth"),
     "relloc.settings": ("Settings",),
     "relloc.filter.bank": ("BankResult", "run_bank"),
     "relloc.filter.mhekf": ("offline_bank", "run_mhekf"),

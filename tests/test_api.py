@@ -103,3 +103,7 @@ def test_the_api_pages_examples_run_as_written(tmp_path, monkeypatch):
     assert (tmp_path / "out" / "summary.json").exists() and (tmp_path / "fleet-out" / "summary.json").exists()
     assert len(space["rows"]) == 20 and all(np.isfinite(r[2:]).all() for r in space["rows"])
     assert space["smoothed"].position_rmse < space["filtered"].position_rmse
+    best = space["result"].choice.best  # smoother.csv read back as it was written
+    upper = np.triu_indices(3)  # the file holds the upper triangle
+    assert np.array_equal(space["t"], best.t) and np.array_equal(space["P"][:, *upper], best.P[:, *upper])
+    assert np.allclose(space["x"], best.x, rtol=0, atol=1e-12)  # the heading as written: wrapped

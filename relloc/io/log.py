@@ -682,7 +682,10 @@ def write_truth(truth: Truth, path) -> None:
 
 def read_truth(path) -> Truth:
     """A pair's truth file read strictly (t,px,py,dpsi; a LogError names file, line and column).
-    Estimate files (filter.csv, smoother.csv) have covariance columns too: this refuses them."""
+    An estimate file (filter.csv, smoother.csv) is refused, naming read_estimates."""
+    if "cov_px_px" in columns(path):
+        raise LogError(f"{path}: an estimate file (filter.csv, smoother.csv), not a truth file: read_estimates "
+                       "reads it")
     rows = _csv_rows(path)
     index, width, _ = _header(rows, path, TRUTH_COLUMNS)
     data, lines = [], []
@@ -734,6 +737,35 @@ def write_estimates(t, x, P, path) -> None:
         out.write(",".join(ESTIMATE_COLUMNS) + "\n")
         for fields in estimate_fields(t, x, P):
             out.write(",".join(fields) + "\n")
+
+
+def read_estimates(path):
+    """An estimate file relloc wrote (filter.csv, smoother.csv; docs/formats.md) read strictly:
+    (t, x (n, 3), P (n, 3, 3)) of a pair's, or of a fleet's (its `vehicle` column) a dict of those
+    by vehicle id. An empty field (a value that was not finite) reads as NaN."""
+    rows = _csv_rows(path)
+    index, width, header = _header(rows, path, ESTIMATE_COLUMNS, optional=("vehicle",))
+    data, names = [], []
+    for line, fields in rows:
+        _width(fields, width, path, line)
+        data.append([math.nan if not fields[index[c]].strip() else _number(fields[index[c]].strip(), path, line, c)
+                     for c in ESTIMATE_COLUMNS])
+        if "vehicle" in index:
+            names.append(fields[index["vehicle"]].strip())
+    if not data:
+        raise LogError(f"{path}: no data rows")
+    arr = np.asarray(data, dtype=float)
+
+    def triple(a):
+        P = np.empty((len(a), 3, 3))
+        for k, (i, j) in enumerate(((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))):
+            P[:, i, j] = P[:, j, i] = a[:, 4 + k]
+        return a[:, 0], a[:, 1:4], P
+
+    if "vehicle" not in index:
+        return triple(arr)
+    names = np.asarray(names)
+    return {name: triple(arr[names == name]) for name in dict.fromkeys(names.tolist())}
 
 
 def write_tum(t, x, path) -> None:
