@@ -172,6 +172,8 @@ def test_held_input_noise_is_the_rate_scaled_by_the_odometry_period():
 
 def test_unknown_filter_options_are_named():
     sim = simulate(SimConfig(duration=5.0), seed=6)
-    for change, words in (({"coordinates": "spherical"}, "coordinates 'spherical'"), ({"input_noise": "pink"}, "input_noise 'pink'")):
+    # named as the Settings are made, before any run (they were when the bank first used them)
+    for change, words in (({"coordinates": "spherical"}, "coordinates must be one of cartesian, polar, got 'spherical'"),
+                          ({"input_noise": "pink"}, "input_noise must be one of rate, held, got 'pink'")):
         with pytest.raises(ValueError, match=words):
             run_bank(sim.log, sim.truth.x[0], np.eye(3), Settings(**change))
