@@ -241,10 +241,9 @@ def _check_arguments(log, settings, truth) -> None:
     Truth or None (they failed deep inside: "'str' object has no attribute 'kind'")."""
     if isinstance(log, FleetLog):
         raise TypeError("process takes a pair's Log; a FleetLog goes to process_fleet")
-    for name, value, kind in (("log", log, Log), ("settings", settings, Settings)):
+    for name, value, kind, made in (("log", log, Log, "read_log"), ("settings", settings, Settings, "Settings()")):
         if not isinstance(value, kind):
-            raise TypeError(f"process: {name} must be a {kind.__name__} (read_log, Settings()), got "
-                            f"{type(value).__name__}")
+            raise TypeError(f"process: {name} must be a {kind.__name__} ({made}), got {type(value).__name__}")
     if truth is not None and not isinstance(truth, Truth):
         raise TypeError(f"process: truth must be a Truth (read_truth) or None, got {type(truth).__name__}")
 

@@ -45,9 +45,9 @@ def test_a_fleet_log_built_in_python_is_checked_too():
 
 
 @pytest.mark.parametrize("call, message", [
-    (lambda s: relloc.process("log.csv"), "process: log must be a Log (read_log, Settings()), got str"),
-    (lambda s: relloc.process(s), "process: log must be a Log (read_log, Settings()), got Simulation"),
-    (lambda s: relloc.process(s.log, s.truth), "process: settings must be a Settings (read_log, Settings()), got Truth"),
+    (lambda s: relloc.process("log.csv"), "process: log must be a Log (read_log), got str"),
+    (lambda s: relloc.process(s), "process: log must be a Log (read_log), got Simulation"),
+    (lambda s: relloc.process(s.log, s.truth), "process: settings must be a Settings (Settings()), got Truth"),
     (lambda s: relloc.process(s.log, relloc.Settings(), s.truth.x), "truth must be a Truth (read_truth) or None, got ndarray"),
     (lambda s: relloc.simulate(5), "simulate takes a SimConfig"),
 ])
