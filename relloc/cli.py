@@ -37,6 +37,7 @@ from relloc.io.log import (
     first_range,
     into_log,
     log_settings,
+    odometry_scatter,
     read_log,
     record_times,
     staged_folder,
@@ -313,10 +314,12 @@ def _defaults_line(args, settings: Settings, auto_noise: bool, log, given=None) 
         rho += " (too few ranges to estimate it from the log)"
     kernel = f"a {settings.range_kernel} kernel on the ranges, " if smoother else ""
     basis = "the first range" if first_range(log) > 0 else "1 m: the first range is not above zero"
+    paper, (speed, turn) = Settings(), odometry_scatter(log)  # a review's: the scatter was not shown
     return (f"settings: none given, the log's: each guess's position sigma {settings.p0_sigma_xy:.3g} m ({P0_SHARE:g} "
             f"of {basis}), {kernel}{rho}, odometry sigma_v "
             f"{settings.sigma_v:.3g} m/s and sigma_omega {settings.sigma_omega:.3g} rad/s (each the larger of the "
-            f"paper's and the log's scatter)")
+            f"paper's, {paper.sigma_v:g} and {paper.sigma_omega:g}, and the log's scatter, {speed:.2g} m/s and "
+            f"{turn:.2g} rad/s)")
 
 
 def _differs(a, b) -> bool:
