@@ -177,11 +177,12 @@ def _error_panels(axes, filt, smooth, truth, spans, span_label="dropout", legend
         e[~truth.covers(t)] = np.nan
         return e
 
+    drawn = {}  # each estimate's errors (or values), as drawn
     for estimate, name, color in ((filt, "filter", "tab:orange"), (smooth, "smoother", "tab:blue")):
         if estimate is None:
             continue
         t, x, P = estimate
-        y = error_or_estimate(t, x)
+        y = drawn[name] = error_or_estimate(t, x)
         sig = 3 * np.sqrt(np.diagonal(P, axis1=1, axis2=2))
         for k, ax in enumerate(axes):
             s = _scale(k)
@@ -195,14 +196,13 @@ def _error_panels(axes, filt, smooth, truth, spans, span_label="dropout", legend
         label = STATE_LABELS[k]
         ax.set_ylabel(label.replace(" [", " error [") if truth is not None else label)
         if truth is not None:
-            e = error_or_estimate(smooth[0], smooth[1])[:, k]
+            e = drawn["smoother"][:, k]
             lim = 4 * max(np.nanpercentile(np.abs(_scale(k)(e)), 99), 3 * _scale(k)(np.sqrt(np.median(smooth[2][:, k, k]))))
             if k == 2:  # a wrapped heading's error is within 180 degrees (the axis ran to 500)
                 lim = min(lim, 180.0)
             ax.set_ylim(-lim, lim)
             if filt is not None:  # the axis is the smoother's: say where the filter runs off it
-                _off_the_axis(ax, _scale(k)(error_or_estimate(filt[0], filt[1])[:, k]), lim,
-                              "deg" if k == 2 else "m")
+                _off_the_axis(ax, _scale(k)(drawn["filter"][:, k]), lim, "deg" if k == 2 else "m")
     if legend:
         axes[0].legend(fontsize=8, loc="upper right")
     axes[-1].set_xlabel(f"time into the log [s] (t - {t0:.3f})" if t0 else "t [s]")

@@ -20,7 +20,8 @@ import math
 import numpy as np
 from numba import njit
 
-ENTRIES = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))  # a symmetric 3 x 3's distinct entries
+from relloc.io.log import COV_ENTRIES as ENTRIES  # a symmetric 3 x 3's distinct entries, as the estimate files
+
 JIT = dict(cache=True, error_model="numpy")  # compiled once per machine; x / 0 gives inf, as numpy does
 
 

@@ -173,16 +173,13 @@ def read_fleet_log(path, lenient: bool = False) -> FleetLog:
         raise LogError(f"{path}: no range row at all")
     order = np.argsort([r.t for r in rows], kind="stable")
     rows, ends = [rows[i] for i in order], [ends[i] for i in order]
-    last = {}
+    last, first = {}, {}  # each vehicle's last odom row so far, and its first: (t, line)
     for r, (one, _) in zip(rows, ends):
         if r.kind == ODOM:
             if last.get(one, (None,))[0] == r.t:
                 raise _fail(path, r.line, None, f"vehicle {one} has two different odom rows at t = {r.t!r} s "
                             f"(the other: line {last[one][1]})")
             last[one] = (r.t, r.line)
-    first = {}  # each vehicle's first odom row: (t, line)
-    for r, (one, _) in zip(rows, ends):
-        if r.kind == ODOM:
             first.setdefault(one, (r.t, r.line))
     for r, (one, two) in zip(rows, ends):  # here, where the lines are known (check_fleet's pair checks: rows)
         if r.kind == RANGE and r.t < min(first[one][0], first[two][0]):

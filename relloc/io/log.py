@@ -722,12 +722,12 @@ ESTIMATE_COLUMNS = (
     "t", "px", "py", "dpsi",
     "cov_px_px", "cov_px_py", "cov_px_dpsi", "cov_py_py", "cov_py_dpsi", "cov_dpsi_dpsi",
 )
+COV_ENTRIES = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))  # a symmetric 3 x 3's distinct entries, the cov_ columns'
 
 
 def estimate_fields(t, x, P) -> list[tuple[str, ...]]:
     """An estimate file's fields, row by row (ESTIMATE_COLUMNS)."""
-    iu = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
-    columns = [t, x[:, 0], x[:, 1], wrap(x[:, 2])] + [P[:, i, j] for i, j in iu]
+    columns = [t, x[:, 0], x[:, 1], wrap(x[:, 2])] + [P[:, i, j] for i, j in COV_ENTRIES]
     return list(zip(*map(formatted, columns)))
 
 
@@ -758,7 +758,7 @@ def read_estimates(path):
 
     def triple(a):
         P = np.empty((len(a), 3, 3))
-        for k, (i, j) in enumerate(((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))):
+        for k, (i, j) in enumerate(COV_ENTRIES):
             P[:, i, j] = P[:, j, i] = a[:, 4 + k]
         return a[:, 0], a[:, 1:4], P
 
