@@ -118,6 +118,21 @@ def test_the_smoothers_starts_are_the_filter_on_the_log_in_time_order():
     assert a.summary.smoother.cost == b.summary.smoother.cost
     assert not np.array_equal(a.bank.x, b.bank.x) and a.summary.filter.hypothesis == online.winner("chi")
 
+
+def test_the_second_filter_run_is_named_on_its_progress_bar(capsys):
+    """Where messages arrived late the MHEKF runs twice (as met, then in time order): the second
+    bar says which it is (both read "filter")."""
+    from relloc.filter.mhekf import offline_bank, run_mhekf
+
+    late = D.delay(simulate(seed=1).log, 0.3, 2.0, seed=2)
+    settings = Settings(n_eta=4)
+    bank = run_mhekf(late, settings, covariances=False)
+    capsys.readouterr()
+    assert offline_bank(late, bank, settings, progress=True) is not bank
+    assert "filter, in time order" in capsys.readouterr().err
+    assert offline_bank(simulate(seed=1).log, bank, settings, progress=True) is bank  # on time: the bank itself
+
+
 def test_as_received_on_a_small_example():
     from relloc.io.log import Log
 

@@ -154,10 +154,10 @@ def _substep(log: Log, nn: int) -> float:
 
 
 def run_bank(log: Log, x0, P0, settings: Settings = Settings(), progress: bool | None = False,
-             covariances: bool = True) -> BankResult:
+             covariances: bool = True, label: str = "filter") -> BankResult:
     """Run a bank of EKFs over a log from its first range on, in time order, events at their own times.
 
-    progress: a bar of the log's seconds done on stderr (None: only on a terminal).
+    progress: a bar of the log's seconds done on stderr (None: only on a terminal), named label.
     covariances: record every hypothesis's covariances, or none (BankResult.with_covariances adds some).
 
     Late messages (Log.arrival) are met in order of arrival, taken or dropped by settings.late.
@@ -204,7 +204,7 @@ def run_bank(log: Log, x0, P0, settings: Settings = Settings(), progress: bool |
     state = (x, p, frozen, diverged, diverged_at, chi, ll, recent_nis)
     events = (times, *inputs, log.range[ranges], range_start, slots)
     record = (xs, ps, kept, chis, lls, nr)
-    bar = progress_bar(round(float(times[-1]) - t0, 1), "s", "filter", progress)
+    bar = progress_bar(round(float(times[-1]) - t0, 1), "s", label, progress)
     chunk = max(1, len(times) // 200)  # the bar moves in steps of half a percent
     used = 0
     for g in range(0, len(times), chunk):

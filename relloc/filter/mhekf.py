@@ -54,12 +54,12 @@ def initial_guesses(log: Log, settings: Settings):
 
 
 def run_mhekf(log: Log, settings: Settings = Settings(), progress: bool | None = False,
-              covariances: bool = True) -> BankResult:
-    """The MHEKF: guesses around the first range circle, run as one bank (progress, covariances:
-    see run_bank)."""
+              covariances: bool = True, label: str = "filter") -> BankResult:
+    """The MHEKF: guesses around the first range circle, run as one bank (progress, covariances,
+    label: see run_bank)."""
     check_log(log)
     x0, P0 = initial_guesses(log, settings)
-    return run_bank(log, x0, P0, settings, progress, covariances)
+    return run_bank(log, x0, P0, settings, progress, covariances, label)
 
 
 def offline_bank(log: Log, bank: BankResult, settings: Settings, progress: bool | None = False) -> BankResult:
@@ -67,7 +67,9 @@ def offline_bank(log: Log, bank: BankResult, settings: Settings, progress: bool 
     where messages arrived late, the MHEKF on the log in time order (relloc.filter.arrival.on_time;
     a review's find: an arrival column alone changed the candidates and sent a fleet's vehicle to
     another basin, 163 m off, though the graph places every message at its time)."""
-    return run_mhekf(on_time(log), settings, progress, covariances=False) if log.has_late else bank
+    if not log.has_late:
+        return bank
+    return run_mhekf(on_time(log), settings, progress, covariances=False, label="filter, in time order")
 
 
 def compile_filter() -> float:
