@@ -24,11 +24,18 @@ from relloc.pipeline import blind_share, dropout_spans, strict_json
 from relloc.progress import bar as progress_bar
 from relloc.settings import Settings
 from relloc.smoother.calibration import CalibrationEstimate, calibrate_thinned
-from relloc.smoother.fleet import Candidate, FleetProblem, FleetResult, smooth_fleet, with_fleet_covariance
+from relloc.smoother.fleet import (
+    Candidate,
+    FleetProblem,
+    FleetResult,
+    smooth_fleet,
+    with_fleet_covariance,
+    without_each,
+)
 from relloc.smoother.fleet import ambiguous as fleet_ambiguous
 from relloc.smoother.graph import ESTIMATE_STEP
 from relloc.smoother.noise import held_out_folds, validated
-from relloc.smoother.solve import final_sigma, fit
+from relloc.smoother.solve import above_limit, final_sigma, fit
 from relloc.workers import default_workers
 from relloc.workers import pool as workers_pool
 
@@ -81,14 +88,17 @@ def pairwise_banks(fleet: FleetLog, settings: Settings, frame: str, progress: bo
 
 def process_fleet(fleet: FleetLog, settings: Settings = Settings(), *, frame: str | None = None,
                   truth: dict | None = None, progress: bool | None = False, workers: int | None = None, auto_noise: bool = False,
-                  calibrate: bool = False, source: str = "the log", rule: str = "chi") -> FleetProcessed:
+                  calibrate: bool = False, source: str = "the log", rule: str = "chi",
+                  suspects: bool = True) -> FleetProcessed:
     """The pairwise MHEKFs, their top candidates (settings.top_k by `rule`, settings.RULES) the fleet
     smoother's search starts, on the log less the ranges no motion explains (io.gross, warned of as
     `source`'s); `truth`: world records (io.fleet.read_world_truth), for the scores;
     `workers`: processes for the pairwise MHEKFs and a large fleet's search (1: none); with
     auto_noise, first the noise levels estimated from the fleet graph (smoother.noise.validated, as
     for a pair), then all of it with them; with calibrate, the fleet's optimum then calibrated
-    (smoother.calibration, as for a pair)."""
+    (smoother.calibration, as for a pair); with suspects, where the optimum costs more than the
+    noise model allows, the graph solved without each vehicle in turn (smoother.fleet.without_each),
+    and the fit's warning names those without which the others fit."""
     if not isinstance(fleet, FleetLog) or not isinstance(settings, Settings):
         raise TypeError(f"process_fleet takes a FleetLog (read_fleet_log) and Settings, got {type(fleet).__name__} and "
                         f"{type(settings).__name__}" + (" (a pair's Log goes to process)" if isinstance(fleet, Log) else ""))
@@ -123,6 +133,7 @@ def process_fleet(fleet: FleetLog, settings: Settings = Settings(), *, frame: st
             result = replace(result, x=problem.estimate(values), cost=float(problem.graph.error(values)), values=values)
         result = with_fleet_covariance(problem, result)
         result = replace(result, ambiguous=fleet_ambiguous(result, settings))
+    without = without_each(problem, result.values, workers) if suspects and above_limit(result.cost, problem.dof) else ()
     smoothed = time.perf_counter()
     filters = {}
     for (one, two), bank in banks.items():
@@ -141,7 +152,7 @@ def process_fleet(fleet: FleetLog, settings: Settings = Settings(), *, frame: st
         seconds["auto_noise"] = noise_seconds
     if calibration is not None:
         seconds["calibration"] = sum(calibration.seconds)
-    summary = _summary(fleet, problem, banks, starts, result, filters, truth, settings, seconds, rule)
+    summary = _summary(fleet, problem, banks, starts, result, filters, truth, settings, seconds, rule, without)
     for name in result.vehicles[1:]:  # warned of as a pair is, each vehicle by its own ranges
         blind_share(ranges_of(fleet, name), result.t, name)
     if noise is not None:
@@ -165,7 +176,22 @@ def _pair_estimate(result: FleetResult, one: str, two: str) -> np.ndarray:
     return relative_pose(np.stack([in_frame(one), in_frame(two)], axis=-2))
 
 
-def _summary(fleet, problem, banks, starts, result, filters, truth, settings, seconds, rule) -> dict:
+def _suspects(without: tuple) -> str:
+    """The fit warning's end: the vehicles without which the others fit (smoother.fleet.without_each)."""
+    fit = [w for w in without if w["fits"]]
+    if fit:
+        return (f"; without vehicle {' or '.join(w['vehicle'] for w in fit)} the others fit ("
+                + ", ".join(f"{w['cost']:.1f} against {w['limit']:.1f}" for w in fit)
+                + "): suspect its odometry or the ranges to it")
+    scored = [w for w in without if w["fits"] is False]
+    if not scored:
+        return ""
+    least = min(scored, key=lambda w: w["cost"] / w["limit"])
+    return (f"; without any one vehicle the others do not fit either (the nearest: without vehicle "
+            f"{least['vehicle']}, {least['cost']:.1f} against {least['limit']:.1f})")
+
+
+def _summary(fleet, problem, banks, starts, result, filters, truth, settings, seconds, rule, without=()) -> dict:
     frame = result.frame
     links = problem.links()
     placements = {p["vehicle"]: p for p in result.placements}
@@ -206,7 +232,9 @@ def _summary(fleet, problem, banks, starts, result, filters, truth, settings, se
     return {"frame": frame, "rule": rule, "vehicles": vehicles, "pairs": pairs,
             "smoother": {"cost": result.cost, "iterations": result.iterations, "placements": list(result.placements),
                          "restarts": list(result.restarts), "softened": list(result.softened),
-                         "searches": list(result.searches), "fit": fit(result.cost, problem.dof, "the fleet's optimum")},
+                         "searches": list(result.searches),
+                         "fit": fit(result.cost, problem.dof, "the fleet's optimum", _suspects(without)),
+                         "without_each": list(without)},
             "seconds": seconds, "settings": dict(settings.__dict__),
             "dropouts": {name: _spent(s) for name, s in spans.items()},
             "blind": {name: _spent(s) for name, s in blind.items()}}

@@ -200,6 +200,33 @@ def test_a_fleet_by_the_likelihood_rule_offers_the_search_its_candidates():
     assert {n: v["filter_hypothesis"] for n, v in got["vehicles"].items()} == {
         n: banks[n, "1"].winner("likelihood") for n in ("2", "3")}
 
+@pytest.mark.parametrize("bad, scale, bias, seed, n, duration", [
+    ("3", 1.3, 0.02, 0, 4, 30.0), pytest.param("1", 1.1, 0.01, 1, 5, 60.0, marks=pytest.mark.slow)])
+def test_a_fleet_that_does_not_fit_names_the_vehicle_without_which_the_others_fit(bad, scale, bias, seed, n, duration):
+    """One vehicle's odometry long and turning off (the second case the frame's): the fleet costs
+    more than its noise model allows, and only the graph without that vehicle fits. The cost of
+    its own factors would not have named it (the frame's 812.8 against 819.7 on vehicle 5)."""
+    from relloc.io.log import ODOM
+
+    sim = _fleet_case(n=n, duration=duration, seed=seed)
+    log = sim.log
+    mine = (log.kind == ODOM) & (log.vehicle == log.vehicles.index(bad))
+    wrong = replace(log, v=np.where(mine, log.v * scale, log.v), omega=np.where(mine, log.omega + bias, log.omega))
+    settings = load_scenario("fleet-4").settings
+    with pytest.warns(UserWarning, match=rf"without vehicle {bad} the others fit \("):
+        got = process_fleet(wrong, settings, frame="1", workers=1)
+    smoother = got.summary["smoother"]
+    assert smoother["fit"]["fits"] is False
+    without = {w["vehicle"]: w for w in smoother["without_each"]}
+    assert sorted(without) == sorted(log.vehicles)
+    assert [name for name, w in without.items() if w["fits"]] == [bad]
+    assert all(w["cost"] > w["limit"] for name, w in without.items() if name != bad)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the same fleet as simulated fits: nothing solved again, no warning
+        fine = process_fleet(log, settings, frame="1", workers=1).summary["smoother"]
+    assert fine["fit"]["fits"] and fine["without_each"] == []
+
+
 def test_a_fleets_late_messages_change_its_filters_and_not_its_smoothed_answer():
     """A review's find: an arrival column alone changed the pairwise MHEKFs' candidates and sent a
     vehicle to another basin (163 m off, against 25 m on time). The search starts from the MHEKFs

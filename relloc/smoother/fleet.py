@@ -30,13 +30,15 @@ from relloc.io.log import HEADING, RANGE, turned
 from relloc.progress import bar as progress_bar
 from relloc.settings import Settings
 from relloc.smoother.covariance import covariances, eliminated
-from relloc.smoother.graph import Chain, Part, range_noise_model
+from relloc.smoother.graph import GAUGE_SIGMA, Chain, Part, range_noise_model
 from relloc.smoother.marginals import fleet_layout
 from relloc.smoother.solve import (
     RESTART_TOLERANCE,
     above_limit,
+    cost_limit,
     final_sigma,
     gauss_newton,
+    levenberg_marquardt,
     optimise,
     release_free_memory,
     restarted,
@@ -565,6 +567,55 @@ def softened_again(problem: FleetProblem, result: FleetResult, workers: int | No
         out = replace(result, x=problem.estimate(values), cost=costs[best], values=values)
     return replace(out, iterations=result.iterations + sum(d[1] for d in done), softened=tried,
                    seconds={**result.seconds, "optimise": result.seconds["optimise"] + time.perf_counter() - begin})
+
+
+class WithoutOne:
+    """The fleet's graph less one member and every factor on it (its odometry, its ranges, its
+    priors), solved from the optimum's values: where the fleet costs more than its noise model
+    allows, the vehicle without which the others fit is the one to suspect (its odometry, or the
+    ranges to it). Naming it by the cost of its own factors does not: a vehicle's odometry 30 %
+    long and 0.02 rad/s off bends the others' too (simulated, four vehicles: the ranges' cost a
+    range 4.6 on it, 4.4 on one it ranges to; without it the others fit, without any other not)."""
+
+    def __init__(self, problem: FleetProblem, values):
+        self.problem, self.values = problem, values
+
+    def solved(self, out: int) -> tuple:
+        """Without member `out`: (its optimum's cost, the rest's degrees of freedom)."""
+        p = self.problem
+        graph, values, ordering = gtsam.NonlinearFactorGraph(), gtsam.Values(), gtsam.Ordering()
+        kept = [j for j in range(p.layout.m) if j != out]
+        for k, (factors, masks) in enumerate(zip(p.steps[:p.k1 + 1], p.masks)):
+            for factor, mask in zip(factors, masks):
+                if not mask >> out & 1:
+                    graph.add(factor)
+            for j in kept:
+                values.insert(p.key(j, k), self.values.atPose2(p.key(j, k)))
+                ordering.push_back(p.key(j, k))
+        if out == 0:  # the gauge was the frame's: on the next member's first pose, where it is
+            graph.add(gtsam.PriorFactorPose2(p.key(1, 0), self.values.atPose2(p.key(1, 0)),
+                                             gtsam.noiseModel.Isotropic.Sigma(3, GAUGE_SIGMA)))
+        touching = np.any(p.range_ends == out, axis=1)
+        dof = (int(np.count_nonzero(~touching)) + sum(rank for mask, rank in p.extra_ranks if not mask >> out & 1)
+               - 3 * (p.layout.m - 2))
+        try:
+            optimum, _ = levenberg_marquardt(graph, values, ordering)
+        except ValueError:  # the rest not held together without it
+            return None, dof
+        return float(graph.error(optimum)), dof
+
+
+def without_each(problem: FleetProblem, values, workers: int | None = None) -> tuple:
+    """For each member of a fleet of three or more, the graph without it solved (WithoutOne):
+    vehicle, cost, limit (solve.cost_limit of the rest's dof), fits (None where nothing is left
+    overdetermined or the rest falls apart); side by side on fleet_workers' processes."""
+    if problem.layout.m < 3:
+        return ()
+    members = list(range(problem.layout.m))
+    done = each(WithoutOne(problem, values), "solved", members, fleet_workers(problem, workers))
+    return tuple({"vehicle": problem.names[j], "cost": cost, "limit": cost_limit(dof),
+                  "fits": None if cost is None or cost_limit(dof) is None else not above_limit(cost, dof)}
+                 for j, (cost, dof) in zip(members, done))
 
 
 def ambiguous(result: FleetResult, settings) -> tuple[bool, ...]:

@@ -155,15 +155,16 @@ class Chain:
             self.steps[k].append(factor)
             self.masks[k].append((1 << int(a)) | (1 << int(b)))
         self.k1 = int(self.range_k[-1])  # the last range's step
-        extra_rank = 0
+        self.extra_ranks = []  # each extra factor's (members' mask, rank): its share of the dof
         for k, factor in extra(self) if callable(extra) else extra:
-            extra_rank += int(np.count_nonzero(np.isfinite(factor.noiseModel().sigmas())))
+            mask = int(np.bitwise_or.reduce(1 << self.layout.decode(factor.keys(), len(grid))[1]))
+            self.extra_ranks.append((mask, int(np.count_nonzero(np.isfinite(factor.noiseModel().sigmas())))))
             self.steps[k].append(factor)
-            self.masks[k].append(int(np.bitwise_or.reduce(1 << self.layout.decode(factor.keys(), len(grid))[1])))
+            self.masks[k].append(mask)
         self.graph = _graph_of(self.steps)
         # the optimum's residual degrees of freedom: odometry and gauge fix every pose but each other
         # member's relative pose (3 each), which the ranges and priors then overdetermine
-        self.dof = len(self.range_factors) + extra_rank - 3 * (layout.m - 1)
+        self.dof = len(self.range_factors) + sum(rank for _, rank in self.extra_ranks) - 3 * (layout.m - 1)
         self.out_index = np.array([self.index[t] for t in nodes])
         self._ordering = None
         self._whole = None

@@ -251,15 +251,15 @@ def above_limit(cost: float, dof: int) -> bool:
     return limit is not None and cost > limit
 
 
-def fit(cost: float, dof: int, what: str = "the optimum") -> dict:
+def fit(cost: float, dof: int, what: str = "the optimum", hint: str = "") -> dict:
     """How an optimum's cost compares with what its noise model expects (summary.json's `fit`),
-    with a warning where it costs more than cost_limit."""
+    with a warning where it costs more than cost_limit (`hint` added to it)."""
     limit = cost_limit(dof)
     fits = None if limit is None else not above_limit(cost, dof)
     if fits is False:
         warnings.warn(f"{what} costs {cost:.1f}, above the {limit:.1f} its noise model allows (expected "
                       f"{0.5 * dof:.1f}): another basin, or errors beyond the settings' sigmas (outliers, or sigmas "
-                      "too small for these data)",
+                      "too small for these data)" + hint,
                       stacklevel=2)
     return {"dof": dof, "expected": None if limit is None else 0.5 * dof, "limit": limit, "fits": fits}
 

@@ -105,7 +105,8 @@ def evaluate_fleet(sim: FleetSimulation, log: FleetLog, settings: Settings, rule
     (basin.same_fleet_basin). The bound is the fleet graph's Cramer-Rao bound (of the log as given),
     of each vehicle in the frame and of each ranged pair. fleet_over_bound pools a run's vehicles
     (evaluation.metrics.pooled_over_bound)."""
-    got = process_fleet(log, settings, truth=sim.truth, workers=1, rule=rule)  # a sweep's worker spawns no pool of its own
+    got = process_fleet(log, settings, truth=sim.truth, workers=1, rule=rule,
+                        suspects=False)  # a sweep's worker spawns no pool of its own, nor solves without each vehicle
     log, result, summary = got.fleet, got.result, got.summary  # the log as processed: less its gross ranges
     names = result.vehicles[1:]
     pairs = list(got.banks)
