@@ -433,6 +433,18 @@ def test_a_bad_out_is_one_line_before_any_work(tmp_path, make, message):
     assert run.returncode == 2 and len(lines) == 1 and message in lines[0], run.stderr
 
 
+@pytest.mark.skipif(not Path("/proc/self").is_dir(), reason="needs Linux's /proc")
+def test_an_out_that_cannot_be_made_is_refused_as_root_too():
+    """A review's find: the check asked os.access, which says yes to root anywhere, so --out /proc/x
+    ran the work and then failed without naming --out. The check makes a folder and removes it."""
+    from relloc.io.log import check_out
+
+    with pytest.raises(ValueError, match=r"^--out /proc/relloc-out: cannot write in /proc$"):
+        check_out("/proc/relloc-out")
+    with pytest.raises(ValueError, match=r"^--out /proc: cannot write in it$"):
+        check_out("/proc")
+
+
 @pytest.mark.slow
 def test_ctrl_c_at_any_moment_of_process_is_one_line_and_130(tmp_path):
     """Issue 21: Ctrl-C in the first two seconds of `relloc process` once gave, one try in seven, a

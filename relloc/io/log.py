@@ -551,13 +551,23 @@ def atomic_write(path, binary: bool = False):
         raise
 
 
+def _can_write(folder: Path) -> bool:
+    """Whether a folder can be made in `folder`, by making one and removing it: os.access says yes
+    to root everywhere (a review's find: --out /proc/x ran the work, then failed)."""
+    try:
+        os.rmdir(tempfile.mkdtemp(prefix=".relloc-check-", dir=folder))
+    except OSError:
+        return False
+    return True
+
+
 def _writable_above(path: Path, option: str) -> None:
     above = path.parent
     while not above.exists():
         above = above.parent
     if not above.is_dir():
         raise ValueError(f"{option} {path}: {above} is not a folder")
-    if not os.access(above, os.W_OK | os.X_OK):
+    if not _can_write(above):
         raise ValueError(f"{option} {path}: cannot write in {above}")
 
 
@@ -570,7 +580,7 @@ def check_out(out, names=()) -> Path:
         raise ValueError(f"--out {out}: exists and is not a folder")
     if not out.exists():
         _writable_above(out, "--out")
-    elif not os.access(out, os.W_OK | os.X_OK):
+    elif not _can_write(out):
         raise ValueError(f"--out {out}: cannot write in it")
     for name in names:
         if (out / name).is_dir():
