@@ -35,7 +35,12 @@ def test_bursts_remove_what_they_say_and_gaps_find_them():
     log = simulate(seed=0).log
     spans = D.burst_spans(log, 3, 10.0, seed=1)
     assert spans.shape == (3, 2) and np.allclose(spans[:, 1] - spans[:, 0], 10.0)
-    assert np.all(spans[1:, 0] >= spans[:-1, 1])  # no overlap
+    first_range = log.t[np.argmax(log.kind == RANGE)]
+    # no overlap, after the first range, inside the log, at any seed (seed 1's draws alone are
+    # 10 s apart: a placement that let bursts overlap passed on it; at 124 of seeds 0-199 they would)
+    for seed in range(100):
+        s = D.burst_spans(log, 3, 10.0, seed)
+        assert np.all(s[1:, 0] >= s[:-1, 1]) and s[0, 0] > first_range and s[-1, 1] <= log.t[-1], (seed, s)
     out = D.lose_bursts(log, spans, "both")
     for start, end in spans:
         inside = (out.t > start) & (out.t < end)

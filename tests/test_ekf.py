@@ -49,6 +49,42 @@ def test_alpha_zero_is_the_standard_ekf_update():
     assert math.isclose(s[0], S) and math.isclose(nu[0], z - 50.0)
 
 
+def test_the_second_order_update_takes_the_ranges_curvature_from_finite_differences():
+    """second_order (no test ran it: a flipped sign in its cross term passed): the expected range
+    is rho + tr(D P) / 2 and its variance H P H^T + R + tr(D P D P) / 2, with D the Hessian of the
+    range in px, py, here taken by finite differences."""
+    rng = np.random.default_rng(7)
+    x = np.array([[30.0, 40.0, 0.2]])
+    P = spd(1, rng) * 20.0  # large and correlated: p01 matters
+    z, sr, e = 52.0, 0.5, 1e-3
+
+    def rho(px, py):
+        return math.hypot(px, py)
+
+    px, py = x[0, :2]
+    D = np.array([[rho(px + e, py) - 2 * rho(px, py) + rho(px - e, py),
+                   (rho(px + e, py + e) - rho(px + e, py - e) - rho(px - e, py + e) + rho(px - e, py - e)) / 4],
+                  [0.0, rho(px, py + e) - 2 * rho(px, py) + rho(px, py - e)]]) / e**2
+    D[1, 0] = D[0, 1]
+    Pxy = P[0, :2, :2]
+    Hm = model.H(x[0])
+    _, _, nu, s = ekf.range_update(x, P, z, sr, 0.0, second_order=True)
+    assert nu[0] == pytest.approx(z - 50.0 - 0.5 * np.trace(D @ Pxy), rel=1e-6)
+    assert s[0] == pytest.approx(Hm @ P[0] @ Hm + sr**2 + 0.5 * np.trace(D @ Pxy @ D @ Pxy), rel=1e-6)
+    _, _, nu1, _ = ekf.range_update(x, P, z, sr, 0.0)
+    assert abs(nu[0] - nu1[0]) > 0.1  # the curvature's share is not lost in the tolerance
+
+
+def test_a_range_update_wraps_the_heading_it_moves_past_pi():
+    """The heading's gain can carry it across +-pi: the update wraps it (a mutation leaving it
+    unwrapped passed, as the simulated logs' relative headings stayed within 1.05 rad)."""
+    x = np.array([[30.0, 40.0, math.pi - 1e-3]])
+    P = np.array([[[4.0, 0.0, 1.0], [0.0, 4.0, 1.0], [1.0, 1.0, 1.0]]])  # the heading correlated with the range
+    got, _, nu, s = ekf.range_update(x, P, 55.0, 0.5, 0.0)
+    moved = x[0, 2] + 1.4 / s[0] * nu[0]  # P H^T's heading entry: (30 + 40) / 50 = 1.4
+    assert moved > math.pi and got[0, 2] == pytest.approx(moved - 2 * math.pi)
+
+
 def test_covariances_stay_symmetric_positive_definite():
     sim = simulate(seed=3)
     x0, P0 = initial_guesses(sim.log, Settings(n_eta=12))
@@ -61,7 +97,6 @@ def test_covariances_stay_symmetric_positive_definite():
         _, P_up, _, _ = ekf.range_update(x, P, 80.0, settings.sigma_rho, settings.alpha)
         for m in (P, P_up):
             assert np.array_equal(m, np.swapaxes(m, -1, -2)) and np.all(np.linalg.eigvalsh(m) > 0)
-    assert np.all(np.abs(res.x[..., 2]) <= np.pi)
 
 
 @pytest.mark.parametrize("filter_settings", [PAPER_FILTER, {}], ids=["paper EKF", "polar"])

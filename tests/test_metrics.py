@@ -28,6 +28,8 @@ def test_rmse_and_nees_on_known_numbers():
     assert math.isclose(pos, math.sqrt(12.5)) and math.isclose(hdg, 0.1)
     P = np.tile(np.diag([4.0, 4.0, 0.01]), (2, 1, 1))
     assert np.allclose(nees(e, P), [25 / 4 + 1, 1])
+    three = np.vstack([e, [0.0, 0.0, 0.0]])  # of two rows a median is the mean: a third tells them apart
+    assert np.allclose(rmse(three), (math.sqrt(25 / 3), math.sqrt(0.02 / 3)))
     runs = np.stack([e, -e, e])
     over = rmse_over_time(runs)
     assert over.shape == (2, 2) and np.allclose(over[0], [5.0, 0.1]) and np.allclose(over[1], [0.0, 0.1])
@@ -98,3 +100,25 @@ def test_blind_stretches_are_the_times_further_than_ten_seconds_from_every_range
     assert np.array_equal(inside[~edge], blind_at(ranges, t)[~edge])
     np.testing.assert_allclose(blind_stretches([], 2.0, 9.0), [[2.0, 9.0]])  # no range: all of it
     assert blind_stretches(np.arange(0.0, 101.0, 5.0), 0.0, 100.0).shape == (0, 2)
+
+
+def test_the_right_basin_is_within_one_position_sigma_at_every_time():
+    """evaluation.basin's tests on known numbers (a mutation loosening one sigma to three passed
+    every fast test): a trajectory apart from the reference by less than its position sigma
+    (sqrt(P_xx + P_yy)) at every time is its basin; apart by more at any one time, not."""
+    from types import SimpleNamespace
+
+    from relloc.evaluation.basin import BASIN_M, ends_in_basin, same_basin, same_fleet_basin
+
+    K = 5
+    P = np.tile(np.diag([4.0, 4.0, 0.01]), (K, 1, 1))  # a position sigma of sqrt(8) = 2.83 m
+    ref = SimpleNamespace(x=np.zeros((K, 3)), P=P)
+    near = np.zeros((K, 3))
+    near[:, 0] = 2.8
+    far = near.copy()
+    far[3, :2] = 2.1  # 2.97 m at one time
+    assert same_basin(SimpleNamespace(x=near), ref) and not same_basin(SimpleNamespace(x=far), ref)
+    fleet_ref = SimpleNamespace(x=np.zeros((2, K, 3)), P=np.stack([P, P]))
+    assert same_fleet_basin(SimpleNamespace(x=np.stack([near, near])), fleet_ref)
+    assert not same_fleet_basin(SimpleNamespace(x=np.stack([near, far])), fleet_ref)
+    assert ends_in_basin([BASIN_M, BASIN_M + 0.01]).tolist() == [True, False]

@@ -28,8 +28,6 @@ def test_guesses_lie_on_the_first_range_circle_with_the_heading_difference():
 def test_overlap_rule():
     # every point of the circle inside the 3-sigma ellipses of >= 3 guesses: 32 at 100 m, sigma 10 m
     assert n_eta_for(100.0, 10.0) == 32
-    spacing = 2 * math.pi * 100 / 32
-    assert 2 * 3 * 10 / spacing >= 3  # each point covered three times (chord ~ arc here)
     assert n_eta_for(100.0, 10.0, coverage=1) < n_eta_for(100.0, 10.0) < n_eta_for(100.0, 5.0)
     sim = simulate(seed=0)
     rho0 = sim.log.range[np.argmax(sim.log.kind == 1)]
@@ -52,7 +50,7 @@ def test_scores_are_recorded_over_time_and_the_winner_is_near_the_truth():
     assert res.n_ranges[-1] == 1001
     for rule in ("chi", "likelihood"):
         k = res.winner(rule)
-        assert np.hypot(*(res.x[-1, k, :2] - sim.truth.x[-1, :2])) < 10.0
+        assert np.hypot(*(res.x[-1, k, :2] - sim.truth.x[-1, :2])) < 1.5  # measured 0.43 m by both rules
     assert res.chi[-1, res.winner("chi")] >= 0.95 * res.n_ranges[-1]
     assert res.chi[-1].min() < 0.8 * res.n_ranges[-1]  # far hypotheses fail the count
     assert res.ranking("nis") == res.ranking("likelihood") != res.ranking("chi")  # the rule's old name still works

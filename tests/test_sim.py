@@ -32,7 +32,8 @@ def test_truth_obeys_the_relative_model():
     x, dt = sim.truth.x, 1.0 / cfg.rate
     dx = (x[2:] - x[:-2]) / (2 * dt)
     dx[:, 2] = wrap((x[2:, 2] - x[:-2, 2])) / (2 * dt)
-    assert np.allclose(dx, model.f(x[1:-1], u[1:-1]), atol=2e-3)
+    # central differences at 100 Hz are good to about 1e-6 here (measured 1.3e-6 in px, py)
+    np.testing.assert_allclose(dx, model.f(x[1:-1], u[1:-1]), rtol=0, atol=1e-5)
 
 
 def test_circles_case_starts_one_metre_apart():

@@ -237,6 +237,18 @@ def test_every_kernel_setting_has_its_gtsam_kernel():
     assert set(KERNELS) | {"none"} == set(CHOICES["range_kernel"])
 
 
+def test_the_range_kernels_weights_follow_their_constant():
+    """range_kernel_k is the kernel's constant in sigmas (a mutation doubling it passed every test):
+    Huber's weight 1 inside it and k/r beyond, Cauchy's 1 / (1 + (r/k)^2)."""
+    from relloc.smoother.graph import range_noise_model
+
+    huber = range_noise_model(Settings(range_kernel="huber", range_kernel_k=1.5)).robust()
+    assert huber.weight(1.0) == 1.0 and huber.weight(3.0) == pytest.approx(0.5)
+    cauchy = range_noise_model(Settings(range_kernel="cauchy", range_kernel_k=2.0)).robust()
+    assert cauchy.weight(3.0) == pytest.approx(1.0 / (1.0 + 2.25))
+    assert not hasattr(range_noise_model(Settings(range_kernel="none")), "robust")
+
+
 def test_robust_kernels_resist_non_line_of_sight_outliers():
     """10 % of ranges biased by an exponential 10 m: Huber and Cauchy halve the smoother's error."""
     sim = simulate(SimConfig(outlier_share=0.1), seed=4)
@@ -530,3 +542,28 @@ def test_levenberg_marquardt_goes_on_from_its_iteration_cap(monkeypatch):
     monkeypatch.setattr(S, "LM_ROUNDS", 1)
     once = S.solve(problem, bank.t, bank.x[:, k], k, covariance=False)
     assert once.iterations == 2 and once.cost > free.cost + 0.02  # 492.643 against 492.608
+
+
+def test_the_gauge_is_on_the_frame_vehicles_first_pose():
+    """Member 0 is the frame (a pair's vehicle 2, a fleet's --frame) and the one prior of the first
+    step holds its first pose at the origin; solved, it stays there. (A gauge moved to another
+    vehicle was caught only by a conditioning test.)"""
+    from relloc.sim.fleet import simulate_fleet
+    from relloc.sim.scenario import load_scenario
+    from relloc.smoother.fleet import FleetProblem
+
+    sim = simulate(SimConfig(duration=20.0), seed=1)
+    settings = Settings()
+    problem = Problem(sim.log, settings)
+    assert problem.members[0] == 2
+    fleet = simulate_fleet(load_scenario("fleet-4").fleet, 0).log
+    fleet_problem = FleetProblem(fleet, settings, frame="3")
+    assert fleet_problem.names[0] == "3" and fleet_problem.members[0] == fleet.vehicles.index("3")
+    for p in (problem, fleet_problem):
+        gauge = p.steps[0][0]
+        assert isinstance(gauge, gtsam.PriorFactorPose2) and list(gauge.keys()) == [p.key(0, 0)]
+        assert gauge.prior().equals(gtsam.Pose2(), 0.0)
+        assert sum(isinstance(f, gtsam.PriorFactorPose2) for f in p.steps[0]) == 1
+    bank = run_mhekf(sim.log, settings)
+    result = choose(sim.log, bank, settings, problem).best
+    np.testing.assert_allclose(problem.poses(result.values, 0)[0], 0.0, atol=1e-6)
