@@ -590,8 +590,9 @@ def test_a_topic_on_another_clock_is_an_error_naming_it(tmp_path):
     _one_clock(good, tmp_path / "bag", topics)  # on one clock: nothing said
     zero = {**good, ("[vehicles.c] odom", "/c/odom"): [0.0] * 338}
     with pytest.raises(BagError, match=r'bag: \[vehicles.c\] odom topic "/c/odom": every one of its 338 messages '
-                                       r'has the stamp 0 s: another clock; \[time\] stamp = "bag" takes every '
-                                       r"topic's recording time instead \(topics file .*topics.toml\)$"):
+                                       r'has the stamp 0 s: its stamps are not set; leave the topic out, or \[time\] '
+                                       r'stamp = "bag" takes every topic\'s recording time \(when each message reached '
+                                       r"the recorder\) instead \(topics file .*topics.toml\)$"):
         _one_clock(zero, tmp_path / "bag", topics)
     late = {**good, ("[[ranges]] #2", "/uwb/b"): [100.0 + 48 * 86400 + 0.1 * k for k in range(170)]}
     with pytest.raises(BagError, match=r'\[\[ranges\]\] #2 topic "/uwb/b": its times \(4147300 to 4147316.9 s\) '

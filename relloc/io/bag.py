@@ -326,13 +326,15 @@ def _one_clock(times: dict, bag: Path, topics: FleetTopics) -> None:
     for (key, topic), (a, b, distinct) in spans.items():
         alone = distinct == 1 and len(times[key, topic]) > 1
         if alone or b < start - slack or a > end + slack:
-            what = (f"every one of its {len(times[key, topic])} messages has the stamp {a:.10g} s" if alone else
-                    f"its times ({a:.10g} to {b:.10g} s) are far outside most topics' ({start:.10g} to "
-                    f"{end:.10g} s)")
-            hint = ('; [time] stamp = "bag" takes every topic\'s recording time instead' if topics.stamp == "header"
-                    else "")
+            what = (f"every one of its {len(times[key, topic])} messages has the stamp {a:.10g} s: its stamps are not set"
+                    if alone else f"its times ({a:.10g} to {b:.10g} s) are far outside most topics' ({start:.10g} "
+                    f"to {end:.10g} s): another clock")
+            # stamp = "bag" is every topic's arrival at the recorder: a way out, not always a good one
+            # (TIERS' header stamps are one clock, 48 days behind its recording times)
+            hint = ('; leave the topic out, or [time] stamp = "bag" takes every topic\'s recording time (when each '
+                    'message reached the recorder) instead' if topics.stamp == "header" else "")
             source = f" (topics file {topics.path})" if topics.path else ""
-            raise BagError(f"{bag}: {key} topic {as_toml(topic)}: {what}: another clock{hint}{source}")
+            raise BagError(f"{bag}: {key} topic {as_toml(topic)}: {what}{hint}{source}")
 
 
 class _Rows:
