@@ -163,10 +163,20 @@ def process_fleet(fleet: FleetLog, settings: Settings = Settings(), *, frame: st
     return FleetProcessed(fleet, problem, banks, starts, result, filters, summary, calibration)
 
 
+def _hypotheses(bank, settings: Settings, rule: str, pairs: int) -> list[int]:
+    """A pair's top candidates (settings.top_k by `rule`); of a fleet of two (one pair), also those
+    its scores cannot tell from them (BankResult.unresolved), as the pair's smoother takes them: the
+    search of two vehicles is the pair's choice. Among more, the search ranks a newcomer's
+    placements by the grown graph, whose other ranges tell basins apart (fleet-4: all of 50 runs in
+    the right basin without them; a three-vehicle fleet of 30 s would have had three more a pair)."""
+    top = bank.candidates(settings.top_k, rule, settings.candidate_spacing)
+    return top + bank.unresolved(top, settings.candidate_spacing) if pairs == 1 else top
+
+
 def _candidates(banks: dict, settings: Settings, rule: str = "chi") -> list:
-    """Every pair's top candidates (settings.top_k by `rule`), where the search starts."""
+    """Every pair's candidates (_hypotheses), where the search starts."""
     return [Candidate(one, two, i, bank.t, bank.x[:, i]) for (one, two), bank in banks.items()
-            for i in bank.candidates(settings.top_k, rule, settings.candidate_spacing)]
+            for i in _hypotheses(bank, settings, rule, len(banks))]
 
 
 def _pair_estimate(result: FleetResult, one: str, two: str) -> np.ndarray:
@@ -218,7 +228,7 @@ def _summary(fleet, problem, banks, starts, result, filters, truth, settings, se
     pairs = []
     for (one, two), bank in starts.items():
         entry = {"one": one, "two": two, "ranges": int(bank.n_ranges[-1]), "hypotheses": bank.n,
-                 "candidates": [int(i) for i in bank.candidates(settings.top_k, rule, settings.candidate_spacing)]}
+                 "candidates": [int(i) for i in _hypotheses(bank, settings, rule, len(starts))]}
         if truth is not None and one in truth and two in truth:
             rel = pair_truth(truth, one, two)
             pair_ranges = fleet.pair(one, two)

@@ -567,3 +567,71 @@ def test_the_gauge_is_on_the_frame_vehicles_first_pose():
     bank = run_mhekf(sim.log, settings)
     result = choose(sim.log, bank, settings, problem).best
     np.testing.assert_allclose(problem.poses(result.values, 0)[0], 0.0, atol=1e-6)
+
+
+def _sparse_pair(seed, duration=900.0, dt=0.1, every=600, sep=20.0):
+    """Two vehicles on circles (1 m/s turning 0.01 rad/s; 1.2 m/s, -0.005 rad/s), odometry at 10 Hz
+    with white noise (0.005 m/s, 0.0005 rad/s), a range (sigma 0.1 m) every `every` steps: one a
+    minute. The truth in vehicle 2's frame."""
+    from relloc.io.log import Log, Truth
+
+    rng = np.random.default_rng(seed)
+    t = np.arange(int(round(duration / dt)) + 1) * dt
+
+    def path(x0, psi0, v, w):
+        psi = psi0 + w * t
+        return x0 + v / w * (np.sin(psi) - math.sin(psi0)), -v / w * (np.cos(psi) - math.cos(psi0)), psi
+
+    x1, y1, p1 = path(sep, 0.0, 1.0, 0.01)
+    x2, y2, p2 = path(0.0, 0.3, 1.2, -0.005)
+    c, s = np.cos(p2), np.sin(p2)
+    dx, dy = x1 - x2, y1 - y2
+    truth = Truth(t, np.column_stack([c * dx + s * dy, -s * dx + c * dy, wrap(p1 - p2)]))
+    n, k = len(t), np.arange(0, len(t), every)
+    nan, none = np.full(2 * n, np.nan), np.full(len(k), np.nan)
+    times = np.concatenate([t, t, t[k]])
+    kinds = np.concatenate([np.full(2 * n, ODOM), np.full(len(k), RANGE)])
+    order = np.lexsort((kinds, times))
+    v = np.concatenate([1.0 + rng.normal(0, 0.005, n), 1.2 + rng.normal(0, 0.005, n), none])
+    w = np.concatenate([0.01 + rng.normal(0, 0.0005, n), -0.005 + rng.normal(0, 0.0005, n), none])
+    r = np.concatenate([nan, np.hypot(dx, dy)[k] + rng.normal(0, 0.1, len(k))])
+    vehicle = np.concatenate([np.full(n, 1), np.full(n, 2), np.zeros(len(k), int)])
+    return Log.from_rows(times[order], kinds[order], vehicle[order], v[order], w[order], r[order],
+                         np.full(len(times), np.nan)), truth
+
+
+@pytest.mark.parametrize("seed", [0, pytest.param(2, marks=pytest.mark.slow)])
+def test_where_the_scores_do_not_tell_basins_apart_the_smoother_tries_starts_elsewhere(seed, monkeypatch, tmp_path):
+    """A review's find: 16 ranges a minute apart leave the filter's scores tied (22 hypotheses within
+    a nat of the best), and the top three all led to an optimum costing 3.0 where the truth's costs
+    0.03 (11.2 m RMSE, NEES 51, no flag). The hypotheses tied with them and started far from them
+    (BankResult.unresolved) are smoothed too: the least cost is then the truth's optimum (as on
+    seeds 0-5; the three alone reached it on seed 3)."""
+    from relloc.evaluation.basin import truth_optimum
+    from relloc.filter.bank import BankResult
+    from relloc.io.log import log_settings
+
+    log, truth = _sparse_pair(seed)
+    settings = log_settings(log)
+    bank = run_mhekf(log, settings, covariances=False)
+    top = bank.candidates(settings.top_k, "chi", settings.candidate_spacing)
+    more = bank.unresolved(top, settings.candidate_spacing)
+    assert len(more) == 3 and not set(more) & set(top)
+    ll = bank.loglik[-1]
+    assert np.all(ll[more] >= ll.max() - 1.0)
+    right = truth_optimum(Problem(log, settings), truth)
+    got = choose(log, bank, settings)
+    assert [c.hypothesis for c in got.candidates] == top + more
+    assert got.best.cost == pytest.approx(right.cost, abs=1e-3) and got.best.hypothesis in more
+    # the pair as a fleet of two: its search is the pair's choice, among the same candidates
+    from relloc.fleet_pipeline import process_fleet
+    from relloc.io.fleet import read_fleet_log
+    from relloc.io.log import write_log
+
+    write_log(log, tmp_path / "log.csv")
+    fleet = process_fleet(read_fleet_log(tmp_path / "log.csv"), settings, workers=1)
+    assert fleet.summary["pairs"][0]["candidates"] == top + more
+    assert fleet.result.cost == pytest.approx(right.cost, abs=1e-3)
+    monkeypatch.setattr(BankResult, "unresolved", lambda self, *args, **kwargs: [])
+    alone = choose(log, bank, settings)
+    assert alone.best.cost > right.cost + 2.5  # the three alone: the other basin

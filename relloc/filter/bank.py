@@ -18,6 +18,12 @@ from relloc.io.log import RANGE, Log, check_log, record_times, write_estimates
 from relloc.progress import bar as progress_bar
 from relloc.settings import Settings, check_choice, rule_name
 
+# [nats] final log-likelihoods this close to the best's are not told apart by the filter (a ratio of
+# e): with many ranges only neighbours of the best are (the paper case, seeds 0-4: none apart); with
+# few, starts in other basins are (BankResult.unresolved)
+LIKELIHOOD_TIE = 1.0
+UNRESOLVED = 3  # more candidates at most from those (the smoother's choose)
+
 
 @dataclass(frozen=True)
 class BankResult:
@@ -96,6 +102,29 @@ class BankResult:
             if np.all(np.einsum("ki,ij,kj->k", d, np.linalg.pinv(self.P0[i]), d) > apart**2):
                 taken.append(i)
         return taken + [i for i in ranking if i not in taken][: k - len(taken)]  # none apart: the next
+
+    def unresolved(self, taken: list[int], apart: float, more: int = UNRESOLVED) -> list[int]:
+        """Up to `more` hypotheses the scores cannot tell from the best (a final log-likelihood within
+        LIKELIHOOD_TIE of the best one's not diverged) whose starts lie more than `apart` sigmas from
+        every one of `taken` and those chosen before them, each the farthest. Where ranges are few the
+        scores do not separate the basins: a review's log (15 ranges, a minute apart) had 22
+        hypotheses within a nat of the best, the three candidates all in a basin costing 3.29 against
+        the right one's 0.05, and the smoother gave it as sure (11.2 m, NEES 51)."""
+        ll = self.loglik[-1]
+        alive = _or_all(~self.diverged)
+        tied = [int(i) for i in np.flatnonzero(alive & (ll >= ll[alive].max() - LIKELIHOOD_TIE)) if i not in taken]
+        chosen = list(taken)
+        added = []
+        while tied and len(added) < more:
+            d = self.x0[np.array(chosen)][None, :, :] - self.x0[np.array(tied)][:, None, :]
+            d[..., 2] = wrap(d[..., 2])
+            nearest = np.einsum("tki,tij,tkj->tk", d, np.linalg.pinv(self.P0[np.array(tied)]), d).min(axis=1)
+            far = int(np.argmax(nearest))
+            if nearest[far] <= apart**2:
+                break
+            added.append(tied.pop(far))
+            chosen.append(added[-1])
+        return added
 
     def leaders(self, rule: str = "chi") -> np.ndarray:
         """(T,) the hypothesis `rule` ranks first at each record time, of those not marked diverged by

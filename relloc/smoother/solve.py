@@ -278,7 +278,8 @@ def smooth(log: Log, bank: BankResult, settings: Settings = Settings(), hypothes
 
 def choose(log: Log, bank: BankResult, settings: Settings = Settings(), problem: Problem | None = None,
            rule: str = "chi", progress: bool | None = False) -> Choice:
-    """Smooth the top settings.top_k hypotheses by `rule` (chi-count or likelihood) and keep the
+    """Smooth the top settings.top_k hypotheses by `rule` (chi-count or likelihood), and those the
+    filter's scores cannot tell from them in other places (BankResult.unresolved), and keep the
     one of least cost, re-optimised across long gaps between ranges (restarted_coarse). `bank`:
     the MHEKF's; where messages arrived late, relloc.filter.mhekf.offline_bank's, as process passes.
 
@@ -290,6 +291,7 @@ def choose(log: Log, bank: BankResult, settings: Settings = Settings(), problem:
     """
     problem = problem or Problem(log, settings)
     order = bank.candidates(settings.top_k, rule, settings.candidate_spacing)
+    order += bank.unresolved(order, settings.candidate_spacing)  # where the scores do not tell basins apart
     bar = progress_bar(len(order) + 2, "step", "smoother", progress)
     candidates, failed = [], []
     for i in order:
