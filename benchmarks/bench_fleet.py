@@ -1,7 +1,7 @@
 """Benchmark: relloc process of a fleet log against the pairwise runs on the same pairs, time and
 peak memory, each run a `relloc process` of its own (as a user runs it), side by side in one run.
 
-Cases: MR.CLAM Dataset 6's five robots (with RELLOC_MRCLAM, `--settings mrclam`, and the fleet
+Cases: MR.CLAM Dataset 6's five robots (RELLOC_MRCLAM, else ../shared/data/mrclam6; `--settings mrclam`, and the fleet
 alone with `--auto-noise` too); simulated fleets
 (`fleet-4`'s motion and noise, every link in radio range, seen in windows) growing in N at 300 s,
 and four vehicles growing in length. `--hour` runs ten vehicles for an hour at 10 Hz alone (the issue's
@@ -161,8 +161,9 @@ def main():
             sim = simulated(10, 3600.0)
             case("sim-10x3600", sim.log, sim.truth, "fleet-4")
         else:
-            if os.environ.get("RELLOC_MRCLAM"):
-                log, truth = read_mrclam_fleet(os.environ["RELLOC_MRCLAM"], (1, 2, 3, 4, 5))
+            data = Path(os.environ.get("RELLOC_MRCLAM", Path(__file__).resolve().parents[2] / "shared" / "data" / "mrclam6"))
+            if data.is_dir():  # as mrclam_table.py and the tests find it
+                log, truth = read_mrclam_fleet(data, (1, 2, 3, 4, 5))
                 case("mrclam6-5", log, truth, "mrclam")
                 folder = Path(tmp) / "mrclam6-5"
                 rows[-1]["right_basin"] = right_basin(folder / "fleet", log, truth)

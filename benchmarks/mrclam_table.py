@@ -143,7 +143,7 @@ def filters_table(runs: dict) -> str:
 def add_data_options(ap: argparse.ArgumentParser) -> None:
     """--data (the MR.CLAM folder) and --workers, as every MR.CLAM benchmark takes them."""
     ap.add_argument("--data", default=os.environ.get("RELLOC_MRCLAM", str(ROOT.parent / "shared" / "data" / "mrclam6")),
-                    help="the MR.CLAM Dataset 6 folder (default: $RELLOC_MRCLAM)")
+                    help="the MR.CLAM Dataset 6 folder (default: $RELLOC_MRCLAM, else ../shared/data/mrclam6 beside the checkout)")
     ap.add_argument("--workers", type=int, default=2)
 
 

@@ -270,7 +270,7 @@ def _compiled() -> None:
     from relloc.filter.mhekf import compile_filter  # deferred: numba loads slowly
 
     spent = compile_filter()
-    if spent > 1.0:
+    if spent > 3.0:  # compiling takes about 10 s; loading the cache well under 1 s, on a busy machine 1-2 s
         print(f"compiled the filter in {spent:.1f} s (an install's first run: numba keeps it)")
 
 
@@ -658,8 +658,8 @@ def _estimator_parser(sub, name: str, help_text: str, log_help: str) -> argparse
     p = sub.add_parser(name, help=help_text)
     p.add_argument("log", help=log_help)
     p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--truth", help="a truth CSV: errors in the output (a pair's form or the world form; a fleet's: "
-                   "the world form)")
+    p.add_argument("--truth", help="a truth CSV: errors in the output (a pair's form or the world form"
+                   + ("; a fleet's: the world form)" if name == "process" else ")"))
     p.add_argument("--settings", help="a scenario file whose [estimator] settings are used, or the name of one "
                    "shipped with relloc (e.g. mrclam, paper-mhekf; default: settings from the log)")
     p.add_argument("--n-eta", type=_count(1, MAX_N_ETA), help="bearing hypotheses (default: sized from P0 and the first range)")
@@ -775,13 +775,13 @@ def parser() -> argparse.ArgumentParser:
 
     d = sub.add_parser("demo", help="the paper's MHEKF case simulated, filtered and smoothed: filter against smoother")
     d.add_argument("--out", default="relloc-demo", help="output folder (default: relloc-demo)")
-    d.add_argument("--seed", type=_count(0), default=1)
+    d.add_argument("--seed", type=_count(0), default=1, help="the simulation's seed (default 1)")
     d.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bars (shown on a terminal)")
     d.set_defaults(func=cmd_demo)
 
     g = sub.add_parser("figures", help="regenerate the paper's figures from scenarios/")
     g.add_argument("--out", default="graphs", help="output folder (default: graphs)")
-    g.add_argument("--seed", type=_count(0), default=1)
+    g.add_argument("--seed", type=_count(0), default=1, help="the simulations' seed (default 1)")
     g.set_defaults(func=cmd_figures)
     return p
 

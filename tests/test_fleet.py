@@ -1,5 +1,7 @@
 """Fleet logs (docs/formats.md, "Fleets"): the reader, its errors, a fleet's pairs and its truth."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -63,6 +65,9 @@ BAD = {
     "peer on an odom row": ("0.6,odom,r1,0.1,0.0,,,r2\n", ":9: column 'peer': only a range row names a peer"),
     "a range naming one end": ("0.3,range,r1,,,2.0,,\n", ":9: column 'peer': a vehicle id"),
     "a bad id": ("0.6,odom,r 1,0.1,0.0,,,\n", ":9: column 'vehicle': a vehicle id"),
+    # a review's: 250 characters made smoother_ID.tum a name too long to write, after the work
+    "an id of 65 characters": ("0.6,odom," + "r" * 65 + ",0.1,0.0,,,\n",
+                               ":9: column 'vehicle': a vehicle id (letters, digits, _ - ., at most 64)"),
     "two odom rows of a vehicle at one t": ("0.5,odom,r2,0.07,-0.10,,,\n",
                                             ":9: vehicle r2 has two different odom rows"),
     # a review's: it named "row 1 (sorted by t)", not the file's line
@@ -79,6 +84,18 @@ def test_bad_fleet_input_names_its_line_and_column(tmp_path, case):
     with pytest.raises(LogError) as err:
         read_fleet_log(tmp_path / "fleet.csv")
     assert str(err.value).startswith(str(tmp_path / "fleet.csv")) and expected in str(err.value), str(err.value)
+
+
+def test_a_fleet_built_in_python_has_its_ids_checked_as_a_files(tmp_path):
+    from relloc.fleet_pipeline import process_fleet
+    from relloc.io.log import check_values
+
+    (tmp_path / "fleet.csv").write_text(EXAMPLE)
+    fleet = read_fleet_log(tmp_path / "fleet.csv")
+    check_values(fleet)  # the file's ids pass
+    long = replace(fleet, vehicles=("r" * 64, "s" * 65, "r3"))
+    with pytest.raises(LogError, match=r"vehicle 's{65}': a vehicle id is letters, digits, _ - ., at most 64 characters"):
+        process_fleet(long)
 
 
 def test_an_unknown_frame_names_the_vehicles(tmp_path):

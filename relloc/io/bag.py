@@ -56,7 +56,7 @@ from rosbags.rosbag2 import ReaderError as Reader2Error
 from rosbags.typesys import Stores, get_typestore
 
 from relloc.io.fleet import FleetLog, check_fleet, pair_truth, tidy_fleet
-from relloc.io.log import HEADING, ODOM, RANGE, VEHICLE_ID, Log, LogError, Truth
+from relloc.io.log import HEADING, ODOM, RANGE, VEHICLE_ID, VEHICLE_ID_RULE, Log, LogError, Truth
 from relloc.io.toml import as_toml, read_toml, unknown_keys
 
 RANGE_TYPES = {"range": ("sensor_msgs/msg/Range",), "data": ("std_msgs/msg/Float32", "std_msgs/msg/Float64")}
@@ -214,7 +214,7 @@ def _fleet_topics(data: dict, path: Path) -> FleetTopics:
     for name, table in tables.items():
         label = f"[vehicles.{name}]"
         if not VEHICLE_ID.fullmatch(name):
-            raise BagError(f"{path}: {label}: a vehicle id is letters, digits, _ - or .")
+            raise BagError(f"{path}: {label}: a vehicle id is {VEHICLE_ID_RULE} characters")
         vehicles[name] = VehicleTopics(**_checked(table, label, VEHICLE_SCHEMA, path))
         for what in ("odom", "truth"):  # one vehicle's each (a truth topic given twice wrote all zeros)
             topic = getattr(vehicles[name], what)

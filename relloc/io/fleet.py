@@ -16,6 +16,7 @@ from relloc.io.log import (  # the reader's and writer's parts, shared in io
     RANGE,
     TRUTH_COLUMNS,
     VEHICLE_ID,
+    VEHICLE_ID_RULE,
     Log,
     LogError,
     Truth,
@@ -205,7 +206,7 @@ def read_world_truth(path) -> dict[str, np.ndarray]:
         _width(fields, width, path, line)
         vehicle = fields[index["vehicle"]].strip()
         if not VEHICLE_ID.fullmatch(vehicle):
-            raise _fail(path, line, "vehicle", f"a vehicle id (letters, digits, _ - .), got {vehicle!r}")
+            raise _fail(path, line, "vehicle", f"a vehicle id ({VEHICLE_ID_RULE}), got {vehicle!r}")
         records.setdefault(vehicle, []).append(
             [_number(fields[index[c]].strip(), path, line, c) for c in ("t", "x", "y", "psi")])
         lines.setdefault(vehicle, []).append(line)

@@ -304,7 +304,10 @@ def _width(fields, width, path, line) -> None:
         raise _fail(path, line, None, f"{what} row: {len(fields)} fields, header has {width}")
 
 
-VEHICLE_ID = re.compile(r"[A-Za-z0-9_.-]+", re.ASCII)  # a fleet log's vehicle ids (docs/formats.md)
+# a fleet log's vehicle ids (docs/formats.md), at most 64 characters: each names output files
+# (smoother_ID.tum), and 250 of them made a name too long to write, after all the work (a review's find)
+VEHICLE_ID = re.compile(r"[A-Za-z0-9_.-]{1,64}", re.ASCII)
+VEHICLE_ID_RULE = "letters, digits, _ - ., at most 64"
 
 
 class Row(NamedTuple):  # a tuple: half a million built in 0.34 s, against 1.45 s as a frozen dataclass
@@ -354,7 +357,7 @@ def read_rows(path, lenient: bool = False, fleet: bool = False):
             ends = ("vehicle",) if "vehicle" in needs else ()
         for end in ends:
             if fleet and not VEHICLE_ID.fullmatch(get[end]):
-                raise _fail(path, line, end, f"a vehicle id (letters, digits, _ - .) for {type_name}, got {get[end]!r}")
+                raise _fail(path, line, end, f"a vehicle id ({VEHICLE_ID_RULE}) for {type_name}, got {get[end]!r}")
             if not fleet and get[end] not in ("1", "2"):
                 raise _fail(path, line, end, f"must be 1 or 2 for {type_name}, got {get[end]!r}")
         if fleet and kind == RANGE and get["vehicle"] and get["vehicle"] == get["peer"]:
@@ -419,6 +422,9 @@ def check_values(log, path="log") -> None:
         bad = (log.kind == kind) & ~np.isfinite(values)
         if bad.any():
             fail(bad, f"{name} is not finite ({float(values[bad][0])!r})")
+    for name in getattr(log, "vehicles", ()):  # a FleetLog's ids, as a file's
+        if not VEHICLE_ID.fullmatch(str(name)):
+            raise LogError(f"{path}: vehicle {str(name)[:80]!r}: a vehicle id is {VEHICLE_ID_RULE} characters")
 
 
 def check_log(log: Log, path="log") -> None:
