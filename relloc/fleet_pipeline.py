@@ -133,8 +133,9 @@ def process_fleet(fleet: FleetLog, settings: Settings = Settings(), *, frame: st
             result = replace(result, x=problem.estimate(values), cost=float(problem.graph.error(values)), values=values)
         result = with_fleet_covariance(problem, result)
         result = replace(result, ambiguous=fleet_ambiguous(result, settings))
-    without = without_each(problem, result.values, workers) if suspects and above_limit(result.cost, problem.dof) else ()
     smoothed = time.perf_counter()
+    without = without_each(problem, result.values, workers) if suspects and above_limit(result.cost, problem.dof) else ()
+    suspected = time.perf_counter()
     filters = {}
     for (one, two), bank in banks.items():
         if two == frame:
@@ -152,6 +153,8 @@ def process_fleet(fleet: FleetLog, settings: Settings = Settings(), *, frame: st
         seconds["auto_noise"] = noise_seconds
     if calibration is not None:
         seconds["calibration"] = sum(calibration.seconds)
+    if without:
+        seconds["without_each"] = suspected - smoothed
     summary = _summary(fleet, problem, banks, starts, result, filters, truth, settings, seconds, rule, without)
     for name in result.vehicles[1:]:  # warned of as a pair is, each vehicle by its own ranges
         blind_share(ranges_of(fleet, name), result.t, name)
@@ -169,8 +172,7 @@ def _hypotheses(bank, settings: Settings, rule: str, pairs: int) -> list[int]:
     search of two vehicles is the pair's choice. Among more, the search ranks a newcomer's
     placements by the grown graph, whose other ranges tell basins apart (fleet-4: all of 50 runs in
     the right basin without them; a three-vehicle fleet of 30 s would have had three more a pair)."""
-    top = bank.candidates(settings.top_k, rule, settings.candidate_spacing)
-    return top + bank.unresolved(top, settings.candidate_spacing) if pairs == 1 else top
+    return bank.candidates(settings.top_k, rule, settings.candidate_spacing, tied=pairs == 1)
 
 
 def _candidates(banks: dict, settings: Settings, rule: str = "chi") -> list:
@@ -192,7 +194,8 @@ def _suspects(without: tuple) -> str:
     if fit:
         return (f"; without vehicle {' or '.join(w['vehicle'] for w in fit)} the others fit ("
                 + ", ".join(f"{w['cost']:.1f} against {w['limit']:.1f}" for w in fit)
-                + "): suspect its odometry or the ranges to it")
+                + f"): suspect {'its' if len(fit) == 1 else 'their'} odometry or the ranges to "
+                + ("it" if len(fit) == 1 else "them"))
     scored = [w for w in without if w["fits"] is False]
     if not scored:
         return ""
@@ -201,7 +204,7 @@ def _suspects(without: tuple) -> str:
             f"{least['vehicle']}, {least['cost']:.1f} against {least['limit']:.1f})")
 
 
-def _summary(fleet, problem, banks, starts, result, filters, truth, settings, seconds, rule, without=()) -> dict:
+def _summary(fleet, problem, banks, starts, result, filters, truth, settings, seconds, rule, without) -> dict:
     frame = result.frame
     links = problem.links()
     placements = {p["vehicle"]: p for p in result.placements}

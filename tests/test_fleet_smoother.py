@@ -227,6 +227,35 @@ def test_a_fleet_that_does_not_fit_names_the_vehicle_without_which_the_others_fi
     assert fine["fit"]["fits"] and fine["without_each"] == []
 
 
+def test_without_a_vehicle_that_holds_the_rest_together_the_rest_is_not_scored():
+    """A review's find: without vehicle 2, through which alone the frame ranges to 3 and 4, GTSAM's
+    damped LM solved the loose rest all the same and its dof counted 3 and 4 as held (53, not 55):
+    the rest is split (cost and fits None). Without 3 or 4 it is whole, its dof the graph's own."""
+    from relloc.smoother.fleet import WithoutOne, without_each
+
+    sim = _fleet_case(n=4, duration=30.0, seed=0)
+    log = sim.log
+    codes = [log.vehicles.index(v) for v in ("1", "2", "3", "4")]
+    r = log.kind == RANGE
+    to_frame = r & ((log.vehicle == codes[0]) | (log.peer == codes[0]))
+    others = (log.vehicle == codes[1]) | (log.peer == codes[1])
+    star = log.select(~(to_frame & ~others))  # vehicle 1 ranges to 2 alone
+    got = process_fleet(star, load_scenario("fleet-4").settings, frame="1", workers=1)
+    problem, values = got.problem, got.result.values
+    links = problem.links()
+    assert links[0, 2] == links[0, 3] == 0 and links[0, 1] > 0
+    member = {name: j for j, name in enumerate(problem.names)}
+    assert WithoutOne(problem, values).solved(member["2"])[0] is None
+    for name in ("3", "4"):
+        cost, dof = WithoutOne(problem, values).solved(member[name])
+        kept = [j for j in range(4) if j != member[name]]
+        assert cost is not None and dof == problem.dof_of(kept)
+        among = np.isin(problem.range_ends, kept).all(axis=1)
+        assert dof == int(among.sum()) + (3 - 1) - 3 * 2  # three with heading rows: two differences
+    rows = {w["vehicle"]: w for w in without_each(problem, values, workers=1)}
+    assert rows["2"]["cost"] is None and rows["2"]["fits"] is None and rows["3"]["fits"] is True
+
+
 def test_a_fleets_late_messages_change_its_filters_and_not_its_smoothed_answer():
     """A review's find: an arrival column alone changed the pairwise MHEKFs' candidates and sent a
     vehicle to another basin (163 m off, against 25 m on time). The search starts from the MHEKFs
@@ -681,17 +710,19 @@ def test_over_fifty_fleets_the_basin_share_and_the_nees():
 def test_the_right_optimums_cost_is_half_a_chi_square_of_the_graphs_degrees_of_freedom():
     """Chain.dof: ranges and heading priors over what odometry and the gauge fix. Over 20 fleets
     started from the truth (fleet-4: Gaussian ranges, heading rows), twice the pooled cost over the
-    pooled dof sits in the chi-square's 99 % band (measured 0.996 against 0.961-1.040)."""
+    pooled dof sits in the chi-square's 99 % band (measured 1.003 against about 0.96-1.04)."""
     scenario = load_scenario("fleet-4")
     costs, dofs = [], []
     for seed in range(20):
         sim = simulate_fleet(scenario.fleet, seed)
         problem = FleetProblem(sim.log, scenario.settings)
         ranges = int(np.count_nonzero(sim.log.kind == RANGE))
-        assert problem.dof == ranges + math.comb(4, 2) - 3 * 3  # a heading prior a pair of the four
+        # a heading prior on each pair of the four holds 3 differences (a review's find: counted as 6)
+        assert problem.dof == ranges + (4 - 1) - 3 * 3
         costs.append(fleet_truth_optimum(problem, sim.truth).cost)
         dofs.append(problem.dof)
     total = sum(dofs)
+    print(f"twice the pooled cost over the pooled dof: {2 * sum(costs) / total:.3f}")
     assert chi2_quantile(0.005, total) <= 2 * sum(costs) <= chi2_quantile(0.995, total)
     assert all(cost <= cost_limit(dof) for cost, dof in zip(costs, dofs))
 

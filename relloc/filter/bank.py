@@ -88,10 +88,11 @@ class BankResult:
             order = np.argsort(-ll, kind="stable")
         return [int(i) for i in order if alive[i]]
 
-    def candidates(self, k: int, rule: str = "chi", apart: float = 0.0) -> list[int]:
+    def candidates(self, k: int, rule: str = "chi", apart: float = 0.0, tied: bool = False) -> list[int]:
         """The smoother's k starts: the best k - 1 by `rule`, and the best one whose start lies more
         than `apart` sigmas (Mahalanobis under P0) from all of theirs. Neighbouring guesses overlap
-        by design and often lead to one optimum; the last candidate searches somewhere else."""
+        by design and often lead to one optimum; the last candidate searches somewhere else. With
+        `tied`, then those the scores cannot tell from them elsewhere (unresolved)."""
         ranking = self.ranking(rule)
         taken = ranking[: max(k - 1, 1)]
         for i in ranking[len(taken):]:
@@ -101,29 +102,35 @@ class BankResult:
             d[:, 2] = wrap(d[:, 2])
             if np.all(np.einsum("ki,ij,kj->k", d, np.linalg.pinv(self.P0[i]), d) > apart**2):
                 taken.append(i)
-        return taken + [i for i in ranking if i not in taken][: k - len(taken)]  # none apart: the next
+        taken += [i for i in ranking if i not in taken][: k - len(taken)]  # none apart: the next
+        return taken + self.unresolved(taken, apart) if tied else taken
 
     def unresolved(self, taken: list[int], apart: float, more: int = UNRESOLVED) -> list[int]:
         """Up to `more` hypotheses the scores cannot tell from the best (a final log-likelihood within
         LIKELIHOOD_TIE of the best one's not diverged) whose starts lie more than `apart` sigmas from
         every one of `taken` and those chosen before them, each the farthest. Where ranges are few the
-        scores do not separate the basins: a review's log (15 ranges, a minute apart) had 22
+        scores do not separate the basins: a review's log (16 ranges, a minute apart) had 22
         hypotheses within a nat of the best, the three candidates all in a basin costing 3.29 against
         the right one's 0.05, and the smoother gave it as sure (11.2 m, NEES 51)."""
-        ll = self.loglik[-1]
+        ll = np.where(np.isfinite(self.loglik[-1]), self.loglik[-1], -np.inf)
         alive = _or_all(~self.diverged)
-        tied = [int(i) for i in np.flatnonzero(alive & (ll >= ll[alive].max() - LIKELIHOOD_TIE)) if i not in taken]
-        chosen = list(taken)
+        best = ll[alive].max()
+        tied = np.array([i for i in np.flatnonzero(alive & (ll >= best - LIKELIHOOD_TIE)) if i not in taken], int)
+        if not taken or not len(tied) or not np.isfinite(best):
+            return []
+        d = self.x0[np.array(taken, int)][None, :, :] - self.x0[tied][:, None, :]
+        d[..., 2] = wrap(d[..., 2])
+        info = np.linalg.pinv(self.P0[tied])
+        nearest = np.einsum("tki,tij,tkj->tk", d, info, d).min(axis=1)  # each tied start's to the nearest chosen
         added = []
-        while tied and len(added) < more:
-            d = self.x0[np.array(chosen)][None, :, :] - self.x0[np.array(tied)][:, None, :]
-            d[..., 2] = wrap(d[..., 2])
-            nearest = np.einsum("tki,tij,tkj->tk", d, np.linalg.pinv(self.P0[np.array(tied)]), d).min(axis=1)
+        while len(added) < more:
             far = int(np.argmax(nearest))
-            if nearest[far] <= apart**2:
+            if not nearest[far] > apart**2:
                 break
-            added.append(tied.pop(far))
-            chosen.append(added[-1])
+            added.append(int(tied[far]))
+            d = self.x0[tied] - self.x0[tied[far]]
+            d[:, 2] = wrap(d[:, 2])
+            nearest = np.minimum(nearest, np.einsum("ti,tij,tj->t", d, info, d))
         return added
 
     def leaders(self, rule: str = "chi") -> np.ndarray:

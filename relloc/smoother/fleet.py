@@ -30,7 +30,7 @@ from relloc.io.log import HEADING, RANGE, turned
 from relloc.progress import bar as progress_bar
 from relloc.settings import Settings
 from relloc.smoother.covariance import covariances, eliminated
-from relloc.smoother.graph import GAUGE_SIGMA, Chain, Part, range_noise_model
+from relloc.smoother.graph import Chain, Part, range_noise_model
 from relloc.smoother.marginals import fleet_layout
 from relloc.smoother.solve import (
     RESTART_TOLERANCE,
@@ -112,8 +112,8 @@ def searched_ranges(t: np.ndarray, ends: np.ndarray, t0: float, step: float) -> 
 
 class FleetProblem(Chain):
     """A fleet log's graph: the frame vehicle is member 0 (the gauge, its odometry times the output
-    times), the others follow in the log's order; relative-heading priors where a vehicle and the
-    frame both have heading rows and range to each other (at their first range)."""
+    times), the others follow in the log's order; relative-heading priors between every two
+    vehicles with heading rows (at the fleet's first range)."""
 
     def __init__(self, fleet: FleetLog, settings: Settings, frame: str | None = None, calibration=None,
                  grid_step: float = 0.0):
@@ -161,6 +161,7 @@ class FleetProblem(Chain):
         two vehicles the pair's prior."""
         rows = self.log.kind == HEADING
         have = [j for j, code in enumerate(self.members) if np.any(rows & (self.log.vehicle == code))]
+        self.headed = have if len(have) >= 2 else []  # read by prior_rank
         if len(have) < 2:
             return []
         t0 = float(self.range_t[0])
@@ -174,6 +175,12 @@ class FleetProblem(Chain):
         return [(k0, gtsam.BetweenFactorPose2(self.key(a, k0), self.key(b, k0),
                                               gtsam.Pose2(0, 0, float(wrap(psi[b] - psi[a]))), precision))
                 for a, b in itertools.combinations(have, 2)]
+
+    def prior_rank(self, mask: int) -> int:
+        """The heading priors' rank on the members of `mask`: h - 1 for h of them with heading rows
+        (the priors on every pair of them hold h - 1 differences, _heading_priors; a review's find:
+        each was counted as one, h(h - 1)/2 in all)."""
+        return max(sum(1 for j in self.headed if mask >> j & 1) - 1, 0)
 
     def estimate(self, values) -> np.ndarray:
         """(m - 1, K, 3): each member's pose in the frame's at the output times."""
@@ -574,34 +581,32 @@ class WithoutOne:
     priors), solved from the optimum's values: where the fleet costs more than its noise model
     allows, the vehicle without which the others fit is the one to suspect (its odometry, or the
     ranges to it). Naming it by the cost of its own factors does not: a vehicle's odometry 30 %
-    long and 0.02 rad/s off bends the others' too (simulated, four vehicles: the ranges' cost a
-    range 4.6 on it, 4.4 on one it ranges to; without it the others fit, without any other not)."""
+    long and 0.02 rad/s off bends the others' too (simulated, four vehicles for 60 s: the ranges'
+    cost a range 4.6 on it, 4.4 on one it ranges to; without it the others fit, without any other not)."""
 
     def __init__(self, problem: FleetProblem, values):
         self.problem, self.values = problem, values
 
     def solved(self, out: int) -> tuple:
-        """Without member `out`: (its optimum's cost, the rest's degrees of freedom)."""
+        """Without member `out`: (its optimum's cost, the rest's degrees of freedom), the cost None
+        where the rest's ranges do not hold it together (LM, damped, would solve it all the same)."""
         p = self.problem
-        graph, values, ordering = gtsam.NonlinearFactorGraph(), gtsam.Values(), gtsam.Ordering()
         kept = [j for j in range(p.layout.m) if j != out]
-        for k, (factors, masks) in enumerate(zip(p.steps[:p.k1 + 1], p.masks)):
-            for factor, mask in zip(factors, masks):
-                if not mask >> out & 1:
-                    graph.add(factor)
-            for j in kept:
-                values.insert(p.key(j, k), self.values.atPose2(p.key(j, k)))
-                ordering.push_back(p.key(j, k))
-        if out == 0:  # the gauge was the frame's: on the next member's first pose, where it is
-            graph.add(gtsam.PriorFactorPose2(p.key(1, 0), self.values.atPose2(p.key(1, 0)),
-                                             gtsam.noiseModel.Isotropic.Sigma(3, GAUGE_SIGMA)))
-        touching = np.any(p.range_ends == out, axis=1)
-        dof = (int(np.count_nonzero(~touching)) + sum(rank for mask, rank in p.extra_ranks if not mask >> out & 1)
-               - 3 * (p.layout.m - 2))
-        try:
-            optimum, _ = levenberg_marquardt(graph, values, ordering)
-        except ValueError:  # the rest not held together without it
+        dof = p.dof_of(kept)
+        links = p.links() > 0
+        reached, todo = {kept[0]}, [kept[0]]
+        while todo:
+            j = todo.pop()
+            for k in kept:
+                if links[j, k] and k not in reached:
+                    reached.add(k)
+                    todo.append(k)
+        if len(reached) < len(kept):
             return None, dof
+        root = kept[0]  # the frame, or where it is the one left out, the next member where it is
+        part = Part(p, kept, root, self.values.atPose2(p.key(root, 0)) if root else None)
+        graph, ordering = part.core
+        optimum, _ = levenberg_marquardt(graph, part.core_values(self.values), ordering)
         return float(graph.error(optimum)), dof
 
 

@@ -162,13 +162,23 @@ class Chain:
             self.steps[k].append(factor)
             self.masks[k].append(mask)
         self.graph = _graph_of(self.steps)
-        # the optimum's residual degrees of freedom: odometry and gauge fix every pose but each other
-        # member's relative pose (3 each), which the ranges and priors then overdetermine
-        self.dof = len(self.range_factors) + sum(rank for _, rank in self.extra_ranks) - 3 * (layout.m - 1)
+        self.dof = self.dof_of(range(layout.m))
         self.out_index = np.array([self.index[t] for t in nodes])
         self._ordering = None
         self._whole = None
         self.build_seconds = time.perf_counter() - start
+
+    def dof_of(self, members) -> int:
+        """The residual degrees of freedom of the graph of these members alone (all: the optimum's):
+        odometry and a gauge fix every pose but each other member's relative pose (3 each), which
+        their ranges and priors then overdetermine."""
+        mask = sum(1 << j for j in set(members))
+        among = np.isin(self.range_ends, list(set(members))).all(axis=1)
+        return int(np.count_nonzero(among)) + self.prior_rank(mask) - 3 * (len(set(members)) - 1)
+
+    def prior_rank(self, mask: int) -> int:
+        """The rank of the extra factors on members of `mask` alone."""
+        return sum(rank for m, rank in self.extra_ranks if not m & ~mask)
 
     def _range_factors(self, settings: Settings) -> list:
         """A RangeFactorPose2 per range, in row order, with the settings' range noise."""
@@ -334,8 +344,11 @@ class Part:
     it crawls at a larger lambda (an hour at 50 Hz, 5 s of it ranged: 26 to 63 iterations and
     600 s, against 5 iterations without the tail)."""
 
-    def __init__(self, chain: Chain, members, root: int = 0):
+    def __init__(self, chain: Chain, members, root: int = 0, gauge=None):
+        """`gauge`: the root's first pose the gauge holds (default the origin; the chain's own gauge
+        on member 0 where root is 0)."""
         self.chain, self.members, self.root = chain, tuple(sorted(members)), root
+        self.gauge = gtsam.Pose2() if gauge is None else gauge
         if root not in self.members:
             raise ValueError("the gauge's member is not in the part")
         inside = np.zeros(chain.layout.m, bool)
@@ -366,7 +379,7 @@ class Part:
         """A graph holding only the gauge on the root, where it is not the chain's (member 0's)."""
         graph = gtsam.NonlinearFactorGraph()
         if self.root != 0:
-            graph.add(gtsam.PriorFactorPose2(self.chain.key(self.root, 0), gtsam.Pose2(),
+            graph.add(gtsam.PriorFactorPose2(self.chain.key(self.root, 0), self.gauge,
                                              gtsam.noiseModel.Isotropic.Sigma(3, GAUGE_SIGMA)))
         return graph
 

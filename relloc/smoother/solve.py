@@ -290,8 +290,7 @@ def choose(log: Log, bank: BankResult, settings: Settings = Settings(), problem:
     progress: a bar of the candidates solved and the covariances on stderr (None: only on a terminal).
     """
     problem = problem or Problem(log, settings)
-    order = bank.candidates(settings.top_k, rule, settings.candidate_spacing)
-    order += bank.unresolved(order, settings.candidate_spacing)  # where the scores do not tell basins apart
+    order = bank.candidates(settings.top_k, rule, settings.candidate_spacing, tied=True)
     bar = progress_bar(len(order) + 2, "step", "smoother", progress)
     candidates, failed = [], []
     for i in order:
