@@ -1,16 +1,18 @@
-"""Benchmark: relloc process of a fleet log against the pairwise runs on the same pairs, time and
-peak memory, each run a `relloc process` of its own (as a user runs it), side by side in one run.
+"""Benchmark: relloc process of a fleet log against the pairwise runs on the same pairs, time and peak
+memory, each run a `relloc process` of its own (as a user runs it), side by side in one run.
 
-Cases: MR.CLAM Dataset 6's five robots (RELLOC_MRCLAM, else ../shared/data/mrclam6; `--settings mrclam`, and the fleet
-alone with `--auto-noise` too); simulated fleets
-(`fleet-4`'s motion and noise, every link in radio range, seen in windows) growing in N at 300 s,
-and four vehicles growing in length. `--hour` runs ten vehicles for an hour at 10 Hz alone (the issue's
-case, about 65 minutes with its 45 pairwise runs), into a JSON of its own (results/fleet-hour.json),
-whose row benchmarks/run.py adds to the same table. With MR.CLAM it writes the fleet table of docs/real-data.md. Pairwise: every ranged pair's log (`FleetLog.pair`) processed alone, the frame vehicle as
-vehicle 2 where it is in the pair. Reported: wall seconds and peak resident memory of each, the
-fleet's over the pairwise runs' sum, and with truth the median over the pairs of the position RMSE.
+Cases: MR.CLAM Dataset 6's five robots (RELLOC_MRCLAM, else ../shared/data/mrclam6; `--settings
+mrclam`, and the fleet alone with `--auto-noise` too); simulated fleets (`fleet-4`'s motion and
+noise, every link in radio range, seen in windows) growing in N at 300 s, and four vehicles growing
+in length. `--hour` runs ten vehicles for an hour at 10 Hz alone (the issue's case, about 65 minutes
+with its 45 pairwise runs), into a JSON of its own (results/fleet-hour.json), whose row
+benchmarks/run.py adds to the same table. With MR.CLAM it writes the fleet table of
+docs/real-data.md. Pairwise: every ranged pair's log (`FleetLog.pair`) processed alone, the frame
+vehicle as vehicle 2 where it is in the pair. Reported: wall seconds and peak resident memory of
+each, the fleet's over the pairwise runs' sum, and with truth the median over the pairs of the
+position RMSE.
 
-Run:  python benchmarks/bench_fleet.py [--quick | --hour]
+Run: python benchmarks/bench_fleet.py [--quick | --hour]
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
-from machine import write_results
+from machine import MRCLAM, write_results
 
 from relloc.io.fleet import pair_truth, write_fleet_log, write_world_truth
 from relloc.io.log import write_log, write_truth
@@ -161,8 +163,8 @@ def main():
             sim = simulated(10, 3600.0)
             case("sim-10x3600", sim.log, sim.truth, "fleet-4")
         else:
-            data = Path(os.environ.get("RELLOC_MRCLAM", Path(__file__).resolve().parents[2] / "shared" / "data" / "mrclam6"))
-            if data.is_dir():  # as mrclam_table.py and the tests find it
+            data = MRCLAM
+            if data.is_dir():
                 log, truth = read_mrclam_fleet(data, (1, 2, 3, 4, 5))
                 case("mrclam6-5", log, truth, "mrclam")
                 folder = Path(tmp) / "mrclam6-5"

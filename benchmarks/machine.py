@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 from relloc.studies import tables
 
 RESULTS = Path(__file__).resolve().parent / "results"
+# MR.CLAM Dataset 6, as the real-data tests find it (tests/mrclam_data.py)
+MRCLAM = Path(os.environ.get("RELLOC_MRCLAM", Path(__file__).resolve().parents[2] / "shared" / "data" / "mrclam6"))
 
 
 def machine() -> dict:

@@ -16,11 +16,11 @@ import argparse
 import itertools
 import json
 import math
-import os
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
+from machine import MRCLAM
 
 from relloc.io.log import log_settings
 from relloc.io.mrclam import ROBOTS, odometry_scales, range_errors, read_mrclam
@@ -142,8 +142,9 @@ def filters_table(runs: dict) -> str:
 
 def add_data_options(ap: argparse.ArgumentParser) -> None:
     """--data (the MR.CLAM folder) and --workers, as every MR.CLAM benchmark takes them."""
-    ap.add_argument("--data", default=os.environ.get("RELLOC_MRCLAM", str(ROOT.parent / "shared" / "data" / "mrclam6")),
-                    help="the MR.CLAM Dataset 6 folder (default: $RELLOC_MRCLAM, else ../shared/data/mrclam6 beside the checkout)")
+    ap.add_argument("--data", default=str(MRCLAM),
+                    help="the MR.CLAM Dataset 6 folder (default: $RELLOC_MRCLAM, else ../shared/data/mrclam6 "
+                         "beside the checkout)")
     ap.add_argument("--workers", type=int, default=2)
 
 

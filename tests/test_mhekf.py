@@ -8,7 +8,7 @@ import pytest
 
 from relloc import Settings, SimConfig, run_bank, run_mhekf, simulate
 from relloc.filter.mhekf import initial_guesses, n_eta_for
-from relloc.io.log import HEADING
+from relloc.io.log import HEADING, RANGE
 from relloc.settings import PAPER_FILTER
 
 
@@ -194,3 +194,27 @@ def test_candidates_search_beyond_the_neighbours_of_the_best():
     assert bank.candidates(3, apart=2.5) == [0, 1, 3]
     assert bank.candidates(1, apart=2.5) == [0]
     assert bank.candidates(3, apart=100.0) == [0, 1, 2]
+
+
+@pytest.mark.parametrize("filter_settings", [PAPER_FILTER, {}], ids=["paper EKF", "polar"])
+def test_every_hypothesis_heading_stays_wrapped_where_the_relative_heading_crosses_pi(filter_settings):
+    """The hardware case's circles turn the relative heading by 4 rad in 60 s, across +-pi (the
+    random paths' stay within about 1 rad): every hypothesis's heading, at every step, stays in
+    [-pi, pi], also where no range is there to wrap it (the ranges of 20 s around the crossing
+    dropped: the propagation alone carried it to 3.81 rad), and the winner follows the truth's."""
+    from relloc.geometry import wrap
+    from relloc.sim.scenario import load_scenario
+
+    scenario = load_scenario("paper-hardware")
+    sim = simulate(scenario.sim, seed=0)
+    crossings = np.count_nonzero(np.abs(np.diff(sim.truth.x[:, 2])) > math.pi)
+    assert crossings == 1
+    at = sim.truth.t[np.argmax(np.abs(np.diff(sim.truth.x[:, 2])) > math.pi)]
+    log = sim.log
+    for kept in (np.ones(len(log.t), bool), ~((log.kind == RANGE) & (np.abs(log.t - at) < 10.0))):
+        res = run_mhekf(log.select(kept), scenario.settings.replace(**filter_settings), covariances=False)
+        assert np.all(np.isfinite(res.x)) and np.all(np.abs(res.x[..., 2]) <= math.pi)
+        k = res.winner("chi")
+        late = res.t >= res.t[-1] - 10.0
+        truth = np.interp(res.t[late], sim.truth.t, np.unwrap(sim.truth.x[:, 2]))
+        assert np.max(np.abs(wrap(res.x[late, k, 2] - truth))) < 0.05

@@ -601,7 +601,7 @@ def _sparse_pair(seed, duration=900.0, dt=0.1, every=600, sep=20.0):
 
 
 @pytest.mark.parametrize("seed", [0, pytest.param(2, marks=pytest.mark.slow)])
-def test_where_the_scores_do_not_tell_basins_apart_the_smoother_tries_starts_elsewhere(seed, monkeypatch, tmp_path):
+def test_where_the_scores_do_not_tell_basins_apart_the_smoother_tries_starts_elsewhere(seed, monkeypatch):
     """A review's find: 16 ranges a minute apart leave the filter's scores tied (22 hypotheses within
     a nat of the best), and the top three all led to an optimum costing 3.0 where the truth's costs
     0.03 (11.2 m RMSE, NEES 51, no flag). The hypotheses tied with them and started far from them
@@ -617,21 +617,33 @@ def test_where_the_scores_do_not_tell_basins_apart_the_smoother_tries_starts_els
     top = bank.candidates(settings.top_k, "chi", settings.candidate_spacing)
     more = bank.unresolved(top, settings.candidate_spacing)
     assert len(more) == 3 and not set(more) & set(top)
+    assert bank.candidates(settings.top_k, "chi", settings.candidate_spacing, tied=True) == top + more
     ll = bank.loglik[-1]
     assert np.all(ll[more] >= ll.max() - 1.0)
     right = truth_optimum(Problem(log, settings), truth)
     got = choose(log, bank, settings)
     assert [c.hypothesis for c in got.candidates] == top + more
     assert got.best.cost == pytest.approx(right.cost, abs=1e-3) and got.best.hypothesis in more
-    # the pair as a fleet of two: its search is the pair's choice, among the same candidates
-    from relloc.fleet_pipeline import process_fleet
-    from relloc.io.fleet import read_fleet_log
-    from relloc.io.log import write_log
-
-    write_log(log, tmp_path / "log.csv")
-    fleet = process_fleet(read_fleet_log(tmp_path / "log.csv"), settings, workers=1)
-    assert fleet.summary["pairs"][0]["candidates"] == top + more
-    assert fleet.result.cost == pytest.approx(right.cost, abs=1e-3)
     monkeypatch.setattr(BankResult, "unresolved", lambda self, *args, **kwargs: [])
     alone = choose(log, bank, settings)
     assert alone.best.cost > right.cost + 2.5  # the three alone: the other basin
+
+
+@pytest.mark.slow
+def test_a_sparse_pair_as_a_fleet_of_two_smooths_the_tied_starts_too(tmp_path):
+    """The pair above (seed 0) as a fleet of two: its search is the pair's choice, among the same
+    candidates, tied ones too, and it ends at the truth's optimum."""
+    from relloc.evaluation.basin import truth_optimum
+    from relloc.fleet_pipeline import process_fleet
+    from relloc.io.fleet import read_fleet_log
+    from relloc.io.log import log_settings, write_log
+
+    log, truth = _sparse_pair(0)
+    settings = log_settings(log)
+    bank = run_mhekf(log, settings, covariances=False)
+    offered = bank.candidates(settings.top_k, "chi", settings.candidate_spacing, tied=True)
+    assert len(offered) == settings.top_k + 3
+    write_log(log, tmp_path / "log.csv")
+    fleet = process_fleet(read_fleet_log(tmp_path / "log.csv"), settings, workers=1)
+    assert fleet.summary["pairs"][0]["candidates"] == offered
+    assert fleet.result.cost == pytest.approx(truth_optimum(Problem(log, settings), truth).cost, abs=1e-3)

@@ -77,7 +77,7 @@ def propagate1(x, p, u, q, dt, steps, x_out, p_out):
         p12 = m12 + h * (q4 * px)
         p22 = p22 + h * (q3 + q4)
         px, py, dpsi = px + h * (w2 * py + v1 * c - v2), py + h * (-w2 * px + v1 * s), dpsi + h * (w1 - w2)
-    x_out[0], x_out[1], x_out[2] = px, py, dpsi
+    x_out[0], x_out[1], x_out[2] = px, py, wrap1(dpsi)  # wrapped: between ranges it turns past pi
     p_out[0], p_out[1], p_out[2], p_out[3], p_out[4], p_out[5] = p00, p01, p02, p11, p12, p22
 
 
@@ -119,7 +119,7 @@ def propagate1_polar(x, p, u, q, dt, steps, x_out, p_out):
         p11 = r10 * f10 + r11 * f11 + r12 * f12 + h * (q0 * g10 * g10 + q1 * g11 * g11 + q3 * g13 * g13)
         p02, p12, p22 = r02 - h * q3 * g03, r12 - h * q3 * g13, p22 + h * (q2 + q3)
         px, py, rho, ct, st, dpsi = nx, ny, nrho, nc, ns, dpsi + h * (w1 - w2)
-    x_out[0], x_out[1], x_out[2] = rho, math.atan2(py, px), dpsi
+    x_out[0], x_out[1], x_out[2] = rho, math.atan2(py, px), wrap1(dpsi)
     p_out[0], p_out[1], p_out[2], p_out[3], p_out[4], p_out[5] = p00, p01, p02, p11, p12, p22
 
 

@@ -561,9 +561,13 @@ def _can_write(folder: Path) -> bool:
     """Whether a folder can be made in `folder`, by making one and removing it: os.access says yes
     to root everywhere (a review's find: --out /proc/x ran the work, then failed)."""
     try:
-        os.rmdir(tempfile.mkdtemp(prefix=".relloc-check-", dir=folder))
+        made = tempfile.mkdtemp(prefix=".relloc-check-", dir=folder)
     except OSError:
         return False
+    try:
+        os.rmdir(made)
+    except OSError:  # made but not removed (a folder one can add to and not delete from): writable
+        pass
     return True
 
 
