@@ -445,6 +445,24 @@ def test_an_out_that_cannot_be_made_is_refused_as_root_too():
         check_out("/proc")
 
 
+def test_a_store_that_cannot_be_opened_to_write_is_refused_before_the_sweep(tmp_path, monkeypatch):
+    """A sweep's store is written in place: before any run it is opened to append, nothing
+    written (tried, as --out's folder is by _can_write); the refusal is simulated here, as the
+    tests may run as root, who can write any file of tmp_path."""
+    import relloc.io.log as io_log
+
+    store = tmp_path / "s.sqlite"
+    store.write_bytes(b"x")
+    assert io_log.check_file_out(store, in_place=True) == store and store.read_bytes() == b"x"
+
+    def refused(path, mode="r", *args, **kwargs):
+        raise PermissionError(13, "Permission denied", str(path))
+
+    monkeypatch.setattr(io_log, "open", refused, raising=False)
+    with pytest.raises(ValueError, match=r"^--out .*s\.sqlite: cannot write it \(Permission denied\)$"):
+        io_log.check_file_out(store, in_place=True)
+
+
 @pytest.mark.slow
 def test_ctrl_c_at_any_moment_of_process_is_one_line_and_130(tmp_path):
     """Issue 21: Ctrl-C in the first two seconds of `relloc process` once gave, one try in seven, a

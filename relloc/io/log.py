@@ -605,8 +605,11 @@ def check_file_out(path, option: str = "--out", in_place: bool = False) -> Path:
     if path.is_dir():
         raise ValueError(f"{option} {path}: is a folder; give the file to write")
     _writable_above(path, option)
-    if in_place and path.exists() and not os.access(path, os.W_OK):
-        raise ValueError(f"{option} {path}: cannot write it (read-only)")
+    if in_place and path.exists():
+        try:  # tried, as _can_write tries a folder: opened to append, nothing written
+            open(path, "ab").close()
+        except OSError as e:
+            raise ValueError(f"{option} {path}: cannot write it ({e.strerror or e})") from None
     return path
 
 
