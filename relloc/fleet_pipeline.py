@@ -134,7 +134,8 @@ def process_fleet(fleet: FleetLog, settings: Settings = Settings(), *, frame: st
         result = with_fleet_covariance(problem, result)
         result = replace(result, ambiguous=fleet_ambiguous(result, settings))
     smoothed = time.perf_counter()
-    without = without_each(problem, result.values, workers) if suspects and above_limit(result.cost, problem.dof) else ()
+    without = (without_each(problem, result.values, workers, progress)
+               if suspects and above_limit(result.cost, problem.dof) else ())
     suspected = time.perf_counter()
     filters = {}
     for (one, two), bank in banks.items():

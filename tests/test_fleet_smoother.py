@@ -200,6 +200,7 @@ def test_a_fleet_by_the_likelihood_rule_offers_the_search_its_candidates():
     assert {n: v["filter_hypothesis"] for n, v in got["vehicles"].items()} == {
         n: banks[n, "1"].winner("likelihood") for n in ("2", "3")}
 
+
 @pytest.mark.parametrize("bad, scale, bias, seed, n, duration", [
     ("3", 1.3, 0.02, 0, 4, 30.0), pytest.param("1", 1.1, 0.01, 1, 5, 60.0, marks=pytest.mark.slow)])
 def test_a_fleet_that_does_not_fit_names_the_vehicle_without_which_the_others_fit(bad, scale, bias, seed, n, duration):
@@ -227,7 +228,7 @@ def test_a_fleet_that_does_not_fit_names_the_vehicle_without_which_the_others_fi
     assert fine["fit"]["fits"] and fine["without_each"] == []
 
 
-def test_without_a_vehicle_that_holds_the_rest_together_the_rest_is_not_scored():
+def test_without_a_vehicle_that_holds_the_rest_together_the_rest_is_not_scored(capsys):
     """A review's find: without vehicle 2, through which alone the frame ranges to 3 and 4, GTSAM's
     damped LM solved the loose rest all the same and its dof counted 3 and 4 as held (53, not 55):
     the rest is split (cost and fits None). Without 3 or 4 it is whole, its dof the graph's own."""
@@ -252,8 +253,10 @@ def test_without_a_vehicle_that_holds_the_rest_together_the_rest_is_not_scored()
         assert cost is not None and dof == problem.dof_of(kept)
         among = np.isin(problem.range_ends, kept).all(axis=1)
         assert dof == int(among.sum()) + (3 - 1) - 3 * 2  # three with heading rows: two differences
-    rows = {w["vehicle"]: w for w in without_each(problem, values, workers=1)}
+    rows = {w["vehicle"]: w for w in without_each(problem, values, workers=1, progress=True)}
     assert rows["2"]["cost"] is None and rows["2"]["fits"] is None and rows["3"]["fits"] is True
+    err = capsys.readouterr().err
+    assert "without each vehicle: 100%" in err and "4/4" in err, err  # the bar, moved on each vehicle
 
 
 def test_a_fleets_late_messages_change_its_filters_and_not_its_smoothed_answer():

@@ -351,16 +351,26 @@ def _run(method: str, i: int) -> tuple | None:
     return None if got is None else tuple(v.serialize() if isinstance(v, gtsam.Values) else v for v in got)
 
 
-def each(shared, method: str, items: list, workers: int) -> list:
+def each(shared, method: str, items: list, workers: int, bar=None) -> list:
     """shared.method(i) for each item, in order: here, or on `workers` forked processes, which read
-    `shared` as it was when they forked and send back only the results (_run)."""
+    `shared` as it was when they forked and send back only the results (_run); `bar`, a progress
+    bar, moved on by one for each result."""
     global _SHARED
+
+    def counted(results):
+        out = []
+        for got in results:
+            out.append(got)
+            if bar is not None:
+                bar.update()
+        return out
+
     if workers <= 1 or len(items) < 2:
-        return [getattr(shared, method)(i) for i in items]
+        return counted(getattr(shared, method)(i) for i in items)
     _SHARED = shared
     try:
         with pool(min(workers, len(items)), "fork") as executor:
-            return list(executor.map(partial(_run, method), items))
+            return counted(executor.map(partial(_run, method), items))
     except BrokenProcessPool:
         raise ValueError("a worker of the fleet smoother died (a crash, or the kernel's out-of-memory killer)") from None
     finally:
@@ -610,14 +620,17 @@ class WithoutOne:
         return float(graph.error(optimum)), dof
 
 
-def without_each(problem: FleetProblem, values, workers: int | None = None) -> tuple:
+def without_each(problem: FleetProblem, values, workers: int | None = None, progress: bool | None = False) -> tuple:
     """For each member of a fleet of three or more, the graph without it solved (WithoutOne):
     vehicle, cost, limit (solve.cost_limit of the rest's dof), fits (None where nothing is left
-    overdetermined or the rest falls apart); side by side on fleet_workers' processes."""
+    overdetermined or the rest falls apart); side by side on fleet_workers' processes. progress: a
+    bar of the vehicles done on stderr (None: only on a terminal); ten vehicles for an hour take
+    about three minutes."""
     if problem.layout.m < 3:
         return ()
     members = list(range(problem.layout.m))
-    done = each(WithoutOne(problem, values), "solved", members, fleet_workers(problem, workers))
+    with progress_bar(len(members), "vehicle", "without each vehicle", progress) as bar:
+        done = each(WithoutOne(problem, values), "solved", members, fleet_workers(problem, workers), bar)
     return tuple({"vehicle": problem.names[j], "cost": cost, "limit": cost_limit(dof),
                   "fits": None if cost is None or cost_limit(dof) is None else not above_limit(cost, dof)}
                  for j, (cost, dof) in zip(members, done))
