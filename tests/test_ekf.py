@@ -212,3 +212,33 @@ def test_unknown_filter_options_are_named():
                           ({"input_noise": "pink"}, "input_noise must be one of rate, held, got 'pink'")):
         with pytest.raises(ValueError, match=words):
             run_bank(sim.log, sim.truth.x[0], np.eye(3), Settings(**change))
+
+
+def test_the_compiled_cache_is_dropped_where_a_jitted_modules_source_changed(tmp_path):
+    """numba keys a cached function on its own file alone: bank.py's event loop kept ekf.py's old
+    propagation after ekf.py was edited (the wrap of the heading had no effect until the cache was
+    removed). The cache of ekf and bank goes where either source changed, and only then."""
+    from relloc.filter.ekf import _drop_stale_cache
+
+    for name in ("ekf", "bank"):
+        (tmp_path / f"{name}.py").write_text(f"# {name}\n")
+    cache = tmp_path / "__pycache__"
+    cache.mkdir()
+
+    def compiled():
+        for f in ("ekf.propagate1-51.py311.nbi", "ekf.propagate1-51.py311.1.nbc", "bank._run_groups-316.py311.nbi"):
+            (cache / f).write_bytes(b"")
+
+    def left():
+        return sorted(p.name for p in cache.iterdir())
+
+    (cache / "other.cpython-311.pyc").write_bytes(b"")
+    compiled()
+    _drop_stale_cache(tmp_path)  # no stamp: made with sources unknown
+    assert left() == ["other.cpython-311.pyc", "relloc-jit-sources.sha256"]
+    compiled()
+    _drop_stale_cache(tmp_path)  # the same sources: kept
+    assert len(left()) == 5
+    (tmp_path / "ekf.py").write_text("# ekf, edited\n")
+    _drop_stale_cache(tmp_path)
+    assert left() == ["other.cpython-311.pyc", "relloc-jit-sources.sha256"]

@@ -15,7 +15,9 @@ bearing stays on the range circle instead of on its tangent (not in the paper).
 
 from __future__ import annotations
 
+import hashlib
 import math
+from pathlib import Path
 
 import numpy as np
 from numba import njit
@@ -23,6 +25,32 @@ from numba import njit
 from relloc.io.log import COV_ENTRIES as ENTRIES  # a symmetric 3 x 3's distinct entries, as the estimate files
 
 JIT = dict(cache=True, error_model="numpy")  # compiled once per machine; x / 0 gives inf, as numpy does
+JITTED = ("ekf", "bank")  # the modules of relloc.filter whose functions JIT compiles
+
+
+def _drop_stale_cache(folder: Path = Path(__file__).resolve().parent) -> None:
+    """Remove the compiled cache of JITTED where any of their sources changed since it was made:
+    numba keys a cached function on its own file alone (numba issue 1833), so bank.py's event loop
+    kept ekf.py's old propagation after ekf.py was edited (an editable install's git pull the same)."""
+    cache = folder / "__pycache__"
+    digest = hashlib.sha256(b"".join((folder / f"{name}.py").read_bytes() for name in JITTED)).hexdigest()
+    stamp = cache / "relloc-jit-sources.sha256"
+    try:
+        if stamp.read_text() == digest:
+            return
+    except OSError:  # no stamp yet
+        pass
+    try:
+        for name in JITTED:
+            for old in cache.glob(f"{name}.*.nb[ic]"):
+                old.unlink(missing_ok=True)
+        cache.mkdir(exist_ok=True)
+        stamp.write_text(digest)
+    except OSError:  # a read-only install: numba keeps its cache elsewhere, made with these files
+        pass
+
+
+_drop_stale_cache()
 
 
 def expand(entries) -> np.ndarray:
