@@ -433,8 +433,9 @@ def _process_fleet(args, given) -> int:
     if len(scored) > 1:
         rmse = statistics.median(p["smoother_accuracy"]["position_rmse"] for p in scored)
         print(f"pairs: median smoother position RMSE {rmse:.2f} m over the {len(scored)} pairs")
+    without = f", without each vehicle {s['seconds']['without_each']:.2f} s" if "without_each" in s["seconds"] else ""
     print(f"{_noise_seconds(s['seconds'])}filters {s['seconds']['filter']:.2f} s, smoother "
-          f"{s['seconds']['smoother']:.2f} s; "
+          f"{s['seconds']['smoother']:.2f} s{without}; "
           f"wrote {', '.join(p.name for p in written)} to {Path(args.out).resolve()}/")
     return 0
 

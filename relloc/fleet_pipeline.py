@@ -190,7 +190,9 @@ def _pair_estimate(result: FleetResult, one: str, two: str) -> np.ndarray:
 
 
 def _suspects(without: tuple) -> str:
-    """The fit warning's end: the vehicles without which the others fit (smoother.fleet.without_each)."""
+    """The fit warning's end: the vehicles without which the others fit (smoother.fleet.without_each),
+    else the nearest, and those that could not be checked (without them the rest falls apart: in a
+    chain of four, the two in the middle)."""
     fit = [w for w in without if w["fits"]]
     if fit:
         return (f"; without vehicle {' or '.join(w['vehicle'] for w in fit)} the others fit ("
@@ -198,11 +200,15 @@ def _suspects(without: tuple) -> str:
                 + f"): suspect {'its' if len(fit) == 1 else 'their'} odometry or the ranges to "
                 + ("it" if len(fit) == 1 else "them"))
     scored = [w for w in without if w["fits"] is False]
+    unchecked = [w["vehicle"] for w in without if w["cost"] is None]
+    split = (f"without vehicle {' or '.join(unchecked)} the others are not held together by ranges, so "
+             f"{'it is' if len(unchecked) == 1 else 'they are'} not checked") if unchecked else ""
     if not scored:
-        return ""
+        return f"; {split}" if split else ""
     least = min(scored, key=lambda w: w["cost"] / w["limit"])
-    return (f"; without any one vehicle the others do not fit either (the nearest: without vehicle "
-            f"{least['vehicle']}, {least['cost']:.1f} against {least['limit']:.1f})")
+    which = "any one vehicle" if not unchecked else "vehicle " + " or ".join(w["vehicle"] for w in scored)
+    return (f"; without {which} the others do not fit either (the nearest: without vehicle "
+            f"{least['vehicle']}, {least['cost']:.1f} against {least['limit']:.1f})" + (f"; {split}" if split else ""))
 
 
 def _summary(fleet, problem, banks, starts, result, filters, truth, settings, seconds, rule, without) -> dict:

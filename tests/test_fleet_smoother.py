@@ -232,7 +232,9 @@ def test_without_a_vehicle_that_holds_the_rest_together_the_rest_is_not_scored(c
     """A review's find: without vehicle 2, through which alone the frame ranges to 3 and 4, GTSAM's
     damped LM solved the loose rest all the same and its dof counted 3 and 4 as held (53, not 55):
     the rest is split (cost and fits None). Without 3 or 4 it is whole, its dof the graph's own."""
-    from relloc.smoother.fleet import WithoutOne, without_each
+    from types import SimpleNamespace
+
+    from relloc.smoother.fleet import WithoutOne, each, without_each
 
     sim = _fleet_case(n=4, duration=30.0, seed=0)
     log = sim.log
@@ -256,7 +258,30 @@ def test_without_a_vehicle_that_holds_the_rest_together_the_rest_is_not_scored(c
     rows = {w["vehicle"]: w for w in without_each(problem, values, workers=1, progress=True)}
     assert rows["2"]["cost"] is None and rows["2"]["fits"] is None and rows["3"]["fits"] is True
     err = capsys.readouterr().err
-    assert "without each vehicle: 100%" in err and "4/4" in err, err  # the bar, moved on each vehicle
+    assert "without each vehicle:   0%" in err and "| 0/4 " in err, err  # the bar, of the four vehicles
+    counted = []
+    assert len(each(WithoutOne(problem, values), "solved", [1, 2, 3], 1, SimpleNamespace(
+        update=lambda: counted.append(1)))) == 3 and len(counted) == 3  # moved on by each result
+
+
+def test_in_a_chain_the_vehicles_that_hold_it_together_are_named_as_not_checked():
+    """A review's find: fleet-4 is a chain (1-2-3-4): without 2 or 3 the rest falls apart, so only
+    the ends can be scored, and with vehicle 2's odometry wrong the warning said "without any one
+    vehicle the others do not fit either", as if 2 had been cleared. It names 2 and 3 as not checked."""
+    from relloc.io.log import ODOM
+
+    cfg = load_scenario("fleet-4").fleet
+    sim = simulate_fleet(replace(cfg, motion=replace(cfg.motion, duration=60.0)), 0)
+    log = sim.log
+    mine = (log.kind == ODOM) & (log.vehicle == log.vehicles.index("2"))
+    wrong = replace(log, v=np.where(mine, log.v * 1.3, log.v), omega=np.where(mine, log.omega + 0.02, log.omega))
+    with pytest.warns(UserWarning, match=r"without vehicle 1 or 4 the others do not fit either \(the nearest: "
+                      r"without vehicle 1, .*\); without vehicle 2 or 3 the others are not held together by "
+                      r"ranges, so they are not checked$"):
+        got = process_fleet(wrong, load_scenario("fleet-4").settings, frame="1", workers=1)
+    rows = {w["vehicle"]: w for w in got.summary["smoother"]["without_each"]}
+    assert all(rows[v]["cost"] is None and rows[v]["limit"] is None and rows[v]["fits"] is None for v in "23")
+    assert all(rows[v]["fits"] is False and rows[v]["cost"] > rows[v]["limit"] for v in "14")
 
 
 def test_a_fleets_late_messages_change_its_filters_and_not_its_smoothed_answer():
@@ -733,7 +758,7 @@ def test_the_right_optimums_cost_is_half_a_chi_square_of_the_graphs_degrees_of_f
 def test_a_search_whose_optimum_costs_over_the_limit_is_searched_again_from_the_next_pair(capsys):
     """Six vehicles on fleet-size's grid, seed 19: grown from the best-connected pair (2-4, whose
     ranges leave it two optima 21 m apart, 0.3 in cost), the search places vehicle 1 in another
-    basin and ends at 1498 against the 840 the noise model allows; grown from the next pair it
+    basin and ends at 1498 against the 834 the noise model allows; grown from the next pair it
     reaches the truth's optimum (690)."""
     scenario = load_scenario("fleet-size")
     sim = simulate_fleet(replace(scenario.fleet, n_vehicles=6), 19)

@@ -208,7 +208,7 @@ ANCHORS = 4
 FORK_POSES = 10_000
 # more searches, each from the next pair of first_pairs, where the answer costs more than the noise
 # model allows (solve.cost_limit): six vehicles of fleet-size (seed 19) grown from their best-
-# connected pair end in another basin at 1498 against a limit of 840; grown from any of the next
+# connected pair end in another basin at 1498 against a limit of 834; grown from any of the next
 # three pairs, at the truth's optimum (690). Of 120 fleet-size runs (3 to 8 vehicles, seeds 10-29)
 # no other was searched again at this limit
 RESEARCHES = 2
@@ -599,7 +599,8 @@ class WithoutOne:
 
     def solved(self, out: int) -> tuple:
         """Without member `out`: (its optimum's cost, the rest's degrees of freedom), the cost None
-        where the rest's ranges do not hold it together (LM, damped, would solve it all the same)."""
+        where the rest's ranges do not hold it together (LM, damped, would solve it all the same)
+        or its solve fails: a diagnostic, which must not undo the work before it."""
         p = self.problem
         kept = [j for j in range(p.layout.m) if j != out]
         dof = p.dof_of(kept)
@@ -616,14 +617,17 @@ class WithoutOne:
         root = kept[0]  # the frame, or where it is the one left out, the next member where it is
         part = Part(p, kept, root, self.values.atPose2(p.key(root, 0)) if root else None)
         graph, ordering = part.core
-        optimum, _ = levenberg_marquardt(graph, part.core_values(self.values), ordering)
+        try:
+            optimum, _ = levenberg_marquardt(graph, part.core_values(self.values), ordering)
+        except ValueError:  # an undetermined system
+            return None, dof
         return float(graph.error(optimum)), dof
 
 
 def without_each(problem: FleetProblem, values, workers: int | None = None, progress: bool | None = False) -> tuple:
     """For each member of a fleet of three or more, the graph without it solved (WithoutOne):
     vehicle, cost, limit (solve.cost_limit of the rest's dof), fits (None where nothing is left
-    overdetermined or the rest falls apart); side by side on fleet_workers' processes. progress: a
+    overdetermined; cost, limit and fits None where the rest falls apart); side by side on fleet_workers' processes. progress: a
     bar of the vehicles done on stderr (None: only on a terminal); ten vehicles for an hour take
     about three minutes."""
     if problem.layout.m < 3:
@@ -631,7 +635,7 @@ def without_each(problem: FleetProblem, values, workers: int | None = None, prog
     members = list(range(problem.layout.m))
     with progress_bar(len(members), "vehicle", "without each vehicle", progress) as bar:
         done = each(WithoutOne(problem, values), "solved", members, fleet_workers(problem, workers), bar)
-    return tuple({"vehicle": problem.names[j], "cost": cost, "limit": cost_limit(dof),
+    return tuple({"vehicle": problem.names[j], "cost": cost, "limit": None if cost is None else cost_limit(dof),
                   "fits": None if cost is None or cost_limit(dof) is None else not above_limit(cost, dof)}
                  for j, (cost, dof) in zip(members, done))
 

@@ -231,9 +231,10 @@ def final_sigma(P) -> float:
 # [sigmas] how far above its mean (half the graph's residual degrees of freedom) an optimum's cost
 # may be before it is taken to be another basin's, or the sigmas too small (cost_limit). The cost is
 # a nonlinear least squares', only near a chi-square, and heavier-tailed: of 170 simulated fleets'
-# right optima (fleet-size 3-8 vehicles, fleet-loss) two cost 3.6 and 3.9 sigma above the mean,
-# which a chi-square exceeds with probability 7e-4 and 1.3e-4; the other basin met there cost 31
-# sigma above it (six vehicles: 1498 against 683)
+# right optima (fleet-size 3-8 vehicles, fleet-loss) two cost 3.6 and 3.9 sigma above the mean
+# (with each heading prior counted as a dof: up to 0.4 more), which a chi-square exceeds with
+# probability 7e-4 and 1.3e-4; the other basin met there cost 31 sigma above it (six vehicles:
+# 1498 against 678)
 FIT_SIGMAS = 6.0
 
 
