@@ -23,14 +23,17 @@ def arc(v, w, d):
     scalars or arrays."""
     v, w, d = np.broadcast_arrays(*(np.asarray(a, dtype=float) for a in (v, w, d)))
     th = w * d
-    small = np.abs(th) < 1e-6  # the straight-line limit, by series
-    safe = np.where(small, 1.0, w)
     s, c = np.sin(th), np.cos(th)
-    x = np.where(small, v * d * (1 - th * th / 6), v * s / safe)
-    y = np.where(small, v * d * th / 2, v * (1 - c) / safe)
-    jv = (np.where(small, d * (1 - th * th / 6), s / safe), np.where(small, d * th / 2, (1 - c) / safe))
-    jw = (np.where(small, -v * d * d * th / 3, v * (th * c - s) / (safe * safe)),
-          np.where(small, v * d * d / 2, v * (th * s - 1 + c) / (safe * safe)))
+    sinc, half = np.sinc(th / np.pi), np.sinc(th / (2 * np.pi))  # sin(th) / th, sin(th/2) / (th/2)
+    vers = np.sin(th / 2) * half  # (1 - cos th) / th, without 1 - cos th's cancellation (a review's
+    # find: it lost 4 of 16 digits at th = 1e-6, the old series' cutoff)
+    x, y = v * d * sinc, v * d * vers
+    jv = (d * sinc, d * vers)
+    small = np.abs(th) < 0.1  # (th cos th - sin th) / th^2 by its series, which has no cancellation
+    safe, t2 = np.where(small, 1.0, th), th * th
+    series = th * (-1 / 3 + t2 / 30 - t2 * t2 / 840 + t2**3 / 45360)  # to 1e-14 of it at th = 0.1
+    jw = (v * d * d * np.where(small, series, (th * c - s) / (safe * safe)),
+          v * d * d * (sinc - 0.5 * half * half))  # (th sin th - 1 + cos th) / th^2
     jac = np.empty(th.shape + (3, 2))  # of the coordinates, turned into the increment's own frame
     for col, (j0, j1) in enumerate((jv, jw)):
         jac[..., 0, col] = c * j0 + s * j1

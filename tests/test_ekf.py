@@ -242,3 +242,34 @@ def test_the_compiled_cache_is_dropped_where_a_jitted_modules_source_changed(tmp
     (tmp_path / "ekf.py").write_text("# ekf, edited\n")
     _drop_stale_cache(tmp_path)
     assert left() == ["other.cpython-311.pyc", "relloc-jit-sources.sha256"]
+
+
+def test_a_polar_update_past_the_origin_keeps_the_range_positive_and_the_same_gaussian():
+    """A range at or below zero (used as measured, issue 20) can carry the polar state's range
+    below zero: the update gives the same point as (-range, bearing + pi), with the range's cross
+    terms turned, so that polar.moments (which reads a state that way) gets the right covariance
+    (a review's find: cov(px, dpsi) came out -0.00113 against +0.00116)."""
+    s = np.array([[0.05, 0.4, 0.3]])
+    a = np.array([[0.03, 0.0, 0.0], [0.01, 0.2, 0.0], [0.02, 0.05, 0.1]])
+    S = (a @ a.T)[None]
+    z, sigma, alpha = -0.3, 0.05, 0.5
+    got, S_got, nu, var = ekf.range_update(s, S, z, sigma, alpha, polar=True)
+    # the update by hand, H = [1, 0, 0]: gain S H^T / (S00 + R), the heading's scaled by 1 - alpha
+    g = S[0, :, 0] / (S[0, 0, 0] + sigma**2) * [1.0, 1.0, 1.0 - alpha]
+    mean = s[0] + g * (z - s[0, 0])
+    IK = np.eye(3) - np.outer(g, [1.0, 0.0, 0.0])
+    cov = IK @ S[0] @ IK.T + sigma**2 * np.outer(g, g)
+    assert mean[0] < 0 and got[0, 0] == pytest.approx(-mean[0]) and abs(got[0, 1]) <= math.pi
+    np.testing.assert_allclose(polar.cartesian(got), polar.cartesian(mean[None]), atol=1e-15)
+    flip = np.diag([-1.0, 1.0, 1.0])
+    np.testing.assert_allclose(S_got[0], flip @ cov @ flip, atol=1e-15)
+    # the Cartesian moments the bank records: those of the Gaussian about the by-hand mean
+    J = np.array([[math.cos(mean[1]), -mean[0] * math.sin(mean[1]), 0.0],
+                  [math.sin(mean[1]), mean[0] * math.cos(mean[1]), 0.0], [0.0, 0.0, 1.0]])
+    rng = np.random.default_rng(0)
+    draws = polar.cartesian(rng.multivariate_normal(mean, cov, 400_000))
+    sample = np.cov((draws - polar.cartesian(mean[None])).T, bias=True)
+    sample += np.outer(*(2 * [draws.mean(0) - polar.cartesian(mean[None])[0]]))  # about x, as moments
+    np.testing.assert_allclose(polar.moments(polar.cartesian(got), S_got)[0], sample, atol=4e-5)
+    assert np.sign(polar.moments(polar.cartesian(got), S_got)[0, 0, 2]) == np.sign(sample[0, 2])
+    assert np.linalg.norm(J @ cov @ J.T - sample) < 1e-3  # near the linear map too

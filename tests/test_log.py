@@ -3,15 +3,18 @@ clean line naming the file and the line at fault, exit status 2, and no output f
 
 import contextlib
 import io
+import math
 import tempfile
 import warnings
 from pathlib import Path
 
 import numpy as np
+import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from relloc.cli import main
+from relloc.geometry import wrap
 from relloc.io.log import read_log, write_log
 from relloc.sim.simulator import SimConfig, simulate
 
@@ -189,3 +192,21 @@ def test_the_log_and_truth_writers_write_what_a_row_at_a_time_wrote():
         assert (Path(tmp) / "world.csv").read_text().splitlines()[1:] == got["world"]
         write_world_truth({}, Path(tmp) / "none.csv")
         assert (Path(tmp) / "none.csv").read_text() == "t,vehicle,x,y,psi\n"
+
+
+def test_written_headings_are_wrapped_where_the_given_ones_are_not(tmp_path):
+    """A user's truth may carry its heading unwrapped (a cumulative yaw), MR.CLAM's Vicon -3.1416:
+    the TUM file and a fleet's world truth are written wrapped (a review's find: 644 of 3001 rows
+    of truth.tum had qw < 0), the same rotation."""
+    from relloc.io.fleet import write_world_truth
+    from relloc.io.log import write_tum
+
+    t = np.linspace(0.0, 10.0, 11)
+    x = np.column_stack([t, -t, np.linspace(-7.0, 9.0, 11)])
+    write_tum(t, x, tmp_path / "a.tum")
+    rows = np.loadtxt(tmp_path / "a.tum")
+    assert np.all(rows[:, 7] >= 0)
+    np.testing.assert_allclose(2 * np.arctan2(rows[:, 6], rows[:, 7]), wrap(x[:, 2]), atol=1e-12)
+    write_world_truth({"1": np.column_stack([t, t, t, x[:, 2]]), "2": [[0.5, 0.0, 0.0, -3.1416]]}, tmp_path / "w.csv")
+    psi = np.loadtxt(tmp_path / "w.csv", delimiter=",", skiprows=1, usecols=4)
+    assert np.all(np.abs(psi) <= math.pi) and psi[1] == pytest.approx(-3.1416 + 2 * math.pi)

@@ -187,3 +187,23 @@ def test_graph_calibration_is_the_log_calibrated_by_hand():
     calibrated = Problem(log, settings, calibration=theta).graph.error(values)
     assert calibrated == pytest.approx(Problem(by_hand, settings).graph.error(values), rel=1e-12)
     assert abs(calibrated - plain.graph.error(values)) > 1.0
+
+
+@pytest.mark.parametrize("th", [0.0, 1e-8, 9.99e-7, 1.001e-6, 2e-6, 1e-5, 1e-3, 2e-2, 0.0999, 0.1001, 0.3])
+def test_arc_keeps_its_digits_near_a_straight_line(th):
+    """Against the Taylor series (to the term that leaves less than 1e-16 out at 0.3): 1 - cos th lost 4
+    of 16 digits at th = 1e-6 (the increment's y, 8.6e-5 relative; d(x, y)/d omega 6e-4), just
+    above the straight-line series' old cutoff (a review's find)."""
+    v, d = 1.3, 0.7
+    w = th / d
+    t2 = th * th
+    x = v * d * (1 - t2 / 6 + t2 * t2 / 120 - t2**3 / 5040 + t2**4 / 362880 - t2**5 / 39916800)
+    y = v * d * th * (1 / 2 - t2 / 24 + t2 * t2 / 720 - t2**3 / 40320 + t2**4 / 3628800 - t2**5 / 479001600)
+    dx_dw = v * d * d * th * (-1 / 3 + t2 / 30 - t2 * t2 / 840 + t2**3 / 45360 - t2**4 / 3991680
+                              + t2**5 / 518918400)
+    dy_dw = v * d * d * (1 / 2 - t2 / 8 + t2 * t2 / 144 - t2**3 / 5760 + t2**4 / 403200 - t2**5 / 43545600)
+    pose, jac = arc(v, w, d)
+    np.testing.assert_allclose(pose, [x, y, th], rtol=1e-14, atol=1e-300)
+    c, s = math.cos(th), math.sin(th)  # the Jacobians are of the coordinates in the increment's frame
+    np.testing.assert_allclose(jac[:2, 1], [c * dx_dw + s * dy_dw, -s * dx_dw + c * dy_dw], rtol=1e-12, atol=1e-300)
+    np.testing.assert_allclose(jac[:2, 0], [c * x / v + s * y / v, -s * x / v + c * y / v], rtol=1e-14, atol=1e-300)

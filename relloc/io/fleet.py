@@ -8,7 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from relloc.geometry import interp_pose, relative_pose
+from relloc.geometry import interp_pose, relative_pose, wrap
 from relloc.io.log import (  # the reader's and writer's parts, shared in io
     ESTIMATE_COLUMNS,
     LOG_COLUMNS,
@@ -259,10 +259,12 @@ def write_fleet_log(log: FleetLog, path) -> None:
 
 
 def write_world_truth(records: dict[str, np.ndarray], path) -> None:
-    """Write a fleet's truth in the world form: every vehicle's (t, x, y, psi) rows, sorted by t then id."""
+    """Write a fleet's truth in the world form: every vehicle's (t, x, y, psi) rows, sorted by t then
+    id, psi wrapped (MR.CLAM's Vicon has -3.1416)."""
     names = ordered(records)
     given = [np.asarray(records[name], dtype=float).reshape(-1, 4) for name in names]  # (T, 4) each, T may be 0
     rows = np.concatenate([np.empty((0, 4)), *given])
+    rows[:, 3] = wrap(rows[:, 3])
     which = np.repeat(np.arange(len(given)), [len(g) for g in given])
     order = np.lexsort((which, rows[:, 0]))  # stable: a vehicle's tied times in its order
     t, x, y, psi = map(formatted, rows[order].T)

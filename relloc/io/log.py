@@ -793,8 +793,9 @@ def read_estimates(path):
 
 def write_tum(t, x, path) -> None:
     """A TUM trajectory file (`t x y z qx qy qz qw`, z = 0, the heading as a yaw quaternion), the
-    format evo and most SLAM evaluation tools read: relative poses in vehicle 2's body frame."""
-    half = [0.5 * h for h in np.asarray(x[:, 2], dtype=float).tolist()]
+    format evo and most SLAM evaluation tools read: relative poses in vehicle 2's body frame. The
+    heading is wrapped (a user's truth may not be), so that qw >= 0."""
+    half = [0.5 * h for h in wrap(np.asarray(x[:, 2], dtype=float)).tolist()]
     zero = [_fmt(0.0)] * len(t)
     columns = zip(*map(formatted, (t, x[:, 0], x[:, 1])), zero, zero, zero,
                   formatted([math.sin(h) for h in half]), formatted([math.cos(h) for h in half]))
