@@ -144,7 +144,7 @@ def test_a_vehicle_is_ambiguous_where_its_other_placement_fits_about_as_well():
     def result(vehicles, placements, sigma=0.1):
         k = 4
         return FleetResult(np.arange(k, dtype=float), vehicles, np.zeros((2, k, 3)),
-                           np.tile(np.eye(3) * sigma**2, (2, k, 1, 1)), 0.0, 0, {}, tuple(placements))
+                           np.tile(np.diag([sigma**2, sigma**2, 0.01]), (2, k, 1, 1)), 0.0, 0, {}, tuple(placements))
 
     def placed(vehicle, anchor, cost=100.0, runner_up=None, distance=None):
         return {"vehicle": vehicle, "anchor": anchor, "hypothesis": 0, "cost": cost, "tried": 3,
@@ -166,6 +166,10 @@ def test_a_vehicle_is_ambiguous_where_its_other_placement_fits_about_as_well():
     assert ambiguous(result(("1", "2", "3"), through), settings) == (True, True)
     from_three = [placed("3", None), placed("2", "3", 100.0, 100.5, 50.0), placed("1", "2", 120.0, None, None)]
     assert ambiguous(result(("1", "2", "3"), from_three), settings) == (False, True)
+    # a heading undetermined somewhere (its sigma above a uniform angle's): that vehicle alone
+    lost = result(("2", "1", "3"), same_place)
+    lost.P[1, 2, 2, 2] = 2.0**2
+    assert ambiguous(lost, settings) == (False, True)
 
 
 def _fleet_case(n=3, duration=30.0, seed=0, spacing=100.0):

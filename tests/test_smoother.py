@@ -647,3 +647,53 @@ def test_a_sparse_pair_as_a_fleet_of_two_smooths_the_tied_starts_too(tmp_path):
     fleet = process_fleet(read_fleet_log(tmp_path / "log.csv"), settings, workers=1)
     assert fleet.summary["pairs"][0]["candidates"] == offered
     assert fleet.result.cost == pytest.approx(truth_optimum(Problem(log, settings), truth).cost, abs=1e-3)
+
+
+def _one_still(v1, w1, duration=60.0, rate=10.0, seed=0):
+    """Vehicle 1 at (20, 0) moving at (v1, w1), vehicle 2 from the origin at 1 m/s turning 0.05
+    rad/s; odometry at 10 Hz (0.01 m/s, 0.001 rad/s noise where moving), a range each step (0.1 m),
+    no heading rows. The log and vehicle 1's true headings in vehicle 2's frame."""
+    from relloc.geometry import relative_pose
+    from relloc.io.log import Log
+
+    rng = np.random.default_rng(seed)
+    t = np.arange(0.0, duration + 1e-9, 1 / rate)
+    world = np.zeros((len(t), 2, 3))
+    world[0] = [[20.0, 0.0, 0.0], [0.0, 0.0, 0.0]]
+    for k in range(1, len(t)):
+        for j, (v, w) in enumerate(((v1, w1), (1.0, 0.05))):
+            th = world[k - 1, j, 2]
+            world[k, j] = world[k - 1, j] + [v * 0.1 * math.cos(th + w * 0.05), v * 0.1 * math.sin(th + w * 0.05), w * 0.1]
+    rel = relative_pose(world)
+    n = len(t)
+    moving1 = float(v1 != 0 or w1 != 0)
+    times = np.concatenate([t, t, t + 0.05])
+    kinds = np.concatenate([np.full(2 * n, ODOM), np.full(n, RANGE)])
+    vehicle = np.concatenate([np.full(n, 1), np.full(n, 2), np.zeros(n, int)])
+    v = np.concatenate([v1 + moving1 * rng.normal(0, 0.01, n), 1.0 + rng.normal(0, 0.01, n), np.full(n, np.nan)])
+    w = np.concatenate([w1 + moving1 * rng.normal(0, 0.001, n), 0.05 + rng.normal(0, 0.001, n), np.full(n, np.nan)])
+    r = np.concatenate([np.full(2 * n, np.nan), np.hypot(rel[:, 0], rel[:, 1]) + rng.normal(0, 0.1, n)])
+    order = np.lexsort((kinds, times))
+    return Log.from_rows(times[order], kinds[order], vehicle[order], v[order], w[order], r[order],
+                         np.full(3 * n, np.nan))
+
+
+def test_a_heading_the_data_cannot_see_is_flagged_ambiguous():
+    """A review's find: vehicle 1 standing still the whole log with no heading rows: the ranges
+    place it (0.06 m) but nothing shows which way it points (heading RMSE 115 deg, sigma 2.75 rad),
+    and the answer was given unflagged. A heading sigma above a uniform angle's flags it; the same
+    vehicle moving is not flagged."""
+    from relloc.io.log import log_settings
+    from relloc.smoother.solve import UNIFORM_HEADING_SIGMA, heading_undetermined
+
+    for (v1, w1), undetermined in (((0.0, 0.0), True), ((0.8, -0.03), False)):
+        log = _one_still(v1, w1)
+        settings = log_settings(log)
+        got = choose(log, run_mhekf(log, settings, covariances=False), settings)
+        sigma = np.sqrt(got.best.P[:, 2, 2])
+        assert heading_undetermined(got.best.P) == undetermined, sigma.max()
+        assert (sigma.max() > UNIFORM_HEADING_SIGMA) == undetermined
+        if undetermined:
+            assert got.ambiguous and not got.best.regularised
+        else:
+            assert not got.ambiguous and sigma.max() < 0.5

@@ -38,6 +38,7 @@ from relloc.smoother.solve import (
     cost_limit,
     final_sigma,
     gauss_newton,
+    heading_undetermined,
     levenberg_marquardt,
     optimise,
     release_free_memory,
@@ -645,8 +646,8 @@ def ambiguous(result: FleetResult, settings) -> tuple[bool, ...]:
     frame rests on the placements along the search's tree between it and the frame (each vehicle
     placed against its anchor); one of them is in doubt where the other placement polished with the
     grown graph cost less than settings.ambiguity_cost more and put that vehicle elsewhere at the
-    end (over 1 m and 3 of its final sigmas). A vehicle whose pose is undetermined (regularised) is
-    flagged too."""
+    end (over 1 m and 3 of its final sigmas). A vehicle whose pose is undetermined (regularised) or
+    whose heading is somewhere (solve.heading_undetermined) is flagged too."""
     placed = {p["vehicle"]: p for p in result.placements}
     sigma = {name: final_sigma(result.P[j]) for j, name in enumerate(result.vehicles[1:])}
 
@@ -666,7 +667,8 @@ def ambiguous(result: FleetResult, settings) -> tuple[bool, ...]:
 
     to_frame = up(result.vehicles[0])
     held = result.regularised or (False,) * (len(result.vehicles) - 1)
-    return tuple(h or any(flagged(v) for v in up(name) ^ to_frame) for name, h in zip(result.vehicles[1:], held))
+    return tuple(h or heading_undetermined(P) or any(flagged(v) for v in up(name) ^ to_frame)
+                 for name, h, P in zip(result.vehicles[1:], held, result.P))
 
 
 def solved(problem: FleetProblem, start, covariance: bool = False) -> FleetResult:

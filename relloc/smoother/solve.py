@@ -265,6 +265,18 @@ def fit(cost: float, dof: int, what: str = "the optimum", hint: str = "") -> dic
     return {"dof": dof, "expected": None if limit is None else 0.5 * dof, "limit": limit, "fits": fits}
 
 
+# [rad] a heading standard deviation above a uniform angle's (pi / sqrt(3)) says nothing of the
+# heading: the linearised answer is then one of every heading that fits as well
+UNIFORM_HEADING_SIGMA = math.pi / math.sqrt(3.0)
+
+
+def heading_undetermined(P) -> bool:
+    """Whether covariances (K, 3, 3) leave the heading undetermined somewhere (a review's find:
+    vehicle 1 standing still, no heading rows: a sigma of 2.75 rad, a heading RMSE of 115 deg,
+    nothing flagged)."""
+    return bool(np.any(np.sqrt(np.asarray(P)[:, 2, 2]) > UNIFORM_HEADING_SIGMA))
+
+
 def rivals(cost: float, other_cost: float, distance: float, sigma: float, settings: Settings) -> bool:
     """Whether another answer makes one ambiguous: it costs less than settings.ambiguity_cost more
     and ends elsewhere, `distance` away: over 1 m and 3 of the answer's final sigmas."""
@@ -324,7 +336,7 @@ def choose(log: Log, bank: BankResult, settings: Settings = Settings(), problem:
     if best is None:
         raise ValueError(f"the smoother could not solve the graph from any of hypotheses {order}")
     candidates = [best if c.hypothesis == best.hypothesis else c for c in candidates]
-    ambiguous = best.regularised or any(
+    ambiguous = best.regularised or heading_undetermined(best.P) or any(
         c is not best and rivals(best.cost, c.cost, math.hypot(*(c.x[-1, :2] - best.x[-1, :2])), final_sigma(best.P),
                                  settings)
         for c in candidates)
