@@ -268,6 +268,25 @@ def test_without_a_vehicle_that_holds_the_rest_together_the_rest_is_not_scored(c
         update=lambda: counted.append(1)))) == 3 and len(counted) == 3  # moved on by each result
 
 
+def test_the_heading_priors_dof_counts_the_vehicles_with_heading_rows():
+    """Priors on every two of the h vehicles with heading rows hold h - 1 differences; a vehicle
+    without rows adds none, and one alone with rows none at all."""
+    from relloc.io.log import HEADING
+
+    sim = _fleet_case(n=4, duration=20.0, seed=0)
+    log, settings = sim.log, load_scenario("fleet-4").settings
+    ranges = int(np.count_nonzero(log.kind == RANGE))
+    for without, headed in (((), 4), (("4",), 3), (("3", "4"), 2), (("2", "3", "4"), 1)):
+        codes = [log.vehicles.index(v) for v in without]
+        kept = log.select(~((log.kind == HEADING) & np.isin(log.vehicle, codes)))
+        problem = FleetProblem(kept, settings, frame="1")
+        assert len(problem.headed) == (headed if headed >= 2 else 0)
+        priors = sum(isinstance(f, gtsam.BetweenFactorPose2) and f.measured().x() == 0.0 == f.measured().y()
+                     for f in problem.steps[int(problem.range_k[0])])
+        assert priors == math.comb(headed, 2)
+        assert problem.dof == ranges + max(headed - 1, 0) - 3 * 3
+
+
 def test_in_a_chain_the_vehicles_that_hold_it_together_are_named_as_not_checked():
     """A review's find: fleet-4 is a chain (1-2-3-4): without 2 or 3 the rest falls apart, so only
     the ends can be scored, and with vehicle 2's odometry wrong the warning said "without any one

@@ -127,6 +127,8 @@ class FleetProblem(Chain):
         member[list(codes)] = np.arange(len(codes))
         r = fleet.kind == RANGE
         ends = np.stack([member[fleet.vehicle[r]], member[fleet.peer[r]]], axis=1)
+        headed = [j for j, code in enumerate(codes) if np.any((fleet.kind == HEADING) & (fleet.vehicle == code))]
+        self.headed = headed if len(headed) >= 2 else []  # the members the heading priors join (prior_rank)
         super().__init__(fleet, settings, fleet_layout(len(codes)), codes, ends, self._heading_priors, names,
                          calibration, grid_step)
 
@@ -160,10 +162,8 @@ class FleetProblem(Chain):
         to one vehicle share its error: their information is exactly that of every pair's
         difference at h times that variance (h vehicles with rows), no error counted twice, and for
         two vehicles the pair's prior."""
-        rows = self.log.kind == HEADING
-        have = [j for j, code in enumerate(self.members) if np.any(rows & (self.log.vehicle == code))]
-        self.headed = have if len(have) >= 2 else []  # read by prior_rank
-        if len(have) < 2:
+        rows, have = self.log.kind == HEADING, self.headed
+        if not have:
             return []
         t0 = float(self.range_t[0])
         k0 = int(self.range_k[0])
