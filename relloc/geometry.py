@@ -6,9 +6,12 @@ import numpy as np
 
 
 def wrap(angle):
-    """Wrap angles to (-pi, pi]."""
-    a = np.mod(np.asarray(angle, dtype=float) + np.pi, 2.0 * np.pi) - np.pi
-    return np.where(a == -np.pi, np.pi, a)
+    """Wrap angles to (-pi, pi]; one already there is given back as it is (the sum and difference
+    with pi would move it by a rounding: wrapping a wrapped angle changes nothing)."""
+    angle = np.asarray(angle, dtype=float)
+    a = np.mod(angle + np.pi, 2.0 * np.pi) - np.pi
+    a = np.where(a == -np.pi, np.pi, a)
+    return np.where((angle > -np.pi) & (angle <= np.pi), angle, a)
 
 
 def interp_pose(t_to, t_from, x_from):

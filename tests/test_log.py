@@ -186,7 +186,8 @@ def test_the_log_and_truth_writers_write_what_a_row_at_a_time_wrote():
     world_rows = sorted(((float(r[0]), i, name, r) for i, name in enumerate(ordered(world)) for r in world[name]),
                         key=lambda row: (row[0], row[1]))
     assert len({row[0] for row in world_rows}) < len(world_rows)  # tied times
-    assert got["world"] == [",".join([_fmt(r[0]), name, *map(_fmt, r[1:4])]) for _, _, name, r in world_rows]
+    assert got["world"] == [",".join([_fmt(r[0]), name, *map(_fmt, (r[1], r[2], wrap(r[3])))])
+                            for _, _, name, r in world_rows]
     with tempfile.TemporaryDirectory() as tmp:  # a vehicle without rows, or none: the others, or the header
         write_world_truth({**world, "late": np.empty((0, 4))}, Path(tmp) / "world.csv")
         assert (Path(tmp) / "world.csv").read_text().splitlines()[1:] == got["world"]

@@ -127,6 +127,20 @@ def test_propagate_equals_the_sub_step_loop_written_from_the_model():
             want_P = F @ want_P @ np.swapaxes(F, -1, -2) + h * model.Q(want_x, qu)
             want_x = want_x + h * model.f(want_x, u)
         got_x, got_P = ekf.propagate(x, P, u, dt, qu, steps)
-        assert np.abs(got_x - want_x).max() <= 1e-13 * np.abs(want_x).max()
+        assert np.all(np.abs(got_x[:, 2]) <= np.pi)  # wrapped, the loop's not
+        diff = np.column_stack([got_x[:, :2] - want_x[:, :2], wrap(got_x[:, 2] - want_x[:, 2])])
+        assert np.abs(diff).max() <= 1e-13 * np.abs(want_x).max()
         assert np.abs(got_P - want_P).max() <= 1e-13 * np.abs(want_P).max()
         assert np.array_equal(got_P, np.swapaxes(got_P, -1, -2))
+
+
+def test_wrapping_a_wrapped_angle_changes_nothing():
+    """geometry.wrap and the filter's wrap1 give an angle in (-pi, pi] back as it is (the sum and
+    difference with pi moved 0.1 to 0.10000000000000009), and agree on every other."""
+    rng = np.random.default_rng(3)
+    inside = np.concatenate([rng.uniform(-np.pi, np.pi, 1000), [np.pi, np.nextafter(-np.pi, 0), 0.1, 1e-300, 0.0]])
+    assert np.array_equal(wrap(inside), inside) and np.array_equal(wrap(wrap(inside)), inside)
+    outside = np.concatenate([rng.uniform(-50, 50, 1000), [-np.pi, 3 * np.pi, -3 * np.pi, -3.1416]])
+    got = wrap(outside)
+    assert np.all((got > -np.pi) & (got <= np.pi)) and np.allclose(np.cos(got), np.cos(outside))
+    assert [ekf.wrap1(a) for a in np.concatenate([inside, outside])] == list(wrap(np.concatenate([inside, outside])))

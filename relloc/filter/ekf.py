@@ -71,7 +71,9 @@ def entries(P) -> np.ndarray:
 
 @njit(**JIT)
 def wrap1(a):
-    """One angle wrapped to (-pi, pi], as relloc.geometry.wrap."""
+    """One angle wrapped to (-pi, pi], as relloc.geometry.wrap (one already there as it is)."""
+    if -math.pi < a <= math.pi:
+        return a
     a = (a + math.pi) % (2.0 * math.pi) - math.pi
     return math.pi if a == -math.pi else a
 
