@@ -261,7 +261,8 @@ def smoother_table(study: SmootherStudy) -> str:
         return "inside the band" if lo <= v.mean() <= hi else ("above" if v.mean() > hi else "below")
 
     rows = [
-        ("runs in the right basin, graph's choice among 3 candidates (best two, one spread apart)",
+        ("runs in the right basin, graph's choice among its candidates (best two, one spread apart; more where "
+         "the scores tie)",
          f"{_pct(study.share('right_basin_graph'))} (>= 99 %)"),
         ("runs in the right basin, smoother seeded by the chi-count choice", _pct(study.share("right_basin_chi"))),
         ("smoother position RMSE / bound RMS, median over runs",
