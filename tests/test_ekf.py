@@ -1,6 +1,7 @@
 """The EKF bank: the partial update, covariance health, and bank == N single filters."""
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -217,31 +218,32 @@ def test_unknown_filter_options_are_named():
 def test_the_compiled_cache_is_dropped_where_a_jitted_modules_source_changed(tmp_path):
     """numba keys a cached function on its own file alone: bank.py's event loop kept ekf.py's old
     propagation after ekf.py was edited (the wrap of the heading had no effect until the cache was
-    removed). The cache of ekf and bank goes where either source changed, and only then."""
-    from relloc.filter.ekf import _drop_stale_cache
+    removed). The cache of the functions that call into a changed source is emptied, wherever numba
+    keeps it (beside the package, or NUMBA_CACHE_DIR's: a review's find), and only then."""
+    from types import SimpleNamespace
 
-    for name in ("ekf", "bank"):
-        (tmp_path / f"{name}.py").write_text(f"# {name}\n")
-    cache = tmp_path / "__pycache__"
-    cache.mkdir()
+    from relloc.filter.bank import _run_groups
+    from relloc.filter.ekf import drop_stale_cache
 
-    def compiled():
-        for f in ("ekf.propagate1-51.py311.nbi", "ekf.propagate1-51.py311.1.nbc", "bank._run_groups-316.py311.nbi"):
-            (cache / f).write_bytes(b"")
+    source = tmp_path / "ekf.py"
+    source.write_text("# ekf\n")
+    flushed = []
 
-    def left():
-        return sorted(p.name for p in cache.iterdir())
+    def dispatcher(where):
+        where.mkdir(exist_ok=True)
+        return SimpleNamespace(_cache=SimpleNamespace(cache_path=str(where), flush=lambda: flushed.append(where)))
 
-    (cache / "other.cpython-311.pyc").write_bytes(b"")
-    compiled()
-    _drop_stale_cache(tmp_path)  # no stamp: made with sources unknown
-    assert left() == ["other.cpython-311.pyc", "relloc-jit-sources.sha256"]
-    compiled()
-    _drop_stale_cache(tmp_path)  # the same sources: kept
-    assert len(left()) == 5
-    (tmp_path / "ekf.py").write_text("# ekf, edited\n")
-    _drop_stale_cache(tmp_path)
-    assert left() == ["other.cpython-311.pyc", "relloc-jit-sources.sha256"]
+    here, there = dispatcher(tmp_path / "beside"), dispatcher(tmp_path / "user-cache")
+    drop_stale_cache((here, there), (source,), "stamp")  # no stamp: made with sources unknown
+    assert sorted(flushed) == [tmp_path / "beside", tmp_path / "user-cache"]
+    assert (tmp_path / "beside" / "stamp").exists() and (tmp_path / "user-cache" / "stamp").exists()
+    flushed.clear()
+    drop_stale_cache((here, there), (source,), "stamp")  # the same source: kept
+    assert flushed == []
+    source.write_text("# ekf, edited\n")
+    drop_stale_cache((here,), (source,), "stamp")
+    assert flushed == [tmp_path / "beside"]
+    assert Path(_run_groups._cache.cache_path).is_dir()  # the attribute the real one reads is there
 
 
 def test_a_polar_update_past_the_origin_keeps_the_range_positive_and_the_same_gaussian():

@@ -25,32 +25,31 @@ from numba import njit
 from relloc.io.log import COV_ENTRIES as ENTRIES  # a symmetric 3 x 3's distinct entries, as the estimate files
 
 JIT = dict(cache=True, error_model="numpy")  # compiled once per machine; x / 0 gives inf, as numpy does
-JITTED = ("ekf", "bank")  # the modules of relloc.filter whose functions JIT compiles
 
 
-def _drop_stale_cache(folder: Path = Path(__file__).resolve().parent) -> None:
-    """Remove the compiled cache of JITTED where any of their sources changed since it was made:
-    numba keys a cached function on its own file alone (numba issue 1833), so bank.py's event loop
-    kept ekf.py's old propagation after ekf.py was edited (an editable install's git pull the same)."""
-    cache = folder / "__pycache__"
-    digest = hashlib.sha256(b"".join((folder / f"{name}.py").read_bytes() for name in JITTED)).hexdigest()
-    stamp = cache / "relloc-jit-sources.sha256"
+def drop_stale_cache(dispatchers, sources, name: str) -> None:
+    """Empty the compiled cache of `dispatchers` (numba functions) where a file of `sources` that
+    they call into changed since it was made (a digest of them, `name`, beside the cache, wherever
+    numba keeps it): numba keys a cached function on its own file alone (numba issue 1833), so
+    bank.py's event loop kept ekf.py's old propagation after ekf.py was edited."""
     try:
-        if stamp.read_text() == digest:
-            return
-    except OSError:  # no stamp yet
-        pass
-    try:
-        for name in JITTED:
-            for old in cache.glob(f"{name}.*.nb[ic]"):
-                old.unlink(missing_ok=True)
-        cache.mkdir(exist_ok=True)
-        stamp.write_text(digest)
-    except OSError:  # a read-only install: numba keeps its cache elsewhere, made with these files
-        pass
-
-
-_drop_stale_cache()
+        digest = hashlib.sha256(b"".join(Path(s).read_bytes() for s in sources)).hexdigest()
+    except OSError:  # a source not there to read: nothing to compare
+        return
+    for where in {Path(d._cache.cache_path) for d in dispatchers}:
+        stamp = where / name
+        try:
+            if stamp.read_text() == digest:
+                continue
+        except OSError:  # no stamp yet
+            pass
+        try:
+            for d in dispatchers:
+                if Path(d._cache.cache_path) == where:
+                    d._cache.flush()
+            stamp.write_text(digest)
+        except OSError:  # a cache not to be written: numba compiles without one
+            pass
 
 
 def expand(entries) -> np.ndarray:
