@@ -243,7 +243,7 @@ def cmd_process(args) -> int:
             share = 100 * a.blind_share
             line += (f" ({seen} within {BLIND_S:g} s of a range, {a.position_rmse_blind:.2f} m over the "
                      f"{share:.{0 if share >= 1 else 1}f} % of the estimates the truth covers further from one)")
-    print(line + (" (AMBIGUOUS: another answer fits about as well)" if sm.ambiguous else ""))
+    print(line + (f" (AMBIGUOUS: {_why_ambiguous(sm.regularised, sm.heading_undetermined)})" if sm.ambiguous else ""))
     if s.calibration is not None:
         print(s.calibration.line((s.settings.speed_scale, s.settings.turn_scale)))
     if s.nonpositive_ranges:
@@ -329,6 +329,15 @@ def _differs(a, b) -> bool:
 
 def _shown(value, unit: str) -> str:
     return f"{value:.3g} {unit}" if unit else str(value)
+
+
+def _why_ambiguous(regularised: bool, heading: bool, other: str = "answer") -> str:
+    """Why an answer is flagged ambiguous, in the words of the AMBIGUOUS note."""
+    if regularised:
+        return "the ranges leave the pose undetermined"
+    if heading:
+        return "the data leave the heading undetermined, its sigma above a uniform angle's"
+    return f"another {other} fits about as well"
 
 
 def _noise_seconds(seconds: dict) -> str:
@@ -423,7 +432,8 @@ def _process_fleet(args, given) -> int:
                 line += (f"; {who} position RMSE {a['position_rmse']:.2f} m, heading "
                          f"{math.degrees(a['heading_rmse']):.2f} deg, NEES {a['mean_nees']:.2f}")
         print(line + ("" if v["ranged_to_frame"] else " (never ranged to the frame: through the others)")
-              + (" (AMBIGUOUS: another placement fits about as well)" if v["ambiguous"] else ""))
+              + (f" (AMBIGUOUS: {_why_ambiguous(v['regularised'], v['heading_undetermined'], 'placement')})"
+                 if v["ambiguous"] else ""))
     _searches_line(s["smoother"])
     scored = [pair for pair in s["pairs"] if "smoother_accuracy" in pair]  # with truth of both ends
     for pair in scored:
@@ -547,7 +557,7 @@ def cmd_demo(args) -> int:
     print(_versus(demo))
     sm = demo.result.summary.smoother
     print(f"smoother: {len(sm.candidates)} candidates smoothed, the least graph cost kept (hypothesis "
-          f"{sm.hypothesis}, cost {sm.cost:.1f})" + ("; AMBIGUOUS: another answer fits about as well" if sm.ambiguous else ""))
+          f"{sm.hypothesis}, cost {sm.cost:.1f})" + (f"; AMBIGUOUS: {_why_ambiguous(sm.regularised, sm.heading_undetermined)}" if sm.ambiguous else ""))
     print(f"simulated, filtered and smoothed in {demo.seconds:.2f} s")
     print(f"wrote {', '.join(p.name for p in demo.written)} to {Path(args.out).resolve()}/")
     return 0

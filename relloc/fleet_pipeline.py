@@ -35,7 +35,7 @@ from relloc.smoother.fleet import (
 from relloc.smoother.fleet import ambiguous as fleet_ambiguous
 from relloc.smoother.graph import ESTIMATE_STEP
 from relloc.smoother.noise import held_out_folds, validated
-from relloc.smoother.solve import above_limit, final_sigma, fit
+from relloc.smoother.solve import above_limit, final_sigma, fit, heading_undetermined
 from relloc.workers import default_workers
 from relloc.workers import pool as workers_pool
 
@@ -193,22 +193,34 @@ def _suspects(without: tuple) -> str:
     """The fit warning's end: the vehicles without which the others fit (smoother.fleet.without_each),
     else the nearest, and those that could not be checked (without them the rest falls apart: in a
     chain of four, the two in the middle)."""
+    def named(rows):
+        return " or ".join(w["vehicle"] for w in rows)
+
+    def it(rows, one, more):
+        return one if len(rows) == 1 else more
+
     fit = [w for w in without if w["fits"]]
-    if fit:
-        return (f"; without vehicle {' or '.join(w['vehicle'] for w in fit)} the others fit ("
-                + ", ".join(f"{w['cost']:.1f} against {w['limit']:.1f}" for w in fit)
-                + f"): suspect {'its' if len(fit) == 1 else 'their'} odometry or the ranges to "
-                + ("it" if len(fit) == 1 else "them"))
     scored = [w for w in without if w["fits"] is False]
-    unchecked = [w["vehicle"] for w in without if w["cost"] is None]
-    split = (f"without vehicle {' or '.join(unchecked)} the others are not held together by ranges, so "
-             f"{'it is' if len(unchecked) == 1 else 'they are'} not checked") if unchecked else ""
-    if not scored:
-        return f"; {split}" if split else ""
-    least = min(scored, key=lambda w: w["cost"] / w["limit"])
-    which = "any one vehicle" if not unchecked else "vehicle " + " or ".join(w["vehicle"] for w in scored)
-    return (f"; without {which} the others do not fit either (the nearest: without vehicle "
-            f"{least['vehicle']}, {least['cost']:.1f} against {least['limit']:.1f})" + (f"; {split}" if split else ""))
+    parts = []
+    if fit:
+        parts.append(f"without vehicle {named(fit)} the others fit ("
+                     + ", ".join(f"{w['cost']:.1f} against {w['limit']:.1f}" for w in fit)
+                     + f"): suspect {it(fit, 'its', 'their')} odometry or the ranges to {it(fit, 'it', 'them')}")
+    elif scored:
+        least = min(scored, key=lambda w: w["cost"] / w["limit"])
+        which = "any one vehicle" if len(scored) == len(without) else f"vehicle {named(scored)}"
+        nearest = "" if len(scored) == 1 else f"the nearest: without vehicle {least['vehicle']}, "
+        parts.append(f"without {which} the others do not fit either ({nearest}{least['cost']:.1f} "
+                     f"against {least['limit']:.1f})")
+    split = [w for w in without if w["cost"] is None and w["split"]]
+    failed = [w for w in without if w["cost"] is None and not w["split"]]
+    if split:
+        parts.append(f"without vehicle {named(split)} the others are not held together by ranges, so "
+                     f"{it(split, 'it is', 'they are')} not checked")
+    if failed:
+        parts.append(f"without vehicle {named(failed)} the others could not be solved, so "
+                     f"{it(failed, 'it is', 'they are')} not checked")
+    return "".join(f"; {part}" for part in parts)
 
 
 def _summary(fleet, problem, banks, starts, result, filters, truth, settings, seconds, rule, without) -> dict:
@@ -220,7 +232,7 @@ def _summary(fleet, problem, banks, starts, result, filters, truth, settings, se
         mine = np.any(problem.range_ends == j, axis=1)
         entry = {"ranges": int(mine.sum()), "ranged_to_frame": bool(links[0, j]), "placement": placements.get(name),
                  "ambiguous": bool(result.ambiguous[j - 1]), "regularised": bool(result.regularised[j - 1]),
-                 "final": result.x[j - 1, -1].tolist(),
+                 "heading_undetermined": heading_undetermined(result.P[j - 1]), "final": result.x[j - 1, -1].tolist(),
                  "final_sigma": final_sigma(result.P[j - 1])}
         rel = pair_truth(truth, name, frame) if truth is not None and name in truth else None
         if rel is not None:

@@ -34,7 +34,7 @@ from relloc.smoother.calibration import CalibrationEstimate, calibrate_thinned
 from relloc.smoother.covariance import with_covariance
 from relloc.smoother.graph import Problem
 from relloc.smoother.noise import NoiseEstimate, estimate_noise
-from relloc.smoother.solve import Choice, choose, fit
+from relloc.smoother.solve import Choice, choose, fit, heading_undetermined
 
 
 @dataclass(frozen=True)
@@ -75,6 +75,7 @@ class SmootherSummary:
     candidates: list  # CandidateSummary
     accuracy: Accuracy | None = None  # with truth
     fit: dict | None = None  # the cost against what the noise model allows (smoother.solve.fit)
+    heading_undetermined: bool = False  # its sigma somewhere above a uniform angle's (solve.heading_undetermined)
 
 
 @dataclass(frozen=True)
@@ -229,7 +230,8 @@ def process(log: Log, settings: Settings = Settings(), truth: Truth | None = Non
         SmootherSummary(best.hypothesis, best.cost, best.iterations, choice.ambiguous, best.regularised,
                         list(choice.failed), list(best.restarts),
                         [CandidateSummary(c.hypothesis, c.cost, int(starts.chi[-1, c.hypothesis]), c.x[-1].tolist())
-                         for c in choice.candidates], accuracy[1], fit(best.cost, problem.dof, "the smoother's optimum")),
+                         for c in choice.candidates], accuracy[1], fit(best.cost, problem.dof, "the smoother's optimum"),
+                        heading_undetermined(best.P)),
         seconds, settings, {"spans": len(spans), "seconds": float(np.sum(spans[:, 1] - spans[:, 0]))},
         noise, int(np.count_nonzero((log.kind == RANGE) & (log.range <= 0))), blind, calibration=calibration,
         gross_ranges=gross_ranges)

@@ -232,13 +232,14 @@ def test_a_fleet_that_does_not_fit_names_the_vehicle_without_which_the_others_fi
     assert fine["fit"]["fits"] and fine["without_each"] == []
 
 
-def test_without_a_vehicle_that_holds_the_rest_together_the_rest_is_not_scored(capsys):
+def test_without_a_vehicle_that_holds_the_rest_together_the_rest_is_not_scored(capsys, monkeypatch):
     """A review's find: without vehicle 2, through which alone the frame ranges to 3 and 4, GTSAM's
     damped LM solved the loose rest all the same and its dof counted 3 and 4 as held (53, not 55):
     the rest is split (cost and fits None). Without 3 or 4 it is whole, its dof the graph's own."""
     from types import SimpleNamespace
 
-    from relloc.smoother.fleet import WithoutOne, each, without_each
+    import relloc.smoother.fleet as fleet_module
+    from relloc.smoother.fleet import WithoutOne, without_each
 
     sim = _fleet_case(n=4, duration=30.0, seed=0)
     log = sim.log
@@ -252,20 +253,37 @@ def test_without_a_vehicle_that_holds_the_rest_together_the_rest_is_not_scored(c
     links = problem.links()
     assert links[0, 2] == links[0, 3] == 0 and links[0, 1] > 0
     member = {name: j for j, name in enumerate(problem.names)}
-    assert WithoutOne(problem, values).solved(member["2"])[0] is None
+    assert WithoutOne(problem, values).solved(member["2"])[::2] == (None, True)
     for name in ("3", "4"):
-        cost, dof = WithoutOne(problem, values).solved(member[name])
+        cost, dof, split = WithoutOne(problem, values).solved(member[name])
+        assert not split
         kept = [j for j in range(4) if j != member[name]]
         assert cost is not None and dof == problem.dof_of(kept)
         among = np.isin(problem.range_ends, kept).all(axis=1)
         assert dof == int(among.sum()) + (3 - 1) - 3 * 2  # three with heading rows: two differences
     rows = {w["vehicle"]: w for w in without_each(problem, values, workers=1, progress=True)}
-    assert rows["2"]["cost"] is None and rows["2"]["fits"] is None and rows["3"]["fits"] is True
+    assert rows["2"]["cost"] is None and rows["2"]["fits"] is None and rows["2"]["split"] and rows["3"]["fits"] is True
     err = capsys.readouterr().err
     assert "without each vehicle:   0%" in err and "| 0/4 " in err, err  # the bar, of the four vehicles
-    counted = []
-    assert len(each(WithoutOne(problem, values), "solved", [1, 2, 3], 1, SimpleNamespace(
-        update=lambda: counted.append(1)))) == 3 and len(counted) == 3  # moved on by each result
+    bars = []  # the bar without_each makes, moved on by each vehicle's result (a review's: 0/4 alone could not fail)
+
+    class Bar(SimpleNamespace):
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            return False
+
+        def update(self, n=1):
+            self.n += n
+
+    def made(total, unit, desc, progress, **options):
+        bars.append(Bar(total=total, n=0, desc=desc))
+        return bars[-1]
+
+    monkeypatch.setattr(fleet_module, "progress_bar", made)
+    without_each(problem, values, workers=1)
+    assert [(b.desc, b.total, b.n) for b in bars] == [("without each vehicle", 4, 4)]
 
 
 def test_the_heading_priors_dof_counts_the_vehicles_with_heading_rows():
@@ -285,6 +303,30 @@ def test_the_heading_priors_dof_counts_the_vehicles_with_heading_rows():
                      for f in problem.steps[int(problem.range_k[0])])
         assert priors == math.comb(headed, 2)
         assert problem.dof == ranges + max(headed - 1, 0) - 3 * 3
+
+
+def test_the_fit_warning_names_what_was_and_was_not_checked():
+    """_suspects on rows as without_each gives them (a review's cases): "any one vehicle" only where
+    every vehicle was scored; one scored is not called the nearest of one; a vehicle whose rest
+    falls apart, or whose solve failed, named as not checked, beside a fit too."""
+    from relloc.fleet_pipeline import _suspects
+
+    def row(v, cost=None, limit=None, fits=None, split=False):
+        return {"vehicle": v, "cost": cost, "limit": limit, "fits": fits, "split": split}
+
+    bad = [row("1", 300.0, 200.0, False), row("2", 250.0, 200.0, False), row("3", 400.0, 200.0, False)]
+    assert _suspects(bad) == ("; without any one vehicle the others do not fit either (the nearest: without "
+                              "vehicle 2, 250.0 against 200.0)")
+    loose = [row("1", 300.0, 200.0, False), row("2", 90.0, None, None), row("3", split=True)]
+    assert _suspects(loose) == ("; without vehicle 1 the others do not fit either (300.0 against 200.0); without "
+                                "vehicle 3 the others are not held together by ranges, so it is not checked")
+    found = [row("1", 150.0, 200.0, True), row("2", split=True), row("3", split=True), row("4"),
+             row("5", 1.0, 2.0, False)]
+    assert _suspects(found) == ("; without vehicle 1 the others fit (150.0 against 200.0): suspect its odometry or "
+                                "the ranges to it; without vehicle 2 or 3 the others are not held together by ranges, "
+                                "so they are not checked; without vehicle 4 the others could not be solved, so it is "
+                                "not checked")
+    assert _suspects(()) == "" and _suspects([row("1", 90.0, None, None)]) == ""
 
 
 def test_in_a_chain_the_vehicles_that_hold_it_together_are_named_as_not_checked():

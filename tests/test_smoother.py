@@ -678,7 +678,7 @@ def _one_still(v1, w1, duration=60.0, rate=10.0, seed=0):
                          np.full(3 * n, np.nan))
 
 
-def test_a_heading_the_data_cannot_see_is_flagged_ambiguous():
+def test_a_heading_the_data_cannot_see_is_flagged_ambiguous(tmp_path, capsys):
     """A review's find: vehicle 1 standing still the whole log with no heading rows: the ranges
     place it (0.06 m) but nothing shows which way it points (heading RMSE 115 deg, sigma 2.75 rad),
     and the answer was given unflagged. A heading sigma above a uniform angle's flags it; the same
@@ -697,3 +697,12 @@ def test_a_heading_the_data_cannot_see_is_flagged_ambiguous():
             assert got.ambiguous and not got.best.regularised
         else:
             assert not got.ambiguous and sigma.max() < 0.5
+    # as relloc process says it: the reason, and summary.json's flag
+    from relloc.cli import main
+    from relloc.io.log import write_log
+
+    write_log(_one_still(0.0, 0.0), tmp_path / "log.csv")
+    assert main(["process", str(tmp_path / "log.csv"), "--out", str(tmp_path / "out"), "--no-progress"]) == 0
+    assert "(AMBIGUOUS: the data leave the heading undetermined" in capsys.readouterr().out
+    smoother = json.loads((tmp_path / "out" / "summary.json").read_text())["smoother"]
+    assert smoother["heading_undetermined"] is True and smoother["ambiguous"] is True

@@ -193,7 +193,7 @@ def range_update1(x, p, z, sigma_rho, alpha, second_order, polar, x_out, p_out):
     p_out[3] = p11 - 2.0 * g1 * ph1 + w * g1 * g1
     p_out[4] = p12 - g1 * ph2 - ph1 * g2 + w * g1 * g2
     p_out[5] = p22 - 2.0 * g2 * ph2 + w * g2 * g2
-    if polar and x_out[0] < 0.0:  # a range at or below zero can carry the state past the origin:
+    if polar and x_out[0] < 0.0:  # a range below zero can carry the state past the origin:
         # the same point as (-range, bearing + pi), the range's cross terms turned (J = diag(-1, 1, 1)),
         # as polar.moments and the next update read a state (a review's find: their signs were wrong)
         x_out[0], x_out[1] = -x_out[0], wrap1(x_out[1] + math.pi)

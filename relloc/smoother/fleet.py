@@ -599,9 +599,10 @@ class WithoutOne:
         self.problem, self.values = problem, values
 
     def solved(self, out: int) -> tuple:
-        """Without member `out`: (its optimum's cost, the rest's degrees of freedom), the cost None
-        where the rest's ranges do not hold it together (LM, damped, would solve it all the same)
-        or its solve fails: a diagnostic, which must not undo the work before it."""
+        """Without member `out`: (its optimum's cost, the rest's degrees of freedom, whether the rest
+        falls apart), the cost None where the rest's ranges do not hold it together (LM, damped,
+        would solve it all the same) or its solve fails: a diagnostic, which must not undo the work
+        before it."""
         p = self.problem
         kept = [j for j in range(p.layout.m) if j != out]
         dof = p.dof_of(kept)
@@ -614,21 +615,22 @@ class WithoutOne:
                     reached.add(k)
                     todo.append(k)
         if len(reached) < len(kept):
-            return None, dof
+            return None, dof, True
         root = kept[0]  # the frame, or where it is the one left out, the next member where it is
         part = Part(p, kept, root, self.values.atPose2(p.key(root, 0)) if root else None)
         graph, ordering = part.core
         try:
             optimum, _ = levenberg_marquardt(graph, part.core_values(self.values), ordering)
         except ValueError:  # an undetermined system
-            return None, dof
-        return float(graph.error(optimum)), dof
+            return None, dof, False
+        return float(graph.error(optimum)), dof, False
 
 
 def without_each(problem: FleetProblem, values, workers: int | None = None, progress: bool | None = False) -> tuple:
     """For each member of a fleet of three or more, the graph without it solved (WithoutOne):
     vehicle, cost, limit (solve.cost_limit of the rest's dof), fits (None where nothing is left
-    overdetermined; cost, limit and fits None where the rest falls apart); side by side on fleet_workers' processes. progress: a
+    overdetermined; cost, limit and fits None where the rest falls apart, `split`, or its solve
+    failed); side by side on fleet_workers' processes. progress: a
     bar of the vehicles done on stderr (None: only on a terminal); ten vehicles for an hour take
     about three minutes."""
     if problem.layout.m < 3:
@@ -637,8 +639,9 @@ def without_each(problem: FleetProblem, values, workers: int | None = None, prog
     with progress_bar(len(members), "vehicle", "without each vehicle", progress) as bar:
         done = each(WithoutOne(problem, values), "solved", members, fleet_workers(problem, workers), bar)
     return tuple({"vehicle": problem.names[j], "cost": cost, "limit": None if cost is None else cost_limit(dof),
-                  "fits": None if cost is None or cost_limit(dof) is None else not above_limit(cost, dof)}
-                 for j, (cost, dof) in zip(members, done))
+                  "fits": None if cost is None or cost_limit(dof) is None else not above_limit(cost, dof),
+                  "split": split}
+                 for j, (cost, dof, split) in zip(members, done))
 
 
 def ambiguous(result: FleetResult, settings) -> tuple[bool, ...]:
@@ -647,7 +650,7 @@ def ambiguous(result: FleetResult, settings) -> tuple[bool, ...]:
     placed against its anchor); one of them is in doubt where the other placement polished with the
     grown graph cost less than settings.ambiguity_cost more and put that vehicle elsewhere at the
     end (over 1 m and 3 of its final sigmas). A vehicle whose pose is undetermined (regularised) or
-    whose heading is somewhere (solve.heading_undetermined) is flagged too."""
+    whose heading is somewhere undetermined (solve.heading_undetermined) is flagged too."""
     placed = {p["vehicle"]: p for p in result.placements}
     sigma = {name: final_sigma(result.P[j]) for j, name in enumerate(result.vehicles[1:])}
 

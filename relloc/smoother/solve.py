@@ -271,10 +271,11 @@ UNIFORM_HEADING_SIGMA = math.pi / math.sqrt(3.0)
 
 
 def heading_undetermined(P) -> bool:
-    """Whether covariances (K, 3, 3) leave the heading undetermined somewhere (a review's find:
-    vehicle 1 standing still, no heading rows: a sigma of 2.75 rad, a heading RMSE of 115 deg,
-    nothing flagged)."""
-    return bool(np.any(np.sqrt(np.asarray(P)[:, 2, 2]) > UNIFORM_HEADING_SIGMA))
+    """Whether covariances (K, 3, 3) leave the heading undetermined somewhere, a variance that is
+    not a finite positive number too (a review's find: vehicle 1 standing still, no heading rows:
+    a sigma of 2.75 rad, a heading RMSE of 115 deg, nothing flagged)."""
+    var = np.asarray(P, dtype=float)[:, 2, 2]
+    return bool(np.any(~(np.isfinite(var) & (var >= 0) & (var <= UNIFORM_HEADING_SIGMA**2))))
 
 
 def rivals(cost: float, other_cost: float, distance: float, sigma: float, settings: Settings) -> bool:
