@@ -373,5 +373,3 @@ def _freeze(i, t, frozen, diverged, diverged_at):
 
 # the event loop calls ekf's compiled steps: its cache goes where ekf.py changed (numba sees only bank.py)
 ekf.drop_stale_cache((_sound, _run_groups, _freeze), (ekf.__file__,), "bank-ekf-sources.sha256")
-
-
