@@ -98,9 +98,7 @@ class BankResult:
         for i in ranking[len(taken):]:
             if len(taken) == k:
                 break
-            d = self.x0[taken] - self.x0[i]
-            d[:, 2] = wrap(d[:, 2])
-            if np.all(np.einsum("ki,ij,kj->k", d, np.linalg.pinv(self.P0[i]), d) > apart**2):
+            if np.all(self._apart2(taken, [i]) > apart**2):
                 taken.append(i)
         taken += [i for i in ranking if i not in taken][: k - len(taken)]  # none apart: the next
         return taken + self.unresolved(taken, apart) if tied else taken
@@ -118,20 +116,23 @@ class BankResult:
         tied = np.array([i for i in np.flatnonzero(alive & (ll >= best - LIKELIHOOD_TIE)) if i not in taken], int)
         if not taken or not len(tied) or not np.isfinite(best):
             return []
-        d = self.x0[np.array(taken, int)][None, :, :] - self.x0[tied][:, None, :]
-        d[..., 2] = wrap(d[..., 2])
-        info = np.linalg.pinv(self.P0[tied])
-        nearest = np.einsum("tki,tij,tkj->tk", d, info, d).min(axis=1)  # each tied start's to the nearest chosen
+        nearest = self._apart2(taken, tied).min(axis=1)  # each tied start's to the nearest chosen
         added = []
         while len(added) < more:
             far = int(np.argmax(nearest))
             if not nearest[far] > apart**2:
                 break
             added.append(int(tied[far]))
-            d = self.x0[tied] - self.x0[tied[far]]
-            d[:, 2] = wrap(d[:, 2])
-            nearest = np.minimum(nearest, np.einsum("ti,tij,tj->t", d, info, d))
+            nearest = np.minimum(nearest, self._apart2([tied[far]], tied)[:, 0])
         return added
+
+    def _apart2(self, to, of) -> np.ndarray:
+        """(len(of), len(to)): the squared Mahalanobis distance under P0[i] of each start `to` from
+        each start i of `of`, the heading's difference wrapped."""
+        to, of = np.asarray(to, int), np.asarray(of, int)
+        d = self.x0[to][None, :, :] - self.x0[of][:, None, :]
+        d[..., 2] = wrap(d[..., 2])
+        return np.einsum("oti,oij,otj->ot", d, np.linalg.pinv(self.P0[of]), d)
 
     def leaders(self, rule: str = "chi") -> np.ndarray:
         """(T,) the hypothesis `rule` ranks first at each record time, of those not marked diverged by

@@ -172,9 +172,9 @@ class Chain:
         """The residual degrees of freedom of the graph of these members alone (all: the optimum's):
         odometry and a gauge fix every pose but each other member's relative pose (3 each), which
         their ranges and priors then overdetermine."""
-        mask = sum(1 << j for j in set(members))
-        among = np.isin(self.range_ends, list(set(members))).all(axis=1)
-        return int(np.count_nonzero(among)) + self.prior_rank(mask) - 3 * (len(set(members)) - 1)
+        members = sorted(set(members))
+        among = np.isin(self.range_ends, members).all(axis=1)
+        return int(np.count_nonzero(among)) + self.prior_rank(sum(1 << j for j in members)) - 3 * (len(members) - 1)
 
     def prior_rank(self, mask: int) -> int:
         """The rank of the extra factors on members of `mask` alone."""
