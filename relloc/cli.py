@@ -215,12 +215,13 @@ def cmd_process(args) -> int:
     truth = _pair_truth(args.truth, log) if args.truth else None
     with held():  # Ctrl-C waits for the import's end (relloc.interrupts)
         from relloc.pipeline import process, write_outputs  # deferred: gtsam, numba load slowly; a bad log needs none
-        from relloc.smoother.noise import enough_ranges
+        from relloc.smoother.noise import unestimable
 
     settings = _settings(args, log, given)
     used = explained(log, settings.sigma_rho)  # as process will use it: less its gross ranges
-    auto_noise = _auto_noise(args, enough_ranges(used.t[used.kind == RANGE]))
-    print(_defaults_line(args, settings, auto_noise, log, given))
+    why_not = unestimable(used.t[used.kind == RANGE])
+    auto_noise = _auto_noise(args, why_not is None)
+    print(_defaults_line(args, settings, auto_noise, log, given, why_not))
     _compiled()
     result = process(log, settings, truth, auto_noise=auto_noise, progress=None if args.progress else False,
                      calibrate=_calibrate(args), source=args.log, rule=args.rule)
@@ -288,11 +289,11 @@ def _calibrate(args) -> bool:
 LOG_SCALED = {"p0_sigma_xy": "m", "range_kernel": "", "sigma_v": "m/s", "sigma_omega": "rad/s"}  # settings.for_log's
 
 
-def _defaults_line(args, settings: Settings, auto_noise: bool, log, given=None) -> str:
+def _defaults_line(args, settings: Settings, auto_noise: bool, log, given=None, why_not: str | None = None) -> str:
     """Where the estimator's settings came from, in a line; of a settings file (`given`, its
     scenario), the fields it leaves at relloc's defaults where the log's differ, and what it turns
     off (a review's find: a file of sigma_rho alone took the rest from the paper's 100 m case,
-    without a word)."""
+    without a word); `why_not`: why the noise could not be estimated from the log (noise.unestimable)."""
     smoother = hasattr(args, "calibrate")  # relloc process; relloc filter has no kernel and no calibration
     if given is not None:
         line = f"settings: {args.settings}" + (", sigma_rho from the log" if auto_noise else "")
@@ -311,7 +312,7 @@ def _defaults_line(args, settings: Settings, auto_noise: bool, log, given=None) 
         return line
     rho = "sigma_rho from the log (--no-auto-noise for the paper's)" if auto_noise else "the paper's sigma_rho"
     if not auto_noise and getattr(args, "auto_noise", False) is None:  # relloc filter has no such option
-        rho += " (too few ranges to estimate it from the log)"
+        rho += f" ({why_not})" if why_not else ""
     kernel = f"a {settings.range_kernel} kernel on the ranges, " if smoother else ""
     basis = "the first range" if first_range(log) > 0 else "1 m: the first range is not above zero"
     paper, (speed, turn) = Settings(), odometry_scatter(log)  # a review's: the scatter was not shown
@@ -398,14 +399,15 @@ def _process_fleet(args, given) -> int:
             pair_truth(truth, a, b, args.truth).check_covers(frame_t, args.truth)
     with held():  # Ctrl-C waits for the import's end (relloc.interrupts)
         from relloc.fleet_pipeline import process_fleet, write_fleet_outputs  # deferred: gtsam, numba
-        from relloc.smoother.noise import enough_ranges
+        from relloc.smoother.noise import unestimable
 
     print(f"fleet of {len(fleet.vehicles)} vehicles ({', '.join(fleet.vehicles)}), frame: vehicle {frame}; "
           + (f"{n} pairs range" if (n := len(fleet.ranged_pairs())) != 1 else "1 pair ranges"))
     settings = _settings(args, fleet, given)
     used = explained(fleet, settings.sigma_rho)  # as process_fleet will use it: less its gross ranges
-    auto_noise = _auto_noise(args, enough_ranges(used.t[used.kind == RANGE]))
-    print(_defaults_line(args, settings, auto_noise, fleet, given))
+    why_not = unestimable(used.t[used.kind == RANGE])
+    auto_noise = _auto_noise(args, why_not is None)
+    print(_defaults_line(args, settings, auto_noise, fleet, given, why_not))
     _compiled()
     result = process_fleet(fleet, settings, frame=frame, truth=truth, progress=None if args.progress else False,
                            auto_noise=auto_noise, calibrate=_calibrate(args), source=args.log, rule=args.rule)

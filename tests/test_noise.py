@@ -5,11 +5,13 @@ import json
 from dataclasses import replace
 
 import numpy as np
+import pytest
 
 from relloc import Settings, simulate
 from relloc.cli import main
-from relloc.io.log import RANGE
-from relloc.smoother.noise import estimate_noise
+from relloc.io.log import RANGE, write_log
+from relloc.sim.simulator import SimConfig
+from relloc.smoother.noise import HELD_BLOCK, MIN_HELD, estimate_noise, held_out_folds, unestimable
 
 
 def test_sigma_rho_is_recovered_from_a_wrong_start():
@@ -55,3 +57,37 @@ def test_process_reports_the_estimate(tmp_path):
     assert abs(s["settings"]["sigma_rho"] - s["auto_noise"]["sigma_rho"]) < 1e-12  # the run used it
     assert s["seconds"]["auto_noise"] > 0 and s["auto_noise"]["held_out"] > 400
     assert s["settings_source"].endswith("s.toml")
+
+
+def test_ranges_in_bursts_too_far_apart_are_not_used_to_estimate_the_noise(tmp_path, capsys):
+    """A review's log: ranges only in the first and last 20 s of 300, each burst left out whole by
+    its fold and predicted by dead reckoning across the gap (sigma_rho 1.67 m was found for 0.1).
+    Too few left-out ranges with a kept one near them: no estimate, and `relloc process` with no
+    settings says why and keeps the paper's sigma_rho."""
+    bursts = np.concatenate([np.arange(0.0, 20.0, 0.1), np.arange(280.0, 300.0, 0.1)])
+    with pytest.raises(ValueError, match=r"too far apart .* a fold leaves out 200, 0 of them within 20 s of a ran"):
+        held_out_folds(bursts)
+    steady = np.arange(0.0, 300.0, 0.1)  # 8 of its 15 blocks of 20 s left out
+    assert unestimable(steady) is None and sum(len(f) for f in held_out_folds(steady)) == 1600
+    # bursts of 2 s, 30 s apart: each left-out one 28 s from the nearest kept (refused); 10 s apart: 8 s
+    sparse = np.concatenate([np.arange(30.0 * i, 30.0 * i + 2.0, 0.1) for i in range(10)])
+    assert HELD_BLOCK < 28.0 and "too far apart" in unestimable(sparse)
+    dense = np.concatenate([np.arange(10.0 * i, 10.0 * i + 2.0, 0.1) for i in range(30)])
+    assert unestimable(dense) is None and sum(len(f) for f in held_out_folds(dense)) >= MIN_HELD
+
+    sim = simulate(SimConfig(duration=300.0, separation=10.0, speed=1.0, speed_variation=0.2, sigma_rho=0.1,
+                             headings=False), seed=3)
+    t = sim.log.t
+    log = sim.log.select((sim.log.kind != RANGE) | (t < 20.0) | (t > t[-1] - 20.0))
+    write_log(log, tmp_path / "bursts.csv")
+    capsys.readouterr()
+    assert main(["process", str(tmp_path / "bursts.csv"), "--out", str(tmp_path / "out"), "--no-progress",
+                 "--no-calibrate"]) == 0
+    first = capsys.readouterr().out.splitlines()[0]
+    assert "the paper's sigma_rho (the ranges are too far apart to estimate the noise from the log" in first, first
+    s = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert "auto_noise" not in s and s["settings"]["sigma_rho"] == Settings().sigma_rho
+    assert main(["process", str(tmp_path / "bursts.csv"), "--out", str(tmp_path / "asked"), "--no-progress",
+                 "--auto-noise", "--no-calibrate"]) == 2  # asked for, it is an error naming the reason
+    assert "relloc: error: the ranges are too far apart" in capsys.readouterr().err
+    assert not (tmp_path / "asked").exists()

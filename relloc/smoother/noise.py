@@ -69,7 +69,11 @@ class NoiseEstimate:
 
 def held_out_folds(range_t: np.ndarray) -> list[np.ndarray]:
     """The range rows (of the ranges at times `range_t`, in order) each fold leaves out: every
-    fourth block of their span; an error where they are under MIN_HELD in all."""
+    fourth block of their span; an error where they are under MIN_HELD in all, or where a fold
+    leaves out under half as many within HELD_BLOCK of a range it keeps: its others are predicted
+    by dead reckoning across a gap, their errors its drift (a review's log of two bursts of ranges
+    280 s apart, each left out whole by its fold: sigma_rho 1.67 m for 0.1; on MR.CLAM's pairs
+    36-189 a fold)."""
     t = np.asarray(range_t, float)
     block = min(HELD_BLOCK, float(t[-1] - t[0]) / 8.0) if len(t) > 1 else 0.0
     folds = []
@@ -80,16 +84,33 @@ def held_out_folds(range_t: np.ndarray) -> list[np.ndarray]:
     if held < MIN_HELD:
         raise ValueError(f"too few ranges to estimate the noise from the log ({held} to leave out, "
                          f"{MIN_HELD} needed)")
+    for f in folds:
+        if (near := int(np.count_nonzero(_near_kept(t, f, HELD_BLOCK)))) < MIN_HELD // 2:
+            raise ValueError(f"the ranges are too far apart to estimate the noise from the log: a fold leaves out "
+                             f"{len(f)}, {near} of them within {HELD_BLOCK:g} s of a range it keeps "
+                             f"({MIN_HELD // 2} needed)")
     return folds
 
 
-def enough_ranges(range_t: np.ndarray) -> bool:
-    """Whether ranges at times `range_t` leave out enough to estimate the noise from (held_out_folds)."""
+def _near_kept(t: np.ndarray, held: np.ndarray, span: float) -> np.ndarray:
+    """For each row of `held` (rows of the sorted times `t`), whether a row not held lies within `span` of it."""
+    kept = np.delete(t, held)
+    if not len(kept):
+        return np.zeros(len(held), bool)
+    after = np.searchsorted(kept, t[held])
+    before = np.abs(t[held] - kept[np.maximum(after - 1, 0)])
+    later = np.abs(kept[np.minimum(after, len(kept) - 1)] - t[held])
+    return np.minimum(before, later) <= span
+
+
+def unestimable(range_t: np.ndarray) -> str | None:
+    """Why ranges at times `range_t` leave out too little to estimate the noise from (held_out_folds),
+    None where they do not."""
     try:
         held_out_folds(range_t)
-    except ValueError:
-        return False
-    return True
+    except ValueError as e:
+        return str(e)
+    return None
 
 
 def _without(chain: Chain, held: np.ndarray) -> gtsam.NonlinearFactorGraph:
