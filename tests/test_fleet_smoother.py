@@ -305,6 +305,37 @@ def test_the_heading_priors_dof_counts_the_vehicles_with_heading_rows():
         assert problem.dof == ranges + max(headed - 1, 0) - 3 * 3
 
 
+def test_without_a_vehicle_the_rests_cost_is_that_of_its_own_fleet_log():
+    """Without a vehicle with heading rows, the rest's heading priors hold its own h - 1 vehicles'
+    variance (a review's find: they kept the whole fleet's, under-weighted by (h - 1)/h; without
+    vehicle 2 of four 77.25 against 77.32); its cost and dof are those of the log without it."""
+    from relloc.io.fleet import FleetLog
+    from relloc.smoother.fleet import WithoutOne
+    from relloc.smoother.solve import levenberg_marquardt
+
+    sim = _fleet_case(n=4, duration=30.0, seed=0)
+    log, settings = sim.log, load_scenario("fleet-4").settings
+    got = process_fleet(log, settings, frame="1", workers=1)
+    problem, values = got.problem, got.result.values
+    assert len(problem.headed) == 4 and len(problem.heading_priors) == 6
+    member = {name: j for j, name in enumerate(problem.names)}
+    for name in ("2", "4"):
+        cost, dof, split = WithoutOne(problem, values).solved(member[name])
+        code = log.vehicles.index(name)
+        r = log.select((log.vehicle != code) & ~((log.kind == RANGE) & (log.peer == code)))
+        rest = FleetLog.from_rows([v for v in log.vehicles if v != name], r.t, r.kind,
+                                  [log.vehicles[i] for i in r.vehicle], [log.vehicles[i] for i in r.peer],
+                                  r.v, r.omega, r.range, r.psi)
+        own = FleetProblem(rest, settings, frame="1")
+        start = gtsam.Values()
+        for j, other in enumerate(own.names):
+            for k, t in enumerate(own.grid):
+                start.insert(own.key(j, k), values.atPose2(problem.key(member[other], problem.index[t])))
+        optimum, _ = levenberg_marquardt(own.graph, start, own.ordering)
+        assert not split and dof == own.dof
+        assert cost == pytest.approx(own.graph.error(optimum), rel=1e-6)
+
+
 def test_the_fit_warning_names_what_was_and_was_not_checked():
     """_suspects on rows as without_each gives them (a review's cases): "any one vehicle" only where
     every vehicle was scored; one scored is not called the nearest of one; a vehicle whose rest

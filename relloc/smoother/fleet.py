@@ -163,6 +163,7 @@ class FleetProblem(Chain):
         difference at h times that variance (h vehicles with rows), no error counted twice, and for
         two vehicles the pair's prior."""
         rows, have = self.log.kind == HEADING, self.headed
+        self.heading_priors = {}  # (a, b): the prior between members a < b
         if not have:
             return []
         t0 = float(self.range_t[0])
@@ -171,11 +172,26 @@ class FleetProblem(Chain):
         for j in have:
             i = int(np.argmax(rows & (self.log.vehicle == self.members[j])))
             psi[j] = float(self.log.psi[i]) + turned(self.log, self.members[j], float(self.log.t[i]), t0)
-        variance = len(have) * self.settings.p0_sigma_dpsi ** 2 / 2
-        precision = gtsam.noiseModel.Diagonal.Precisions(np.array([0.0, 0.0, 1.0 / variance]))
-        return [(k0, gtsam.BetweenFactorPose2(self.key(a, k0), self.key(b, k0),
-                                              gtsam.Pose2(0, 0, float(wrap(psi[b] - psi[a]))), precision))
-                for a, b in itertools.combinations(have, 2)]
+        self.heading_priors = {(a, b): self._heading_prior(self.key(a, k0), self.key(b, k0),
+                                                           gtsam.Pose2(0, 0, float(wrap(psi[b] - psi[a]))), len(have))
+                               for a, b in itertools.combinations(have, 2)}
+        return [(k0, f) for f in self.heading_priors.values()]
+
+    def _heading_prior(self, a: int, b: int, between, h: int):
+        """The prior on keys a and b's heading difference `between`, one of h vehicles' (_heading_priors)."""
+        variance = h * self.settings.p0_sigma_dpsi ** 2 / 2
+        return gtsam.BetweenFactorPose2(a, b, between, gtsam.noiseModel.Diagonal.Precisions(
+            np.array([0.0, 0.0, 1.0 / variance])))
+
+    def heading_priors_among(self, members) -> dict:
+        """{id(prior): the prior as the headed vehicles among `members` alone would have it} for the
+        heading priors between them: h - 1 of them hold the variance of h - 1 (a review's find: the
+        rest's priors without a headed vehicle kept the whole fleet's, under-weighted by (h - 1)/h)."""
+        have = [j for j in self.headed if j in set(members)]
+        if len(have) == len(self.headed):
+            return {}
+        return {id(f): self._heading_prior(*f.keys(), f.measured(), len(have))
+                for (a, b), f in self.heading_priors.items() if a in have and b in have}
 
     def prior_rank(self, mask: int) -> int:
         """The heading priors' rank on the members of `mask`: h - 1 for h of them with heading rows
@@ -617,7 +633,7 @@ class WithoutOne:
         if len(reached) < len(kept):
             return None, dof, True
         root = kept[0]  # the frame, or where it is the one left out, the next member where it is
-        part = Part(p, kept, root, self.values.atPose2(p.key(root, 0)) if root else None)
+        part = Part(p, kept, root, self.values.atPose2(p.key(root, 0)) if root else None, p.heading_priors_among(kept))
         graph, ordering = part.core
         try:
             optimum, _ = levenberg_marquardt(graph, part.core_values(self.values), ordering)

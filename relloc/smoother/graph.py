@@ -344,10 +344,11 @@ class Part:
     it crawls at a larger lambda (an hour at 50 Hz, 5 s of it ranged: 26 to 63 iterations and
     600 s, against 5 iterations without the tail)."""
 
-    def __init__(self, chain: Chain, members, root: int = 0, gauge=None):
+    def __init__(self, chain: Chain, members, root: int = 0, gauge=None, swap=None):
         """`gauge`: the root's first pose the gauge holds (default the origin; the chain's own gauge
-        on member 0 where root is 0)."""
+        on member 0 where root is 0); `swap`: {id(factor): the factor to use in its place}."""
         self.chain, self.members, self.root = chain, tuple(sorted(members)), root
+        self.swap = swap or {}
         self.gauge = gtsam.Pose2() if gauge is None else gauge
         if root not in self.members:
             raise ValueError("the gauge's member is not in the part")
@@ -357,7 +358,8 @@ class Part:
         if not among.any():
             raise ValueError("no range between these vehicles")
         self.k1 = int(chain.range_k[among][-1])
-        self.everything = len(self.members) == chain.layout.m and self.k1 == len(chain.grid) - 1 and root == 0
+        self.everything = (len(self.members) == chain.layout.m and self.k1 == len(chain.grid) - 1 and root == 0
+                           and not self.swap)
         self._core = None
 
     @property
@@ -391,7 +393,7 @@ class Part:
         for k in range(self.k1 + 1):
             for f, mask in zip(chain.steps[k], chain.masks[k]):
                 if not (mask & outside or (f is gauge and self.root != 0)):
-                    yield k, f, mask
+                    yield k, self.swap.get(id(f), f), mask
 
     def split(self, member: int, last: int) -> tuple:
         """The core in two: (the factors on `member` up to step `last`, the rest). Where `member`
