@@ -107,7 +107,19 @@ def _online_line(bank, rule: str, online, start: float = 0.0) -> str:
             + (" (from the first estimate)" if lead == bank.t[0] else ", others before (filter.csv shows it throughout)"))
     if online is not None:
         line += f"; each time's leader: position RMSE {online.position_rmse:.2f} m"
-    return line
+    return line + _elsewhere(bank, rule)
+
+
+def _elsewhere(bank, rule: str) -> str:
+    """The filter's AMBIGUOUS note, where hypotheses as likely as its answer lie outside its region
+    (BankResult.elsewhere), or nothing."""
+    others = bank.elsewhere(rule)
+    if not len(others):
+        return ""
+    w = bank.winner(rule)
+    far = max(math.hypot(*(bank.x[-1, i, :2] - bank.x[-1, w, :2])) for i in others)
+    return (f"\nfilter: AMBIGUOUS: {len(others)} other hypothes{'i' if len(others) == 1 else 'e'}s as likely end "
+            f"outside its 99 % region, up to {far:.3g} m from it: the ranges do not tell them apart")
 
 
 def _versus(demo) -> str:
@@ -433,6 +445,8 @@ def _process_fleet(args, given) -> int:
                 a = v[f"{who}_accuracy"]
                 line += (f"; {who} position RMSE {a['position_rmse']:.2f} m, heading "
                          f"{math.degrees(a['heading_rmse']):.2f} deg, NEES {a['mean_nees']:.2f}")
+        if v.get("filter_as_likely_elsewhere"):
+            line += f"; filter AMBIGUOUS ({v['filter_as_likely_elsewhere']} as likely outside its 99 % region)"
         print(line + ("" if v["ranged_to_frame"] else " (never ranged to the frame: through the others)")
               + (f" (AMBIGUOUS: {_why_ambiguous(v['regularised'], v['heading_undetermined'], 'placement')})"
                  if v["ambiguous"] else ""))

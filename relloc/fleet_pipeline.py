@@ -244,6 +244,7 @@ def _summary(fleet, problem, banks, starts, result, filters, truth, settings, se
             bank = banks[name, frame]
             entry["filter_hypothesis"] = bank.winner(rule)
             entry["filter_leads_from"] = bank.leads_from(rule)
+            entry["filter_as_likely_elsewhere"] = len(bank.elsewhere(rule))
             if rel is not None:
                 entry["filter_online_accuracy"] = score(*bank.online(rule), None, rel, problem.range_t[mine]).to_json()
         vehicles[name] = entry

@@ -51,6 +51,11 @@ class FilterSummary:
     leads_from: float | None = None  # the time from which the rule's winner leads (BankResult.leads_from)
     online_accuracy: Accuracy | None = None  # with truth: each time's leader by the rule against it (BankResult.online)
     rule: str = "chi"  # the selection rule of filter.csv and of the smoother's candidates
+    as_likely_elsewhere: int = 0  # hypotheses as likely as the winner outside its 99 % region (BankResult.elsewhere)
+
+    @property
+    def ambiguous(self) -> bool:
+        return self.as_likely_elsewhere > 0
 
 
 @dataclass(frozen=True)
@@ -99,7 +104,7 @@ class Summary:
         def part(obj) -> dict:
             out = {k: v for k, v in asdict(obj).items() if not k.endswith("accuracy")}
             return {**out, **{k: v.to_json() for k, v in vars(obj).items() if isinstance(v, Accuracy)}}  # last
-        out = {"hypotheses": self.hypotheses, "filter": part(self.filter), "smoother": part(self.smoother),
+        out = {"hypotheses": self.hypotheses, "filter": {**part(self.filter), "ambiguous": self.filter.ambiguous}, "smoother": part(self.smoother),
                "seconds": dict(self.seconds), "settings": dict(self.settings.__dict__)}
         if self.auto_noise is not None:
             out["auto_noise"] = self.auto_noise.to_json()
@@ -226,7 +231,8 @@ def process(log: Log, settings: Settings = Settings(), truth: Truth | None = Non
     summary = Summary(
         bank.n,
         FilterSummary(k, bank.winner("likelihood"), int(bank.chi[-1, k]), int(bank.n_ranges[-1]),
-                      int(bank.diverged.sum()), accuracy[0], bank.leads_from(rule), online, rule),
+                      int(bank.diverged.sum()), accuracy[0], bank.leads_from(rule), online, rule,
+                      len(bank.elsewhere(rule))),
         SmootherSummary(best.hypothesis, best.cost, best.iterations, choice.ambiguous, best.regularised,
                         list(choice.failed), list(best.restarts),
                         [CandidateSummary(c.hypothesis, c.cost, int(starts.chi[-1, c.hypothesis]), c.x[-1].tolist())

@@ -218,3 +218,42 @@ def test_every_hypothesis_heading_stays_wrapped_where_the_relative_heading_cross
         late = res.t >= res.t[-1] - 10.0
         truth = np.interp(res.t[late], sim.truth.t, np.unwrap(sim.truth.x[:, 2]))
         assert np.max(np.abs(wrap(res.x[late, k, 2] - truth))) < 0.05
+
+
+def test_hypotheses_as_likely_as_the_winner_elsewhere_are_counted(tmp_path, capsys):
+    """Two vehicles standing still 10 m apart: the ranges do not tell the bearing, and the winner's
+    covariance does not hold the others (its mirror image of the truth: NEES 45,334 unflagged).
+    BankResult.elsewhere names those as likely outside its 99 % region, the truth's side among them;
+    on a paper-case run whose winner is right it names none."""
+    from relloc.filter.bank import ELSEWHERE, LIKELIHOOD_TIE
+    from relloc.geometry import wrap
+
+    still = SimConfig(duration=120.0, separation=10.0, speed=0.0, speed_variation=0.0, turn_rate=0.0,
+                      turn_rate_relative=0.0, sigma_v=0.01, sigma_omega=0.001, sigma_rho=0.1, headings=False)
+    sim = simulate(still, seed=1)
+    res = run_mhekf(sim.log, Settings(sigma_rho=0.1, p0_sigma_xy=1.0))
+    w, others = res.winner("chi"), res.elsewhere("chi")
+    truth = sim.truth.x[-1]
+    assert np.hypot(*(res.x[-1, w, :2] - truth[:2])) > 15.0  # the mirror image
+    assert len(others) >= 1 and w not in others
+    assert np.all(res.loglik[-1, others] >= res.loglik[-1, w] - LIKELIHOOD_TIE) and not res.diverged[others].any()
+    d = res.x[-1, others] - res.x[-1, w]
+    d[:, 2] = wrap(d[:, 2])
+    m2 = np.einsum("ni,ij,nj->n", d, np.linalg.inv(2.0 * res.covariance(w)[-1]), d)
+    assert np.all(m2 > ELSEWHERE)
+    assert np.min(np.hypot(*(res.x[-1, others, :2] - truth[:2]).T)) < 2.0  # the truth's side is among them
+
+    right = run_mhekf(simulate(seed=1).log, Settings(n_eta=36))  # the winner 0.43 m off (the test above)
+    assert len(right.elsewhere("chi")) == 0 and len(right.elsewhere("likelihood")) == 0
+
+    from relloc.cli import main
+    from relloc.io.log import write_log
+    from relloc.pipeline import process
+
+    write_log(sim.log, tmp_path / "still.csv")
+    capsys.readouterr()
+    assert main(["filter", str(tmp_path / "still.csv"), "--out", str(tmp_path / "f"), "--no-progress"]) == 0
+    line = [x for x in capsys.readouterr().out.splitlines() if x.startswith("filter: AMBIGUOUS")]
+    assert len(line) == 1 and " as likely end outside its 99 % region, up to 2" in line[0], line
+    summary = process(sim.log, Settings(sigma_rho=0.1, p0_sigma_xy=1.0)).summary.to_json()["filter"]
+    assert summary["ambiguous"] and summary["as_likely_elsewhere"] == len(others)

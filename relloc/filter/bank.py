@@ -23,6 +23,7 @@ from relloc.settings import Settings, check_choice, rule_name
 # few, starts in other basins are (BankResult.unresolved)
 LIKELIHOOD_TIE = 1.0
 UNRESOLVED = 3  # more candidates at most from those (the smoother's choose)
+ELSEWHERE = 11.345  # chi-square(3)'s 99 % quantile: an estimate outside the winner's region (BankResult.elsewhere)
 
 
 @dataclass(frozen=True)
@@ -125,6 +126,20 @@ class BankResult:
             added.append(int(tied[far]))
             nearest = np.minimum(nearest, self._apart2([tied[far]], tied)[:, 0])
         return added
+
+    def elsewhere(self, rule: str = "chi") -> np.ndarray:
+        """The hypotheses, not diverged, as likely as `rule`'s winner at the end (a final
+        log-likelihood at most LIKELIHOOD_TIE below its) whose final estimate lies outside its 99 %
+        region (squared Mahalanobis distance under twice its covariance above ELSEWHERE): the ranges
+        do not tell them from it, and its covariance does not hold them (two vehicles standing still,
+        the winner the truth's mirror image: 20 m off, NEES 45,334, nothing said)."""
+        w = self.winner(rule)
+        ll = np.where(np.isfinite(self.loglik[-1]), self.loglik[-1], -np.inf)
+        tied = np.flatnonzero(_or_all(~self.diverged) & (ll >= ll[w] - LIKELIHOOD_TIE))
+        d = self.x[-1, tied] - self.x[-1, w]
+        d[:, 2] = wrap(d[:, 2])
+        region = 2.0 * self.covariance(w)[-1]
+        return tied[np.einsum("ni,ij,nj->n", d, np.linalg.pinv(region), d) > ELSEWHERE]
 
     def _apart2(self, to, of) -> np.ndarray:
         """(len(of), len(to)): the squared Mahalanobis distance under P0[i] of each start `to` from
