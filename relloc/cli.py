@@ -111,15 +111,20 @@ def _online_line(bank, rule: str, online, start: float = 0.0) -> str:
 
 
 def _elsewhere(bank, rule: str) -> str:
-    """The filter's AMBIGUOUS note, where hypotheses as likely as its answer lie outside its region
-    (BankResult.elsewhere), or nothing."""
+    """The filter's AMBIGUOUS note, where hypotheses at least as likely as its answer lie outside
+    its region (BankResult.elsewhere), or nothing."""
+    from relloc.filter.bank import LIKELIHOOD_TIE  # loaded with the bank already
+
     others = bank.elsewhere(rule)
     if not len(others):
         return ""
     w = bank.winner(rule)
     far = max(math.hypot(*(bank.x[-1, i, :2] - bank.x[-1, w, :2])) for i in others)
-    return (f"\nfilter: AMBIGUOUS: {len(others)} other hypothes{'i' if len(others) == 1 else 'e'}s as likely end "
-            f"outside its 99 % region, up to {far:.3g} m from it: the ranges do not tell them apart")
+    above = max(float(bank.loglik[-1, i] - bank.loglik[-1, w]) for i in others)
+    return (f"\nfilter: AMBIGUOUS: {len(others)} other hypothes{'i' if len(others) == 1 else 'e'}s at least as "
+            f"likely end outside its 99 % region, up to {far:.3g} m from it"
+            + (f", the likeliest {above:.3g} nats above it" if above > LIKELIHOOD_TIE else "")
+            + ": the ranges do not prefer it to them")
 
 
 def _versus(demo) -> str:
@@ -232,6 +237,8 @@ def cmd_process(args) -> int:
     settings = _settings(args, log, given)
     used = explained(log, settings.sigma_rho)  # as process will use it: less its gross ranges
     why_not = unestimable(used.t[used.kind == RANGE])
+    if args.auto_noise and why_not:  # asked for: before anything is printed or run
+        raise ValueError(f"--auto-noise: {why_not}")
     auto_noise = _auto_noise(args, why_not is None)
     print(_defaults_line(args, settings, auto_noise, log, given, why_not))
     _compiled()
@@ -317,10 +324,12 @@ def _defaults_line(args, settings: Settings, auto_noise: bool, log, given=None, 
                 if name not in chosen and _differs(getattr(own, name), getattr(settings, name))]
         if left:
             line += "; where it leaves relloc's defaults (the paper's case), the log's differ: " + ", ".join(left)
-        off = [option for option, on in (("auto-noise", auto_noise), ("calibrate", _calibrate(args)))
+        off = [option for option, on in (("auto-noise", auto_noise or why_not), ("calibrate", _calibrate(args)))
                if not on] if smoother else []
         if off:
             line += f"; off: {' and '.join(off)} ({', '.join('--' + o for o in off)} to turn on)"
+        if why_not and smoother and args.auto_noise is None:
+            line += f"; off: auto-noise ({why_not})"
         return line
     rho = "sigma_rho from the log (--no-auto-noise for the paper's)" if auto_noise else "the paper's sigma_rho"
     if not auto_noise and getattr(args, "auto_noise", False) is None:  # relloc filter has no such option
@@ -418,6 +427,8 @@ def _process_fleet(args, given) -> int:
     settings = _settings(args, fleet, given)
     used = explained(fleet, settings.sigma_rho)  # as process_fleet will use it: less its gross ranges
     why_not = unestimable(used.t[used.kind == RANGE])
+    if args.auto_noise and why_not:  # asked for: before anything is printed or run
+        raise ValueError(f"--auto-noise: {why_not}")
     auto_noise = _auto_noise(args, why_not is None)
     print(_defaults_line(args, settings, auto_noise, fleet, given, why_not))
     _compiled()
@@ -446,7 +457,7 @@ def _process_fleet(args, given) -> int:
                 line += (f"; {who} position RMSE {a['position_rmse']:.2f} m, heading "
                          f"{math.degrees(a['heading_rmse']):.2f} deg, NEES {a['mean_nees']:.2f}")
         if v.get("filter_as_likely_elsewhere"):
-            line += f"; filter AMBIGUOUS ({v['filter_as_likely_elsewhere']} as likely outside its 99 % region)"
+            line += f"; filter AMBIGUOUS ({v['filter_as_likely_elsewhere']} at least as likely outside its region)"
         print(line + ("" if v["ranged_to_frame"] else " (never ranged to the frame: through the others)")
               + (f" (AMBIGUOUS: {_why_ambiguous(v['regularised'], v['heading_undetermined'], 'placement')})"
                  if v["ambiguous"] else ""))

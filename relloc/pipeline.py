@@ -37,6 +37,17 @@ from relloc.smoother.noise import NoiseEstimate, estimate_noise
 from relloc.smoother.solve import Choice, choose, fit, heading_undetermined
 
 
+def _as_json(obj, **after) -> dict:
+    """A summary part's fields in order, each of `after`'s keys followed by its dict, the accuracies
+    last (docs/formats.md's order)."""
+    out = {}
+    for k, v in asdict(obj).items():
+        if not k.endswith("accuracy"):
+            out[k] = v
+        out.update(after.get(k, {}))
+    return {**out, **{k: v.to_json() for k, v in vars(obj).items() if isinstance(v, Accuracy)}}
+
+
 @dataclass(frozen=True)
 class FilterSummary:
     """The MHEKF's answer: the chi-count winner, the likelihood rule's, and the scores of the
@@ -49,13 +60,16 @@ class FilterSummary:
     diverged: int
     accuracy: Accuracy | None = None  # with truth: the rule's winner, filter.csv
     leads_from: float | None = None  # the time from which the rule's winner leads (BankResult.leads_from)
+    as_likely_elsewhere: int = 0  # hypotheses at least as likely as the winner outside its region (BankResult.elsewhere)
     online_accuracy: Accuracy | None = None  # with truth: each time's leader by the rule against it (BankResult.online)
     rule: str = "chi"  # the selection rule of filter.csv and of the smoother's candidates
-    as_likely_elsewhere: int = 0  # hypotheses as likely as the winner outside its 99 % region (BankResult.elsewhere)
 
     @property
     def ambiguous(self) -> bool:
         return self.as_likely_elsewhere > 0
+
+    def to_json(self) -> dict:
+        return _as_json(self, as_likely_elsewhere={"ambiguous": self.ambiguous})
 
 
 @dataclass(frozen=True)
@@ -101,10 +115,7 @@ class Summary:
     gross_ranges: int = 0  # ranges no motion explains, left out before the work (io.gross)
 
     def to_json(self) -> dict:
-        def part(obj) -> dict:
-            out = {k: v for k, v in asdict(obj).items() if not k.endswith("accuracy")}
-            return {**out, **{k: v.to_json() for k, v in vars(obj).items() if isinstance(v, Accuracy)}}  # last
-        out = {"hypotheses": self.hypotheses, "filter": {**part(self.filter), "ambiguous": self.filter.ambiguous}, "smoother": part(self.smoother),
+        out = {"hypotheses": self.hypotheses, "filter": self.filter.to_json(), "smoother": _as_json(self.smoother),
                "seconds": dict(self.seconds), "settings": dict(self.settings.__dict__)}
         if self.auto_noise is not None:
             out["auto_noise"] = self.auto_noise.to_json()
@@ -231,8 +242,8 @@ def process(log: Log, settings: Settings = Settings(), truth: Truth | None = Non
     summary = Summary(
         bank.n,
         FilterSummary(k, bank.winner("likelihood"), int(bank.chi[-1, k]), int(bank.n_ranges[-1]),
-                      int(bank.diverged.sum()), accuracy[0], bank.leads_from(rule), online, rule,
-                      len(bank.elsewhere(rule))),
+                      int(bank.diverged.sum()), accuracy[0], bank.leads_from(rule), len(bank.elsewhere(rule)), online,
+                      rule),
         SmootherSummary(best.hypothesis, best.cost, best.iterations, choice.ambiguous, best.regularised,
                         list(choice.failed), list(best.restarts),
                         [CandidateSummary(c.hypothesis, c.cost, int(starts.chi[-1, c.hypothesis]), c.x[-1].tolist())

@@ -223,10 +223,11 @@ def test_every_hypothesis_heading_stays_wrapped_where_the_relative_heading_cross
 def test_hypotheses_as_likely_as_the_winner_elsewhere_are_counted(tmp_path, capsys):
     """Two vehicles standing still 10 m apart: the ranges do not tell the bearing, and the winner's
     covariance does not hold the others (its mirror image of the truth: NEES 45,334 unflagged).
-    BankResult.elsewhere names those as likely outside its 99 % region, the truth's side among them;
-    on a paper-case run whose winner is right it names none."""
-    from relloc.filter.bank import ELSEWHERE, LIKELIHOOD_TIE
-    from relloc.geometry import wrap
+    BankResult.elsewhere names those at least as likely outside its region, the truth's side among
+    them, and not those as likely inside it; on a paper-case run whose winner is right, none."""
+    from dataclasses import replace
+
+    from relloc.filter.bank import LIKELIHOOD_TIE
 
     still = SimConfig(duration=120.0, separation=10.0, speed=0.0, speed_variation=0.0, turn_rate=0.0,
                       turn_rate_relative=0.0, sigma_v=0.01, sigma_omega=0.001, sigma_rho=0.1, headings=False)
@@ -237,14 +238,31 @@ def test_hypotheses_as_likely_as_the_winner_elsewhere_are_counted(tmp_path, caps
     assert np.hypot(*(res.x[-1, w, :2] - truth[:2])) > 15.0  # the mirror image
     assert len(others) >= 1 and w not in others
     assert np.all(res.loglik[-1, others] >= res.loglik[-1, w] - LIKELIHOOD_TIE) and not res.diverged[others].any()
-    d = res.x[-1, others] - res.x[-1, w]
-    d[:, 2] = wrap(d[:, 2])
-    m2 = np.einsum("ni,ij,nj->n", d, np.linalg.inv(2.0 * res.covariance(w)[-1]), d)
-    assert np.all(m2 > ELSEWHERE)
     assert np.min(np.hypot(*(res.x[-1, others, :2] - truth[:2]).T)) < 2.0  # the truth's side is among them
+    tied = np.flatnonzero(res.loglik[-1] >= res.loglik[-1, w] - LIKELIHOOD_TIE)
 
-    right = run_mhekf(simulate(seed=1).log, Settings(n_eta=36))  # the winner 0.43 m off (the test above)
-    assert len(right.elsewhere("chi")) == 0 and len(right.elsewhere("likelihood")) == 0
+    paper = simulate(seed=1)
+    right = run_mhekf(paper.log, Settings(n_eta=36))
+    for rule in ("chi", "likelihood"):
+        k = right.winner(rule)
+        assert np.hypot(*(right.x[-1, k, :2] - paper.truth.x[-1, :2])) < 1.5  # 0.43 m
+        assert len(right.elsewhere(rule)) == 0
+    # two others made as likely: one a sigma from the winner (not counted, its heading 2 pi on: the
+    # same), one 5 sigmas (counted)
+    k = right.winner("chi")
+    root = np.linalg.cholesky(right.covariance(k)[-1])  # a sigma along each of its axes: root's columns
+    x, loglik = right.x.copy(), right.loglik.copy()
+    beside, away = [i for i in range(right.n) if i != k and not right.diverged[i]][:2]
+    x[-1, beside] = x[-1, k] + root @ [1.0, 0.0, 0.0] + [0.0, 0.0, 2 * np.pi]  # 0.5 under twice P
+    x[-1, away] = x[-1, k] + root @ [0.0, 5.0, 0.0]  # 12.5, above chi-square(3)'s 99 %: 11.345
+    loglik[-1, [beside, away]] = loglik[-1, k] - 0.5
+    made = replace(right, x=x, loglik=loglik)
+    assert made.winner("chi") == k and list(made.elsewhere("chi")) == [away]
+    # every hypothesis diverged, the winner's covariance not finite: each as likely counts, no error
+    entries = res.P_entries.copy()
+    entries[-1, w] = np.nan
+    broken = replace(res, diverged=np.ones(res.n, bool), P_entries=entries)
+    assert set(broken.elsewhere("chi")) == set(tied) - {w}
 
     from relloc.cli import main
     from relloc.io.log import write_log
@@ -254,6 +272,25 @@ def test_hypotheses_as_likely_as_the_winner_elsewhere_are_counted(tmp_path, caps
     capsys.readouterr()
     assert main(["filter", str(tmp_path / "still.csv"), "--out", str(tmp_path / "f"), "--no-progress"]) == 0
     line = [x for x in capsys.readouterr().out.splitlines() if x.startswith("filter: AMBIGUOUS")]
-    assert len(line) == 1 and " as likely end outside its 99 % region, up to 2" in line[0], line
+    assert len(line) == 1 and " at least as likely end outside its 99 % region, up to 20 m from it: " in line[0], line
     summary = process(sim.log, Settings(sigma_rho=0.1, p0_sigma_xy=1.0)).summary.to_json()["filter"]
     assert summary["ambiguous"] and summary["as_likely_elsewhere"] == len(others)
+    keys = list(summary)
+    assert keys.index("leads_from") + 1 == keys.index("as_likely_elsewhere") == keys.index("ambiguous") - 1
+    assert keys[-2:] == ["accuracy", "online_accuracy"] or "accuracy" not in keys
+
+
+def test_a_chi_count_winner_the_likelihood_puts_elsewhere_is_flagged():
+    """Under the chi-count rule a winner whose rivals are far likelier is flagged too, and the line
+    says by how much (paper case seed 2: 81 nats; the likelihood rule's own winner is not flagged)."""
+    from relloc.cli import _elsewhere
+    from relloc.sim.scenario import load_scenario
+
+    scenario = load_scenario("paper-mhekf")
+    res = run_mhekf(simulate(scenario.sim, seed=2).log, scenario.settings)
+    others = res.elsewhere("chi")
+    assert res.winner("likelihood") in others and len(res.elsewhere("likelihood")) == 0
+    above = res.loglik[-1, res.winner("likelihood")] - res.loglik[-1, res.winner("chi")]
+    assert above > 50.0  # measured 81.1
+    assert f", the likeliest {above:.3g} nats above it: " in _elsewhere(res, "chi")
+    assert _elsewhere(res, "likelihood") == ""

@@ -65,8 +65,12 @@ def test_ranges_in_bursts_too_far_apart_are_not_used_to_estimate_the_noise(tmp_p
     Too few left-out ranges with a kept one near them: no estimate, and `relloc process` with no
     settings says why and keeps the paper's sigma_rho."""
     bursts = np.concatenate([np.arange(0.0, 20.0, 0.1), np.arange(280.0, 300.0, 0.1)])
-    with pytest.raises(ValueError, match=r"too far apart .* a fold leaves out 200, 0 of them within 20 s of a ran"):
+    with pytest.raises(ValueError, match=r"too far apart .*: of 200 ranges it leaves out together \(every fourth "
+                                         r"20 s, in turn\), 0 lie within 20 s of a range it keeps \(15 needed\)"):
         held_out_folds(bursts)
+    gapped = np.arange(0.0, 320.0, 0.1)  # every fourth block missing: one fold leaves out none (as before)
+    gapped = gapped[np.floor(gapped / 20.0) % 4 != 2]
+    assert unestimable(gapped) is None and [len(f) for f in held_out_folds(gapped)][1] == 0
     steady = np.arange(0.0, 300.0, 0.1)  # 8 of its 15 blocks of 20 s left out
     assert unestimable(steady) is None and sum(len(f) for f in held_out_folds(steady)) == 1600
     # bursts of 2 s, 30 s apart: each left-out one 28 s from the nearest kept (refused); 10 s apart: 8 s
@@ -88,6 +92,14 @@ def test_ranges_in_bursts_too_far_apart_are_not_used_to_estimate_the_noise(tmp_p
     s = json.loads((tmp_path / "out" / "summary.json").read_text())
     assert "auto_noise" not in s and s["settings"]["sigma_rho"] == Settings().sigma_rho
     assert main(["process", str(tmp_path / "bursts.csv"), "--out", str(tmp_path / "asked"), "--no-progress",
-                 "--auto-noise", "--no-calibrate"]) == 2  # asked for, it is an error naming the reason
-    assert "relloc: error: the ranges are too far apart" in capsys.readouterr().err
+                 "--auto-noise", "--no-calibrate"]) == 2  # asked for, it is an error naming the reason, first
+    out = capsys.readouterr()
+    assert out.err.startswith("relloc: error: --auto-noise: the ranges are too far apart") and out.out == ""
     assert not (tmp_path / "asked").exists()
+    (tmp_path / "s.toml").write_text("[estimator]\nsigma_rho = 0.1\n")  # with settings: it says why it stays off
+    assert main(["process", str(tmp_path / "bursts.csv"), "--out", str(tmp_path / "given"), "--no-progress",
+                 "--settings", str(tmp_path / "s.toml")]) == 0
+    first = capsys.readouterr().out.splitlines()[0]
+    assert first.endswith("; off: calibrate (--calibrate to turn on); off: auto-noise (the ranges are too far "
+                          "apart to estimate the noise from the log: of 200 ranges it leaves out together (every "
+                          "fourth 20 s, in turn), 0 lie within 20 s of a range it keeps (15 needed))"), first

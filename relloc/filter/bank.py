@@ -23,7 +23,7 @@ from relloc.settings import Settings, check_choice, rule_name
 # few, starts in other basins are (BankResult.unresolved)
 LIKELIHOOD_TIE = 1.0
 UNRESOLVED = 3  # more candidates at most from those (the smoother's choose)
-ELSEWHERE = 11.345  # chi-square(3)'s 99 % quantile: an estimate outside the winner's region (BankResult.elsewhere)
+ELSEWHERE = 11.345  # chi-square(3)'s 99 % quantile (exact; the filter does not import evaluation's): BankResult.elsewhere
 
 
 @dataclass(frozen=True)
@@ -128,18 +128,24 @@ class BankResult:
         return added
 
     def elsewhere(self, rule: str = "chi") -> np.ndarray:
-        """The hypotheses, not diverged, as likely as `rule`'s winner at the end (a final
-        log-likelihood at most LIKELIHOOD_TIE below its) whose final estimate lies outside its 99 %
-        region (squared Mahalanobis distance under twice its covariance above ELSEWHERE): the ranges
-        do not tell them from it, and its covariance does not hold them (two vehicles standing still,
-        the winner the truth's mirror image: 20 m off, NEES 45,334, nothing said)."""
+        """The hypotheses at least as likely as `rule`'s winner at the end (a final log-likelihood
+        finite and at most LIKELIHOOD_TIE below its, or above: under the chi-count rule a likelier
+        one too), not diverged (but where all are), whose final estimate lies outside the 99 % region
+        of a difference from the winner's (squared Mahalanobis distance under twice its covariance
+        above ELSEWHERE; every one where that covariance is not positive definite): the ranges do not
+        prefer the winner to them, and its covariance does not hold them (two vehicles standing
+        still, the winner the truth's mirror image: 20 m off, NEES 45,334, nothing said)."""
         w = self.winner(rule)
-        ll = np.where(np.isfinite(self.loglik[-1]), self.loglik[-1], -np.inf)
-        tied = np.flatnonzero(_or_all(~self.diverged) & (ll >= ll[w] - LIKELIHOOD_TIE))
-        d = self.x[-1, tied] - self.x[-1, w]
-        d[:, 2] = wrap(d[:, 2])
-        region = 2.0 * self.covariance(w)[-1]
-        return tied[np.einsum("ni,ij,nj->n", d, np.linalg.pinv(region), d) > ELSEWHERE]
+        ll = self.loglik[-1]
+        finite = np.isfinite(ll)
+        floor = ll[w] - LIKELIHOOD_TIE if finite[w] else -np.inf
+        tied = np.flatnonzero(_or_all(~self.diverged) & finite & (np.where(finite, ll, -np.inf) >= floor))
+        tied = tied[tied != w]
+        try:
+            inverse = np.linalg.inv(np.linalg.cholesky(2.0 * self.covariance(w)[-1]))
+        except np.linalg.LinAlgError:  # not positive definite, or not finite: no region holds them
+            return tied
+        return tied[_mahalanobis2(self.x[-1, tied] - self.x[-1, w], inverse) > ELSEWHERE]
 
     def _apart2(self, to, of) -> np.ndarray:
         """(len(of), len(to)): the squared Mahalanobis distance under P0[i] of each start `to` from
@@ -185,6 +191,15 @@ class BankResult:
     def write_filter_csv(self, path, rule: str = "chi") -> None:
         t, x, P = self.estimate(rule)
         write_estimates(t, x, P, path)
+
+
+def _mahalanobis2(d: np.ndarray, inverse: np.ndarray) -> np.ndarray:
+    """Squared Mahalanobis distances of differences `d` (n, 3) in [px, py, dpsi], the heading's wrapped,
+    under L L^T, `inverse` = L^-1 (its Cholesky factor's inverse; NaN differences: never inside)."""
+    d = d.copy()
+    d[:, 2] = wrap(d[:, 2])
+    m2 = np.sum((d @ inverse.T) ** 2, axis=1)
+    return np.where(np.isnan(m2), np.inf, m2)
 
 
 def _or_all(alive: np.ndarray) -> np.ndarray:

@@ -70,10 +70,11 @@ class NoiseEstimate:
 def held_out_folds(range_t: np.ndarray) -> list[np.ndarray]:
     """The range rows (of the ranges at times `range_t`, in order) each fold leaves out: every
     fourth block of their span; an error where they are under MIN_HELD in all, or where a fold
-    leaves out under half as many within HELD_BLOCK of a range it keeps: its others are predicted
-    by dead reckoning across a gap, their errors its drift (a review's log of two bursts of ranges
-    280 s apart, each left out whole by its fold: sigma_rho 1.67 m for 0.1; on MR.CLAM's pairs
-    36-189 a fold)."""
+    leaves out some, but under half as many within HELD_BLOCK of a range it keeps: the others are
+    predicted by dead reckoning across a gap, their errors its drift (a review's log of two bursts
+    of ranges 280 s apart, each left out whole by its fold: sigma_rho 1.67 m for 0.1; on MR.CLAM's
+    pairs 36-189 a fold). A fold with many such beside enough near ones passes, and its estimate is
+    too high (a review's: ranges only in 0-60, 200-220 and 280-300 s, 0.244 m for 0.102)."""
     t = np.asarray(range_t, float)
     block = min(HELD_BLOCK, float(t[-1] - t[0]) / 8.0) if len(t) > 1 else 0.0
     folds = []
@@ -85,10 +86,10 @@ def held_out_folds(range_t: np.ndarray) -> list[np.ndarray]:
         raise ValueError(f"too few ranges to estimate the noise from the log ({held} to leave out, "
                          f"{MIN_HELD} needed)")
     for f in folds:
-        if (near := int(np.count_nonzero(_near_kept(t, f, HELD_BLOCK)))) < MIN_HELD // 2:
-            raise ValueError(f"the ranges are too far apart to estimate the noise from the log: a fold leaves out "
-                             f"{len(f)}, {near} of them within {HELD_BLOCK:g} s of a range it keeps "
-                             f"({MIN_HELD // 2} needed)")
+        if len(f) and (near := int(np.count_nonzero(_near_kept(t, f, HELD_BLOCK)))) < MIN_HELD // 2:
+            raise ValueError(f"the ranges are too far apart to estimate the noise from the log: of {len(f)} "
+                             f"ranges it leaves out together (every fourth {block:.3g} s, in turn), {near} lie "
+                             f"within {HELD_BLOCK:g} s of a range it keeps ({MIN_HELD // 2} needed)")
     return folds
 
 
