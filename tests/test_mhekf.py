@@ -294,3 +294,26 @@ def test_a_chi_count_winner_the_likelihood_puts_elsewhere_is_flagged():
     assert above > 50.0  # measured 81.1
     assert f", the likeliest {above:.3g} nats above it: " in _elsewhere(res, "chi")
     assert _elsewhere(res, "likelihood") == ""
+
+
+def test_no_filter_answer_in_the_right_basin_is_flagged_as_having_another_as_likely():
+    """The flag's false alarms (BankResult.elsewhere, by either rule): none among the runs whose
+    final position is within the right basin's 5 m, over 30 paper-case seeds and 10 of the hardware
+    case; of the paper case's chi-count winners 5 are flagged, at 12.9-54.6 m (the median 5.4 m)."""
+    from relloc.evaluation.basin import BASIN_M
+    from relloc.sim.scenario import load_scenario
+
+    flagged = []
+    for name, seeds in (("paper-mhekf", 30), ("paper-hardware", 10)):
+        scenario = load_scenario(name)
+        for seed in range(seeds):
+            sim = simulate(scenario.sim, seed=seed)
+            res = run_mhekf(sim.log, scenario.settings)
+            for rule in ("chi", "likelihood"):
+                w = res.winner(rule)
+                error = np.hypot(*(res.x[-1, w, :2] - sim.truth.x[-1, :2]))
+                if len(res.elsewhere(rule)):
+                    assert error > BASIN_M, (name, seed, rule, error)
+                    flagged.append((name, rule, error))
+    chi = sorted(e for name, rule, e in flagged if name == "paper-mhekf" and rule == "chi")
+    assert len(chi) == 5 and chi[0] > 12.0, chi

@@ -185,8 +185,9 @@ class FleetProblem(Chain):
 
     def heading_priors_among(self, members) -> dict:
         """{id(prior): the prior as the headed vehicles among `members` alone would have it} for the
-        heading priors between them: h - 1 of them hold the variance of h - 1 (a review's find: the
-        rest's priors without a headed vehicle kept the whole fleet's, under-weighted by (h - 1)/h)."""
+        heading priors between them: g of the h headed hold g vehicles' variance (a review's find: a
+        search's partial fleet and the rest without a vehicle kept the whole fleet's, under-weighted
+        by g/h)."""
         have = [j for j in self.headed if j in set(members)]
         if len(have) == len(self.headed):
             return {}
@@ -473,7 +474,7 @@ def search(problem: FleetProblem, candidates: list[Candidate], progress: bool | 
             lost = [problem.names[j] for j in out]
             raise ValueError(f"vehicle(s) {', '.join(lost)} never range to the others: no estimate can place them")
         newcomer = out[int(np.argmax(reach))] if len(inside) > 1 else a + b - root
-        part = Part(problem, inside + [newcomer], root)
+        part = Part(problem, inside + [newcomer], root, swap=problem.heading_priors_among(inside + [newcomer]))
         part.core  # built before the workers fork, so that they inherit it
         paired = [j for j in inside if by_pair.get(frozenset((newcomer, j)))]
         order = sorted(paired, key=lambda j: -links[newcomer, j])  # ties: the first in
@@ -633,7 +634,8 @@ class WithoutOne:
         if len(reached) < len(kept):
             return None, dof, True
         root = kept[0]  # the frame, or where it is the one left out, the next member where it is
-        part = Part(p, kept, root, self.values.atPose2(p.key(root, 0)) if root else None, p.heading_priors_among(kept))
+        gauge = self.values.atPose2(p.key(root, 0)) if root else None
+        part = Part(p, kept, root, gauge, p.heading_priors_among(kept))
         graph, ordering = part.core
         try:
             optimum, _ = levenberg_marquardt(graph, part.core_values(self.values), ordering)
