@@ -392,7 +392,11 @@ def test_report_tables_match_runs_csv_and_failed_runs_are_counted(tiny, tmp_path
         cells = [c.strip() for c in line.strip("|").split("|")]
         assert cells[1] == str(len(group)) and cells[-1] == str(len(group) - len(ok))
         assert cells[4] == f"{np.median(online):.2f}"
-        assert cells[5] == f"{np.median(ok):.2f}" and cells[9] == f"{success:.0%}"
+        assert cells[5] == f"{np.median(ok):.2f}" and cells[10] == f"{success:.0%}"
+        done = [r for r in group if r["status"] == "ok"]  # the filter's flag: in the basin, then outside
+        shares = [[r["filter_ambiguous"] == "1" for r in done if r["filter_right_basin"] == inside]
+                  for inside in ("1", "0")]
+        assert cells[9] == " / ".join(f"{np.mean(x):.0%}" if x else "-" for x in shares), cells
         assert cells[-2] == f"{sum(r['smoother_misfit'] == '1' for r in group) / len(group):.0%}"
     assert (tmp_path / "rep" / "tiny-range_loss.png").stat().st_size > 10_000
     # again into the same folder: a plot an earlier report listed and this one does not draw goes; a user's stays

@@ -31,7 +31,7 @@ from relloc.smoother.solve import Choice, SmoothResult, above_limit, choose
 
 METRICS = ("ranges", "hypotheses",
            "filter_hypothesis", "filter_position_rmse", "filter_heading_rmse", "filter_final_error", "filter_nees",
-           "filter_right_basin", "filter_online_position_rmse", "filter_online_heading_rmse",
+           "filter_right_basin", "filter_ambiguous", "filter_online_position_rmse", "filter_online_heading_rmse",
            "smoother_hypothesis", "smoother_position_rmse", "smoother_heading_rmse", "smoother_final_error",
            "smoother_nees", "smoother_right_basin", "ambiguous", "smoother_misfit",
            "bound_position_rms", "bound_heading_rms")
@@ -77,6 +77,7 @@ def evaluate(sim: Simulation, log: Log, settings: Settings, rule: str = "chi", c
         row[f"{name}_position_rmse"], row[f"{name}_heading_rmse"] = a.position_rmse, a.heading_rmse
         row[f"{name}_final_error"], row[f"{name}_nees"] = a.final_position_error, a.mean_nees
     row["filter_right_basin"] = int(ends_in_basin(scores["filter"].final_position_error))
+    row["filter_ambiguous"] = int(len(bank.elsewhere(rule)) > 0)  # others at least as likely elsewhere
     online = score(*bank.online(rule), None, sim.truth)  # each time's leader: what a running MHEKF showed
     row["filter_online_position_rmse"], row["filter_online_heading_rmse"] = online.position_rmse, online.heading_rmse
     row["smoother_right_basin"] = int(same_basin(best, truth_seeded))

@@ -118,6 +118,9 @@ def stats(runs: list[Run]) -> dict:
         out[f"{name}_p90"] = float(np.percentile(c, 90)) if len(c) else math.nan
     for name in ("filter_right_basin", "smoother_right_basin", "ambiguous", "smoother_misfit"):
         out[name] = float(np.sum(col(name)) / len(runs))
+    flagged, right = col("filter_ambiguous"), col("filter_right_basin")
+    out["filter_flagged"] = "-" if np.isnan(flagged).all() else " / ".join(  # false alarms, then hits
+        f"{np.mean(flagged[inside]):.0%}" if inside.any() else "-" for inside in (right == 1, right == 0))
     return out
 
 
@@ -162,7 +165,9 @@ COLUMNS = (("runs", "runs", "{:d}"), ("filter_position_rmse_median", "filter RMS
            ("smoother_position_rmse_median", "smoother RMSE median [m]", "{:.2f}"),
            ("smoother_position_rmse_p90", "smoother RMSE p90 [m]", "{:.2f}"),
            ("bound_position_rms_median", "bound median [m]", "{:.2f}"),
-           ("filter_right_basin", "filter success", "{:.0%}"), ("smoother_right_basin", "smoother success", "{:.0%}"),
+           ("filter_right_basin", "filter success", "{:.0%}"),
+           ("filter_flagged", "filter flagged AMBIGUOUS: in the basin / outside", "{}"),
+           ("smoother_right_basin", "smoother success", "{:.0%}"),
            ("ambiguous", "ambiguous", "{:.0%}"), ("smoother_misfit", "above the cost limit (fit)", "{:.0%}"),
            ("failed", "failed", "{:d}"))
 
