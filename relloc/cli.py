@@ -113,7 +113,7 @@ def _online_line(bank, rule: str, online, start: float = 0.0) -> str:
 def _elsewhere(bank, rule: str) -> str:
     """The filter's AMBIGUOUS note, where hypotheses at least as likely as its answer lie outside
     its region (BankResult.elsewhere), or nothing."""
-    from relloc.filter.bank import LIKELIHOOD_TIE  # loaded with the bank already
+    from relloc.filter.bank import LIKELIHOOD_TIE  # deferred: numba loads slowly (the bank has loaded it by now)
 
     others = bank.elsewhere(rule)
     if not len(others):
