@@ -127,6 +127,17 @@ def tidy_fleet(log: FleetLog, source) -> FleetLog:
     return tidy_import(log, source, range(len(log.vehicles)), np.stack([log.vehicle, log.peer], axis=1))
 
 
+def joined_groups(members, links) -> set[frozenset]:
+    """The groups of `members` that the `links` (pairs of them) join, each with every member it reaches."""
+    group = {m: {m} for m in members}  # the members each is joined to
+    for a, b in links:
+        if group[a] is not group[b]:
+            joined = group[a] | group[b]
+            for m in joined:
+                group[m] = joined
+    return {frozenset(g) for g in group.values()}
+
+
 def check_fleet(log: FleetLog, source) -> None:
     """A fleet log the estimators can use: every vehicle has odometry and a range, the ranges join
     them all (no group ranges only among itself), and every ranged pair's log passes the pair
@@ -139,13 +150,7 @@ def check_fleet(log: FleetLog, source) -> None:
             raise LogError(f"{source}: no odom row for vehicle {name}")
         if not any(name in (a, b) for a, b, _ in pairs):
             raise LogError(f"{source}: vehicle {name} has no range to any other")
-    group = {name: {name} for name in log.vehicles}  # the vehicles each is joined to by ranges
-    for a, b, _ in pairs:
-        if group[a] is not group[b]:
-            joined = group[a] | group[b]
-            for name in joined:
-                group[name] = joined
-    groups = {frozenset(g) for g in group.values()}
+    groups = joined_groups(log.vehicles, [(a, b) for a, b, _ in pairs])
     if len(groups) > 1:
         listed = "; ".join(", ".join(ordered(g)) for g in sorted(groups, key=lambda g: ordered(g)))
         raise LogError(f"{source}: the ranges join the vehicles only in separate groups ({listed}): no estimate can "

@@ -25,7 +25,7 @@ import numpy as np
 
 from relloc.filter import polar
 from relloc.geometry import relative_pose, wrap
-from relloc.io.fleet import FleetLog
+from relloc.io.fleet import FleetLog, joined_groups
 from relloc.io.log import HEADING, RANGE, turned
 from relloc.progress import bar as progress_bar
 from relloc.settings import Settings
@@ -624,14 +624,7 @@ class WithoutOne:
         kept = [j for j in range(p.layout.m) if j != out]
         dof = p.dof_of(kept)
         links = p.links() > 0
-        reached, todo = {kept[0]}, [kept[0]]
-        while todo:
-            j = todo.pop()
-            for k in kept:
-                if links[j, k] and k not in reached:
-                    reached.add(k)
-                    todo.append(k)
-        if len(reached) < len(kept):
+        if len(joined_groups(kept, [(j, k) for j in kept for k in kept if j < k and links[j, k]])) > 1:
             return None, dof, True
         root = kept[0]  # the frame, or where it is the one left out, the next member where it is
         gauge = self.values.atPose2(p.key(root, 0)) if root else None
