@@ -220,6 +220,30 @@ def cmd_filter(args) -> int:
 
 
 def cmd_process(args) -> int:
+    with _warnings_last():
+        return _process(args)
+
+
+@contextlib.contextmanager
+def _warnings_last():
+    """The warnings raised inside shown as it ends, after the lines on the work they are about (the
+    smoother's fit warning had come before the auto-noise line, of the stage before it); also where
+    it ends in an error."""
+    shown = []
+    try:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            warnings.simplefilter("ignore", ResourceWarning)  # as main's
+            try:
+                yield
+            finally:
+                shown = list(caught)
+    finally:
+        for w in shown:
+            warnings.showwarning(w.message, w.category, w.filename, w.lineno)
+
+
+def _process(args) -> int:
     check_out(args.out, PROCESS_OUTPUTS)  # before the work
     given = _given(args)
     if "peer" in columns(args.log):  # a fleet log (docs/formats.md, "Fleets")

@@ -711,3 +711,24 @@ def test_small_things_a_new_user_met(tmp_path, capsys):
     with pytest.warns(UserWarning, match=f"{one}: heading rows of vehicle 1 only: the relative heading needs both"):
         assert main(["filter", str(one), "--out", str(tmp_path / "f1"), "--settings", "paper-mhekf",
                      "--no-progress"]) == 0
+
+
+def test_process_shows_its_warnings_after_the_lines_on_the_work(tmp_path):
+    """The smoother's fit warning had come before the lines of the stages it follows (the filter's,
+    auto-noise's): `relloc process` now shows the warnings raised during the work last."""
+    from relloc import SimConfig, simulate
+
+    still = SimConfig(duration=60.0, separation=10.0, speed=0.0, speed_variation=0.0, turn_rate=0.0,
+                      turn_rate_relative=0.0, sigma_v=0.01, sigma_omega=0.001, sigma_rho=0.1, headings=False)
+    write_log(simulate(still, seed=1).log, tmp_path / "still.csv")
+    (tmp_path / "tight.toml").write_text("[estimator]\nsigma_rho = 0.01\np0_sigma_xy = 1.0\n")  # ten times too tight
+    run = subprocess.run([sys.executable, "-m", "relloc.cli", "process", "still.csv", "--out", "out",
+                          "--settings", "tight.toml", "--no-progress"], cwd=tmp_path,
+                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    lines = run.stdout.splitlines()
+    assert run.returncode == 0, run.stdout
+    warned = [i for i, x in enumerate(lines) if x.startswith("relloc: warning: ")]
+    fit = [i for i in warned if lines[i].startswith("relloc: warning: the smoother's optimum costs")]
+    wrote = [i for i, x in enumerate(lines) if "; wrote " in x]
+    assert len(fit) == len(wrote) == 1 and wrote[0] < min(warned), run.stdout
+    assert warned == list(range(len(lines) - len(warned), len(lines)))  # all of them, last
