@@ -303,7 +303,10 @@ def write_outputs(result: Processed, out, truth: Truth | None = None) -> list[Pa
                 summary["null_because"] = nulls
             json.dump(summary, handle, indent=2, allow_nan=False)
         smooth = (best.t, best.x, best.P)
-        plots.filter_vs_smoother(filt, smooth, truth, stage / "errors.png", result.spans)
+        s = result.summary
+        flags = [f"filter AMBIGUOUS: {s.filter.as_likely_elsewhere} at least as likely elsewhere"] * s.filter.ambiguous \
+            + ["smoother AMBIGUOUS"] * s.smoother.ambiguous
+        plots.filter_vs_smoother(filt, smooth, truth, stage / "errors.png", result.spans, note="; ".join(flags))
         plots.relative_paths(filt, smooth, truth, stage / "paths.png")
         written = [name for name in PROCESS_OUTPUTS if (stage / name).exists()]
     return [Path(out) / name for name in written]

@@ -220,7 +220,7 @@ def test_every_hypothesis_heading_stays_wrapped_where_the_relative_heading_cross
         assert np.max(np.abs(wrap(res.x[late, k, 2] - truth))) < 0.05
 
 
-def test_hypotheses_as_likely_as_the_winner_elsewhere_are_counted(tmp_path, capsys):
+def test_hypotheses_as_likely_as_the_winner_elsewhere_are_counted(tmp_path, capsys, monkeypatch):
     """Two vehicles standing still 10 m apart: the ranges do not tell the bearing, and the winner's
     covariance does not hold the others (its mirror image of the truth: NEES 45,334 unflagged).
     BankResult.elsewhere names those at least as likely outside its region, the truth's side among
@@ -273,8 +273,17 @@ def test_hypotheses_as_likely_as_the_winner_elsewhere_are_counted(tmp_path, caps
     assert main(["filter", str(tmp_path / "still.csv"), "--out", str(tmp_path / "f"), "--no-progress"]) == 0
     line = [x for x in capsys.readouterr().out.splitlines() if x.startswith("filter: AMBIGUOUS")]
     assert len(line) == 1 and " at least as likely end outside its 99 % region, up to 20 m from it: " in line[0], line
-    summary = process(sim.log, Settings(sigma_rho=0.1, p0_sigma_xy=1.0)).summary.to_json()["filter"]
+    processed = process(sim.log, Settings(sigma_rho=0.1, p0_sigma_xy=1.0))
+    summary = processed.summary.to_json()["filter"]
     assert summary["ambiguous"] and summary["as_likely_elsewhere"] == len(others)
+    from relloc.evaluation import plots
+    from relloc.pipeline import write_outputs
+
+    notes, plot = [], plots.filter_vs_smoother
+    monkeypatch.setattr(plots, "filter_vs_smoother", lambda *a, **k: (notes.append(k.get("note")), plot(*a, **k)))
+    write_outputs(processed, tmp_path / "out")
+    assert notes == [f"filter AMBIGUOUS: {len(others)} at least as likely elsewhere"
+                     + ("; smoother AMBIGUOUS" if processed.summary.smoother.ambiguous else "")]  # errors.png's title
     keys = list(summary)
     assert keys.index("leads_from") + 1 == keys.index("as_likely_elsewhere") == keys.index("ambiguous") - 1
     assert keys[-2:] == ["accuracy", "online_accuracy"] or "accuracy" not in keys

@@ -133,13 +133,15 @@ def chi_counts(result, path, winner=None):
     _save(fig, path)
 
 
-def filter_vs_smoother(filt, smooth, truth, path, spans=(), title=None):
+def filter_vs_smoother(filt, smooth, truth, path, spans=(), title=None, note=None):
     """Filter and smoother against the truth: errors with their 3-sigma bands (or the estimates
     with their bands when there is no truth), dropout `spans` (start, end) shaded grey.
-    `filt` and `smooth` are (t, x, P) triples."""
+    `filt` and `smooth` are (t, x, P) triples; `note`: a second title line (the AMBIGUOUS flags,
+    where a band does not hold the other answers)."""
     fig, axes = plt.subplots(3, 1, figsize=(8, 7.5), sharex=True)
     _error_panels(axes, filt, smooth, truth, spans)
-    axes[0].set_title(title or ("Filter and smoother" + (" errors" if truth is not None else "") + ", shaded: 3 sigma"))
+    title = title or ("Filter and smoother" + (" errors" if truth is not None else "") + ", shaded: 3 sigma")
+    axes[0].set_title(title + (f"\n{note}" if note else ""))
     _save(fig, path)
 
 
