@@ -54,14 +54,14 @@ class BankResult:
             raise ValueError(f"only the covariances of hypotheses {self.kept.tolist()} were recorded")
         return ekf.expand(self.P_entries)
 
-    def covariance(self, k: int) -> np.ndarray:
-        """(T, 3, 3) hypothesis k's covariances."""
+    def covariance(self, k: int, rows=slice(None)) -> np.ndarray:
+        """(T, 3, 3) hypothesis k's covariances, or those at `rows` of the record times (an index: one)."""
         if self.kept is None:
-            return ekf.expand(self.P_entries[:, k])
+            return ekf.expand(self.P_entries[rows, k])
         where = np.flatnonzero(self.kept == k)
         if where.size == 0:
             raise ValueError(f"hypothesis {k}'s covariances were not recorded (only {self.kept.tolist()}'s)")
-        return ekf.expand(self.P_entries[:, where[0]])
+        return ekf.expand(self.P_entries[rows, where[0]])
 
     def with_covariances(self, log: Log, settings: Settings, hypotheses) -> "BankResult":
         """This bank holding the covariances of `hypotheses` only, got by running them again (a
@@ -142,7 +142,7 @@ class BankResult:
         tied = np.flatnonzero(_or_all(~self.diverged) & finite & (np.where(finite, ll, -np.inf) >= floor))
         tied = tied[tied != w]
         try:
-            inverse = np.linalg.inv(np.linalg.cholesky(2.0 * self.covariance(w)[-1]))
+            inverse = np.linalg.inv(np.linalg.cholesky(2.0 * self.covariance(w, -1)))  # the last alone
         except np.linalg.LinAlgError:  # not positive definite, or not finite: no region holds them
             return tied
         return tied[_mahalanobis2(self.x[-1, tied] - self.x[-1, w], inverse) > ELSEWHERE]

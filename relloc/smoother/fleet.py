@@ -188,7 +188,8 @@ class FleetProblem(Chain):
         heading priors between them: g of the h headed hold g vehicles' variance (a review's find: a
         search's partial fleet and the rest without a vehicle kept the whole fleet's, under-weighted
         by g/h)."""
-        have = [j for j in self.headed if j in set(members)]
+        members = set(members)
+        have = [j for j in self.headed if j in members]
         if len(have) == len(self.headed):
             return {}
         return {id(f): self._heading_prior(*f.keys(), f.measured(), len(have))
