@@ -348,13 +348,15 @@ def _defaults_line(args, settings: Settings, auto_noise: bool, log, given=None, 
                 if name not in chosen and _differs(getattr(own, name), getattr(settings, name))]
         if left:
             line += "; where it leaves relloc's defaults (the paper's case), the log's differ: " + ", ".join(left)
-        off = [option for option, on in (("auto-noise", auto_noise or why_not), ("calibrate", _calibrate(args)))
-               if not on] if smoother else []
-        if off:
-            line += f"; off: {' and '.join(off)} ({', '.join('--' + o for o in off)} to turn on)"
-        if why_not and smoother and args.auto_noise is None:
-            line += f"; off: auto-noise ({why_not})"
-        return line
+        off = []
+        if smoother and not auto_noise:
+            if not why_not:
+                off.append("auto-noise (--auto-noise to turn on)")
+            elif args.auto_noise is None:
+                off.append(f"auto-noise ({why_not})")
+        if smoother and not _calibrate(args):
+            off.append("calibrate (--calibrate to turn on)")
+        return line + ("; off: " + ", ".join(off) if off else "")
     rho = "sigma_rho from the log (--no-auto-noise for the paper's)" if auto_noise else "the paper's sigma_rho"
     if not auto_noise and getattr(args, "auto_noise", False) is None:  # relloc filter has no such option
         rho += f" ({why_not})" if why_not else ""

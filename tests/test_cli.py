@@ -650,7 +650,7 @@ def test_a_settings_file_of_one_field_says_what_it_leaves_at_relloc_defaults_and
     assert first.startswith(f"settings: {part}; where it leaves relloc's defaults (the paper's case), the log's "
                             f"differ: p0_sigma_xy 10 m (the log's {own.p0_sigma_xy:.3g} m), range_kernel none (the "
                             "log's huber)"), first
-    assert first.endswith("; off: auto-noise and calibrate (--auto-noise, --calibrate to turn on)")
+    assert first.endswith("; off: auto-noise (--auto-noise to turn on), calibrate (--calibrate to turn on)"), first
     assert main(["process", log, "--out", str(tmp_path / "out"), "--settings", "paper-hardware", "--calibrate",
                  "--no-progress"]) == 0  # the hardware case's own file: its sigmas the log's scale
     first = capsys.readouterr().out.splitlines()[0]

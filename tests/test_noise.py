@@ -100,6 +100,6 @@ def test_ranges_in_bursts_too_far_apart_are_not_used_to_estimate_the_noise(tmp_p
     assert main(["process", str(tmp_path / "bursts.csv"), "--out", str(tmp_path / "given"), "--no-progress",
                  "--settings", str(tmp_path / "s.toml")]) == 0
     first = capsys.readouterr().out.splitlines()[0]
-    assert first.endswith("; off: calibrate (--calibrate to turn on); off: auto-noise (the ranges are too far "
-                          "apart to estimate the noise from the log: of 200 ranges it leaves out together (every "
-                          "fourth 20 s, in turn), 0 lie within 20 s of a range it keeps (15 needed))"), first
+    assert first.endswith("; off: auto-noise (the ranges are too far apart to estimate the noise from the log: "
+                          "of 200 ranges it leaves out together (every fourth 20 s, in turn), 0 lie within 20 s of a "
+                          "range it keeps (15 needed)), calibrate (--calibrate to turn on)"), first
