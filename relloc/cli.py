@@ -288,6 +288,8 @@ def _process(args) -> int:
             line += (f" ({seen} within {BLIND_S:g} s of a range, {a.position_rmse_blind:.2f} m over the "
                      f"{share:.{0 if share >= 1 else 1}f} % of the estimates the truth covers further from one)")
     print(line + (f" (AMBIGUOUS: {_why_ambiguous(sm.regularised, sm.heading_undetermined)})" if sm.ambiguous else ""))
+    if s.filter_vs_smoother is not None:
+        print(_agreement(s.filter_vs_smoother.to_json()))
     if s.calibration is not None:
         print(s.calibration.line((s.settings.speed_scale, s.settings.turn_scale)))
     if s.nonpositive_ranges:
@@ -296,6 +298,15 @@ def _process(args) -> int:
     print(f"{_noise_seconds(s.seconds)}filter {s.seconds['filter']:.2f} s, smoother {s.seconds['smoother']:.2f} s; "
           f"wrote {', '.join(p.name for p in written)} to {Path(args.out).resolve()}/")
     return 0
+
+
+def _agreement(a: dict) -> str:
+    """The filter against the smoother (summary.json's filter_vs_smoother) in a line: without truth,
+    the smoother's answer is the yardstick of the filter's covariance."""
+    return (f"filter against smoother: {a['position_rms_apart']:.2f} m and {math.degrees(a['heading_rms_apart']):.2f} "
+            f"deg RMS apart ({a['final_position_apart']:.2f} m at the end); the filter's NEES with the smoother for "
+            f"the truth {a['filter_nees']:.2f} (3 where its covariance holds its errors), the smoother outside its "
+            f"99 % region at {100 * a['outside_share']:.0f} % of its times")
 
 
 def _one_sided_headings(log, path) -> None:
@@ -482,6 +493,8 @@ def _process_fleet(args, given) -> int:
                 a = v[f"{who}_accuracy"]
                 line += (f"; {who} position RMSE {a['position_rmse']:.2f} m, heading "
                          f"{math.degrees(a['heading_rmse']):.2f} deg, NEES {a['mean_nees']:.2f}")
+        if "filter_vs_smoother" in v:
+            line += "; " + _agreement(v["filter_vs_smoother"])
         if v.get("filter_as_likely_elsewhere"):
             line += f"; filter AMBIGUOUS ({v['filter_as_likely_elsewhere']} at least as likely outside its region)"
         print(line + ("" if v["ranged_to_frame"] else " (never ranged to the frame: through the others)")

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from relloc.evaluation import plots
+from relloc.evaluation.agreement import agreement
 from relloc.evaluation.metrics import blind_stretches, score
 from relloc.filter.arrival import on_time
 from relloc.filter.mhekf import run_mhekf
@@ -245,6 +246,9 @@ def _summary(fleet, problem, banks, starts, result, filters, truth, settings, se
             entry["filter_hypothesis"] = bank.winner(rule)
             entry["filter_leads_from"] = bank.leads_from(rule)
             entry["filter_as_likely_elsewhere"] = len(bank.elsewhere(rule))
+            agreed = agreement(filters[name], (result.t, result.x[j - 1]))
+            if agreed is not None:
+                entry["filter_vs_smoother"] = agreed.to_json()
             if rel is not None:
                 entry["filter_online_accuracy"] = score(*bank.online(rule), None, rel, problem.range_t[mine]).to_json()
         vehicles[name] = entry

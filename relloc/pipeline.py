@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from relloc.evaluation import plots
+from relloc.evaluation.agreement import Agreement, agreement
 from relloc.evaluation.metrics import BLIND_S, Accuracy, blind_at, score
 from relloc.filter.bank import BankResult
 from relloc.filter.mhekf import offline_bank, run_mhekf
@@ -113,10 +114,13 @@ class Summary:
     settings_source: str = "given"  # where the settings came from: "log" (settings.for_log) or --settings' file
     calibration: CalibrationEstimate | None = None  # with calibrate
     gross_ranges: int = 0  # ranges no motion explains, left out before the work (io.gross)
+    filter_vs_smoother: Agreement | None = None  # the filter against the smoother, without truth
 
     def to_json(self) -> dict:
-        out = {"hypotheses": self.hypotheses, "filter": self.filter.to_json(), "smoother": _as_json(self.smoother),
-               "seconds": dict(self.seconds), "settings": dict(self.settings.__dict__)}
+        out = {"hypotheses": self.hypotheses, "filter": self.filter.to_json(), "smoother": _as_json(self.smoother)}
+        if self.filter_vs_smoother is not None:
+            out["filter_vs_smoother"] = self.filter_vs_smoother.to_json()
+        out.update({"seconds": dict(self.seconds), "settings": dict(self.settings.__dict__)})
         if self.auto_noise is not None:
             out["auto_noise"] = self.auto_noise.to_json()
         out["dropouts"] = dict(self.dropouts)
@@ -223,13 +227,13 @@ def process(log: Log, settings: Settings = Settings(), truth: Truth | None = Non
     if calibrate:
         choice, problem, calibration = calibrated(log, settings, choice, problem, progress)
     smoothed = time.perf_counter()
-    best, k = choice.best, bank.winner(rule)
-    for who, (t, x, P) in (("the filter", bank.estimate(rule)), ("the smoother", (best.t, best.x, best.P))):
+    best, k, answer = choice.best, bank.winner(rule), bank.estimate(rule)
+    for who, (t, x, P) in (("the filter", answer), ("the smoother", (best.t, best.x, best.P))):
         _check_finite(who, t, x, P)
     accuracy, online = (None, None), None
     if truth is not None:
         ranges = log.t[log.kind == RANGE]
-        accuracy = score(*bank.estimate(rule), truth, ranges), score(best.t, best.x, best.P, truth, ranges)
+        accuracy = score(*answer, truth, ranges), score(best.t, best.x, best.P, truth, ranges)
         online = score(*bank.online(rule), None, truth, ranges)
     seconds = {"filter": filtered - start, "smoother": smoothed - filtered, **{
         f"smoother_{name}": sum(c.seconds[name] for c in choice.candidates) for name in ("optimise", "marginals")}}
@@ -251,7 +255,7 @@ def process(log: Log, settings: Settings = Settings(), truth: Truth | None = Non
                         heading_undetermined(best.P)),
         seconds, settings, {"spans": len(spans), "seconds": float(np.sum(spans[:, 1] - spans[:, 0]))},
         noise, int(np.count_nonzero((log.kind == RANGE) & (log.range <= 0))), blind, calibration=calibration,
-        gross_ranges=gross_ranges)
+        gross_ranges=gross_ranges, filter_vs_smoother=agreement(answer, (best.t, best.x)))
     return Processed(bank, choice, summary, spans, problem)
 
 

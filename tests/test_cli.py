@@ -17,8 +17,19 @@ import pytest
 
 from relloc.cli import _table, main
 from relloc.evaluation import plots
+from relloc.evaluation.agreement import agreement
 from relloc.evaluation.metrics import RuleSummary
-from relloc.io.log import ESTIMATE_COLUMNS, ODOM, PROCESS_OUTPUTS, RANGE, first_range, log_settings, read_log, write_log
+from relloc.io.log import (
+    ESTIMATE_COLUMNS,
+    ODOM,
+    PROCESS_OUTPUTS,
+    RANGE,
+    first_range,
+    log_settings,
+    read_estimates,
+    read_log,
+    write_log,
+)
 from relloc.pipeline import _check_finite, strict_json
 from relloc.settings import Settings
 from relloc.sim.scenario import load_scenario
@@ -732,3 +743,21 @@ def test_process_shows_its_warnings_after_the_lines_on_the_work(tmp_path):
     wrote = [i for i, x in enumerate(lines) if "; wrote " in x]
     assert len(fit) == len(wrote) == 1 and wrote[0] < min(warned), run.stdout
     assert warned == list(range(len(lines) - len(warned), len(lines)))  # all of them, last
+
+
+def test_process_scores_the_filter_against_the_smoother_without_truth(tmp_path, capsys):
+    """The paper case, seed 2, no truth: the filter ends 30 m from the smoother, which lies outside
+    its 99 % region throughout; summary.json's filter_vs_smoother is that of filter.csv against
+    smoother.csv, and the line printed says it."""
+    assert main(["simulate", "paper-mhekf", "--seed", "2", "--out", str(tmp_path / "sim")]) == 0
+    capsys.readouterr()
+    assert main(["process", str(tmp_path / "sim" / "log.csv"), "--settings", "paper-mhekf", "--out",
+                 str(tmp_path / "out"), "--no-progress"]) == 0
+    printed = capsys.readouterr().out
+    got = json.loads((tmp_path / "out" / "summary.json").read_text())["filter_vs_smoother"]
+    want = agreement(read_estimates(tmp_path / "out" / "filter.csv"),
+                     read_estimates(tmp_path / "out" / "smoother.csv")).to_json()
+    assert got.keys() == want.keys() and all(got[k] == pytest.approx(want[k], rel=1e-6) for k in got)
+    assert got["final_position_apart"] > 20 and got["outside_share"] > 0.9 and got["filter_nees"] > 100
+    assert (f"filter against smoother: {got['position_rms_apart']:.2f} m and "
+            f"{math.degrees(got['heading_rms_apart']):.2f} deg RMS apart") in printed

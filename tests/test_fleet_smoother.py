@@ -12,11 +12,12 @@ import numpy as np
 import pytest
 from dense import dense_joint
 
+from relloc.evaluation.agreement import agreement
 from relloc.evaluation.basin import fleet_truth_optimum, same_fleet_basin
 from relloc.evaluation.metrics import chi2_quantile, nees_band, share_interval
 from relloc.fleet_pipeline import process_fleet
 from relloc.io.fleet import read_fleet_log, read_world_truth, write_fleet_log, write_world_truth
-from relloc.io.log import RANGE, write_log
+from relloc.io.log import RANGE, read_estimates, write_log
 from relloc.pipeline import process
 from relloc.settings import Settings
 from relloc.sim.fleet import simulate_fleet
@@ -701,6 +702,7 @@ def test_process_of_a_fleet_log_writes_every_vehicle_and_reads_the_world_truth(t
     rows = np.genfromtxt(out / "smoother.csv", delimiter=",", names=True, dtype=None, encoding="utf-8")
     assert set(rows["vehicle"]) == {1, 3}  # every vehicle but the frame
     filtered = np.genfromtxt(out / "filter.csv", delimiter=",", names=True, dtype=None, encoding="utf-8")
+    files = {who: read_estimates(out / f"{who}.csv") for who in ("filter", "smoother")}
     for name, v in json.loads((out / "summary.json").read_text())["vehicles"].items():
         if "filter_hypothesis" in v:  # ranged to the frame: its own MHEKF's choice, when it led, each leader's score
             times = filtered["t"][filtered["vehicle"] == int(name)]
@@ -708,6 +710,9 @@ def test_process_of_a_fleet_log_writes_every_vehicle_and_reads_the_world_truth(t
             # the leaders are the final choice throughout exactly when it led from the first estimate
             same = v["filter_online_accuracy"]["position_rmse"] == pytest.approx(v["filter_accuracy"]["position_rmse"])
             assert same == (v["filter_leads_from"] == times[0]), v
+            # the filter against the fleet's smoother, as the files hold them (CSV's 10 digits)
+            got, want = v["filter_vs_smoother"], agreement(files["filter"][name], files["smoother"][name]).to_json()
+            assert got.keys() == want.keys() and all(got[k] == pytest.approx(want[k], rel=1e-6) for k in got), name
     order = np.lexsort((rows["vehicle"], rows["t"]))
     assert np.array_equal(order, np.arange(len(rows)))  # sorted by t, then vehicle
     # a review's find: filter.csv was in the pairs' order (the best ranged first: 1-3, then 1-2 here)

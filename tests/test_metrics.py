@@ -3,8 +3,10 @@
 import math
 
 import numpy as np
+import pytest
 
-from relloc import Settings, simulate
+from relloc import Settings, process, simulate
+from relloc.evaluation.agreement import agreement
 from relloc.evaluation.bound import cramer_rao
 from relloc.evaluation.metrics import (
     blind_at,
@@ -19,6 +21,7 @@ from relloc.evaluation.metrics import (
     seconds_from,
 )
 from relloc.io.log import Truth
+from relloc.sim.scenario import load_scenario
 from relloc.smoother.graph import Problem
 
 
@@ -122,3 +125,37 @@ def test_the_right_basin_is_within_one_position_sigma_at_every_time():
     assert same_fleet_basin(SimpleNamespace(x=np.stack([near, near])), fleet_ref)
     assert not same_fleet_basin(SimpleNamespace(x=np.stack([near, far])), fleet_ref)
     assert ends_in_basin([BASIN_M, BASIN_M + 0.01]).tolist() == [True, False]
+
+
+def test_the_filter_against_the_smoother_on_known_numbers():
+    """Agreement: the filter's answer less the smoother's (interpolated at the filter's times, the
+    heading wrapped), its NEES under the filter's covariance and the share outside its 99 % region."""
+    t = np.arange(5.0)
+    smoothed = np.column_stack([t, np.zeros(5), np.full(5, 3.1)])
+    filtered = smoothed + np.array([3.0, 4.0, 0.0])
+    filtered[:, 2] = -3.1  # 0.083 rad from 3.1 across the wrap
+    P = np.broadcast_to(np.diag([1.0, 4.0, 0.01]), (5, 3, 3))
+    got = agreement((t, filtered, P), (t[::2], smoothed[::2]))  # every other time: interpolated
+    assert math.isclose(got.position_rms_apart, 5.0) and math.isclose(got.final_position_apart, 5.0)
+    gap = 2 * math.pi - 6.2
+    assert math.isclose(got.heading_rms_apart, gap) and math.isclose(got.final_heading_apart, gap)
+    assert math.isclose(got.filter_nees, 9.0 + 4.0 + gap**2 / 0.01)
+    assert got.outside_share == 1.0  # 13.7 > chi-square(3)'s 11.345
+    near = agreement((t, smoothed + [0.3, 0.0, 0.0], P), (t, smoothed))
+    assert math.isclose(near.filter_nees, 0.09) and near.outside_share == 0.0
+    assert agreement((t + 10.0, filtered, P), (t, smoothed)) is None  # no time in common
+
+
+@pytest.mark.slow
+def test_the_filter_nees_against_the_smoother_follows_its_nees_against_the_truth():
+    """What summary.json's filter_vs_smoother.filter_nees is for: on a log without truth, the
+    filter's NEES with the smoother's answer for the truth. Paper case seeds 0-9 (NEES against the
+    truth 1.3-1,890) and the hardware case seeds 0-9 (6.1-110): within a factor of 2 in every run
+    (measured: 0.56-1.64 of it)."""
+    for name in ("paper-mhekf", "paper-hardware"):
+        scenario = load_scenario(name)
+        for seed in range(10):
+            sim = simulate(scenario.sim, seed)
+            s = process(sim.log, scenario.settings, sim.truth).summary
+            ratio = s.filter_vs_smoother.filter_nees / s.filter.accuracy.mean_nees
+            assert 0.5 < ratio < 2.0, (name, seed, ratio)
