@@ -11,6 +11,7 @@ from dataclasses import dataclass, fields, replace
 
 import numpy as np
 
+from relloc.evaluation.agreement import agreement
 from relloc.evaluation.basin import ends_in_basin, fleet_truth_optimum, same_basin, same_fleet_basin, truth_optimum
 from relloc.evaluation.bound import chain_bound, cramer_rao, fleet_cramer_rao
 from relloc.evaluation.metrics import pooled_over_bound, rms_sigmas, score
@@ -31,7 +32,7 @@ from relloc.smoother.solve import Choice, SmoothResult, above_limit, choose
 
 METRICS = ("ranges", "hypotheses",
            "filter_hypothesis", "filter_position_rmse", "filter_heading_rmse", "filter_final_error", "filter_nees",
-           "filter_right_basin", "filter_ambiguous", "filter_online_position_rmse", "filter_online_heading_rmse",
+           "filter_right_basin", "filter_ambiguous", "filter_nees_vs_smoother", "filter_online_position_rmse", "filter_online_heading_rmse",
            "smoother_hypothesis", "smoother_position_rmse", "smoother_heading_rmse", "smoother_final_error",
            "smoother_nees", "smoother_right_basin", "ambiguous", "smoother_misfit",
            "bound_position_rms", "bound_heading_rms")
@@ -78,6 +79,7 @@ def evaluate(sim: Simulation, log: Log, settings: Settings, rule: str = "chi", c
         row[f"{name}_final_error"], row[f"{name}_nees"] = a.final_position_error, a.mean_nees
     row["filter_right_basin"] = int(ends_in_basin(scores["filter"].final_position_error))
     row["filter_ambiguous"] = int(len(bank.elsewhere(rule)) > 0)  # others at least as likely elsewhere
+    row["filter_nees_vs_smoother"] = agreement(bank.estimate(rule), (best.t, best.x)).filter_nees  # as without truth
     online = score(*bank.online(rule), None, sim.truth)  # each time's leader: what a running MHEKF showed
     row["filter_online_position_rmse"], row["filter_online_heading_rmse"] = online.position_rmse, online.heading_rmse
     row["smoother_right_basin"] = int(same_basin(best, truth_seeded))
