@@ -300,9 +300,12 @@ def _process(args) -> int:
     return 0
 
 
-def _agreement(a: dict) -> str:
-    """The filter against the smoother (summary.json's filter_vs_smoother) in a line: without truth,
-    the smoother's answer is the yardstick of the filter's covariance."""
+def _agreement(a: dict, short: bool = False) -> str:
+    """The filter against the smoother (summary.json's filter_vs_smoother) in a line (short: a part
+    of a fleet vehicle's): without truth, the smoother's answer is the yardstick of the filter's covariance."""
+    if short:
+        return (f"filter {a['position_rms_apart']:.2f} m RMS from the smoother, NEES {a['filter_nees']:.2f} "
+                "against it")
     return (f"filter against smoother: {a['position_rms_apart']:.2f} m and {math.degrees(a['heading_rms_apart']):.2f} "
             f"deg RMS apart ({a['final_position_apart']:.2f} m at the end); the filter's NEES with the smoother for "
             f"the truth {a['filter_nees']:.2f} (3 where its covariance holds its errors), the smoother outside its "
@@ -494,7 +497,7 @@ def _process_fleet(args, given) -> int:
                 line += (f"; {who} position RMSE {a['position_rmse']:.2f} m, heading "
                          f"{math.degrees(a['heading_rmse']):.2f} deg, NEES {a['mean_nees']:.2f}")
         if "filter_vs_smoother" in v:
-            line += "; " + _agreement(v["filter_vs_smoother"])
+            line += "; " + _agreement(v["filter_vs_smoother"], short=True)
         if v.get("filter_as_likely_elsewhere"):
             line += f"; filter AMBIGUOUS ({v['filter_as_likely_elsewhere']} at least as likely outside its region)"
         print(line + ("" if v["ranged_to_frame"] else " (never ranged to the frame: through the others)")
