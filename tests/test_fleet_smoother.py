@@ -713,7 +713,8 @@ def test_process_of_a_fleet_log_writes_every_vehicle_and_reads_the_world_truth(t
             # the filter against the fleet's smoother, as the files hold them (CSV's 10 digits)
             got, want = v["filter_vs_smoother"], agreement(files["filter"][name], files["smoother"][name]).to_json()
             assert got.keys() == want.keys() and all(got[k] == pytest.approx(want[k], rel=1e-6) for k in got), name
-            assert f"filter {got['position_rms_apart']:.2f} m RMS from the smoother, NEES" in printed
+            assert any(x.startswith(f"vehicle {name}: ") and f"filter {got['position_rms_apart']:.2f} m RMS from the "
+                       "smoother, NEES" in x for x in printed), name
     order = np.lexsort((rows["vehicle"], rows["t"]))
     assert np.array_equal(order, np.arange(len(rows)))  # sorted by t, then vehicle
     # a review's find: filter.csv was in the pairs' order (the best ranged first: 1-3, then 1-2 here)
