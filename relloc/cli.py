@@ -26,9 +26,9 @@ from relloc.io.fleet import (
 )
 from relloc.io.gross import explained, without_gross
 from relloc.io.log import (
+    ANY_PROCESS_OUTPUT,
     HEADING,
     ODOM,
-    PROCESS_OUTPUTS,
     RANGE,
     LogError,
     check_file_out,
@@ -192,7 +192,7 @@ def cmd_simulate(args) -> int:
 
 
 def cmd_filter(args) -> int:
-    check_out(args.out, ("filter.csv",))  # before the work
+    check_out(args.out, ("filter.csv",), _reads(args))  # before the work
     given = _given(args)
     if "peer" in columns(args.log):
         raise LogError(f"{args.log}: a fleet log (a peer column): relloc filter reads pair logs; relloc process "
@@ -217,6 +217,12 @@ def cmd_filter(args) -> int:
                        log.t[0]))
     print(f"filtered in {elapsed:.2f} s; wrote {out / 'filter.csv'} (rule: {args.rule})")
     return 0
+
+
+def _reads(args) -> dict:
+    """The files relloc filter and process read, by what they are (check_out's `reads`)."""
+    return {what: path for what, path in (("the log", args.log), ("the truth", args.truth),
+                                          ("the settings", args.settings)) if path}
 
 
 def cmd_process(args) -> int:
@@ -244,7 +250,7 @@ def _warnings_last():
 
 
 def _process(args) -> int:
-    check_out(args.out, PROCESS_OUTPUTS)  # before the work
+    check_out(args.out, ANY_PROCESS_OUTPUT, _reads(args))  # before the work
     given = _given(args)
     if "peer" in columns(args.log):  # a fleet log (docs/formats.md, "Fleets")
         return _process_fleet(args, given)

@@ -3,7 +3,6 @@ summary and figures (docs/formats.md, "Fleets")."""
 
 from __future__ import annotations
 
-import json
 import time
 from concurrent.futures import as_completed
 from concurrent.futures.process import BrokenProcessPool
@@ -20,8 +19,8 @@ from relloc.filter.mhekf import run_mhekf
 from relloc.geometry import relative_pose
 from relloc.io.fleet import FleetLog, frame_truth, pair_truth, write_fleet_estimates
 from relloc.io.gross import without_gross
-from relloc.io.log import RANGE, Log, atomic_write, check_values, earlier_outputs, staged_folder, write_tum
-from relloc.pipeline import blind_share, dropout_spans, strict_json
+from relloc.io.log import RANGE, Log, check_values, earlier_outputs, staged_folder, write_tum
+from relloc.pipeline import blind_share, dropout_spans, write_summary
 from relloc.progress import bar as progress_bar
 from relloc.settings import Settings
 from relloc.smoother.calibration import CalibrationEstimate, calibrate_thinned
@@ -312,18 +311,13 @@ def write_fleet_outputs(processed: FleetProcessed, out, truth: dict | None = Non
                 write_tum(t, x, stage / f"filter_{name}.tum")
             if rels[name] is not None:
                 write_tum(rels[name].t, rels[name].x, stage / f"truth_{name}.tum")
-        with atomic_write(stage / "summary.json") as handle:
-            nulls = {}
-            summary = strict_json(processed.summary, nulls=nulls)
-            if nulls:
-                summary["null_because"] = nulls
-            json.dump(summary, handle, indent=2, allow_nan=False)
         plots.fleet_errors({name: (processed.filters.get(name), (result.t, result.x[j], result.P[j]), rels[name],
                                    blind_spans(processed.fleet, name)) for j, name in enumerate(names)},
                            stage / "errors.png", frame)
         paths = {name: processed.problem.poses(result.values, j) for j, name in enumerate(result.vehicles)}
         truths = frame_truth(truth, frame, float(processed.problem.grid[0])) if truth is not None else {}
         plots.fleet_map(paths, truths, stage / "map.png", frame)
+        write_summary(processed.summary, stage)
         written = sorted(p.name for p in stage.iterdir())
     return [Path(out) / name for name in written]
 

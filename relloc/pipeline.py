@@ -194,6 +194,18 @@ def strict_json(value, where: str = "", nulls: dict | None = None):
     return value
 
 
+def write_summary(summary: dict, stage: Path) -> None:
+    """summary.json written strictly (strict_json's nulls said under `null_because`), last of a run's
+    outputs: its `outputs` names every file in `stage`, itself too (what a later run may remove)."""
+    nulls = {}
+    summary = strict_json(summary, nulls=nulls)
+    if nulls:
+        summary["null_because"] = nulls
+    summary["outputs"] = sorted({p.name for p in stage.iterdir()} | {"summary.json"})
+    with atomic_write(stage / "summary.json") as handle:
+        json.dump(summary, handle, indent=2, allow_nan=False)
+
+
 def process(log: Log, settings: Settings = Settings(), truth: Truth | None = None, auto_noise: bool = False,
             progress: bool | None = False, calibrate: bool = False, source: str = "the log",
             rule: str = "chi") -> Processed:
@@ -300,17 +312,12 @@ def write_outputs(result: Processed, out, truth: Truth | None = None) -> list[Pa
             tum.append(("truth.tum", truth.t, truth.x))
         for name, t, x in tum:
             write_tum(t, x, stage / name)
-        with atomic_write(stage / "summary.json") as handle:
-            nulls = {}
-            summary = strict_json(result.summary.to_json(), nulls=nulls)
-            if nulls:
-                summary["null_because"] = nulls
-            json.dump(summary, handle, indent=2, allow_nan=False)
         smooth = (best.t, best.x, best.P)
         s = result.summary
         flags = [f"filter AMBIGUOUS: {s.filter.as_likely_elsewhere} at least as likely elsewhere"] * s.filter.ambiguous \
             + ["smoother AMBIGUOUS"] * s.smoother.ambiguous
         plots.filter_vs_smoother(filt, smooth, truth, stage / "errors.png", result.spans, note="; ".join(flags))
         plots.relative_paths(filt, smooth, truth, stage / "paths.png")
+        write_summary(result.summary.to_json(), stage)
         written = [name for name in PROCESS_OUTPUTS if (stage / name).exists()]
     return [Path(out) / name for name in written]

@@ -394,12 +394,47 @@ def test_process_removes_what_an_earlier_fleet_run_wrote_and_keeps_other_files(t
     mine = ["notes.txt", "smoother_3.tum.bak", "truth_gt.tum", "smoother_9.tum"]
     for name in earlier + mine:
         (out / name).write_text("an earlier run's")
-    (out / "summary.json").write_text(json.dumps({"frame": "1", "vehicles": {"3": {}, "4": {}}}))
-    assert main(["process", str(tmp_path / "sim" / "log.csv"), "--out", str(out), "--n-eta", "12", "--no-progress",
-                 "--no-auto-noise", "--no-calibrate"]) == 0
+    # a summary of before they listed their outputs: every name a run of either kind writes
+    (out / "summary.json").write_text(json.dumps({"frame": "1", "vehicles": {"3": {}, "4": {}}, "settings": {}}))
+    quick = ["--n-eta", "12", "--no-progress", "--no-auto-noise", "--no-calibrate"]
+    assert main(["process", str(tmp_path / "sim" / "log.csv"), "--out", str(out), *quick]) == 0
     names = {p.name for p in out.iterdir()}
     assert names == (set(PROCESS_OUTPUTS) - {"truth.tum"}) | set(mine)
-    assert "vehicles" not in json.loads((out / "summary.json").read_text())
+    summary = json.loads((out / "summary.json").read_text())
+    assert "vehicles" not in summary and summary["outputs"] == sorted(set(PROCESS_OUTPUTS) - {"truth.tum"})
+    # a review's find: a user's truth.tum and map.png went for their names, where no relloc run wrote them
+    own = tmp_path / "own"
+    own.mkdir()
+    for name in ("truth.tum", "map.png", "smoother_3.tum", "notes.txt"):
+        (own / name).write_text("the user's")
+    assert main(["process", str(tmp_path / "sim" / "log.csv"), "--out", str(own), *quick]) == 0
+    assert {p.name for p in own.iterdir()} == set(PROCESS_OUTPUTS) | {"map.png", "smoother_3.tum", "notes.txt"}
+    assert (own / "truth.tum").read_text() == "the user's"
+    (own / "summary.json").write_text(json.dumps({"vehicles": {"3": {}}}))  # not relloc's: no settings
+    assert main(["process", str(tmp_path / "sim" / "log.csv"), "--out", str(own), *quick]) == 0
+    assert (own / "smoother_3.tum").exists() and (own / "map.png").exists()
+
+
+def test_process_and_filter_refuse_an_output_that_would_replace_what_they_read(tmp_path, capsys):
+    """A review's find: the log as --out's smoother.csv and the truth as its filter.csv were both
+    overwritten (exit 0), and the next run failed on them; now one line before any work, as import's."""
+    assert main(["simulate", "paper-mhekf", "--seed", "3", "--out", str(tmp_path / "sim")]) == 0
+    same = tmp_path / "same"
+    same.mkdir()
+    (same / "smoother.csv").write_bytes((tmp_path / "sim" / "log.csv").read_bytes())
+    (same / "filter.csv").write_bytes((tmp_path / "sim" / "truth.csv").read_bytes())
+    (same / "truth_4.tum").write_bytes((tmp_path / "sim" / "log.csv").read_bytes())
+    before = {p.name: p.read_bytes() for p in same.iterdir()}
+    capsys.readouterr()
+    for command, log, truth, what in (("process", "smoother.csv", None, "the log"),
+                                      ("process", "truth_4.tum", None, "the log"),  # a fleet's name
+                                      ("filter", "smoother.csv", "filter.csv", "the truth")):
+        args = [command, str(same / log), "--out", str(same), "--no-progress"]
+        assert main(args + (["--truth", str(same / truth)] if truth else [])) == 2
+        err = capsys.readouterr().err
+        replaced = same / (truth or log)
+        assert err.startswith(f"relloc: error: --out {same}: an output would replace {replaced}, {what}"), err
+    assert {p.name: p.read_bytes() for p in same.iterdir()} == before
 
 
 def test_a_truth_that_covers_none_of_the_log_is_one_line_before_any_work(tmp_path, capsys):

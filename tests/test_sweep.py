@@ -406,6 +406,11 @@ def test_report_tables_match_runs_csv_and_failed_runs_are_counted(tiny, tmp_path
     (rep / "summary.md").write_text(summary + "\n![renamed along range_loss](renamed-range_loss.png)\n")
     assert main(["report", str(out), "--out", str(rep)]) == 0
     assert sorted(p.name for p in rep.iterdir()) == ["mine.png", "runs.csv", "summary.md", "tiny-range_loss.png"]
+    # a summary.md of the user's (not a report's): the images it links to stay (a review's find)
+    (rep / "summary.md").write_text("# my notes\n![](mine.png)\n![](tiny-range_loss.png)\n")
+    (rep / "tiny-range_loss.png").unlink()
+    assert main(["report", str(out), "--out", str(rep)]) == 0
+    assert sorted(p.name for p in rep.iterdir()) == ["mine.png", "runs.csv", "summary.md", "tiny-range_loss.png"]
     assert "failed" in capsys.readouterr().err
     # fixed: --retry-failed does those runs again, and only those
     monkeypatch.setattr(experiment, "evaluate", real)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import fnmatch
 import json
 import math
 import os
@@ -581,10 +582,12 @@ def _writable_above(path: Path, option: str) -> None:
         raise ValueError(f"{option} {path}: cannot write in {above}")
 
 
-def check_out(out, names=()) -> Path:
-    """An output folder a run can write `names` into, checked before the run's work: a ValueError
-    naming --out where it is a file, lies under one, cannot be written, or holds a folder where an
-    output file goes."""
+def check_out(out, names=(), reads=None) -> Path:
+    """An output folder a run can write `names` into (fnmatch patterns too: a fleet's TUM files),
+    checked before the run's work: a ValueError naming --out where it is a file, lies under one,
+    cannot be written, holds a folder where an output file goes, or where an output would replace a
+    file the run reads (`reads`: {what it is, its path}; a review's: the log as --out's smoother.csv
+    was overwritten, and the next run failed on it)."""
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out {out}: exists and is not a folder")
@@ -595,6 +598,12 @@ def check_out(out, names=()) -> Path:
     for name in names:
         if (out / name).is_dir():
             raise ValueError(f"--out {out}: {out / name} is a folder, where the output file {name} goes")
+    for what, path in (reads or {}).items():
+        path = Path(path)
+        if path.exists() and out.exists() and path.resolve().parent == out.resolve() and any(
+                fnmatch.fnmatchcase(path.name, name) for name in names):
+            raise ValueError(f"--out {out}: an output would replace {path}, {what}, which this command reads; "
+                             "write to another folder")
     return out
 
 
@@ -616,11 +625,11 @@ def check_file_out(path, option: str = "--out", in_place: bool = False) -> Path:
 @contextmanager
 def staged_folder(out, names=None, leftovers=()):
     """A temporary folder inside `out` (so on its file system, a mount point's too) that a run writes
-    its outputs into. Once the run is done, each of `names` it wrote is moved into `out`, and one an
-    earlier run left there that this run did not write is removed (names None: every file it wrote
-    is moved in), as is each file named in `leftovers` that this run did not write (an earlier
-    run's of the same command: a fleet's per-vehicle files); if the run fails, nothing of it
-    reaches `out` (made for it: removed again)."""
+    its outputs into. Once the run is done, each of `names` it wrote is moved into `out` (names
+    None: every file it wrote), and each file named in `leftovers` that this run did not write is
+    removed (an earlier run's of the same command: a fleet's per-vehicle files; no other file: a
+    review's find, a user's own truth.tum and map.png were removed for their names); if the run
+    fails, nothing of it reaches `out` (made for it: removed again)."""
     out = check_out(out, names or ())
     made = not out.exists()
     with held():  # Ctrl-C waits until the staging folder is made, moved in, or removed
@@ -633,8 +642,6 @@ def staged_folder(out, names=None, leftovers=()):
             for name in sorted(wrote) if names is None else names:
                 if name in wrote:
                     os.replace(staging / name, out / name)
-                elif (out / name).exists():
-                    (out / name).unlink()
             for name in leftovers:
                 if name not in wrote and (out / name).is_file():
                     (out / name).unlink()
@@ -649,20 +656,30 @@ def staged_folder(out, names=None, leftovers=()):
 
 PROCESS_OUTPUTS = ("filter.csv", "smoother.csv", "filter.tum", "smoother.tum", "truth.tum", "summary.json",
                    "errors.png", "paths.png")  # what relloc process writes into --out (truth.tum only with a truth)
+ANY_PROCESS_OUTPUT = PROCESS_OUTPUTS + ("map.png", "smoother_*.tum", "filter_*.tum", "truth_*.tum")  # a fleet's too
 
 
 def earlier_outputs(out) -> tuple[str, ...]:
-    """The names of what an earlier relloc process may have written into `out` (a later run removes
-    those it does not write again: a fleet's vehicle gone, a pair's run where a fleet's was): a
-    pair's names, a fleet's map, and a TUM file of each vehicle its summary.json names; no other file."""
-    names = PROCESS_OUTPUTS + ("map.png",)
+    """The names of what an earlier relloc process wrote into `out` (a later run removes those it
+    does not write again: a fleet's vehicle gone, a pair's run where a fleet's was, a truth.tum of a
+    run with a truth): its summary.json's `outputs`; of a summary written before it listed them, a
+    pair's names, a fleet's map, and a TUM file of each vehicle it names; none where `out` holds no
+    summary.json of relloc's (a user's own files of those names stay)."""
     try:
-        vehicles = json.loads((Path(out) / "summary.json").read_text(encoding="utf-8")).get("vehicles")
-    except (OSError, ValueError, AttributeError):  # none, not JSON, not a summary
-        vehicles = None
+        summary = json.loads((Path(out) / "summary.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):  # none, not JSON
+        return ()
+    if not isinstance(summary, dict) or "settings" not in summary:  # not a summary of relloc process
+        return ()
+    listed = summary.get("outputs")
+    if isinstance(listed, list):
+        return tuple(n for n in listed if isinstance(n, str) and n and Path(n).name == n)
+    names = PROCESS_OUTPUTS + ("map.png",)
+    vehicles = summary.get("vehicles")
     if isinstance(vehicles, dict):
         names += tuple(f"{kind}_{name}.tum" for name in vehicles for kind in ("smoother", "filter", "truth"))
     return names
+
 
 
 def text_lines(columns):

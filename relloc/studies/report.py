@@ -235,6 +235,9 @@ FLEET_NOTE = ("A fleet sweep's runs: the fleet estimator and, on every directly 
               "optimum its graph reaches from the truth.")
 
 
+SUMMARY_HEAD = "# Sweep results\n\nFrom `"  # how a report's summary.md begins (earlier_plots)
+
+
 def report(store: Store, out) -> list[Path]:
     """runs.csv, summary.md and one plot per numeric axis of each scenario in the store."""
     out = Path(out)
@@ -249,8 +252,7 @@ def report(store: Store, out) -> list[Path]:
     for r in runs:
         by_key[(r.scenario, r.scenario_hash)].append(r)
     names = [name for name, _ in by_key]
-    lines = ["# Sweep results", "",
-             f"From `{store.path.name}`: {len(runs)} runs. RMSE medians and 90th percentiles are over the runs that "
+    lines = [SUMMARY_HEAD + f"{store.path.name}`: {len(runs)} runs. RMSE medians and 90th percentiles are over the runs that "
              "completed; success is the share of all runs whose answer is in the right basin (the filter: final "
              "position error within 5 m; the smoother: the optimum its graph reaches from the truth). "
              "The bound is the Cramer-Rao bound's position RMS of each run's log. Wall times are in the store, "
@@ -289,10 +291,13 @@ def report(store: Store, out) -> list[Path]:
 
 def earlier_plots(out) -> tuple[str, ...]:
     """The names of the plots an earlier report into `out` listed in its summary.md (a report removes
-    those it does not draw again: another store's, or a sweep's since renamed)."""
+    those it does not draw again: another store's, or a sweep's since renamed); none where that
+    summary.md is not a report's (a review's find: a user's notes of that name had their images removed)."""
     try:
         text = (Path(out) / "summary.md").read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError):
+        return ()
+    if not text.startswith(SUMMARY_HEAD):
         return ()
     return tuple(re.findall(r"!\[[^\]]*\]\(([^)/\\]+\.png)\)", text))
 
