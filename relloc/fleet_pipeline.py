@@ -20,7 +20,7 @@ from relloc.geometry import relative_pose
 from relloc.io.fleet import FleetLog, frame_truth, pair_truth, write_fleet_estimates
 from relloc.io.gross import without_gross
 from relloc.io.log import RANGE, Log, check_values, earlier_outputs, staged_folder, write_tum
-from relloc.pipeline import blind_share, dropout_spans, write_summary
+from relloc.pipeline import blind_share, dropout_spans, odometry_gaps, write_summary
 from relloc.progress import bar as progress_bar
 from relloc.settings import Settings
 from relloc.smoother.calibration import CalibrationEstimate, calibrate_thinned
@@ -157,6 +157,7 @@ def process_fleet(fleet: FleetLog, settings: Settings = Settings(), *, frame: st
     if without:
         seconds["without_each"] = suspected - smoothed
     summary = _summary(fleet, problem, banks, starts, result, filters, truth, settings, seconds, rule, without)
+    odometry_gaps(fleet, dict(enumerate(fleet.vehicles)), fleet.vehicles.index(frame), source)
     for name in result.vehicles[1:]:  # warned of as a pair is, each vehicle by its own ranges
         blind_share(ranges_of(fleet, name), result.t, name)
     if noise is not None:

@@ -107,7 +107,7 @@ class Summary:
     smoother: SmootherSummary
     seconds: dict  # filter, smoother, smoother_optimise, smoother_marginals (and auto_noise)
     settings: Settings  # as used (as estimated, with auto_noise)
-    dropouts: dict  # spans, seconds: gaps in the ranges or in vehicle 1's odometry
+    dropouts: dict  # spans, seconds: gaps in the ranges or in either vehicle's odometry
     auto_noise: NoiseEstimate | None = None  # with auto_noise
     nonpositive_ranges: int = 0  # ranges at or below zero (noise on close passes), used as measured
     blind_share: float = 0.0  # share of the estimates further than BLIND_S from any range: dead reckoning
@@ -138,7 +138,7 @@ class Processed:
     bank: BankResult  # the MHEKF: every hypothesis's trajectory and scores, the winners' covariances
     choice: Choice
     summary: Summary
-    spans: np.ndarray  # (n, 2) dropouts found in the log: gaps in the ranges or in vehicle 1's odometry
+    spans: np.ndarray  # (n, 2) dropouts found in the log: gaps in the ranges or in either vehicle's odometry
     problem: Problem  # the smoother's graph, with the settings used (as estimated, with auto_noise) and the calibration
 
 
@@ -153,15 +153,51 @@ def blind_share(range_times, t, vehicle: str | None = None) -> float:
     return share
 
 
-def dropout_spans(log: Log, min_seconds: float = 1.0) -> np.ndarray:
-    """Where the ranges or vehicle 1's odometry stop for more than three of their periods and a
-    second, between two messages or from the last one to the log's end; overlapping ones merged."""
+ODOMETRY_GAP_S = 10.0  # a vehicle's odometry silent longer than this is warned of (odometry_gaps)
+
+
+def odometry_gaps(log, vehicles: dict, frame, source: str) -> list[tuple]:
+    """(name, start, end) of each stretch of the log's span over ODOMETRY_GAP_S long without a
+    message of a vehicle's odometry (before its first, between two, after its last), `vehicles`
+    {code: name}, each warned of: there the estimator takes the vehicle to stand still (before its
+    first message) or holds its last message, its noise growing, so the ranges alone place it; and
+    the estimates, at the `frame` vehicle's odometry times, have none there (a review's find: with
+    vehicle 2's odometry stopping at 50 s of 100, smoother.csv ended at 50 s, without a word)."""
     found = []
-    for times in (log.t[log.kind == RANGE], log.t[(log.kind == ODOM) & (log.vehicle == 1)]):
+    for code, name in vehicles.items():
+        times = np.unique(log.t[(log.kind == ODOM) & (log.vehicle == code)])
+        if not len(times):
+            continue
+        edges = np.concatenate([[log.t[0]], times, [log.t[-1]]])
+        for i in np.flatnonzero(np.diff(edges) > ODOMETRY_GAP_S):
+            start, end = float(edges[i]), float(edges[i + 1])
+            found.append((name, start, end))
+            how = ("the vehicle is taken to stand still until its first message" if i == 0 else
+                   "its last message is held across it")
+            rows = "; the estimates, at its odometry's times, have none there" if code == frame else ""
+            to_end = ", to the log's end" if i == len(edges) - 2 else ""
+            warnings.warn(f"{source}: vehicle {name}'s odometry has no message from t = {start:.10g} to {end:.10g} s "
+                          f"({end - start:.1f} s{to_end}): {how}, its uncertainty growing, so the ranges alone place "
+                          f"it there{rows}", stacklevel=3)
+    return found
+
+
+def dropout_spans(log: Log, min_seconds: float = 1.0) -> np.ndarray:
+    """Where the ranges or either vehicle's odometry stop for more than three of their periods and a
+    second, between two messages, from the last one to the log's end, or (the odometry) from the
+    log's start to its first message; overlapping ones merged."""
+    found = []
+    streams = [(log.t[log.kind == RANGE], False)] + [
+        (log.t[(log.kind == ODOM) & (log.vehicle == code)], True) for code in (1, 2)]
+    for times, leading in streams:
+        if not len(times):
+            continue
         found.append(dropouts.gaps(times, min_seconds=min_seconds))
         period = np.median(np.diff(np.unique(times))) if len(np.unique(times)) > 1 else 0.0
         if log.t[-1] - times[-1] > max(3.0 * period, min_seconds):
             found.append(np.array([[times[-1], log.t[-1]]]))
+        if leading and times[0] - log.t[0] > max(3.0 * period, min_seconds):
+            found.append(np.array([[log.t[0], times[0]]]))
     spans = np.concatenate(found) if sum(map(len, found)) else np.empty((0, 2))
     merged = []  # a gap in the ranges and one in the odometry may overlap: their union
     for start, end in spans[np.argsort(spans[:, 0], kind="stable")]:
@@ -254,6 +290,7 @@ def process(log: Log, settings: Settings = Settings(), truth: Truth | None = Non
     if calibration is not None:
         seconds["calibration"] = sum(calibration.seconds)
     spans = dropout_spans(log)
+    odometry_gaps(log, {1: "1", 2: "2"}, 2, source)
     blind = blind_share(log.t[log.kind == RANGE], best.t)
     summary = Summary(
         bank.n,

@@ -9,6 +9,7 @@ import signal
 import subprocess
 import sys
 import time
+import warnings
 from dataclasses import replace
 from pathlib import Path
 
@@ -649,6 +650,34 @@ def test_dropout_spans_of_ranges_and_odometry_that_stop_are_their_union():
     stop = ((log.kind == RANGE) & (log.t > 5.0)) | ((log.kind == ODOM) & (log.vehicle == 1) & (log.t > 60.0))
     spans = dropout_spans(log.select(~stop))
     assert spans.shape == (1, 2) and spans[0, 1] == 100.0 and spans[0, 0] == pytest.approx(5.0, abs=0.11)
+
+
+def test_a_vehicles_odometry_that_starts_late_stops_early_or_pauses_is_warned_of_and_counted(capsys):
+    """A review's find: vehicle 2's odometry stopping at 50 s of 100 (smoother.csv then ended at
+    50 s), or vehicle 1's starting at 50 s (taken to stand still before it: 79 m RMSE), passed
+    without a word and were no dropouts; now each is warned of, naming the vehicle and the span,
+    and counted (either vehicle's odometry, from the log's start too)."""
+    from relloc.pipeline import dropout_spans, odometry_gaps
+
+    log = simulate(seed=1).log  # 100 s
+    odom = log.kind == ODOM
+    cases = {"stops": (odom & (log.vehicle == 2) & (log.t > 50.0), "2", 50.0, 100.0, ", to the log's end"),
+             "starts late": (odom & (log.vehicle == 1) & (log.t < 50.0), "1", 0.0, 50.0, ""),
+             "pauses": (odom & (log.vehicle == 2) & (log.t > 30.0) & (log.t < 60.0), "2", 30.0, 60.0, "")}
+    for case, (cut, name, start, end, to_end) in cases.items():
+        gapped = log.select(~cut)
+        with pytest.warns(UserWarning) as caught:
+            found = odometry_gaps(gapped, {1: "1", 2: "2"}, 2, "log.csv")
+        assert len(found) == 1 and found[0][0] == name and found[0][1:] == pytest.approx((start, end), abs=0.11), case
+        said = str(caught[0].message)
+        assert said.startswith(f"log.csv: vehicle {name}'s odometry has no message from t = ") and \
+            f"s ({end - start:.1f} s{to_end}): " in said, said
+        assert ("stand still" in said) == (case == "starts late") and ("have none there" in said) == (name == "2")
+        spans = dropout_spans(gapped)
+        assert spans.shape == (1, 2) and spans[0] == pytest.approx((start, end), abs=0.11), case
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert odometry_gaps(log, {1: "1", 2: "2"}, 2, "log.csv") == [] and len(dropout_spans(log)) == 0
 
 
 def test_process_without_settings_uses_the_logs_and_says_so(tmp_path, capsys):
