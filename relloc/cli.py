@@ -430,7 +430,12 @@ def _pair_truth(path, log):
     truth = read_any_truth(path)
     if isinstance(truth, dict):
         truth = pair_truth(truth, "1", "2", path)
-    return truth.check_covers(record_times(log), path)
+    truth.check_covers(record_times(log), path)
+    part = truth.partly(record_times(log))
+    if part:
+        warnings.warn(f"{path}: the truth {part}: the scores are over those times alone, a final error at the last "
+                      "of them", UserWarning, stacklevel=2)
+    return truth
 
 
 def _process_fleet(args, given) -> int:
@@ -456,11 +461,17 @@ def _process_fleet(args, given) -> int:
         if unscored:  # a recording's truth may miss a vehicle (import bag writes those with a truth topic)
             warnings.warn(f"{args.truth}: no truth rows of vehicle{'s' * (len(unscored) > 1)} {', '.join(unscored)}: "
                           "not scored", UserWarning, stacklevel=1)
+    partly = []
     for name in fleet.vehicles if truth is not None else ():
         if name in truth:
             rel = pair_truth(truth, name, frame, args.truth).check_covers(frame_t, args.truth)
             if name in ranged:
                 rel.check_covers(record_times(fleet.pair(name, frame)), args.truth)
+            if name != frame and rel.partly(frame_t):
+                partly.append(f"of vehicle {name} {rel.partly(frame_t)}")
+    if partly:
+        warnings.warn(f"{args.truth}: the truth {'; '.join(partly)}: the scores are over those times alone, a final "
+                      "error at the last of them", UserWarning, stacklevel=1)
     for a, b, _ in fleet.ranged_pairs() if truth is not None else ():
         if a in truth and b in truth:
             pair_truth(truth, a, b, args.truth).check_covers(frame_t, args.truth)

@@ -29,6 +29,7 @@ from relloc.io.log import (
     log_settings,
     read_estimates,
     read_log,
+    record_times,
     write_log,
 )
 from relloc.pipeline import _check_finite, strict_json
@@ -464,6 +465,19 @@ def test_a_truth_that_covers_none_of_the_log_is_one_line_before_any_work(tmp_pat
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and "covers none of the log's times (t = 20 to 100 s)" in err, err
         assert not (tmp_path / command).exists()
+    # a truth of the first half only: scored over it, and said so (a review's: a one-row truth scored without a word)
+    half = tmp_path / "half.csv"
+    half.write_text("\n".join([lines[0]] + [line for line in lines[1:] if float(line.split(",")[0]) <= 50]) + "\n")
+    log = read_log(tmp_path / "sim" / "log.csv")
+    times = record_times(log)
+    inside = int(np.count_nonzero(times <= 50.0))
+    with pytest.warns(UserWarning) as caught:
+        assert main(["filter", str(tmp_path / "sim" / "log.csv"), "--truth", str(half), "--out", str(tmp_path / "h"),
+                     "--no-progress"]) == 0
+    said = [str(w.message) for w in caught]
+    assert (f"{half}: the truth covers {inside} of the log's {len(times)} times ({100 * inside / len(times):.0f} %; "
+            "the truth t = 0 to 50 s, the log 0 to 100 s): the scores are over those times alone, a final error at "
+            "the last of them") in said, said
 
 
 @pytest.mark.parametrize("make, message", [

@@ -189,6 +189,18 @@ class Truth:
         times = np.asarray(times, dtype=float)
         return (times >= self.t[0]) & (times <= self.t[-1])
 
+    def partly(self, times) -> str | None:
+        """Where the truth covers under 99 % of `times` (a log's), how much: scores are over those
+        times alone, a final error at the last of them (a review's: a truth of one row scored a
+        100 s log without a word; MR.CLAM's Vicon ends 128 s before its logs)."""
+        times = np.asarray(times, dtype=float)
+        share = float(np.mean(self.covers(times))) if len(times) else 1.0
+        if share >= 0.99:
+            return None
+        return (f"covers {int(np.count_nonzero(self.covers(times)))} of the log's {len(times)} times ({100 * share:.0f} "
+                f"%; the truth t = {self.t[0]:.10g} to {self.t[-1]:.10g} s, the log {times.min():.10g} to "
+                f"{times.max():.10g} s)")
+
     def check_covers(self, times, source="truth") -> "Truth":
         """This truth, or an error where it covers none of `times` (a log's): there would be nothing
         to score, found before the work rather than after it."""
