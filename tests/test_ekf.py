@@ -275,3 +275,28 @@ def test_a_polar_update_past_the_origin_keeps_the_range_positive_and_the_same_ga
     np.testing.assert_allclose(polar.moments(polar.cartesian(got), S_got)[0], sample, atol=4e-5)
     assert np.sign(polar.moments(polar.cartesian(got), S_got)[0, 0, 2]) == np.sign(sample[0, 2])
     assert np.linalg.norm(J @ cov @ J.T - sample) < 1e-3  # near the linear map too
+
+
+def test_a_hypothesis_is_sound_where_its_covariance_has_a_cholesky_factor():
+    """_sound: positive definite by its Cholesky pivots. A review's find: Sylvester's determinant,
+    expanded, came out at or below zero by rounding for P of eigenvalues 1e-7, 1e-6 and 5e3 (which
+    Cholesky factors), so a sound hypothesis was frozen as diverged."""
+    from relloc.filter import ekf
+    from relloc.filter.bank import _sound
+
+    x = np.array([10.0, 0.0, 0.0])
+    Q, _ = np.linalg.qr(np.random.default_rng(1).normal(size=(3, 3)))
+    for small in (1e-3, 1e-5, 1e-7):
+        P = (Q * [small, 10 * small, 5e3]) @ Q.T
+        P = 0.5 * (P + P.T)
+        np.linalg.cholesky(P)
+        assert _sound(x, ekf.entries(P), 1e4), small
+    # every 2x2 leading minor positive, the whole not: an eigenvalue below zero
+    P = np.array([[1.0, 0.9, 0.9], [0.9, 1.0, -0.9], [0.9, -0.9, 1.0]])
+    assert np.linalg.eigvalsh(P)[0] < 0 and P[0, 0] * P[1, 1] - P[0, 1] ** 2 > 0
+    assert not _sound(x, ekf.entries(P), 1e4)
+    assert not _sound(x, ekf.entries(-np.eye(3)), 1e4) and not _sound(x, ekf.entries(np.diag([1.0, -1.0, 1.0])), 1e4)
+    assert not _sound(x, ekf.entries(np.diag([1.0, 1.0, np.inf])), 1e4)
+    assert not _sound(x, ekf.entries(np.diag([1.0, 1.0, np.nan])), 1e4)
+    assert not _sound(np.array([2e4, 0.0, 0.0]), ekf.entries(np.eye(3)), 1e4)  # beyond the limit
+    assert _sound(x, ekf.entries(np.eye(3)), 1e4)

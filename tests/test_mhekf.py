@@ -247,15 +247,16 @@ def test_hypotheses_as_likely_as_the_winner_elsewhere_are_counted(tmp_path, caps
         k = right.winner(rule)
         assert np.hypot(*(right.x[-1, k, :2] - paper.truth.x[-1, :2])) < 1.5  # 0.43 m
         assert len(right.elsewhere(rule)) == 0
-    # two others made as likely: one a sigma from the winner (not counted, its heading 2 pi on: the
-    # same), one 5 sigmas (counted)
+    # three others made as likely: one a sigma from the winner (not counted, its heading 2 pi on: the
+    # same), one 4 sigmas (not counted: a difference's region is under twice P), one 5 sigmas (counted)
     k = right.winner("chi")
     root = np.linalg.cholesky(right.covariance(k)[-1])  # a sigma along each of its axes: root's columns
     x, loglik = right.x.copy(), right.loglik.copy()
-    beside, away = [i for i in range(right.n) if i != k and not right.diverged[i]][:2]
+    beside, between, away = [i for i in range(right.n) if i != k and not right.diverged[i]][:3]
     x[-1, beside] = x[-1, k] + root @ [1.0, 0.0, 0.0] + [0.0, 0.0, 2 * np.pi]  # 0.5 under twice P
+    x[-1, between] = x[-1, k] + root @ [0.0, 0.0, 4.0]  # 8 under twice P, 16 under P: a review's mutant
     x[-1, away] = x[-1, k] + root @ [0.0, 5.0, 0.0]  # 12.5, above chi-square(3)'s 99 %: 11.345
-    loglik[-1, [beside, away]] = loglik[-1, k] - 0.5
+    loglik[-1, [beside, between, away]] = loglik[-1, k] - 0.5
     made = replace(right, x=x, loglik=loglik)
     assert made.winner("chi") == k and list(made.elsewhere("chi")) == [away]
     # every hypothesis diverged, the winner's covariance not finite: each as likely counts, no error
@@ -273,7 +274,7 @@ def test_hypotheses_as_likely_as_the_winner_elsewhere_are_counted(tmp_path, caps
     assert main(["filter", str(tmp_path / "still.csv"), "--out", str(tmp_path / "f"), "--no-progress"]) == 0
     line = [x for x in capsys.readouterr().out.splitlines() if x.startswith("filter: AMBIGUOUS")]
     assert len(line) == 1 and " at least as likely end outside its 99 % region, up to 20 m from it: " in line[0], line
-    processed = process(sim.log, Settings(sigma_rho=0.1, p0_sigma_xy=1.0))
+    processed = process(sim.log, Settings(sigma_rho=0.1, p0_sigma_xy=1.0), sim.truth)  # with truth: every key
     summary = processed.summary.to_json()["filter"]
     assert summary["ambiguous"] and summary["as_likely_elsewhere"] == len(others)
     from relloc.evaluation import plots
@@ -286,7 +287,7 @@ def test_hypotheses_as_likely_as_the_winner_elsewhere_are_counted(tmp_path, caps
                      + ("; smoother AMBIGUOUS" if processed.summary.smoother.ambiguous else "")]  # errors.png's title
     keys = list(summary)
     assert keys.index("leads_from") + 1 == keys.index("as_likely_elsewhere") == keys.index("ambiguous") - 1
-    assert keys[-2:] == ["accuracy", "online_accuracy"] or "accuracy" not in keys
+    assert keys[-2:] == ["accuracy", "online_accuracy"], keys  # docs/formats.md's order (a review's: it was vacuous)
 
 
 def test_a_chi_count_winner_the_likelihood_puts_elsewhere_is_flagged():

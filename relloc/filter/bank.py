@@ -334,14 +334,20 @@ def _inputs(log: Log, times, t0: float, settings: Settings):
 @njit(**ekf.JIT)
 def _sound(x, p, limit):
     """Whether a hypothesis holds a finite state within `limit` of the origin and a finite positive
-    definite P (Sylvester's criterion) with position variances under limit^2. Every comparison with
-    a NaN is False, and an infinite entry other than P[2, 2] fails one of them."""
-    a, b, c, d, e, f = p[0], p[1], p[2], p[3], p[4], p[5]
-    m2 = a * d - b * b
-    det = m2 * f - a * e * e - d * c * c + 2.0 * b * c * e  # of [[a, b, c], [b, d, e], [c, e, f]]
+    definite P (its Cholesky pivots all positive: a review's find, the determinant expanded came out
+    at or below zero by rounding for a P of condition 1e10 that Cholesky factors) with position
+    variances under limit^2. Every comparison with a NaN is False, and an infinite entry other than
+    P[2, 2] fails one of them."""
+    a, b, c, d, e, f = p[0], p[1], p[2], p[3], p[4], p[5]  # [[a, b, c], [b, d, e], [c, e, f]]
     limit2 = limit * limit
-    return (abs(x[0]) <= limit and abs(x[1]) <= limit and math.isfinite(x[2]) and a > 0 and a <= limit2
-            and d <= limit2 and m2 > 0 and det > 0 and f < math.inf)
+    if not (abs(x[0]) <= limit and abs(x[1]) <= limit and math.isfinite(x[2]) and a > 0 and a <= limit2
+            and d <= limit2 and f < math.inf):
+        return False
+    d2 = d - b * b / a
+    if not d2 > 0:
+        return False
+    e2 = e - b * c / a
+    return f - c * c / a - e2 * e2 / d2 > 0
 
 
 @njit(**ekf.JIT)
