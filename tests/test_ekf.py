@@ -300,3 +300,32 @@ def test_a_hypothesis_is_sound_where_its_covariance_has_a_cholesky_factor():
     assert not _sound(x, ekf.entries(np.diag([1.0, 1.0, np.nan])), 1e4)
     assert not _sound(np.array([2e4, 0.0, 0.0]), ekf.entries(np.eye(3)), 1e4)  # beyond the limit
     assert _sound(x, ekf.entries(np.eye(3)), 1e4)
+
+
+def test_a_zero_predicted_range_leaves_the_hypothesis_as_it_is():
+    """range_update1's contract (a review's find: untested): at a predicted range of zero there is
+    no direction to update along; x and P stay, the innovation is returned with variance sigma_rho^2."""
+    for polar_state in (False, True):
+        x = np.array([0.0, 0.0 if not polar_state else 0.4, 0.3])
+        p = ekf.entries(np.diag([4.0, 4.0, 0.1]))
+        x_out, p_out = np.empty(3), np.empty(6)
+        nu, s = ekf.range_update1(x, p, 2.5, 0.5, 0.7, False, polar_state, x_out, p_out)
+        assert (nu, s) == (2.5, 0.25) and np.array_equal(x_out, x) and np.array_equal(p_out, p), polar_state
+
+
+def test_a_first_range_at_or_below_zero_puts_the_guesses_on_a_circle_of_one_sigma():
+    """initial_guesses: a first range at or below zero (noise on a close pass) gives a circle of
+    p0_sigma_xy's radius, the bearing unknown (a review's find: untested)."""
+    from dataclasses import replace
+
+    from relloc.io.log import RANGE
+
+    log = simulate(seed=1).log
+    first = int(np.flatnonzero(log.kind == RANGE)[0])
+    x0, _ = initial_guesses(log, Settings(n_eta=8, p0_sigma_xy=0.7))
+    assert np.allclose(np.hypot(x0[:, 0], x0[:, 1]), log.range[first])
+    for value in (0.0, -0.003):
+        ranges = log.range.copy()
+        ranges[first] = value
+        x0, _ = initial_guesses(replace(log, range=ranges), Settings(n_eta=8, p0_sigma_xy=0.7))
+        assert np.allclose(np.hypot(x0[:, 0], x0[:, 1]), 0.7), value

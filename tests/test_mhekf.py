@@ -1,5 +1,6 @@
 """The MHEKF: initial guesses, the sizing rule, scores, selection, and divergence handling."""
 
+import itertools
 import math
 import warnings
 
@@ -194,6 +195,11 @@ def test_candidates_search_beyond_the_neighbours_of_the_best():
     assert bank.candidates(3, apart=2.5) == [0, 1, 3]
     assert bank.candidates(1, apart=2.5) == [0]
     assert bank.candidates(3, apart=100.0) == [0, 1, 2]
+    # the heading's difference wrapped: of the six headings at one bearing, any two the fewer steps
+    # apart either way round, 2 sigmas a step (a review's find: unwrapped, the rankings above held)
+    for a, b in itertools.combinations(range(6), 2):
+        steps = min(b - a, 6 - (b - a))
+        assert bank._apart2([a], [b])[0, 0] == pytest.approx((2.0 * steps) ** 2, rel=0.01), (a, b)
 
 
 @pytest.mark.parametrize("filter_settings", [PAPER_FILTER, {}], ids=["paper EKF", "polar"])

@@ -53,6 +53,25 @@ def test_curved_covariance_is_the_second_moment_of_the_polar_gaussian():
     assert u @ P[0, :2, :2] @ u < 0.0626 and u @ C[:2, :2] @ u > 0.0626 * 1.2
 
 
+def test_curved_covariance_holds_range_and_bearing_correlated():
+    """The second moment where range and bearing are strongly correlated (-0.98), as the range-
+    bearing cross terms of `moments` matter there (a review's find: the case above has none, and
+    two mutants of those terms passed it): each entry within five standard errors of a Monte Carlo."""
+    rng = np.random.default_rng(5)
+    x = np.array([[30.0, 20.0, 0.3]])
+    a = rng.normal(size=(3, 3)) * [[2.0], [0.3], [0.4]]
+    S = a @ a.T
+    assert S[0, 1] / np.sqrt(S[0, 0] * S[1, 1]) < -0.9
+    J = jacobian(x)[0]
+    Jinv = np.linalg.inv(J)
+    z = rng.multivariate_normal(coordinates(x)[0], S, size=2_000_000)
+    d = np.column_stack([z[:, 0] * np.cos(z[:, 1]), z[:, 0] * np.sin(z[:, 1]), z[:, 2]]) - x[0]
+    sampled = d.T @ d / len(d)
+    se = np.sqrt((np.einsum("ni,nj->ij", d**2, d**2) / len(d) - sampled**2) / len(d))
+    C = curved_covariance(x, (Jinv @ S @ Jinv.T)[None])[0]
+    assert np.all(np.abs(C - sampled) < 5 * se), np.abs(C - sampled) / se
+
+
 def test_curved_covariance_is_the_plain_one_when_the_bearing_is_well_known():
     x, P, _ = _weak_bearing_case()
     small = P * 1e-6

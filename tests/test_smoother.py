@@ -314,6 +314,39 @@ def test_bound_at_the_truth_matches_the_smoothers_own_covariance():
     assert rmse(errors(best.t, best.x, sim.truth))[0] < 1.2 * rms_sigmas(crb)[0]  # measured 1.40 m
 
 
+def test_the_smoothers_covariance_is_the_curved_second_moment_of_its_marginals():
+    """smoother.csv's covariance: the joint marginals' Gaussian in range, bearing and heading as its
+    second moment in x, y and heading (polar.curved_covariance), wider along the line of sight than
+    the plain mapping, the range circle bending across the bearing's spread (a review's find:
+    dropping it passed every smoother test). Paper case seed 1: up to 10 % wider."""
+    from relloc.filter import polar
+    from relloc.smoother.covariance import covariances
+
+    sim = simulate(seed=1)
+    settings = Settings(n_eta=36)
+    problem = Problem(sim.log, settings)
+    best = choose(sim.log, run_mhekf(sim.log, settings), settings, problem).best
+    plain, regularised = covariances(problem, best.values, best.x)
+    assert not regularised
+    np.testing.assert_allclose(best.P, polar.curved_covariance(best.x, plain), rtol=1e-12, atol=0)
+    u = best.x[:, :2] / np.linalg.norm(best.x[:, :2], axis=1, keepdims=True)
+    wider = np.einsum("ki,kij,kj->k", u, best.P[:, :2, :2], u) / np.einsum("ki,kij,kj->k", u, plain[:, :2, :2], u)
+    assert np.all(wider > 1.0) and wider.max() > 1.05  # measured 1.002-1.10
+
+
+def test_another_answer_is_a_rival_where_it_costs_about_as_much_and_ends_over_three_sigmas_away():
+    """solve.rivals: within ambiguity_cost of the cost, and over 1 m and 3 final sigmas away (a
+    review's find: the factor 3 was pinned by no test)."""
+    from relloc.smoother.solve import rivals
+
+    s = Settings()
+    near = s.ambiguity_cost / 2
+    assert rivals(10.0, 10.0 + near, 3.5, 1.0, s) and not rivals(10.0, 10.0 + near, 2.5, 1.0, s)
+    assert not rivals(10.0, 10.0 + near, 0.9, 0.1, s) and rivals(10.0, 10.0 + near, 1.1, 0.1, s)  # 1 m at least
+    assert not rivals(10.0, 10.0 + 2 * s.ambiguity_cost, 50.0, 1.0, s)  # far, but dearer
+    assert rivals(10.0, 5.0, 50.0, 1.0, s)  # a cheaper one elsewhere
+
+
 def test_bound_where_the_data_leave_the_bearing_open_says_so():
     """Three 30 s bursts (the dropout-bursts sweep, seed 6): at the truth the graph leaves the
     bearing undetermined; the bound is the graph's own marginals (wider than the first range's
