@@ -173,7 +173,8 @@ def cmd_simulate(args) -> int:
     drops = _simulated_dropouts(args, scenario.fleet is not None)
     out = Path(args.out)
     if scenario.fleet is not None:  # a fleet log and its world truth; the dropouts per link
-        fleet = fleet_sim.simulate_fleet(replace(scenario.fleet, motion=cfg), args.seed)
+        with _named(scenario.path):
+            fleet = fleet_sim.simulate_fleet(replace(scenario.fleet, motion=cfg), args.seed)
         log = fleet_sim.apply_dropouts(drops, fleet.log, args.seed)
         with staged_folder(out, ("log.csv", "truth.csv")) as stage:  # both or neither
             write_fleet_log(log, stage / "log.csv")
@@ -182,13 +183,23 @@ def cmd_simulate(args) -> int:
               f"{len(log.ranged_pairs())} pair{'s' * (len(log.ranged_pairs()) != 1)} ranged) and {out / 'truth.csv'} "
               "(world poses)")
         return 0
-    sim = simulate(cfg, args.seed)
+    with _named(scenario.path):
+        sim = simulate(cfg, args.seed)
     log = drops.apply(sim.log, args.seed)
     with staged_folder(out, ("log.csv", "truth.csv")) as stage:  # both or neither
         write_log(log, stage / "log.csv")
         write_truth(sim.truth, stage / "truth.csv")
     print(f"wrote {out / 'log.csv'} ({len(log)} rows) and {out / 'truth.csv'}")
     return 0
+
+
+@contextlib.contextmanager
+def _named(path):
+    """A ValueError of the work on a scenario (too large to simulate) named by its file."""
+    try:
+        yield
+    except ValueError as err:
+        raise ValueError(f"{path}: {err}") from None
 
 
 def cmd_filter(args) -> int:

@@ -1,6 +1,7 @@
 """Worker processes for independent runs (a sweep's, a fleet's pairwise MHEKFs): spawned, leaving
 Ctrl-C to the parent, which kills them on an interrupt, and exiting once the parent is gone; forked
-ones for a fleet's search and softer solves, which read a graph too large to send."""
+ones for a fleet's search and softer solves, which read a graph too large to send; and the
+machine's resources (its cores, its free memory)."""
 
 from __future__ import annotations
 
@@ -11,6 +12,15 @@ import threading
 import time
 from concurrent.futures import ProcessPoolExecutor
 from contextlib import contextmanager
+
+
+def free_memory() -> int | None:
+    """The machine's free memory in bytes (None where the system does not say): what a run that
+    would not fit is refused against, before it swaps or is killed."""
+    try:
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (AttributeError, ValueError, OSError):  # no such figure on this system
+        return None
 
 
 def default_workers() -> int:

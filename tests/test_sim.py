@@ -1,11 +1,14 @@
 """The simulator: seeded, consistent with the model, written and read back unchanged."""
 
+import re
+
 import numpy as np
 
 from relloc import SimConfig, read_log, read_truth, simulate, write_log, write_truth
 from relloc.filter import model
 from relloc.geometry import wrap
 from relloc.io.log import ODOM, RANGE
+from relloc.sim.scenario import SCENARIO_DIR
 
 
 def test_seeded_and_reproducible():
@@ -50,3 +53,18 @@ def test_round_trip(tmp_path):
     for name in sim.log.__dataclass_fields__:
         assert np.array_equal(getattr(log, name), getattr(sim.log, name), equal_nan=True), name
     assert np.array_equal(truth.x, sim.truth.x) and np.array_equal(truth.t, sim.truth.t)
+
+
+def test_a_case_too_large_to_simulate_is_one_line_naming_its_file(tmp_path, capsys):
+    """A review's find: duration 1e9 s ended in a traceback (7 TiB asked for), rate 1e6 Hz ran on
+    unchecked; now each is refused before the work, naming the file and what to change."""
+    from relloc.cli import main
+
+    text = (SCENARIO_DIR / "paper-mhekf.toml").read_text()
+    for key, value in (("duration", "1e9"), ("rate", "1e6")):
+        case = tmp_path / f"{key}.toml"
+        case.write_text(re.sub(rf"(?m)^{key} = .*$", f"{key} = {value}", text))
+        assert main(["simulate", str(case), "--out", str(tmp_path / key)]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith(f"relloc: error: {case}: simulating ") and err.count("\n") == 1, err
+        assert "GiB free: shorten duration or lower rate or fine_rate" in err and not (tmp_path / key).exists()

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import os
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -17,6 +16,7 @@ from relloc.geometry import wrap
 from relloc.io.log import RANGE, Log, check_log, record_times, write_estimates
 from relloc.progress import bar as progress_bar
 from relloc.settings import Settings, check_choice, rule_name
+from relloc.workers import free_memory
 
 # [nats] final log-likelihoods this close to the best's are not told apart by the filter (a ratio of
 # e): with many ranges only neighbours of the best are (the paper case, seeds 0-4: none apart); with
@@ -289,11 +289,8 @@ def check_memory(records: int, n: int, kept: int) -> None:
     """Refuse a bank whose guesses and record would not fit in the machine's free memory (a
     ValueError naming what to change), rather than let the machine swap or the process be killed."""
     need = n * (3 + 9) * 8 + records * (n * (3 * 8 + 4 + 8) + kept * len(ekf.ENTRIES) * 8)
-    try:
-        free = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
-    except (AttributeError, ValueError, OSError):  # no such figure on this system
-        return
-    if need > free:
+    free = free_memory()
+    if free is not None and need > free:
         raise ValueError(f"the bank's record of {n} hypotheses over {records} times needs {need / 2**30:.1f} GiB, "
                          f"more than the {free / 2**30:.1f} GiB free: use fewer hypotheses (n_eta, n_psi)")
 
