@@ -60,7 +60,13 @@ def _given(args):
         raise LogError(f"--truth {args.truth}: no such file")
     if args.truth and Path(args.truth).is_dir():
         raise LogError(f"--truth {args.truth}: a folder, not a truth file")
-    return load_scenario(args.settings) if args.settings else None
+    if not args.settings:
+        return None
+    given = load_scenario(args.settings)
+    if not given.estimator_keys:  # a review's find: a file of [simulation] alone gave relloc's defaults silently
+        raise ScenarioError(f"--settings {args.settings}: sets no key of an [estimator] table, so nothing the "
+                            "estimator uses; give a file that does, or leave --settings out for the log's own")
+    return given
 
 
 def _settings(args, log, given) -> Settings:
@@ -725,6 +731,10 @@ class _Parser(argparse.ArgumentParser):
     """A bad option ends with one line naming it (argparse's own way prints the usage first)."""
 
     def error(self, message):
+        """One line; a missing command names the commands there are (a review's find: it did not)."""
+        for action in self._actions:
+            if isinstance(action, argparse._SubParsersAction) and message.endswith(f"required: {action.dest}"):
+                message += f" (one of {', '.join(action.choices)}; {self.prog} --help says what each does)"
         self.exit(2, f"{self.prog}: error: {message}\n")
 
 

@@ -839,3 +839,29 @@ def test_process_scores_the_filter_against_the_smoother_without_truth(tmp_path, 
     assert got["final_position_apart"] > 20 and got["outside_share"] > 0.9 and got["filter_nees"] > 100
     assert (f"filter against smoother: {got['position_rms_apart']:.2f} m and "
             f"{math.degrees(got['heading_rms_apart']):.2f} deg RMS apart") in printed
+
+
+def test_small_mistakes_of_a_new_user_are_one_clear_line(tmp_path, capsys):
+    """A review's finds: no command named only 'command' (now the commands there are); --out ''
+    wrote into the working folder; a --settings file setting no estimator key gave relloc's defaults
+    without a word. Each exits 2 with one line, and writes nothing."""
+    for argv, said in (([], "the following arguments are required: command (one of simulate, filter, process, "),
+                       (["import"], "the following arguments are required: source (one of mrclam, bag; ")):
+        with pytest.raises(SystemExit) as ended:
+            main(argv)
+        err = capsys.readouterr().err
+        assert ended.value.code == 2 and said in err and err.count("\n") == 1, err
+    assert main(["simulate", "paper-mhekf", "--seed", "1", "--out", str(tmp_path / "sim")]) == 0
+    log = str(tmp_path / "sim" / "log.csv")
+    empty = tmp_path / "empty.toml"
+    empty.write_text("[estimator]\n")
+    capsys.readouterr()
+    before = sorted(p.name for p in Path.cwd().iterdir())
+    for argv, said in ((["process", log, "--out", ""], "relloc: error: --out is empty: give the folder to write into"),
+                       (["import", "mrclam", str(tmp_path), "--pair", "1,2", "--out", ""], "relloc: error: --out is empty"),
+                       (["process", log, "--out", str(tmp_path / "o"), "--settings", str(empty)],
+                        f"relloc: error: --settings {empty}: sets no key of an [estimator] table")):
+        assert main(argv) == 2
+        err = capsys.readouterr().err
+        assert err.startswith(said) and err.count("\n") == 1, err
+    assert sorted(p.name for p in Path.cwd().iterdir()) == before and not (tmp_path / "o").exists()

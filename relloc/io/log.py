@@ -600,6 +600,8 @@ def check_out(out, names=(), reads=None) -> Path:
     cannot be written, holds a folder where an output file goes, or where an output would replace a
     file the run reads (`reads`: {what it is, its path}; a review's: the log as --out's smoother.csv
     was overwritten, and the next run failed on it)."""
+    if not str(out).strip():  # Path("") is the working folder (a review's find: --out '' wrote there)
+        raise ValueError("--out is empty: give the folder to write into")
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out {out}: exists and is not a folder")
@@ -622,6 +624,8 @@ def check_out(out, names=(), reads=None) -> Path:
 def check_file_out(path, option: str = "--out", in_place: bool = False) -> Path:
     """An output file a run can write, checked before the run's work (a ValueError naming the option);
     in_place: one written where it is (a result store), not replaced whole, so it must be writable."""
+    if not str(path).strip():
+        raise ValueError(f"{option} is empty: give the file to write")
     path = Path(path)
     if path.is_dir():
         raise ValueError(f"{option} {path}: is a folder; give the file to write")
