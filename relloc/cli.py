@@ -809,6 +809,18 @@ class _Version(argparse.Action):
         parser.exit()
 
 
+def _described(parser) -> None:
+    """Each command's --help opens with what it does, its one-line help (a review's find: none did),
+    its subcommands' too."""
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for shown in action._choices_actions:
+                command = action.choices[shown.dest]
+                if command.description is None:
+                    command.description = f"{shown.help[0].upper()}{shown.help[1:]}. docs/commands.md says more."
+                _described(command)
+
+
 def parser() -> argparse.ArgumentParser:
     p = _Parser(prog="relloc", description="relloc: where another vehicle is, and which way it points, from ranges and shared odometry.")
     p.add_argument("--version", action=_Version, help="show the installed version and exit")
@@ -885,7 +897,7 @@ def parser() -> argparse.ArgumentParser:
     w.set_defaults(func=cmd_sweep)
 
     rp = sub.add_parser("report", help="a result store as DIR/runs.csv, DIR/summary.md and plots")
-    rp.add_argument("results", metavar="RESULTS.sqlite")
+    rp.add_argument("results", metavar="RESULTS.sqlite", help="a result store relloc sweep wrote")
     rp.add_argument("--out", required=True, help="output folder")
     rp.add_argument("--markdown", nargs="+", default=[], metavar="PAGE",
                     help="docs pages whose sweep tables (markers table:sweep-NAME) to rewrite from the store")
@@ -901,6 +913,7 @@ def parser() -> argparse.ArgumentParser:
     g.add_argument("--out", default="graphs", help="output folder (default: graphs)")
     g.add_argument("--seed", type=_count(0), default=1, help="the simulations' seed (default 1)")
     g.set_defaults(func=cmd_figures)
+    _described(p)
     return p
 
 
