@@ -484,8 +484,9 @@ def _process_fleet(args, given) -> int:
             rel = pair_truth(truth, name, frame, args.truth).check_covers(frame_t, args.truth)
             if name in ranged:
                 rel.check_covers(record_times(fleet.pair(name, frame)), args.truth)
-            if name != frame and rel.partly(frame_t):
-                partly.append(f"of vehicle {name} {rel.partly(frame_t)}")
+            part = rel.partly(frame_t) if name != frame else None
+            if part:
+                partly.append(f"of vehicle {name} {part}")
     if partly:
         warnings.warn(f"{args.truth}: the truth {'; '.join(partly)}: the scores are over those times alone, a final "
                       "error at the last of them", UserWarning, stacklevel=1)

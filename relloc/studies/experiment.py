@@ -32,7 +32,8 @@ from relloc.smoother.solve import Choice, SmoothResult, above_limit, choose
 
 METRICS = ("ranges", "hypotheses",
            "filter_hypothesis", "filter_position_rmse", "filter_heading_rmse", "filter_final_error", "filter_nees",
-           "filter_right_basin", "filter_ambiguous", "filter_nees_vs_smoother", "filter_online_position_rmse", "filter_online_heading_rmse",
+           "filter_right_basin", "filter_ambiguous", "filter_nees_vs_smoother", "filter_online_position_rmse",
+           "filter_online_heading_rmse",
            "smoother_hypothesis", "smoother_position_rmse", "smoother_heading_rmse", "smoother_final_error",
            "smoother_nees", "smoother_right_basin", "ambiguous", "smoother_misfit",
            "bound_position_rms", "bound_heading_rms")
