@@ -937,8 +937,8 @@ def main(argv=None) -> int:
                 print(f"relloc: error: {err}", file=sys.stderr)
                 return 2
             if isinstance(err, OSError):  # the disk full, a file that vanished: one line, not a traceback
-                print(f"relloc: error: {err.filename or ''}{': ' if err.filename else ''}{err.strerror or err}",
-                      file=sys.stderr)
+                where = err.filename or (f"--out {args.out}" if getattr(args, "out", None) else "")
+                print(f"relloc: error: {where}{': ' if where else ''}{err.strerror or err}", file=sys.stderr)
                 return 2
             raise
 

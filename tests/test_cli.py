@@ -631,6 +631,18 @@ def test_simulate_writes_both_files_or_neither(tmp_path, monkeypatch):
     assert sorted(p.name for p in tmp_path.iterdir()) == []
 
 
+def test_a_full_disk_without_a_file_named_names_the_output(tmp_path, monkeypatch, capsys):
+    """A review's find: the disk full while writing said only 'No space left on device'."""
+    from relloc import cli
+
+    def full(*args, **kwargs):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(cli, "write_truth", full)
+    assert main(["simulate", "paper-single", "--out", str(tmp_path / "sim")]) == 2
+    assert capsys.readouterr().err == f"relloc: error: --out {tmp_path / 'sim'}: No space left on device\n"
+
+
 def test_a_mostly_blind_log_warns_and_says_its_blind_share(tmp_path):
     """Issue 21: odometry with ranges only at the start was processed with `dropouts: spans 0` and
     no word that nearly all of it is blind (the smoother's crawl there: tests/test_smoother.py)."""
