@@ -123,9 +123,10 @@ def all_hypotheses_errors(result, truth, path, winner=None):
 def chi_counts(result, path, winner=None):
     """Cumulative chi-count of every hypothesis (fig. 8)."""
     fig, ax = plt.subplots(figsize=(7, 4.5))
-    for i in range(result.n):
-        ax.plot(result.t, result.chi[:, i], lw=1.6 if i == winner else 0.6, color="k" if i == winner else None)
-    ax.plot(result.t, result.n_ranges, "k:", label="ranges so far")
+    for i in range(result.n):  # the chosen on top, and named (a review's: it lay under the ranges' line)
+        ax.plot(result.t, result.chi[:, i], lw=1.6 if i == winner else 0.6, color="k" if i == winner else None,
+                zorder=3 if i == winner else 2, label=f"chosen: hypothesis {i}" if i == winner else None)
+    ax.plot(result.t, result.n_ranges, ":", color="0.5", lw=1.2, zorder=1, label="ranges so far")
     ax.set_xlabel("t [s]")
     ax.set_ylabel("cumulative chi-count")
     ax.set_title("Cumulative chi-count per hypothesis" + (" (black: chosen)" if winner is not None else ""))
