@@ -158,10 +158,11 @@ ODOMETRY_GAP_S = 10.0  # a vehicle's odometry silent longer than this is warned 
 
 def odometry_gaps(log, vehicles: dict, frame, source: str) -> list[tuple]:
     """(name, start, end) of each stretch of the log's span over ODOMETRY_GAP_S long without a
-    message of a vehicle's odometry (before its first, between two, after its last), `vehicles`
+    message of a vehicle's odometry, before its first or after its last, or between two of the
+    `frame` vehicle's own (the others' are the link's dropouts, counted as such), `vehicles`
     {code: name}, each warned of: there the estimator takes the vehicle to stand still (before its
     first message) or holds its last message, its noise growing, so the ranges alone place it; and
-    the estimates, at the `frame` vehicle's odometry times, have none there (a review's find: with
+    the estimates, at the frame vehicle's odometry times, have none there (a review's find: with
     vehicle 2's odometry stopping at 50 s of 100, smoother.csv ended at 50 s, without a word)."""
     found = []
     for code, name in vehicles.items():
@@ -169,7 +170,10 @@ def odometry_gaps(log, vehicles: dict, frame, source: str) -> list[tuple]:
         if not len(times):
             continue
         edges = np.concatenate([[log.t[0]], times, [log.t[-1]]])
-        for i in np.flatnonzero(np.diff(edges) > ODOMETRY_GAP_S):
+        long = np.diff(edges) > ODOMETRY_GAP_S
+        if code != frame:
+            long[1:-1] = False
+        for i in np.flatnonzero(long):
             start, end = float(edges[i]), float(edges[i + 1])
             found.append((name, start, end))
             how = ("the vehicle is taken to stand still until its first message" if i == 0 else

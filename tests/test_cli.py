@@ -682,7 +682,8 @@ def test_a_vehicles_odometry_that_starts_late_stops_early_or_pauses_is_warned_of
     """A review's find: vehicle 2's odometry stopping at 50 s of 100 (smoother.csv then ended at
     50 s), or vehicle 1's starting at 50 s (taken to stand still before it: 79 m RMSE), passed
     without a word and were no dropouts; now each is warned of, naming the vehicle and the span,
-    and counted (either vehicle's odometry, from the log's start too)."""
+    as is a pause over 10 s of the frame's own (vehicle 2's), and counted (either vehicle's
+    odometry, from the log's start too)."""
     from relloc.pipeline import dropout_spans, odometry_gaps
 
     log = simulate(seed=1).log  # 100 s
@@ -690,6 +691,12 @@ def test_a_vehicles_odometry_that_starts_late_stops_early_or_pauses_is_warned_of
     cases = {"stops": (odom & (log.vehicle == 2) & (log.t > 50.0), "2", 50.0, 100.0, ", to the log's end"),
              "starts late": (odom & (log.vehicle == 1) & (log.t < 50.0), "1", 0.0, 50.0, ""),
              "pauses": (odom & (log.vehicle == 2) & (log.t > 30.0) & (log.t < 60.0), "2", 30.0, 60.0, "")}
+    # vehicle 1's odometry pausing is the link's dropout: counted, not warned of
+    paused = log.select(~(odom & (log.vehicle == 1) & (log.t > 30.0) & (log.t < 60.0)))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert odometry_gaps(paused, {1: "1", 2: "2"}, 2, "log.csv") == []
+    assert dropout_spans(paused) == pytest.approx(np.array([[30.0, 60.0]]), abs=0.11)
     for case, (cut, name, start, end, to_end) in cases.items():
         gapped = log.select(~cut)
         with pytest.warns(UserWarning) as caught:
