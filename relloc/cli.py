@@ -56,6 +56,9 @@ def _given(args):
     """--settings' scenario, whose estimator settings are used (None without them): read before the
     log, so that a misspelt name is an error before any work; a --truth that is not there is one
     too, named as the option."""
+    for option, value in (("--truth", args.truth), ("--settings", args.settings)):
+        if value is not None and not value.strip():  # a review's find: '' was taken for none given
+            raise ValueError(f"{option} is empty: give the file (or leave {option} out)")
     if args.truth and not Path(args.truth).exists():
         raise LogError(f"--truth {args.truth}: no such file")
     if args.truth and Path(args.truth).is_dir():

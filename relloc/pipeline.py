@@ -156,6 +156,13 @@ def blind_share(range_times, t, vehicle: str | None = None) -> float:
 ODOMETRY_GAP_S = 10.0  # a vehicle's odometry silent longer than this is warned of (odometry_gaps)
 
 
+def _span(log) -> tuple[float, float]:
+    """The first and last time of the log's odometry and ranges: heading rows before them (a
+    review's: rows at t = 0 before odometry from 20 s) are no stretch of the estimates'."""
+    times = log.t[(log.kind == ODOM) | (log.kind == RANGE)]
+    return float(times.min()), float(times.max())
+
+
 def odometry_gaps(log, vehicles: dict, frame, source: str) -> list[tuple]:
     """(name, start, end) of each stretch of the log's span over ODOMETRY_GAP_S long without a
     message of a vehicle's odometry, before its first or after its last, or between two of the
@@ -165,11 +172,12 @@ def odometry_gaps(log, vehicles: dict, frame, source: str) -> list[tuple]:
     the estimates, at the frame vehicle's odometry times, have none there (a review's find: with
     vehicle 2's odometry stopping at 50 s of 100, smoother.csv ended at 50 s, without a word)."""
     found = []
+    first, last = _span(log)
     for code, name in vehicles.items():
         times = np.unique(log.t[(log.kind == ODOM) & (log.vehicle == code)])
         if not len(times):
             continue
-        edges = np.concatenate([[log.t[0]], times, [log.t[-1]]])
+        edges = np.concatenate([[first], times, [last]])
         long = np.diff(edges) > ODOMETRY_GAP_S
         if code != frame:
             long[1:-1] = False
@@ -191,6 +199,7 @@ def dropout_spans(log: Log, min_seconds: float = 1.0) -> np.ndarray:
     second, between two messages, from the last one to the log's end, or (the odometry) from the
     log's start to its first message; overlapping ones merged."""
     found = []
+    first, last = _span(log)
     streams = [(log.t[log.kind == RANGE], False)] + [
         (log.t[(log.kind == ODOM) & (log.vehicle == code)], True) for code in (1, 2)]
     for times, leading in streams:
@@ -198,10 +207,10 @@ def dropout_spans(log: Log, min_seconds: float = 1.0) -> np.ndarray:
             continue
         found.append(dropouts.gaps(times, min_seconds=min_seconds))
         period = np.median(np.diff(np.unique(times))) if len(np.unique(times)) > 1 else 0.0
-        if log.t[-1] - times[-1] > max(3.0 * period, min_seconds):
-            found.append(np.array([[times[-1], log.t[-1]]]))
-        if leading and times[0] - log.t[0] > max(3.0 * period, min_seconds):
-            found.append(np.array([[log.t[0], times[0]]]))
+        if last - times[-1] > max(3.0 * period, min_seconds):
+            found.append(np.array([[times[-1], last]]))
+        if leading and times[0] - first > max(3.0 * period, min_seconds):
+            found.append(np.array([[first, times[0]]]))
     spans = np.concatenate(found) if sum(map(len, found)) else np.empty((0, 2))
     merged = []  # a gap in the ranges and one in the odometry may overlap: their union
     for start, end in spans[np.argsort(spans[:, 0], kind="stable")]:

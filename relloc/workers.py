@@ -15,12 +15,29 @@ from contextlib import contextmanager
 
 
 def free_memory() -> int | None:
-    """The machine's free memory in bytes (None where the system does not say): what a run that
-    would not fit is refused against, before it swaps or is killed."""
+    """The memory a run may still take, in bytes (None where the system does not say): Linux's
+    MemAvailable (the page cache counts as free: a review's find, MemFree refused runs that fit),
+    within a cgroup's limit where one is set; what a run that would not fit is refused against,
+    before it swaps or is killed."""
+    free = None
     try:
-        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
-    except (AttributeError, ValueError, OSError):  # no such figure on this system
-        return None
+        with open("/proc/meminfo", encoding="ascii") as info:
+            free = next(int(line.split()[1]) * 1024 for line in info if line.startswith("MemAvailable:"))
+    except (OSError, StopIteration, ValueError, IndexError):
+        try:
+            free = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+        except (AttributeError, ValueError, OSError):  # no such figure on this system
+            pass
+    try:  # cgroup v2: its limit less what the group holds
+        with open("/sys/fs/cgroup/memory.max", encoding="ascii") as limit, \
+                open("/sys/fs/cgroup/memory.current", encoding="ascii") as current:
+            cap = limit.read().strip()
+            if cap != "max":
+                left = int(cap) - int(current.read().strip())
+                free = left if free is None else min(free, left)
+    except (OSError, ValueError):
+        pass
+    return free
 
 
 def default_workers() -> int:

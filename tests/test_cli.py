@@ -22,9 +22,11 @@ from relloc.evaluation.agreement import agreement
 from relloc.evaluation.metrics import RuleSummary
 from relloc.io.log import (
     ESTIMATE_COLUMNS,
+    HEADING,
     ODOM,
     PROCESS_OUTPUTS,
     RANGE,
+    Log,
     first_range,
     log_settings,
     read_estimates,
@@ -412,6 +414,10 @@ def test_process_removes_what_an_earlier_fleet_run_wrote_and_keeps_other_files(t
     assert main(["process", str(tmp_path / "sim" / "log.csv"), "--out", str(own), *quick]) == 0
     assert {p.name for p in own.iterdir()} == set(PROCESS_OUTPUTS) | {"map.png", "smoother_3.tum", "notes.txt"}
     assert (own / "truth.tum").read_text() == "the user's"
+    # again, over the summary of its own run: what it lists goes where not written again, no other file
+    assert main(["process", str(tmp_path / "sim" / "log.csv"), "--out", str(own), *quick]) == 0
+    assert {p.name for p in own.iterdir()} == set(PROCESS_OUTPUTS) | {"map.png", "smoother_3.tum", "notes.txt"}
+    assert (own / "map.png").read_text() == "the user's" == (own / "truth.tum").read_text()
     (own / "summary.json").write_text(json.dumps({"vehicles": {"3": {}}}))  # not relloc's: no settings
     assert main(["process", str(tmp_path / "sim" / "log.csv"), "--out", str(own), *quick]) == 0
     assert (own / "smoother_3.tum").exists() and (own / "map.png").exists()
@@ -437,6 +443,14 @@ def test_process_and_filter_refuse_an_output_that_would_replace_what_they_read(t
         replaced = same / (truth or log)
         assert err.startswith(f"relloc: error: --out {same}: an output would replace {replaced}, {what}"), err
     assert {p.name: p.read_bytes() for p in same.iterdir()} == before
+    # reached through a link (a review's find: it passed)
+    (tmp_path / "link.csv").symlink_to(same / "smoother.csv")
+    assert main(["process", str(tmp_path / "link.csv"), "--out", str(same), "--no-progress"]) == 2
+    assert f"an output would replace {tmp_path / 'link.csv'}, the log" in capsys.readouterr().err
+    # a folder where a fleet's per-vehicle file goes: before the work (it failed after it, half moved in)
+    (same / "smoother_2.tum").mkdir()
+    assert main(["process", str(tmp_path / "sim" / "log.csv"), "--out", str(same), "--no-progress"]) == 2
+    assert f"{same / 'smoother_2.tum'} is a folder, where an output file of that name goes" in capsys.readouterr().err
 
 
 def test_a_truth_that_covers_none_of_the_log_is_one_line_before_any_work(tmp_path, capsys):
@@ -697,6 +711,21 @@ def test_a_vehicles_odometry_that_starts_late_stops_early_or_pauses_is_warned_of
         warnings.simplefilter("error")
         assert odometry_gaps(paused, {1: "1", 2: "2"}, 2, "log.csv") == []
     assert dropout_spans(paused) == pytest.approx(np.array([[30.0, 60.0]]), abs=0.11)
+    # the threshold: 10 s (the frame's pauses of 9 and 11 s), and heading rows before the odometry
+    # are no stretch of it (a review's find: the time to the first odometry was counted from them)
+    for pause, warned in ((9.0, False), (11.0, True)):
+        gapped = log.select(~(odom & (log.vehicle == 2) & (log.t > 40.0) & (log.t < 40.0 + pause)))
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            assert len(odometry_gaps(gapped, {1: "1", 2: "2"}, 2, "log.csv")) == warned
+        assert len(caught) == warned, pause
+    late = log.select(log.t >= 20.0)
+    headed = Log.from_rows([0.0, 0.0, *late.t], [HEADING, HEADING, *late.kind], [1, 2, *late.vehicle],
+                           [np.nan, np.nan, *late.v], [np.nan, np.nan, *late.omega], [np.nan, np.nan, *late.range],
+                           [0.1, 0.2, *late.psi])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert odometry_gaps(headed, {1: "1", 2: "2"}, 2, "log.csv") == [] and len(dropout_spans(headed)) == 0
     for case, (cut, name, start, end, to_end) in cases.items():
         gapped = log.select(~cut)
         with pytest.warns(UserWarning) as caught:
@@ -862,8 +891,9 @@ def test_process_scores_the_filter_against_the_smoother_without_truth(tmp_path, 
 
 def test_small_mistakes_of_a_new_user_are_one_clear_line(tmp_path, capsys):
     """A review's finds: no command named only 'command' (now the commands there are); --out ''
-    wrote into the working folder; a --settings file setting no estimator key gave relloc's defaults
-    without a word. Each exits 2 with one line, and writes nothing."""
+    wrote into the working folder, --truth '' and --settings '' were taken for none; a --settings
+    file setting no estimator key gave relloc's defaults without a word. Each exits 2 with one
+    line, and writes nothing."""
     for argv, said in (([], "the following arguments are required: command (one of simulate, filter, process, "),
                        (["import"], "the following arguments are required: source (one of mrclam, bag; ")):
         with pytest.raises(SystemExit) as ended:
@@ -879,7 +909,10 @@ def test_small_mistakes_of_a_new_user_are_one_clear_line(tmp_path, capsys):
     for argv, said in ((["process", log, "--out", ""], "relloc: error: --out is empty: give the folder to write into"),
                        (["import", "mrclam", str(tmp_path), "--pair", "1,2", "--out", ""], "relloc: error: --out is empty"),
                        (["process", log, "--out", str(tmp_path / "o"), "--settings", str(empty)],
-                        f"relloc: error: --settings {empty}: sets no key of an [estimator] table")):
+                        f"relloc: error: --settings {empty}: sets no key of an [estimator] table"),
+                       (["filter", log, "--out", str(tmp_path / "o"), "--truth", ""], "relloc: error: --truth is empty"),
+                       (["process", log, "--out", str(tmp_path / "o"), "--settings", " "],
+                        "relloc: error: --settings is empty")):
         assert main(argv) == 2
         err = capsys.readouterr().err
         assert err.startswith(said) and err.count("\n") == 1, err

@@ -15,6 +15,7 @@ from relloc.io.fleet import (
     write_world_truth,
 )
 from relloc.io.log import ODOM, RANGE, LogError, Truth, read_log, read_truth, write_log, write_truth
+from relloc.sim.scenario import SCENARIO_DIR
 from relloc.sim.simulator import simulate
 
 EXAMPLE = """t,type,vehicle,v,omega,range,psi,peer
@@ -215,3 +216,22 @@ def test_an_imported_fleet_is_tidied_by_the_pair_rules_each_range_by_its_own_end
         check_fleet(tidy.select(~((tidy.kind == RANGE) & (tidy.range == 3.5))), "src")
     with pytest.raises(LogError, match="^src: no range row at all$"):
         check_fleet(tidy.select(tidy.kind != RANGE), "src")
+
+
+def test_a_fleet_truth_covering_part_of_the_log_is_warned_of_once(tmp_path):
+    """As a pair's (a review's find: the fleet's warning had no test): the truth's first half of a
+    fleet of four, one warning naming each vehicle it covers in part."""
+    from relloc.cli import main
+
+    text = (SCENARIO_DIR / "fleet-4.toml").read_text().replace("duration = 100.0", "duration = 40.0")
+    (tmp_path / "short.toml").write_text(text)
+    assert main(["simulate", str(tmp_path / "short.toml"), "--seed", "1", "--out", str(tmp_path / "sim")]) == 0
+    lines = (tmp_path / "sim" / "truth.csv").read_text().splitlines()
+    half = tmp_path / "half.csv"
+    half.write_text("\n".join([lines[0]] + [x for x in lines[1:] if float(x.split(",")[0]) <= 20.0]) + "\n")
+    with pytest.warns(UserWarning) as caught:
+        assert main(["process", str(tmp_path / "sim" / "log.csv"), "--truth", str(half), "--settings", "fleet-4",
+                     "--out", str(tmp_path / "out"), "--no-progress"]) == 0
+    said = [str(w.message) for w in caught if "the truth of vehicle" in str(w.message)]
+    assert len(said) == 1 and said[0].startswith(f"{half}: the truth of vehicle 2 covers "), said
+    assert all(f"of vehicle {v} covers " in said[0] for v in ("2", "3", "4")) and "the scores are over those" in said[0]

@@ -144,6 +144,15 @@ def test_the_filter_against_the_smoother_on_known_numbers():
     near = agreement((t, smoothed + [0.3, 0.0, 0.0], P), (t, smoothed))
     assert math.isclose(near.filter_nees, 0.09) and near.outside_share == 0.0
     assert agreement((t + 10.0, filtered, P), (t, smoothed)) is None  # no time in common
+    # each time its own difference and covariance, the last time's the final (a review's: constant ones hid both)
+    turned = smoothed.copy()
+    turned[:, 2] = [0.0, 0.1, 0.2, 0.3, 0.4]
+    moved = turned + np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 2.0, 0.0], [0.0, 0.0, 0.1], [2.0, 0.0, -0.2]])
+    scales = np.array([1.0, 2.0, 4.0, 1.0, 0.5])
+    got = agreement((t, moved, P * scales[:, None, None]), (t, turned))
+    assert math.isclose(got.final_position_apart, 2.0) and math.isclose(got.final_heading_apart, 0.2)
+    each = np.array([0.0, 1.0 / 2.0, 4.0 / (4.0 * 4.0), 0.01 / 0.01, 4.0 / 0.5 + 0.04 / 0.005])
+    assert math.isclose(got.filter_nees, each.mean()) and math.isclose(got.outside_share, 0.2)  # 16 > 11.345
 
 
 @pytest.mark.slow

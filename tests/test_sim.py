@@ -55,16 +55,23 @@ def test_round_trip(tmp_path):
     assert np.array_equal(truth.x, sim.truth.x) and np.array_equal(truth.t, sim.truth.t)
 
 
-def test_a_case_too_large_to_simulate_is_one_line_naming_its_file(tmp_path, capsys):
+def test_a_case_too_large_to_simulate_is_one_line_naming_its_file(tmp_path, capsys, monkeypatch):
     """A review's find: duration 1e9 s ended in a traceback (7 TiB asked for), rate 1e6 Hz ran on
-    unchecked; now each is refused before the work, naming the file and what to change."""
+    unchecked; now each is refused before the work, naming the file and what to change. With 1 GiB
+    free (as told): a pair's 100 s (about 7 MiB) and a fleet of four's run, 1e5 s or 1e5 Hz do not."""
     from relloc.cli import main
+    from relloc.sim import simulator
 
+    monkeypatch.setattr(simulator, "free_memory", lambda: 2**30)
     text = (SCENARIO_DIR / "paper-mhekf.toml").read_text()
-    for key, value in (("duration", "1e9"), ("rate", "1e6")):
+    assert main(["simulate", "paper-mhekf", "--out", str(tmp_path / "fits")]) == 0
+    assert main(["simulate", "fleet-4", "--out", str(tmp_path / "fleet")]) == 0
+    capsys.readouterr()
+    for key, value in (("duration", "1e5"), ("rate", "1e5")):
         case = tmp_path / f"{key}.toml"
         case.write_text(re.sub(rf"(?m)^{key} = .*$", f"{key} = {value}", text))
         assert main(["simulate", str(case), "--out", str(tmp_path / key)]) == 2
         err = capsys.readouterr().err
         assert err.startswith(f"relloc: error: {case}: simulating ") and err.count("\n") == 1, err
-        assert "GiB free: shorten duration or lower rate or fine_rate" in err and not (tmp_path / key).exists()
+        assert "GiB, more than the 1.0 GiB free: shorten duration or lower rate or fine_rate" in err
+        assert not (tmp_path / key).exists()

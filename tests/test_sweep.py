@@ -590,3 +590,18 @@ def test_a_sweep_plot_draws_the_filter_online_and_one_legend_under_several_serie
     assert online in one and len(one) == 4 and online not in older and len(older) == 3
     drawn = {line.get_label(): line.get_ydata() for line in figures[1].axes[0].lines}
     assert list(drawn[online]) == [20.0, 20.0]
+
+
+def test_a_runs_filter_nees_vs_smoother_is_relloc_process_s():
+    """runs.csv's filter_nees_vs_smoother is summary.json's filter_vs_smoother.filter_nees of relloc
+    process on the same log (a review's find: recording another figure under it passed every test)."""
+    from relloc import process, simulate
+    from relloc.sim.scenario import load_scenario
+    from relloc.studies.experiment import evaluate
+
+    scenario = load_scenario("paper-mhekf")
+    sim = simulate(scenario.sim, 2)
+    row = evaluate(sim, sim.log, scenario.settings).metrics
+    summary = process(sim.log, scenario.settings).summary
+    assert row["filter_nees_vs_smoother"] == pytest.approx(summary.filter_vs_smoother.filter_nees, rel=1e-9)
+    assert row["filter_nees_vs_smoother"] > 100  # seed 2: the filter 30 m off, outside its region throughout

@@ -197,9 +197,9 @@ class Truth:
         share = float(np.mean(self.covers(times))) if len(times) else 1.0
         if share >= 0.99:
             return None
-        return (f"covers {int(np.count_nonzero(self.covers(times)))} of the log's {len(times)} times ({100 * share:.0f} "
-                f"%; the truth t = {self.t[0]:.10g} to {self.t[-1]:.10g} s, the log {times.min():.10g} to "
-                f"{times.max():.10g} s)")
+        return (f"covers {int(np.count_nonzero(self.covers(times)))} of the {len(times)} times estimated "
+                f"({100 * share:.0f} %; the truth t = {self.t[0]:.10g} to {self.t[-1]:.10g} s, the estimates "
+                f"{times.min():.10g} to {times.max():.10g} s)")
 
     def check_covers(self, times, source="truth") -> "Truth":
         """This truth, or an error where it covers none of `times` (a log's): there would be nothing
@@ -609,15 +609,20 @@ def check_out(out, names=(), reads=None) -> Path:
         _writable_above(out, "--out")
     elif not _can_write(out):
         raise ValueError(f"--out {out}: cannot write in it")
-    for name in names:
-        if (out / name).is_dir():
-            raise ValueError(f"--out {out}: {out / name} is a folder, where the output file {name} goes")
+    there = list(out.iterdir()) if out.is_dir() else []
+    for entry in there:  # the patterns too (a review's: smoother_2.tum a folder failed after the work)
+        if entry.is_dir() and any(fnmatch.fnmatchcase(entry.name, name) for name in names):
+            raise ValueError(f"--out {out}: {entry} is a folder, where an output file of that name goes")
+    # each output's file as it would be written: a name (on a file system blind to case, whatever
+    # case the file has), or an existing file a pattern matches
+    targets = [out / name for name in names if not any(c in name for c in "*?[")] + [
+        entry for entry in there if any(fnmatch.fnmatchcase(entry.name, name) for name in names)]
     for what, path in (reads or {}).items():
         path = Path(path)
-        if path.exists() and out.exists() and path.resolve().parent == out.resolve() and any(
-                fnmatch.fnmatchcase(path.name, name) for name in names):
-            raise ValueError(f"--out {out}: an output would replace {path}, {what}, which this command reads; "
-                             "write to another folder")
+        for target in targets if path.is_file() else ():  # the same file, however reached (a link)
+            if target.is_file() and os.path.samefile(target, path):
+                raise ValueError(f"--out {out}: an output would replace {path}, {what}, which this command "
+                                 "reads; write to another folder")
     return out
 
 

@@ -148,7 +148,10 @@ def simulate_fleet(cfg: FleetConfig = FleetConfig(), seed: int = 0) -> FleetSimu
     check_kind(m.kind)
     ids = tuple(str(i + 1) for i in range(cfg.n_vehicles))
     profiles, starts = _starts(cfg, np.random.default_rng([seed, 0]))
-    tf, ts = sample_times(m, cfg.n_vehicles, cfg.n_vehicles * (cfg.n_vehicles + 1) // 2)  # odometry, every link
+    # one vehicle's fine profile at a time, rows built as arrays: measured 80-90 kB a simulated second
+    # at 10 Hz for 4-16 vehicles (a review's), against 106 kB estimated for four
+    rows = cfg.n_vehicles + len(links(cfg.n_vehicles)) / cfg.range_step  # odometry, the links' turns
+    tf, ts = sample_times(m, (96, rows * 200))
     world = np.stack([integrate(p, s, tf, ts) for p, s in zip(profiles, starts)], axis=1)  # (T, N, 3)
     noise = np.random.default_rng([seed, 1])
     parts = []  # (t, kind, vehicle, peer, v, omega, range, psi) column blocks, in the order rows tie at one t

@@ -114,22 +114,22 @@ def _profiles(cfg: SimConfig, rng):
     return out, starts
 
 
-# the peak memory a simulation takes (measured: a pair's 1000 s peaked at 106 MiB, 4000 s at 314 MiB)
-FINE_BYTES = 4 * 8  # per fine step and vehicle (float64)
-ROW_BYTES = 300  # per log row (a row's Python floats in lists, then the Log's arrays)
+# a pair's peak memory (measured: 1000 s 106 MiB, 4000 s 314 MiB): both vehicles' fine profiles
+# at once, and three log rows a sample built as Python floats
+PAIR_BYTES = (2 * 32, 3 * 300)  # per fine step, per sample time
 
 
-def sample_times(cfg: SimConfig, vehicles: int = 2, rows_per_sample: int = 3) -> tuple[np.ndarray, np.ndarray]:
-    """The fine integration grid and the log's sample times, for `vehicles` and `rows_per_sample`
-    log rows a sample time; a ValueError naming what to change where the case would not fit in the
-    machine's free memory (a review's find: duration 1e9 s ended in a traceback, 7 TiB asked for,
-    and rate 1e6 Hz ran on unchecked)."""
-    need = cfg.duration * (cfg.fine_rate * vehicles * FINE_BYTES + cfg.rate * rows_per_sample * ROW_BYTES)
+def sample_times(cfg: SimConfig, bytes_per: tuple[float, float] = PAIR_BYTES) -> tuple[np.ndarray, np.ndarray]:
+    """The fine integration grid and the log's sample times; a ValueError naming what to change
+    where the case, at `bytes_per` fine step and sample time, would not fit in the memory the
+    machine has free (a review's find: duration 1e9 s ended in a traceback, 7 TiB asked for, and
+    rate 1e6 Hz ran on unchecked)."""
+    need = cfg.duration * (cfg.fine_rate * bytes_per[0] + cfg.rate * bytes_per[1])
     free = free_memory()
     if free is not None and need > free:
-        raise ValueError(f"simulating {cfg.duration:g} s at {cfg.rate:g} Hz ({cfg.fine_rate:g} Hz integrated) of "
-                         f"{vehicles} vehicles needs about {need / 2**30:.1f} GiB, more than the {free / 2**30:.1f} GiB "
-                         "free: shorten duration or lower rate or fine_rate")
+        raise ValueError(f"simulating {cfg.duration:g} s at {cfg.rate:g} Hz ({cfg.fine_rate:g} Hz integrated) "
+                         f"needs about {need / 2**30:.1f} GiB, more than the {free / 2**30:.1f} GiB free: shorten "
+                         "duration or lower rate or fine_rate")
     tf = np.linspace(0.0, cfg.duration, int(round(cfg.duration * cfg.fine_rate)) + 1)
     return tf, np.arange(int(round(cfg.duration * cfg.rate)) + 1) / cfg.rate
 
