@@ -149,6 +149,9 @@ def _versus(demo) -> str:
     lines.append(f"right basin: the filter's final position within {BASIN_M:g} m of the truth; the smoother at the "
                  "optimum its graph reaches from the truth")
     lines.append("NEES: the mean over time in x, y and heading, 3 where the covariance is honest")
+    if s.filter_vs_smoother is not None:  # what a log without truth shows of the filter's NEES
+        lines.append(f"without the truth, the filter's NEES with the smoother for it: "
+                     f"{s.filter_vs_smoother.filter_nees:.2f} (relloc process prints it for any log)")
     return "\n".join(lines)
 
 

@@ -73,6 +73,9 @@ def check_demo(run, out: Path) -> None:
     assert "\nright basin: the filter's final position within 5 m of the truth" in run.stdout  # the legend
     online = next(line for line in run.stdout.splitlines() if line.startswith("online: "))  # a running MHEKF's
     assert online.endswith(f"position RMSE {summary['filter']['online_accuracy']['position_rmse']:.2f} m")
+    # beside the NEES against the truth, what a log without it shows (measured: 3.70 against 4.56)
+    assert (f"\nwithout the truth, the filter's NEES with the smoother for it: "
+            f"{summary['filter_vs_smoother']['filter_nees']:.2f} (") in run.stdout
 
 
 def test_demo_runs_from_a_clean_folder(tmp_path):
