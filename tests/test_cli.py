@@ -453,7 +453,7 @@ def test_process_and_filter_refuse_an_output_that_would_replace_what_they_read(t
     # a folder where a fleet's per-vehicle file goes: before the work (it failed after it, half moved in)
     (same / "smoother_2.tum").mkdir()
     assert main(["process", str(tmp_path / "sim" / "log.csv"), "--out", str(same), "--no-progress"]) == 2
-    assert f"{same / 'smoother_2.tum'} is a folder, where an output file of that name goes" in capsys.readouterr().err
+    assert f"{same / 'smoother_2.tum'} is a folder, where the output file smoother_2.tum goes" in capsys.readouterr().err
 
 
 def test_a_truth_that_covers_none_of_the_log_is_one_line_before_any_work(tmp_path, capsys):
@@ -492,9 +492,9 @@ def test_a_truth_that_covers_none_of_the_log_is_one_line_before_any_work(tmp_pat
         assert main(["filter", str(tmp_path / "sim" / "log.csv"), "--truth", str(half), "--out", str(tmp_path / "h"),
                      "--no-progress"]) == 0
     said = [str(w.message) for w in caught]
-    assert (f"{half}: the truth covers {inside} of the log's {len(times)} times ({100 * inside / len(times):.0f} %; "
-            "the truth t = 0 to 50 s, the log 0 to 100 s): the scores are over those times alone, a final error at "
-            "the last of them") in said, said
+    assert (f"{half}: the truth covers {inside} of the {len(times)} times estimated ({100 * inside / len(times):.0f} "
+            "%; the truth t = 0 to 50 s, the estimates 0 to 100 s): the scores are over those times alone, a final "
+            "error at the last of them") in said, said
 
 
 @pytest.mark.parametrize("make, message", [

@@ -612,7 +612,7 @@ def check_out(out, names=(), reads=None) -> Path:
     there = list(out.iterdir()) if out.is_dir() else []
     for entry in there:  # the patterns too (a review's: smoother_2.tum a folder failed after the work)
         if entry.is_dir() and any(fnmatch.fnmatchcase(entry.name, name) for name in names):
-            raise ValueError(f"--out {out}: {entry} is a folder, where an output file of that name goes")
+            raise ValueError(f"--out {out}: {entry} is a folder, where the output file {entry.name} goes")
     # each output's file as it would be written: a name (on a file system blind to case, whatever
     # case the file has), or an existing file a pattern matches
     targets = [out / name for name in names if not any(c in name for c in "*?[")] + [
