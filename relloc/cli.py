@@ -31,6 +31,7 @@ from relloc.io.log import (
     ODOM,
     RANGE,
     LogError,
+    Truth,
     check_file_out,
     check_out,
     columns,
@@ -453,11 +454,11 @@ def _pair_truth(path, log):
     truth = read_any_truth(path)
     if isinstance(truth, dict):
         truth = pair_truth(truth, "1", "2", path)
-    truth.check_covers(record_times(log), path)
-    part = truth.partly(record_times(log))
+    times = record_times(log)
+    truth.check_covers(times, path)
+    part = truth.partly(times)
     if part:
-        warnings.warn(f"{path}: the truth {part}: the scores are over those times alone, a final error at the last "
-                      "of them", UserWarning, stacklevel=2)
+        warnings.warn(f"{path}: the truth {part}: {Truth.PARTLY}", UserWarning, stacklevel=2)
     return truth
 
 
@@ -494,8 +495,7 @@ def _process_fleet(args, given) -> int:
             if part:
                 partly.append(f"of vehicle {name} {part}")
     if partly:
-        warnings.warn(f"{args.truth}: the truth {'; '.join(partly)}: the scores are over those times alone, a final "
-                      "error at the last of them", UserWarning, stacklevel=1)
+        warnings.warn(f"{args.truth}: the truth {'; '.join(partly)}: {Truth.PARTLY}", UserWarning, stacklevel=1)
     for a, b, _ in fleet.ranged_pairs() if truth is not None else ():
         if a in truth and b in truth:
             pair_truth(truth, a, b, args.truth).check_covers(frame_t, args.truth)

@@ -194,12 +194,15 @@ class Truth:
         times alone, a final error at the last of them (a review's: a truth of one row scored a
         100 s log without a word; MR.CLAM's Vicon ends 128 s before its logs)."""
         times = np.asarray(times, dtype=float)
-        share = float(np.mean(self.covers(times))) if len(times) else 1.0
+        inside = self.covers(times)
+        share = float(np.mean(inside)) if len(times) else 1.0
         if share >= 0.99:
             return None
-        return (f"covers {int(np.count_nonzero(self.covers(times)))} of the {len(times)} times estimated "
+        return (f"covers {int(np.count_nonzero(inside))} of the {len(times)} times estimated "
                 f"({100 * share:.0f} %; the truth t = {self.t[0]:.10g} to {self.t[-1]:.10g} s, the estimates "
                 f"{times.min():.10g} to {times.max():.10g} s)")
+
+    PARTLY = "the scores are over those times alone, a final error at the last of them"  # after partly's
 
     def check_covers(self, times, source="truth") -> "Truth":
         """This truth, or an error where it covers none of `times` (a log's): there would be nothing

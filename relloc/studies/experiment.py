@@ -74,13 +74,14 @@ def evaluate(sim: Simulation, log: Log, settings: Settings, rule: str = "chi", c
     truth_seeded = truth_optimum(problem, sim.truth)
     row = {"ranges": int(np.count_nonzero(log.kind == RANGE)), "hypotheses": bank.n,
            "filter_hypothesis": bank.winner(rule), "smoother_hypothesis": best.hypothesis}
-    scores = {"filter": score(*bank.estimate(rule), sim.truth), "smoother": score(best.t, best.x, best.P, sim.truth)}
+    filtered = bank.estimate(rule)
+    scores = {"filter": score(*filtered, sim.truth), "smoother": score(best.t, best.x, best.P, sim.truth)}
     for name, a in scores.items():
         row[f"{name}_position_rmse"], row[f"{name}_heading_rmse"] = a.position_rmse, a.heading_rmse
         row[f"{name}_final_error"], row[f"{name}_nees"] = a.final_position_error, a.mean_nees
     row["filter_right_basin"] = int(ends_in_basin(scores["filter"].final_position_error))
     row["filter_ambiguous"] = int(len(bank.elsewhere(rule)) > 0)  # others at least as likely elsewhere
-    row["filter_nees_vs_smoother"] = agreement(bank.estimate(rule), (best.t, best.x)).filter_nees  # as without truth
+    row["filter_nees_vs_smoother"] = agreement(filtered, (best.t, best.x)).filter_nees  # as without truth
     online = score(*bank.online(rule), None, sim.truth)  # each time's leader: what a running MHEKF showed
     row["filter_online_position_rmse"], row["filter_online_heading_rmse"] = online.position_rmse, online.heading_rmse
     row["smoother_right_basin"] = int(same_basin(best, truth_seeded))
