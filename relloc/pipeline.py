@@ -12,7 +12,7 @@ import numpy as np
 
 from relloc.evaluation import plots
 from relloc.evaluation.agreement import Agreement, agreement
-from relloc.evaluation.metrics import BLIND_S, Accuracy, blind_at, score
+from relloc.evaluation.metrics import BLIND_S, Accuracy, blind_at, blind_stretches, score
 from relloc.filter.bank import BankResult
 from relloc.filter.mhekf import offline_bank, run_mhekf
 from relloc.io.fleet import FleetLog
@@ -321,6 +321,16 @@ def process(log: Log, settings: Settings = Settings(), truth: Truth | None = Non
     return Processed(bank, choice, summary, spans, problem)
 
 
+def hatched_spans(spans: np.ndarray, range_times, t) -> tuple[np.ndarray, str]:
+    """What errors.png hatches, and its label: the dropouts, or where they cover over half of the
+    estimates' span (ranges that come and go, as MR.CLAM's camera sightings: the whole plot was
+    hatched) the stretches further than BLIND_S from any range, as a fleet's plot does."""
+    length = float(t[-1] - t[0]) if len(t) else 0.0
+    if length > 0 and float(np.sum(spans[:, 1] - spans[:, 0])) > 0.5 * length:
+        return blind_stretches(range_times, float(t[0]), float(t[-1])), plots.BLIND_LABEL
+    return spans, "dropout"
+
+
 def _check_arguments(log, settings, truth) -> None:
     """A TypeError naming what was passed where process's arguments are not a Log, Settings and a
     Truth or None (they failed deep inside: "'str' object has no attribute 'kind'")."""
@@ -366,7 +376,9 @@ def write_outputs(result: Processed, out, truth: Truth | None = None) -> list[Pa
         s = result.summary
         flags = [f"filter AMBIGUOUS: {s.filter.as_likely_elsewhere} at least as likely elsewhere"] * s.filter.ambiguous \
             + ["smoother AMBIGUOUS"] * s.smoother.ambiguous
-        plots.filter_vs_smoother(filt, smooth, truth, stage / "errors.png", result.spans, note="; ".join(flags))
+        spans, label = hatched_spans(result.spans, result.problem.range_t, best.t)
+        plots.filter_vs_smoother(filt, smooth, truth, stage / "errors.png", spans, note="; ".join(flags),
+                                 span_label=label)
         plots.relative_paths(filt, smooth, truth, stage / "paths.png")
         write_summary(result.summary.to_json(), stage)
         written = [name for name in PROCESS_OUTPUTS if (stage / name).exists()]

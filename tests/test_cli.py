@@ -695,6 +695,28 @@ def test_dropout_spans_of_ranges_and_odometry_that_stop_are_their_union():
     assert spans.shape == (1, 2) and spans[0, 1] == 100.0 and spans[0, 0] == pytest.approx(5.0, abs=0.11)
 
 
+def test_errors_png_hatches_the_dropouts_or_where_they_are_most_of_the_log_the_blind_stretches():
+    """A walkthrough's find: on MR.CLAM, whose ranges are camera sightings that come and go, the
+    dropouts' hatching covered about 90 % of the pair's errors.png; where dropouts cover over half
+    of the span, the stretches over 10 s from any range are hatched instead (the fleet's plot's)."""
+    from relloc.evaluation.plots import BLIND_LABEL
+    from relloc.pipeline import dropout_spans, hatched_spans
+
+    log = simulate(seed=1).log  # 100 s, a range a second
+    burst = log.select(~((log.kind == RANGE) & (log.t > 40.0) & (log.t < 55.0)))
+    t = np.linspace(0.0, 100.0, 1001)
+    spans, label = hatched_spans(dropout_spans(burst), burst.t[burst.kind == RANGE], t)
+    assert label == "dropout" and spans == pytest.approx(np.array([[40.0, 55.0]]), abs=1.01)
+    # ranges in sightings: three of every 30 s, the gaps between them dropouts (most of the 100 s)
+    sighted = log.select((log.kind != RANGE) | (log.t % 30.0 < 2.5))
+    ranges = sighted.t[sighted.kind == RANGE]
+    assert np.sum(np.diff(dropout_spans(sighted), axis=1)) > 50.0
+    spans, label = hatched_spans(dropout_spans(sighted), ranges, t)
+    assert label == BLIND_LABEL == "over 10 s from any range"
+    gaps = np.flatnonzero(np.diff(ranges) > 20.0)  # 2.4 to 30.4 s, and so on
+    assert len(gaps) == 3 and spans == pytest.approx(np.column_stack([ranges[gaps] + 10.0, ranges[gaps + 1] - 10.0]))
+
+
 def test_a_vehicles_odometry_that_starts_late_stops_early_or_pauses_is_warned_of_and_counted(capsys):
     """A review's find: vehicle 2's odometry stopping at 50 s of 100 (smoother.csv then ended at
     50 s), or vehicle 1's starting at 50 s (taken to stand still before it: 79 m RMSE), passed

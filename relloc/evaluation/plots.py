@@ -14,6 +14,7 @@ from relloc.evaluation.metrics import BLIND_S, errors  # noqa: E402
 from relloc.io.log import EPOCH_CLOCK, atomic_write  # noqa: E402
 
 STATE_LABELS = ("px [m]", "py [m]", "dpsi [deg]")
+BLIND_LABEL = f"over {BLIND_S:g} s from any range"  # the hatching of blind stretches (metrics.blind_stretches)
 
 
 def _scale(k):
@@ -134,13 +135,14 @@ def chi_counts(result, path, winner=None):
     _save(fig, path)
 
 
-def filter_vs_smoother(filt, smooth, truth, path, spans=(), title=None, note=None):
+def filter_vs_smoother(filt, smooth, truth, path, spans=(), title=None, note=None, span_label="dropout"):
     """Filter and smoother against the truth: errors with their 3-sigma bands (or the estimates
-    with their bands when there is no truth), dropout `spans` (start, end) shaded grey.
+    with their bands when there is no truth), `spans` (start, end: dropouts, or what `span_label`
+    names) hatched grey.
     `filt` and `smooth` are (t, x, P) triples; `note`: a second title line (the AMBIGUOUS flags,
     where a band does not hold the other answers)."""
     fig, axes = plt.subplots(3, 1, figsize=(8, 7.5), sharex=True)
-    _error_panels(axes, filt, smooth, truth, spans)
+    _error_panels(axes, filt, smooth, truth, spans, span_label)
     title = title or ("Filter and smoother" + (" errors" if truth is not None else "") + ", shaded: 3 sigma")
     axes[0].set_title(title + (f"\n{note}" if note else ""))
     _save(fig, path)
@@ -151,7 +153,7 @@ def fleet_errors(vehicles: dict, path, frame: str):
     a name to (filt or None, smooth, truth or None, spans: where it is blind, fleet_pipeline.blind_spans)."""
     fig, axes = plt.subplots(3, len(vehicles), figsize=(4.5 * len(vehicles), 7.5), sharex=True, squeeze=False)
     for column, (name, (filt, smooth, truth, spans)) in zip(axes.T, vehicles.items()):
-        _error_panels(column, filt, smooth, truth, spans, f"over {BLIND_S:g} s from any range", legend=False)
+        _error_panels(column, filt, smooth, truth, spans, BLIND_LABEL, legend=False)
         column[0].set_title(f"vehicle {name} in {frame}'s frame" + ("" if filt is not None else " (smoother only)"),
                             fontsize=9)
     shown = {}  # one legend above the columns (in each column it hid the errors), each entry once
