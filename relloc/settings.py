@@ -82,7 +82,7 @@ class Settings:
     alpha: float = 0.7  # share of the prior heading kept by the partial update (0: plain EKF)
     c: float = 3.0  # chi-count threshold, in sigma_rho
     n_eta: int | None = None  # bearing hypotheses; None: sized by the overlap rule
-    n_psi: int | None = None  # heading hypotheses; None: 1 with heading rows, else sized from psi_sigma_auto
+    n_psi: int | None = None  # heading hypotheses; None: 1 with heading rows, else n_psi_auto
     nn: int = 10  # Euler sub-steps per range period
     coverage: int = 3  # overlap rule: guesses whose 3-sigma ellipse covers each point of the circle
     diverge_nis: float = 50.0  # a hypothesis whose recent mean NIS exceeds this is frozen as diverged
