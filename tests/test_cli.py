@@ -695,7 +695,7 @@ def test_dropout_spans_of_ranges_and_odometry_that_stop_are_their_union():
     assert spans.shape == (1, 2) and spans[0, 1] == 100.0 and spans[0, 0] == pytest.approx(5.0, abs=0.11)
 
 
-def test_errors_png_hatches_the_dropouts_or_where_they_are_most_of_the_log_the_blind_stretches():
+def test_errors_png_hatches_the_dropouts_or_where_they_are_most_of_the_log_the_blind_stretches(monkeypatch, tmp_path):
     """A walkthrough's find: on MR.CLAM, whose ranges are camera sightings that come and go, the
     dropouts' hatching covered about 90 % of the pair's errors.png; where dropouts cover over half
     of the span, the stretches over 10 s from any range are hatched instead (the fleet's plot's)."""
@@ -715,6 +715,13 @@ def test_errors_png_hatches_the_dropouts_or_where_they_are_most_of_the_log_the_b
     assert label == BLIND_LABEL == "over 10 s from any range"
     gaps = np.flatnonzero(np.diff(ranges) > 20.0)  # 2.4 to 30.4 s, and so on
     assert len(gaps) == 3 and spans == pytest.approx(np.column_stack([ranges[gaps] + 10.0, ranges[gaps + 1] - 10.0]))
+    # and write_outputs draws them so
+    drawn = {}
+    monkeypatch.setattr(plots, "filter_vs_smoother", lambda *args, **kwargs: drawn.update(spans=args[4], **kwargs))
+    from relloc.pipeline import process, write_outputs
+
+    write_outputs(process(sighted, Settings(n_eta=12)), tmp_path)
+    assert drawn["span_label"] == BLIND_LABEL and drawn["spans"] == pytest.approx(spans, abs=0.2)
 
 
 def test_a_vehicles_odometry_that_starts_late_stops_early_or_pauses_is_warned_of_and_counted(capsys):
