@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import math
+import os
 import statistics
 import sys
 import time
@@ -924,6 +925,17 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
+STDOUT_GONE = 141  # the status of a process a closed pipe's SIGPIPE ends, as a shell reports it
+
+
+def _stdout_gone() -> int:
+    """Where stdout's reader has gone (`relloc process ... | head -1`): the rest of the printing
+    goes nowhere, the interpreter's last flush included, and the command ends quietly as a closed
+    pipe ends any tool's (the outputs written before are whole: each is staged and moved in)."""
+    os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+    return STDOUT_GONE
+
+
 def main(argv=None) -> int:
     args = parser().parse_args(argv)
     with warnings.catch_warnings():
@@ -936,6 +948,8 @@ def main(argv=None) -> int:
             return args.func(args)
         except KeyboardInterrupt:
             return stopped()
+        except BrokenPipeError:  # a review's find: `| head` gave "--out DIR: Broken pipe", status 2
+            return _stdout_gone()
         except Exception as err:
             if received():  # Ctrl-C, which a library turned into an error of its own
                 return stopped()

@@ -685,6 +685,22 @@ def test_a_mostly_blind_log_warns_and_says_its_blind_share(tmp_path):
     assert spans["spans"] == 1 and spans["seconds"] == pytest.approx(595.0, abs=1.0)  # from the last range on
 
 
+def test_a_closed_stdout_ends_a_command_quietly_not_as_an_out_error(tmp_path):
+    """A review's find: `relloc process ... | head -1` ended in "relloc: error: --out DIR: Broken
+    pipe" and status 2 after writing every output; now quietly, with a closed pipe's status."""
+    from relloc.cli import STDOUT_GONE
+
+    write_log(simulate(seed=1).log, tmp_path / "log.csv")
+    read, write = os.pipe()
+    os.close(read)  # the reader gone before the first line
+    run = subprocess.run([sys.executable, "-m", "relloc.cli", "filter", "log.csv", "--out", "est", "--n-eta", "12"],
+                         cwd=tmp_path, stdout=write, stderr=subprocess.PIPE, text=True)
+    os.close(write)
+    assert run.returncode == STDOUT_GONE == 141 and run.stderr == ""
+    # it printed before its work, so it stopped there, with nothing half-written
+    assert not (tmp_path / "est").exists() or not list((tmp_path / "est").iterdir())
+
+
 def test_dropout_spans_of_ranges_and_odometry_that_stop_are_their_union():
     from relloc.pipeline import dropout_spans
 
