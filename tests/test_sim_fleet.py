@@ -103,6 +103,23 @@ def test_link_windows_spells_and_seen_share_are_the_markov_processes():
     assert np.array_equal(link_windows(50.0, seen, 0.0, np.random.default_rng(0)), [[0.0, 50.0]])  # always seen
 
 
+def test_a_link_never_in_sight_has_no_ranges():
+    """A fuzz's find: fleet-4 cut to 5 s crashed (IndexError) at seeds 2, 4 and 8, a link there never
+    in sight; now that link has no ranges, as one out of radius."""
+    cfg = load_scenario("fleet-4").fleet
+    cfg = replace(cfg, motion=replace(cfg.motion, duration=5.0))
+    assert not inside(np.array([0.0, 1.0]), np.empty((0, 2))).any()
+    for seed in (2, 4, 8):
+        sim = simulate_fleet(cfg, seed)
+        unseen = [pair for pair, spans in sim.windows.items() if not len(spans)]
+        assert unseen, seed
+        log, r = sim.log, sim.log.kind == RANGE
+        for a, b in unseen:
+            ia, ib = log.vehicles.index(a), log.vehicles.index(b)
+            assert not np.any(r & (np.minimum(log.vehicle, log.peer) == min(ia, ib))
+                              & (np.maximum(log.vehicle, log.peer) == max(ia, ib)))
+
+
 def test_a_fleets_ranges_come_in_its_windows_less_its_loss():
     cfg = FleetConfig(replace(EXACT, duration=400.0, fine_rate=50.0), n_vehicles=6, seen_mean=20.0, unseen_mean=5.0,
                       loss=0.25, range_rate=2.0)

@@ -114,7 +114,10 @@ def link_windows(duration: float, seen_mean: float, unseen_mean: float, rng) -> 
 
 
 def inside(t: np.ndarray, spans: np.ndarray) -> np.ndarray:
-    """Which times fall in one of the sorted, disjoint spans."""
+    """Which times fall in one of the sorted, disjoint spans (none where there are none: a link
+    never in sight over a short run)."""
+    if not len(spans):
+        return np.zeros(np.shape(t), bool)
     i = np.searchsorted(spans[:, 0], t, side="right") - 1
     return (i >= 0) & (t <= spans[np.maximum(i, 0), 1])
 
