@@ -36,9 +36,13 @@ def check_choice(settings: "Settings", name: str) -> str:
 
 MOST_VEHICLES = 255  # a fleet's most: the fleet graph's keys (relloc.smoother.marginals.fleet_layout)
 SIGMA_FLOOR = 1e-6  # below this a sigma is no noise model the filter or the graph can use
+# above this a sigma or a factor is a typo (a log's values are within 1e6, io.log.LIMITS), and its
+# square, or the bank's, overflows (a fuzz's find: sigma_rho 1e155 ended in an OverflowError)
+CEILING = 1e6
 SIGMAS = ("sigma_rho", "sigma_v", "sigma_omega", "p0_sigma_xy", "p0_sigma_dpsi")
-POSITIVE = ("c", "diverge_nis", "range_kernel_k", "speed_scale", "turn_scale")
-NONNEGATIVE = ("gap_accel", "gap_turn_accel", "candidate_spacing", "ambiguity_cost", "slip", "search_step")
+# slip above 0: it keeps the odometry factors' covariances full rank (a fuzz's find: 0 failed every solve)
+POSITIVE = ("c", "diverge_nis", "range_kernel_k", "speed_scale", "turn_scale", "slip")
+NONNEGATIVE = ("gap_accel", "gap_turn_accel", "candidate_spacing", "ambiguity_cost", "search_step")
 COUNTS = ("nn", "coverage", "diverge_window", "n_psi_auto", "top_k", "n_eta", "n_psi")  # n_eta, n_psi may be None
 MAX_N_ETA, MAX_N_PSI = 100_000, 3_600  # beyond these a bank does not fit in any machine's memory over a log
 # counts' upper bounds, where a larger one is no setting but a typo: a bank or a filter step no machine runs
@@ -53,12 +57,12 @@ def _check_value(name: str, value) -> str | None:
         return f"one of {', '.join(CHOICES[name])}"
     if name == "second_order" and not isinstance(value, bool):  # "no" switched it on
         return "True or False"
-    if name in SIGMAS and not (number and math.isfinite(value) and value >= SIGMA_FLOOR):
-        return f"a finite number >= {SIGMA_FLOOR:g}"
-    if name in POSITIVE and not (number and math.isfinite(value) and value > 0):
-        return "a finite number > 0"
-    if name in NONNEGATIVE and not (number and math.isfinite(value) and value >= 0):
-        return "a finite number >= 0"
+    if name in SIGMAS and not (number and SIGMA_FLOOR <= value <= CEILING):
+        return f"a number in [{SIGMA_FLOOR:g}, {CEILING:g}]"
+    if name in POSITIVE and not (number and 0 < value <= CEILING):
+        return f"a number > 0 and <= {CEILING:g}"
+    if name in NONNEGATIVE and not (number and 0 <= value <= CEILING):
+        return f"a number in [0, {CEILING:g}]"
     if name == "alpha" and not (number and 0.0 <= value <= 1.0):
         return "in [0, 1]"
     if name == "restart_gap" and not (number and value > 0):  # inf: never restart

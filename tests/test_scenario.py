@@ -2,13 +2,14 @@
 
 import json
 import math
+import re
 from dataclasses import asdict
 
 import pytest
 
 from relloc.cli import main
 from relloc.settings import Settings
-from relloc.sim.scenario import ScenarioError, load_scenario, paper_scenarios
+from relloc.sim.scenario import SCENARIO_DIR, ScenarioError, load_scenario, paper_scenarios
 
 
 def test_paper_scenarios_hold_table_one():
@@ -56,8 +57,13 @@ def test_a_settings_file_may_hold_any_subset_of_the_settings(tmp_path):
     # a review's: say what to do
     ("[estimator]\nsigma_roh = 0.2\n", "[estimator] unknown key(s) sigma_roh (did you mean sigma_rho?); known: "),
     ("sigma_rho = 0.2\n[estimator]\n", "(sigma_rho is a key of [estimator] or [simulation]: put it under that table's header)"),
-    ("[estimator]\nsigma_rho = -0.2\n", "[estimator] sigma_rho must be a finite number >= 1e-06, got -0.2"),
-    ("[estimator]\nsigma_rho = 0.0\n", "[estimator] sigma_rho must be a finite number >= 1e-06, got 0.0"),
+    ("[estimator]\nsigma_rho = -0.2\n", "[estimator] sigma_rho must be a number in [1e-06, 1e+06], got -0.2"),
+    ("[estimator]\nsigma_rho = 0.0\n", "[estimator] sigma_rho must be a number in [1e-06, 1e+06], got 0.0"),
+    # a fuzz's: these overflowed (sigma_rho 1e155), or failed every solve without naming the key (slip 0)
+    ("[estimator]\nsigma_rho = 1e155\n", "[estimator] sigma_rho must be a number in [1e-06, 1e+06], got 1e+155"),
+    ("[estimator]\nspeed_scale = 1e300\n", "[estimator] speed_scale must be a number > 0 and <= 1e+06, got 1e+300"),
+    ("[estimator]\nslip = 0.0\n", "[estimator] slip must be a number > 0 and <= 1e+06, got 0.0"),
+    ("[estimator]\ngap_accel = 1e200\n", "[estimator] gap_accel must be a number in [0, 1e+06], got 1e+200"),
 ])
 def test_a_bad_settings_file_names_the_file_and_the_key(tmp_path, text, message):
     path = tmp_path / "bad.toml"
@@ -65,3 +71,18 @@ def test_a_bad_settings_file_names_the_file_and_the_key(tmp_path, text, message)
     with pytest.raises(ScenarioError) as err:
         load_scenario(path)
     assert str(err.value).startswith(f"{path}: ") and message in str(err.value)
+
+
+@pytest.mark.parametrize("key, value, message", [
+    ("duration", "-5.0", "duration must be a finite number > 0, got -5.0"),  # as 0's (it said ">= 0")
+    ("duration", "0.0", "duration must be a finite number > 0, got 0.0"),
+    ("radius1", "0.0", "radius1 must be a finite number > 0, got 0.0"),  # a fuzz's: a ZeroDivisionError
+    ("sigma_v", "-1.0", "sigma_v must be >= 0, got -1.0"),
+])
+def test_a_bad_simulation_value_names_the_file_and_the_key(tmp_path, key, value, message):
+    text = (SCENARIO_DIR / "paper-hardware.toml").read_text()
+    path = tmp_path / "bad.toml"
+    path.write_text(re.sub(rf"(?m)^{key} = .*$", f"{key} = {value}", text, count=1))
+    with pytest.raises(ScenarioError) as err:
+        load_scenario(path)
+    assert str(err.value) == f"{path}: [simulation] {message}"

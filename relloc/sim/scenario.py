@@ -74,7 +74,8 @@ def _typed(cls, table: dict, section: str, path, exclude=()) -> dict:
             kind = ("a whole number" + ("" if cls in OWN_BOUNDS else " >= 1") if int in wanted
                     else KINDS_SAID.get(wanted[0], wanted[0].__name__))
             raise ScenarioError(f"{path}: [{section}] {key} must be {kind}, got {as_toml(value)}")
-        if float in wanted and value < 0 and cls not in OWN_BOUNDS:  # as Settings' sigmas >= 1e-06
+        if float in wanted and value < 0 and cls not in OWN_BOUNDS and key not in getattr(cls, "POSITIVE", ()):
+            # as Settings' sigmas >= 1e-06; those its class holds above 0 are its message's, the same for -5 and 0
             raise ScenarioError(f"{path}: [{section}] {key} must be >= 0, got {as_toml(value)}")
         out[key] = value
     return out

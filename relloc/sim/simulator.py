@@ -41,14 +41,15 @@ class SimConfig:
     outlier_bias: float = 10.0  # mean of that bias, exponentially distributed [m]
     fine_rate: float = 1000.0  # integration rate [Hz]
 
+    POSITIVE = ("duration", "rate", "fine_rate", "radius1", "radius2")  # above 0 (a circle of 0 m: a division by 0)
+
     def __post_init__(self):  # checked as made (a review's find: rate 0 simulated a log of NaN times)
         if self.kind not in KINDS:
             raise ValueError(f"kind must be one of {', '.join(KINDS)}, got {self.kind!r}")
-        for name in ("duration", "rate", "fine_rate"):
+        for name in self.POSITIVE:
             if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0):
                 raise ValueError(f"{name} must be a finite number > 0, got {getattr(self, name)!r}")
-        for name in ("separation", "sigma_v", "sigma_omega", "sigma_rho", "heading_sigma", "outlier_bias",
-                     "radius1", "radius2"):
+        for name in ("separation", "sigma_v", "sigma_omega", "sigma_rho", "heading_sigma", "outlier_bias"):
             if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
                 raise ValueError(f"{name} must be a finite number >= 0, got {getattr(self, name)!r}")
         if not 0.0 <= self.outlier_share <= 1.0:
