@@ -236,6 +236,7 @@ def cmd_filter(args) -> int:
     result = run_mhekf(log, settings, None if args.progress else False)
     elapsed = time.perf_counter() - start
     out = Path(args.out)
+    result.checked(args.rule)
     result.write_filter_csv(out / "filter.csv", args.rule)
     print(_table(result, rule_summaries(result, truth), log.t[0]))
     print(_online_line(result, args.rule, score(*result.online(args.rule), None, truth) if truth is not None else None,

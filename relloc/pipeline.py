@@ -13,7 +13,7 @@ import numpy as np
 from relloc.evaluation import plots
 from relloc.evaluation.agreement import Agreement, agreement
 from relloc.evaluation.metrics import BLIND_S, Accuracy, blind_at, blind_stretches, score
-from relloc.filter.bank import BankResult
+from relloc.filter.bank import BankResult, check_finite
 from relloc.filter.mhekf import offline_bank, run_mhekf
 from relloc.io.fleet import FleetLog
 from relloc.io.gross import without_gross
@@ -221,14 +221,6 @@ def dropout_spans(log: Log, min_seconds: float = 1.0) -> np.ndarray:
     return np.array(merged).reshape(-1, 2)
 
 
-def _check_finite(who: str, t, x, P) -> None:
-    """A numerical failure is an error, never an output holding NaN or inf."""
-    bad = ~(np.isfinite(x).all(axis=1) & np.isfinite(P).all(axis=(1, 2)))
-    if bad.any():
-        raise ValueError(f"{who}'s estimate or covariance is not finite from t = {t[np.argmax(bad)]:g} s on "
-                         f"({int(bad.sum())} of {len(t)} rows): a numerical failure")
-
-
 def strict_json(value, where: str = "", nulls: dict | None = None):
     """`value` with every float that is not finite replaced by None, its place and reason noted in
     `nulls`: summary.json is strict JSON, which has no NaN or inf."""
@@ -288,9 +280,8 @@ def process(log: Log, settings: Settings = Settings(), truth: Truth | None = Non
     if calibrate:
         choice, problem, calibration = calibrated(log, settings, choice, problem, progress)
     smoothed = time.perf_counter()
-    best, k, answer = choice.best, bank.winner(rule), bank.estimate(rule)
-    for who, (t, x, P) in (("the filter", answer), ("the smoother", (best.t, best.x, best.P))):
-        _check_finite(who, t, x, P)
+    best, k, answer = choice.best, bank.winner(rule), bank.checked(rule)
+    check_finite("the smoother", best.t, best.x, best.P)
     accuracy, online = (None, None), None
     if truth is not None:
         ranges = log.t[log.kind == RANGE]

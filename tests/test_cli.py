@@ -20,6 +20,7 @@ from relloc.cli import _table, main
 from relloc.evaluation import plots
 from relloc.evaluation.agreement import agreement
 from relloc.evaluation.metrics import RuleSummary
+from relloc.filter.bank import check_finite
 from relloc.io.log import (
     ESTIMATE_COLUMNS,
     HEADING,
@@ -34,7 +35,7 @@ from relloc.io.log import (
     record_times,
     write_log,
 )
-from relloc.pipeline import _check_finite, strict_json
+from relloc.pipeline import strict_json
 from relloc.settings import Settings
 from relloc.sim.scenario import load_scenario
 from relloc.sim.simulator import simulate
@@ -356,7 +357,7 @@ def test_a_numerical_failure_is_an_error_not_a_nan_output():
     t, x, P = np.arange(3.0), np.zeros((3, 3)), np.broadcast_to(np.eye(3), (3, 3, 3)).copy()
     P[2, 1, 1] = math.nan
     with pytest.raises(ValueError, match="the smoother's estimate or covariance is not finite from t = 2 s on"):
-        _check_finite("the smoother", t, x, P)
+        check_finite("the smoother", t, x, P)
 
 
 def test_the_printed_table_wraps_the_heading():
@@ -699,6 +700,30 @@ def test_a_closed_stdout_ends_a_command_quietly_not_as_an_out_error(tmp_path):
     assert run.returncode == STDOUT_GONE == 141 and run.stderr == ""
     # it printed before its work, so it stopped there, with nothing half-written
     assert not (tmp_path / "est").exists() or not list((tmp_path / "est").iterdir())
+
+
+def test_relloc_filter_refuses_a_filter_that_is_not_finite_and_warns_where_every_hypothesis_diverged(tmp_path):
+    """A fuzz's finds: `relloc filter` of ranges of 1e-300 m wrote filter.csv with blank covariance
+    cells, exit 0 (`process` refused it); and a bank whose every hypothesis diverged said so only
+    as a count."""
+    log = simulate(seed=1).log
+    write_log(replace(log, range=np.where(log.kind == RANGE, 1e-300, log.range)), tmp_path / "tiny.csv")
+    run = subprocess.run([sys.executable, "-m", "relloc.cli", "filter", "tiny.csv", "--out", "est", "--n-eta", "12"],
+                         cwd=tmp_path, capture_output=True, text=True)
+    assert run.returncode == 2, run.stderr
+    assert "relloc: error: the filter's estimate or covariance is not finite from t = 0 s on" in run.stderr
+    assert not (tmp_path / "est" / "filter.csv").exists()
+    from relloc.filter.mhekf import run_mhekf
+
+    fine = run_mhekf(log, Settings(n_eta=12), False)
+    assert not fine.diverged.all()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        fine.checked("chi")
+    tight = run_mhekf(log, Settings(n_eta=12, sigma_rho=0.05), False)  # the log's is 1 m
+    with pytest.warns(UserWarning, match="every one of the 12 hypotheses diverged"):
+        t, x, P = tight.checked("chi")
+    assert np.array_equal(x, tight.estimate("chi")[1])
 
 
 def test_dropout_spans_of_ranges_and_odometry_that_stop_are_their_union():

@@ -41,6 +41,14 @@ def test_the_formats_example_reads_and_gives_its_pairs(tmp_path):
     assert np.array_equal(other.t[(other.kind == ODOM) & (other.vehicle == 1)], [0.0, 0.5])
 
 
+def test_read_log_of_a_fleet_log_says_where_a_fleet_log_goes(tmp_path):
+    """A walkthrough's find: relloc.read_log of a fleet log said only "must be 1 or 2"."""
+    (tmp_path / "fleet.csv").write_text(EXAMPLE)
+    with pytest.raises(LogError, match=r"fleet.csv:2: column 'vehicle': must be 1 or 2 for odom, got 'r1'; its peer "
+                                       r"column makes it a fleet log, which read_fleet_log and relloc process read"):
+        read_log(tmp_path / "fleet.csv")
+
+
 def test_ids_order_numerically_when_all_are_integers():
     assert ordered(["10", "9", "2"]) == ("2", "9", "10")
     assert ordered(["r10", "r9", "r2"]) == ("r10", "r2", "r9")

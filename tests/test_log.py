@@ -211,3 +211,25 @@ def test_written_headings_are_wrapped_where_the_given_ones_are_not(tmp_path):
     write_world_truth({"1": np.column_stack([t, t, t, x[:, 2]]), "2": [[0.5, 0.0, 0.0, -3.1416]]}, tmp_path / "w.csv")
     psi = np.loadtxt(tmp_path / "w.csv", delimiter=",", skiprows=1, usecols=4)
     assert np.all(np.abs(psi) <= math.pi) and psi[1] == pytest.approx(-3.1416 + 2 * math.pi)
+
+
+@pytest.mark.parametrize("share, warned", [(0.1, False), (0.5, False), (0.6, True), (1.0, True)])
+def test_a_log_whose_ranges_are_mostly_at_or_below_zero_is_warned_of(tmp_path, share, warned):
+    """A fuzz's find: every range negated (-100 to -150 m) passed as "noise on close passes", the
+    answer 32 m off; a few such ranges are noise, most are a sign or a column gone wrong."""
+    from dataclasses import replace
+
+    from relloc.io.log import RANGE
+
+    log = simulate(SimConfig(duration=20.0), seed=1).log
+    ranges = np.flatnonzero(log.kind == RANGE)
+    flipped = ranges[: int(round(share * len(ranges)))]
+    values = log.range.copy()
+    values[flipped] = -values[flipped]
+    write_log(replace(log, range=values), tmp_path / "log.csv")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        read = read_log(tmp_path / "log.csv")
+    said = [str(w.message) for w in caught]
+    assert np.array_equal(read.range, values, equal_nan=True)  # used as measured either way
+    assert any(f"{len(flipped)} of its {len(ranges)} ranges are at or below zero" in m for m in said) == warned, said

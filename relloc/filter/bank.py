@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -188,9 +189,29 @@ class BankResult:
         k = self.winner(rule)
         return self.t, self.x[:, k], self.covariance(k)
 
+    def checked(self, rule: str = "chi"):
+        """estimate(rule), an error where it is not finite (`relloc filter` wrote blank covariance
+        cells for ranges of 1e-300 m), and a warning where every hypothesis diverged: the chosen
+        one is then the least bad of them, no estimate."""
+        answer = self.estimate(rule)
+        check_finite("the filter", *answer)
+        if self.n and self.diverged.all():
+            warnings.warn(f"every one of the {self.n} hypotheses diverged (a recent mean NIS over diverge_nis): "
+                          "filter.csv holds the least bad of them, no estimate; ranges or odometry in other units, "
+                          "a sigma far too small, or messages out of time would do it", stacklevel=2)
+        return answer
+
     def write_filter_csv(self, path, rule: str = "chi") -> None:
         t, x, P = self.estimate(rule)
         write_estimates(t, x, P, path)
+
+
+def check_finite(who: str, t, x, P) -> None:
+    """A numerical failure is an error, never an output holding NaN or inf."""
+    bad = ~(np.isfinite(x).all(axis=1) & np.isfinite(P).all(axis=(1, 2)))
+    if bad.any():
+        raise ValueError(f"{who}'s estimate or covariance is not finite from t = {t[np.argmax(bad)]:g} s on "
+                         f"({int(bad.sum())} of {len(t)} rows): a numerical failure")
 
 
 def _mahalanobis2(d: np.ndarray, inverse: np.ndarray) -> np.ndarray:

@@ -342,6 +342,9 @@ class Row(NamedTuple):  # a tuple: half a million built in 0.34 s, against 1.45 
     arrival: float
 
 
+NONPOSITIVE_SHARE = 0.5  # over this share of a log's ranges at or below zero is warned of (read_rows)
+
+
 def read_rows(path, lenient: bool = False, fleet: bool = False):
     """Yield a log's rows (Row), each checked as its own: any fault raises LogError naming file, line
     and column; exact duplicate rows are dropped with a warning. A pair log's vehicles are 1 and 2
@@ -350,7 +353,7 @@ def read_rows(path, lenient: bool = False, fleet: bool = False):
     rows = _csv_rows(path)
     index, width, _ = _header(rows, path, LOG_COLUMNS, OPTIONAL_COLUMNS, lenient)
     seen = set()
-    duplicates = 0
+    duplicates = ranges = nonpositive = 0
     for line, fields in rows:
         _width(fields, width, path, line)
         get = {name: fields[index[name]].strip() for name in index}
@@ -374,8 +377,10 @@ def read_rows(path, lenient: bool = False, fleet: bool = False):
         for end in ends:
             if fleet and not VEHICLE_ID.fullmatch(get[end]):
                 raise _fail(path, line, end, f"a vehicle id ({VEHICLE_ID_RULE}) for {type_name}, got {get[end]!r}")
-            if not fleet and get[end] not in ("1", "2"):
-                raise _fail(path, line, end, f"must be 1 or 2 for {type_name}, got {get[end]!r}")
+            if not fleet and get[end] not in ("1", "2"):  # a review's: say where a fleet log goes
+                hint = ("; its peer column makes it a fleet log, which read_fleet_log and relloc process read"
+                        if "peer" in index else "")
+                raise _fail(path, line, end, f"must be 1 or 2 for {type_name}, got {get[end]!r}{hint}")
         if fleet and kind == RANGE and get["vehicle"] and get["vehicle"] == get["peer"]:
             raise _fail(path, line, "peer", f"a range between vehicle {get['vehicle']!r} and itself")
         values = {"v": math.nan, "omega": math.nan, "range": math.nan, "psi": math.nan}
@@ -395,10 +400,16 @@ def read_rows(path, lenient: bool = False, fleet: bool = False):
             arrival = _number(get["arrival"], path, line, "arrival", LIMITS["t"])
             if arrival < t:
                 raise _fail(path, line, "arrival", f"a message cannot arrive ({arrival}) before it was measured ({t})")
+        if kind == RANGE:
+            ranges, nonpositive = ranges + 1, nonpositive + (values["range"] <= 0)
         yield Row(line, t, kind, get["vehicle"] if ends else "", get["peer"] if len(ends) == 2 else "",
                   values["v"], values["omega"], values["range"], values["psi"], arrival)
     if duplicates:
         warnings.warn(f"{path}: dropped {duplicates} exact duplicate row(s)", stacklevel=3)
+    if nonpositive > NONPOSITIVE_SHARE * ranges:  # a fuzz's find: every range negated passed as close passes
+        warnings.warn(f"{path}: {nonpositive} of its {ranges} ranges are at or below zero: noise on close passes "
+                      "makes a few, not that many (a sign flipped, or another column?); used as measured",
+                      stacklevel=3)
 
 
 def read_log(path, lenient: bool = False) -> Log:
