@@ -35,6 +35,7 @@ from relloc.io.log import (
     Truth,
     check_file_out,
     check_out,
+    check_values,
     columns,
     first_range,
     into_log,
@@ -190,6 +191,7 @@ def cmd_simulate(args) -> int:
         with _named(scenario.path):
             fleet = fleet_sim.simulate_fleet(replace(scenario.fleet, motion=cfg), args.seed)
         log = fleet_sim.apply_dropouts(drops, fleet.log, args.seed)
+        check_values(log, f"{scenario.path}: the simulated log")  # named so, not by the staged file
         with staged_folder(out, ("log.csv", "truth.csv")) as stage:  # both or neither
             write_fleet_log(log, stage / "log.csv")
             write_world_truth(fleet.truth, stage / "truth.csv")
@@ -200,6 +202,7 @@ def cmd_simulate(args) -> int:
     with _named(scenario.path):
         sim = simulate(cfg, args.seed)
     log = drops.apply(sim.log, args.seed)
+    check_values(log, f"{scenario.path}: the simulated log")
     with staged_folder(out, ("log.csv", "truth.csv")) as stage:  # both or neither
         write_log(log, stage / "log.csv")
         write_truth(sim.truth, stage / "truth.csv")
@@ -646,6 +649,7 @@ def cmd_import(args) -> int:
             raise LogError(f"{args.topics}: --truth needs a truth topic for "
                            + ("a vehicle at least" if fleet else "both vehicles"))
     fleet = isinstance(log, FleetLog)
+    check_values(log, f"{args.path}: the imported log")  # its data's, not --out's fault (a fuzz's find)
     (write_fleet_log if fleet else write_log)(log, args.out)
     if args.truth:
         (write_world_truth if fleet else write_truth)(truth, args.truth)

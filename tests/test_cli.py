@@ -28,6 +28,7 @@ from relloc.io.log import (
     PROCESS_OUTPUTS,
     RANGE,
     Log,
+    LogError,
     first_range,
     log_settings,
     read_estimates,
@@ -724,6 +725,25 @@ def test_relloc_filter_refuses_a_filter_that_is_not_finite_and_warns_where_every
     with pytest.warns(UserWarning, match="every one of the 12 hypotheses diverged"):
         t, x, P = tight.checked("chi")
     assert np.array_equal(x, tight.estimate("chi")[1])
+
+
+def test_a_simulation_whose_log_no_file_may_hold_is_refused_naming_the_scenario(tmp_path):
+    """A fuzz's find: speed 5000 m/s simulated a log that process then refused (|v| <= 1000), and an
+    import wrote times of 1e13 s; now check_values holds a log to a file's limits, and simulate and
+    import say so before writing, naming the scenario or the data."""
+    from relloc.io.log import check_values
+
+    text = (ROOT / "scenarios" / "paper-hardware.toml").read_text()
+    (tmp_path / "fast.toml").write_text(re.sub(r"(?m)^speed = .*$", "speed = 5000.0", text))
+    run = relloc("simulate", "fast.toml", "--out", "sim", cwd=tmp_path)
+    assert run.returncode == 2 and not (tmp_path / "sim").exists()
+    assert run.stderr.startswith("relloc: error: fast.toml: the simulated log: row index ")
+    assert "is beyond the plausible |v| <= 1000" in run.stderr
+    log = simulate(seed=1).log
+    for name, change, said in (("t", {"t": log.t + 2e12, "arrival": log.arrival + 2e12}, "t 2e+12 is beyond"),
+                               ("range", {"range": np.where(log.kind == RANGE, 2e6, log.range)}, "range 2e+06")):
+        with pytest.raises(LogError, match=f"row index .*: {re.escape(said)}"):
+            check_values(replace(log, **change), "x")
 
 
 def test_dropout_spans_of_ranges_and_odometry_that_stop_are_their_union():

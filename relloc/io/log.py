@@ -449,6 +449,13 @@ def check_values(log, path="log") -> None:
         bad = (log.kind == kind) & ~np.isfinite(values)
         if bad.any():
             fail(bad, f"{name} is not finite ({float(values[bad][0])!r})")
+    # and within a file's limits (a fuzz's find: simulate and import wrote logs read_log then refused)
+    for kind, name, values in ((None, "t", t), (None, "arrival", log.arrival), (ODOM, "v", log.v),
+                               (ODOM, "omega", log.omega), (RANGE, "range", log.range), (HEADING, "psi", log.psi)):
+        bad = (True if kind is None else log.kind == kind) & (np.abs(values) > LIMITS.get(name, LIMITS["t"]))
+        if np.any(bad):
+            fail(bad, f"{name} {float(values[bad][0]):g} is beyond the plausible |{name}| <= "
+                      f"{LIMITS.get(name, LIMITS['t']):g}")
     for name in getattr(log, "vehicles", ()):  # a FleetLog's ids, as a file's
         if not VEHICLE_ID.fullmatch(str(name)):
             raise LogError(f"{path}: vehicle {str(name)[:80]!r}: a vehicle id is {VEHICLE_ID_RULE} characters")
