@@ -912,8 +912,10 @@ def parser() -> argparse.ArgumentParser:
     rp = sub.add_parser("report", help="a result store as DIR/runs.csv, DIR/summary.md and plots")
     rp.add_argument("results", metavar="RESULTS.sqlite", help="a result store relloc sweep wrote")
     rp.add_argument("--out", required=True, help="output folder")
-    rp.add_argument("--markdown", nargs="+", default=[], metavar="PAGE",
-                    help="docs pages whose sweep tables (markers table:sweep-NAME) to rewrite from the store")
+    # one page an option, repeated for more (a review's: "+" took the store's path after it for a page)
+    rp.add_argument("--markdown", action="append", default=[], metavar="PAGE",
+                    help="a docs page whose sweep tables (markers table:sweep-NAME) to rewrite from the store "
+                         "(repeated for more pages)")
     rp.set_defaults(func=cmd_report)
 
     d = sub.add_parser("demo", help="the paper's MHEKF case simulated, filtered and smoothed: filter against smoother")

@@ -129,7 +129,7 @@ def test_world_truth_gives_each_pairs_relative_truth(tmp_path):
     truth = pair_truth(records, "b", "a")
     expected = Truth.from_records(np.column_stack([sim.t, sim.world[:, 0]]), np.column_stack([sim.t, sim.world[:, 1]]))
     np.testing.assert_allclose(truth.x, expected.x)
-    with pytest.raises(LogError, match="no truth rows of vehicle 'c'"):
+    with pytest.raises(LogError, match=r"no truth rows of vehicle 'c' \(its: a, b\)"):
         pair_truth(records, "c", "a")
 
 

@@ -20,6 +20,18 @@ from relloc.studies.experiment import FLEET_METRICS
 from relloc.studies.store import Store
 
 
+def test_report_markdown_takes_one_page_an_option_and_leaves_the_store_to_its_place():
+    """A walkthrough's find: `relloc report --out DIR --markdown PAGE STORE` took STORE for a page
+    and then asked for a store."""
+    from relloc.cli import parser
+
+    args = parser().parse_args(["report", "--out", "d", "--markdown", "a.md", "t.sqlite"])
+    assert args.results == "t.sqlite" and args.markdown == ["a.md"]
+    args = parser().parse_args(["report", "t.sqlite", "--out", "d", "--markdown", "a.md", "--markdown", "b.md"])
+    assert args.markdown == ["a.md", "b.md"]
+    assert parser().parse_args(["report", "t.sqlite", "--out", "d"]).markdown == []
+
+
 def test_a_two_vehicle_fleets_bound_is_the_pairs():
     scenario = load_scenario("fleet-4")
     cfg = replace(scenario.fleet, n_vehicles=2, motion=replace(scenario.fleet.motion, duration=40.0))

@@ -243,7 +243,7 @@ def pair_truth(records: dict[str, np.ndarray], one: str, two: str, source="truth
     """Vehicle `one`'s true pose in vehicle `two`'s frame from a fleet's world truth."""
     for name in (one, two):
         if name not in records:
-            raise LogError(f"{source}: no truth rows of vehicle {name!r}")
+            raise LogError(f"{source}: no truth rows of vehicle {name!r} (its: {', '.join(ordered(records))})")
     return Truth.from_records(records[one], records[two], source)
 
 
