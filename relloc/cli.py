@@ -490,7 +490,7 @@ def _process_fleet(args, given) -> int:
         if unscored:  # a recording's truth may miss a vehicle (import bag writes those with a truth topic)
             warnings.warn(f"{args.truth}: no truth rows of vehicle{'s' * (len(unscored) > 1)} {', '.join(unscored)}: "
                           "not scored", UserWarning, stacklevel=1)
-    partly = []
+    partly = {}  # each way of covering the log, and the vehicles so covered (MR.CLAM's four: one clause)
     for name in fleet.vehicles if truth is not None else ():
         if name in truth:
             rel = pair_truth(truth, name, frame, args.truth).check_covers(frame_t, args.truth)
@@ -498,9 +498,10 @@ def _process_fleet(args, given) -> int:
                 rel.check_covers(record_times(fleet.pair(name, frame)), args.truth)
             part = rel.partly(frame_t) if name != frame else None
             if part:
-                partly.append(f"of vehicle {name} {part}")
+                partly.setdefault(part, []).append(name)
     if partly:
-        warnings.warn(f"{args.truth}: the truth {'; '.join(partly)}: {Truth.PARTLY}", UserWarning, stacklevel=1)
+        said = "; ".join(f"of vehicle{'s' * (len(names) > 1)} {', '.join(names)} {part}" for part, names in partly.items())
+        warnings.warn(f"{args.truth}: the truth {said}: {Truth.PARTLY}", UserWarning, stacklevel=1)
     for a, b, _ in fleet.ranged_pairs() if truth is not None else ():
         if a in truth and b in truth:
             pair_truth(truth, a, b, args.truth).check_covers(frame_t, args.truth)

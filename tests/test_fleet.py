@@ -241,5 +241,6 @@ def test_a_fleet_truth_covering_part_of_the_log_is_warned_of_once(tmp_path):
         assert main(["process", str(tmp_path / "sim" / "log.csv"), "--truth", str(half), "--settings", "fleet-4",
                      "--out", str(tmp_path / "out"), "--no-progress"]) == 0
     said = [str(w.message) for w in caught if "the truth of vehicle" in str(w.message)]
-    assert len(said) == 1 and said[0].startswith(f"{half}: the truth of vehicle 2 covers "), said
-    assert all(f"of vehicle {v} covers " in said[0] for v in ("2", "3", "4")) and "the scores are over those" in said[0]
+    # the three covered alike in one clause (a walkthrough's find: MR.CLAM's four repeated one text)
+    assert len(said) == 1 and said[0].startswith(f"{half}: the truth of vehicles 2, 3, 4 covers "), said
+    assert said[0].count(" covers ") == 1 and "the scores are over those" in said[0]
