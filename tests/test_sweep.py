@@ -464,6 +464,12 @@ def test_off_a_terminal_progress_is_a_line_now_and_then(tiny, tmp_path, capsys, 
     with Store(tmp_path / "q.sqlite") as store:
         run_sweep(load_sweep(tiny, seeds="0:2"), store, workers=1, progress=False)
     assert capsys.readouterr().err == ""
+    # resumed, the lines count the whole sweep's runs, those already stored from the start (a
+    # review's find: "3 of 8 runs" under a header of 20)
+    with Store(tmp_path / "p.sqlite") as store:
+        run_sweep(load_sweep(tiny, seeds="0:3"), store, workers=1, progress=None)
+    lines = capsys.readouterr().err.splitlines()
+    assert lines[-1].startswith("tiny: 6 of 6 runs (100 %), ") and not any(" of 2 runs" in x for x in lines), lines
 
 
 def _session(sid: int) -> list[int]:

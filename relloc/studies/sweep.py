@@ -365,8 +365,10 @@ def run_sweep(sweep: Sweep, store: Store, workers: int | None = None, scheduler:
     else:
         results = _pool(jobs, min(workers, len(jobs)), runner)
     failed, first_error = 0, ""
-    with progress_bar(len(jobs), "run", sweep.scenario.name, progress, leave=True, lines=LINE_SECONDS,
-                      smoothing=0.1) as bar, \
+    total = len(sweep.runs())  # the bar counts the whole sweep's, those already stored from the start (a
+    # review's: resumed, its lines said "3 of 8 runs" under a header of 20)
+    with progress_bar(total, "run", sweep.scenario.name, progress, leave=True, lines=LINE_SECONDS,
+                      smoothing=0.1, initial=total - len(jobs)) as bar, \
             contextlib.closing(results):  # on an interrupt, the workers stop here
         for i, result in results:
             p, seed = todo[i]
