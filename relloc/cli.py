@@ -29,6 +29,7 @@ from relloc.io.gross import explained, without_gross
 from relloc.io.log import (
     ANY_PROCESS_OUTPUT,
     HEADING,
+    LIMITS,
     ODOM,
     RANGE,
     LogError,
@@ -537,7 +538,7 @@ def _process_fleet(args, given) -> int:
     for p in (p for p in s["smoother"]["placements"] if p["vehicle"] == frame):
         print(f"vehicle {frame} (the frame): {placed(p)}")
     for name, v in s["vehicles"].items():
-        line = f"vehicle {name}: {placed(v['placement'])}, final sigma {v['final_sigma']:.2f} m"
+        line = f"vehicle {name}: {placed(v['placement'])}, final sigma {_sigma_said(v['final_sigma'])}"
         for who in ("filter", "smoother"):
             if f"{who}_accuracy" in v:
                 a = v[f"{who}_accuracy"]
@@ -564,6 +565,12 @@ def _process_fleet(args, given) -> int:
           f"{s['seconds']['smoother']:.2f} s{without}; "
           f"wrote {', '.join(p.name for p in written)} to {Path(args.out).resolve()}/")
     return 0
+
+
+def _sigma_said(sigma) -> str:
+    """A position sigma [m] as printed: beyond any log's ranges, undetermined (a review's find:
+    "40950941839973.71 m" where nothing held the vehicle; null in summary.json where not finite)."""
+    return f"{sigma:.2f} m" if sigma is not None and sigma <= LIMITS["range"] else f"over {LIMITS['range']:g} m (undetermined)"
 
 
 def _searches_line(smoother: dict) -> None:

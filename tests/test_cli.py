@@ -746,6 +746,13 @@ def test_a_simulation_whose_log_no_file_may_hold_is_refused_naming_the_scenario(
             check_values(replace(log, **change), "x")
 
 
+def test_a_sigma_beyond_any_logs_ranges_is_printed_as_undetermined():
+    from relloc.cli import _sigma_said
+
+    assert _sigma_said(1.634) == "1.63 m" and _sigma_said(1e6) == "1000000.00 m"
+    assert _sigma_said(40950941839973.71) == _sigma_said(None) == "over 1e+06 m (undetermined)"
+
+
 def test_dropout_spans_of_ranges_and_odometry_that_stop_are_their_union():
     from relloc.pipeline import dropout_spans
 

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from relloc import progress as progress_module
 from relloc.cli import main
 from relloc.io.log import RANGE, read_log
 from relloc.sim import dropouts
@@ -453,7 +454,7 @@ def test_progress_shows_runs_done_and_the_time_left(tiny, tmp_path, capsys):
 
 def test_off_a_terminal_progress_is_a_line_now_and_then(tiny, tmp_path, capsys, monkeypatch):
     """A sweep run as a job (its stderr a log file) says how far it is, in plain lines, not a bar's redraws."""
-    monkeypatch.setattr(sweep_module, "LINE_SECONDS", 1e-6)
+    monkeypatch.setattr(progress_module, "LINE_SECONDS", 1e-6)
     with Store(tmp_path / "p.sqlite") as store:
         run_sweep(load_sweep(tiny, seeds="0:2"), store, workers=1, progress=None)
     err = capsys.readouterr().err

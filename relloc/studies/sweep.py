@@ -55,7 +55,6 @@ NEEDS = {"burst_length": ("burst_count",), "burst_count": ("burst_length",), "bu
          "burst_length"), "late_share": ("late_delay",), "late_delay": ("late_share",), "late": ("late_share",
          "late_delay")}
 LOWEST = {"n_eta": 1, "n_vehicles": 2}  # whole numbers' least values (others: 0)
-LINE_SECONDS = 30.0  # off a terminal, a progress line this often (a job's log)
 
 
 def axis_cases(fixed: Params, axes: dict) -> list[tuple[tuple, Params]]:
@@ -367,7 +366,7 @@ def run_sweep(sweep: Sweep, store: Store, workers: int | None = None, scheduler:
     failed, first_error = 0, ""
     total = len(sweep.runs())  # the bar counts the whole sweep's, those already stored from the start (a
     # review's: resumed, its lines said "3 of 8 runs" under a header of 20)
-    with progress_bar(total, "run", sweep.scenario.name, progress, leave=True, lines=LINE_SECONDS,
+    with progress_bar(total, "run", sweep.scenario.name, progress, leave=True,
                       smoothing=0.1, initial=total - len(jobs)) as bar, \
             contextlib.closing(results):  # on an interrupt, the workers stop here
         for i, result in results:
