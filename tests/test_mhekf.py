@@ -33,6 +33,11 @@ def test_overlap_rule():
     sim = simulate(seed=0)
     rho0 = sim.log.range[np.argmax(sim.log.kind == 1)]
     assert len(initial_guesses(sim.log, Settings())[0]) == n_eta_for(rho0, 10.0)
+    # sized past a bank's most, the setting that sized it is named (a fuzz's find: 3.8e9 guesses
+    # from p0_sigma_xy 1e-6 m, and the advice to lower n_eta, which had not been set)
+    with pytest.raises(ValueError, match=r"p0_sigma_xy 1e-06 m on a first range of .* m sizes \d+ bearing "
+                                         r"hypotheses, over the 100000"):
+        initial_guesses(sim.log, Settings(p0_sigma_xy=1e-6))
 
 
 def test_headings_sampled_when_the_log_has_none():

@@ -11,7 +11,7 @@ from relloc.filter.arrival import on_time
 from relloc.filter.bank import BankResult, check_memory, run_bank
 from relloc.geometry import wrap
 from relloc.io.log import ODOM, RANGE, Log, check_log, first_range
-from relloc.settings import Settings
+from relloc.settings import MAX_N_ETA, Settings
 
 
 def n_eta_for(rho0: float, sigma_xy: float, coverage: int = 3) -> int:
@@ -41,6 +41,9 @@ def initial_guesses(log: Log, settings: Settings):
         dpsi0 = 0.0
         n_psi = settings.n_psi or settings.n_psi_auto
     n_eta = settings.n_eta or n_eta_for(rho0, settings.p0_sigma_xy, settings.coverage)
+    if not settings.n_eta and n_eta > MAX_N_ETA:  # a fuzz's find: 3.8e9 sized, "use fewer (n_eta, n_psi)" said
+        raise ValueError(f"p0_sigma_xy {settings.p0_sigma_xy:g} m on a first range of {rho0:g} m sizes {n_eta} "
+                         f"bearing hypotheses, over the {MAX_N_ETA} a bank may hold: a larger p0_sigma_xy, or n_eta")
     sigma_psi = settings.p0_sigma_dpsi
     if n_psi > 1:
         sigma_psi = max(sigma_psi, sampled_psi_sigma(n_psi, settings.coverage))
