@@ -233,3 +233,24 @@ def test_a_log_whose_ranges_are_mostly_at_or_below_zero_is_warned_of(tmp_path, s
     said = [str(w.message) for w in caught]
     assert np.array_equal(read.range, values, equal_nan=True)  # used as measured either way
     assert any(f"{len(flipped)} of its {len(ranges)} ranges are at or below zero" in m for m in said) == warned, said
+
+
+def test_an_arrival_long_after_the_logs_end_is_warned_of(tmp_path):
+    """A fuzz's find: one range arriving at 1e12 s (the log ends at 20 s), taken in at the end,
+    moved the filter's answer 42 m without a word; a late message arriving after the whole log's
+    span is more likely a clock in other units."""
+    from dataclasses import replace
+
+    from relloc.io.log import RANGE
+
+    log = simulate(SimConfig(duration=20.0), seed=1).log
+    k = int(np.flatnonzero(log.kind == RANGE)[3])
+    for arrival, warned in ((log.t[k] + 5.0, False), (1e12, True)):
+        late = log.arrival.copy()
+        late[k] = arrival
+        write_log(replace(log, arrival=late), tmp_path / "log.csv")
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            assert read_log(tmp_path / "log.csv").arrival.max() == max(arrival, log.t[-1])
+        said = [str(w.message) for w in caught if "after the log's last measurement" in str(w.message)]
+        assert len(said) == warned, said

@@ -354,6 +354,7 @@ def read_rows(path, lenient: bool = False, fleet: bool = False):
     index, width, _ = _header(rows, path, LOG_COLUMNS, OPTIONAL_COLUMNS, lenient)
     seen = set()
     duplicates = ranges = nonpositive = 0
+    first, last, latest = math.inf, -math.inf, -math.inf
     for line, fields in rows:
         _width(fields, width, path, line)
         get = {name: fields[index[name]].strip() for name in index}
@@ -402,10 +403,15 @@ def read_rows(path, lenient: bool = False, fleet: bool = False):
                 raise _fail(path, line, "arrival", f"a message cannot arrive ({arrival}) before it was measured ({t})")
         if kind == RANGE:
             ranges, nonpositive = ranges + 1, nonpositive + (values["range"] <= 0)
+        first, last, latest = min(first, t), max(last, t), max(latest, arrival)
         yield Row(line, t, kind, get["vehicle"] if ends else "", get["peer"] if len(ends) == 2 else "",
                   values["v"], values["omega"], values["range"], values["psi"], arrival)
     if duplicates:
         warnings.warn(f"{path}: dropped {duplicates} exact duplicate row(s)", stacklevel=3)
+    if latest - last > max(last - first, 1.0):  # a fuzz's find: an arrival of 1e12 s moved the answer 42 m unsaid
+        warnings.warn(f"{path}: a message arrives {latest - last:.6g} s after the log's last measurement (t = "
+                      f"{last:.10g} s), longer than the whole log: arrival times on another clock or in other units?",
+                      stacklevel=3)
     if nonpositive > NONPOSITIVE_SHARE * ranges:  # a fuzz's find: every range negated passed as close passes
         warnings.warn(f"{path}: {nonpositive} of its {ranges} ranges are at or below zero: noise on close passes "
                       "makes a few, not that many (a sign flipped, or another column?); used as measured",
