@@ -459,6 +459,10 @@ def _pair_truth(path, log):
     the filter's times (the smoother's hold them)."""
     truth = read_any_truth(path)
     if isinstance(truth, dict):
+        others = [name for name in truth if name not in ("1", "2")]
+        if others:  # as a fleet's (a fuzz's find: they went unsaid)
+            warnings.warn(f"{path}: truth rows of vehicle{'s' * (len(others) > 1)} {', '.join(others)}, not in the "
+                          "log (a pair's: 1, 2): not used", UserWarning, stacklevel=2)
         truth = pair_truth(truth, "1", "2", path)
     times = record_times(log)
     truth.check_covers(times, path)

@@ -254,3 +254,29 @@ def test_an_arrival_long_after_the_logs_end_is_warned_of(tmp_path):
             assert read_log(tmp_path / "log.csv").arrival.max() == max(arrival, log.t[-1])
         said = [str(w.message) for w in caught if "after the log's last measurement" in str(w.message)]
         assert len(said) == warned, said
+
+
+def test_a_truth_beyond_pi_is_warned_of_and_a_pairs_fleet_form_truth_names_the_vehicles_it_leaves(tmp_path):
+    """A fuzz's finds: a pair truth in degrees (dpsi up to 50) scored a heading RMSE of 90 degrees
+    without a word; a world-form truth of vehicles 1-4 for a pair log left 3 and 4 out unsaid."""
+    from relloc.cli import _pair_truth
+    from relloc.io.log import read_truth, write_truth
+
+    sim = simulate(SimConfig(duration=20.0), seed=1)
+    write_truth(sim.truth, tmp_path / "truth.csv")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        read_truth(tmp_path / "truth.csv")
+    lines = (tmp_path / "truth.csv").read_text().splitlines()
+    degrees = [lines[0]] + [",".join(x.split(",")[:3] + [repr(math.degrees(float(x.split(",")[3])))])
+                            for x in lines[1:]]
+    (tmp_path / "degrees.csv").write_text("\n".join(degrees) + "\n")
+    with pytest.warns(UserWarning, match=r"degrees.csv: dpsi reaches .*, beyond \+-pi .* in degrees\?"):
+        read_truth(tmp_path / "degrees.csv")
+    write_log(sim.log, tmp_path / "log.csv")
+    world = ["t,vehicle,x,y,psi"] + [f"{t:.9f},{v},{x:.9f},{y:.9f},{p:.9f}" for k, t in enumerate(sim.t)
+                                     for v, (x, y, p) in zip("1234", [*sim.world[k], *sim.world[k]])]
+    (tmp_path / "world.csv").write_text("\n".join(world) + "\n")
+    with pytest.warns(UserWarning, match=r"world.csv: truth rows of vehicles 3, 4, not in the log \(a pair's: 1, "
+                                         r"2\): not used"):
+        _pair_truth(tmp_path / "world.csv", read_log(tmp_path / "log.csv"))

@@ -28,6 +28,7 @@ from relloc.io.log import (  # the reader's and writer's parts, shared in io
     atomic_write,
     check_times,
     check_values,
+    check_wrapped,
     columns,
     estimate_fields,
     formatted,
@@ -217,7 +218,9 @@ def read_world_truth(path) -> dict[str, np.ndarray]:
         lines.setdefault(vehicle, []).append(line)
     if not records:
         raise LogError(f"{path}: no data rows")
-    return {v: truth_records(r, lines[v], path, f" of vehicle {v}") for v, r in records.items()}
+    out = {v: truth_records(r, lines[v], path, f" of vehicle {v}") for v, r in records.items()}
+    check_wrapped(np.concatenate([r[:, 3] for r in out.values()]), path, "psi")
+    return out
 
 
 def read_any_truth(path):

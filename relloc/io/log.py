@@ -784,7 +784,18 @@ def read_truth(path) -> Truth:
     if not data:
         raise LogError(f"{path}: no data rows")
     arr = truth_records(data, lines, path)
+    check_wrapped(arr[:, 3], path, "dpsi")
     return Truth(arr[:, 0], arr[:, 1:])
+
+
+def check_wrapped(angles, path, column: str) -> None:
+    """A warning where a truth's angles go beyond +-pi (the format's are wrapped): they are taken
+    as radians, and may be degrees (a fuzz's find: a truth in degrees scored 90 degrees unsaid)."""
+    angles = np.asarray(angles, dtype=float)
+    far = np.abs(angles) > math.pi + 1e-9
+    if far.any():
+        warnings.warn(f"{path}: {column} reaches {angles[far][np.argmax(np.abs(angles[far]))]:g}, beyond +-pi (the "
+                      "format's are wrapped): taken as radians; in degrees?", stacklevel=3)
 
 
 def truth_records(data: list, lines: list, path, whose: str = "") -> np.ndarray:
