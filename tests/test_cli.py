@@ -639,6 +639,18 @@ def test_a_fault_in_an_mrclam_table_names_its_file_and_line(tmp_path, capsys, ro
     assert not (tmp_path / "log.csv").exists()
 
 
+def test_an_mrclam_barcode_on_two_subjects_is_an_error_and_a_byte_order_mark_no_fault(tmp_path, capsys):
+    """A fuzz's finds: Barcodes.dat giving robot 2 robot 1's barcode was read without a word (robot
+    2's sightings went to robot 1), and a UTF-8 byte-order mark was "not text"."""
+    from relloc.io.mrclam import _barcodes
+
+    (tmp_path / "Barcodes.dat").write_bytes(b"\xef\xbb\xbf# subject barcode\n1 5\n2 14\n")
+    assert _barcodes(tmp_path) == {1: 5, 2: 14}
+    (tmp_path / "Barcodes.dat").write_text("# subject barcode\n1 5\n2 5\n")
+    assert main(["import", "mrclam", str(tmp_path), "--pair", "1,2", "--out", str(tmp_path / "log.csv")]) == 2
+    assert "Barcodes.dat: barcode 5 is both subject 1's and 2's" in capsys.readouterr().err
+
+
 def test_simulate_writes_both_files_or_neither(tmp_path, monkeypatch):
     from relloc import cli
 

@@ -31,6 +31,7 @@ def _table(path: Path, columns: int) -> np.ndarray:
         raise LogError(f"{path}: no such file (is this an MR.CLAM dataset folder?)") from None
     except OSError as err:
         raise LogError(f"{path}: cannot read: {err.strerror}") from None
+    raw = raw.removeprefix(b"\xef\xbb\xbf")  # a UTF-8 byte-order mark an editor added: no fault of the data
     try:
         text = raw.decode("ascii")
     except UnicodeDecodeError as err:
@@ -84,8 +85,17 @@ def binned_odometry(t, v, w, rate: float):
 
 
 def _barcodes(folder: Path) -> dict[int, int]:
+    """Each subject's barcode; one barcode on two subjects is an error (a fuzz's find: robot 2 given
+    robot 1's, its sightings went to robot 1 without a word)."""
     table = _table(folder / "Barcodes.dat", 2)
-    return {int(subject): int(code) for subject, code in table}
+    codes = {}
+    for subject, code in table:
+        if int(code) in codes.values():
+            other = next(s for s, c in codes.items() if c == int(code))
+            raise LogError(f"{folder / 'Barcodes.dat'}: barcode {int(code)} is both subject {other}'s and "
+                           f"{int(subject)}'s")
+        codes[int(subject)] = int(code)
+    return codes
 
 
 def _ranges(measurements: np.ndarray, subject: int, codes: dict[int, int]) -> np.ndarray:
