@@ -13,7 +13,18 @@ from relloc.settings import CHOICES, Settings
 from relloc.sim.fleet import FleetConfig
 from relloc.sim.simulator import KINDS, SimConfig
 
-SCENARIO_DIR = Path(str(resources.files("relloc.scenarios")))  # scenarios/, shipped as relloc.scenarios
+
+def _scenario_dir() -> Path:
+    """scenarios/, shipped inside the package as relloc.scenarios; in a source checkout run without
+    installing it (PYTHONPATH), the checkout's own (a review's find: another checkout's, through its
+    editable install, or where none is installed a ModuleNotFoundError)."""
+    beside = Path(__file__).resolve().parents[2] / "scenarios"
+    if (beside / "paper-mhekf.toml").is_file():
+        return beside
+    return Path(str(resources.files("relloc.scenarios")))
+
+
+SCENARIO_DIR = _scenario_dir()
 TOP_KEYS = {"name", "description", "simulation", "estimator", "fleet"}
 REQUIRED = {  # [estimator]: any subset of Settings' fields, the rest at their defaults
     "simulation": ("kind", "duration", "rate", "sigma_v", "sigma_omega", "sigma_rho"),
