@@ -4,6 +4,7 @@ paper's own (coordinates = "cartesian", input_noise = "rate")."""
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass, fields, replace
 
@@ -68,8 +69,8 @@ def _check_value(name: str, value) -> str | None:
     if name == "restart_gap" and not (number and value > 0):  # inf: never restart
         return "a number > 0 (inf: never)"
     if name == "soften" and not (isinstance(value, (tuple, list)) and all(
-            isinstance(f, (int, float)) and not isinstance(f, bool) and math.isfinite(f) and f >= 1 for f in value)):
-        return "a list of finite numbers >= 1"
+            isinstance(f, (int, float)) and not isinstance(f, bool) and 1 <= f <= CEILING for f in value)):
+        return f"a list of numbers in [1, {CEILING:g}]"
     if name in COUNTS and not (value is None and name in ("n_eta", "n_psi")) and not (
             isinstance(value, int) and not isinstance(value, bool) and 1 <= value <= COUNT_MAX.get(name, math.inf)):
         return f"a whole number in [1, {COUNT_MAX[name]}]" if name in COUNT_MAX else "a whole number >= 1"
@@ -121,6 +122,16 @@ class Settings:
 
     def replace(self, **changes) -> "Settings":
         return replace(self, **changes)
+
+    def derived(self, **changes) -> "Settings":
+        """A copy with values the work derives from these, not held to the bounds a given value
+        keeps (a review's find: sigma_rho 1e6, softened tenfold for a fleet's solve, failed)."""
+        out = copy.copy(self)
+        for name, value in changes.items():
+            if name not in self.__dict__:
+                raise TypeError(f"Settings has no field {name!r}")
+            object.__setattr__(out, name, value)
+        return out
 
     @classmethod
     def names(cls) -> tuple[str, ...]:

@@ -51,7 +51,7 @@ def test_a_settings_file_may_hold_any_subset_of_the_settings(tmp_path):
 @pytest.mark.parametrize("text, message", [
     ("[estimator]\nsigma_rh = 0.2\n", "[estimator] unknown key(s) sigma_rh"),
     ("[estimator]\nsigma_rho = \"wide\"\n", "[estimator] sigma_rho must be a number"),
-    ("[estimator]\nsoften = [2.0, 0.5]\n", "soften must be a list of finite numbers >= 1, got [2.0, 0.5]"),
+    ("[estimator]\nsoften = [2.0, 0.5]\n", "soften must be a list of numbers in [1, 1e+06], got [2.0, 0.5]"),
     ("[estimator]\nsoften = 2.0\n", "[estimator] soften must be a list of numbers, got 2.0"),
     ('name = "x"\n', "neither an [estimator] nor a [simulation] table"),
     # a review's: say what to do
@@ -86,3 +86,21 @@ def test_a_bad_simulation_value_names_the_file_and_the_key(tmp_path, key, value,
     with pytest.raises(ScenarioError) as err:
         load_scenario(path)
     assert str(err.value) == f"{path}: [simulation] {message}"
+
+
+def test_values_the_work_derives_are_not_held_to_a_given_values_bounds():
+    """A review's find: a fleet's softer solve takes sigma_rho ten times wider, and at sigma_rho
+    1e6 (allowed) that failed the bound of 1e6 mid-solve."""
+    from relloc.sim.simulator import simulate
+    from relloc.smoother.graph import Problem
+
+    given = Settings(sigma_rho=1e6)
+    wider = given.derived(sigma_rho=1e7)
+    assert wider.sigma_rho == 1e7 and given.sigma_rho == 1e6 and wider.sigma_v == given.sigma_v
+    with pytest.raises(TypeError, match="no field 'sigma_roh'"):
+        given.derived(sigma_roh=1.0)
+    with pytest.raises(ValueError, match="sigma_rho must be a number in"):
+        given.replace(sigma_rho=1e7)  # a given value still is
+    problem = Problem(simulate(seed=1).log, given)
+    assert problem.softened(10.0).settings.sigma_rho == 1e7
+    assert problem.softened(10.0).range_factors[0].noiseModel().sigmas()[0] == 1e7

@@ -277,7 +277,7 @@ class Chain:
         if factor == 1.0:
             return self
         out = copy.copy(self)
-        out.settings = self.settings.replace(sigma_rho=self.settings.sigma_rho * factor)
+        out.settings = self.settings.derived(sigma_rho=self.settings.sigma_rho * factor)
         out.range_factors = self._range_factors(out.settings)
         swap = {id(old): new for old, new in zip(self.range_factors, out.range_factors)}
         out.steps = [[swap.get(id(f), f) for f in factors] for factors in self.steps]

@@ -32,7 +32,7 @@ from relloc.filter.arrival import on_time
 from relloc.filter.mhekf import run_mhekf
 from relloc.io.log import RANGE
 from relloc.progress import bar as progress_bar
-from relloc.settings import SIGMA_FLOOR, Settings
+from relloc.settings import CEILING, SIGMA_FLOOR, Settings
 from relloc.smoother.graph import ESTIMATE_STEP, Chain, Problem
 from relloc.smoother.solve import choose, levenberg_marquardt
 
@@ -163,7 +163,7 @@ def validated(build, values, settings: Settings, progress: bool | None = False) 
         begin = time.perf_counter()
         errors, values = held_out_error(chain, values, folds)
         rounds.append(NoiseRound(s.sigma_rho, float(np.median(np.abs(errors))), time.perf_counter() - begin))
-        sigma = max(1.4826 * rounds[-1].held_out_error, SIGMA_FLOOR)
+        sigma = min(max(1.4826 * rounds[-1].held_out_error, SIGMA_FLOOR), CEILING)  # a sigma Settings holds
         done = abs(sigma / s.sigma_rho - 1.0) < TOLERANCE
         s = s.replace(sigma_rho=sigma)
         bar.update()
