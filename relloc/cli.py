@@ -6,6 +6,7 @@ import argparse
 import contextlib
 import math
 import os
+import select
 import statistics
 import sys
 import time
@@ -30,13 +31,13 @@ from relloc.io.log import (
     ANY_PROCESS_OUTPUT,
     HEADING,
     LIMITS,
+    NONPOSITIVE_SHARE,
     ODOM,
     RANGE,
     LogError,
     Truth,
     check_file_out,
     check_out,
-    check_values,
     columns,
     first_range,
     into_log,
@@ -192,9 +193,8 @@ def cmd_simulate(args) -> int:
         with _named(scenario.path):
             fleet = fleet_sim.simulate_fleet(replace(scenario.fleet, motion=cfg), args.seed)
         log = fleet_sim.apply_dropouts(drops, fleet.log, args.seed)
-        check_values(log, f"{scenario.path}: the simulated log")  # named so, not by the staged file
         with staged_folder(out, ("log.csv", "truth.csv")) as stage:  # both or neither
-            write_fleet_log(log, stage / "log.csv")
+            write_fleet_log(log, stage / "log.csv", f"{scenario.path}: the simulated log")  # not the staged file
             write_world_truth(fleet.truth, stage / "truth.csv")
         print(f"wrote {out / 'log.csv'} ({len(log.t)} rows, {len(log.vehicles)} vehicles, "
               f"{len(log.ranged_pairs())} pair{'s' * (len(log.ranged_pairs()) != 1)} ranged) and {out / 'truth.csv'} "
@@ -203,9 +203,8 @@ def cmd_simulate(args) -> int:
     with _named(scenario.path):
         sim = simulate(cfg, args.seed)
     log = drops.apply(sim.log, args.seed)
-    check_values(log, f"{scenario.path}: the simulated log")
     with staged_folder(out, ("log.csv", "truth.csv")) as stage:  # both or neither
-        write_log(log, stage / "log.csv")
+        write_log(log, stage / "log.csv", f"{scenario.path}: the simulated log")
         write_truth(sim.truth, stage / "truth.csv")
     print(f"wrote {out / 'log.csv'} ({len(log)} rows) and {out / 'truth.csv'}")
     return 0
@@ -328,9 +327,10 @@ def _process(args) -> int:
         print(_agreement(s.filter_vs_smoother.to_json()))
     if s.calibration is not None:
         print(s.calibration.line((s.settings.speed_scale, s.settings.turn_scale)))
-    if s.nonpositive_ranges:
-        print(f"{s.nonpositive_ranges} range{'s' * (s.nonpositive_ranges > 1)} at or below zero (noise on close "
-              "passes) used as measured")
+    if s.nonpositive_ranges:  # most of them no noise (read_rows warns): not called so (a review's find)
+        many = s.nonpositive_ranges > NONPOSITIVE_SHARE * s.filter.ranges
+        print(f"{s.nonpositive_ranges} range{'s' * (s.nonpositive_ranges > 1)} at or below zero "
+              f"({'over half of them: see the warning' if many else 'noise on close passes'}) used as measured")
     print(f"{_noise_seconds(s.seconds)}filter {s.seconds['filter']:.2f} s, smoother {s.seconds['smoother']:.2f} s; "
           f"wrote {', '.join(p.name for p in written)} to {Path(args.out).resolve()}/")
     return 0
@@ -460,10 +460,10 @@ def _pair_truth(path, log):
     truth = read_any_truth(path)
     if isinstance(truth, dict):
         others = [name for name in truth if name not in ("1", "2")]
+        truth = pair_truth(truth, "1", "2", path)  # without 1 or 2 an error, and no warning before it
         if others:  # as a fleet's (a fuzz's find: they went unsaid)
             warnings.warn(f"{path}: truth rows of vehicle{'s' * (len(others) > 1)} {', '.join(others)}, not in the "
                           "log (a pair's: 1, 2): not used", UserWarning, stacklevel=2)
-        truth = pair_truth(truth, "1", "2", path)
     times = record_times(log)
     truth.check_covers(times, path)
     part = truth.partly(times)
@@ -661,8 +661,8 @@ def cmd_import(args) -> int:
             raise LogError(f"{args.topics}: --truth needs a truth topic for "
                            + ("a vehicle at least" if fleet else "both vehicles"))
     fleet = isinstance(log, FleetLog)
-    check_values(log, f"{args.path}: the imported log")  # its data's, not --out's fault (a fuzz's find)
-    (write_fleet_log if fleet else write_log)(log, args.out)
+    # a log no file may hold is its data's fault, not --out's (a fuzz's find)
+    (write_fleet_log if fleet else write_log)(log, args.out, f"{args.path}: the imported log")
     if args.truth:
         (write_world_truth if fleet else write_truth)(truth, args.truth)
     print(f"imported {what}: {_import_counts(log)}, {log.t[-1] - log.t[0]:.1f} s; wrote {args.out}"
@@ -947,6 +947,17 @@ def parser() -> argparse.ArgumentParser:
 STDOUT_GONE = 141  # the status of a process a closed pipe's SIGPIPE ends, as a shell reports it
 
 
+def _stdout_closed() -> bool:
+    """Whether stdout is a pipe whose reader has gone (poll's error on its end), not some other
+    file's broken pipe (a FIFO given for --out: that error is the command's to report)."""
+    try:
+        poll = select.poll()
+        poll.register(sys.stdout.fileno(), select.POLLOUT)
+        return any(events & select.POLLERR for _, events in poll.poll(0))
+    except (AttributeError, ValueError, OSError):  # no poll (Windows), a stdout with no descriptor (captured)
+        return False
+
+
 def _stdout_gone() -> int:
     """Where stdout's reader has gone (`relloc process ... | head -1`): the rest of the printing
     goes nowhere, the interpreter's last flush included, and the command ends quietly as a closed
@@ -964,12 +975,14 @@ def main(argv=None) -> int:
         warnings.simplefilter("ignore", ResourceWarning)
         warnings.formatwarning = lambda message, *a, **k: f"relloc: warning: {message}\n"
         try:
-            return args.func(args)
+            status = args.func(args)
+            sys.stdout.flush()  # here, where a closed pipe is caught, not at the interpreter's exit (status 120)
+            return status
         except KeyboardInterrupt:
             return stopped()
-        except BrokenPipeError:  # a review's find: `| head` gave "--out DIR: Broken pipe", status 2
-            return _stdout_gone()
         except Exception as err:
+            if isinstance(err, BrokenPipeError) and _stdout_closed():  # a review's: `| head` gave "--out DIR:
+                return _stdout_gone()  # Broken pipe", status 2
             if received():  # Ctrl-C, which a library turned into an error of its own
                 return stopped()
             if isinstance(err, (LogError, ScenarioError, ValueError)):

@@ -39,7 +39,7 @@ from relloc.io.log import (
 from relloc.pipeline import strict_json
 from relloc.settings import Settings
 from relloc.sim.scenario import load_scenario
-from relloc.sim.simulator import simulate
+from relloc.sim.simulator import SimConfig, simulate
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -651,6 +651,21 @@ def test_an_mrclam_barcode_on_two_subjects_is_an_error_and_a_byte_order_mark_no_
     assert "Barcodes.dat: barcode 5 is both subject 1's and 2's" in capsys.readouterr().err
 
 
+def test_an_import_whose_log_no_file_may_hold_names_the_data_not_out(tmp_path, capsys):
+    """A fuzz's find: an MR.CLAM odometry time of 1e13 s was imported, and process then refused the
+    log naming the imported file; now the import refuses it, naming the data folder."""
+    tables = {"Barcodes.dat": "1 5\n2 14\n", "Robot1_Odometry.dat": "0.0 0.1 0.0\n0.5 0.1 0.0\n1e13 0.1 0.0\n",
+              "Robot2_Odometry.dat": "0.0 0.1 0.0\n0.5 0.1 0.0\n", "Robot1_Measurement.dat": "0.6 14 2.0 0.1\n",
+              "Robot2_Measurement.dat": "0.7 5 2.0 0.1\n", "Robot1_Groundtruth.dat": "0.0 0 0 0\n1.0 0.1 0 0\n",
+              "Robot2_Groundtruth.dat": "0.0 0 0 0\n1.0 0.1 0 0\n"}
+    for name, text in tables.items():
+        (tmp_path / name).write_text("# a header\n" + text)
+    assert main(["import", "mrclam", str(tmp_path), "--pair", "1,2", "--out", str(tmp_path / "log.csv")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"relloc: error: {tmp_path}: the imported log: row index ") and "t 1e+13 is beyond" in err
+    assert not (tmp_path / "log.csv").exists()
+
+
 def test_simulate_writes_both_files_or_neither(tmp_path, monkeypatch):
     from relloc import cli
 
@@ -699,20 +714,36 @@ def test_a_mostly_blind_log_warns_and_says_its_blind_share(tmp_path):
     assert spans["spans"] == 1 and spans["seconds"] == pytest.approx(595.0, abs=1.0)  # from the last range on
 
 
-def test_a_closed_stdout_ends_a_command_quietly_not_as_an_out_error(tmp_path):
+@pytest.mark.parametrize("buffered", [True, False])
+def test_a_closed_stdout_ends_a_command_quietly_not_as_an_out_error(tmp_path, buffered, monkeypatch, capsys):
     """A review's find: `relloc process ... | head -1` ended in "relloc: error: --out DIR: Broken
-    pipe" and status 2 after writing every output; now quietly, with a closed pipe's status."""
+    pipe" and status 2 after writing every output; now quietly, with a closed pipe's status.
+    Buffered (a pipe's default), the prints fail at the end, after the work; unbuffered, at the
+    first, before it (a second review's find: the interpreter's own last flush then gave 120)."""
     from relloc.cli import STDOUT_GONE
 
     write_log(simulate(seed=1).log, tmp_path / "log.csv")
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONUNBUFFERED"} | ({} if buffered else
+                                                                             {"PYTHONUNBUFFERED": "1"})
     read, write = os.pipe()
     os.close(read)  # the reader gone before the first line
     run = subprocess.run([sys.executable, "-m", "relloc.cli", "filter", "log.csv", "--out", "est", "--n-eta", "12"],
-                         cwd=tmp_path, stdout=write, stderr=subprocess.PIPE, text=True)
+                         cwd=tmp_path, stdout=write, stderr=subprocess.PIPE, text=True, env=env)
     os.close(write)
     assert run.returncode == STDOUT_GONE == 141 and run.stderr == ""
-    # it printed before its work, so it stopped there, with nothing half-written
-    assert not (tmp_path / "est").exists() or not list((tmp_path / "est").iterdir())
+    if buffered:  # the work done, its output whole
+        assert read_estimates(tmp_path / "est" / "filter.csv")[0].size
+    else:  # it printed before its work, so it stopped there, with nothing half-written
+        assert not (tmp_path / "est").exists() or not list((tmp_path / "est").iterdir())
+    # a broken pipe of another file is the command's error, not a closed stdout
+    from relloc import cli
+
+    def fifo_gone(args):
+        raise BrokenPipeError(32, "Broken pipe", "out.fifo")
+
+    monkeypatch.setattr(cli, "cmd_filter", fifo_gone)
+    assert cli.main(["filter", "log.csv", "--out", "est"]) == 2
+    assert "relloc: error: out.fifo: Broken pipe" in capsys.readouterr().err
 
 
 def test_relloc_filter_refuses_a_filter_that_is_not_finite_and_warns_where_every_hypothesis_diverged(tmp_path):
@@ -763,6 +794,19 @@ def test_a_sigma_beyond_any_logs_ranges_is_printed_as_undetermined():
 
     assert _sigma_said(1.634) == "1.63 m" and _sigma_said(1e6) == "1000000.00 m"
     assert _sigma_said(40950941839973.71) == _sigma_said(None) == "over 1e+06 m (undetermined)"
+
+
+def test_ranges_mostly_at_or_below_zero_are_not_called_noise(tmp_path, capsys):
+    """A review's find: a log of every range negated was warned of, and then its line still said
+    "(noise on close passes)"."""
+    log = simulate(SimConfig(duration=20.0), seed=1).log
+    write_log(replace(log, range=np.where(log.kind == RANGE, -log.range, log.range)), tmp_path / "neg.csv")
+    with pytest.warns(UserWarning, match="ranges are at or below zero"):
+        assert main(["process", str(tmp_path / "neg.csv"), "--out", str(tmp_path / "o"), "--n-eta", "12",
+                     "--no-auto-noise", "--no-calibrate", "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    assert "ranges at or below zero (over half of them: see the warning) used as measured" in out
+    assert "noise on close passes" not in out
 
 
 def test_dropout_spans_of_ranges_and_odometry_that_stop_are_their_union():

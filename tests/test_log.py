@@ -268,6 +268,11 @@ def test_a_truth_beyond_pi_is_warned_of_and_a_pairs_fleet_form_truth_names_the_v
         warnings.simplefilter("error")
         read_truth(tmp_path / "truth.csv")
     lines = (tmp_path / "truth.csv").read_text().splitlines()
+    rounded = lines[:2] + [",".join(lines[2].split(",")[:3] + ["-3.1416"])] + lines[3:]  # as MR.CLAM's Vicon
+    (tmp_path / "rounded.csv").write_text("\n".join(rounded) + "\n")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        read_truth(tmp_path / "rounded.csv")
     degrees = [lines[0]] + [",".join(x.split(",")[:3] + [repr(math.degrees(float(x.split(",")[3])))])
                             for x in lines[1:]]
     (tmp_path / "degrees.csv").write_text("\n".join(degrees) + "\n")

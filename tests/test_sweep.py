@@ -473,6 +473,29 @@ def test_off_a_terminal_progress_is_a_line_now_and_then(tiny, tmp_path, capsys, 
     assert lines[-1].startswith("tiny: 6 of 6 runs (100 %), ") and not any(" of 2 runs" in x for x in lines), lines
 
 
+def test_off_a_terminal_every_long_bar_writes_a_line_now_and_then_whatever_its_postfix(capsys, monkeypatch):
+    """A walkthrough's find: off a terminal only a sweep said how far it was (a fleet's 4.5 minutes
+    said nothing); every bar does now, once LINE_SECONDS have passed, and a postfix set each step
+    (the smoother's hypothesis) forces no line (it wrote one a step)."""
+    from relloc.progress import bar
+
+    monkeypatch.setattr(progress_module, "LINE_SECONDS", 0.3)
+    steps = bar(20, "step", "smoother", None)
+    for i in range(20):
+        time.sleep(0.05)
+        steps.set_postfix_str(f"hypothesis {i}")
+        steps.update()
+    steps.close()
+    lines = capsys.readouterr().err.splitlines()
+    assert 1 <= len(lines) <= 6 and all(x.startswith("smoother: ") and " of 20 steps (" in x for x in lines), lines
+    short = bar(3, "round", "noise from the log", None)  # done within LINE_SECONDS: no line
+    for _ in range(3):
+        short.set_postfix(sigma_rho="0.1 m")
+        short.update()
+    short.close()
+    assert capsys.readouterr().err == ""
+
+
 def _session(sid: int) -> list[int]:
     """The live processes of a session (a sweep started with start_new_session: it and its workers)."""
     alive = []

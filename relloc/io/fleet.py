@@ -28,7 +28,6 @@ from relloc.io.log import (  # the reader's and writer's parts, shared in io
     atomic_write,
     check_times,
     check_values,
-    check_wrapped,
     columns,
     estimate_fields,
     formatted,
@@ -218,9 +217,7 @@ def read_world_truth(path) -> dict[str, np.ndarray]:
         lines.setdefault(vehicle, []).append(line)
     if not records:
         raise LogError(f"{path}: no data rows")
-    out = {v: truth_records(r, lines[v], path, f" of vehicle {v}") for v, r in records.items()}
-    check_wrapped(np.concatenate([r[:, 3] for r in out.values()]), path, "psi")
-    return out
+    return {v: truth_records(r, lines[v], path, f" of vehicle {v}") for v, r in records.items()}
 
 
 def read_any_truth(path):
@@ -254,10 +251,11 @@ def pair_truth(records: dict[str, np.ndarray], one: str, two: str, source="truth
 FLEET_LOG_COLUMNS = LOG_COLUMNS + ("peer",)
 
 
-def write_fleet_log(log: FleetLog, path) -> None:
+def write_fleet_log(log: FleetLog, path, source=None) -> None:
     """Write a fleet log (docs/formats.md, "Fleets"): each range names both ends; `arrival` only where
-    some message is late. A log whose values no file may hold (check_values) is refused."""
-    check_values(log, path)
+    some message is late. A log whose values no file may hold (check_values) is refused, named
+    `source` (default: `path`)."""
+    check_values(log, source or path)
     late = log.has_late
     ids = np.asarray(log.vehicles, dtype=object)
     peer = np.where(log.kind == RANGE, ids[np.where(log.kind == RANGE, log.peer, 0)], "")

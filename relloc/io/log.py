@@ -748,10 +748,11 @@ def log_lines(log, vehicle: list, peer: list | None = None, late: bool = False):
     return text_lines(columns)
 
 
-def write_log(log: Log, path) -> None:
+def write_log(log: Log, path, source=None) -> None:
     """Write a contract log; the optional `arrival` column only where some message is late. A log
-    whose values no file may hold (check_values) is refused: read_log would refuse the file."""
-    check_values(log, path)
+    whose values no file may hold (check_values) is refused, named `source` (default: `path`):
+    read_log would refuse the file."""
+    check_values(log, source or path)
     late = log.has_late
     with atomic_write(path) as out:
         out.write(",".join(LOG_COLUMNS + (("arrival",) if late else ())) + "\n")
@@ -789,10 +790,11 @@ def read_truth(path) -> Truth:
 
 
 def check_wrapped(angles, path, column: str) -> None:
-    """A warning where a truth's angles go beyond +-pi (the format's are wrapped): they are taken
-    as radians, and may be degrees (a fuzz's find: a truth in degrees scored 90 degrees unsaid)."""
+    """A warning where a pair truth's headings go beyond +-pi (the format's are wrapped; 1e-3 over
+    it, MR.CLAM's -3.1416 written to four places): they are taken as radians, and may be degrees
+    (a fuzz's find: a truth in degrees scored 90 degrees unsaid)."""
     angles = np.asarray(angles, dtype=float)
-    far = np.abs(angles) > math.pi + 1e-9
+    far = np.abs(angles) > math.pi + 1e-3
     if far.any():
         warnings.warn(f"{path}: {column} reaches {angles[far][np.argmax(np.abs(angles[far]))]:g}, beyond +-pi (the "
                       "format's are wrapped): taken as radians; in degrees?", stacklevel=3)
