@@ -574,7 +574,9 @@ def _process_fleet(args, given) -> int:
 def _sigma_said(sigma) -> str:
     """A position sigma [m] as printed: beyond any log's ranges, undetermined (a review's find:
     "40950941839973.71 m" where nothing held the vehicle; null in summary.json where not finite)."""
-    return f"{sigma:.2f} m" if sigma is not None and sigma <= LIMITS["range"] else f"over {LIMITS['range']:g} m (undetermined)"
+    if sigma is not None and sigma <= LIMITS["range"]:
+        return f"{sigma:.2f} m"
+    return f"over {LIMITS['range']:g} m (undetermined)"
 
 
 def _searches_line(smoother: dict) -> None:
