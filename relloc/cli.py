@@ -459,17 +459,24 @@ def _pair_truth(path, log):
     the filter's times (the smoother's hold them)."""
     truth = read_any_truth(path)
     if isinstance(truth, dict):
-        others = [name for name in truth if name not in ("1", "2")]
-        truth = pair_truth(truth, "1", "2", path)  # without 1 or 2 an error, and no warning before it
-        if others:  # as a fleet's (a fuzz's find: they went unsaid)
-            warnings.warn(f"{path}: truth rows of vehicle{'s' * (len(others) > 1)} {', '.join(others)}, not in the "
-                          "log (a pair's: 1, 2): not used", UserWarning, stacklevel=2)
+        records = truth
+        truth = pair_truth(records, "1", "2", path)  # without 1 or 2 an error, and no warning before it
+        _unused_truth(path, records, ("1", "2"), "a pair's: 1, 2")  # as a fleet's (a fuzz's find: they went unsaid)
     times = record_times(log)
     truth.check_covers(times, path)
     part = truth.partly(times)
     if part:
         warnings.warn(f"{path}: the truth {part}: {Truth.PARTLY}", UserWarning, stacklevel=2)
     return truth
+
+
+def _unused_truth(path, records: dict, vehicles, whose: str) -> None:
+    """A warning naming a world truth's vehicles the log has not (`whose`: the log's), which go
+    unused (a misspelt id showed only as its vehicle's "not scored")."""
+    strangers = sorted(set(records) - set(vehicles))
+    if strangers:
+        warnings.warn(f"{path}: truth rows of vehicle{'s' * (len(strangers) > 1)} {', '.join(strangers)}, not in the "
+                      f"log ({whose}): not used", UserWarning, stacklevel=3)
 
 
 def _process_fleet(args, given) -> int:
@@ -485,10 +492,7 @@ def _process_fleet(args, given) -> int:
     frame_t = fleet.t[(fleet.kind == ODOM) & (fleet.vehicle == fleet.vehicles.index(frame))]
     ranged = {n for a, b, _ in fleet.ranged_pairs() for n in (a, b) if frame in (a, b)} - {frame}
     if truth is not None:
-        strangers = sorted(set(truth) - set(fleet.vehicles))
-        if strangers:  # a misspelt id showed only as its vehicle's "not scored"
-            warnings.warn(f"{args.truth}: truth rows of vehicle{'s' * (len(strangers) > 1)} {', '.join(strangers)}, "
-                          f"not in the log (its: {', '.join(fleet.vehicles)}): not used", UserWarning, stacklevel=1)
+        _unused_truth(args.truth, truth, fleet.vehicles, f"its: {', '.join(fleet.vehicles)}")
         if frame not in truth:
             raise LogError(f"{args.truth}: no truth rows of the frame vehicle {frame!r} (every score is in its frame)")
         unscored = [name for name in fleet.vehicles if name not in truth]

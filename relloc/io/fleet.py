@@ -37,6 +37,7 @@ from relloc.io.log import (  # the reader's and writer's parts, shared in io
     text_lines,
     tidy_import,
     truth_records,
+    warn_unlikely,
 )
 
 WORLD_TRUTH_COLUMNS = ("t", "vehicle", "x", "y", "psi")
@@ -195,10 +196,12 @@ def read_fleet_log(path, lenient: bool = False) -> FleetLog:
     index = {name: i for i, name in enumerate(vehicles)}
     column = {name: np.array([getattr(r, name) for r in rows])
               for name in ("t", "v", "omega", "range", "psi", "arrival")}
-    return FleetLog(vehicles, column["t"], np.array([r.kind for r in rows], dtype=np.int8),
-                    np.array([index[e[0]] for e in ends]),
-                    np.array([index[e[1]] if r.kind == RANGE else -1 for r, e in zip(rows, ends)]),
-                    column["v"], column["omega"], column["range"], column["psi"], column["arrival"])
+    fleet = FleetLog(vehicles, column["t"], np.array([r.kind for r in rows], dtype=np.int8),
+                     np.array([index[e[0]] for e in ends]),
+                     np.array([index[e[1]] if r.kind == RANGE else -1 for r, e in zip(rows, ends)]),
+                     column["v"], column["omega"], column["range"], column["psi"], column["arrival"])
+    warn_unlikely(fleet, path)
+    return fleet
 
 
 def read_world_truth(path) -> dict[str, np.ndarray]:

@@ -353,8 +353,7 @@ def read_rows(path, lenient: bool = False, fleet: bool = False):
     rows = _csv_rows(path)
     index, width, _ = _header(rows, path, LOG_COLUMNS, OPTIONAL_COLUMNS, lenient)
     seen = set()
-    duplicates = ranges = nonpositive = 0
-    first, last, latest = math.inf, -math.inf, -math.inf
+    duplicates = 0
     for line, fields in rows:
         _width(fields, width, path, line)
         get = {name: fields[index[name]].strip() for name in index}
@@ -401,21 +400,28 @@ def read_rows(path, lenient: bool = False, fleet: bool = False):
             arrival = _number(get["arrival"], path, line, "arrival", LIMITS["t"])
             if arrival < t:
                 raise _fail(path, line, "arrival", f"a message cannot arrive ({arrival}) before it was measured ({t})")
-        if kind == RANGE:
-            ranges, nonpositive = ranges + 1, nonpositive + (values["range"] <= 0)
-        first, last, latest = min(first, t), max(last, t), max(latest, arrival)
         yield Row(line, t, kind, get["vehicle"] if ends else "", get["peer"] if len(ends) == 2 else "",
                   values["v"], values["omega"], values["range"], values["psi"], arrival)
     if duplicates:
         warnings.warn(f"{path}: dropped {duplicates} exact duplicate row(s)", stacklevel=3)
-    if latest - last > max(last - first, 1.0):  # a fuzz's find: an arrival of 1e12 s moved the answer 42 m unsaid
-        warnings.warn(f"{path}: a message arrives {latest - last:.6g} s after the log's last measurement (t = "
-                      f"{last:.10g} s), longer than the whole log: arrival times on another clock or in other units?",
+
+
+def warn_unlikely(log, path) -> None:
+    """Warnings of what a file may hold but is seldom meant, used as it is (a fuzz's finds): over
+    NONPOSITIVE_SHARE of the ranges at or below zero (every range negated passed as close passes),
+    and a message arriving after the last measurement by more than the whole log's span (an arrival
+    of 1e12 s moved the answer 42 m unsaid). A Log's or a FleetLog's, read_log's and read_fleet_log's."""
+    ranges = log.range[log.kind == RANGE]
+    nonpositive = int(np.count_nonzero(ranges <= 0))
+    if nonpositive > NONPOSITIVE_SHARE * len(ranges):
+        warnings.warn(f"{path}: {nonpositive} of its {len(ranges)} ranges are at or below zero: noise on close "
+                      "passes makes a few, not that many (a sign flipped, or another column?); used as measured",
                       stacklevel=3)
-    if nonpositive > NONPOSITIVE_SHARE * ranges:  # a fuzz's find: every range negated passed as close passes
-        warnings.warn(f"{path}: {nonpositive} of its {ranges} ranges are at or below zero: noise on close passes "
-                      "makes a few, not that many (a sign flipped, or another column?); used as measured",
-                      stacklevel=3)
+    first, last = float(log.t.min()), float(log.t.max())
+    late = float(log.arrival.max()) - last
+    if late > max(last - first, 1.0):
+        warnings.warn(f"{path}: a message arrives {late:.6g} s after the log's last measurement (t = {last:.10g} "
+                      "s), longer than the whole log: arrival times on another clock or in other units?", stacklevel=3)
 
 
 def read_log(path, lenient: bool = False) -> Log:
@@ -427,6 +433,7 @@ def read_log(path, lenient: bool = False) -> Log:
                         [r.arrival for r in rows])
     check_log(log, path)
     check_times(log, path, np.asarray([r.line for r in rows])[np.argsort([r.t for r in rows], kind="stable")])
+    warn_unlikely(log, path)
     return log
 
 
@@ -456,12 +463,13 @@ def check_values(log, path="log") -> None:
         if bad.any():
             fail(bad, f"{name} is not finite ({float(values[bad][0])!r})")
     # and within a file's limits (a fuzz's find: simulate and import wrote logs read_log then refused)
-    for kind, name, values in ((None, "t", t), (None, "arrival", log.arrival), (ODOM, "v", log.v),
-                               (ODOM, "omega", log.omega), (RANGE, "range", log.range), (HEADING, "psi", log.psi)):
-        bad = (True if kind is None else log.kind == kind) & (np.abs(values) > LIMITS.get(name, LIMITS["t"]))
+    for kind, name, values, limit in (
+            (None, "t", t, LIMITS["t"]), (None, "arrival", log.arrival, LIMITS["t"]), (ODOM, "v", log.v, LIMITS["v"]),
+            (ODOM, "omega", log.omega, LIMITS["omega"]), (RANGE, "range", log.range, LIMITS["range"]),
+            (HEADING, "psi", log.psi, LIMITS["psi"])):
+        bad = (True if kind is None else log.kind == kind) & (np.abs(values) > limit)
         if np.any(bad):
-            fail(bad, f"{name} {float(values[bad][0]):g} is beyond the plausible |{name}| <= "
-                      f"{LIMITS.get(name, LIMITS['t']):g}")
+            fail(bad, f"{name} {float(values[bad][0]):g} is beyond the plausible |{name}| <= {limit:g}")
     for name in getattr(log, "vehicles", ()):  # a FleetLog's ids, as a file's
         if not VEHICLE_ID.fullmatch(str(name)):
             raise LogError(f"{path}: vehicle {str(name)[:80]!r}: a vehicle id is {VEHICLE_ID_RULE} characters")
@@ -785,19 +793,14 @@ def read_truth(path) -> Truth:
     if not data:
         raise LogError(f"{path}: no data rows")
     arr = truth_records(data, lines, path)
-    check_wrapped(arr[:, 3], path, "dpsi")
+    # headings beyond +-pi (the format's are wrapped; 1e-3 over it, MR.CLAM's -3.1416 written to four
+    # places) are taken as radians, and may be degrees (a fuzz's find: a truth in degrees scored 90
+    # degrees unsaid)
+    widest = float(arr[np.argmax(np.abs(arr[:, 3])), 3])
+    if abs(widest) > math.pi + 1e-3:
+        warnings.warn(f"{path}: dpsi reaches {widest:g}, beyond +-pi (the format's are wrapped): taken as radians; "
+                      "in degrees?", stacklevel=2)
     return Truth(arr[:, 0], arr[:, 1:])
-
-
-def check_wrapped(angles, path, column: str) -> None:
-    """A warning where a pair truth's headings go beyond +-pi (the format's are wrapped; 1e-3 over
-    it, MR.CLAM's -3.1416 written to four places): they are taken as radians, and may be degrees
-    (a fuzz's find: a truth in degrees scored 90 degrees unsaid)."""
-    angles = np.asarray(angles, dtype=float)
-    far = np.abs(angles) > math.pi + 1e-3
-    if far.any():
-        warnings.warn(f"{path}: {column} reaches {angles[far][np.argmax(np.abs(angles[far]))]:g}, beyond +-pi (the "
-                      "format's are wrapped): taken as radians; in degrees?", stacklevel=3)
 
 
 def truth_records(data: list, lines: list, path, whose: str = "") -> np.ndarray:

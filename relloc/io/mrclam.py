@@ -88,14 +88,13 @@ def _barcodes(folder: Path) -> dict[int, int]:
     """Each subject's barcode; one barcode on two subjects is an error (a fuzz's find: robot 2 given
     robot 1's, its sightings went to robot 1 without a word)."""
     table = _table(folder / "Barcodes.dat", 2)
-    codes = {}
-    for subject, code in table:
-        if int(code) in codes.values():
-            other = next(s for s, c in codes.items() if c == int(code))
-            raise LogError(f"{folder / 'Barcodes.dat'}: barcode {int(code)} is both subject {other}'s and "
-                           f"{int(subject)}'s")
-        codes[int(subject)] = int(code)
-    return codes
+    subjects = {}  # each barcode's subject
+    for subject, code in table.astype(int):
+        if code in subjects:
+            raise LogError(f"{folder / 'Barcodes.dat'}: barcode {code} is both subject {subjects[code]}'s and "
+                           f"{subject}'s")
+        subjects[code] = subject
+    return {int(subject): int(code) for code, subject in subjects.items()}
 
 
 def _ranges(measurements: np.ndarray, subject: int, codes: dict[int, int]) -> np.ndarray:
